@@ -1,0 +1,424 @@
+//! The scene model: meshes shared between objects, rigid objects with materials, diffuse
+//! materials, and light sources described as aperture + emission profile + intensity + colour
+//! (paper Section 3.2). Scene states are versioned: every accepted [`Edit`] produces a new
+//! [`SceneState`] with the next [`EpochId`]; unchanged parts are shared between epochs through
+//! `Arc`s, so an old epoch stays alive exactly as long as something (a baked light, later) holds it.
+
+mod edit;
+pub mod demo;
+pub mod gltf_export;
+pub mod gltf_import;
+mod light;
+pub mod photometry;
+
+pub use edit::{Edit, EditError, LightChange, MaterialChange};
+pub use light::{Aperture, EmissionProfile, Intensity, Light};
+
+use glam::{Affine3A, Vec2, Vec3};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::sync::Arc;
+
+macro_rules! id_type {
+    ($(#[$m:meta])* $name:ident) => {
+        $(#[$m])*
+        #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+        #[serde(transparent)]
+        pub struct $name(pub u32);
+
+        impl std::fmt::Display for $name {
+            fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                write!(f, "{}", self.0)
+            }
+        }
+    };
+}
+
+id_type!(
+    /// Identifies a [`Mesh`]; meshes are shared between objects.
+    MeshId
+);
+id_type!(
+    /// Identifies an [`Object`], an instance of a mesh in the scene.
+    ObjectId
+);
+id_type!(
+    /// Identifies a [`Material`].
+    MaterialId
+);
+id_type!(
+    /// Identifies a [`Light`].
+    LightId
+);
+
+/// A scene version. Epoch 0 is the scene as loaded; each accepted edit increments it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[serde(transparent)]
+pub struct EpochId(pub u64);
+
+/// Triangle geometry in object space. Immutable once built: objects share it by `Arc`.
+#[derive(Clone, Debug)]
+pub struct Mesh {
+    /// Name from the source asset, for reports.
+    pub name: String,
+    pub positions: Vec<Vec3>,
+    /// Per-vertex shading normals (unit length), same count as `positions`.
+    pub normals: Vec<Vec3>,
+    /// Lightmap UVs from the asset (glTF TEXCOORD_1), when it has them.
+    pub lightmap_uvs: Option<Vec<Vec2>>,
+    /// Three vertex indices per triangle.
+    pub triangles: Vec<[u32; 3]>,
+    /// Material slot of each triangle; an object maps slots to materials.
+    pub triangle_slots: Vec<u16>,
+    /// Number of material slots (max slot + 1).
+    pub slot_count: u16,
+}
+
+impl Mesh {
+    /// The three object-space corners of triangle `t`.
+    pub fn triangle_positions(&self, t: usize) -> [Vec3; 3] {
+        let [a, b, c] = self.triangles[t];
+        [
+            self.positions[a as usize],
+            self.positions[b as usize],
+            self.positions[c as usize],
+        ]
+    }
+
+    /// Sum of triangle areas in object space.
+    pub fn surface_area(&self) -> f32 {
+        (0..self.triangles.len())
+            .map(|t| {
+                let [a, b, c] = self.triangle_positions(t);
+                0.5 * (b - a).cross(c - a).length()
+            })
+            .sum()
+    }
+
+    /// Builds a mesh, computing flat-ish (area-weighted) vertex normals when none are given.
+    /// Checks that every index is in range.
+    pub fn new(
+        name: impl Into<String>,
+        positions: Vec<Vec3>,
+        normals: Option<Vec<Vec3>>,
+        lightmap_uvs: Option<Vec<Vec2>>,
+        triangles: Vec<[u32; 3]>,
+        triangle_slots: Vec<u16>,
+    ) -> Result<Mesh, String> {
+        let name = name.into();
+        let n = positions.len();
+        if let Some((t, tri)) = triangles
+            .iter()
+            .enumerate()
+            .find(|(_, tri)| tri.iter().any(|&i| i as usize >= n))
+        {
+            return Err(format!(
+                "mesh '{name}': triangle {t} has index {:?} out of range (vertex count {n})",
+                tri
+            ));
+        }
+        if triangle_slots.len() != triangles.len() {
+            return Err(format!("mesh '{name}': one material slot per triangle required"));
+        }
+        if let Some(i) = positions.iter().position(|p| !p.is_finite()) {
+            return Err(format!("mesh '{name}': vertex {i} has a non-finite position"));
+        }
+        if let Some(uv) = &lightmap_uvs {
+            if uv.len() != n {
+                return Err(format!("mesh '{name}': lightmap UV count differs from vertex count"));
+            }
+        }
+        let normals = match normals {
+            Some(ns) if ns.len() == n && ns.iter().all(|v| v.is_finite()) => ns
+                .into_iter()
+                .map(|v| v.try_normalize().unwrap_or(Vec3::Z))
+                .collect(),
+            _ => area_weighted_normals(&positions, &triangles),
+        };
+        let slot_count = triangle_slots.iter().copied().max().map_or(1, |m| m + 1);
+        Ok(Mesh {
+            name,
+            positions,
+            normals,
+            lightmap_uvs,
+            triangles,
+            triangle_slots,
+            slot_count,
+        })
+    }
+}
+
+fn area_weighted_normals(positions: &[Vec3], triangles: &[[u32; 3]]) -> Vec<Vec3> {
+    let mut acc = vec![Vec3::ZERO; positions.len()];
+    for &[a, b, c] in triangles {
+        let (pa, pb, pc) = (
+            positions[a as usize],
+            positions[b as usize],
+            positions[c as usize],
+        );
+        let n = (pb - pa).cross(pc - pa);
+        for i in [a, b, c] {
+            acc[i as usize] += n;
+        }
+    }
+    acc.into_iter()
+        .map(|n| n.try_normalize().unwrap_or(Vec3::Z))
+        .collect()
+}
+
+/// A diffuse material. Emission makes every surface using it an area light (an emissive mesh).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Material {
+    pub name: String,
+    /// Diffuse reflectance per channel in [0, 1] (glTF baseColorFactor × mean of baseColorTexture).
+    pub albedo: Vec3,
+    /// Emitted luminance per channel in cd/m² (glTF emissiveFactor × emissive strength; the
+    /// KHR_materials_emissive_strength spec gives the product in nits).
+    pub emission: Vec3,
+    /// Whether back faces emit and are lit too (glTF `doubleSided`).
+    pub double_sided: bool,
+}
+
+impl Material {
+    /// A plain grey two-sided diffuse material.
+    pub fn diffuse(name: impl Into<String>, albedo: Vec3) -> Material {
+        Material {
+            name: name.into(),
+            albedo,
+            emission: Vec3::ZERO,
+            double_sided: true,
+        }
+    }
+
+    /// Whether surfaces with this material are light sources.
+    pub fn is_emissive(&self) -> bool {
+        self.emission.max_element() > 0.0
+    }
+}
+
+/// An instance of a mesh placed in the world.
+#[derive(Clone, Debug)]
+pub struct Object {
+    pub name: String,
+    pub mesh: MeshId,
+    /// Object-to-world transform. Edits move objects rigidly; a non-uniform scale can come
+    /// from the asset (glTF node scale) and is kept as part of the transform.
+    pub transform: Affine3A,
+    /// Material for each slot of the mesh.
+    pub materials: Vec<MaterialId>,
+    /// Whether the object gets lightmap texels (it still casts shadows and bounces light
+    /// either way).
+    pub receives_lightmap: bool,
+}
+
+/// One version of the whole scene. Cheap to clone: maps are shared until an edit touches them.
+#[derive(Clone, Debug)]
+pub struct SceneState {
+    pub epoch: EpochId,
+    pub meshes: Arc<BTreeMap<MeshId, Arc<Mesh>>>,
+    pub materials: Arc<BTreeMap<MaterialId, Arc<Material>>>,
+    pub objects: Arc<BTreeMap<ObjectId, Arc<Object>>>,
+    pub lights: Arc<BTreeMap<LightId, Arc<Light>>>,
+}
+
+/// An axis-aligned box in world space.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Bounds {
+    pub min: Vec3,
+    pub max: Vec3,
+}
+
+impl Bounds {
+    pub const EMPTY: Bounds = Bounds {
+        min: Vec3::splat(f32::INFINITY),
+        max: Vec3::splat(f32::NEG_INFINITY),
+    };
+
+    pub fn is_empty(&self) -> bool {
+        self.min.x > self.max.x
+    }
+
+    pub fn include(&mut self, p: Vec3) {
+        self.min = self.min.min(p);
+        self.max = self.max.max(p);
+    }
+
+    pub fn union(&self, o: &Bounds) -> Bounds {
+        Bounds {
+            min: self.min.min(o.min),
+            max: self.max.max(o.max),
+        }
+    }
+
+    pub fn center(&self) -> Vec3 {
+        0.5 * (self.min + self.max)
+    }
+
+    pub fn diagonal(&self) -> Vec3 {
+        if self.is_empty() {
+            Vec3::ZERO
+        } else {
+            self.max - self.min
+        }
+    }
+}
+
+impl SceneState {
+    /// An empty scene at epoch 0.
+    pub fn empty() -> SceneState {
+        SceneState {
+            epoch: EpochId(0),
+            meshes: Arc::default(),
+            materials: Arc::default(),
+            objects: Arc::default(),
+            lights: Arc::default(),
+        }
+    }
+
+    /// World-space bounds of one object.
+    pub fn object_bounds(&self, id: ObjectId) -> Option<Bounds> {
+        let object = self.objects.get(&id)?;
+        let mesh = self.meshes.get(&object.mesh)?;
+        let mut b = Bounds::EMPTY;
+        for &p in &mesh.positions {
+            b.include(object.transform.transform_point3(p));
+        }
+        Some(b)
+    }
+
+    /// World-space bounds of all geometry.
+    pub fn bounds(&self) -> Bounds {
+        self.objects
+            .keys()
+            .filter_map(|&id| self.object_bounds(id))
+            .fold(Bounds::EMPTY, |a, b| a.union(&b))
+    }
+
+    /// Total triangle count over all object instances.
+    pub fn triangle_count(&self) -> usize {
+        self.objects
+            .values()
+            .filter_map(|o| self.meshes.get(&o.mesh))
+            .map(|m| m.triangles.len())
+            .sum()
+    }
+
+    /// The material of triangle `t` of `object`.
+    pub fn triangle_material(&self, object: &Object, t: usize) -> Option<&Arc<Material>> {
+        let mesh = self.meshes.get(&object.mesh)?;
+        let slot = *mesh.triangle_slots.get(t)? as usize;
+        self.materials.get(object.materials.get(slot)?)
+    }
+
+    /// Emissive surfaces as lights: one entry per object that uses an emissive material, with
+    /// its luminous flux Φ = π·L·A per channel (Lambertian emitter, one side unless
+    /// double-sided).
+    pub fn emissive_surfaces(&self) -> Vec<EmissiveSurface> {
+        let mut out = Vec::new();
+        for (&id, object) in self.objects.iter() {
+            let Some(mesh) = self.meshes.get(&object.mesh) else {
+                continue;
+            };
+            let mut flux = Vec3::ZERO;
+            let mut area = 0.0;
+            for t in 0..mesh.triangles.len() {
+                let Some(m) = self.triangle_material(object, t) else {
+                    continue;
+                };
+                if !m.is_emissive() {
+                    continue;
+                }
+                let [a, b, c] = mesh.triangle_positions(t).map(|p| object.transform.transform_point3(p));
+                let tri_area = 0.5 * (b - a).cross(c - a).length();
+                let sides = if m.double_sided { 2.0 } else { 1.0 };
+                area += tri_area;
+                flux += std::f32::consts::PI * m.emission * tri_area * sides;
+            }
+            if area > 0.0 {
+                out.push(EmissiveSurface {
+                    object: id,
+                    area,
+                    flux_rgb: flux,
+                });
+            }
+        }
+        out
+    }
+}
+
+/// An object with emissive triangles, seen as an area light.
+#[derive(Clone, Debug, Serialize)]
+pub struct EmissiveSurface {
+    pub object: ObjectId,
+    /// Emitting area in m² (world space).
+    pub area: f32,
+    /// Luminous flux per channel in lm.
+    pub flux_rgb: Vec3,
+}
+
+/// Photometric luminance weights of linear Rec.709 RGB (for reporting one flux number per light).
+pub const LUMINANCE_WEIGHTS: Vec3 = Vec3::new(0.2126, 0.7152, 0.0722);
+
+/// The scene and its edit history: the current [`SceneState`] and how to make the next one.
+#[derive(Clone, Debug)]
+pub struct Scene {
+    current: Arc<SceneState>,
+    next_ids: NextIds,
+}
+
+#[derive(Clone, Debug, Default)]
+struct NextIds {
+    mesh: u32,
+    material: u32,
+    object: u32,
+    light: u32,
+}
+
+impl Scene {
+    /// Wraps a state built by an importer or a demo generator as epoch 0.
+    pub fn from_state(mut state: SceneState) -> Scene {
+        state.epoch = EpochId(0);
+        let next = |keys: Vec<u32>| keys.into_iter().max().map_or(0, |m| m + 1);
+        let next_ids = NextIds {
+            mesh: next(state.meshes.keys().map(|k| k.0).collect()),
+            material: next(state.materials.keys().map(|k| k.0).collect()),
+            object: next(state.objects.keys().map(|k| k.0).collect()),
+            light: next(state.lights.keys().map(|k| k.0).collect()),
+        };
+        Scene {
+            current: Arc::new(state),
+            next_ids,
+        }
+    }
+
+    /// The current scene state.
+    pub fn current(&self) -> &Arc<SceneState> {
+        &self.current
+    }
+
+    /// The id the next added mesh will get.
+    pub fn next_mesh_id(&self) -> MeshId {
+        MeshId(self.next_ids.mesh)
+    }
+
+    /// Adds a mesh (meshes are not versioned content: they are immutable and only referenced
+    /// by objects, so adding one does not create an epoch).
+    pub fn add_mesh(&mut self, mesh: Mesh) -> MeshId {
+        let id = MeshId(self.next_ids.mesh);
+        self.next_ids.mesh += 1;
+        let state = Arc::make_mut(&mut self.current);
+        Arc::make_mut(&mut state.meshes).insert(id, Arc::new(mesh));
+        id
+    }
+
+    /// Validates and applies an edit. On success the scene moves to a new epoch and the
+    /// previous state is returned untouched to whoever still holds it; on failure nothing changes.
+    pub fn apply(&mut self, edit: &Edit) -> Result<Arc<SceneState>, EditError> {
+        edit.validate(&self.current)?;
+        let mut next = (*self.current).clone();
+        next.epoch = EpochId(self.current.epoch.0 + 1);
+        edit::apply_validated(edit, &mut next, &mut self.next_ids);
+        self.current = Arc::new(next);
+        Ok(self.current.clone())
+    }
+}
