@@ -1,1 +1,306 @@
+//! The lightmap atlas (paper Section 3.1): every lightmapped object's surface laid out in
+//! texel pages at a given density, and per texel the surface sample the baker lights.
+//!
+//! - Objects whose mesh has lightmap UVs (glTF TEXCOORD_1) keep them: the object becomes one
+//!   chart, its square sized so that the mean density matches the setting.
+//! - Otherwise triangles are grown into charts ([`chart`]): connected across shared edges,
+//!   normals within [`AtlasSettings::chart_max_angle_deg`] of the chart's, no fold-over in the
+//!   projection, extent bounded by the page. Charts are projected to their mean plane at the
+//!   texel density.
+//! - Charts are packed into pages with a skyline packer ([`pack`]), `padding` texels apart.
+//! - Texels are assigned by rasterization ([`raster`]): a texel whose centre lies in a
+//!   triangle belongs to it; texels that a triangle only partly covers go to it when no
+//!   triangle claims them (conservative rasterization: thin triangles still get texels).
+//! - Validity: a texel whose sample sees mostly back faces nearby lies inside geometry or
+//!   behind a surface and is marked invalid, as production bakers do.
 
+pub mod chart;
+pub mod pack;
+pub mod raster;
+
+use crate::scene::{ObjectId, SceneState};
+use crate::trace::{offset_ray_origin, Ray, SceneBvh};
+use glam::{Vec2, Vec3};
+use rayon::prelude::*;
+use serde::Serialize;
+
+/// How the atlas is laid out. Every field is a user setting with a documented default.
+#[derive(Clone, Debug, Serialize)]
+pub struct AtlasSettings {
+    /// Texels per metre of world-space surface (default 16: a 6.25 cm texel).
+    pub texels_per_metre: f32,
+    /// Empty texels kept around every chart (default 2), so filtering and dilation of one
+    /// chart never reads another.
+    pub padding: u32,
+    /// Width and height of a page in texels (default 1024).
+    pub page_size: u32,
+    /// Largest angle between a triangle's normal and its chart's (default 50°).
+    pub chart_max_angle_deg: f32,
+    /// Rays per texel for the validity test (default 16; 0 skips it).
+    pub validity_rays: u32,
+    /// Fraction of back-face hits above which a texel is invalid (default 0.3).
+    pub backface_threshold: f32,
+}
+
+impl Default for AtlasSettings {
+    fn default() -> Self {
+        AtlasSettings {
+            texels_per_metre: 16.0,
+            padding: 2,
+            page_size: 1024,
+            chart_max_angle_deg: 50.0,
+            validity_rays: 16,
+            backface_threshold: 0.3,
+        }
+    }
+}
+
+impl AtlasSettings {
+    /// Checks the settings, naming the bad one.
+    pub fn validate(&self) -> Result<(), String> {
+        if !(self.texels_per_metre.is_finite() && self.texels_per_metre > 0.0 && self.texels_per_metre <= 1e5) {
+            return Err(format!("texels_per_metre must be in (0, 1e5], got {}", self.texels_per_metre));
+        }
+        if !(16..=16384).contains(&self.page_size) {
+            return Err(format!("page_size must be 16..16384, got {}", self.page_size));
+        }
+        if self.padding > self.page_size / 8 {
+            return Err(format!("padding {} is too large for page size {}", self.padding, self.page_size));
+        }
+        if !(1.0..=89.0).contains(&self.chart_max_angle_deg) {
+            return Err("chart_max_angle_deg must be in 1..89".into());
+        }
+        if !(0.0..=1.0).contains(&self.backface_threshold) {
+            return Err("backface_threshold must be in 0..1".into());
+        }
+        Ok(())
+    }
+}
+
+/// What a texel holds.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Texel {
+    pub object: ObjectId,
+    /// Triangle index within the object's mesh.
+    pub triangle: u32,
+    /// Sample position and shading normal in object space.
+    pub position: Vec3,
+    pub normal: Vec3,
+    /// The texel centre lies inside the triangle (false: claimed by conservative coverage).
+    pub centre_covered: bool,
+    /// The sample is inside geometry or sees mostly back faces.
+    pub invalid: bool,
+}
+
+/// One page of texels, row-major.
+#[derive(Clone, Debug)]
+pub struct AtlasPage {
+    pub size: u32,
+    pub texels: Vec<Option<Texel>>,
+    /// Chart index of each texel (u32::MAX where empty), for padding and seam checks.
+    pub chart_of: Vec<u32>,
+}
+
+/// Where a chart sits.
+#[derive(Clone, Debug)]
+pub struct PlacedChart {
+    pub object: ObjectId,
+    /// Triangles of the object's mesh in this chart.
+    pub triangles: Vec<u32>,
+    pub page: u32,
+    /// Top-left texel of the chart's rectangle (padding included) and its size.
+    pub origin: [u32; 2],
+    pub size: [u32; 2],
+    /// True when the chart came from the asset's own lightmap UVs.
+    pub from_asset_uvs: bool,
+}
+
+/// Summary numbers for reports and `kiln inspect`.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct AtlasStats {
+    pub pages: u32,
+    pub page_size: u32,
+    pub used_texels: u64,
+    /// Used texels over all page texels.
+    pub utilization: f64,
+    pub charts: u32,
+    /// Mesh edges whose two triangles sit in different charts (seams in the lightmap).
+    pub seam_edges: u64,
+    pub invalid_texels: u64,
+    pub conservative_texels: u64,
+    /// Charts that had to be scaled below the requested density to fit a page.
+    pub downscaled_charts: u32,
+    pub lightmapped_objects: u32,
+}
+
+/// The lightmap layout of one scene state.
+#[derive(Clone, Debug)]
+pub struct Atlas {
+    pub settings: AtlasSettings,
+    pub pages: Vec<AtlasPage>,
+    pub charts: Vec<PlacedChart>,
+    /// Texel-space UVs (page pixels) of each triangle corner, per object: for export.
+    pub corner_uvs: std::collections::BTreeMap<ObjectId, Vec<[Vec2; 3]>>,
+    pub stats: AtlasStats,
+}
+
+impl Atlas {
+    /// Lays out every lightmapped object of `state`. `bvh` enables the validity test.
+    pub fn build(state: &SceneState, settings: &AtlasSettings, bvh: Option<&SceneBvh>) -> Result<Atlas, String> {
+        settings.validate()?;
+        let mut charts = Vec::new();
+        let mut seam_edges = 0;
+        let mut downscaled = 0;
+        let mut lightmapped = 0;
+        for (&id, object) in state.objects.iter() {
+            if !object.receives_lightmap {
+                continue;
+            }
+            let Some(mesh) = state.meshes.get(&object.mesh) else { continue };
+            lightmapped += 1;
+            let out = chart::charts_for_object(id, object, mesh, settings);
+            seam_edges += out.seam_edges;
+            downscaled += out.downscaled;
+            charts.extend(out.charts);
+        }
+        let placements = pack::pack(&charts.iter().map(|c| c.size).collect::<Vec<_>>(), settings.page_size)?;
+        let page_count = placements.iter().map(|p| p.page + 1).max().unwrap_or(0);
+        let n = (settings.page_size * settings.page_size) as usize;
+        let mut pages: Vec<AtlasPage> = (0..page_count)
+            .map(|_| AtlasPage { size: settings.page_size, texels: vec![None; n], chart_of: vec![u32::MAX; n] })
+            .collect();
+        let mut corner_uvs: std::collections::BTreeMap<ObjectId, Vec<[Vec2; 3]>> = std::collections::BTreeMap::new();
+        let mut placed = Vec::with_capacity(charts.len());
+        for (ci, (c, p)) in charts.iter().zip(&placements).enumerate() {
+            let object = &state.objects[&c.object];
+            let mesh = &state.meshes[&object.mesh];
+            let offset = Vec2::new(p.origin[0] as f32, p.origin[1] as f32);
+            raster::rasterize_chart(&mut pages[p.page as usize], ci as u32, c, offset, c.object, mesh);
+            let uvs = corner_uvs.entry(c.object).or_insert_with(|| vec![[Vec2::ZERO; 3]; mesh.triangles.len()]);
+            for (k, &t) in c.triangles.iter().enumerate() {
+                uvs[t as usize] = c.corners[k].map(|q| q + offset);
+            }
+            placed.push(PlacedChart {
+                object: c.object,
+                triangles: c.triangles.clone(),
+                page: p.page,
+                origin: p.origin,
+                size: c.size,
+                from_asset_uvs: c.from_asset_uvs,
+            });
+        }
+        if let Some(bvh) = bvh {
+            if settings.validity_rays > 0 {
+                for page in &mut pages {
+                    mark_invalid(page, state, bvh, settings);
+                }
+            }
+        }
+        let mut stats = AtlasStats {
+            pages: page_count,
+            page_size: settings.page_size,
+            charts: placed.len() as u32,
+            seam_edges,
+            downscaled_charts: downscaled,
+            lightmapped_objects: lightmapped,
+            ..AtlasStats::default()
+        };
+        for page in &pages {
+            for t in page.texels.iter().flatten() {
+                stats.used_texels += 1;
+                stats.invalid_texels += t.invalid as u64;
+                stats.conservative_texels += !t.centre_covered as u64;
+            }
+        }
+        let total = page_count as f64 * n as f64;
+        stats.utilization = if total > 0.0 { stats.used_texels as f64 / total } else { 0.0 };
+        Ok(Atlas { settings: settings.clone(), pages, charts: placed, corner_uvs, stats })
+    }
+
+    /// Draws a page: each chart in its own colour, invalid texels red, empty texels black.
+    pub fn page_image(&self, page: usize) -> image::RgbImage {
+        let p = &self.pages[page];
+        image::RgbImage::from_fn(p.size, p.size, |x, y| {
+            let i = (y * p.size + x) as usize;
+            match (&p.texels[i], p.chart_of[i]) {
+                (Some(t), _) if t.invalid => image::Rgb([255, 0, 0]),
+                (Some(t), c) => {
+                    let h = (c.wrapping_mul(2654435761) >> 8) as u8;
+                    let shade = if t.centre_covered { 1.0 } else { 0.6 };
+                    let col = hue(h as f32 / 255.0);
+                    image::Rgb(col.map(|v| (v * shade * 230.0) as u8 + 20))
+                }
+                _ => image::Rgb([0, 0, 0]),
+            }
+        })
+    }
+}
+
+fn hue(h: f32) -> [f32; 3] {
+    let f = |n: f32| {
+        let k = (n + h * 6.0) % 6.0;
+        1.0 - (k.min(4.0 - k).clamp(0.0, 1.0))
+    };
+    [f(5.0), f(3.0), f(1.0)]
+}
+
+/// Directions spread evenly over the hemisphere around +Z (a Fibonacci spiral).
+fn hemisphere_directions(n: u32) -> Vec<Vec3> {
+    let golden = std::f32::consts::PI * (3.0 - 5f32.sqrt());
+    (0..n)
+        .map(|i| {
+            let z = 1.0 - (i as f32 + 0.5) / n as f32;
+            let r = (1.0 - z * z).max(0.0).sqrt();
+            let phi = golden * i as f32;
+            Vec3::new(r * phi.cos(), r * phi.sin(), z)
+        })
+        .collect()
+}
+
+/// Marks texels whose sample sees back faces in more than `backface_threshold` of its
+/// hemisphere rays: the sample is inside a closed object or behind another surface, and
+/// lighting it would bleed dark or light through.
+fn mark_invalid(page: &mut AtlasPage, state: &SceneState, bvh: &SceneBvh, s: &AtlasSettings) {
+    let dirs = hemisphere_directions(s.validity_rays);
+    let threshold = (s.backface_threshold * s.validity_rays as f32).floor() as u32;
+    page.texels.par_iter_mut().for_each(|slot| {
+        let Some(t) = slot else { return };
+        let Some(object) = state.objects.get(&t.object) else { return };
+        let world_p = object.transform.transform_point3(t.position);
+        let normal_m = object.transform.matrix3.inverse().transpose();
+        let n = (normal_m * glam::Vec3A::from(t.normal)).normalize_or_zero();
+        let n = Vec3::from(n);
+        if n == Vec3::ZERO {
+            t.invalid = true;
+            return;
+        }
+        let origin = offset_ray_origin(world_p, n);
+        let basis = glam::Quat::from_rotation_arc(Vec3::Z, n);
+        let mut back = 0;
+        for d in &dirs {
+            let dir = basis * *d;
+            if let Some(hit) = bvh.closest_hit(&Ray::new(origin, dir, f32::INFINITY)) {
+                if hit_is_back_face(state, &hit, dir) {
+                    back += 1;
+                    if back > threshold {
+                        break;
+                    }
+                }
+            }
+        }
+        t.invalid = back > threshold;
+    });
+}
+
+/// Whether a ray travelling along `dir` met the back of the surface it hit. The front is the
+/// side the vertex normals point to (not the winding), so inconsistently wound assets still
+/// work.
+pub fn hit_is_back_face(state: &SceneState, hit: &crate::trace::Hit, dir: Vec3) -> bool {
+    let Some(object) = state.objects.get(&hit.object) else { return false };
+    let Some(mesh) = state.meshes.get(&object.mesh) else { return false };
+    let [a, b, c] = mesh.triangles[hit.triangle as usize];
+    let w = 1.0 - hit.u - hit.v;
+    let n_obj = mesh.normals[a as usize] * w + mesh.normals[b as usize] * hit.u + mesh.normals[c as usize] * hit.v;
+    let n = object.transform.matrix3.inverse().transpose() * glam::Vec3A::from(n_obj);
+    Vec3::from(n).dot(dir) > 0.0
+}

@@ -1,0 +1,97 @@
+//! Skyline bottom-left rectangle packing of charts into square pages. Rectangles go in by
+//! decreasing height; each is put at the lowest (then leftmost) place on a page's skyline.
+//! Only the most recent pages stay open, which bounds the work for scenes with many charts.
+
+/// Where a rectangle went.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Placement {
+    pub page: u32,
+    pub origin: [u32; 2],
+}
+
+/// Pages still tried for new rectangles.
+const OPEN_PAGES: usize = 4;
+
+struct Skyline {
+    /// (x, y, width) segments covering [0, page) left to right.
+    segments: Vec<(u32, u32, u32)>,
+}
+
+impl Skyline {
+    fn find(&self, w: u32, h: u32, page: u32) -> Option<(usize, u32, u32)> {
+        let mut best: Option<(usize, u32, u32)> = None;
+        for i in 0..self.segments.len() {
+            let x = self.segments[i].0;
+            if x + w > page {
+                break;
+            }
+            let mut y = 0;
+            let mut covered = 0;
+            let mut j = i;
+            while covered < w {
+                y = y.max(self.segments[j].1);
+                covered += self.segments[j].2;
+                j += 1;
+            }
+            if y + h <= page && best.is_none_or(|b| (y, x) < (b.2, b.1)) {
+                best = Some((i, x, y));
+            }
+        }
+        best
+    }
+
+    fn place(&mut self, i: usize, x: u32, y: u32, w: u32, h: u32) {
+        let mut rest = Vec::new();
+        let end = x + w;
+        for &(sx, sy, sw) in &self.segments[i..] {
+            let s_end = sx + sw;
+            if s_end <= end {
+                continue;
+            }
+            if sx < end {
+                rest.push((end, sy, s_end - end));
+            } else {
+                rest.push((sx, sy, sw));
+            }
+        }
+        self.segments.truncate(i);
+        self.segments.push((x, y + h, w));
+        self.segments.extend(rest);
+        // Merge neighbours at the same height to keep the skyline short.
+        let mut merged: Vec<(u32, u32, u32)> = Vec::with_capacity(self.segments.len());
+        for s in self.segments.drain(..) {
+            match merged.last_mut() {
+                Some(last) if last.1 == s.1 => last.2 += s.2,
+                _ => merged.push(s),
+            }
+        }
+        self.segments = merged;
+    }
+}
+
+/// Packs rectangles (`[width, height]` in texels) into `page`×`page` pages.
+pub fn pack(sizes: &[[u32; 2]], page: u32) -> Result<Vec<Placement>, String> {
+    let mut order: Vec<usize> = (0..sizes.len()).collect();
+    order.sort_by_key(|&i| (std::cmp::Reverse(sizes[i][1]), std::cmp::Reverse(sizes[i][0]), i));
+    let mut pages: Vec<Skyline> = Vec::new();
+    let mut out = vec![Placement { page: 0, origin: [0, 0] }; sizes.len()];
+    for i in order {
+        let [w, h] = sizes[i];
+        if w > page || h > page || w == 0 || h == 0 {
+            return Err(format!("chart of {w}×{h} texels cannot be packed into {page}×{page} pages"));
+        }
+        let first_open = pages.len().saturating_sub(OPEN_PAGES);
+        let found = (first_open..pages.len()).find_map(|p| pages[p].find(w, h, page).map(|f| (p, f)));
+        let (p, (seg, x, y)) = match found {
+            Some(f) => f,
+            None => {
+                pages.push(Skyline { segments: vec![(0, 0, page)] });
+                let p = pages.len() - 1;
+                (p, pages[p].find(w, h, page).expect("fits an empty page"))
+            }
+        };
+        pages[p].place(seg, x, y, w, h);
+        out[i] = Placement { page: p as u32, origin: [x, y] };
+    }
+    Ok(out)
+}
