@@ -1,1 +1,243 @@
-fn main(){}
+//! The `kiln` command line.
+
+use anyhow::{bail, Context, Result};
+use clap::{Parser, Subcommand};
+use kiln::atlas::{Atlas, AtlasSettings};
+use kiln::scene::photometry::PhotometricTable;
+use kiln::scene::{demo, gltf_export, gltf_import, Aperture, Scene, LUMINANCE_WEIGHTS};
+use kiln::trace::SceneBvh;
+use serde_json::json;
+use std::path::{Path, PathBuf};
+
+#[derive(Parser)]
+#[command(name = "kiln", version, about = "Headless incremental lightmap baker for diffuse global illumination")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Print what a scene (.glb/.gltf) or photometric file (.ies) holds.
+    Inspect {
+        /// A .glb/.gltf scene or an .ies file; omit with --demo.
+        file: Option<PathBuf>,
+        /// Inspect a built-in demo scene instead of a file.
+        #[arg(long)]
+        demo: Option<String>,
+        /// Demo size parameter (warehouse bays per side; furnace radius in m).
+        #[arg(long)]
+        size: Option<f32>,
+        /// Machine-readable JSON output.
+        #[arg(long)]
+        json: bool,
+        /// Draw the atlas's first page to this PNG (one file per page: OUT, OUT.1.png, ...).
+        #[arg(long)]
+        atlas_png: Option<PathBuf>,
+        /// Lightmap texel density in texels per metre.
+        #[arg(long, default_value_t = AtlasSettings::default().texels_per_metre)]
+        texels_per_metre: f32,
+        /// Lightmap page size in texels.
+        #[arg(long, default_value_t = AtlasSettings::default().page_size)]
+        page_size: u32,
+        /// Empty texels around every chart.
+        #[arg(long, default_value_t = AtlasSettings::default().padding)]
+        padding: u32,
+    },
+    /// Scene utilities.
+    Scene {
+        #[command(subcommand)]
+        command: SceneCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum SceneCommand {
+    /// Write a demo scene as GLB.
+    Export {
+        /// One of: cornell, furnace, warehouse.
+        #[arg(long)]
+        demo: String,
+        /// Size parameter (warehouse bays per side, 1..200; furnace radius in m).
+        #[arg(long)]
+        size: Option<f32>,
+        /// Output .glb path.
+        out: PathBuf,
+    },
+}
+
+fn main() {
+    let cli = Cli::parse();
+    if let Err(e) = run(cli) {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Inspect { file, demo: demo_name, size, json, atlas_png, texels_per_metre, page_size, padding } => {
+            let settings = AtlasSettings { texels_per_metre, page_size, padding, ..AtlasSettings::default() };
+            match (file, demo_name) {
+                (Some(f), None) if is_ies(&f) => inspect_ies(&f, json),
+                (Some(f), None) => {
+                    let imported = gltf_import::load_path(&f).with_context(|| format!("loading {}", f.display()))?;
+                    inspect_scene(&f.display().to_string(), &imported.scene, &imported.warnings, &settings, json, atlas_png.as_deref())
+                }
+                (None, Some(d)) => {
+                    let scene = demo::build(&d, size).map_err(anyhow::Error::msg)?;
+                    inspect_scene(&format!("demo:{d}"), &scene, &[], &settings, json, atlas_png.as_deref())
+                }
+                _ => bail!("give either a FILE or --demo NAME"),
+            }
+        }
+        Command::Scene { command: SceneCommand::Export { demo: d, size, out } } => {
+            let scene = demo::build(&d, size).map_err(anyhow::Error::msg)?;
+            let bytes = gltf_export::to_glb(scene.current(), None).map_err(anyhow::Error::msg)?;
+            std::fs::write(&out, bytes).with_context(|| format!("writing {}", out.display()))?;
+            eprintln!("wrote {} ({} triangles, {} lights)", out.display(), scene.current().triangle_count(), scene.current().lights.len());
+            Ok(())
+        }
+    }
+}
+
+fn is_ies(p: &Path) -> bool {
+    p.extension().and_then(|e| e.to_str()).is_some_and(|e| e.eq_ignore_ascii_case("ies"))
+}
+
+fn inspect_ies(path: &Path, as_json: bool) -> Result<()> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let text = String::from_utf8_lossy(&bytes);
+    let table = PhotometricTable::parse_ies(&text).with_context(|| format!("parsing {}", path.display()))?;
+    let lumens = table.luminous_flux();
+    let zonal = table.zonal_lumens(10.0);
+    if as_json {
+        let out = json!({
+            "file": path.display().to_string(),
+            "header": table.header,
+            "photometric_type": table.photometric_type,
+            "vertical_angles": table.vertical_angles,
+            "horizontal_angles": table.horizontal_angles,
+            "peak_candela": table.peak_candela,
+            "total_lumens": lumens,
+            "zonal_lumens_10deg": zonal,
+        });
+        println!("{}", serde_json::to_string_pretty(&out)?);
+    } else {
+        let h = table.header.as_ref();
+        println!("{}", path.display());
+        println!("  version        {}", h.map_or("?", |h| h.version.as_str()));
+        for (k, v) in h.map(|h| h.keywords.as_slice()).unwrap_or(&[]) {
+            println!("  [{k}] {v}");
+        }
+        println!("  type           {:?}", table.photometric_type);
+        println!("  vertical       {} angles, {}°..{}°", table.vertical_angles.len(), table.vertical_angles[0], table.vertical_angles.last().unwrap());
+        println!("  horizontal     {} angles, {}°..{}°", table.horizontal_angles.len(), table.horizontal_angles[0], table.horizontal_angles.last().unwrap());
+        println!("  peak           {:.1} cd", table.peak_candela);
+        println!("  total flux     {lumens:.2} lm (exact integral of the interpolated table)");
+        println!("  zonal flux     {zonal:.2} lm (10° zonal-lumen method)");
+    }
+    Ok(())
+}
+
+fn inspect_scene(name: &str, scene: &Scene, warnings: &[String], settings: &AtlasSettings, as_json: bool, atlas_png: Option<&Path>) -> Result<()> {
+    let state = scene.current();
+    let bvh = SceneBvh::build(state, None);
+    let atlas = Atlas::build(state, settings, Some(&bvh)).map_err(anyhow::Error::msg)?;
+    let bounds = state.bounds();
+    let scene_radius = 0.5 * bounds.diagonal().length();
+    let lights: Vec<_> = state
+        .lights
+        .iter()
+        .map(|(id, l)| {
+            let kind = match (&l.aperture, &l.profile) {
+                (Aperture::Directional { .. }, _) => "directional".to_string(),
+                (a, p) => format!("{}/{}", aperture_name(a), profile_name(p)),
+            };
+            let flux = l.luminous_flux();
+            json!({
+                "id": id.0, "name": l.name, "kind": kind,
+                "position": l.position.to_array(), "direction": l.direction().to_array(),
+                "intensity": l.intensity, "color": l.color.to_array(),
+                "peak_candela": l.peak_candela(),
+                "luminous_flux_lm": flux,
+                // A sun's flux is its illuminance over the disk the scene presents to it.
+                "flux_over_scene_lm": if let kiln::scene::Intensity::Lux(lx) = l.intensity { Some(lx as f64 * std::f64::consts::PI * (scene_radius as f64).powi(2)) } else { None },
+            })
+        })
+        .collect();
+    let emissive: Vec<_> = state
+        .emissive_surfaces()
+        .iter()
+        .map(|e| json!({"object": e.object.0, "name": state.objects[&e.object].name, "area_m2": e.area, "luminous_flux_lm": e.flux_rgb.dot(LUMINANCE_WEIGHTS), "flux_rgb": e.flux_rgb.to_array()}))
+        .collect();
+    let objects: Vec<_> = state
+        .objects
+        .iter()
+        .map(|(id, o)| json!({"id": id.0, "name": o.name, "mesh": o.mesh.0, "triangles": state.meshes[&o.mesh].triangles.len(), "receives_lightmap": o.receives_lightmap, "lightmap_uvs_from_asset": state.meshes[&o.mesh].lightmap_uvs.is_some()}))
+        .collect();
+    let report = json!({
+        "scene": name,
+        "epoch": state.epoch.0,
+        "bounds": {"min": bounds.min.to_array(), "max": bounds.max.to_array()},
+        "meshes": state.meshes.len(),
+        "materials": state.materials.len(),
+        "triangles": state.triangle_count(),
+        "objects": objects,
+        "lights": lights,
+        "emissive_surfaces": emissive,
+        "atlas": atlas.stats,
+        "atlas_settings": settings,
+        "warnings": warnings,
+    });
+    if as_json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!("{name}");
+        println!("  {} objects, {} meshes, {} materials, {} triangles", state.objects.len(), state.meshes.len(), state.materials.len(), state.triangle_count());
+        println!("  bounds {:?} .. {:?}", bounds.min.to_array(), bounds.max.to_array());
+        for l in &lights {
+            let flux = l["luminous_flux_lm"].as_f64().map_or("n/a (directional)".to_string(), |f| format!("{f:.1} lm"));
+            println!("  light {:>3} {:<24} {:<22} {}", l["id"], l["name"].as_str().unwrap_or(""), l["kind"].as_str().unwrap_or(""), flux);
+        }
+        for e in &emissive {
+            println!("  emissive surface {:<18} {:.3} m²  {:.1} lm", e["name"].as_str().unwrap_or(""), e["area_m2"].as_f64().unwrap_or(0.0), e["luminous_flux_lm"].as_f64().unwrap_or(0.0));
+        }
+        let s = &atlas.stats;
+        println!(
+            "  atlas: {} page(s) of {}², {} texels used ({:.1}% utilization), {} charts, {} seam edges, {} invalid texels, {} conservative texels",
+            s.pages, s.page_size, s.used_texels, s.utilization * 100.0, s.charts, s.seam_edges, s.invalid_texels, s.conservative_texels
+        );
+        for w in warnings {
+            println!("  warning: {w}");
+        }
+    }
+    if let Some(out) = atlas_png {
+        for page in 0..atlas.pages.len() {
+            let path = if page == 0 { out.to_path_buf() } else { out.with_extension(format!("{page}.png")) };
+            atlas.page_image(page).save(&path).with_context(|| format!("writing {}", path.display()))?;
+        }
+    }
+    Ok(())
+}
+
+fn aperture_name(a: &Aperture) -> &'static str {
+    match a {
+        Aperture::Point => "point",
+        Aperture::Sphere { .. } => "sphere",
+        Aperture::Rectangle { .. } => "rectangle",
+        Aperture::Disk { .. } => "disk",
+        Aperture::Polygon { .. } => "polygon",
+        Aperture::Directional { .. } => "directional",
+    }
+}
+
+fn profile_name(p: &kiln::scene::EmissionProfile) -> &'static str {
+    use kiln::scene::EmissionProfile::*;
+    match p {
+        Isotropic => "isotropic",
+        Lambertian => "lambertian",
+        Spot { .. } => "spot",
+        Photometric(_) => "photometric",
+    }
+}

@@ -163,11 +163,23 @@ impl Atlas {
             downscaled += out.downscaled;
             charts.extend(out.charts);
         }
-        let placements = pack::pack(&charts.iter().map(|c| c.size).collect::<Vec<_>>(), settings.page_size)?;
+        let sizes: Vec<[u32; 2]> = charts.iter().map(|c| c.size).collect();
+        let placements = pack_compact(&sizes, settings.page_size)?;
         let page_count = placements.iter().map(|p| p.page + 1).max().unwrap_or(0);
-        let n = (settings.page_size * settings.page_size) as usize;
-        let mut pages: Vec<AtlasPage> = (0..page_count)
-            .map(|_| AtlasPage { size: settings.page_size, texels: vec![None; n], chart_of: vec![u32::MAX; n] })
+        // Each page shrinks to the smallest power of two that holds its charts, so small
+        // scenes do not carry mostly empty 1024² pages.
+        let mut extents = vec![16u32; page_count as usize];
+        for (c, p) in charts.iter().zip(&placements) {
+            let e = &mut extents[p.page as usize];
+            *e = (*e).max(p.origin[0] + c.size[0]).max(p.origin[1] + c.size[1]);
+        }
+        let mut pages: Vec<AtlasPage> = extents
+            .iter()
+            .map(|&e| {
+                let size = e.next_power_of_two().min(settings.page_size);
+                let n = (size * size) as usize;
+                AtlasPage { size, texels: vec![None; n], chart_of: vec![u32::MAX; n] }
+            })
             .collect();
         let mut corner_uvs: std::collections::BTreeMap<ObjectId, Vec<[Vec2; 3]>> = std::collections::BTreeMap::new();
         let mut placed = Vec::with_capacity(charts.len());
@@ -212,18 +224,19 @@ impl Atlas {
                 stats.conservative_texels += !t.centre_covered as u64;
             }
         }
-        let total = page_count as f64 * n as f64;
+        let total: f64 = pages.iter().map(|p| (p.size as f64).powi(2)).sum();
         stats.utilization = if total > 0.0 { stats.used_texels as f64 / total } else { 0.0 };
         Ok(Atlas { settings: settings.clone(), pages, charts: placed, corner_uvs, stats })
     }
 
-    /// Draws a page: each chart in its own colour, invalid texels red, empty texels black.
+    /// Draws a page: each chart in its own colour (darker where only conservatively covered),
+    /// invalid texels white, empty texels black.
     pub fn page_image(&self, page: usize) -> image::RgbImage {
         let p = &self.pages[page];
         image::RgbImage::from_fn(p.size, p.size, |x, y| {
             let i = (y * p.size + x) as usize;
             match (&p.texels[i], p.chart_of[i]) {
-                (Some(t), _) if t.invalid => image::Rgb([255, 0, 0]),
+                (Some(t), _) if t.invalid => image::Rgb([255, 255, 255]),
                 (Some(t), c) => {
                     let h = (c.wrapping_mul(2654435761) >> 8) as u8;
                     let shade = if t.centre_covered { 1.0 } else { 0.6 };
@@ -234,6 +247,22 @@ impl Atlas {
             }
         })
     }
+}
+
+/// Packs into one page of the smallest power-of-two size that holds every chart, or into as
+/// many full-size pages as needed when one page is not enough.
+fn pack_compact(sizes: &[[u32; 2]], page_size: u32) -> Result<Vec<pack::Placement>, String> {
+    let area: u64 = sizes.iter().map(|s| s[0] as u64 * s[1] as u64).sum();
+    let widest = sizes.iter().map(|s| s[0].max(s[1])).max().unwrap_or(16);
+    let mut size = ((area as f64).sqrt() as u32).max(widest).max(16).next_power_of_two();
+    while size < page_size {
+        let p = pack::pack(sizes, size)?;
+        if p.iter().all(|p| p.page == 0) {
+            return Ok(p);
+        }
+        size *= 2;
+    }
+    pack::pack(sizes, page_size)
 }
 
 fn hue(h: f32) -> [f32; 3] {
