@@ -1,0 +1,245 @@
+//! glTF import on Blender-exported files (copied into tests/data) and on broken files
+//! written with gltf-json; export round trips; `kiln inspect --json` on real files.
+
+use kiln::scene::gltf_import::{load_path, load_slice, ImportError};
+use kiln::scene::{demo, gltf_export, Aperture, EmissionProfile, Intensity};
+use serde_json::{json, Value};
+use std::path::{Path, PathBuf};
+
+fn data(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data").join(name)
+}
+
+#[test]
+fn blender_cornell_point() {
+    let imported = load_path(&data("cornell_point.glb")).unwrap();
+    let s = imported.scene.current();
+    assert_eq!(s.triangle_count(), 36);
+    assert_eq!(s.lights.len(), 1);
+    let light = s.lights.values().next().unwrap();
+    assert!(matches!(light.aperture, Aperture::Point));
+    assert!(matches!(light.profile, EmissionProfile::Isotropic));
+    assert!(matches!(light.intensity, Intensity::Candela(cd) if (cd - 3261.08).abs() < 0.01));
+    // The walls are three primitives of one mesh: one object, three material slots.
+    let room = s.objects.values().find(|o| o.materials.len() == 3).expect("room object with 3 slots");
+    assert!(s.meshes[&room.mesh].lightmap_uvs.is_some(), "TEXCOORD_1 kept");
+    // Non-uniform node scale is part of the tall box's transform.
+    let scales: Vec<_> = s.objects.values().map(|o| o.transform.to_scale_rotation_translation().0).collect();
+    assert!(scales.iter().any(|sc| (sc.x - sc.y).abs() > 1e-3 || (sc.y - sc.z).abs() > 1e-3), "{scales:?}");
+    let b = s.bounds();
+    assert!((b.max.x - b.min.x - 2.4).abs() < 1e-3 && (b.max.y - b.min.y - 2.2).abs() < 1e-3);
+}
+
+#[test]
+fn blender_room_spots() {
+    let imported = load_path(&data("room_spots.glb")).unwrap();
+    let s = imported.scene.current();
+    assert_eq!(s.triangle_count(), 5042);
+    let mut cd: Vec<f32> = s
+        .lights
+        .values()
+        .map(|l| match (&l.profile, l.intensity) {
+            (EmissionProfile::Spot { inner_cone, outer_cone }, Intensity::Candela(cd)) => {
+                assert!(inner_cone < outer_cone);
+                cd
+            }
+            other => panic!("expected spot lights, got {other:?}"),
+        })
+        .collect();
+    cd.sort_by(f32::total_cmp);
+    assert_eq!(cd.len(), 3);
+    for (got, want) in cd.iter().zip([1087.0, 1902.0, 2718.0]) {
+        assert!((got - want).abs() / want < 1e-3, "{got} vs {want}");
+    }
+    // The emissive ceiling panel: emissiveFactor 1 × strength 10 = 10 nits, one-sided.
+    let panel = s.emissive_surfaces();
+    assert_eq!(panel.len(), 1);
+    let m = s.materials.values().find(|m| m.is_emissive()).unwrap();
+    assert!((m.emission.max_element() - 10.0).abs() < 1e-4 && !m.double_sided);
+    assert!(s.meshes.values().all(|m| m.lightmap_uvs.is_none()), "TEXCOORD_0 only");
+}
+
+#[test]
+fn blender_courtyard_sun() {
+    let s = load_path(&data("courtyard_sun.glb")).unwrap().scene;
+    let s = s.current();
+    assert_eq!(s.triangle_count(), 350);
+    let sun = s.lights.values().find(|l| matches!(l.aperture, Aperture::Directional { .. })).unwrap();
+    assert!(matches!(sun.intensity, Intensity::Lux(lx) if (lx - 2732.0).abs() < 1.0));
+    assert!(sun.direction().y < 0.0, "the sun shines downwards");
+}
+
+#[test]
+fn inspect_json_on_real_files() {
+    for f in ["cornell_point.glb", "room_spots.glb", "courtyard_sun.glb"] {
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_kiln")).args(["inspect", "--json"]).arg(data(f)).output().unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert!(v["atlas"]["used_texels"].as_u64().unwrap() > 0);
+        assert!(v["atlas"]["charts"].as_u64().unwrap() >= 1);
+        for l in v["lights"].as_array().unwrap() {
+            let lux = matches!(l["intensity"], Value::Object(ref m) if m.contains_key("lux"));
+            assert!(lux || l["luminous_flux_lm"].as_f64().unwrap() > 0.0, "{l}");
+        }
+    }
+    // cornell_point's point light: Φ = 4π · 3261.08 cd.
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_kiln")).args(["inspect", "--json"]).arg(data("cornell_point.glb")).output().unwrap();
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let lm = v["lights"][0]["luminous_flux_lm"].as_f64().unwrap();
+    assert!((lm - 4.0 * std::f64::consts::PI * 3261.08).abs() < 1.0, "{lm}");
+}
+
+/// A one-triangle document with its buffer embedded as a GLB chunk, written via gltf-json.
+fn glb(doc: Value, bin: &[u8]) -> Vec<u8> {
+    let root: gltf::json::Root = serde_json::from_value(doc).expect("gltf-json accepts the document");
+    let json = root.to_vec().unwrap();
+    let mut bin = bin.to_vec();
+    while bin.len() % 4 != 0 {
+        bin.push(0);
+    }
+    gltf::binary::Glb {
+        header: gltf::binary::Header { magic: *b"glTF", version: 2, length: 0 },
+        json: json.into(),
+        bin: Some(bin.into()),
+    }
+    .to_vec()
+    .unwrap()
+}
+
+fn triangle_doc(mode: u32, index_count: usize, buffer_len: usize) -> Value {
+    json!({
+        "asset": {"version": "2.0"},
+        "scene": 0, "scenes": [{"nodes": [0]}],
+        "nodes": [{"mesh": 0}],
+        "meshes": [{"primitives": [{"attributes": {"POSITION": 0}, "indices": 1, "mode": mode}]}],
+        "accessors": [
+            {"bufferView": 0, "componentType": 5126, "count": 3, "type": "VEC3", "min": [0,0,0], "max": [1,1,0]},
+            {"bufferView": 1, "componentType": 5125, "count": index_count, "type": "SCALAR"}
+        ],
+        "bufferViews": [{"buffer": 0, "byteOffset": 0, "byteLength": 36}, {"buffer": 0, "byteOffset": 36, "byteLength": 12}],
+        "buffers": [{"byteLength": buffer_len}]
+    })
+}
+
+fn triangle_bin(indices: [u32; 3]) -> Vec<u8> {
+    let p: [f32; 9] = [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0];
+    let mut b = bytemuck::cast_slice(&p).to_vec();
+    b.extend_from_slice(bytemuck::cast_slice(&indices));
+    b
+}
+
+#[test]
+fn well_formed_triangle_loads() {
+    let s = load_slice(&glb(triangle_doc(4, 3, 48), &triangle_bin([0, 1, 2])), None).unwrap();
+    assert_eq!(s.scene.current().triangle_count(), 1);
+}
+
+#[test]
+fn out_of_range_index_is_an_error() {
+    let e = load_slice(&glb(triangle_doc(4, 3, 48), &triangle_bin([0, 1, 7])), None).err().unwrap();
+    assert!(e.to_string().contains("index 7 is out of range"), "{e}");
+}
+
+#[test]
+fn non_triangle_primitive_is_a_warning() {
+    let s = load_slice(&glb(triangle_doc(1, 3, 48), &triangle_bin([0, 1, 2])), None).unwrap();
+    assert_eq!(s.scene.current().triangle_count(), 0);
+    assert!(s.warnings.iter().any(|w| w.contains("not triangles")), "{:?}", s.warnings);
+}
+
+#[test]
+fn absurd_accessor_count_is_an_error() {
+    let e = load_slice(&glb(triangle_doc(4, 3_000_000_000, 48), &triangle_bin([0, 1, 2])), None).err().unwrap();
+    assert!(e.to_string().contains("needs"), "{e}");
+}
+
+#[test]
+fn truncated_buffer_is_an_error() {
+    // The document declares 48 bytes but the GLB chunk holds 24.
+    let bytes = glb(triangle_doc(4, 3, 48), &triangle_bin([0, 1, 2])[..24]);
+    let e = load_slice(&bytes, None).err().unwrap();
+    assert!(matches!(e, ImportError::Gltf(_) | ImportError::Content(_)), "{e}");
+}
+
+#[test]
+fn missing_external_buffer_is_an_error() {
+    let mut doc = triangle_doc(4, 3, 48);
+    doc["buffers"][0]["uri"] = json!("missing.bin");
+    let text = serde_json::to_vec(&doc).unwrap();
+    let dir = std::env::temp_dir();
+    let e = load_slice(&text, Some(&dir)).err().unwrap();
+    assert!(e.to_string().contains("missing.bin") || e.to_string().to_lowercase().contains("no such file"), "{e}");
+}
+
+#[test]
+fn traversal_uri_is_refused() {
+    let mut doc = triangle_doc(4, 3, 48);
+    doc["buffers"][0]["uri"] = json!("../../etc/passwd");
+    let e = load_slice(&serde_json::to_vec(&doc).unwrap(), Some(Path::new("/tmp"))).err().unwrap();
+    assert!(e.to_string().contains("leaves the asset's folder"), "{e}");
+}
+
+#[test]
+fn garbage_is_an_error_not_a_panic() {
+    for bytes in [&b"glTF\x02\x00\x00\x00garbage"[..], b"{not json", b"", b"{\"asset\":{\"version\":\"2.0\"},\"nodes\":[{\"mesh\":5}]}"] {
+        assert!(load_slice(bytes, None).is_err());
+    }
+}
+
+#[test]
+fn area_lights_and_ies_from_extras_and_extensions() {
+    let ies = "IESNA:LM-63-2002\nTILT=NONE\n1 -1 1 2 1 1 2 0 0 0\n1 1 10\n0 180\n0\n80 80\n";
+    let mut bin = triangle_bin([0, 1, 2]);
+    let ies_offset = bin.len();
+    bin.extend_from_slice(ies.as_bytes());
+    let mut doc = triangle_doc(4, 3, bin.len().div_ceil(4) * 4);
+    doc["bufferViews"].as_array_mut().unwrap().push(json!({"buffer": 0, "byteOffset": ies_offset, "byteLength": ies.len()}));
+    doc["extensionsUsed"] = json!(["EXT_lights_ies"]);
+    doc["extensionsRequired"] = json!(["EXT_lights_ies"]);
+    doc["extensions"] = json!({"EXT_lights_ies": {"lights": [{"bufferView": 2, "mimeType": "application/x-ies-lm-63"}]}});
+    let nodes = doc["nodes"].as_array_mut().unwrap();
+    nodes.push(json!({"name": "panel", "translation": [0, 2, 0], "extras": {"kiln_area_light": {"shape": "rectangle", "width": 1.0, "height": 0.5, "lumens": 1200.0}}}));
+    nodes.push(json!({"name": "downlight", "translation": [1, 2, 0], "extensions": {"EXT_lights_ies": {"light": 0, "multiplier": 2.0}}}));
+    nodes.push(json!({"name": "bad", "extras": {"kiln_area_light": {"shape": "hexagon", "lumens": 1.0}}}));
+    doc["scenes"][0]["nodes"] = json!([0, 1, 2, 3]);
+    let s = load_slice(&glb(doc, &bin), None).unwrap();
+    let st = s.scene.current();
+    assert_eq!(st.lights.len(), 2, "{:?}", s.warnings);
+    assert!(s.warnings.iter().any(|w| w.contains("hexagon")));
+    let panel = st.lights.values().find(|l| l.name == "panel").unwrap();
+    assert!((panel.luminous_flux().unwrap() - 1200.0).abs() < 1e-3);
+    let down = st.lights.values().find(|l| l.name == "downlight").unwrap();
+    // 80 cd isotropic table × multiplier 2: 4π·160 lm.
+    assert!((down.luminous_flux().unwrap() - 4.0 * std::f64::consts::PI * 160.0).abs() < 1e-2);
+}
+
+#[test]
+fn demo_scenes_round_trip_through_glb() {
+    for name in ["cornell", "furnace", "warehouse"] {
+        let scene = demo::build(name, if name == "warehouse" { Some(2.0) } else { None }).unwrap();
+        let a = scene.current();
+        let bytes = gltf_export::to_glb(a, None).unwrap();
+        let back = load_slice(&bytes, None).unwrap();
+        assert!(back.warnings.is_empty(), "{name}: {:?}", back.warnings);
+        let b = back.scene.current();
+        assert_eq!(a.triangle_count(), b.triangle_count(), "{name}");
+        assert_eq!(a.objects.len(), b.objects.len(), "{name}");
+        assert_eq!(a.lights.len(), b.lights.len(), "{name}");
+        let flux = |s: &kiln::scene::SceneState| s.lights.values().filter_map(|l| l.luminous_flux()).sum::<f64>();
+        assert!((flux(a) - flux(b)).abs() < 1e-3 * flux(a).max(1.0), "{name}");
+        // Shared meshes stay shared.
+        assert_eq!(a.meshes.len(), b.meshes.len(), "{name}");
+        let (ba, bb) = (a.bounds(), b.bounds());
+        assert!((ba.min - bb.min).abs().max_element() < 1e-4 && (ba.max - bb.max).abs().max_element() < 1e-4);
+    }
+}
+
+#[test]
+fn scene_export_cli_writes_a_loadable_file() {
+    let out = std::env::temp_dir().join(format!("kiln-export-{}.glb", std::process::id()));
+    let st = std::process::Command::new(env!("CARGO_BIN_EXE_kiln")).args(["scene", "export", "--demo", "cornell"]).arg(&out).status().unwrap();
+    assert!(st.success());
+    let s = load_path(&out).unwrap();
+    assert_eq!(s.scene.current().triangle_count(), demo::cornell().current().triangle_count());
+    std::fs::remove_file(out).ok();
+}
