@@ -11,7 +11,7 @@ pub mod gltf_import;
 mod light;
 pub mod photometry;
 
-pub use edit::{Edit, EditError, LightChange, MaterialChange};
+pub use edit::{Edit, EditError, LightChange, MaterialChange, Transform};
 pub use light::{Aperture, EmissionProfile, Intensity, Light};
 
 use glam::{Affine3A, Vec2, Vec3};
