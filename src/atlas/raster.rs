@@ -18,6 +18,54 @@ pub fn rasterize_chart(page: &mut AtlasPage, chart_index: u32, chart: &Chart, of
             });
         }
     }
+    // A narrow triangle can lie between texel centres with every texel it touches already
+    // taken by its neighbours. It takes one texel from a neighbour that owns several, so
+    // every triangle is represented and each texel still has exactly one owner.
+    let mut owned: std::collections::HashMap<u32, u32> = std::collections::HashMap::new();
+    let size = page.size;
+    let bounds = |q: &[Vec2; 3]| {
+        let mn = q[0].min(q[1]).min(q[2]);
+        let mx = q[0].max(q[1]).max(q[2]);
+        (mn.x.floor().max(0.0) as u32, mn.y.floor().max(0.0) as u32, (mx.x.ceil() as u32).min(size - 1), (mx.y.ceil() as u32).min(size - 1))
+    };
+    for (k, &t) in chart.triangles.iter().enumerate() {
+        let q = chart.corners[k].map(|p| p + offset);
+        let (x0, y0, x1, y1) = bounds(&q);
+        for y in y0..=y1 {
+            for x in x0..=x1 {
+                let i = (y * size + x) as usize;
+                if let Some(tx) = &page.texels[i] {
+                    if page.chart_of[i] == chart_index && tx.triangle == t {
+                        *owned.entry(t).or_default() += 1;
+                    }
+                }
+            }
+        }
+    }
+    for (k, &t) in chart.triangles.iter().enumerate() {
+        if owned.get(&t).copied().unwrap_or(0) > 0 {
+            continue;
+        }
+        let q = chart.corners[k].map(|p| p + offset);
+        let (x0, y0, x1, y1) = bounds(&q);
+        'search: for y in y0..=y1 {
+            for x in x0..=x1 {
+                let i = (y * size + x) as usize;
+                let Some(current) = page.texels[i] else { continue };
+                if page.chart_of[i] != chart_index || !(overlaps_texel(&q, x, y) || degenerate_touches(&q, x, y)) {
+                    continue;
+                }
+                let donor = owned.entry(current.triangle).or_default();
+                if *donor >= 2 {
+                    *donor -= 1;
+                    let centre = Vec2::new(x as f32 + 0.5, y as f32 + 0.5);
+                    page.texels[i] = Some(sample(mesh, object, t, nearest_barycentric(&q, centre), false));
+                    owned.insert(t, 1);
+                    break 'search;
+                }
+            }
+        }
+    }
 }
 
 fn sample(mesh: &Mesh, object: ObjectId, t: u32, (u, v): (f32, f32), centre_covered: bool) -> Texel {
@@ -133,5 +181,5 @@ fn degenerate_touches(q: &[Vec2; 3], x: u32, y: u32) -> bool {
         .into_iter()
         .map(|p| (p - centre).abs().max_element())
         .fold(f32::INFINITY, f32::min);
-    d < 0.5
+    d <= 0.5
 }
