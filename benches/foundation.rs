@@ -1,1 +1,102 @@
-fn main(){}
+//! Foundation benchmark: BVH build time, CPU rays/s (closest and any hit) and atlas
+//! generation time on the warehouse demo at three sizes. Prints a table and writes it to
+//! `target/bench/foundation.csv`. Run: `cargo bench --bench foundation [-- SIZES...]`.
+
+use glam::Vec3;
+use kiln::atlas::{Atlas, AtlasSettings};
+use kiln::scene::demo;
+use kiln::trace::{Ray, SceneBvh};
+use rayon::prelude::*;
+use std::time::Instant;
+
+fn main() {
+    let sizes: Vec<u32> = std::env::args()
+        .skip(1)
+        .filter_map(|a| a.parse().ok())
+        .collect();
+    let sizes = if sizes.is_empty() {
+        vec![4, 16, 60]
+    } else {
+        sizes
+    };
+    let mut csv = String::from("size,triangles,objects,bvh_build_s,closest_rays_per_s,any_rays_per_s,atlas_s,atlas_texels,atlas_pages,atlas_charts\n");
+    println!(
+        "{:>5} {:>10} {:>8} {:>10} {:>14} {:>14} {:>9} {:>11} {:>6} {:>8}",
+        "size",
+        "triangles",
+        "objects",
+        "bvh (s)",
+        "closest rays/s",
+        "any rays/s",
+        "atlas (s)",
+        "texels",
+        "pages",
+        "charts"
+    );
+    for size in sizes {
+        let scene = demo::warehouse(size);
+        let state = scene.current();
+        let t0 = Instant::now();
+        let bvh = SceneBvh::build(state, None);
+        let build = t0.elapsed().as_secs_f64();
+        let b = state.bounds();
+        // Deterministic rays from points inside the hall in spread-out directions.
+        let n = 400_000;
+        let rays: Vec<Ray> = (0..n)
+            .map(|i| {
+                let f =
+                    |k: u32| ((i as u64 * 2654435761 + k as u64 * 40503) % 10007) as f32 / 10007.0;
+                let o = b.min + (b.max - b.min) * Vec3::new(f(1), f(2) * 0.9 + 0.05, f(3));
+                let d = Vec3::new(f(4) - 0.5, f(5) - 0.5, f(6) - 0.5).normalize_or(Vec3::Y);
+                Ray::new(o, d, f32::INFINITY)
+            })
+            .collect();
+        let t1 = Instant::now();
+        let hits = rays
+            .par_iter()
+            .filter(|r| bvh.closest_hit(r).is_some())
+            .count();
+        let closest = n as f64 / t1.elapsed().as_secs_f64();
+        let t2 = Instant::now();
+        let blocked = rays
+            .par_iter()
+            .filter(|r| bvh.any_hit(&Ray { t_max: 5.0, ..**r }))
+            .count();
+        let any = n as f64 / t2.elapsed().as_secs_f64();
+        let t3 = Instant::now();
+        let atlas = Atlas::build(
+            state,
+            &AtlasSettings {
+                texels_per_metre: 8.0,
+                validity_rays: 0,
+                ..AtlasSettings::default()
+            },
+            None,
+        )
+        .expect("atlas");
+        let atlas_s = t3.elapsed().as_secs_f64();
+        std::hint::black_box((hits, blocked));
+        println!(
+            "{size:>5} {:>10} {:>8} {build:>10.3} {closest:>14.0} {any:>14.0} {atlas_s:>9.2} {:>11} {:>6} {:>8}",
+            state.triangle_count(),
+            state.objects.len(),
+            atlas.stats.used_texels,
+            atlas.stats.pages,
+            atlas.stats.charts
+        );
+        csv += &format!(
+            "{size},{},{},{build},{closest},{any},{atlas_s},{},{},{}\n",
+            state.triangle_count(),
+            state.objects.len(),
+            atlas.stats.used_texels,
+            atlas.stats.pages,
+            atlas.stats.charts
+        );
+    }
+    std::fs::create_dir_all("target/bench").ok();
+    std::fs::write("target/bench/foundation.csv", csv).expect("write csv");
+    println!(
+        "wrote target/bench/foundation.csv ({} threads)",
+        rayon::current_num_threads()
+    );
+}

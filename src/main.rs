@@ -10,7 +10,11 @@ use serde_json::json;
 use std::path::{Path, PathBuf};
 
 #[derive(Parser)]
-#[command(name = "kiln", version, about = "Headless incremental lightmap baker for diffuse global illumination")]
+#[command(
+    name = "kiln",
+    version,
+    about = "Headless incremental lightmap baker for diffuse global illumination"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -76,39 +80,78 @@ fn main() {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
-        Command::Inspect { file, demo: demo_name, size, json, atlas_png, texels_per_metre, page_size, padding } => {
-            let settings = AtlasSettings { texels_per_metre, page_size, padding, ..AtlasSettings::default() };
+        Command::Inspect {
+            file,
+            demo: demo_name,
+            size,
+            json,
+            atlas_png,
+            texels_per_metre,
+            page_size,
+            padding,
+        } => {
+            let settings = AtlasSettings {
+                texels_per_metre,
+                page_size,
+                padding,
+                ..AtlasSettings::default()
+            };
             match (file, demo_name) {
                 (Some(f), None) if is_ies(&f) => inspect_ies(&f, json),
                 (Some(f), None) => {
-                    let imported = gltf_import::load_path(&f).with_context(|| format!("loading {}", f.display()))?;
-                    inspect_scene(&f.display().to_string(), &imported.scene, &imported.warnings, &settings, json, atlas_png.as_deref())
+                    let imported = gltf_import::load_path(&f)
+                        .with_context(|| format!("loading {}", f.display()))?;
+                    inspect_scene(
+                        &f.display().to_string(),
+                        &imported.scene,
+                        &imported.warnings,
+                        &settings,
+                        json,
+                        atlas_png.as_deref(),
+                    )
                 }
                 (None, Some(d)) => {
                     let scene = demo::build(&d, size).map_err(anyhow::Error::msg)?;
-                    inspect_scene(&format!("demo:{d}"), &scene, &[], &settings, json, atlas_png.as_deref())
+                    inspect_scene(
+                        &format!("demo:{d}"),
+                        &scene,
+                        &[],
+                        &settings,
+                        json,
+                        atlas_png.as_deref(),
+                    )
                 }
                 _ => bail!("give either a FILE or --demo NAME"),
             }
         }
-        Command::Scene { command: SceneCommand::Export { demo: d, size, out } } => {
+        Command::Scene {
+            command: SceneCommand::Export { demo: d, size, out },
+        } => {
             let scene = demo::build(&d, size).map_err(anyhow::Error::msg)?;
             let bytes = gltf_export::to_glb(scene.current(), None).map_err(anyhow::Error::msg)?;
             std::fs::write(&out, bytes).with_context(|| format!("writing {}", out.display()))?;
-            eprintln!("wrote {} ({} triangles, {} lights)", out.display(), scene.current().triangle_count(), scene.current().lights.len());
+            eprintln!(
+                "wrote {} ({} triangles, {} lights)",
+                out.display(),
+                scene.current().triangle_count(),
+                scene.current().lights.len()
+            );
             Ok(())
         }
     }
 }
 
 fn is_ies(p: &Path) -> bool {
-    p.extension().and_then(|e| e.to_str()).is_some_and(|e| e.eq_ignore_ascii_case("ies"))
+    p.extension()
+        .and_then(|e| e.to_str())
+        .is_some_and(|e| e.eq_ignore_ascii_case("ies"))
 }
 
 fn inspect_ies(path: &Path, as_json: bool) -> Result<()> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
     let text = String::from_utf8_lossy(&bytes);
-    let table = PhotometricTable::parse_ies(&text).with_context(|| format!("parsing {}", path.display()))?;
+    let table = PhotometricTable::parse_ies(&text)
+        .with_context(|| format!("parsing {}", path.display()))?;
     let lumens = table.luminous_flux();
     let zonal = table.zonal_lumens(10.0);
     if as_json {
@@ -131,8 +174,18 @@ fn inspect_ies(path: &Path, as_json: bool) -> Result<()> {
             println!("  [{k}] {v}");
         }
         println!("  type           {:?}", table.photometric_type);
-        println!("  vertical       {} angles, {}°..{}°", table.vertical_angles.len(), table.vertical_angles[0], table.vertical_angles.last().unwrap());
-        println!("  horizontal     {} angles, {}°..{}°", table.horizontal_angles.len(), table.horizontal_angles[0], table.horizontal_angles.last().unwrap());
+        println!(
+            "  vertical       {} angles, {}°..{}°",
+            table.vertical_angles.len(),
+            table.vertical_angles[0],
+            table.vertical_angles.last().unwrap()
+        );
+        println!(
+            "  horizontal     {} angles, {}°..{}°",
+            table.horizontal_angles.len(),
+            table.horizontal_angles[0],
+            table.horizontal_angles.last().unwrap()
+        );
         println!("  peak           {:.1} cd", table.peak_candela);
         println!("  total flux     {lumens:.2} lm (exact integral of the interpolated table)");
         println!("  zonal flux     {zonal:.2} lm (10° zonal-lumen method)");
@@ -140,7 +193,14 @@ fn inspect_ies(path: &Path, as_json: bool) -> Result<()> {
     Ok(())
 }
 
-fn inspect_scene(name: &str, scene: &Scene, warnings: &[String], settings: &AtlasSettings, as_json: bool, atlas_png: Option<&Path>) -> Result<()> {
+fn inspect_scene(
+    name: &str,
+    scene: &Scene,
+    warnings: &[String],
+    settings: &AtlasSettings,
+    as_json: bool,
+    atlas_png: Option<&Path>,
+) -> Result<()> {
     let state = scene.current();
     let bvh = SceneBvh::build(state, None);
     let atlas = Atlas::build(state, settings, Some(&bvh)).map_err(anyhow::Error::msg)?;
@@ -194,14 +254,37 @@ fn inspect_scene(name: &str, scene: &Scene, warnings: &[String], settings: &Atla
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
         println!("{name}");
-        println!("  {} objects, {} meshes, {} materials, {} triangles", state.objects.len(), state.meshes.len(), state.materials.len(), state.triangle_count());
-        println!("  bounds {:?} .. {:?}", bounds.min.to_array(), bounds.max.to_array());
+        println!(
+            "  {} objects, {} meshes, {} materials, {} triangles",
+            state.objects.len(),
+            state.meshes.len(),
+            state.materials.len(),
+            state.triangle_count()
+        );
+        println!(
+            "  bounds {:?} .. {:?}",
+            bounds.min.to_array(),
+            bounds.max.to_array()
+        );
         for l in &lights {
-            let flux = l["luminous_flux_lm"].as_f64().map_or("n/a (directional)".to_string(), |f| format!("{f:.1} lm"));
-            println!("  light {:>3} {:<24} {:<22} {}", l["id"], l["name"].as_str().unwrap_or(""), l["kind"].as_str().unwrap_or(""), flux);
+            let flux = l["luminous_flux_lm"]
+                .as_f64()
+                .map_or("n/a (directional)".to_string(), |f| format!("{f:.1} lm"));
+            println!(
+                "  light {:>3} {:<24} {:<22} {}",
+                l["id"],
+                l["name"].as_str().unwrap_or(""),
+                l["kind"].as_str().unwrap_or(""),
+                flux
+            );
         }
         for e in &emissive {
-            println!("  emissive surface {:<18} {:.3} m²  {:.1} lm", e["name"].as_str().unwrap_or(""), e["area_m2"].as_f64().unwrap_or(0.0), e["luminous_flux_lm"].as_f64().unwrap_or(0.0));
+            println!(
+                "  emissive surface {:<18} {:.3} m²  {:.1} lm",
+                e["name"].as_str().unwrap_or(""),
+                e["area_m2"].as_f64().unwrap_or(0.0),
+                e["luminous_flux_lm"].as_f64().unwrap_or(0.0)
+            );
         }
         let s = &atlas.stats;
         println!(
@@ -214,8 +297,15 @@ fn inspect_scene(name: &str, scene: &Scene, warnings: &[String], settings: &Atla
     }
     if let Some(out) = atlas_png {
         for page in 0..atlas.pages.len() {
-            let path = if page == 0 { out.to_path_buf() } else { out.with_extension(format!("{page}.png")) };
-            atlas.page_image(page).save(&path).with_context(|| format!("writing {}", path.display()))?;
+            let path = if page == 0 {
+                out.to_path_buf()
+            } else {
+                out.with_extension(format!("{page}.png"))
+            };
+            atlas
+                .page_image(page)
+                .save(&path)
+                .with_context(|| format!("writing {}", path.display()))?;
         }
     }
     Ok(())

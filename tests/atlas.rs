@@ -24,7 +24,9 @@ fn check_padding_and_coverage(scene: &Scene, settings: &AtlasSettings) -> Atlas 
                     assert_eq!(page.chart_of[i], u32::MAX);
                     continue;
                 };
-                *texels_per_triangle.entry((t.object.0, t.triangle)).or_default() += 1;
+                *texels_per_triangle
+                    .entry((t.object.0, t.triangle))
+                    .or_default() += 1;
                 let chart = page.chart_of[i];
                 assert_eq!(atlas.charts[chart as usize].object, t.object);
                 assert!(atlas.charts[chart as usize].triangles.contains(&t.triangle));
@@ -36,7 +38,10 @@ fn check_padding_and_coverage(scene: &Scene, settings: &AtlasSettings) -> Atlas 
                             continue;
                         }
                         let other = page.chart_of[(ny * size + nx) as usize];
-                        assert!(other == u32::MAX || other == chart, "charts {chart} and {other} closer than the padding at ({x},{y})");
+                        assert!(
+                            other == u32::MAX || other == chart,
+                            "charts {chart} and {other} closer than the padding at ({x},{y})"
+                        );
                     }
                 }
                 assert!(t.position.is_finite() && (t.normal.length() - 1.0).abs() < 1e-3);
@@ -48,10 +53,19 @@ fn check_padding_and_coverage(scene: &Scene, settings: &AtlasSettings) -> Atlas 
     for (&id, object) in state.objects.iter() {
         let mesh = &state.meshes[&object.mesh];
         for t in 0..mesh.triangles.len() {
-            let [a, b, c] = mesh.triangle_positions(t).map(|p| object.transform.transform_point3(p));
+            let [a, b, c] = mesh
+                .triangle_positions(t)
+                .map(|p| object.transform.transform_point3(p));
             let area_texels = 0.5 * (b - a).cross(c - a).length() * d2;
             if area_texels >= 1.0 && mesh.lightmap_uvs.is_none() {
-                assert!(texels_per_triangle.get(&(id.0, t as u32)).copied().unwrap_or(0) > 0, "triangle {t} of object {id} ({area_texels} texels of area) got none");
+                assert!(
+                    texels_per_triangle
+                        .get(&(id.0, t as u32))
+                        .copied()
+                        .unwrap_or(0)
+                        > 0,
+                    "triangle {t} of object {id} ({area_texels} texels of area) got none"
+                );
             }
         }
     }
@@ -60,8 +74,16 @@ fn check_padding_and_coverage(scene: &Scene, settings: &AtlasSettings) -> Atlas 
 
 #[test]
 fn demo_scenes_satisfy_atlas_invariants() {
-    let s = AtlasSettings { texels_per_metre: 12.0, validity_rays: 0, ..AtlasSettings::default() };
-    for scene in [demo::cornell(), demo::furnace(1.0, 0.5, 100.0), demo::warehouse(1)] {
+    let s = AtlasSettings {
+        texels_per_metre: 12.0,
+        validity_rays: 0,
+        ..AtlasSettings::default()
+    };
+    for scene in [
+        demo::cornell(),
+        demo::furnace(1.0, 0.5, 100.0),
+        demo::warehouse(1),
+    ] {
         let atlas = check_padding_and_coverage(&scene, &s);
         assert!(atlas.stats.utilization > 0.05, "{:?}", atlas.stats);
     }
@@ -72,23 +94,79 @@ fn thin_and_degenerate_triangles_get_conservative_texels() {
     let mut b = SceneBuilder::default();
     let m = b.material(Material::diffuse("grey", Vec3::splat(0.5)));
     // A sliver 2 m long and 1 mm wide: far less than a texel across, still lightmapped.
-    let sliver = b.mesh(kiln::scene::Mesh::new("sliver", vec![Vec3::ZERO, Vec3::new(2.0, 0.0, 0.0), Vec3::new(1.0, 0.0, 0.001)], None, None, vec![[0, 2, 1]], vec![0]).unwrap());
+    let sliver = b.mesh(
+        kiln::scene::Mesh::new(
+            "sliver",
+            vec![
+                Vec3::ZERO,
+                Vec3::new(2.0, 0.0, 0.0),
+                Vec3::new(1.0, 0.0, 0.001),
+            ],
+            None,
+            None,
+            vec![[0, 2, 1]],
+            vec![0],
+        )
+        .unwrap(),
+    );
     b.object("sliver", sliver, Affine3A::IDENTITY, vec![m]);
-    let degenerate = b.mesh(kiln::scene::Mesh::new("line", vec![Vec3::ZERO, Vec3::X, Vec3::X * 2.0], None, None, vec![[0, 1, 2]], vec![0]).unwrap());
-    b.object("line", degenerate, Affine3A::from_translation(Vec3::Z * 3.0), vec![m]);
+    let degenerate = b.mesh(
+        kiln::scene::Mesh::new(
+            "line",
+            vec![Vec3::ZERO, Vec3::X, Vec3::X * 2.0],
+            None,
+            None,
+            vec![[0, 1, 2]],
+            vec![0],
+        )
+        .unwrap(),
+    );
+    b.object(
+        "line",
+        degenerate,
+        Affine3A::from_translation(Vec3::Z * 3.0),
+        vec![m],
+    );
     let scene = b.finish();
-    let atlas = Atlas::build(scene.current(), &AtlasSettings { validity_rays: 0, ..AtlasSettings::default() }, None).unwrap();
-    let owners: Vec<_> = atlas.pages.iter().flat_map(|p| p.texels.iter().flatten().map(|t| t.object.0)).collect();
-    assert!(owners.iter().filter(|&&o| o == 0).count() >= 16, "the 2 m sliver spans ~32 texels");
+    let atlas = Atlas::build(
+        scene.current(),
+        &AtlasSettings {
+            validity_rays: 0,
+            ..AtlasSettings::default()
+        },
+        None,
+    )
+    .unwrap();
+    let owners: Vec<_> = atlas
+        .pages
+        .iter()
+        .flat_map(|p| p.texels.iter().flatten().map(|t| t.object.0))
+        .collect();
+    assert!(
+        owners.iter().filter(|&&o| o == 0).count() >= 16,
+        "the 2 m sliver spans ~32 texels"
+    );
     assert!(atlas.stats.conservative_texels > 0);
-    assert!(owners.contains(&1), "the degenerate triangle still gets texels");
+    assert!(
+        owners.contains(&1),
+        "the degenerate triangle still gets texels"
+    );
 }
 
 #[test]
 fn asset_lightmap_uvs_are_used() {
-    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/cornell_point.glb");
+    let path =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/cornell_point.glb");
     let scene = gltf_import::load_path(&path).unwrap().scene;
-    let atlas = Atlas::build(scene.current(), &AtlasSettings { validity_rays: 0, ..AtlasSettings::default() }, None).unwrap();
+    let atlas = Atlas::build(
+        scene.current(),
+        &AtlasSettings {
+            validity_rays: 0,
+            ..AtlasSettings::default()
+        },
+        None,
+    )
+    .unwrap();
     assert_eq!(atlas.charts.len(), scene.current().objects.len());
     assert!(atlas.charts.iter().all(|c| c.from_asset_uvs));
 }
@@ -99,10 +177,20 @@ fn texels_inside_geometry_are_invalid() {
     // box's inner (back) faces.
     let mut b = SceneBuilder::default();
     let m = b.material(Material::diffuse("grey", Vec3::splat(0.5)));
-    let floor = b.mesh(quad_mesh("floor", Vec3::new(-2.0, 0.0, -2.0), Vec3::new(0.0, 0.0, 4.0), Vec3::new(4.0, 0.0, 0.0)));
+    let floor = b.mesh(quad_mesh(
+        "floor",
+        Vec3::new(-2.0, 0.0, -2.0),
+        Vec3::new(0.0, 0.0, 4.0),
+        Vec3::new(4.0, 0.0, 0.0),
+    ));
     b.object("floor", floor, Affine3A::IDENTITY, vec![m]);
     let cube = b.mesh(box_mesh("cube", Vec3::ONE, false));
-    b.object("cube", cube, Affine3A::from_translation(Vec3::new(0.0, 0.45, 0.0)), vec![m]);
+    b.object(
+        "cube",
+        cube,
+        Affine3A::from_translation(Vec3::new(0.0, 0.45, 0.0)),
+        vec![m],
+    );
     let scene = b.finish();
     let state = scene.current();
     let bvh = SceneBvh::build(state, None);
@@ -110,7 +198,12 @@ fn texels_inside_geometry_are_invalid() {
     let floor_id = *state.objects.keys().next().unwrap();
     let mut under = (0, 0);
     let mut outside = (0, 0);
-    for t in atlas.pages.iter().flat_map(|p| p.texels.iter().flatten()).filter(|t| t.object == floor_id) {
+    for t in atlas
+        .pages
+        .iter()
+        .flat_map(|p| p.texels.iter().flatten())
+        .filter(|t| t.object == floor_id)
+    {
         let p = t.position;
         if p.x.abs() < 0.4 && p.z.abs() < 0.4 {
             under.0 += 1;
@@ -120,7 +213,10 @@ fn texels_inside_geometry_are_invalid() {
             outside.1 += t.invalid as u32;
         }
     }
-    assert!(under.0 > 50 && under.1 == under.0, "under the box: {under:?}");
+    assert!(
+        under.0 > 50 && under.1 == under.0,
+        "under the box: {under:?}"
+    );
     assert_eq!(outside.1, 0, "open floor texels are valid: {outside:?}");
 }
 
@@ -128,9 +224,27 @@ fn texels_inside_geometry_are_invalid() {
 fn bad_settings_are_rejected_with_the_setting_named() {
     let state = demo::cornell();
     for (s, word) in [
-        (AtlasSettings { texels_per_metre: f32::NAN, ..AtlasSettings::default() }, "texels_per_metre"),
-        (AtlasSettings { page_size: 1 << 20, ..AtlasSettings::default() }, "page_size"),
-        (AtlasSettings { padding: 500, ..AtlasSettings::default() }, "padding"),
+        (
+            AtlasSettings {
+                texels_per_metre: f32::NAN,
+                ..AtlasSettings::default()
+            },
+            "texels_per_metre",
+        ),
+        (
+            AtlasSettings {
+                page_size: 1 << 20,
+                ..AtlasSettings::default()
+            },
+            "page_size",
+        ),
+        (
+            AtlasSettings {
+                padding: 500,
+                ..AtlasSettings::default()
+            },
+            "padding",
+        ),
     ] {
         let e = Atlas::build(state.current(), &s, None).unwrap_err();
         assert!(e.contains(word), "{e}");

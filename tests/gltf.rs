@@ -7,7 +7,9 @@ use serde_json::{json, Value};
 use std::path::{Path, PathBuf};
 
 fn data(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data").join(name)
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/data")
+        .join(name)
 }
 
 #[test]
@@ -21,11 +23,27 @@ fn blender_cornell_point() {
     assert!(matches!(light.profile, EmissionProfile::Isotropic));
     assert!(matches!(light.intensity, Intensity::Candela(cd) if (cd - 3261.08).abs() < 0.01));
     // The walls are three primitives of one mesh: one object, three material slots.
-    let room = s.objects.values().find(|o| o.materials.len() == 3).expect("room object with 3 slots");
-    assert!(s.meshes[&room.mesh].lightmap_uvs.is_some(), "TEXCOORD_1 kept");
+    let room = s
+        .objects
+        .values()
+        .find(|o| o.materials.len() == 3)
+        .expect("room object with 3 slots");
+    assert!(
+        s.meshes[&room.mesh].lightmap_uvs.is_some(),
+        "TEXCOORD_1 kept"
+    );
     // Non-uniform node scale is part of the tall box's transform.
-    let scales: Vec<_> = s.objects.values().map(|o| o.transform.to_scale_rotation_translation().0).collect();
-    assert!(scales.iter().any(|sc| (sc.x - sc.y).abs() > 1e-3 || (sc.y - sc.z).abs() > 1e-3), "{scales:?}");
+    let scales: Vec<_> = s
+        .objects
+        .values()
+        .map(|o| o.transform.to_scale_rotation_translation().0)
+        .collect();
+    assert!(
+        scales
+            .iter()
+            .any(|sc| (sc.x - sc.y).abs() > 1e-3 || (sc.y - sc.z).abs() > 1e-3),
+        "{scales:?}"
+    );
     let b = s.bounds();
     assert!((b.max.x - b.min.x - 2.4).abs() < 1e-3 && (b.max.y - b.min.y - 2.2).abs() < 1e-3);
 }
@@ -39,7 +57,13 @@ fn blender_room_spots() {
         .lights
         .values()
         .map(|l| match (&l.profile, l.intensity) {
-            (EmissionProfile::Spot { inner_cone, outer_cone }, Intensity::Candela(cd)) => {
+            (
+                EmissionProfile::Spot {
+                    inner_cone,
+                    outer_cone,
+                },
+                Intensity::Candela(cd),
+            ) => {
                 assert!(inner_cone < outer_cone);
                 cd
             }
@@ -56,7 +80,10 @@ fn blender_room_spots() {
     assert_eq!(panel.len(), 1);
     let m = s.materials.values().find(|m| m.is_emissive()).unwrap();
     assert!((m.emission.max_element() - 10.0).abs() < 1e-4 && !m.double_sided);
-    assert!(s.meshes.values().all(|m| m.lightmap_uvs.is_none()), "TEXCOORD_0 only");
+    assert!(
+        s.meshes.values().all(|m| m.lightmap_uvs.is_none()),
+        "TEXCOORD_0 only"
+    );
 }
 
 #[test]
@@ -64,7 +91,11 @@ fn blender_courtyard_sun() {
     let s = load_path(&data("courtyard_sun.glb")).unwrap().scene;
     let s = s.current();
     assert_eq!(s.triangle_count(), 350);
-    let sun = s.lights.values().find(|l| matches!(l.aperture, Aperture::Directional { .. })).unwrap();
+    let sun = s
+        .lights
+        .values()
+        .find(|l| matches!(l.aperture, Aperture::Directional { .. }))
+        .unwrap();
     assert!(matches!(sun.intensity, Intensity::Lux(lx) if (lx - 2732.0).abs() < 1.0));
     assert!(sun.direction().y < 0.0, "the sun shines downwards");
 }
@@ -72,8 +103,16 @@ fn blender_courtyard_sun() {
 #[test]
 fn inspect_json_on_real_files() {
     for f in ["cornell_point.glb", "room_spots.glb", "courtyard_sun.glb"] {
-        let out = std::process::Command::new(env!("CARGO_BIN_EXE_kiln")).args(["inspect", "--json"]).arg(data(f)).output().unwrap();
-        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_kiln"))
+            .args(["inspect", "--json"])
+            .arg(data(f))
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
         let v: Value = serde_json::from_slice(&out.stdout).unwrap();
         assert!(v["atlas"]["used_texels"].as_u64().unwrap() > 0);
         assert!(v["atlas"]["charts"].as_u64().unwrap() >= 1);
@@ -83,22 +122,34 @@ fn inspect_json_on_real_files() {
         }
     }
     // cornell_point's point light: Φ = 4π · 3261.08 cd.
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_kiln")).args(["inspect", "--json"]).arg(data("cornell_point.glb")).output().unwrap();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_kiln"))
+        .args(["inspect", "--json"])
+        .arg(data("cornell_point.glb"))
+        .output()
+        .unwrap();
     let v: Value = serde_json::from_slice(&out.stdout).unwrap();
     let lm = v["lights"][0]["luminous_flux_lm"].as_f64().unwrap();
-    assert!((lm - 4.0 * std::f64::consts::PI * 3261.08).abs() < 1.0, "{lm}");
+    assert!(
+        (lm - 4.0 * std::f64::consts::PI * 3261.08).abs() < 1.0,
+        "{lm}"
+    );
 }
 
 /// A one-triangle document with its buffer embedded as a GLB chunk, written via gltf-json.
 fn glb(doc: Value, bin: &[u8]) -> Vec<u8> {
-    let root: gltf::json::Root = serde_json::from_value(doc).expect("gltf-json accepts the document");
+    let root: gltf::json::Root =
+        serde_json::from_value(doc).expect("gltf-json accepts the document");
     let json = root.to_vec().unwrap();
     let mut bin = bin.to_vec();
     while bin.len() % 4 != 0 {
         bin.push(0);
     }
     gltf::binary::Glb {
-        header: gltf::binary::Header { magic: *b"glTF", version: 2, length: 0 },
+        header: gltf::binary::Header {
+            magic: *b"glTF",
+            version: 2,
+            length: 0,
+        },
         json: json.into(),
         bin: Some(bin.into()),
     }
@@ -136,7 +187,9 @@ fn well_formed_triangle_loads() {
 
 #[test]
 fn out_of_range_index_is_an_error() {
-    let e = load_slice(&glb(triangle_doc(4, 3, 48), &triangle_bin([0, 1, 7])), None).err().unwrap();
+    let e = load_slice(&glb(triangle_doc(4, 3, 48), &triangle_bin([0, 1, 7])), None)
+        .err()
+        .unwrap();
     assert!(e.to_string().contains("index 7 is out of range"), "{e}");
 }
 
@@ -144,12 +197,21 @@ fn out_of_range_index_is_an_error() {
 fn non_triangle_primitive_is_a_warning() {
     let s = load_slice(&glb(triangle_doc(1, 3, 48), &triangle_bin([0, 1, 2])), None).unwrap();
     assert_eq!(s.scene.current().triangle_count(), 0);
-    assert!(s.warnings.iter().any(|w| w.contains("not triangles")), "{:?}", s.warnings);
+    assert!(
+        s.warnings.iter().any(|w| w.contains("not triangles")),
+        "{:?}",
+        s.warnings
+    );
 }
 
 #[test]
 fn absurd_accessor_count_is_an_error() {
-    let e = load_slice(&glb(triangle_doc(4, 3_000_000_000, 48), &triangle_bin([0, 1, 2])), None).err().unwrap();
+    let e = load_slice(
+        &glb(triangle_doc(4, 3_000_000_000, 48), &triangle_bin([0, 1, 2])),
+        None,
+    )
+    .err()
+    .unwrap();
     assert!(e.to_string().contains("needs"), "{e}");
 }
 
@@ -158,7 +220,10 @@ fn truncated_buffer_is_an_error() {
     // The document declares 48 bytes but the GLB chunk holds 24.
     let bytes = glb(triangle_doc(4, 3, 48), &triangle_bin([0, 1, 2])[..24]);
     let e = load_slice(&bytes, None).err().unwrap();
-    assert!(matches!(e, ImportError::Gltf(_) | ImportError::Content(_)), "{e}");
+    assert!(
+        matches!(e, ImportError::Gltf(_) | ImportError::Content(_)),
+        "{e}"
+    );
 }
 
 #[test]
@@ -168,20 +233,31 @@ fn missing_external_buffer_is_an_error() {
     let text = serde_json::to_vec(&doc).unwrap();
     let dir = std::env::temp_dir();
     let e = load_slice(&text, Some(&dir)).err().unwrap();
-    assert!(e.to_string().contains("missing.bin") || e.to_string().to_lowercase().contains("no such file"), "{e}");
+    assert!(
+        e.to_string().contains("missing.bin")
+            || e.to_string().to_lowercase().contains("no such file"),
+        "{e}"
+    );
 }
 
 #[test]
 fn traversal_uri_is_refused() {
     let mut doc = triangle_doc(4, 3, 48);
     doc["buffers"][0]["uri"] = json!("../../etc/passwd");
-    let e = load_slice(&serde_json::to_vec(&doc).unwrap(), Some(Path::new("/tmp"))).err().unwrap();
+    let e = load_slice(&serde_json::to_vec(&doc).unwrap(), Some(Path::new("/tmp")))
+        .err()
+        .unwrap();
     assert!(e.to_string().contains("leaves the asset's folder"), "{e}");
 }
 
 #[test]
 fn garbage_is_an_error_not_a_panic() {
-    for bytes in [&b"glTF\x02\x00\x00\x00garbage"[..], b"{not json", b"", b"{\"asset\":{\"version\":\"2.0\"},\"nodes\":[{\"mesh\":5}]}"] {
+    for bytes in [
+        &b"glTF\x02\x00\x00\x00garbage"[..],
+        b"{not json",
+        b"",
+        b"{\"asset\":{\"version\":\"2.0\"},\"nodes\":[{\"mesh\":5}]}",
+    ] {
         assert!(load_slice(bytes, None).is_err());
     }
 }
@@ -193,14 +269,19 @@ fn area_lights_and_ies_from_extras_and_extensions() {
     let ies_offset = bin.len();
     bin.extend_from_slice(ies.as_bytes());
     let mut doc = triangle_doc(4, 3, bin.len().div_ceil(4) * 4);
-    doc["bufferViews"].as_array_mut().unwrap().push(json!({"buffer": 0, "byteOffset": ies_offset, "byteLength": ies.len()}));
+    doc["bufferViews"]
+        .as_array_mut()
+        .unwrap()
+        .push(json!({"buffer": 0, "byteOffset": ies_offset, "byteLength": ies.len()}));
     doc["extensionsUsed"] = json!(["EXT_lights_ies"]);
     doc["extensionsRequired"] = json!(["EXT_lights_ies"]);
     doc["extensions"] = json!({"EXT_lights_ies": {"lights": [{"bufferView": 2, "mimeType": "application/x-ies-lm-63"}]}});
     let nodes = doc["nodes"].as_array_mut().unwrap();
     nodes.push(json!({"name": "panel", "translation": [0, 2, 0], "extras": {"kiln_area_light": {"shape": "rectangle", "width": 1.0, "height": 0.5, "lumens": 1200.0}}}));
     nodes.push(json!({"name": "downlight", "translation": [1, 2, 0], "extensions": {"EXT_lights_ies": {"light": 0, "multiplier": 2.0}}}));
-    nodes.push(json!({"name": "bad", "extras": {"kiln_area_light": {"shape": "hexagon", "lumens": 1.0}}}));
+    nodes.push(
+        json!({"name": "bad", "extras": {"kiln_area_light": {"shape": "hexagon", "lumens": 1.0}}}),
+    );
     doc["scenes"][0]["nodes"] = json!([0, 1, 2, 3]);
     let s = load_slice(&glb(doc, &bin), None).unwrap();
     let st = s.scene.current();
@@ -225,21 +306,39 @@ fn demo_scenes_round_trip_through_glb() {
         assert_eq!(a.triangle_count(), b.triangle_count(), "{name}");
         assert_eq!(a.objects.len(), b.objects.len(), "{name}");
         assert_eq!(a.lights.len(), b.lights.len(), "{name}");
-        let flux = |s: &kiln::scene::SceneState| s.lights.values().filter_map(|l| l.luminous_flux()).sum::<f64>();
-        assert!((flux(a) - flux(b)).abs() < 1e-3 * flux(a).max(1.0), "{name}");
+        let flux = |s: &kiln::scene::SceneState| {
+            s.lights
+                .values()
+                .filter_map(|l| l.luminous_flux())
+                .sum::<f64>()
+        };
+        assert!(
+            (flux(a) - flux(b)).abs() < 1e-3 * flux(a).max(1.0),
+            "{name}"
+        );
         // Shared meshes stay shared.
         assert_eq!(a.meshes.len(), b.meshes.len(), "{name}");
         let (ba, bb) = (a.bounds(), b.bounds());
-        assert!((ba.min - bb.min).abs().max_element() < 1e-4 && (ba.max - bb.max).abs().max_element() < 1e-4);
+        assert!(
+            (ba.min - bb.min).abs().max_element() < 1e-4
+                && (ba.max - bb.max).abs().max_element() < 1e-4
+        );
     }
 }
 
 #[test]
 fn scene_export_cli_writes_a_loadable_file() {
     let out = std::env::temp_dir().join(format!("kiln-export-{}.glb", std::process::id()));
-    let st = std::process::Command::new(env!("CARGO_BIN_EXE_kiln")).args(["scene", "export", "--demo", "cornell"]).arg(&out).status().unwrap();
+    let st = std::process::Command::new(env!("CARGO_BIN_EXE_kiln"))
+        .args(["scene", "export", "--demo", "cornell"])
+        .arg(&out)
+        .status()
+        .unwrap();
     assert!(st.success());
     let s = load_path(&out).unwrap();
-    assert_eq!(s.scene.current().triangle_count(), demo::cornell().current().triangle_count());
+    assert_eq!(
+        s.scene.current().triangle_count(),
+        demo::cornell().current().triangle_count()
+    );
     std::fs::remove_file(out).ok();
 }

@@ -14,7 +14,8 @@ const QUADRANT_1995: &str = "IESNA:LM-63-1995\n[TEST] q\nTILT=NONE\n1,-1,2.0,3,3
 const FULL_2019: &str = "IES:LM-63-2019\n[TEST] f\n[ISSUEDATE] 2026-01-01\nTILT=INCLUDE\n1\n2\n0 90\n1 1\n1 -1 1 2 4 1 2 0 0 0\n1 1 20\n0 90\n0 90 180 270\n100 0\n100 0\n100 0\n100 0\n";
 
 /// LM-63-1986: no version line, free text before TILT.
-const OLD_1986: &str = "Some luminaire\nTILT=NONE\n1 1000 1 2 1 1 2 0 0 0\n1 1 10\n0 180\n0\n50 50\n";
+const OLD_1986: &str =
+    "Some luminaire\nTILT=NONE\n1 1000 1 2 1 1 2 0 0 0\n1 1 10\n0 180\n0\n50 50\n";
 
 /// Type B, symmetric horizontal 0..90 (mirrored), vertical -90..90.
 const TYPE_B: &str = "IESNA:LM-63-2002\nTILT=NONE\n1 -1 1 3 2 2 2 0 0 0\n1 1 10\n-90 0 90\n0 90\n10 10 10\n10 10 10\n";
@@ -28,7 +29,10 @@ fn lm63_2002_axial_table_and_flux() {
     let t = PhotometricTable::parse_ies(AXIAL_2002).unwrap();
     let h = t.header.as_ref().unwrap();
     assert_eq!(h.version, "LM-63-2002");
-    assert_eq!(h.keywords[1], ("MANUFAC".to_string(), "nobody\nsecond line".to_string()));
+    assert_eq!(
+        h.keywords[1],
+        ("MANUFAC".to_string(), "nobody\nsecond line".to_string())
+    );
     assert_eq!(t.photometric_type, PhotometricType::C);
     assert_eq!(t.vertical_angles, vec![0.0, 30.0, 90.0, 180.0]);
     assert_eq!(t.candela, vec![100.0; 4]);
@@ -41,7 +45,10 @@ fn lm63_1995_quadrant_applies_multiplier_and_symmetry() {
     let t = PhotometricTable::parse_ies(QUADRANT_1995).unwrap();
     assert_eq!(t.header.as_ref().unwrap().version, "LM-63-1995");
     // Multiplier 2 applies to every value; rows are per horizontal angle.
-    assert_eq!(t.candela, vec![20.0, 40.0, 0.0, 60.0, 80.0, 0.0, 100.0, 120.0, 0.0]);
+    assert_eq!(
+        t.candela,
+        vec![20.0, 40.0, 0.0, 60.0, 80.0, 0.0, 100.0, 120.0, 0.0]
+    );
     assert!((t.header.as_ref().unwrap().width_m - 0.3048).abs() < 1e-12);
     // Quadrant symmetry: C=135° mirrors C=45°, C=300° mirrors C=60°.
     assert!((t.candela_at(135.0, 45.0) - t.candela_at(45.0, 45.0)).abs() < 1e-9);
@@ -53,11 +60,17 @@ fn lm63_1995_quadrant_applies_multiplier_and_symmetry() {
         for j in 0..ng {
             let c = (i as f64 + 0.5) * 360.0 / nc as f64;
             let g = (j as f64 + 0.5) * 180.0 / ng as f64;
-            let dw = (360.0f64 / nc as f64).to_radians() * (180.0f64 / ng as f64).to_radians() * g.to_radians().sin();
+            let dw = (360.0f64 / nc as f64).to_radians()
+                * (180.0f64 / ng as f64).to_radians()
+                * g.to_radians().sin();
             numeric += t.candela_at(c, g) * dw;
         }
     }
-    assert!(rel(t.luminous_flux(), numeric) < 1e-3, "{} vs {numeric}", t.luminous_flux());
+    assert!(
+        rel(t.luminous_flux(), numeric) < 1e-3,
+        "{} vs {numeric}",
+        t.luminous_flux()
+    );
 }
 
 #[test]
@@ -105,20 +118,32 @@ fn bad_files_name_the_line() {
     assert!(e.message.contains("ascending"));
 
     let negative = AXIAL_2002.replace("100 100 100 100", "100 -5 100 100");
-    assert!(PhotometricTable::parse_ies(&negative).unwrap_err().message.contains("negative"));
+    assert!(PhotometricTable::parse_ies(&negative)
+        .unwrap_err()
+        .message
+        .contains("negative"));
 
     let no_tilt = "IESNA:LM-63-2002\n[TEST] x\n1 2 3\n";
-    assert!(PhotometricTable::parse_ies(no_tilt).unwrap_err().message.contains("TILT"));
+    assert!(PhotometricTable::parse_ies(no_tilt)
+        .unwrap_err()
+        .message
+        .contains("TILT"));
 
     let tilt_file = AXIAL_2002.replace("TILT=NONE", "TILT=lamp.tlt");
     let e = PhotometricTable::parse_ies(&tilt_file).unwrap_err();
     assert_eq!(e.line, 5);
 
     let huge = AXIAL_2002.replace("1 1000 1 4 1 1", "1 1000 1 4000000 1 1");
-    assert!(PhotometricTable::parse_ies(&huge).unwrap_err().message.contains("number of vertical angles"));
+    assert!(PhotometricTable::parse_ies(&huge)
+        .unwrap_err()
+        .message
+        .contains("number of vertical angles"));
 
     let type_a = AXIAL_2002.replace("1 1000 1 4 1 1 2", "1 1000 1 4 1 3 2");
-    assert!(PhotometricTable::parse_ies(&type_a).unwrap_err().message.contains("Type A"));
+    assert!(PhotometricTable::parse_ies(&type_a)
+        .unwrap_err()
+        .message
+        .contains("Type A"));
 }
 
 /// Reference lumens from ../shared/ies/README.md (Photometric Toolbox, 10° zonal method).
@@ -129,12 +154,24 @@ fn shared_manufacturer_files_match_reference_lumens() {
         eprintln!("../shared/ies not present: reference-lumen check skipped");
         return;
     }
-    for (file, reference) in [("1.ies", 9217.18), ("3.ies", 13359.57), ("5.ies", 753.8), ("7.ies", 531.98)] {
+    for (file, reference) in [
+        ("1.ies", 9217.18),
+        ("3.ies", 13359.57),
+        ("5.ies", 753.8),
+        ("7.ies", 531.98),
+    ] {
         let text = String::from_utf8_lossy(&std::fs::read(dir.join(file)).unwrap()).into_owned();
         let t = PhotometricTable::parse_ies(&text).unwrap();
         let lm = t.luminous_flux();
-        assert!(rel(lm, reference) < 0.005, "{file}: {lm} lm vs reference {reference}");
-        let out = std::process::Command::new(env!("CARGO_BIN_EXE_kiln")).args(["inspect", "--json"]).arg(dir.join(file)).output().unwrap();
+        assert!(
+            rel(lm, reference) < 0.005,
+            "{file}: {lm} lm vs reference {reference}"
+        );
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_kiln"))
+            .args(["inspect", "--json"])
+            .arg(dir.join(file))
+            .output()
+            .unwrap();
         assert!(out.status.success());
         let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
         assert!(rel(v["total_lumens"].as_f64().unwrap(), reference) < 0.005);

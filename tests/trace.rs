@@ -17,10 +17,19 @@ fn random_scene(scale: f32, placements: &[(Vec3, Vec3, f32)]) -> Scene {
     let cube = b.mesh(box_mesh("cube", Vec3::ONE, false));
     let ball = b.mesh(sphere_mesh("ball", 1, false));
     for (i, (pos, axis, angle)) in placements.iter().enumerate() {
-        let s = Vec3::new(0.05 + 0.1 * axis.x.abs(), 0.05 + 0.1 * axis.y.abs(), 0.05 + 0.1 * axis.z.abs()) * scale;
+        let s = Vec3::new(
+            0.05 + 0.1 * axis.x.abs(),
+            0.05 + 0.1 * axis.y.abs(),
+            0.05 + 0.1 * axis.z.abs(),
+        ) * scale;
         let r = Quat::from_axis_angle(axis.try_normalize().unwrap_or(Vec3::Y), *angle);
         let t = Affine3A::from_scale_rotation_translation(s, r, *pos * scale);
-        b.object(format!("o{i}"), if i % 2 == 0 { cube } else { ball }, t, vec![m]);
+        b.object(
+            format!("o{i}"),
+            if i % 2 == 0 { cube } else { ball },
+            t,
+            vec![m],
+        );
     }
     b.finish()
 }
@@ -29,7 +38,11 @@ fn v3() -> impl Strategy<Value = Vec3> {
     (-1.0f32..1.0, -1.0f32..1.0, -1.0f32..1.0).prop_map(|(x, y, z)| Vec3::new(x, y, z))
 }
 
-fn check(scale: f32, placements: Vec<(Vec3, Vec3, f32)>, rays: Vec<(Vec3, Vec3)>) -> Result<(), TestCaseError> {
+fn check(
+    scale: f32,
+    placements: Vec<(Vec3, Vec3, f32)>,
+    rays: Vec<(Vec3, Vec3)>,
+) -> Result<(), TestCaseError> {
     let scene = random_scene(scale, &placements);
     let state = scene.current();
     let bvh = SceneBvh::build(state, None);
@@ -42,16 +55,30 @@ fn check(scale: f32, placements: Vec<(Vec3, Vec3, f32)>, rays: Vec<(Vec3, Vec3)>
         let reference = brute_force_closest_hit(state, &ray);
         let got = bvh.closest_hit(&ray);
         let from_flat = flat.closest_hit(&ray);
-        prop_assert_eq!(got.is_some(), reference.is_some(), "closest hit presence differs: {:?} vs {:?}", got, reference);
+        prop_assert_eq!(
+            got.is_some(),
+            reference.is_some(),
+            "closest hit presence differs: {:?} vs {:?}",
+            got,
+            reference
+        );
         prop_assert_eq!(bvh.any_hit(&ray), reference.is_some());
         if let (Some(g), Some(r)) = (got, reference) {
-            prop_assert!((g.t - r.t).abs() <= 1e-5 * r.t.max(1e-6), "t {} vs {}", g.t, r.t);
+            prop_assert!(
+                (g.t - r.t).abs() <= 1e-5 * r.t.max(1e-6),
+                "t {} vs {}",
+                g.t,
+                r.t
+            );
             if (g.t - r.t).abs() > 0.0 {
                 // Equal distances may pick either of two coincident triangles.
                 prop_assert_eq!((g.object, g.triangle), (r.object, r.triangle));
             }
         }
-        prop_assert_eq!(from_flat.map(|h| (h.object, h.triangle, h.t)), got.map(|h| (h.object, h.triangle, h.t)));
+        prop_assert_eq!(
+            from_flat.map(|h| (h.object, h.triangle, h.t)),
+            got.map(|h| (h.object, h.triangle, h.t))
+        );
         // A segment shorter than the hit is unblocked; one past it is blocked.
         if let Some(r) = reference {
             let short = Ray::new(ray.origin, ray.direction, r.t * 0.999);
@@ -89,7 +116,11 @@ fn offset_origins_do_not_self_intersect() {
         let mut b = SceneBuilder::default();
         let m = b.material(Material::diffuse("grey", Vec3::splat(0.5)));
         let ball = b.mesh(sphere_mesh("ball", 3, false));
-        let t = Affine3A::from_scale_rotation_translation(Vec3::splat(scale), Quat::from_rotation_z(0.3), Vec3::new(3.0, -2.0, 7.0) * scale);
+        let t = Affine3A::from_scale_rotation_translation(
+            Vec3::splat(scale),
+            Quat::from_rotation_z(0.3),
+            Vec3::new(3.0, -2.0, 7.0) * scale,
+        );
         b.object("ball", ball, t, vec![m]);
         let scene = b.finish();
         let state = scene.current();
@@ -116,11 +147,21 @@ fn offset_origins_do_not_self_intersect() {
 /// Mesh BVHs are shared between epochs: moving one object rebuilds only the top level.
 #[test]
 fn mesh_bvhs_are_reused_across_epochs() {
-    let mut scene = random_scene(1.0, &[(Vec3::ZERO, Vec3::X, 0.0), (Vec3::ONE * 0.5, Vec3::Y, 1.0)]);
+    let mut scene = random_scene(
+        1.0,
+        &[(Vec3::ZERO, Vec3::X, 0.0), (Vec3::ONE * 0.5, Vec3::Y, 1.0)],
+    );
     let before = SceneBvh::build(scene.current(), None);
     let id = *scene.current().objects.keys().next().unwrap();
     scene
-        .apply(&kiln::scene::Edit::MoveObject { object: id, transform: kiln::scene::Transform { translation: [0.0, 3.0, 0.0], rotation: [0.0, 0.0, 0.0, 1.0], scale: [0.1; 3] } })
+        .apply(&kiln::scene::Edit::MoveObject {
+            object: id,
+            transform: kiln::scene::Transform {
+                translation: [0.0, 3.0, 0.0],
+                rotation: [0.0, 0.0, 0.0, 1.0],
+                scale: [0.1; 3],
+            },
+        })
         .unwrap();
     let after = SceneBvh::build(scene.current(), Some(&before));
     for (mesh, blas) in &after.meshes {

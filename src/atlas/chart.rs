@@ -29,9 +29,17 @@ fn tri_area2(a: Vec2, b: Vec2, c: Vec2) -> f32 {
 }
 
 /// Builds the charts of one object.
-pub fn charts_for_object(id: ObjectId, object: &Object, mesh: &Mesh, s: &AtlasSettings) -> ObjectCharts {
+pub fn charts_for_object(
+    id: ObjectId,
+    object: &Object,
+    mesh: &Mesh,
+    s: &AtlasSettings,
+) -> ObjectCharts {
     let world: Vec<[Vec3; 3]> = (0..mesh.triangles.len())
-        .map(|t| mesh.triangle_positions(t).map(|p| object.transform.transform_point3(p)))
+        .map(|t| {
+            mesh.triangle_positions(t)
+                .map(|p| object.transform.transform_point3(p))
+        })
         .collect();
     let limit = (s.page_size - 2 * s.padding - 2) as f32;
     let mut out = match &mesh.lightmap_uvs {
@@ -44,8 +52,18 @@ pub fn charts_for_object(id: ObjectId, object: &Object, mesh: &Mesh, s: &AtlasSe
 }
 
 /// One chart from the asset's own lightmap UVs, scaled to the requested mean density.
-fn asset_uv_chart(id: ObjectId, mesh: &Mesh, uvs: &[Vec2], world: &[[Vec3; 3]], s: &AtlasSettings, limit: f32) -> Option<ObjectCharts> {
-    let world_area: f32 = world.iter().map(|[a, b, c]| 0.5 * (*b - *a).cross(*c - *a).length()).sum();
+fn asset_uv_chart(
+    id: ObjectId,
+    mesh: &Mesh,
+    uvs: &[Vec2],
+    world: &[[Vec3; 3]],
+    s: &AtlasSettings,
+    limit: f32,
+) -> Option<ObjectCharts> {
+    let world_area: f32 = world
+        .iter()
+        .map(|[a, b, c]| 0.5 * (*b - *a).cross(*c - *a).length())
+        .sum();
     let uv_area: f32 = mesh
         .triangles
         .iter()
@@ -54,7 +72,9 @@ fn asset_uv_chart(id: ObjectId, mesh: &Mesh, uvs: &[Vec2], world: &[[Vec3; 3]], 
     if uv_area < 1e-9 || world_area <= 0.0 {
         return None;
     }
-    let mut res = ((world_area / uv_area).sqrt() * s.texels_per_metre).ceil().max(4.0);
+    let mut res = ((world_area / uv_area).sqrt() * s.texels_per_metre)
+        .ceil()
+        .max(4.0);
     let mut downscaled = 0;
     if res > limit {
         res = limit;
@@ -64,7 +84,9 @@ fn asset_uv_chart(id: ObjectId, mesh: &Mesh, uvs: &[Vec2], world: &[[Vec3; 3]], 
     let corners = mesh
         .triangles
         .iter()
-        .map(|tri| tri.map(|i| Vec2::new(uvs[i as usize].x, uvs[i as usize].y) * res + Vec2::splat(pad)))
+        .map(|tri| {
+            tri.map(|i| Vec2::new(uvs[i as usize].x, uvs[i as usize].y) * res + Vec2::splat(pad))
+        })
         .collect();
     let side = res as u32 + 1 + 2 * s.padding;
     Some(ObjectCharts {
@@ -96,7 +118,10 @@ fn adjacency(mesh: &Mesh) -> Vec<Vec<u32>> {
     let mut edges: HashMap<([u32; 3], [u32; 3]), Vec<u32>> = HashMap::new();
     for (t, &[a, b, c]) in mesh.triangles.iter().enumerate() {
         for (x, y) in [(a, b), (b, c), (c, a)] {
-            edges.entry(edge_key(mesh, x, y)).or_default().push(t as u32);
+            edges
+                .entry(edge_key(mesh, x, y))
+                .or_default()
+                .push(t as u32);
         }
     }
     let mut adj = vec![Vec::new(); mesh.triangles.len()];
@@ -130,7 +155,16 @@ const CELL: f32 = 8.0;
 impl Growing {
     fn new(axis: Vec3) -> Growing {
         let (u, v) = axis.any_orthonormal_pair();
-        Growing { axis, u, v, tris: Vec::new(), proj: Vec::new(), min: Vec2::splat(f32::INFINITY), max: Vec2::splat(f32::NEG_INFINITY), grid: HashMap::new() }
+        Growing {
+            axis,
+            u,
+            v,
+            tris: Vec::new(),
+            proj: Vec::new(),
+            min: Vec2::splat(f32::INFINITY),
+            max: Vec2::splat(f32::NEG_INFINITY),
+            grid: HashMap::new(),
+        }
     }
 
     fn project(&self, tri: &[Vec3; 3], density: f32) -> [Vec2; 3] {
@@ -140,7 +174,12 @@ impl Growing {
     fn cells(q: &[Vec2; 3]) -> impl Iterator<Item = (i32, i32)> {
         let mn = q[0].min(q[1]).min(q[2]);
         let mx = q[0].max(q[1]).max(q[2]);
-        let (x0, y0, x1, y1) = ((mn.x / CELL).floor() as i32, (mn.y / CELL).floor() as i32, (mx.x / CELL).floor() as i32, (mx.y / CELL).floor() as i32);
+        let (x0, y0, x1, y1) = (
+            (mn.x / CELL).floor() as i32,
+            (mn.y / CELL).floor() as i32,
+            (mx.x / CELL).floor() as i32,
+            (mx.y / CELL).floor() as i32,
+        );
         (x0..=x1).flat_map(move |x| (y0..=y1).map(move |y| (x, y)))
     }
 
@@ -179,7 +218,9 @@ impl Growing {
 /// Whether two projected triangles overlap by more than touching (separating axis test on
 /// the six edge normals, with a small tolerance so shared edges do not count).
 pub fn triangles_overlap(a: &[Vec2; 3], b: &[Vec2; 3]) -> bool {
-    let scale = (a[0].abs().max(a[1].abs()).max(a[2].abs())).max_element().max(1.0);
+    let scale = (a[0].abs().max(a[1].abs()).max(a[2].abs()))
+        .max_element()
+        .max(1.0);
     let eps = 1e-4 * scale;
     for tri in [a, b] {
         for i in 0..3 {
@@ -189,8 +230,16 @@ pub fn triangles_overlap(a: &[Vec2; 3], b: &[Vec2; 3]) -> bool {
                 continue;
             }
             let n = n.normalize();
-            let (amin, amax) = a.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), p| (lo.min(p.dot(n)), hi.max(p.dot(n))));
-            let (bmin, bmax) = b.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), p| (lo.min(p.dot(n)), hi.max(p.dot(n))));
+            let (amin, amax) = a
+                .iter()
+                .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), p| {
+                    (lo.min(p.dot(n)), hi.max(p.dot(n)))
+                });
+            let (bmin, bmax) = b
+                .iter()
+                .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), p| {
+                    (lo.min(p.dot(n)), hi.max(p.dot(n)))
+                });
             if amax <= bmin + eps || bmax <= amin + eps {
                 return false;
             }
@@ -201,16 +250,29 @@ pub fn triangles_overlap(a: &[Vec2; 3], b: &[Vec2; 3]) -> bool {
 
 /// Grows charts over edge-connected triangles whose normals stay within the angle limit of
 /// the seed's, rejecting triangles that would fold over the chart or overflow a page.
-fn grown_charts(id: ObjectId, mesh: &Mesh, world: &[[Vec3; 3]], s: &AtlasSettings, limit: f32) -> ObjectCharts {
+fn grown_charts(
+    id: ObjectId,
+    mesh: &Mesh,
+    world: &[[Vec3; 3]],
+    s: &AtlasSettings,
+    limit: f32,
+) -> ObjectCharts {
     let n_tris = world.len();
-    let normals: Vec<Vec3> = world.iter().map(|[a, b, c]| (*b - *a).cross(*c - *a)).collect();
+    let normals: Vec<Vec3> = world
+        .iter()
+        .map(|[a, b, c]| (*b - *a).cross(*c - *a))
+        .collect();
     let areas: Vec<f32> = normals.iter().map(|n| 0.5 * n.length()).collect();
     let unit: Vec<Vec3> = normals.iter().map(|n| n.normalize_or_zero()).collect();
     let adj = adjacency(mesh);
     let cos_max = s.chart_max_angle_deg.to_radians().cos();
     let density = s.texels_per_metre;
     let mut order: Vec<u32> = (0..n_tris as u32).collect();
-    order.sort_by(|&a, &b| areas[b as usize].total_cmp(&areas[a as usize]).then(a.cmp(&b)));
+    order.sort_by(|&a, &b| {
+        areas[b as usize]
+            .total_cmp(&areas[a as usize])
+            .then(a.cmp(&b))
+    });
     let mut assigned = vec![false; n_tris];
     let mut charts = Vec::new();
     let mut downscaled = 0;
@@ -218,7 +280,11 @@ fn grown_charts(id: ObjectId, mesh: &Mesh, world: &[[Vec3; 3]], s: &AtlasSetting
         if assigned[seed as usize] {
             continue;
         }
-        let axis = if unit[seed as usize] == Vec3::ZERO { Vec3::Y } else { unit[seed as usize] };
+        let axis = if unit[seed as usize] == Vec3::ZERO {
+            Vec3::Y
+        } else {
+            unit[seed as usize]
+        };
         let mut g = Growing::new(axis);
         let q = g.project(&world[seed as usize], density);
         g.add(seed, q);
@@ -251,12 +317,29 @@ fn grown_charts(id: ObjectId, mesh: &Mesh, world: &[[Vec3; 3]], s: &AtlasSetting
             1.0
         };
         let pad = Vec2::splat(s.padding as f32);
-        let corners: Vec<[Vec2; 3]> = g.proj.iter().map(|q| q.map(|p| (p - g.min) * scale + pad)).collect();
+        let corners: Vec<[Vec2; 3]> = g
+            .proj
+            .iter()
+            .map(|q| q.map(|p| (p - g.min) * scale + pad))
+            .collect();
         let ext = (g.max - g.min) * scale;
-        let size = [ext.x.ceil() as u32 + 1 + 2 * s.padding, ext.y.ceil() as u32 + 1 + 2 * s.padding];
-        charts.push(Chart { object: id, triangles: g.tris, corners, size, from_asset_uvs: false });
+        let size = [
+            ext.x.ceil() as u32 + 1 + 2 * s.padding,
+            ext.y.ceil() as u32 + 1 + 2 * s.padding,
+        ];
+        charts.push(Chart {
+            object: id,
+            triangles: g.tris,
+            corners,
+            size,
+            from_asset_uvs: false,
+        });
     }
-    ObjectCharts { charts, seam_edges: 0, downscaled }
+    ObjectCharts {
+        charts,
+        seam_edges: 0,
+        downscaled,
+    }
 }
 
 /// Edges shared by two triangles whose lightmap coordinates differ along the edge.
@@ -269,7 +352,9 @@ fn count_seams(mesh: &Mesh, charts: &[Chart]) -> u64 {
     }
     let mut edges: HashMap<([u32; 3], [u32; 3]), Vec<(u32, Vec2, Vec2, usize)>> = HashMap::new();
     for (t, &[a, b, c]) in mesh.triangles.iter().enumerate() {
-        let Some(&(ci, k)) = where_.get(&(t as u32)) else { continue };
+        let Some(&(ci, k)) = where_.get(&(t as u32)) else {
+            continue;
+        };
         let uv = charts[ci].corners[k];
         for (i, (x, y)) in [(a, b), (b, c), (c, a)].into_iter().enumerate() {
             let (ux, uy) = (uv[i], uv[(i + 1) % 3]);
@@ -282,6 +367,11 @@ fn count_seams(mesh: &Mesh, charts: &[Chart]) -> u64 {
     }
     edges
         .values()
-        .filter(|sides| sides.len() == 2 && (sides[0].3 != sides[1].3 || sides[0].1.distance(sides[1].1) > 1e-3 || sides[0].2.distance(sides[1].2) > 1e-3))
+        .filter(|sides| {
+            sides.len() == 2
+                && (sides[0].3 != sides[1].3
+                    || sides[0].1.distance(sides[1].1) > 1e-3
+                    || sides[0].2.distance(sides[1].2) > 1e-3)
+        })
         .count() as u64
 }

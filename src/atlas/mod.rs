@@ -58,14 +58,26 @@ impl Default for AtlasSettings {
 impl AtlasSettings {
     /// Checks the settings, naming the bad one.
     pub fn validate(&self) -> Result<(), String> {
-        if !(self.texels_per_metre.is_finite() && self.texels_per_metre > 0.0 && self.texels_per_metre <= 1e5) {
-            return Err(format!("texels_per_metre must be in (0, 1e5], got {}", self.texels_per_metre));
+        if !(self.texels_per_metre.is_finite()
+            && self.texels_per_metre > 0.0
+            && self.texels_per_metre <= 1e5)
+        {
+            return Err(format!(
+                "texels_per_metre must be in (0, 1e5], got {}",
+                self.texels_per_metre
+            ));
         }
         if !(16..=16384).contains(&self.page_size) {
-            return Err(format!("page_size must be 16..16384, got {}", self.page_size));
+            return Err(format!(
+                "page_size must be 16..16384, got {}",
+                self.page_size
+            ));
         }
         if self.padding > self.page_size / 8 {
-            return Err(format!("padding {} is too large for page size {}", self.padding, self.page_size));
+            return Err(format!(
+                "padding {} is too large for page size {}",
+                self.padding, self.page_size
+            ));
         }
         if !(1.0..=89.0).contains(&self.chart_max_angle_deg) {
             return Err("chart_max_angle_deg must be in 1..89".into());
@@ -146,7 +158,11 @@ pub struct Atlas {
 
 impl Atlas {
     /// Lays out every lightmapped object of `state`. `bvh` enables the validity test.
-    pub fn build(state: &SceneState, settings: &AtlasSettings, bvh: Option<&SceneBvh>) -> Result<Atlas, String> {
+    pub fn build(
+        state: &SceneState,
+        settings: &AtlasSettings,
+        bvh: Option<&SceneBvh>,
+    ) -> Result<Atlas, String> {
         settings.validate()?;
         let mut charts = Vec::new();
         let mut seam_edges = 0;
@@ -156,7 +172,9 @@ impl Atlas {
             if !object.receives_lightmap {
                 continue;
             }
-            let Some(mesh) = state.meshes.get(&object.mesh) else { continue };
+            let Some(mesh) = state.meshes.get(&object.mesh) else {
+                continue;
+            };
             lightmapped += 1;
             let out = chart::charts_for_object(id, object, mesh, settings);
             seam_edges += out.seam_edges;
@@ -171,24 +189,40 @@ impl Atlas {
         let mut extents = vec![16u32; page_count as usize];
         for (c, p) in charts.iter().zip(&placements) {
             let e = &mut extents[p.page as usize];
-            *e = (*e).max(p.origin[0] + c.size[0]).max(p.origin[1] + c.size[1]);
+            *e = (*e)
+                .max(p.origin[0] + c.size[0])
+                .max(p.origin[1] + c.size[1]);
         }
         let mut pages: Vec<AtlasPage> = extents
             .iter()
             .map(|&e| {
                 let size = e.next_power_of_two().min(settings.page_size);
                 let n = (size * size) as usize;
-                AtlasPage { size, texels: vec![None; n], chart_of: vec![u32::MAX; n] }
+                AtlasPage {
+                    size,
+                    texels: vec![None; n],
+                    chart_of: vec![u32::MAX; n],
+                }
             })
             .collect();
-        let mut corner_uvs: std::collections::BTreeMap<ObjectId, Vec<[Vec2; 3]>> = std::collections::BTreeMap::new();
+        let mut corner_uvs: std::collections::BTreeMap<ObjectId, Vec<[Vec2; 3]>> =
+            std::collections::BTreeMap::new();
         let mut placed = Vec::with_capacity(charts.len());
         for (ci, (c, p)) in charts.iter().zip(&placements).enumerate() {
             let object = &state.objects[&c.object];
             let mesh = &state.meshes[&object.mesh];
             let offset = Vec2::new(p.origin[0] as f32, p.origin[1] as f32);
-            raster::rasterize_chart(&mut pages[p.page as usize], ci as u32, c, offset, c.object, mesh);
-            let uvs = corner_uvs.entry(c.object).or_insert_with(|| vec![[Vec2::ZERO; 3]; mesh.triangles.len()]);
+            raster::rasterize_chart(
+                &mut pages[p.page as usize],
+                ci as u32,
+                c,
+                offset,
+                c.object,
+                mesh,
+            );
+            let uvs = corner_uvs
+                .entry(c.object)
+                .or_insert_with(|| vec![[Vec2::ZERO; 3]; mesh.triangles.len()]);
             for (k, &t) in c.triangles.iter().enumerate() {
                 uvs[t as usize] = c.corners[k].map(|q| q + offset);
             }
@@ -225,8 +259,18 @@ impl Atlas {
             }
         }
         let total: f64 = pages.iter().map(|p| (p.size as f64).powi(2)).sum();
-        stats.utilization = if total > 0.0 { stats.used_texels as f64 / total } else { 0.0 };
-        Ok(Atlas { settings: settings.clone(), pages, charts: placed, corner_uvs, stats })
+        stats.utilization = if total > 0.0 {
+            stats.used_texels as f64 / total
+        } else {
+            0.0
+        };
+        Ok(Atlas {
+            settings: settings.clone(),
+            pages,
+            charts: placed,
+            corner_uvs,
+            stats,
+        })
     }
 
     /// Draws a page: each chart in its own colour (darker where only conservatively covered),
@@ -254,7 +298,10 @@ impl Atlas {
 fn pack_compact(sizes: &[[u32; 2]], page_size: u32) -> Result<Vec<pack::Placement>, String> {
     let area: u64 = sizes.iter().map(|s| s[0] as u64 * s[1] as u64).sum();
     let widest = sizes.iter().map(|s| s[0].max(s[1])).max().unwrap_or(16);
-    let mut size = ((area as f64).sqrt() as u32).max(widest).max(16).next_power_of_two();
+    let mut size = ((area as f64).sqrt() as u32)
+        .max(widest)
+        .max(16)
+        .next_power_of_two();
     while size < page_size {
         let p = pack::pack(sizes, size)?;
         if p.iter().all(|p| p.page == 0) {
@@ -294,7 +341,9 @@ fn mark_invalid(page: &mut AtlasPage, state: &SceneState, bvh: &SceneBvh, s: &At
     let threshold = (s.backface_threshold * s.validity_rays as f32).floor() as u32;
     page.texels.par_iter_mut().for_each(|slot| {
         let Some(t) = slot else { return };
-        let Some(object) = state.objects.get(&t.object) else { return };
+        let Some(object) = state.objects.get(&t.object) else {
+            return;
+        };
         let world_p = object.transform.transform_point3(t.position);
         let normal_m = object.transform.matrix3.inverse().transpose();
         let n = (normal_m * glam::Vec3A::from(t.normal)).normalize_or_zero();
@@ -325,11 +374,17 @@ fn mark_invalid(page: &mut AtlasPage, state: &SceneState, bvh: &SceneBvh, s: &At
 /// side the vertex normals point to (not the winding), so inconsistently wound assets still
 /// work.
 pub fn hit_is_back_face(state: &SceneState, hit: &crate::trace::Hit, dir: Vec3) -> bool {
-    let Some(object) = state.objects.get(&hit.object) else { return false };
-    let Some(mesh) = state.meshes.get(&object.mesh) else { return false };
+    let Some(object) = state.objects.get(&hit.object) else {
+        return false;
+    };
+    let Some(mesh) = state.meshes.get(&object.mesh) else {
+        return false;
+    };
     let [a, b, c] = mesh.triangles[hit.triangle as usize];
     let w = 1.0 - hit.u - hit.v;
-    let n_obj = mesh.normals[a as usize] * w + mesh.normals[b as usize] * hit.u + mesh.normals[c as usize] * hit.v;
+    let n_obj = mesh.normals[a as usize] * w
+        + mesh.normals[b as usize] * hit.u
+        + mesh.normals[c as usize] * hit.v;
     let n = object.transform.matrix3.inverse().transpose() * glam::Vec3A::from(n_obj);
     Vec3::from(n).dot(dir) > 0.0
 }

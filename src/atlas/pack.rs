@@ -72,26 +72,46 @@ impl Skyline {
 /// Packs rectangles (`[width, height]` in texels) into `page`×`page` pages.
 pub fn pack(sizes: &[[u32; 2]], page: u32) -> Result<Vec<Placement>, String> {
     let mut order: Vec<usize> = (0..sizes.len()).collect();
-    order.sort_by_key(|&i| (std::cmp::Reverse(sizes[i][1]), std::cmp::Reverse(sizes[i][0]), i));
+    order.sort_by_key(|&i| {
+        (
+            std::cmp::Reverse(sizes[i][1]),
+            std::cmp::Reverse(sizes[i][0]),
+            i,
+        )
+    });
     let mut pages: Vec<Skyline> = Vec::new();
-    let mut out = vec![Placement { page: 0, origin: [0, 0] }; sizes.len()];
+    let mut out = vec![
+        Placement {
+            page: 0,
+            origin: [0, 0]
+        };
+        sizes.len()
+    ];
     for i in order {
         let [w, h] = sizes[i];
         if w > page || h > page || w == 0 || h == 0 {
-            return Err(format!("chart of {w}×{h} texels cannot be packed into {page}×{page} pages"));
+            return Err(format!(
+                "chart of {w}×{h} texels cannot be packed into {page}×{page} pages"
+            ));
         }
         let first_open = pages.len().saturating_sub(OPEN_PAGES);
-        let found = (first_open..pages.len()).find_map(|p| pages[p].find(w, h, page).map(|f| (p, f)));
+        let found =
+            (first_open..pages.len()).find_map(|p| pages[p].find(w, h, page).map(|f| (p, f)));
         let (p, (seg, x, y)) = match found {
             Some(f) => f,
             None => {
-                pages.push(Skyline { segments: vec![(0, 0, page)] });
+                pages.push(Skyline {
+                    segments: vec![(0, 0, page)],
+                });
                 let p = pages.len() - 1;
                 (p, pages[p].find(w, h, page).expect("fits an empty page"))
             }
         };
         pages[p].place(seg, x, y, w, h);
-        out[i] = Placement { page: p as u32, origin: [x, y] };
+        out[i] = Placement {
+            page: p as u32,
+            origin: [x, y],
+        };
     }
     Ok(out)
 }

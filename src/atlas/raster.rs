@@ -9,13 +9,24 @@ use crate::scene::{Mesh, ObjectId};
 use glam::{Vec2, Vec3};
 
 /// Writes one placed chart into its page.
-pub fn rasterize_chart(page: &mut AtlasPage, chart_index: u32, chart: &Chart, offset: Vec2, object: ObjectId, mesh: &Mesh) {
+pub fn rasterize_chart(
+    page: &mut AtlasPage,
+    chart_index: u32,
+    chart: &Chart,
+    offset: Vec2,
+    object: ObjectId,
+    mesh: &Mesh,
+) {
     for conservative in [false, true] {
         for (k, &t) in chart.triangles.iter().enumerate() {
             let q = chart.corners[k].map(|p| p + offset);
-            rasterize_triangle(page, chart_index, &q, conservative, |bary, centre_covered| {
-                sample(mesh, object, t, bary, centre_covered)
-            });
+            rasterize_triangle(
+                page,
+                chart_index,
+                &q,
+                conservative,
+                |bary, centre_covered| sample(mesh, object, t, bary, centre_covered),
+            );
         }
     }
     // A narrow triangle can lie between texel centres with every texel it touches already
@@ -26,7 +37,12 @@ pub fn rasterize_chart(page: &mut AtlasPage, chart_index: u32, chart: &Chart, of
     let bounds = |q: &[Vec2; 3]| {
         let mn = q[0].min(q[1]).min(q[2]);
         let mx = q[0].max(q[1]).max(q[2]);
-        (mn.x.floor().max(0.0) as u32, mn.y.floor().max(0.0) as u32, (mx.x.ceil() as u32).min(size - 1), (mx.y.ceil() as u32).min(size - 1))
+        (
+            mn.x.floor().max(0.0) as u32,
+            mn.y.floor().max(0.0) as u32,
+            (mx.x.ceil() as u32).min(size - 1),
+            (mx.y.ceil() as u32).min(size - 1),
+        )
     };
     for (k, &t) in chart.triangles.iter().enumerate() {
         let q = chart.corners[k].map(|p| p + offset);
@@ -51,15 +67,25 @@ pub fn rasterize_chart(page: &mut AtlasPage, chart_index: u32, chart: &Chart, of
         'search: for y in y0..=y1 {
             for x in x0..=x1 {
                 let i = (y * size + x) as usize;
-                let Some(current) = page.texels[i] else { continue };
-                if page.chart_of[i] != chart_index || !(overlaps_texel(&q, x, y) || degenerate_touches(&q, x, y)) {
+                let Some(current) = page.texels[i] else {
+                    continue;
+                };
+                if page.chart_of[i] != chart_index
+                    || !(overlaps_texel(&q, x, y) || degenerate_touches(&q, x, y))
+                {
                     continue;
                 }
                 let donor = owned.entry(current.triangle).or_default();
                 if *donor >= 2 {
                     *donor -= 1;
                     let centre = Vec2::new(x as f32 + 0.5, y as f32 + 0.5);
-                    page.texels[i] = Some(sample(mesh, object, t, nearest_barycentric(&q, centre), false));
+                    page.texels[i] = Some(sample(
+                        mesh,
+                        object,
+                        t,
+                        nearest_barycentric(&q, centre),
+                        false,
+                    ));
                     owned.insert(t, 1);
                     break 'search;
                 }
@@ -68,15 +94,35 @@ pub fn rasterize_chart(page: &mut AtlasPage, chart_index: u32, chart: &Chart, of
     }
 }
 
-fn sample(mesh: &Mesh, object: ObjectId, t: u32, (u, v): (f32, f32), centre_covered: bool) -> Texel {
+fn sample(
+    mesh: &Mesh,
+    object: ObjectId,
+    t: u32,
+    (u, v): (f32, f32),
+    centre_covered: bool,
+) -> Texel {
     let [a, b, c] = mesh.triangles[t as usize];
     let w = 1.0 - u - v;
-    let p = mesh.positions[a as usize] * w + mesh.positions[b as usize] * u + mesh.positions[c as usize] * v;
-    let n = mesh.normals[a as usize] * w + mesh.normals[b as usize] * u + mesh.normals[c as usize] * v;
+    let p = mesh.positions[a as usize] * w
+        + mesh.positions[b as usize] * u
+        + mesh.positions[c as usize] * v;
+    let n =
+        mesh.normals[a as usize] * w + mesh.normals[b as usize] * u + mesh.normals[c as usize] * v;
     let [pa, pb, pc] = mesh.triangle_positions(t as usize);
     let geometric = (pb - pa).cross(pc - pa).normalize_or_zero();
-    let normal = n.try_normalize().unwrap_or(if geometric == Vec3::ZERO { Vec3::Y } else { geometric });
-    Texel { object, triangle: t, position: p, normal, centre_covered, invalid: false }
+    let normal = n.try_normalize().unwrap_or(if geometric == Vec3::ZERO {
+        Vec3::Y
+    } else {
+        geometric
+    });
+    Texel {
+        object,
+        triangle: t,
+        position: p,
+        normal,
+        centre_covered,
+        invalid: false,
+    }
 }
 
 /// Barycentrics (u, v) of `p` in triangle `q` (weights of q[1] and q[2]); None if degenerate.
@@ -104,8 +150,15 @@ fn nearest_barycentric(q: &[Vec2; 3], p: Vec2) -> (f32, f32) {
     match barycentric(q, p) {
         Some((u, v)) if u >= 0.0 && v >= 0.0 && u + v <= 1.0 => (u, v),
         Some(_) => {
-            let candidates = [closest_on_segment(q[0], q[1], p), closest_on_segment(q[1], q[2], p), closest_on_segment(q[2], q[0], p)];
-            let best = candidates.into_iter().min_by(|a, b| a.distance_squared(p).total_cmp(&b.distance_squared(p))).unwrap();
+            let candidates = [
+                closest_on_segment(q[0], q[1], p),
+                closest_on_segment(q[1], q[2], p),
+                closest_on_segment(q[2], q[0], p),
+            ];
+            let best = candidates
+                .into_iter()
+                .min_by(|a, b| a.distance_squared(p).total_cmp(&b.distance_squared(p)))
+                .unwrap();
             let (u, v) = barycentric(q, best).unwrap_or((1.0 / 3.0, 1.0 / 3.0));
             (u.clamp(0.0, 1.0), v.clamp(0.0, 1.0 - u.clamp(0.0, 1.0)))
         }
@@ -116,7 +169,10 @@ fn nearest_barycentric(q: &[Vec2; 3], p: Vec2) -> (f32, f32) {
 /// Whether triangle `q` overlaps the unit texel square at (x, y) (separating axes: the
 /// square's two axes and the triangle's three edge normals).
 pub fn overlaps_texel(q: &[Vec2; 3], x: u32, y: u32) -> bool {
-    let (lo, hi) = (Vec2::new(x as f32, y as f32), Vec2::new(x as f32 + 1.0, y as f32 + 1.0));
+    let (lo, hi) = (
+        Vec2::new(x as f32, y as f32),
+        Vec2::new(x as f32 + 1.0, y as f32 + 1.0),
+    );
     let mn = q[0].min(q[1]).min(q[2]);
     let mx = q[0].max(q[1]).max(q[2]);
     if mx.x <= lo.x || mn.x >= hi.x || mx.y <= lo.y || mn.y >= hi.y {
@@ -130,9 +186,13 @@ pub fn overlaps_texel(q: &[Vec2; 3], x: u32, y: u32) -> bool {
             continue;
         }
         let tri = q.iter().map(|p| p.dot(n));
-        let (tmin, tmax) = tri.fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), v| (a.min(v), b.max(v)));
+        let (tmin, tmax) = tri.fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), v| {
+            (a.min(v), b.max(v))
+        });
         let sq = corners.iter().map(|p| p.dot(n));
-        let (smin, smax) = sq.fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), v| (a.min(v), b.max(v)));
+        let (smin, smax) = sq.fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), v| {
+            (a.min(v), b.max(v))
+        });
         if smax <= tmin || smin >= tmax {
             return false;
         }
@@ -140,7 +200,13 @@ pub fn overlaps_texel(q: &[Vec2; 3], x: u32, y: u32) -> bool {
     true
 }
 
-fn rasterize_triangle(page: &mut AtlasPage, chart_index: u32, q: &[Vec2; 3], conservative: bool, mut make: impl FnMut((f32, f32), bool) -> Texel) {
+fn rasterize_triangle(
+    page: &mut AtlasPage,
+    chart_index: u32,
+    q: &[Vec2; 3],
+    conservative: bool,
+    mut make: impl FnMut((f32, f32), bool) -> Texel,
+) {
     let size = page.size;
     let mn = q[0].min(q[1]).min(q[2]);
     let mx = q[0].max(q[1]).max(q[2]);
@@ -177,9 +243,13 @@ fn degenerate_touches(q: &[Vec2; 3], x: u32, y: u32) -> bool {
         return false;
     }
     let centre = Vec2::new(x as f32 + 0.5, y as f32 + 0.5);
-    let d = [closest_on_segment(q[0], q[1], centre), closest_on_segment(q[1], q[2], centre), closest_on_segment(q[2], q[0], centre)]
-        .into_iter()
-        .map(|p| (p - centre).abs().max_element())
-        .fold(f32::INFINITY, f32::min);
+    let d = [
+        closest_on_segment(q[0], q[1], centre),
+        closest_on_segment(q[1], q[2], centre),
+        closest_on_segment(q[2], q[0], centre),
+    ]
+    .into_iter()
+    .map(|p| (p - centre).abs().max_element())
+    .fold(f32::INFINITY, f32::min);
     d <= 0.5
 }

@@ -23,7 +23,10 @@ pub fn build(name: &str, size: Option<f32>) -> Result<Scene, String> {
             }
             Ok(warehouse(s.round() as u32))
         }
-        other => Err(format!("unknown demo scene '{other}'; choose one of {}", DEMO_NAMES.join(", "))),
+        other => Err(format!(
+            "unknown demo scene '{other}'; choose one of {}",
+            DEMO_NAMES.join(", ")
+        )),
     }
 }
 
@@ -52,7 +55,13 @@ impl SceneBuilder {
         id
     }
 
-    pub fn object(&mut self, name: impl Into<String>, mesh: MeshId, transform: Affine3A, materials: Vec<MaterialId>) -> ObjectId {
+    pub fn object(
+        &mut self,
+        name: impl Into<String>,
+        mesh: MeshId,
+        transform: Affine3A,
+        materials: Vec<MaterialId>,
+    ) -> ObjectId {
         let s = self.state();
         let id = ObjectId(s.objects.len() as u32);
         Arc::make_mut(&mut s.objects).insert(
@@ -82,7 +91,15 @@ impl SceneBuilder {
 /// A planar quad mesh with corners `o`, `o+u`, `o+u+v`, `o+v`, facing `u × v`.
 pub fn quad_mesh(name: &str, o: Vec3, u: Vec3, v: Vec3) -> Mesh {
     let n = u.cross(v).normalize();
-    Mesh::new(name, vec![o, o + u, o + u + v, o + v], Some(vec![n; 4]), None, vec![[0, 1, 2], [0, 2, 3]], vec![0, 0]).expect("valid quad")
+    Mesh::new(
+        name,
+        vec![o, o + u, o + u + v, o + v],
+        Some(vec![n; 4]),
+        None,
+        vec![[0, 1, 2], [0, 2, 3]],
+        vec![0, 0],
+    )
+    .expect("valid quad")
 }
 
 /// An axis-aligned box centred at the origin with outward faces (`inward` flips them).
@@ -125,16 +142,43 @@ pub fn box_mesh(name: &str, size: Vec3, inward: bool) -> Mesh {
 pub fn sphere_mesh(name: &str, levels: u32, inward: bool) -> Mesh {
     let t = (1.0 + 5f32.sqrt()) / 2.0;
     let mut p: Vec<Vec3> = [
-        (-1.0, t, 0.0), (1.0, t, 0.0), (-1.0, -t, 0.0), (1.0, -t, 0.0),
-        (0.0, -1.0, t), (0.0, 1.0, t), (0.0, -1.0, -t), (0.0, 1.0, -t),
-        (t, 0.0, -1.0), (t, 0.0, 1.0), (-t, 0.0, -1.0), (-t, 0.0, 1.0),
+        (-1.0, t, 0.0),
+        (1.0, t, 0.0),
+        (-1.0, -t, 0.0),
+        (1.0, -t, 0.0),
+        (0.0, -1.0, t),
+        (0.0, 1.0, t),
+        (0.0, -1.0, -t),
+        (0.0, 1.0, -t),
+        (t, 0.0, -1.0),
+        (t, 0.0, 1.0),
+        (-t, 0.0, -1.0),
+        (-t, 0.0, 1.0),
     ]
     .iter()
     .map(|&(x, y, z)| Vec3::new(x, y, z).normalize())
     .collect();
     let mut f: Vec<[u32; 3]> = vec![
-        [0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4], [11, 10, 2], [10, 7, 6], [7, 1, 8],
-        [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8], [3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1],
+        [0, 11, 5],
+        [0, 5, 1],
+        [0, 1, 7],
+        [0, 7, 10],
+        [0, 10, 11],
+        [1, 5, 9],
+        [5, 11, 4],
+        [11, 10, 2],
+        [10, 7, 6],
+        [7, 1, 8],
+        [3, 9, 4],
+        [3, 4, 2],
+        [3, 2, 6],
+        [3, 6, 8],
+        [3, 8, 9],
+        [4, 9, 5],
+        [2, 4, 11],
+        [6, 2, 10],
+        [8, 6, 7],
+        [9, 8, 1],
     ];
     for _ in 0..levels {
         let mut cache = std::collections::HashMap::new();
@@ -175,26 +219,72 @@ pub fn cornell() -> Scene {
     let green = b.material(Material::diffuse("green", rgb(0.14, 0.45, 0.09)));
     let s = 2.0;
     let walls = [
-        ("floor", Vec3::new(-1.0, 0.0, -1.0), Vec3::new(0.0, 0.0, s), Vec3::new(s, 0.0, 0.0), white),
-        ("ceiling", Vec3::new(-1.0, s, -1.0), Vec3::new(s, 0.0, 0.0), Vec3::new(0.0, 0.0, s), white),
-        ("back", Vec3::new(-1.0, 0.0, -1.0), Vec3::new(s, 0.0, 0.0), Vec3::new(0.0, s, 0.0), white),
-        ("left", Vec3::new(-1.0, 0.0, -1.0), Vec3::new(0.0, s, 0.0), Vec3::new(0.0, 0.0, s), red),
-        ("right", Vec3::new(1.0, 0.0, -1.0), Vec3::new(0.0, 0.0, s), Vec3::new(0.0, s, 0.0), green),
+        (
+            "floor",
+            Vec3::new(-1.0, 0.0, -1.0),
+            Vec3::new(0.0, 0.0, s),
+            Vec3::new(s, 0.0, 0.0),
+            white,
+        ),
+        (
+            "ceiling",
+            Vec3::new(-1.0, s, -1.0),
+            Vec3::new(s, 0.0, 0.0),
+            Vec3::new(0.0, 0.0, s),
+            white,
+        ),
+        (
+            "back",
+            Vec3::new(-1.0, 0.0, -1.0),
+            Vec3::new(s, 0.0, 0.0),
+            Vec3::new(0.0, s, 0.0),
+            white,
+        ),
+        (
+            "left",
+            Vec3::new(-1.0, 0.0, -1.0),
+            Vec3::new(0.0, s, 0.0),
+            Vec3::new(0.0, 0.0, s),
+            red,
+        ),
+        (
+            "right",
+            Vec3::new(1.0, 0.0, -1.0),
+            Vec3::new(0.0, 0.0, s),
+            Vec3::new(0.0, s, 0.0),
+            green,
+        ),
     ];
     for (name, o, u, v, m) in walls {
         let mesh = b.mesh(quad_mesh(name, o, u, v));
         b.object(name, mesh, Affine3A::IDENTITY, vec![m]);
     }
     let tall = b.mesh(box_mesh("tall_box", Vec3::new(0.6, 1.2, 0.6), false));
-    b.object("tall_box", tall, Affine3A::from_rotation_translation(Quat::from_rotation_y(0.3), Vec3::new(-0.35, 0.6, -0.3)), vec![white]);
+    b.object(
+        "tall_box",
+        tall,
+        Affine3A::from_rotation_translation(
+            Quat::from_rotation_y(0.3),
+            Vec3::new(-0.35, 0.6, -0.3),
+        ),
+        vec![white],
+    );
     let short = b.mesh(box_mesh("short_box", Vec3::new(0.6, 0.6, 0.6), false));
-    b.object("short_box", short, Affine3A::from_rotation_translation(Quat::from_rotation_y(-0.3), Vec3::new(0.4, 0.3, 0.35)), vec![white]);
+    b.object(
+        "short_box",
+        short,
+        Affine3A::from_rotation_translation(Quat::from_rotation_y(-0.3), Vec3::new(0.4, 0.3, 0.35)),
+        vec![white],
+    );
     b.light(Light {
         name: "ceiling_light".into(),
         position: Vec3::new(0.0, s - 0.005, 0.0),
         // Local −Z (the emission axis) turned to point down (−Y).
         rotation: Quat::from_rotation_x(-std::f32::consts::FRAC_PI_2),
-        aperture: Aperture::Rectangle { width: 0.5, height: 0.4 },
+        aperture: Aperture::Rectangle {
+            width: 0.5,
+            height: 0.4,
+        },
         profile: EmissionProfile::Lambertian,
         intensity: Intensity::Lumens(3000.0),
         color: rgb(1.0, 0.92, 0.8),
@@ -209,7 +299,12 @@ pub fn furnace(radius: f32, albedo: f32, candela: f32) -> Scene {
     let mut b = SceneBuilder::default();
     let m = b.material(Material::diffuse("furnace_wall", Vec3::splat(albedo)));
     let mesh = b.mesh(sphere_mesh("furnace_sphere", 4, true));
-    b.object("furnace_sphere", mesh, Affine3A::from_scale(Vec3::splat(radius)), vec![m]);
+    b.object(
+        "furnace_sphere",
+        mesh,
+        Affine3A::from_scale(Vec3::splat(radius)),
+        vec![m],
+    );
     b.light(Light {
         name: "centre_light".into(),
         position: Vec3::ZERO,
@@ -235,8 +330,17 @@ pub fn warehouse(size: u32) -> Scene {
     let bay = Vec2::new(4.0, 6.0);
     let extent = Vec2::new(size as f32 * bay.x, size as f32 * bay.y);
     let height = 8.0;
-    let hall = b.mesh(box_mesh("hall", Vec3::new(extent.x + 4.0, height, extent.y + 4.0), true));
-    b.object("hall", hall, Affine3A::from_translation(Vec3::new(0.0, height * 0.5, 0.0)), vec![concrete]);
+    let hall = b.mesh(box_mesh(
+        "hall",
+        Vec3::new(extent.x + 4.0, height, extent.y + 4.0),
+        true,
+    ));
+    b.object(
+        "hall",
+        hall,
+        Affine3A::from_translation(Vec3::new(0.0, height * 0.5, 0.0)),
+        vec![concrete],
+    );
     let rack = b.mesh(rack_mesh());
     let carton = b.mesh(box_mesh("carton", Vec3::new(0.6, 0.5, 0.8), false));
     let origin = -0.5 * extent + 0.5 * bay;
@@ -244,7 +348,12 @@ pub fn warehouse(size: u32) -> Scene {
     for i in 0..size {
         for j in 0..size {
             let c = origin + Vec2::new(i as f32 * bay.x, j as f32 * bay.y);
-            b.object(format!("rack_{i}_{j}"), rack, Affine3A::from_translation(Vec3::new(c.x, 0.0, c.y)), vec![steel, wood]);
+            b.object(
+                format!("rack_{i}_{j}"),
+                rack,
+                Affine3A::from_translation(Vec3::new(c.x, 0.0, c.y)),
+                vec![steel, wood],
+            );
             for level in 0..3 {
                 for slot in 0..6 {
                     // Deterministic, irregular loading so not every shelf looks the same.
@@ -259,7 +368,10 @@ pub fn warehouse(size: u32) -> Scene {
                     b.object(
                         format!("carton_{i}_{j}_{level}_{slot}"),
                         carton,
-                        Affine3A::from_rotation_translation(Quat::from_rotation_y(turn), Vec3::new(x, y, z)),
+                        Affine3A::from_rotation_translation(
+                            Quat::from_rotation_y(turn),
+                            Vec3::new(x, y, z),
+                        ),
                         vec![cardboard],
                     );
                 }
@@ -272,7 +384,10 @@ pub fn warehouse(size: u32) -> Scene {
                     position: light_pos,
                     rotation: down,
                     aperture: Aperture::Point,
-                    profile: EmissionProfile::Spot { inner_cone: 0.5, outer_cone: 0.8 },
+                    profile: EmissionProfile::Spot {
+                        inner_cone: 0.5,
+                        outer_cone: 0.8,
+                    },
                     intensity: Intensity::Candela(4000.0),
                     color: rgb(1.0, 0.95, 0.85),
                 }
@@ -281,7 +396,10 @@ pub fn warehouse(size: u32) -> Scene {
                     name: format!("panel_{i}_{j}"),
                     position: light_pos,
                     rotation: down,
-                    aperture: Aperture::Rectangle { width: 1.2, height: 0.3 },
+                    aperture: Aperture::Rectangle {
+                        width: 1.2,
+                        height: 0.3,
+                    },
                     profile: EmissionProfile::Lambertian,
                     intensity: Intensity::Lumens(6000.0),
                     color: rgb(0.95, 0.97, 1.0),

@@ -155,10 +155,16 @@ fn bad(field: impl Into<String>, message: impl Into<String>) -> EditError {
 fn check_vec3(field: &str, v: Vec3, min: f32, max: f32) -> Result<(), EditError> {
     for (c, x) in ["x", "y", "z"].iter().zip(v.to_array()) {
         if !x.is_finite() {
-            return Err(bad(format!("{field}.{c}"), format!("{x} is not a finite number")));
+            return Err(bad(
+                format!("{field}.{c}"),
+                format!("{x} is not a finite number"),
+            ));
         }
         if x < min || x > max {
-            return Err(bad(format!("{field}.{c}"), format!("{x} is outside {min}..{max}")));
+            return Err(bad(
+                format!("{field}.{c}"),
+                format!("{x} is outside {min}..{max}"),
+            ));
         }
     }
     Ok(())
@@ -181,18 +187,29 @@ fn check_rotation(field: &str, q: Quat) -> Result<(), EditError> {
     }
     let len = q.length();
     if (len - 1.0).abs() > 1e-3 {
-        return Err(bad(field, format!("rotation must be a unit quaternion (length {len})")));
+        return Err(bad(
+            field,
+            format!("rotation must be a unit quaternion (length {len})"),
+        ));
     }
     Ok(())
 }
 
 fn check_transform(field: &str, t: &Transform) -> Result<(), EditError> {
-    check_vec3(&format!("{field}.translation"), Vec3::from(t.translation), -MAX_COORDINATE, MAX_COORDINATE)?;
+    check_vec3(
+        &format!("{field}.translation"),
+        Vec3::from(t.translation),
+        -MAX_COORDINATE,
+        MAX_COORDINATE,
+    )?;
     check_rotation(&format!("{field}.rotation"), Quat::from_array(t.rotation))?;
     let s = Vec3::from(t.scale);
     check_vec3(&format!("{field}.scale"), s, -1e6, 1e6)?;
     if s.abs().min_element() < 1e-6 {
-        return Err(bad(format!("{field}.scale"), "scale must not be zero on any axis"));
+        return Err(bad(
+            format!("{field}.scale"),
+            "scale must not be zero on any axis",
+        ));
     }
     Ok(())
 }
@@ -204,7 +221,12 @@ fn check_material(field: &str, m: &Material) -> Result<(), EditError> {
 
 /// Checks a whole light: every float finite and in range, units that fit the aperture.
 pub fn check_light(field: &str, l: &Light) -> Result<(), EditError> {
-    check_vec3(&format!("{field}.position"), l.position, -MAX_COORDINATE, MAX_COORDINATE)?;
+    check_vec3(
+        &format!("{field}.position"),
+        l.position,
+        -MAX_COORDINATE,
+        MAX_COORDINATE,
+    )?;
     check_rotation(&format!("{field}.rotation"), l.rotation)?;
     check_aperture(&format!("{field}.aperture"), &l.aperture)?;
     check_profile(&format!("{field}.profile"), &l.profile)?;
@@ -216,55 +238,96 @@ fn check_aperture(field: &str, a: &Aperture) -> Result<(), EditError> {
     let max = MAX_COORDINATE;
     match a {
         Aperture::Point => Ok(()),
-        Aperture::Sphere { radius } | Aperture::Disk { radius } => check_scalar(&format!("{field}.radius"), *radius, 0.0, max),
+        Aperture::Sphere { radius } | Aperture::Disk { radius } => {
+            check_scalar(&format!("{field}.radius"), *radius, 0.0, max)
+        }
         Aperture::Rectangle { width, height } => {
             check_scalar(&format!("{field}.width"), *width, 0.0, max)?;
             check_scalar(&format!("{field}.height"), *height, 0.0, max)
         }
         Aperture::Polygon { vertices } => {
             if vertices.len() < 3 || vertices.len() > 256 {
-                return Err(bad(format!("{field}.vertices"), format!("a polygon needs 3 to 256 vertices, got {}", vertices.len())));
+                return Err(bad(
+                    format!("{field}.vertices"),
+                    format!("a polygon needs 3 to 256 vertices, got {}", vertices.len()),
+                ));
             }
             for (i, v) in vertices.iter().enumerate() {
                 if !v.is_finite() || v.abs().max_element() > max {
-                    return Err(bad(format!("{field}.vertices[{i}]"), "vertex is not finite or out of range"));
+                    return Err(bad(
+                        format!("{field}.vertices[{i}]"),
+                        "vertex is not finite or out of range",
+                    ));
                 }
             }
             if !polygon_area(vertices).is_finite() {
-                return Err(bad(format!("{field}.vertices"), "polygon area is not finite"));
+                return Err(bad(
+                    format!("{field}.vertices"),
+                    "polygon area is not finite",
+                ));
             }
             Ok(())
         }
-        Aperture::Directional { angular_radius } => check_scalar(&format!("{field}.angular_radius"), *angular_radius, 0.0, 0.5),
+        Aperture::Directional { angular_radius } => check_scalar(
+            &format!("{field}.angular_radius"),
+            *angular_radius,
+            0.0,
+            0.5,
+        ),
     }
 }
 
 fn check_profile(field: &str, p: &EmissionProfile) -> Result<(), EditError> {
     match p {
         EmissionProfile::Isotropic | EmissionProfile::Lambertian => Ok(()),
-        EmissionProfile::Spot { inner_cone, outer_cone } => {
+        EmissionProfile::Spot {
+            inner_cone,
+            outer_cone,
+        } => {
             let half_pi = std::f32::consts::FRAC_PI_2;
             check_scalar(&format!("{field}.outer_cone"), *outer_cone, 1e-4, half_pi)?;
-            check_scalar(&format!("{field}.inner_cone"), *inner_cone, 0.0, *outer_cone)
+            check_scalar(
+                &format!("{field}.inner_cone"),
+                *inner_cone,
+                0.0,
+                *outer_cone,
+            )
         }
-        EmissionProfile::Photometric(t) => t.validate().map_err(|m| bad(format!("{field}.table"), m)),
+        EmissionProfile::Photometric(t) => {
+            t.validate().map_err(|m| bad(format!("{field}.table"), m))
+        }
     }
 }
 
 fn check_intensity(field: &str, i: &Intensity, a: &Aperture) -> Result<(), EditError> {
     let directional = matches!(a, Aperture::Directional { .. });
     match (i, directional) {
-        (Intensity::Lux(_), false) => return Err(bad(field, "lux is only for directional lights; use candela or lumens")),
+        (Intensity::Lux(_), false) => {
+            return Err(bad(
+                field,
+                "lux is only for directional lights; use candela or lumens",
+            ))
+        }
         (Intensity::Candela(_) | Intensity::Lumens(_), true) => {
-            return Err(bad(field, "a directional light's intensity is given in lux"))
+            return Err(bad(
+                field,
+                "a directional light's intensity is given in lux",
+            ))
         }
         _ => {}
     }
     check_scalar(field, i.value(), 0.0, MAX_INTENSITY)
 }
 
-fn object<'a>(state: &'a SceneState, field: &str, id: ObjectId) -> Result<&'a Arc<Object>, EditError> {
-    state.objects.get(&id).ok_or_else(|| bad(field, format!("no object with id {id}")))
+fn object<'a>(
+    state: &'a SceneState,
+    field: &str,
+    id: ObjectId,
+) -> Result<&'a Arc<Object>, EditError> {
+    state
+        .objects
+        .get(&id)
+        .ok_or_else(|| bad(field, format!("no object with id {id}")))
 }
 
 fn material_exists(state: &SceneState, field: &str, id: MaterialId) -> Result<(), EditError> {
@@ -279,21 +342,55 @@ impl Edit {
     /// Checks the edit against `state` without changing anything.
     pub fn validate(&self, state: &SceneState) -> Result<(), EditError> {
         match self {
-            Edit::AddMesh { positions, indices, normals, lightmap_uvs, .. } => {
+            Edit::AddMesh {
+                positions,
+                indices,
+                normals,
+                lightmap_uvs,
+                ..
+            } => {
                 if positions.len() > MAX_MESH_VERTICES {
-                    return Err(bad("positions", format!("{} vertices exceed the limit of {MAX_MESH_VERTICES}", positions.len())));
+                    return Err(bad(
+                        "positions",
+                        format!(
+                            "{} vertices exceed the limit of {MAX_MESH_VERTICES}",
+                            positions.len()
+                        ),
+                    ));
                 }
                 if indices.len() % 3 != 0 {
-                    return Err(bad("indices", format!("length {} is not a multiple of 3", indices.len())));
+                    return Err(bad(
+                        "indices",
+                        format!("length {} is not a multiple of 3", indices.len()),
+                    ));
                 }
                 if indices.len() / 3 > MAX_MESH_TRIANGLES {
-                    return Err(bad("indices", format!("{} triangles exceed the limit of {MAX_MESH_TRIANGLES}", indices.len() / 3)));
+                    return Err(bad(
+                        "indices",
+                        format!(
+                            "{} triangles exceed the limit of {MAX_MESH_TRIANGLES}",
+                            indices.len() / 3
+                        ),
+                    ));
                 }
-                if let Some(i) = positions.iter().position(|p| p.iter().any(|x| !x.is_finite() || x.abs() > MAX_COORDINATE)) {
-                    return Err(bad(format!("positions[{i}]"), "position is not finite or out of range"));
+                if let Some(i) = positions
+                    .iter()
+                    .position(|p| p.iter().any(|x| !x.is_finite() || x.abs() > MAX_COORDINATE))
+                {
+                    return Err(bad(
+                        format!("positions[{i}]"),
+                        "position is not finite or out of range",
+                    ));
                 }
                 if let Some(i) = indices.iter().position(|&i| i as usize >= positions.len()) {
-                    return Err(bad(format!("indices[{i}]"), format!("index {} out of range (vertex count {})", indices[i], positions.len())));
+                    return Err(bad(
+                        format!("indices[{i}]"),
+                        format!(
+                            "index {} out of range (vertex count {})",
+                            indices[i],
+                            positions.len()
+                        ),
+                    ));
                 }
                 if let Some(ns) = normals {
                     if ns.len() != positions.len() {
@@ -324,11 +421,26 @@ impl Edit {
                 }
                 Ok(())
             }
-            Edit::AddObject { mesh, transform, materials, .. } => {
-                let m = state.meshes.get(mesh).ok_or_else(|| bad("mesh", format!("no mesh with id {mesh}")))?;
+            Edit::AddObject {
+                mesh,
+                transform,
+                materials,
+                ..
+            } => {
+                let m = state
+                    .meshes
+                    .get(mesh)
+                    .ok_or_else(|| bad("mesh", format!("no mesh with id {mesh}")))?;
                 check_transform("transform", transform)?;
                 if materials.len() != m.slot_count as usize {
-                    return Err(bad("materials", format!("mesh {mesh} has {} material slots, got {} materials", m.slot_count, materials.len())));
+                    return Err(bad(
+                        "materials",
+                        format!(
+                            "mesh {mesh} has {} material slots, got {} materials",
+                            m.slot_count,
+                            materials.len()
+                        ),
+                    ));
                 }
                 for (i, id) in materials.iter().enumerate() {
                     material_exists(state, &format!("materials[{i}]"), *id)?;
@@ -336,14 +448,24 @@ impl Edit {
                 Ok(())
             }
             Edit::RemoveObject { object: id } => object(state, "object", *id).map(|_| ()),
-            Edit::MoveObject { object: id, transform } => {
+            Edit::MoveObject {
+                object: id,
+                transform,
+            } => {
                 object(state, "object", *id)?;
                 check_transform("transform", transform)
             }
-            Edit::SetObjectMaterial { object: id, slot, material } => {
+            Edit::SetObjectMaterial {
+                object: id,
+                slot,
+                material,
+            } => {
                 let o = object(state, "object", *id)?;
                 if *slot as usize >= o.materials.len() {
-                    return Err(bad("slot", format!("object {id} has {} material slots", o.materials.len())));
+                    return Err(bad(
+                        "slot",
+                        format!("object {id} has {} material slots", o.materials.len()),
+                    ));
                 }
                 material_exists(state, "material", *material)
             }
@@ -356,7 +478,10 @@ impl Edit {
                 }
             }
             Edit::ModifyLight { light, change } => {
-                let current = state.lights.get(light).ok_or_else(|| bad("light", format!("no light with id {light}")))?;
+                let current = state
+                    .lights
+                    .get(light)
+                    .ok_or_else(|| bad("light", format!("no light with id {light}")))?;
                 let changed = modified_light(current, change);
                 check_light("change", &changed)
             }
@@ -391,14 +516,27 @@ fn modified_light(current: &Light, change: &LightChange) -> Light {
 /// so every other part stays shared with the previous epoch.
 pub(super) fn apply_validated(edit: &Edit, state: &mut SceneState, ids: &mut NextIds) {
     match edit {
-        Edit::AddMesh { name, positions, indices, normals, lightmap_uvs } => {
-            let triangles: Vec<[u32; 3]> = indices.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+        Edit::AddMesh {
+            name,
+            positions,
+            indices,
+            normals,
+            lightmap_uvs,
+        } => {
+            let triangles: Vec<[u32; 3]> = indices
+                .chunks_exact(3)
+                .map(|c| [c[0], c[1], c[2]])
+                .collect();
             let slots = vec![0; triangles.len()];
             let mesh = Mesh::new(
                 name.clone(),
                 positions.iter().map(|&p| Vec3::from(p)).collect(),
-                normals.as_ref().map(|ns| ns.iter().map(|&n| Vec3::from(n)).collect()),
-                lightmap_uvs.as_ref().map(|uv| uv.iter().map(|&u| Vec2::from(u)).collect()),
+                normals
+                    .as_ref()
+                    .map(|ns| ns.iter().map(|&n| Vec3::from(n)).collect()),
+                lightmap_uvs
+                    .as_ref()
+                    .map(|uv| uv.iter().map(|&u| Vec2::from(u)).collect()),
                 triangles,
                 slots,
             )
@@ -425,7 +563,13 @@ pub(super) fn apply_validated(edit: &Edit, state: &mut SceneState, ids: &mut Nex
                 m.double_sided = d;
             }
         }
-        Edit::AddObject { name, mesh, transform, materials, receives_lightmap } => {
+        Edit::AddObject {
+            name,
+            mesh,
+            transform,
+            materials,
+            receives_lightmap,
+        } => {
             let id = ObjectId(ids.object);
             ids.object += 1;
             Arc::make_mut(&mut state.objects).insert(
@@ -444,11 +588,17 @@ pub(super) fn apply_validated(edit: &Edit, state: &mut SceneState, ids: &mut Nex
         }
         Edit::MoveObject { object, transform } => {
             let objects = Arc::make_mut(&mut state.objects);
-            Arc::make_mut(objects.get_mut(object).expect("validated")).transform = transform.to_affine();
+            Arc::make_mut(objects.get_mut(object).expect("validated")).transform =
+                transform.to_affine();
         }
-        Edit::SetObjectMaterial { object, slot, material } => {
+        Edit::SetObjectMaterial {
+            object,
+            slot,
+            material,
+        } => {
             let objects = Arc::make_mut(&mut state.objects);
-            Arc::make_mut(objects.get_mut(object).expect("validated")).materials[*slot as usize] = *material;
+            Arc::make_mut(objects.get_mut(object).expect("validated")).materials[*slot as usize] =
+                *material;
         }
         Edit::AddLight { light } => {
             let id = LightId(ids.light);

@@ -29,7 +29,8 @@ impl Bin {
         while self.data.len() % 4 != 0 {
             self.data.push(0);
         }
-        let mut view = json!({"buffer": 0, "byteOffset": self.data.len(), "byteLength": bytes.len()});
+        let mut view =
+            json!({"buffer": 0, "byteOffset": self.data.len(), "byteLength": bytes.len()});
         if let Some(t) = target {
             view["target"] = json!(t);
         }
@@ -38,9 +39,18 @@ impl Bin {
         self.views.len() - 1
     }
 
-    fn accessor(&mut self, bytes: &[u8], component: u32, count: usize, kind: &str, target: u32, minmax: Option<([f32; 3], [f32; 3])>) -> usize {
+    fn accessor(
+        &mut self,
+        bytes: &[u8],
+        component: u32,
+        count: usize,
+        kind: &str,
+        target: u32,
+        minmax: Option<([f32; 3], [f32; 3])>,
+    ) -> usize {
         let view = self.push(bytes, Some(target));
-        let mut a = json!({"bufferView": view, "componentType": component, "count": count, "type": kind});
+        let mut a =
+            json!({"bufferView": view, "componentType": component, "count": count, "type": kind});
         if let Some((mn, mx)) = minmax {
             a["min"] = json!(mn);
             a["max"] = json!(mx);
@@ -51,8 +61,15 @@ impl Bin {
 }
 
 /// Writes `state` as GLB bytes.
-pub fn to_glb(state: &SceneState, uv_override: Option<&LightmapUvOverride>) -> Result<Vec<u8>, String> {
-    let mut bin = Bin { data: Vec::new(), views: Vec::new(), accessors: Vec::new() };
+pub fn to_glb(
+    state: &SceneState,
+    uv_override: Option<&LightmapUvOverride>,
+) -> Result<Vec<u8>, String> {
+    let mut bin = Bin {
+        data: Vec::new(),
+        views: Vec::new(),
+        accessors: Vec::new(),
+    };
     let mut materials = Vec::new();
     let mut material_index = BTreeMap::new();
     for (id, m) in state.materials.iter() {
@@ -65,7 +82,8 @@ pub fn to_glb(state: &SceneState, uv_override: Option<&LightmapUvOverride>) -> R
         if peak > 0.0 {
             let f = m.emission / peak;
             mat["emissiveFactor"] = json!([f.x, f.y, f.z]);
-            mat["extensions"] = json!({"KHR_materials_emissive_strength": {"emissiveStrength": peak}});
+            mat["extensions"] =
+                json!({"KHR_materials_emissive_strength": {"emissiveStrength": peak}});
         }
         material_index.insert(*id, materials.len());
         materials.push(mat);
@@ -84,12 +102,35 @@ pub fn to_glb(state: &SceneState, uv_override: Option<&LightmapUvOverride>) -> R
                 mx[k] = mx[k].max(p[k]);
             }
         }
-        let pos = bin.accessor(bytemuck::cast_slice(&positions), 5126, positions.len(), "VEC3", 34962, Some((mn, mx)));
-        let nrm = bin.accessor(bytemuck::cast_slice(&normals), 5126, normals.len(), "VEC3", 34962, None);
-        let uvs = uv_override.and_then(|o| o.get(id)).or(mesh.lightmap_uvs.as_ref());
+        let pos = bin.accessor(
+            bytemuck::cast_slice(&positions),
+            5126,
+            positions.len(),
+            "VEC3",
+            34962,
+            Some((mn, mx)),
+        );
+        let nrm = bin.accessor(
+            bytemuck::cast_slice(&normals),
+            5126,
+            normals.len(),
+            "VEC3",
+            34962,
+            None,
+        );
+        let uvs = uv_override
+            .and_then(|o| o.get(id))
+            .or(mesh.lightmap_uvs.as_ref());
         let uv = uvs.map(|uv| {
             let flat: Vec<[f32; 2]> = uv.iter().map(|u| u.to_array()).collect();
-            bin.accessor(bytemuck::cast_slice(&flat), 5126, flat.len(), "VEC2", 34962, None)
+            bin.accessor(
+                bytemuck::cast_slice(&flat),
+                5126,
+                flat.len(),
+                "VEC2",
+                34962,
+                None,
+            )
         });
         let mut primitives = Vec::new();
         for slot in 0..mesh.slot_count {
@@ -103,7 +144,14 @@ pub fn to_glb(state: &SceneState, uv_override: Option<&LightmapUvOverride>) -> R
             if idx.is_empty() {
                 continue;
             }
-            let ia = bin.accessor(bytemuck::cast_slice(&idx), 5125, idx.len(), "SCALAR", 34963, None);
+            let ia = bin.accessor(
+                bytemuck::cast_slice(&idx),
+                5125,
+                idx.len(),
+                "SCALAR",
+                34963,
+                None,
+            );
             let mut attributes = json!({"POSITION": pos, "NORMAL": nrm});
             if let Some(uv) = uv {
                 // TEXCOORD_0 is required before TEXCOORD_1 by many readers; the lightmap UVs
@@ -119,7 +167,9 @@ pub fn to_glb(state: &SceneState, uv_override: Option<&LightmapUvOverride>) -> R
     let mut mesh_index: BTreeMap<(MeshId, Vec<super::MaterialId>), usize> = BTreeMap::new();
     let mut nodes = Vec::new();
     for object in state.objects.values() {
-        let Some(template) = templates.get(&object.mesh) else { continue };
+        let Some(template) = templates.get(&object.mesh) else {
+            continue;
+        };
         let key = (object.mesh, object.materials.clone());
         let mi = *mesh_index.entry(key).or_insert_with(|| {
             let prims: Vec<Value> = template
@@ -127,7 +177,11 @@ pub fn to_glb(state: &SceneState, uv_override: Option<&LightmapUvOverride>) -> R
                 .cloned()
                 .map(|mut p| {
                     let slot = p["extras"]["kiln_slot"].as_u64().unwrap_or(0) as usize;
-                    if let Some(m) = object.materials.get(slot).and_then(|m| material_index.get(m)) {
+                    if let Some(m) = object
+                        .materials
+                        .get(slot)
+                        .and_then(|m| material_index.get(m))
+                    {
                         p["material"] = json!(m);
                     }
                     p
@@ -146,7 +200,12 @@ pub fn to_glb(state: &SceneState, uv_override: Option<&LightmapUvOverride>) -> R
     let mut punctual = Vec::new();
     let mut ies_profiles = Vec::new();
     for light in state.lights.values() {
-        nodes.push(light_node(light, &mut punctual, &mut ies_profiles, &mut bin)?);
+        nodes.push(light_node(
+            light,
+            &mut punctual,
+            &mut ies_profiles,
+            &mut bin,
+        )?);
     }
     let mut extensions_used = vec!["KHR_materials_emissive_strength".to_string()];
     let mut root_ext = serde_json::Map::new();
@@ -175,19 +234,30 @@ pub fn to_glb(state: &SceneState, uv_override: Option<&LightmapUvOverride>) -> R
         "extensionsUsed": extensions_used,
         "extensions": root_ext,
     });
-    let root: gltf::json::Root = serde_json::from_value(doc).map_err(|e| format!("glTF document does not fit the schema: {e}"))?;
+    let root: gltf::json::Root = serde_json::from_value(doc)
+        .map_err(|e| format!("glTF document does not fit the schema: {e}"))?;
     let json = root.to_vec().map_err(|e| e.to_string())?;
     let glb = gltf::binary::Glb {
-        header: gltf::binary::Header { magic: *b"glTF", version: 2, length: 0 },
+        header: gltf::binary::Header {
+            magic: *b"glTF",
+            version: 2,
+            length: 0,
+        },
         json: std::borrow::Cow::Owned(json),
         bin: Some(std::borrow::Cow::Owned(bin.data)),
     };
     glb.to_vec().map_err(|e| e.to_string())
 }
 
-fn light_node(light: &Light, punctual: &mut Vec<Value>, ies: &mut Vec<Value>, bin: &mut Bin) -> Result<Value, String> {
+fn light_node(
+    light: &Light,
+    punctual: &mut Vec<Value>,
+    ies: &mut Vec<Value>,
+    bin: &mut Bin,
+) -> Result<Value, String> {
     let q = light.rotation.to_array();
-    let mut node = json!({"name": light.name, "translation": light.position.to_array(), "rotation": q});
+    let mut node =
+        json!({"name": light.name, "translation": light.position.to_array(), "rotation": q});
     let color = light.color.to_array();
     match (&light.aperture, &light.profile) {
         (Aperture::Directional { .. }, _) => {
@@ -199,13 +269,21 @@ fn light_node(light: &Light, punctual: &mut Vec<Value>, ies: &mut Vec<Value>, bi
             let view = bin.push(text.as_bytes(), None);
             ies.push(json!({"bufferView": view, "mimeType": "application/x-ies-lm-63"}));
             let peak = light.peak_candela().unwrap_or(0.0);
-            let multiplier = if table.peak_candela > 0.0 { peak / table.peak_candela } else { 1.0 };
+            let multiplier = if table.peak_candela > 0.0 {
+                peak / table.peak_candela
+            } else {
+                1.0
+            };
             node["extensions"] = json!({"EXT_lights_ies": {"light": ies.len() - 1, "multiplier": multiplier, "color": color}});
         }
         (Aperture::Point, EmissionProfile::Isotropic | EmissionProfile::Spot { .. }) => {
             let cd = light.peak_candela().unwrap_or(0.0);
             let mut l = json!({"type": "point", "color": color, "intensity": cd});
-            if let EmissionProfile::Spot { inner_cone, outer_cone } = light.profile {
+            if let EmissionProfile::Spot {
+                inner_cone,
+                outer_cone,
+            } = light.profile
+            {
                 l["type"] = json!("spot");
                 l["spot"] = json!({"innerConeAngle": inner_cone, "outerConeAngle": outer_cone});
             }
@@ -214,20 +292,36 @@ fn light_node(light: &Light, punctual: &mut Vec<Value>, ies: &mut Vec<Value>, bi
         }
         (aperture, profile) => {
             let mut area = match aperture {
-                Aperture::Rectangle { width, height } => json!({"shape": "rectangle", "width": width, "height": height}),
+                Aperture::Rectangle { width, height } => {
+                    json!({"shape": "rectangle", "width": width, "height": height})
+                }
                 Aperture::Disk { radius } => json!({"shape": "disk", "radius": radius}),
                 Aperture::Sphere { radius } => json!({"shape": "sphere", "radius": radius}),
                 Aperture::Polygon { vertices } => {
                     json!({"shape": "polygon", "vertices": vertices.iter().map(|v| v.to_array()).collect::<Vec<_>>()})
                 }
-                Aperture::Point => return Err(format!("light '{}': a point with a Lambertian profile has no glTF form", light.name)),
+                Aperture::Point => {
+                    return Err(format!(
+                        "light '{}': a point with a Lambertian profile has no glTF form",
+                        light.name
+                    ))
+                }
                 Aperture::Directional { .. } => unreachable!(),
             };
             if !matches!(
                 (aperture, profile),
-                (Aperture::Sphere { .. }, EmissionProfile::Isotropic) | (Aperture::Rectangle { .. } | Aperture::Disk { .. } | Aperture::Polygon { .. }, EmissionProfile::Lambertian)
+                (Aperture::Sphere { .. }, EmissionProfile::Isotropic)
+                    | (
+                        Aperture::Rectangle { .. }
+                            | Aperture::Disk { .. }
+                            | Aperture::Polygon { .. },
+                        EmissionProfile::Lambertian
+                    )
             ) {
-                return Err(format!("light '{}': this aperture/profile pairing has no glTF form", light.name));
+                return Err(format!(
+                    "light '{}': this aperture/profile pairing has no glTF form",
+                    light.name
+                ));
             }
             match light.intensity {
                 Intensity::Lumens(lm) => area["lumens"] = json!(lm),
@@ -248,8 +342,15 @@ pub fn write_ies(t: &PhotometricTable) -> String {
         PhotometricType::C => 1,
         PhotometricType::B => 2,
     };
-    let _ = write!(s, "1 -1 1 {} {} {kind} 2 0 0 0\r\n1 1 0\r\n", t.vertical_angles.len(), t.horizontal_angles.len());
-    let line = |vals: &mut dyn Iterator<Item = f64>| vals.map(|v| format!("{v}")).collect::<Vec<_>>().join(" ") + "\r\n";
+    let _ = write!(
+        s,
+        "1 -1 1 {} {} {kind} 2 0 0 0\r\n1 1 0\r\n",
+        t.vertical_angles.len(),
+        t.horizontal_angles.len()
+    );
+    let line = |vals: &mut dyn Iterator<Item = f64>| {
+        vals.map(|v| format!("{v}")).collect::<Vec<_>>().join(" ") + "\r\n"
+    };
     s += &line(&mut t.vertical_angles.iter().copied());
     s += &line(&mut t.horizontal_angles.iter().copied());
     for row in t.candela.chunks(t.vertical_angles.len()) {

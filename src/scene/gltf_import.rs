@@ -34,7 +34,10 @@ pub const MAX_PRIMITIVE_VERTICES: usize = 16_000_000;
 #[derive(Debug, thiserror::Error)]
 pub enum ImportError {
     #[error("cannot read {path}: {source}")]
-    Io { path: String, source: std::io::Error },
+    Io {
+        path: String,
+        source: std::io::Error,
+    },
     #[error("not a valid glTF file: {0}")]
     Gltf(String),
     #[error("{0}")]
@@ -65,12 +68,13 @@ pub fn load_slice(bytes: &[u8], base: Option<&Path>) -> Result<Imported, ImportE
     } else {
         (bytes.to_vec(), None)
     };
-    let mut root: gltf::json::Root =
-        gltf::json::deserialize::from_slice(&json_bytes).map_err(|e| ImportError::Gltf(format!("JSON: {e}")))?;
+    let mut root: gltf::json::Root = gltf::json::deserialize::from_slice(&json_bytes)
+        .map_err(|e| ImportError::Gltf(format!("JSON: {e}")))?;
     // The gltf crate refuses files that *require* extensions it does not know; EXT_lights_ies
     // is read here from the raw JSON, so take it off the required list before validation.
     root.extensions_required.retain(|e| e != "EXT_lights_ies");
-    let document = gltf::Document::from_json(root).map_err(|e| ImportError::Gltf(format!("validation: {e:?}")))?;
+    let document = gltf::Document::from_json(root)
+        .map_err(|e| ImportError::Gltf(format!("validation: {e:?}")))?;
     check_uris(&document)?;
     let buffers = gltf::import_buffers(&document, base, blob).map_err(gerr)?;
     let images = gltf::import_images(&document, base, &buffers).unwrap_or_else(|_| Vec::new());
@@ -88,7 +92,9 @@ pub fn load_slice(bytes: &[u8], base: Option<&Path>) -> Result<Imported, ImportE
         ies_cache: BTreeMap::new(),
     };
     if images.is_empty() && document.images().len() > 0 {
-        importer.warnings.push("images could not be decoded: texture averages are ignored".into());
+        importer
+            .warnings
+            .push("images could not be decoded: texture averages are ignored".into());
     }
     importer.run()?;
     let warnings = importer.warnings;
@@ -105,7 +111,11 @@ fn check_uris(doc: &gltf::Document) -> Result<(), ImportError> {
             return Ok(());
         }
         let p = Path::new(uri);
-        if p.is_absolute() || uri.contains("://") || p.components().any(|c| matches!(c, Component::ParentDir | Component::Prefix(_))) {
+        if p.is_absolute()
+            || uri.contains("://")
+            || p.components()
+                .any(|c| matches!(c, Component::ParentDir | Component::Prefix(_)))
+        {
             return Err(ImportError::Content(format!("{what} URI '{uri}' leaves the asset's folder; only relative paths below it are allowed")));
         }
         Ok(())
@@ -158,14 +168,23 @@ struct NodeExtras {
 
 impl Importer<'_> {
     fn run(&mut self) -> Result<(), ImportError> {
-        let scene = self.document.default_scene().or_else(|| self.document.scenes().next());
+        let scene = self
+            .document
+            .default_scene()
+            .or_else(|| self.document.scenes().next());
         let roots: Vec<gltf::Node> = match scene {
             Some(s) => s.nodes().collect(),
             None => {
                 // No scene: every node that is nobody's child is a root.
-                let children: std::collections::HashSet<usize> =
-                    self.document.nodes().flat_map(|n| n.children().map(|c| c.index()).collect::<Vec<_>>()).collect();
-                self.document.nodes().filter(|n| !children.contains(&n.index())).collect()
+                let children: std::collections::HashSet<usize> = self
+                    .document
+                    .nodes()
+                    .flat_map(|n| n.children().map(|c| c.index()).collect::<Vec<_>>())
+                    .collect();
+                self.document
+                    .nodes()
+                    .filter(|n| !children.contains(&n.index()))
+                    .collect()
             }
         };
         for node in roots {
@@ -176,23 +195,38 @@ impl Importer<'_> {
 
     fn visit(&mut self, node: &gltf::Node, parent: Mat4, depth: usize) -> Result<(), ImportError> {
         if depth > 256 {
-            return Err(ImportError::Content(format!("node {} is nested deeper than 256 levels (a cycle?)", node.index())));
+            return Err(ImportError::Content(format!(
+                "node {} is nested deeper than 256 levels (a cycle?)",
+                node.index()
+            )));
         }
         let local = Mat4::from_cols_array_2d(&node.transform().matrix());
         let world = parent * local;
         if !world.is_finite() {
-            self.warnings.push(format!("node {}: non-finite transform, skipped with its children", node.index()));
+            self.warnings.push(format!(
+                "node {}: non-finite transform, skipped with its children",
+                node.index()
+            ));
             return Ok(());
         }
-        let extras: Option<NodeExtras> = node.extras().as_ref().and_then(|raw| match serde_json::from_str(raw.get()) {
-            Ok(e) => Some(e),
-            Err(e) => {
-                self.warnings.push(format!("node {}: extras not understood ({e})", node.index()));
-                None
-            }
-        });
+        let extras: Option<NodeExtras> =
+            node.extras()
+                .as_ref()
+                .and_then(|raw| match serde_json::from_str(raw.get()) {
+                    Ok(e) => Some(e),
+                    Err(e) => {
+                        self.warnings.push(format!(
+                            "node {}: extras not understood ({e})",
+                            node.index()
+                        ));
+                        None
+                    }
+                });
         if let Some(mesh) = node.mesh() {
-            let receives = extras.as_ref().and_then(|e| e.kiln_lightmap).unwrap_or(true);
+            let receives = extras
+                .as_ref()
+                .and_then(|e| e.kiln_lightmap)
+                .unwrap_or(true);
             self.add_object(node, &mesh, world, receives)?;
         }
         if let Some(light) = node.light() {
@@ -211,10 +245,17 @@ impl Importer<'_> {
     }
 
     fn node_name(node: &gltf::Node) -> String {
-        node.name().map_or_else(|| format!("node{}", node.index()), str::to_string)
+        node.name()
+            .map_or_else(|| format!("node{}", node.index()), str::to_string)
     }
 
-    fn add_object(&mut self, node: &gltf::Node, mesh: &gltf::Mesh, world: Mat4, receives: bool) -> Result<(), ImportError> {
+    fn add_object(
+        &mut self,
+        node: &gltf::Node,
+        mesh: &gltf::Mesh,
+        world: Mat4,
+        receives: bool,
+    ) -> Result<(), ImportError> {
         let Some(mesh_id) = self.mesh(mesh)? else {
             return Ok(());
         };
@@ -242,7 +283,9 @@ impl Importer<'_> {
         if let Some(id) = self.mesh_map.get(&mesh.index()) {
             return Ok(*id);
         }
-        let mesh_name = mesh.name().map_or_else(|| format!("mesh{}", mesh.index()), str::to_string);
+        let mesh_name = mesh
+            .name()
+            .map_or_else(|| format!("mesh{}", mesh.index()), str::to_string);
         let mut positions = Vec::new();
         let mut normals = Vec::new();
         let mut uv1: Vec<Vec2> = Vec::new();
@@ -254,22 +297,33 @@ impl Importer<'_> {
         for prim in mesh.primitives() {
             let what = format!("mesh '{mesh_name}' primitive {}", prim.index());
             if !primitive_is_triangles(&prim) {
-                self.warnings.push(format!("{what}: mode {:?} is not triangles, skipped", prim.mode()));
+                self.warnings.push(format!(
+                    "{what}: mode {:?} is not triangles, skipped",
+                    prim.mode()
+                ));
                 continue;
             }
             let Some(pos_acc) = prim.get(&gltf::Semantic::Positions) else {
-                self.warnings.push(format!("{what}: no POSITION attribute, skipped"));
+                self.warnings
+                    .push(format!("{what}: no POSITION attribute, skipped"));
                 continue;
             };
             self.check_accessor(&pos_acc, &what)?;
             if pos_acc.count() > MAX_PRIMITIVE_VERTICES {
-                return Err(ImportError::Content(format!("{what}: {} vertices exceed the limit of {MAX_PRIMITIVE_VERTICES}", pos_acc.count())));
+                return Err(ImportError::Content(format!(
+                    "{what}: {} vertices exceed the limit of {MAX_PRIMITIVE_VERTICES}",
+                    pos_acc.count()
+                )));
             }
             for sem in [gltf::Semantic::Normals, gltf::Semantic::TexCoords(1)] {
                 if let Some(acc) = prim.get(&sem) {
                     self.check_accessor(&acc, &what)?;
                     if acc.count() != pos_acc.count() {
-                        return Err(ImportError::Content(format!("{what}: {sem:?} has {} entries for {} vertices", acc.count(), pos_acc.count())));
+                        return Err(ImportError::Content(format!(
+                            "{what}: {sem:?} has {} entries for {} vertices",
+                            acc.count(),
+                            pos_acc.count()
+                        )));
                     }
                 }
             }
@@ -285,7 +339,9 @@ impl Importer<'_> {
                 .map(Vec3::from)
                 .collect();
             if let Some(i) = p.iter().position(|v| !v.is_finite()) {
-                return Err(ImportError::Content(format!("{what}: vertex {i} has a non-finite position")));
+                return Err(ImportError::Content(format!(
+                    "{what}: vertex {i} has a non-finite position"
+                )));
             }
             let n = p.len();
             match reader.read_normals() {
@@ -307,12 +363,16 @@ impl Importer<'_> {
                 None => (0..n as u32).collect(),
             };
             if let Some(&bad) = indices.iter().find(|&&i| i as usize >= n) {
-                return Err(ImportError::Content(format!("{what}: index {bad} is out of range (vertex count {n})")));
+                return Err(ImportError::Content(format!(
+                    "{what}: index {bad} is out of range (vertex count {n})"
+                )));
             }
             let tris = assemble_triangles(prim.mode(), &indices);
             self.triangle_total += tris.len();
             if self.triangle_total > MAX_TRIANGLES {
-                return Err(ImportError::Content(format!("the file has more than {MAX_TRIANGLES} triangles")));
+                return Err(ImportError::Content(format!(
+                    "the file has more than {MAX_TRIANGLES} triangles"
+                )));
             }
             positions.extend(p);
             for t in tris {
@@ -322,12 +382,17 @@ impl Importer<'_> {
             slot += 1;
         }
         if triangles.is_empty() {
-            self.warnings.push(format!("mesh '{mesh_name}' has no triangles, its nodes are skipped"));
+            self.warnings.push(format!(
+                "mesh '{mesh_name}' has no triangles, its nodes are skipped"
+            ));
             self.mesh_map.insert(mesh.index(), None);
             return Ok(None);
         }
         let lightmap_uvs = if all_have_uv1 {
-            if uv1.iter().all(|u| u.is_finite() && u.min_element() >= -1e-4 && u.max_element() <= 1.0 + 1e-4) {
+            if uv1
+                .iter()
+                .all(|u| u.is_finite() && u.min_element() >= -1e-4 && u.max_element() <= 1.0 + 1e-4)
+            {
                 Some(uv1)
             } else {
                 self.warnings.push(format!("mesh '{mesh_name}': TEXCOORD_1 leaves the unit square, a lightmap atlas will be generated instead"));
@@ -336,8 +401,15 @@ impl Importer<'_> {
         } else {
             None
         };
-        let mesh_out = Mesh::new(mesh_name, positions, all_have_normals.then_some(normals), lightmap_uvs, triangles, slots)
-            .map_err(ImportError::Content)?;
+        let mesh_out = Mesh::new(
+            mesh_name,
+            positions,
+            all_have_normals.then_some(normals),
+            lightmap_uvs,
+            triangles,
+            slots,
+        )
+        .map_err(ImportError::Content)?;
         let id = MeshId(self.state.meshes.len() as u32);
         Arc::make_mut(&mut self.state.meshes).insert(id, Arc::new(mesh_out));
         self.mesh_map.insert(mesh.index(), Some(id));
@@ -347,12 +419,21 @@ impl Importer<'_> {
     /// Accessor data must lie inside its buffer view and the loaded buffer.
     fn check_accessor(&self, acc: &gltf::Accessor, what: &str) -> Result<(), ImportError> {
         if acc.sparse().is_some() {
-            return Err(ImportError::Content(format!("{what}: sparse accessor {} is not supported", acc.index())));
+            return Err(ImportError::Content(format!(
+                "{what}: sparse accessor {} is not supported",
+                acc.index()
+            )));
         }
         let Some(view) = acc.view() else {
-            return Err(ImportError::Content(format!("{what}: accessor {} has no buffer view", acc.index())));
+            return Err(ImportError::Content(format!(
+                "{what}: accessor {} has no buffer view",
+                acc.index()
+            )));
         };
-        let data_len = self.buffers.get(view.buffer().index()).map_or(0, |d| d.0.len());
+        let data_len = self
+            .buffers
+            .get(view.buffer().index())
+            .map_or(0, |d| d.0.len());
         if view.offset() + view.length() > data_len {
             return Err(ImportError::Content(format!(
                 "{what}: buffer view {} ends at byte {} but buffer {} holds {data_len} bytes (missing or truncated buffer)",
@@ -390,16 +471,26 @@ impl Importer<'_> {
         }
         let pbr = m.pbr_metallic_roughness();
         let factor = Vec3::from_slice(&pbr.base_color_factor()[..3]);
-        let tex_mean = pbr.base_color_texture().and_then(|t| self.image_mean(t.texture().source().index()));
+        let tex_mean = pbr
+            .base_color_texture()
+            .and_then(|t| self.image_mean(t.texture().source().index()));
         let mut albedo = factor * tex_mean.unwrap_or(Vec3::ONE);
         if albedo.max_element() > 1.0 || albedo.min_element() < 0.0 {
-            self.warnings.push(format!("material {index}: albedo {albedo} clamped to [0, 1]"));
+            self.warnings.push(format!(
+                "material {index}: albedo {albedo} clamped to [0, 1]"
+            ));
             albedo = albedo.clamp(Vec3::ZERO, Vec3::ONE);
         }
         let strength = m.emissive_strength().unwrap_or(1.0);
-        let emissive_mean = m.emissive_texture().and_then(|t| self.image_mean(t.texture().source().index()));
-        let emission = (Vec3::from(m.emissive_factor()) * strength * emissive_mean.unwrap_or(Vec3::ONE)).max(Vec3::ZERO);
-        let name = m.name().map_or_else(|| format!("material{index}"), str::to_string);
+        let emissive_mean = m
+            .emissive_texture()
+            .and_then(|t| self.image_mean(t.texture().source().index()));
+        let emission =
+            (Vec3::from(m.emissive_factor()) * strength * emissive_mean.unwrap_or(Vec3::ONE))
+                .max(Vec3::ZERO);
+        let name = m
+            .name()
+            .map_or_else(|| format!("material{index}"), str::to_string);
         let id = self.insert_material(Material {
             name,
             albedo,
@@ -430,7 +521,9 @@ impl Importer<'_> {
             R16G16B16 => (3, 2),
             R16G16B16A16 => (4, 2),
             _ => {
-                self.warnings.push(format!("image {image}: float texture formats are not averaged"));
+                self.warnings.push(format!(
+                    "image {image}: float texture formats are not averaged"
+                ));
                 return None;
             }
         };
@@ -449,7 +542,11 @@ impl Importer<'_> {
                     u16::from_le_bytes([px[2 * c], px[2 * c + 1]]) as f64 / 65535.0
                 }
             };
-            sum += glam::DVec3::new(srgb_to_linear(read(0)), srgb_to_linear(read(1)), srgb_to_linear(read(2)));
+            sum += glam::DVec3::new(
+                srgb_to_linear(read(0)),
+                srgb_to_linear(read(1)),
+                srgb_to_linear(read(2)),
+            );
         }
         Some((sum / count as f64).as_vec3())
     }
@@ -459,22 +556,51 @@ impl Importer<'_> {
         Arc::make_mut(&mut self.state.lights).insert(id, Arc::new(light));
     }
 
-    fn add_punctual_light(&mut self, node: &gltf::Node, light: &gltf::khr_lights_punctual::Light, world: Mat4) {
+    fn add_punctual_light(
+        &mut self,
+        node: &gltf::Node,
+        light: &gltf::khr_lights_punctual::Light,
+        world: Mat4,
+    ) {
         use gltf::khr_lights_punctual::Kind;
         let (_, rotation, position) = world.to_scale_rotation_translation();
-        let name = light.name().map_or_else(|| Self::node_name(node), str::to_string);
+        let name = light
+            .name()
+            .map_or_else(|| Self::node_name(node), str::to_string);
         let intensity = light.intensity();
         if !intensity.is_finite() || intensity < 0.0 {
-            self.warnings.push(format!("light '{name}': intensity {intensity} is not a non-negative number, skipped"));
+            self.warnings.push(format!(
+                "light '{name}': intensity {intensity} is not a non-negative number, skipped"
+            ));
             return;
         }
         let (aperture, profile, intensity) = match light.kind() {
-            Kind::Directional => (Aperture::Directional { angular_radius: 0.0 }, EmissionProfile::Isotropic, Intensity::Lux(intensity)),
-            Kind::Point => (Aperture::Point, EmissionProfile::Isotropic, Intensity::Candela(intensity)),
-            Kind::Spot { inner_cone_angle, outer_cone_angle } => {
+            Kind::Directional => (
+                Aperture::Directional {
+                    angular_radius: 0.0,
+                },
+                EmissionProfile::Isotropic,
+                Intensity::Lux(intensity),
+            ),
+            Kind::Point => (
+                Aperture::Point,
+                EmissionProfile::Isotropic,
+                Intensity::Candela(intensity),
+            ),
+            Kind::Spot {
+                inner_cone_angle,
+                outer_cone_angle,
+            } => {
                 let outer = outer_cone_angle.clamp(1e-4, std::f32::consts::FRAC_PI_2);
                 let inner = inner_cone_angle.clamp(0.0, outer);
-                (Aperture::Point, EmissionProfile::Spot { inner_cone: inner, outer_cone: outer }, Intensity::Candela(intensity))
+                (
+                    Aperture::Point,
+                    EmissionProfile::Spot {
+                        inner_cone: inner,
+                        outer_cone: outer,
+                    },
+                    Intensity::Candela(intensity),
+                )
             }
         };
         self.add_light(Light {
@@ -491,20 +617,29 @@ impl Importer<'_> {
     fn add_ies_light(&mut self, node: &gltf::Node, ext: &serde_json::Value, world: Mat4) {
         let name = Self::node_name(node);
         let Some(index) = ext.get("light").and_then(|v| v.as_u64()) else {
-            self.warnings.push(format!("node '{name}': EXT_lights_ies without a light index, skipped"));
+            self.warnings.push(format!(
+                "node '{name}': EXT_lights_ies without a light index, skipped"
+            ));
             return;
         };
-        let multiplier = ext.get("multiplier").and_then(|v| v.as_f64()).unwrap_or(1.0) as f32;
+        let multiplier = ext
+            .get("multiplier")
+            .and_then(|v| v.as_f64())
+            .unwrap_or(1.0) as f32;
         let color = ext
             .get("color")
             .and_then(|v| serde_json::from_value::<[f32; 3]>(v.clone()).ok())
             .map_or(Vec3::ONE, Vec3::from);
         let Some(table) = self.ies_profile(index as usize) else {
-            self.warnings.push(format!("node '{name}': IES profile {index} could not be loaded, light skipped"));
+            self.warnings.push(format!(
+                "node '{name}': IES profile {index} could not be loaded, light skipped"
+            ));
             return;
         };
         if !multiplier.is_finite() || multiplier < 0.0 {
-            self.warnings.push(format!("node '{name}': IES multiplier {multiplier} invalid, light skipped"));
+            self.warnings.push(format!(
+                "node '{name}': IES multiplier {multiplier} invalid, light skipped"
+            ));
             return;
         }
         let (_, rotation, position) = world.to_scale_rotation_translation();
@@ -526,7 +661,8 @@ impl Importer<'_> {
         }
         let loaded = self.load_ies(index);
         if let Err(e) = &loaded {
-            self.warnings.push(format!("EXT_lights_ies profile {index}: {e}"));
+            self.warnings
+                .push(format!("EXT_lights_ies profile {index}: {e}"));
         }
         let table = loaded.ok().map(Arc::new);
         self.ies_cache.insert(index, table.clone());
@@ -541,15 +677,27 @@ impl Importer<'_> {
             .and_then(|l| l.get(index))
             .ok_or("no such entry in the root EXT_lights_ies.lights")?;
         let bytes: Vec<u8> = if let Some(view) = entry.get("bufferView").and_then(|v| v.as_u64()) {
-            let view = self.document.views().nth(view as usize).ok_or("bufferView out of range")?;
-            let data = self.buffers.get(view.buffer().index()).ok_or("buffer missing")?;
-            data.0.get(view.offset()..view.offset() + view.length()).ok_or("bufferView outside its buffer")?.to_vec()
+            let view = self
+                .document
+                .views()
+                .nth(view as usize)
+                .ok_or("bufferView out of range")?;
+            let data = self
+                .buffers
+                .get(view.buffer().index())
+                .ok_or("buffer missing")?;
+            data.0
+                .get(view.offset()..view.offset() + view.length())
+                .ok_or("bufferView outside its buffer")?
+                .to_vec()
         } else if let Some(uri) = entry.get("uri").and_then(|v| v.as_str()) {
             let p = Path::new(uri);
             if p.is_absolute() || p.components().any(|c| matches!(c, Component::ParentDir)) {
                 return Err(format!("URI '{uri}' leaves the asset's folder"));
             }
-            let base = self.base.ok_or("external IES file but no folder to resolve it in")?;
+            let base = self
+                .base
+                .ok_or("external IES file but no folder to resolve it in")?;
             std::fs::read(base.join(p)).map_err(|e| format!("{uri}: {e}"))?
         } else {
             return Err("entry has neither uri nor bufferView".into());
@@ -561,7 +709,9 @@ impl Importer<'_> {
     fn add_area_light(&mut self, node: &gltf::Node, a: AreaLightExtras, world: Mat4) {
         let name = Self::node_name(node);
         let (_, rotation, position) = world.to_scale_rotation_translation();
-        let need = |v: Option<f32>, what: &str| v.ok_or_else(|| format!("node '{name}': kiln_area_light {} needs '{what}'", a.shape));
+        let need = |v: Option<f32>, what: &str| {
+            v.ok_or_else(|| format!("node '{name}': kiln_area_light {} needs '{what}'", a.shape))
+        };
         let shape = match a.shape.as_str() {
             "rectangle" => need(a.width, "width").and_then(|w| Ok(Aperture::Rectangle { width: w, height: need(a.height, "height")? })),
             "disk" => need(a.radius, "radius").map(|radius| Aperture::Disk { radius }),
@@ -576,7 +726,9 @@ impl Importer<'_> {
         let intensity = match (a.lumens, a.candela) {
             (Some(lm), None) => Ok(Intensity::Lumens(lm)),
             (None, Some(cd)) => Ok(Intensity::Candela(cd)),
-            _ => Err(format!("node '{name}': kiln_area_light needs exactly one of 'lumens' and 'candela'")),
+            _ => Err(format!(
+                "node '{name}': kiln_area_light needs exactly one of 'lumens' and 'candela'"
+            )),
         };
         let (aperture, intensity) = match (shape, intensity) {
             (Ok(s), Ok(i)) => (s, i),
@@ -585,7 +737,11 @@ impl Importer<'_> {
                 return;
             }
         };
-        let profile = if matches!(aperture, Aperture::Sphere { .. }) { EmissionProfile::Isotropic } else { EmissionProfile::Lambertian };
+        let profile = if matches!(aperture, Aperture::Sphere { .. }) {
+            EmissionProfile::Isotropic
+        } else {
+            EmissionProfile::Lambertian
+        };
         let light = Light {
             name: name.clone(),
             position,
@@ -596,7 +752,8 @@ impl Importer<'_> {
             color: a.color.map_or(Vec3::ONE, Vec3::from),
         };
         if let Err(e) = super::edit::check_light("kiln_area_light", &light) {
-            self.warnings.push(format!("node '{name}': {e}; light skipped"));
+            self.warnings
+                .push(format!("node '{name}': {e}; light skipped"));
             return;
         }
         self.add_light(light);
@@ -604,7 +761,10 @@ impl Importer<'_> {
 }
 
 fn primitive_is_triangles(p: &gltf::Primitive) -> bool {
-    matches!(p.mode(), Mode::Triangles | Mode::TriangleStrip | Mode::TriangleFan)
+    matches!(
+        p.mode(),
+        Mode::Triangles | Mode::TriangleStrip | Mode::TriangleFan
+    )
 }
 
 /// Index triples for a triangle list, strip or fan (strips alternate winding).
@@ -612,9 +772,17 @@ fn assemble_triangles(mode: Mode, idx: &[u32]) -> Vec<[u32; 3]> {
     match mode {
         Mode::Triangles => idx.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
         Mode::TriangleStrip => (2..idx.len())
-            .map(|i| if i % 2 == 0 { [idx[i - 2], idx[i - 1], idx[i]] } else { [idx[i - 1], idx[i - 2], idx[i]] })
+            .map(|i| {
+                if i % 2 == 0 {
+                    [idx[i - 2], idx[i - 1], idx[i]]
+                } else {
+                    [idx[i - 1], idx[i - 2], idx[i]]
+                }
+            })
             .collect(),
-        Mode::TriangleFan => (2..idx.len()).map(|i| [idx[0], idx[i - 1], idx[i]]).collect(),
+        Mode::TriangleFan => (2..idx.len())
+            .map(|i| [idx[0], idx[i - 1], idx[i]])
+            .collect(),
         _ => Vec::new(),
     }
 }
@@ -627,4 +795,3 @@ pub fn srgb_to_linear(c: f64) -> f64 {
         ((c + 0.055) / 1.055).powf(2.4)
     }
 }
-

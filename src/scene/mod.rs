@@ -4,8 +4,8 @@
 //! [`SceneState`] with the next [`EpochId`]; unchanged parts are shared between epochs through
 //! `Arc`s, so an old epoch stays alive exactly as long as something (a baked light, later) holds it.
 
-mod edit;
 pub mod demo;
+mod edit;
 pub mod gltf_export;
 pub mod gltf_import;
 mod light;
@@ -118,14 +118,20 @@ impl Mesh {
             ));
         }
         if triangle_slots.len() != triangles.len() {
-            return Err(format!("mesh '{name}': one material slot per triangle required"));
+            return Err(format!(
+                "mesh '{name}': one material slot per triangle required"
+            ));
         }
         if let Some(i) = positions.iter().position(|p| !p.is_finite()) {
-            return Err(format!("mesh '{name}': vertex {i} has a non-finite position"));
+            return Err(format!(
+                "mesh '{name}': vertex {i} has a non-finite position"
+            ));
         }
         if let Some(uv) = &lightmap_uvs {
             if uv.len() != n {
-                return Err(format!("mesh '{name}': lightmap UV count differs from vertex count"));
+                return Err(format!(
+                    "mesh '{name}': lightmap UV count differs from vertex count"
+                ));
             }
         }
         let normals = match normals {
@@ -328,7 +334,9 @@ impl SceneState {
                 if !m.is_emissive() {
                     continue;
                 }
-                let [a, b, c] = mesh.triangle_positions(t).map(|p| object.transform.transform_point3(p));
+                let [a, b, c] = mesh
+                    .triangle_positions(t)
+                    .map(|p| object.transform.transform_point3(p));
                 let tri_area = 0.5 * (b - a).cross(c - a).length();
                 let sides = if m.double_sided { 2.0 } else { 1.0 };
                 area += tri_area;

@@ -202,27 +202,40 @@ impl PhotometricTable {
         let multiplier_line = tokens.line();
         let candela_multiplier = tokens.number("candela multiplier")?;
         if candela_multiplier < 0.0 {
-            return Err(err(multiplier_line, "candela multiplier must not be negative".into()));
+            return Err(err(
+                multiplier_line,
+                "candela multiplier must not be negative".into(),
+            ));
         }
         let nv = tokens.count("number of vertical angles")?;
         let nh = tokens.count("number of horizontal angles")?;
         let type_line = tokens.line();
-        let photometric_type = match tokens.number("photometric type")? as i64 {
-            1 => PhotometricType::C,
-            2 => PhotometricType::B,
-            3 => {
-                return Err(err(
+        let photometric_type =
+            match tokens.number("photometric type")? as i64 {
+                1 => PhotometricType::C,
+                2 => PhotometricType::B,
+                3 => return Err(err(
                     type_line,
-                    "photometric type 3 (Type A) is not supported; Type C (1) and Type B (2) are".into(),
-                ))
-            }
-            t => return Err(err(type_line, format!("photometric type must be 1, 2 or 3, got {t}"))),
-        };
+                    "photometric type 3 (Type A) is not supported; Type C (1) and Type B (2) are"
+                        .into(),
+                )),
+                t => {
+                    return Err(err(
+                        type_line,
+                        format!("photometric type must be 1, 2 or 3, got {t}"),
+                    ))
+                }
+            };
         let units_line = tokens.line();
         let to_metres = match tokens.number("units type")? as i64 {
             1 => 0.3048,
             2 => 1.0,
-            u => return Err(err(units_line, format!("units type must be 1 (feet) or 2 (metres), got {u}"))),
+            u => {
+                return Err(err(
+                    units_line,
+                    format!("units type must be 1 (feet) or 2 (metres), got {u}"),
+                ))
+            }
         };
         let width_m = tokens.number("luminous width")? * to_metres;
         let length_m = tokens.number("luminous length")? * to_metres;
@@ -232,21 +245,28 @@ impl PhotometricTable {
         // generation type. Neither scales the table in current practice.
         tokens.number("ballast-lamp factor / file generation type")?;
         let input_watts = tokens.number("input watts")?;
-        let read_angles = |tokens: &mut Tokens, n: usize, what: &str| -> Result<Vec<f64>, PhotometryError> {
-            let mut out = Vec::with_capacity(n);
-            for k in 0..n {
-                let line = tokens.line();
-                let a = tokens.number(what)?;
-                if !(-360.0..=360.0).contains(&a) {
-                    return Err(err(line, format!("{what} {a} is outside −360°..360°")));
+        let read_angles =
+            |tokens: &mut Tokens, n: usize, what: &str| -> Result<Vec<f64>, PhotometryError> {
+                let mut out = Vec::with_capacity(n);
+                for k in 0..n {
+                    let line = tokens.line();
+                    let a = tokens.number(what)?;
+                    if !(-360.0..=360.0).contains(&a) {
+                        return Err(err(line, format!("{what} {a} is outside −360°..360°")));
+                    }
+                    if k > 0 && a <= out[k - 1] {
+                        return Err(err(
+                            line,
+                            format!(
+                                "{what}s must be strictly ascending ({a} after {})",
+                                out[k - 1]
+                            ),
+                        ));
+                    }
+                    out.push(a);
                 }
-                if k > 0 && a <= out[k - 1] {
-                    return Err(err(line, format!("{what}s must be strictly ascending ({a} after {})", out[k - 1])));
-                }
-                out.push(a);
-            }
-            Ok(out)
-        };
+                Ok(out)
+            };
         let vertical_angles = read_angles(&mut tokens, nv, "vertical angle")?;
         let horizontal_angles = read_angles(&mut tokens, nh, "horizontal angle")?;
         let scale = candela_multiplier * ballast_factor;
@@ -301,10 +321,14 @@ impl PhotometricTable {
         match photometric_type {
             PhotometricType::C => {
                 if v0 < 0.0 || v1 > 180.0 {
-                    return Err(format!("Type C vertical angles must lie in 0°..180°, got {v0}..{v1}"));
+                    return Err(format!(
+                        "Type C vertical angles must lie in 0°..180°, got {v0}..{v1}"
+                    ));
                 }
                 if h0 < 0.0 || h1 > 360.0 {
-                    return Err(format!("Type C horizontal angles must lie in 0°..360°, got {h0}..{h1}"));
+                    return Err(format!(
+                        "Type C horizontal angles must lie in 0°..360°, got {h0}..{h1}"
+                    ));
                 }
             }
             PhotometricType::B => {
@@ -326,7 +350,8 @@ impl PhotometricTable {
 
     /// Re-checks a table that arrived from outside (e.g. deserialized in an edit).
     pub fn validate(&self) -> Result<(), String> {
-        let ascending = |a: &[f64]| a.windows(2).all(|w| w[0] < w[1]) && a.iter().all(|x| x.is_finite());
+        let ascending =
+            |a: &[f64]| a.windows(2).all(|w| w[0] < w[1]) && a.iter().all(|x| x.is_finite());
         if self.vertical_angles.is_empty() || self.horizontal_angles.is_empty() {
             return Err("angle lists must not be empty".into());
         }
@@ -423,11 +448,12 @@ impl PhotometricTable {
                 }
             }
         }
-        let vertical = if self.photometric_type == PhotometricType::B && self.vertical_angles[0] >= 0.0 {
-            vertical.abs()
-        } else {
-            vertical
-        };
+        let vertical =
+            if self.photometric_type == PhotometricType::B && self.vertical_angles[0] >= 0.0 {
+                vertical.abs()
+            } else {
+                vertical
+            };
         let (h0, h1) = (ha[0], *ha.last().unwrap());
         if h <= h0 || h >= h1 {
             // Outside the measured span (only possible for Full): Type C wraps from the last
@@ -442,7 +468,8 @@ impl PhotometricTable {
                 }
                 let d = if h > h1 { h - h1 } else { h + 360.0 - h1 };
                 let t = (d / span).clamp(0.0, 1.0);
-                return self.column(ha.len() - 1, vertical) * (1.0 - t) + self.column(0, vertical) * t;
+                return self.column(ha.len() - 1, vertical) * (1.0 - t)
+                    + self.column(0, vertical) * t;
             }
             if h == h0 {
                 return self.column(0, vertical);
@@ -486,22 +513,34 @@ impl PhotometricTable {
     /// Total luminous flux in lm: the exact integral over the sphere of the table interpolated
     /// bilinearly in its angles, with the symmetry its horizontal range implies.
     pub fn luminous_flux(&self) -> f64 {
-        let ha: Vec<f64> = self.horizontal_angles.iter().map(|a| a.to_radians()).collect();
+        let ha: Vec<f64> = self
+            .horizontal_angles
+            .iter()
+            .map(|a| a.to_radians())
+            .collect();
         let column_integral = |h: usize| self.column_integral(h);
         let g: Vec<f64> = (0..ha.len()).map(column_integral).collect();
         // Trapezoid in the horizontal angle is exact for a bilinear interpolant.
         let trapezoid = |from: usize, to: usize| -> f64 {
-            (from..to).map(|k| 0.5 * (g[k] + g[k + 1]) * (ha[k + 1] - ha[k])).sum()
+            (from..to)
+                .map(|k| 0.5 * (g[k] + g[k + 1]) * (ha[k + 1] - ha[k]))
+                .sum()
         };
         let n = ha.len();
         use std::f64::consts::PI;
         match self.horizontal_symmetry() {
             HorizontalSymmetry::Axial => {
-                let full = if self.photometric_type == PhotometricType::C { 2.0 * PI } else { PI };
+                let full = if self.photometric_type == PhotometricType::C {
+                    2.0 * PI
+                } else {
+                    PI
+                };
                 g[0] * full
             }
             HorizontalSymmetry::Quadrant => 4.0 * trapezoid(0, n - 1),
-            HorizontalSymmetry::Bilateral0To180 | HorizontalSymmetry::Bilateral90To270 => 2.0 * trapezoid(0, n - 1),
+            HorizontalSymmetry::Bilateral0To180 | HorizontalSymmetry::Bilateral90To270 => {
+                2.0 * trapezoid(0, n - 1)
+            }
             HorizontalSymmetry::MirrorB => 2.0 * trapezoid(0, n - 1),
             HorizontalSymmetry::Full => {
                 let mut total = trapezoid(0, n - 1);
@@ -528,7 +567,11 @@ impl PhotometricTable {
     /// ∫ I(angle) w(angle) d(angle) along column `h` with I linear between samples; the
     /// weight is sin γ for Type C and cos V for Type B (the solid-angle element).
     fn column_integral(&self, h: usize) -> f64 {
-        let va: Vec<f64> = self.vertical_angles.iter().map(|a| a.to_radians()).collect();
+        let va: Vec<f64> = self
+            .vertical_angles
+            .iter()
+            .map(|a| a.to_radians())
+            .collect();
         let mut sum = 0.0;
         for k in 0..va.len().saturating_sub(1) {
             let (a, b) = (va[k], va[k + 1]);
@@ -556,7 +599,10 @@ impl PhotometricTable {
         let steps_h = 72;
         let mut total = 0.0;
         for z in 0..zones {
-            let (g0, g1) = ((z as f64 * zone_deg).to_radians(), ((z + 1) as f64 * zone_deg).to_radians());
+            let (g0, g1) = (
+                (z as f64 * zone_deg).to_radians(),
+                ((z + 1) as f64 * zone_deg).to_radians(),
+            );
             let mid = (z as f64 + 0.5) * zone_deg;
             let omega = 2.0 * PI * (g0.cos() - g1.cos());
             let mean: f64 = (0..steps_h)

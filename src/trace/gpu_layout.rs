@@ -67,7 +67,11 @@ fn flatten(bvh: &Bvh2, node_offset: u32, prim_offset: u32, out: &mut Vec<GpuBvhN
             min: n.aabb.min.to_array(),
             count: n.prim_count,
             max: n.aabb.max.to_array(),
-            index: if leaf { n.first_index + prim_offset } else { n.first_index + node_offset },
+            index: if leaf {
+                n.first_index + prim_offset
+            } else {
+                n.first_index + node_offset
+            },
         }
     }));
 }
@@ -84,11 +88,18 @@ impl GpuSceneLayout {
             let node_offset = layout.blas_nodes.len() as u32;
             let prim_offset = layout.triangles.len() as u32;
             flatten(&blas.bvh, node_offset, prim_offset, &mut layout.blas_nodes);
-            layout.triangles.extend(blas.triangles.iter().zip(&blas.triangle_ids).map(|(t, &id)| GpuTriangle {
-                v0: [t[0].x, t[0].y, t[0].z, f32::from_bits(id)],
-                v1: [t[1].x, t[1].y, t[1].z, 0.0],
-                v2: [t[2].x, t[2].y, t[2].z, 0.0],
-            }));
+            layout
+                .triangles
+                .extend(
+                    blas.triangles
+                        .iter()
+                        .zip(&blas.triangle_ids)
+                        .map(|(t, &id)| GpuTriangle {
+                            v0: [t[0].x, t[0].y, t[0].z, f32::from_bits(id)],
+                            v1: [t[1].x, t[1].y, t[1].z, 0.0],
+                            v2: [t[2].x, t[2].y, t[2].z, 0.0],
+                        }),
+                );
             roots.insert(id, node_offset);
         }
         flatten(&scene.tlas, 0, 0, &mut layout.tlas_nodes);
@@ -120,31 +131,48 @@ impl GpuSceneLayout {
         let mut best: Option<Hit> = None;
         let mut t_max = ray.t_max;
         let inv_w = safe_inverse(ray.direction.into());
-        walk(&self.tlas_nodes, 0, ray.origin.into(), inv_w, &mut t_max, &mut |first, count, t_max| {
-            for inst in &self.instances[first as usize..(first + count) as usize] {
-                let m = &inst.object_from_world;
-                let o = apply_rows(m, ray.origin.into(), 1.0);
-                let d = apply_rows(m, ray.direction.into(), 0.0);
-                let inv = safe_inverse(d);
-                walk(&self.blas_nodes, inst.blas_root, o, inv, t_max, &mut |tf, tc, t_max| {
-                    for tri in &self.triangles[tf as usize..(tf + tc) as usize] {
-                        let corners = [tri.v0, tri.v1, tri.v2].map(|v| Vec3A::new(v[0], v[1], v[2]));
-                        if let Some((t, u, v)) = intersect_triangle(o, d, &corners, 0.0, *t_max) {
-                            if t < *t_max {
-                                *t_max = t;
-                                best = Some(Hit {
-                                    t,
-                                    object: ObjectId(inst.object_id),
-                                    triangle: tri.v0[3].to_bits(),
-                                    u,
-                                    v,
-                                });
+        walk(
+            &self.tlas_nodes,
+            0,
+            ray.origin.into(),
+            inv_w,
+            &mut t_max,
+            &mut |first, count, t_max| {
+                for inst in &self.instances[first as usize..(first + count) as usize] {
+                    let m = &inst.object_from_world;
+                    let o = apply_rows(m, ray.origin.into(), 1.0);
+                    let d = apply_rows(m, ray.direction.into(), 0.0);
+                    let inv = safe_inverse(d);
+                    walk(
+                        &self.blas_nodes,
+                        inst.blas_root,
+                        o,
+                        inv,
+                        t_max,
+                        &mut |tf, tc, t_max| {
+                            for tri in &self.triangles[tf as usize..(tf + tc) as usize] {
+                                let corners =
+                                    [tri.v0, tri.v1, tri.v2].map(|v| Vec3A::new(v[0], v[1], v[2]));
+                                if let Some((t, u, v)) =
+                                    intersect_triangle(o, d, &corners, 0.0, *t_max)
+                                {
+                                    if t < *t_max {
+                                        *t_max = t;
+                                        best = Some(Hit {
+                                            t,
+                                            object: ObjectId(inst.object_id),
+                                            triangle: tri.v0[3].to_bits(),
+                                            u,
+                                            v,
+                                        });
+                                    }
+                                }
                             }
-                        }
-                    }
-                });
-            }
-        });
+                        },
+                    );
+                }
+            },
+        );
         best
     }
 }
@@ -156,7 +184,13 @@ fn apply_rows(m: &[[f32; 4]; 3], p: Vec3A, w: f32) -> Vec3A {
 
 fn safe_inverse(d: Vec3A) -> Vec3A {
     d.to_array()
-        .map(|x| if x.abs() < f32::MIN_POSITIVE { f32::MAX.copysign(x) } else { 1.0 / x })
+        .map(|x| {
+            if x.abs() < f32::MIN_POSITIVE {
+                f32::MAX.copysign(x)
+            } else {
+                1.0 / x
+            }
+        })
         .into()
 }
 
@@ -169,7 +203,14 @@ fn slab(node: &GpuBvhNode, o: Vec3A, inv: Vec3A, t_max: f32) -> bool {
 }
 
 /// Stack traversal of one node array; `leaf(first, count, t_max)` may shrink `t_max`.
-fn walk(nodes: &[GpuBvhNode], root: u32, o: Vec3A, inv: Vec3A, t_max: &mut f32, leaf: &mut dyn FnMut(u32, u32, &mut f32)) {
+fn walk(
+    nodes: &[GpuBvhNode],
+    root: u32,
+    o: Vec3A,
+    inv: Vec3A,
+    t_max: &mut f32,
+    leaf: &mut dyn FnMut(u32, u32, &mut f32),
+) {
     if nodes.is_empty() {
         return;
     }

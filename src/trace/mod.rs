@@ -67,7 +67,13 @@ pub struct Hit {
 /// (zero-area) triangles are never hit. Both faces are hit: diffuse surfaces block light
 /// either way.
 #[inline(always)]
-pub fn intersect_triangle(origin: Vec3A, dir: Vec3A, tri: &[Vec3A; 3], t_min: f32, t_max: f32) -> Option<(f32, f32, f32)> {
+pub fn intersect_triangle(
+    origin: Vec3A,
+    dir: Vec3A,
+    tri: &[Vec3A; 3],
+    t_min: f32,
+    t_max: f32,
+) -> Option<(f32, f32, f32)> {
     let e1 = tri[1] - tri[0];
     let e2 = tri[2] - tri[0];
     let p = dir.cross(e2);
@@ -219,16 +225,20 @@ impl SceneBvh {
             let inst = &self.instances[leaf];
             let blas = &self.meshes[&inst.mesh];
             let o = inst.object_from_world.transform_point3a(ray.origin.into());
-            let d = inst.object_from_world.transform_vector3a(ray.direction.into());
+            let d = inst
+                .object_from_world
+                .transform_vector3a(ray.direction.into());
             let local = BvhRay::new(o, d, 0.0, r.tmax);
             let mut h = RayHit::none();
             let mut uv = (0.0, 0.0);
-            blas.bvh.ray_traverse(local, &mut h, |lr, p| match intersect_triangle(o, d, &blas.triangles[p], 0.0, lr.tmax) {
-                Some((t, u, v)) if t < lr.tmax => {
-                    uv = (u, v);
-                    t
+            blas.bvh.ray_traverse(local, &mut h, |lr, p| {
+                match intersect_triangle(o, d, &blas.triangles[p], 0.0, lr.tmax) {
+                    Some((t, u, v)) if t < lr.tmax => {
+                        uv = (u, v);
+                        t
+                    }
+                    _ => f32::INFINITY,
                 }
-                _ => f32::INFINITY,
             });
             if h.t < r.tmax {
                 // `uv` belongs to the last accepted triangle, which is the closest one.
@@ -254,10 +264,13 @@ impl SceneBvh {
             let inst = &self.instances[leaf];
             let blas = &self.meshes[&inst.mesh];
             let o = inst.object_from_world.transform_point3a(ray.origin.into());
-            let d = inst.object_from_world.transform_vector3a(ray.direction.into());
+            let d = inst
+                .object_from_world
+                .transform_vector3a(ray.direction.into());
             let local = BvhRay::new(o, d, 0.0, ray.t_max);
             let blas_miss = blas.bvh.ray_traverse_miss(local, |_, p| {
-                intersect_triangle(o, d, &blas.triangles[p], 0.0, ray.t_max).map_or(f32::INFINITY, |h| h.0)
+                intersect_triangle(o, d, &blas.triangles[p], 0.0, ray.t_max)
+                    .map_or(f32::INFINITY, |h| h.0)
             });
             if blas_miss {
                 f32::INFINITY
@@ -270,7 +283,10 @@ impl SceneBvh {
 
     /// Total number of triangles over all instances.
     pub fn instanced_triangle_count(&self) -> usize {
-        self.instances.iter().map(|i| self.meshes[&i.mesh].triangles.len()).sum()
+        self.instances
+            .iter()
+            .map(|i| self.meshes[&i.mesh].triangles.len())
+            .sum()
     }
 }
 
@@ -278,7 +294,11 @@ impl SceneBvh {
 pub fn transform_aabb(m: &Affine3A, b: &Aabb) -> Aabb {
     let center = m.transform_point3a((b.min + b.max) * 0.5);
     let half = (b.max - b.min) * 0.5;
-    let abs = glam::Mat3A::from_cols(m.matrix3.x_axis.abs(), m.matrix3.y_axis.abs(), m.matrix3.z_axis.abs());
+    let abs = glam::Mat3A::from_cols(
+        m.matrix3.x_axis.abs(),
+        m.matrix3.y_axis.abs(),
+        m.matrix3.z_axis.abs(),
+    );
     let extent = abs * half;
     Aabb::new(center - extent, center + extent)
 }

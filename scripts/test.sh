@@ -1,0 +1,18 @@
+#!/usr/bin/env bash
+# Runs everything CI runs, on a fresh machine: installs what the tests need, then format,
+# lint and the whole test suite.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+# Mesa's software Vulkan (lavapipe) for the wgpu kernels; best effort, nothing in the
+# current suite needs a GPU adapter yet.
+if ! ls /usr/share/vulkan/icd.d/lvp_icd*.json >/dev/null 2>&1; then
+  if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
+    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq mesa-vulkan-drivers >/dev/null) \
+      || echo "warning: could not install mesa-vulkan-drivers" >&2
+  fi
+fi
+
+cargo fmt --all -- --check
+cargo clippy --all-targets --locked -- -D warnings
+cargo test --all-targets --locked
