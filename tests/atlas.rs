@@ -257,7 +257,7 @@ proptest! {
     /// Random boxes, rotated and scaled, at random densities and paddings.
     #[test]
     fn random_boxes_pack_without_overlap(
-        boxes in prop::collection::vec(((0.05f32..3.0, 0.05f32..3.0, 0.05f32..3.0), 0.0f32..6.28), 1..8),
+        boxes in prop::collection::vec(((0.05f32..3.0, 0.05f32..3.0, 0.05f32..3.0), 0.0f32..std::f32::consts::TAU), 1..8),
         density in 2.0f32..40.0,
         padding in 0u32..4,
     ) {

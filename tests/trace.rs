@@ -93,7 +93,7 @@ proptest! {
 
     #[test]
     fn bvh_matches_brute_force_at_millimetre_scale(
-        placements in prop::collection::vec((v3(), v3(), 0.0f32..6.28), 1..12),
+        placements in prop::collection::vec((v3(), v3(), 0.0f32..std::f32::consts::TAU), 1..12),
         rays in prop::collection::vec((v3(), v3()), 64),
     ) {
         check(1e-3, placements, rays)?;
@@ -101,7 +101,7 @@ proptest! {
 
     #[test]
     fn bvh_matches_brute_force_at_ten_kilometre_scale(
-        placements in prop::collection::vec((v3(), v3(), 0.0f32..6.28), 1..12),
+        placements in prop::collection::vec((v3(), v3(), 0.0f32..std::f32::consts::TAU), 1..12),
         rays in prop::collection::vec((v3(), v3()), 64),
     ) {
         check(1e4, placements, rays)?;

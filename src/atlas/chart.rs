@@ -104,7 +104,12 @@ fn asset_uv_chart(
 
 /// Key of a mesh edge by the object-space positions of its ends (order-independent), so
 /// that vertices duplicated for normals or UVs still connect.
-fn edge_key(mesh: &Mesh, a: u32, b: u32) -> ([u32; 3], [u32; 3]) {
+type EdgeKey = ([u32; 3], [u32; 3]);
+
+/// One side of an edge for the seam count: triangle, the edge's UVs end to end, chart.
+type EdgeSide = (u32, Vec2, Vec2, usize);
+
+fn edge_key(mesh: &Mesh, a: u32, b: u32) -> EdgeKey {
     let k = |i: u32| mesh.positions[i as usize].to_array().map(f32::to_bits);
     let (ka, kb) = (k(a), k(b));
     if ka <= kb {
@@ -115,7 +120,7 @@ fn edge_key(mesh: &Mesh, a: u32, b: u32) -> ([u32; 3], [u32; 3]) {
 }
 
 fn adjacency(mesh: &Mesh) -> Vec<Vec<u32>> {
-    let mut edges: HashMap<([u32; 3], [u32; 3]), Vec<u32>> = HashMap::new();
+    let mut edges: HashMap<EdgeKey, Vec<u32>> = HashMap::new();
     for (t, &[a, b, c]) in mesh.triangles.iter().enumerate() {
         for (x, y) in [(a, b), (b, c), (c, a)] {
             edges
@@ -350,7 +355,7 @@ fn count_seams(mesh: &Mesh, charts: &[Chart]) -> u64 {
             where_.insert(t, (ci, k));
         }
     }
-    let mut edges: HashMap<([u32; 3], [u32; 3]), Vec<(u32, Vec2, Vec2, usize)>> = HashMap::new();
+    let mut edges: HashMap<EdgeKey, Vec<EdgeSide>> = HashMap::new();
     for (t, &[a, b, c]) in mesh.triangles.iter().enumerate() {
         let Some(&(ci, k)) = where_.get(&(t as u32)) else {
             continue;
