@@ -1,11 +1,12 @@
-//! Foundation benchmark: BVH build time, CPU rays/s (closest and any hit) and atlas
-//! generation time on the warehouse demo at three sizes. Prints a table and writes it to
+//! Foundation benchmark: BVH build time (top level over instances, and one BVH over all
+//! triangles flattened), CPU rays/s (closest and any hit) and atlas
+//! generation time (layout, and the validity rays on top) on the warehouse demo at three sizes. Prints a table and writes it to
 //! `target/bench/foundation.csv`. Run: `cargo bench --bench foundation [-- SIZES...]`.
 
 use glam::Vec3;
 use kiln::atlas::{Atlas, AtlasSettings};
 use kiln::scene::demo;
-use kiln::trace::{Ray, SceneBvh};
+use kiln::trace::{MeshBvh, Ray, SceneBvh};
 use rayon::prelude::*;
 use std::time::Instant;
 
@@ -19,16 +20,18 @@ fn main() {
     } else {
         sizes
     };
-    let mut csv = String::from("size,triangles,objects,bvh_build_s,closest_rays_per_s,any_rays_per_s,atlas_s,atlas_texels,atlas_pages,atlas_charts\n");
+    let mut csv = String::from("size,triangles,objects,tlas_build_s,flat_bvh_build_s,closest_rays_per_s,any_rays_per_s,atlas_s,validity_s,atlas_texels,atlas_pages,atlas_charts\n");
     println!(
-        "{:>5} {:>10} {:>8} {:>10} {:>14} {:>14} {:>9} {:>11} {:>6} {:>8}",
+        "{:>5} {:>10} {:>8} {:>9} {:>9} {:>14} {:>14} {:>9} {:>9} {:>11} {:>6} {:>8}",
         "size",
         "triangles",
         "objects",
-        "bvh (s)",
+        "tlas (s)",
+        "flat (s)",
         "closest rays/s",
         "any rays/s",
         "atlas (s)",
+        "valid (s)",
         "texels",
         "pages",
         "charts"
@@ -39,6 +42,19 @@ fn main() {
         let t0 = Instant::now();
         let bvh = SceneBvh::build(state, None);
         let build = t0.elapsed().as_secs_f64();
+        // The same triangles as one mesh: what building a BVH over that many triangles costs
+        // when nothing is instanced.
+        let mut positions = Vec::new();
+        let mut triangles = Vec::new();
+        for o in state.objects.values() {
+            let m = &state.meshes[&o.mesh];
+            let base = positions.len() as u32;
+            positions.extend(m.positions.iter().map(|&p| o.transform.transform_point3(p)));
+            triangles.extend(m.triangles.iter().map(|t| t.map(|i| i + base)));
+        }
+        let tf = Instant::now();
+        std::hint::black_box(MeshBvh::build(&positions, &triangles));
+        let flat_build = tf.elapsed().as_secs_f64();
         let b = state.bounds();
         // Deterministic rays from points inside the hall in spread-out directions.
         let n = 400_000;
@@ -75,9 +91,22 @@ fn main() {
         )
         .expect("atlas");
         let atlas_s = t3.elapsed().as_secs_f64();
+        let t4 = Instant::now();
+        std::hint::black_box(
+            Atlas::build(
+                state,
+                &AtlasSettings {
+                    texels_per_metre: 8.0,
+                    ..AtlasSettings::default()
+                },
+                Some(&bvh),
+            )
+            .expect("atlas"),
+        );
+        let validity_s = t4.elapsed().as_secs_f64() - atlas_s;
         std::hint::black_box((hits, blocked));
         println!(
-            "{size:>5} {:>10} {:>8} {build:>10.3} {closest:>14.0} {any:>14.0} {atlas_s:>9.2} {:>11} {:>6} {:>8}",
+            "{size:>5} {:>10} {:>8} {build:>9.3} {flat_build:>9.3} {closest:>14.0} {any:>14.0} {atlas_s:>9.2} {validity_s:>9.2} {:>11} {:>6} {:>8}",
             state.triangle_count(),
             state.objects.len(),
             atlas.stats.used_texels,
