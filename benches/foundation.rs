@@ -11,15 +11,17 @@ use rayon::prelude::*;
 use std::time::Instant;
 
 fn main() {
-    let sizes: Vec<u32> = std::env::args()
-        .skip(1)
-        .filter_map(|a| a.parse().ok())
-        .collect();
-    let sizes = if sizes.is_empty() {
-        vec![4, 16, 60]
-    } else {
-        sizes
+    // `cargo bench` passes --bench; `cargo test --all-targets` runs this binary without it,
+    // and then it is a quick smoke run on the smallest warehouse only.
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let benchmarking = args.iter().any(|a| a == "--bench");
+    let sizes: Vec<u32> = args.iter().filter_map(|a| a.parse().ok()).collect();
+    let sizes = match (sizes.is_empty(), benchmarking) {
+        (false, _) => sizes,
+        (true, true) => vec![4, 16, 60],
+        (true, false) => vec![1],
     };
+    let ray_count = if benchmarking { 400_000 } else { 2_000 };
     let mut csv = String::from("size,triangles,objects,tlas_build_s,flat_bvh_build_s,closest_rays_per_s,any_rays_per_s,atlas_s,validity_s,atlas_texels,atlas_pages,atlas_charts\n");
     println!(
         "{:>5} {:>10} {:>8} {:>9} {:>9} {:>14} {:>14} {:>9} {:>9} {:>11} {:>6} {:>8}",
@@ -57,7 +59,7 @@ fn main() {
         let flat_build = tf.elapsed().as_secs_f64();
         let b = state.bounds();
         // Deterministic rays from points inside the hall in spread-out directions.
-        let n = 400_000;
+        let n = ray_count;
         let rays: Vec<Ray> = (0..n)
             .map(|i| {
                 let f =
@@ -121,6 +123,9 @@ fn main() {
             atlas.stats.pages,
             atlas.stats.charts
         );
+    }
+    if !benchmarking {
+        return;
     }
     std::fs::create_dir_all("target/bench").ok();
     std::fs::write("target/bench/foundation.csv", csv).expect("write csv");

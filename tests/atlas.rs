@@ -16,8 +16,8 @@ fn check_padding_and_coverage(scene: &Scene, settings: &AtlasSettings) -> Atlas 
     let pad = settings.padding as i64;
     let mut texels_per_triangle: HashMap<(u32, u32), u32> = HashMap::new();
     for page in &atlas.pages {
-        let size = page.size as i64;
-        for y in 0..size {
+        let (size, height) = (page.width as i64, page.height as i64);
+        for y in 0..height {
             for x in 0..size {
                 let i = (y * size + x) as usize;
                 let Some(t) = page.texels[i] else {
@@ -34,7 +34,7 @@ fn check_padding_and_coverage(scene: &Scene, settings: &AtlasSettings) -> Atlas 
                 for dy in -pad..=pad {
                     for dx in -pad..=pad {
                         let (nx, ny) = (x + dx, y + dy);
-                        if nx < 0 || ny < 0 || nx >= size || ny >= size {
+                        if nx < 0 || ny < 0 || nx >= size || ny >= height {
                             continue;
                         }
                         let other = page.chart_of[(ny * size + nx) as usize];

@@ -107,7 +107,8 @@ pub struct Texel {
 /// One page of texels, row-major.
 #[derive(Clone, Debug)]
 pub struct AtlasPage {
-    pub size: u32,
+    pub width: u32,
+    pub height: u32,
     pub texels: Vec<Option<Texel>>,
     /// Chart index of each texel (u32::MAX where empty), for padding and seam checks.
     pub chart_of: Vec<u32>,
@@ -184,22 +185,21 @@ impl Atlas {
         let sizes: Vec<[u32; 2]> = charts.iter().map(|c| c.size).collect();
         let placements = pack_compact(&sizes, settings.page_size)?;
         let page_count = placements.iter().map(|p| p.page + 1).max().unwrap_or(0);
-        // Each page shrinks to the smallest power of two that holds its charts, so small
-        // scenes do not carry mostly empty 1024² pages.
-        let mut extents = vec![16u32; page_count as usize];
+        // Pages are cropped to what their charts use: a small scene gets a small page
+        // instead of a mostly empty 1024², and the last rows of a full page are not kept.
+        let mut extents = vec![[1u32, 1u32]; page_count as usize];
         for (c, p) in charts.iter().zip(&placements) {
             let e = &mut extents[p.page as usize];
-            *e = (*e)
-                .max(p.origin[0] + c.size[0])
-                .max(p.origin[1] + c.size[1]);
+            e[0] = e[0].max(p.origin[0] + c.size[0]);
+            e[1] = e[1].max(p.origin[1] + c.size[1]);
         }
         let mut pages: Vec<AtlasPage> = extents
             .iter()
-            .map(|&e| {
-                let size = e.next_power_of_two().min(settings.page_size);
-                let n = (size * size) as usize;
+            .map(|&[width, height]| {
+                let n = (width * height) as usize;
                 AtlasPage {
-                    size,
+                    width,
+                    height,
                     texels: vec![None; n],
                     chart_of: vec![u32::MAX; n],
                 }
@@ -258,7 +258,7 @@ impl Atlas {
                 stats.conservative_texels += !t.centre_covered as u64;
             }
         }
-        let total: f64 = pages.iter().map(|p| (p.size as f64).powi(2)).sum();
+        let total: f64 = pages.iter().map(|p| p.width as f64 * p.height as f64).sum();
         stats.utilization = if total > 0.0 {
             stats.used_texels as f64 / total
         } else {
@@ -277,8 +277,8 @@ impl Atlas {
     /// invalid texels white, empty texels black.
     pub fn page_image(&self, page: usize) -> image::RgbImage {
         let p = &self.pages[page];
-        image::RgbImage::from_fn(p.size, p.size, |x, y| {
-            let i = (y * p.size + x) as usize;
+        image::RgbImage::from_fn(p.width, p.height, |x, y| {
+            let i = (y * p.width + x) as usize;
             match (&p.texels[i], p.chart_of[i]) {
                 (Some(t), _) if t.invalid => image::Rgb([255, 255, 255]),
                 (Some(t), c) => {
@@ -293,23 +293,36 @@ impl Atlas {
     }
 }
 
-/// Packs into one page of the smallest power-of-two size that holds every chart, or into as
-/// many full-size pages as needed when one page is not enough.
+/// Packs everything into one page when it fits, trying every power-of-two width up to the
+/// page size and keeping the one whose page, cropped to its used rows, is smallest; scenes
+/// too large for one page fill as many full-width pages as needed.
 fn pack_compact(sizes: &[[u32; 2]], page_size: u32) -> Result<Vec<pack::Placement>, String> {
     let area: u64 = sizes.iter().map(|s| s[0] as u64 * s[1] as u64).sum();
-    let widest = sizes.iter().map(|s| s[0].max(s[1])).max().unwrap_or(16);
-    let mut size = ((area as f64).sqrt() as u32)
-        .max(widest)
-        .max(16)
-        .next_power_of_two();
-    while size < page_size {
-        let p = pack::pack(sizes, size)?;
-        if p.iter().all(|p| p.page == 0) {
-            return Ok(p);
+    let widest = sizes.iter().map(|s| s[0]).max().unwrap_or(1);
+    let mut best: Option<(u64, Vec<pack::Placement>)> = None;
+    if area <= page_size as u64 * page_size as u64 {
+        let mut width = widest.max(16).next_power_of_two();
+        while width <= page_size {
+            let p = pack::pack(sizes, width, page_size)?;
+            if p.iter().all(|p| p.page == 0) {
+                let used = p
+                    .iter()
+                    .zip(sizes)
+                    .map(|(p, s)| p.origin[1] + s[1])
+                    .max()
+                    .unwrap_or(0);
+                let cost = width as u64 * used as u64;
+                if best.as_ref().is_none_or(|b| cost < b.0) {
+                    best = Some((cost, p));
+                }
+            }
+            width *= 2;
         }
-        size *= 2;
     }
-    pack::pack(sizes, page_size)
+    match best {
+        Some((_, p)) => Ok(p),
+        None => pack::pack(sizes, page_size, page_size),
+    }
 }
 
 fn hue(h: f32) -> [f32; 3] {

@@ -1,4 +1,4 @@
-//! Skyline bottom-left rectangle packing of charts into square pages. Rectangles go in by
+//! Skyline bottom-left rectangle packing of charts into pages. Rectangles go in by
 //! decreasing height; each is put at the lowest (then leftmost) place on a page's skyline.
 //! Only the most recent pages stay open, which bounds the work for scenes with many charts.
 
@@ -18,11 +18,11 @@ struct Skyline {
 }
 
 impl Skyline {
-    fn find(&self, w: u32, h: u32, page: u32) -> Option<(usize, u32, u32)> {
+    fn find(&self, w: u32, h: u32, width: u32, height: u32) -> Option<(usize, u32, u32)> {
         let mut best: Option<(usize, u32, u32)> = None;
         for i in 0..self.segments.len() {
             let x = self.segments[i].0;
-            if x + w > page {
+            if x + w > width {
                 break;
             }
             let mut y = 0;
@@ -33,7 +33,7 @@ impl Skyline {
                 covered += self.segments[j].2;
                 j += 1;
             }
-            if y + h <= page && best.is_none_or(|b| (y, x) < (b.2, b.1)) {
+            if y + h <= height && best.is_none_or(|b| (y, x) < (b.2, b.1)) {
                 best = Some((i, x, y));
             }
         }
@@ -69,8 +69,8 @@ impl Skyline {
     }
 }
 
-/// Packs rectangles (`[width, height]` in texels) into `page`×`page` pages.
-pub fn pack(sizes: &[[u32; 2]], page: u32) -> Result<Vec<Placement>, String> {
+/// Packs rectangles (`[width, height]` in texels) into `width`×`height` pages.
+pub fn pack(sizes: &[[u32; 2]], width: u32, height: u32) -> Result<Vec<Placement>, String> {
     let mut order: Vec<usize> = (0..sizes.len()).collect();
     order.sort_by_key(|&i| {
         (
@@ -89,22 +89,27 @@ pub fn pack(sizes: &[[u32; 2]], page: u32) -> Result<Vec<Placement>, String> {
     ];
     for i in order {
         let [w, h] = sizes[i];
-        if w > page || h > page || w == 0 || h == 0 {
+        if w > width || h > height || w == 0 || h == 0 {
             return Err(format!(
-                "chart of {w}×{h} texels cannot be packed into {page}×{page} pages"
+                "chart of {w}×{h} texels cannot be packed into {width}×{height} pages"
             ));
         }
         let first_open = pages.len().saturating_sub(OPEN_PAGES);
-        let found =
-            (first_open..pages.len()).find_map(|p| pages[p].find(w, h, page).map(|f| (p, f)));
+        let found = (first_open..pages.len())
+            .find_map(|p| pages[p].find(w, h, width, height).map(|f| (p, f)));
         let (p, (seg, x, y)) = match found {
             Some(f) => f,
             None => {
                 pages.push(Skyline {
-                    segments: vec![(0, 0, page)],
+                    segments: vec![(0, 0, width)],
                 });
                 let p = pages.len() - 1;
-                (p, pages[p].find(w, h, page).expect("fits an empty page"))
+                (
+                    p,
+                    pages[p]
+                        .find(w, h, width, height)
+                        .expect("fits an empty page"),
+                )
             }
         };
         pages[p].place(seg, x, y, w, h);

@@ -33,7 +33,7 @@ pub fn rasterize_chart(
     // taken by its neighbours. It takes one texel from a neighbour that owns several, so
     // every triangle is represented and each texel still has exactly one owner.
     let mut owned: std::collections::HashMap<u32, u32> = std::collections::HashMap::new();
-    let size = page.size;
+    let (size, height) = (page.width, page.height);
     let bounds = |q: &[Vec2; 3]| {
         let mn = q[0].min(q[1]).min(q[2]);
         let mx = q[0].max(q[1]).max(q[2]);
@@ -41,7 +41,7 @@ pub fn rasterize_chart(
             mn.x.floor().max(0.0) as u32,
             mn.y.floor().max(0.0) as u32,
             (mx.x.ceil() as u32).min(size - 1),
-            (mx.y.ceil() as u32).min(size - 1),
+            (mx.y.ceil() as u32).min(height - 1),
         )
     };
     for (k, &t) in chart.triangles.iter().enumerate() {
@@ -207,13 +207,13 @@ fn rasterize_triangle(
     conservative: bool,
     mut make: impl FnMut((f32, f32), bool) -> Texel,
 ) {
-    let size = page.size;
+    let (size, height) = (page.width, page.height);
     let mn = q[0].min(q[1]).min(q[2]);
     let mx = q[0].max(q[1]).max(q[2]);
     let x0 = mn.x.floor().max(0.0) as u32;
     let y0 = mn.y.floor().max(0.0) as u32;
     let x1 = (mx.x.ceil() as u32).min(size - 1);
-    let y1 = (mx.y.ceil() as u32).min(size - 1);
+    let y1 = (mx.y.ceil() as u32).min(height - 1);
     for y in y0..=y1 {
         for x in x0..=x1 {
             let i = (y * size + x) as usize;
