@@ -120,3 +120,27 @@ pub fn pack(sizes: &[[u32; 2]], width: u32, height: u32) -> Result<Vec<Placement
     }
     Ok(out)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rectangles_never_overlap_and_stay_on_their_page() {
+        let sizes: Vec<[u32; 2]> = (0..300).map(|i| [1 + (i * 7) % 37, 1 + (i * 13) % 29]).collect();
+        let placed = pack(&sizes, 128, 128).unwrap();
+        for (i, (a, sa)) in placed.iter().zip(&sizes).enumerate() {
+            assert!(a.origin[0] + sa[0] <= 128 && a.origin[1] + sa[1] <= 128);
+            for (b, sb) in placed[i + 1..].iter().zip(&sizes[i + 1..]) {
+                let apart = a.page != b.page
+                    || a.origin[0] + sa[0] <= b.origin[0]
+                    || b.origin[0] + sb[0] <= a.origin[0]
+                    || a.origin[1] + sa[1] <= b.origin[1]
+                    || b.origin[1] + sb[1] <= a.origin[1];
+                assert!(apart, "{a:?} {sa:?} overlaps {b:?} {sb:?}");
+            }
+        }
+        assert!(placed.iter().any(|p| p.page > 0), "300 rectangles need more than one 128² page");
+        assert!(pack(&[[200, 1]], 128, 128).is_err());
+    }
+}

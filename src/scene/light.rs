@@ -176,3 +176,43 @@ impl Light {
         self.rotation * Vec3::NEG_Z
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The closed-form spot flux equals a numerical integral of the glTF falloff.
+    #[test]
+    fn spot_solid_angle_matches_quadrature() {
+        let profile = EmissionProfile::Spot { inner_cone: 0.3, outer_cone: 0.7 };
+        let n = 200_000;
+        let numeric: f64 = (0..n)
+            .map(|i| {
+                let mu = -1.0 + 2.0 * (i as f64 + 0.5) / n as f64;
+                spot_falloff(mu as f32, 0.3f32.cos(), 0.7f32.cos()) as f64 * 2.0 / n as f64
+            })
+            .sum::<f64>()
+            * 2.0
+            * std::f64::consts::PI;
+        let exact = profile.solid_angle_integral();
+        assert!((numeric - exact).abs() / exact < 1e-4, "{numeric} vs {exact}");
+    }
+
+    #[test]
+    fn lumens_and_candela_agree_through_the_profile() {
+        let mut l = Light {
+            name: "panel".into(),
+            position: Vec3::ZERO,
+            rotation: Quat::IDENTITY,
+            aperture: Aperture::Rectangle { width: 1.0, height: 0.5 },
+            profile: EmissionProfile::Lambertian,
+            intensity: Intensity::Lumens(1000.0),
+            color: Vec3::ONE,
+        };
+        // A Lambertian emitter's peak intensity is Φ/π.
+        assert!((l.peak_candela().unwrap() - 1000.0 / std::f64::consts::PI).abs() < 1e-9);
+        l.intensity = Intensity::Candela(100.0);
+        assert!((l.luminous_flux().unwrap() - 100.0 * std::f64::consts::PI).abs() < 1e-9);
+        assert!((polygon_area(&[Vec2::ZERO, Vec2::X, Vec2::ONE, Vec2::Y]) - 1.0).abs() < 1e-6);
+    }
+}
