@@ -22,9 +22,9 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Print what a scene (.glb/.gltf) or photometric file (.ies) holds.
+    /// Print what a scene (.glb/.gltf) or photometric file (.ies, .ldt) holds.
     Inspect {
-        /// A .glb/.gltf scene or an .ies file; omit with --demo.
+        /// A .glb/.gltf scene, an IES LM-63 .ies or a EULUMDAT .ldt file; omit with --demo.
         file: Option<PathBuf>,
         /// Inspect a built-in demo scene instead of a file.
         #[arg(long)]
@@ -169,7 +169,10 @@ fn inspect_ies(path: &Path, as_json: bool) -> Result<()> {
     } else {
         let h = table.header.as_ref();
         println!("{}", path.display());
-        println!("  version        {}", h.map_or("?", |h| h.version.as_str()));
+        println!(
+            "  version        {}",
+            h.map_or("EULUMDAT", |h| h.version.as_str())
+        );
         for (k, v) in h.map(|h| h.keywords.as_slice()).unwrap_or(&[]) {
             println!("  [{k}] {v}");
         }

@@ -178,3 +178,74 @@ fn shared_manufacturer_files_match_reference_lumens() {
         assert_eq!(v["header"]["version"], "LM-63-2002");
     }
 }
+
+/// A EULUMDAT file: axial symmetry, 100 cd/klm everywhere, one lamp set of 2000 lm.
+fn eulumdat(symmetry: u32, values: &[f64]) -> String {
+    let mut l: Vec<String> = vec![
+        "kiln test".into(),
+        "1".into(),
+        symmetry.to_string(),
+        "4".into(),
+        "90".into(),
+        "3".into(),
+        "90".into(),
+        "report".into(),
+        "luminaire".into(),
+        "number".into(),
+        "file.ldt".into(),
+        "2026-12-12".into(),
+        "100".into(),
+        "100".into(),
+        "50".into(),
+        "90".into(),
+        "90".into(),
+        "0".into(),
+        "0".into(),
+        "0".into(),
+        "0".into(),
+        "100".into(),
+        "80".into(),
+        "1.0".into(),
+        "0".into(),
+        "1".into(),
+        "1".into(),
+        "LED".into(),
+        "2000".into(),
+        "3000".into(),
+        "90".into(),
+        "20".into(),
+    ];
+    l.extend((0..10).map(|_| "0.5".to_string()));
+    l.extend(["0", "90", "180", "270"].map(String::from));
+    l.extend(["0", "90", "180"].map(String::from));
+    l.extend(values.iter().map(|v| v.to_string()));
+    l.join("\r\n")
+}
+
+#[test]
+fn eulumdat_axial_and_quadrant() {
+    let t = PhotometricTable::parse_eulumdat(&eulumdat(1, &[100.0, 100.0, 100.0])).unwrap();
+    assert_eq!(t.horizontal_angles, vec![0.0]);
+    assert_eq!(t.vertical_angles, vec![0.0, 90.0, 180.0]);
+    // 100 cd/klm × 2000 lm = 200 cd everywhere: Φ = 4π · 200.
+    assert!(rel(t.luminous_flux(), 800.0 * std::f64::consts::PI) < 1e-9);
+    // Symmetry 4 stores C0 and C90 only.
+    let q = PhotometricTable::parse_eulumdat(&eulumdat(4, &[100.0, 50.0, 0.0, 100.0, 50.0, 0.0]))
+        .unwrap();
+    assert_eq!(q.horizontal_angles, vec![0.0, 90.0]);
+    assert!((q.candela_at(270.0, 90.0) - 100.0).abs() < 1e-9);
+}
+
+#[test]
+fn eulumdat_errors_name_the_line() {
+    let bad = eulumdat(1, &[100.0, 100.0, 100.0]).replace("\r\n2000\r\n", "\r\nlots\r\n");
+    let e = PhotometricTable::parse_eulumdat(&bad).unwrap_err();
+    assert_eq!(e.line, 29, "{e}");
+    let short = eulumdat(1, &[100.0]);
+    assert!(PhotometricTable::parse_eulumdat(&short)
+        .unwrap_err()
+        .message
+        .contains("file ends"));
+    let sym = eulumdat(9, &[1.0, 1.0, 1.0]);
+    assert_eq!(PhotometricTable::parse_eulumdat(&sym).unwrap_err().line, 3);
+}

@@ -127,7 +127,9 @@ mod tests {
 
     #[test]
     fn rectangles_never_overlap_and_stay_on_their_page() {
-        let sizes: Vec<[u32; 2]> = (0..300).map(|i| [1 + (i * 7) % 37, 1 + (i * 13) % 29]).collect();
+        let sizes: Vec<[u32; 2]> = (0..300)
+            .map(|i| [1 + (i * 7) % 37, 1 + (i * 13) % 29])
+            .collect();
         let placed = pack(&sizes, 128, 128).unwrap();
         for (i, (a, sa)) in placed.iter().zip(&sizes).enumerate() {
             assert!(a.origin[0] + sa[0] <= 128 && a.origin[1] + sa[1] <= 128);
@@ -140,7 +142,10 @@ mod tests {
                 assert!(apart, "{a:?} {sa:?} overlaps {b:?} {sb:?}");
             }
         }
-        assert!(placed.iter().any(|p| p.page > 0), "300 rectangles need more than one 128² page");
+        assert!(
+            placed.iter().any(|p| p.page > 0),
+            "300 rectangles need more than one 128² page"
+        );
         assert!(pack(&[[200, 1]], 128, 128).is_err());
     }
 }

@@ -184,7 +184,10 @@ mod tests {
     /// The closed-form spot flux equals a numerical integral of the glTF falloff.
     #[test]
     fn spot_solid_angle_matches_quadrature() {
-        let profile = EmissionProfile::Spot { inner_cone: 0.3, outer_cone: 0.7 };
+        let profile = EmissionProfile::Spot {
+            inner_cone: 0.3,
+            outer_cone: 0.7,
+        };
         let n = 200_000;
         let numeric: f64 = (0..n)
             .map(|i| {
@@ -195,7 +198,10 @@ mod tests {
             * 2.0
             * std::f64::consts::PI;
         let exact = profile.solid_angle_integral();
-        assert!((numeric - exact).abs() / exact < 1e-4, "{numeric} vs {exact}");
+        assert!(
+            (numeric - exact).abs() / exact < 1e-4,
+            "{numeric} vs {exact}"
+        );
     }
 
     #[test]
@@ -204,7 +210,10 @@ mod tests {
             name: "panel".into(),
             position: Vec3::ZERO,
             rotation: Quat::IDENTITY,
-            aperture: Aperture::Rectangle { width: 1.0, height: 0.5 },
+            aperture: Aperture::Rectangle {
+                width: 1.0,
+                height: 0.5,
+            },
             profile: EmissionProfile::Lambertian,
             intensity: Intensity::Lumens(1000.0),
             color: Vec3::ONE,
