@@ -72,6 +72,15 @@ fn check_padding_and_coverage(scene: &Scene, settings: &AtlasSettings) -> Atlas 
     atlas
 }
 
+/// The atlas at default settings without the validity rays.
+fn layout_only(scene: &Scene) -> Atlas {
+    let settings = AtlasSettings {
+        validity_rays: 0,
+        ..AtlasSettings::default()
+    };
+    Atlas::build(scene.current(), &settings, None).unwrap()
+}
+
 #[test]
 fn demo_scenes_satisfy_atlas_invariants() {
     let s = AtlasSettings {
@@ -128,15 +137,7 @@ fn thin_and_degenerate_triangles_get_conservative_texels() {
         vec![m],
     );
     let scene = b.finish();
-    let atlas = Atlas::build(
-        scene.current(),
-        &AtlasSettings {
-            validity_rays: 0,
-            ..AtlasSettings::default()
-        },
-        None,
-    )
-    .unwrap();
+    let atlas = layout_only(&scene);
     let owners: Vec<_> = atlas
         .pages
         .iter()
@@ -158,15 +159,7 @@ fn asset_lightmap_uvs_are_used() {
     let path =
         std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/cornell_point.glb");
     let scene = gltf_import::load_path(&path).unwrap().scene;
-    let atlas = Atlas::build(
-        scene.current(),
-        &AtlasSettings {
-            validity_rays: 0,
-            ..AtlasSettings::default()
-        },
-        None,
-    )
-    .unwrap();
+    let atlas = layout_only(&scene);
     assert_eq!(atlas.charts.len(), scene.current().objects.len());
     assert!(atlas.charts.iter().all(|c| c.from_asset_uvs));
 }

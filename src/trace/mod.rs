@@ -154,6 +154,18 @@ pub struct Instance {
     pub object_from_world: Affine3A,
 }
 
+impl Instance {
+    /// The ray's origin and direction in this instance's object space. The direction is
+    /// not renormalized, so ray parameters `t` stay comparable across instances.
+    fn to_object_space(&self, ray: &Ray) -> (Vec3A, Vec3A) {
+        (
+            self.object_from_world.transform_point3a(ray.origin.into()),
+            self.object_from_world
+                .transform_vector3a(ray.direction.into()),
+        )
+    }
+}
+
 /// The two-level hierarchy of one scene state.
 pub struct SceneBvh {
     pub meshes: HashMap<MeshId, Arc<MeshBvh>>,
@@ -224,10 +236,7 @@ impl SceneBvh {
         self.tlas.ray_traverse(world, &mut stack_hit, |r, leaf| {
             let inst = &self.instances[leaf];
             let blas = &self.meshes[&inst.mesh];
-            let o = inst.object_from_world.transform_point3a(ray.origin.into());
-            let d = inst
-                .object_from_world
-                .transform_vector3a(ray.direction.into());
+            let (o, d) = inst.to_object_space(ray);
             let local = BvhRay::new(o, d, 0.0, r.tmax);
             let mut h = RayHit::none();
             let mut uv = (0.0, 0.0);
@@ -263,10 +272,7 @@ impl SceneBvh {
         let miss = self.tlas.ray_traverse_miss(world, |_, leaf| {
             let inst = &self.instances[leaf];
             let blas = &self.meshes[&inst.mesh];
-            let o = inst.object_from_world.transform_point3a(ray.origin.into());
-            let d = inst
-                .object_from_world
-                .transform_vector3a(ray.direction.into());
+            let (o, d) = inst.to_object_space(ray);
             let local = BvhRay::new(o, d, 0.0, ray.t_max);
             let blas_miss = blas.bvh.ray_traverse_miss(local, |_, p| {
                 intersect_triangle(o, d, &blas.triangles[p], 0.0, ray.t_max)
