@@ -193,6 +193,17 @@ fn out_of_range_index_is_an_error() {
     assert!(e.to_string().contains("index 7 is out of range"), "{e}");
 }
 
+/// gltf-json's validator indexes the accessor list with the POSITION reference unchecked;
+/// kiln checks references first (found by `corrupted_glb_never_panics`).
+#[test]
+fn dangling_accessor_reference_is_an_error() {
+    let mut doc = triangle_doc(4, 3, 48);
+    doc["meshes"][0]["primitives"][0]["attributes"]["POSITION"] = json!(5);
+    let text = serde_json::to_vec(&doc).unwrap();
+    let e = load_slice(&text, None).err().unwrap();
+    assert!(e.to_string().contains("accessor 5"), "{e}");
+}
+
 #[test]
 fn non_triangle_primitive_is_a_warning() {
     let s = load_slice(&glb(triangle_doc(1, 3, 48), &triangle_bin([0, 1, 2])), None).unwrap();
@@ -341,4 +352,130 @@ fn scene_export_cli_writes_a_loadable_file() {
         demo::cornell().current().triangle_count()
     );
     std::fs::remove_file(out).ok();
+}
+
+/// Loads `bytes` and reports whether anything panicked on the way, including panics the
+/// importer's own backstop catches (those would still be bugs to fix).
+fn loads_without_panicking(bytes: &[u8]) -> bool {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    static PANICS: AtomicUsize = AtomicUsize::new(0);
+    static HOOK: std::sync::Once = std::sync::Once::new();
+    HOOK.call_once(|| {
+        let previous = std::panic::take_hook();
+        std::panic::set_hook(Box::new(move |info| {
+            PANICS.fetch_add(1, Ordering::SeqCst);
+            previous(info);
+        }));
+    });
+    let before = PANICS.load(Ordering::SeqCst);
+    let outcome = std::panic::catch_unwind(|| {
+        load_slice(bytes, None).map(|s| s.scene.current().triangle_count())
+    });
+    outcome.is_ok() && PANICS.load(Ordering::SeqCst) == before
+}
+
+/// Corrupting bytes of a real GLB anywhere gives an error or a scene, never a panic.
+#[test]
+fn corrupted_glb_never_panics() {
+    use proptest::prelude::*;
+    let original = std::fs::read(data("cornell_point.glb")).unwrap();
+    let mut runner = proptest::test_runner::TestRunner::new(proptest::test_runner::Config {
+        cases: fuzz_cases(300),
+        ..Default::default()
+    });
+    let strategy = prop::collection::vec((0..original.len(), any::<u8>()), 1..8);
+    runner
+        .run(&strategy, |edits| {
+            let mut bytes = original.clone();
+            for (i, b) in edits {
+                bytes[i] = b;
+            }
+            prop_assert!(loads_without_panicking(&bytes), "panicked");
+            Ok(())
+        })
+        .unwrap();
+}
+
+/// Cases for the mutation tests: `KILN_FUZZ_CASES` overrides the default for long local runs.
+fn fuzz_cases(default: u32) -> u32 {
+    std::env::var("KILN_FUZZ_CASES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
+}
+
+/// Replacing numbers in a real file's JSON (indices, counts, offsets, strides) gives an
+/// error or a scene, never a panic: this reaches the accessor and reader code that byte
+/// corruption mostly stops short of.
+#[test]
+fn corrupted_json_numbers_never_panic() {
+    use proptest::prelude::*;
+    let original = std::fs::read(data("room_spots.glb")).unwrap();
+    let glb_in = gltf::binary::Glb::from_slice(&original).unwrap();
+    let doc: Value = serde_json::from_slice(&glb_in.json).unwrap();
+    let bin = glb_in.bin.unwrap().into_owned();
+    fn numbers(v: &Value, path: &mut Vec<String>, out: &mut Vec<Vec<String>>) {
+        match v {
+            Value::Number(_) => out.push(path.clone()),
+            Value::Array(a) => a.iter().enumerate().for_each(|(i, x)| {
+                path.push(i.to_string());
+                numbers(x, path, out);
+                path.pop();
+            }),
+            Value::Object(o) => o.iter().for_each(|(k, x)| {
+                path.push(k.clone());
+                numbers(x, path, out);
+                path.pop();
+            }),
+            _ => {}
+        }
+    }
+    let mut paths = Vec::new();
+    numbers(&doc, &mut Vec::new(), &mut paths);
+    let mut runner = proptest::test_runner::TestRunner::new(proptest::test_runner::Config {
+        cases: fuzz_cases(200),
+        ..Default::default()
+    });
+    let values = prop_oneof![
+        0i64..64,
+        Just(-1i64),
+        Just(u32::MAX as i64),
+        Just(i64::MAX),
+        0i64..200_000
+    ];
+    runner
+        .run(
+            &prop::collection::vec((0..paths.len(), values), 1..4),
+            |edits| {
+                let mut d = doc.clone();
+                for (p, v) in edits {
+                    let mut slot = &mut d;
+                    for key in &paths[p] {
+                        slot = match slot {
+                            Value::Array(a) => &mut a[key.parse::<usize>().unwrap()],
+                            Value::Object(o) => o.get_mut(key).unwrap(),
+                            _ => unreachable!(),
+                        };
+                    }
+                    *slot = json!(v);
+                }
+                let mut bytes = Vec::new();
+                let json = serde_json::to_vec(&d).unwrap();
+                let glb = gltf::binary::Glb {
+                    header: gltf::binary::Header {
+                        magic: *b"glTF",
+                        version: 2,
+                        length: 0,
+                    },
+                    json: json.into(),
+                    bin: Some(bin.clone().into()),
+                };
+                if glb.to_writer(&mut bytes).is_err() {
+                    return Ok(());
+                }
+                prop_assert!(loads_without_panicking(&bytes), "panicked");
+                Ok(())
+            },
+        )
+        .unwrap();
 }

@@ -249,3 +249,51 @@ fn eulumdat_errors_name_the_line() {
     let sym = eulumdat(9, &[1.0, 1.0, 1.0]);
     assert_eq!(PhotometricTable::parse_eulumdat(&sym).unwrap_err().line, 3);
 }
+
+/// Any mutation of a valid file parses or fails with an error; never a panic.
+#[test]
+fn mutated_files_never_panic() {
+    use proptest::prelude::*;
+    let mut runner = proptest::test_runner::TestRunner::new(proptest::test_runner::Config {
+        cases: fuzz_cases(500),
+        ..Default::default()
+    });
+    let base = QUADRANT_1995.as_bytes().to_vec();
+    let ldt = eulumdat(4, &[100.0, 50.0, 0.0, 100.0, 50.0, 0.0]).into_bytes();
+    let strategy = (
+        prop::collection::vec((0..base.len(), 0u8..128), 1..6),
+        prop::collection::vec((0..ldt.len(), 0u8..128), 1..6),
+    );
+    runner
+        .run(&strategy, |(a, b)| {
+            let mut x = base.clone();
+            for (i, c) in a {
+                x[i] = c;
+            }
+            let mut y = ldt.clone();
+            for (i, c) in b {
+                y[i] = c;
+            }
+            let r = std::panic::catch_unwind(|| {
+                let t = PhotometricTable::parse_ies(&String::from_utf8_lossy(&x));
+                if let Ok(t) = &t {
+                    assert!(t.luminous_flux().is_finite());
+                }
+                let u = PhotometricTable::parse_eulumdat(&String::from_utf8_lossy(&y));
+                if let Ok(u) = &u {
+                    assert!(u.luminous_flux().is_finite());
+                }
+            });
+            prop_assert!(r.is_ok());
+            Ok(())
+        })
+        .unwrap();
+}
+
+/// Cases for the mutation tests: `KILN_FUZZ_CASES` overrides the default for long local runs.
+fn fuzz_cases(default: u32) -> u32 {
+    std::env::var("KILN_FUZZ_CASES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
+}

@@ -19,6 +19,7 @@ use super::light::{Aperture, EmissionProfile, Intensity, Light};
 use super::photometry::PhotometricTable;
 use super::{LightId, Material, MaterialId, Mesh, MeshId, Object, ObjectId, Scene, SceneState};
 use glam::{Affine3A, Mat4, Vec2, Vec3};
+use gltf::accessor::{DataType, Dimensions};
 use gltf::mesh::Mode;
 use serde::Deserialize;
 use std::collections::BTreeMap;
@@ -73,8 +74,14 @@ pub fn load_slice(bytes: &[u8], base: Option<&Path>) -> Result<Imported, ImportE
     // The gltf crate refuses files that *require* extensions it does not know; EXT_lights_ies
     // is read here from the raw JSON, so take it off the required list before validation.
     root.extensions_required.retain(|e| e != "EXT_lights_ies");
-    let document = gltf::Document::from_json(root)
-        .map_err(|e| ImportError::Gltf(format!("validation: {e:?}")))?;
+    check_primitive_accessors(&root)?;
+    // gltf-json's validation indexes some arrays unchecked; a malformed file must be an
+    // error, not a crash, so a panic inside it is caught and reported as invalid content.
+    let validated = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        gltf::Document::from_json(root)
+    }))
+    .map_err(|_| ImportError::Gltf("validation failed on malformed content".into()))?;
+    let document = validated.map_err(|e| ImportError::Gltf(format!("validation: {e:?}")))?;
     check_uris(&document)?;
     let buffers = gltf::import_buffers(&document, base, blob).map_err(gerr)?;
     let images = gltf::import_images(&document, base, &buffers).unwrap_or_else(|_| Vec::new());
@@ -96,12 +103,37 @@ pub fn load_slice(bytes: &[u8], base: Option<&Path>) -> Result<Imported, ImportE
             .warnings
             .push("images could not be decoded: texture averages are ignored".into());
     }
-    importer.run()?;
+    // Backstop: content checks run before every read, but a panic in the gltf crate on a
+    // case they miss must still become an error for the caller, not a crash.
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| importer.run()))
+        .map_err(|_| ImportError::Gltf("the glTF reader failed on malformed content".into()))??;
     let warnings = importer.warnings;
     Ok(Imported {
         scene: Scene::from_state(importer.state),
         warnings,
     })
+}
+
+/// Primitive attribute and index accessors must exist (gltf-json's validator would index
+/// past the accessor list for a bad POSITION reference).
+fn check_primitive_accessors(root: &gltf::json::Root) -> Result<(), ImportError> {
+    let n = root.accessors.len();
+    for (mi, mesh) in root.meshes.iter().enumerate() {
+        for (pi, prim) in mesh.primitives.iter().enumerate() {
+            let bad = prim
+                .attributes
+                .values()
+                .map(|a| a.value())
+                .chain(prim.indices.map(|i| i.value()))
+                .find(|&i| i >= n);
+            if let Some(i) = bad {
+                return Err(ImportError::Gltf(format!(
+                    "mesh {mi} primitive {pi} refers to accessor {i}, but the file has {n}"
+                )));
+            }
+        }
+    }
+    Ok(())
 }
 
 /// External URIs must stay beside the file: no absolute paths, no `..`.
@@ -309,6 +341,13 @@ impl Importer<'_> {
                 continue;
             };
             self.check_accessor(&pos_acc, &what)?;
+            check_layout(
+                &pos_acc,
+                "POSITION",
+                &[DataType::F32],
+                Dimensions::Vec3,
+                &what,
+            )?;
             if pos_acc.count() > MAX_PRIMITIVE_VERTICES {
                 return Err(ImportError::Content(format!(
                     "{what}: {} vertices exceed the limit of {MAX_PRIMITIVE_VERTICES}",
@@ -318,6 +357,18 @@ impl Importer<'_> {
             for sem in [gltf::Semantic::Normals, gltf::Semantic::TexCoords(1)] {
                 if let Some(acc) = prim.get(&sem) {
                     self.check_accessor(&acc, &what)?;
+                    match sem {
+                        gltf::Semantic::Normals => {
+                            check_layout(&acc, "NORMAL", &[DataType::F32], Dimensions::Vec3, &what)?
+                        }
+                        _ => check_layout(
+                            &acc,
+                            "TEXCOORD_1",
+                            &[DataType::F32, DataType::U8, DataType::U16],
+                            Dimensions::Vec2,
+                            &what,
+                        )?,
+                    }
                     if acc.count() != pos_acc.count() {
                         return Err(ImportError::Content(format!(
                             "{what}: {sem:?} has {} entries for {} vertices",
@@ -329,6 +380,13 @@ impl Importer<'_> {
             }
             if let Some(acc) = prim.indices() {
                 self.check_accessor(&acc, &what)?;
+                check_layout(
+                    &acc,
+                    "indices",
+                    &[DataType::U8, DataType::U16, DataType::U32],
+                    Dimensions::Scalar,
+                    &what,
+                )?;
             }
             let buffers = self.buffers;
             let reader = prim.reader(|b| buffers.get(b.index()).map(|d| &d.0[..]));
@@ -434,18 +492,28 @@ impl Importer<'_> {
             .buffers
             .get(view.buffer().index())
             .map_or(0, |d| d.0.len());
-        if view.offset() + view.length() > data_len {
+        // Sizes come from the file: add them up without overflow (saturating = "too big").
+        let view_end = view.offset().saturating_add(view.length());
+        if view_end > data_len {
             return Err(ImportError::Content(format!(
-                "{what}: buffer view {} ends at byte {} but buffer {} holds {data_len} bytes (missing or truncated buffer)",
+                "{what}: buffer view {} ends at byte {view_end} but buffer {} holds {data_len} bytes (missing or truncated buffer)",
                 view.index(),
-                view.offset() + view.length(),
                 view.buffer().index()
             )));
         }
         if acc.count() > 0 {
             let elem = acc.size();
             let stride = view.stride().unwrap_or(elem);
-            let end = acc.offset() + stride * (acc.count() - 1) + elem;
+            if stride < elem {
+                return Err(ImportError::Content(format!(
+                    "{what}: accessor {} has elements of {elem} bytes but a stride of {stride}",
+                    acc.index()
+                )));
+            }
+            let end = stride
+                .saturating_mul(acc.count() - 1)
+                .saturating_add(acc.offset())
+                .saturating_add(elem);
             if end > view.length() {
                 return Err(ImportError::Content(format!(
                     "{what}: accessor {} needs {end} bytes but its buffer view has {}",
@@ -758,6 +826,25 @@ impl Importer<'_> {
         }
         self.add_light(light);
     }
+}
+
+/// The component types and shape an attribute must have before the reader reinterprets it.
+fn check_layout(
+    acc: &gltf::Accessor,
+    name: &str,
+    types: &[DataType],
+    dims: Dimensions,
+    what: &str,
+) -> Result<(), ImportError> {
+    if !types.contains(&acc.data_type()) || acc.dimensions() != dims {
+        return Err(ImportError::Content(format!(
+            "{what}: {name} accessor {} is {:?} {:?}, expected {dims:?} of {types:?}",
+            acc.index(),
+            acc.dimensions(),
+            acc.data_type()
+        )));
+    }
+    Ok(())
 }
 
 fn primitive_is_triangles(p: &gltf::Primitive) -> bool {

@@ -414,6 +414,17 @@ impl PhotometricTable {
         if candela.len() != vertical_angles.len() * horizontal_angles.len() {
             return Err("candela count differs from vertical × horizontal angle count".into());
         }
+        if vertical_angles.is_empty() || horizontal_angles.is_empty() {
+            return Err("angle lists must not be empty".into());
+        }
+        let ascending =
+            |a: &[f64]| a.iter().all(|x| x.is_finite()) && a.windows(2).all(|w| w[0] < w[1]);
+        if !ascending(&vertical_angles) || !ascending(&horizontal_angles) {
+            return Err("angles must be finite and strictly ascending".into());
+        }
+        if candela.iter().any(|c| !c.is_finite() || *c < 0.0) {
+            return Err("candela values must be finite and non-negative".into());
+        }
         let (v0, v1) = (vertical_angles[0], *vertical_angles.last().unwrap());
         let (h0, h1) = (horizontal_angles[0], *horizontal_angles.last().unwrap());
         match photometric_type {
@@ -448,19 +459,8 @@ impl PhotometricTable {
 
     /// Re-checks a table that arrived from outside (e.g. deserialized in an edit).
     pub fn validate(&self) -> Result<(), String> {
-        let ascending =
-            |a: &[f64]| a.windows(2).all(|w| w[0] < w[1]) && a.iter().all(|x| x.is_finite());
-        if self.vertical_angles.is_empty() || self.horizontal_angles.is_empty() {
-            return Err("angle lists must not be empty".into());
-        }
         if self.vertical_angles.len() > MAX_ANGLES || self.horizontal_angles.len() > MAX_ANGLES {
             return Err(format!("at most {MAX_ANGLES} angles per axis"));
-        }
-        if !ascending(&self.vertical_angles) || !ascending(&self.horizontal_angles) {
-            return Err("angles must be finite and strictly ascending".into());
-        }
-        if self.candela.iter().any(|c| !c.is_finite() || *c < 0.0) {
-            return Err("candela values must be finite and non-negative".into());
         }
         let rebuilt = PhotometricTable::new(
             self.photometric_type,
