@@ -5,6 +5,7 @@ use clap::{Parser, Subcommand};
 use kiln::atlas::{Atlas, AtlasSettings};
 use kiln::scene::photometry::PhotometricTable;
 use kiln::scene::{demo, gltf_export, gltf_import, Aperture, Scene, LUMINANCE_WEIGHTS};
+use kiln::trace::gpu_layout::GpuSceneLayout;
 use kiln::trace::SceneBvh;
 use serde_json::json;
 use std::path::{Path, PathBuf};
@@ -128,7 +129,7 @@ fn run(cli: Cli) -> Result<()> {
             command: SceneCommand::Export { demo: d, size, out },
         } => {
             let scene = demo::build(&d, size).map_err(anyhow::Error::msg)?;
-            let bytes = gltf_export::to_glb(scene.current(), None).map_err(anyhow::Error::msg)?;
+            let bytes = gltf_export::to_glb(scene.current()).map_err(anyhow::Error::msg)?;
             std::fs::write(&out, bytes).with_context(|| format!("writing {}", out.display()))?;
             eprintln!(
                 "wrote {} ({} triangles, {} lights)",
@@ -249,7 +250,14 @@ fn inspect_scene(
         "objects": objects,
         "lights": lights,
         "emissive_surfaces": emissive,
+        "bvh": {
+            "instances": bvh.instances.len(),
+            "meshes": bvh.meshes.len(),
+            "instanced_triangles": bvh.instanced_triangle_count(),
+            "gpu_layout_bytes": GpuSceneLayout::from_scene(&bvh).byte_size(),
+        },
         "atlas": atlas.stats,
+        "atlas_pages": atlas.pages.iter().map(|p| [p.width, p.height]).collect::<Vec<_>>(),
         "atlas_settings": settings,
         "warnings": warnings,
     });
@@ -290,9 +298,21 @@ fn inspect_scene(
             );
         }
         let s = &atlas.stats;
+        let dims: Vec<String> = atlas
+            .pages
+            .iter()
+            .map(|p| format!("{}×{}", p.width, p.height))
+            .collect();
         println!(
-            "  atlas: {} page(s) of {}², {} texels used ({:.1}% utilization), {} charts, {} seam edges, {} invalid texels, {} conservative texels",
-            s.pages, s.page_size, s.used_texels, s.utilization * 100.0, s.charts, s.seam_edges, s.invalid_texels, s.conservative_texels
+            "  atlas: {} page(s) [{}] at {} texels/m, {} texels used ({:.1}% utilization), {} charts, {} seam edges, {} invalid texels, {} conservative texels",
+            s.pages, dims.join(", "), settings.texels_per_metre, s.used_texels, s.utilization * 100.0, s.charts, s.seam_edges, s.invalid_texels, s.conservative_texels
+        );
+        println!(
+            "  bvh: {} instances of {} meshes, {} instanced triangles, {} bytes in the GPU layout",
+            report["bvh"]["instances"],
+            report["bvh"]["meshes"],
+            report["bvh"]["instanced_triangles"],
+            report["bvh"]["gpu_layout_bytes"]
         );
         for w in warnings {
             println!("  warning: {w}");

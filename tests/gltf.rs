@@ -310,7 +310,7 @@ fn demo_scenes_round_trip_through_glb() {
     for name in ["cornell", "furnace", "warehouse"] {
         let scene = demo::build(name, if name == "warehouse" { Some(2.0) } else { None }).unwrap();
         let a = scene.current();
-        let bytes = gltf_export::to_glb(a, None).unwrap();
+        let bytes = gltf_export::to_glb(a).unwrap();
         let back = load_slice(&bytes, None).unwrap();
         assert!(back.warnings.is_empty(), "{name}: {:?}", back.warnings);
         let b = back.scene.current();

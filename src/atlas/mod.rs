@@ -132,6 +132,7 @@ pub struct PlacedChart {
 #[derive(Clone, Debug, Default, Serialize)]
 pub struct AtlasStats {
     pub pages: u32,
+    /// The largest page side allowed (pages are cropped to their charts below it).
     pub page_size: u32,
     pub used_texels: u64,
     /// Used texels over all page texels.

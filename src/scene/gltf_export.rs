@@ -1,5 +1,5 @@
 //! glTF (GLB) export of a scene state: meshes (one primitive per material slot, TEXCOORD_1
-//! where the mesh has lightmap UVs or the caller supplies them), materials, object nodes,
+//! where the mesh has lightmap UVs), materials, object nodes,
 //! KHR_lights_punctual for point/spot/directional lights, EXT_lights_ies (the table written
 //! back as LM-63-2002) for photometric ones, and `kiln_area_light` node extras for area
 //! lights — the same conventions the importer reads, so a scene round-trips.
@@ -10,13 +10,9 @@
 use super::light::{Aperture, EmissionProfile, Intensity, Light};
 use super::photometry::{PhotometricTable, PhotometricType};
 use super::{MeshId, SceneState};
-use glam::Vec2;
 use serde_json::{json, Value};
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
-
-/// Per-mesh lightmap UVs to write as TEXCOORD_1 instead of the mesh's own (an atlas's output).
-pub type LightmapUvOverride = BTreeMap<MeshId, Vec<Vec2>>;
 
 struct Bin {
     data: Vec<u8>,
@@ -61,10 +57,7 @@ impl Bin {
 }
 
 /// Writes `state` as GLB bytes.
-pub fn to_glb(
-    state: &SceneState,
-    uv_override: Option<&LightmapUvOverride>,
-) -> Result<Vec<u8>, String> {
+pub fn to_glb(state: &SceneState) -> Result<Vec<u8>, String> {
     let mut bin = Bin {
         data: Vec::new(),
         views: Vec::new(),
@@ -118,10 +111,7 @@ pub fn to_glb(
             34962,
             None,
         );
-        let uvs = uv_override
-            .and_then(|o| o.get(id))
-            .or(mesh.lightmap_uvs.as_ref());
-        let uv = uvs.map(|uv| {
+        let uv = mesh.lightmap_uvs.as_ref().map(|uv| {
             let flat: Vec<[f32; 2]> = uv.iter().map(|u| u.to_array()).collect();
             bin.accessor(
                 bytemuck::cast_slice(&flat),

@@ -404,21 +404,6 @@ impl Scene {
         &self.current
     }
 
-    /// The id the next added mesh will get.
-    pub fn next_mesh_id(&self) -> MeshId {
-        MeshId(self.next_ids.mesh)
-    }
-
-    /// Adds a mesh (meshes are not versioned content: they are immutable and only referenced
-    /// by objects, so adding one does not create an epoch).
-    pub fn add_mesh(&mut self, mesh: Mesh) -> MeshId {
-        let id = MeshId(self.next_ids.mesh);
-        self.next_ids.mesh += 1;
-        let state = Arc::make_mut(&mut self.current);
-        Arc::make_mut(&mut state.meshes).insert(id, Arc::new(mesh));
-        id
-    }
-
     /// Validates and applies an edit. On success the scene moves to a new epoch and the
     /// previous state is returned untouched to whoever still holds it; on failure nothing changes.
     pub fn apply(&mut self, edit: &Edit) -> Result<Arc<SceneState>, EditError> {
