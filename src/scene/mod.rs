@@ -95,8 +95,9 @@ impl Mesh {
             .sum()
     }
 
-    /// Builds a mesh, computing flat-ish (area-weighted) vertex normals when none are given.
-    /// Checks that every index is in range.
+    /// Builds a mesh, checking that every index is in range. Without normals the mesh gets
+    /// flat normals, as glTF requires of readers: vertices are split per triangle so each
+    /// corner carries its face's normal.
     pub fn new(
         name: impl Into<String>,
         positions: Vec<Vec3>,
@@ -134,12 +135,15 @@ impl Mesh {
                 ));
             }
         }
-        let normals = match normals {
-            Some(ns) if ns.len() == n && ns.iter().all(|v| v.is_finite()) => ns
-                .into_iter()
-                .map(|v| v.try_normalize().unwrap_or(Vec3::Z))
-                .collect(),
-            _ => area_weighted_normals(&positions, &triangles),
+        let (positions, normals, lightmap_uvs, triangles) = match normals {
+            Some(ns) if ns.len() == n && ns.iter().all(|v| v.is_finite()) => {
+                let ns = ns
+                    .into_iter()
+                    .map(|v| v.try_normalize().unwrap_or(Vec3::Z))
+                    .collect();
+                (positions, ns, lightmap_uvs, triangles)
+            }
+            _ => flat_shaded(&positions, lightmap_uvs.as_deref(), &triangles),
         };
         let slot_count = triangle_slots.iter().copied().max().map_or(1, |m| m + 1);
         Ok(Mesh {
@@ -154,22 +158,30 @@ impl Mesh {
     }
 }
 
-fn area_weighted_normals(positions: &[Vec3], triangles: &[[u32; 3]]) -> Vec<Vec3> {
-    let mut acc = vec![Vec3::ZERO; positions.len()];
+/// Splits vertices per triangle corner and gives each its face normal (zero-area faces get
+/// +Z; they are never hit and get no lightmap area).
+type FlatMesh = (Vec<Vec3>, Vec<Vec3>, Option<Vec<Vec2>>, Vec<[u32; 3]>);
+
+fn flat_shaded(positions: &[Vec3], uvs: Option<&[Vec2]>, triangles: &[[u32; 3]]) -> FlatMesh {
+    let mut p = Vec::with_capacity(triangles.len() * 3);
+    let mut n = Vec::with_capacity(triangles.len() * 3);
+    let mut uv = uvs.map(|_| Vec::with_capacity(triangles.len() * 3));
+    let mut tris = Vec::with_capacity(triangles.len());
     for &[a, b, c] in triangles {
-        let (pa, pb, pc) = (
-            positions[a as usize],
-            positions[b as usize],
-            positions[c as usize],
-        );
-        let n = (pb - pa).cross(pc - pa);
-        for i in [a, b, c] {
-            acc[i as usize] += n;
+        let corners = [a, b, c].map(|i| positions[i as usize]);
+        let face = (corners[1] - corners[0])
+            .cross(corners[2] - corners[0])
+            .try_normalize()
+            .unwrap_or(Vec3::Z);
+        let base = p.len() as u32;
+        p.extend(corners);
+        n.extend([face; 3]);
+        if let (Some(out), Some(src)) = (uv.as_mut(), uvs) {
+            out.extend([a, b, c].map(|i| src[i as usize]));
         }
+        tris.push([base, base + 1, base + 2]);
     }
-    acc.into_iter()
-        .map(|n| n.try_normalize().unwrap_or(Vec3::Z))
-        .collect()
+    (p, n, uv, tris)
 }
 
 /// A diffuse material. Emission makes every surface using it an area light (an emissive mesh).
@@ -413,5 +425,22 @@ impl Scene {
         edit::apply_validated(edit, &mut next, &mut self.next_ids);
         self.current = Arc::new(next);
         Ok(self.current.clone())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A mesh without normals gets flat ones: the corners of a cube's faces are not smoothed.
+    #[test]
+    fn missing_normals_become_flat() {
+        let p = vec![Vec3::ZERO, Vec3::X, Vec3::Y, Vec3::Z];
+        let tris = vec![[0, 2, 1], [0, 1, 3]];
+        let m = Mesh::new("corner", p, None, None, tris, vec![0, 0]).unwrap();
+        assert_eq!(m.positions.len(), 6);
+        assert_eq!(m.normals[0], Vec3::NEG_Z);
+        assert_eq!(m.normals[3], Vec3::NEG_Y);
+        assert_eq!(m.triangle_positions(1), [Vec3::ZERO, Vec3::X, Vec3::Z]);
     }
 }
