@@ -479,3 +479,38 @@ fn corrupted_json_numbers_never_panic() {
         )
         .unwrap();
 }
+
+/// Every GLB in the shared scene folder (when present, as on CI) loads and inspects: new
+/// Blender exports dropped there are covered without a code change.
+#[test]
+fn every_shared_scene_inspects() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/scenes");
+    let Ok(entries) = std::fs::read_dir(&dir) else {
+        eprintln!("../shared/scenes not present: skipped");
+        return;
+    };
+    for entry in entries {
+        let path = entry.unwrap().path();
+        if path.extension().and_then(|e| e.to_str()) != Some("glb") {
+            continue;
+        }
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_kiln"))
+            .args(["inspect", "--json", "--texels-per-metre", "4"])
+            .arg(&path)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}: {}",
+            path.display(),
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert!(v["triangles"].as_u64().unwrap() > 0, "{}", path.display());
+        assert!(
+            v["atlas"]["used_texels"].as_u64().unwrap() > 0,
+            "{}",
+            path.display()
+        );
+    }
+}

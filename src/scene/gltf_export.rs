@@ -296,7 +296,9 @@ fn light_node(
                         light.name
                     ))
                 }
-                Aperture::Directional { .. } => unreachable!(),
+                Aperture::Directional { .. } => {
+                    unreachable!("directional lights are matched above")
+                }
             };
             if !matches!(
                 (aperture, profile),
@@ -316,7 +318,12 @@ fn light_node(
             match light.intensity {
                 Intensity::Lumens(lm) => area["lumens"] = json!(lm),
                 Intensity::Candela(cd) => area["candela"] = json!(cd),
-                Intensity::Lux(_) => unreachable!("validated"),
+                Intensity::Lux(_) => {
+                    return Err(format!(
+                        "light '{}': an area light's intensity must be lumens or candela, not lux",
+                        light.name
+                    ))
+                }
             }
             area["color"] = json!(color);
             node["extras"] = json!({"kiln_area_light": area});
