@@ -48,6 +48,9 @@ enum Command {
         /// Empty texels around every chart.
         #[arg(long, default_value_t = AtlasSettings::default().padding)]
         padding: u32,
+        /// Most texels the atlas may allocate over all pages.
+        #[arg(long, default_value_t = AtlasSettings::default().max_texels)]
+        max_texels: u64,
     },
     /// Scene utilities.
     Scene {
@@ -90,11 +93,13 @@ fn run(cli: Cli) -> Result<()> {
             texels_per_metre,
             page_size,
             padding,
+            max_texels,
         } => {
             let settings = AtlasSettings {
                 texels_per_metre,
                 page_size,
                 padding,
+                max_texels,
                 ..AtlasSettings::default()
             };
             match (file, demo_name) {

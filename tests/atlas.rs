@@ -233,6 +233,13 @@ fn bad_settings_are_rejected_with_the_setting_named() {
         ),
         (
             AtlasSettings {
+                max_texels: 1000,
+                ..AtlasSettings::default()
+            },
+            "would need",
+        ),
+        (
+            AtlasSettings {
                 padding: 500,
                 ..AtlasSettings::default()
             },

@@ -40,6 +40,10 @@ pub struct AtlasSettings {
     pub validity_rays: u32,
     /// Fraction of back-face hits above which a texel is invalid (default 0.3).
     pub backface_threshold: f32,
+    /// Most texels (over all pages) an atlas may allocate (default 64 M, about 2.8 GB of
+    /// texel records): beyond it the build fails with the count it would need instead of
+    /// exhausting memory.
+    pub max_texels: u64,
 }
 
 impl Default for AtlasSettings {
@@ -51,6 +55,7 @@ impl Default for AtlasSettings {
             chart_max_angle_deg: 50.0,
             validity_rays: 16,
             backface_threshold: 0.3,
+            max_texels: 64 << 20,
         }
     }
 }
@@ -193,6 +198,13 @@ impl Atlas {
             let e = &mut extents[p.page as usize];
             e[0] = e[0].max(p.origin[0] + c.size[0]);
             e[1] = e[1].max(p.origin[1] + c.size[1]);
+        }
+        let needed: u64 = extents.iter().map(|e| e[0] as u64 * e[1] as u64).sum();
+        if needed > settings.max_texels {
+            return Err(format!(
+                "the atlas would need {needed} texels in {page_count} pages, more than the limit of {}; lower texels_per_metre (now {}) or raise max_texels",
+                settings.max_texels, settings.texels_per_metre
+            ));
         }
         let mut pages: Vec<AtlasPage> = extents
             .iter()
