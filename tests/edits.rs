@@ -2,6 +2,7 @@
 //! a new epoch that shares every part the edit did not touch.
 
 use kiln::scene::{demo, Edit, EditError, LightChange, LightId, MaterialId, ObjectId, Transform};
+use serde_json::json;
 use std::sync::Arc;
 
 fn reject(scene: &mut kiln::scene::Scene, json: &str) -> EditError {
@@ -174,4 +175,71 @@ fn added_meshes_objects_and_lights_get_fresh_ids() {
     let s = scene.apply(&serde_json::from_str(light).unwrap()).unwrap();
     assert_eq!(s.lights.len(), 2);
     assert!(s.lights.contains_key(&LightId(1)));
+}
+
+/// Long random edit sessions: every edit is either applied (a new epoch) or rejected with
+/// the state untouched, never a panic; ids that edits refer to may or may not exist.
+#[test]
+fn random_edit_sessions_keep_the_state_consistent() {
+    use proptest::prelude::*;
+    let float = prop_oneof![
+        -3.0f64..3.0,
+        Just(f64::MAX),
+        Just(-1e300),
+        Just(0.0),
+        1e-6f64..1e-3
+    ];
+    let id = 0u32..12;
+    let edit = (0u8..9, id.clone(), id, prop::collection::vec(float, 16)).prop_map(|(kind, a, b, f)| {
+        let v3 = |i: usize| json!([f[i], f[i + 1], f[i + 2]]);
+        let t = json!({"translation": v3(0), "rotation": [0, 0, 0, 1], "scale": [1.0 + f[3].abs(), 1, 1]});
+        match kind {
+            0 => json!({"edit": "move_object", "object": a, "transform": t}),
+            1 => json!({"edit": "remove_object", "object": a}),
+            2 => json!({"edit": "change_material", "material": a, "change": {"albedo": [f[4].abs().min(1.0), 0.5, f[5]]}}),
+            3 => json!({"edit": "modify_light", "light": a, "change": {"intensity": {"lumens": f[6]}, "color": v3(7)}}),
+            4 => json!({"edit": "modify_light", "light": a, "change": {"aperture": {"shape": "disk", "radius": f[10]}, "position": v3(11)}}),
+            5 => json!({"edit": "remove_light", "light": a}),
+            6 => json!({"edit": "add_object", "name": "x", "mesh": a, "transform": t, "materials": [b]}),
+            7 => json!({"edit": "set_object_material", "object": a, "slot": b % 3, "material": b}),
+            _ => json!({"edit": "add_light", "light": {"name": "p", "position": v3(12), "rotation": [0, 0, 0, 1], "aperture": {"shape": "point"}, "profile": {"kind": "spot", "inner_cone": f[13].abs(), "outer_cone": f[14].abs()}, "intensity": {"candela": f[15]}, "color": [1, 1, 1]}}),
+        }
+    });
+    let mut runner = proptest::test_runner::TestRunner::new(proptest::test_runner::Config {
+        cases: 64,
+        ..Default::default()
+    });
+    runner
+        .run(&prop::collection::vec(edit, 1..200), |edits| {
+            let mut scene = demo::cornell();
+            for e in edits {
+                let Ok(edit) = serde_json::from_value::<Edit>(e) else {
+                    continue;
+                };
+                let before = scene.current().clone();
+                match scene.apply(&edit) {
+                    Ok(after) => prop_assert_eq!(after.epoch.0, before.epoch.0 + 1),
+                    Err(err) => {
+                        prop_assert!(Arc::ptr_eq(&before, scene.current()));
+                        prop_assert!(!err.field.is_empty());
+                    }
+                }
+                let s = scene.current();
+                // Every object refers to a mesh and materials that exist, every light is finite.
+                for o in s.objects.values() {
+                    prop_assert!(s.meshes.contains_key(&o.mesh));
+                    prop_assert!(o.materials.iter().all(|m| s.materials.contains_key(m)));
+                    prop_assert!(o.transform.is_finite());
+                }
+                for l in s.lights.values() {
+                    prop_assert!(
+                        l.position.is_finite()
+                            && l.intensity.value().is_finite()
+                            && l.luminous_flux().is_none_or(f64::is_finite)
+                    );
+                }
+            }
+            Ok(())
+        })
+        .unwrap();
 }
