@@ -5,14 +5,18 @@
 //!   chart, its square sized so that the mean density matches the setting.
 //! - Otherwise triangles are grown into charts ([`chart`]): connected across shared edges,
 //!   normals within [`AtlasSettings::chart_max_angle_deg`] of the chart's, no fold-over in the
-//!   projection, extent bounded by the page. Charts are projected to their mean plane at the
-//!   texel density.
-//! - Charts are packed into pages with a skyline packer ([`pack`]), `padding` texels apart.
+//!   projection, extent bounded by the page. A chart is projected onto the plane normal to
+//!   its seed triangle at the texel density (density varies by at most 1/cos of the angle
+//!   limit).
+//! - Charts are packed into pages with a skyline packer ([`pack`]), `padding` texels apart;
+//!   pages are cropped to the charts they hold.
 //! - Texels are assigned by rasterization ([`raster`]): a texel whose centre lies in a
 //!   triangle belongs to it; texels that a triangle only partly covers go to it when no
-//!   triangle claims them (conservative rasterization: thin triangles still get texels).
-//! - Validity: a texel whose sample sees mostly back faces nearby lies inside geometry or
-//!   behind a surface and is marked invalid, as production bakers do.
+//!   triangle claims them (conservative rasterization: thin triangles still get texels); a
+//!   triangle left with none takes one from a neighbour that has several.
+//! - Validity: a texel whose hemisphere rays meet back faces more often than
+//!   [`AtlasSettings::backface_threshold`] lies inside geometry or behind a surface and is
+//!   marked invalid, as production bakers do.
 
 pub mod chart;
 pub mod pack;
