@@ -1,6 +1,8 @@
 //! glTF import on Blender-exported files (copied into tests/data) and on broken files
 //! written with gltf-json; export round trips; `kiln inspect --json` on real files.
 
+mod common;
+
 use kiln::scene::gltf_import::{load_path, load_slice, ImportError};
 use kiln::scene::{demo, gltf_export, Aperture, EmissionProfile, Intensity};
 use serde_json::{json, Value};
@@ -379,10 +381,7 @@ fn loads_without_panicking(bytes: &[u8]) -> bool {
 fn corrupted_glb_never_panics() {
     use proptest::prelude::*;
     let original = std::fs::read(data("cornell_point.glb")).unwrap();
-    let mut runner = proptest::test_runner::TestRunner::new(proptest::test_runner::Config {
-        cases: fuzz_cases(300),
-        ..Default::default()
-    });
+    let mut runner = common::mutation_runner(300);
     let strategy = prop::collection::vec((0..original.len(), any::<u8>()), 1..8);
     runner
         .run(&strategy, |edits| {
@@ -394,14 +393,6 @@ fn corrupted_glb_never_panics() {
             Ok(())
         })
         .unwrap();
-}
-
-/// Cases for the mutation tests: `KILN_FUZZ_CASES` overrides the default for long local runs.
-fn fuzz_cases(default: u32) -> u32 {
-    std::env::var("KILN_FUZZ_CASES")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(default)
 }
 
 /// Replacing numbers in a real file's JSON (indices, counts, offsets, strides) gives an
@@ -432,10 +423,7 @@ fn corrupted_json_numbers_never_panic() {
     }
     let mut paths = Vec::new();
     numbers(&doc, &mut Vec::new(), &mut paths);
-    let mut runner = proptest::test_runner::TestRunner::new(proptest::test_runner::Config {
-        cases: fuzz_cases(200),
-        ..Default::default()
-    });
+    let mut runner = common::mutation_runner(200);
     let values = prop_oneof![
         0i64..64,
         Just(-1i64),

@@ -1,6 +1,8 @@
 //! IES LM-63 parsing and flux integration, on small files written here and, when the shared
 //! folder is present, on real manufacturer files against their reference lumens.
 
+mod common;
+
 use kiln::scene::photometry::{PhotometricTable, PhotometricType};
 use std::path::Path;
 
@@ -254,10 +256,7 @@ fn eulumdat_errors_name_the_line() {
 #[test]
 fn mutated_files_never_panic() {
     use proptest::prelude::*;
-    let mut runner = proptest::test_runner::TestRunner::new(proptest::test_runner::Config {
-        cases: fuzz_cases(500),
-        ..Default::default()
-    });
+    let mut runner = common::mutation_runner(500);
     let base = QUADRANT_1995.as_bytes().to_vec();
     let ldt = eulumdat(4, &[100.0, 50.0, 0.0, 100.0, 50.0, 0.0]).into_bytes();
     let strategy = (
@@ -288,12 +287,4 @@ fn mutated_files_never_panic() {
             Ok(())
         })
         .unwrap();
-}
-
-/// Cases for the mutation tests: `KILN_FUZZ_CASES` overrides the default for long local runs.
-fn fuzz_cases(default: u32) -> u32 {
-    std::env::var("KILN_FUZZ_CASES")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(default)
 }
