@@ -254,8 +254,9 @@ impl Atlas {
         }
         if let Some(bvh) = bvh {
             if settings.validity_rays > 0 {
+                let normals = normal_matrices(state);
                 for page in &mut pages {
-                    mark_invalid(page, state, bvh, settings);
+                    mark_invalid(page, state, bvh, settings, &normals);
                 }
             }
         }
@@ -366,7 +367,13 @@ fn hemisphere_directions(n: u32) -> Vec<Vec3> {
 /// Marks texels whose sample sees back faces in more than `backface_threshold` of its
 /// hemisphere rays: the sample is inside a closed object or behind another surface, and
 /// lighting it would bleed dark or light through.
-fn mark_invalid(page: &mut AtlasPage, state: &SceneState, bvh: &SceneBvh, s: &AtlasSettings) {
+fn mark_invalid(
+    page: &mut AtlasPage,
+    state: &SceneState,
+    bvh: &SceneBvh,
+    s: &AtlasSettings,
+    normals: &NormalMatrices,
+) {
     let dirs = hemisphere_directions(s.validity_rays);
     let threshold = (s.backface_threshold * s.validity_rays as f32).floor() as u32;
     page.texels.par_iter_mut().for_each(|slot| {
@@ -375,8 +382,10 @@ fn mark_invalid(page: &mut AtlasPage, state: &SceneState, bvh: &SceneBvh, s: &At
             return;
         };
         let world_p = object.transform.transform_point3(t.position);
-        let normal_m = object.transform.matrix3.inverse().transpose();
-        let n = (normal_m * glam::Vec3A::from(t.normal)).normalize_or_zero();
+        let Some(m) = normals.get(&t.object) else {
+            return;
+        };
+        let n = (*m * glam::Vec3A::from(t.normal)).normalize_or_zero();
         let n = Vec3::from(n);
         if n == Vec3::ZERO {
             t.invalid = true;
@@ -388,7 +397,7 @@ fn mark_invalid(page: &mut AtlasPage, state: &SceneState, bvh: &SceneBvh, s: &At
         for d in &dirs {
             let dir = basis * *d;
             if let Some(hit) = bvh.closest_hit(&Ray::new(origin, dir, f32::INFINITY)) {
-                if hit_is_back_face(state, &hit, dir) {
+                if hit_is_back_face(state, normals, &hit, dir) {
                     back += 1;
                     if back > threshold {
                         break;
@@ -403,7 +412,12 @@ fn mark_invalid(page: &mut AtlasPage, state: &SceneState, bvh: &SceneBvh, s: &At
 /// Whether a ray travelling along `dir` met the back of the surface it hit. The front is the
 /// side the vertex normals point to (not the winding), so inconsistently wound assets still
 /// work.
-pub fn hit_is_back_face(state: &SceneState, hit: &crate::trace::Hit, dir: Vec3) -> bool {
+pub fn hit_is_back_face(
+    state: &SceneState,
+    normals: &NormalMatrices,
+    hit: &crate::trace::Hit,
+    dir: Vec3,
+) -> bool {
     let Some(object) = state.objects.get(&hit.object) else {
         return false;
     };
@@ -415,6 +429,22 @@ pub fn hit_is_back_face(state: &SceneState, hit: &crate::trace::Hit, dir: Vec3) 
     let n_obj = mesh.normals[a as usize] * w
         + mesh.normals[b as usize] * hit.u
         + mesh.normals[c as usize] * hit.v;
-    let n = object.transform.matrix3.inverse().transpose() * glam::Vec3A::from(n_obj);
+    let Some(m) = normals.get(&hit.object) else {
+        return false;
+    };
+    let n = *m * glam::Vec3A::from(n_obj);
     Vec3::from(n).dot(dir) > 0.0
+}
+
+/// Object-to-world normal matrices (inverse transpose of each object's linear part),
+/// computed once per atlas instead of once per texel and ray.
+pub type NormalMatrices = std::collections::HashMap<ObjectId, glam::Mat3A>;
+
+/// The normal matrix of every object in `state`.
+pub fn normal_matrices(state: &SceneState) -> NormalMatrices {
+    state
+        .objects
+        .iter()
+        .map(|(&id, o)| (id, o.transform.matrix3.inverse().transpose()))
+        .collect()
 }
