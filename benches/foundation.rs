@@ -81,25 +81,23 @@ fn main() {
             .filter(|r| bvh.any_hit(&Ray { t_max: 5.0, ..**r }))
             .count();
         let any = n as f64 / t2.elapsed().as_secs_f64();
+        // Size 60 needs ~78 M texels at 8 texels/m (≈ 3.4 GB of texel records).
+        let layout = AtlasSettings {
+            texels_per_metre: 8.0,
+            max_texels: 128 << 20,
+            validity_rays: 0,
+            ..AtlasSettings::default()
+        };
         let t3 = Instant::now();
-        let atlas = Atlas::build(
-            state,
-            &AtlasSettings {
-                texels_per_metre: 8.0,
-                validity_rays: 0,
-                ..AtlasSettings::default()
-            },
-            None,
-        )
-        .expect("atlas");
+        let atlas = Atlas::build(state, &layout, None).expect("atlas");
         let atlas_s = t3.elapsed().as_secs_f64();
         let t4 = Instant::now();
         std::hint::black_box(
             Atlas::build(
                 state,
                 &AtlasSettings {
-                    texels_per_metre: 8.0,
-                    ..AtlasSettings::default()
+                    validity_rays: 16,
+                    ..layout.clone()
                 },
                 Some(&bvh),
             )

@@ -254,7 +254,7 @@ impl Atlas {
         }
         if let Some(bvh) = bvh {
             if settings.validity_rays > 0 {
-                let normals = normal_matrices(state);
+                let normals = NormalMatrices::of(state);
                 for page in &mut pages {
                     mark_invalid(page, state, bvh, settings, &normals);
                 }
@@ -437,14 +437,25 @@ pub fn hit_is_back_face(
 }
 
 /// Object-to-world normal matrices (inverse transpose of each object's linear part),
-/// computed once per atlas instead of once per texel and ray.
-pub type NormalMatrices = std::collections::HashMap<ObjectId, glam::Mat3A>;
+/// computed once per atlas instead of once per texel and ray; indexed by object id.
+pub struct NormalMatrices(Vec<Option<glam::Mat3A>>);
 
-/// The normal matrix of every object in `state`.
-pub fn normal_matrices(state: &SceneState) -> NormalMatrices {
-    state
-        .objects
-        .iter()
-        .map(|(&id, o)| (id, o.transform.matrix3.inverse().transpose()))
-        .collect()
+impl NormalMatrices {
+    /// The normal matrix of every object in `state`.
+    pub fn of(state: &SceneState) -> NormalMatrices {
+        let len = state
+            .objects
+            .keys()
+            .last()
+            .map_or(0, |id| id.0 as usize + 1);
+        let mut m = vec![None; len];
+        for (id, o) in state.objects.iter() {
+            m[id.0 as usize] = Some(o.transform.matrix3.inverse().transpose());
+        }
+        NormalMatrices(m)
+    }
+
+    pub fn get(&self, id: &ObjectId) -> Option<&glam::Mat3A> {
+        self.0.get(id.0 as usize).and_then(Option::as_ref)
+    }
 }
