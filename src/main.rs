@@ -228,6 +228,7 @@ fn inspect_scene(
                 "id": id.0, "name": l.name, "kind": kind,
                 "position": l.position.to_array(), "direction": l.direction().to_array(),
                 "intensity": l.intensity, "color": l.color.to_array(),
+                "aperture_area_m2": l.aperture.area(),
                 "peak_candela": l.peak_candela(),
                 "luminous_flux_lm": flux,
                 // A sun's flux is its illuminance over the disk the scene presents to it.

@@ -85,16 +85,6 @@ impl Mesh {
         ]
     }
 
-    /// Sum of triangle areas in object space.
-    pub fn surface_area(&self) -> f32 {
-        (0..self.triangles.len())
-            .map(|t| {
-                let [a, b, c] = self.triangle_positions(t);
-                0.5 * (b - a).cross(c - a).length()
-            })
-            .sum()
-    }
-
     /// Builds a mesh, checking that every index is in range. Without normals the mesh gets
     /// flat normals, as glTF requires of readers: vertices are split per triangle so each
     /// corner carries its face's normal.
@@ -266,10 +256,6 @@ impl Bounds {
             min: self.min.min(o.min),
             max: self.max.max(o.max),
         }
-    }
-
-    pub fn center(&self) -> Vec3 {
-        0.5 * (self.min + self.max)
     }
 
     pub fn diagonal(&self) -> Vec3 {

@@ -37,16 +37,6 @@ impl Ray {
             t_max,
         }
     }
-
-    /// The segment from `from` to `to`, stopping just short of `to` (for shadow rays towards
-    /// a point on a light, where hitting the light's own surface must not count).
-    pub fn segment(from: Vec3, to: Vec3) -> Ray {
-        Ray {
-            origin: from,
-            direction: to - from,
-            t_max: 1.0 - 1e-4,
-        }
-    }
 }
 
 /// The closest surface a ray meets.
