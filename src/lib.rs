@@ -9,5 +9,6 @@
 //! - [`trace`]: BVHs over meshes and object instances, CPU ray queries, the flat GPU layout.
 
 pub mod atlas;
+pub mod paths;
 pub mod scene;
 pub mod trace;

@@ -614,7 +614,11 @@ pub(super) fn apply_validated(edit: &Edit, state: &mut SceneState, ids: &mut Nex
             let lights = Arc::make_mut(&mut state.lights);
             let slot = lights.get_mut(light).expect("validated");
             let mut l = modified_light(slot, change);
-            l.rotation = l.rotation.normalize();
+            if change.rotation.is_some() {
+                // Only a new rotation is normalized: renormalizing the stored one would
+                // change its bits and make an intensity edit look like a re-aim.
+                l.rotation = l.rotation.normalize();
+            }
             *slot = Arc::new(l);
         }
     }

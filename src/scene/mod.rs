@@ -8,7 +8,7 @@ pub mod demo;
 mod edit;
 pub mod gltf_export;
 pub mod gltf_import;
-mod light;
+pub mod light;
 pub mod photometry;
 
 pub use edit::{Edit, EditError, LightChange, MaterialChange, Transform};

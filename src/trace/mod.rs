@@ -218,42 +218,67 @@ impl SceneBvh {
         }
     }
 
-    /// The closest hit along the ray, if any.
+    /// The closest hit along the ray (`t <= t_max`), if any. Hits at exactly the same `t`
+    /// (coincident faces, shared edges) go to the lowest (object, triangle): the answer
+    /// depends only on the geometry, never on the order the hierarchy visits it, so a path
+    /// traced in one epoch and re-validated in another finds the same surface.
     pub fn closest_hit(&self, ray: &Ray) -> Option<Hit> {
         let mut best: Option<Hit> = None;
-        let world = BvhRay::new(ray.origin.into(), ray.direction.into(), 0.0, ray.t_max);
+        let world = BvhRay::new(
+            ray.origin.into(),
+            ray.direction.into(),
+            0.0,
+            prune_limit(ray.t_max),
+        );
         let mut stack_hit = RayHit::none();
-        self.tlas.ray_traverse(world, &mut stack_hit, |r, leaf| {
-            let inst = &self.instances[leaf];
-            let blas = &self.meshes[&inst.mesh];
-            let (o, d) = inst.to_object_space(ray);
-            let local = BvhRay::new(o, d, 0.0, r.tmax);
-            let mut h = RayHit::none();
-            let mut uv = (0.0, 0.0);
-            blas.bvh.ray_traverse(local, &mut h, |lr, p| {
-                match intersect_triangle(o, d, &blas.triangles[p], 0.0, lr.tmax) {
-                    Some((t, u, v)) if t < lr.tmax => {
-                        uv = (u, v);
-                        t
-                    }
-                    _ => f32::INFINITY,
+        self.tlas.ray_traverse(world, &mut stack_hit, |_, leaf| {
+            let limit = best.map_or(ray.t_max, |b| b.t);
+            if let Some(h) = self.closest_hit_on_instance(leaf, ray, limit) {
+                if best.is_none_or(|b| precedes(&h, &b)) {
+                    best = Some(h);
                 }
-            });
-            if h.t < r.tmax {
-                // `uv` belongs to the last accepted triangle, which is the closest one.
-                best = Some(Hit {
-                    t: h.t,
-                    object: inst.object,
-                    triangle: blas.triangle_ids[h.primitive_id as usize],
-                    u: uv.0,
-                    v: uv.1,
-                });
-                h.t
-            } else {
-                f32::INFINITY
             }
+            best.map_or(f32::INFINITY, |b| prune_limit(b.t))
         });
         best
+    }
+
+    /// The closest hit of the ray on one instance (index into `instances`) with
+    /// `t <= t_limit`, ties to the lowest triangle: the same arithmetic as
+    /// [`SceneBvh::closest_hit`], so a hit found here has exactly the `t` the full query gives.
+    pub fn closest_hit_on_instance(&self, instance: usize, ray: &Ray, t_limit: f32) -> Option<Hit> {
+        let inst = &self.instances[instance];
+        let blas = &self.meshes[&inst.mesh];
+        let (o, d) = inst.to_object_space(ray);
+        let local = BvhRay::new(o, d, 0.0, prune_limit(t_limit));
+        let mut h = RayHit::none();
+        let mut best: Option<(f32, u32, f32, f32)> = None;
+        blas.bvh.ray_traverse(local, &mut h, |_, p| {
+            let limit = best.map_or(t_limit, |b| b.0);
+            if let Some((t, u, v)) = intersect_triangle(o, d, &blas.triangles[p], 0.0, limit) {
+                let id = blas.triangle_ids[p];
+                if best.is_none_or(|b| t < b.0 || (t == b.0 && id < b.1)) {
+                    best = Some((t, id, u, v));
+                }
+            }
+            best.map_or(f32::INFINITY, |b| prune_limit(b.0))
+        });
+        best.map(|(t, triangle, u, v)| Hit {
+            t,
+            object: inst.object,
+            triangle,
+            u,
+            v,
+        })
+    }
+
+    /// World box of one instance.
+    pub fn instance_bounds(&self, instance: usize) -> Aabb {
+        let inst = &self.instances[instance];
+        transform_aabb(
+            &inst.world_from_object,
+            &self.meshes[&inst.mesh].bvh.nodes[0].aabb,
+        )
     }
 
     /// Whether anything blocks the ray before `t_max`.
@@ -284,6 +309,18 @@ impl SceneBvh {
             .map(|i| self.meshes[&i.mesh].triangles.len())
             .sum()
     }
+}
+
+/// Whether hit `a` wins over hit `b`: nearer, or as near on a lower (object, triangle).
+pub fn precedes(a: &Hit, b: &Hit) -> bool {
+    (a.t, a.object, a.triangle) < (b.t, b.object, b.triangle)
+}
+
+/// The node-pruning distance for a best hit at `t`: a little beyond it, so that box tests
+/// rounded up by a few ulps never prune a node holding a hit at exactly `t` (which the
+/// tie rule may prefer). Only pruning uses it; hits are compared exactly.
+fn prune_limit(t: f32) -> f32 {
+    t + t.abs() * 1e-5
 }
 
 /// World-space box of an object-space box under an affine transform (Arvo's method).
