@@ -214,8 +214,7 @@ fn shared_ies_files_emit_their_reference_lumens() {
         let Some(reference) = readme.lines().find(|l| l.contains(&name)).and_then(|l| {
             l.split(|c: char| c == '|' || c.is_whitespace())
                 .filter_map(|w| w.replace(',', "").parse::<f64>().ok())
-                .filter(|&x| x > 10.0)
-                .last()
+                .rfind(|&x| x > 10.0)
         }) else {
             continue;
         };
