@@ -729,3 +729,138 @@ fn random_edit(s: &SceneState, kind: u8, pick: u32, a: f32, b: f32, c: f32) -> O
         },
     })
 }
+
+/// Every light kind sends its analytic flux (paths × energy per path), from its aperture.
+#[test]
+fn every_light_kind_emits_its_analytic_flux_from_its_aperture() {
+    use glam::Vec2;
+    let down = Quat::from_rotation_x(-std::f32::consts::FRAC_PI_2);
+    let at = Vec3::new(0.0, 1.5, 0.0);
+    let light = |aperture, profile, intensity| Light {
+        name: "l".into(),
+        position: at,
+        rotation: down,
+        aperture,
+        profile,
+        intensity,
+        color: Vec3::new(1.0, 0.8, 0.6),
+    };
+    let lights = [
+        light(
+            Aperture::Point,
+            EmissionProfile::Isotropic,
+            Intensity::Candela(100.0),
+        ),
+        light(
+            Aperture::Sphere { radius: 0.2 },
+            EmissionProfile::Isotropic,
+            Intensity::Lumens(2000.0),
+        ),
+        light(
+            Aperture::Rectangle {
+                width: 0.6,
+                height: 0.2,
+            },
+            EmissionProfile::Lambertian,
+            Intensity::Lumens(1500.0),
+        ),
+        light(
+            Aperture::Disk { radius: 0.3 },
+            EmissionProfile::Spot {
+                inner_cone: 0.2,
+                outer_cone: 0.5,
+            },
+            Intensity::Candela(700.0),
+        ),
+        light(
+            Aperture::Polygon {
+                vertices: vec![
+                    Vec2::new(0.0, 0.0),
+                    Vec2::new(0.4, 0.0),
+                    Vec2::new(0.4, 0.2),
+                    Vec2::new(0.2, 0.2),
+                    Vec2::new(0.2, 0.4),
+                    Vec2::new(0.0, 0.4),
+                ],
+            },
+            EmissionProfile::Lambertian,
+            Intensity::Lumens(900.0),
+        ),
+        light(
+            Aperture::Directional {
+                angular_radius: 0.01,
+            },
+            EmissionProfile::Isotropic,
+            Intensity::Lux(1000.0),
+        ),
+    ];
+    let lum = |c: Vec3| c.dot(kiln::scene::LUMINANCE_WEIGHTS) as f64;
+    for l in lights {
+        let mut scene = demo::cornell();
+        scene
+            .apply(&Edit::RemoveLight { light: LightId(0) })
+            .unwrap();
+        let state = scene.apply(&Edit::AddLight { light: l.clone() }).unwrap();
+        let id = *state.lights.keys().next().unwrap();
+        let store = trace(&state, settings(4_000));
+        let emitter_id = EmitterId::Light(id);
+        let (count, energy) = store.paths_of(emitter_id).unwrap();
+        let sampled = count as f64 * energy;
+        let analytic = match l.aperture {
+            Aperture::Directional { .. } => {
+                let e = store.emitter(emitter_id).unwrap();
+                let kiln::paths::emitter::EmissionShape::Directional { disk_radius, .. } = e.shape
+                else {
+                    panic!("directional shape expected");
+                };
+                1000.0 * std::f64::consts::PI * (disk_radius as f64).powi(2)
+            }
+            _ => l.luminous_flux().unwrap(),
+        } * lum(l.color);
+        assert!(
+            (sampled - analytic).abs() < 1e-9 * analytic,
+            "{:?}: {sampled} vs {analytic}",
+            l.aperture
+        );
+        let emitter = store.emitter(emitter_id).unwrap().clone();
+        for i in 0..256 {
+            let e = emitter.emit(&kiln::paths::qmc::PathSampler::new(emitter.id.seed(), i));
+            let local = down.inverse() * (e.origin - at);
+            assert!((e.direction.length() - 1.0).abs() < 1e-5);
+            assert!((e.chroma.dot(kiln::scene::LUMINANCE_WEIGHTS) - 1.0).abs() < 1e-5);
+            match &l.aperture {
+                Aperture::Point => assert_eq!(e.origin, at),
+                Aperture::Sphere { radius } => assert!((local.length() - radius).abs() < 1e-5),
+                Aperture::Rectangle { width, height } => assert!(
+                    local.z.abs() < 1e-5
+                        && local.x.abs() <= width / 2.0 + 1e-5
+                        && local.y.abs() <= height / 2.0 + 1e-5
+                ),
+                Aperture::Disk { radius } => {
+                    assert!(local.z.abs() < 1e-5 && local.truncate().length() <= radius + 1e-5)
+                }
+                Aperture::Polygon { .. } => assert!(
+                    local.z.abs() < 1e-5
+                        && (0.0..=0.4 + 1e-5).contains(&local.x)
+                        && (0.0..=0.4 + 1e-5).contains(&local.y)
+                        && !(local.x > 0.2 + 1e-5 && local.y > 0.2 + 1e-5)
+                ),
+                Aperture::Directional { .. } => {
+                    // Starts outside the scene, heading down within the sun's cone.
+                    assert!(e.origin.y > state.bounds().max.y);
+                    assert!(e.direction.dot(Vec3::NEG_Y) > 0.01f32.cos() - 1e-5);
+                }
+            }
+        }
+    }
+    // An emissive mesh: π·L·A per emitting side, luminance-weighted.
+    let scene = emissive_scene();
+    let state = scene.current().clone();
+    let store = trace(&state, settings(4_000));
+    let glowing = *state.objects.keys().last().unwrap();
+    let (count, energy) = store.paths_of(EmitterId::Surface(glowing)).unwrap();
+    let surfaces = state.emissive_surfaces();
+    let s = surfaces.iter().find(|s| s.object == glowing).unwrap();
+    let expected = lum(s.flux_rgb);
+    assert!(((count as f64 * energy) - expected).abs() < 1e-4 * expected);
+}
