@@ -12,3 +12,4 @@ pub mod atlas;
 pub mod paths;
 pub mod scene;
 pub mod trace;
+pub mod virtual_light;

@@ -1,0 +1,572 @@
+//! Virtual lights and the irradiance each kind gives a receiver (paper Sections 3.2, 3.4).
+//!
+//! This module is the one specification of light arriving at a texel: the CPU accumulation
+//! and the WGSL kernels evaluate exactly these formulas with these constants and clamps.
+//!
+//! | kind | formula | clamps and biases |
+//! |---|---|---|
+//! | `Point` (point, sphere, and small patches of non-Lambertian area lights) | E = I(ω)·max(0, n·ω)/d² | d² ≥ max(`min_distance`², [`MIN_POINT_DISTANCE_SQ`]): a sphere light never gets closer than its radius; a true point touching a surface is finite but bright |
+//! | `Directional` | E = E⊥·max(0, −n·dir) | none |
+//! | `Polygon` (Lambertian, one-sided) | Lambert's formula E = L/2·Σ θᵢ (n·γᵢ) over the polygon clipped to the receiver's horizon | receivers behind or in the emitter's plane get 0; a vertex coinciding with the receiver is skipped |
+//! | `Disk` (Lambertian, one-sided) | closed form (light vector of a disk, axial + radial configuration factors) when the disk is wholly above the horizon; else the contour integral of the part above it (chord exact, arc by 64-point Gauss–Legendre) | receivers behind or in the emitter's plane get 0 |
+//!
+//! There is no 1/d² singularity for polygons and disks: both integrate the emitter's area, so
+//! a receiver touching the emitter gets at most π·L (the radiance of the emitter), which is
+//! how clustered VPLs avoid the spikes of point VPLs.
+
+use crate::scene::light::EmissionProfile;
+use glam::{Quat, Vec3};
+use std::f64::consts::PI;
+
+/// Most vertices a polygonal virtual light has (a rectangle clipped by a box: 4 + 6).
+pub const MAX_POLYGON_VERTICES: usize = 10;
+/// Smallest squared distance (m²) a point light is evaluated at: 1 µm.
+pub const MIN_POINT_DISTANCE_SQ: f32 = 1e-12;
+
+/// A light as the accumulation sees it.
+#[derive(Clone, Debug, PartialEq)]
+pub enum VirtualLight {
+    /// Intensity `intensity`·profile(ω) (cd per channel, profile in the light frame).
+    Point {
+        position: Vec3,
+        rotation: Quat,
+        profile: EmissionProfile,
+        intensity: Vec3,
+        /// Receivers closer than this are evaluated at this distance (sphere radius).
+        min_distance: f32,
+    },
+    /// Parallel light travelling along `direction` with illuminance `illuminance` (lx per
+    /// channel) on a surface facing it; `flux` is what its disk sends (lm per channel).
+    Directional {
+        direction: Vec3,
+        illuminance: Vec3,
+        flux: Vec3,
+    },
+    /// A convex planar Lambertian emitter of radiance `radiance` (cd/m² per channel),
+    /// emitting to the side `normal` points to.
+    Polygon {
+        vertices: Vec<Vec3>,
+        normal: Vec3,
+        radiance: Vec3,
+    },
+    /// A Lambertian disk emitter.
+    Disk {
+        center: Vec3,
+        normal: Vec3,
+        radius: f32,
+        radiance: Vec3,
+    },
+}
+
+impl VirtualLight {
+    /// Luminous flux per channel (lm).
+    pub fn flux(&self) -> Vec3 {
+        match self {
+            VirtualLight::Point {
+                profile, intensity, ..
+            } => *intensity * profile.solid_angle_integral() as f32,
+            VirtualLight::Directional { flux, .. } => *flux,
+            VirtualLight::Polygon {
+                vertices, radiance, ..
+            } => *radiance * (PI * polygon_area(vertices)) as f32,
+            VirtualLight::Disk {
+                radius, radiance, ..
+            } => *radiance * (PI * PI * (*radius as f64).powi(2)) as f32,
+        }
+    }
+
+    /// Irradiance (lx per channel) at point `x` on a surface with unit normal `n`, without
+    /// visibility.
+    pub fn irradiance(&self, x: Vec3, n: Vec3) -> Vec3 {
+        match self {
+            VirtualLight::Point {
+                position,
+                rotation,
+                profile,
+                intensity,
+                min_distance,
+            } => {
+                let d = *position - x;
+                let len2 = d.length_squared();
+                if len2 == 0.0 {
+                    return Vec3::ZERO;
+                }
+                let to_light = d / len2.sqrt();
+                let cos = n.dot(to_light);
+                if cos <= 0.0 {
+                    return Vec3::ZERO;
+                }
+                let local = rotation.inverse() * -to_light;
+                let dist2 = len2
+                    .max(min_distance * min_distance)
+                    .max(MIN_POINT_DISTANCE_SQ);
+                *intensity * (profile.relative_intensity(local) * cos / dist2)
+            }
+            VirtualLight::Directional {
+                direction,
+                illuminance,
+                ..
+            } => *illuminance * n.dot(-*direction).max(0.0),
+            VirtualLight::Polygon {
+                vertices,
+                normal,
+                radiance,
+            } => *radiance * polygon_factor(vertices, *normal, x, n) as f32,
+            VirtualLight::Disk {
+                center,
+                normal,
+                radius,
+                radiance,
+            } => *radiance * disk_factor(*center, *normal, *radius, x, n) as f32,
+        }
+    }
+}
+
+/// Area of a planar polygon in 3-D.
+pub fn polygon_area(vertices: &[Vec3]) -> f64 {
+    let mut s = glam::DVec3::ZERO;
+    for i in 0..vertices.len() {
+        let a = vertices[i].as_dvec3();
+        let b = vertices[(i + 1) % vertices.len()].as_dvec3();
+        s += a.cross(b);
+    }
+    0.5 * s.length()
+}
+
+/// E/L for a one-sided Lambertian polygon: Lambert's edge formula over the part of the
+/// polygon above the receiver's horizon.
+pub fn polygon_factor(vertices: &[Vec3], normal: Vec3, x: Vec3, n: Vec3) -> f64 {
+    if vertices.len() < 3 {
+        return 0.0;
+    }
+    let xd = x.as_dvec3();
+    let nd = n.as_dvec3();
+    if normal.as_dvec3().dot(xd - vertices[0].as_dvec3()) <= 0.0 {
+        return 0.0;
+    }
+    // Clip against the horizon plane n·(q − x) ≥ 0 (Sutherland–Hodgman), in f64 relative
+    // to the receiver.
+    let mut clipped: Vec<glam::DVec3> = Vec::with_capacity(vertices.len() + 2);
+    let rel: Vec<glam::DVec3> = vertices.iter().map(|v| v.as_dvec3() - xd).collect();
+    for i in 0..rel.len() {
+        let (a, b) = (rel[i], rel[(i + 1) % rel.len()]);
+        let (da, db) = (nd.dot(a), nd.dot(b));
+        if da >= 0.0 {
+            clipped.push(a);
+        }
+        if (da >= 0.0) != (db >= 0.0) {
+            let t = da / (da - db);
+            clipped.push(a + (b - a) * t);
+        }
+    }
+    if clipped.len() < 3 {
+        return 0.0;
+    }
+    let mut sum = 0.0;
+    for i in 0..clipped.len() {
+        sum += edge_term(clipped[i], clipped[(i + 1) % clipped.len()], nd);
+    }
+    (0.5 * sum).abs()
+}
+
+/// θ·(n·γ) for the edge from `a` to `b` (relative to the receiver): the edge's share of
+/// the contour integral ∮ (r × dr)/|r|².
+fn edge_term(a: glam::DVec3, b: glam::DVec3, n: glam::DVec3) -> f64 {
+    let (la, lb) = (a.length(), b.length());
+    if la == 0.0 || lb == 0.0 {
+        return 0.0;
+    }
+    let (ua, ub) = (a / la, b / lb);
+    let c = ua.cross(ub);
+    let s = c.length();
+    if s == 0.0 {
+        return 0.0;
+    }
+    let theta = s.atan2(ua.dot(ub));
+    theta * n.dot(c / s)
+}
+
+/// E/L for a one-sided Lambertian disk.
+pub fn disk_factor(center: Vec3, normal: Vec3, radius: f32, x: Vec3, n: Vec3) -> f64 {
+    let (c, ne, xd, nr) = (
+        center.as_dvec3(),
+        normal.as_dvec3(),
+        x.as_dvec3(),
+        n.as_dvec3(),
+    );
+    let r = radius as f64;
+    let rel = xd - c;
+    let h = ne.dot(rel);
+    if h <= 0.0 || r <= 0.0 {
+        return 0.0;
+    }
+    // Extent of the receiver's horizon over the disk: s(q) = n·(q − x) over q on the disk.
+    let in_plane = nr - ne * nr.dot(ne);
+    let g = in_plane.length();
+    let s0 = nr.dot(c - xd);
+    if s0 + r * g <= 0.0 {
+        return 0.0;
+    }
+    if s0 - r * g >= 0.0 {
+        // Wholly above the horizon: the disk's light vector in closed form.
+        let rho_vec = rel - ne * h;
+        let rho = rho_vec.length();
+        let h2 = h * h;
+        let disc = ((h2 + (rho - r).powi(2)) * (h2 + (rho + r).powi(2))).sqrt();
+        let axial = 0.5 * (1.0 - (h2 + rho * rho - r * r) / disc);
+        let radial = if rho > 1e-12 * (h + r) {
+            h / (2.0 * rho) * ((h2 + rho * rho + r * r) / disc - 1.0)
+        } else {
+            0.0
+        };
+        let towards_axis = if rho > 0.0 {
+            -rho_vec / rho
+        } else {
+            glam::DVec3::ZERO
+        };
+        let f = axial * nr.dot(-ne) + radial * nr.dot(towards_axis);
+        return (PI * f).max(0.0);
+    }
+    // Straddling the horizon: contour of the circular segment above it, chord plus arc.
+    let (e1, e2) = {
+        let (t, b) = crate::paths::qmc::orthonormal_basis(normal);
+        (t.as_dvec3(), b.as_dvec3())
+    };
+    let (alpha, beta) = (nr.dot(e1), nr.dot(e2));
+    let delta = (-s0 / g).clamp(-r, r);
+    let phi_m = beta.atan2(alpha);
+    let psi = (delta / r).clamp(-1.0, 1.0).acos();
+    let point = |phi: f64| c + (e1 * phi.cos() + e2 * phi.sin()) * r - xd;
+    let (start, end) = (phi_m - psi, phi_m + psi);
+    let mut sum = arc_term(&point, start, end, r, e1, e2, nr);
+    sum += edge_term(point(end), point(start), nr);
+    (0.5 * sum).abs()
+}
+
+/// ∫ n·(r × dr)/|r|² along the arc φ ∈ [start, end] (composite Gauss–Legendre, 8 × 8).
+fn arc_term(
+    point: &dyn Fn(f64) -> glam::DVec3,
+    start: f64,
+    end: f64,
+    r: f64,
+    e1: glam::DVec3,
+    e2: glam::DVec3,
+    n: glam::DVec3,
+) -> f64 {
+    const NODES: [f64; 4] = [
+        0.183_434_642_495_649_8,
+        0.525_532_409_916_329,
+        0.796_666_477_413_626_7,
+        0.960_289_856_497_536_3,
+    ];
+    const WEIGHTS: [f64; 4] = [
+        0.362_683_783_378_362,
+        0.313_706_645_877_887_3,
+        0.222_381_034_453_374_5,
+        0.101_228_536_290_376_3,
+    ];
+    let pieces = 8;
+    let step = (end - start) / pieces as f64;
+    let mut sum = 0.0;
+    for k in 0..pieces {
+        let mid = start + (k as f64 + 0.5) * step;
+        for (node, w) in NODES.iter().zip(WEIGHTS) {
+            for sign in [-1.0, 1.0] {
+                let phi = mid + sign * node * step * 0.5;
+                let q = point(phi);
+                let dq = (-e1 * phi.sin() + e2 * phi.cos()) * r;
+                let l2 = q.length_squared();
+                if l2 > 0.0 {
+                    sum += w * n.dot(q.cross(dq)) / l2 * step * 0.5;
+                }
+            }
+        }
+    }
+    sum
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Irradiance of a Lambertian emitter by quadrature in polar coordinates about the
+    /// receiver's foot point on the emitter plane, radial integral in closed form (so close
+    /// receivers are exact), angular by a fine midpoint rule. `range(u)` gives the interval
+    /// of distances from the foot point, along unit in-plane direction u, inside the emitter.
+    fn quadrature(
+        plane_point: Vec3,
+        normal: Vec3,
+        x: Vec3,
+        n: Vec3,
+        range: &dyn Fn(glam::DVec3, glam::DVec3) -> Option<(f64, f64)>,
+    ) -> f64 {
+        let (ne, xd, nd) = (normal.as_dvec3(), x.as_dvec3(), n.as_dvec3());
+        let h = ne.dot(xd - plane_point.as_dvec3());
+        let foot = xd - ne * h;
+        let (t, b) = crate::paths::qmc::orthonormal_basis(normal);
+        let (t, b) = (t.as_dvec3(), b.as_dvec3());
+        let steps = 200_000;
+        let mut total = 0.0;
+        // ∫ h (a + b s) s / (h² + s²)² ds in closed form.
+        let prim = |s: f64, a: f64, bb: f64| {
+            let q = h * h + s * s;
+            a * (-0.5 / q) + bb * 0.5 * ((s / h).atan() / h - s / q)
+        };
+        for k in 0..steps {
+            let phi = (k as f64 + 0.5) / steps as f64 * 2.0 * PI;
+            let u = t * phi.cos() + b * phi.sin();
+            let Some((mut s0, mut s1)) = range(foot, u) else {
+                continue;
+            };
+            // Horizon: n·(foot + s u − x) = a + b s ≥ 0.
+            let a = nd.dot(foot - xd);
+            let bb = nd.dot(u);
+            if bb.abs() < 1e-300 {
+                if a < 0.0 {
+                    continue;
+                }
+            } else {
+                let s_zero = -a / bb;
+                if bb > 0.0 {
+                    s0 = s0.max(s_zero);
+                } else {
+                    s1 = s1.min(s_zero);
+                }
+            }
+            if s1 <= s0 {
+                continue;
+            }
+            total += h * (prim(s1, a, bb) - prim(s0, a, bb)) * (2.0 * PI / steps as f64);
+        }
+        // E/L = ∫ cos_e cos_r / d² dA / 1 (L factored out), cos_e = h/d.
+        total
+    }
+
+    fn disk_range(
+        c: glam::DVec3,
+        r: f64,
+    ) -> impl Fn(glam::DVec3, glam::DVec3) -> Option<(f64, f64)> {
+        move |foot, u| {
+            let f = foot - c;
+            let bq = f.dot(u);
+            let cq = f.length_squared() - r * r;
+            let disc = bq * bq - cq;
+            if disc <= 0.0 {
+                return None;
+            }
+            let sq = disc.sqrt();
+            let (s0, s1) = (-bq - sq, -bq + sq);
+            (s1 > 0.0).then_some((s0.max(0.0), s1))
+        }
+    }
+
+    fn polygon_range(
+        vertices: Vec<Vec3>,
+        normal: Vec3,
+    ) -> impl Fn(glam::DVec3, glam::DVec3) -> Option<(f64, f64)> {
+        move |foot, u| {
+            // Convex polygon: intersect the ray foot + s u with each edge's inner half-plane.
+            let ne = normal.as_dvec3();
+            let (mut s0, mut s1) = (0.0f64, f64::INFINITY);
+            let m = vertices.len();
+            let centroid: glam::DVec3 =
+                vertices.iter().map(|v| v.as_dvec3()).sum::<glam::DVec3>() / m as f64;
+            for i in 0..m {
+                let a = vertices[i].as_dvec3();
+                let b = vertices[(i + 1) % m].as_dvec3();
+                let mut inward = ne.cross(b - a);
+                if inward.dot(centroid - a) < 0.0 {
+                    inward = -inward;
+                }
+                let d0 = inward.dot(foot - a);
+                let du = inward.dot(u);
+                if du.abs() < 1e-300 {
+                    if d0 < 0.0 {
+                        return None;
+                    }
+                    continue;
+                }
+                let s = -d0 / du;
+                if du > 0.0 {
+                    s0 = s0.max(s);
+                } else {
+                    s1 = s1.min(s);
+                }
+            }
+            (s1 > s0).then_some((s0, s1))
+        }
+    }
+
+    fn check(got: f64, want: f64, what: &str) {
+        let rel = (got - want).abs() / want.abs().max(1e-12);
+        assert!(
+            rel < 1e-4,
+            "{what}: {got} vs quadrature {want} (rel {rel:e})"
+        );
+    }
+
+    #[test]
+    fn disk_matches_quadrature_including_grazing_and_touching() {
+        let c = Vec3::new(0.3, 1.0, -0.2);
+        let ne = Vec3::new(0.0, -1.0, 0.0);
+        let r = 0.4f32;
+        let range = disk_range(c.as_dvec3(), r as f64);
+        let cases = [
+            // (receiver, normal, what)
+            (
+                Vec3::new(0.3, 0.0, -0.2),
+                Vec3::Y,
+                "below the centre, facing up",
+            ),
+            (
+                Vec3::new(1.5, 0.2, 0.5),
+                Vec3::new(-0.3, 1.0, 0.1).normalize(),
+                "off axis, tilted",
+            ),
+            (
+                Vec3::new(1.0, 0.5, -0.2),
+                Vec3::new(-1.0, 0.0, 0.0),
+                "facing sideways",
+            ),
+            (
+                Vec3::new(0.2, 0.6, -0.1),
+                Vec3::new(1.0, 0.02, 0.0).normalize(),
+                "straddling the horizon",
+            ),
+            (
+                Vec3::new(2.0, 0.0, 0.0),
+                Vec3::new(-0.0017, 1.0, 0.0).normalize(),
+                "grazing, 89.9°",
+            ),
+            (
+                Vec3::new(0.35, 0.999, -0.2),
+                Vec3::Y,
+                "almost touching, 1 mm below",
+            ),
+            (
+                Vec3::new(0.35, 0.99999, -0.2),
+                Vec3::new(0.3, 1.0, 0.0).normalize(),
+                "10 µm below, tilted",
+            ),
+            (
+                Vec3::new(0.75, 0.999, -0.2),
+                Vec3::Y,
+                "1 mm below, just outside the rim",
+            ),
+        ];
+        for (x, n, what) in cases {
+            let got = disk_factor(c, ne, r, x, n);
+            let want = quadrature(c, ne, x, n, &range);
+            check(got, want, what);
+        }
+        // Behind the emitter and in its plane: nothing.
+        assert_eq!(
+            disk_factor(c, ne, r, Vec3::new(0.3, 1.5, -0.2), -Vec3::Y),
+            0.0
+        );
+        assert_eq!(
+            disk_factor(c, ne, r, Vec3::new(2.0, 1.0, -0.2), -Vec3::X),
+            0.0
+        );
+    }
+
+    #[test]
+    fn polygon_matches_quadrature_including_grazing_and_touching() {
+        let vertices = vec![
+            Vec3::new(-0.5, 2.0, -0.3),
+            Vec3::new(0.6, 2.0, -0.4),
+            Vec3::new(0.7, 2.0, 0.5),
+            Vec3::new(0.1, 2.0, 0.8),
+            Vec3::new(-0.6, 2.0, 0.4),
+        ];
+        let normal = Vec3::NEG_Y;
+        let range = polygon_range(vertices.clone(), normal);
+        let cases = [
+            (Vec3::new(0.0, 0.0, 0.0), Vec3::Y, "below, facing up"),
+            (
+                Vec3::new(1.5, 1.0, 1.0),
+                Vec3::new(-0.5, 1.0, -0.2).normalize(),
+                "off to the side",
+            ),
+            (
+                Vec3::new(0.1, 1.5, 0.1),
+                Vec3::new(1.0, 0.1, 0.0).normalize(),
+                "straddling the horizon",
+            ),
+            (
+                Vec3::new(3.0, 0.0, 0.0),
+                Vec3::new(-0.0017, 1.0, 0.0).normalize(),
+                "grazing, 89.9°",
+            ),
+            (
+                Vec3::new(0.0, 1.999, 0.0),
+                Vec3::Y,
+                "almost touching, 1 mm below",
+            ),
+            (
+                Vec3::new(0.69, 1.9999, 0.45),
+                Vec3::new(0.0, 1.0, 0.3).normalize(),
+                "0.1 mm below, near an edge",
+            ),
+        ];
+        for (x, n, what) in cases {
+            let got = polygon_factor(&vertices, normal, x, n);
+            let want = quadrature(vertices[0], normal, x, n, &range);
+            check(got, want, what);
+        }
+        assert_eq!(
+            polygon_factor(&vertices, normal, Vec3::new(0.0, 2.5, 0.0), -Vec3::Y),
+            0.0
+        );
+    }
+
+    /// A point light touching the receiver stays finite; a sphere light is evaluated no
+    /// closer than its radius.
+    #[test]
+    fn point_lights_are_clamped_near_the_receiver() {
+        let light = VirtualLight::Point {
+            position: Vec3::new(0.0, 1e-9, 0.0),
+            rotation: Quat::IDENTITY,
+            profile: EmissionProfile::Isotropic,
+            intensity: Vec3::splat(100.0),
+            min_distance: 0.0,
+        };
+        let e = light.irradiance(Vec3::ZERO, Vec3::Y);
+        assert!(e.is_finite() && e.x > 0.0);
+        let sphere = VirtualLight::Point {
+            position: Vec3::new(0.0, 0.05, 0.0),
+            rotation: Quat::IDENTITY,
+            profile: EmissionProfile::Isotropic,
+            intensity: Vec3::splat(100.0),
+            min_distance: 0.1,
+        };
+        assert!((sphere.irradiance(Vec3::ZERO, Vec3::Y).x - 100.0 / 0.01).abs() < 1e-2);
+    }
+
+    /// Flux: a uniform field of receivers below a polygon collects its flux (checks the
+    /// radiance/flux convention π·L·A).
+    #[test]
+    fn flux_conventions() {
+        let square = VirtualLight::Polygon {
+            vertices: vec![
+                Vec3::new(0.0, 1.0, 0.0),
+                Vec3::new(1.0, 1.0, 0.0),
+                Vec3::new(1.0, 1.0, 1.0),
+                Vec3::new(0.0, 1.0, 1.0),
+            ],
+            normal: Vec3::NEG_Y,
+            radiance: Vec3::ONE,
+        };
+        assert!((square.flux().x - std::f32::consts::PI).abs() < 1e-5);
+        let disk = VirtualLight::Disk {
+            center: Vec3::Y,
+            normal: Vec3::NEG_Y,
+            radius: 1.0,
+            radiance: Vec3::ONE,
+        };
+        assert!((disk.flux().x - std::f32::consts::PI.powi(2)).abs() < 1e-4);
+        // On the emitter's own surface the irradiance is at most π·L.
+        let e = disk.irradiance(Vec3::new(0.2, 1.0 - 1e-6, 0.0), Vec3::Y);
+        assert!(e.x <= std::f32::consts::PI * 1.0001 && e.x > 3.0);
+    }
+}
