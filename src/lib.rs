@@ -9,6 +9,7 @@
 //! - [`trace`]: BVHs over meshes and object instances, CPU ray queries, the flat GPU layout.
 
 pub mod atlas;
+pub mod cluster;
 pub mod paths;
 pub mod scene;
 pub mod trace;

@@ -8,7 +8,7 @@
 
 use super::profile::ProfileSampler;
 use super::qmc::{self, concentric_disk, triangle_point, EmissionDimension, PathSampler};
-use crate::scene::light::{Aperture, Light};
+use crate::scene::light::{Aperture, EmissionProfile, Light};
 use crate::scene::{LightId, ObjectId, SceneState, LUMINANCE_WEIGHTS};
 use crate::trace::offset_ray_origin;
 use glam::{Quat, Vec2, Vec3};
@@ -130,6 +130,8 @@ pub struct Emitter {
     /// Colour of the emitted energy normalized to luminance 1 (lights; surfaces carry it per
     /// side).
     pub chroma: Vec3,
+    /// The intensity profile (Lambertian for emissive surfaces); its sampler is in `shape`.
+    pub profile: EmissionProfile,
 }
 
 /// Luminance of a linear RGB triple.
@@ -236,6 +238,7 @@ impl Emitter {
             shape,
             flux,
             chroma,
+            profile: light.profile.clone(),
         })
     }
 
@@ -282,7 +285,19 @@ impl Emitter {
             shape: EmissionShape::Surface(SurfaceShape { sides, cdf }),
             flux,
             chroma: Vec3::ONE,
+            profile: EmissionProfile::Lambertian,
         })
+    }
+
+    /// The emitting triangle side a surface emitter's path starts from (None for lights).
+    pub fn surface_side(&self, sampler: &PathSampler) -> Option<usize> {
+        match &self.shape {
+            EmissionShape::Surface(surface) => Some(pick(
+                &surface.cdf,
+                sampler.emission(EmissionDimension::Element),
+            )),
+            _ => None,
+        }
     }
 
     /// Where path `path` starts: the same point, direction and colour for the same shape.

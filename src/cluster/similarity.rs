@@ -1,0 +1,420 @@
+//! Similarity clustering inside an octree cell (paper Section 4.1): at most K virtual lights
+//! per cell, polygons where VPLs lie on a plane, disks for the rest.
+//!
+//! 1. Greedy plane clustering on the 4-D vector (n, d̃), d̃ = n·(p − c)·sin σn / σd, with
+//!    ε = sin σn: in order of decreasing flux, each unassigned VPL seeds a cluster of every
+//!    unassigned VPL within ε of it (a hash grid of cell ε makes this linear).
+//! 2. Clusters with at least `min_support` VPLs are planes. If all clusters fit in K, every
+//!    plane becomes a polygon and every small cluster a disk; otherwise the K − 1 largest
+//!    planes become polygons and the remaining VPLs are k-means clustered by normal into
+//!    K − (polygons) disks.
+//! 3. A polygon is the minimum-area rectangle of its VPLs projected onto their plane, grown
+//!    by half the VPL spacing (VPLs sample the surface; the hull of the samples falls short
+//!    of the surface's edge by about that much), then clipped to the cell. Border handling:
+//!    cell faces within σn of parallel to the polygon are not clipped against (a polygon on a
+//!    surface lying along a cell face would otherwise be cut by rounding).
+//! 4. A disk sits at the VPL nearest the cluster's flux-weighted centroid, faces the
+//!    flux-weighted mean normal, and has radius √2·(RMS in-plane spread), at least 5% of
+//!    the cell's half size (a single VPL is a small disk, never a point).
+//!
+//! Radiances are chosen so that each light's flux is exactly its VPLs' flux: π·L·A = Φ.
+
+use crate::paths::Vpl;
+use crate::scene::LUMINANCE_WEIGHTS;
+use crate::virtual_light::{polygon_area, VirtualLight};
+use glam::{DVec3, Vec2, Vec3, Vec4};
+use std::collections::HashMap;
+
+/// Settings of the per-cell clustering.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SimilaritySettings {
+    /// Most virtual lights per cell (K).
+    pub max_lights: usize,
+    /// Normal tolerance σn (radians).
+    pub normal_tolerance: f32,
+    /// Offset tolerance σd as a fraction of the cell size.
+    pub offset_tolerance: f32,
+    /// Fewest VPLs a polygon needs (pmin).
+    pub min_support: usize,
+}
+
+impl Default for SimilaritySettings {
+    fn default() -> Self {
+        SimilaritySettings {
+            max_lights: 4,
+            normal_tolerance: 1f32.to_radians(),
+            offset_tolerance: 0.01,
+            min_support: 10,
+        }
+    }
+}
+
+/// A virtual light made from VPLs, with the exact flux of the VPLs it stands for.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ClusteredLight {
+    pub light: VirtualLight,
+    /// Σ flux of its VPLs (lm per channel, summed in f64).
+    pub flux: DVec3,
+    pub vpl_count: usize,
+}
+
+/// Clusters the VPLs of one cell (`vpls` in canonical order) into at most K virtual lights.
+pub fn cluster_cell(
+    vpls: &[Vpl],
+    cell_min: Vec3,
+    cell_size: f32,
+    s: &SimilaritySettings,
+) -> Vec<ClusteredLight> {
+    let vpls: Vec<&Vpl> = vpls.iter().filter(|v| v.flux.max_element() > 0.0).collect();
+    if vpls.is_empty() {
+        return Vec::new();
+    }
+    let center = cell_min + Vec3::splat(cell_size * 0.5);
+    let sigma_d = (s.offset_tolerance * cell_size).max(f32::MIN_POSITIVE);
+    let eps = s.normal_tolerance.sin();
+    let scale = eps / sigma_d;
+    let key: Vec<Vec4> = vpls
+        .iter()
+        .map(|v| v.normal.extend(v.normal.dot(v.position - center) * scale))
+        .collect();
+    let lum = |v: &Vpl| v.flux.dot(LUMINANCE_WEIGHTS);
+    let mut order: Vec<usize> = (0..vpls.len()).collect();
+    order.sort_by(|&a, &b| lum(vpls[b]).total_cmp(&lum(vpls[a])).then(a.cmp(&b)));
+
+    // Greedy plane clustering with a hash grid of cell ε over the 4-D keys.
+    let cell_of = |k: Vec4| (k / eps).floor().as_ivec4().to_array();
+    let mut grid: HashMap<[i32; 4], Vec<usize>> = HashMap::new();
+    for (i, &k) in key.iter().enumerate() {
+        grid.entry(cell_of(k)).or_default().push(i);
+    }
+    let mut assigned = vec![false; vpls.len()];
+    let mut clusters: Vec<Vec<usize>> = Vec::new();
+    for &seed in &order {
+        if assigned[seed] {
+            continue;
+        }
+        let c = cell_of(key[seed]);
+        let mut members = Vec::new();
+        for dx in -1..=1 {
+            for dy in -1..=1 {
+                for dz in -1..=1 {
+                    for dw in -1..=1 {
+                        let at = [c[0] + dx, c[1] + dy, c[2] + dz, c[3] + dw];
+                        for &j in grid.get(&at).into_iter().flatten() {
+                            if !assigned[j] && key[j].distance(key[seed]) <= eps {
+                                members.push(j);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        members.sort_unstable();
+        for &j in &members {
+            assigned[j] = true;
+        }
+        clusters.push(members);
+    }
+    // Largest first (ties by first member, which is canonical).
+    clusters.sort_by(|a, b| b.len().cmp(&a.len()).then(a[0].cmp(&b[0])));
+
+    let k = s.max_lights.max(1);
+    let mut out = Vec::new();
+    let mut rest: Vec<usize> = Vec::new();
+    if clusters.len() <= k {
+        for c in &clusters {
+            let polygon = (c.len() >= s.min_support)
+                .then(|| polygon_light(&vpls, c, cell_min, cell_size, s))
+                .flatten();
+            // A plane whose clipped polygon has no area still carries its flux, as a disk.
+            out.push(polygon.unwrap_or_else(|| disk_light(&vpls, c, cell_size)));
+        }
+        return out;
+    }
+    let mut polygons = 0;
+    for c in &clusters {
+        if polygons < k - 1 && c.len() >= s.min_support {
+            if let Some(p) = polygon_light(&vpls, c, cell_min, cell_size, s) {
+                out.push(p);
+                polygons += 1;
+                continue;
+            }
+        }
+        rest.extend_from_slice(c);
+    }
+    rest.sort_unstable();
+    if !rest.is_empty() {
+        let disks = (k - polygons).max(1);
+        for group in kmeans_by_normal(&vpls, &rest, disks) {
+            out.push(disk_light(&vpls, &group, cell_size));
+        }
+    }
+    out
+}
+
+fn flux_of(vpls: &[&Vpl], members: &[usize]) -> DVec3 {
+    members.iter().map(|&i| vpls[i].flux.as_dvec3()).sum()
+}
+
+fn weight(v: &Vpl) -> f64 {
+    (v.flux.dot(LUMINANCE_WEIGHTS) as f64).max(1e-30)
+}
+
+/// The polygonal light of a plane cluster, or None if its clipped polygon has no area.
+fn polygon_light(
+    vpls: &[&Vpl],
+    members: &[usize],
+    cell_min: Vec3,
+    cell_size: f32,
+    s: &SimilaritySettings,
+) -> Option<ClusteredLight> {
+    let flux = flux_of(vpls, members);
+    let mut normal = DVec3::ZERO;
+    for &i in members {
+        normal += vpls[i].normal.as_dvec3() * weight(vpls[i]);
+    }
+    let normal = normal.normalize_or_zero();
+    if normal == DVec3::ZERO {
+        return None;
+    }
+    let total_w: f64 = members.iter().map(|&i| weight(vpls[i])).sum();
+    let offset: f64 = members
+        .iter()
+        .map(|&i| normal.dot(vpls[i].position.as_dvec3()) * weight(vpls[i]))
+        .sum::<f64>()
+        / total_w;
+    let n32 = normal.as_vec3();
+    let (t, b) = crate::paths::qmc::orthonormal_basis(n32);
+    let origin = normal * offset;
+    let pts: Vec<Vec2> = members
+        .iter()
+        .map(|&i| {
+            let p = vpls[i].position.as_dvec3() - origin;
+            Vec2::new(p.dot(t.as_dvec3()) as f32, p.dot(b.as_dvec3()) as f32)
+        })
+        .collect();
+    let (corner, axis_u, axis_v, extent) = min_area_rectangle(&pts)?;
+    // Grow by half the sample spacing.
+    let spacing = ((extent.x.max(1e-6) * extent.y.max(1e-6)) / members.len() as f32).sqrt();
+    let grow = 0.5 * spacing;
+    let (w, h) = (extent.x + 2.0 * grow, extent.y + 2.0 * grow);
+    let c2 = corner - axis_u * grow - axis_v * grow;
+    let to3 = |p: Vec2| (origin + t.as_dvec3() * p.x as f64 + b.as_dvec3() * p.y as f64).as_vec3();
+    let rect = vec![
+        to3(c2),
+        to3(c2 + axis_u * w),
+        to3(c2 + axis_u * w + axis_v * h),
+        to3(c2 + axis_v * h),
+    ];
+    let clipped = clip_to_cell(rect, n32, cell_min, cell_size, s.normal_tolerance);
+    let area = polygon_area(&clipped);
+    if clipped.len() < 3 || area <= 0.0 {
+        return None;
+    }
+    let radiance = (flux / (std::f64::consts::PI * area)).as_vec3();
+    Some(ClusteredLight {
+        light: VirtualLight::Polygon {
+            vertices: clipped,
+            normal: n32,
+            radiance,
+        },
+        flux,
+        vpl_count: members.len(),
+    })
+}
+
+/// Minimum-area enclosing rectangle of 2-D points (rotating calipers over the hull):
+/// (corner, unit u axis, unit v axis, (width, height)).
+fn min_area_rectangle(pts: &[Vec2]) -> Option<(Vec2, Vec2, Vec2, Vec2)> {
+    let hull = convex_hull(pts);
+    if hull.is_empty() {
+        return None;
+    }
+    if hull.len() < 3 {
+        // Collinear or single: a degenerate rectangle along the points.
+        let a = hull[0];
+        let b = *hull.last().unwrap();
+        let u = (b - a).normalize_or(Vec2::X);
+        return Some((a, u, u.perp(), Vec2::new((b - a).length(), 0.0)));
+    }
+    let mut best: Option<(f32, Vec2, Vec2, Vec2, Vec2)> = None;
+    for i in 0..hull.len() {
+        let u = (hull[(i + 1) % hull.len()] - hull[i]).normalize_or_zero();
+        if u == Vec2::ZERO {
+            continue;
+        }
+        let v = u.perp();
+        let (mut lo, mut hi) = (Vec2::splat(f32::INFINITY), Vec2::splat(f32::NEG_INFINITY));
+        for p in &hull {
+            let q = Vec2::new(p.dot(u), p.dot(v));
+            lo = lo.min(q);
+            hi = hi.max(q);
+        }
+        let ext = hi - lo;
+        let area = ext.x * ext.y;
+        if best.is_none_or(|b| area < b.0) {
+            best = Some((area, u * lo.x + v * lo.y, u, v, ext));
+        }
+    }
+    best.map(|(_, c, u, v, e)| (c, u, v, e))
+}
+
+/// Andrew's monotone chain.
+fn convex_hull(pts: &[Vec2]) -> Vec<Vec2> {
+    let mut p: Vec<Vec2> = pts.to_vec();
+    p.sort_by(|a, b| a.x.total_cmp(&b.x).then(a.y.total_cmp(&b.y)));
+    p.dedup();
+    if p.len() < 3 {
+        return p;
+    }
+    let cross = |o: Vec2, a: Vec2, b: Vec2| (a - o).perp_dot(b - o);
+    let mut hull: Vec<Vec2> = Vec::new();
+    for &q in p.iter().chain(p.iter().rev().skip(1)) {
+        while hull.len() >= 2 && cross(hull[hull.len() - 2], hull[hull.len() - 1], q) <= 0.0 {
+            hull.pop();
+        }
+        hull.push(q);
+    }
+    hull.pop();
+    hull
+}
+
+/// Clips a planar polygon to the cell box, skipping faces nearly parallel to its plane.
+fn clip_to_cell(
+    mut poly: Vec<Vec3>,
+    normal: Vec3,
+    min: Vec3,
+    size: f32,
+    tolerance: f32,
+) -> Vec<Vec3> {
+    let max = min + Vec3::splat(size);
+    for axis in 0..3 {
+        let mut e = Vec3::ZERO;
+        e[axis] = 1.0;
+        if normal.dot(e).abs() > tolerance.cos() {
+            continue;
+        }
+        for (sign, bound) in [(1.0f32, min[axis]), (-1.0, max[axis])] {
+            // Keep sign·(p[axis] − bound) ≥ 0.
+            let inside = |p: &Vec3| sign * (p[axis] - bound) >= 0.0;
+            let mut next = Vec::with_capacity(poly.len() + 1);
+            for i in 0..poly.len() {
+                let (a, b) = (poly[i], poly[(i + 1) % poly.len()]);
+                if inside(&a) {
+                    next.push(a);
+                }
+                if inside(&a) != inside(&b) {
+                    let t = (bound - a[axis]) / (b[axis] - a[axis]);
+                    let mut q = a + (b - a) * t;
+                    q[axis] = bound;
+                    next.push(q);
+                }
+            }
+            poly = next;
+            if poly.len() < 3 {
+                return poly;
+            }
+        }
+    }
+    poly
+}
+
+/// A disk light for a group of VPLs.
+fn disk_light(vpls: &[&Vpl], members: &[usize], cell_size: f32) -> ClusteredLight {
+    let flux = flux_of(vpls, members);
+    let total_w: f64 = members.iter().map(|&i| weight(vpls[i])).sum();
+    let mut centroid = DVec3::ZERO;
+    let mut normal = DVec3::ZERO;
+    for &i in members {
+        let w = weight(vpls[i]);
+        centroid += vpls[i].position.as_dvec3() * w;
+        normal += vpls[i].normal.as_dvec3() * w;
+    }
+    centroid /= total_w;
+    let normal = normal
+        .normalize_or(vpls[members[0]].normal.as_dvec3())
+        .as_vec3();
+    let anchor = members
+        .iter()
+        .map(|&i| vpls[i].position)
+        .min_by(|a, b| {
+            (a.as_dvec3() - centroid)
+                .length_squared()
+                .total_cmp(&(b.as_dvec3() - centroid).length_squared())
+        })
+        .unwrap();
+    let mut spread = 0.0;
+    for &i in members {
+        let d = vpls[i].position.as_dvec3() - centroid;
+        let in_plane = d - normal.as_dvec3() * d.dot(normal.as_dvec3());
+        spread += in_plane.length_squared() * weight(vpls[i]);
+    }
+    let rms = (spread / total_w).sqrt() as f32;
+    let radius = (std::f32::consts::SQRT_2 * rms).max(0.025 * cell_size);
+    let radiance =
+        (flux / (std::f64::consts::PI * std::f64::consts::PI * (radius as f64).powi(2))).as_vec3();
+    ClusteredLight {
+        light: VirtualLight::Disk {
+            center: anchor,
+            normal,
+            radius,
+            radiance,
+        },
+        flux,
+        vpl_count: members.len(),
+    }
+}
+
+/// k-means on normals (angular distance), seeded deterministically by farthest point from
+/// the brightest VPL.
+fn kmeans_by_normal(vpls: &[&Vpl], members: &[usize], k: usize) -> Vec<Vec<usize>> {
+    let k = k.min(members.len()).max(1);
+    let brightest = *members
+        .iter()
+        .max_by(|&&a, &&b| weight(vpls[a]).total_cmp(&weight(vpls[b])).then(b.cmp(&a)))
+        .unwrap();
+    let mut centers = vec![vpls[brightest].normal];
+    while centers.len() < k {
+        let far = members
+            .iter()
+            .copied()
+            .max_by(|&a, &b| {
+                let d = |i: usize| {
+                    centers
+                        .iter()
+                        .map(|c| c.dot(vpls[i].normal))
+                        .fold(f32::NEG_INFINITY, f32::max)
+                };
+                d(b).total_cmp(&d(a)).then(b.cmp(&a))
+            })
+            .unwrap();
+        centers.push(vpls[far].normal);
+    }
+    let mut groups = vec![Vec::new(); k];
+    for _ in 0..10 {
+        groups.iter_mut().for_each(|g: &mut Vec<usize>| g.clear());
+        for &i in members {
+            let best = (0..k)
+                .max_by(|&a, &b| {
+                    centers[a]
+                        .dot(vpls[i].normal)
+                        .total_cmp(&centers[b].dot(vpls[i].normal))
+                        .then(b.cmp(&a))
+                })
+                .unwrap();
+            groups[best].push(i);
+        }
+        for (c, g) in centers.iter_mut().zip(&groups) {
+            if g.is_empty() {
+                continue;
+            }
+            let sum: Vec3 = g
+                .iter()
+                .map(|&i| vpls[i].normal * weight(vpls[i]) as f32)
+                .sum();
+            *c = sum.normalize_or(*c);
+        }
+    }
+    groups.retain(|g| !g.is_empty());
+    groups
+}
