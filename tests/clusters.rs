@@ -462,3 +462,53 @@ fn clusters_from_a_path_store() {
         .unwrap();
     assert!(rebuilt.octree().canonical() == c.octree().canonical());
 }
+
+/// A Lambertian area light's kd-tree: its leaves carry the root's flux exactly, and (the
+/// polygon formula being additive) light a receiver exactly as the whole aperture does.
+#[test]
+fn direct_tree_leaves_add_up_to_the_aperture() {
+    use kiln::cluster::direct::DirectTree;
+    use kiln::paths::Emitter;
+    use kiln::scene::light::{Aperture, EmissionProfile, Intensity, Light};
+    let light = Light {
+        name: "panel".into(),
+        position: Vec3::new(0.0, 2.0, 0.0),
+        rotation: glam::Quat::from_rotation_x(-std::f32::consts::FRAC_PI_2),
+        aperture: Aperture::Rectangle {
+            width: 1.2,
+            height: 0.3,
+        },
+        profile: EmissionProfile::Lambertian,
+        intensity: Intensity::Lumens(3000.0),
+        color: Vec3::new(1.0, 0.9, 0.8),
+    };
+    let bounds = (Vec3::splat(-5.0), Vec3::splat(5.0));
+    let emitter = Emitter::of_light(LightId(0), &light, bounds).unwrap();
+    let tree = DirectTree::new(&emitter, 4);
+    let leaves: Vec<u32> = (0..tree.nodes.len() as u32)
+        .filter(|&n| tree.nodes[n as usize].children.is_none())
+        .collect();
+    assert_eq!(leaves.len(), 256);
+    let leaf_flux: DVec3 = leaves.iter().map(|&n| tree.nodes[n as usize].flux).sum();
+    let root_flux = tree.nodes[0].flux;
+    assert!((leaf_flux - root_flux).abs().max_element() < 1e-9 * root_flux.max_element());
+    for (x, n) in [
+        (Vec3::new(0.3, 0.0, 0.2), Vec3::Y),
+        (
+            Vec3::new(2.0, 1.0, -1.0),
+            Vec3::new(-1.0, 0.5, 0.2).normalize(),
+        ),
+        (Vec3::new(0.0, 1.99, 0.0), Vec3::Y),
+    ] {
+        let whole: Vec3 = tree.lights(0).iter().map(|l| l.irradiance(x, n)).sum();
+        let parts: Vec3 = leaves
+            .iter()
+            .flat_map(|&k| tree.lights(k))
+            .map(|l| l.irradiance(x, n))
+            .sum();
+        assert!(
+            ((whole - parts).abs() / whole.max(Vec3::splat(1e-9))).max_element() < 1e-4,
+            "{x}: {whole} vs {parts}"
+        );
+    }
+}

@@ -99,24 +99,23 @@ impl DirectTree {
         tree
     }
 
+    /// Builds the node for the aperture inside [min, max] carrying `share` lm; the children
+    /// split it in proportion to their areas (the second gets the remainder, so the leaves
+    /// add up to the root's flux to f64 rounding).
     fn build_planar(
         &mut self,
         parent: u32,
         depth: u8,
         min: Vec2,
         max: Vec2,
-        total: f64,
-        flux: f64,
-    ) -> Option<u32> {
+        area: f64,
+        share: f64,
+    ) -> u32 {
         let EmissionShape::Planar { aperture, .. } = &self.emitter.shape else {
             unreachable!()
         };
-        let area = region_area(aperture, min, max);
-        if area <= 0.0 {
-            return None;
-        }
+        let aperture = aperture.clone();
         let id = self.nodes.len() as u32;
-        let share = flux * area / total.max(f64::MIN_POSITIVE);
         self.nodes.push(DirectNode {
             parent,
             children: None,
@@ -130,26 +129,30 @@ impl DirectTree {
             radius: (area / PI).sqrt() as f32,
             stats: EmissionStats::default(),
         });
-        if depth < MAX_PLANAR_DEPTH {
-            let ext = max - min;
-            let (a_max, b_min) = if ext.x >= ext.y {
-                let mid = (min.x + max.x) * 0.5;
-                (Vec2::new(mid, max.y), Vec2::new(mid, min.y))
-            } else {
-                let mid = (min.y + max.y) * 0.5;
-                (Vec2::new(max.x, mid), Vec2::new(min.x, mid))
-            };
-            let a = self.build_planar(id, depth + 1, min, a_max, total, flux);
-            let b = self.build_planar(id, depth + 1, b_min, max, total, flux);
-            if let (Some(a), Some(b)) = (a, b) {
-                self.nodes[id as usize].children = Some([a, b]);
-            } else if let Some(only) = a.or(b) {
-                // One half holds all the area: that child is the same light; skip it.
-                self.nodes.truncate(only as usize);
-                self.nodes[id as usize].children = None;
-            }
+        if depth >= MAX_PLANAR_DEPTH {
+            return id;
         }
-        Some(id)
+        let ext = max - min;
+        let (a_max, b_min) = if ext.x >= ext.y {
+            let mid = (min.x + max.x) * 0.5;
+            (Vec2::new(mid, max.y), Vec2::new(mid, min.y))
+        } else {
+            let mid = (min.y + max.y) * 0.5;
+            (Vec2::new(max.x, mid), Vec2::new(min.x, mid))
+        };
+        let (area_a, area_b) = (
+            region_area(&aperture, min, a_max),
+            region_area(&aperture, b_min, max),
+        );
+        if area_a <= 0.0 || area_b <= 0.0 {
+            // One half holds all the aperture: splitting would not refine anything.
+            return id;
+        }
+        let share_a = share * area_a / (area_a + area_b);
+        let a = self.build_planar(id, depth + 1, min, a_max, area_a, share_a);
+        let b = self.build_planar(id, depth + 1, b_min, max, area_b, share - share_a);
+        self.nodes[id as usize].children = Some([a, b]);
+        id
     }
 
     fn build_surface(&mut self, parent: u32, depth: u8, sides: Vec<u32>) -> u32 {
