@@ -8,8 +8,11 @@
 //! - [`atlas`]: lightmap charts, packing and per-texel surface samples;
 //! - [`trace`]: BVHs over meshes and object instances, CPU ray queries, the flat GPU layout.
 
+pub mod accumulate;
 pub mod atlas;
+pub mod bake;
 pub mod cluster;
+pub mod lightmap;
 pub mod paths;
 pub mod scene;
 pub mod trace;

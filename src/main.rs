@@ -52,6 +52,56 @@ enum Command {
         #[arg(long, default_value_t = AtlasSettings::default().max_texels)]
         max_texels: u64,
     },
+    /// Bake a scene from scratch: atlas, paths, clusters, every virtual light accumulated;
+    /// write the lightmap as EXR (lux) and optionally probe illuminance at points.
+    Bake {
+        /// A .glb/.gltf scene; omit with --demo.
+        scene: Option<PathBuf>,
+        /// Bake a built-in demo scene instead.
+        #[arg(long)]
+        demo: Option<String>,
+        /// Demo size parameter.
+        #[arg(long)]
+        size: Option<f32>,
+        /// Lightmap output (.exr, linear lux; pages after the first as NAME-pageN.exr).
+        #[arg(long)]
+        out: PathBuf,
+        /// Also write a tone-mapped PNG preview here.
+        #[arg(long)]
+        png: Option<PathBuf>,
+        /// Probe points, one `x y z nx ny nz` per line.
+        #[arg(long)]
+        probe: Option<PathBuf>,
+        /// CSV of probe results (x,y,z,E_r,E_g,E_b in lux), one row per point in input order.
+        #[arg(long)]
+        probe_out: Option<PathBuf>,
+        /// Where probe values come from: the baked virtual lights evaluated at the points
+        /// (`lights`), or the lightmap interpolated on the surface under them (`lightmap`).
+        #[arg(long, default_value = "lights")]
+        probe_from: String,
+        /// Particle paths over all lights.
+        #[arg(long, default_value_t = kiln::paths::PathSettings::default().paths)]
+        paths: u32,
+        /// Indirect bounces: a number (0 = direct light only) or `auto` (until a bounce
+        /// carries less than 0.1% of the emitted energy).
+        #[arg(long, default_value = "auto")]
+        bounces: String,
+        /// Selected cluster nodes (N).
+        #[arg(long, default_value_t = kiln::cluster::ClusterSettings::default().budget)]
+        budget: usize,
+        /// Virtual lights per octree cell (K).
+        #[arg(long, default_value_t = 4)]
+        k: usize,
+        /// Shadow rays per texel and area light (S).
+        #[arg(long, default_value_t = kiln::accumulate::AccumulateSettings::default().shadow_samples)]
+        shadow_samples: u32,
+        /// Lightmap texels per metre.
+        #[arg(long, default_value_t = AtlasSettings::default().texels_per_metre)]
+        texel_density: f32,
+        /// Backend: auto, cpu or gpu.
+        #[arg(long, default_value = "auto")]
+        device: String,
+    },
     /// Scene utilities.
     Scene {
         #[command(subcommand)]
@@ -84,6 +134,136 @@ fn main() {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
+        Command::Bake {
+            scene,
+            demo: demo_name,
+            size,
+            out,
+            png,
+            probe,
+            probe_out,
+            probe_from,
+            paths,
+            bounces,
+            budget,
+            k,
+            shadow_samples,
+            texel_density,
+            device,
+        } => {
+            let scene = match (scene, demo_name) {
+                (Some(f), None) => {
+                    gltf_import::load_path(&f)
+                        .with_context(|| format!("loading {}", f.display()))?
+                        .scene
+                }
+                (None, Some(d)) => demo::build(&d, size).map_err(anyhow::Error::msg)?,
+                _ => bail!("give either a SCENE file or --demo NAME"),
+            };
+            let bounces = match bounces.as_str() {
+                "auto" => kiln::paths::Bounces::Auto { threshold: 1e-3 },
+                n => kiln::paths::Bounces::Fixed(n.parse().map_err(|_| {
+                    anyhow::anyhow!("--bounces: '{n}' is neither a number nor auto")
+                })?),
+            };
+            match device.as_str() {
+                "auto" | "cpu" => eprintln!(
+                    "device: CPU (rayon, {} threads)",
+                    rayon::current_num_threads()
+                ),
+                "gpu" => bail!("--device gpu: this build has no GPU backend yet; use cpu"),
+                other => bail!("--device: '{other}' is not one of auto, cpu, gpu"),
+            }
+            if !(1..=64).contains(&k) {
+                bail!("--k: {k} is outside 1..64");
+            }
+            if !(1..=4096).contains(&shadow_samples) {
+                bail!("--shadow-samples: {shadow_samples} is outside 1..4096");
+            }
+            if !(texel_density.is_finite() && texel_density > 0.0) {
+                bail!("--texel-density: {texel_density} must be a positive number");
+            }
+            let probe_points = match &probe {
+                Some(p) => Some(
+                    kiln::bake::parse_probe_points(
+                        &std::fs::read_to_string(p)
+                            .with_context(|| format!("reading {}", p.display()))?,
+                    )
+                    .map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?,
+                ),
+                None => None,
+            };
+            if probe_from != "lights" && probe_from != "lightmap" {
+                bail!("--probe-from: '{probe_from}' is not one of lights, lightmap");
+            }
+            let mut settings = kiln::bake::BakeSettings::default();
+            settings.atlas.texels_per_metre = texel_density;
+            settings.paths.paths = paths.max(1);
+            settings.paths.bounces = bounces;
+            settings.clusters.budget = budget.max(1);
+            settings.clusters.similarity.max_lights = k;
+            settings.accumulate.shadow_samples = shadow_samples;
+            let bar = indicatif::ProgressBar::new(1);
+            bar.set_style(
+                indicatif::ProgressStyle::with_template(
+                    "{msg:>8} [{bar:40}] {pos}/{len} {elapsed}",
+                )
+                .unwrap()
+                .progress_chars("=> "),
+            );
+            let mut progress = |stage: &str, done: u64, total: u64| {
+                bar.set_message(stage.to_string());
+                bar.set_length(total);
+                bar.set_position(done);
+            };
+            let bake = kiln::bake::Bake::run(scene.current().clone(), settings, &mut progress)
+                .map_err(anyhow::Error::msg)?;
+            bar.finish_and_clear();
+            let r = &bake.report;
+            eprintln!(
+                "baked {} texels: {} paths, {} VPLs, {} nodes, {} virtual lights; atlas {:.2} s, paths {:.2} s, clusters {:.2} s, lights {:.2} s ({} texel-light evaluations)",
+                r.texels, r.paths, r.vpls, r.selected_nodes, r.virtual_lights,
+                r.atlas_s, r.paths_s, r.clusters_s, r.accumulate_s, r.accumulate.evaluations
+            );
+            let files = kiln::lightmap::export::write_exr(&bake.lightmap, &bake.atlas, &out)
+                .map_err(anyhow::Error::msg)?;
+            for f in &files {
+                eprintln!("wrote {}", f.display());
+            }
+            if let Some(p) = png {
+                for f in kiln::lightmap::export::write_png(&bake.lightmap, &bake.atlas, &p)
+                    .map_err(anyhow::Error::msg)?
+                {
+                    eprintln!("wrote {}", f.display());
+                }
+            }
+            if let Some(points) = probe_points {
+                let values: Vec<Option<glam::Vec3>> = if probe_from == "lightmap" {
+                    bake.probe_lightmap(&points)
+                } else {
+                    bake.probe_lights(&points).into_iter().map(Some).collect()
+                };
+                let mut csv = String::from("x,y,z,E_r,E_g,E_b\n");
+                for ((p, _), v) in points.iter().zip(&values) {
+                    match v {
+                        Some(e) => csv.push_str(&format!(
+                            "{},{},{},{},{},{}\n",
+                            p.x, p.y, p.z, e.x, e.y, e.z
+                        )),
+                        None => csv.push_str(&format!("{},{},{},,,\n", p.x, p.y, p.z)),
+                    }
+                }
+                match probe_out {
+                    Some(f) => {
+                        std::fs::write(&f, csv)
+                            .with_context(|| format!("writing {}", f.display()))?;
+                        eprintln!("wrote {}", f.display());
+                    }
+                    None => print!("{csv}"),
+                }
+            }
+            Ok(())
+        }
         Command::Inspect {
             file,
             demo: demo_name,

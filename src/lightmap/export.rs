@@ -1,0 +1,127 @@
+//! Lightmap files: OpenEXR (linear lux, 32-bit float RGB, one file per page) and a
+//! tone-mapped PNG preview. Both are written from the dilated float view.
+
+use super::{dilated, Lightmap};
+use crate::atlas::Atlas;
+use std::path::{Path, PathBuf};
+
+/// Rings of dilation applied to exported views (covers the atlas padding).
+pub const EXPORT_DILATION: u32 = 4;
+
+/// The dilated float view of one page and which texels are real samples.
+pub fn page_view(lightmap: &Lightmap, atlas: &Atlas, page: usize) -> Vec<[f32; 3]> {
+    let p = &atlas.pages[page];
+    let valid: Vec<bool> = p
+        .texels
+        .iter()
+        .map(|t| t.as_ref().is_some_and(|t| !t.invalid))
+        .collect();
+    dilated(
+        &lightmap.page_values(page),
+        &valid,
+        p.width,
+        p.height,
+        EXPORT_DILATION,
+    )
+}
+
+/// File of page `page` for an output path: the path itself for page 0, `stem-pageN.ext`
+/// for the others.
+pub fn page_path(out: &Path, page: usize) -> PathBuf {
+    if page == 0 {
+        return out.to_path_buf();
+    }
+    let stem = out
+        .file_stem()
+        .and_then(|s| s.to_str())
+        .unwrap_or("lightmap");
+    let ext = out.extension().and_then(|s| s.to_str()).unwrap_or("exr");
+    out.with_file_name(format!("{stem}-page{page}.{ext}"))
+}
+
+/// Writes every page as a float RGB EXR in lux; returns the files written.
+pub fn write_exr(lightmap: &Lightmap, atlas: &Atlas, out: &Path) -> Result<Vec<PathBuf>, String> {
+    let mut files = Vec::new();
+    for page in 0..atlas.pages.len() {
+        let view = page_view(lightmap, atlas, page);
+        let (w, h) = (
+            atlas.pages[page].width as usize,
+            atlas.pages[page].height as usize,
+        );
+        let path = page_path(out, page);
+        exr::prelude::write_rgb_file(&path, w, h, |x, y| {
+            let v = view[y * w + x];
+            (v[0], v[1], v[2])
+        })
+        .map_err(|e| format!("{}: {e}", path.display()))?;
+        files.push(path);
+    }
+    Ok(files)
+}
+
+/// Reads an RGB EXR back (width, height, row-major values).
+pub fn read_exr(path: &Path) -> Result<(usize, usize, Vec<[f32; 3]>), String> {
+    use exr::prelude::*;
+    let image = read_first_rgba_layer_from_file(
+        path,
+        |resolution, _| {
+            (
+                resolution.width(),
+                vec![[0.0f32; 3]; resolution.width() * resolution.height()],
+            )
+        },
+        |(w, pixels), position, (r, g, b, _a): (f32, f32, f32, f32)| {
+            pixels[position.y() * *w + position.x()] = [r, g, b];
+        },
+    )
+    .map_err(|e| format!("{}: {e}", path.display()))?;
+    let size = image.layer_data.size;
+    Ok((
+        size.width(),
+        size.height(),
+        image.layer_data.channel_data.pixels.1,
+    ))
+}
+
+/// Writes a tone-mapped sRGB preview of each page: exposure set so the mean lit texel is
+/// mid-grey, then Reinhard x/(1+x).
+pub fn write_png(lightmap: &Lightmap, atlas: &Atlas, out: &Path) -> Result<Vec<PathBuf>, String> {
+    let mut files = Vec::new();
+    for page in 0..atlas.pages.len() {
+        let view = page_view(lightmap, atlas, page);
+        let (w, h) = (atlas.pages[page].width, atlas.pages[page].height);
+        let lum: Vec<f32> = view
+            .iter()
+            .map(|v| 0.2126 * v[0] + 0.7152 * v[1] + 0.0722 * v[2])
+            .filter(|&l| l > 0.0)
+            .collect();
+        let mean = if lum.is_empty() {
+            1.0
+        } else {
+            lum.iter().sum::<f32>() / lum.len() as f32
+        };
+        let exposure = 0.18 / mean.max(1e-20);
+        let srgb = |x: f32| {
+            let x = x.clamp(0.0, 1.0);
+            let s = if x <= 0.003_130_8 {
+                12.92 * x
+            } else {
+                1.055 * x.powf(1.0 / 2.4) - 0.055
+            };
+            (s * 255.0 + 0.5) as u8
+        };
+        let mut img = image::RgbImage::new(w, h);
+        for (i, v) in view.iter().enumerate() {
+            let px = v.map(|c| {
+                let e = (c * exposure).max(0.0);
+                srgb(e / (1.0 + e))
+            });
+            img.put_pixel(i as u32 % w, i as u32 / w, image::Rgb(px));
+        }
+        let path = page_path(out, page);
+        img.save(&path)
+            .map_err(|e| format!("{}: {e}", path.display()))?;
+        files.push(path);
+    }
+    Ok(files)
+}

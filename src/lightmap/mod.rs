@@ -1,0 +1,257 @@
+//! The lightmap: exact fixed-point accumulators per texel, their float view, tiles with
+//! versions and dirty tracking, and exports (DESIGN.md invariants 1 and 5).
+//!
+//! Each texel holds, per RGB channel, a 64-bit two's-complement integer: the sum of every
+//! baked virtual light's quantized contribution. Adding and subtracting the same
+//! contribution returns the same bits, in any order; on the device the same integer is a
+//! (lo, hi) pair of u32 with carry, so backends without 64-bit integers work too.
+//!
+//! Fixed-point range: one unit is 2^-k lux with k chosen per scene by [`scale_for_flux`] so
+//! that the whole emitted flux falling on 1 cm² (Φ/10⁻⁴ lx, far above any real texel) is
+//! 2^56 units. With 10⁴ lm that is a resolution of 1.4·10⁻⁹ lx and headroom to 1.3·10¹⁰ lx
+//! before the 63-bit limit; a single contribution beyond ±2^62 units is clamped there.
+
+pub mod export;
+
+use crate::atlas::Atlas;
+use std::collections::BTreeSet;
+
+/// Texels per tile side.
+pub const TILE_SIZE: u32 = 64;
+const MAX_UNITS: f32 = 4.611_686e18; // 2^62
+
+/// The fixed-point scale (units per lux, a power of two) for a scene emitting `flux` lm.
+pub fn scale_for_flux(flux: f64) -> f32 {
+    let reference = (flux.max(1e-6)) / 1e-4;
+    let k = (56.0 - reference.log2().ceil()).clamp(-100.0, 100.0) as i32;
+    2f32.powi(k)
+}
+
+/// Quantizes a contribution (lux) to fixed point: the f32 product with the power-of-two
+/// scale (exact), rounded half up, clamped to ±2^62. The device kernels do the same f32
+/// operations, so both backends produce the same integers.
+pub fn quantize(e: f32, scale: f32) -> i64 {
+    let v = (e * scale + 0.5).floor();
+    if !v.is_finite() {
+        return if v > 0.0 { MAX_UNITS as i64 } else { 0 };
+    }
+    v.clamp(-MAX_UNITS, MAX_UNITS) as i64
+}
+
+/// Identifies a tile.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub struct TileRef {
+    pub page: u32,
+    pub x: u32,
+    pub y: u32,
+}
+
+/// The accumulators of one atlas page.
+#[derive(Clone, Debug)]
+pub struct PageAccumulator {
+    pub width: u32,
+    pub height: u32,
+    /// Per texel, per channel, the fixed-point sum.
+    pub sums: Vec<[i64; 3]>,
+    /// Version of each tile (row-major over tiles), bumped when it changes.
+    pub tile_versions: Vec<u64>,
+}
+
+impl PageAccumulator {
+    pub fn tiles_x(&self) -> u32 {
+        self.width.div_ceil(TILE_SIZE)
+    }
+
+    pub fn tiles_y(&self) -> u32 {
+        self.height.div_ceil(TILE_SIZE)
+    }
+}
+
+/// All accumulators of a lightmap, with the fixed-point scale.
+#[derive(Clone, Debug)]
+pub struct Lightmap {
+    pub scale: f32,
+    pub pages: Vec<PageAccumulator>,
+    dirty: BTreeSet<TileRef>,
+    version: u64,
+}
+
+impl Lightmap {
+    /// Zeroed accumulators shaped like the atlas pages.
+    pub fn new(atlas: &Atlas, scale: f32) -> Lightmap {
+        let pages = atlas
+            .pages
+            .iter()
+            .map(|p| {
+                let tiles = (p.width.div_ceil(TILE_SIZE) * p.height.div_ceil(TILE_SIZE)) as usize;
+                PageAccumulator {
+                    width: p.width,
+                    height: p.height,
+                    sums: vec![[0; 3]; (p.width * p.height) as usize],
+                    tile_versions: vec![0; tiles],
+                }
+            })
+            .collect();
+        Lightmap {
+            scale,
+            pages,
+            dirty: BTreeSet::new(),
+            version: 0,
+        }
+    }
+
+    /// Adds per-texel fixed-point deltas to a page (wrapping two's complement: the order of
+    /// additions and subtractions never matters) and marks the tiles they touch.
+    pub fn add_page_delta(&mut self, page: usize, delta: &[[i64; 3]]) {
+        self.version += 1;
+        let version = self.version;
+        let p = &mut self.pages[page];
+        let tiles_x = p.tiles_x();
+        for (i, d) in delta.iter().enumerate() {
+            if *d == [0; 3] {
+                continue;
+            }
+            let s = &mut p.sums[i];
+            for c in 0..3 {
+                s[c] = s[c].wrapping_add(d[c]);
+            }
+            let (x, y) = (i as u32 % p.width, i as u32 / p.width);
+            let t = TileRef {
+                page: page as u32,
+                x: x / TILE_SIZE,
+                y: y / TILE_SIZE,
+            };
+            p.tile_versions[(t.y * tiles_x + t.x) as usize] = version;
+            self.dirty.insert(t);
+        }
+    }
+
+    /// Tiles changed since the last call, and clears the set.
+    pub fn take_dirty(&mut self) -> Vec<TileRef> {
+        std::mem::take(&mut self.dirty).into_iter().collect()
+    }
+
+    /// Tiles whose version is above `since`.
+    pub fn tiles_since(&self, since: u64) -> Vec<(TileRef, u64)> {
+        let mut out = Vec::new();
+        for (pi, p) in self.pages.iter().enumerate() {
+            for ty in 0..p.tiles_y() {
+                for tx in 0..p.tiles_x() {
+                    let v = p.tile_versions[(ty * p.tiles_x() + tx) as usize];
+                    if v > since {
+                        out.push((
+                            TileRef {
+                                page: pi as u32,
+                                x: tx,
+                                y: ty,
+                            },
+                            v,
+                        ));
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    /// The latest version of any tile.
+    pub fn version(&self) -> u64 {
+        self.version
+    }
+
+    /// Illuminance (lx) of one texel.
+    pub fn texel(&self, page: usize, index: usize) -> [f32; 3] {
+        self.pages[page].sums[index].map(|s| (s as f64 / self.scale as f64) as f32)
+    }
+
+    /// The float view of a page (lx per channel, row-major), without dilation.
+    pub fn page_values(&self, page: usize) -> Vec<[f32; 3]> {
+        self.pages[page]
+            .sums
+            .iter()
+            .map(|s| s.map(|v| (v as f64 / self.scale as f64) as f32))
+            .collect()
+    }
+
+    /// Whether every accumulator is zero.
+    pub fn is_zero(&self) -> bool {
+        self.pages
+            .iter()
+            .all(|p| p.sums.iter().all(|s| *s == [0; 3]))
+    }
+}
+
+/// The view handed out: float values with empty and invalid texels filled from their valid
+/// neighbours (`passes` rings), so bilinear filtering at chart edges does not pull in black.
+/// Accumulators are never touched.
+pub fn dilated(
+    values: &[[f32; 3]],
+    valid: &[bool],
+    width: u32,
+    height: u32,
+    passes: u32,
+) -> Vec<[f32; 3]> {
+    let mut out = values.to_vec();
+    let mut filled = valid.to_vec();
+    for _ in 0..passes {
+        let mut next = out.clone();
+        let mut next_filled = filled.clone();
+        for y in 0..height as i64 {
+            for x in 0..width as i64 {
+                let i = (y * width as i64 + x) as usize;
+                if filled[i] {
+                    continue;
+                }
+                let mut sum = [0.0f32; 3];
+                let mut n = 0;
+                for (dx, dy) in [
+                    (-1, 0),
+                    (1, 0),
+                    (0, -1),
+                    (0, 1),
+                    (-1, -1),
+                    (1, 1),
+                    (-1, 1),
+                    (1, -1),
+                ] {
+                    let (nx, ny) = (x + dx, y + dy);
+                    if nx < 0 || ny < 0 || nx >= width as i64 || ny >= height as i64 {
+                        continue;
+                    }
+                    let j = (ny * width as i64 + nx) as usize;
+                    if filled[j] {
+                        for c in 0..3 {
+                            sum[c] += out[j][c];
+                        }
+                        n += 1;
+                    }
+                }
+                if n > 0 {
+                    next[i] = sum.map(|s| s / n as f32);
+                    next_filled[i] = true;
+                }
+            }
+        }
+        out = next;
+        filled = next_filled;
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn quantization_is_exact_for_small_integers_and_clamps() {
+        let s = 2f32.powi(20);
+        assert_eq!(quantize(1.0, s), 1 << 20);
+        assert_eq!(quantize(-1.0, s), -(1 << 20));
+        assert_eq!(quantize(f32::INFINITY, s), MAX_UNITS as i64);
+        assert_eq!(quantize(1e30, s), MAX_UNITS as i64);
+        assert_eq!(quantize(f32::NAN, s), 0);
+        // The scale for 10^4 lm: 1.4e-9 lx resolution.
+        let k = scale_for_flux(1e4);
+        assert!((1.0 / k as f64) < 2e-9 && (1.0 / k as f64) > 5e-10);
+    }
+}
