@@ -1,0 +1,505 @@
+//! Accumulation: exact reversibility, subtraction with an old epoch, and direct light
+//! against analytic values (CPU backend).
+
+use glam::{Affine3A, Quat, Vec3};
+use kiln::accumulate::{accumulate, AccumulateSettings, BatchEntry, Epoch};
+use kiln::atlas::{Atlas, AtlasSettings};
+use kiln::lightmap::Lightmap;
+use kiln::scene::demo::{quad_mesh, SceneBuilder};
+use kiln::scene::light::{spot_falloff, EmissionProfile};
+use kiln::scene::photometry::PhotometricTable;
+use kiln::scene::{demo, Edit, Material, ObjectId, SceneState, Transform};
+use kiln::virtual_light::VirtualLight;
+use std::sync::Arc;
+
+struct Lcg(u64);
+impl Lcg {
+    fn next(&mut self) -> f32 {
+        self.0 = self
+            .0
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        ((self.0 >> 40) as f32) / (1u64 << 24) as f32
+    }
+}
+
+fn atlas_of(state: &SceneState, texels_per_metre: f32) -> Atlas {
+    let settings = AtlasSettings {
+        texels_per_metre,
+        validity_rays: 0,
+        ..AtlasSettings::default()
+    };
+    Atlas::build(state, &settings, None).unwrap()
+}
+
+fn lights(rng: &mut Lcg) -> Vec<VirtualLight> {
+    let mut out = Vec::new();
+    for k in 0..8 {
+        // Intensities spread over 1e-3 .. 1e6.
+        let scale = 10f32.powf(-3.0 + 9.0 * rng.next());
+        let p = Vec3::new(
+            rng.next() * 1.6 - 0.8,
+            0.3 + rng.next() * 1.5,
+            rng.next() * 1.6 - 0.8,
+        );
+        out.push(match k % 4 {
+            0 => VirtualLight::Point {
+                position: p,
+                rotation: Quat::IDENTITY,
+                profile: EmissionProfile::Isotropic,
+                intensity: Vec3::new(1.0, 0.7, 0.4) * scale,
+                min_distance: 0.0,
+            },
+            1 => VirtualLight::Polygon {
+                vertices: vec![
+                    p,
+                    p + Vec3::X * 0.2,
+                    p + Vec3::new(0.2, 0.0, 0.2),
+                    p + Vec3::Z * 0.2,
+                ],
+                normal: Vec3::NEG_Y,
+                radiance: Vec3::splat(scale),
+            },
+            2 => VirtualLight::Disk {
+                center: p,
+                normal: Vec3::new(rng.next() - 0.5, -1.0, rng.next() - 0.5).normalize(),
+                radius: 0.1,
+                radiance: Vec3::splat(scale),
+            },
+            _ => VirtualLight::Directional {
+                direction: Vec3::new(0.3, -1.0, 0.2).normalize(),
+                illuminance: Vec3::splat(scale),
+                flux: Vec3::ZERO,
+            },
+        });
+    }
+    out
+}
+
+fn entries(ls: &[VirtualLight], sign: i8, epoch: &Epoch) -> Vec<BatchEntry> {
+    ls.iter()
+        .map(|l| BatchEntry {
+            light: l.clone(),
+            sign,
+            epoch: epoch.clone(),
+        })
+        .collect()
+}
+
+/// Random batches of adds and subtracts, in random order, cancel to all-zero bits; all
+/// lights minus light k equals a bake without k, bit for bit.
+#[test]
+fn adds_and_subtracts_cancel_exactly() {
+    let scene = demo::cornell();
+    let state = scene.current().clone();
+    let atlas = atlas_of(&state, 8.0);
+    let epoch = Epoch::of_state(state);
+    let mut rng = Lcg(42);
+    let ls = lights(&mut rng);
+    let settings = AccumulateSettings { shadow_samples: 4 };
+    let scale = kiln::lightmap::scale_for_flux(1e4);
+    // Every light twice added, twice subtracted, shuffled into batches of random sizes.
+    let mut ops: Vec<(usize, i8)> = (0..ls.len())
+        .flat_map(|i| [(i, 1), (i, 1), (i, -1), (i, -1)])
+        .collect();
+    for i in (1..ops.len()).rev() {
+        let j = (rng.next() * (i + 1) as f32) as usize % (i + 1);
+        ops.swap(i, j);
+    }
+    let mut lm = Lightmap::new(&atlas, scale);
+    let mut at = 0;
+    while at < ops.len() {
+        let n = 1 + (rng.next() * 5.0) as usize;
+        let batch: Vec<BatchEntry> = ops[at..(at + n).min(ops.len())]
+            .iter()
+            .map(|&(i, sign)| BatchEntry {
+                light: ls[i].clone(),
+                sign,
+                epoch: epoch.clone(),
+            })
+            .collect();
+        accumulate(&mut lm, &atlas, &batch, &settings);
+        at += n;
+    }
+    assert!(lm.is_zero(), "adds and subtracts did not cancel");
+
+    let mut all = Lightmap::new(&atlas, scale);
+    accumulate(&mut all, &atlas, &entries(&ls, 1, &epoch), &settings);
+    assert!(!all.is_zero());
+    let k = 2;
+    accumulate(
+        &mut all,
+        &atlas,
+        &entries(&ls[k..k + 1], -1, &epoch),
+        &settings,
+    );
+    let without: Vec<VirtualLight> = ls
+        .iter()
+        .enumerate()
+        .filter(|(i, _)| *i != k)
+        .map(|(_, l)| l.clone())
+        .collect();
+    let mut fresh = Lightmap::new(&atlas, scale);
+    accumulate(&mut fresh, &atlas, &entries(&without, 1, &epoch), &settings);
+    for (a, b) in all.pages.iter().zip(&fresh.pages) {
+        assert!(
+            a.sums == b.sums,
+            "all minus k differs from a bake without k"
+        );
+    }
+}
+
+/// 10^5 add/subtract cycles of contributions spanning 1e-3 .. 1e6 in intensity stay exact:
+/// the accumulators end where they started, bit for bit.
+#[test]
+fn long_add_subtract_histories_stay_exact() {
+    let scene = demo::cornell();
+    let state = scene.current().clone();
+    let atlas = atlas_of(&state, 4.0);
+    let epoch = Epoch::of_state(state);
+    let scale = kiln::lightmap::scale_for_flux(1e4);
+    let settings = AccumulateSettings { shadow_samples: 1 };
+    let mut rng = Lcg(7);
+    let ls = lights(&mut rng);
+    // Each light's exact fixed-point contribution, from a real accumulation.
+    let deltas: Vec<Vec<Vec<[i64; 3]>>> = ls
+        .iter()
+        .map(|l| {
+            let mut one = Lightmap::new(&atlas, scale);
+            accumulate(
+                &mut one,
+                &atlas,
+                &entries(std::slice::from_ref(l), 1, &epoch),
+                &settings,
+            );
+            one.pages.iter().map(|p| p.sums.clone()).collect()
+        })
+        .collect();
+    let mut lm = Lightmap::new(&atlas, scale);
+    accumulate(&mut lm, &atlas, &entries(&ls, 1, &epoch), &settings);
+    let start: Vec<Vec<[i64; 3]>> = lm.pages.iter().map(|p| p.sums.clone()).collect();
+    let neg = |d: &Vec<[i64; 3]>| {
+        d.iter()
+            .map(|v| v.map(|x| x.wrapping_neg()))
+            .collect::<Vec<_>>()
+    };
+    let mut open: Vec<usize> = Vec::new();
+    for _ in 0..100_000 {
+        let i = (rng.next() * ls.len() as f32) as usize % ls.len();
+        if rng.next() < 0.5 || open.is_empty() {
+            for (p, d) in deltas[i].iter().enumerate() {
+                lm.add_page_delta(p, d);
+            }
+            open.push(i);
+        } else {
+            let j = open.swap_remove((rng.next() * open.len() as f32) as usize % open.len());
+            for (p, d) in deltas[j].iter().enumerate() {
+                lm.add_page_delta(p, &neg(d));
+            }
+        }
+    }
+    for j in open {
+        for (p, d) in deltas[j].iter().enumerate() {
+            lm.add_page_delta(p, &neg(d));
+        }
+    }
+    let end: Vec<Vec<[i64; 3]>> = lm.pages.iter().map(|p| p.sums.clone()).collect();
+    assert!(start == end, "the history did not return to the start");
+    // And the evaluation itself repeats exactly: 200 more full add/subtract cycles.
+    for _ in 0..200 {
+        let i = (rng.next() * ls.len() as f32) as usize % ls.len();
+        accumulate(
+            &mut lm,
+            &atlas,
+            &entries(&ls[i..i + 1], 1, &epoch),
+            &settings,
+        );
+        accumulate(
+            &mut lm,
+            &atlas,
+            &entries(&ls[i..i + 1], -1, &epoch),
+            &settings,
+        );
+    }
+    let again: Vec<Vec<[i64; 3]>> = lm.pages.iter().map(|p| p.sums.clone()).collect();
+    assert!(start == again);
+}
+
+/// Bake, move an object, subtract with the old epoch and add with the new: the result is a
+/// fresh bake of the moved scene, bit for bit.
+#[test]
+fn subtracting_with_the_old_epoch_equals_a_fresh_bake() {
+    let mut scene = demo::cornell();
+    let old_state = scene.current().clone();
+    let atlas = atlas_of(&old_state, 8.0);
+    let old = Epoch::of_state(old_state);
+    let mut rng = Lcg(3);
+    let ls = lights(&mut rng);
+    let settings = AccumulateSettings { shadow_samples: 4 };
+    let scale = kiln::lightmap::scale_for_flux(1e4);
+    let mut lm = Lightmap::new(&atlas, scale);
+    accumulate(&mut lm, &atlas, &entries(&ls, 1, &old), &settings);
+    let moved = scene
+        .apply(&Edit::MoveObject {
+            object: ObjectId(5),
+            transform: Transform {
+                translation: [0.2, 0.6, 0.3],
+                rotation: [0.0, 0.38, 0.0, 0.925],
+                scale: [1.0, 1.0, 1.0],
+            },
+        })
+        .unwrap();
+    let new = Epoch::of_state(moved);
+    let mut batch = entries(&ls, -1, &old);
+    batch.extend(entries(&ls, 1, &new));
+    accumulate(&mut lm, &atlas, &batch, &settings);
+    let mut fresh = Lightmap::new(&atlas, scale);
+    accumulate(&mut fresh, &atlas, &entries(&ls, 1, &new), &settings);
+    for (a, b) in lm.pages.iter().zip(&fresh.pages) {
+        assert!(
+            a.sums == b.sums,
+            "incremental result differs from a fresh bake"
+        );
+    }
+    // Removing the object: its texels get nothing from the new epoch.
+    let removed = scene
+        .apply(&Edit::RemoveObject {
+            object: ObjectId(5),
+        })
+        .unwrap();
+    let gone = Epoch::of_state(removed);
+    assert!(!gone.has_object(ObjectId(5)));
+    let mut only_new = Lightmap::new(&atlas, scale);
+    accumulate(&mut only_new, &atlas, &entries(&ls, 1, &gone), &settings);
+    for (p, page) in atlas.pages.iter().enumerate() {
+        for (i, t) in page.texels.iter().enumerate() {
+            if t.as_ref().is_some_and(|t| t.object == ObjectId(5)) {
+                assert_eq!(only_new.pages[p].sums[i], [0; 3]);
+            }
+        }
+    }
+}
+
+/// A 10 m floor, lightmapped at 4 texels/m.
+fn floor() -> (Arc<SceneState>, Atlas) {
+    let mut b = SceneBuilder::default();
+    let m = b.material(Material::diffuse("floor", Vec3::splat(0.5)));
+    let mesh = b.mesh(quad_mesh(
+        "floor",
+        Vec3::new(-5.0, 0.0, -5.0),
+        Vec3::new(0.0, 0.0, 10.0),
+        Vec3::new(10.0, 0.0, 0.0),
+    ));
+    b.object("floor", mesh, Affine3A::IDENTITY, vec![m]);
+    let scene = b.finish();
+    let state = scene.current().clone();
+    let atlas = atlas_of(&state, 4.0);
+    (state, atlas)
+}
+
+/// Bakes one light on the floor and compares every texel with `analytic(x)`; texels where
+/// the analytic value is tiny against the peak are skipped (relative error is meaningless
+/// there). Returns the texels checked, including the most grazing incidence seen.
+fn check_floor(
+    light: VirtualLight,
+    samples: u32,
+    analytic: &dyn Fn(Vec3) -> f64,
+    what: &str,
+) -> (usize, f32) {
+    let (state, atlas) = floor();
+    let epoch = Epoch::of_state(state);
+    let mut lm = Lightmap::new(&atlas, kiln::lightmap::scale_for_flux(1e5));
+    accumulate(
+        &mut lm,
+        &atlas,
+        &entries(&[light.clone()], 1, &epoch),
+        &AccumulateSettings {
+            shadow_samples: samples,
+        },
+    );
+    let mut peak = 0.0f64;
+    let mut texels = Vec::new();
+    for (p, page) in atlas.pages.iter().enumerate() {
+        for (i, t) in page.texels.iter().enumerate() {
+            if let Some(t) = t {
+                let (x, _) = epoch.place(t).unwrap();
+                let want = analytic(x);
+                peak = peak.max(want);
+                texels.push((x, want, lm.texel(p, i)[0] as f64));
+            }
+        }
+    }
+    let mut checked = 0;
+    let mut grazing = 0.0f32;
+    for (x, want, got) in texels {
+        if want < 1e-3 * peak {
+            continue;
+        }
+        let rel = (got - want).abs() / want;
+        assert!(
+            rel < 5e-3,
+            "{what} at {x}: {got} vs analytic {want} ({:.3}%)",
+            rel * 100.0
+        );
+        checked += 1;
+        if let VirtualLight::Point { position, .. } = &light {
+            grazing = grazing.max((position - x).normalize().dot(Vec3::Y).acos().to_degrees());
+        }
+    }
+    (checked, grazing)
+}
+
+#[test]
+fn direct_light_matches_analytic_values() {
+    // Point light: E = I·cosθ/d², out to 86° incidence at the floor's corners.
+    let p = Vec3::new(0.3, 0.5, -0.2);
+    let (n, grazing) = check_floor(
+        VirtualLight::Point {
+            position: p,
+            rotation: Quat::IDENTITY,
+            profile: EmissionProfile::Isotropic,
+            intensity: Vec3::splat(1000.0),
+            min_distance: 0.0,
+        },
+        1,
+        &|x| {
+            let d = (p - x).as_dvec3();
+            1000.0 * d.y / d.length().powi(3)
+        },
+        "point",
+    );
+    assert!(
+        n > 1000 && grazing > 80.0,
+        "{n} texels, most grazing {grazing}°"
+    );
+
+    // Spot: the cone edge is where the falloff ramps.
+    let down = Quat::from_rotation_x(-std::f32::consts::FRAC_PI_2);
+    let (ci, co) = (0.35f32, 0.6f32);
+    check_floor(
+        VirtualLight::Point {
+            position: Vec3::new(0.0, 2.0, 0.0),
+            rotation: down,
+            profile: EmissionProfile::Spot {
+                inner_cone: ci,
+                outer_cone: co,
+            },
+            intensity: Vec3::splat(500.0),
+            min_distance: 0.0,
+        },
+        1,
+        &|x| {
+            let d = (Vec3::new(0.0, 2.0, 0.0) - x).as_dvec3();
+            let cos = d.y / d.length();
+            spot_falloff(cos as f32, ci.cos(), co.cos()) as f64 * 500.0 * cos / d.length_squared()
+        },
+        "spot",
+    );
+
+    // A measured profile (own LM-63 table).
+    let ies = "IESNA:LM-63-2002\nTILT=NONE\n1 1000 1 5 3 1 1 0.5 0.5 0.1\n1 1 100\n\
+               0 30 60 90 120\n0 90 180\n\
+               500 800 600 100 0\n400 900 700 200 0\n500 800 600 100 0\n";
+    let table = Arc::new(PhotometricTable::parse_ies(ies).unwrap());
+    let profile = EmissionProfile::Photometric(table.clone());
+    let at = Vec3::new(0.0, 1.5, 0.0);
+    check_floor(
+        VirtualLight::Point {
+            position: at,
+            rotation: Quat::IDENTITY,
+            profile: profile.clone(),
+            intensity: Vec3::splat(table.peak_candela as f32),
+            min_distance: 0.0,
+        },
+        1,
+        &|x| {
+            let d = (at - x).as_dvec3();
+            let local = -(d / d.length()).as_vec3();
+            let (h, v) = table.angles_of(local);
+            table.candela_at(h, v) * (d.y / d.length()) / d.length_squared()
+        },
+        "photometric",
+    );
+
+    // A manufacturer's table, when ../shared/ies is there.
+    let shared = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/ies/5.ies");
+    if let Ok(bytes) = std::fs::read(&shared) {
+        let table =
+            Arc::new(PhotometricTable::parse_ies(&String::from_utf8_lossy(&bytes)).unwrap());
+        let down = Quat::from_rotation_x(-std::f32::consts::FRAC_PI_2);
+        let at = Vec3::new(0.0, 2.5, 0.0);
+        let light = VirtualLight::Point {
+            position: at,
+            rotation: down,
+            profile: EmissionProfile::Photometric(table.clone()),
+            intensity: Vec3::splat(table.peak_candela as f32),
+            min_distance: 0.0,
+        };
+        check_floor(
+            light,
+            1,
+            &|x| {
+                let d = (at - x).as_dvec3();
+                let local = down.inverse() * -(d / d.length()).as_vec3();
+                let (h, v) = table.angles_of(local);
+                table.candela_at(h, v) * (d.y / d.length()) / d.length_squared()
+            },
+            "5.ies",
+        );
+    }
+
+    // Lambertian rectangle and disk overhead, against a fine midpoint quadrature of
+    // L·cosθ·cosθ'/d² over the emitter.
+    let rect = [
+        Vec3::new(-0.4, 1.0, -0.25),
+        Vec3::new(0.4, 1.0, -0.25),
+        Vec3::new(0.4, 1.0, 0.25),
+        Vec3::new(-0.4, 1.0, 0.25),
+    ];
+    let quad =
+        |x: Vec3, inside: &dyn Fn(f64, f64) -> bool, (x0, x1, z0, z1): (f64, f64, f64, f64)| {
+            let steps = 400;
+            let (dx, dz) = ((x1 - x0) / steps as f64, (z1 - z0) / steps as f64);
+            let mut e = 0.0;
+            for i in 0..steps {
+                for j in 0..steps {
+                    let (qx, qz) = (x0 + (i as f64 + 0.5) * dx, z0 + (j as f64 + 0.5) * dz);
+                    if !inside(qx, qz) {
+                        continue;
+                    }
+                    let d = glam::DVec3::new(qx, 1.0, qz) - x.as_dvec3();
+                    let cos = d.y / d.length();
+                    e += cos * cos / d.length_squared() * dx * dz;
+                }
+            }
+            e
+        };
+    check_floor(
+        VirtualLight::Polygon {
+            vertices: rect.to_vec(),
+            normal: Vec3::NEG_Y,
+            radiance: Vec3::splat(100.0),
+        },
+        1,
+        &|x| 100.0 * quad(x, &|_, _| true, (-0.4, 0.4, -0.25, 0.25)),
+        "rectangle",
+    );
+    check_floor(
+        VirtualLight::Disk {
+            center: Vec3::new(0.5, 1.0, 0.0),
+            normal: Vec3::NEG_Y,
+            radius: 0.3,
+            radiance: Vec3::splat(100.0),
+        },
+        1,
+        &|x| {
+            100.0
+                * quad(
+                    x,
+                    &|qx, qz| (qx - 0.5).powi(2) + qz * qz <= 0.09,
+                    (0.2, 0.8, -0.3, 0.3),
+                )
+        },
+        "disk",
+    );
+}
