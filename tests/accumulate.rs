@@ -312,7 +312,7 @@ fn check_floor(
     accumulate(
         &mut lm,
         &atlas,
-        &entries(&[light.clone()], 1, &epoch),
+        &entries(std::slice::from_ref(&light), 1, &epoch),
         &AccumulateSettings {
             shadow_samples: samples,
         },
