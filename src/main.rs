@@ -69,6 +69,9 @@ enum Command {
         /// Also write a tone-mapped PNG preview here.
         #[arg(long)]
         png: Option<PathBuf>,
+        /// Also write the scene as GLB with the lightmap embedded (MOZ_lightmap, TEXCOORD_1).
+        #[arg(long)]
+        glb: Option<PathBuf>,
         /// Probe points, one `x y z nx ny nz` per line.
         #[arg(long)]
         probe: Option<PathBuf>,
@@ -140,6 +143,7 @@ fn run(cli: Cli) -> Result<()> {
             size,
             out,
             png,
+            glb,
             probe,
             probe_out,
             probe_from,
@@ -236,6 +240,16 @@ fn run(cli: Cli) -> Result<()> {
                 {
                     eprintln!("wrote {}", f.display());
                 }
+            }
+            if let Some(g) = glb {
+                let bytes = kiln::lightmap::glb::to_glb_with_lightmap(
+                    &bake.epoch.state,
+                    &bake.atlas,
+                    &bake.lightmap,
+                )
+                .map_err(anyhow::Error::msg)?;
+                std::fs::write(&g, bytes).with_context(|| format!("writing {}", g.display()))?;
+                eprintln!("wrote {}", g.display());
             }
             if let Some(points) = probe_points {
                 let values: Vec<Option<glam::Vec3>> = if probe_from == "lightmap" {

@@ -12,6 +12,7 @@
 //! before the 63-bit limit; a single contribution beyond ±2^62 units is clamped there.
 
 pub mod export;
+pub mod glb;
 
 use crate::atlas::Atlas;
 use std::collections::BTreeSet;

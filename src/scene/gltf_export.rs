@@ -14,14 +14,23 @@ use serde_json::{json, Value};
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 
-struct Bin {
-    data: Vec<u8>,
-    views: Vec<Value>,
-    accessors: Vec<Value>,
+/// The binary chunk of a GLB being written: bytes, buffer views and accessors.
+pub(crate) struct Bin {
+    pub data: Vec<u8>,
+    pub views: Vec<Value>,
+    pub accessors: Vec<Value>,
 }
 
 impl Bin {
-    fn push(&mut self, bytes: &[u8], target: Option<u32>) -> usize {
+    pub fn new() -> Bin {
+        Bin {
+            data: Vec::new(),
+            views: Vec::new(),
+            accessors: Vec::new(),
+        }
+    }
+
+    pub fn push(&mut self, bytes: &[u8], target: Option<u32>) -> usize {
         while self.data.len() % 4 != 0 {
             self.data.push(0);
         }
@@ -35,7 +44,8 @@ impl Bin {
         self.views.len() - 1
     }
 
-    fn accessor(
+    #[allow(clippy::too_many_arguments)]
+    pub fn accessor(
         &mut self,
         bytes: &[u8],
         component: u32,
@@ -224,6 +234,15 @@ pub fn to_glb(state: &SceneState) -> Result<Vec<u8>, String> {
         "extensionsUsed": extensions_used,
         "extensions": root_ext,
     });
+    finish_glb(doc, bin)
+}
+
+/// Checks a glTF JSON document against the schema types and writes it with its binary
+/// chunk as GLB.
+pub(crate) fn finish_glb(doc: Value, mut bin: Bin) -> Result<Vec<u8>, String> {
+    while bin.data.len() % 4 != 0 {
+        bin.data.push(0);
+    }
     let root: gltf::json::Root = serde_json::from_value(doc)
         .map_err(|e| format!("glTF document does not fit the schema: {e}"))?;
     let json = root.to_vec().map_err(|e| e.to_string())?;

@@ -1,0 +1,215 @@
+//! The scene as GLB with the lightmap embedded (`MOZ_lightmap`, TEXCOORD_1).
+//!
+//! Every lightmapped object gets its own mesh: its triangles are unwelded so each corner
+//! carries the atlas UV of its chart (normalized to its page), one primitive per (material
+//! slot, atlas page). Each page is one PNG texture holding E / E_max sRGB-encoded, and the
+//! materials that use it carry `MOZ_lightmap {index, texCoord: 1, intensity: E_max}` — a
+//! viewer that decodes the texture to linear and multiplies by the intensity gets lux.
+//! Objects without texels are written with their plain materials. Lights are not written:
+//! the lightmap holds their light.
+
+use super::export::page_view;
+use super::Lightmap;
+use crate::atlas::Atlas;
+use crate::scene::gltf_export::{finish_glb, Bin};
+use crate::scene::{MaterialId, ObjectId, SceneState};
+use serde_json::{json, Value};
+use std::collections::BTreeMap;
+
+/// Encodes one page as an sRGB PNG of E / E_max; returns the bytes and E_max (lx).
+fn page_png(lightmap: &Lightmap, atlas: &Atlas, page: usize) -> Result<(Vec<u8>, f32), String> {
+    let view = page_view(lightmap, atlas, page);
+    let (w, h) = (atlas.pages[page].width, atlas.pages[page].height);
+    let max = view
+        .iter()
+        .flat_map(|v| v.iter().copied())
+        .fold(0.0f32, f32::max)
+        .max(1e-30);
+    let encode = |x: f32| {
+        let x = (x / max).clamp(0.0, 1.0);
+        let s = if x <= 0.003_130_8 {
+            12.92 * x
+        } else {
+            1.055 * x.powf(1.0 / 2.4) - 0.055
+        };
+        (s * 255.0 + 0.5) as u8
+    };
+    let mut img = image::RgbImage::new(w, h);
+    for (i, v) in view.iter().enumerate() {
+        img.put_pixel(i as u32 % w, i as u32 / w, image::Rgb(v.map(encode)));
+    }
+    let mut bytes = Vec::new();
+    img.write_to(
+        &mut std::io::Cursor::new(&mut bytes),
+        image::ImageFormat::Png,
+    )
+    .map_err(|e| e.to_string())?;
+    Ok((bytes, max))
+}
+
+/// Writes the scene with its lightmap as GLB bytes.
+pub fn to_glb_with_lightmap(
+    state: &SceneState,
+    atlas: &Atlas,
+    lightmap: &Lightmap,
+) -> Result<Vec<u8>, String> {
+    let mut bin = Bin::new();
+    let mut images = Vec::new();
+    let mut textures = Vec::new();
+    let mut intensities = Vec::new();
+    for page in 0..atlas.pages.len() {
+        let (png, max) = page_png(lightmap, atlas, page)?;
+        let view = bin.push(&png, None);
+        images.push(json!({"bufferView": view, "mimeType": "image/png", "name": format!("lightmap_page{page}")}));
+        textures.push(json!({"source": page, "sampler": 0}));
+        intensities.push(max);
+    }
+    let page_of: BTreeMap<(ObjectId, u32), u32> = atlas
+        .charts
+        .iter()
+        .flat_map(|c| c.triangles.iter().map(move |&t| ((c.object, t), c.page)))
+        .collect();
+    let mut materials: Vec<Value> = Vec::new();
+    let mut material_index: BTreeMap<(MaterialId, Option<u32>), usize> = BTreeMap::new();
+    let mut material_for = |id: MaterialId,
+                            page: Option<u32>,
+                            materials: &mut Vec<Value>|
+     -> Option<usize> {
+        if let Some(&i) = material_index.get(&(id, page)) {
+            return Some(i);
+        }
+        let m = state.materials.get(&id)?;
+        let mut mat = json!({
+            "name": m.name,
+            "pbrMetallicRoughness": {"baseColorFactor": [m.albedo.x, m.albedo.y, m.albedo.z, 1.0], "metallicFactor": 0.0, "roughnessFactor": 1.0},
+            "doubleSided": m.double_sided,
+        });
+        let peak = m.emission.max_element();
+        let mut ext = serde_json::Map::new();
+        if peak > 0.0 {
+            let f = m.emission / peak;
+            mat["emissiveFactor"] = json!([f.x, f.y, f.z]);
+            ext.insert(
+                "KHR_materials_emissive_strength".into(),
+                json!({"emissiveStrength": peak}),
+            );
+        }
+        if let Some(p) = page {
+            ext.insert(
+                "MOZ_lightmap".into(),
+                json!({"index": p, "texCoord": 1, "intensity": intensities[p as usize]}),
+            );
+        }
+        if !ext.is_empty() {
+            mat["extensions"] = Value::Object(ext);
+        }
+        materials.push(mat);
+        material_index.insert((id, page), materials.len() - 1);
+        Some(materials.len() - 1)
+    };
+    let mut meshes = Vec::new();
+    let mut nodes = Vec::new();
+    for (&id, object) in state.objects.iter() {
+        let Some(mesh) = state.meshes.get(&object.mesh) else {
+            continue;
+        };
+        let uvs = atlas.corner_uvs.get(&id);
+        // Group triangles by (slot, page).
+        let mut groups: BTreeMap<(u16, Option<u32>), Vec<usize>> = BTreeMap::new();
+        for (t, &slot) in mesh.triangle_slots.iter().enumerate() {
+            let page = uvs.and(page_of.get(&(id, t as u32)).copied());
+            groups.entry((slot, page)).or_default().push(t);
+        }
+        let mut primitives = Vec::new();
+        for ((slot, page), tris) in groups {
+            let mut positions: Vec<[f32; 3]> = Vec::with_capacity(tris.len() * 3);
+            let mut normals: Vec<[f32; 3]> = Vec::with_capacity(tris.len() * 3);
+            let mut lightmap_uv: Vec<[f32; 2]> = Vec::with_capacity(tris.len() * 3);
+            for &t in &tris {
+                for k in 0..3 {
+                    let v = mesh.triangles[t][k] as usize;
+                    positions.push(mesh.positions[v].to_array());
+                    normals.push(mesh.normals[v].to_array());
+                    if let (Some(uvs), Some(p)) = (uvs, page) {
+                        let page = &atlas.pages[p as usize];
+                        let uv = uvs[t][k];
+                        lightmap_uv.push([uv.x / page.width as f32, uv.y / page.height as f32]);
+                    }
+                }
+            }
+            let (mut mn, mut mx) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
+            for p in &positions {
+                for k in 0..3 {
+                    mn[k] = mn[k].min(p[k]);
+                    mx[k] = mx[k].max(p[k]);
+                }
+            }
+            let pos = bin.accessor(
+                bytemuck::cast_slice(&positions),
+                5126,
+                positions.len(),
+                "VEC3",
+                34962,
+                Some((mn, mx)),
+            );
+            let nrm = bin.accessor(
+                bytemuck::cast_slice(&normals),
+                5126,
+                normals.len(),
+                "VEC3",
+                34962,
+                None,
+            );
+            let mut attributes = json!({"POSITION": pos, "NORMAL": nrm});
+            if !lightmap_uv.is_empty() {
+                let uv = bin.accessor(
+                    bytemuck::cast_slice(&lightmap_uv),
+                    5126,
+                    lightmap_uv.len(),
+                    "VEC2",
+                    34962,
+                    None,
+                );
+                // Readers expect TEXCOORD_0 before TEXCOORD_1; the lightmap UVs serve as both.
+                attributes["TEXCOORD_0"] = json!(uv);
+                attributes["TEXCOORD_1"] = json!(uv);
+            }
+            let mut prim = json!({"attributes": attributes, "mode": 4});
+            if let Some(m) = object
+                .materials
+                .get(slot as usize)
+                .and_then(|&m| material_for(m, page, &mut materials))
+            {
+                prim["material"] = json!(m);
+            }
+            primitives.push(prim);
+        }
+        meshes.push(json!({"name": object.name, "primitives": primitives}));
+        let m = glam::Mat4::from(object.transform).to_cols_array();
+        nodes.push(json!({"name": object.name, "mesh": meshes.len() - 1, "matrix": m}));
+    }
+    while bin.data.len() % 4 != 0 {
+        bin.data.push(0);
+    }
+    let node_ids: Vec<usize> = (0..nodes.len()).collect();
+    let mut doc = json!({
+        "asset": {"version": "2.0", "generator": concat!("kiln ", env!("CARGO_PKG_VERSION"))},
+        "scene": 0,
+        "scenes": [{"nodes": node_ids}],
+        "nodes": nodes,
+        "meshes": meshes,
+        "materials": materials,
+        "accessors": bin.accessors,
+        "bufferViews": bin.views,
+        "buffers": [{"byteLength": bin.data.len()}],
+        "extensionsUsed": ["MOZ_lightmap", "KHR_materials_emissive_strength"],
+    });
+    if !images.is_empty() {
+        doc["images"] = json!(images);
+        doc["textures"] = json!(textures);
+        // Linear filtering, clamped: the dilated view covers the filter's reach.
+        doc["samplers"] =
+            json!([{"magFilter": 9729, "minFilter": 9729, "wrapS": 33071, "wrapT": 33071}]);
+    }
+    finish_glb(doc, bin)
+}

@@ -1,0 +1,180 @@
+//! `kiln bake` end to end: the EXR it writes read back with a real EXR reader, the probe
+//! CSV, the GLB with its embedded lightmap loaded by a glTF reader, and bad input refused
+//! with the problem named.
+
+use std::path::PathBuf;
+use std::process::Command;
+
+fn out_dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("kiln-bake-{name}-{}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn kiln() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_kiln"))
+}
+
+#[test]
+fn bake_writes_exr_png_glb_and_probes() {
+    let dir = out_dir("full");
+    let points = dir.join("points.txt");
+    // Floor points under the light, one on the back wall, one in mid-air facing up.
+    std::fs::write(
+        &points,
+        "# x y z nx ny nz\n0 0 0 0 1 0\n0 0 0.8 0 1 0\n-0.6 0 0.6 0 1 0\n0 1 -1 0 0 1\n",
+    )
+    .unwrap();
+    let exr = dir.join("lm.exr");
+    let csv = dir.join("probes.csv");
+    let csv_lm = dir.join("probes_lm.csv");
+    let glb = dir.join("lit.glb");
+    let png = dir.join("lm.png");
+    let base = |extra: &[&str]| {
+        let mut c = kiln();
+        c.args([
+            "bake",
+            "--demo",
+            "cornell",
+            "--paths",
+            "4000",
+            "--texel-density",
+            "6",
+            "--budget",
+            "128",
+        ])
+        .arg("--out")
+        .arg(&exr)
+        .arg("--probe")
+        .arg(&points)
+        .args(extra);
+        c
+    };
+    let o = base(&[
+        "--png",
+        png.to_str().unwrap(),
+        "--glb",
+        glb.to_str().unwrap(),
+        "--probe-out",
+        csv.to_str().unwrap(),
+    ])
+    .output()
+    .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = base(&[
+        "--probe-from",
+        "lightmap",
+        "--probe-out",
+        csv_lm.to_str().unwrap(),
+    ])
+    .output()
+    .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+
+    let (w, h, values) = kiln::lightmap::export::read_exr(&exr).unwrap();
+    assert_eq!(values.len(), w * h);
+    assert!(values
+        .iter()
+        .all(|v| v.iter().all(|c| c.is_finite() && *c >= 0.0)));
+    assert!(values.iter().any(|v| v[0] > 1.0), "the lightmap is dark");
+    image::open(&png).unwrap();
+
+    let parse = |f: &PathBuf| -> Vec<Vec<f64>> {
+        let text = std::fs::read_to_string(f).unwrap();
+        let mut lines = text.lines();
+        assert_eq!(lines.next(), Some("x,y,z,E_r,E_g,E_b"));
+        lines
+            .map(|l| {
+                l.split(',')
+                    .map(|v| v.parse().unwrap_or(f64::NAN))
+                    .collect()
+            })
+            .collect()
+    };
+    let direct = parse(&csv);
+    let from_lightmap = parse(&csv_lm);
+    assert_eq!(direct.len(), 4);
+    assert_eq!(from_lightmap.len(), 4);
+    assert_eq!(&direct[1][..3], &[0.0, 0.0, 0.8]);
+    // The floor under the ceiling light gets hundreds of lux; both sources agree there.
+    for k in 0..3 {
+        let (a, b) = (direct[k][3], from_lightmap[k][3]);
+        assert!(a > 50.0, "probe {k}: {a} lx");
+        assert!(
+            (a - b).abs() / a < 0.25,
+            "probe {k}: lights {a} vs lightmap {b}"
+        );
+    }
+
+    let (doc, buffers, images) = gltf::import(&glb).unwrap();
+    assert!(doc.extensions_used().any(|e| e == "MOZ_lightmap"));
+    assert!(!images.is_empty());
+    let mut lightmapped = 0;
+    for mesh in doc.meshes() {
+        for prim in mesh.primitives() {
+            let has_uv1 = prim.get(&gltf::Semantic::TexCoords(1)).is_some();
+            let moz = prim.material().extension_value("MOZ_lightmap").is_some();
+            assert_eq!(has_uv1, moz, "TEXCOORD_1 and MOZ_lightmap go together");
+            if has_uv1 {
+                lightmapped += 1;
+                let reader = prim.reader(|b| Some(&buffers[b.index()]));
+                let uv: Vec<[f32; 2]> = match reader.read_tex_coords(1).unwrap() {
+                    gltf::mesh::util::ReadTexCoords::F32(it) => it.collect(),
+                    _ => panic!("float UVs expected"),
+                };
+                assert!(uv
+                    .iter()
+                    .all(|u| (0.0..=1.0).contains(&u[0]) && (0.0..=1.0).contains(&u[1])));
+            }
+        }
+    }
+    assert!(lightmapped >= 7, "{lightmapped} lightmapped primitives");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn bad_bake_input_is_refused_with_the_problem_named() {
+    let dir = out_dir("bad");
+    let points = dir.join("points.txt");
+    std::fs::write(&points, "0 0 0 0 1 0\n1 2 three 0 1 0\n").unwrap();
+    let exr = dir.join("lm.exr");
+    let run = |args: &[&str]| {
+        let o = kiln().args(args).output().unwrap();
+        assert!(!o.status.success());
+        String::from_utf8_lossy(&o.stderr).to_string()
+    };
+    let e = run(&[
+        "bake",
+        "--demo",
+        "cornell",
+        "--out",
+        exr.to_str().unwrap(),
+        "--probe",
+        points.to_str().unwrap(),
+    ]);
+    assert!(e.contains("line 2") && e.contains("three"), "{e}");
+    let e = run(&[
+        "bake",
+        "--demo",
+        "cornell",
+        "--out",
+        exr.to_str().unwrap(),
+        "--bounces",
+        "many",
+    ]);
+    assert!(e.contains("--bounces"), "{e}");
+    let e = run(&[
+        "bake",
+        "--demo",
+        "cornell",
+        "--out",
+        exr.to_str().unwrap(),
+        "--device",
+        "tpu",
+    ]);
+    assert!(e.contains("--device"), "{e}");
+    let e = run(&["bake", "--demo", "nowhere", "--out", exr.to_str().unwrap()]);
+    assert!(e.to_lowercase().contains("nowhere"), "{e}");
+    assert!(!exr.exists(), "a refused bake wrote output");
+    let _ = std::fs::remove_dir_all(&dir);
+}
