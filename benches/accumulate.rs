@@ -19,10 +19,12 @@ fn main() {
     let benchmarking = std::env::args().any(|a| a == "--bench");
     let sizes: &[u32] = if benchmarking { &[2, 4, 8] } else { &[1] };
     let densities: &[f32] = if benchmarking { &[2.0, 4.0] } else { &[1.0] };
-    let mut csv = String::from("size,triangles,texels_per_metre,texels,lights,evaluations,seconds,evaluations_per_s,shadow_rays_per_s\n");
+    let mut csv = String::from(
+        "size,triangles,texels_per_metre,texels,lights,evaluations,seconds,evaluations_per_s\n",
+    );
     println!(
-        "{:>4} {:>9} {:>6} {:>9} {:>6} {:>12} {:>8} {:>12} {:>12}",
-        "size", "tris", "tx/m", "texels", "lights", "evaluations", "s", "evals/s", "rays/s"
+        "{:>4} {:>9} {:>6} {:>9} {:>6} {:>12} {:>8} {:>12}",
+        "size", "tris", "tx/m", "texels", "lights", "evaluations", "s", "evals/s"
     );
     for &size in sizes {
         for &density in densities {
@@ -79,11 +81,10 @@ fn main() {
                 stats.evaluations.to_string(),
                 format!("{s:.3}"),
                 format!("{:.0}", stats.evaluations as f64 / s),
-                format!("{:.0}", stats.shadow_rays as f64 / s),
             ];
             println!(
-                "{:>4} {:>9} {:>6} {:>9} {:>6} {:>12} {:>8} {:>12} {:>12}",
-                row[0], row[1], row[2], row[3], row[4], row[5], row[6], row[7], row[8]
+                "{:>4} {:>9} {:>6} {:>9} {:>6} {:>12} {:>8} {:>12}",
+                row[0], row[1], row[2], row[3], row[4], row[5], row[6], row[7]
             );
             csv.push_str(&row.join(","));
             csv.push('\n');

@@ -119,8 +119,6 @@ impl Bake {
                 .collect();
             let s = accumulate::accumulate(&mut lightmap, &atlas, &batch, &settings.accumulate);
             report.accumulate.evaluations += s.evaluations;
-            report.accumulate.lit += s.lit;
-            report.accumulate.shadow_rays += s.shadow_rays;
             progress("lights", ((k + 1) * 16).min(lights.len()) as u64, total);
         }
         report.accumulate_s = t.elapsed().as_secs_f64();
@@ -137,32 +135,30 @@ impl Bake {
     }
 
     /// Illuminance (lx per channel) at points with normals, from the baked virtual lights
-    /// evaluated directly (with the same visibility as the lightmap).
+    /// evaluated directly with the kernel's arithmetic and visibility.
     pub fn probe_lights(&self, points: &[(Vec3, Vec3)]) -> Vec<Vec3> {
         use rayon::prelude::*;
-        let lights: Vec<(&ClusteredLight, Vec<accumulate::ShadowTarget>)> = self
+        let batch: Vec<BatchEntry> = self
             .baked
             .iter()
             .flat_map(|(_, l)| l)
-            .map(|l| {
-                (
-                    l,
-                    accumulate::shadow_targets(&l.light, self.settings.accumulate.shadow_samples),
-                )
+            .map(|l| BatchEntry {
+                light: l.light.clone(),
+                sign: 1,
+                epoch: self.epoch.clone(),
             })
             .collect();
+        let groups = accumulate::pack_by_epoch(&batch, &self.settings.accumulate);
         points
             .par_iter()
             .map(|&(p, n)| {
                 let n = n.normalize_or_zero();
-                let mut e = Vec3::ZERO;
-                for (l, targets) in &lights {
-                    let ei = l.light.irradiance(p, n);
-                    if ei.max_element() > 0.0 {
-                        e += ei * accumulate::visibility(&self.epoch.bvh, p, n, targets);
-                    }
-                }
-                e
+                groups
+                    .iter()
+                    .map(|(epoch, packed)| {
+                        accumulate::kernel::point_irradiance(p, n, packed, &epoch.layout)
+                    })
+                    .sum()
             })
             .collect()
     }

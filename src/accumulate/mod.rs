@@ -5,18 +5,22 @@
 //! light's irradiance ([`VirtualLight::irradiance`]) at the texel's position and normal *in
 //! that epoch* (the object's transform then; texels of objects absent from the epoch get
 //! nothing) times its visibility (S shadow rays to points spread over the light, traced
-//! through that epoch's geometry) is quantized ([`quantize`]) and added or subtracted.
+//! through that epoch's geometry) is quantized ([`kernel`]: `floor(E·scale + 0.5)` in f32) and added or subtracted.
 //! Subtracting a light with the epoch it was added under therefore removes exactly what it
 //! added, whatever happened to the scene since.
 //!
-//! This is the CPU backend (rayon over texel rows); it is the oracle the device kernels are
-//! tested against.
+//! The CPU backend is the kernel's twin ([`kernel`]): the same f32 arithmetic as
+//! `shaders/accumulate.wgsl`, so it is the oracle the device is tested against.
+
+pub mod device;
+pub mod kernel;
 
 use crate::atlas::{Atlas, Texel};
-use crate::lightmap::{quantize, Lightmap};
+use crate::lightmap::Lightmap;
 use crate::paths::qmc::{concentric_disk, orthonormal_basis};
 use crate::scene::{ObjectId, SceneState};
-use crate::trace::{offset_ray_origin, Ray, SceneBvh};
+use crate::trace::gpu_layout::GpuSceneLayout;
+use crate::trace::SceneBvh;
 use crate::virtual_light::VirtualLight;
 use glam::{Affine3A, Mat3, Vec3};
 use rayon::prelude::*;
@@ -31,6 +35,8 @@ pub struct Epoch {
     pub bvh: Arc<SceneBvh>,
     /// World-from-object transform and normal matrix per object id (None where absent).
     placements: Arc<Vec<Option<(Affine3A, Mat3)>>>,
+    /// The flat hierarchy and object placement the kernel and its twin read.
+    pub layout: Arc<kernel::EpochLayout>,
 }
 
 impl Epoch {
@@ -45,10 +51,12 @@ impl Epoch {
             let normal = Mat3::from(o.transform.matrix3).inverse().transpose();
             placements[id.0 as usize] = Some((o.transform, normal));
         }
+        let layout = Arc::new(kernel::EpochLayout::new(GpuSceneLayout::from_scene(&bvh)));
         Epoch {
             state,
             bvh,
             placements: Arc::new(placements),
+            layout,
         }
     }
 
@@ -79,6 +87,13 @@ impl Epoch {
         std::mem::size_of_val(&self.bvh.tlas.nodes[..])
             + std::mem::size_of_val(&self.bvh.instances[..])
             + self.placements.len() * std::mem::size_of::<Option<(Affine3A, Mat3)>>()
+            + self.layout.layout.byte_size()
+            + self.layout.object_instance.len() * 4
+    }
+
+    /// Whether two handles name the same epoch.
+    pub fn same(&self, other: &Epoch) -> bool {
+        Arc::ptr_eq(&self.state, &other.state)
     }
 }
 
@@ -108,11 +123,8 @@ impl Default for AccumulateSettings {
 /// Work done by an accumulation.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct AccumulateStats {
-    /// Texel-light pairs evaluated (irradiance computed).
+    /// Texel-light pairs evaluated (valid texels × lights in the batch).
     pub evaluations: u64,
-    /// Of those, the ones facing the light (that cast shadow rays).
-    pub lit: u64,
-    pub shadow_rays: u64,
 }
 
 /// Points on a light its shadow rays aim at, the same for every texel (stratified over the
@@ -185,110 +197,74 @@ pub enum ShadowTarget {
     Direction(Vec3),
 }
 
-/// Fraction of shadow rays from `x` (normal `n`) that reach their targets. Rays stop 0.1%
-/// short of a target point: a clustered light lies on the surface its VPLs came from, which
-/// must not shadow it.
-pub fn visibility(bvh: &SceneBvh, x: Vec3, n: Vec3, targets: &[ShadowTarget]) -> f32 {
-    let origin = offset_ray_origin(x, n);
-    let mut open = 0u32;
-    for t in targets {
-        let ray = match *t {
-            ShadowTarget::Point(p) => Ray::new(origin, p - origin, 0.999),
-            ShadowTarget::Direction(d) => Ray::new(origin, d, f32::INFINITY),
-        };
-        if !bvh.any_hit(&ray) {
-            open += 1;
+/// The batch's entries grouped by epoch, packed for the kernel: (epoch, packed lights).
+pub fn pack_by_epoch(
+    batch: &[BatchEntry],
+    settings: &AccumulateSettings,
+) -> Vec<(Epoch, kernel::PackedBatch)> {
+    let mut groups: Vec<(Epoch, Vec<usize>)> = Vec::new();
+    for (i, e) in batch.iter().enumerate() {
+        match groups.iter_mut().find(|(ep, _)| ep.same(&e.epoch)) {
+            Some((_, v)) => v.push(i),
+            None => groups.push((e.epoch.clone(), vec![i])),
         }
     }
-    open as f32 / targets.len() as f32
+    groups
+        .into_iter()
+        .map(|(epoch, idx)| {
+            let targets: Vec<Vec<ShadowTarget>> = idx
+                .iter()
+                .map(|&i| shadow_targets(&batch[i].light, settings.shadow_samples))
+                .collect();
+            let lights: Vec<(&VirtualLight, bool, &[ShadowTarget])> = idx
+                .iter()
+                .zip(&targets)
+                .map(|(&i, t)| (&batch[i].light, batch[i].sign < 0, &t[..]))
+                .collect();
+            (epoch, kernel::pack(&lights))
+        })
+        .collect()
 }
 
-/// The fixed-point contribution of one light to one texel (zero where it is not lit).
-pub fn texel_contribution(
-    light: &VirtualLight,
-    targets: &[ShadowTarget],
-    epoch: &Epoch,
-    texel: &Texel,
-    scale: f32,
-    stats: &mut AccumulateStats,
-) -> [i64; 3] {
-    stats.evaluations += 1;
-    let Some((x, n)) = epoch.place(texel) else {
-        return [0; 3];
-    };
-    let e = light.irradiance(x, n);
-    if e.max_element() <= 0.0 {
-        return [0; 3];
-    }
-    stats.lit += 1;
-    stats.shadow_rays += targets.len() as u64;
-    let v = visibility(&epoch.bvh, x, n, targets);
-    if v == 0.0 {
-        return [0; 3];
-    }
-    (e * v).to_array().map(|c| quantize(c, scale))
+/// The kernel's texel records of an atlas page.
+pub fn page_texels(atlas: &Atlas, page: usize) -> Vec<kernel::GpuTexel> {
+    atlas.pages[page]
+        .texels
+        .iter()
+        .map(|t| kernel::GpuTexel::of(t.as_ref()))
+        .collect()
 }
 
-/// Accumulates a batch into the lightmap on the CPU (rayon over texel rows) and marks the
-/// tiles it changed. The whole batch lands at once: callers see states between batches only.
+/// Accumulates a batch into the lightmap on the CPU — the kernel's twin, rayon over texels —
+/// and marks the tiles it changed. The whole batch lands at once: callers see states between
+/// batches only.
 pub fn accumulate(
     lightmap: &mut Lightmap,
     atlas: &Atlas,
     batch: &[BatchEntry],
     settings: &AccumulateSettings,
 ) -> AccumulateStats {
-    let targets: Vec<Vec<ShadowTarget>> = batch
-        .iter()
-        .map(|b| shadow_targets(&b.light, settings.shadow_samples))
-        .collect();
+    let groups = pack_by_epoch(batch, settings);
     let scale = lightmap.scale;
-    let mut total = AccumulateStats::default();
-    for (pi, page) in atlas.pages.iter().enumerate() {
-        let w = page.width as usize;
-        let rows: Vec<(Vec<[i64; 3]>, AccumulateStats)> = page
-            .texels
-            .par_chunks(w.max(1))
-            .map(|row| {
-                let mut stats = AccumulateStats::default();
-                let delta = row
-                    .iter()
-                    .map(|t| {
-                        let mut sum = [0i64; 3];
-                        let Some(t) = t.as_ref().filter(|t| !t.invalid) else {
-                            return sum;
-                        };
-                        for (entry, targets) in batch.iter().zip(&targets) {
-                            let c = texel_contribution(
-                                &entry.light,
-                                targets,
-                                &entry.epoch,
-                                t,
-                                scale,
-                                &mut stats,
-                            );
-                            for k in 0..3 {
-                                let signed = if entry.sign < 0 {
-                                    c[k].wrapping_neg()
-                                } else {
-                                    c[k]
-                                };
-                                sum[k] = sum[k].wrapping_add(signed);
-                            }
-                        }
-                        sum
-                    })
-                    .collect();
-                (delta, stats)
+    let mut stats = AccumulateStats::default();
+    for page in 0..atlas.pages.len() {
+        let texels = page_texels(atlas, page);
+        let valid = texels.iter().filter(|t| t.valid == 1).count() as u64;
+        stats.evaluations += valid * batch.len() as u64;
+        let delta: Vec<[i64; 3]> = texels
+            .par_iter()
+            .map(|t| {
+                let mut sum = [0i64; 3];
+                for (epoch, packed) in &groups {
+                    let s = kernel::texel_sum(t, packed, &epoch.layout, scale);
+                    for c in 0..3 {
+                        sum[c] = sum[c].wrapping_add(s[c]);
+                    }
+                }
+                sum
             })
             .collect();
-        let mut delta = Vec::with_capacity(page.texels.len());
-        for (row, stats) in rows {
-            delta.extend(row);
-            total.evaluations += stats.evaluations;
-            total.lit += stats.lit;
-            total.shadow_rays += stats.shadow_rays;
-        }
-        lightmap.add_page_delta(pi, &delta);
+        lightmap.add_page_delta(page, &delta);
     }
-    total
+    stats
 }

@@ -9,7 +9,8 @@
 //! Fixed-point range: one unit is 2^-k lux with k chosen per scene by [`scale_for_flux`] so
 //! that the whole emitted flux falling on 1 cm² (Φ/10⁻⁴ lx, far above any real texel) is
 //! 2^56 units. With 10⁴ lm that is a resolution of 1.4·10⁻⁹ lx and headroom to 1.3·10¹⁰ lx
-//! before the 63-bit limit; a single contribution beyond ±2^62 units is clamped there.
+//! before the 63-bit limit; a single contribution beyond ±2^62 units is clamped there (quantization is the kernel's,
+//! [`crate::accumulate::kernel`]).
 
 pub mod export;
 pub mod glb;
@@ -19,24 +20,12 @@ use std::collections::BTreeSet;
 
 /// Texels per tile side.
 pub const TILE_SIZE: u32 = 64;
-const MAX_UNITS: f32 = 4.611_686e18; // 2^62
 
 /// The fixed-point scale (units per lux, a power of two) for a scene emitting `flux` lm.
 pub fn scale_for_flux(flux: f64) -> f32 {
     let reference = (flux.max(1e-6)) / 1e-4;
     let k = (56.0 - reference.log2().ceil()).clamp(-100.0, 100.0) as i32;
     2f32.powi(k)
-}
-
-/// Quantizes a contribution (lux) to fixed point: the f32 product with the power-of-two
-/// scale (exact), rounded half up, clamped to ±2^62. The device kernels do the same f32
-/// operations, so both backends produce the same integers.
-pub fn quantize(e: f32, scale: f32) -> i64 {
-    let v = (e * scale + 0.5).floor();
-    if !v.is_finite() {
-        return if v > 0.0 { MAX_UNITS as i64 } else { 0 };
-    }
-    v.clamp(-MAX_UNITS, MAX_UNITS) as i64
 }
 
 /// Identifies a tile.
@@ -244,15 +233,9 @@ mod tests {
     use super::*;
 
     #[test]
-    fn quantization_is_exact_for_small_integers_and_clamps() {
-        let s = 2f32.powi(20);
-        assert_eq!(quantize(1.0, s), 1 << 20);
-        assert_eq!(quantize(-1.0, s), -(1 << 20));
-        assert_eq!(quantize(f32::INFINITY, s), MAX_UNITS as i64);
-        assert_eq!(quantize(1e30, s), MAX_UNITS as i64);
-        assert_eq!(quantize(f32::NAN, s), 0);
-        // The scale for 10^4 lm: 1.4e-9 lx resolution.
+    fn scale_resolves_nanolux_for_ten_thousand_lumens() {
         let k = scale_for_flux(1e4);
         assert!((1.0 / k as f64) < 2e-9 && (1.0 / k as f64) > 5e-10);
+        assert_eq!(k, 2f32.powi(29));
     }
 }

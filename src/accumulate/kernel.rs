@@ -1,0 +1,895 @@
+//! The accumulation kernel's CPU twin: the same records, the same f32 arithmetic in the same
+//! order as `shaders/accumulate.wgsl`, so the CPU backend and the device produce the same
+//! integers (bit for bit on Vulkan/lavapipe, where plain +, −, ×, ÷ and √ round as IEEE
+//! f32 and nothing is contracted into FMAs; measured).
+//!
+//! Rules the two files follow together:
+//! - only +, −, ×, ÷, √, floor, abs, min, max and comparisons; no built-in transcendental
+//!   (their device implementations differ from the host's): `atan2` is our own (range
+//!   reduction to |z| ≤ tan 15° and a 9th-order odd series, error < 5·10⁻⁸), and a disk
+//!   straddling the receiver's horizon is evaluated as its equal-area 32-gon clipped to the
+//!   horizon (constant corner table) instead of the arc integral;
+//! - dot products sum x, y, z left to right; matrix rows likewise with the translation last;
+//! - photometric profiles are looked up in a (γ, C) map of relative intensity with 0.7°
+//!   cells (bilinear, angles by our own atan2), built on the host from the table, identical
+//!   for both;
+//! - visibility walks the flat BVH ([`GpuSceneLayout`]) with the same slab and
+//!   Möller–Trumbore arithmetic.
+//!
+//! Compared with the f64 specification in [`crate::virtual_light`], the twin differs by f32
+//! rounding, by the profile map for tables (0.7° cells), and by the 32-gon for disks cut
+//! by the horizon; the analytic tests bound the difference.
+
+// Constants are written as literals, digit for digit as in the WGSL source they mirror.
+#![allow(clippy::approx_constant)]
+
+use crate::atlas::Texel;
+use crate::scene::light::EmissionProfile;
+use crate::trace::gpu_layout::{GpuBvhNode, GpuSceneLayout};
+use crate::virtual_light::VirtualLight;
+use bytemuck::{Pod, Zeroable};
+use glam::{Quat, Vec3};
+
+/// Rows (γ from 0 to π) and columns (C from 0 to 2π, the last repeating the first) of the
+/// profile map.
+pub const PROFILE_ROWS: usize = 257;
+pub const PROFILE_COLUMNS: usize = 513;
+/// Corners of the polygon a straddling disk is cut as.
+pub const DISK_SIDES: usize = 32;
+/// Most polygon corners after clipping to the horizon.
+pub const MAX_CLIPPED: usize = 16;
+
+/// A texel as the kernel reads it (object space).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, Pod, Zeroable, PartialEq)]
+pub struct GpuTexel {
+    pub position: [f32; 3],
+    pub object: u32,
+    pub normal: [f32; 3],
+    /// 1 for a valid texel, 0 for none or invalid.
+    pub valid: u32,
+}
+
+impl GpuTexel {
+    pub fn of(t: Option<&Texel>) -> GpuTexel {
+        match t {
+            Some(t) if !t.invalid => GpuTexel {
+                position: t.position.to_array(),
+                object: t.object.0,
+                normal: t.normal.to_array(),
+                valid: 1,
+            },
+            _ => GpuTexel::default(),
+        }
+    }
+}
+
+/// Light kinds.
+pub const KIND_POINT: u32 = 0;
+pub const KIND_DIRECTIONAL: u32 = 1;
+pub const KIND_POLYGON: u32 = 2;
+pub const KIND_DISK: u32 = 3;
+/// Point-light profiles.
+pub const PROFILE_ISOTROPIC: u32 = 0;
+pub const PROFILE_LAMBERTIAN: u32 = 1;
+pub const PROFILE_SPOT: u32 = 2;
+pub const PROFILE_TABLE: u32 = 3;
+
+/// One light of a batch (96 bytes).
+///
+/// | kind | a | b | c | d |
+/// |---|---|---|---|---|
+/// | point | position, min distance | rotation quaternion | intensity (cd) | cos inner, cos outer |
+/// | directional | travel direction | — | illuminance (lx) | — |
+/// | polygon | normal | — | radiance | — |
+/// | disk | centre, radius | normal | radiance | — |
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, Pod, Zeroable, PartialEq)]
+pub struct GpuLight {
+    pub kind: u32,
+    /// 0 adds, 1 subtracts.
+    pub subtract: u32,
+    pub profile: u32,
+    pub vertex_count: u32,
+    pub vertex_offset: u32,
+    pub target_offset: u32,
+    pub target_count: u32,
+    /// Offset of the profile map in the table buffer (in floats).
+    pub table_offset: u32,
+    pub a: [f32; 4],
+    pub b: [f32; 4],
+    pub c: [f32; 4],
+    pub d: [f32; 4],
+}
+
+/// The per-batch arrays the lights refer to.
+#[derive(Clone, Debug, Default)]
+pub struct PackedBatch {
+    pub lights: Vec<GpuLight>,
+    /// Polygon corners (xyz, w unused).
+    pub vertices: Vec<[f32; 4]>,
+    /// Shadow targets: xyz a point (w = 0) or a direction towards the light (w = 1).
+    pub targets: Vec<[f32; 4]>,
+    /// Octahedral profile maps.
+    pub tables: Vec<f32>,
+}
+
+/// The relative-intensity map of a profile on a (γ, C) grid in the light frame (γ from −Z,
+/// C from +X towards +Y): 0.70° × 0.70° cells, sampled from the profile's own lookup.
+pub fn profile_map(profile: &EmissionProfile) -> Vec<f32> {
+    let mut out = Vec::with_capacity(PROFILE_ROWS * PROFILE_COLUMNS);
+    for i in 0..PROFILE_ROWS {
+        let gamma = i as f64 / (PROFILE_ROWS - 1) as f64 * std::f64::consts::PI;
+        for j in 0..PROFILE_COLUMNS {
+            let c = j as f64 / (PROFILE_COLUMNS - 1) as f64 * 2.0 * std::f64::consts::PI;
+            let d = glam::DVec3::new(gamma.sin() * c.cos(), gamma.sin() * c.sin(), -gamma.cos());
+            out.push(profile.relative_intensity(d.as_vec3()));
+        }
+    }
+    out
+}
+
+fn quat(q: Quat) -> [f32; 4] {
+    q.to_array()
+}
+
+/// Packs lights with their shadow targets for the kernel (and its twin).
+pub fn pack(lights: &[(&VirtualLight, bool, &[super::ShadowTarget])]) -> PackedBatch {
+    let mut b = PackedBatch::default();
+    for &(light, subtract, targets) in lights {
+        let target_offset = b.targets.len() as u32;
+        for t in targets {
+            b.targets.push(match *t {
+                super::ShadowTarget::Point(p) => [p.x, p.y, p.z, 0.0],
+                super::ShadowTarget::Direction(d) => [d.x, d.y, d.z, 1.0],
+            });
+        }
+        let mut g = GpuLight {
+            subtract: subtract as u32,
+            target_offset,
+            target_count: targets.len() as u32,
+            ..Default::default()
+        };
+        match light {
+            VirtualLight::Point {
+                position,
+                rotation,
+                profile,
+                intensity,
+                min_distance,
+            } => {
+                g.kind = KIND_POINT;
+                g.a = position.extend(*min_distance).to_array();
+                g.b = quat(*rotation);
+                g.c = intensity.extend(0.0).to_array();
+                match profile {
+                    EmissionProfile::Isotropic => g.profile = PROFILE_ISOTROPIC,
+                    EmissionProfile::Lambertian => g.profile = PROFILE_LAMBERTIAN,
+                    EmissionProfile::Spot {
+                        inner_cone,
+                        outer_cone,
+                    } => {
+                        g.profile = PROFILE_SPOT;
+                        g.d = [inner_cone.cos(), outer_cone.cos(), 0.0, 0.0];
+                    }
+                    EmissionProfile::Photometric(_) => {
+                        g.profile = PROFILE_TABLE;
+                        g.table_offset = b.tables.len() as u32;
+                        b.tables.extend(profile_map(profile));
+                    }
+                }
+            }
+            VirtualLight::Directional {
+                direction,
+                illuminance,
+                ..
+            } => {
+                g.kind = KIND_DIRECTIONAL;
+                g.a = direction.extend(0.0).to_array();
+                g.c = illuminance.extend(0.0).to_array();
+            }
+            VirtualLight::Polygon {
+                vertices,
+                normal,
+                radiance,
+            } => {
+                g.kind = KIND_POLYGON;
+                g.vertex_offset = b.vertices.len() as u32;
+                g.vertex_count = vertices.len().min(MAX_CLIPPED - 2) as u32;
+                b.vertices.extend(
+                    vertices
+                        .iter()
+                        .take(MAX_CLIPPED - 2)
+                        .map(|v| v.extend(0.0).to_array()),
+                );
+                g.a = normal.extend(0.0).to_array();
+                g.c = radiance.extend(0.0).to_array();
+            }
+            VirtualLight::Disk {
+                center,
+                normal,
+                radius,
+                radiance,
+            } => {
+                g.kind = KIND_DISK;
+                g.a = center.extend(*radius).to_array();
+                g.b = normal.extend(0.0).to_array();
+                g.c = radiance.extend(0.0).to_array();
+            }
+        }
+        b.lights.push(g);
+    }
+    b
+}
+
+// ---- f32 arithmetic, written as the WGSL is ----
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct V(f32, f32, f32);
+
+impl V {
+    fn of(a: [f32; 4]) -> V {
+        V(a[0], a[1], a[2])
+    }
+    fn add(self, o: V) -> V {
+        V(self.0 + o.0, self.1 + o.1, self.2 + o.2)
+    }
+    fn sub(self, o: V) -> V {
+        V(self.0 - o.0, self.1 - o.1, self.2 - o.2)
+    }
+    fn scale(self, s: f32) -> V {
+        V(self.0 * s, self.1 * s, self.2 * s)
+    }
+    fn mul(self, o: V) -> V {
+        V(self.0 * o.0, self.1 * o.1, self.2 * o.2)
+    }
+    fn dot(self, o: V) -> f32 {
+        self.0 * o.0 + self.1 * o.1 + self.2 * o.2
+    }
+    fn cross(self, o: V) -> V {
+        V(
+            self.1 * o.2 - self.2 * o.1,
+            self.2 * o.0 - self.0 * o.2,
+            self.0 * o.1 - self.1 * o.0,
+        )
+    }
+    fn neg(self) -> V {
+        V(-self.0, -self.1, -self.2)
+    }
+}
+
+/// atan2(y, x) for y ≥ 0 (angles in [0, π]): no built-ins, the same steps as the WGSL.
+pub fn atan2_pos(y: f32, x: f32) -> f32 {
+    let ax = x.abs();
+    if ax == 0.0 && y == 0.0 {
+        return 0.0;
+    }
+    let big = ax.max(y);
+    let small = ax.min(y);
+    let mut z = small / big; // in [0, 1]
+    let mut offset = 0.0f32;
+    // tan 15° = 0.267949: reduce with atan z = π/6 + atan((√3 z − 1)/(z + √3)).
+    if z > 0.267_949_2 {
+        z = (1.732_050_8 * z - 1.0) / (z + 1.732_050_8);
+        offset = 0.523_598_8;
+    }
+    let z2 = z * z;
+    let series =
+        z * (1.0 + z2 * (-0.333_333_34 + z2 * (0.2 + z2 * (-0.142_857_15 + z2 * 0.111_111_11))));
+    let mut a = offset + series;
+    if y > ax {
+        a = 1.570_796_4 - a;
+    }
+    if x < 0.0 {
+        a = 3.141_592_7 - a;
+    }
+    a
+}
+
+/// θ·(n·γ) for the edge a → b (relative to the receiver).
+fn edge_term(a: V, b: V, n: V) -> f32 {
+    let la = a.dot(a).sqrt();
+    let lb = b.dot(b).sqrt();
+    if la == 0.0 || lb == 0.0 {
+        return 0.0;
+    }
+    let ua = a.scale(1.0 / la);
+    let ub = b.scale(1.0 / lb);
+    let c = ua.cross(ub);
+    let s = c.dot(c).sqrt();
+    if s == 0.0 {
+        return 0.0;
+    }
+    let theta = atan2_pos(s, ua.dot(ub));
+    theta * (n.dot(c) / s)
+}
+
+/// E/L of a convex polygon (corners relative to the receiver), clipped to the horizon.
+fn polygon_factor(rel: &[V], n: V) -> f32 {
+    let mut clipped = [V(0.0, 0.0, 0.0); MAX_CLIPPED];
+    let mut count = 0usize;
+    let m = rel.len();
+    for i in 0..m {
+        let a = rel[i];
+        let b = rel[if i + 1 == m { 0 } else { i + 1 }];
+        let da = n.dot(a);
+        let db = n.dot(b);
+        if da >= 0.0 && count < MAX_CLIPPED {
+            clipped[count] = a;
+            count += 1;
+        }
+        if (da >= 0.0) != (db >= 0.0) && count < MAX_CLIPPED {
+            let t = da / (da - db);
+            clipped[count] = a.add(b.sub(a).scale(t));
+            count += 1;
+        }
+    }
+    if count < 3 {
+        return 0.0;
+    }
+    let mut sum = 0.0f32;
+    for i in 0..count {
+        let j = if i + 1 == count { 0 } else { i + 1 };
+        sum += edge_term(clipped[i], clipped[j], n);
+    }
+    (0.5 * sum).abs()
+}
+
+/// cos and sin of 2πk/32, k = 0..31 (the straddling disk's corners; identical constants in
+/// the WGSL).
+pub const DISK_CORNERS: [[f32; 2]; DISK_SIDES] = {
+    // Filled by a const evaluation of the exact values rounded to f32 (see the test).
+    [
+        [1.0, 0.0],
+        [0.980_785_3, 0.195_090_32],
+        [0.923_879_5, 0.382_683_43],
+        [0.831_469_6, 0.555_570_24],
+        [0.707_106_8, 0.707_106_8],
+        [0.555_570_24, 0.831_469_6],
+        [0.382_683_43, 0.923_879_5],
+        [0.195_090_32, 0.980_785_3],
+        [0.0, 1.0],
+        [-0.195_090_32, 0.980_785_3],
+        [-0.382_683_43, 0.923_879_5],
+        [-0.555_570_24, 0.831_469_6],
+        [-0.707_106_8, 0.707_106_8],
+        [-0.831_469_6, 0.555_570_24],
+        [-0.923_879_5, 0.382_683_43],
+        [-0.980_785_3, 0.195_090_32],
+        [-1.0, 0.0],
+        [-0.980_785_3, -0.195_090_32],
+        [-0.923_879_5, -0.382_683_43],
+        [-0.831_469_6, -0.555_570_24],
+        [-0.707_106_8, -0.707_106_8],
+        [-0.555_570_24, -0.831_469_6],
+        [-0.382_683_43, -0.923_879_5],
+        [-0.195_090_32, -0.980_785_3],
+        [0.0, -1.0],
+        [0.195_090_32, -0.980_785_3],
+        [0.382_683_43, -0.923_879_5],
+        [0.555_570_24, -0.831_469_6],
+        [0.707_106_8, -0.707_106_8],
+        [0.831_469_6, -0.555_570_24],
+        [0.923_879_5, -0.382_683_43],
+        [0.980_785_3, -0.195_090_32],
+    ]
+};
+/// Radius factor giving the 32-gon the disk's area: √(2π / (32 sin(2π/32))).
+pub const DISK_AREA_SCALE: f32 = 1.003_222_1;
+
+/// Duff et al.'s basis, as the WGSL.
+fn basis(n: V) -> (V, V) {
+    let sign = if n.2 >= 0.0 { 1.0 } else { -1.0 };
+    let a = -1.0 / (sign + n.2);
+    let b = n.0 * n.1 * a;
+    (
+        V(1.0 + sign * n.0 * n.0 * a, sign * b, -sign * n.0),
+        V(b, sign + n.1 * n.1 * a, -n.1),
+    )
+}
+
+/// E/L of a one-sided Lambertian disk.
+fn disk_factor(c: V, ne: V, r: f32, x: V, nr: V) -> f32 {
+    let rel = x.sub(c);
+    let h = ne.dot(rel);
+    if h <= 0.0 || r <= 0.0 {
+        return 0.0;
+    }
+    let in_plane = nr.sub(ne.scale(nr.dot(ne)));
+    let g = in_plane.dot(in_plane).sqrt();
+    let s0 = nr.dot(c.sub(x));
+    if s0 + r * g <= 0.0 {
+        return 0.0;
+    }
+    if s0 - r * g >= 0.0 {
+        let rho_vec = rel.sub(ne.scale(h));
+        let rho = rho_vec.dot(rho_vec).sqrt();
+        let h2 = h * h;
+        let dm = rho - r;
+        let dp = rho + r;
+        let disc = ((h2 + dm * dm) * (h2 + dp * dp)).sqrt();
+        let axial = 0.5 * (1.0 - (h2 + rho * rho - r * r) / disc);
+        let mut radial = 0.0f32;
+        let mut towards = V(0.0, 0.0, 0.0);
+        if rho > 1e-12 * (h + r) {
+            radial = h / (2.0 * rho) * ((h2 + rho * rho + r * r) / disc - 1.0);
+            towards = rho_vec.scale(-1.0 / rho);
+        }
+        let f = axial * nr.dot(ne.neg()) + radial * nr.dot(towards);
+        return (3.141_592_7 * f).max(0.0);
+    }
+    let (e1, e2) = basis(ne);
+    let rr = r * DISK_AREA_SCALE;
+    let mut corners = [V(0.0, 0.0, 0.0); DISK_SIDES];
+    for (k, cs) in DISK_CORNERS.iter().enumerate() {
+        corners[k] = c.add(e1.scale(cs[0] * rr)).add(e2.scale(cs[1] * rr)).sub(x);
+    }
+    disk_clip_factor(&corners, nr)
+}
+
+/// The 32-gon clipped to the horizon (it may keep up to 34 corners).
+fn disk_clip_factor(rel: &[V; DISK_SIDES], n: V) -> f32 {
+    let mut clipped = [V(0.0, 0.0, 0.0); DISK_SIDES + 2];
+    let mut count = 0usize;
+    for i in 0..DISK_SIDES {
+        let a = rel[i];
+        let b = rel[if i + 1 == DISK_SIDES { 0 } else { i + 1 }];
+        let da = n.dot(a);
+        let db = n.dot(b);
+        if da >= 0.0 && count < DISK_SIDES + 2 {
+            clipped[count] = a;
+            count += 1;
+        }
+        if (da >= 0.0) != (db >= 0.0) && count < DISK_SIDES + 2 {
+            let t = da / (da - db);
+            clipped[count] = a.add(b.sub(a).scale(t));
+            count += 1;
+        }
+    }
+    if count < 3 {
+        return 0.0;
+    }
+    let mut sum = 0.0f32;
+    for i in 0..count {
+        let j = if i + 1 == count { 0 } else { i + 1 };
+        sum += edge_term(clipped[i], clipped[j], n);
+    }
+    (0.5 * sum).abs()
+}
+
+/// Rotates v by the inverse of unit quaternion q = (x, y, z, w).
+fn rotate_inverse(q: [f32; 4], v: V) -> V {
+    let u = V(-q[0], -q[1], -q[2]);
+    let t = u.cross(v).scale(2.0);
+    v.add(t.scale(q[3])).add(u.cross(t))
+}
+
+fn profile_value(light: &GpuLight, tables: &[f32], local: V) -> f32 {
+    let cos_theta = -local.2;
+    match light.profile {
+        PROFILE_ISOTROPIC => 1.0,
+        PROFILE_LAMBERTIAN => cos_theta.max(0.0),
+        PROFILE_SPOT => {
+            let (ci, co) = (light.d[0], light.d[1]);
+            let scale = 1.0 / (ci - co).max(1e-4);
+            let a = ((cos_theta - co) * scale).clamp(0.0, 1.0);
+            a * a
+        }
+        _ => {
+            let sin_gamma = (local.0 * local.0 + local.1 * local.1).sqrt();
+            let gamma = atan2_pos(sin_gamma, cos_theta);
+            let mut c = atan2_pos(local.1.abs(), local.0);
+            if local.1 < 0.0 {
+                c = 6.283_185_5 - c;
+            }
+            let rows = (PROFILE_ROWS - 1) as f32;
+            let columns = (PROFILE_COLUMNS - 1) as f32;
+            let fy = (gamma * (rows / 3.141_592_7)).clamp(0.0, rows);
+            let fx = (c * (columns / 6.283_185_5)).clamp(0.0, columns);
+            let y0 = fy.floor().min(rows - 1.0);
+            let x0 = fx.floor().min(columns - 1.0);
+            let ty = fy - y0;
+            let tx = fx - x0;
+            let (i0, j0) = (y0 as usize, x0 as usize);
+            let base = light.table_offset as usize;
+            let at = |i: usize, j: usize| tables[base + i * PROFILE_COLUMNS + j];
+            let top = at(i0, j0) * (1.0 - tx) + at(i0, j0 + 1) * tx;
+            let bottom = at(i0 + 1, j0) * (1.0 - tx) + at(i0 + 1, j0 + 1) * tx;
+            top * (1.0 - ty) + bottom * ty
+        }
+    }
+}
+
+/// Unoccluded irradiance of one packed light at (x, n).
+fn irradiance(light: &GpuLight, batch: &PackedBatch, x: V, n: V) -> V {
+    let color = V::of(light.c);
+    match light.kind {
+        KIND_POINT => {
+            let p = V::of(light.a);
+            let d = p.sub(x);
+            let len2 = d.dot(d);
+            if len2 == 0.0 {
+                return V(0.0, 0.0, 0.0);
+            }
+            let to_light = d.scale(1.0 / len2.sqrt());
+            let cos = n.dot(to_light);
+            if cos <= 0.0 {
+                return V(0.0, 0.0, 0.0);
+            }
+            let local = rotate_inverse(light.b, to_light.neg());
+            let md = light.a[3];
+            let dist2 = len2.max(md * md).max(1e-12);
+            let rel = profile_value(light, &batch.tables, local);
+            color.scale(rel * cos / dist2)
+        }
+        KIND_DIRECTIONAL => {
+            let cos = n.dot(V::of(light.a).neg());
+            color.scale(cos.max(0.0))
+        }
+        KIND_POLYGON => {
+            let ne = V::of(light.a);
+            let first = light.vertex_offset as usize;
+            let count = light.vertex_count as usize;
+            if count < 3 {
+                return V(0.0, 0.0, 0.0);
+            }
+            let v0 = V::of(batch.vertices[first]);
+            if ne.dot(x.sub(v0)) <= 0.0 {
+                return V(0.0, 0.0, 0.0);
+            }
+            let mut rel = [V(0.0, 0.0, 0.0); MAX_CLIPPED];
+            for (k, r) in rel.iter_mut().enumerate().take(count) {
+                *r = V::of(batch.vertices[first + k]).sub(x);
+            }
+            color.scale(polygon_factor(&rel[..count], n))
+        }
+        _ => {
+            let c = V::of(light.a);
+            color.scale(disk_factor(c, V::of(light.b), light.a[3], x, n))
+        }
+    }
+}
+
+// ---- traversal, as the WGSL ----
+
+fn safe_inverse(d: V) -> V {
+    let f = |x: f32| {
+        if x.abs() < 1.175_494_4e-38 {
+            if x < 0.0 {
+                -3.402_823_5e38
+            } else {
+                3.402_823_5e38
+            }
+        } else {
+            1.0 / x
+        }
+    };
+    V(f(d.0), f(d.1), f(d.2))
+}
+
+fn slab(node: &GpuBvhNode, o: V, inv: V, t_max: f32) -> bool {
+    let t0 = V(node.min[0], node.min[1], node.min[2]).sub(o).mul(inv);
+    let t1 = V(node.max[0], node.max[1], node.max[2]).sub(o).mul(inv);
+    // WGSL min/max of NaN-free values.
+    let lo = V(t0.0.min(t1.0), t0.1.min(t1.1), t0.2.min(t1.2));
+    let hi = V(t0.0.max(t1.0), t0.1.max(t1.1), t0.2.max(t1.2));
+    let near = lo.0.max(lo.1).max(lo.2).max(0.0);
+    let far = hi.0.min(hi.1).min(hi.2).min(t_max);
+    near <= far
+}
+
+fn hits_triangle(o: V, d: V, v0: V, v1: V, v2: V, t_max: f32) -> bool {
+    let e1 = v1.sub(v0);
+    let e2 = v2.sub(v0);
+    let p = d.cross(e2);
+    let det = e1.dot(p);
+    if det == 0.0 {
+        return false;
+    }
+    let inv = 1.0 / det;
+    let s = o.sub(v0);
+    let u = s.dot(p) * inv;
+    if !(0.0..=1.0).contains(&u) {
+        return false;
+    }
+    let q = s.cross(e1);
+    let v = d.dot(q) * inv;
+    if v < 0.0 || u + v > 1.0 {
+        return false;
+    }
+    let t = e2.dot(q) * inv;
+    t > 0.0 && t < t_max
+}
+
+fn apply_rows(m: &[[f32; 4]; 3], p: V, w: f32) -> V {
+    let r = |i: usize| m[i][0] * p.0 + m[i][1] * p.1 + m[i][2] * p.2 + m[i][3] * w;
+    V(r(0), r(1), r(2))
+}
+
+const STACK: usize = 64;
+
+/// Whether anything in the layout blocks origin + t·dir for 0 < t < t_max.
+fn any_hit(layout: &GpuSceneLayout, origin: V, dir: V, t_max: f32) -> bool {
+    if layout.tlas_nodes.is_empty() {
+        return false;
+    }
+    let inv_w = safe_inverse(dir);
+    let mut top = [0u32; STACK];
+    let mut top_len = 1usize;
+    while top_len > 0 {
+        top_len -= 1;
+        let node = &layout.tlas_nodes[top[top_len] as usize];
+        if !slab(node, origin, inv_w, t_max) {
+            continue;
+        }
+        if node.count == 0 {
+            if top_len + 2 <= STACK {
+                top[top_len] = node.index;
+                top[top_len + 1] = node.index + 1;
+                top_len += 2;
+            }
+            continue;
+        }
+        for k in node.index..node.index + node.count {
+            let inst = &layout.instances[k as usize];
+            let o = apply_rows(&inst.object_from_world, origin, 1.0);
+            let d = apply_rows(&inst.object_from_world, dir, 0.0);
+            let inv = safe_inverse(d);
+            let mut bottom = [0u32; STACK];
+            let mut len = 1usize;
+            bottom[0] = inst.blas_root;
+            while len > 0 {
+                len -= 1;
+                let b = &layout.blas_nodes[bottom[len] as usize];
+                if !slab(b, o, inv, t_max) {
+                    continue;
+                }
+                if b.count == 0 {
+                    if len + 2 <= STACK {
+                        bottom[len] = b.index;
+                        bottom[len + 1] = b.index + 1;
+                        len += 2;
+                    }
+                    continue;
+                }
+                for j in b.index..b.index + b.count {
+                    let t = &layout.triangles[j as usize];
+                    let (v0, v1, v2) = (V::of(t.v0), V::of(t.v1), V::of(t.v2));
+                    if hits_triangle(o, d, v0, v1, v2, t_max) {
+                        return true;
+                    }
+                }
+            }
+        }
+    }
+    false
+}
+
+/// Wächter–Binder origin offset, as `trace::offset_ray_origin` and the WGSL.
+fn offset_origin(p: V, n: V) -> V {
+    let f = |pc: f32, nc: f32| {
+        let of_i = (nc * 256.0) as i32;
+        let bits = pc.to_bits() as i32;
+        let step = if pc < 0.0 { -of_i } else { of_i };
+        let p_i = f32::from_bits(bits.wrapping_add(step) as u32);
+        if pc.abs() < 1.0 / 32.0 {
+            pc + (1.0 / 65536.0) * nc
+        } else {
+            p_i
+        }
+    };
+    V(f(p.0, n.0), f(p.1, n.1), f(p.2, n.2))
+}
+
+/// One epoch as the kernel sees it: its flat BVH and, per object id, the instance that
+/// places it (u32::MAX where the object is absent).
+pub struct EpochLayout {
+    pub layout: GpuSceneLayout,
+    pub object_instance: Vec<u32>,
+}
+
+impl EpochLayout {
+    pub fn new(layout: GpuSceneLayout) -> EpochLayout {
+        let len = layout
+            .instances
+            .iter()
+            .map(|i| i.object_id as usize + 1)
+            .max()
+            .unwrap_or(0);
+        let mut object_instance = vec![u32::MAX; len];
+        for (k, i) in layout.instances.iter().enumerate() {
+            object_instance[i.object_id as usize] = k as u32;
+        }
+        EpochLayout {
+            layout,
+            object_instance,
+        }
+    }
+}
+
+/// Quantizes as the WGSL: floor(e·scale + 0.5), clamped to ±2^62, as an i64.
+pub fn quantize(e: f32, scale: f32) -> i64 {
+    let v = (e * scale + 0.5).floor();
+    let limit = 4.611_686e18f32;
+    if v.is_nan() {
+        return 0;
+    }
+    let v = v.clamp(-limit, limit);
+    // Split as the kernel does (exact for |v| < 2^63): hi = floor(v / 2^32), lo = v − hi·2^32.
+    let hi = (v * (1.0 / 4_294_967_296.0)).floor();
+    let lo = v - hi * 4_294_967_296.0;
+    ((hi as i64) << 32).wrapping_add(lo as i64)
+}
+
+/// World position and unit normal of a texel in an epoch (None: absent object, invalid
+/// texel or degenerate normal).
+fn place(texel: &GpuTexel, epoch: &EpochLayout) -> Option<(V, V)> {
+    if texel.valid == 0 {
+        return None;
+    }
+    let k = *epoch.object_instance.get(texel.object as usize)?;
+    if k == u32::MAX {
+        return None;
+    }
+    let inst = &epoch.layout.instances[k as usize];
+    let p = V(texel.position[0], texel.position[1], texel.position[2]);
+    let nl = V(texel.normal[0], texel.normal[1], texel.normal[2]);
+    let x = apply_rows(&inst.world_from_object, p, 1.0);
+    // Normal matrix = transpose of object_from_world's 3×3.
+    let m = &inst.object_from_world;
+    let nw = V(
+        m[0][0] * nl.0 + m[1][0] * nl.1 + m[2][0] * nl.2,
+        m[0][1] * nl.0 + m[1][1] * nl.1 + m[2][1] * nl.2,
+        m[0][2] * nl.0 + m[1][2] * nl.1 + m[2][2] * nl.2,
+    );
+    let len = nw.dot(nw).sqrt();
+    if len == 0.0 {
+        return None;
+    }
+    Some((x, nw.scale(1.0 / len)))
+}
+
+/// Irradiance × visibility of one light at (x, n), or None where it is zero.
+fn lit(
+    light: &GpuLight,
+    batch: &PackedBatch,
+    epoch: &EpochLayout,
+    x: V,
+    n: V,
+    origin: V,
+) -> Option<V> {
+    let e = irradiance(light, batch, x, n);
+    if e.0 <= 0.0 && e.1 <= 0.0 && e.2 <= 0.0 {
+        return None;
+    }
+    let mut open = 0u32;
+    for t in 0..light.target_count {
+        let tg = batch.targets[(light.target_offset + t) as usize];
+        let blocked = if tg[3] == 0.0 {
+            any_hit(&epoch.layout, origin, V::of(tg).sub(origin), 0.999)
+        } else {
+            any_hit(&epoch.layout, origin, V::of(tg), 3.402_823_5e38)
+        };
+        if !blocked {
+            open += 1;
+        }
+    }
+    if open == 0 {
+        return None;
+    }
+    Some(e.scale(open as f32 / light.target_count as f32))
+}
+
+/// The summed fixed-point contribution of a packed batch to one texel (all lights, signs
+/// applied), as the kernel computes it; and how many lights were evaluated.
+pub fn texel_sum(
+    texel: &GpuTexel,
+    batch: &PackedBatch,
+    epoch: &EpochLayout,
+    scale: f32,
+) -> [i64; 3] {
+    let mut sum = [0i64; 3];
+    let Some((x, n)) = place(texel, epoch) else {
+        return sum;
+    };
+    let origin = offset_origin(x, n);
+    for light in &batch.lights {
+        let Some(e) = lit(light, batch, epoch, x, n, origin) else {
+            continue;
+        };
+        let q = [
+            quantize(e.0, scale),
+            quantize(e.1, scale),
+            quantize(e.2, scale),
+        ];
+        for c in 0..3 {
+            sum[c] = if light.subtract == 1 {
+                sum[c].wrapping_sub(q[c])
+            } else {
+                sum[c].wrapping_add(q[c])
+            };
+        }
+    }
+    sum
+}
+
+/// Irradiance (lx per channel) of a packed batch at an arbitrary point and unit normal, with
+/// the same visibility (for probes; signs ignored).
+pub fn point_irradiance(x: Vec3, n: Vec3, batch: &PackedBatch, epoch: &EpochLayout) -> Vec3 {
+    let (x, n) = (V(x.x, x.y, x.z), V(n.x, n.y, n.z));
+    let origin = offset_origin(x, n);
+    let mut sum = V(0.0, 0.0, 0.0);
+    for light in &batch.lights {
+        if let Some(e) = lit(light, batch, epoch, x, n, origin) {
+            sum = sum.add(e);
+        }
+    }
+    Vec3::new(sum.0, sum.1, sum.2)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn quantization_splits_exactly_and_clamps() {
+        let s = 2f32.powi(20);
+        assert_eq!(quantize(1.0, s), 1 << 20);
+        assert_eq!(quantize(-1.0, s), -(1 << 20));
+        assert_eq!(quantize(3.0e9, 1.0), 3_000_000_000);
+        assert_eq!(quantize(-4_398_047_559_680.0, 1.0), -4_398_047_559_680);
+        assert_eq!(quantize(f32::INFINITY, s), 4_611_686_018_427_387_904);
+        assert_eq!(quantize(f32::NAN, s), 0);
+    }
+
+    #[test]
+    fn own_atan2_is_accurate() {
+        for i in 0..2000 {
+            let a = i as f32 / 2000.0 * std::f32::consts::PI;
+            let (y, x) = (a.sin().abs(), a.cos());
+            let got = atan2_pos(y, x);
+            assert!(
+                (got - y.atan2(x)).abs() < 3e-7,
+                "{a}: {got} vs {}",
+                y.atan2(x)
+            );
+        }
+    }
+
+    #[test]
+    fn disk_corner_constants_are_exact_f32() {
+        for (k, c) in DISK_CORNERS.iter().enumerate() {
+            let phi = k as f64 / DISK_SIDES as f64 * 2.0 * std::f64::consts::PI;
+            assert!(
+                (c[0] as f64 - phi.cos()).abs() < 1e-7 && (c[1] as f64 - phi.sin()).abs() < 1e-7
+            );
+        }
+        let n = DISK_SIDES as f64;
+        let exact =
+            (2.0 * std::f64::consts::PI / (n * (2.0 * std::f64::consts::PI / n).sin())).sqrt();
+        assert!((DISK_AREA_SCALE as f64 - exact).abs() < 1e-7);
+    }
+
+    /// The profile map reproduces a table's own lookup.
+    #[test]
+    fn profile_map_follows_the_table() {
+        let ies = "IESNA:LM-63-2002\nTILT=NONE\n1 1000 1 5 3 1 1 0.5 0.5 0.1\n1 1 100\n\
+                   0 30 60 90 120\n0 90 180\n500 800 600 100 0\n400 900 700 200 0\n500 800 600 100 0\n";
+        let table = std::sync::Arc::new(
+            crate::scene::photometry::PhotometricTable::parse_ies(ies).unwrap(),
+        );
+        let profile = EmissionProfile::Photometric(table);
+        let light = GpuLight {
+            profile: PROFILE_TABLE,
+            ..Default::default()
+        };
+        let map = profile_map(&profile);
+        for k in 0..500 {
+            let a = k as f32 * 0.37;
+            let d = Vec3::new(a.cos() * 0.7, (a * 1.3).sin(), -(a * 0.7).cos()).normalize();
+            let got = profile_value(&light, &map, V(d.x, d.y, d.z));
+            let want = profile.relative_intensity(d);
+            assert!((got - want).abs() < 4e-3, "{d}: {got} vs {want}");
+        }
+    }
+}
