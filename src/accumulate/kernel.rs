@@ -589,7 +589,9 @@ fn hits_triangle(o: V, d: V, v0: V, v1: V, v2: V, t_max: f32) -> bool {
     let inv = 1.0 / det;
     let s = o.sub(v0);
     let u = s.dot(p) * inv;
-    if !(0.0..=1.0).contains(&u) {
+    // Written as the WGSL (a NaN passes both comparisons there too).
+    #[allow(clippy::manual_range_contains)]
+    if u < 0.0 || u > 1.0 {
         return false;
     }
     let q = s.cross(e1);

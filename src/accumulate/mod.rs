@@ -13,6 +13,7 @@
 //! `shaders/accumulate.wgsl`, so it is the oracle the device is tested against.
 
 pub mod device;
+pub mod gpu;
 pub mod kernel;
 
 use crate::atlas::{Atlas, Texel};

@@ -1,0 +1,584 @@
+// Accumulation kernel: one invocation per texel of a lightmap page adds (or subtracts) the
+// fixed-point contribution of every light of a batch, evaluated against one epoch's geometry.
+// Its CPU twin is `src/accumulate/kernel.rs`: the same records and the same f32 operations
+// in the same order (no built-in transcendental, no fma, dot products left to right), so
+// both produce the same integers. Read the two files side by side.
+
+struct Texel {
+    position: vec3<f32>,
+    object_id: u32,
+    normal: vec3<f32>,
+    valid: u32,
+}
+
+struct BvhNode {
+    min: vec3<f32>,
+    count: u32,
+    max: vec3<f32>,
+    index: u32,
+}
+
+struct Triangle {
+    v0: vec4<f32>,
+    v1: vec4<f32>,
+    v2: vec4<f32>,
+}
+
+struct Instance {
+    world_from_object: array<vec4<f32>, 3>,
+    object_from_world: array<vec4<f32>, 3>,
+    blas_root: u32,
+    object_id: u32,
+    pad0: u32,
+    pad1: u32,
+}
+
+struct Light {
+    kind: u32,
+    subtract: u32,
+    profile: u32,
+    vertex_count: u32,
+    vertex_offset: u32,
+    target_offset: u32,
+    target_count: u32,
+    table_offset: u32,
+    a: vec4<f32>,
+    b: vec4<f32>,
+    c: vec4<f32>,
+    d: vec4<f32>,
+}
+
+struct Params {
+    scale: f32,
+    light_count: u32,
+    texel_count: u32,
+    // Index of the first bottom-level node in `nodes` (the top level comes first).
+    blas_offset: u32,
+    // Number of object ids in the object → instance table at the start of `words`.
+    object_count: u32,
+    has_tlas: u32,
+    // Always 0: XORed into float bits by `f`, which the compiler cannot see through.
+    zero: u32,
+    pad1: u32,
+}
+
+@group(0) @binding(0) var<storage, read> texels: array<Texel>;
+@group(0) @binding(1) var<storage, read> nodes: array<BvhNode>;
+@group(0) @binding(2) var<storage, read> instances: array<Instance>;
+@group(0) @binding(3) var<storage, read> triangles: array<Triangle>;
+@group(0) @binding(4) var<storage, read> lights: array<Light>;
+// Polygon corners, then shadow targets (xyz; w = 1 for a direction).
+@group(0) @binding(5) var<storage, read> points: array<vec4<f32>>;
+// Object → instance table (u32), then profile maps (f32 bits).
+@group(0) @binding(6) var<storage, read> words: array<u32>;
+// Per texel six words: (lo, hi) for red, green, blue.
+@group(0) @binding(7) var<storage, read_write> acc: array<u32>;
+@group(0) @binding(8) var<uniform> params: Params;
+
+const MAX_CLIPPED: u32 = 16u;
+const DISK_SIDES: u32 = 32u;
+const DISK_AREA_SCALE: f32 = 1.0032221;
+const PROFILE_ROWS: u32 = 257u;
+const PROFILE_COLUMNS: u32 = 513u;
+const STACK: u32 = 64u;
+
+const DISK_CORNERS = array<vec2<f32>, 32>(
+    vec2<f32>(1.0, 0.0),
+    vec2<f32>(0.9807853, 0.19509032),
+    vec2<f32>(0.9238795, 0.38268343),
+    vec2<f32>(0.8314696, 0.55557024),
+    vec2<f32>(0.7071068, 0.7071068),
+    vec2<f32>(0.55557024, 0.8314696),
+    vec2<f32>(0.38268343, 0.9238795),
+    vec2<f32>(0.19509032, 0.9807853),
+    vec2<f32>(0.0, 1.0),
+    vec2<f32>(-0.19509032, 0.9807853),
+    vec2<f32>(-0.38268343, 0.9238795),
+    vec2<f32>(-0.55557024, 0.8314696),
+    vec2<f32>(-0.7071068, 0.7071068),
+    vec2<f32>(-0.8314696, 0.55557024),
+    vec2<f32>(-0.9238795, 0.38268343),
+    vec2<f32>(-0.9807853, 0.19509032),
+    vec2<f32>(-1.0, 0.0),
+    vec2<f32>(-0.9807853, -0.19509032),
+    vec2<f32>(-0.9238795, -0.38268343),
+    vec2<f32>(-0.8314696, -0.55557024),
+    vec2<f32>(-0.7071068, -0.7071068),
+    vec2<f32>(-0.55557024, -0.8314696),
+    vec2<f32>(-0.38268343, -0.9238795),
+    vec2<f32>(-0.19509032, -0.9807853),
+    vec2<f32>(0.0, -1.0),
+    vec2<f32>(0.19509032, -0.9807853),
+    vec2<f32>(0.38268343, -0.9238795),
+    vec2<f32>(0.55557024, -0.8314696),
+    vec2<f32>(0.7071068, -0.7071068),
+    vec2<f32>(0.8314696, -0.55557024),
+    vec2<f32>(0.9238795, -0.38268343),
+    vec2<f32>(0.9807853, -0.19509032),
+);
+
+// The shader compiler may reassociate float arithmetic (lavapipe turns `d + (a*b - c*d)`
+// into `(d + a*b) - c*d`), which would make results differ from the CPU twin. `f` and `fv`
+// pass a value through an integer XOR with a runtime zero: a barrier no optimization crosses,
+// so every fenced subexpression is evaluated exactly as written. Fences sit on every sum
+// that feeds another sum.
+fn f(x: f32) -> f32 {
+    return bitcast<f32>(bitcast<u32>(x) ^ params.zero);
+}
+
+// A fenced square root: without the fence the compiler turns `x / sqrt(y)` into
+// `x * inverseSqrt(y)`, which is not correctly rounded.
+fn fsqrt(x: f32) -> f32 {
+    return f(sqrt(x));
+}
+
+fn fv(v: vec3<f32>) -> vec3<f32> {
+    return bitcast<vec3<f32>>(bitcast<vec3<u32>>(v) ^ vec3<u32>(params.zero));
+}
+
+fn dot3(a: vec3<f32>, b: vec3<f32>) -> f32 {
+    return f(f(f(a.x * b.x) + f(a.y * b.y)) + f(a.z * b.z));
+}
+
+fn cross3(a: vec3<f32>, b: vec3<f32>) -> vec3<f32> {
+    return vec3<f32>(
+        f(f(a.y * b.z) - f(a.z * b.y)),
+        f(f(a.z * b.x) - f(a.x * b.z)),
+        f(f(a.x * b.y) - f(a.y * b.x)),
+    );
+}
+
+fn atan2_pos(y: f32, x: f32) -> f32 {
+    let ax = abs(x);
+    if (ax == 0.0 && y == 0.0) {
+        return 0.0;
+    }
+    let big = max(ax, y);
+    let small = min(ax, y);
+    var z = small / big;
+    var offset = 0.0;
+    if (z > 0.2679492) {
+        z = f(f(1.7320508 * z) - 1.0) / f(z + 1.7320508);
+        offset = 0.5235988;
+    }
+    let z2 = f(z * z);
+    let p4 = f(-0.14285715 + f(z2 * 0.11111111));
+    let p3 = f(0.2 + f(z2 * p4));
+    let p2 = f(-0.33333334 + f(z2 * p3));
+    let p1 = f(1.0 + f(z2 * p2));
+    let series = f(z * p1);
+    var a = f(offset + series);
+    if (y > ax) {
+        a = f(1.5707964 - a);
+    }
+    if (x < 0.0) {
+        a = f(3.1415927 - a);
+    }
+    return a;
+}
+
+fn edge_term(a: vec3<f32>, b: vec3<f32>, n: vec3<f32>) -> f32 {
+    let la = fsqrt(dot3(a, a));
+    let lb = fsqrt(dot3(b, b));
+    if (la == 0.0 || lb == 0.0) {
+        return 0.0;
+    }
+    let ua = a * (1.0 / la);
+    let ub = b * (1.0 / lb);
+    let c = cross3(ua, ub);
+    let s = fsqrt(dot3(c, c));
+    if (s == 0.0) {
+        return 0.0;
+    }
+    let theta = atan2_pos(s, dot3(ua, ub));
+    return f(theta * f(dot3(n, c) / s));
+}
+
+fn polygon_factor(light: Light, x: vec3<f32>, n: vec3<f32>) -> f32 {
+    let m = light.vertex_count;
+    var clipped: array<vec3<f32>, 16>;
+    var count = 0u;
+    for (var i = 0u; i < m; i += 1u) {
+        let j = select(i + 1u, 0u, i + 1u == m);
+        let a = fv(points[light.vertex_offset + i].xyz - x);
+        let b = fv(points[light.vertex_offset + j].xyz - x);
+        let da = dot3(n, a);
+        let db = dot3(n, b);
+        if (da >= 0.0 && count < MAX_CLIPPED) {
+            clipped[count] = a;
+            count += 1u;
+        }
+        if ((da >= 0.0) != (db >= 0.0) && count < MAX_CLIPPED) {
+            let t = da / f(da - db);
+            clipped[count] = fv(a + fv(fv(b - a) * t));
+            count += 1u;
+        }
+    }
+    if (count < 3u) {
+        return 0.0;
+    }
+    var sum = 0.0;
+    for (var i = 0u; i < count; i += 1u) {
+        let j = select(i + 1u, 0u, i + 1u == count);
+        sum = f(sum + edge_term(clipped[i], clipped[j], n));
+    }
+    return abs(0.5 * sum);
+}
+
+fn basis(n: vec3<f32>) -> array<vec3<f32>, 2> {
+    let sign = select(-1.0, 1.0, n.z >= 0.0);
+    let a = -1.0 / f(sign + n.z);
+    let b = f(f(n.x * n.y) * a);
+    return array<vec3<f32>, 2>(
+        vec3<f32>(f(1.0 + f(f(f(sign * n.x) * n.x) * a)), f(sign * b), f(-sign * n.x)),
+        vec3<f32>(b, f(sign + f(f(n.y * n.y) * a)), -n.y),
+    );
+}
+
+fn disk_factor(c: vec3<f32>, ne: vec3<f32>, r: f32, x: vec3<f32>, nr: vec3<f32>) -> f32 {
+    let rel = fv(x - c);
+    let h = dot3(ne, rel);
+    if (h <= 0.0 || r <= 0.0) {
+        return 0.0;
+    }
+    let in_plane = fv(nr - fv(ne * dot3(nr, ne)));
+    let g = fsqrt(dot3(in_plane, in_plane));
+    let s0 = dot3(nr, fv(c - x));
+    let rg = f(r * g);
+    if (f(s0 + rg) <= 0.0) {
+        return 0.0;
+    }
+    if (f(s0 - rg) >= 0.0) {
+        let rho_vec = fv(rel - fv(ne * h));
+        let rho = fsqrt(dot3(rho_vec, rho_vec));
+        let h2 = f(h * h);
+        let dm = f(rho - r);
+        let dp = f(rho + r);
+        let disc = fsqrt(f(f(h2 + f(dm * dm)) * f(h2 + f(dp * dp))));
+        let rho2 = f(rho * rho);
+        let r2 = f(r * r);
+        let axial = f(0.5 * f(1.0 - f(f(f(h2 + rho2) - r2) / disc)));
+        var radial = 0.0;
+        var towards = vec3<f32>(0.0, 0.0, 0.0);
+        if (rho > f(1e-12 * f(h + r))) {
+            radial = f(f(h / f(2.0 * rho)) * f(f(f(f(h2 + rho2) + r2) / disc) - 1.0));
+            towards = fv(rho_vec * (-1.0 / rho));
+        }
+        let fac = f(f(axial * dot3(nr, -ne)) + f(radial * dot3(nr, towards)));
+        return max(f(3.1415927 * fac), 0.0);
+    }
+    let e = basis(ne);
+    let rr = r * DISK_AREA_SCALE;
+    var clipped: array<vec3<f32>, 34>;
+    var count = 0u;
+    for (var i = 0u; i < DISK_SIDES; i += 1u) {
+        let j = select(i + 1u, 0u, i + 1u == DISK_SIDES);
+        let ci = DISK_CORNERS[i];
+        let cj = DISK_CORNERS[j];
+        let a = fv(fv(fv(c + fv(e[0] * f(ci.x * rr))) + fv(e[1] * f(ci.y * rr))) - x);
+        let b = fv(fv(fv(c + fv(e[0] * f(cj.x * rr))) + fv(e[1] * f(cj.y * rr))) - x);
+        let da = dot3(nr, a);
+        let db = dot3(nr, b);
+        if (da >= 0.0 && count < DISK_SIDES + 2u) {
+            clipped[count] = a;
+            count += 1u;
+        }
+        if ((da >= 0.0) != (db >= 0.0) && count < DISK_SIDES + 2u) {
+            let t = da / f(da - db);
+            clipped[count] = fv(a + fv(fv(b - a) * t));
+            count += 1u;
+        }
+    }
+    if (count < 3u) {
+        return 0.0;
+    }
+    var sum = 0.0;
+    for (var i = 0u; i < count; i += 1u) {
+        let j = select(i + 1u, 0u, i + 1u == count);
+        sum = f(sum + edge_term(clipped[i], clipped[j], nr));
+    }
+    return abs(0.5 * sum);
+}
+
+fn rotate_inverse(q: vec4<f32>, v: vec3<f32>) -> vec3<f32> {
+    let u = vec3<f32>(-q.x, -q.y, -q.z);
+    let t = fv(cross3(u, v) * 2.0);
+    return fv(fv(v + fv(t * q.w)) + cross3(u, t));
+}
+
+fn table(light: Light, i: u32, j: u32) -> f32 {
+    return bitcast<f32>(words[light.table_offset + i * PROFILE_COLUMNS + j]);
+}
+
+fn profile_value(light: Light, local: vec3<f32>) -> f32 {
+    let cos_theta = -local.z;
+    if (light.profile == 0u) {
+        return 1.0;
+    }
+    if (light.profile == 1u) {
+        return max(cos_theta, 0.0);
+    }
+    if (light.profile == 2u) {
+        let ci = light.d.x;
+        let co = light.d.y;
+        let scale = 1.0 / max(f(ci - co), 1e-4);
+        let a = clamp(f(f(cos_theta - co) * scale), 0.0, 1.0);
+        return f(a * a);
+    }
+    let sin_gamma = fsqrt(f(f(local.x * local.x) + f(local.y * local.y)));
+    let gamma = atan2_pos(sin_gamma, cos_theta);
+    var c = atan2_pos(abs(local.y), local.x);
+    if (local.y < 0.0) {
+        c = f(6.2831855 - c);
+    }
+    let rows = f32(PROFILE_ROWS - 1u);
+    let columns = f32(PROFILE_COLUMNS - 1u);
+    let fy = clamp(f(gamma * f(rows / 3.1415927)), 0.0, rows);
+    let fx = clamp(f(c * f(columns / 6.2831855)), 0.0, columns);
+    let y0 = min(floor(fy), f(rows - 1.0));
+    let x0 = min(floor(fx), f(columns - 1.0));
+    let ty = f(fy - y0);
+    let tx = f(fx - x0);
+    let i0 = u32(y0);
+    let j0 = u32(x0);
+    let top = f(f(table(light, i0, j0) * f(1.0 - tx)) + f(table(light, i0, j0 + 1u) * tx));
+    let bottom = f(f(table(light, i0 + 1u, j0) * f(1.0 - tx)) + f(table(light, i0 + 1u, j0 + 1u) * tx));
+    return f(f(top * f(1.0 - ty)) + f(bottom * ty));
+}
+
+fn irradiance(light: Light, x: vec3<f32>, n: vec3<f32>) -> vec3<f32> {
+    let color = light.c.xyz;
+    let zero = vec3<f32>(0.0, 0.0, 0.0);
+    if (light.kind == 0u) {
+        let p = light.a.xyz;
+        let d = fv(p - x);
+        let len2 = dot3(d, d);
+        if (len2 == 0.0) {
+            return zero;
+        }
+        let to_light = fv(d * (1.0 / fsqrt(len2)));
+        let cos = dot3(n, to_light);
+        if (cos <= 0.0) {
+            return zero;
+        }
+        let local = rotate_inverse(light.b, -to_light);
+        let md = light.a.w;
+        let dist2 = max(max(len2, f(md * md)), 1e-12);
+        let rel = profile_value(light, local);
+        return color * f(f(rel * cos) / dist2);
+    }
+    if (light.kind == 1u) {
+        let cos = dot3(n, -light.a.xyz);
+        return color * max(cos, 0.0);
+    }
+    if (light.kind == 2u) {
+        if (light.vertex_count < 3u) {
+            return zero;
+        }
+        let v0 = points[light.vertex_offset].xyz;
+        if (dot3(light.a.xyz, fv(x - v0)) <= 0.0) {
+            return zero;
+        }
+        return color * polygon_factor(light, x, n);
+    }
+    return color * disk_factor(light.a.xyz, light.b.xyz, light.a.w, x, n);
+}
+
+fn safe_inverse(d: vec3<f32>) -> vec3<f32> {
+    let big = vec3<f32>(3.4028235e38);
+    let tiny = abs(d) < vec3<f32>(1.1754944e-38);
+    return select(1.0 / d, select(big, -big, d < vec3<f32>(0.0)), tiny);
+}
+
+fn slab(node: BvhNode, o: vec3<f32>, inv: vec3<f32>, t_max: f32) -> bool {
+    let t0 = fv(fv(node.min - o) * inv);
+    let t1 = fv(fv(node.max - o) * inv);
+    let lo = min(t0, t1);
+    let hi = max(t0, t1);
+    let near = max(max(max(lo.x, lo.y), lo.z), 0.0);
+    let far = min(min(min(hi.x, hi.y), hi.z), t_max);
+    return near <= far;
+}
+
+fn hits_triangle(o: vec3<f32>, d: vec3<f32>, tri: Triangle, t_max: f32) -> bool {
+    let e1 = fv(tri.v1.xyz - tri.v0.xyz);
+    let e2 = fv(tri.v2.xyz - tri.v0.xyz);
+    let p = cross3(d, e2);
+    let det = dot3(e1, p);
+    if (det == 0.0) {
+        return false;
+    }
+    let inv = 1.0 / det;
+    let s = fv(o - tri.v0.xyz);
+    let u = f(dot3(s, p) * inv);
+    if (u < 0.0 || u > 1.0) {
+        return false;
+    }
+    let q = cross3(s, e1);
+    let v = f(dot3(d, q) * inv);
+    if (v < 0.0 || f(u + v) > 1.0) {
+        return false;
+    }
+    let t = f(dot3(e2, q) * inv);
+    return t > 0.0 && t < t_max;
+}
+
+fn row(r: vec4<f32>, p: vec3<f32>, w: f32) -> f32 {
+    return f(f(f(f(r.x * p.x) + f(r.y * p.y)) + f(r.z * p.z)) + f(r.w * w));
+}
+
+fn apply_rows(m: array<vec4<f32>, 3>, p: vec3<f32>, w: f32) -> vec3<f32> {
+    return vec3<f32>(row(m[0], p, w), row(m[1], p, w), row(m[2], p, w));
+}
+
+fn any_hit(origin: vec3<f32>, dir: vec3<f32>, t_max: f32) -> bool {
+    if (params.has_tlas == 0u) {
+        return false;
+    }
+    let inv_w = safe_inverse(dir);
+    var top: array<u32, 64>;
+    var top_len = 1u;
+    top[0] = 0u;
+    loop {
+        if (top_len == 0u) {
+            break;
+        }
+        top_len -= 1u;
+        let node = nodes[top[top_len]];
+        if (!slab(node, origin, inv_w, t_max)) {
+            continue;
+        }
+        if (node.count == 0u) {
+            if (top_len + 2u <= STACK) {
+                top[top_len] = node.index;
+                top[top_len + 1u] = node.index + 1u;
+                top_len += 2u;
+            }
+            continue;
+        }
+        for (var k = node.index; k < node.index + node.count; k += 1u) {
+            let inst = instances[k];
+            let o = apply_rows(inst.object_from_world, origin, 1.0);
+            let d = apply_rows(inst.object_from_world, dir, 0.0);
+            let inv = safe_inverse(d);
+            var bottom: array<u32, 64>;
+            var len = 1u;
+            bottom[0] = inst.blas_root;
+            loop {
+                if (len == 0u) {
+                    break;
+                }
+                len -= 1u;
+                let b = nodes[params.blas_offset + bottom[len]];
+                if (!slab(b, o, inv, t_max)) {
+                    continue;
+                }
+                if (b.count == 0u) {
+                    if (len + 2u <= STACK) {
+                        bottom[len] = b.index;
+                        bottom[len + 1u] = b.index + 1u;
+                        len += 2u;
+                    }
+                    continue;
+                }
+                for (var j = b.index; j < b.index + b.count; j += 1u) {
+                    if (hits_triangle(o, d, triangles[j], t_max)) {
+                        return true;
+                    }
+                }
+            }
+        }
+    }
+    return false;
+}
+
+fn offset_component(pc: f32, nc: f32) -> f32 {
+    let of_i = i32(nc * 256.0);
+    let step = select(of_i, -of_i, pc < 0.0);
+    let p_i = bitcast<f32>(bitcast<i32>(pc) + step);
+    return select(p_i, f(pc + f((1.0 / 65536.0) * nc)), abs(pc) < 1.0 / 32.0);
+}
+
+fn offset_origin(p: vec3<f32>, n: vec3<f32>) -> vec3<f32> {
+    return vec3<f32>(offset_component(p.x, n.x), offset_component(p.y, n.y), offset_component(p.z, n.z));
+}
+
+// Adds floor(e·scale + 0.5) (clamped to ±2^62) to the 64-bit word pair at `at`, or subtracts it.
+fn add_fixed(at: u32, e: f32, subtract: bool) {
+    let limit = 4.611686e18;
+    let v = clamp(floor(f(f(e * params.scale) + 0.5)), -limit, limit);
+    let hi = floor(f(v * (1.0 / 4294967296.0)));
+    let lo = f(v - f(hi * 4294967296.0));
+    var qlo = u32(lo);
+    var qhi = bitcast<u32>(i32(hi));
+    if (subtract) {
+        // Two's complement negation of the pair.
+        qlo = ~qlo + 1u;
+        qhi = ~qhi + select(0u, 1u, qlo == 0u);
+    }
+    let old_lo = acc[at];
+    let new_lo = old_lo + qlo;
+    let carry = select(0u, 1u, new_lo < old_lo);
+    acc[at] = new_lo;
+    acc[at + 1u] = acc[at + 1u] + qhi + carry;
+}
+
+@compute @workgroup_size(64)
+fn accumulate(@builtin(global_invocation_id) gid: vec3<u32>) {
+    // Pages above 65535 workgroups dispatch a second dimension of rows of 65535 × 64.
+    let i = gid.x + gid.y * 4194240u;
+    if (i >= params.texel_count) {
+        return;
+    }
+    let texel = texels[i];
+    if (texel.valid == 0u || texel.object_id >= params.object_count) {
+        return;
+    }
+    let k = words[texel.object_id];
+    if (k == 0xffffffffu) {
+        return;
+    }
+    let inst = instances[k];
+    let x = apply_rows(inst.world_from_object, texel.position, 1.0);
+    let m = inst.object_from_world;
+    let nl = texel.normal;
+    let nw = vec3<f32>(
+        f(f(f(m[0].x * nl.x) + f(m[1].x * nl.y)) + f(m[2].x * nl.z)),
+        f(f(f(m[0].y * nl.x) + f(m[1].y * nl.y)) + f(m[2].y * nl.z)),
+        f(f(f(m[0].z * nl.x) + f(m[1].z * nl.y)) + f(m[2].z * nl.z)),
+    );
+    let len = fsqrt(dot3(nw, nw));
+    if (len == 0.0) {
+        return;
+    }
+    let n = fv(nw * (1.0 / len));
+    let origin = offset_origin(x, n);
+    for (var l = 0u; l < params.light_count; l += 1u) {
+        let light = lights[l];
+        let e = irradiance(light, x, n);
+        if (e.x <= 0.0 && e.y <= 0.0 && e.z <= 0.0) {
+            continue;
+        }
+        var open = 0u;
+        for (var t = 0u; t < light.target_count; t += 1u) {
+            let tg = points[light.target_offset + t];
+            var blocked: bool;
+            if (tg.w == 0.0) {
+                blocked = any_hit(origin, fv(tg.xyz - origin), 0.999);
+            } else {
+                blocked = any_hit(origin, tg.xyz, 3.4028235e38);
+            }
+            if (!blocked) {
+                open += 1u;
+            }
+        }
+        if (open == 0u) {
+            continue;
+        }
+        let lit = fv(e * f(f32(open) / f32(light.target_count)));
+        let sub = light.subtract == 1u;
+        add_fixed(i * 6u, lit.x, sub);
+        add_fixed(i * 6u + 2u, lit.y, sub);
+        add_fixed(i * 6u + 4u, lit.z, sub);
+    }
+}

@@ -1,0 +1,223 @@
+//! The accumulation kernel on real wgpu backends against its CPU twin: Vulkan (lavapipe on
+//! machines without a GPU) bit for bit, GL (llvmpipe) within a stated tolerance. Where no
+//! adapter of a backend exists the check says so and is skipped for that backend (CI
+//! installs lavapipe, so Vulkan runs there).
+
+use glam::{Quat, Vec3};
+use kiln::accumulate::gpu::GpuAccumulator;
+use kiln::accumulate::{accumulate, AccumulateSettings, BatchEntry, Epoch};
+use kiln::atlas::{Atlas, AtlasSettings};
+use kiln::lightmap::{scale_for_flux, Lightmap};
+use kiln::scene::light::EmissionProfile;
+use kiln::scene::photometry::PhotometricTable;
+use kiln::scene::{demo, Edit, ObjectId, Transform};
+use kiln::virtual_light::VirtualLight;
+use std::sync::Arc;
+
+fn lights() -> Vec<VirtualLight> {
+    let ies = "IESNA:LM-63-2002\nTILT=NONE\n1 1000 1 5 3 1 1 0.5 0.5 0.1\n1 1 100\n\
+               0 30 60 90 120\n0 90 180\n500 800 600 100 0\n400 900 700 200 0\n500 800 600 100 0\n";
+    let table = Arc::new(PhotometricTable::parse_ies(ies).unwrap());
+    vec![
+        VirtualLight::Point {
+            position: Vec3::new(0.2, 1.7, 0.1),
+            rotation: Quat::from_rotation_x(-1.2),
+            profile: EmissionProfile::Spot {
+                inner_cone: 0.3,
+                outer_cone: 0.7,
+            },
+            intensity: Vec3::new(900.0, 800.0, 700.0),
+            min_distance: 0.0,
+        },
+        VirtualLight::Point {
+            position: Vec3::new(-0.3, 1.2, 0.4),
+            rotation: Quat::from_rotation_z(0.4),
+            profile: EmissionProfile::Photometric(table),
+            intensity: Vec3::splat(900.0),
+            min_distance: 0.05,
+        },
+        VirtualLight::Polygon {
+            vertices: vec![
+                Vec3::new(-0.25, 1.99, -0.2),
+                Vec3::new(0.25, 1.99, -0.2),
+                Vec3::new(0.25, 1.99, 0.2),
+                Vec3::new(-0.25, 1.99, 0.2),
+            ],
+            normal: Vec3::NEG_Y,
+            radiance: Vec3::splat(2000.0),
+        },
+        // A disk on the floor facing up: receivers on the walls see it straddle their horizon.
+        VirtualLight::Disk {
+            center: Vec3::new(-0.5, 0.01, 0.6),
+            normal: Vec3::Y,
+            radius: 0.3,
+            radiance: Vec3::new(20.0, 10.0, 5.0),
+        },
+        VirtualLight::Directional {
+            direction: Vec3::new(0.1, -0.3, -1.0).normalize(),
+            illuminance: Vec3::splat(300.0),
+            flux: Vec3::ZERO,
+        },
+    ]
+}
+
+fn batch(ls: &[VirtualLight], sign: i8, epoch: &Epoch) -> Vec<BatchEntry> {
+    ls.iter()
+        .map(|l| BatchEntry {
+            light: l.clone(),
+            sign,
+            epoch: epoch.clone(),
+        })
+        .collect()
+}
+
+fn max_relative_difference(a: &Lightmap, b: &Lightmap) -> f64 {
+    let mut peak = 0.0f64;
+    let mut worst = 0.0f64;
+    for (pa, pb) in a.pages.iter().zip(&b.pages) {
+        for (x, y) in pa.sums.iter().zip(&pb.sums) {
+            for c in 0..3 {
+                peak = peak.max(x[c].unsigned_abs() as f64);
+                worst = worst.max((x[c] as f64 - y[c] as f64).abs());
+            }
+        }
+    }
+    worst / peak.max(1.0)
+}
+
+#[test]
+fn device_kernel_matches_its_cpu_twin() {
+    let mut scene = demo::cornell();
+    let state = scene.current().clone();
+    let atlas = Atlas::build(
+        &state,
+        &AtlasSettings {
+            texels_per_metre: 12.0,
+            validity_rays: 0,
+            ..AtlasSettings::default()
+        },
+        None,
+    )
+    .unwrap();
+    let old = Epoch::of_state(state);
+    let moved = scene
+        .apply(&Edit::MoveObject {
+            object: ObjectId(5),
+            transform: Transform {
+                translation: [0.2, 0.6, 0.3],
+                rotation: [0.0, 0.38, 0.0, 0.925],
+                scale: [1.0, 1.0, 1.0],
+            },
+        })
+        .unwrap();
+    let new = Epoch::of_state(moved);
+    let ls = lights();
+    let settings = AccumulateSettings { shadow_samples: 4 };
+    let scale = scale_for_flux(1e4);
+    // Add everything under the old epoch, then move: subtract old, add new (two epoch
+    // groups in one batch).
+    let mut cpu = Lightmap::new(&atlas, scale);
+    accumulate(&mut cpu, &atlas, &batch(&ls, 1, &old), &settings);
+    let mut moving = batch(&ls, -1, &old);
+    moving.extend(batch(&ls, 1, &new));
+    accumulate(&mut cpu, &atlas, &moving, &settings);
+    assert!(!cpu.is_zero());
+    let mut ran = 0;
+    for (backend, exact) in [(wgpu::Backends::VULKAN, true), (wgpu::Backends::GL, false)] {
+        let gpu = match GpuAccumulator::new(backend) {
+            Ok(g) => g,
+            Err(e) => {
+                eprintln!("{backend:?}: no adapter ({e}); skipped");
+                continue;
+            }
+        };
+        eprintln!(
+            "{backend:?}: {} ({:?})",
+            gpu.device.info.name, gpu.device.info.device_type
+        );
+        let mut dev = Lightmap::new(&atlas, scale);
+        gpu.accumulate(&mut dev, &atlas, &batch(&ls, 1, &old), &settings)
+            .unwrap();
+        gpu.accumulate(&mut dev, &atlas, &moving, &settings)
+            .unwrap();
+        let diff = max_relative_difference(&cpu, &dev);
+        eprintln!("{backend:?}: largest difference {diff:e} of the peak");
+        let texels: usize = cpu.pages.iter().map(|p| p.sums.len()).sum();
+        let differing: usize = cpu
+            .pages
+            .iter()
+            .zip(&dev.pages)
+            .map(|(a, b)| a.sums.iter().zip(&b.sums).filter(|(x, y)| x != y).count())
+            .sum();
+        eprintln!("{backend:?}: {differing} of {texels} texels differ from the CPU twin");
+        if exact {
+            assert_eq!(
+                differing, 0,
+                "{backend:?}: {differing} of {texels} texels differ"
+            );
+            // The device returns to zero exactly.
+            gpu.accumulate(&mut dev, &atlas, &batch(&ls, -1, &new), &settings)
+                .unwrap();
+            assert!(dev.is_zero());
+        } else {
+            assert!(diff < 1e-9, "{backend:?} differs by {diff:e} of the peak");
+        }
+        ran += 1;
+    }
+    if ran == 0 {
+        eprintln!("no wgpu adapter on this machine: device check skipped");
+    }
+}
+
+/// Each light kind alone, unoccluded or with one-point visibility: the device equals the
+/// CPU twin bit for bit on Vulkan.
+#[test]
+fn each_light_kind_is_bit_identical_on_vulkan() {
+    let Ok(gpu) = GpuAccumulator::new(wgpu::Backends::VULKAN) else {
+        eprintln!("no Vulkan adapter: skipped");
+        return;
+    };
+    let scene = demo::cornell();
+    let state = scene.current().clone();
+    let atlas = Atlas::build(
+        &state,
+        &AtlasSettings {
+            texels_per_metre: 12.0,
+            validity_rays: 0,
+            ..AtlasSettings::default()
+        },
+        None,
+    )
+    .unwrap();
+    let epoch = Epoch::of_state(state);
+    for (k, light) in lights().into_iter().enumerate() {
+        let samples = if matches!(light, VirtualLight::Disk { .. }) {
+            1
+        } else {
+            4
+        };
+        let settings = AccumulateSettings {
+            shadow_samples: samples,
+        };
+        let mut cpu = Lightmap::new(&atlas, scale_for_flux(1e4));
+        accumulate(
+            &mut cpu,
+            &atlas,
+            &batch(std::slice::from_ref(&light), 1, &epoch),
+            &settings,
+        );
+        let mut dev = Lightmap::new(&atlas, scale_for_flux(1e4));
+        gpu.accumulate(
+            &mut dev,
+            &atlas,
+            &batch(std::slice::from_ref(&light), 1, &epoch),
+            &settings,
+        )
+        .unwrap();
+        assert!(!cpu.is_zero(), "light {k} lit nothing");
+        for (a, b) in cpu.pages.iter().zip(&dev.pages) {
+            let bad = a.sums.iter().zip(&b.sums).filter(|(x, y)| x != y).count();
+            assert_eq!(bad, 0, "light {k}: {bad} texels differ");
+        }
+    }
+}
