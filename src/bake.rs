@@ -58,6 +58,7 @@ impl Bake {
     pub fn run(
         state: Arc<SceneState>,
         settings: BakeSettings,
+        backend: &accumulate::Backend,
         progress: Progress,
     ) -> Result<Bake, String> {
         let mut report = BakeReport::default();
@@ -117,7 +118,7 @@ impl Bake {
                     epoch: epoch.clone(),
                 })
                 .collect();
-            let s = accumulate::accumulate(&mut lightmap, &atlas, &batch, &settings.accumulate);
+            let s = backend.accumulate(&mut lightmap, &atlas, &batch, &settings.accumulate)?;
             report.accumulate.evaluations += s.evaluations;
             progress("lights", ((k + 1) * 16).min(lights.len()) as u64, total);
         }

@@ -101,7 +101,8 @@ enum Command {
         /// Lightmap texels per metre.
         #[arg(long, default_value_t = AtlasSettings::default().texels_per_metre)]
         texel_density: f32,
-        /// Backend: auto, cpu or gpu.
+        /// Backend: auto (a hardware GPU if there is one, else the CPU), cpu, or gpu (any
+        /// adapter, software ones included).
         #[arg(long, default_value = "auto")]
         device: String,
     },
@@ -170,13 +171,8 @@ fn run(cli: Cli) -> Result<()> {
                     anyhow::anyhow!("--bounces: '{n}' is neither a number nor auto")
                 })?),
             };
-            match device.as_str() {
-                "auto" | "cpu" => eprintln!(
-                    "device: CPU (rayon, {} threads)",
-                    rayon::current_num_threads()
-                ),
-                "gpu" => bail!("--device gpu: this build has no GPU backend yet; use cpu"),
-                other => bail!("--device: '{other}' is not one of auto, cpu, gpu"),
+            if !["auto", "cpu", "gpu"].contains(&device.as_str()) {
+                bail!("--device: '{device}' is not one of auto, cpu, gpu");
             }
             if !(1..=64).contains(&k) {
                 bail!("--k: {k} is outside 1..64");
@@ -220,8 +216,12 @@ fn run(cli: Cli) -> Result<()> {
                 bar.set_length(total);
                 bar.set_position(done);
             };
-            let bake = kiln::bake::Bake::run(scene.current().clone(), settings, &mut progress)
-                .map_err(anyhow::Error::msg)?;
+            let (backend, why) =
+                kiln::accumulate::Backend::choose(&device).map_err(anyhow::Error::msg)?;
+            eprintln!("device: {why}");
+            let bake =
+                kiln::bake::Bake::run(scene.current().clone(), settings, &backend, &mut progress)
+                    .map_err(anyhow::Error::msg)?;
             bar.finish_and_clear();
             let r = &bake.report;
             eprintln!(

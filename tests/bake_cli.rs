@@ -178,3 +178,52 @@ fn bad_bake_input_is_refused_with_the_problem_named() {
     assert!(!exr.exists(), "a refused bake wrote output");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `--device gpu` (lavapipe where there is no GPU) bakes the same lightmap as `--device cpu`.
+#[test]
+fn gpu_and_cpu_bakes_agree() {
+    if kiln::accumulate::gpu::GpuAccumulator::new(wgpu::Backends::VULKAN).is_err() {
+        eprintln!("no Vulkan adapter: skipped");
+        return;
+    }
+    let dir = out_dir("devices");
+    let run = |device: &str| {
+        let out = dir.join(format!("{device}.exr"));
+        let o = kiln()
+            .args([
+                "bake",
+                "--demo",
+                "cornell",
+                "--paths",
+                "3000",
+                "--texel-density",
+                "4",
+                "--budget",
+                "64",
+                "--device",
+                device,
+            ])
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let said = String::from_utf8_lossy(&o.stderr).to_string();
+        (kiln::lightmap::export::read_exr(&out).unwrap(), said)
+    };
+    let ((w, h, cpu), said_cpu) = run("cpu");
+    let ((w2, h2, gpu), said_gpu) = run("gpu");
+    assert!(said_cpu.contains("device: CPU"), "{said_cpu}");
+    assert!(said_gpu.contains("device: GPU"), "{said_gpu}");
+    assert_eq!((w, h), (w2, h2));
+    let bits = |v: &[[f32; 3]]| {
+        v.iter()
+            .flat_map(|p| p.map(f32::to_bits))
+            .collect::<Vec<_>>()
+    };
+    assert!(
+        bits(&cpu) == bits(&gpu),
+        "the device bake differs from the CPU bake"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -221,3 +221,59 @@ fn each_light_kind_is_bit_identical_on_vulkan() {
         }
     }
 }
+
+/// Epoch geometry stays on the device while a handle to the epoch lives and is freed after
+/// the last one goes.
+#[test]
+fn device_epochs_are_freed_with_their_last_handle() {
+    let Ok(gpu) = GpuAccumulator::new(wgpu::Backends::VULKAN) else {
+        eprintln!("no Vulkan adapter: skipped");
+        return;
+    };
+    let mut scene = demo::cornell();
+    let state = scene.current().clone();
+    let atlas = Atlas::build(
+        &state,
+        &AtlasSettings {
+            texels_per_metre: 4.0,
+            validity_rays: 0,
+            ..AtlasSettings::default()
+        },
+        None,
+    )
+    .unwrap();
+    let first = Epoch::of_state(state);
+    let settings = AccumulateSettings { shadow_samples: 1 };
+    let mut lm = Lightmap::new(&atlas, scale_for_flux(1e4));
+    let ls = lights();
+    gpu.accumulate(&mut lm, &atlas, &batch(&ls[..1], 1, &first), &settings)
+        .unwrap();
+    assert_eq!(gpu.device_epochs().len(), 1);
+    let moved = scene
+        .apply(&Edit::MoveObject {
+            object: ObjectId(6),
+            transform: Transform {
+                translation: [0.1, 0.3, 0.2],
+                rotation: [0.0, 0.0, 0.0, 1.0],
+                scale: [1.0, 1.0, 1.0],
+            },
+        })
+        .unwrap();
+    let second = Epoch::of_state(moved);
+    let mut change = batch(&ls[..1], -1, &first);
+    change.extend(batch(&ls[..1], 1, &second));
+    gpu.accumulate(&mut lm, &atlas, &change, &settings).unwrap();
+    let held = gpu.device_epochs();
+    assert_eq!(held.len(), 2, "{held:?}");
+    assert!(held.iter().all(|(_, bytes)| *bytes > 0));
+    // The scene and the batch let go of the first epoch: the next accumulation frees it.
+    drop(change);
+    drop(first);
+    drop(scene);
+    gpu.accumulate(&mut lm, &atlas, &batch(&ls[..1], -1, &second), &settings)
+        .unwrap();
+    let held = gpu.device_epochs();
+    assert_eq!(held.len(), 1, "{held:?}");
+    assert_eq!(held[0].0, second.state.epoch);
+    assert!(lm.is_zero());
+}

@@ -1,6 +1,7 @@
 //! Every WGSL file in `shaders/` parses and validates with naga (the compiler wgpu uses),
 //! and the GPU structs have exactly the byte sizes of the Rust records they mirror.
 
+use kiln::accumulate::kernel::{GpuLight, GpuTexel};
 use kiln::trace::gpu_layout::{GpuBvhNode, GpuInstance, GpuTriangle};
 use std::path::Path;
 
@@ -34,19 +35,43 @@ fn all_shaders_validate() {
     assert!(n >= 1);
 }
 
+/// Byte size of a named struct in a shader module.
+fn struct_size(m: &naga::Module, name: &str) -> usize {
+    let mut layouter = naga::proc::Layouter::default();
+    layouter.update(m.to_ctx()).unwrap();
+    let (handle, _) = m
+        .types
+        .iter()
+        .find(|(_, t)| t.name.as_deref() == Some(name))
+        .unwrap_or_else(|| panic!("no struct {name}"));
+    layouter[handle].size as usize
+}
+
+#[test]
+fn accumulation_structs_match_the_rust_layout() {
+    let (m, _) = module("accumulate.wgsl");
+    assert_eq!(struct_size(&m, "Texel"), std::mem::size_of::<GpuTexel>());
+    assert_eq!(struct_size(&m, "Light"), std::mem::size_of::<GpuLight>());
+    assert_eq!(
+        struct_size(&m, "BvhNode"),
+        std::mem::size_of::<GpuBvhNode>()
+    );
+    assert_eq!(
+        struct_size(&m, "Triangle"),
+        std::mem::size_of::<GpuTriangle>()
+    );
+    assert_eq!(
+        struct_size(&m, "Instance"),
+        std::mem::size_of::<GpuInstance>()
+    );
+    assert_eq!(struct_size(&m, "Params"), 32);
+    assert!(m.entry_points.iter().any(|e| e.name == "accumulate"));
+}
+
 #[test]
 fn traversal_structs_match_the_rust_layout() {
     let (m, _) = module("bvh_traversal.wgsl");
-    let mut layouter = naga::proc::Layouter::default();
-    layouter.update(m.to_ctx()).unwrap();
-    let size_of = |name: &str| {
-        let (handle, _) = m
-            .types
-            .iter()
-            .find(|(_, t)| t.name.as_deref() == Some(name))
-            .unwrap_or_else(|| panic!("no struct {name}"));
-        layouter[handle].size as usize
-    };
+    let size_of = |name: &str| struct_size(&m, name);
     assert_eq!(size_of("BvhNode"), std::mem::size_of::<GpuBvhNode>());
     assert_eq!(size_of("Triangle"), std::mem::size_of::<GpuTriangle>());
     assert_eq!(size_of("Instance"), std::mem::size_of::<GpuInstance>());

@@ -26,10 +26,23 @@ struct Params {
     pad: u32,
 }
 
+/// One epoch's geometry on the device: the flat BVH (top level then bottom levels),
+/// instances and triangles. Kept while any handle to the epoch lives, freed after the last
+/// one goes (checked at every accumulation).
+struct DeviceEpoch {
+    alive: std::sync::Weak<crate::scene::SceneState>,
+    epoch: crate::scene::EpochId,
+    nodes: wgpu::Buffer,
+    instances: wgpu::Buffer,
+    triangles: wgpu::Buffer,
+    bytes: u64,
+}
+
 /// A compiled accumulation pipeline on an opened device.
 pub struct GpuAccumulator {
     pub device: GpuDevice,
     pipeline: wgpu::ComputePipeline,
+    epochs: std::sync::Mutex<std::collections::HashMap<usize, DeviceEpoch>>,
 }
 
 impl GpuAccumulator {
@@ -62,7 +75,53 @@ impl GpuAccumulator {
                 device.info.name, device.info.backend
             ));
         }
-        Ok(GpuAccumulator { device, pipeline })
+        Ok(GpuAccumulator {
+            device,
+            pipeline,
+            epochs: Default::default(),
+        })
+    }
+
+    /// The epochs held on the device and the bytes each occupies.
+    pub fn device_epochs(&self) -> Vec<(crate::scene::EpochId, u64)> {
+        let mut out: Vec<_> = self
+            .epochs
+            .lock()
+            .unwrap()
+            .values()
+            .map(|e| (e.epoch, e.bytes))
+            .collect();
+        out.sort();
+        out
+    }
+
+    /// Uploads an epoch's geometry unless it is on the device already; drops epochs no
+    /// handle refers to any more.
+    fn ensure_epoch(&self, epoch: &super::Epoch) {
+        let mut epochs = self.epochs.lock().unwrap();
+        epochs.retain(|_, e| e.alive.strong_count() > 0);
+        let key = std::sync::Arc::as_ptr(&epoch.state) as usize;
+        if epochs.contains_key(&key) {
+            return;
+        }
+        let layout = &epoch.layout.layout;
+        let mut nodes = layout.tlas_nodes.clone();
+        nodes.extend_from_slice(&layout.blas_nodes);
+        let dev = &self.device;
+        let bytes = (std::mem::size_of_val(&nodes[..])
+            + std::mem::size_of_val(&layout.instances[..])
+            + std::mem::size_of_val(&layout.triangles[..])) as u64;
+        epochs.insert(
+            key,
+            DeviceEpoch {
+                alive: std::sync::Arc::downgrade(&epoch.state),
+                epoch: epoch.state.epoch,
+                nodes: dev.storage("nodes", bytemuck::cast_slice(&nodes), false),
+                instances: dev.storage("instances", bytemuck::cast_slice(&layout.instances), false),
+                triangles: dev.storage("triangles", bytemuck::cast_slice(&layout.triangles), false),
+                bytes,
+            },
+        );
     }
 
     /// Accumulates a batch on the device and marks the tiles it changed.
@@ -75,6 +134,9 @@ impl GpuAccumulator {
     ) -> Result<AccumulateStats, String> {
         let dev = &self.device;
         let groups = pack_by_epoch(batch, settings);
+        for (epoch, _) in &groups {
+            self.ensure_epoch(epoch);
+        }
         let mut stats = AccumulateStats::default();
         for page in 0..atlas.pages.len() {
             let texels = page_texels(atlas, page);
@@ -93,11 +155,11 @@ impl GpuAccumulator {
             let acc = dev.storage("accumulators", bytemuck::cast_slice(&old), true);
             let mut encoder = dev.device.create_command_encoder(&Default::default());
             let mut keep = Vec::new();
+            let device_epochs = self.epochs.lock().unwrap();
             for (epoch, packed) in &groups {
                 let layout = &epoch.layout.layout;
-                let mut nodes = layout.tlas_nodes.clone();
-                let blas_offset = nodes.len() as u32;
-                nodes.extend_from_slice(&layout.blas_nodes);
+                let blas_offset = layout.tlas_nodes.len() as u32;
+                let geometry = &device_epochs[&(std::sync::Arc::as_ptr(&epoch.state) as usize)];
                 let object_count = epoch.layout.object_instance.len() as u32;
                 let (lights, points, words) = relocate(packed, &epoch.layout.object_instance);
                 let params = Params {
@@ -110,13 +172,18 @@ impl GpuAccumulator {
                     zero: 0,
                     pad: 0,
                 };
-                let buffers = [
-                    dev.storage("nodes", bytemuck::cast_slice(&nodes), false),
-                    dev.storage("instances", bytemuck::cast_slice(&layout.instances), false),
-                    dev.storage("triangles", bytemuck::cast_slice(&layout.triangles), false),
+                let batch_buffers = [
                     dev.storage("lights", bytemuck::cast_slice(&lights), false),
                     dev.storage("points", bytemuck::cast_slice(&points), false),
                     dev.storage("words", bytemuck::cast_slice(&words), false),
+                ];
+                let buffers = [
+                    &geometry.nodes,
+                    &geometry.instances,
+                    &geometry.triangles,
+                    &batch_buffers[0],
+                    &batch_buffers[1],
+                    &batch_buffers[2],
                 ];
                 let uniform = {
                     use wgpu::util::DeviceExt;
@@ -128,7 +195,7 @@ impl GpuAccumulator {
                         })
                 };
                 let entries: Vec<wgpu::BindGroupEntry> = std::iter::once(&texel_buf)
-                    .chain(buffers.iter())
+                    .chain(buffers)
                     .chain([&acc, &uniform])
                     .enumerate()
                     .map(|(i, b)| wgpu::BindGroupEntry {
@@ -148,8 +215,9 @@ impl GpuAccumulator {
                     let workgroups = count.div_ceil(64);
                     pass.dispatch_workgroups(workgroups.min(65535), workgroups.div_ceil(65535), 1);
                 }
-                keep.push((buffers, uniform, bind));
+                keep.push((batch_buffers, uniform, bind));
             }
+            drop(device_epochs);
             dev.queue.submit([encoder.finish()]);
             let bytes = dev.read(&acc, (old.len() * 4) as u64)?;
             let new: &[u32] = bytemuck::cast_slice(&bytes);

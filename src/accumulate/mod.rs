@@ -269,3 +269,73 @@ pub fn accumulate(
     }
     stats
 }
+
+/// Where accumulation runs.
+pub enum Backend {
+    /// The kernel's CPU twin on rayon threads.
+    Cpu,
+    /// The kernel on a wgpu device.
+    Gpu(Box<gpu::GpuAccumulator>),
+}
+
+impl Backend {
+    /// Picks a backend for `--device auto|gpu|cpu` and says why. `auto` takes a hardware GPU
+    /// when there is one; on a software adapter (llvmpipe) the CPU twin is faster (see
+    /// docs/benchmarks.md), so it stays on the CPU. `gpu` takes any adapter, Vulkan first,
+    /// then GL.
+    pub fn choose(device: &str) -> Result<(Backend, String), String> {
+        let cpu_note = || format!("CPU (rayon, {} threads)", rayon::current_num_threads());
+        match device {
+            "cpu" => Ok((Backend::Cpu, format!("{}: asked for", cpu_note()))),
+            "gpu" => {
+                let mut errors = Vec::new();
+                for backends in [wgpu::Backends::VULKAN, wgpu::Backends::GL] {
+                    match gpu::GpuAccumulator::new(backends) {
+                        Ok(g) => {
+                            let why = format!(
+                                "GPU {} ({:?}, {:?}): asked for",
+                                g.device.info.name, g.device.info.backend, g.device.info.device_type
+                            );
+                            return Ok((Backend::Gpu(Box::new(g)), why));
+                        }
+                        Err(e) => errors.push(e),
+                    }
+                }
+                Err(format!("--device gpu: no usable adapter ({})", errors.join("; ")))
+            }
+            "auto" => match gpu::GpuAccumulator::new(wgpu::Backends::VULKAN) {
+                Ok(g) if g.device.is_hardware() => {
+                    let why = format!(
+                        "GPU {} ({:?}): a hardware adapter",
+                        g.device.info.name, g.device.info.backend
+                    );
+                    Ok((Backend::Gpu(Box::new(g)), why))
+                }
+                Ok(g) => Ok((
+                    Backend::Cpu,
+                    format!(
+                        "{}: the only adapter is the software rasterizer {}, slower than the CPU twin",
+                        cpu_note(),
+                        g.device.info.name
+                    ),
+                )),
+                Err(e) => Ok((Backend::Cpu, format!("{}: no GPU adapter ({e})", cpu_note()))),
+            },
+            other => Err(format!("--device: '{other}' is not one of auto, cpu, gpu")),
+        }
+    }
+
+    /// Accumulates a batch with this backend.
+    pub fn accumulate(
+        &self,
+        lightmap: &mut Lightmap,
+        atlas: &Atlas,
+        batch: &[BatchEntry],
+        settings: &AccumulateSettings,
+    ) -> Result<AccumulateStats, String> {
+        match self {
+            Backend::Cpu => Ok(accumulate(lightmap, atlas, batch, settings)),
+            Backend::Gpu(g) => g.accumulate(lightmap, atlas, batch, settings),
+        }
+    }
+}
