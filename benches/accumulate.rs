@@ -6,6 +6,7 @@
 //! Run: `cargo bench --bench accumulate`.
 
 use glam::{Affine3A, Quat, Vec3};
+use kiln::accumulate::gpu::GpuAccumulator;
 use kiln::accumulate::{accumulate, AccumulateSettings, BatchEntry, Epoch};
 use kiln::atlas::{Atlas, AtlasSettings};
 use kiln::lightmap::{scale_for_flux, Lightmap};
@@ -19,12 +20,24 @@ fn main() {
     let benchmarking = std::env::args().any(|a| a == "--bench");
     let sizes: &[u32] = if benchmarking { &[2, 4, 8] } else { &[1] };
     let densities: &[f32] = if benchmarking { &[2.0, 4.0] } else { &[1.0] };
+    // Devices: the CPU twin, then every wgpu backend that has an adapter here (pipelines
+    // compiled before timing).
+    let mut devices: Vec<(String, Option<GpuAccumulator>)> = vec![("cpu".into(), None)];
+    for (name, backends) in [
+        ("vulkan", wgpu::Backends::VULKAN),
+        ("gl", wgpu::Backends::GL),
+    ] {
+        match GpuAccumulator::new(backends) {
+            Ok(g) => devices.push((format!("{name}:{}", g.device.info.name), Some(g))),
+            Err(e) => eprintln!("{name}: {e}"),
+        }
+    }
     let mut csv = String::from(
-        "size,triangles,texels_per_metre,texels,lights,evaluations,seconds,evaluations_per_s\n",
+        "device,size,triangles,texels_per_metre,texels,lights,evaluations,seconds,evaluations_per_s\n",
     );
     println!(
-        "{:>4} {:>9} {:>6} {:>9} {:>6} {:>12} {:>8} {:>12}",
-        "size", "tris", "tx/m", "texels", "lights", "evaluations", "s", "evals/s"
+        "{:>28} {:>4} {:>9} {:>6} {:>9} {:>6} {:>12} {:>8} {:>12}",
+        "device", "size", "tris", "tx/m", "texels", "lights", "evaluations", "s", "evals/s"
     );
     for &size in sizes {
         for &density in densities {
@@ -63,31 +76,39 @@ fn main() {
                     }
                 })
                 .collect();
-            let mut lm = Lightmap::new(&atlas, scale_for_flux(1e5));
-            let t = Instant::now();
-            let stats = accumulate(
-                &mut lm,
-                &atlas,
-                &lights,
-                &AccumulateSettings { shadow_samples: 1 },
-            );
-            let s = t.elapsed().as_secs_f64();
-            let row = [
-                size.to_string(),
-                state.triangle_count().to_string(),
-                density.to_string(),
-                texels.to_string(),
-                lights.len().to_string(),
-                stats.evaluations.to_string(),
-                format!("{s:.3}"),
-                format!("{:.0}", stats.evaluations as f64 / s),
-            ];
-            println!(
-                "{:>4} {:>9} {:>6} {:>9} {:>6} {:>12} {:>8} {:>12}",
-                row[0], row[1], row[2], row[3], row[4], row[5], row[6], row[7]
-            );
-            csv.push_str(&row.join(","));
-            csv.push('\n');
+            for (device, gpu) in &devices {
+                let mut lm = Lightmap::new(&atlas, scale_for_flux(1e5));
+                let settings = AccumulateSettings { shadow_samples: 1 };
+                if let Some(g) = gpu {
+                    // Upload the epoch once before timing, as a server holding it would.
+                    g.accumulate(&mut lm, &atlas, &lights[..1], &settings)
+                        .unwrap();
+                    lm = Lightmap::new(&atlas, scale_for_flux(1e5));
+                }
+                let t = Instant::now();
+                let stats = match gpu {
+                    Some(g) => g.accumulate(&mut lm, &atlas, &lights, &settings).unwrap(),
+                    None => accumulate(&mut lm, &atlas, &lights, &settings),
+                };
+                let s = t.elapsed().as_secs_f64();
+                let row = [
+                    device.clone(),
+                    size.to_string(),
+                    state.triangle_count().to_string(),
+                    density.to_string(),
+                    texels.to_string(),
+                    lights.len().to_string(),
+                    stats.evaluations.to_string(),
+                    format!("{s:.3}"),
+                    format!("{:.0}", stats.evaluations as f64 / s),
+                ];
+                println!(
+                    "{:>28} {:>4} {:>9} {:>6} {:>9} {:>6} {:>12} {:>8} {:>12}",
+                    row[0], row[1], row[2], row[3], row[4], row[5], row[6], row[7], row[8]
+                );
+                csv.push_str(&row.join(","));
+                csv.push('\n');
+            }
         }
     }
 
