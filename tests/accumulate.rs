@@ -503,3 +503,68 @@ fn direct_light_matches_analytic_values() {
         "disk",
     );
 }
+
+/// Tiles: an accumulation marks exactly the tiles whose texels changed, bumps their
+/// versions, and `tiles_since` lists them; views are dilated, accumulators never are.
+#[test]
+fn tiles_track_what_changed_and_views_dilate() {
+    let scene = demo::cornell();
+    let state = scene.current().clone();
+    let atlas = atlas_of(&state, 40.0);
+    let epoch = Epoch::of_state(state);
+    let mut lm = Lightmap::new(&atlas, kiln::lightmap::scale_for_flux(1e4));
+    assert!(lm.take_dirty().is_empty());
+    // A weak point light in a corner near the floor lights only part of the room.
+    let spot = VirtualLight::Point {
+        position: Vec3::new(0.9, 0.1, 0.9),
+        rotation: Quat::IDENTITY,
+        profile: EmissionProfile::Isotropic,
+        intensity: Vec3::splat(10.0),
+        min_distance: 0.0,
+    };
+    let before: Vec<Vec<[i64; 3]>> = lm.pages.iter().map(|p| p.sums.clone()).collect();
+    accumulate(
+        &mut lm,
+        &atlas,
+        &entries(&[spot], 1, &epoch),
+        &AccumulateSettings { shadow_samples: 1 },
+    );
+    let dirty = lm.take_dirty();
+    assert!(!dirty.is_empty());
+    let tile = kiln::lightmap::TILE_SIZE;
+    let mut changed = std::collections::BTreeSet::new();
+    for (p, page) in lm.pages.iter().enumerate() {
+        for (i, s) in page.sums.iter().enumerate() {
+            if *s != before[p][i] {
+                let (x, y) = (i as u32 % page.width, i as u32 / page.width);
+                changed.insert(kiln::lightmap::TileRef {
+                    page: p as u32,
+                    x: x / tile,
+                    y: y / tile,
+                });
+            }
+        }
+    }
+    assert_eq!(
+        dirty.into_iter().collect::<std::collections::BTreeSet<_>>(),
+        changed
+    );
+    let since: Vec<_> = lm.tiles_since(0).into_iter().map(|(t, _)| t).collect();
+    assert_eq!(
+        since.into_iter().collect::<std::collections::BTreeSet<_>>(),
+        changed
+    );
+    assert!(lm.tiles_since(lm.version()).is_empty());
+    assert!(lm.take_dirty().is_empty(), "the dirty set was not cleared");
+    // The exported view fills empty texels next to lit ones; the accumulators stay empty.
+    let view = kiln::lightmap::export::page_view(&lm, &atlas, 0);
+    let page = &atlas.pages[0];
+    let filled = page
+        .texels
+        .iter()
+        .zip(&view)
+        .enumerate()
+        .filter(|(i, (t, v))| t.is_none() && v[0] > 0.0 && lm.pages[0].sums[*i] == [0; 3])
+        .count();
+    assert!(filled > 0, "dilation filled nothing");
+}
