@@ -304,9 +304,11 @@ fn edge_term(a: V, b: V, n: V) -> f32 {
     theta * (n.dot(c) / s)
 }
 
-/// E/L of a convex polygon (corners relative to the receiver), clipped to the horizon.
-fn polygon_factor(rel: &[V], n: V) -> f32 {
-    let mut clipped = [V(0.0, 0.0, 0.0); MAX_CLIPPED];
+/// E/L of a convex polygon (corners relative to the receiver) clipped to the horizon,
+/// keeping at most `cap` corners (the WGSL's array sizes: polygons 16, disks 34).
+fn clipped_factor(rel: &[V], n: V, cap: usize) -> f32 {
+    let mut clipped = [V(0.0, 0.0, 0.0); DISK_SIDES + 2];
+    let cap = cap.min(clipped.len());
     let mut count = 0usize;
     let m = rel.len();
     for i in 0..m {
@@ -314,11 +316,11 @@ fn polygon_factor(rel: &[V], n: V) -> f32 {
         let b = rel[if i + 1 == m { 0 } else { i + 1 }];
         let da = n.dot(a);
         let db = n.dot(b);
-        if da >= 0.0 && count < MAX_CLIPPED {
+        if da >= 0.0 && count < cap {
             clipped[count] = a;
             count += 1;
         }
-        if (da >= 0.0) != (db >= 0.0) && count < MAX_CLIPPED {
+        if (da >= 0.0) != (db >= 0.0) && count < cap {
             let t = da / (da - db);
             clipped[count] = a.add(b.sub(a).scale(t));
             count += 1;
@@ -424,37 +426,7 @@ fn disk_factor(c: V, ne: V, r: f32, x: V, nr: V) -> f32 {
     for (k, cs) in DISK_CORNERS.iter().enumerate() {
         corners[k] = c.add(e1.scale(cs[0] * rr)).add(e2.scale(cs[1] * rr)).sub(x);
     }
-    disk_clip_factor(&corners, nr)
-}
-
-/// The 32-gon clipped to the horizon (it may keep up to 34 corners).
-fn disk_clip_factor(rel: &[V; DISK_SIDES], n: V) -> f32 {
-    let mut clipped = [V(0.0, 0.0, 0.0); DISK_SIDES + 2];
-    let mut count = 0usize;
-    for i in 0..DISK_SIDES {
-        let a = rel[i];
-        let b = rel[if i + 1 == DISK_SIDES { 0 } else { i + 1 }];
-        let da = n.dot(a);
-        let db = n.dot(b);
-        if da >= 0.0 && count < DISK_SIDES + 2 {
-            clipped[count] = a;
-            count += 1;
-        }
-        if (da >= 0.0) != (db >= 0.0) && count < DISK_SIDES + 2 {
-            let t = da / (da - db);
-            clipped[count] = a.add(b.sub(a).scale(t));
-            count += 1;
-        }
-    }
-    if count < 3 {
-        return 0.0;
-    }
-    let mut sum = 0.0f32;
-    for i in 0..count {
-        let j = if i + 1 == count { 0 } else { i + 1 };
-        sum += edge_term(clipped[i], clipped[j], n);
-    }
-    (0.5 * sum).abs()
+    clipped_factor(&corners, nr, DISK_SIDES + 2)
 }
 
 /// Rotates v by the inverse of unit quaternion q = (x, y, z, w).
@@ -541,7 +513,7 @@ fn irradiance(light: &GpuLight, batch: &PackedBatch, x: V, n: V) -> V {
             for (k, r) in rel.iter_mut().enumerate().take(count) {
                 *r = V::of(batch.vertices[first + k]).sub(x);
             }
-            color.scale(polygon_factor(&rel[..count], n))
+            color.scale(clipped_factor(&rel[..count], n, MAX_CLIPPED))
         }
         _ => {
             let c = V::of(light.a);

@@ -83,6 +83,17 @@ pub fn read_exr(path: &Path) -> Result<(usize, usize, Vec<[f32; 3]>), String> {
     ))
 }
 
+/// Encodes a linear value in [0, 1] as an 8-bit sRGB code (values outside are clamped).
+pub fn srgb_u8(x: f32) -> u8 {
+    let x = x.clamp(0.0, 1.0);
+    let s = if x <= 0.003_130_8 {
+        12.92 * x
+    } else {
+        1.055 * x.powf(1.0 / 2.4) - 0.055
+    };
+    (s * 255.0 + 0.5) as u8
+}
+
 /// Writes a tone-mapped sRGB preview of each page: exposure set so the mean lit texel is
 /// mid-grey, then Reinhard x/(1+x).
 pub fn write_png(lightmap: &Lightmap, atlas: &Atlas, out: &Path) -> Result<Vec<PathBuf>, String> {
@@ -101,20 +112,11 @@ pub fn write_png(lightmap: &Lightmap, atlas: &Atlas, out: &Path) -> Result<Vec<P
             lum.iter().sum::<f32>() / lum.len() as f32
         };
         let exposure = 0.18 / mean.max(1e-20);
-        let srgb = |x: f32| {
-            let x = x.clamp(0.0, 1.0);
-            let s = if x <= 0.003_130_8 {
-                12.92 * x
-            } else {
-                1.055 * x.powf(1.0 / 2.4) - 0.055
-            };
-            (s * 255.0 + 0.5) as u8
-        };
         let mut img = image::RgbImage::new(w, h);
         for (i, v) in view.iter().enumerate() {
             let px = v.map(|c| {
                 let e = (c * exposure).max(0.0);
-                srgb(e / (1.0 + e))
+                srgb_u8(e / (1.0 + e))
             });
             img.put_pixel(i as u32 % w, i as u32 / w, image::Rgb(px));
         }

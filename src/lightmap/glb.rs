@@ -8,7 +8,7 @@
 //! Objects without texels are written with their plain materials. Lights are not written:
 //! the lightmap holds their light.
 
-use super::export::page_view;
+use super::export::{page_view, srgb_u8};
 use super::Lightmap;
 use crate::atlas::Atlas;
 use crate::scene::gltf_export::{finish_glb, Bin};
@@ -25,15 +25,7 @@ fn page_png(lightmap: &Lightmap, atlas: &Atlas, page: usize) -> Result<(Vec<u8>,
         .flat_map(|v| v.iter().copied())
         .fold(0.0f32, f32::max)
         .max(1e-30);
-    let encode = |x: f32| {
-        let x = (x / max).clamp(0.0, 1.0);
-        let s = if x <= 0.003_130_8 {
-            12.92 * x
-        } else {
-            1.055 * x.powf(1.0 / 2.4) - 0.055
-        };
-        (s * 255.0 + 0.5) as u8
-    };
+    let encode = |x: f32| srgb_u8(x / max);
     let mut img = image::RgbImage::new(w, h);
     for (i, v) in view.iter().enumerate() {
         img.put_pixel(i as u32 % w, i as u32 / w, image::Rgb(v.map(encode)));
@@ -137,29 +129,7 @@ pub fn to_glb_with_lightmap(
                     }
                 }
             }
-            let (mut mn, mut mx) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
-            for p in &positions {
-                for k in 0..3 {
-                    mn[k] = mn[k].min(p[k]);
-                    mx[k] = mx[k].max(p[k]);
-                }
-            }
-            let pos = bin.accessor(
-                bytemuck::cast_slice(&positions),
-                5126,
-                positions.len(),
-                "VEC3",
-                34962,
-                Some((mn, mx)),
-            );
-            let nrm = bin.accessor(
-                bytemuck::cast_slice(&normals),
-                5126,
-                normals.len(),
-                "VEC3",
-                34962,
-                None,
-            );
+            let (pos, nrm) = bin.vertex_accessors(&positions, &normals);
             let mut attributes = json!({"POSITION": pos, "NORMAL": nrm});
             if !lightmap_uv.is_empty() {
                 let uv = bin.accessor(

@@ -44,6 +44,39 @@ impl Bin {
         self.views.len() - 1
     }
 
+    /// POSITION (with its bounds, as glTF requires) and NORMAL accessors of a vertex list.
+    pub fn vertex_accessors(
+        &mut self,
+        positions: &[[f32; 3]],
+        normals: &[[f32; 3]],
+    ) -> (usize, usize) {
+        let mut mn = [f32::INFINITY; 3];
+        let mut mx = [f32::NEG_INFINITY; 3];
+        for p in positions {
+            for k in 0..3 {
+                mn[k] = mn[k].min(p[k]);
+                mx[k] = mx[k].max(p[k]);
+            }
+        }
+        let pos = self.accessor(
+            bytemuck::cast_slice(positions),
+            5126,
+            positions.len(),
+            "VEC3",
+            34962,
+            Some((mn, mx)),
+        );
+        let nrm = self.accessor(
+            bytemuck::cast_slice(normals),
+            5126,
+            normals.len(),
+            "VEC3",
+            34962,
+            None,
+        );
+        (pos, nrm)
+    }
+
     #[allow(clippy::too_many_arguments)]
     pub fn accessor(
         &mut self,
@@ -97,30 +130,7 @@ pub fn to_glb(state: &SceneState) -> Result<Vec<u8>, String> {
     for (id, mesh) in state.meshes.iter() {
         let positions: Vec<[f32; 3]> = mesh.positions.iter().map(|p| p.to_array()).collect();
         let normals: Vec<[f32; 3]> = mesh.normals.iter().map(|p| p.to_array()).collect();
-        let mut mn = [f32::INFINITY; 3];
-        let mut mx = [f32::NEG_INFINITY; 3];
-        for p in &positions {
-            for k in 0..3 {
-                mn[k] = mn[k].min(p[k]);
-                mx[k] = mx[k].max(p[k]);
-            }
-        }
-        let pos = bin.accessor(
-            bytemuck::cast_slice(&positions),
-            5126,
-            positions.len(),
-            "VEC3",
-            34962,
-            Some((mn, mx)),
-        );
-        let nrm = bin.accessor(
-            bytemuck::cast_slice(&normals),
-            5126,
-            normals.len(),
-            "VEC3",
-            34962,
-            None,
-        );
+        let (pos, nrm) = bin.vertex_accessors(&positions, &normals);
         let uv = mesh.lightmap_uvs.as_ref().map(|uv| {
             let flat: Vec<[f32; 2]> = uv.iter().map(|u| u.to_array()).collect();
             bin.accessor(
