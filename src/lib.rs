@@ -12,6 +12,7 @@ pub mod accumulate;
 pub mod atlas;
 pub mod bake;
 pub mod cluster;
+pub mod engine;
 pub mod lightmap;
 pub mod paths;
 pub mod scene;

@@ -1,0 +1,140 @@
+//! The update engine: after any edit sequence, stepping to convergence leaves the lightmap
+//! exactly equal to the current selection's lights accumulated afresh in the current scene,
+//! and an intensity-only edit traces nothing.
+
+use glam::Vec3;
+use kiln::accumulate::{accumulate, Backend, BatchEntry};
+use kiln::bake::BakeSettings;
+use kiln::engine::{Engine, StepBudget};
+use kiln::lightmap::Lightmap;
+use kiln::scene::{
+    demo, Edit, Intensity, LightChange, LightId, MaterialChange, MaterialId, ObjectId, Transform,
+};
+
+fn settings() -> BakeSettings {
+    let mut s = BakeSettings::default();
+    s.atlas.texels_per_metre = 4.0;
+    s.paths.paths = 2_000;
+    s.clusters.budget = 48;
+    s.accumulate.shadow_samples = 1;
+    s
+}
+
+/// The lightmap a fresh accumulation of the engine's current selection gives.
+fn fresh(engine: &Engine) -> Lightmap {
+    let mut lm = Lightmap::new(engine.atlas(), engine.lightmap().scale);
+    let epoch =
+        kiln::accumulate::Epoch::new(engine.store().state().clone(), engine.store().bvh().clone());
+    let batch: Vec<BatchEntry> = engine
+        .clusters()
+        .selected()
+        .iter()
+        .flat_map(|&n| engine.clusters().lights(n))
+        .map(|l| BatchEntry {
+            light: l.light,
+            sign: 1,
+            epoch: epoch.clone(),
+        })
+        .collect();
+    accumulate(
+        &mut lm,
+        engine.atlas(),
+        &batch,
+        engine.accumulate_settings(),
+    );
+    lm
+}
+
+fn assert_equal(a: &Lightmap, b: &Lightmap, what: &str) {
+    for (p, (x, y)) in a.pages.iter().zip(&b.pages).enumerate() {
+        let bad = x.sums.iter().zip(&y.sums).filter(|(u, v)| u != v).count();
+        assert_eq!(
+            bad, 0,
+            "{what}: page {p} has {bad} texels unlike a fresh accumulation"
+        );
+    }
+}
+
+#[test]
+fn converged_lightmap_equals_a_fresh_accumulation_after_edits() {
+    let mut engine = Engine::new(demo::cornell(), settings(), Backend::Cpu).unwrap();
+    let budget = StepBudget {
+        paths: 700,
+        balance_operations: 16,
+        updates: 8,
+    };
+    engine.run_to_convergence(budget, 10_000).unwrap();
+    assert!(!engine.lightmap().is_zero());
+    assert_equal(engine.lightmap(), &fresh(&engine), "initial bake");
+    let edits = [
+        Edit::MoveObject {
+            object: ObjectId(6),
+            transform: Transform {
+                translation: [0.1, 0.3, 0.2],
+                rotation: [0.0, 0.2, 0.0, 0.98],
+                scale: [1.0, 1.0, 1.0],
+            },
+        },
+        Edit::ChangeMaterial {
+            material: MaterialId(1),
+            change: MaterialChange {
+                albedo: Some(Vec3::new(0.2, 0.6, 0.2)),
+                ..Default::default()
+            },
+        },
+        Edit::ModifyLight {
+            light: LightId(0),
+            change: LightChange {
+                intensity: Some(Intensity::Lumens(5000.0)),
+                ..Default::default()
+            },
+        },
+        Edit::RemoveObject {
+            object: ObjectId(5),
+        },
+    ];
+    for (k, e) in edits.iter().enumerate() {
+        engine.apply(e).unwrap();
+        // Edits may also arrive before the previous one converged.
+        if k % 2 == 0 {
+            engine.step(budget).unwrap();
+            continue;
+        }
+        engine.run_to_convergence(budget, 10_000).unwrap();
+        assert_equal(
+            engine.lightmap(),
+            &fresh(&engine),
+            &format!("after edit {k}"),
+        );
+    }
+    engine.run_to_convergence(budget, 10_000).unwrap();
+    assert_equal(engine.lightmap(), &fresh(&engine), "after all edits");
+}
+
+#[test]
+fn intensity_edit_traces_nothing() {
+    let mut engine = Engine::new(demo::cornell(), settings(), Backend::Cpu).unwrap();
+    let budget = StepBudget::default();
+    engine.run_to_convergence(budget, 10_000).unwrap();
+    let rays_before = engine.store().counters().rays();
+    engine
+        .apply(&Edit::ModifyLight {
+            light: LightId(0),
+            change: LightChange {
+                intensity: Some(Intensity::Lumens(1000.0)),
+                ..Default::default()
+            },
+        })
+        .unwrap();
+    engine.run_to_convergence(budget, 10_000).unwrap();
+    assert_eq!(
+        engine.store().counters().rays(),
+        rays_before,
+        "an intensity edit traced rays"
+    );
+    assert_equal(
+        engine.lightmap(),
+        &fresh(&engine),
+        "after the intensity edit",
+    );
+}
