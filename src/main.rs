@@ -106,6 +106,39 @@ enum Command {
         #[arg(long, default_value = "auto")]
         device: String,
     },
+    /// Replay a recorded edit log (one JSON edit per line) through the incremental engine:
+    /// bake the scene, apply each edit and step to convergence, write the final lightmap and
+    /// a report with each edit's error curve.
+    Replay {
+        /// The edit log (JSON lines; blank lines and lines starting with # are skipped).
+        log: PathBuf,
+        /// The scene the log starts from (.glb/.gltf), or --demo NAME.
+        #[arg(long)]
+        scene: Option<PathBuf>,
+        #[arg(long)]
+        demo: Option<String>,
+        #[arg(long)]
+        size: Option<f32>,
+        /// Final lightmap (.exr).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Report (.json): per edit, the steps, seconds, and RMS error against the converged
+        /// lightmap after every step, with the engine's own estimate beside it.
+        #[arg(long)]
+        report: Option<PathBuf>,
+        /// Particle paths.
+        #[arg(long, default_value_t = 20_000)]
+        paths: u32,
+        /// Selected cluster nodes.
+        #[arg(long, default_value_t = 256)]
+        budget: usize,
+        /// Lightmap texels per metre.
+        #[arg(long, default_value_t = 8.0)]
+        texel_density: f32,
+        /// Backend: auto, cpu or gpu.
+        #[arg(long, default_value = "auto")]
+        device: String,
+    },
     /// Scene utilities.
     Scene {
         #[command(subcommand)]
@@ -128,6 +161,133 @@ enum SceneCommand {
     },
 }
 
+/// `kiln replay`: the engine driven by an edit log.
+#[allow(clippy::too_many_arguments)]
+fn replay(
+    log: &Path,
+    scene: Option<&Path>,
+    demo_name: Option<&str>,
+    size: Option<f32>,
+    out: Option<&Path>,
+    report: Option<&Path>,
+    (paths, budget, texel_density): (u32, usize, f32),
+    device: &str,
+) -> Result<()> {
+    let scene = match (scene, demo_name) {
+        (Some(f), None) => {
+            gltf_import::load_path(f)
+                .with_context(|| format!("loading {}", f.display()))?
+                .scene
+        }
+        (None, Some(d)) => demo::build(d, size).map_err(anyhow::Error::msg)?,
+        _ => bail!("give either --scene FILE or --demo NAME"),
+    };
+    let text =
+        std::fs::read_to_string(log).with_context(|| format!("reading {}", log.display()))?;
+    let mut edits = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        let line = line.trim();
+        if line.is_empty() || line.starts_with('#') {
+            continue;
+        }
+        let edit: kiln::scene::Edit = serde_json::from_str(line)
+            .map_err(|e| anyhow::anyhow!("{}:{}: {e}", log.display(), i + 1))?;
+        edits.push((i + 1, edit));
+    }
+    let mut settings = kiln::bake::BakeSettings::default();
+    settings.paths.paths = paths.max(1);
+    settings.clusters.budget = budget.max(1);
+    settings.atlas.texels_per_metre = texel_density;
+    let (backend, why) = kiln::accumulate::Backend::choose(device).map_err(anyhow::Error::msg)?;
+    eprintln!("device: {why}");
+    let mut engine =
+        kiln::engine::Engine::new(scene, settings, backend).map_err(anyhow::Error::msg)?;
+    let step_budget = kiln::engine::StepBudget::default();
+    let t = std::time::Instant::now();
+    let steps = engine
+        .run_to_convergence(step_budget, 1_000_000)
+        .map_err(anyhow::Error::msg)?;
+    eprintln!(
+        "initial bake: {steps} steps, {:.2} s",
+        t.elapsed().as_secs_f64()
+    );
+    let mut entries = Vec::new();
+    for (line, edit) in &edits {
+        let epoch = match engine.apply(edit) {
+            Ok(e) => e,
+            Err(e) => {
+                eprintln!("line {line}: edit rejected: {e}");
+                entries.push(json!({"line": line, "rejected": e.to_string()}));
+                continue;
+            }
+        };
+        let t = std::time::Instant::now();
+        let mut snapshots = Vec::new();
+        loop {
+            let r = engine.step(step_budget).map_err(anyhow::Error::msg)?;
+            snapshots.push((
+                t.elapsed().as_secs_f64(),
+                engine.estimate(),
+                engine
+                    .lightmap()
+                    .pages
+                    .iter()
+                    .map(|p| p.sums.clone())
+                    .collect::<Vec<_>>(),
+            ));
+            if r.converged {
+                break;
+            }
+            if snapshots.len() > 1_000_000 {
+                bail!("line {line}: not converged");
+            }
+        }
+        let last = snapshots.last().unwrap().2.clone();
+        let scale = engine.lightmap().scale as f64;
+        let rms = |s: &Vec<Vec<[i64; 3]>>| -> f64 {
+            let (mut sq, mut n) = (0.0f64, 0usize);
+            for (a, b) in s.iter().zip(&last) {
+                for (x, y) in a.iter().zip(b) {
+                    for c in 0..3 {
+                        let d = (x[c].wrapping_sub(y[c])) as f64 / scale;
+                        sq += d * d;
+                    }
+                    n += 3;
+                }
+            }
+            (sq / n.max(1) as f64).sqrt()
+        };
+        let curve: Vec<_> = snapshots
+            .iter()
+            .enumerate()
+            .map(|(k, (secs, est, s))| {
+                json!({"step": k + 1, "seconds": secs, "rms_error_lux": rms(s), "estimated_relative_invalid_flux": est.relative})
+            })
+            .collect();
+        eprintln!(
+            "line {line}: epoch {}, {} steps, {:.3} s",
+            epoch.0,
+            snapshots.len(),
+            snapshots.last().unwrap().0
+        );
+        entries.push(json!({"line": line, "epoch": epoch.0, "steps": snapshots.len(), "seconds": snapshots.last().unwrap().0, "curve": curve}));
+    }
+    if let Some(o) = out {
+        for f in kiln::lightmap::export::write_exr(engine.lightmap(), engine.atlas(), o)
+            .map_err(anyhow::Error::msg)?
+        {
+            eprintln!("wrote {}", f.display());
+        }
+    }
+    if let Some(r) = report {
+        let doc = json!({"edits": entries, "final_epoch": engine.epoch().0});
+        std::fs::write(r, serde_json::to_string_pretty(&doc)?)
+            .with_context(|| format!("writing {}", r.display()))?;
+        eprintln!("wrote {}", r.display());
+    }
+    Ok(())
+}
+
 fn main() {
     let cli = Cli::parse();
     if let Err(e) = run(cli) {
@@ -138,6 +298,27 @@ fn main() {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
+        Command::Replay {
+            log,
+            scene,
+            demo: demo_name,
+            size,
+            out,
+            report,
+            paths,
+            budget,
+            texel_density,
+            device,
+        } => replay(
+            &log,
+            scene.as_deref(),
+            demo_name.as_deref(),
+            size,
+            out.as_deref(),
+            report.as_deref(),
+            (paths, budget, texel_density),
+            &device,
+        ),
         Command::Bake {
             scene,
             demo: demo_name,

@@ -47,6 +47,20 @@ pub struct UpdateReport {
     pub converged: bool,
 }
 
+/// How far the lightmap is from converged, as the engine knows it.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct ErrorEstimate {
+    /// Luminous flux known to be wrong in the lightmap (lm): invalid flux of selected nodes,
+    /// plus the flux of lights baked under an older epoch or by nodes that left.
+    pub invalid_flux: f64,
+    /// That flux over all flux in the system (emitters and VPLs).
+    pub relative: f64,
+    /// Node updates still queued.
+    pub pending_updates: usize,
+    pub paths_valid: bool,
+    pub converged: bool,
+}
+
 /// How much one step may do.
 #[derive(Clone, Copy, Debug)]
 pub struct StepBudget {
@@ -169,6 +183,40 @@ impl Engine {
                 .selected()
                 .iter()
                 .all(|n| self.baked.contains_key(n))
+    }
+
+    /// The engine's own estimate of the remaining error.
+    pub fn estimate(&self) -> ErrorEstimate {
+        let lum = |ls: &[VirtualLight]| -> f64 {
+            ls.iter()
+                .map(|l| crate::paths::emitter::luminance(l.flux()) as f64)
+                .sum()
+        };
+        // (+ 0.0: an empty float sum is −0.0.)
+        let mut invalid: f64 = self.invalid.values().sum::<f64>() + 0.0;
+        let mut pending = self.invalid.len() + self.leaving.len();
+        for (n, b) in &self.baked {
+            if self.leaving.contains(n) || !b.epoch.same(&self.epoch) {
+                invalid += lum(&b.lights);
+                if !self.leaving.contains(n) && !self.invalid.contains_key(n) {
+                    pending += 1;
+                }
+            }
+        }
+        let emitted: f64 = self
+            .store
+            .emitter_ids()
+            .filter_map(|id| self.store.emitter(id))
+            .map(|e| e.flux)
+            .sum();
+        let total = emitted + self.clusters.octree().luminous_flux(0);
+        ErrorEstimate {
+            invalid_flux: invalid,
+            relative: if total > 0.0 { invalid / total } else { 0.0 },
+            pending_updates: pending,
+            paths_valid: self.store.is_valid(),
+            converged: self.converged(),
+        }
     }
 
     fn follow(&mut self, changes: Vec<SelectionChange>) -> u64 {
