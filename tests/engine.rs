@@ -138,3 +138,47 @@ fn intensity_edit_traces_nothing() {
         "after the intensity edit",
     );
 }
+
+/// Between any two steps — converged or not, with selection changes and stale epochs in
+/// flight — the lightmap is exactly the accumulation of the lights the engine says are in it,
+/// each under the epoch it was added with: no update is ever half applied.
+#[test]
+fn every_intermediate_state_is_whole_updates() {
+    let mut engine = Engine::new(demo::cornell(), settings(), Backend::Cpu).unwrap();
+    let budget = StepBudget {
+        paths: 400,
+        balance_operations: 4,
+        updates: 3,
+    };
+    let check = |engine: &Engine, what: &str| {
+        let mut lm = Lightmap::new(engine.atlas(), engine.lightmap().scale);
+        accumulate(
+            &mut lm,
+            engine.atlas(),
+            &engine.baked_lights(),
+            engine.accumulate_settings(),
+        );
+        assert_equal(engine.lightmap(), &lm, what);
+    };
+    for k in 0..40 {
+        engine.step(budget).unwrap();
+        check(&engine, &format!("initial step {k}"));
+    }
+    engine
+        .apply(&Edit::MoveObject {
+            object: ObjectId(5),
+            transform: Transform {
+                translation: [-0.2, 0.6, 0.1],
+                rotation: [0.0, 0.3, 0.0, 0.954],
+                scale: [1.0, 1.0, 1.0],
+            },
+        })
+        .unwrap();
+    for k in 0..40 {
+        let r = engine.step(budget).unwrap();
+        check(&engine, &format!("step {k} after the move"));
+        if r.converged {
+            break;
+        }
+    }
+}

@@ -3,10 +3,18 @@
 //!
 //! State kept: every baked node's virtual lights together with the epoch they were added
 //! under. A step validates a slice of paths, feeds the VPL deltas to the clusters, follows
-//! the selection (structure changes and Refine/Merge), and then performs whole updates: for
-//! a node, subtract what it baked (with its own epoch) and add its current lights with the
-//! current epoch, in one batch, so the lightmap only ever holds whole updates. Nodes with
-//! known invalid flux go first, then nodes baked under an older epoch. `converged()` holds
+//! the selection (structure changes and Refine/Merge), and then performs whole updates, each
+//! one batch, so the lightmap only ever holds whole updates:
+//! - a *selection update* applies one selection change: it subtracts what the nodes that
+//!   left had baked (each with its own epoch) and adds the lights of the nodes that entered
+//!   (a Refine's parent and children in the same batch: never missing or doubled light);
+//! - a *validation update* re-bakes one node: subtract its baked lights, add its current
+//!   ones with the current epoch — nodes with known invalid flux first, then nodes baked
+//!   under an older epoch.
+//!
+//! The two kinds are interleaved by the paper's Equation 2: the share of validation updates
+//! is max(0.5, (Φ_inv/Φ)^(log 0.5 / log t)) with t = 0.1, from all validation at large
+//! invalid flux down to 50:50 below 10% of the flux. `converged()` holds
 //! when the paths are valid, the selection is balanced, and every selected node is baked
 //! with its current lights under the current epoch — the lightmap is then exactly the sum of
 //! the current selection's lights in the current scene.
@@ -25,6 +33,12 @@ use crate::trace::SceneBvh;
 use crate::virtual_light::VirtualLight;
 use std::collections::{BTreeMap, BTreeSet};
 use std::sync::Arc;
+
+/// The share of validation updates (Equation 2, t = 0.1) at relative invalid flux `r`.
+pub fn validation_share(r: f64) -> f64 {
+    let t: f64 = 0.1;
+    r.clamp(0.0, 1.0).powf(0.5f64.ln() / t.ln()).max(0.5)
+}
 
 /// What a node has in the lightmap.
 struct Baked {
@@ -95,8 +109,8 @@ pub struct Engine {
     baked: BTreeMap<NodeRef, Baked>,
     /// Selected nodes whose lights changed, with the invalid luminous flux known for them.
     invalid: BTreeMap<NodeRef, f64>,
-    /// Baked nodes that left the selection and must be subtracted.
-    leaving: BTreeSet<NodeRef>,
+    /// Selection changes not yet applied to the lightmap, in order.
+    changes: std::collections::VecDeque<SelectionChange>,
     balanced: bool,
 }
 
@@ -116,7 +130,8 @@ impl Engine {
             .sum();
         let lightmap = Lightmap::new(&atlas, scale_for_flux(total));
         let epoch = Epoch::new(state, bvh);
-        let invalid = clusters.selected().iter().map(|&n| (n, 0.0)).collect();
+        let initial =
+            SelectionChange::structure(vec![], clusters.selected().iter().copied().collect());
         Ok(Engine {
             settings,
             backend,
@@ -127,8 +142,8 @@ impl Engine {
             lightmap,
             epoch,
             baked: BTreeMap::new(),
-            invalid,
-            leaving: BTreeSet::new(),
+            invalid: BTreeMap::new(),
+            changes: [initial].into(),
             balanced: false,
         })
     }
@@ -161,6 +176,21 @@ impl Engine {
         &self.settings.accumulate
     }
 
+    /// Every light in the lightmap with the epoch it was added under (for checks: the
+    /// lightmap is exactly these accumulated).
+    pub fn baked_lights(&self) -> Vec<BatchEntry> {
+        self.baked
+            .values()
+            .flat_map(|b| {
+                b.lights.iter().map(|l| BatchEntry {
+                    light: l.clone(),
+                    sign: 1,
+                    epoch: b.epoch.clone(),
+                })
+            })
+            .collect()
+    }
+
     /// Applies an edit (validated; a rejected edit changes nothing) and queues what it
     /// implies. Returns the new epoch.
     pub fn apply(&mut self, edit: &Edit) -> Result<EpochId, EditError> {
@@ -176,7 +206,7 @@ impl Engine {
         self.store.is_valid()
             && self.balanced
             && self.invalid.is_empty()
-            && self.leaving.is_empty()
+            && self.changes.is_empty()
             && self.baked.values().all(|b| b.epoch.same(&self.epoch))
             && self
                 .clusters
@@ -194,11 +224,16 @@ impl Engine {
         };
         // (+ 0.0: an empty float sum is −0.0.)
         let mut invalid: f64 = self.invalid.values().sum::<f64>() + 0.0;
-        let mut pending = self.invalid.len() + self.leaving.len();
+        let mut pending = self.invalid.len() + self.changes.len();
+        let leaving: BTreeSet<NodeRef> = self
+            .changes
+            .iter()
+            .flat_map(|c| c.left.iter().copied())
+            .collect();
         for (n, b) in &self.baked {
-            if self.leaving.contains(n) || !b.epoch.same(&self.epoch) {
+            if leaving.contains(n) || !b.epoch.same(&self.epoch) {
                 invalid += lum(&b.lights);
-                if !self.leaving.contains(n) && !self.invalid.contains_key(n) {
+                if !leaving.contains(n) && !self.invalid.contains_key(n) {
                     pending += 1;
                 }
             }
@@ -221,18 +256,7 @@ impl Engine {
 
     fn follow(&mut self, changes: Vec<SelectionChange>) -> u64 {
         let n = changes.len() as u64;
-        for c in changes {
-            for node in c.left {
-                self.invalid.remove(&node);
-                if self.baked.contains_key(&node) {
-                    self.leaving.insert(node);
-                }
-            }
-            for node in c.entered {
-                self.leaving.remove(&node);
-                *self.invalid.entry(node).or_default() += 0.0;
-            }
-        }
+        self.changes.extend(changes);
         n
     }
 
@@ -298,24 +322,52 @@ impl Engine {
             report.selection_changes += self.follow(b.changes);
             self.balanced = b.balanced;
         }
-        // Whole updates: leaving nodes, then the most invalid flux, then stale epochs.
-        let mut order: Vec<NodeRef> = self.leaving.iter().copied().collect();
+        // Validation updates: the most invalid flux, then stale epochs.
         let mut by_flux: Vec<(NodeRef, f64)> = self.invalid.iter().map(|(&n, &f)| (n, f)).collect();
         by_flux.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
-        order.extend(by_flux.into_iter().map(|(n, _)| n));
-        let stale: Vec<NodeRef> = self
-            .baked
+        // Nodes a queued selection change will take out or put in are left to it: re-baking
+        // one alone would leave its replacement missing until the change lands.
+        let queued: BTreeSet<NodeRef> = self
+            .changes
             .iter()
-            .filter(|(n, b)| {
-                !b.epoch.same(&self.epoch)
-                    && !self.invalid.contains_key(n)
-                    && !self.leaving.contains(n)
-            })
-            .map(|(&n, _)| n)
+            .flat_map(|c| c.left.iter().chain(&c.entered).copied())
             .collect();
-        order.extend(stale);
-        for node in order.into_iter().take(budget.updates) {
-            self.update(node, &mut report)?;
+        let mut validation: Vec<NodeRef> = by_flux
+            .into_iter()
+            .map(|(n, _)| n)
+            .filter(|n| !queued.contains(n))
+            .collect();
+        validation.extend(
+            self.baked
+                .iter()
+                .filter(|(n, b)| {
+                    !b.epoch.same(&self.epoch)
+                        && !self.invalid.contains_key(n)
+                        && !queued.contains(n)
+                })
+                .map(|(&n, _)| n),
+        );
+        let share = validation_share(self.estimate().relative);
+        let mut validation = validation.into_iter();
+        let (mut done_validation, mut done_selection) = (0usize, 0usize);
+        for _ in 0..budget.updates {
+            let total = done_validation + done_selection + 1;
+            let want_validation = (done_validation as f64) < share * total as f64;
+            let mut took = false;
+            if want_validation || self.changes.is_empty() {
+                if let Some(node) = validation.next() {
+                    self.revalidate(node, &mut report)?;
+                    done_validation += 1;
+                    took = true;
+                }
+            }
+            if !took {
+                let Some(change) = self.changes.pop_front() else {
+                    break;
+                };
+                self.apply_change(change, &mut report)?;
+                done_selection += 1;
+            }
         }
         report.converged = self.converged();
         Ok(report)
@@ -333,10 +385,8 @@ impl Engine {
         }
     }
 
-    /// Replaces what `node` has in the lightmap by its current lights under the current
-    /// epoch (or by nothing, where it left the selection), as one batch.
-    fn update(&mut self, node: NodeRef, report: &mut UpdateReport) -> Result<(), String> {
-        let mut batch = Vec::new();
+    /// Subtracts what `node` baked (with its epoch) into `batch`.
+    fn take_out(&mut self, node: NodeRef, batch: &mut Vec<BatchEntry>, report: &mut UpdateReport) {
         if let Some(old) = self.baked.remove(&node) {
             report.lights_subtracted += old.lights.len() as u64;
             batch.extend(old.lights.iter().map(|l| BatchEntry {
@@ -345,29 +395,65 @@ impl Engine {
                 epoch: old.epoch.clone(),
             }));
         }
-        self.leaving.remove(&node);
-        self.invalid.remove(&node);
-        if self.clusters.selected().contains(&node) {
-            let lights: Vec<VirtualLight> = self
-                .clusters
-                .lights(node)
-                .into_iter()
-                .map(|l| l.light)
-                .collect();
-            report.lights_added += lights.len() as u64;
-            batch.extend(lights.iter().map(|l| BatchEntry {
-                light: l.clone(),
-                sign: 1,
+    }
+
+    /// Adds `node`'s current lights under the current epoch into `batch` and records them.
+    fn put_in(&mut self, node: NodeRef, batch: &mut Vec<BatchEntry>, report: &mut UpdateReport) {
+        let lights: Vec<VirtualLight> = self
+            .clusters
+            .lights(node)
+            .into_iter()
+            .map(|l| l.light)
+            .collect();
+        report.lights_added += lights.len() as u64;
+        batch.extend(lights.iter().map(|l| BatchEntry {
+            light: l.clone(),
+            sign: 1,
+            epoch: self.epoch.clone(),
+        }));
+        self.baked.insert(
+            node,
+            Baked {
+                lights,
                 epoch: self.epoch.clone(),
-            }));
-            self.baked.insert(
-                node,
-                Baked {
-                    lights,
-                    epoch: self.epoch.clone(),
-                },
-            );
+            },
+        );
+    }
+
+    /// A validation update: `node` re-baked with its current lights (or only taken out, if
+    /// it is not selected any more), as one batch.
+    fn revalidate(&mut self, node: NodeRef, report: &mut UpdateReport) -> Result<(), String> {
+        let mut batch = Vec::new();
+        self.invalid.remove(&node);
+        self.take_out(node, &mut batch, report);
+        if self.clusters.selected().contains(&node) {
+            self.put_in(node, &mut batch, report);
         }
+        self.submit(batch, report)
+    }
+
+    /// A selection update: one selection change, its leaving and entering lights in one
+    /// batch. Changes are applied in the order they happened; a node entered by one change
+    /// and left by a later one is baked and taken out in turn.
+    fn apply_change(
+        &mut self,
+        change: SelectionChange,
+        report: &mut UpdateReport,
+    ) -> Result<(), String> {
+        let mut batch = Vec::new();
+        for &n in &change.left {
+            self.take_out(n, &mut batch, report);
+            self.invalid.remove(&n);
+        }
+        for &n in &change.entered {
+            self.take_out(n, &mut batch, report);
+            self.invalid.remove(&n);
+            self.put_in(n, &mut batch, report);
+        }
+        self.submit(batch, report)
+    }
+
+    fn submit(&mut self, batch: Vec<BatchEntry>, report: &mut UpdateReport) -> Result<(), String> {
         if !batch.is_empty() {
             let s = self.backend.accumulate(
                 &mut self.lightmap,
@@ -393,8 +479,13 @@ impl Engine {
         let adds: Vec<VplDelta> = self.store.vpls().map(VplDelta::Added).collect();
         clusters.apply(&adds).map_err(|e| e.to_string())?;
         clusters.sync_emitters(&self.store);
-        self.leaving.extend(self.baked.keys().copied());
-        self.invalid = clusters.selected().iter().map(|&n| (n, 0.0)).collect();
+        let left: Vec<NodeRef> = self.baked.keys().copied().collect();
+        self.changes.clear();
+        self.changes.push_back(SelectionChange::structure(
+            left,
+            clusters.selected().iter().copied().collect(),
+        ));
+        self.invalid.clear();
         self.clusters = clusters;
         self.balanced = false;
         Ok(())
