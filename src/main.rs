@@ -406,6 +406,11 @@ fn run(cli: Cli) -> Result<()> {
             bar.finish_and_clear();
             let r = &bake.report;
             eprintln!(
+                "epoch {}: {} bytes of geometry for shading (BVH, instances, placements)",
+                bake.epoch.state.epoch.0,
+                bake.epoch.memory()
+            );
+            eprintln!(
                 "baked {} texels: {} paths, {} VPLs, {} nodes, {} virtual lights; atlas {:.2} s, paths {:.2} s, clusters {:.2} s, lights {:.2} s ({} texel-light evaluations)",
                 r.texels, r.paths, r.vpls, r.selected_nodes, r.virtual_lights,
                 r.atlas_s, r.paths_s, r.clusters_s, r.accumulate_s, r.accumulate.evaluations
