@@ -568,3 +568,72 @@ fn tiles_track_what_changed_and_views_dilate() {
         .count();
     assert!(filled > 0, "dilation filled nothing");
 }
+
+/// Differential re-evaluation of a move gives the same bits as subtracting with the old
+/// epoch and adding with the new, and evaluates only part of the texels: less for a small
+/// object than for a large one.
+#[test]
+fn differential_reevaluation_equals_full_subtract_and_add() {
+    use kiln::accumulate::accumulate_differential;
+    let mut fractions = Vec::new();
+    for (object, transform) in [
+        // The short box (small), nudged.
+        (
+            ObjectId(6),
+            Transform {
+                translation: [0.35, 0.3, 0.3],
+                rotation: [0.0, -0.1, 0.0, 0.995],
+                scale: [1.0, 1.0, 1.0],
+            },
+        ),
+        // The tall box (large), moved across the room.
+        (
+            ObjectId(5),
+            Transform {
+                translation: [0.3, 0.6, -0.4],
+                rotation: [0.0, 0.3, 0.0, 0.954],
+                scale: [1.0, 1.0, 1.0],
+            },
+        ),
+    ] {
+        let mut scene = demo::cornell();
+        let old_state = scene.current().clone();
+        let atlas = atlas_of(&old_state, 12.0);
+        let old = Epoch::of_state(old_state);
+        let mut rng = Lcg(17);
+        let ls = lights(&mut rng);
+        let settings = AccumulateSettings { shadow_samples: 4 };
+        let scale = kiln::lightmap::scale_for_flux(1e4);
+        let mut base = Lightmap::new(&atlas, scale);
+        accumulate(&mut base, &atlas, &entries(&ls, 1, &old), &settings);
+        let new = Epoch::of_state(
+            scene
+                .apply(&Edit::MoveObject { object, transform })
+                .unwrap(),
+        );
+        let mut full = base.clone();
+        let mut both = entries(&ls, -1, &old);
+        both.extend(entries(&ls, 1, &new));
+        accumulate(&mut full, &atlas, &both, &settings);
+        let mut diff = base.clone();
+        let stats = accumulate_differential(&mut diff, &atlas, &ls, &old, &new, &settings);
+        for (a, b) in full.pages.iter().zip(&diff.pages) {
+            let bad = a.sums.iter().zip(&b.sums).filter(|(x, y)| x != y).count();
+            assert_eq!(
+                bad, 0,
+                "object {object}: {bad} texels differ from full subtract/add"
+            );
+        }
+        let fraction = stats.evaluations as f64 / stats.full_evaluations as f64;
+        eprintln!(
+            "object {object}: evaluated {:.1}% of the texel-light pairs",
+            fraction * 100.0
+        );
+        assert!(fraction < 1.0);
+        fractions.push(fraction);
+    }
+    assert!(
+        fractions[0] < fractions[1],
+        "the small move evaluated more than the large one"
+    );
+}

@@ -174,11 +174,22 @@ fn every_intermediate_state_is_whole_updates() {
             },
         })
         .unwrap();
-    for k in 0..40 {
+    let mut differential = 0;
+    let mut avoided = 0;
+    for k in 0..200 {
         let r = engine.step(budget).unwrap();
+        differential += r.differential_updates;
+        avoided += r.evaluations_avoided;
         check(&engine, &format!("step {k} after the move"));
         if r.converged {
             break;
         }
     }
+    assert!(engine.converged());
+    // Nodes whose lights the move did not change (the ceiling light's own, at least) were
+    // moved to the new epoch differentially.
+    assert!(
+        differential > 0 && avoided > 0,
+        "{differential} differential updates"
+    );
 }

@@ -787,6 +787,89 @@ pub fn texel_sum(
     sum
 }
 
+/// Whether the segment origin + t·dir, 0 < t < t_max, meets the box [min, max].
+fn segment_meets_box(origin: V, dir: V, t_max: f32, b: &[f32; 6]) -> bool {
+    let inv = safe_inverse(dir);
+    let t0 = V(b[0], b[1], b[2]).sub(origin).mul(inv);
+    let t1 = V(b[3], b[4], b[5]).sub(origin).mul(inv);
+    let lo = V(t0.0.min(t1.0), t0.1.min(t1.1), t0.2.min(t1.2));
+    let hi = V(t0.0.max(t1.0), t0.1.max(t1.1), t0.2.max(t1.2));
+    let near = lo.0.max(lo.1).max(lo.2).max(0.0);
+    let far = hi.0.min(hi.1).min(hi.2).min(t_max);
+    near <= far
+}
+
+/// The net fixed-point change of a texel when the same lights move from epoch `old` to
+/// `new`, evaluating only where it can differ (differential re-evaluation): a texel whose
+/// object changed (moved, removed, added) is evaluated in both epochs; any other texel only
+/// for lights one of whose shadow rays meets a changed object's box (`boxes`, old and new
+/// places, padded) — elsewhere both epochs give the same bits, so nothing is evaluated.
+/// Returns the change and the texel-light pairs evaluated.
+pub fn texel_differential(
+    texel: &GpuTexel,
+    batch: &PackedBatch,
+    old: &EpochLayout,
+    new: &EpochLayout,
+    boxes: &[[f32; 6]],
+    changed_object: bool,
+    scale: f32,
+) -> ([i64; 3], u64) {
+    let mut sum = [0i64; 3];
+    if texel.valid == 0 {
+        return (sum, 0);
+    }
+    if changed_object {
+        let n = texel_sum(texel, batch, new, scale);
+        let o = texel_sum(texel, batch, old, scale);
+        for c in 0..3 {
+            sum[c] = n[c].wrapping_sub(o[c]);
+        }
+        return (sum, 2 * batch.lights.len() as u64);
+    }
+    // The object is in both epochs at the same place: one position, one origin.
+    let (Some((x, n)), Some(_)) = (place(texel, new), place(texel, old)) else {
+        return (sum, 0);
+    };
+    let origin = offset_origin(x, n);
+    let mut evaluated = 0;
+    for light in &batch.lights {
+        let mut affected = false;
+        for t in 0..light.target_count {
+            let tg = batch.targets[(light.target_offset + t) as usize];
+            let (dir, t_max) = if tg[3] == 0.0 {
+                (V::of(tg).sub(origin), 0.999)
+            } else {
+                (V::of(tg), 3.402_823_5e38)
+            };
+            if boxes
+                .iter()
+                .any(|b| segment_meets_box(origin, dir, t_max, b))
+            {
+                affected = true;
+                break;
+            }
+        }
+        if !affected {
+            continue;
+        }
+        evaluated += 2;
+        let q = |e: Option<V>| match e {
+            Some(e) => [
+                quantize(e.0, scale),
+                quantize(e.1, scale),
+                quantize(e.2, scale),
+            ],
+            None => [0; 3],
+        };
+        let qn = q(lit(light, batch, new, x, n, origin));
+        let qo = q(lit(light, batch, old, x, n, origin));
+        for c in 0..3 {
+            sum[c] = sum[c].wrapping_add(qn[c]).wrapping_sub(qo[c]);
+        }
+    }
+    (sum, evaluated)
+}
+
 /// Irradiance (lx per channel) of a packed batch at an arbitrary point and unit normal, with
 /// the same visibility (for probes; signs ignored).
 pub fn point_irradiance(x: Vec3, n: Vec3, batch: &PackedBatch, epoch: &EpochLayout) -> Vec3 {

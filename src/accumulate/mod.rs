@@ -270,6 +270,110 @@ pub fn accumulate(
     stats
 }
 
+/// Work done by a differential re-evaluation.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct DifferentialStats {
+    /// Texel-light evaluations a full subtract-and-add would do.
+    pub full_evaluations: u64,
+    /// Those actually done.
+    pub evaluations: u64,
+}
+
+/// Moves `lights`, baked under `old`, to `new` by evaluating only what can differ (beyond the
+/// paper; see [`kernel::texel_differential`]): the same bits as subtracting them with `old`
+/// and adding them with `new`, at the cost of the texels the changed objects affect. CPU
+/// backend.
+pub fn accumulate_differential(
+    lightmap: &mut Lightmap,
+    atlas: &Atlas,
+    lights: &[VirtualLight],
+    old: &Epoch,
+    new: &Epoch,
+    settings: &AccumulateSettings,
+) -> DifferentialStats {
+    let targets: Vec<Vec<ShadowTarget>> = lights
+        .iter()
+        .map(|l| shadow_targets(l, settings.shadow_samples))
+        .collect();
+    let entries: Vec<(&VirtualLight, bool, &[ShadowTarget])> = lights
+        .iter()
+        .zip(&targets)
+        .map(|(l, t)| (l, false, &t[..]))
+        .collect();
+    let packed = kernel::pack(&entries);
+    // Objects that differ between the epochs, and their boxes in both (padded so that
+    // rounding in the box test can never miss a triangle the exact test would hit).
+    let mut changed: Vec<bool> = Vec::new();
+    let mut boxes: Vec<[f32; 6]> = Vec::new();
+    let note = |id: crate::scene::ObjectId, changed: &mut Vec<bool>| {
+        if changed.len() <= id.0 as usize {
+            changed.resize(id.0 as usize + 1, false);
+        }
+        changed[id.0 as usize] = true;
+    };
+    let (o, n) = (&old.state.objects, &new.state.objects);
+    for (id, a) in o.iter() {
+        match n.get(id) {
+            Some(b) if Arc::ptr_eq(a, b) || (a.mesh == b.mesh && a.transform == b.transform) => {}
+            _ => note(*id, &mut changed),
+        }
+    }
+    for id in n.keys() {
+        if !o.contains_key(id) {
+            note(*id, &mut changed);
+        }
+    }
+    for epoch in [old, new] {
+        for (i, inst) in epoch.bvh.instances.iter().enumerate() {
+            if changed
+                .get(inst.object.0 as usize)
+                .copied()
+                .unwrap_or(false)
+            {
+                let b = epoch.bvh.instance_bounds(i);
+                let (min, max): (Vec3, Vec3) = (b.min.into(), b.max.into());
+                let pad = (max - min).max_element() * 1e-4
+                    + 1e-6
+                    + min.abs().max(max.abs()).max_element() * 1e-6;
+                boxes.push([
+                    min.x - pad,
+                    min.y - pad,
+                    min.z - pad,
+                    max.x + pad,
+                    max.y + pad,
+                    max.z + pad,
+                ]);
+            }
+        }
+    }
+    let scale = lightmap.scale;
+    let mut stats = DifferentialStats::default();
+    for page in 0..atlas.pages.len() {
+        let texels = page_texels(atlas, page);
+        let valid = texels.iter().filter(|t| t.valid == 1).count() as u64;
+        stats.full_evaluations += 2 * valid * lights.len() as u64;
+        let results: Vec<([i64; 3], u64)> = texels
+            .par_iter()
+            .map(|t| {
+                let moved = changed.get(t.object as usize).copied().unwrap_or(false);
+                kernel::texel_differential(
+                    t,
+                    &packed,
+                    &old.layout,
+                    &new.layout,
+                    &boxes,
+                    moved,
+                    scale,
+                )
+            })
+            .collect();
+        stats.evaluations += results.iter().map(|r| r.1).sum::<u64>();
+        let delta: Vec<[i64; 3]> = results.into_iter().map(|r| r.0).collect();
+        lightmap.add_page_delta(page, &delta);
+    }
+    stats
+}
+
 /// Where accumulation runs.
 pub enum Backend {
     /// The kernel's CPU twin on rayon threads.

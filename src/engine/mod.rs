@@ -58,6 +58,13 @@ pub struct UpdateReport {
     pub lights_subtracted: u64,
     pub lights_added: u64,
     pub texel_light_evaluations: u64,
+    /// Validation updates done by differential re-evaluation, and the texel-light
+    /// evaluations a full subtract-and-add would have done instead.
+    pub differential_updates: u64,
+    pub evaluations_avoided: u64,
+    /// Invalid-marked nodes whose lights turned out unchanged under the current epoch:
+    /// nothing to do.
+    pub unchanged_skips: u64,
     pub converged: bool,
 }
 
@@ -304,17 +311,6 @@ impl Engine {
                 report.selection_changes += self.follow(changes);
                 let ids: Vec<_> = self.store.emitter_ids().collect();
                 self.clusters.refresh_direct_stats(&self.store, &ids);
-                // Every selected direct node re-evaluates against the new scene.
-                let direct: Vec<NodeRef> = self
-                    .clusters
-                    .selected()
-                    .iter()
-                    .filter(|n| matches!(n, NodeRef::Direct(..)))
-                    .copied()
-                    .collect();
-                for n in direct {
-                    self.mark(Some(n), 0.0);
-                }
             }
         }
         if self.store.is_valid() && !self.balanced {
@@ -423,13 +419,60 @@ impl Engine {
     /// A validation update: `node` re-baked with its current lights (or only taken out, if
     /// it is not selected any more), as one batch.
     fn revalidate(&mut self, node: NodeRef, report: &mut UpdateReport) -> Result<(), String> {
-        let mut batch = Vec::new();
         self.invalid.remove(&node);
+        if self.differential(node, report) {
+            return Ok(());
+        }
+        let mut batch = Vec::new();
         self.take_out(node, &mut batch, report);
         if self.clusters.selected().contains(&node) {
             self.put_in(node, &mut batch, report);
         }
         self.submit(batch, report)
+    }
+
+    /// Handles a node whose lights did not change: nothing to do under the same epoch; under
+    /// an older one, differential re-evaluation (only texels the changed objects can affect;
+    /// CPU backend). False where it does not apply (not baked or selected, or its lights
+    /// changed, or the device backend with an older epoch).
+    fn differential(&mut self, node: NodeRef, report: &mut UpdateReport) -> bool {
+        if !self.clusters.selected().contains(&node) {
+            return false;
+        }
+        let Some(b) = self.baked.get(&node) else {
+            return false;
+        };
+        let lights: Vec<VirtualLight> = self
+            .clusters
+            .lights(node)
+            .into_iter()
+            .map(|l| l.light)
+            .collect();
+        if lights != b.lights {
+            return false;
+        }
+        if b.epoch.same(&self.epoch) {
+            report.unchanged_skips += 1;
+            return true;
+        }
+        if !matches!(self.backend, Backend::Cpu) {
+            return false;
+        }
+        let old = b.epoch.clone();
+        let stats = crate::accumulate::accumulate_differential(
+            &mut self.lightmap,
+            &self.atlas,
+            &lights,
+            &old,
+            &self.epoch,
+            &self.settings.accumulate,
+        );
+        self.baked.get_mut(&node).unwrap().epoch = self.epoch.clone();
+        report.updates += 1;
+        report.differential_updates += 1;
+        report.texel_light_evaluations += stats.evaluations;
+        report.evaluations_avoided += stats.full_evaluations - stats.evaluations;
+        true
     }
 
     /// A selection update: one selection change, its leaving and entering lights in one
