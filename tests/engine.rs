@@ -193,3 +193,142 @@ fn every_intermediate_state_is_whole_updates() {
         "{differential} differential updates"
     );
 }
+
+/// An edit nobody's paths or shadow rays touch — a box moved behind the room's back wall —
+/// re-traces nothing, evaluates no texel and leaves the lightmap as it was.
+#[test]
+fn an_edit_behind_a_closed_wall_changes_nothing() {
+    let mut scene = demo::cornell();
+    let mesh = scene.current().objects[&ObjectId(6)].mesh;
+    let hidden = Transform {
+        translation: [0.0, 1.0, -4.0],
+        rotation: [0.0, 0.0, 0.0, 1.0],
+        scale: [0.5, 0.5, 0.5],
+    };
+    scene
+        .apply(&Edit::AddObject {
+            name: "behind".into(),
+            mesh,
+            transform: hidden,
+            materials: vec![MaterialId(0)],
+            receives_lightmap: false,
+        })
+        .unwrap();
+    let id = *scene.current().objects.keys().last().unwrap();
+    let mut engine = Engine::new(scene, settings(), Backend::Cpu).unwrap();
+    let budget = StepBudget::default();
+    engine.run_to_convergence(budget, 10_000).unwrap();
+    let before = engine.lightmap().clone();
+    let rays = engine.store().counters().rays();
+    engine
+        .apply(&Edit::MoveObject {
+            object: id,
+            transform: Transform {
+                translation: [0.6, 1.2, -4.5],
+                ..hidden
+            },
+        })
+        .unwrap();
+    let mut evaluations = 0;
+    loop {
+        let r = engine.step(budget).unwrap();
+        evaluations += r.texel_light_evaluations;
+        assert_eq!(
+            r.lights_added + r.lights_subtracted,
+            0,
+            "lights were re-baked: {r:?}"
+        );
+        if r.converged {
+            break;
+        }
+    }
+    assert_eq!(
+        engine.store().counters().rays(),
+        rays,
+        "paths were re-traced"
+    );
+    assert_eq!(evaluations, 0, "texels were evaluated");
+    assert_equal(engine.lightmap(), &before, "the hidden move");
+}
+
+/// Random edit sessions, with edits arriving after a random number of steps: once converged,
+/// the lightmap is exactly a fresh accumulation of the current selection in the final scene.
+#[test]
+fn random_edit_sessions_converge_to_a_fresh_accumulation() {
+    use proptest::prelude::*;
+    use proptest::test_runner::{Config, TestRunner};
+    let cases = std::env::var("KILN_ENGINE_CASES")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(4);
+    let mut runner = TestRunner::new(Config {
+        cases,
+        failure_persistence: None,
+        ..Default::default()
+    });
+    let edit = (0u8..5, 0u32..8, -1.0f32..1.0, 0.0f32..1.0, 0usize..6);
+    runner
+        .run(&prop::collection::vec(edit, 1..5), |edits| {
+            let mut engine = Engine::new(demo::cornell(), settings(), Backend::Cpu).unwrap();
+            let budget = StepBudget {
+                paths: 500,
+                balance_operations: 8,
+                updates: 6,
+            };
+            engine.run_to_convergence(budget, 10_000).unwrap();
+            for (kind, pick, a, c, steps) in edits {
+                let s = engine.scene().current().clone();
+                let object = *s
+                    .objects
+                    .keys()
+                    .nth(pick as usize % s.objects.len())
+                    .unwrap();
+                let e = match kind {
+                    0 => Edit::MoveObject {
+                        object,
+                        transform: Transform {
+                            translation: [a * 0.5, 0.3 + c, a * 0.3],
+                            rotation: [0.0, a * 0.3, 0.0, 1.0],
+                            scale: [0.5, 0.5, 0.5],
+                        },
+                    },
+                    1 => Edit::ChangeMaterial {
+                        material: MaterialId(pick % 3),
+                        change: MaterialChange {
+                            albedo: Some(Vec3::new(c, 0.5, 1.0 - c)),
+                            ..Default::default()
+                        },
+                    },
+                    2 => Edit::ModifyLight {
+                        light: LightId(0),
+                        change: LightChange {
+                            intensity: Some(Intensity::Lumens(500.0 + 4000.0 * c)),
+                            ..Default::default()
+                        },
+                    },
+                    3 => Edit::RemoveObject { object },
+                    _ => Edit::ModifyLight {
+                        light: LightId(0),
+                        change: LightChange {
+                            position: Some(Vec3::new(a * 0.5, 1.99, c - 0.5)),
+                            ..Default::default()
+                        },
+                    },
+                };
+                let _ = engine.apply(&e);
+                for _ in 0..steps {
+                    engine.step(budget).unwrap();
+                }
+            }
+            engine.run_to_convergence(budget, 100_000).unwrap();
+            let f = fresh(&engine);
+            for (x, y) in engine.lightmap().pages.iter().zip(&f.pages) {
+                prop_assert!(
+                    x.sums == y.sums,
+                    "converged lightmap differs from a fresh accumulation"
+                );
+            }
+            Ok(())
+        })
+        .unwrap();
+}
