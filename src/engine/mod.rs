@@ -19,8 +19,11 @@
 //! with its current lights under the current epoch — the lightmap is then exactly the sum of
 //! the current selection's lights in the current scene.
 //!
-//! Not built yet (issue 6 continues): the Equation 2 interleave of validation and balancing
-//! updates, differential re-evaluation of moved objects, error estimates, `kiln replay`.
+//! A node whose lights did not change is moved to a new epoch by differential
+//! re-evaluation ([`crate::accumulate::accumulate_differential`], CPU backend).
+//!
+//! Not built yet (issue 6 continues): differential re-evaluation on the device, per-tile and
+//! RMS error estimates, the convergence benchmark.
 
 use crate::accumulate::{AccumulateSettings, Backend, BatchEntry, Epoch};
 use crate::atlas::Atlas;
