@@ -18,7 +18,7 @@
 //! Re-tracing a path's suffix uses the path's own QMC numbers, so the store converges to
 //! exactly what a fresh trace of the new scene gives.
 
-use super::emitter::{luminance, Emitter, EmitterId};
+use super::emitter::{luminance, EmitterId};
 use super::qmc::PathSampler;
 use super::walk::{self, RayCount, Scatter, SegmentStart, TraceScene};
 use super::{
@@ -669,11 +669,6 @@ impl PathStore {
         self.counters.segments_tested += w.tests;
         self.counters.exact_tests += w.exact;
         self.link(r.emitter, r.path, &old, &w.vertices);
-    }
-
-    /// The emitter a path starts from (for the direct virtual light it belongs to).
-    pub fn emitter_of(&self, r: PathRef) -> Option<&Emitter> {
-        self.emitter(r.emitter)
     }
 }
 
