@@ -398,12 +398,26 @@ impl Engine {
 
     /// Adds `node`'s current lights under the current epoch into `batch` and records them.
     fn put_in(&mut self, node: NodeRef, batch: &mut Vec<BatchEntry>, report: &mut UpdateReport) {
-        let lights: Vec<VirtualLight> = self
-            .clusters
+        let lights = self.current_lights(node);
+        self.put_in_lights(node, lights, batch, report);
+    }
+
+    /// The virtual lights the clusters give a node now.
+    fn current_lights(&self, node: NodeRef) -> Vec<VirtualLight> {
+        self.clusters
             .lights(node)
             .into_iter()
             .map(|l| l.light)
-            .collect();
+            .collect()
+    }
+
+    fn put_in_lights(
+        &mut self,
+        node: NodeRef,
+        lights: Vec<VirtualLight>,
+        batch: &mut Vec<BatchEntry>,
+        report: &mut UpdateReport,
+    ) {
         report.lights_added += lights.len() as u64;
         batch.extend(lights.iter().map(|l| BatchEntry {
             light: l.clone(),
@@ -423,35 +437,34 @@ impl Engine {
     /// it is not selected any more), as one batch.
     fn revalidate(&mut self, node: NodeRef, report: &mut UpdateReport) -> Result<(), String> {
         self.invalid.remove(&node);
-        if self.differential(node, report) {
+        let mut batch = Vec::new();
+        if !self.clusters.selected().contains(&node) {
+            self.take_out(node, &mut batch, report);
+            return self.submit(batch, report);
+        }
+        let lights = self.current_lights(node);
+        if self.differential(node, &lights, report) {
             return Ok(());
         }
-        let mut batch = Vec::new();
         self.take_out(node, &mut batch, report);
-        if self.clusters.selected().contains(&node) {
-            self.put_in(node, &mut batch, report);
-        }
+        self.put_in_lights(node, lights, &mut batch, report);
         self.submit(batch, report)
     }
 
-    /// Handles a node whose lights did not change: nothing to do under the same epoch; under
-    /// an older one, differential re-evaluation (only texels the changed objects can affect;
-    /// CPU backend). False where it does not apply (not baked or selected, or its lights
-    /// changed, or the device backend with an older epoch).
-    fn differential(&mut self, node: NodeRef, report: &mut UpdateReport) -> bool {
-        if !self.clusters.selected().contains(&node) {
-            return false;
-        }
+    /// Handles a selected node whose current `lights` are what it baked: nothing to do under
+    /// the same epoch; under an older one, differential re-evaluation (only texels the changed
+    /// objects can affect; CPU backend). False where it does not apply (not baked, other
+    /// lights, or the device backend with an older epoch).
+    fn differential(
+        &mut self,
+        node: NodeRef,
+        lights: &[VirtualLight],
+        report: &mut UpdateReport,
+    ) -> bool {
         let Some(b) = self.baked.get(&node) else {
             return false;
         };
-        let lights: Vec<VirtualLight> = self
-            .clusters
-            .lights(node)
-            .into_iter()
-            .map(|l| l.light)
-            .collect();
-        if lights != b.lights {
+        if lights != b.lights.as_slice() {
             return false;
         }
         if b.epoch.same(&self.epoch) {
@@ -465,7 +478,7 @@ impl Engine {
         let stats = crate::accumulate::accumulate_differential(
             &mut self.lightmap,
             &self.atlas,
-            &lights,
+            lights,
             &old,
             &self.epoch,
             &self.settings.accumulate,
