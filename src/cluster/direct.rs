@@ -489,7 +489,7 @@ fn region_polygons(a: &PlanarAperture, min: Vec2, max: Vec2, whole: bool) -> Vec
     }
     pieces
         .into_iter()
-        .map(|p| clip_rect(p, min, max))
+        .map(|p| super::clip::clip_box(p, 0..2, &min, &max))
         .filter(|p| p.len() >= 3 && polygon_area_2d(p) > 0.0)
         .collect()
 }
@@ -499,31 +499,4 @@ fn region_area(a: &PlanarAperture, min: Vec2, max: Vec2) -> f64 {
         .iter()
         .map(|p| polygon_area_2d(p) as f64)
         .sum()
-}
-
-/// Sutherland–Hodgman against an axis-aligned rectangle.
-fn clip_rect(mut poly: Vec<Vec2>, min: Vec2, max: Vec2) -> Vec<Vec2> {
-    for axis in 0..2 {
-        for (sign, bound) in [(1.0f32, min[axis]), (-1.0, max[axis])] {
-            let inside = |p: &Vec2| sign * (p[axis] - bound) >= 0.0;
-            let mut next = Vec::with_capacity(poly.len() + 1);
-            for i in 0..poly.len() {
-                let (a, b) = (poly[i], poly[(i + 1) % poly.len()]);
-                if inside(&a) {
-                    next.push(a);
-                }
-                if inside(&a) != inside(&b) {
-                    let t = (bound - a[axis]) / (b[axis] - a[axis]);
-                    let mut q = a + (b - a) * t;
-                    q[axis] = bound;
-                    next.push(q);
-                }
-            }
-            poly = next;
-            if poly.len() < 3 {
-                return poly;
-            }
-        }
-    }
-    poly
 }

@@ -9,6 +9,7 @@
 //! leave and which enter, so the update engine can subtract and add them.
 
 pub mod balance;
+mod clip;
 pub mod direct;
 pub mod octree;
 pub mod similarity;

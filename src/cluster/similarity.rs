@@ -280,43 +280,14 @@ fn convex_hull(pts: &[Vec2]) -> Vec<Vec2> {
 }
 
 /// Clips a planar polygon to the cell box, skipping faces nearly parallel to its plane.
-fn clip_to_cell(
-    mut poly: Vec<Vec3>,
-    normal: Vec3,
-    min: Vec3,
-    size: f32,
-    tolerance: f32,
-) -> Vec<Vec3> {
+fn clip_to_cell(poly: Vec<Vec3>, normal: Vec3, min: Vec3, size: f32, tolerance: f32) -> Vec<Vec3> {
     let max = min + Vec3::splat(size);
-    for axis in 0..3 {
+    let axes = (0..3).filter(|&axis| {
         let mut e = Vec3::ZERO;
         e[axis] = 1.0;
-        if normal.dot(e).abs() > tolerance.cos() {
-            continue;
-        }
-        for (sign, bound) in [(1.0f32, min[axis]), (-1.0, max[axis])] {
-            // Keep sign·(p[axis] − bound) ≥ 0.
-            let inside = |p: &Vec3| sign * (p[axis] - bound) >= 0.0;
-            let mut next = Vec::with_capacity(poly.len() + 1);
-            for i in 0..poly.len() {
-                let (a, b) = (poly[i], poly[(i + 1) % poly.len()]);
-                if inside(&a) {
-                    next.push(a);
-                }
-                if inside(&a) != inside(&b) {
-                    let t = (bound - a[axis]) / (b[axis] - a[axis]);
-                    let mut q = a + (b - a) * t;
-                    q[axis] = bound;
-                    next.push(q);
-                }
-            }
-            poly = next;
-            if poly.len() < 3 {
-                return poly;
-            }
-        }
-    }
-    poly
+        normal.dot(e).abs() <= tolerance.cos()
+    });
+    super::clip::clip_box(poly, axes, &min, &max)
 }
 
 /// A disk light for a group of VPLs.
