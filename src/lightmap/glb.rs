@@ -11,7 +11,7 @@
 use super::export::{page_view, srgb_u8};
 use super::Lightmap;
 use crate::atlas::Atlas;
-use crate::scene::gltf_export::{finish_glb, Bin};
+use crate::scene::gltf_export::{base_document, finish_glb, Bin};
 use crate::scene::{MaterialId, ObjectId, SceneState};
 use serde_json::{json, Value};
 use std::collections::BTreeMap;
@@ -158,22 +158,16 @@ pub fn to_glb_with_lightmap(
         let m = glam::Mat4::from(object.transform).to_cols_array();
         nodes.push(json!({"name": object.name, "mesh": meshes.len() - 1, "matrix": m}));
     }
-    while bin.data.len() % 4 != 0 {
-        bin.data.push(0);
-    }
-    let node_ids: Vec<usize> = (0..nodes.len()).collect();
-    let mut doc = json!({
-        "asset": {"version": "2.0", "generator": concat!("kiln ", env!("CARGO_PKG_VERSION"))},
-        "scene": 0,
-        "scenes": [{"nodes": node_ids}],
-        "nodes": nodes,
-        "meshes": meshes,
-        "materials": materials,
-        "accessors": bin.accessors,
-        "bufferViews": bin.views,
-        "buffers": [{"byteLength": bin.data.len()}],
-        "extensionsUsed": ["MOZ_lightmap", "KHR_materials_emissive_strength"],
-    });
+    let mut doc = base_document(
+        &mut bin,
+        nodes,
+        meshes,
+        materials,
+        vec![
+            "MOZ_lightmap".into(),
+            "KHR_materials_emissive_strength".into(),
+        ],
+    );
     if !images.is_empty() {
         doc["images"] = json!(images);
         doc["textures"] = json!(textures);

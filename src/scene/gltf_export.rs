@@ -227,11 +227,25 @@ pub fn to_glb(state: &SceneState) -> Result<Vec<u8>, String> {
         extensions_used.push("EXT_lights_ies".into());
         root_ext.insert("EXT_lights_ies".into(), json!({"lights": ies_profiles}));
     }
+    let mut doc = base_document(&mut bin, nodes, meshes, materials, extensions_used);
+    doc["extensions"] = Value::Object(root_ext);
+    finish_glb(doc, bin)
+}
+
+/// The document every export starts from: one scene of all `nodes`, the meshes, materials,
+/// accessors and buffer views written so far, and the (padded) binary buffer.
+pub(crate) fn base_document(
+    bin: &mut Bin,
+    nodes: Vec<Value>,
+    meshes: Vec<Value>,
+    materials: Vec<Value>,
+    extensions_used: Vec<String>,
+) -> Value {
     while bin.data.len() % 4 != 0 {
         bin.data.push(0);
     }
     let node_ids: Vec<usize> = (0..nodes.len()).collect();
-    let doc = json!({
+    json!({
         "asset": {"version": "2.0", "generator": concat!("kiln ", env!("CARGO_PKG_VERSION"))},
         "scene": 0,
         "scenes": [{"nodes": node_ids}],
@@ -242,9 +256,7 @@ pub fn to_glb(state: &SceneState) -> Result<Vec<u8>, String> {
         "bufferViews": bin.views,
         "buffers": [{"byteLength": bin.data.len()}],
         "extensionsUsed": extensions_used,
-        "extensions": root_ext,
-    });
-    finish_glb(doc, bin)
+    })
 }
 
 /// Checks a glTF JSON document against the schema types and writes it with its binary
