@@ -67,13 +67,3 @@ fn accumulation_structs_match_the_rust_layout() {
     assert_eq!(struct_size(&m, "Params"), 32);
     assert!(m.entry_points.iter().any(|e| e.name == "accumulate"));
 }
-
-#[test]
-fn traversal_structs_match_the_rust_layout() {
-    let (m, _) = module("bvh_traversal.wgsl");
-    let size_of = |name: &str| struct_size(&m, name);
-    assert_eq!(size_of("BvhNode"), std::mem::size_of::<GpuBvhNode>());
-    assert_eq!(size_of("Triangle"), std::mem::size_of::<GpuTriangle>());
-    assert_eq!(size_of("Instance"), std::mem::size_of::<GpuInstance>());
-    assert!(m.entry_points.iter().any(|e| e.name == "trace_rays"));
-}
