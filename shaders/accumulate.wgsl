@@ -194,21 +194,22 @@ fn edge_term(a: vec3<f32>, b: vec3<f32>, n: vec3<f32>) -> f32 {
     return f(theta * f(dot3(n, c) / s));
 }
 
-fn polygon_factor(light: Light, x: vec3<f32>, n: vec3<f32>) -> f32 {
-    let m = light.vertex_count;
-    var clipped: array<vec3<f32>, 16>;
+// E/L of a convex polygon given by `m` corners relative to the receiver, clipped to the
+// receiver's horizon keeping at most `cap` corners (as `clipped_factor` in the twin).
+fn clipped_factor(rel: array<vec3<f32>, 34>, m: u32, n: vec3<f32>, cap: u32) -> f32 {
+    var clipped: array<vec3<f32>, 34>;
     var count = 0u;
     for (var i = 0u; i < m; i += 1u) {
         let j = select(i + 1u, 0u, i + 1u == m);
-        let a = fv(points[light.vertex_offset + i].xyz - x);
-        let b = fv(points[light.vertex_offset + j].xyz - x);
+        let a = rel[i];
+        let b = rel[j];
         let da = dot3(n, a);
         let db = dot3(n, b);
-        if (da >= 0.0 && count < MAX_CLIPPED) {
+        if (da >= 0.0 && count < cap) {
             clipped[count] = a;
             count += 1u;
         }
-        if ((da >= 0.0) != (db >= 0.0) && count < MAX_CLIPPED) {
+        if ((da >= 0.0) != (db >= 0.0) && count < cap) {
             let t = da / f(da - db);
             clipped[count] = fv(a + fv(fv(b - a) * t));
             count += 1u;
@@ -223,6 +224,14 @@ fn polygon_factor(light: Light, x: vec3<f32>, n: vec3<f32>) -> f32 {
         sum = f(sum + edge_term(clipped[i], clipped[j], n));
     }
     return abs(0.5 * sum);
+}
+
+fn polygon_factor(light: Light, x: vec3<f32>, n: vec3<f32>) -> f32 {
+    var rel: array<vec3<f32>, 34>;
+    for (var i = 0u; i < light.vertex_count; i += 1u) {
+        rel[i] = fv(points[light.vertex_offset + i].xyz - x);
+    }
+    return clipped_factor(rel, light.vertex_count, n, MAX_CLIPPED);
 }
 
 fn basis(n: vec3<f32>) -> array<vec3<f32>, 2> {
@@ -269,35 +278,12 @@ fn disk_factor(c: vec3<f32>, ne: vec3<f32>, r: f32, x: vec3<f32>, nr: vec3<f32>)
     }
     let e = basis(ne);
     let rr = r * DISK_AREA_SCALE;
-    var clipped: array<vec3<f32>, 34>;
-    var count = 0u;
+    var corners: array<vec3<f32>, 34>;
     for (var i = 0u; i < DISK_SIDES; i += 1u) {
-        let j = select(i + 1u, 0u, i + 1u == DISK_SIDES);
         let ci = DISK_CORNERS[i];
-        let cj = DISK_CORNERS[j];
-        let a = fv(fv(fv(c + fv(e[0] * f(ci.x * rr))) + fv(e[1] * f(ci.y * rr))) - x);
-        let b = fv(fv(fv(c + fv(e[0] * f(cj.x * rr))) + fv(e[1] * f(cj.y * rr))) - x);
-        let da = dot3(nr, a);
-        let db = dot3(nr, b);
-        if (da >= 0.0 && count < DISK_SIDES + 2u) {
-            clipped[count] = a;
-            count += 1u;
-        }
-        if ((da >= 0.0) != (db >= 0.0) && count < DISK_SIDES + 2u) {
-            let t = da / f(da - db);
-            clipped[count] = fv(a + fv(fv(b - a) * t));
-            count += 1u;
-        }
+        corners[i] = fv(fv(fv(c + fv(e[0] * f(ci.x * rr))) + fv(e[1] * f(ci.y * rr))) - x);
     }
-    if (count < 3u) {
-        return 0.0;
-    }
-    var sum = 0.0;
-    for (var i = 0u; i < count; i += 1u) {
-        let j = select(i + 1u, 0u, i + 1u == count);
-        sum = f(sum + edge_term(clipped[i], clipped[j], nr));
-    }
-    return abs(0.5 * sum);
+    return clipped_factor(corners, DISK_SIDES, nr, DISK_SIDES + 2u);
 }
 
 fn rotate_inverse(q: vec4<f32>, v: vec3<f32>) -> vec3<f32> {

@@ -182,7 +182,7 @@ fn bad_bake_input_is_refused_with_the_problem_named() {
 /// `--device gpu` (lavapipe where there is no GPU) bakes the same lightmap as `--device cpu`.
 #[test]
 fn gpu_and_cpu_bakes_agree() {
-    if kiln::accumulate::gpu::GpuAccumulator::new(wgpu::Backends::VULKAN).is_err() {
+    if kiln::accumulate::device::GpuDevice::open(wgpu::Backends::VULKAN).is_err() {
         eprintln!("no Vulkan adapter: skipped");
         return;
     }

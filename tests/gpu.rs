@@ -71,6 +71,19 @@ fn batch(ls: &[VirtualLight], sign: i8, epoch: &Epoch) -> Vec<BatchEntry> {
         .collect()
 }
 
+/// The kernel on a backend: None (the check is skipped) only where the machine has no
+/// adapter of that backend; a kernel that fails to compile on an existing adapter fails the
+/// test.
+fn accumulator(backend: wgpu::Backends) -> Option<GpuAccumulator> {
+    match kiln::accumulate::device::GpuDevice::open(backend) {
+        Err(e) => {
+            eprintln!("{backend:?}: no adapter ({e}); skipped");
+            None
+        }
+        Ok(_) => Some(GpuAccumulator::new(backend).unwrap()),
+    }
+}
+
 fn max_relative_difference(a: &Lightmap, b: &Lightmap) -> f64 {
     let mut peak = 0.0f64;
     let mut worst = 0.0f64;
@@ -124,12 +137,8 @@ fn device_kernel_matches_its_cpu_twin() {
     assert!(!cpu.is_zero());
     let mut ran = 0;
     for (backend, exact) in [(wgpu::Backends::VULKAN, true), (wgpu::Backends::GL, false)] {
-        let gpu = match GpuAccumulator::new(backend) {
-            Ok(g) => g,
-            Err(e) => {
-                eprintln!("{backend:?}: no adapter ({e}); skipped");
-                continue;
-            }
+        let Some(gpu) = accumulator(backend) else {
+            continue;
         };
         eprintln!(
             "{backend:?}: {} ({:?})",
@@ -173,8 +182,7 @@ fn device_kernel_matches_its_cpu_twin() {
 /// CPU twin bit for bit on Vulkan.
 #[test]
 fn each_light_kind_is_bit_identical_on_vulkan() {
-    let Ok(gpu) = GpuAccumulator::new(wgpu::Backends::VULKAN) else {
-        eprintln!("no Vulkan adapter: skipped");
+    let Some(gpu) = accumulator(wgpu::Backends::VULKAN) else {
         return;
     };
     let scene = demo::cornell();
@@ -226,8 +234,7 @@ fn each_light_kind_is_bit_identical_on_vulkan() {
 /// the last one goes.
 #[test]
 fn device_epochs_are_freed_with_their_last_handle() {
-    let Ok(gpu) = GpuAccumulator::new(wgpu::Backends::VULKAN) else {
-        eprintln!("no Vulkan adapter: skipped");
+    let Some(gpu) = accumulator(wgpu::Backends::VULKAN) else {
         return;
     };
     let mut scene = demo::cornell();
