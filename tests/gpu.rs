@@ -71,6 +71,16 @@ fn batch(ls: &[VirtualLight], sign: i8, epoch: &Epoch) -> Vec<BatchEntry> {
         .collect()
 }
 
+/// An atlas without validity rays (the tests light everything, inside or not).
+fn atlas_of(state: &kiln::scene::SceneState, texels_per_metre: f32) -> Atlas {
+    let settings = AtlasSettings {
+        texels_per_metre,
+        validity_rays: 0,
+        ..AtlasSettings::default()
+    };
+    Atlas::build(state, &settings, None).unwrap()
+}
+
 /// The kernel on a backend: None (the check is skipped) only where the machine has no
 /// adapter of that backend; a kernel that fails to compile on an existing adapter fails the
 /// test.
@@ -102,16 +112,7 @@ fn max_relative_difference(a: &Lightmap, b: &Lightmap) -> f64 {
 fn device_kernel_matches_its_cpu_twin() {
     let mut scene = demo::cornell();
     let state = scene.current().clone();
-    let atlas = Atlas::build(
-        &state,
-        &AtlasSettings {
-            texels_per_metre: 12.0,
-            validity_rays: 0,
-            ..AtlasSettings::default()
-        },
-        None,
-    )
-    .unwrap();
+    let atlas = atlas_of(&state, 12.0);
     let old = Epoch::of_state(state);
     let moved = scene
         .apply(&Edit::MoveObject {
@@ -187,16 +188,7 @@ fn each_light_kind_is_bit_identical_on_vulkan() {
     };
     let scene = demo::cornell();
     let state = scene.current().clone();
-    let atlas = Atlas::build(
-        &state,
-        &AtlasSettings {
-            texels_per_metre: 12.0,
-            validity_rays: 0,
-            ..AtlasSettings::default()
-        },
-        None,
-    )
-    .unwrap();
+    let atlas = atlas_of(&state, 12.0);
     let epoch = Epoch::of_state(state);
     for (k, light) in lights().into_iter().enumerate() {
         let samples = if matches!(light, VirtualLight::Disk { .. }) {
@@ -239,16 +231,7 @@ fn device_epochs_are_freed_with_their_last_handle() {
     };
     let mut scene = demo::cornell();
     let state = scene.current().clone();
-    let atlas = Atlas::build(
-        &state,
-        &AtlasSettings {
-            texels_per_metre: 4.0,
-            validity_rays: 0,
-            ..AtlasSettings::default()
-        },
-        None,
-    )
-    .unwrap();
+    let atlas = atlas_of(&state, 4.0);
     let first = Epoch::of_state(state);
     let settings = AccumulateSettings { shadow_samples: 1 };
     let mut lm = Lightmap::new(&atlas, scale_for_flux(1e4));
