@@ -96,6 +96,27 @@ impl Epoch {
     pub fn same(&self, other: &Epoch) -> bool {
         Arc::ptr_eq(&self.state, &other.state)
     }
+
+    /// Whether two epochs hold the same objects with the same meshes and transforms: the
+    /// accumulation reads nothing else of a scene (no material, no light), so any light
+    /// gives the same bits under both.
+    pub fn same_geometry(&self, other: &Epoch) -> bool {
+        let (a, b) = (&self.state.objects, &other.state.objects);
+        Arc::ptr_eq(a, b)
+            || (a.len() == b.len()
+                && a.iter().zip(b.iter()).all(|((ia, oa), (ib, ob))| {
+                    ia == ib
+                        && (Arc::ptr_eq(oa, ob)
+                            || (oa.mesh == ob.mesh && oa.transform == ob.transform))
+                        && match (
+                            self.state.meshes.get(&oa.mesh),
+                            other.state.meshes.get(&ob.mesh),
+                        ) {
+                            (Some(x), Some(y)) => Arc::ptr_eq(x, y),
+                            _ => false,
+                        }
+                }))
+    }
 }
 
 /// One entry of a batch.
@@ -279,6 +300,69 @@ pub struct DifferentialStats {
     pub evaluations: u64,
 }
 
+/// The objects that differ between two epochs (mesh, transform, presence) and their boxes
+/// in both: what differential re-evaluation and the error estimates test shadow rays against.
+pub struct ChangedGeometry {
+    /// Per object id, whether it changed.
+    pub changed: Vec<bool>,
+    /// World boxes (min xyz, max xyz) of the changed objects' instances in either epoch,
+    /// padded so that rounding in a box test never misses a triangle an exact test would hit.
+    pub boxes: Vec<[f32; 6]>,
+}
+
+impl ChangedGeometry {
+    pub fn between(old: &Epoch, new: &Epoch) -> ChangedGeometry {
+        let mut changed: Vec<bool> = Vec::new();
+        let mut boxes: Vec<[f32; 6]> = Vec::new();
+        let note = |id: ObjectId, changed: &mut Vec<bool>| {
+            if changed.len() <= id.0 as usize {
+                changed.resize(id.0 as usize + 1, false);
+            }
+            changed[id.0 as usize] = true;
+        };
+        let (o, n) = (&old.state.objects, &new.state.objects);
+        for (id, a) in o.iter() {
+            match n.get(id) {
+                Some(b) if Arc::ptr_eq(a, b) || (a.mesh == b.mesh && a.transform == b.transform) => {}
+                _ => note(*id, &mut changed),
+            }
+        }
+        for id in n.keys() {
+            if !o.contains_key(id) {
+                note(*id, &mut changed);
+            }
+        }
+        for epoch in [old, new] {
+            for (i, inst) in epoch.bvh.instances.iter().enumerate() {
+                if changed
+                    .get(inst.object.0 as usize)
+                    .copied()
+                    .unwrap_or(false)
+                {
+                    let b = epoch.bvh.instance_bounds(i);
+                    let (min, max): (Vec3, Vec3) = (b.min.into(), b.max.into());
+                    let pad = (max - min).max_element() * 1e-4
+                        + 1e-6
+                        + min.abs().max(max.abs()).max_element() * 1e-6;
+                    boxes.push([
+                        min.x - pad,
+                        min.y - pad,
+                        min.z - pad,
+                        max.x + pad,
+                        max.y + pad,
+                        max.z + pad,
+                    ]);
+                }
+            }
+        }
+        ChangedGeometry { changed, boxes }
+    }
+
+    pub fn object_changed(&self, id: ObjectId) -> bool {
+        self.changed.get(id.0 as usize).copied().unwrap_or(false)
+    }
+}
+
 /// Moves `lights`, baked under `old`, to `new` by evaluating only what can differ (beyond the
 /// paper; see [`kernel::texel_differential`]): the same bits as subtracting them with `old`
 /// and adding them with `new`, at the cost of the texels the changed objects affect. CPU
@@ -301,51 +385,7 @@ pub fn accumulate_differential(
         .map(|(l, t)| (l, false, &t[..]))
         .collect();
     let packed = kernel::pack(&entries);
-    // Objects that differ between the epochs, and their boxes in both (padded so that
-    // rounding in the box test can never miss a triangle the exact test would hit).
-    let mut changed: Vec<bool> = Vec::new();
-    let mut boxes: Vec<[f32; 6]> = Vec::new();
-    let note = |id: crate::scene::ObjectId, changed: &mut Vec<bool>| {
-        if changed.len() <= id.0 as usize {
-            changed.resize(id.0 as usize + 1, false);
-        }
-        changed[id.0 as usize] = true;
-    };
-    let (o, n) = (&old.state.objects, &new.state.objects);
-    for (id, a) in o.iter() {
-        match n.get(id) {
-            Some(b) if Arc::ptr_eq(a, b) || (a.mesh == b.mesh && a.transform == b.transform) => {}
-            _ => note(*id, &mut changed),
-        }
-    }
-    for id in n.keys() {
-        if !o.contains_key(id) {
-            note(*id, &mut changed);
-        }
-    }
-    for epoch in [old, new] {
-        for (i, inst) in epoch.bvh.instances.iter().enumerate() {
-            if changed
-                .get(inst.object.0 as usize)
-                .copied()
-                .unwrap_or(false)
-            {
-                let b = epoch.bvh.instance_bounds(i);
-                let (min, max): (Vec3, Vec3) = (b.min.into(), b.max.into());
-                let pad = (max - min).max_element() * 1e-4
-                    + 1e-6
-                    + min.abs().max(max.abs()).max_element() * 1e-6;
-                boxes.push([
-                    min.x - pad,
-                    min.y - pad,
-                    min.z - pad,
-                    max.x + pad,
-                    max.y + pad,
-                    max.z + pad,
-                ]);
-            }
-        }
-    }
+    let ChangedGeometry { changed, boxes } = ChangedGeometry::between(old, new);
     let scale = lightmap.scale;
     let mut stats = DifferentialStats::default();
     for page in 0..atlas.pages.len() {

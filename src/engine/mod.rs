@@ -22,20 +22,26 @@
 //! A node whose lights did not change is moved to a new epoch by differential
 //! re-evaluation ([`crate::accumulate::accumulate_differential`], CPU backend).
 //!
-//! Not built yet (issue 6 continues): differential re-evaluation on the device, per-tile and
-//! RMS error estimates, the convergence benchmark.
+//! Updates are ordered by what they are estimated to change on screen ([`estimate`]): the
+//! error mass (lx · texels) of each pending node's footprint, so the most visible error goes
+//! first. Edits that change no geometry (materials, lights) leave every baked node's epoch
+//! valid; edits of an emitter queue its direct virtual lights at once, ahead of everything.
 
-use crate::accumulate::{AccumulateSettings, Backend, BatchEntry, Epoch};
+pub mod estimate;
+
+use crate::accumulate::{AccumulateSettings, Backend, BatchEntry, ChangedGeometry, Epoch};
 use crate::atlas::Atlas;
 use crate::bake::BakeSettings;
+use crate::cluster::balance::ChangeKind;
 use crate::cluster::{octree::root_cube, Clusters, NodeRef, SelectionChange};
-use crate::lightmap::{scale_for_flux, Lightmap};
+use crate::lightmap::{scale_for_flux, Lightmap, TileRef};
 use crate::paths::{PathStore, VplDelta};
 use crate::scene::{Edit, EditError, EpochId, Scene};
 use crate::trace::SceneBvh;
 use crate::virtual_light::VirtualLight;
-use std::collections::{BTreeMap, BTreeSet};
-use std::sync::Arc;
+use estimate::Tiles;
+use std::collections::{BTreeMap, BTreeSet, HashMap};
+use std::sync::{Arc, Mutex};
 
 /// The share of validation updates (Equation 2, t = 0.1) at relative invalid flux `r`.
 pub fn validation_share(r: f64) -> f64 {
@@ -43,10 +49,38 @@ pub fn validation_share(r: f64) -> f64 {
     r.clamp(0.0, 1.0).powf(0.5f64.ln() / t.ln()).max(0.5)
 }
 
+/// Luminous flux of a virtual light (lm).
+fn luminous(l: &VirtualLight) -> f64 {
+    crate::paths::emitter::luminance(l.flux()) as f64
+}
+
 /// What a node has in the lightmap.
 struct Baked {
     lights: Vec<VirtualLight>,
     epoch: Epoch,
+    /// Σ luminous flux of the lights (lm).
+    flux: f64,
+}
+
+/// Footprints ([`Tiles::footprint`]) kept between steps, each with its error mass.
+#[derive(Default)]
+struct FootprintCache {
+    /// Of what a node baked.
+    baked: HashMap<NodeRef, Arc<(Vec<f32>, f64)>>,
+    /// Of a queued node's current lights (not baked yet).
+    entering: HashMap<NodeRef, Arc<(Vec<f32>, f64)>>,
+    /// Of what a node baked, where its epoch's geometry differs from the current one.
+    changed: HashMap<NodeRef, Arc<(Vec<f32>, f64)>>,
+    /// Changed geometry between an older epoch and the current one.
+    geometry: HashMap<EpochId, Arc<ChangedGeometry>>,
+}
+
+impl FootprintCache {
+    fn forget(&mut self, node: NodeRef) {
+        self.baked.remove(&node);
+        self.entering.remove(&node);
+        self.changed.remove(&node);
+    }
 }
 
 /// Work done by one step.
@@ -68,6 +102,8 @@ pub struct UpdateReport {
     /// Invalid-marked nodes whose lights turned out unchanged under the current epoch:
     /// nothing to do.
     pub unchanged_skips: u64,
+    /// Of the updates, those that changed emitters' direct lights (done first).
+    pub emitter_updates: u64,
     pub converged: bool,
 }
 
@@ -81,6 +117,11 @@ pub struct ErrorEstimate {
     pub relative: f64,
     /// Node updates still queued.
     pub pending_updates: usize,
+    /// Estimated RMS error over lightmapped texels (lx, luminance) of the updates known to
+    /// be pending ([`estimate`]); paths not validated yet are not in it.
+    pub rms_lux: f64,
+    /// The largest per-tile estimate (lx).
+    pub max_tile_lux: f64,
     pub paths_valid: bool,
     pub converged: bool,
 }
@@ -121,7 +162,12 @@ pub struct Engine {
     invalid: BTreeMap<NodeRef, f64>,
     /// Selection changes not yet applied to the lightmap, in order.
     changes: std::collections::VecDeque<SelectionChange>,
+    /// The first `urgent` queued changes go before any other update: they carry an edited
+    /// emitter's direct light.
+    urgent: usize,
     balanced: bool,
+    tiles: Tiles,
+    footprints: Mutex<FootprintCache>,
 }
 
 impl Engine {
@@ -130,6 +176,7 @@ impl Engine {
         let state = scene.current().clone();
         let bvh = Arc::new(SceneBvh::build(&state, None));
         let atlas = Atlas::build(&state, &settings.atlas, Some(&bvh))?;
+        let tiles = Tiles::new(&atlas);
         let store = PathStore::trace(state.clone(), bvh.clone(), settings.paths);
         let clusters =
             Clusters::from_store(&store, settings.clusters).map_err(|e| e.to_string())?;
@@ -154,7 +201,10 @@ impl Engine {
             baked: BTreeMap::new(),
             invalid: BTreeMap::new(),
             changes: [initial].into(),
+            urgent: 0,
             balanced: false,
+            tiles,
+            footprints: Mutex::default(),
         })
     }
 
@@ -207,6 +257,24 @@ impl Engine {
         let state = self.scene.apply(edit)?;
         self.store.update_scene(state.clone());
         self.epoch = Epoch::new(state, self.store.bvh().clone());
+        // The accumulation reads only geometry: where it did not change, what a node baked
+        // is what it would bake now.
+        for b in self.baked.values_mut() {
+            if !b.epoch.same(&self.epoch) && b.epoch.same_geometry(&self.epoch) {
+                b.epoch = self.epoch.clone();
+            }
+        }
+        {
+            let mut cache = self.footprints.lock().unwrap();
+            cache.changed.clear();
+            cache.geometry.clear();
+        }
+        // An edited emitter's direct lights change at once (Section 4.2), ahead of the rest.
+        let changes = self.clusters.sync_emitters(&self.store);
+        if !changes.is_empty() {
+            self.follow(changes);
+            self.urgent = self.changes.len();
+        }
         self.balanced = false;
         Ok(self.epoch())
     }
@@ -227,11 +295,33 @@ impl Engine {
 
     /// The engine's own estimate of the remaining error.
     pub fn estimate(&self) -> ErrorEstimate {
-        let lum = |ls: &[VirtualLight]| -> f64 {
-            ls.iter()
-                .map(|l| crate::paths::emitter::luminance(l.flux()) as f64)
-                .sum()
-        };
+        let (invalid, pending, total) = self.flux_accounting();
+        let tiles = self.tile_errors();
+        ErrorEstimate {
+            invalid_flux: invalid,
+            relative: if total > 0.0 { invalid / total } else { 0.0 },
+            pending_updates: pending,
+            rms_lux: self.tiles.rms(&tiles),
+            max_tile_lux: tiles.iter().fold(0.0f32, |m, &e| m.max(e)) as f64,
+            paths_valid: self.store.is_valid(),
+            converged: self.converged(),
+        }
+    }
+
+    /// Known invalid flux over all flux (the input of Equation 2).
+    fn estimate_relative(&self) -> f64 {
+        let (invalid, _, total) = self.flux_accounting();
+        if total > 0.0 {
+            invalid / total
+        } else {
+            0.0
+        }
+    }
+
+    /// (invalid flux, pending updates, all flux): invalid flux of selected nodes, the flux of
+    /// lights baked under an older epoch or by nodes that leave, and of nodes queued to enter
+    /// without having baked anything.
+    fn flux_accounting(&self) -> (f64, usize, f64) {
         // (+ 0.0: an empty float sum is −0.0.)
         let mut invalid: f64 = self.invalid.values().sum::<f64>() + 0.0;
         let mut pending = self.invalid.len() + self.changes.len();
@@ -240,9 +330,17 @@ impl Engine {
             .iter()
             .flat_map(|c| c.left.iter().copied())
             .collect();
+        let entering: BTreeSet<NodeRef> = self
+            .changes
+            .iter()
+            .filter(|c| matches!(c.kind, ChangeKind::Structure))
+            .flat_map(|c| c.entered.iter().copied())
+            .filter(|n| !self.baked.contains_key(n))
+            .collect();
+        invalid += entering.iter().map(|&n| self.node_flux(n)).sum::<f64>();
         for (n, b) in &self.baked {
             if leaving.contains(n) || !b.epoch.same(&self.epoch) {
-                invalid += lum(&b.lights);
+                invalid += b.flux;
                 if !leaving.contains(n) && !self.invalid.contains_key(n) {
                     pending += 1;
                 }
@@ -255,13 +353,178 @@ impl Engine {
             .map(|e| e.flux)
             .sum();
         let total = emitted + self.clusters.octree().luminous_flux(0);
-        ErrorEstimate {
-            invalid_flux: invalid,
-            relative: if total > 0.0 { invalid / total } else { 0.0 },
-            pending_updates: pending,
-            paths_valid: self.store.is_valid(),
-            converged: self.converged(),
+        (invalid, pending, total)
+    }
+
+    /// Luminous flux a node of the forest carries (lm).
+    fn node_flux(&self, node: NodeRef) -> f64 {
+        match node {
+            NodeRef::Octree(id) if self.clusters.octree().is_live(id) => {
+                self.clusters.octree().luminous_flux(id)
+            }
+            NodeRef::Direct(e, n) => self
+                .clusters
+                .direct_tree(e)
+                .map_or(0.0, |t| t.luminous_flux(n)),
+            _ => 0.0,
         }
+    }
+
+    /// The estimated error (lx, luminance) of every tile holding lightmapped texels.
+    pub fn tile_estimates(&self) -> Vec<(TileRef, f32)> {
+        let errors = self.tile_errors();
+        self.tiles
+            .tiles
+            .iter()
+            .zip(errors)
+            .map(|(t, e)| (t.tile, e))
+            .collect()
+    }
+
+    /// Footprint of what `node` baked (cached until it is re-baked).
+    fn baked_footprint(&self, node: NodeRef) -> Option<Arc<(Vec<f32>, f64)>> {
+        let b = self.baked.get(&node)?;
+        if let Some(f) = self.footprints.lock().unwrap().baked.get(&node) {
+            return Some(f.clone());
+        }
+        let fp = self.tiles.footprint(&b.lights, &self.epoch);
+        let f = Arc::new((fp.clone(), self.tiles.mass(&fp)));
+        self.footprints
+            .lock()
+            .unwrap()
+            .baked
+            .insert(node, f.clone());
+        Some(f)
+    }
+
+    /// Footprint of a queued node's current lights.
+    fn entering_footprint(&self, node: NodeRef) -> Arc<(Vec<f32>, f64)> {
+        if let Some(f) = self.footprints.lock().unwrap().entering.get(&node) {
+            return f.clone();
+        }
+        let fp = self.tiles.footprint(&self.current_lights(node), &self.epoch);
+        let f = Arc::new((fp.clone(), self.tiles.mass(&fp)));
+        self.footprints
+            .lock()
+            .unwrap()
+            .entering
+            .insert(node, f.clone());
+        f
+    }
+
+    /// Footprint of what a stale node baked, where geometry changed since its epoch.
+    fn changed_footprint(&self, node: NodeRef) -> Option<Arc<(Vec<f32>, f64)>> {
+        let b = self.baked.get(&node)?;
+        if let Some(f) = self.footprints.lock().unwrap().changed.get(&node) {
+            return Some(f.clone());
+        }
+        let id = b.epoch.state.epoch;
+        let geometry = {
+            let cached = self.footprints.lock().unwrap().geometry.get(&id).cloned();
+            match cached {
+                Some(g) => g,
+                None => {
+                    let g = Arc::new(ChangedGeometry::between(&b.epoch, &self.epoch));
+                    self.footprints
+                        .lock()
+                        .unwrap()
+                        .geometry
+                        .insert(id, g.clone());
+                    g
+                }
+            }
+        };
+        let fp = self
+            .tiles
+            .changed_footprint(&b.lights, &self.epoch, &geometry);
+        let f = Arc::new((fp.clone(), self.tiles.mass(&fp)));
+        self.footprints
+            .lock()
+            .unwrap()
+            .changed
+            .insert(node, f.clone());
+        Some(f)
+    }
+
+    /// How much of a baked node's footprint its invalid flux makes wrong.
+    fn invalid_fraction(&self, node: NodeRef, invalid: f64) -> f64 {
+        match self.baked.get(&node) {
+            Some(b) if b.flux > 0.0 => (invalid / b.flux).min(1.0),
+            Some(_) => 0.0,
+            None => 0.0,
+        }
+    }
+
+    /// The visible weight of a node's pending validation update (lx · texels).
+    fn validation_weight(&self, node: NodeRef) -> f64 {
+        if let Some(&inv) = self.invalid.get(&node) {
+            let fraction = self.invalid_fraction(node, inv);
+            return self.baked_footprint(node).map_or(0.0, |f| f.1 * fraction);
+        }
+        self.changed_footprint(node).map_or(0.0, |f| f.1)
+    }
+
+    /// Per-tile error estimate of everything pending ([`estimate`]).
+    fn tile_errors(&self) -> Vec<f32> {
+        let mut err = vec![0.0f32; self.tiles.tiles.len()];
+        let add = |err: &mut Vec<f32>, fp: &[f32], k: f32| {
+            for (e, f) in err.iter_mut().zip(fp) {
+                *e += f * k;
+            }
+        };
+        let mut queued = BTreeSet::new();
+        for c in &self.changes {
+            queued.extend(c.left.iter().chain(&c.entered).copied());
+            match c.kind {
+                ChangeKind::Refine | ChangeKind::Merge => {}
+                ChangeKind::Relit => {
+                    for &n in &c.left {
+                        let Some(b) = self.baked.get(&n) else {
+                            continue;
+                        };
+                        let now: f64 = self.current_lights(n).iter().map(luminous).sum();
+                        let k = if b.flux > 0.0 {
+                            (now / b.flux - 1.0).abs()
+                        } else {
+                            1.0
+                        };
+                        if let Some(f) = self.baked_footprint(n) {
+                            add(&mut err, &f.0, k as f32);
+                        }
+                    }
+                }
+                ChangeKind::Structure => {
+                    for &n in &c.left {
+                        if let Some(f) = self.baked_footprint(n) {
+                            add(&mut err, &f.0, 1.0);
+                        }
+                    }
+                    for &n in &c.entered {
+                        if !c.left.contains(&n) {
+                            add(&mut err, &self.entering_footprint(n).0, 1.0);
+                        }
+                    }
+                }
+            }
+        }
+        for (&n, &inv) in &self.invalid {
+            if queued.contains(&n) {
+                continue;
+            }
+            let k = self.invalid_fraction(n, inv) as f32;
+            if let Some(f) = self.baked_footprint(n) {
+                add(&mut err, &f.0, k);
+            }
+        }
+        for (n, b) in &self.baked {
+            if !b.epoch.same(&self.epoch) && !self.invalid.contains_key(n) && !queued.contains(n)
+            {
+                if let Some(f) = self.changed_footprint(*n) {
+                    add(&mut err, &f.0, 1.0);
+                }
+            }
+        }
+        err
     }
 
     fn follow(&mut self, changes: Vec<SelectionChange>) -> u64 {
@@ -273,6 +536,7 @@ impl Engine {
     fn mark(&mut self, node: Option<NodeRef>, flux: f64) {
         if let Some(n) = node {
             *self.invalid.entry(n).or_default() += flux.abs();
+            self.footprints.lock().unwrap().entering.remove(&n);
         }
     }
 
@@ -321,35 +585,54 @@ impl Engine {
             report.selection_changes += self.follow(b.changes);
             self.balanced = b.balanced;
         }
-        // Validation updates: the most invalid flux, then stale epochs.
-        let mut by_flux: Vec<(NodeRef, f64)> = self.invalid.iter().map(|(&n, &f)| (n, f)).collect();
-        by_flux.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
-        // Nodes a queued selection change will take out or put in are left to it: re-baking
-        // one alone would leave its replacement missing until the change lands.
+        // An edited emitter's direct lights first.
+        let mut remaining = budget.updates;
+        while self.urgent > 0 && remaining > 0 {
+            let Some(change) = self.changes.pop_front() else {
+                self.urgent = 0;
+                break;
+            };
+            self.urgent -= 1;
+            self.apply_change(change, &mut report)?;
+            report.emitter_updates += 1;
+            remaining -= 1;
+        }
+        // Validation updates: nodes with invalid flux and nodes baked under an older epoch,
+        // the most visible estimated error first. Nodes a queued selection change will take
+        // out or put in are left to it: re-baking one alone would leave its replacement
+        // missing until the change lands.
         let queued: BTreeSet<NodeRef> = self
             .changes
             .iter()
             .flat_map(|c| c.left.iter().chain(&c.entered).copied())
             .collect();
-        let mut validation: Vec<NodeRef> = by_flux
-            .into_iter()
-            .map(|(n, _)| n)
+        let candidates: Vec<NodeRef> = self
+            .invalid
+            .keys()
+            .copied()
+            .chain(
+                self.baked
+                    .iter()
+                    .filter(|(n, b)| !b.epoch.same(&self.epoch) && !self.invalid.contains_key(n))
+                    .map(|(&n, _)| n),
+            )
             .filter(|n| !queued.contains(n))
             .collect();
-        validation.extend(
-            self.baked
-                .iter()
-                .filter(|(n, b)| {
-                    !b.epoch.same(&self.epoch)
-                        && !self.invalid.contains_key(n)
-                        && !queued.contains(n)
-                })
-                .map(|(&n, _)| n),
-        );
-        let share = validation_share(self.estimate().relative);
+        let validation = if remaining > 0 {
+            use rayon::prelude::*;
+            let mut weighted: Vec<(NodeRef, f64)> = candidates
+                .par_iter()
+                .map(|&n| (n, self.validation_weight(n)))
+                .collect();
+            weighted.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
+            weighted.into_iter().map(|(n, _)| n).collect()
+        } else {
+            Vec::new()
+        };
+        let share = validation_share(self.estimate_relative());
         let mut validation = validation.into_iter();
         let (mut done_validation, mut done_selection) = (0usize, 0usize);
-        for _ in 0..budget.updates {
+        for _ in 0..remaining {
             let total = done_validation + done_selection + 1;
             let want_validation = (done_validation as f64) < share * total as f64;
             let mut took = false;
@@ -386,6 +669,7 @@ impl Engine {
 
     /// Subtracts what `node` baked (with its epoch) into `batch`.
     fn take_out(&mut self, node: NodeRef, batch: &mut Vec<BatchEntry>, report: &mut UpdateReport) {
+        self.footprints.lock().unwrap().forget(node);
         if let Some(old) = self.baked.remove(&node) {
             report.lights_subtracted += old.lights.len() as u64;
             batch.extend(old.lights.iter().map(|l| BatchEntry {
@@ -424,11 +708,14 @@ impl Engine {
             sign: 1,
             epoch: self.epoch.clone(),
         }));
+        self.footprints.lock().unwrap().forget(node);
+        let flux = lights.iter().map(luminous).sum();
         self.baked.insert(
             node,
             Baked {
                 lights,
                 epoch: self.epoch.clone(),
+                flux,
             },
         );
     }
@@ -484,6 +771,7 @@ impl Engine {
             &self.settings.accumulate,
         );
         self.baked.get_mut(&node).unwrap().epoch = self.epoch.clone();
+        self.footprints.lock().unwrap().changed.remove(&node);
         report.updates += 1;
         report.differential_updates += 1;
         report.texel_light_evaluations += stats.evaluations;
@@ -540,6 +828,7 @@ impl Engine {
         clusters.sync_emitters(&self.store);
         let left: Vec<NodeRef> = self.baked.keys().copied().collect();
         self.changes.clear();
+        self.urgent = 1;
         self.changes.push_back(SelectionChange::structure(
             left,
             clusters.selected().iter().copied().collect(),

@@ -1,0 +1,265 @@
+//! The engine's picture of its own remaining error, per lightmap tile, and the visible
+//! weight that orders its updates.
+//!
+//! Every tile keeps a few sample texels (object-space, placed with the current epoch). A
+//! node's *footprint* is the illuminance (luminance, lx) its virtual lights give each tile's
+//! samples without visibility, averaged per tile — cheap closed forms (point and directional
+//! lights exactly; polygons and disks as a Lambertian patch at their centroid with the
+//! distance softened by the patch's own size, so nothing diverges at contact). A pending
+//! update's error in a tile is then estimated as:
+//! - lights changed (invalid flux ΔΦ of a node baked with flux Φ): footprint · min(1, ΔΦ/Φ);
+//! - visibility changed (same lights, older epoch): the footprint where a sample's segment to
+//!   the light meets a changed object's box (old or new) or the sample lies on a changed
+//!   object, zero elsewhere — the texels differential re-evaluation would touch;
+//! - queued structure changes: the footprint of what leaves plus of what enters;
+//!   power changes of an emitter: footprint · |Φ_new/Φ_old − 1|; Refine/Merge: zero (a
+//!   change of approximation, not of light).
+//!
+//! Errors of different updates are added as magnitudes, so the estimate leans high where
+//! they cancel; the convergence benchmark reports how it compares with the measured error.
+
+use crate::accumulate::{ChangedGeometry, Epoch};
+use crate::atlas::{Atlas, Texel};
+use crate::lightmap::{TileRef, TILE_SIZE};
+use crate::paths::emitter::luminance;
+use crate::virtual_light::VirtualLight;
+use glam::Vec3;
+
+/// Most sample texels a tile keeps.
+const SAMPLES_PER_TILE: usize = 4;
+
+/// A tile with lightmapped texels.
+#[derive(Clone, Debug)]
+pub struct TileSamples {
+    pub tile: TileRef,
+    /// Valid texels in the tile.
+    pub texels: u32,
+    samples: Vec<Texel>,
+}
+
+/// The sample texels of every tile of an atlas that holds lightmapped texels.
+#[derive(Clone, Debug, Default)]
+pub struct Tiles {
+    pub tiles: Vec<TileSamples>,
+    pub total_texels: u64,
+}
+
+impl Tiles {
+    pub fn new(atlas: &Atlas) -> Tiles {
+        let mut tiles = Vec::new();
+        for (p, page) in atlas.pages.iter().enumerate() {
+            for ty in 0..page.height.div_ceil(TILE_SIZE) {
+                for tx in 0..page.width.div_ceil(TILE_SIZE) {
+                    let mut valid = Vec::new();
+                    for y in ty * TILE_SIZE..((ty + 1) * TILE_SIZE).min(page.height) {
+                        for x in tx * TILE_SIZE..((tx + 1) * TILE_SIZE).min(page.width) {
+                            if let Some(t) = &page.texels[(y * page.width + x) as usize] {
+                                if !t.invalid {
+                                    valid.push(*t);
+                                }
+                            }
+                        }
+                    }
+                    if valid.is_empty() {
+                        continue;
+                    }
+                    // Evenly spread over the tile's texels in scan order.
+                    let k = valid.len().min(SAMPLES_PER_TILE);
+                    let samples = (0..k).map(|i| valid[(2 * i + 1) * valid.len() / (2 * k)]);
+                    tiles.push(TileSamples {
+                        tile: TileRef {
+                            page: p as u32,
+                            x: tx,
+                            y: ty,
+                        },
+                        texels: valid.len() as u32,
+                        samples: samples.collect(),
+                    });
+                }
+            }
+        }
+        let total_texels = tiles.iter().map(|t| t.texels as u64).sum();
+        Tiles {
+            tiles,
+            total_texels,
+        }
+    }
+
+    /// Mean illuminance (lx, luminance, no visibility) `lights` give each tile's samples, in
+    /// the placement of `epoch`.
+    pub fn footprint(&self, lights: &[VirtualLight], epoch: &Epoch) -> Vec<f32> {
+        self.tiles
+            .iter()
+            .map(|t| {
+                let mut sum = 0.0;
+                for s in &t.samples {
+                    if let Some((x, n)) = epoch.place(s) {
+                        sum += lights.iter().map(|l| approximate(l, x, n)).sum::<f32>();
+                    }
+                }
+                sum / t.samples.len() as f32
+            })
+            .collect()
+    }
+
+    /// Like [`Tiles::footprint`], counting only samples whose light can differ between two
+    /// epochs: on a changed object, or with the segment to a light meeting a changed box.
+    pub fn changed_footprint(
+        &self,
+        lights: &[VirtualLight],
+        epoch: &Epoch,
+        changed: &ChangedGeometry,
+    ) -> Vec<f32> {
+        self.tiles
+            .iter()
+            .map(|t| {
+                let mut sum = 0.0;
+                for s in &t.samples {
+                    let Some((x, n)) = epoch.place(s) else {
+                        continue;
+                    };
+                    let on_changed = changed.object_changed(s.object);
+                    for l in lights {
+                        if on_changed || shadow_meets(l, x, &changed.boxes) {
+                            sum += approximate(l, x, n);
+                        }
+                    }
+                }
+                sum / t.samples.len() as f32
+            })
+            .collect()
+    }
+
+    /// Σ over tiles of texels · per-tile values: the error mass of a footprint (lx · texels).
+    pub fn mass(&self, per_tile: &[f32]) -> f64 {
+        self.tiles
+            .iter()
+            .zip(per_tile)
+            .map(|(t, &e)| t.texels as f64 * e as f64)
+            .sum()
+    }
+
+    /// RMS over texels of per-tile values.
+    pub fn rms(&self, per_tile: &[f32]) -> f64 {
+        let sq: f64 = self
+            .tiles
+            .iter()
+            .zip(per_tile)
+            .map(|(t, &e)| t.texels as f64 * (e as f64).powi(2))
+            .sum();
+        (sq / self.total_texels.max(1) as f64).sqrt()
+    }
+}
+
+/// Approximate illuminance (luminance) of a light at `x` with normal `n`.
+fn approximate(light: &VirtualLight, x: Vec3, n: Vec3) -> f32 {
+    match light {
+        VirtualLight::Point { .. } | VirtualLight::Directional { .. } => {
+            luminance(light.irradiance(x, n))
+        }
+        VirtualLight::Polygon { .. } | VirtualLight::Disk { .. } => {
+            let (centre, normal, area) = patch(light);
+            let d = centre - x;
+            let len2 = d.length_squared();
+            let len = len2.sqrt();
+            if len == 0.0 {
+                // Touching the patch: the radiance's full hemisphere, π·L = Φ/A.
+                return luminance(light.flux()) / area.max(f32::MIN_POSITIVE);
+            }
+            let cos_r = n.dot(d) / len;
+            let cos_e = -normal.dot(d) / len;
+            if cos_r <= 0.0 || cos_e <= 0.0 {
+                return 0.0;
+            }
+            // Φ = π·L·A, so L·A = Φ/π.
+            luminance(light.flux()) / std::f32::consts::PI * cos_r * cos_e
+                / (len2 + area / std::f32::consts::PI)
+        }
+    }
+}
+
+/// Centroid, normal and area of an area light.
+fn patch(light: &VirtualLight) -> (Vec3, Vec3, f32) {
+    match light {
+        VirtualLight::Polygon {
+            vertices, normal, ..
+        } => {
+            let centre = vertices.iter().copied().sum::<Vec3>() / vertices.len().max(1) as f32;
+            let area = crate::virtual_light::polygon_area(vertices) as f32;
+            (centre, *normal, area)
+        }
+        VirtualLight::Disk {
+            center,
+            normal,
+            radius,
+            ..
+        } => (*center, *normal, std::f32::consts::PI * radius * radius),
+        _ => (Vec3::ZERO, Vec3::Z, 0.0),
+    }
+}
+
+/// Whether the shadow segment from `x` to the light (its centre; for a directional light a
+/// long ray against its direction) meets one of the boxes.
+fn shadow_meets(light: &VirtualLight, x: Vec3, boxes: &[[f32; 6]]) -> bool {
+    let (dir, t_max) = match light {
+        VirtualLight::Point { position, .. } => (*position - x, 1.0),
+        VirtualLight::Directional { direction, .. } => (-*direction, f32::INFINITY),
+        _ => (patch(light).0 - x, 1.0),
+    };
+    boxes.iter().any(|b| segment_meets(x, dir, t_max, b))
+}
+
+fn segment_meets(o: Vec3, d: Vec3, t_max: f32, b: &[f32; 6]) -> bool {
+    let (mut t0, mut t1) = (0.0f32, t_max);
+    for a in 0..3 {
+        let inv = 1.0 / d[a];
+        let (mut near, mut far) = ((b[a] - o[a]) * inv, (b[a + 3] - o[a]) * inv);
+        if near > far {
+            std::mem::swap(&mut near, &mut far);
+        }
+        // NaN (origin on a slab plane along a zero component) keeps the interval.
+        if near > t0 {
+            t0 = near;
+        }
+        if far < t1 {
+            t1 = far;
+        }
+        if t0 > t1 {
+            return false;
+        }
+    }
+    true
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn segments_and_boxes() {
+        let b = [0.0, 0.0, 0.0, 1.0, 1.0, 1.0];
+        let o = Vec3::new(-1.0, 0.5, 0.5);
+        assert!(segment_meets(o, Vec3::new(2.0, 0.0, 0.0), 1.0, &b));
+        assert!(!segment_meets(o, Vec3::new(0.5, 0.0, 0.0), 1.0, &b));
+        assert!(!segment_meets(o, Vec3::new(0.0, 1.0, 0.0), 1.0, &b));
+        assert!(segment_meets(o, Vec3::X, f32::INFINITY, &b));
+    }
+
+    #[test]
+    fn area_light_approximation_matches_far_field_and_stays_finite_at_contact() {
+        let disk = VirtualLight::Disk {
+            center: Vec3::new(0.0, 0.0, 2.0),
+            normal: -Vec3::Z,
+            radius: 0.05,
+            radiance: Vec3::splat(1000.0),
+        };
+        let x = Vec3::ZERO;
+        let exact = luminance(disk.irradiance(x, Vec3::Z));
+        let approx = approximate(&disk, x, Vec3::Z);
+        assert!((approx / exact - 1.0).abs() < 0.01, "{approx} vs {exact}");
+        let touching = approximate(&disk, Vec3::new(0.0, 0.0, 2.0), Vec3::Z);
+        assert!(touching.is_finite() && touching > 0.0);
+        let below = approximate(&disk, Vec3::new(0.0, 0.0, 3.0), Vec3::Z);
+        assert_eq!(below, 0.0);
+    }
+}
