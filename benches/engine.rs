@@ -2,8 +2,10 @@
 //! starts converged, the edit is applied, and after every step the RMS error of the lightmap
 //! against the state it converges to is recorded, by update count and by seconds. The time
 //! to remove 90% and 99% of the initial error is compared with a full rebake from scratch of
-//! the edited scene reaching 99% of its own final state. Writes
-//! `target/bench/convergence.csv` (curves) and prints a summary table.
+//! the time a full rebake from scratch of the edited scene needs to reach the same error.
+//! The engine's own RMS estimate is recorded beside the measured error. Writes
+//! `target/bench/convergence.csv` (curves), one SVG plot per scene (also copied to
+//! `docs/plots/`) and prints a summary table.
 //! Run: `cargo bench --bench engine`.
 
 use glam::{Quat, Vec3};
@@ -21,43 +23,162 @@ fn sums(e: &Engine) -> Sums {
     e.lightmap().pages.iter().map(|p| p.sums.clone()).collect()
 }
 
-fn rms(a: &[Vec<[i64; 3]>], b: &[Vec<[i64; 3]>], scale: f64) -> f64 {
+/// RMS over lightmapped texels of the luminance difference (lx).
+fn rms(engine: &Engine, a: &[Vec<[i64; 3]>], b: &[Vec<[i64; 3]>], scale: f64) -> f64 {
     let (mut sq, mut n) = (0.0f64, 0usize);
-    for (pa, pb) in a.iter().zip(b) {
-        for (x, y) in pa.iter().zip(pb) {
-            for c in 0..3 {
-                let d = x[c].wrapping_sub(y[c]) as f64 / scale;
-                sq += d * d;
+    for ((pa, pb), page) in a.iter().zip(b).zip(&engine.atlas().pages) {
+        for ((x, y), t) in pa.iter().zip(pb).zip(&page.texels) {
+            if !t.is_some_and(|t| !t.invalid) {
+                continue;
             }
-            n += 3;
+            let d = |c: usize| (x[c].wrapping_sub(y[c]) as f64 / scale) as f32;
+            let l = kiln::paths::emitter::luminance(Vec3::new(d(0), d(1), d(2))) as f64;
+            sq += l * l;
+            n += 1;
         }
     }
     (sq / n.max(1) as f64).sqrt()
 }
 
-/// Steps to convergence recording (updates so far, seconds, lightmap) after every step.
-fn converge(engine: &mut Engine, budget: StepBudget) -> Vec<(u64, f64, Sums)> {
+/// One recorded step: updates so far, seconds, lightmap, the engine's RMS estimate (lx).
+type Point = (u64, f64, Sums, f64);
+
+/// Steps to convergence recording after every step.
+fn converge(engine: &mut Engine, budget: StepBudget) -> Vec<Point> {
     let t = Instant::now();
     let mut updates = 0;
-    let mut out = vec![(0, 0.0, sums(engine))];
+    let mut out = vec![(0, 0.0, sums(engine), engine.estimate().rms_lux)];
+    let mut measuring = std::time::Duration::ZERO;
     loop {
         let r = engine.step(budget).unwrap();
         updates += r.updates;
-        out.push((updates, t.elapsed().as_secs_f64(), sums(engine)));
+        // The snapshot and the estimate are the benchmark's own work: not counted.
+        let m = Instant::now();
+        let point = (
+            updates,
+            (t.elapsed() - measuring).as_secs_f64(),
+            sums(engine),
+            engine.estimate().rms_lux,
+        );
+        measuring += m.elapsed();
+        out.push(point);
         if r.converged || out.len() > 100_000 {
             return out;
         }
     }
 }
 
-/// First (updates, seconds) at which the error is at most `fraction` of the initial one.
-fn time_to(curve: &[(u64, f64, f64)], fraction: f64) -> (u64, f64) {
-    let initial = curve[0].2;
+/// First (updates, seconds) at which the error is at most `level`.
+fn time_to(curve: &[(u64, f64, f64, f64)], level: f64) -> (u64, f64) {
     curve
         .iter()
-        .find(|(_, _, e)| *e <= initial * fraction)
-        .map(|&(u, s, _)| (u, s))
+        .find(|(_, _, e, _)| *e <= level)
+        .map(|&(u, s, _, _)| (u, s))
         .unwrap_or((u64::MAX, f64::NAN))
+}
+
+/// How the estimate follows the measured error: the median of estimate/measured over steps
+/// with error above 1% of the initial, and the rank correlation (Spearman) of the two.
+fn estimate_quality(curve: &[(u64, f64, f64, f64)]) -> (f64, f64) {
+    let floor = curve[0].2 * 0.01;
+    let pts: Vec<(f64, f64)> = curve
+        .iter()
+        .filter(|p| p.2 > floor)
+        .map(|p| (p.2, p.3))
+        .collect();
+    if pts.len() < 2 {
+        return (f64::NAN, f64::NAN);
+    }
+    let mut ratios: Vec<f64> = pts.iter().map(|(m, e)| e / m).collect();
+    ratios.sort_by(f64::total_cmp);
+    let median = ratios[ratios.len() / 2];
+    let rank = |v: Vec<f64>| -> Vec<f64> {
+        let mut idx: Vec<usize> = (0..v.len()).collect();
+        idx.sort_by(|&a, &b| v[a].total_cmp(&v[b]));
+        let mut r = vec![0.0; v.len()];
+        for (k, &i) in idx.iter().enumerate() {
+            r[i] = k as f64;
+        }
+        r
+    };
+    let (a, b) = (
+        rank(pts.iter().map(|p| p.0).collect()),
+        rank(pts.iter().map(|p| p.1).collect()),
+    );
+    let n = a.len() as f64;
+    let mean = (n - 1.0) / 2.0;
+    let cov: f64 = a.iter().zip(&b).map(|(x, y)| (x - mean) * (y - mean)).sum();
+    let var: f64 = a.iter().map(|x| (x - mean).powi(2)).sum();
+    (median, if var > 0.0 { cov / var } else { f64::NAN })
+}
+
+/// Curves of one scene: (scenario, incremental (s, measured, estimate), rebake (s, error)).
+type SceneCurves = Vec<(String, Vec<(f64, f64, f64)>, Vec<(f64, f64)>)>;
+
+/// Error against seconds, log scale, one panel per scenario.
+fn plot(path: &std::path::Path, scene: &str, curves: &SceneCurves) {
+    use plotters::prelude::*;
+    let root = SVGBackend::new(path, (1200, 700)).into_drawing_area();
+    root.fill(&WHITE).unwrap();
+    let root = root
+        .titled(
+            &format!("{scene}: RMS error after an edit (lx, log) against seconds"),
+            ("sans-serif", 20),
+        )
+        .unwrap();
+    let panels = root.split_evenly((2, 3));
+    for (panel, (scenario, inc, fresh)) in panels.iter().zip(curves) {
+        let values = inc
+            .iter()
+            .flat_map(|p| [p.1, p.2])
+            .chain(fresh.iter().map(|p| p.1))
+            .filter(|v| *v > 0.0);
+        let max = values.clone().fold(1e-9f64, f64::max);
+        let min = values.fold(max, f64::min).max(max * 1e-4);
+        let t_max = inc
+            .iter()
+            .map(|p| p.0)
+            .chain(fresh.iter().map(|p| p.0))
+            .fold(1e-3f64, f64::max);
+        let mut chart = ChartBuilder::on(panel)
+            .caption(scenario, ("sans-serif", 16))
+            .margin(8)
+            .x_label_area_size(28)
+            .y_label_area_size(48)
+            .build_cartesian_2d(0.0..t_max, (min..max * 1.5).log_scale())
+            .unwrap();
+        chart.configure_mesh().x_desc("s").draw().unwrap();
+        let clamp = |v: f64| v.max(min);
+        chart
+            .draw_series(LineSeries::new(inc.iter().map(|p| (p.0, clamp(p.1))), &BLUE))
+            .unwrap()
+            .label("incremental (measured)")
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], BLUE));
+        chart
+            .draw_series(LineSeries::new(
+                inc.iter().map(|p| (p.0, clamp(p.2))),
+                &GREEN,
+            ))
+            .unwrap()
+            .label("incremental (estimate)")
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], GREEN));
+        chart
+            .draw_series(LineSeries::new(
+                fresh.iter().map(|p| (p.0, clamp(p.1))),
+                &RED,
+            ))
+            .unwrap()
+            .label("rebake from scratch")
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], RED));
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 11))
+            .draw()
+            .unwrap();
+    }
+    root.present().unwrap();
 }
 
 fn scenarios(state: &SceneState) -> Vec<(&'static str, Edit)> {
@@ -161,22 +282,48 @@ fn main() {
     } else {
         vec![("cornell".into(), demo::cornell(), 4.0, 2_000)]
     };
+    // Optional scene filter: `cargo bench --bench engine -- cornell`.
+    let filter: Vec<String> = std::env::args()
+        .skip(1)
+        .filter(|a| !a.starts_with("--"))
+        .collect();
+    let scenes: Vec<_> = scenes
+        .into_iter()
+        .filter(|(n, ..)| filter.is_empty() || filter.iter().any(|f| n.contains(f.as_str())))
+        .collect();
     let budget = StepBudget {
-        paths: 4_096,
+        paths: 1 << 16,
         balance_operations: 32,
         updates: 16,
     };
-    let mut csv = String::from("scene,scenario,updates,seconds,rms_error_lux\n");
-    println!(
-        "{:>12} {:>20} {:>10} {:>8} {:>9} {:>9} {:>9} {:>9} {:>9}",
-        "scene", "scenario", "init RMS", "updates", "90% s", "99% s", "done s", "rebake99", "ratio"
+    let mut csv = String::from(
+        "scene,scenario,run,updates,seconds,rms_error_lux,estimated_rms_lux\n",
     );
+    println!(
+        "{:>12} {:>20} {:>9} {:>7} {:>8} {:>8} {:>8} {:>9} {:>9} {:>7} {:>7} {:>6} {:>6}",
+        "scene",
+        "scenario",
+        "init lx",
+        "upd90",
+        "90% s",
+        "99% s",
+        "done s",
+        "rebake90",
+        "rebake99",
+        "ratio90",
+        "ratio99",
+        "est/m",
+        "rho"
+    );
+    let plots = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("target/bench");
+    std::fs::create_dir_all(&plots).unwrap();
     for (name, scene, density, paths) in scenes {
         let mut settings = BakeSettings::default();
         settings.atlas.texels_per_metre = density;
         settings.paths.paths = paths;
         settings.clusters.budget = 512;
         settings.accumulate.shadow_samples = 1;
+        let mut scene_curves: SceneCurves = Vec::new();
         for (scenario, edit) in scenarios(scene.current()) {
             let mut engine = Engine::new(scene.clone(), settings.clone(), Backend::Cpu).unwrap();
             engine.run_to_convergence(budget, 1_000_000).unwrap();
@@ -184,43 +331,65 @@ fn main() {
             engine.apply(&edit).unwrap();
             let run = converge(&mut engine, budget);
             let last = &run.last().unwrap().2;
-            let curve: Vec<(u64, f64, f64)> = run
+            let curve: Vec<(u64, f64, f64, f64)> = run
                 .iter()
-                .map(|(u, s, m)| (*u, *s, rms(m, last, scale)))
+                .map(|(u, s, m, est)| (*u, *s, rms(&engine, m, last, scale), *est))
                 .collect();
-            for (u, s, e) in &curve {
-                csv.push_str(&format!("{name},{scenario},{u},{s:.5},{e:.6}\n"));
-            }
-            let (u90, s90) = time_to(&curve, 0.1);
-            let (_, s99) = time_to(&curve, 0.01);
+            let initial = curve[0].2;
+            let (u90, s90) = time_to(&curve, initial * 0.1);
+            let (_, s99) = time_to(&curve, initial * 0.01);
             let done = curve.last().unwrap().1;
-            // A full rebake of the edited scene, to 99% of its own final state.
+            let (est_ratio, rho) = estimate_quality(&curve);
+            // A full rebake of the edited scene from scratch, until it is as close to its
+            // final state as the incremental run was after removing 90% / 99%.
             let t = Instant::now();
             let mut fresh =
                 Engine::new(engine.scene().clone(), settings.clone(), Backend::Cpu).unwrap();
             let setup = t.elapsed().as_secs_f64();
             let fresh_run = converge(&mut fresh, budget);
             let fresh_last = &fresh_run.last().unwrap().2;
-            let fresh_curve: Vec<(u64, f64, f64)> = fresh_run
+            let fresh_curve: Vec<(u64, f64, f64, f64)> = fresh_run
                 .iter()
-                .map(|(u, s, m)| (*u, setup + *s, rms(m, fresh_last, scale)))
+                .map(|(u, s, m, est)| (*u, setup + *s, rms(&fresh, m, fresh_last, scale), *est))
                 .collect();
-            let (_, r99) = time_to(&fresh_curve, 0.01);
+            let (_, r90) = time_to(&fresh_curve, initial * 0.1);
+            let (_, r99) = time_to(&fresh_curve, initial * 0.01);
+            for (run, c) in [("incremental", &curve), ("rebake", &fresh_curve)] {
+                for (u, s, e, est) in c.iter() {
+                    csv.push_str(&format!(
+                        "{name},{scenario},{run},{u},{s:.5},{e:.6},{est:.6}\n"
+                    ));
+                }
+            }
             println!(
-                "{:>12} {:>20} {:>10.3} {:>8} {:>9.3} {:>9.3} {:>9.3} {:>9.3} {:>9.1}",
+                "{:>12} {:>20} {:>9.3} {:>7} {:>8.3} {:>8.3} {:>8.3} {:>9.3} {:>9.3} {:>7.1} {:>7.1} {:>6.2} {:>6.2}",
                 name,
                 scenario,
-                curve[0].2,
+                initial,
                 u90,
                 s90,
                 s99,
                 done,
+                r90,
                 r99,
-                r99 / s99.max(1e-9)
+                r90 / s90.max(1e-9),
+                r99 / s99.max(1e-9),
+                est_ratio,
+                rho
             );
+            scene_curves.push((
+                scenario.to_string(),
+                curve.iter().map(|p| (p.1, p.2, p.3)).collect(),
+                fresh_curve.iter().map(|p| (p.1, p.2)).collect(),
+            ));
+        }
+        let file = format!("convergence-{}.svg", name.replace(' ', "-"));
+        plot(&plots.join(&file), &name, &scene_curves);
+        if benchmarking {
+            let docs = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/plots");
+            std::fs::create_dir_all(&docs).unwrap();
+            std::fs::copy(plots.join(&file), docs.join(&file)).unwrap();
         }
     }
-    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("target/bench");
-    std::fs::create_dir_all(&dir).unwrap();
-    std::fs::write(dir.join("convergence.csv"), csv).unwrap();
+    std::fs::write(plots.join("convergence.csv"), csv).unwrap();
 }

@@ -49,6 +49,26 @@ pub fn validation_share(r: f64) -> f64 {
     r.clamp(0.0, 1.0).powf(0.5f64.ln() / t.ln()).max(0.5)
 }
 
+/// An update waiting in a step.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+enum Pending {
+    /// Re-bake one node.
+    Node(NodeRef),
+    /// Apply one group of selection changes (an index into the step's groups).
+    Group(usize),
+}
+
+/// Queued selection changes that share nodes, in queue order, with the nodes they touch.
+#[derive(Default)]
+struct ChangeGroup {
+    changes: Vec<(usize, SelectionChange)>,
+    nodes: BTreeSet<NodeRef>,
+    /// It carries an emitter's direct lights entering, leaving or relit.
+    urgent: bool,
+    /// Visible weight of the error it removes (lx · texels).
+    weight: f64,
+}
+
 /// Luminous flux of a virtual light (lm).
 fn luminous(l: &VirtualLight) -> f64 {
     crate::paths::emitter::luminance(l.flux()) as f64
@@ -162,9 +182,6 @@ pub struct Engine {
     invalid: BTreeMap<NodeRef, f64>,
     /// Selection changes not yet applied to the lightmap, in order.
     changes: std::collections::VecDeque<SelectionChange>,
-    /// The first `urgent` queued changes go before any other update: they carry an edited
-    /// emitter's direct light.
-    urgent: usize,
     balanced: bool,
     tiles: Tiles,
     footprints: Mutex<FootprintCache>,
@@ -201,7 +218,6 @@ impl Engine {
             baked: BTreeMap::new(),
             invalid: BTreeMap::new(),
             changes: [initial].into(),
-            urgent: 0,
             balanced: false,
             tiles,
             footprints: Mutex::default(),
@@ -271,10 +287,7 @@ impl Engine {
         }
         // An edited emitter's direct lights change at once (Section 4.2), ahead of the rest.
         let changes = self.clusters.sync_emitters(&self.store);
-        if !changes.is_empty() {
-            self.follow(changes);
-            self.urgent = self.changes.len();
-        }
+        self.follow(changes);
         self.balanced = false;
         Ok(self.epoch())
     }
@@ -533,11 +546,9 @@ impl Engine {
         n
     }
 
-    fn mark(&mut self, node: Option<NodeRef>, flux: f64) {
-        if let Some(n) = node {
-            *self.invalid.entry(n).or_default() += flux.abs();
-            self.footprints.lock().unwrap().entering.remove(&n);
-        }
+    fn mark(&mut self, node: NodeRef, flux: f64) {
+        *self.invalid.entry(node).or_default() += flux.abs();
+        self.footprints.lock().unwrap().entering.remove(&node);
     }
 
     /// One step: a slice of path validation, the clusters and selection following it, a few
@@ -558,20 +569,36 @@ impl Engine {
                 }
             };
             report.selection_changes += self.follow(changes);
-            for d in &r.deltas {
-                let (v, flux) = match d {
-                    VplDelta::Added(v) | VplDelta::Removed(v) => (v, v.flux),
-                    VplDelta::Changed { new, old } => (new, new.flux - old.flux),
-                };
-                let node = self.clusters.selected_octree_node_at(v.position);
-                self.mark(node, crate::paths::emitter::luminance(flux) as f64);
+            // Invalid flux by the selected node it falls in (looked up in parallel).
+            let marks: Vec<(Option<NodeRef>, f64)> = {
+                use rayon::prelude::*;
+                let from_deltas = r.deltas.par_iter().map(|d| {
+                    let (v, flux) = match d {
+                        VplDelta::Added(v) | VplDelta::Removed(v) => (v, v.flux),
+                        VplDelta::Changed { new, old } => (new, new.flux - old.flux),
+                    };
+                    (
+                        self.clusters.selected_octree_node_at(v.position),
+                        crate::paths::emitter::luminance(flux) as f64,
+                    )
+                });
+                let from_absolute = r.absolute.par_iter().map(|a| {
+                    let node = match a.origin_bounce {
+                        Some(_) => self.clusters.selected_octree_node_at(a.position),
+                        None => self.direct_node_of(a.emitter, a.path),
+                    };
+                    (node, a.energy)
+                });
+                from_deltas.chain(from_absolute).collect()
+            };
+            let mut by_node: BTreeMap<NodeRef, f64> = BTreeMap::new();
+            for (node, flux) in marks {
+                if let Some(n) = node {
+                    *by_node.entry(n).or_default() += flux.abs();
+                }
             }
-            for a in &r.absolute {
-                let node = match a.origin_bounce {
-                    Some(_) => self.clusters.selected_octree_node_at(a.position),
-                    None => self.direct_node_of(a.emitter, a.path),
-                };
-                self.mark(node, a.energy);
+            for (n, flux) in by_node {
+                self.mark(n, flux);
             }
             if r.complete {
                 let changes = self.clusters.sync_emitters(&self.store);
@@ -585,27 +612,13 @@ impl Engine {
             report.selection_changes += self.follow(b.changes);
             self.balanced = b.balanced;
         }
-        // An edited emitter's direct lights first.
-        let mut remaining = budget.updates;
-        while self.urgent > 0 && remaining > 0 {
-            let Some(change) = self.changes.pop_front() else {
-                self.urgent = 0;
-                break;
-            };
-            self.urgent -= 1;
-            self.apply_change(change, &mut report)?;
-            report.emitter_updates += 1;
-            remaining -= 1;
-        }
-        // Validation updates: nodes with invalid flux and nodes baked under an older epoch,
-        // the most visible estimated error first. Nodes a queued selection change will take
-        // out or put in are left to it: re-baking one alone would leave its replacement
-        // missing until the change lands.
-        let queued: BTreeSet<NodeRef> = self
-            .changes
-            .iter()
-            .flat_map(|c| c.left.iter().chain(&c.entered).copied())
-            .collect();
+        // Queued selection changes fall into groups that share no node: each group is one
+        // atomic update, and groups may go in any order. Groups and single-node validation
+        // updates that fix known error are ordered together by their visible weight (edited
+        // emitters' direct lights first of all); groups that only rebalance are interleaved
+        // with them by Equation 2.
+        let groups = self.group_changes();
+        let queued: BTreeSet<NodeRef> = groups.iter().flat_map(|g| g.nodes.iter().copied()).collect();
         let candidates: Vec<NodeRef> = self
             .invalid
             .keys()
@@ -618,39 +631,65 @@ impl Engine {
             )
             .filter(|n| !queued.contains(n))
             .collect();
-        let validation = if remaining > 0 {
+        let mut fixes: Vec<(Pending, bool, f64)> = {
             use rayon::prelude::*;
-            let mut weighted: Vec<(NodeRef, f64)> = candidates
+            candidates
                 .par_iter()
-                .map(|&n| (n, self.validation_weight(n)))
-                .collect();
-            weighted.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
-            weighted.into_iter().map(|(n, _)| n).collect()
-        } else {
-            Vec::new()
+                .map(|&n| (Pending::Node(n), false, self.validation_weight(n)))
+                .collect()
         };
-        let share = validation_share(self.estimate_relative());
-        let mut validation = validation.into_iter();
-        let (mut done_validation, mut done_selection) = (0usize, 0usize);
-        for _ in 0..remaining {
-            let total = done_validation + done_selection + 1;
-            let want_validation = (done_validation as f64) < share * total as f64;
-            let mut took = false;
-            if want_validation || self.changes.is_empty() {
-                if let Some(node) = validation.next() {
-                    self.revalidate(node, &mut report)?;
-                    done_validation += 1;
-                    took = true;
-                }
-            }
-            if !took {
-                let Some(change) = self.changes.pop_front() else {
-                    break;
-                };
-                self.apply_change(change, &mut report)?;
-                done_selection += 1;
+        let mut balancing = Vec::new();
+        for (i, g) in groups.iter().enumerate() {
+            if g.urgent || g.weight > 0.0 {
+                fixes.push((Pending::Group(i), g.urgent, g.weight));
+            } else {
+                balancing.push(Pending::Group(i));
             }
         }
+        fixes.sort_by(|a, b| b.1.cmp(&a.1).then(b.2.total_cmp(&a.2)).then(a.0.cmp(&b.0)));
+        let share = validation_share(self.estimate_relative());
+        let mut groups: Vec<Option<ChangeGroup>> = groups.into_iter().map(Some).collect();
+        let (mut fixes, mut balancing) = (fixes.into_iter().peekable(), balancing.into_iter());
+        let (mut done_fixes, mut done_balancing) = (0usize, 0usize);
+        for _ in 0..budget.updates {
+            let total = done_fixes + done_balancing + 1;
+            let urgent = fixes.peek().is_some_and(|f| f.1);
+            let want_fix = urgent || (done_fixes as f64) < share * total as f64;
+            let next = if want_fix {
+                fixes.next().map(|f| f.0).or_else(|| balancing.next())
+            } else {
+                balancing.next().or_else(|| fixes.next().map(|f| f.0))
+            };
+            let Some(next) = next else {
+                break;
+            };
+            match next {
+                Pending::Node(n) => {
+                    self.revalidate(n, &mut report)?;
+                    done_fixes += 1;
+                }
+                Pending::Group(i) => {
+                    let g = groups[i].take().expect("each group is applied once");
+                    if g.urgent {
+                        report.emitter_updates += 1;
+                    }
+                    if g.weight > 0.0 || g.urgent {
+                        done_fixes += 1;
+                    } else {
+                        done_balancing += 1;
+                    }
+                    self.apply_group(g, &mut report)?;
+                }
+            }
+        }
+        // What was not applied stays queued, in order.
+        let mut left: Vec<(usize, SelectionChange)> = groups
+            .into_iter()
+            .flatten()
+            .flat_map(|g| g.changes)
+            .collect();
+        left.sort_by_key(|c| c.0);
+        self.changes = left.into_iter().map(|c| c.1).collect();
         report.converged = self.converged();
         Ok(report)
     }
@@ -779,23 +818,116 @@ impl Engine {
         true
     }
 
-    /// A selection update: one selection change, its leaving and entering lights in one
-    /// batch. Changes are applied in the order they happened; a node entered by one change
-    /// and left by a later one is baked and taken out in turn.
-    fn apply_change(
-        &mut self,
-        change: SelectionChange,
-        report: &mut UpdateReport,
-    ) -> Result<(), String> {
-        let mut batch = Vec::new();
-        for &n in &change.left {
-            self.take_out(n, &mut batch, report);
-            self.invalid.remove(&n);
+    /// The queued changes in groups that share no node, with their weights.
+    fn group_changes(&self) -> Vec<ChangeGroup> {
+        // Union-find over the changes, joined through the nodes they touch.
+        let n = self.changes.len();
+        let mut parent: Vec<usize> = (0..n).collect();
+        fn root(parent: &mut [usize], mut i: usize) -> usize {
+            while parent[i] != i {
+                parent[i] = parent[parent[i]];
+                i = parent[i];
+            }
+            i
         }
-        for &n in &change.entered {
+        let mut owner: HashMap<NodeRef, usize> = HashMap::new();
+        for (i, c) in self.changes.iter().enumerate() {
+            for &node in c.left.iter().chain(&c.entered) {
+                if let Some(&j) = owner.get(&node) {
+                    let (a, b) = (root(&mut parent, i), root(&mut parent, j));
+                    parent[a] = b;
+                }
+                owner.insert(node, i);
+            }
+        }
+        let mut by_root: BTreeMap<usize, ChangeGroup> = BTreeMap::new();
+        for (i, c) in self.changes.iter().enumerate() {
+            let r = root(&mut parent, i);
+            let g = by_root.entry(r).or_default();
+            g.nodes.extend(c.left.iter().chain(&c.entered).copied());
+            g.urgent |= matches!(c.kind, ChangeKind::Structure | ChangeKind::Relit)
+                && c.left
+                    .iter()
+                    .chain(&c.entered)
+                    .any(|n| matches!(n, NodeRef::Direct(..)));
+            g.weight += self.change_weight(c);
+            g.changes.push((i, c.clone()));
+        }
+        let mut groups: Vec<ChangeGroup> = by_root.into_values().collect();
+        for g in &mut groups {
+            // Known error of the baked nodes the group re-bakes or takes out.
+            g.weight += g
+                .nodes
+                .iter()
+                .filter(|n| self.baked.contains_key(n))
+                .map(|&n| self.validation_weight(n))
+                .sum::<f64>();
+        }
+        groups
+    }
+
+    /// The visible weight of the light one change itself moves (lx · texels): what leaves and
+    /// enters in a structure change, the power difference of a relit one; Refine and Merge
+    /// change the approximation, not the light, and weigh nothing.
+    fn change_weight(&self, c: &SelectionChange) -> f64 {
+        match c.kind {
+            ChangeKind::Refine | ChangeKind::Merge => 0.0,
+            ChangeKind::Relit => c
+                .left
+                .iter()
+                .filter_map(|&n| {
+                    let b = self.baked.get(&n)?;
+                    let now: f64 = self.current_lights(n).iter().map(luminous).sum();
+                    let k = if b.flux > 0.0 {
+                        (now / b.flux - 1.0).abs()
+                    } else {
+                        1.0
+                    };
+                    Some(self.baked_footprint(n)?.1 * k)
+                })
+                .sum(),
+            ChangeKind::Structure => {
+                let left: f64 = c
+                    .left
+                    .iter()
+                    .filter_map(|&n| self.baked_footprint(n))
+                    .map(|f| f.1)
+                    .sum();
+                let entered: f64 = c
+                    .entered
+                    .iter()
+                    .filter(|n| !c.left.contains(n) && !self.baked.contains_key(n))
+                    .map(|&n| self.entering_footprint(n).1)
+                    .sum();
+                left + entered
+            }
+        }
+    }
+
+    /// A selection update: one group of changes as one batch. The group's nodes that are
+    /// selected once its changes have happened in order are baked with their current lights;
+    /// everything else it names is taken out. A node entered by one change and left by a
+    /// later one costs nothing.
+    fn apply_group(&mut self, group: ChangeGroup, report: &mut UpdateReport) -> Result<(), String> {
+        let mut selected: BTreeSet<NodeRef> = group
+            .nodes
+            .iter()
+            .filter(|n| self.baked.contains_key(n))
+            .copied()
+            .collect();
+        for (_, c) in &group.changes {
+            for n in &c.left {
+                selected.remove(n);
+            }
+            selected.extend(c.entered.iter().copied());
+        }
+        let mut batch = Vec::new();
+        for &n in &group.nodes {
             self.take_out(n, &mut batch, report);
             self.invalid.remove(&n);
-            self.put_in(n, &mut batch, report);
+            if selected.contains(&n) {
+                self.put_in(n, &mut batch, report);
+            }
         }
         self.submit(batch, report)
     }
@@ -828,7 +960,6 @@ impl Engine {
         clusters.sync_emitters(&self.store);
         let left: Vec<NodeRef> = self.baked.keys().copied().collect();
         self.changes.clear();
-        self.urgent = 1;
         self.changes.push_back(SelectionChange::structure(
             left,
             clusters.selected().iter().copied().collect(),
