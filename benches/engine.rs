@@ -150,7 +150,10 @@ fn plot(path: &std::path::Path, scene: &str, curves: &SceneCurves) {
         chart.configure_mesh().x_desc("s").draw().unwrap();
         let clamp = |v: f64| v.max(min);
         chart
-            .draw_series(LineSeries::new(inc.iter().map(|p| (p.0, clamp(p.1))), &BLUE))
+            .draw_series(LineSeries::new(
+                inc.iter().map(|p| (p.0, clamp(p.1))),
+                &BLUE,
+            ))
             .unwrap()
             .label("incremental (measured)")
             .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], BLUE));
@@ -293,12 +296,10 @@ fn main() {
         .collect();
     let budget = StepBudget {
         paths: 1 << 16,
-        balance_operations: 32,
         updates: 16,
     };
-    let mut csv = String::from(
-        "scene,scenario,run,updates,seconds,rms_error_lux,estimated_rms_lux\n",
-    );
+    let mut csv =
+        String::from("scene,scenario,run,updates,seconds,rms_error_lux,estimated_rms_lux\n");
     println!(
         "{:>12} {:>20} {:>9} {:>7} {:>8} {:>8} {:>8} {:>9} {:>9} {:>7} {:>7} {:>6} {:>6}",
         "scene",

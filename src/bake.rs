@@ -1,16 +1,15 @@
-//! A full bake of one scene state: atlas, particle paths, clusters balanced to the budget,
-//! and every selected node's virtual lights accumulated into the lightmap; plus lux probes.
-//! The update engine keeps this same state incremental across edits.
+//! A full bake of one scene from scratch: the update engine ([`crate::engine`]) built on the
+//! scene (atlas, particle paths, clusters) and stepped until converged, so a bake and an
+//! incrementally updated lightmap are one code path. Plus the settings and the probe-point
+//! parser the CLI uses.
 
-use crate::accumulate::{self, AccumulateSettings, AccumulateStats, BatchEntry, Epoch};
-use crate::atlas::{Atlas, AtlasSettings};
-use crate::cluster::{ClusterSettings, ClusteredLight, Clusters, NodeRef};
-use crate::lightmap::{scale_for_flux, Lightmap};
-use crate::paths::{PathSettings, PathStore};
-use crate::scene::SceneState;
-use crate::trace::{Ray, SceneBvh};
+use crate::accumulate::{AccumulateSettings, AccumulateStats, Backend};
+use crate::atlas::AtlasSettings;
+use crate::cluster::ClusterSettings;
+use crate::engine::{Engine, StepBudget};
+use crate::paths::PathSettings;
+use crate::scene::Scene;
 use glam::{Vec2, Vec3};
-use std::sync::Arc;
 use std::time::Instant;
 
 /// Everything that decides a bake's result.
@@ -40,173 +39,58 @@ pub struct BakeReport {
     pub accumulate: AccumulateStats,
 }
 
-/// A baked scene.
+/// A bake from scratch: an [`Engine`] on the scene stepped until converged.
 pub struct Bake {
-    pub settings: BakeSettings,
-    pub epoch: Epoch,
-    pub atlas: Atlas,
-    pub store: PathStore,
-    pub clusters: Clusters,
-    pub lightmap: Lightmap,
-    /// The virtual lights in the lightmap, by the node they came from.
-    pub baked: Vec<(NodeRef, Vec<ClusteredLight>)>,
+    pub engine: Engine,
     pub report: BakeReport,
 }
 
 impl Bake {
-    /// Bakes `state` from scratch.
+    /// Bakes `scene` from scratch through the engine.
     pub fn run(
-        state: Arc<SceneState>,
+        scene: Scene,
         settings: BakeSettings,
-        backend: &accumulate::Backend,
+        backend: Backend,
         progress: Progress,
     ) -> Result<Bake, String> {
-        let mut report = BakeReport::default();
-        let t = Instant::now();
-        progress("atlas", 0, 1);
-        let bvh = Arc::new(SceneBvh::build(&state, None));
-        let atlas = Atlas::build(&state, &settings.atlas, Some(&bvh))?;
-        report.atlas_s = t.elapsed().as_secs_f64();
-        report.texels = atlas
-            .pages
-            .iter()
-            .map(|p| p.texels.iter().filter(|t| t.is_some()).count())
-            .sum();
-        progress("atlas", 1, 1);
-
-        let t = Instant::now();
-        progress("paths", 0, 1);
-        let store = PathStore::trace(state.clone(), bvh.clone(), settings.paths);
-        report.paths_s = t.elapsed().as_secs_f64();
-        report.paths = store.path_count();
-        progress("paths", 1, 1);
-
-        let t = Instant::now();
-        let mut clusters =
-            Clusters::from_store(&store, settings.clusters).map_err(|e| e.to_string())?;
-        clusters.balance(usize::MAX);
-        report.vpls = clusters.octree().node(0).aggregate.count;
-        let selected: Vec<NodeRef> = clusters.selected().iter().copied().collect();
-        let baked: Vec<(NodeRef, Vec<ClusteredLight>)> = {
-            use rayon::prelude::*;
-            selected
-                .par_iter()
-                .map(|&n| (n, clusters.lights(n)))
-                .collect()
+        progress("setup", 0, 1);
+        let mut engine = Engine::new(scene, settings, backend)?;
+        let setup = engine.setup_times();
+        let mut report = BakeReport {
+            atlas_s: setup.atlas_s,
+            paths_s: setup.paths_s,
+            clusters_s: setup.clusters_s,
+            texels: engine.tile_texels() as usize,
+            paths: engine.store().path_count(),
+            ..Default::default()
         };
-        report.clusters_s = t.elapsed().as_secs_f64();
-        report.selected_nodes = selected.len();
-        report.virtual_lights = baked.iter().map(|(_, l)| l.len()).sum();
-
-        let total_flux: f64 = store
-            .emitter_ids()
-            .filter_map(|id| store.emitter(id))
-            .map(|e| e.flux)
-            .sum();
-        let mut lightmap = Lightmap::new(&atlas, scale_for_flux(total_flux));
-        let epoch = Epoch::new(state, bvh);
         let t = Instant::now();
-        let lights: Vec<&ClusteredLight> = baked.iter().flat_map(|(_, l)| l).collect();
-        let total = lights.len() as u64;
-        // Batches of lights: each one atomic, progress between them.
-        for (k, chunk) in lights.chunks(16).enumerate() {
-            let batch: Vec<BatchEntry> = chunk
-                .iter()
-                .map(|l| BatchEntry {
-                    light: l.light.clone(),
-                    sign: 1,
-                    epoch: epoch.clone(),
-                })
-                .collect();
-            let s = backend.accumulate(&mut lightmap, &atlas, &batch, &settings.accumulate)?;
-            report.accumulate.evaluations += s.evaluations;
-            progress("lights", ((k + 1) * 16).min(lights.len()) as u64, total);
+        // Large steps: a bake has no viewer waiting between updates.
+        let budget = StepBudget {
+            paths: 1 << 20,
+            updates: 256,
+        };
+        let mut done = 0u64;
+        loop {
+            let r = engine.step(budget)?;
+            report.accumulate.evaluations += r.texel_light_evaluations;
+            done += r.updates;
+            let pending = engine.estimate().pending_updates as u64;
+            progress("updates", done, done + pending);
+            if r.converged {
+                break;
+            }
         }
         report.accumulate_s = t.elapsed().as_secs_f64();
-        Ok(Bake {
-            settings,
-            epoch,
-            atlas,
-            store,
-            clusters,
-            lightmap,
-            baked,
-            report,
-        })
-    }
-
-    /// Illuminance (lx per channel) at points with normals, from the baked virtual lights
-    /// evaluated directly with the kernel's arithmetic and visibility.
-    pub fn probe_lights(&self, points: &[(Vec3, Vec3)]) -> Vec<Vec3> {
-        use rayon::prelude::*;
-        let batch: Vec<BatchEntry> = self
-            .baked
-            .iter()
-            .flat_map(|(_, l)| l)
-            .map(|l| BatchEntry {
-                light: l.light.clone(),
-                sign: 1,
-                epoch: self.epoch.clone(),
-            })
-            .collect();
-        let groups = accumulate::pack_by_epoch(&batch, &self.settings.accumulate);
-        points
-            .par_iter()
-            .map(|&(p, n)| {
-                let n = n.normalize_or_zero();
-                groups
-                    .iter()
-                    .map(|(epoch, packed)| {
-                        accumulate::kernel::point_irradiance(p, n, packed, &epoch.layout)
-                    })
-                    .sum()
-            })
-            .collect()
-    }
-
-    /// Illuminance at points from the lightmap: the surface under each point (along −n,
-    /// then +n, within 1% of the scene size) is found, its lightmap UV interpolated from the
-    /// hit's barycentrics, and the dilated view sampled bilinearly. None where no lightmapped
-    /// surface is found.
-    pub fn probe_lightmap(&self, points: &[(Vec3, Vec3)]) -> Vec<Option<Vec3>> {
-        let views: Vec<Vec<[f32; 3]>> = (0..self.atlas.pages.len())
-            .map(|p| crate::lightmap::export::page_view(&self.lightmap, &self.atlas, p))
-            .collect();
-        let reach = self.epoch.state.bounds().diagonal().length().max(1e-3) * 0.01;
-        points
-            .iter()
-            .map(|&(p, n)| {
-                let n = n.normalize_or_zero();
-                let hit = [-n, n].iter().find_map(|&d| {
-                    let origin = p + n * (reach * 1e-3);
-                    let ray = Ray::new(origin, d, reach);
-                    self.epoch.bvh.closest_hit(&ray)
-                })?;
-                let uvs = self.atlas.corner_uvs.get(&hit.object)?;
-                let tri = uvs.get(hit.triangle as usize)?;
-                let uv = tri[0] * (1.0 - hit.u - hit.v) + tri[1] * hit.u + tri[2] * hit.v;
-                let page = self.page_of(hit.object, hit.triangle)?;
-                Some(sample_bilinear(
-                    &views[page],
-                    self.atlas.pages[page].width,
-                    self.atlas.pages[page].height,
-                    uv,
-                ))
-            })
-            .collect()
-    }
-
-    fn page_of(&self, object: crate::scene::ObjectId, triangle: u32) -> Option<usize> {
-        self.atlas
-            .charts
-            .iter()
-            .find(|c| c.object == object && c.triangles.contains(&triangle))
-            .map(|c| c.page as usize)
+        report.vpls = engine.clusters().octree().node(0).aggregate.count;
+        report.selected_nodes = engine.clusters().selected().len();
+        report.virtual_lights = engine.baked_lights().len();
+        Ok(Bake { engine, report })
     }
 }
 
 /// Bilinear sample of a page view at texel-space `uv` (texel centres at +0.5).
-fn sample_bilinear(view: &[[f32; 3]], w: u32, h: u32, uv: Vec2) -> Vec3 {
+pub(crate) fn sample_bilinear(view: &[[f32; 3]], w: u32, h: u32, uv: Vec2) -> Vec3 {
     let x = (uv.x - 0.5).clamp(0.0, w as f32 - 1.0);
     let y = (uv.y - 0.5).clamp(0.0, h as f32 - 1.0);
     let (x0, y0) = (x.floor() as u32, y.floor() as u32);

@@ -400,38 +400,45 @@ fn run(cli: Cli) -> Result<()> {
             let (backend, why) =
                 kiln::accumulate::Backend::choose(&device).map_err(anyhow::Error::msg)?;
             eprintln!("device: {why}");
-            let bake =
-                kiln::bake::Bake::run(scene.current().clone(), settings, &backend, &mut progress)
-                    .map_err(anyhow::Error::msg)?;
+            let bake = kiln::bake::Bake::run(scene, settings, backend, &mut progress)
+                .map_err(anyhow::Error::msg)?;
             bar.finish_and_clear();
             let r = &bake.report;
             eprintln!(
                 "epoch {}: {} bytes of geometry for shading (BVH, instances, placements)",
-                bake.epoch.state.epoch.0,
-                bake.epoch.memory()
+                bake.engine.epoch().0,
+                bake.engine.current_epoch().memory()
             );
             eprintln!(
                 "baked {} texels: {} paths, {} VPLs, {} nodes, {} virtual lights; atlas {:.2} s, paths {:.2} s, clusters {:.2} s, lights {:.2} s ({} texel-light evaluations)",
                 r.texels, r.paths, r.vpls, r.selected_nodes, r.virtual_lights,
                 r.atlas_s, r.paths_s, r.clusters_s, r.accumulate_s, r.accumulate.evaluations
             );
-            let files = kiln::lightmap::export::write_exr(&bake.lightmap, &bake.atlas, &out)
-                .map_err(anyhow::Error::msg)?;
+            let files = kiln::lightmap::export::write_exr(
+                bake.engine.lightmap(),
+                bake.engine.atlas(),
+                &out,
+            )
+            .map_err(anyhow::Error::msg)?;
             for f in &files {
                 eprintln!("wrote {}", f.display());
             }
             if let Some(p) = png {
-                for f in kiln::lightmap::export::write_png(&bake.lightmap, &bake.atlas, &p)
-                    .map_err(anyhow::Error::msg)?
+                for f in kiln::lightmap::export::write_png(
+                    bake.engine.lightmap(),
+                    bake.engine.atlas(),
+                    &p,
+                )
+                .map_err(anyhow::Error::msg)?
                 {
                     eprintln!("wrote {}", f.display());
                 }
             }
             if let Some(g) = glb {
                 let bytes = kiln::lightmap::glb::to_glb_with_lightmap(
-                    &bake.epoch.state,
-                    &bake.atlas,
-                    &bake.lightmap,
+                    &bake.engine.current_epoch().state,
+                    bake.engine.atlas(),
+                    bake.engine.lightmap(),
                 )
                 .map_err(anyhow::Error::msg)?;
                 std::fs::write(&g, bytes).with_context(|| format!("writing {}", g.display()))?;
@@ -439,9 +446,13 @@ fn run(cli: Cli) -> Result<()> {
             }
             if let Some(points) = probe_points {
                 let values: Vec<Option<glam::Vec3>> = if probe_from == "lightmap" {
-                    bake.probe_lightmap(&points)
+                    bake.engine.probe_lightmap(&points)
                 } else {
-                    bake.probe_lights(&points).into_iter().map(Some).collect()
+                    bake.engine
+                        .probe_lights(&points)
+                        .into_iter()
+                        .map(Some)
+                        .collect()
                 };
                 let mut csv = String::from("x,y,z,E_r,E_g,E_b\n");
                 for ((p, _), v) in points.iter().zip(&values) {

@@ -60,7 +60,6 @@ fn converged_lightmap_equals_a_fresh_accumulation_after_edits() {
     let mut engine = Engine::new(demo::cornell(), settings(), Backend::Cpu).unwrap();
     let budget = StepBudget {
         paths: 700,
-        balance_operations: 16,
         updates: 8,
     };
     engine.run_to_convergence(budget, 10_000).unwrap();
@@ -147,7 +146,6 @@ fn every_intermediate_state_is_whole_updates() {
     let mut engine = Engine::new(demo::cornell(), settings(), Backend::Cpu).unwrap();
     let budget = StepBudget {
         paths: 400,
-        balance_operations: 4,
         updates: 3,
     };
     let check = |engine: &Engine, what: &str| {
@@ -252,7 +250,9 @@ fn an_edit_behind_a_closed_wall_changes_nothing() {
 }
 
 /// Random edit sessions, with edits arriving after a random number of steps: once converged,
-/// the lightmap is exactly a fresh accumulation of the current selection in the final scene.
+/// the lightmap is exactly a fresh accumulation of the current selection in the final scene,
+/// and bit for bit a fresh bake of the final scene with the same layout (atlas, fixed-point
+/// scale, path allocation).
 #[test]
 fn random_edit_sessions_converge_to_a_fresh_accumulation() {
     use proptest::prelude::*;
@@ -272,7 +272,6 @@ fn random_edit_sessions_converge_to_a_fresh_accumulation() {
             let mut engine = Engine::new(demo::cornell(), settings(), Backend::Cpu).unwrap();
             let budget = StepBudget {
                 paths: 500,
-                balance_operations: 8,
                 updates: 6,
             };
             engine.run_to_convergence(budget, 10_000).unwrap();
@@ -328,6 +327,28 @@ fn random_edit_sessions_converge_to_a_fresh_accumulation() {
                     "converged lightmap differs from a fresh accumulation"
                 );
             }
+            // A fresh bake of the final scene (same settings, same atlas) from scratch.
+            let mut bake = Engine::with_layout(
+                engine.scene().clone(),
+                engine.layout(),
+                settings(),
+                Backend::Cpu,
+            )
+            .unwrap();
+            bake.run_to_convergence(budget, 100_000).unwrap();
+            // Balancing restarts from the roots after an edit, so the cut is the one a fresh
+            // bake reaches (octree node ids differ with allocation order; the regions and
+            // the lights do not): the lightmaps agree bit for bit.
+            for (x, y) in engine.lightmap().pages.iter().zip(&bake.lightmap().pages) {
+                prop_assert!(
+                    x.sums == y.sums,
+                    "converged lightmap differs from a fresh bake"
+                );
+            }
+            prop_assert_eq!(
+                engine.clusters().selected().len(),
+                bake.clusters().selected().len()
+            );
             Ok(())
         })
         .unwrap();

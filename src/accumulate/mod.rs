@@ -323,7 +323,8 @@ impl ChangedGeometry {
         let (o, n) = (&old.state.objects, &new.state.objects);
         for (id, a) in o.iter() {
             match n.get(id) {
-                Some(b) if Arc::ptr_eq(a, b) || (a.mesh == b.mesh && a.transform == b.transform) => {}
+                Some(b)
+                    if Arc::ptr_eq(a, b) || (a.mesh == b.mesh && a.transform == b.transform) => {}
                 _ => note(*id, &mut changed),
             }
         }

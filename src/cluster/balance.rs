@@ -43,6 +43,9 @@ pub enum ChangeKind {
     Structure,
     /// The nodes stay selected but their lights changed (an emitter's power).
     Relit,
+    /// The cut moved to the one Algorithm 1 reaches from the roots (one region of the
+    /// forest: what the old cut held there leaves, what the new one holds enters).
+    Rebalance,
 }
 
 /// One change of the selection: the virtual lights of `left` leave, those of `entered`
@@ -239,6 +242,62 @@ impl Clusters {
             }
         }
         report
+    }
+
+    /// Balances the selection as a fresh start would: from the roots, to the fixed point of
+    /// Algorithm 1. Its hysteresis (a node is refined or merged only past the other side's
+    /// threshold) makes the cut that incremental balancing reaches depend on where it started;
+    /// this one depends only on the trees and the budget, so an edited scene converges to
+    /// the same cut — and the same bits — as a fresh bake of it. The difference to the
+    /// previous cut comes as one change per region of the forest where the two differ, so
+    /// each region is its own atomic update.
+    pub fn rebalance_from_roots(&mut self) -> BalanceReport {
+        let old = std::mem::take(&mut self.selected);
+        self.refined.clear();
+        self.selected.insert(NodeRef::Octree(Octree::ROOT));
+        let roots: Vec<NodeRef> = self.direct.keys().map(|&e| NodeRef::Direct(e, 0)).collect();
+        self.selected.extend(roots);
+        let fresh = self.balance(usize::MAX);
+        let new = &self.selected;
+        // The top of the region a differing node belongs to: itself, or its ancestor in the
+        // other cut.
+        let top = |n: NodeRef, other: &std::collections::BTreeSet<NodeRef>| -> NodeRef {
+            let mut a = n;
+            while let Some(p) = self.parent(a) {
+                if other.contains(&p) {
+                    return p;
+                }
+                a = p;
+            }
+            n
+        };
+        let mut regions: std::collections::BTreeMap<NodeRef, SelectionChange> =
+            std::collections::BTreeMap::new();
+        let empty = || SelectionChange {
+            kind: ChangeKind::Rebalance,
+            left: Vec::new(),
+            entered: Vec::new(),
+        };
+        for &n in old.difference(new) {
+            regions
+                .entry(top(n, new))
+                .or_insert_with(empty)
+                .left
+                .push(n);
+        }
+        for &n in new.difference(&old) {
+            regions
+                .entry(top(n, &old))
+                .or_insert_with(empty)
+                .entered
+                .push(n);
+        }
+        BalanceReport {
+            changes: regions.into_values().collect(),
+            balanced: fresh.balanced,
+            refines: fresh.refines,
+            merges: fresh.merges,
+        }
     }
 
     fn refine(

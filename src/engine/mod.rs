@@ -28,6 +28,7 @@
 //! valid; edits of an emitter queue its direct virtual lights at once, ahead of everything.
 
 pub mod estimate;
+mod probe;
 
 use crate::accumulate::{AccumulateSettings, Backend, BatchEntry, ChangedGeometry, Epoch};
 use crate::atlas::Atlas;
@@ -151,8 +152,6 @@ pub struct ErrorEstimate {
 pub struct StepBudget {
     /// Paths validated.
     pub paths: usize,
-    /// Refine/Merge operations.
-    pub balance_operations: usize,
     /// Node updates.
     pub updates: usize,
 }
@@ -161,14 +160,31 @@ impl Default for StepBudget {
     fn default() -> Self {
         StepBudget {
             paths: 1 << 16,
-            balance_operations: 256,
             updates: 64,
         }
     }
 }
 
+/// The choices a bake makes once, from the scene it starts on: the atlas, the lightmap's
+/// fixed-point scale and how many paths each emitter gets at what energy.
+#[derive(Clone)]
+pub struct Layout {
+    pub atlas: Atlas,
+    pub scale: f32,
+    pub allocation: crate::paths::Allocation,
+}
+
+/// Seconds spent building the engine's state.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct SetupTimes {
+    pub atlas_s: f64,
+    pub paths_s: f64,
+    pub clusters_s: f64,
+}
+
 /// The engine.
 pub struct Engine {
+    setup: SetupTimes,
     settings: BakeSettings,
     backend: Backend,
     scene: Scene,
@@ -190,13 +206,69 @@ pub struct Engine {
 impl Engine {
     /// An engine on `scene` with nothing baked yet; `step` until `converged` bakes it.
     pub fn new(scene: Scene, settings: BakeSettings, backend: Backend) -> Result<Engine, String> {
+        let t = std::time::Instant::now();
         let state = scene.current().clone();
         let bvh = Arc::new(SceneBvh::build(&state, None));
         let atlas = Atlas::build(&state, &settings.atlas, Some(&bvh))?;
+        let atlas_s = t.elapsed().as_secs_f64();
+        let mut engine = Engine::assemble(scene, atlas, bvh, settings, backend, None)?;
+        engine.setup.atlas_s = atlas_s;
+        Ok(engine)
+    }
+
+    /// An engine on `scene` that bakes with another engine's layout (atlas, fixed-point
+    /// scale, path allocation): a fresh bake comparable bit for bit with a lightmap whose
+    /// layout was chosen for an earlier state of the scene.
+    pub fn with_layout(
+        scene: Scene,
+        layout: Layout,
+        settings: BakeSettings,
+        backend: Backend,
+    ) -> Result<Engine, String> {
+        let bvh = Arc::new(SceneBvh::build(scene.current(), None));
+        let mut engine = Engine::assemble(
+            scene,
+            layout.atlas,
+            bvh,
+            settings,
+            backend,
+            Some(&layout.allocation),
+        )?;
+        engine.lightmap = Lightmap::new(&engine.atlas, layout.scale);
+        Ok(engine)
+    }
+
+    /// What [`Engine::with_layout`] needs to bake like this engine.
+    pub fn layout(&self) -> Layout {
+        Layout {
+            atlas: self.atlas.clone(),
+            scale: self.lightmap.scale,
+            allocation: self.store.allocation(),
+        }
+    }
+
+    fn assemble(
+        scene: Scene,
+        atlas: Atlas,
+        bvh: Arc<SceneBvh>,
+        settings: BakeSettings,
+        backend: Backend,
+        allocation: Option<&crate::paths::Allocation>,
+    ) -> Result<Engine, String> {
+        let state = scene.current().clone();
         let tiles = Tiles::new(&atlas);
-        let store = PathStore::trace(state.clone(), bvh.clone(), settings.paths);
+        let atlas_s = 0.0;
+        let t = std::time::Instant::now();
+        let store = PathStore::trace_with(state.clone(), bvh.clone(), settings.paths, allocation);
+        let paths_s = t.elapsed().as_secs_f64();
+        let t = std::time::Instant::now();
         let clusters =
             Clusters::from_store(&store, settings.clusters).map_err(|e| e.to_string())?;
+        let setup = SetupTimes {
+            atlas_s,
+            paths_s,
+            clusters_s: t.elapsed().as_secs_f64(),
+        };
         let total: f64 = store
             .emitter_ids()
             .filter_map(|id| store.emitter(id))
@@ -207,6 +279,7 @@ impl Engine {
         let initial =
             SelectionChange::structure(vec![], clusters.selected().iter().copied().collect());
         Ok(Engine {
+            setup,
             settings,
             backend,
             scene,
@@ -222,6 +295,20 @@ impl Engine {
             tiles,
             footprints: Mutex::default(),
         })
+    }
+
+    pub fn setup_times(&self) -> SetupTimes {
+        self.setup
+    }
+
+    /// Lightmapped texels the error estimates cover.
+    pub fn tile_texels(&self) -> u64 {
+        self.tiles.total_texels
+    }
+
+    /// The epoch lights are baked under now (scene state, hierarchy, placements).
+    pub fn current_epoch(&self) -> &Epoch {
+        &self.epoch
     }
 
     pub fn lightmap(&self) -> &Lightmap {
@@ -415,7 +502,9 @@ impl Engine {
         if let Some(f) = self.footprints.lock().unwrap().entering.get(&node) {
             return f.clone();
         }
-        let fp = self.tiles.footprint(&self.current_lights(node), &self.epoch);
+        let fp = self
+            .tiles
+            .footprint(&self.current_lights(node), &self.epoch);
         let f = Arc::new((fp.clone(), self.tiles.mass(&fp)));
         self.footprints
             .lock()
@@ -489,7 +578,7 @@ impl Engine {
         for c in &self.changes {
             queued.extend(c.left.iter().chain(&c.entered).copied());
             match c.kind {
-                ChangeKind::Refine | ChangeKind::Merge => {}
+                ChangeKind::Refine | ChangeKind::Merge | ChangeKind::Rebalance => {}
                 ChangeKind::Relit => {
                     for &n in &c.left {
                         let Some(b) = self.baked.get(&n) else {
@@ -530,8 +619,7 @@ impl Engine {
             }
         }
         for (n, b) in &self.baked {
-            if !b.epoch.same(&self.epoch) && !self.invalid.contains_key(n) && !queued.contains(n)
-            {
+            if !b.epoch.same(&self.epoch) && !self.invalid.contains_key(n) && !queued.contains(n) {
                 if let Some(f) = self.changed_footprint(*n) {
                     add(&mut err, &f.0, 1.0);
                 }
@@ -600,6 +688,10 @@ impl Engine {
             for (n, flux) in by_node {
                 self.mark(n, flux);
             }
+            if r.complete && self.root_cube_moved() {
+                // A fresh bake would cluster in another root cube.
+                self.rebuild_clusters()?;
+            }
             if r.complete {
                 let changes = self.clusters.sync_emitters(&self.store);
                 report.selection_changes += self.follow(changes);
@@ -608,7 +700,9 @@ impl Engine {
             }
         }
         if self.store.is_valid() && !self.balanced {
-            let b = self.clusters.balance(budget.balance_operations);
+            // The cut a fresh bake of this scene would reach (see
+            // `Clusters::rebalance_from_roots`): converged means equal to a fresh bake.
+            let b = self.clusters.rebalance_from_roots();
             report.selection_changes += self.follow(b.changes);
             self.balanced = b.balanced;
         }
@@ -618,7 +712,10 @@ impl Engine {
         // emitters' direct lights first of all); groups that only rebalance are interleaved
         // with them by Equation 2.
         let groups = self.group_changes();
-        let queued: BTreeSet<NodeRef> = groups.iter().flat_map(|g| g.nodes.iter().copied()).collect();
+        let queued: BTreeSet<NodeRef> = groups
+            .iter()
+            .flat_map(|g| g.nodes.iter().copied())
+            .collect();
         let candidates: Vec<NodeRef> = self
             .invalid
             .keys()
@@ -871,7 +968,7 @@ impl Engine {
     /// change the approximation, not the light, and weigh nothing.
     fn change_weight(&self, c: &SelectionChange) -> f64 {
         match c.kind {
-            ChangeKind::Refine | ChangeKind::Merge => 0.0,
+            ChangeKind::Refine | ChangeKind::Merge | ChangeKind::Rebalance => 0.0,
             ChangeKind::Relit => c
                 .left
                 .iter()
@@ -944,6 +1041,12 @@ impl Engine {
         }
         report.updates += 1;
         Ok(())
+    }
+
+    /// Whether the current scene's bounds give another octree root cube than the clusters'.
+    fn root_cube_moved(&self) -> bool {
+        let b = self.store.state().bounds();
+        root_cube(b.min, b.max) != self.clusters.octree().root()
     }
 
     fn rebuild_clusters(&mut self) -> Result<(), String> {
