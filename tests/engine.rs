@@ -138,6 +138,67 @@ fn intensity_edit_traces_nothing() {
     );
 }
 
+/// Edits that change no geometry leave every shadow as it was: after an albedo edit or a
+/// light's intensity edit no node is re-evaluated for visibility (no differential update),
+/// the edited light's direct lights go first, and the nodes re-baked are only those whose
+/// lights changed.
+#[test]
+fn geometry_free_edits_reevaluate_no_visibility() {
+    let mut engine = Engine::new(demo::cornell(), settings(), Backend::Cpu).unwrap();
+    let budget = StepBudget::default();
+    engine.run_to_convergence(budget, 10_000).unwrap();
+    let edits = [
+        Edit::ChangeMaterial {
+            material: MaterialId(0),
+            change: MaterialChange {
+                albedo: Some(Vec3::new(0.2, 0.6, 0.3)),
+                ..Default::default()
+            },
+        },
+        Edit::ModifyLight {
+            light: LightId(0),
+            change: LightChange {
+                intensity: Some(Intensity::Lumens(2500.0)),
+                ..Default::default()
+            },
+        },
+    ];
+    for edit in edits {
+        let selected = engine.clusters().selected().len() as u64;
+        engine.apply(&edit).unwrap();
+        let first = engine.step(budget).unwrap();
+        let mut total = first;
+        while !total.converged {
+            let r = engine.step(budget).unwrap();
+            total.updates += r.updates;
+            total.differential_updates += r.differential_updates;
+            total.rays += r.rays;
+            total.converged = r.converged;
+        }
+        assert_eq!(
+            total.differential_updates, 0,
+            "{edit:?}: shadows re-evaluated"
+        );
+        assert!(
+            total.updates <= selected,
+            "{edit:?}: {} updates for {selected} nodes",
+            total.updates
+        );
+        if matches!(edit, Edit::ModifyLight { .. }) {
+            assert_eq!(total.rays, 0, "an intensity edit traced rays");
+            assert!(
+                first.emitter_updates > 0,
+                "the light's direct lights did not go first"
+            );
+        }
+        assert_equal(
+            engine.lightmap(),
+            &fresh(&engine),
+            &format!("after {edit:?}"),
+        );
+    }
+}
+
 /// Between any two steps — converged or not, with selection changes and stale epochs in
 /// flight — the lightmap is exactly the accumulation of the lights the engine says are in it,
 /// each under the epoch it was added with: no update is ever half applied.
