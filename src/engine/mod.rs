@@ -3,29 +3,27 @@
 //!
 //! State kept: every baked node's virtual lights together with the epoch they were added
 //! under. A step validates a slice of paths, feeds the VPL deltas to the clusters, follows
-//! the selection (structure changes and Refine/Merge), and then performs whole updates, each
-//! one batch, so the lightmap only ever holds whole updates:
-//! - a *selection update* applies one selection change: it subtracts what the nodes that
-//!   left had baked (each with its own epoch) and adds the lights of the nodes that entered
-//!   (a Refine's parent and children in the same batch: never missing or doubled light);
+//! the selection (structure changes; once a validation round is complete, the cut a fresh
+//! bake would reach, see `Clusters::rebalance_from_roots`), and then performs whole updates,
+//! each one batch, so the lightmap only ever holds whole updates:
+//! - a *selection update* applies one group of queued selection changes that share nodes:
+//!   it subtracts what the nodes that leave had baked (each with its own epoch) and adds the
+//!   lights of the nodes that are selected afterwards (a Refine's parent and children in the
+//!   same batch: never missing or doubled light);
 //! - a *validation update* re-bakes one node: subtract its baked lights, add its current
-//!   ones with the current epoch — nodes with known invalid flux first, then nodes baked
-//!   under an older epoch.
+//!   ones with the current epoch (nodes with known invalid flux, or baked under an older
+//!   epoch). A node whose lights did not change is moved to the new epoch by differential
+//!   re-evaluation ([`crate::accumulate::accumulate_differential`], CPU backend).
 //!
-//! The two kinds are interleaved by the paper's Equation 2: the share of validation updates
-//! is max(0.5, (Φ_inv/Φ)^(log 0.5 / log t)) with t = 0.1, from all validation at large
-//! invalid flux down to 50:50 below 10% of the flux. `converged()` holds
-//! when the paths are valid, the selection is balanced, and every selected node is baked
-//! with its current lights under the current epoch — the lightmap is then exactly the sum of
-//! the current selection's lights in the current scene.
-//!
-//! A node whose lights did not change is moved to a new epoch by differential
-//! re-evaluation ([`crate::accumulate::accumulate_differential`], CPU backend).
-//!
-//! Updates are ordered by what they are estimated to change on screen ([`estimate`]): the
-//! error mass (lx · texels) of each pending node's footprint, so the most visible error goes
-//! first. Edits that change no geometry (materials, lights) leave every baked node's epoch
-//! valid; edits of an emitter queue its direct virtual lights at once, ahead of everything.
+//! Updates that fix known error (validation updates, and groups holding invalid, stale or
+//! structure changes) are ordered by what they are estimated to change on screen
+//! ([`estimate`]): the error mass (lx · texels) of their footprints, edited emitters' direct
+//! lights first of all. Groups that only rebalance are interleaved with them by the paper's
+//! Equation 2: the share of fixing updates is max(0.5, (Φ_inv/Φ)^(log 0.5 / log t)) with
+//! t = 0.1. Edits that change no geometry (materials, lights) leave every baked node's epoch
+//! valid. `converged()` holds when the paths are valid, the selection is balanced, and every
+//! selected node is baked with its current lights under the current epoch — the lightmap is
+//! then bit for bit a fresh bake of the current scene with the same layout.
 
 pub mod estimate;
 mod probe;
