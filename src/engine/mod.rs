@@ -81,15 +81,18 @@ struct Baked {
     flux: f64,
 }
 
-/// Footprints ([`Tiles::footprint`]) kept between steps, each with its error mass.
+/// A per-tile footprint ([`Tiles::footprint`]) and its error mass (lx · texels).
+type Footprint = Arc<(Vec<f32>, f64)>;
+
+/// Footprints kept between steps.
 #[derive(Default)]
 struct FootprintCache {
     /// Of what a node baked.
-    baked: HashMap<NodeRef, Arc<(Vec<f32>, f64)>>,
+    baked: HashMap<NodeRef, Footprint>,
     /// Of a queued node's current lights (not baked yet).
-    entering: HashMap<NodeRef, Arc<(Vec<f32>, f64)>>,
+    entering: HashMap<NodeRef, Footprint>,
     /// Of what a node baked, where its epoch's geometry differs from the current one.
-    changed: HashMap<NodeRef, Arc<(Vec<f32>, f64)>>,
+    changed: HashMap<NodeRef, Footprint>,
     /// Changed geometry between an older epoch and the current one.
     geometry: HashMap<EpochId, Arc<ChangedGeometry>>,
 }
@@ -479,51 +482,55 @@ impl Engine {
             .collect()
     }
 
-    /// Footprint of what `node` baked (cached until it is re-baked).
-    fn baked_footprint(&self, node: NodeRef) -> Option<Arc<(Vec<f32>, f64)>> {
-        let b = self.baked.get(&node)?;
-        if let Some(f) = self.footprints.lock().unwrap().baked.get(&node) {
-            return Some(f.clone());
-        }
-        let fp = self.tiles.footprint(&b.lights, &self.epoch);
-        let f = Arc::new((fp.clone(), self.tiles.mass(&fp)));
-        self.footprints
-            .lock()
-            .unwrap()
-            .baked
-            .insert(node, f.clone());
-        Some(f)
-    }
-
-    /// Footprint of a queued node's current lights.
-    fn entering_footprint(&self, node: NodeRef) -> Arc<(Vec<f32>, f64)> {
-        if let Some(f) = self.footprints.lock().unwrap().entering.get(&node) {
+    /// A cached footprint with its error mass, computed (outside the lock) on first use.
+    fn cached_footprint(
+        &self,
+        node: NodeRef,
+        map: fn(&mut FootprintCache) -> &mut HashMap<NodeRef, Footprint>,
+        compute: impl FnOnce() -> Vec<f32>,
+    ) -> Footprint {
+        if let Some(f) = map(&mut self.footprints.lock().unwrap()).get(&node) {
             return f.clone();
         }
-        let fp = self
-            .tiles
-            .footprint(&self.current_lights(node), &self.epoch);
-        let f = Arc::new((fp.clone(), self.tiles.mass(&fp)));
-        self.footprints
-            .lock()
-            .unwrap()
-            .entering
-            .insert(node, f.clone());
+        let fp = compute();
+        let mass = self.tiles.mass(&fp);
+        let f = Arc::new((fp, mass));
+        map(&mut self.footprints.lock().unwrap()).insert(node, f.clone());
         f
     }
 
-    /// Footprint of what a stale node baked, where geometry changed since its epoch.
-    fn changed_footprint(&self, node: NodeRef) -> Option<Arc<(Vec<f32>, f64)>> {
+    /// Footprint of what `node` baked (cached until it is re-baked).
+    fn baked_footprint(&self, node: NodeRef) -> Option<Footprint> {
         let b = self.baked.get(&node)?;
-        if let Some(f) = self.footprints.lock().unwrap().changed.get(&node) {
-            return Some(f.clone());
-        }
-        let id = b.epoch.state.epoch;
-        let geometry = {
-            let cached = self.footprints.lock().unwrap().geometry.get(&id).cloned();
-            match cached {
-                Some(g) => g,
-                None => {
+        Some(self.cached_footprint(
+            node,
+            |c| &mut c.baked,
+            || self.tiles.footprint(&b.lights, &self.epoch),
+        ))
+    }
+
+    /// Footprint of a queued node's current lights.
+    fn entering_footprint(&self, node: NodeRef) -> Footprint {
+        self.cached_footprint(
+            node,
+            |c| &mut c.entering,
+            || {
+                self.tiles
+                    .footprint(&self.current_lights(node), &self.epoch)
+            },
+        )
+    }
+
+    /// Footprint of what a stale node baked, where geometry changed since its epoch.
+    fn changed_footprint(&self, node: NodeRef) -> Option<Footprint> {
+        let b = self.baked.get(&node)?;
+        Some(self.cached_footprint(
+            node,
+            |c| &mut c.changed,
+            || {
+                let id = b.epoch.state.epoch;
+                let cached = self.footprints.lock().unwrap().geometry.get(&id).cloned();
+                let geometry = cached.unwrap_or_else(|| {
                     let g = Arc::new(ChangedGeometry::between(&b.epoch, &self.epoch));
                     self.footprints
                         .lock()
@@ -531,19 +538,11 @@ impl Engine {
                         .geometry
                         .insert(id, g.clone());
                     g
-                }
-            }
-        };
-        let fp = self
-            .tiles
-            .changed_footprint(&b.lights, &self.epoch, &geometry);
-        let f = Arc::new((fp.clone(), self.tiles.mass(&fp)));
-        self.footprints
-            .lock()
-            .unwrap()
-            .changed
-            .insert(node, f.clone());
-        Some(f)
+                });
+                self.tiles
+                    .changed_footprint(&b.lights, &self.epoch, &geometry)
+            },
+        ))
     }
 
     /// How much of a baked node's footprint its invalid flux makes wrong.
