@@ -139,6 +139,60 @@ enum Command {
         #[arg(long, default_value = "auto")]
         device: String,
     },
+    /// Run the bake server: the scene and its incremental GI state behind a websocket (edits
+    /// in, lightmap tile deltas and error estimates out), with the web viewer at `/`.
+    Serve {
+        /// A .glb/.gltf scene; omit with --demo.
+        scene: Option<PathBuf>,
+        /// Serve a built-in demo scene instead (cornell, furnace, warehouse).
+        #[arg(long)]
+        demo: Option<String>,
+        #[arg(long)]
+        size: Option<f32>,
+        /// Address to listen on (loopback by default; anything else exposes the server).
+        #[arg(long, default_value = "127.0.0.1:7878")]
+        listen: std::net::SocketAddr,
+        /// Journal directory: every accepted edit is appended and fsynced before its ack; a
+        /// server restarted on it restores the scene.
+        #[arg(long)]
+        journal: Option<PathBuf>,
+        /// Directory that asset names (IES/LDT profiles) resolve in; nothing outside it is read.
+        #[arg(long)]
+        assets: Option<PathBuf>,
+        /// File holding the editors' bearer token; without it one is generated and printed.
+        #[arg(long)]
+        token_file: Option<PathBuf>,
+        /// Particle paths.
+        #[arg(long, default_value_t = 50_000)]
+        paths: u32,
+        /// Selected cluster nodes.
+        #[arg(long, default_value_t = 512)]
+        budget: usize,
+        /// Shadow rays per texel and area light.
+        #[arg(long, default_value_t = 1)]
+        shadow_samples: u32,
+        /// Lightmap texels per metre.
+        #[arg(long, default_value_t = 8.0)]
+        texel_density: f32,
+        /// Backend: auto, cpu or gpu.
+        #[arg(long, default_value = "auto")]
+        device: String,
+        /// Largest websocket message (bytes).
+        #[arg(long, default_value_t = kiln::server::protocol::Limits::default().max_message_bytes)]
+        max_message_bytes: usize,
+        /// Messages per second per connection (bursts of twice that).
+        #[arg(long, default_value_t = kiln::server::protocol::Limits::default().messages_per_second)]
+        rate: u32,
+        /// Largest mesh an edit may add (triangles).
+        #[arg(long, default_value_t = kiln::server::protocol::Limits::default().max_mesh_triangles)]
+        max_mesh_triangles: usize,
+        /// Paths validated per engine step.
+        #[arg(long, default_value_t = 1 << 14)]
+        step_paths: u32,
+        /// Node updates per engine step.
+        #[arg(long, default_value_t = 16)]
+        step_updates: u32,
+    },
     /// Scene utilities.
     Scene {
         #[command(subcommand)]
@@ -182,18 +236,12 @@ fn replay(
         (None, Some(d)) => demo::build(d, size).map_err(anyhow::Error::msg)?,
         _ => bail!("give either --scene FILE or --demo NAME"),
     };
-    let text =
-        std::fs::read_to_string(log).with_context(|| format!("reading {}", log.display()))?;
-    let mut edits = Vec::new();
-    for (i, line) in text.lines().enumerate() {
-        let line = line.trim();
-        if line.is_empty() || line.starts_with('#') {
-            continue;
-        }
-        let edit: kiln::scene::Edit = serde_json::from_str(line)
-            .map_err(|e| anyhow::anyhow!("{}:{}: {e}", log.display(), i + 1))?;
-        edits.push((i + 1, edit));
+    let parsed = kiln::journal::read_edits_file(log).map_err(anyhow::Error::msg)?;
+    if let Some(line) = parsed.torn_tail {
+        eprintln!("{}:{line}: incomplete last line skipped", log.display());
     }
+    let edits: Vec<(usize, kiln::scene::Edit)> =
+        parsed.edits.into_iter().map(|e| (e.line, e.edit)).collect();
     let mut settings = kiln::bake::BakeSettings::default();
     settings.paths.paths = paths.max(1);
     settings.clusters.budget = budget.max(1);
@@ -286,6 +334,103 @@ fn replay(
         eprintln!("wrote {}", r.display());
     }
     Ok(())
+}
+
+/// `kiln serve`.
+#[allow(clippy::too_many_arguments)]
+fn serve(
+    scene: Option<&Path>,
+    demo_name: Option<&str>,
+    size: Option<f32>,
+    listen: std::net::SocketAddr,
+    journal: Option<PathBuf>,
+    assets: Option<PathBuf>,
+    token_file: Option<&Path>,
+    (paths, budget, shadow_samples, texel_density): (u32, usize, u32, f32),
+    device: &str,
+    limits: kiln::server::protocol::Limits,
+    (step_paths, step_updates): (u32, u32),
+) -> Result<()> {
+    use kiln::server::{ServeOptions, worker::Pacing};
+    let (scene, name, hash) = match (scene, demo_name) {
+        (Some(f), None) => {
+            let bytes = std::fs::read(f).with_context(|| format!("reading {}", f.display()))?;
+            let imported = gltf_import::load_slice(&bytes, f.parent())
+                .with_context(|| format!("loading {}", f.display()))?;
+            for w in &imported.warnings {
+                eprintln!("warning: {w}");
+            }
+            let file = f.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
+            (imported.scene, format!("file:{file}"), kiln::journal::fnv1a_hex(&bytes))
+        }
+        (None, Some(d)) => {
+            let name = match size {
+                Some(s) => format!("demo:{d}:{s}"),
+                None => format!("demo:{d}"),
+            };
+            (demo::build(d, size).map_err(anyhow::Error::msg)?, name, String::new())
+        }
+        _ => bail!("give either a SCENE file or --demo NAME"),
+    };
+    if !(1..=4096).contains(&shadow_samples) {
+        bail!("--shadow-samples: {shadow_samples} is outside 1..4096");
+    }
+    if !(texel_density.is_finite() && texel_density > 0.0) {
+        bail!("--texel-density: {texel_density} must be a positive number");
+    }
+    if !(1..=1 << 20).contains(&step_paths) || !(1..=4096).contains(&step_updates) {
+        bail!("--step-paths must be 1..=1048576 and --step-updates 1..=4096");
+    }
+    let mut settings = kiln::bake::BakeSettings::default();
+    settings.paths.paths = paths.max(1);
+    settings.clusters.budget = budget.max(1);
+    settings.accumulate.shadow_samples = shadow_samples;
+    settings.atlas.texels_per_metre = texel_density;
+    let (backend, why) = kiln::accumulate::Backend::choose(device).map_err(anyhow::Error::msg)?;
+    eprintln!("device: {why}");
+    let mut options = ServeOptions::new(scene, &name, settings);
+    options.scene_hash = hash;
+    options.backend = backend;
+    options.listen = listen;
+    options.journal = journal;
+    options.assets = assets;
+    options.limits = limits;
+    options.pacing = Pacing {
+        paused: false,
+        step_paths,
+        step_updates,
+    };
+    if let Some(f) = token_file {
+        let t = std::fs::read_to_string(f).with_context(|| format!("reading {}", f.display()))?;
+        options.token = Some(t.trim().to_string());
+    }
+    let from_file = options.token.is_some();
+    let runtime = tokio::runtime::Runtime::new()?;
+    runtime.block_on(async move {
+        eprintln!("baking {name} (the server listens once the engine is built)...");
+        let running = kiln::server::start(options).await.map_err(anyhow::Error::msg)?;
+        if running.restored_edits > 0 {
+            eprintln!("restored {} edits from the journal", running.restored_edits);
+        }
+        if !from_file {
+            eprintln!("editor token: {}", running.token);
+        }
+        // Tests and scripts read this line for the port.
+        println!("listening on http://{}", running.addr);
+        eprintln!("viewer: http://{}/  websocket: ws://{}/ws", running.addr, running.addr);
+        use std::io::Write;
+        let _ = std::io::stdout().flush();
+        // Interrupt or terminate (as docker stop sends) stop it; acked edits are already
+        // on disk, so even a kill loses nothing acknowledged.
+        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
+        tokio::select! {
+            _ = tokio::signal::ctrl_c() => {}
+            _ = term.recv() => {}
+        }
+        eprintln!("stopping");
+        running.stop().await;
+        Ok::<_, anyhow::Error>(())
+    })
 }
 
 fn main() {
@@ -520,6 +665,45 @@ fn run(cli: Cli) -> Result<()> {
                 }
                 _ => bail!("give either a FILE or --demo NAME"),
             }
+        }
+        Command::Serve {
+            scene,
+            demo,
+            size,
+            listen,
+            journal,
+            assets,
+            token_file,
+            paths,
+            budget,
+            shadow_samples,
+            texel_density,
+            device,
+            max_message_bytes,
+            rate,
+            max_mesh_triangles,
+            step_paths,
+            step_updates,
+        } => {
+            let limits = kiln::server::protocol::Limits {
+                max_message_bytes,
+                messages_per_second: rate.max(1),
+                max_mesh_triangles,
+                ..Default::default()
+            };
+            serve(
+                scene.as_deref(),
+                demo.as_deref(),
+                size,
+                listen,
+                journal,
+                assets,
+                token_file.as_deref(),
+                (paths, budget, shadow_samples, texel_density),
+                &device,
+                limits,
+                (step_paths, step_updates),
+            )
         }
         Command::Scene {
             command: SceneCommand::Export { demo: d, size, out },

@@ -312,6 +312,11 @@ impl Engine {
         &self.epoch
     }
 
+    /// Tiles the lightmap changed since the last call (for publishing deltas).
+    pub fn take_dirty_tiles(&mut self) -> Vec<crate::lightmap::TileRef> {
+        self.lightmap.take_dirty()
+    }
+
     pub fn lightmap(&self) -> &Lightmap {
         &self.lightmap
     }

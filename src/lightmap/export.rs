@@ -44,19 +44,35 @@ pub fn write_exr(lightmap: &Lightmap, atlas: &Atlas, out: &Path) -> Result<Vec<P
     let mut files = Vec::new();
     for page in 0..atlas.pages.len() {
         let view = page_view(lightmap, atlas, page);
-        let (w, h) = (
-            atlas.pages[page].width as usize,
-            atlas.pages[page].height as usize,
-        );
+        let (w, h) = (atlas.pages[page].width, atlas.pages[page].height);
         let path = page_path(out, page);
-        exr::prelude::write_rgb_file(&path, w, h, |x, y| {
-            let v = view[y * w + x];
-            (v[0], v[1], v[2])
-        })
-        .map_err(|e| format!("{}: {e}", path.display()))?;
+        let bytes = exr_bytes(w, h, &view)?;
+        std::fs::write(&path, bytes).map_err(|e| format!("{}: {e}", path.display()))?;
         files.push(path);
     }
     Ok(files)
+}
+
+/// One page's values (row-major, lux) as the bytes of a float RGB EXR.
+pub fn exr_bytes(width: u32, height: u32, values: &[[f32; 3]]) -> Result<Vec<u8>, String> {
+    use exr::prelude::*;
+    if values.len() != (width * height) as usize {
+        return Err(format!(
+            "{} values for a {width}×{height} page",
+            values.len()
+        ));
+    }
+    let w = width as usize;
+    let channels = SpecificChannels::rgb(|Vec2(x, y): Vec2<usize>| {
+        let v = values[y * w + x];
+        (v[0], v[1], v[2])
+    });
+    let mut bytes = std::io::Cursor::new(Vec::new());
+    Image::from_channels((w, height as usize), channels)
+        .write()
+        .to_buffered(&mut bytes)
+        .map_err(|e| e.to_string())?;
+    Ok(bytes.into_inner())
 }
 
 /// Reads an RGB EXR back (width, height, row-major values).

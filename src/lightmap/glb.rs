@@ -16,9 +16,8 @@ use crate::scene::{MaterialId, ObjectId, SceneState};
 use serde_json::{json, Value};
 use std::collections::BTreeMap;
 
-/// Encodes one page as an sRGB PNG of E / E_max; returns the bytes and E_max (lx).
-fn page_png(lightmap: &Lightmap, atlas: &Atlas, page: usize) -> Result<(Vec<u8>, f32), String> {
-    let view = page_view(lightmap, atlas, page);
+/// Encodes one page's view as an sRGB PNG of E / E_max; returns the bytes and E_max (lx).
+fn page_png(view: &[[f32; 3]], atlas: &Atlas, page: usize) -> Result<(Vec<u8>, f32), String> {
     let (w, h) = (atlas.pages[page].width, atlas.pages[page].height);
     let max = view
         .iter()
@@ -45,12 +44,32 @@ pub fn to_glb_with_lightmap(
     atlas: &Atlas,
     lightmap: &Lightmap,
 ) -> Result<Vec<u8>, String> {
+    let views: Vec<_> = (0..atlas.pages.len())
+        .map(|p| page_view(lightmap, atlas, p))
+        .collect();
+    to_glb_with_views(state, atlas, &views)
+}
+
+/// Writes the scene as GLB with the given dilated page views (one per atlas page, lux) as
+/// its lightmap.
+pub fn to_glb_with_views(
+    state: &SceneState,
+    atlas: &Atlas,
+    views: &[Vec<[f32; 3]>],
+) -> Result<Vec<u8>, String> {
+    if views.len() != atlas.pages.len() {
+        return Err(format!(
+            "{} page views for {} atlas pages",
+            views.len(),
+            atlas.pages.len()
+        ));
+    }
     let mut bin = Bin::new();
     let mut images = Vec::new();
     let mut textures = Vec::new();
     let mut intensities = Vec::new();
     for page in 0..atlas.pages.len() {
-        let (png, max) = page_png(lightmap, atlas, page)?;
+        let (png, max) = page_png(&views[page], atlas, page)?;
         let view = bin.push(&png, None);
         images.push(json!({"bufferView": view, "mimeType": "image/png", "name": format!("lightmap_page{page}")}));
         textures.push(json!({"source": page, "sampler": 0}));

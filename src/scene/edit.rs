@@ -143,12 +143,23 @@ pub struct MaterialChange {
 pub struct EditError {
     pub field: String,
     pub message: String,
+    /// Whether the edit names an id the scene does not have (as opposed to a bad value):
+    /// clients tell the two apart (the server's `unknown_id` and `invalid_edit` codes).
+    pub unknown_id: bool,
 }
 
 fn bad(field: impl Into<String>, message: impl Into<String>) -> EditError {
     EditError {
         field: field.into(),
         message: message.into(),
+        unknown_id: false,
+    }
+}
+
+fn unknown(field: impl Into<String>, message: impl Into<String>) -> EditError {
+    EditError {
+        unknown_id: true,
+        ..bad(field, message)
     }
 }
 
@@ -327,14 +338,14 @@ fn object<'a>(
     state
         .objects
         .get(&id)
-        .ok_or_else(|| bad(field, format!("no object with id {id}")))
+        .ok_or_else(|| unknown(field, format!("no object with id {id}")))
 }
 
 fn material_exists(state: &SceneState, field: &str, id: MaterialId) -> Result<(), EditError> {
     if state.materials.contains_key(&id) {
         Ok(())
     } else {
-        Err(bad(field, format!("no material with id {id}")))
+        Err(unknown(field, format!("no material with id {id}")))
     }
 }
 
@@ -430,7 +441,7 @@ impl Edit {
                 let m = state
                     .meshes
                     .get(mesh)
-                    .ok_or_else(|| bad("mesh", format!("no mesh with id {mesh}")))?;
+                    .ok_or_else(|| unknown("mesh", format!("no mesh with id {mesh}")))?;
                 check_transform("transform", transform)?;
                 if materials.len() != m.slot_count as usize {
                     return Err(bad(
@@ -474,14 +485,14 @@ impl Edit {
                 if state.lights.contains_key(light) {
                     Ok(())
                 } else {
-                    Err(bad("light", format!("no light with id {light}")))
+                    Err(unknown("light", format!("no light with id {light}")))
                 }
             }
             Edit::ModifyLight { light, change } => {
                 let current = state
                     .lights
                     .get(light)
-                    .ok_or_else(|| bad("light", format!("no light with id {light}")))?;
+                    .ok_or_else(|| unknown("light", format!("no light with id {light}")))?;
                 let changed = modified_light(current, change);
                 check_light("change", &changed)
             }

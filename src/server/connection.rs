@@ -1,0 +1,581 @@
+//! One websocket connection: the handshake and role, rate limit, requests forwarded to the
+//! engine thread, and the subscription pump.
+//!
+//! A subscriber is sent the tiles whose publication number is above the last state it got,
+//! read from the published state at the moment of sending: a slow subscriber skips the
+//! states in between (coalescing, latest version of each tile) and holds at most one copy of
+//! its tiles, so it never slows the engine or anyone else.
+
+use super::frame::{self, FrameHeader, FLAG_SNAPSHOT};
+use super::protocol::{
+    decode_client, ClientMessage, Encoding, ErrorCode, EstimateMsg, MsgId, PageInfo,
+    ProtocolError, Region, Role, ServerMessage, SubscribeMsg, TileEstimate, PROTOCOL_VERSIONS,
+};
+use super::worker::Command;
+use super::App;
+use crate::lightmap::TILE_SIZE;
+use axum::extract::ws::{CloseFrame, Message, WebSocket};
+use futures_util::{SinkExt, StreamExt};
+use std::sync::atomic::Ordering::Relaxed;
+use std::sync::Arc;
+use std::time::Instant;
+use tokio::sync::{mpsc, oneshot};
+
+/// A subscription's choice of tiles and encoding, and the last state it was sent.
+struct Subscription {
+    pages: Vec<u32>,
+    region: Option<Region>,
+    encoding: Encoding,
+    tile_estimates: bool,
+    /// The publication the subscriber's tiles are at; `None` before the snapshot.
+    at: Option<u64>,
+}
+
+impl Subscription {
+    fn wants(&self, page: u32, rect: (u32, u32, u32, u32)) -> bool {
+        if !self.pages.contains(&page) {
+            return false;
+        }
+        match self.region {
+            None => true,
+            Some(r) => {
+                let (x, y, w, h) = rect;
+                x < r.x.saturating_add(r.width)
+                    && r.x < x + w
+                    && y < r.y.saturating_add(r.height)
+                    && r.y < y + h
+            }
+        }
+    }
+}
+
+/// What the reader half hands the session.
+enum Inbound {
+    Text(Vec<u8>),
+    /// A text message over the rate limit: answered with `rate_limited`, not processed.
+    Limited(Vec<u8>),
+    Binary,
+    /// The transport failed (e.g. a message over the size limit); the reason for the close.
+    Broken(String),
+}
+
+/// Token bucket: `rate` messages a second, bursts of twice that.
+struct RateLimit {
+    rate: f64,
+    tokens: f64,
+    last: Instant,
+}
+
+impl RateLimit {
+    fn new(rate: u32) -> RateLimit {
+        RateLimit {
+            rate: rate as f64,
+            tokens: 2.0 * rate as f64,
+            last: Instant::now(),
+        }
+    }
+
+    fn take(&mut self) -> bool {
+        let now = Instant::now();
+        self.tokens = (self.tokens + now.duration_since(self.last).as_secs_f64() * self.rate)
+            .min(2.0 * self.rate);
+        self.last = now;
+        if self.tokens >= 1.0 {
+            self.tokens -= 1.0;
+            true
+        } else {
+            false
+        }
+    }
+}
+
+/// Compares tokens in time independent of where they differ.
+fn same_token(a: &str, b: &str) -> bool {
+    let (a, b) = (a.as_bytes(), b.as_bytes());
+    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+type Sink = futures_util::stream::SplitSink<WebSocket, Message>;
+
+struct Session {
+    app: Arc<App>,
+    sink: Sink,
+    role: Option<Role>,
+    subscription: Option<Subscription>,
+}
+
+/// Serves one websocket until the client goes or the transport fails.
+pub async fn serve(socket: WebSocket, app: Arc<App>) {
+    app.shared.metrics.connections.fetch_add(1, Relaxed);
+    let (sink, mut stream) = socket.split();
+    let (tx, mut inbox) = mpsc::channel::<Inbound>(64);
+    let rate = app.limits.messages_per_second;
+    let reader = tokio::spawn(async move {
+        let mut limit = RateLimit::new(rate);
+        while let Some(m) = stream.next().await {
+            let inbound = match m {
+                Ok(Message::Text(t)) => {
+                    let bytes = t.as_str().as_bytes().to_vec();
+                    if limit.take() {
+                        Inbound::Text(bytes)
+                    } else {
+                        Inbound::Limited(bytes)
+                    }
+                }
+                Ok(Message::Binary(_)) => Inbound::Binary,
+                Ok(Message::Close(_)) => break,
+                Ok(_) => continue,
+                Err(e) => {
+                    let _ = tx.send(Inbound::Broken(e.to_string())).await;
+                    break;
+                }
+            };
+            if tx.send(inbound).await.is_err() {
+                break;
+            }
+        }
+    });
+    let mut seq_rx = app.shared.seq.subscribe();
+    let mut session = Session {
+        app: app.clone(),
+        sink,
+        role: None,
+        subscription: None,
+    };
+    loop {
+        let subscribed = session.subscription.is_some();
+        tokio::select! {
+            m = inbox.recv() => {
+                let Some(m) = m else { break };
+                if !session.inbound(m).await {
+                    break;
+                }
+            }
+            changed = seq_rx.changed(), if subscribed => {
+                if changed.is_err() {
+                    break;
+                }
+                seq_rx.borrow_and_update();
+                if session.pump(false).await.is_err() {
+                    break;
+                }
+            }
+        }
+    }
+    if session.subscription.is_some() {
+        app.shared.metrics.subscribers.fetch_sub(1, Relaxed);
+    }
+    reader.abort();
+}
+
+impl Session {
+    async fn send(&mut self, m: ServerMessage) -> Result<(), axum::Error> {
+        if matches!(m, ServerMessage::Error { .. }) {
+            self.app.shared.metrics.error_replies.fetch_add(1, Relaxed);
+        }
+        self.sink.send(Message::Text(m.to_json().into())).await
+    }
+
+    async fn reply_error(&mut self, id: Option<MsgId>, e: ProtocolError) -> bool {
+        self.send(ServerMessage::error(id, e)).await.is_ok()
+    }
+
+    /// Handles one inbound event; false ends the session.
+    async fn inbound(&mut self, m: Inbound) -> bool {
+        let metrics = &self.app.shared.metrics;
+        metrics.messages.fetch_add(1, Relaxed);
+        match m {
+            Inbound::Text(bytes) => match decode_client(&bytes) {
+                Ok(msg) => self.handle(msg).await,
+                Err((id, e)) => self.reply_error(id, e).await,
+            },
+            Inbound::Limited(bytes) => {
+                metrics.rate_limited.fetch_add(1, Relaxed);
+                let id = decode_client(&bytes).ok().and_then(|m| m.id().cloned());
+                let rate = self.app.limits.messages_per_second;
+                self.reply_error(
+                    id,
+                    ProtocolError::new(
+                        ErrorCode::RateLimited,
+                        format!("more than {rate} messages a second; this one was dropped"),
+                    ),
+                )
+                .await
+            }
+            Inbound::Binary => {
+                self.reply_error(
+                    None,
+                    ProtocolError::new(
+                        ErrorCode::BinaryNotAccepted,
+                        "clients send JSON text frames only",
+                    ),
+                )
+                .await
+            }
+            Inbound::Broken(why) => {
+                let too_big = why.contains("too long") || why.contains("too big");
+                let frame = CloseFrame {
+                    code: if too_big { 1009 } else { 1002 },
+                    reason: why.chars().take(120).collect::<String>().into(),
+                };
+                let _ = self.sink.send(Message::Close(Some(frame))).await;
+                false
+            }
+        }
+    }
+
+    async fn handle(&mut self, msg: ClientMessage) -> bool {
+        let id = msg.id().cloned();
+        if let ClientMessage::Hello(h) = &msg {
+            return self.hello(h).await;
+        }
+        let Some(role) = self.role else {
+            return self
+                .reply_error(
+                    id,
+                    ProtocolError::new(ErrorCode::HelloRequired, "send `hello` first"),
+                )
+                .await;
+        };
+        if msg.needs_editor() && role != Role::Editor {
+            return self
+                .reply_error(
+                    id,
+                    ProtocolError::new(
+                        ErrorCode::Forbidden,
+                        "viewers are read-only; say hello as an editor with the token",
+                    ),
+                )
+                .await;
+        }
+        match msg {
+            ClientMessage::Hello(_) => unreachable!("handled above"),
+            ClientMessage::Edit(m) => self.edits(id, vec![m.edit], "edit").await,
+            ClientMessage::Edits(m) => self.edits(id, m.edits, "edits").await,
+            ClientMessage::SetProfile(m) => {
+                let state = self.app.shared.published.read().unwrap().scene.clone();
+                let dir = self.app.assets.clone();
+                let name = m.asset.clone();
+                let light = m.light;
+                let edit = tokio::task::spawn_blocking(move || {
+                    super::assets::profile_edit(dir.as_deref(), &name, light, &state)
+                })
+                .await;
+                match edit {
+                    Ok(Ok(edit)) => self.edits(id, vec![edit], "edit").await,
+                    Ok(Err(e)) => self.reply_error(id, e).await,
+                    Err(e) => {
+                        self.reply_error(id, ProtocolError::new(ErrorCode::Internal, e.to_string()))
+                            .await
+                    }
+                }
+            }
+            ClientMessage::Settings(s) => {
+                let (reply, rx) = oneshot::channel();
+                self.app.command(Command::Pacing {
+                    paused: s.paused,
+                    step_paths: s.step_paths,
+                    step_updates: s.step_updates,
+                    reply,
+                });
+                match rx.await {
+                    Ok(p) => self
+                        .send(ServerMessage::Settings {
+                            id,
+                            paused: p.paused,
+                            step_paths: p.step_paths,
+                            step_updates: p.step_updates,
+                        })
+                        .await
+                        .is_ok(),
+                    Err(_) => false,
+                }
+            }
+            ClientMessage::Subscribe(s) => self.subscribe(id, s).await,
+            ClientMessage::Unsubscribe(_) => {
+                if self.subscription.take().is_some() {
+                    self.app.shared.metrics.subscribers.fetch_sub(1, Relaxed);
+                    self.send(ServerMessage::Unsubscribed { id }).await.is_ok()
+                } else {
+                    self.reply_error(
+                        id,
+                        ProtocolError::new(ErrorCode::NotSubscribed, "no subscription"),
+                    )
+                    .await
+                }
+            }
+            ClientMessage::Resync(_) => {
+                if self.subscription.is_some() {
+                    self.pump(true).await.is_ok()
+                } else {
+                    self.reply_error(
+                        id,
+                        ProtocolError::new(ErrorCode::NotSubscribed, "subscribe first"),
+                    )
+                    .await
+                }
+            }
+            ClientMessage::Probe(p) => {
+                let max = self.app.limits.max_probe_points;
+                if p.points.len() > max {
+                    return self
+                        .reply_error(
+                            id,
+                            ProtocolError::field(
+                                ErrorCode::LimitExceeded,
+                                "points",
+                                format!("{} points; at most {max} per probe", p.points.len()),
+                            ),
+                        )
+                        .await;
+                }
+                match self.app.probe(&p.points, p.source).await {
+                    Some(a) => self
+                        .send(ServerMessage::ProbeResult {
+                            id,
+                            seq: a.seq,
+                            epoch: a.epoch,
+                            lux: a.lux,
+                        })
+                        .await
+                        .is_ok(),
+                    None => false,
+                }
+            }
+            ClientMessage::Ping(_) => {
+                let (seq, epoch) = {
+                    let p = self.app.shared.published.read().unwrap();
+                    (p.seq, p.epoch)
+                };
+                self.send(ServerMessage::Pong { id, seq, epoch }).await.is_ok()
+            }
+        }
+    }
+
+    async fn hello(&mut self, h: &super::protocol::Hello) -> bool {
+        let id = h.id.clone();
+        let Some(version) = h
+            .protocol
+            .iter()
+            .copied()
+            .filter(|v| PROTOCOL_VERSIONS.contains(v))
+            .max()
+        else {
+            return self
+                .reply_error(
+                    id,
+                    ProtocolError::field(
+                        ErrorCode::UnsupportedProtocol,
+                        "protocol",
+                        format!("this server speaks protocol {PROTOCOL_VERSIONS:?}"),
+                    ),
+                )
+                .await;
+        };
+        if h.role == Role::Editor {
+            let ok = h
+                .token
+                .as_deref()
+                .is_some_and(|t| same_token(t, &self.app.token));
+            if !ok {
+                return self
+                    .reply_error(
+                        id,
+                        ProtocolError::field(
+                            ErrorCode::Unauthorized,
+                            "token",
+                            "the editor role needs the server's bearer token",
+                        ),
+                    )
+                    .await;
+            }
+        }
+        self.role = Some(h.role);
+        let welcome = {
+            let p = self.app.shared.published.read().unwrap();
+            ServerMessage::Welcome {
+                id,
+                protocol: version,
+                role: h.role,
+                server: format!("kiln {}", env!("CARGO_PKG_VERSION")),
+                epoch: p.epoch,
+                seq: p.seq,
+                tile_size: TILE_SIZE,
+                pages: p
+                    .pages
+                    .iter()
+                    .map(|pg| PageInfo {
+                        width: pg.width,
+                        height: pg.height,
+                        tiles_x: pg.tiles_x,
+                        tiles_y: pg.tiles_y,
+                    })
+                    .collect(),
+                limits: self.app.limits,
+            }
+        };
+        self.send(welcome).await.is_ok()
+    }
+
+    async fn edits(
+        &mut self,
+        id: Option<MsgId>,
+        edits: Vec<crate::scene::Edit>,
+        field: &'static str,
+    ) -> bool {
+        let (reply, rx) = oneshot::channel();
+        self.app.command(Command::Edits {
+            edits,
+            field,
+            reply,
+        });
+        match rx.await {
+            Ok(Ok(a)) => self
+                .send(ServerMessage::Ack {
+                    id,
+                    epoch: a.epoch,
+                    journal_length: a.journal_length,
+                    created: a.created,
+                })
+                .await
+                .is_ok(),
+            Ok(Err(e)) => self.reply_error(id, e).await,
+            Err(_) => false,
+        }
+    }
+
+    async fn subscribe(&mut self, id: Option<MsgId>, s: SubscribeMsg) -> bool {
+        let page_count = self.app.shared.published.read().unwrap().pages.len() as u32;
+        let pages = match s.pages {
+            None => (0..page_count).collect(),
+            Some(p) => {
+                if let Some(i) = p.iter().position(|&x| x >= page_count) {
+                    return self
+                        .reply_error(
+                            id,
+                            ProtocolError::field(
+                                ErrorCode::BadField,
+                                format!("pages[{i}]"),
+                                format!("no page {}; the lightmap has {page_count}", p[i]),
+                            ),
+                        )
+                        .await;
+                }
+                let mut p = p;
+                p.sort_unstable();
+                p.dedup();
+                p
+            }
+        };
+        if self.subscription.is_none() {
+            self.app.shared.metrics.subscribers.fetch_add(1, Relaxed);
+        }
+        self.subscription = Some(Subscription {
+            pages: pages.clone(),
+            region: s.region,
+            encoding: s.encoding,
+            tile_estimates: s.tile_estimates,
+            at: None,
+        });
+        if self
+            .send(ServerMessage::Subscribed {
+                id,
+                pages,
+                encoding: s.encoding,
+            })
+            .await
+            .is_err()
+        {
+            return false;
+        }
+        self.pump(true).await.is_ok()
+    }
+
+    /// Sends the subscription's tiles changed since its last state (all of them for a
+    /// snapshot), then the message that closes the state.
+    async fn pump(&mut self, snapshot: bool) -> Result<(), axum::Error> {
+        let Some(sub) = &mut self.subscription else {
+            return Ok(());
+        };
+        if snapshot {
+            sub.at = None;
+        }
+        let since = sub.at;
+        let (seq, epoch, estimate, tiles, errors) = {
+            let p = self.app.shared.published.read().unwrap();
+            if since == Some(p.seq) {
+                return Ok(());
+            }
+            let mut tiles = Vec::new();
+            let mut errors = Vec::new();
+            for &page in &sub.pages {
+                let pg = &p.pages[page as usize];
+                for ty in 0..pg.tiles_y {
+                    for tx in 0..pg.tiles_x {
+                        let rect = pg.tile_rect(tx, ty);
+                        if !sub.wants(page, rect) {
+                            continue;
+                        }
+                        let i = (ty * pg.tiles_x + tx) as usize;
+                        if sub.tile_estimates && pg.tile_error[i] > 0.0 {
+                            errors.push(TileEstimate {
+                                page,
+                                x: tx,
+                                y: ty,
+                                lux: pg.tile_error[i],
+                            });
+                        }
+                        if since.is_none_or(|s| pg.tile_seq[i] > s) {
+                            tiles.push((page, tx, ty, rect, pg.tiles[i].clone()));
+                        }
+                    }
+                }
+            }
+            (p.seq, p.epoch, EstimateMsg::from(&p.estimate), tiles, errors)
+        };
+        let encoding = sub.encoding;
+        let want_errors = sub.tile_estimates;
+        sub.at = Some(seq);
+        let frames = tiles.len() as u64;
+        let metrics = &self.app.shared.metrics;
+        for (page, tx, ty, (_, _, w, h), texels) in tiles {
+            let header = FrameHeader {
+                encoding,
+                flags: if since.is_none() { FLAG_SNAPSHOT } else { 0 },
+                page,
+                tile_x: tx as u16,
+                tile_y: ty as u16,
+                tile_size: TILE_SIZE as u16,
+                width: w as u16,
+                height: h as u16,
+                seq,
+                scale: 1.0,
+            };
+            let bytes = frame::encode(&header, &texels);
+            metrics.frames_sent.fetch_add(1, Relaxed);
+            metrics
+                .frame_bytes_sent
+                .fetch_add(bytes.len() as u64, Relaxed);
+            self.sink.feed(Message::Binary(bytes.into())).await?;
+        }
+        let tile_estimates = want_errors.then_some(errors);
+        let closing = match since {
+            None => ServerMessage::Snapshot {
+                seq,
+                frames,
+                epoch,
+                estimate,
+                tile_estimates,
+            },
+            Some(base) => ServerMessage::Update {
+                seq,
+                base,
+                frames,
+                epoch,
+                estimate,
+                tile_estimates,
+            },
+        };
+        self.send(closing).await
+    }
+}

@@ -1,0 +1,207 @@
+//! The HTTP side: the websocket upgrade, health, metrics, lightmap and scene downloads, probes
+//! and the web viewer. Every handler reads the published state; none waits on the engine but
+//! `POST /probe`, which asks the engine thread like a websocket probe does.
+
+use super::protocol::{ProbePoint, ProbeSource};
+use super::App;
+use axum::body::Bytes;
+use axum::extract::ws::WebSocketUpgrade;
+use axum::extract::{Path, State};
+use axum::http::{header, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::Router;
+use serde::Deserialize;
+use serde_json::json;
+use std::sync::atomic::Ordering::Relaxed;
+use std::sync::Arc;
+
+const VIEWER_HTML: &str = include_str!("../../clients/viewer/index.html");
+const VIEWER_JS: &str = include_str!("../../clients/viewer/viewer.js");
+
+pub fn router(app: Arc<App>) -> Router {
+    Router::new()
+        .route("/", get(viewer))
+        .route("/viewer.js", get(viewer_js))
+        .route("/ws", get(websocket))
+        .route("/healthz", get(healthz))
+        .route("/metrics", get(metrics))
+        .route("/lightmap/{file}", get(lightmap_page))
+        .route("/scene.glb", get(scene_glb))
+        .route("/probe", post(probe))
+        .with_state(app)
+}
+
+async fn viewer() -> impl IntoResponse {
+    ([(header::CONTENT_TYPE, "text/html; charset=utf-8")], VIEWER_HTML)
+}
+
+async fn viewer_js() -> impl IntoResponse {
+    (
+        [(header::CONTENT_TYPE, "text/javascript; charset=utf-8")],
+        VIEWER_JS,
+    )
+}
+
+async fn websocket(ws: WebSocketUpgrade, State(app): State<Arc<App>>) -> Response {
+    let max = app.limits.max_message_bytes;
+    ws.max_message_size(max)
+        .max_frame_size(max)
+        .on_upgrade(move |socket| super::connection::serve(socket, app))
+}
+
+fn error(status: StatusCode, code: &str, message: String) -> Response {
+    (
+        status,
+        [(header::CONTENT_TYPE, "application/json")],
+        json!({"code": code, "message": message}).to_string(),
+    )
+        .into_response()
+}
+
+async fn healthz(State(app): State<Arc<App>>) -> Response {
+    let p = app.shared.published.read().unwrap();
+    let body = json!({
+        "status": "ok",
+        "seq": p.seq,
+        "epoch": p.epoch,
+        "converged": p.estimate.converged,
+        "journal_length": p.journal_length,
+        "pages": p.pages.len(),
+        "subscribers": app.shared.metrics.subscribers.load(Relaxed),
+    });
+    ([(header::CONTENT_TYPE, "application/json")], body.to_string()).into_response()
+}
+
+async fn metrics(State(app): State<Arc<App>>) -> impl IntoResponse {
+    (
+        [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
+        app.shared.metrics.render(),
+    )
+}
+
+/// `GET /lightmap/{page}.exr`: one page as float RGB EXR (lux), the published state; the
+/// `X-Kiln-Seq` header says which.
+async fn lightmap_page(State(app): State<Arc<App>>, Path(file): Path<String>) -> Response {
+    let Some(page) = file
+        .strip_suffix(".exr")
+        .and_then(|p| p.parse::<usize>().ok())
+    else {
+        return error(
+            StatusCode::NOT_FOUND,
+            "not_found",
+            format!("`{file}`: pages are /lightmap/N.exr"),
+        );
+    };
+    let (seq, width, height, values) = {
+        let p = app.shared.published.read().unwrap();
+        let Some(pg) = p.pages.get(page) else {
+            return error(
+                StatusCode::NOT_FOUND,
+                "not_found",
+                format!("no page {page}; the lightmap has {}", p.pages.len()),
+            );
+        };
+        (p.seq, pg.width, pg.height, pg.assemble())
+    };
+    let bytes = tokio::task::spawn_blocking(move || {
+        crate::lightmap::export::exr_bytes(width, height, &values)
+    })
+    .await;
+    match bytes {
+        Ok(Ok(b)) => (
+            [
+                (header::CONTENT_TYPE, "image/x-exr".to_string()),
+                (header::HeaderName::from_static("x-kiln-seq"), seq.to_string()),
+            ],
+            b,
+        )
+            .into_response(),
+        Ok(Err(e)) => error(StatusCode::INTERNAL_SERVER_ERROR, "internal", e),
+        Err(e) => error(StatusCode::INTERNAL_SERVER_ERROR, "internal", e.to_string()),
+    }
+}
+
+/// `GET /scene.glb`: the current scene with the published lightmap (`MOZ_lightmap`).
+async fn scene_glb(State(app): State<Arc<App>>) -> Response {
+    let (seq, state, atlas, views) = {
+        let p = app.shared.published.read().unwrap();
+        let views: Vec<_> = p.pages.iter().map(|pg| pg.assemble()).collect();
+        (p.seq, p.scene.clone(), p.atlas.clone(), views)
+    };
+    let bytes = tokio::task::spawn_blocking(move || {
+        crate::lightmap::glb::to_glb_with_views(&state, &atlas, &views)
+    })
+    .await;
+    match bytes {
+        Ok(Ok(b)) => (
+            [
+                (header::CONTENT_TYPE, "model/gltf-binary".to_string()),
+                (header::HeaderName::from_static("x-kiln-seq"), seq.to_string()),
+            ],
+            b,
+        )
+            .into_response(),
+        Ok(Err(e)) => error(StatusCode::INTERNAL_SERVER_ERROR, "internal", e),
+        Err(e) => error(StatusCode::INTERNAL_SERVER_ERROR, "internal", e.to_string()),
+    }
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ProbeBody {
+    points: Vec<ProbePoint>,
+    #[serde(default)]
+    source: ProbeSource,
+}
+
+/// `POST /probe` with `{"points": [{"position": [..], "normal": [..]}], "source": "lights"}`.
+async fn probe(State(app): State<Arc<App>>, body: Bytes) -> Response {
+    let parsed: Result<ProbeBody, _> =
+        serde_path_to_error::deserialize(&mut serde_json::Deserializer::from_slice(&body));
+    let body = match parsed {
+        Ok(b) => b,
+        Err(e) => {
+            let path = e.path().to_string();
+            return error(
+                StatusCode::BAD_REQUEST,
+                "bad_field",
+                format!("{path}: {}", e.into_inner()),
+            );
+        }
+    };
+    if body.points.len() > app.limits.max_probe_points {
+        return error(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            "limit_exceeded",
+            format!(
+                "{} points; at most {} per probe",
+                body.points.len(),
+                app.limits.max_probe_points
+            ),
+        );
+    }
+    for (i, p) in body.points.iter().enumerate() {
+        if p.position.iter().chain(&p.normal).any(|x| !x.is_finite())
+            || glam::Vec3::from(p.normal).length_squared() < 1e-12
+        {
+            return error(
+                StatusCode::BAD_REQUEST,
+                "bad_field",
+                format!("points[{i}]: coordinates must be finite and the normal non-zero"),
+            );
+        }
+    }
+    match app.probe(&body.points, body.source).await {
+        Some(a) => (
+            [(header::CONTENT_TYPE, "application/json")],
+            json!({"seq": a.seq, "epoch": a.epoch, "lux": a.lux}).to_string(),
+        )
+            .into_response(),
+        None => error(
+            StatusCode::SERVICE_UNAVAILABLE,
+            "internal",
+            "the engine has stopped".into(),
+        ),
+    }
+}

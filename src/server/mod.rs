@@ -1,0 +1,271 @@
+//! `kiln serve`: the bake server. It holds the scene and the incremental GI state in an
+//! [`Engine`] on its own thread ([`worker`]), takes edits over a websocket, journals them
+//! before acknowledging ([`crate::journal`]), and streams lightmap tile deltas with error
+//! estimates to subscribers ([`connection`]). The protocol is specified in `proto/`.
+//!
+//! Threads: one engine thread (which runs its steps on rayon), and a tokio runtime for HTTP
+//! and websockets. They meet in two places only: a command channel into the engine thread
+//! and the published state ([`published`]) out of it.
+
+pub mod assets;
+pub mod connection;
+pub mod frame;
+pub mod http;
+pub mod metrics;
+pub mod protocol;
+pub mod published;
+pub mod worker;
+
+use crate::accumulate::Backend;
+use crate::bake::BakeSettings;
+use crate::engine::Engine;
+use crate::journal::{Journal, Origin};
+use crate::scene::Scene;
+use protocol::{Limits, ProbePoint, ProbeSource};
+use published::Published;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::atomic::Ordering::Relaxed;
+use std::sync::{mpsc, Arc, RwLock};
+use worker::{Command, Pacing, ProbeAnswer, Shared, Worker};
+
+/// Everything `kiln serve` is started with.
+pub struct ServeOptions {
+    pub scene: Scene,
+    /// How the scene was named (`demo:cornell`, `file:x.glb`), for the journal's origin.
+    pub scene_name: String,
+    pub scene_hash: String,
+    pub settings: BakeSettings,
+    pub backend: Backend,
+    pub listen: SocketAddr,
+    pub journal: Option<PathBuf>,
+    pub assets: Option<PathBuf>,
+    /// The editors' bearer token; generated when absent.
+    pub token: Option<String>,
+    pub limits: Limits,
+    pub pacing: Pacing,
+}
+
+impl ServeOptions {
+    /// Options for a scene with defaults: loopback on an OS-chosen port, no journal.
+    pub fn new(scene: Scene, scene_name: &str, settings: BakeSettings) -> ServeOptions {
+        ServeOptions {
+            scene,
+            scene_name: scene_name.into(),
+            scene_hash: String::new(),
+            settings,
+            backend: Backend::Cpu,
+            listen: SocketAddr::from(([127, 0, 0, 1], 0)),
+            journal: None,
+            assets: None,
+            token: None,
+            limits: Limits::default(),
+            pacing: Pacing {
+                paused: false,
+                step_paths: 1 << 14,
+                step_updates: 16,
+            },
+        }
+    }
+
+    /// The settings that decide the lightmap, as the journal's origin records them.
+    fn settings_text(&self) -> String {
+        let s = &self.settings;
+        format!(
+            "paths={} bounces={:?} budget={} k={} shadow_samples={} texels_per_metre={} page_size={}",
+            s.paths.paths,
+            s.paths.bounces,
+            s.clusters.budget,
+            s.clusters.similarity.max_lights,
+            s.accumulate.shadow_samples,
+            s.atlas.texels_per_metre,
+            s.atlas.page_size
+        )
+    }
+}
+
+/// State every connection and handler shares.
+pub struct App {
+    pub shared: Arc<Shared>,
+    commands: mpsc::Sender<Command>,
+    pub token: String,
+    pub limits: Limits,
+    pub assets: Option<PathBuf>,
+}
+
+impl App {
+    /// Queues a command for the engine thread (never blocks).
+    pub fn command(&self, c: Command) {
+        self.shared.metrics.command_queue.fetch_add(1, Relaxed);
+        if self.commands.send(c).is_err() {
+            self.shared.metrics.command_queue.fetch_sub(1, Relaxed);
+        }
+    }
+
+    /// Probes illuminance at points on the engine thread.
+    pub async fn probe(&self, points: &[ProbePoint], source: ProbeSource) -> Option<ProbeAnswer> {
+        let (reply, rx) = tokio::sync::oneshot::channel();
+        self.command(Command::Probe {
+            points: points
+                .iter()
+                .map(|p| (glam::Vec3::from(p.position), glam::Vec3::from(p.normal)))
+                .collect(),
+            source,
+            reply,
+        });
+        rx.await.ok()
+    }
+}
+
+/// A running server.
+pub struct Running {
+    pub addr: SocketAddr,
+    pub token: String,
+    /// Edits restored from the journal at start.
+    pub restored_edits: usize,
+    pub app: Arc<App>,
+    shutdown: tokio::sync::oneshot::Sender<()>,
+    http: tokio::task::JoinHandle<()>,
+    engine: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Running {
+    /// Stops accepting, ends the engine thread and waits for both.
+    pub async fn stop(mut self) {
+        let _ = self.shutdown.send(());
+        // Open websockets would hold a graceful shutdown forever: give them a moment.
+        let abort = self.http.abort_handle();
+        if tokio::time::timeout(std::time::Duration::from_secs(2), &mut self.http)
+            .await
+            .is_err()
+        {
+            abort.abort();
+        }
+        self.app.command(Command::Shutdown);
+        if let Some(t) = self.engine.take() {
+            let _ = tokio::task::spawn_blocking(move || t.join()).await;
+        }
+    }
+
+    /// Waits until the HTTP server ends (it ends only on [`Running::stop`] or an error).
+    pub async fn wait(self) {
+        let _ = self.http.await;
+    }
+}
+
+/// A random 128-bit token, as hex, from the OS.
+fn generate_token() -> Result<String, String> {
+    use std::io::Read;
+    let mut b = [0u8; 16];
+    std::fs::File::open("/dev/urandom")
+        .and_then(|mut f| f.read_exact(&mut b))
+        .map_err(|e| format!("no randomness for a token ({e}); give --token-file"))?;
+    Ok(b.iter().map(|x| format!("{x:02x}")).collect())
+}
+
+/// Builds the engine (restoring the journal), binds and serves. Returns once listening.
+pub async fn start(options: ServeOptions) -> Result<Running, String> {
+    let token = match &options.token {
+        Some(t) => {
+            if t.len() < 16 {
+                return Err("the token must be at least 16 characters".into());
+            }
+            t.clone()
+        }
+        None => generate_token()?,
+    };
+    let origin = Origin {
+        format: Origin::FORMAT.into(),
+        scene: options.scene_name.clone(),
+        scene_hash: options.scene_hash.clone(),
+        settings: options.settings_text(),
+    };
+    let ServeOptions {
+        scene,
+        settings,
+        backend,
+        listen,
+        journal: journal_dir,
+        assets,
+        limits,
+        pacing,
+        ..
+    } = options;
+    // Building the engine and replaying the journal is blocking work.
+    let (engine, journal, restored) = tokio::task::spawn_blocking(move || {
+        let mut engine = Engine::new(scene, settings, backend)?;
+        let mut journal = None;
+        let mut restored = 0;
+        if let Some(dir) = &journal_dir {
+            let (j, log) = Journal::open(dir, &origin)?;
+            if let Some(line) = log.torn_tail {
+                tracing::warn!(
+                    "journal line {line} was cut short by a crash (never acknowledged); dropped"
+                );
+            }
+            for e in &log.edits {
+                engine
+                    .apply(&e.edit)
+                    .map_err(|err| format!("journal line {}: {err}", e.line))?;
+            }
+            restored = log.edits.len();
+            journal = Some(j);
+        }
+        Ok::<_, String>((engine, journal, restored))
+    })
+    .await
+    .map_err(|e| e.to_string())??;
+    let atlas = Arc::new(engine.atlas().clone());
+    let mut published = Published::new(engine.lightmap(), atlas, engine.scene().current().clone());
+    published.journal_length = journal.as_ref().map_or(0, |j: &Journal| j.len());
+    let (seq_tx, _) = tokio::sync::watch::channel(0u64);
+    let shared = Arc::new(Shared {
+        published: RwLock::new(published),
+        seq: seq_tx,
+        metrics: metrics::Metrics::default(),
+    });
+    let (commands, rx) = mpsc::channel();
+    let worker = Worker {
+        engine,
+        journal,
+        shared: shared.clone(),
+        pacing,
+        limits,
+    };
+    let engine_thread = std::thread::Builder::new()
+        .name("kiln-engine".into())
+        .spawn(move || worker.run(rx))
+        .map_err(|e| e.to_string())?;
+    let app = Arc::new(App {
+        shared,
+        commands,
+        token: token.clone(),
+        limits,
+        assets,
+    });
+    let listener = tokio::net::TcpListener::bind(listen)
+        .await
+        .map_err(|e| format!("binding {listen}: {e}"))?;
+    let addr = listener.local_addr().map_err(|e| e.to_string())?;
+    let router = http::router(app.clone());
+    let (shutdown, stop) = tokio::sync::oneshot::channel::<()>();
+    let http = tokio::spawn(async move {
+        let served = axum::serve(listener, router)
+            .with_graceful_shutdown(async {
+                let _ = stop.await;
+            })
+            .await;
+        if let Err(e) = served {
+            tracing::error!("http server: {e}");
+        }
+    });
+    Ok(Running {
+        addr,
+        token,
+        restored_edits: restored,
+        app,
+        shutdown,
+        http,
+        engine: Some(engine_thread),
+    })
+}

@@ -1,0 +1,607 @@
+//! The websocket protocol's JSON messages (specified in `proto/`): what clients send, what the
+//! server answers, and the strict decoder. Decoding never panics on any input: malformed
+//! JSON, a missing or unknown `type`, unknown fields, wrong types and out-of-range values each
+//! give a [`ProtocolError`] with a stable code and, where there is one, the field.
+
+use crate::engine::ErrorEstimate;
+use crate::scene::{Edit, LightId};
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
+
+/// Protocol versions this server speaks.
+pub const PROTOCOL_VERSIONS: [u32; 1] = [1];
+
+/// A client-chosen message id, echoed in the reply: a string (at most 64 bytes) or an integer.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum MsgId {
+    Int(u64),
+    Str(String),
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Role {
+    /// May edit the scene and change settings; needs the bearer token.
+    Editor,
+    /// Read-only: subscribe and probe.
+    Viewer,
+}
+
+/// Tile payload encodings (the binary frame's `encoding` byte).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Encoding {
+    F32,
+    F16,
+    Rgbe,
+}
+
+/// A rectangle of texels on a page.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Region {
+    pub x: u32,
+    pub y: u32,
+    pub width: u32,
+    pub height: u32,
+}
+
+/// Where probe values come from (as `kiln bake --probe-from`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ProbeSource {
+    #[default]
+    Lights,
+    Lightmap,
+}
+
+/// A probe point: position and surface normal (world space; the normal need not be unit).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ProbePoint {
+    pub position: [f32; 3],
+    pub normal: [f32; 3],
+}
+
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Hello {
+    pub id: Option<MsgId>,
+    /// Versions the client speaks; the server picks the highest it shares.
+    pub protocol: Vec<u32>,
+    pub role: Role,
+    #[serde(default)]
+    pub token: Option<String>,
+    /// Free text naming the client, for logs.
+    #[serde(default)]
+    pub client: Option<String>,
+}
+
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EditMsg {
+    pub id: Option<MsgId>,
+    pub edit: Edit,
+}
+
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EditsMsg {
+    pub id: Option<MsgId>,
+    /// Applied as one: all are accepted or none.
+    pub edits: Vec<Edit>,
+}
+
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SetProfileMsg {
+    pub id: Option<MsgId>,
+    pub light: LightId,
+    /// An IES LM-63 (.ies) or EULUMDAT (.ldt) file in the server's asset directory.
+    pub asset: String,
+}
+
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SettingsMsg {
+    pub id: Option<MsgId>,
+    /// Stop (true) or resume (false) updates; edits are still accepted while paused.
+    #[serde(default)]
+    pub paused: Option<bool>,
+    /// Paths validated per update step (1..=1,048,576).
+    #[serde(default)]
+    pub step_paths: Option<u32>,
+    /// Node updates per step (1..=4096).
+    #[serde(default)]
+    pub step_updates: Option<u32>,
+}
+
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SubscribeMsg {
+    pub id: Option<MsgId>,
+    /// Pages to receive (all when absent).
+    #[serde(default)]
+    pub pages: Option<Vec<u32>>,
+    /// Texel rectangle (on every chosen page); tiles meeting it are sent whole.
+    #[serde(default)]
+    pub region: Option<Region>,
+    pub encoding: Encoding,
+    /// Also send the per-tile error estimate of every tile in the subscription.
+    #[serde(default)]
+    pub tile_estimates: bool,
+}
+
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct IdOnly {
+    pub id: Option<MsgId>,
+}
+
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ProbeMsg {
+    pub id: Option<MsgId>,
+    pub points: Vec<ProbePoint>,
+    #[serde(default)]
+    pub source: ProbeSource,
+}
+
+/// A decoded client message.
+#[derive(Clone, Debug, PartialEq)]
+pub enum ClientMessage {
+    Hello(Hello),
+    Edit(EditMsg),
+    Edits(EditsMsg),
+    SetProfile(SetProfileMsg),
+    Settings(SettingsMsg),
+    Subscribe(SubscribeMsg),
+    Unsubscribe(IdOnly),
+    Resync(IdOnly),
+    Probe(ProbeMsg),
+    Ping(IdOnly),
+}
+
+/// The `type` values clients may send.
+pub const CLIENT_TYPES: [&str; 10] = [
+    "hello",
+    "edit",
+    "edits",
+    "set_profile",
+    "settings",
+    "subscribe",
+    "unsubscribe",
+    "resync",
+    "probe",
+    "ping",
+];
+
+impl ClientMessage {
+    pub fn id(&self) -> Option<&MsgId> {
+        match self {
+            ClientMessage::Hello(m) => m.id.as_ref(),
+            ClientMessage::Edit(m) => m.id.as_ref(),
+            ClientMessage::Edits(m) => m.id.as_ref(),
+            ClientMessage::SetProfile(m) => m.id.as_ref(),
+            ClientMessage::Settings(m) => m.id.as_ref(),
+            ClientMessage::Subscribe(m) => m.id.as_ref(),
+            ClientMessage::Unsubscribe(m) | ClientMessage::Resync(m) | ClientMessage::Ping(m) => {
+                m.id.as_ref()
+            }
+            ClientMessage::Probe(m) => m.id.as_ref(),
+        }
+    }
+
+    /// Whether only editors may send it.
+    pub fn needs_editor(&self) -> bool {
+        matches!(
+            self,
+            ClientMessage::Edit(_) | ClientMessage::Edits(_) | ClientMessage::SetProfile(_)
+        ) || matches!(self, ClientMessage::Settings(s) if s.paused.is_some() || s.step_paths.is_some() || s.step_updates.is_some())
+    }
+}
+
+/// Stable error codes (documented in `proto/README.md`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ErrorCode {
+    /// Not UTF-8 JSON, or not a JSON object.
+    BadJson,
+    /// `type` missing or not one the server knows.
+    UnknownType,
+    /// A field is missing, unknown, of the wrong type or out of range (`field` names it).
+    BadField,
+    /// A message other than `hello` before the handshake.
+    HelloRequired,
+    /// No protocol version in common.
+    UnsupportedProtocol,
+    /// Editor role asked for without the right token.
+    Unauthorized,
+    /// An editor-only message from a viewer.
+    Forbidden,
+    /// The edit is not valid for the current scene (`field` names what).
+    InvalidEdit,
+    /// The edit names an id the scene does not have.
+    UnknownId,
+    /// A size limit (mesh, batch, probe points) exceeded.
+    LimitExceeded,
+    /// More messages per second than the connection's limit; the message was dropped.
+    RateLimited,
+    /// An asset name outside the asset directory, missing, or unreadable.
+    BadAsset,
+    /// A binary frame from a client (clients send JSON text only).
+    BinaryNotAccepted,
+    /// Unsubscribe/resync without a subscription.
+    NotSubscribed,
+    /// The server could not do it (e.g. the journal could not be written); state unchanged.
+    Internal,
+}
+
+/// An error reply's content.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ProtocolError {
+    pub code: ErrorCode,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub field: Option<String>,
+    pub message: String,
+}
+
+impl ProtocolError {
+    pub fn new(code: ErrorCode, message: impl Into<String>) -> ProtocolError {
+        ProtocolError {
+            code,
+            field: None,
+            message: message.into(),
+        }
+    }
+
+    pub fn field(code: ErrorCode, field: impl Into<String>, message: impl Into<String>) -> Self {
+        ProtocolError {
+            code,
+            field: Some(field.into()),
+            message: message.into(),
+        }
+    }
+}
+
+/// Decodes one text frame. The id is returned even when the rest is bad, so the error reply
+/// can echo it.
+pub fn decode_client(bytes: &[u8]) -> Result<ClientMessage, (Option<MsgId>, ProtocolError)> {
+    let value: serde_json::Value = serde_json::from_slice(bytes)
+        .map_err(|e| (None, ProtocolError::new(ErrorCode::BadJson, e.to_string())))?;
+    let Some(obj) = value.as_object() else {
+        return Err((
+            None,
+            ProtocolError::new(ErrorCode::BadJson, "a message is a JSON object"),
+        ));
+    };
+    let id = obj
+        .get("id")
+        .and_then(|v| serde_json::from_value::<MsgId>(v.clone()).ok());
+    let fail = |e: ProtocolError| (id.clone(), e);
+    if let Some(MsgId::Str(s)) = &id {
+        if s.len() > 64 {
+            return Err(fail(ProtocolError::field(
+                ErrorCode::BadField,
+                "id",
+                "an id is at most 64 bytes",
+            )));
+        }
+    }
+    let Some(kind) = obj.get("type") else {
+        return Err(fail(ProtocolError::field(
+            ErrorCode::UnknownType,
+            "type",
+            "missing field `type`",
+        )));
+    };
+    let Some(kind) = kind.as_str() else {
+        return Err(fail(ProtocolError::field(
+            ErrorCode::UnknownType,
+            "type",
+            "`type` must be a string",
+        )));
+    };
+    let mut body = obj.clone();
+    body.remove("type");
+    let body = serde_json::Value::Object(body);
+    let message = match kind {
+        "hello" => ClientMessage::Hello(fields(&body).map_err(fail)?),
+        "edit" => ClientMessage::Edit(fields(&body).map_err(fail)?),
+        "edits" => ClientMessage::Edits(fields(&body).map_err(fail)?),
+        "set_profile" => ClientMessage::SetProfile(fields(&body).map_err(fail)?),
+        "settings" => ClientMessage::Settings(fields(&body).map_err(fail)?),
+        "subscribe" => ClientMessage::Subscribe(fields(&body).map_err(fail)?),
+        "unsubscribe" => ClientMessage::Unsubscribe(fields(&body).map_err(fail)?),
+        "resync" => ClientMessage::Resync(fields(&body).map_err(fail)?),
+        "probe" => ClientMessage::Probe(fields(&body).map_err(fail)?),
+        "ping" => ClientMessage::Ping(fields(&body).map_err(fail)?),
+        other => {
+            return Err(fail(ProtocolError::field(
+                ErrorCode::UnknownType,
+                "type",
+                format!(
+                    "unknown message type `{other}`; expected one of {}",
+                    CLIENT_TYPES.join(", ")
+                ),
+            )))
+        }
+    };
+    check_ranges(&message).map_err(fail)?;
+    Ok(message)
+}
+
+/// Deserializes a message body, naming the field that is wrong.
+fn fields<T: DeserializeOwned>(body: &serde_json::Value) -> Result<T, ProtocolError> {
+    serde_path_to_error::deserialize(body).map_err(|e| {
+        let path = e.path().to_string();
+        let field = if path == "." || path.is_empty() {
+            None
+        } else {
+            Some(path)
+        };
+        ProtocolError {
+            code: ErrorCode::BadField,
+            field,
+            message: e.into_inner().to_string(),
+        }
+    })
+}
+
+/// Range checks that do not need the scene: non-finite numbers and bounded settings.
+fn check_ranges(m: &ClientMessage) -> Result<(), ProtocolError> {
+    match m {
+        ClientMessage::Settings(s) => {
+            if let Some(p) = s.step_paths {
+                if !(1..=1 << 20).contains(&p) {
+                    return Err(ProtocolError::field(
+                        ErrorCode::BadField,
+                        "step_paths",
+                        format!("{p} is outside 1..=1048576"),
+                    ));
+                }
+            }
+            if let Some(u) = s.step_updates {
+                if !(1..=4096).contains(&u) {
+                    return Err(ProtocolError::field(
+                        ErrorCode::BadField,
+                        "step_updates",
+                        format!("{u} is outside 1..=4096"),
+                    ));
+                }
+            }
+        }
+        ClientMessage::Probe(p) => {
+            for (i, pt) in p.points.iter().enumerate() {
+                for (name, v) in [("position", pt.position), ("normal", pt.normal)] {
+                    if let Some(c) = v.iter().position(|x| !x.is_finite()) {
+                        return Err(ProtocolError::field(
+                            ErrorCode::BadField,
+                            format!("points[{i}].{name}[{c}]"),
+                            "not a finite number",
+                        ));
+                    }
+                }
+                if glam::Vec3::from(pt.normal).length_squared() < 1e-12 {
+                    return Err(ProtocolError::field(
+                        ErrorCode::BadField,
+                        format!("points[{i}].normal"),
+                        "the normal must not be zero",
+                    ));
+                }
+            }
+        }
+        ClientMessage::Subscribe(s) => {
+            if let Some(r) = s.region {
+                if r.width == 0 || r.height == 0 {
+                    return Err(ProtocolError::field(
+                        ErrorCode::BadField,
+                        "region",
+                        "a region has a non-zero width and height",
+                    ));
+                }
+            }
+        }
+        _ => {}
+    }
+    Ok(())
+}
+
+/// One page's shape, as `welcome` describes it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PageInfo {
+    pub width: u32,
+    pub height: u32,
+    pub tiles_x: u32,
+    pub tiles_y: u32,
+}
+
+/// The error estimate as it travels.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EstimateMsg {
+    pub invalid_flux_lm: f64,
+    pub relative: f64,
+    pub rms_lux: f64,
+    pub max_tile_lux: f64,
+    pub pending_updates: u64,
+    pub paths_valid: bool,
+    pub converged: bool,
+}
+
+impl From<&ErrorEstimate> for EstimateMsg {
+    fn from(e: &ErrorEstimate) -> Self {
+        EstimateMsg {
+            invalid_flux_lm: e.invalid_flux,
+            relative: e.relative,
+            rms_lux: e.rms_lux,
+            max_tile_lux: e.max_tile_lux,
+            pending_updates: e.pending_updates as u64,
+            paths_valid: e.paths_valid,
+            converged: e.converged,
+        }
+    }
+}
+
+/// Ids an accepted edit created.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Created {
+    #[serde(skip_serializing_if = "Vec::is_empty", default)]
+    pub meshes: Vec<u32>,
+    #[serde(skip_serializing_if = "Vec::is_empty", default)]
+    pub materials: Vec<u32>,
+    #[serde(skip_serializing_if = "Vec::is_empty", default)]
+    pub objects: Vec<u32>,
+    #[serde(skip_serializing_if = "Vec::is_empty", default)]
+    pub lights: Vec<u32>,
+}
+
+/// What the server sends as text frames.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "type", rename_all = "snake_case")]
+pub enum ServerMessage {
+    Welcome {
+        id: Option<MsgId>,
+        protocol: u32,
+        role: Role,
+        server: String,
+        epoch: u64,
+        seq: u64,
+        tile_size: u32,
+        pages: Vec<PageInfo>,
+        limits: Limits,
+    },
+    /// An accepted edit (or batch): journaled, applied; `epoch` is the scene version it made.
+    Ack {
+        id: Option<MsgId>,
+        epoch: u64,
+        /// Edits in the journal after this one.
+        journal_length: u64,
+        created: Created,
+    },
+    Error {
+        id: Option<MsgId>,
+        #[serde(flatten)]
+        error: ProtocolError,
+    },
+    Settings {
+        id: Option<MsgId>,
+        paused: bool,
+        step_paths: u32,
+        step_updates: u32,
+    },
+    Subscribed {
+        id: Option<MsgId>,
+        pages: Vec<u32>,
+        encoding: Encoding,
+    },
+    Unsubscribed {
+        id: Option<MsgId>,
+    },
+    /// Ends a snapshot: every tile of the subscription as of `seq` came in the `frames` binary
+    /// frames before it.
+    Snapshot {
+        seq: u64,
+        frames: u64,
+        epoch: u64,
+        estimate: EstimateMsg,
+        #[serde(skip_serializing_if = "Option::is_none", default)]
+        tile_estimates: Option<Vec<TileEstimate>>,
+    },
+    /// Ends a delta: the `frames` binary frames before it take the subscriber's tiles from
+    /// state `base` (the last snapshot or update it got) to state `seq`.
+    Update {
+        seq: u64,
+        base: u64,
+        frames: u64,
+        epoch: u64,
+        estimate: EstimateMsg,
+        #[serde(skip_serializing_if = "Option::is_none", default)]
+        tile_estimates: Option<Vec<TileEstimate>>,
+    },
+    ProbeResult {
+        id: Option<MsgId>,
+        seq: u64,
+        epoch: u64,
+        /// Illuminance per point (lx, linear RGB); null where `lightmap` found no surface.
+        lux: Vec<Option<[f32; 3]>>,
+    },
+    Pong {
+        id: Option<MsgId>,
+        seq: u64,
+        epoch: u64,
+    },
+}
+
+/// A tile's estimated error.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TileEstimate {
+    pub page: u32,
+    pub x: u32,
+    pub y: u32,
+    pub lux: f32,
+}
+
+/// The limits a connection works under, told in `welcome`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Limits {
+    pub max_message_bytes: usize,
+    pub messages_per_second: u32,
+    pub max_mesh_triangles: usize,
+    pub max_batch_edits: usize,
+    pub max_probe_points: usize,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Limits {
+            max_message_bytes: 32 << 20,
+            messages_per_second: 400,
+            max_mesh_triangles: 1_000_000,
+            max_batch_edits: 10_000,
+            max_probe_points: 65_536,
+        }
+    }
+}
+
+impl ServerMessage {
+    pub fn error(id: Option<MsgId>, error: ProtocolError) -> ServerMessage {
+        ServerMessage::Error { id, error }
+    }
+
+    pub fn to_json(&self) -> String {
+        serde_json::to_string(self).expect("server messages always serialize")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn err(text: &str) -> ProtocolError {
+        decode_client(text.as_bytes()).unwrap_err().1
+    }
+
+    #[test]
+    fn fields_are_named() {
+        let e = err(r#"{"type":"hello","protocol":[1],"role":"admin"}"#);
+        assert_eq!((e.code, e.field.as_deref()), (ErrorCode::BadField, Some("role")));
+        let e = err(r#"{"type":"subscribe","encoding":"f16","pages":[0,"x"]}"#);
+        assert_eq!(e.field.as_deref(), Some("pages[1]"));
+        let e = err(r#"{"type":"ping","id":3,"colour":1}"#);
+        assert!(e.message.contains("colour"), "{e:?}");
+        let e = err(r#"{"type":"probe","points":[{"position":[0,0,1e39],"normal":[0,0,1]}]}"#);
+        assert_eq!(e.field.as_deref(), Some("points[0].position[2]"));
+        assert_eq!(err("[1]").code, ErrorCode::BadJson);
+        assert_eq!(err(r#"{"type":"nap"}"#).code, ErrorCode::UnknownType);
+        assert_eq!(err(r#"{"type":"ping","x":NaN}"#).code, ErrorCode::BadJson);
+    }
+
+    #[test]
+    fn the_id_comes_back_with_an_error() {
+        let (id, e) = decode_client(br#"{"type":"edit","id":"a1","edit":{"edit":"nope"}}"#)
+            .unwrap_err();
+        assert_eq!(id, Some(MsgId::Str("a1".into())));
+        assert_eq!(e.field.as_deref(), Some("edit"));
+    }
+}
