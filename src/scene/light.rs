@@ -15,7 +15,7 @@ use std::sync::Arc;
 
 /// Where the light is emitted from, in the light's local frame.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "shape", rename_all = "snake_case")]
+#[serde(tag = "shape", rename_all = "snake_case", deny_unknown_fields)]
 pub enum Aperture {
     /// A singular point.
     Point,
@@ -136,6 +136,7 @@ impl Intensity {
 
 /// A light source placed in the scene.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Light {
     pub name: String,
     /// World position of the aperture's centre.

@@ -176,6 +176,7 @@ fn flat_shaded(positions: &[Vec3], uvs: Option<&[Vec2]>, triangles: &[[u32; 3]])
 
 /// A diffuse material. Emission makes every surface using it an area light (an emissive mesh).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Material {
     pub name: String,
     /// Diffuse reflectance per channel in [0, 1] (glTF baseColorFactor × mean of baseColorTexture).

@@ -1,0 +1,157 @@
+//! The bake server through real websocket clients (tokio-tungstenite) and HTTP: editing and
+//! subscribing at once, the rebuilt lightmap equal to the server's bit for bit, gaps detected
+//! and resynced, and every reply checked against `proto/schema/server.json`.
+
+mod server_support;
+
+use kiln::scene::demo;
+use kiln::server::{start, ServeOptions};
+use serde_json::{json, Value};
+use server_support::*;
+
+fn options() -> ServeOptions {
+    ServeOptions::new(demo::cornell(), "demo:cornell", settings())
+}
+
+fn move_short_box(x: f32, id: &str) -> Value {
+    json!({"type": "edit", "id": id, "edit": {"edit": "move_object", "object": 6,
+        "transform": {"translation": [x, 0.3, 0.35], "rotation": [0.0, -0.149_438_13, 0.0, 0.988_771_1]}}})
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn subscribers_rebuild_the_servers_lightmap_bit_for_bit_while_an_editor_edits() {
+    let server = start(options()).await.unwrap();
+    let addr = server.addr;
+    let mut editor = Client::connect(addr).await;
+    let welcome = editor.hello("editor", Some(&server.token)).await;
+    assert_eq!(welcome["type"], "welcome", "{welcome}");
+    assert_eq!(welcome["role"], "editor");
+
+    // Three subscribers: everything in f32; a region in f16; one that loses a frame.
+    let mut full = Client::connect(addr).await;
+    full.hello("viewer", None).await;
+    let r = full
+        .subscribe(json!({"type": "subscribe", "id": 1, "encoding": "f32", "tile_estimates": true}))
+        .await;
+    assert_eq!(r["type"], "subscribed", "{r}");
+    assert_eq!(full.mirror.snapshots, 1);
+    let mut region = Client::connect(addr).await;
+    region.hello("viewer", None).await;
+    region
+        .subscribe(json!({"type": "subscribe", "id": 1, "encoding": "f16", "pages": [0],
+            "region": {"x": 0, "y": 0, "width": 10, "height": 10}}))
+        .await;
+    let mut lossy = Client::connect(addr).await;
+    lossy.hello("viewer", None).await;
+    lossy.subscribe(json!({"type": "subscribe", "id": 1, "encoding": "f32"})).await;
+    lossy.mirror.drop_frames = 1;
+
+    // Edits while the first bake is still running, each acknowledged with a new epoch.
+    let mut epochs = Vec::new();
+    for (i, x) in [0.2f32, 0.0, -0.1, 0.45].iter().enumerate() {
+        let ack = editor.request(move_short_box(*x, &format!("m{i}"))).await;
+        assert_eq!(ack["type"], "ack", "{ack}");
+        epochs.push(ack["epoch"].as_u64().unwrap());
+        tokio::time::sleep(std::time::Duration::from_millis(30)).await;
+    }
+    assert!(epochs.windows(2).all(|w| w[1] == w[0] + 1), "{epochs:?}");
+    let ack = editor
+        .request(json!({"type": "edit", "id": "dim", "edit": {"edit": "modify_light", "light": 0,
+            "change": {"intensity": {"lumens": 2000.0}}}}))
+        .await;
+    assert_eq!(ack["type"], "ack", "{ack}");
+
+    let health = wait_converged(addr).await;
+    let seq = health["seq"].as_u64().unwrap();
+    for c in [&mut full, &mut region, &mut lossy] {
+        c.pump_until(|m| m.at == Some(seq) && m.converged()).await;
+    }
+    assert!(full.mirror.updates > 0, "deltas came after the snapshot");
+    assert_eq!(full.mirror.gaps, 0);
+    assert!(lossy.mirror.gaps >= 1, "the dropped frame was noticed");
+    assert!(lossy.mirror.snapshots >= 2, "and resynced with a snapshot");
+
+    let (page_seq, served) = server_page(addr, 0).await;
+    assert_eq!(page_seq, seq);
+    let bits = |v: &[[f32; 3]]| v.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert!(served.iter().flatten().any(|&x| x > 0.0), "the lightmap is lit");
+    assert!(bits(&full.mirror.pages[0].2) == bits(&served), "f32 subscriber differs");
+    assert!(bits(&lossy.mirror.pages[0].2) == bits(&served), "resynced subscriber differs");
+    // The f16 region subscriber: its tile, to f16 precision (with the frame's scale).
+    let (w, _, texels) = &region.mirror.pages[0];
+    let width = 64.min(*w) as usize;
+    for y in 0..10 {
+        for x in 0..10 {
+            let (a, b) = (texels[y * *w as usize + x], served[y * *w as usize + x]);
+            for c in 0..3 {
+                assert!((a[c] - b[c]).abs() <= b[c].abs() * 1e-3 + 1e-6, "({x},{y}) {a:?} {b:?}");
+            }
+        }
+    }
+    // Nothing outside the tiles meeting the region came.
+    assert!(texels[width..*w as usize].iter().all(|t| *t == [0.0; 3]) || width == *w as usize);
+
+    // The scene GLB and probes answer on the same state.
+    let (status, _, glb) = http_get(addr, "/scene.glb").await;
+    assert_eq!(status, 200);
+    let doc = gltf::Gltf::from_slice(&glb).expect("a valid GLB");
+    assert!(doc.extensions_used().any(|e| e == "MOZ_lightmap"));
+    let probe = editor
+        .request(json!({"type": "probe", "id": "p", "points": [
+            {"position": [0.0, 0.0, 0.0], "normal": [0.0, 1.0, 0.0]}]}))
+        .await;
+    assert_eq!(probe["type"], "probe_result", "{probe}");
+    assert!(probe["lux"][0][1].as_f64().unwrap() > 1.0, "{probe}");
+    let (status, _, body) = http_request(
+        addr,
+        "POST",
+        "/probe",
+        br#"{"points":[{"position":[0,0,0],"normal":[0,1,0]}],"source":"lightmap"}"#,
+    )
+    .await;
+    assert_eq!(status, 200, "{}", String::from_utf8_lossy(&body));
+    let v: Value = serde_json::from_slice(&body).unwrap();
+    assert!(v["lux"][0][1].as_f64().unwrap() > 1.0, "{v}");
+
+    let (status, _, metrics) = http_get(addr, "/metrics").await;
+    assert_eq!(status, 200);
+    let text = String::from_utf8(metrics).unwrap();
+    for name in [
+        "kiln_edits_accepted_total 5",
+        "kiln_subscribers 3",
+        "kiln_converged 1",
+        "kiln_edit_ack_seconds_count 5",
+    ] {
+        assert!(text.contains(name), "metrics lack `{name}`:\n{text}");
+    }
+    for c in [editor, full, region, lossy] {
+        c.close().await;
+    }
+    server.stop().await;
+}
+
+/// An edit batch is one: a bad edit anywhere rejects all of it; created ids come back.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn batches_are_all_or_nothing_and_name_created_ids() {
+    let server = start(options()).await.unwrap();
+    let mut editor = Client::connect(server.addr).await;
+    editor.hello("editor", Some(&server.token)).await;
+    let material = json!({"edit": "add_material", "material": {"name": "blue",
+        "albedo": [0.1, 0.2, 0.7], "emission": [0.0, 0.0, 0.0], "double_sided": false}});
+    let bad = json!({"edit": "set_object_material", "object": 99, "slot": 0, "material": 3});
+    let r = editor
+        .request(json!({"type": "edits", "id": 1, "edits": [material, bad]}))
+        .await;
+    assert_eq!((r["code"].as_str(), r["field"].as_str()), (Some("unknown_id"), Some("edits[1].object")), "{r}");
+    let h = health(server.addr).await;
+    assert_eq!(h["epoch"], 0, "nothing of the batch applied");
+    let good = json!({"edit": "set_object_material", "object": 6, "slot": 0, "material": 3});
+    let r = editor
+        .request(json!({"type": "edits", "id": 2, "edits": [material, good]}))
+        .await;
+    assert_eq!(r["type"], "ack", "{r}");
+    assert_eq!(r["epoch"], 2);
+    assert_eq!(r["created"], json!({"materials": [3]}));
+    editor.close().await;
+    server.stop().await;
+}

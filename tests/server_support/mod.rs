@@ -1,0 +1,388 @@
+//! A real websocket client of the kiln protocol for the server tests (tokio-tungstenite),
+//! with every server text message checked against `proto/schema/server.json`, a mirror that
+//! rebuilds the lightmap from snapshot + deltas and detects gaps, and a minimal HTTP GET.
+#![allow(dead_code)]
+
+use futures_util::{SinkExt, StreamExt};
+use kiln::bake::BakeSettings;
+use kiln::server::frame;
+use serde_json::{json, Value};
+use std::net::SocketAddr;
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio_tungstenite::tungstenite::Message;
+
+/// Small bake settings: a debug-build cornell box converges in seconds.
+pub fn settings() -> BakeSettings {
+    let mut s = BakeSettings::default();
+    s.atlas.texels_per_metre = 4.0;
+    s.paths.paths = 2_000;
+    s.clusters.budget = 48;
+    s.accumulate.shadow_samples = 1;
+    s
+}
+
+fn schema_dir() -> std::path::PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("proto/schema")
+}
+
+fn load(name: &str) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(schema_dir().join(name)).unwrap()).unwrap()
+}
+
+/// A validator for one of the protocol's schemas (`client.json`, `server.json`).
+pub fn validator(name: &str) -> jsonschema::Validator {
+    let common = jsonschema::Resource::from_contents(load("common.json")).unwrap();
+    jsonschema::options()
+        .with_resource("https://kiln.invalid/proto/common.json", common)
+        .build(&load(name))
+        .unwrap()
+}
+
+pub fn server_schema() -> &'static jsonschema::Validator {
+    static V: OnceLock<jsonschema::Validator> = OnceLock::new();
+    V.get_or_init(|| validator("server.json"))
+}
+
+pub fn assert_valid(v: &jsonschema::Validator, message: &Value) {
+    let errors: Vec<String> = v
+        .iter_errors(message)
+        .map(|e| format!("{} at {}", e, e.instance_path))
+        .collect();
+    assert!(
+        errors.is_empty(),
+        "{message} breaks the schema: {errors:?}"
+    );
+}
+
+/// What came in.
+#[derive(Debug)]
+pub enum Incoming {
+    Text(Value),
+    Binary(Vec<u8>),
+    Closed(Option<u16>),
+}
+
+type Ws = tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
+
+pub struct Client {
+    ws: Ws,
+    pub mirror: Mirror,
+    /// Text messages read while waiting for something else.
+    pub seen: Vec<Value>,
+}
+
+pub const DEADLINE: Duration = Duration::from_secs(120);
+
+impl Client {
+    pub async fn connect(addr: SocketAddr) -> Client {
+        let (ws, _) = tokio_tungstenite::connect_async(format!("ws://{addr}/ws"))
+            .await
+            .expect("websocket connects");
+        Client {
+            ws,
+            mirror: Mirror::default(),
+            seen: Vec::new(),
+        }
+    }
+
+    pub async fn send(&mut self, v: Value) {
+        self.send_text(&v.to_string()).await;
+    }
+
+    pub async fn send_text(&mut self, s: &str) {
+        self.ws.send(Message::Text(s.into())).await.unwrap();
+    }
+
+    pub async fn send_binary(&mut self, b: Vec<u8>) {
+        self.ws.send(Message::Binary(b.into())).await.unwrap();
+    }
+
+    /// The next message; text is schema-checked and binary frames go to the mirror too.
+    pub async fn next(&mut self) -> Incoming {
+        loop {
+            let m = tokio::time::timeout(DEADLINE, self.ws.next())
+                .await
+                .expect("a message within the deadline");
+            return match m {
+                Some(Ok(Message::Text(t))) => {
+                    let v: Value = serde_json::from_str(t.as_str()).unwrap();
+                    assert_valid(server_schema(), &v);
+                    Incoming::Text(v)
+                }
+                Some(Ok(Message::Binary(b))) => Incoming::Binary(b.to_vec()),
+                Some(Ok(Message::Close(c))) => Incoming::Closed(c.map(|c| c.code.into())),
+                Some(Ok(_)) => continue,
+                Some(Err(_)) | None => Incoming::Closed(None),
+            };
+        }
+    }
+
+    /// Sends a message and returns the reply carrying its id; deltas that arrive meanwhile
+    /// go to the mirror.
+    pub async fn request(&mut self, v: Value) -> Value {
+        let id = v["id"].clone();
+        assert!(!id.is_null(), "requests carry an id");
+        self.send(v).await;
+        loop {
+            match self.next().await {
+                Incoming::Text(m) => {
+                    if m["id"] == id {
+                        return m;
+                    }
+                    self.feed_text(m).await;
+                }
+                Incoming::Binary(b) => self.mirror.frame(&b),
+                Incoming::Closed(c) => panic!("closed ({c:?}) while waiting for {id}"),
+            }
+        }
+    }
+
+    async fn feed_text(&mut self, m: Value) {
+        if self.mirror.text(&m) == Some(Action::Resync) {
+            self.send(json!({"type": "resync", "id": "resync"})).await;
+        }
+        self.seen.push(m);
+    }
+
+    pub async fn hello(&mut self, role: &str, token: Option<&str>) -> Value {
+        let mut m = json!({"type": "hello", "id": "hello", "protocol": [1], "role": role});
+        if let Some(t) = token {
+            m["token"] = json!(t);
+        }
+        let reply = self.request(m).await;
+        if reply["type"] == "welcome" {
+            self.mirror.shape(&reply);
+        }
+        reply
+    }
+
+    /// Subscribes and reads the snapshot; returns the `subscribed` reply (or the error).
+    pub async fn subscribe(&mut self, v: Value) -> Value {
+        let r = self.request(v).await;
+        if r["type"] == "subscribed" {
+            self.mirror.at = None;
+            self.pump_until(|m| m.at.is_some()).await;
+        }
+        r
+    }
+
+    /// Reads until the mirror is whole at state `seq` or later and `done` holds.
+    pub async fn pump_until(&mut self, mut done: impl FnMut(&Mirror) -> bool) {
+        let start = Instant::now();
+        while !done(&self.mirror) {
+            assert!(start.elapsed() < DEADLINE, "pump_until timed out");
+            match self.next().await {
+                Incoming::Text(m) => self.feed_text(m).await,
+                Incoming::Binary(b) => self.mirror.frame(&b),
+                Incoming::Closed(c) => panic!("closed ({c:?}) while pumping"),
+            }
+        }
+    }
+
+    pub async fn close(mut self) {
+        let _ = self.ws.close(None).await;
+    }
+}
+
+#[derive(Debug, PartialEq, Eq)]
+pub enum Action {
+    Resync,
+}
+
+/// The lightmap as a subscriber rebuilds it.
+#[derive(Default)]
+pub struct Mirror {
+    /// Per page: width, height, texels.
+    pub pages: Vec<(u32, u32, Vec<[f32; 3]>)>,
+    /// The whole state the mirror holds; None before a snapshot or after a gap.
+    pub at: Option<u64>,
+    pub estimate: Value,
+    frames_since: u64,
+    pub gaps: u64,
+    pub snapshots: u64,
+    pub updates: u64,
+    pub frames: u64,
+    pub frame_bytes: u64,
+    /// Drop this many of the next delta frames (to make a gap on purpose).
+    pub drop_frames: u64,
+    pub last_seq_seen: u64,
+}
+
+impl Mirror {
+    fn shape(&mut self, welcome: &Value) {
+        self.pages = welcome["pages"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|p| {
+                let (w, h) = (p["width"].as_u64().unwrap() as u32, p["height"].as_u64().unwrap() as u32);
+                (w, h, vec![[0.0; 3]; (w * h) as usize])
+            })
+            .collect();
+    }
+
+    pub fn frame(&mut self, bytes: &[u8]) {
+        let (h, texels) = frame::decode(bytes).expect("the server's frames decode");
+        self.frames += 1;
+        self.frame_bytes += bytes.len() as u64;
+        self.last_seq_seen = h.seq;
+        if h.flags & frame::FLAG_SNAPSHOT == 0 && self.drop_frames > 0 {
+            self.drop_frames -= 1;
+            return;
+        }
+        let (w, _, page) = &mut self.pages[h.page as usize];
+        let (x0, y0) = (
+            h.tile_x as u32 * h.tile_size as u32,
+            h.tile_y as u32 * h.tile_size as u32,
+        );
+        for row in 0..h.height as u32 {
+            for col in 0..h.width as u32 {
+                page[((y0 + row) * *w + x0 + col) as usize] =
+                    texels[(row * h.width as u32 + col) as usize];
+            }
+        }
+        self.frames_since += 1;
+    }
+
+    fn text(&mut self, m: &Value) -> Option<Action> {
+        let frames = m["frames"].as_u64();
+        let seq = m["seq"].as_u64();
+        let action = match m["type"].as_str() {
+            Some("snapshot") => {
+                self.snapshots += 1;
+                if frames == Some(self.frames_since) {
+                    self.at = seq;
+                    None
+                } else {
+                    self.gaps += 1;
+                    self.at = None;
+                    Some(Action::Resync)
+                }
+            }
+            Some("update") => {
+                self.updates += 1;
+                if self.at.is_some()
+                    && m["base"].as_u64() == self.at
+                    && frames == Some(self.frames_since)
+                {
+                    self.at = seq;
+                    None
+                } else {
+                    if self.at.is_some() {
+                        self.gaps += 1;
+                    }
+                    self.at = None;
+                    Some(Action::Resync)
+                }
+            }
+            _ => return None,
+        };
+        self.frames_since = 0;
+        self.estimate = m["estimate"].clone();
+        action
+    }
+
+    pub fn converged(&self) -> bool {
+        self.at.is_some() && self.estimate["converged"] == json!(true)
+    }
+}
+
+/// `GET path` over plain HTTP/1.1: status, headers (lower-case names), body.
+pub async fn http_get(addr: SocketAddr, path: &str) -> (u16, Vec<(String, String)>, Vec<u8>) {
+    http_request(addr, "GET", path, &[]).await
+}
+
+pub async fn http_request(
+    addr: SocketAddr,
+    method: &str,
+    path: &str,
+    body: &[u8],
+) -> (u16, Vec<(String, String)>, Vec<u8>) {
+    let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
+    let head = format!(
+        "{method} {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n",
+        body.len()
+    );
+    s.write_all(head.as_bytes()).await.unwrap();
+    s.write_all(body).await.unwrap();
+    let mut raw = Vec::new();
+    tokio::time::timeout(DEADLINE, s.read_to_end(&mut raw))
+        .await
+        .unwrap()
+        .unwrap();
+    let split = raw.windows(4).position(|w| w == b"\r\n\r\n").unwrap();
+    let head = String::from_utf8_lossy(&raw[..split]).to_string();
+    let mut lines = head.lines();
+    let status: u16 = lines.next().unwrap().split(' ').nth(1).unwrap().parse().unwrap();
+    let headers: Vec<(String, String)> = lines
+        .filter_map(|l| l.split_once(':'))
+        .map(|(k, v)| (k.trim().to_ascii_lowercase(), v.trim().to_string()))
+        .collect();
+    let mut body = raw[split + 4..].to_vec();
+    if headers
+        .iter()
+        .any(|(k, v)| k == "transfer-encoding" && v == "chunked")
+    {
+        body = dechunk(&body);
+    }
+    (status, headers, body)
+}
+
+fn dechunk(mut b: &[u8]) -> Vec<u8> {
+    let mut out = Vec::new();
+    loop {
+        let end = b.windows(2).position(|w| w == b"\r\n").unwrap();
+        let n = usize::from_str_radix(std::str::from_utf8(&b[..end]).unwrap().trim(), 16).unwrap();
+        if n == 0 {
+            return out;
+        }
+        out.extend_from_slice(&b[end + 2..end + 2 + n]);
+        b = &b[end + 2 + n + 2..];
+    }
+}
+
+pub fn header<'a>(headers: &'a [(String, String)], name: &str) -> Option<&'a str> {
+    headers
+        .iter()
+        .find(|(k, _)| k == name)
+        .map(|(_, v)| v.as_str())
+}
+
+/// The server's page `page` as its EXR endpoint serves it, read back with the exr crate;
+/// with the publication number it is at.
+pub async fn server_page(addr: SocketAddr, page: usize) -> (u64, Vec<[f32; 3]>) {
+    let (status, headers, body) = http_get(addr, &format!("/lightmap/{page}.exr")).await;
+    assert_eq!(status, 200);
+    let seq = header(&headers, "x-kiln-seq").unwrap().parse().unwrap();
+    let path = std::env::temp_dir().join(format!(
+        "kiln-test-page-{}-{}-{page}.exr",
+        std::process::id(),
+        addr.port()
+    ));
+    std::fs::write(&path, &body).unwrap();
+    let (_, _, values) = kiln::lightmap::export::read_exr(&path).unwrap();
+    std::fs::remove_file(&path).unwrap();
+    (seq, values)
+}
+
+/// `/healthz` as JSON.
+pub async fn health(addr: SocketAddr) -> Value {
+    let (status, _, body) = http_get(addr, "/healthz").await;
+    assert_eq!(status, 200);
+    serde_json::from_slice(&body).unwrap()
+}
+
+/// Waits until the server reports a converged lightmap; returns its health.
+pub async fn wait_converged(addr: SocketAddr) -> Value {
+    let start = Instant::now();
+    loop {
+        let h = health(addr).await;
+        if h["converged"] == json!(true) {
+            return h;
+        }
+        assert!(start.elapsed() < DEADLINE, "server did not converge: {h}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
