@@ -1,0 +1,101 @@
+//! Crash safety: `kiln serve` killed with SIGKILL mid-session and restarted on its journal
+//! reaches the same converged lightmap as a server that ran the same edits uninterrupted,
+//! and every acknowledged edit is in the journal.
+
+mod server_support;
+
+use serde_json::json;
+use server_support::*;
+use std::io::{BufRead, BufReader};
+use std::net::SocketAddr;
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+
+/// Starts the real binary; returns it with the address it printed.
+fn spawn(journal: &Path, token_file: &Path) -> (Child, SocketAddr) {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_kiln"))
+        .args(["serve", "--demo", "cornell", "--listen", "127.0.0.1:0", "--device", "cpu"])
+        .args(["--paths", "2000", "--budget", "48", "--texel-density", "4"])
+        .arg("--journal")
+        .arg(journal)
+        .arg("--token-file")
+        .arg(token_file)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let addr = line
+        .trim()
+        .strip_prefix("listening on http://")
+        .unwrap_or_else(|| panic!("unexpected first line {line:?}"))
+        .parse()
+        .unwrap();
+    (child, addr)
+}
+
+fn edit(i: usize) -> serde_json::Value {
+    let x = -0.3 + 0.05 * i as f32;
+    json!({"type": "edit", "id": i, "edit": {"edit": "move_object", "object": 6,
+        "transform": {"translation": [x, 0.3, 0.35]}}})
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_killed_server_restarts_on_its_journal_and_converges_to_the_same_lightmap() {
+    let base = std::env::temp_dir().join(format!("kiln-crash-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    std::fs::create_dir_all(&base).unwrap();
+    let token = "crash-test-token-0123456789";
+    let token_file = base.join("token");
+    std::fs::write(&token_file, format!("{token}\n")).unwrap();
+    let journal = base.join("journal");
+
+    let (mut child, addr) = spawn(&journal, &token_file);
+    let mut editor = Client::connect(addr).await;
+    assert_eq!(editor.hello("editor", Some(token)).await["type"], "welcome");
+    let mut acked = 0;
+    for i in 0..4 {
+        let r = editor.request(edit(i)).await;
+        assert_eq!(r["type"], "ack", "{r}");
+        assert_eq!(r["journal_length"], i + 1);
+        acked += 1;
+    }
+    // More edits in flight, then SIGKILL before their acks are read.
+    for i in 4..8 {
+        editor.send(edit(i)).await;
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+
+    let (mut child, addr) = spawn(&journal, &token_file);
+    let h = wait_converged(addr).await;
+    let restored = h["journal_length"].as_u64().unwrap();
+    assert!(restored >= acked, "{restored} edits restored, {acked} were acknowledged");
+    assert_eq!(h["epoch"].as_u64().unwrap(), restored, "one epoch per restored edit");
+    let (_, after_crash) = server_page(addr, 0).await;
+    child.kill().unwrap();
+    child.wait().unwrap();
+
+    // The same edits, uninterrupted, on a fresh journal.
+    let (mut child, addr) = spawn(&base.join("journal-reference"), &token_file);
+    let mut editor = Client::connect(addr).await;
+    editor.hello("editor", Some(token)).await;
+    for i in 0..restored as usize {
+        assert_eq!(editor.request(edit(i)).await["type"], "ack");
+    }
+    wait_converged(addr).await;
+    let (_, reference) = server_page(addr, 0).await;
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let bits = |v: &[[f32; 3]]| v.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert!(bits(&after_crash) == bits(&reference), "restarted lightmap differs");
+    assert!(after_crash.iter().flatten().any(|&x| x > 0.0));
+
+    // The journal is what `kiln replay` reads: the same edits, one per line.
+    let log = kiln::journal::read_edits_file(&journal.join("edits.jsonl")).unwrap();
+    assert_eq!(log.edits.len() as u64, restored);
+    std::fs::remove_dir_all(&base).unwrap();
+}
