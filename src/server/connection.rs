@@ -342,6 +342,10 @@ impl Session {
                     None => false,
                 }
             }
+            ClientMessage::Scene(_) => {
+                let state = self.app.shared.published.read().unwrap().scene.clone();
+                self.send(ServerMessage::scene(id, &state)).await.is_ok()
+            }
             ClientMessage::Ping(_) => {
                 let (seq, epoch) = {
                     let p = self.app.shared.published.read().unwrap();

@@ -161,10 +161,12 @@ pub enum ClientMessage {
     Resync(IdOnly),
     Probe(ProbeMsg),
     Ping(IdOnly),
+    /// Asks for the scene's objects, lights and materials with their ids.
+    Scene(IdOnly),
 }
 
 /// The `type` values clients may send.
-pub const CLIENT_TYPES: [&str; 10] = [
+pub const CLIENT_TYPES: [&str; 11] = [
     "hello",
     "edit",
     "edits",
@@ -175,6 +177,7 @@ pub const CLIENT_TYPES: [&str; 10] = [
     "resync",
     "probe",
     "ping",
+    "scene",
 ];
 
 impl ClientMessage {
@@ -186,9 +189,10 @@ impl ClientMessage {
             ClientMessage::SetProfile(m) => m.id.as_ref(),
             ClientMessage::Settings(m) => m.id.as_ref(),
             ClientMessage::Subscribe(m) => m.id.as_ref(),
-            ClientMessage::Unsubscribe(m) | ClientMessage::Resync(m) | ClientMessage::Ping(m) => {
-                m.id.as_ref()
-            }
+            ClientMessage::Unsubscribe(m)
+            | ClientMessage::Resync(m)
+            | ClientMessage::Ping(m)
+            | ClientMessage::Scene(m) => m.id.as_ref(),
             ClientMessage::Probe(m) => m.id.as_ref(),
         }
     }
@@ -317,6 +321,7 @@ pub fn decode_client(bytes: &[u8]) -> Result<ClientMessage, (Option<MsgId>, Prot
         "resync" => ClientMessage::Resync(fields(&body).map_err(fail)?),
         "probe" => ClientMessage::Probe(fields(&body).map_err(fail)?),
         "ping" => ClientMessage::Ping(fields(&body).map_err(fail)?),
+        "scene" => ClientMessage::Scene(fields(&body).map_err(fail)?),
         other => {
             return Err(fail(ProtocolError::field(
                 ErrorCode::UnknownType,
@@ -531,6 +536,83 @@ pub enum ServerMessage {
         seq: u64,
         epoch: u64,
     },
+    /// The scene's contents with their ids, as of `epoch`.
+    Scene {
+        id: Option<MsgId>,
+        epoch: u64,
+        objects: Vec<ObjectInfo>,
+        lights: Vec<LightInfo>,
+        materials: Vec<MaterialInfo>,
+    },
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ObjectInfo {
+    pub id: u32,
+    pub name: String,
+    pub mesh: u32,
+    pub triangles: usize,
+    pub materials: Vec<u32>,
+    pub transform: crate::scene::Transform,
+    pub receives_lightmap: bool,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LightInfo {
+    pub id: u32,
+    pub light: crate::scene::Light,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MaterialInfo {
+    pub id: u32,
+    pub material: crate::scene::Material,
+}
+
+impl ServerMessage {
+    /// The `scene` reply for a scene state.
+    pub fn scene(id: Option<MsgId>, state: &crate::scene::SceneState) -> ServerMessage {
+        ServerMessage::Scene {
+            id,
+            epoch: state.epoch.0,
+            objects: state
+                .objects
+                .iter()
+                .map(|(k, o)| {
+                    let (scale, rotation, translation) = o.transform.to_scale_rotation_translation();
+                    ObjectInfo {
+                        id: k.0,
+                        name: o.name.clone(),
+                        mesh: o.mesh.0,
+                        triangles: state.meshes.get(&o.mesh).map_or(0, |m| m.triangles.len()),
+                        materials: o.materials.iter().map(|m| m.0).collect(),
+                        transform: crate::scene::Transform {
+                            translation: translation.to_array(),
+                            rotation: rotation.to_array(),
+                            scale: scale.to_array(),
+                        },
+                        receives_lightmap: o.receives_lightmap,
+                    }
+                })
+                .collect(),
+            lights: state
+                .lights
+                .iter()
+                .map(|(k, l)| LightInfo {
+                    id: k.0,
+                    light: (**l).clone(),
+                })
+                .collect(),
+            materials: state
+                .materials
+                .iter()
+                .map(|(k, m)| MaterialInfo {
+                    id: k.0,
+                    material: (**m).clone(),
+                })
+                .collect(),
+        }
+    }
 }
 
 /// A tile's estimated error.
