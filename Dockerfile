@@ -8,5 +8,7 @@ FROM debian:bookworm-slim
 RUN apt-get update && apt-get install -y --no-install-recommends mesa-vulkan-drivers ca-certificates \
     && rm -rf /var/lib/apt/lists/*
 COPY --from=build /src/target/release/kiln /usr/local/bin/kiln
+EXPOSE 7878
 ENTRYPOINT ["kiln"]
-CMD ["inspect", "--demo", "cornell"]
+# Inside a container loopback is not reachable from the host: listen on all interfaces.
+CMD ["serve", "--demo", "cornell", "--texel-density", "24", "--listen", "0.0.0.0:7878"]

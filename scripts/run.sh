@@ -1,13 +1,11 @@
 #!/usr/bin/env bash
-# The main job on a fresh machine. Until the bake server lands, this builds kiln, writes the
-# cornell demo as GLB, inspects it (objects, lights with lumens, atlas statistics, atlas
-# picture) and bakes it: lightmap EXR (lux), PNG preview and the lit scene as GLB with
-# MOZ_lightmap, all in out/.
+# The main job on a fresh machine: builds kiln and runs the bake server on the embedded
+# cornell demo scene. Open the printed viewer URL in a browser (add ?token=TOKEN, the editor
+# token it prints, to edit from the viewer). Accepted edits are journaled in out/journal, so
+# a restart restores them; delete that folder to start over. Extra arguments go to
+# `kiln serve` (e.g. --listen 127.0.0.1:9000 --paths 200000).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 mkdir -p out
 cargo build --release --locked
-./target/release/kiln scene export --demo cornell out/cornell.glb
-./target/release/kiln inspect out/cornell.glb --atlas-png out/cornell-atlas.png
-./target/release/kiln bake out/cornell.glb --out out/cornell-lightmap.exr \
-    --png out/cornell-lightmap.png --glb out/cornell-lit.glb
+exec ./target/release/kiln serve --demo cornell --texel-density 24 --journal out/journal "$@"

@@ -91,6 +91,12 @@ async fn subscribers_rebuild_the_servers_lightmap_bit_for_bit_while_an_editor_ed
     // Nothing outside the tiles meeting the region came.
     assert!(texels[width..*w as usize].iter().all(|t| *t == [0.0; 3]) || width == *w as usize);
 
+    // The scene as the protocol lists it: the cornell box's seven objects and its light.
+    let scene = editor.request(json!({"type": "scene", "id": "s"})).await;
+    assert_eq!(scene["objects"].as_array().unwrap().len(), 7, "{scene}");
+    assert_eq!(scene["lights"][0]["light"]["intensity"], json!({"lumens": 2000.0}));
+    assert_eq!(scene["objects"][6]["transform"]["translation"][0], json!(0.45));
+
     // The scene GLB and probes answer on the same state.
     let (status, _, glb) = http_get(addr, "/scene.glb").await;
     assert_eq!(status, 200);
