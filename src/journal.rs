@@ -223,7 +223,10 @@ mod tests {
         drop(j);
         // A crash in the middle of the third append.
         let path = dir.join(EDITS_FILE);
-        let mut f = std::fs::OpenOptions::new().append(true).open(&path).unwrap();
+        let mut f = std::fs::OpenOptions::new()
+            .append(true)
+            .open(&path)
+            .unwrap();
         f.write_all(&MOVE.as_bytes()[..20]).unwrap();
         drop(f);
         let (mut j, log) = Journal::open(&dir, &origin).unwrap();

@@ -351,7 +351,7 @@ fn serve(
     limits: kiln::server::protocol::Limits,
     (step_paths, step_updates): (u32, u32),
 ) -> Result<()> {
-    use kiln::server::{ServeOptions, worker::Pacing};
+    use kiln::server::{worker::Pacing, ServeOptions};
     let (scene, name, hash) = match (scene, demo_name) {
         (Some(f), None) => {
             let bytes = std::fs::read(f).with_context(|| format!("reading {}", f.display()))?;
@@ -360,15 +360,26 @@ fn serve(
             for w in &imported.warnings {
                 eprintln!("warning: {w}");
             }
-            let file = f.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
-            (imported.scene, format!("file:{file}"), kiln::journal::fnv1a_hex(&bytes))
+            let file = f
+                .file_name()
+                .map(|n| n.to_string_lossy().to_string())
+                .unwrap_or_default();
+            (
+                imported.scene,
+                format!("file:{file}"),
+                kiln::journal::fnv1a_hex(&bytes),
+            )
         }
         (None, Some(d)) => {
             let name = match size {
                 Some(s) => format!("demo:{d}:{s}"),
                 None => format!("demo:{d}"),
             };
-            (demo::build(d, size).map_err(anyhow::Error::msg)?, name, String::new())
+            (
+                demo::build(d, size).map_err(anyhow::Error::msg)?,
+                name,
+                String::new(),
+            )
         }
         _ => bail!("give either a SCENE file or --demo NAME"),
     };
@@ -408,7 +419,9 @@ fn serve(
     let runtime = tokio::runtime::Runtime::new()?;
     runtime.block_on(async move {
         eprintln!("baking {name} (the server listens once the engine is built)...");
-        let running = kiln::server::start(options).await.map_err(anyhow::Error::msg)?;
+        let running = kiln::server::start(options)
+            .await
+            .map_err(anyhow::Error::msg)?;
         if running.restored_edits > 0 {
             eprintln!("restored {} edits from the journal", running.restored_edits);
         }
@@ -417,7 +430,10 @@ fn serve(
         }
         // Tests and scripts read this line for the port.
         println!("listening on http://{}", running.addr);
-        eprintln!("viewer: http://{}/  websocket: ws://{}/ws", running.addr, running.addr);
+        eprintln!(
+            "viewer: http://{}/  websocket: ws://{}/ws",
+            running.addr, running.addr
+        );
         use std::io::Write;
         let _ = std::io::stdout().flush();
         // Interrupt or terminate (as docker stop sends) stop it; acked edits are already

@@ -8,7 +8,9 @@ use serde_json::Value;
 use server_support::{assert_valid, validator};
 
 fn example(name: &str) -> Vec<Value> {
-    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("proto/examples").join(name);
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("proto/examples")
+        .join(name);
     serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
 }
 
@@ -58,7 +60,8 @@ fn the_schemas_reject_wrong_messages() {
 
 #[test]
 fn the_example_journal_is_an_edit_log() {
-    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("proto/examples/journal.jsonl");
+    let path =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("proto/examples/journal.jsonl");
     let log = kiln::journal::read_edits_file(&path).unwrap();
     assert!(log.edits.len() >= 3 && log.torn_tail.is_none());
     let edit_schema = jsonschema::options()
@@ -67,7 +70,8 @@ fn the_example_journal_is_an_edit_log() {
             jsonschema::Resource::from_contents(
                 serde_json::from_str(
                     &std::fs::read_to_string(
-                        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("proto/schema/common.json"),
+                        std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+                            .join("proto/schema/common.json"),
                     )
                     .unwrap(),
                 )

@@ -38,12 +38,16 @@ async fn subscribers_rebuild_the_servers_lightmap_bit_for_bit_while_an_editor_ed
     let mut region = Client::connect(addr).await;
     region.hello("viewer", None).await;
     region
-        .subscribe(json!({"type": "subscribe", "id": 1, "encoding": "f16", "pages": [0],
-            "region": {"x": 0, "y": 0, "width": 10, "height": 10}}))
+        .subscribe(
+            json!({"type": "subscribe", "id": 1, "encoding": "f16", "pages": [0],
+            "region": {"x": 0, "y": 0, "width": 10, "height": 10}}),
+        )
         .await;
     let mut lossy = Client::connect(addr).await;
     lossy.hello("viewer", None).await;
-    lossy.subscribe(json!({"type": "subscribe", "id": 1, "encoding": "f32"})).await;
+    lossy
+        .subscribe(json!({"type": "subscribe", "id": 1, "encoding": "f32"}))
+        .await;
     lossy.mirror.drop_frames = 1;
 
     // Edits while the first bake is still running, each acknowledged with a new epoch.
@@ -56,8 +60,10 @@ async fn subscribers_rebuild_the_servers_lightmap_bit_for_bit_while_an_editor_ed
     }
     assert!(epochs.windows(2).all(|w| w[1] == w[0] + 1), "{epochs:?}");
     let ack = editor
-        .request(json!({"type": "edit", "id": "dim", "edit": {"edit": "modify_light", "light": 0,
-            "change": {"intensity": {"lumens": 2000.0}}}}))
+        .request(
+            json!({"type": "edit", "id": "dim", "edit": {"edit": "modify_light", "light": 0,
+            "change": {"intensity": {"lumens": 2000.0}}}}),
+        )
         .await;
     assert_eq!(ack["type"], "ack", "{ack}");
 
@@ -74,9 +80,18 @@ async fn subscribers_rebuild_the_servers_lightmap_bit_for_bit_while_an_editor_ed
     let (page_seq, served) = server_page(addr, 0).await;
     assert_eq!(page_seq, seq);
     let bits = |v: &[[f32; 3]]| v.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>();
-    assert!(served.iter().flatten().any(|&x| x > 0.0), "the lightmap is lit");
-    assert!(bits(&full.mirror.pages[0].2) == bits(&served), "f32 subscriber differs");
-    assert!(bits(&lossy.mirror.pages[0].2) == bits(&served), "resynced subscriber differs");
+    assert!(
+        served.iter().flatten().any(|&x| x > 0.0),
+        "the lightmap is lit"
+    );
+    assert!(
+        bits(&full.mirror.pages[0].2) == bits(&served),
+        "f32 subscriber differs"
+    );
+    assert!(
+        bits(&lossy.mirror.pages[0].2) == bits(&served),
+        "resynced subscriber differs"
+    );
     // The f16 region subscriber: its tile, to f16 precision (with the frame's scale).
     let (w, _, texels) = &region.mirror.pages[0];
     let width = 64.min(*w) as usize;
@@ -84,7 +99,10 @@ async fn subscribers_rebuild_the_servers_lightmap_bit_for_bit_while_an_editor_ed
         for x in 0..10 {
             let (a, b) = (texels[y * *w as usize + x], served[y * *w as usize + x]);
             for c in 0..3 {
-                assert!((a[c] - b[c]).abs() <= b[c].abs() * 1e-3 + 1e-6, "({x},{y}) {a:?} {b:?}");
+                assert!(
+                    (a[c] - b[c]).abs() <= b[c].abs() * 1e-3 + 1e-6,
+                    "({x},{y}) {a:?} {b:?}"
+                );
             }
         }
     }
@@ -94,8 +112,14 @@ async fn subscribers_rebuild_the_servers_lightmap_bit_for_bit_while_an_editor_ed
     // The scene as the protocol lists it: the cornell box's seven objects and its light.
     let scene = editor.request(json!({"type": "scene", "id": "s"})).await;
     assert_eq!(scene["objects"].as_array().unwrap().len(), 7, "{scene}");
-    assert_eq!(scene["lights"][0]["light"]["intensity"], json!({"lumens": 2000.0}));
-    assert_eq!(scene["objects"][6]["transform"]["translation"][0], json!(0.45));
+    assert_eq!(
+        scene["lights"][0]["light"]["intensity"],
+        json!({"lumens": 2000.0})
+    );
+    assert_eq!(
+        scene["objects"][6]["transform"]["translation"][0],
+        json!(0.45)
+    );
 
     // The scene GLB and probes answer on the same state.
     let (status, _, glb) = http_get(addr, "/scene.glb").await;
@@ -148,7 +172,11 @@ async fn batches_are_all_or_nothing_and_name_created_ids() {
     let r = editor
         .request(json!({"type": "edits", "id": 1, "edits": [material, bad]}))
         .await;
-    assert_eq!((r["code"].as_str(), r["field"].as_str()), (Some("unknown_id"), Some("edits[1].object")), "{r}");
+    assert_eq!(
+        (r["code"].as_str(), r["field"].as_str()),
+        (Some("unknown_id"), Some("edits[1].object")),
+        "{r}"
+    );
     let h = health(server.addr).await;
     assert_eq!(h["epoch"], 0, "nothing of the batch applied");
     let good = json!({"edit": "set_object_material", "object": 6, "slot": 0, "material": 3});

@@ -58,7 +58,9 @@ fn corpus() -> Vec<(String, &'static str, Option<&'static str>)> {
         "limit_exceeded",
         Some("edit.indices"),
     ));
-    let points: Vec<Value> = (0..11).map(|_| json!({"position": [0,0,0], "normal": [0,1,0]})).collect();
+    let points: Vec<Value> = (0..11)
+        .map(|_| json!({"position": [0,0,0], "normal": [0,1,0]}))
+        .collect();
     c.push((
         json!({"type": "probe", "id": "c", "points": points}).to_string(),
         "limit_exceeded",
@@ -96,9 +98,16 @@ async fn every_bad_message_gets_its_error_and_changes_nothing() {
     let mut c = Client::connect(addr).await;
     let r = c.request(json!({"type": "ping", "id": "c"})).await;
     assert_eq!(r["code"], "hello_required", "{r}");
-    let r = c.request(json!({"type": "hello", "id": "c", "protocol": [7], "role": "viewer"})).await;
-    assert_eq!((r["code"].as_str(), r["field"].as_str()), (Some("unsupported_protocol"), Some("protocol")));
-    let r = c.request(json!({"type": "hello", "id": "c", "protocol": [1], "role": "editor"})).await;
+    let r = c
+        .request(json!({"type": "hello", "id": "c", "protocol": [7], "role": "viewer"}))
+        .await;
+    assert_eq!(
+        (r["code"].as_str(), r["field"].as_str()),
+        (Some("unsupported_protocol"), Some("protocol"))
+    );
+    let r = c
+        .request(json!({"type": "hello", "id": "c", "protocol": [1], "role": "editor"}))
+        .await;
     assert_eq!(r["code"], "unauthorized", "{r}");
     let r = c
         .request(json!({"type": "hello", "id": "c", "protocol": [1], "role": "editor", "token": "0123456789abcdef-wrong"}))
@@ -108,14 +117,19 @@ async fn every_bad_message_gets_its_error_and_changes_nothing() {
     assert_eq!(c.hello("viewer", None).await["type"], "welcome");
     let r = c.request(move_edit("c")).await;
     assert_eq!(r["code"], "forbidden", "{r}");
-    let r = c.request(json!({"type": "settings", "id": "c", "paused": true})).await;
+    let r = c
+        .request(json!({"type": "settings", "id": "c", "paused": true}))
+        .await;
     assert_eq!(r["code"], "forbidden", "{r}");
     let r = c.request(json!({"type": "settings", "id": "q"})).await;
     assert_eq!(r["type"], "settings", "a viewer may read the settings: {r}");
 
     // The corpus, as an editor, on one connection.
     let mut e = Client::connect(addr).await;
-    assert_eq!(e.hello("editor", Some(&server.token)).await["type"], "welcome");
+    assert_eq!(
+        e.hello("editor", Some(&server.token)).await["type"],
+        "welcome"
+    );
     for (text, code, field) in corpus() {
         e.send_text(&text).await;
         let r = loop {
@@ -138,23 +152,36 @@ async fn every_bad_message_gets_its_error_and_changes_nothing() {
         other => panic!("{other:?}"),
     }
     // Still alive, and nothing changed.
-    assert_eq!(e.request(json!({"type": "ping", "id": "alive"})).await["type"], "pong");
+    assert_eq!(
+        e.request(json!({"type": "ping", "id": "alive"})).await["type"],
+        "pong"
+    );
     let after = wait_converged(addr).await;
     assert_eq!(after["epoch"], before["epoch"]);
     assert_eq!(after["journal_length"], 0);
-    assert_eq!(std::fs::read(&journal_file).unwrap_or_default(), journal_before);
+    assert_eq!(
+        std::fs::read(&journal_file).unwrap_or_default(),
+        journal_before
+    );
     let (_, lightmap_after) = server_page(addr, 0).await;
     assert!(lightmap_after == lightmap_before, "the lightmap changed");
 
     // An oversize message closes that connection with 1009; the server serves on.
     let mut big = Client::connect(addr).await;
     big.hello("viewer", None).await;
-    big.send_text(&format!(r#"{{"type":"ping","id":"{}"}}"#, "x".repeat(70 << 10))).await;
+    big.send_text(&format!(
+        r#"{{"type":"ping","id":"{}"}}"#,
+        "x".repeat(70 << 10)
+    ))
+    .await;
     match big.next().await {
         Incoming::Closed(code) => assert!(code.is_none() || code == Some(1009), "{code:?}"),
         other => panic!("oversize message answered {other:?}"),
     }
-    assert_eq!(e.request(json!({"type": "ping", "id": "alive2"})).await["type"], "pong");
+    assert_eq!(
+        e.request(json!({"type": "ping", "id": "alive2"})).await["type"],
+        "pong"
+    );
 
     // Over the rate limit: dropped with rate_limited, and the connection recovers.
     let mut fast = Client::connect(addr).await;
@@ -170,22 +197,46 @@ async fn every_bad_message_gets_its_error_and_changes_nothing() {
             other => panic!("{other:?}"),
         }
     }
-    assert!(limited > 0 && pongs >= 100, "{pongs} pongs, {limited} limited");
+    assert!(
+        limited > 0 && pongs >= 100,
+        "{pongs} pongs, {limited} limited"
+    );
     tokio::time::sleep(std::time::Duration::from_millis(500)).await;
-    assert_eq!(fast.request(json!({"type": "ping", "id": "later"})).await["type"], "pong");
+    assert_eq!(
+        fast.request(json!({"type": "ping", "id": "later"})).await["type"],
+        "pong"
+    );
 
     // HTTP: unknown pages and bad probe bodies are clear errors.
     assert_eq!(http_get(addr, "/lightmap/9.exr").await.0, 404);
-    assert_eq!(http_get(addr, "/lightmap/..%2F..%2Fetc%2Fpasswd").await.0, 404);
-    let (status, _, body) = http_request(addr, "POST", "/probe", br#"{"points":[{"position":[0,0],"normal":[0,1,0]}]}"#).await;
+    assert_eq!(
+        http_get(addr, "/lightmap/..%2F..%2Fetc%2Fpasswd").await.0,
+        404
+    );
+    let (status, _, body) = http_request(
+        addr,
+        "POST",
+        "/probe",
+        br#"{"points":[{"position":[0,0],"normal":[0,1,0]}]}"#,
+    )
+    .await;
     assert_eq!(status, 400);
-    assert!(String::from_utf8_lossy(&body).contains("points[0].position"), "{}", String::from_utf8_lossy(&body));
+    assert!(
+        String::from_utf8_lossy(&body).contains("points[0].position"),
+        "{}",
+        String::from_utf8_lossy(&body)
+    );
 
     // The asset directory works for a good name: the profile edit is journaled as data.
-    let r = e.request(json!({"type": "set_profile", "id": "ies", "light": 0, "asset": "downlight.ies"})).await;
+    let r = e
+        .request(json!({"type": "set_profile", "id": "ies", "light": 0, "asset": "downlight.ies"}))
+        .await;
     assert_eq!(r["type"], "ack", "{r}");
     let journal = std::fs::read_to_string(&journal_file).unwrap();
-    assert!(journal.contains("\"photometric\"") && !journal.contains("downlight.ies"), "{journal}");
+    assert!(
+        journal.contains("\"photometric\"") && !journal.contains("downlight.ies"),
+        "{journal}"
+    );
 
     for c in [c, e, fast] {
         c.close().await;

@@ -14,7 +14,15 @@ use std::process::{Child, Command, Stdio};
 /// Starts the real binary; returns it with the address it printed.
 fn spawn(journal: &Path, token_file: &Path) -> (Child, SocketAddr) {
     let mut child = Command::new(env!("CARGO_BIN_EXE_kiln"))
-        .args(["serve", "--demo", "cornell", "--listen", "127.0.0.1:0", "--device", "cpu"])
+        .args([
+            "serve",
+            "--demo",
+            "cornell",
+            "--listen",
+            "127.0.0.1:0",
+            "--device",
+            "cpu",
+        ])
         .args(["--paths", "2000", "--budget", "48", "--texel-density", "4"])
         .arg("--journal")
         .arg(journal)
@@ -73,8 +81,15 @@ async fn a_killed_server_restarts_on_its_journal_and_converges_to_the_same_light
     let (mut child, addr) = spawn(&journal, &token_file);
     let h = wait_converged(addr).await;
     let restored = h["journal_length"].as_u64().unwrap();
-    assert!(restored >= acked, "{restored} edits restored, {acked} were acknowledged");
-    assert_eq!(h["epoch"].as_u64().unwrap(), restored, "one epoch per restored edit");
+    assert!(
+        restored >= acked,
+        "{restored} edits restored, {acked} were acknowledged"
+    );
+    assert_eq!(
+        h["epoch"].as_u64().unwrap(),
+        restored,
+        "one epoch per restored edit"
+    );
     let (_, after_crash) = server_page(addr, 0).await;
     child.kill().unwrap();
     child.wait().unwrap();
@@ -91,7 +106,10 @@ async fn a_killed_server_restarts_on_its_journal_and_converges_to_the_same_light
     child.kill().unwrap();
     child.wait().unwrap();
     let bits = |v: &[[f32; 3]]| v.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>();
-    assert!(bits(&after_crash) == bits(&reference), "restarted lightmap differs");
+    assert!(
+        bits(&after_crash) == bits(&reference),
+        "restarted lightmap differs"
+    );
     assert!(after_crash.iter().flatten().any(|&x| x > 0.0));
 
     // The journal is what `kiln replay` reads: the same edits, one per line.

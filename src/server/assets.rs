@@ -19,7 +19,9 @@ fn bad(message: impl Into<String>) -> ProtocolError {
 /// The file an asset name means, or why it is refused.
 pub fn resolve(dir: Option<&Path>, name: &str) -> Result<PathBuf, ProtocolError> {
     let Some(dir) = dir else {
-        return Err(bad("this server has no asset directory (start it with --assets DIR)"));
+        return Err(bad(
+            "this server has no asset directory (start it with --assets DIR)",
+        ));
     };
     if name.is_empty() || name.len() > 255 {
         return Err(bad("an asset name is 1 to 255 bytes"));

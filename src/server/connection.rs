@@ -8,8 +8,8 @@
 
 use super::frame::{self, FrameHeader, FLAG_SNAPSHOT};
 use super::protocol::{
-    decode_client, ClientMessage, Encoding, ErrorCode, EstimateMsg, MsgId, PageInfo,
-    ProtocolError, Region, Role, ServerMessage, SubscribeMsg, TileEstimate, PROTOCOL_VERSIONS,
+    decode_client, ClientMessage, Encoding, ErrorCode, EstimateMsg, MsgId, PageInfo, ProtocolError,
+    Region, Role, ServerMessage, SubscribeMsg, TileEstimate, PROTOCOL_VERSIONS,
 };
 use super::worker::Command;
 use super::App;
@@ -97,11 +97,22 @@ fn same_token(a: &str, b: &str) -> bool {
 
 type Sink = futures_util::stream::SplitSink<WebSocket, Message>;
 
+/// A reply the engine thread will give; `None` when the engine has stopped.
+type PendingReply =
+    std::pin::Pin<Box<dyn std::future::Future<Output = Option<ServerMessage>> + Send>>;
+
+/// Requests a connection may have in flight at the engine thread before it stops reading:
+/// edits are pipelined (an editor sending 100 edits a second is not held to one per engine
+/// step), and the queue is bounded.
+const MAX_IN_FLIGHT: usize = 256;
+
 struct Session {
     app: Arc<App>,
     sink: Sink,
     role: Option<Role>,
     subscription: Option<Subscription>,
+    /// Replies still to come from the engine thread, sent in request order.
+    pending: futures_util::stream::FuturesOrdered<PendingReply>,
 }
 
 /// Serves one websocket until the client goes or the transport fails.
@@ -141,11 +152,20 @@ pub async fn serve(socket: WebSocket, app: Arc<App>) {
         sink,
         role: None,
         subscription: None,
+        pending: futures_util::stream::FuturesOrdered::new(),
     };
     loop {
         let subscribed = session.subscription.is_some();
+        let waiting = !session.pending.is_empty();
+        let room = session.pending.len() < MAX_IN_FLIGHT;
         tokio::select! {
-            m = inbox.recv() => {
+            Some(reply) = session.pending.next(), if waiting => {
+                let Some(reply) = reply else { break };
+                if session.send(reply).await.is_err() {
+                    break;
+                }
+            }
+            m = inbox.recv(), if room => {
                 let Some(m) = m else { break };
                 if !session.inbound(m).await {
                     break;
@@ -250,8 +270,14 @@ impl Session {
         }
         match msg {
             ClientMessage::Hello(_) => unreachable!("handled above"),
-            ClientMessage::Edit(m) => self.edits(id, vec![m.edit], "edit").await,
-            ClientMessage::Edits(m) => self.edits(id, m.edits, "edits").await,
+            ClientMessage::Edit(m) => {
+                self.edits(id, vec![m.edit], "edit");
+                true
+            }
+            ClientMessage::Edits(m) => {
+                self.edits(id, m.edits, "edits");
+                true
+            }
             ClientMessage::SetProfile(m) => {
                 let state = self.app.shared.published.read().unwrap().scene.clone();
                 let dir = self.app.assets.clone();
@@ -262,7 +288,10 @@ impl Session {
                 })
                 .await;
                 match edit {
-                    Ok(Ok(edit)) => self.edits(id, vec![edit], "edit").await,
+                    Ok(Ok(edit)) => {
+                        self.edits(id, vec![edit], "edit");
+                        true
+                    }
                     Ok(Err(e)) => self.reply_error(id, e).await,
                     Err(e) => {
                         self.reply_error(id, ProtocolError::new(ErrorCode::Internal, e.to_string()))
@@ -278,18 +307,16 @@ impl Session {
                     step_updates: s.step_updates,
                     reply,
                 });
-                match rx.await {
-                    Ok(p) => self
-                        .send(ServerMessage::Settings {
-                            id,
-                            paused: p.paused,
-                            step_paths: p.step_paths,
-                            step_updates: p.step_updates,
-                        })
-                        .await
-                        .is_ok(),
-                    Err(_) => false,
-                }
+                self.pending.push_back(Box::pin(async move {
+                    let p = rx.await.ok()?;
+                    Some(ServerMessage::Settings {
+                        id,
+                        paused: p.paused,
+                        step_paths: p.step_paths,
+                        step_updates: p.step_updates,
+                    })
+                }));
+                true
             }
             ClientMessage::Subscribe(s) => self.subscribe(id, s).await,
             ClientMessage::Unsubscribe(_) => {
@@ -329,18 +356,17 @@ impl Session {
                         )
                         .await;
                 }
-                match self.app.probe(&p.points, p.source).await {
-                    Some(a) => self
-                        .send(ServerMessage::ProbeResult {
-                            id,
-                            seq: a.seq,
-                            epoch: a.epoch,
-                            lux: a.lux,
-                        })
-                        .await
-                        .is_ok(),
-                    None => false,
-                }
+                let rx = self.app.probe(&p.points, p.source);
+                self.pending.push_back(Box::pin(async move {
+                    let a = rx.await.ok()?;
+                    Some(ServerMessage::ProbeResult {
+                        id,
+                        seq: a.seq,
+                        epoch: a.epoch,
+                        lux: a.lux,
+                    })
+                }));
+                true
             }
             ClientMessage::Scene(_) => {
                 let state = self.app.shared.published.read().unwrap().scene.clone();
@@ -351,7 +377,9 @@ impl Session {
                     let p = self.app.shared.published.read().unwrap();
                     (p.seq, p.epoch)
                 };
-                self.send(ServerMessage::Pong { id, seq, epoch }).await.is_ok()
+                self.send(ServerMessage::Pong { id, seq, epoch })
+                    .await
+                    .is_ok()
             }
         }
     }
@@ -421,31 +449,20 @@ impl Session {
         self.send(welcome).await.is_ok()
     }
 
-    async fn edits(
-        &mut self,
-        id: Option<MsgId>,
-        edits: Vec<crate::scene::Edit>,
-        field: &'static str,
-    ) -> bool {
-        let (reply, rx) = oneshot::channel();
-        self.app.command(Command::Edits {
-            edits,
-            field,
-            reply,
-        });
-        match rx.await {
-            Ok(Ok(a)) => self
-                .send(ServerMessage::Ack {
+    /// Queues an edit batch at the engine thread; its ack or error follows in order.
+    fn edits(&mut self, id: Option<MsgId>, edits: Vec<crate::scene::Edit>, field: &'static str) {
+        let rx = self.app.edit(edits, field);
+        self.pending.push_back(Box::pin(async move {
+            Some(match rx.await.ok()? {
+                Ok(a) => ServerMessage::Ack {
                     id,
                     epoch: a.epoch,
                     journal_length: a.journal_length,
                     created: a.created,
-                })
-                .await
-                .is_ok(),
-            Ok(Err(e)) => self.reply_error(id, e).await,
-            Err(_) => false,
-        }
+                },
+                Err(e) => ServerMessage::error(id, e),
+            })
+        }));
     }
 
     async fn subscribe(&mut self, id: Option<MsgId>, s: SubscribeMsg) -> bool {
@@ -535,7 +552,13 @@ impl Session {
                     }
                 }
             }
-            (p.seq, p.epoch, EstimateMsg::from(&p.estimate), tiles, errors)
+            (
+                p.seq,
+                p.epoch,
+                EstimateMsg::from(&p.estimate),
+                tiles,
+                errors,
+            )
         };
         let encoding = sub.encoding;
         let want_errors = sub.tile_estimates;

@@ -108,7 +108,9 @@ pub fn encode(header: &FrameHeader, texels: &[[f32; 3]]) -> Vec<u8> {
     out.extend_from_slice(&((texels.len() * texel_bytes(e)) as u32).to_le_bytes());
     for t in texels {
         match e {
-            Encoding::F32 => t.iter().for_each(|c| out.extend_from_slice(&c.to_le_bytes())),
+            Encoding::F32 => t
+                .iter()
+                .for_each(|c| out.extend_from_slice(&c.to_le_bytes())),
             Encoding::F16 => t.iter().for_each(|c| {
                 out.extend_from_slice(&f16::from_f32(c / scale).to_le_bytes());
             }),
@@ -229,7 +231,10 @@ mod tests {
         assert_eq!(h.scale, 4.0, "120 klx needs 2^2 to fit f16");
         for (a, b) in t.iter().zip(&TEXELS) {
             for c in 0..3 {
-                assert!((a[c] - b[c]).abs() <= b[c].abs() * 2e-3 + 1e-7, "{a:?} {b:?}");
+                assert!(
+                    (a[c] - b[c]).abs() <= b[c].abs() * 2e-3 + 1e-7,
+                    "{a:?} {b:?}"
+                );
             }
         }
         let (_, t) = decode(&encode(&header(Encoding::Rgbe), &TEXELS)).unwrap();

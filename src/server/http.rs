@@ -33,7 +33,10 @@ pub fn router(app: Arc<App>) -> Router {
 }
 
 async fn viewer() -> impl IntoResponse {
-    ([(header::CONTENT_TYPE, "text/html; charset=utf-8")], VIEWER_HTML)
+    (
+        [(header::CONTENT_TYPE, "text/html; charset=utf-8")],
+        VIEWER_HTML,
+    )
 }
 
 async fn viewer_js() -> impl IntoResponse {
@@ -65,15 +68,22 @@ async fn healthz(State(app): State<Arc<App>>) -> Response {
         "status": "ok",
         "seq": p.seq,
         "epoch": p.epoch,
-        "converged": p.estimate.converged,
-        "journal_length": p.journal_length,
+        "converged": app.shared.settled(&p),
+        "accepted_epoch": app.shared.accepted_epoch.load(Relaxed),
+        "journal_length": app.shared.journal_length.load(Relaxed),
         "pages": p.pages.len(),
         "subscribers": app.shared.metrics.subscribers.load(Relaxed),
     });
-    ([(header::CONTENT_TYPE, "application/json")], body.to_string()).into_response()
+    (
+        [(header::CONTENT_TYPE, "application/json")],
+        body.to_string(),
+    )
+        .into_response()
 }
 
 async fn metrics(State(app): State<Arc<App>>) -> impl IntoResponse {
+    let settled = app.shared.settled(&app.shared.published.read().unwrap());
+    app.shared.metrics.converged.store(settled as u64, Relaxed);
     (
         [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
         app.shared.metrics.render(),
@@ -112,7 +122,10 @@ async fn lightmap_page(State(app): State<Arc<App>>, Path(file): Path<String>) ->
         Ok(Ok(b)) => (
             [
                 (header::CONTENT_TYPE, "image/x-exr".to_string()),
-                (header::HeaderName::from_static("x-kiln-seq"), seq.to_string()),
+                (
+                    header::HeaderName::from_static("x-kiln-seq"),
+                    seq.to_string(),
+                ),
             ],
             b,
         )
@@ -137,7 +150,10 @@ async fn scene_glb(State(app): State<Arc<App>>) -> Response {
         Ok(Ok(b)) => (
             [
                 (header::CONTENT_TYPE, "model/gltf-binary".to_string()),
-                (header::HeaderName::from_static("x-kiln-seq"), seq.to_string()),
+                (
+                    header::HeaderName::from_static("x-kiln-seq"),
+                    seq.to_string(),
+                ),
             ],
             b,
         )
@@ -192,7 +208,7 @@ async fn probe(State(app): State<Arc<App>>, body: Bytes) -> Response {
             );
         }
     }
-    match app.probe(&body.points, body.source).await {
+    match app.probe(&body.points, body.source).await.ok() {
         Some(a) => (
             [(header::CONTENT_TYPE, "application/json")],
             json!({"seq": a.seq, "epoch": a.epoch, "lux": a.lux}).to_string(),

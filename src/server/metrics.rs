@@ -44,11 +44,7 @@ impl Histogram {
         }
         let count = self.count.load(Relaxed);
         let _ = writeln!(out, "{name}_bucket{{le=\"+Inf\"}} {count}");
-        let _ = writeln!(
-            out,
-            "{name}_sum {}",
-            self.sum_us.load(Relaxed) as f64 / 1e6
-        );
+        let _ = writeln!(out, "{name}_sum {}", self.sum_us.load(Relaxed) as f64 / 1e6);
         let _ = writeln!(out, "{name}_count {count}");
     }
 }
@@ -129,16 +125,56 @@ impl Metrics {
         let mut out = String::new();
         let counters: [(&str, &str, &AtomicU64); 11] = [
             ("kiln_steps_total", "Engine steps run.", &self.steps),
-            ("kiln_node_updates_total", "Whole node updates applied to the lightmap.", &self.node_updates),
-            ("kiln_edits_accepted_total", "Edits journaled and applied.", &self.edits_accepted),
-            ("kiln_edits_rejected_total", "Edits rejected (invalid, unknown id, limits).", &self.edits_rejected),
-            ("kiln_messages_total", "Client messages received.", &self.messages),
-            ("kiln_error_replies_total", "Error replies sent.", &self.error_replies),
-            ("kiln_rate_limited_total", "Messages dropped by the rate limit.", &self.rate_limited),
-            ("kiln_publications_total", "Lightmap states published to subscribers.", &self.publications),
-            ("kiln_frames_sent_total", "Binary tile frames sent.", &self.frames_sent),
-            ("kiln_frame_bytes_sent_total", "Bytes of binary tile frames sent.", &self.frame_bytes_sent),
-            ("kiln_connections_total", "Websocket connections accepted.", &self.connections),
+            (
+                "kiln_node_updates_total",
+                "Whole node updates applied to the lightmap.",
+                &self.node_updates,
+            ),
+            (
+                "kiln_edits_accepted_total",
+                "Edits journaled and applied.",
+                &self.edits_accepted,
+            ),
+            (
+                "kiln_edits_rejected_total",
+                "Edits rejected (invalid, unknown id, limits).",
+                &self.edits_rejected,
+            ),
+            (
+                "kiln_messages_total",
+                "Client messages received.",
+                &self.messages,
+            ),
+            (
+                "kiln_error_replies_total",
+                "Error replies sent.",
+                &self.error_replies,
+            ),
+            (
+                "kiln_rate_limited_total",
+                "Messages dropped by the rate limit.",
+                &self.rate_limited,
+            ),
+            (
+                "kiln_publications_total",
+                "Lightmap states published to subscribers.",
+                &self.publications,
+            ),
+            (
+                "kiln_frames_sent_total",
+                "Binary tile frames sent.",
+                &self.frames_sent,
+            ),
+            (
+                "kiln_frame_bytes_sent_total",
+                "Bytes of binary tile frames sent.",
+                &self.frame_bytes_sent,
+            ),
+            (
+                "kiln_connections_total",
+                "Websocket connections accepted.",
+                &self.connections,
+            ),
         ];
         for (name, help, v) in counters {
             let _ = writeln!(
@@ -148,13 +184,41 @@ impl Metrics {
             );
         }
         let gauges: [(&str, &str, f64); 7] = [
-            ("kiln_subscribers", "Current subscriptions.", self.subscribers.load(Relaxed) as f64),
-            ("kiln_invalid_flux_lumens", "Luminous flux known to be wrong in the lightmap.", self.invalid_flux.get()),
-            ("kiln_invalid_flux_relative", "Invalid flux over all flux.", self.relative_invalid_flux.get()),
-            ("kiln_estimated_rms_lux", "Estimated RMS error over lightmapped texels.", self.rms_lux.get()),
-            ("kiln_pending_updates", "Node updates queued in the engine.", self.pending_updates.load(Relaxed) as f64),
-            ("kiln_command_queue", "Commands waiting for the engine thread.", self.command_queue.load(Relaxed) as f64),
-            ("kiln_converged", "1 when the lightmap equals a fresh bake of the scene.", self.converged.load(Relaxed) as f64),
+            (
+                "kiln_subscribers",
+                "Current subscriptions.",
+                self.subscribers.load(Relaxed) as f64,
+            ),
+            (
+                "kiln_invalid_flux_lumens",
+                "Luminous flux known to be wrong in the lightmap.",
+                self.invalid_flux.get(),
+            ),
+            (
+                "kiln_invalid_flux_relative",
+                "Invalid flux over all flux.",
+                self.relative_invalid_flux.get(),
+            ),
+            (
+                "kiln_estimated_rms_lux",
+                "Estimated RMS error over lightmapped texels.",
+                self.rms_lux.get(),
+            ),
+            (
+                "kiln_pending_updates",
+                "Node updates queued in the engine.",
+                self.pending_updates.load(Relaxed) as f64,
+            ),
+            (
+                "kiln_command_queue",
+                "Commands waiting for the engine thread.",
+                self.command_queue.load(Relaxed) as f64,
+            ),
+            (
+                "kiln_converged",
+                "1 when the lightmap equals a fresh bake of the scene.",
+                self.converged.load(Relaxed) as f64,
+            ),
         ];
         for (name, help, v) in gauges {
             let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} gauge\n{name} {v}");
@@ -164,8 +228,11 @@ impl Metrics {
             "# HELP kiln_updates_per_second Node updates per second over the last second.\n# TYPE kiln_updates_per_second gauge\nkiln_updates_per_second {}",
             self.update_rate.get()
         );
-        self.step_seconds
-            .render(&mut out, "kiln_step_seconds", "Duration of one engine step.");
+        self.step_seconds.render(
+            &mut out,
+            "kiln_step_seconds",
+            "Duration of one engine step.",
+        );
         self.edit_apply_seconds.render(
             &mut out,
             "kiln_edit_ack_seconds",

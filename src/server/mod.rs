@@ -10,6 +10,7 @@
 pub mod assets;
 pub mod connection;
 pub mod frame;
+pub mod gate;
 pub mod http;
 pub mod metrics;
 pub mod protocol;
@@ -25,7 +26,7 @@ use protocol::{Limits, ProbePoint, ProbeSource};
 use published::Published;
 use std::net::SocketAddr;
 use std::path::PathBuf;
-use std::sync::atomic::Ordering::Relaxed;
+use std::sync::atomic::{AtomicU64, Ordering::Relaxed};
 use std::sync::{mpsc, Arc, RwLock};
 use worker::{Command, Pacing, ProbeAnswer, Shared, Worker};
 
@@ -88,6 +89,7 @@ impl ServeOptions {
 pub struct App {
     pub shared: Arc<Shared>,
     commands: mpsc::Sender<Command>,
+    edits: mpsc::Sender<gate::EditRequest>,
     pub token: String,
     pub limits: Limits,
     pub assets: Option<PathBuf>,
@@ -102,8 +104,27 @@ impl App {
         }
     }
 
-    /// Probes illuminance at points on the engine thread.
-    pub async fn probe(&self, points: &[ProbePoint], source: ProbeSource) -> Option<ProbeAnswer> {
+    /// Sends an edit batch to the gate; the ack or error comes on the receiver.
+    pub fn edit(
+        &self,
+        edits: Vec<crate::scene::Edit>,
+        field: &'static str,
+    ) -> tokio::sync::oneshot::Receiver<Result<gate::Accepted, protocol::ProtocolError>> {
+        let (reply, rx) = tokio::sync::oneshot::channel();
+        let _ = self.edits.send(gate::EditRequest {
+            edits,
+            field,
+            reply,
+        });
+        rx
+    }
+
+    /// Probes illuminance at points on the engine thread; the answer comes on the receiver.
+    pub fn probe(
+        &self,
+        points: &[ProbePoint],
+        source: ProbeSource,
+    ) -> tokio::sync::oneshot::Receiver<ProbeAnswer> {
         let (reply, rx) = tokio::sync::oneshot::channel();
         self.command(Command::Probe {
             points: points
@@ -113,7 +134,7 @@ impl App {
             source,
             reply,
         });
-        rx.await.ok()
+        rx
     }
 }
 
@@ -217,28 +238,42 @@ pub async fn start(options: ServeOptions) -> Result<Running, String> {
     .map_err(|e| e.to_string())??;
     let atlas = Arc::new(engine.atlas().clone());
     let mut published = Published::new(engine.lightmap(), atlas, engine.scene().current().clone());
-    published.journal_length = journal.as_ref().map_or(0, |j: &Journal| j.len());
+    let journal_length = journal.as_ref().map_or(0, |j: &Journal| j.len());
+    published.journal_length = journal_length;
     let (seq_tx, _) = tokio::sync::watch::channel(0u64);
     let shared = Arc::new(Shared {
         published: RwLock::new(published),
         seq: seq_tx,
         metrics: metrics::Metrics::default(),
+        accepted_epoch: AtomicU64::new(engine.epoch().0),
+        journal_length: AtomicU64::new(journal_length),
     });
     let (commands, rx) = mpsc::channel();
+    let gate = gate::Gate {
+        scene: engine.scene().clone(),
+        journal,
+        limits,
+        shared: shared.clone(),
+        engine: commands.clone(),
+    };
     let worker = Worker {
         engine,
-        journal,
         shared: shared.clone(),
         pacing,
-        limits,
     };
     let engine_thread = std::thread::Builder::new()
         .name("kiln-engine".into())
         .spawn(move || worker.run(rx))
         .map_err(|e| e.to_string())?;
+    let (edits, edit_rx) = mpsc::channel();
+    std::thread::Builder::new()
+        .name("kiln-gate".into())
+        .spawn(move || gate.run(edit_rx))
+        .map_err(|e| e.to_string())?;
     let app = Arc::new(App {
         shared,
         commands,
+        edits,
         token: token.clone(),
         limits,
         assets,

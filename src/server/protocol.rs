@@ -579,7 +579,8 @@ impl ServerMessage {
                 .objects
                 .iter()
                 .map(|(k, o)| {
-                    let (scale, rotation, translation) = o.transform.to_scale_rotation_translation();
+                    let (scale, rotation, translation) =
+                        o.transform.to_scale_rotation_translation();
                     ObjectInfo {
                         id: k.0,
                         name: o.name.clone(),
@@ -667,7 +668,10 @@ mod tests {
     #[test]
     fn fields_are_named() {
         let e = err(r#"{"type":"hello","protocol":[1],"role":"admin"}"#);
-        assert_eq!((e.code, e.field.as_deref()), (ErrorCode::BadField, Some("role")));
+        assert_eq!(
+            (e.code, e.field.as_deref()),
+            (ErrorCode::BadField, Some("role"))
+        );
         let e = err(r#"{"type":"subscribe","encoding":"f16","pages":[0,"x"]}"#);
         assert_eq!(e.field.as_deref(), Some("pages[1]"));
         let e = err(r#"{"type":"ping","id":3,"colour":1}"#);
@@ -681,8 +685,8 @@ mod tests {
 
     #[test]
     fn the_id_comes_back_with_an_error() {
-        let (id, e) = decode_client(br#"{"type":"edit","id":"a1","edit":{"edit":"nope"}}"#)
-            .unwrap_err();
+        let (id, e) =
+            decode_client(br#"{"type":"edit","id":"a1","edit":{"edit":"nope"}}"#).unwrap_err();
         assert_eq!(id, Some(MsgId::Str("a1".into())));
         assert_eq!(e.field.as_deref(), Some("edit"));
     }

@@ -83,7 +83,8 @@ impl Published {
             .pages
             .iter()
             .map(|p| {
-                let (tiles_x, tiles_y) = (p.width.div_ceil(TILE_SIZE), p.height.div_ceil(TILE_SIZE));
+                let (tiles_x, tiles_y) =
+                    (p.width.div_ceil(TILE_SIZE), p.height.div_ceil(TILE_SIZE));
                 PublishedPage {
                     width: p.width,
                     height: p.height,
@@ -165,7 +166,12 @@ impl Published {
     /// Re-computes the tiles the lightmap changed (and their neighbours, whose dilated
     /// borders may read them); returns how many tiles' texels changed. Call
     /// [`Published::commit`] after to give the publication its number.
-    pub fn refresh_tiles(&mut self, lightmap: &Lightmap, dirty: &[TileRef], next_seq: u64) -> usize {
+    pub fn refresh_tiles(
+        &mut self,
+        lightmap: &Lightmap,
+        dirty: &[TileRef],
+        next_seq: u64,
+    ) -> usize {
         let mut near = BTreeSet::new();
         for t in dirty {
             let pg = &self.pages[t.page as usize];

@@ -1,27 +1,19 @@
-//! The engine thread: owns the [`Engine`] and the journal, takes commands from connections,
-//! steps while anything is stale and publishes whole updates. It never waits on a client:
-//! replies go out through one-shot channels and subscribers read the published state.
+//! The engine thread: owns the [`Engine`], applies the edits the gate ([`super::gate`])
+//! accepted, answers probes, steps while anything is stale and publishes whole updates. It
+//! never waits on a client: replies go out through one-shot channels and subscribers read the
+//! published state.
 
 use super::metrics::Metrics;
-use super::protocol::{Created, ErrorCode, Limits, ProbeSource, ProtocolError};
+use super::protocol::ProbeSource;
 use super::published::Published;
 use crate::engine::{Engine, StepBudget};
-use crate::journal::Journal;
-use crate::scene::{Edit, SceneState};
+use crate::scene::Edit;
 use glam::Vec3;
 use std::sync::atomic::Ordering::Relaxed;
 use std::sync::mpsc::{Receiver, RecvTimeoutError, TryRecvError};
 use std::sync::{Arc, RwLock};
 use std::time::{Duration, Instant};
 use tokio::sync::{oneshot, watch};
-
-/// What an accepted edit batch made.
-#[derive(Clone, Debug)]
-pub struct Accepted {
-    pub epoch: u64,
-    pub journal_length: u64,
-    pub created: Created,
-}
 
 /// The engine's pacing and pause state.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -41,11 +33,9 @@ pub struct ProbeAnswer {
 
 /// Work for the engine thread.
 pub enum Command {
-    Edits {
+    /// Edits the gate validated and journaled: applied in order, they cannot fail.
+    Apply {
         edits: Vec<Edit>,
-        /// Prefix of the field names in errors: `edit` or `edits`.
-        field: &'static str,
-        reply: oneshot::Sender<Result<Accepted, ProtocolError>>,
     },
     Pacing {
         paused: Option<bool>,
@@ -66,6 +56,18 @@ pub struct Shared {
     pub published: RwLock<Published>,
     pub seq: watch::Sender<u64>,
     pub metrics: Metrics,
+    /// The epoch of the last edit the gate accepted (the engine may not have applied it yet).
+    pub accepted_epoch: std::sync::atomic::AtomicU64,
+    /// Edits in the journal.
+    pub journal_length: std::sync::atomic::AtomicU64,
+}
+
+impl Shared {
+    /// Converged, and with every accepted edit applied: the lightmap equals a fresh bake of
+    /// the scene as the editors last left it.
+    pub fn settled(&self, p: &Published) -> bool {
+        p.estimate.converged && p.epoch == self.accepted_epoch.load(Relaxed)
+    }
 }
 
 /// Least time between two publications while the engine is stepping: a viewer gets up to
@@ -74,10 +76,8 @@ const PUBLISH_INTERVAL: Duration = Duration::from_millis(33);
 
 pub struct Worker {
     pub engine: Engine,
-    pub journal: Option<Journal>,
     pub shared: Arc<Shared>,
     pub pacing: Pacing,
-    pub limits: Limits,
 }
 
 impl Worker {
@@ -108,21 +108,14 @@ impl Worker {
                 self.shared.metrics.command_queue.fetch_sub(1, Relaxed);
                 match cmd {
                     Command::Shutdown => return,
-                    Command::Edits {
-                        edits,
-                        field,
-                        reply,
-                    } => {
-                        let t = Instant::now();
-                        let result = self.edit(&edits, field);
-                        unpublished |= result.is_ok();
-                        let m = &self.shared.metrics;
-                        match &result {
-                            Ok(_) => m.edits_accepted.fetch_add(edits.len() as u64, Relaxed),
-                            Err(_) => m.edits_rejected.fetch_add(edits.len() as u64, Relaxed),
-                        };
-                        m.edit_apply_seconds.observe(t.elapsed().as_secs_f64());
-                        let _ = reply.send(result);
+                    Command::Apply { edits } => {
+                        for e in &edits {
+                            if let Err(err) = self.engine.apply(e) {
+                                // The gate accepted it on the same scene state: a bug.
+                                tracing::error!("an accepted edit failed to apply: {err}");
+                            }
+                        }
+                        unpublished = true;
                     }
                     Command::Pacing {
                         paused,
@@ -217,92 +210,13 @@ impl Worker {
         }
     }
 
-    /// Validates a batch on a copy of the scene, journals it, then applies it. All or none.
-    fn edit(&mut self, edits: &[Edit], field: &'static str) -> Result<Accepted, ProtocolError> {
-        let name = |i: usize, f: &str| {
-            if field == "edit" {
-                format!("edit.{f}")
-            } else {
-                format!("edits[{i}].{f}")
-            }
-        };
-        if edits.len() > self.limits.max_batch_edits {
-            return Err(ProtocolError::field(
-                ErrorCode::LimitExceeded,
-                field,
-                format!(
-                    "{} edits in one batch; the limit is {}",
-                    edits.len(),
-                    self.limits.max_batch_edits
-                ),
-            ));
-        }
-        for (i, e) in edits.iter().enumerate() {
-            if let Edit::AddMesh { indices, .. } = e {
-                if indices.len() / 3 > self.limits.max_mesh_triangles {
-                    return Err(ProtocolError::field(
-                        ErrorCode::LimitExceeded,
-                        name(i, "indices"),
-                        format!(
-                            "{} triangles; this server takes meshes of at most {}",
-                            indices.len() / 3,
-                            self.limits.max_mesh_triangles
-                        ),
-                    ));
-                }
-            }
-        }
-        let before = self.engine.scene().current().clone();
-        let mut trial = self.engine.scene().clone();
-        for (i, e) in edits.iter().enumerate() {
-            trial.apply(e).map_err(|err| {
-                let code = if err.unknown_id {
-                    ErrorCode::UnknownId
-                } else {
-                    ErrorCode::InvalidEdit
-                };
-                ProtocolError::field(code, name(i, &err.field), err.message)
-            })?;
-        }
-        let mut journal_length = 0;
-        if let Some(j) = &mut self.journal {
-            let t = Instant::now();
-            j.append(edits).map_err(|e| {
-                tracing::error!("journal: {e}");
-                ProtocolError::new(
-                    ErrorCode::Internal,
-                    format!("the edit could not be journaled, nothing changed: {e}"),
-                )
-            })?;
-            self.shared
-                .metrics
-                .journal_sync_seconds
-                .observe(t.elapsed().as_secs_f64());
-            journal_length = j.len();
-        }
-        let mut epoch = self.engine.epoch().0;
-        for e in edits {
-            // Cannot fail: the same edits were just accepted by the same scene state.
-            epoch = self
-                .engine
-                .apply(e)
-                .map_err(|err| ProtocolError::new(ErrorCode::Internal, err.to_string()))?
-                .0;
-        }
-        Ok(Accepted {
-            epoch,
-            journal_length,
-            created: created_ids(&before, self.engine.scene().current()),
-        })
-    }
-
     /// Publishes the lightmap's changed tiles and the estimate; true when anything changed.
     fn publish(&mut self) -> bool {
         let dirty = self.engine.take_dirty_tiles();
         let estimate = self.engine.estimate();
         let tile_errors = self.engine.tile_estimates();
         let state = self.engine.scene().current().clone();
-        let journal_length = self.journal.as_ref().map_or(0, |j| j.len());
+        let journal_length = self.shared.journal_length.load(Relaxed);
         let mut p = self.shared.published.write().unwrap();
         let next = p.seq + 1;
         let changed = p.refresh_tiles(self.engine.lightmap(), &dirty, next);
@@ -314,7 +228,8 @@ impl Worker {
             return false;
         }
         p.seq = next;
-        p.epoch = state.epoch.0;
+        let next_epoch = state.epoch.0;
+        p.epoch = next_epoch;
         p.scene = state;
         p.estimate = estimate;
         p.journal_length = journal_length;
@@ -327,25 +242,9 @@ impl Worker {
         m.rms_lux.set(estimate.rms_lux);
         m.pending_updates
             .store(estimate.pending_updates as u64, Relaxed);
-        m.converged.store(estimate.converged as u64, Relaxed);
+        let settled = estimate.converged && next_epoch == self.shared.accepted_epoch.load(Relaxed);
+        m.converged.store(settled as u64, Relaxed);
         self.shared.seq.send_replace(next);
         true
-    }
-}
-
-/// Ids present after an edit batch and not before.
-fn created_ids(before: &SceneState, after: &SceneState) -> Created {
-    fn new<K: Ord + Copy, V>(
-        b: &std::collections::BTreeMap<K, V>,
-        a: &std::collections::BTreeMap<K, V>,
-        id: impl Fn(K) -> u32,
-    ) -> Vec<u32> {
-        a.keys().filter(|k| !b.contains_key(k)).map(|k| id(*k)).collect()
-    }
-    Created {
-        meshes: new(&before.meshes, &after.meshes, |k| k.0),
-        materials: new(&before.materials, &after.materials, |k| k.0),
-        objects: new(&before.objects, &after.objects, |k| k.0),
-        lights: new(&before.lights, &after.lights, |k| k.0),
     }
 }

@@ -50,10 +50,7 @@ pub fn assert_valid(v: &jsonschema::Validator, message: &Value) {
         .iter_errors(message)
         .map(|e| format!("{} at {}", e, e.instance_path))
         .collect();
-    assert!(
-        errors.is_empty(),
-        "{message} breaks the schema: {errors:?}"
-    );
+    assert!(errors.is_empty(), "{message} breaks the schema: {errors:?}");
 }
 
 /// What came in.
@@ -64,7 +61,8 @@ pub enum Incoming {
     Closed(Option<u16>),
 }
 
-type Ws = tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
+type Ws =
+    tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
 
 pub struct Client {
     ws: Ws,
@@ -217,7 +215,10 @@ impl Mirror {
             .unwrap()
             .iter()
             .map(|p| {
-                let (w, h) = (p["width"].as_u64().unwrap() as u32, p["height"].as_u64().unwrap() as u32);
+                let (w, h) = (
+                    p["width"].as_u64().unwrap() as u32,
+                    p["height"].as_u64().unwrap() as u32,
+                );
                 (w, h, vec![[0.0; 3]; (w * h) as usize])
             })
             .collect();
@@ -315,7 +316,14 @@ pub async fn http_request(
     let split = raw.windows(4).position(|w| w == b"\r\n\r\n").unwrap();
     let head = String::from_utf8_lossy(&raw[..split]).to_string();
     let mut lines = head.lines();
-    let status: u16 = lines.next().unwrap().split(' ').nth(1).unwrap().parse().unwrap();
+    let status: u16 = lines
+        .next()
+        .unwrap()
+        .split(' ')
+        .nth(1)
+        .unwrap()
+        .parse()
+        .unwrap();
     let headers: Vec<(String, String)> = lines
         .filter_map(|l| l.split_once(':'))
         .map(|(k, v)| (k.trim().to_ascii_lowercase(), v.trim().to_string()))
