@@ -308,27 +308,41 @@ pub async fn http_request(
     );
     s.write_all(head.as_bytes()).await.unwrap();
     s.write_all(body).await.unwrap();
+    // Read the head, then Content-Length bytes (some servers keep the connection open), or
+    // to the end of the stream.
     let mut raw = Vec::new();
-    tokio::time::timeout(DEADLINE, s.read_to_end(&mut raw))
-        .await
-        .unwrap()
-        .unwrap();
-    let split = raw.windows(4).position(|w| w == b"\r\n\r\n").unwrap();
+    let mut buf = [0u8; 16384];
+    let deadline = Instant::now() + DEADLINE;
+    let split = loop {
+        if let Some(p) = raw.windows(4).position(|w| w == b"\r\n\r\n") {
+            break p;
+        }
+        let n = tokio::time::timeout_at(deadline.into(), s.read(&mut buf)).await.unwrap().unwrap();
+        assert!(n > 0, "connection closed before the response head");
+        raw.extend_from_slice(&buf[..n]);
+    };
     let head = String::from_utf8_lossy(&raw[..split]).to_string();
     let mut lines = head.lines();
-    let status: u16 = lines
-        .next()
-        .unwrap()
-        .split(' ')
-        .nth(1)
-        .unwrap()
-        .parse()
-        .unwrap();
+    let status: u16 = lines.next().unwrap().split(' ').nth(1).unwrap().parse().unwrap();
     let headers: Vec<(String, String)> = lines
         .filter_map(|l| l.split_once(':'))
         .map(|(k, v)| (k.trim().to_ascii_lowercase(), v.trim().to_string()))
         .collect();
+    let length = header(&headers, "content-length").and_then(|v| v.parse::<usize>().ok());
+    loop {
+        if length.is_some_and(|n| raw.len() >= split + 4 + n) {
+            break;
+        }
+        let n = tokio::time::timeout_at(deadline.into(), s.read(&mut buf)).await.unwrap().unwrap();
+        if n == 0 {
+            break;
+        }
+        raw.extend_from_slice(&buf[..n]);
+    }
     let mut body = raw[split + 4..].to_vec();
+    if let Some(n) = length {
+        body.truncate(n);
+    }
     if headers
         .iter()
         .any(|(k, v)| k == "transfer-encoding" && v == "chunked")
