@@ -96,7 +96,7 @@ async fn run(seconds: f64, subscribers: usize, density: f32, benchmarking: bool)
     let server = start(options).await.unwrap();
     let addr = server.addr;
     // Wait for the first bake.
-    while server
+    while !server
         .app
         .shared
         .published
@@ -104,7 +104,6 @@ async fn run(seconds: f64, subscribers: usize, density: f32, benchmarking: bool)
         .unwrap()
         .estimate
         .converged
-        == false
     {
         tokio::time::sleep(Duration::from_millis(20)).await;
     }

@@ -4,12 +4,17 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-# Mesa's software Vulkan (lavapipe) for the wgpu kernels; best effort, nothing in the
-# current suite needs a GPU adapter yet.
-if ! ls /usr/share/vulkan/icd.d/lvp_icd*.json >/dev/null 2>&1; then
+# Mesa's software Vulkan (lavapipe) for the wgpu kernels and Chromium for the web viewer's
+# browser test (tests/viewer.rs, which fails under CI without it).
+need=()
+ls /usr/share/vulkan/icd.d/lvp_icd*.json >/dev/null 2>&1 || need+=(mesa-vulkan-drivers)
+command -v chromium >/dev/null 2>&1 || need+=(chromium)
+if [ ${#need[@]} -gt 0 ]; then
   if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
-    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq mesa-vulkan-drivers >/dev/null) \
-      || echo "warning: could not install mesa-vulkan-drivers" >&2
+    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${need[@]}" >/dev/null) \
+      || echo "warning: could not install ${need[*]}" >&2
+  else
+    echo "warning: missing ${need[*]} (install them for the GPU and browser tests)" >&2
   fi
 fi
 

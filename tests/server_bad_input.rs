@@ -132,12 +132,9 @@ async fn every_bad_message_gets_its_error_and_changes_nothing() {
     );
     for (text, code, field) in corpus() {
         e.send_text(&text).await;
-        let r = loop {
-            match e.next().await {
-                Incoming::Text(m) if m["type"] == "error" => break m,
-                Incoming::Text(m) => panic!("{text}\n  answered {m}"),
-                other => panic!("{text}\n  answered {other:?}"),
-            }
+        let r = match e.next().await {
+            Incoming::Text(m) if m["type"] == "error" => m,
+            other => panic!("{text}\n  answered {other:?}"),
         };
         assert_eq!(r["code"], code, "{text}\n  answered {r}");
         if let Some(f) = field {

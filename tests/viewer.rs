@@ -19,14 +19,20 @@ fn chromium() -> Option<std::path::PathBuf> {
     if let Ok(p) = std::env::var("KILN_CHROMIUM") {
         return Some(p.into());
     }
-    ["/usr/bin/chromium", "/usr/bin/chromium-browser", "/usr/bin/google-chrome"]
-        .iter()
-        .map(std::path::PathBuf::from)
-        .find(|p| p.exists())
+    [
+        "/usr/bin/chromium",
+        "/usr/bin/chromium-browser",
+        "/usr/bin/google-chrome",
+    ]
+    .iter()
+    .map(std::path::PathBuf::from)
+    .find(|p| p.exists())
 }
 
 struct DevTools {
-    ws: tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>,
+    ws: tokio_tungstenite::WebSocketStream<
+        tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>,
+    >,
     next: u64,
 }
 
@@ -35,9 +41,14 @@ impl DevTools {
         self.next += 1;
         let id = self.next;
         let m = json!({"id": id, "method": method, "params": params});
-        self.ws.send(Message::Text(m.to_string().into())).await.unwrap();
+        self.ws
+            .send(Message::Text(m.to_string().into()))
+            .await
+            .unwrap();
         loop {
-            let msg = tokio::time::timeout(DEADLINE, self.ws.next()).await.unwrap();
+            let msg = tokio::time::timeout(DEADLINE, self.ws.next())
+                .await
+                .unwrap();
             if let Some(Ok(Message::Text(t))) = msg {
                 let v: Value = serde_json::from_str(t.as_str()).unwrap();
                 if v["id"] == id {
@@ -50,7 +61,10 @@ impl DevTools {
     /// Evaluates a JS expression that returns a JSON string; parses it.
     async fn eval(&mut self, expression: &str) -> Value {
         let r = self
-            .call("Runtime.evaluate", json!({"expression": expression, "returnByValue": true}))
+            .call(
+                "Runtime.evaluate",
+                json!({"expression": expression, "returnByValue": true}),
+            )
             .await;
         match r["result"]["result"]["value"].as_str() {
             Some(s) => serde_json::from_str(s).unwrap(),
@@ -77,7 +91,10 @@ async fn wait_for(dt: &mut DevTools, what: &str, ok: impl Fn(&Value) -> bool) ->
         if ok(&v) {
             return v;
         }
-        assert!(start.elapsed() < DEADLINE, "viewer never showed {what}: {v}");
+        assert!(
+            start.elapsed() < DEADLINE,
+            "viewer never showed {what}: {v}"
+        );
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
 }
@@ -85,20 +102,34 @@ async fn wait_for(dt: &mut DevTools, what: &str, ok: impl Fn(&Value) -> bool) ->
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_viewer_paints_the_lightmap_and_edits_through_the_server() {
     let Some(browser) = chromium() else {
-        assert!(std::env::var("CI").is_err(), "CI must have Chromium for the viewer test");
+        assert!(
+            std::env::var("CI").is_err(),
+            "CI must have Chromium for the viewer test"
+        );
         eprintln!("skipped: no Chromium (set KILN_CHROMIUM or install chromium)");
         return;
     };
-    let server = start(ServeOptions::new(demo::cornell(), "demo:cornell", settings()))
-        .await
-        .unwrap();
+    let server = start(ServeOptions::new(
+        demo::cornell(),
+        "demo:cornell",
+        settings(),
+    ))
+    .await
+    .unwrap();
     let profile = std::env::temp_dir().join(format!("kiln-viewer-test-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&profile);
     let mut child = std::process::Command::new(browser)
         .args([
-            "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-            "--disable-background-networking", "--disable-component-update", "--disable-sync",
-            "--remote-debugging-port=0", "about:blank",
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--disable-quic",
+            "--no-first-run",
+            "--disable-background-networking",
+            "--disable-component-update",
+            "--disable-sync",
+            "--remote-debugging-port=0",
+            "about:blank",
         ])
         .arg(format!("--user-data-dir={}", profile.display()))
         .stdout(std::process::Stdio::null())
@@ -143,7 +174,10 @@ async fn the_viewer_paints_the_lightmap_and_edits_through_the_server() {
         v["epoch"] == "1" && v["converged"] == "yes"
     })
     .await;
-    assert!(v["log"].as_str().unwrap().contains("accepted: epoch 1"), "{v}");
+    assert!(
+        v["log"].as_str().unwrap().contains("accepted: epoch 1"),
+        "{v}"
+    );
     let h = health(server.addr).await;
     assert_eq!(h["epoch"], 1);
     child.kill().unwrap();

@@ -68,8 +68,8 @@ pub fn to_glb_with_views(
     let mut images = Vec::new();
     let mut textures = Vec::new();
     let mut intensities = Vec::new();
-    for page in 0..atlas.pages.len() {
-        let (png, max) = page_png(&views[page], atlas, page)?;
+    for (page, page_view) in views.iter().enumerate() {
+        let (png, max) = page_png(page_view, atlas, page)?;
         let view = bin.push(&png, None);
         images.push(json!({"bufferView": view, "mimeType": "image/png", "name": format!("lightmap_page{page}")}));
         textures.push(json!({"source": page, "sampler": 0}));

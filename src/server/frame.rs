@@ -48,7 +48,7 @@ pub fn texel_bytes(e: Encoding) -> usize {
 /// The f16 scale for a tile whose largest value is `max`: a power of two with max/scale
 /// at most 2^15 (f16 holds up to 65504), 1 where the values fit as they are.
 fn f16_scale(max: f32) -> f32 {
-    if !(max > 32768.0) || !max.is_finite() {
+    if max.is_nan() || max <= 32768.0 || !max.is_finite() {
         return 1.0;
     }
     2f32.powi((max / 32768.0).log2().ceil() as i32)
@@ -57,7 +57,7 @@ fn f16_scale(max: f32) -> f32 {
 /// Radiance RGBE: a shared 8-bit exponent over three 8-bit mantissas (negative values → 0).
 pub fn rgbe_encode(v: [f32; 3]) -> [u8; 4] {
     let m = v[0].max(v[1]).max(v[2]);
-    if !(m > 1e-32) || !m.is_finite() {
+    if m.is_nan() || m <= 1e-32 || !m.is_finite() {
         return [0; 4];
     }
     let e = m.log2().floor() as i32 + 1;

@@ -95,7 +95,9 @@ impl Published {
                         .iter()
                         .map(|t| t.as_ref().is_some_and(|t| !t.invalid))
                         .collect(),
-                    tiles: vec![Arc::new(Vec::new()); (tiles_x * tiles_y) as usize],
+                    tiles: (0..tiles_x * tiles_y)
+                        .map(|_| Arc::new(Vec::new()))
+                        .collect(),
                     tile_seq: vec![0; (tiles_x * tiles_y) as usize],
                     tile_error: vec![0.0; (tiles_x * tiles_y) as usize],
                 }

@@ -317,13 +317,23 @@ pub async fn http_request(
         if let Some(p) = raw.windows(4).position(|w| w == b"\r\n\r\n") {
             break p;
         }
-        let n = tokio::time::timeout_at(deadline.into(), s.read(&mut buf)).await.unwrap().unwrap();
+        let n = tokio::time::timeout_at(deadline.into(), s.read(&mut buf))
+            .await
+            .unwrap()
+            .unwrap();
         assert!(n > 0, "connection closed before the response head");
         raw.extend_from_slice(&buf[..n]);
     };
     let head = String::from_utf8_lossy(&raw[..split]).to_string();
     let mut lines = head.lines();
-    let status: u16 = lines.next().unwrap().split(' ').nth(1).unwrap().parse().unwrap();
+    let status: u16 = lines
+        .next()
+        .unwrap()
+        .split(' ')
+        .nth(1)
+        .unwrap()
+        .parse()
+        .unwrap();
     let headers: Vec<(String, String)> = lines
         .filter_map(|l| l.split_once(':'))
         .map(|(k, v)| (k.trim().to_ascii_lowercase(), v.trim().to_string()))
@@ -333,7 +343,10 @@ pub async fn http_request(
         if length.is_some_and(|n| raw.len() >= split + 4 + n) {
             break;
         }
-        let n = tokio::time::timeout_at(deadline.into(), s.read(&mut buf)).await.unwrap().unwrap();
+        let n = tokio::time::timeout_at(deadline.into(), s.read(&mut buf))
+            .await
+            .unwrap()
+            .unwrap();
         if n == 0 {
             break;
         }
