@@ -688,6 +688,8 @@ mod tests {
         let (id, e) =
             decode_client(br#"{"type":"edit","id":"a1","edit":{"edit":"nope"}}"#).unwrap_err();
         assert_eq!(id, Some(MsgId::Str("a1".into())));
-        assert_eq!(e.field.as_deref(), Some("edit"));
+        // The unknown kind is named down to the tag field.
+        assert_eq!(e.field.as_deref(), Some("edit.edit"));
+        assert!(e.message.contains("nope"), "{e:?}");
     }
 }
