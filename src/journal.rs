@@ -34,8 +34,8 @@ pub struct EditLog {
 }
 
 /// Parses an edit log: one JSON edit per line; blank lines and lines starting with `#` are
-/// skipped. Any other line that does not parse is an error naming the line.
-pub fn read_edits(text: &str) -> Result<EditLog, String> {
+/// skipped. Any other line that does not parse is an error: its line number and why.
+pub fn read_edits(text: &str) -> Result<EditLog, (usize, String)> {
     let mut log = EditLog::default();
     let ends_with_newline = text.ends_with('\n');
     let count = text.lines().count();
@@ -47,7 +47,7 @@ pub fn read_edits(text: &str) -> Result<EditLog, String> {
         match serde_json::from_str::<Edit>(line) {
             Ok(edit) => log.edits.push(LoggedEdit { line: i + 1, edit }),
             Err(_) if i + 1 == count && !ends_with_newline => log.torn_tail = Some(i + 1),
-            Err(e) => return Err(format!("line {}: {e}", i + 1)),
+            Err(e) => return Err((i + 1, e.to_string())),
         }
     }
     Ok(log)
@@ -57,7 +57,7 @@ pub fn read_edits(text: &str) -> Result<EditLog, String> {
 pub fn read_edits_file(path: &Path) -> Result<EditLog, String> {
     let text =
         std::fs::read_to_string(path).map_err(|e| format!("reading {}: {e}", path.display()))?;
-    read_edits(&text).map_err(|e| format!("{}: {e}", path.display()))
+    read_edits(&text).map_err(|(line, e)| format!("{}:{line}: {e}", path.display()))
 }
 
 /// Where a journal's scene came from; compared on restart.
@@ -202,8 +202,10 @@ mod tests {
         assert_eq!(log.edits.len(), 2);
         assert_eq!(log.edits[0].line, 3);
         assert!(log.torn_tail.is_none());
-        let err = read_edits(&format!("{MOVE}\n{{\"edit\":\"teleport\"}}\n{MOVE}\n")).unwrap_err();
-        assert!(err.starts_with("line 2:"), "{err}");
+        let (line, err) =
+            read_edits(&format!("{MOVE}\n{{\"edit\":\"teleport\"}}\n{MOVE}\n")).unwrap_err();
+        assert_eq!(line, 2);
+        assert!(err.contains("teleport"), "{err}");
     }
 
     #[test]

@@ -106,6 +106,10 @@ type PendingReply =
 /// step), and the queue is bounded.
 const MAX_IN_FLIGHT: usize = 256;
 
+/// A subscriber whose socket takes nothing for this long is gone (or stuck): the connection
+/// is closed rather than held open forever with its tiles.
+const WRITE_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(30);
+
 struct Session {
     app: Arc<App>,
     sink: Sink,
@@ -583,7 +587,12 @@ impl Session {
             metrics
                 .frame_bytes_sent
                 .fetch_add(bytes.len() as u64, Relaxed);
-            self.sink.feed(Message::Binary(bytes.into())).await?;
+            match tokio::time::timeout(WRITE_TIMEOUT, self.sink.feed(Message::Binary(bytes.into())))
+                .await
+            {
+                Ok(sent) => sent?,
+                Err(_) => return Err(axum::Error::new("subscriber stopped reading")),
+            }
         }
         let tile_estimates = want_errors.then_some(errors);
         let closing = match since {
