@@ -16,6 +16,7 @@ pub mod engine;
 pub mod journal;
 pub mod lightmap;
 pub mod paths;
+pub mod reference;
 pub mod scene;
 pub mod server;
 pub mod trace;

@@ -1,0 +1,243 @@
+//! Accuracy against independent references, in the spirit of the CIE 171:2006 test cases:
+//! analytic values where they exist (point source over a plane, a rectangular Lambertian
+//! source, the integrating sphere), the Monte Carlo reference ([`kiln::reference`]) where
+//! they do not (a box with occluders). The reference is checked against the analytic values
+//! too, so it earns its place as the judge of the rest.
+
+use glam::{Affine3A, Quat, Vec3};
+use kiln::accumulate::Backend;
+use kiln::bake::BakeSettings;
+use kiln::engine::{Engine, StepBudget};
+use kiln::reference::{Part, Reference};
+use kiln::scene::demo::{self, quad_mesh, SceneBuilder};
+use kiln::scene::{Aperture, EmissionProfile, Intensity, Light, Material, Scene};
+use kiln::trace::SceneBvh;
+
+/// A 40 m black floor at y = 0 facing up, and one light.
+fn floor_with(light: Light) -> Scene {
+    let mut b = SceneBuilder::default();
+    let black = b.material(Material::diffuse("black", Vec3::ZERO));
+    let floor = b.mesh(quad_mesh(
+        "floor",
+        Vec3::new(-20.0, 0.0, 20.0),
+        Vec3::new(40.0, 0.0, 0.0),
+        Vec3::new(0.0, 0.0, -40.0),
+    ));
+    b.object("floor", floor, Affine3A::IDENTITY, vec![black]);
+    b.light(light);
+    b.finish()
+}
+
+fn bake(scene: Scene, settings: BakeSettings) -> Engine {
+    let mut e = Engine::new(scene, settings, Backend::Cpu).unwrap();
+    e.run_to_convergence(StepBudget::default(), 100_000)
+        .unwrap();
+    e
+}
+
+fn rel(a: f32, b: f32) -> f32 {
+    (a - b).abs() / b.abs().max(1e-30)
+}
+
+/// Small settings for what does not depend on them (direct light is exact per virtual light).
+fn quick() -> BakeSettings {
+    let mut s = BakeSettings::default();
+    s.atlas.texels_per_metre = 0.5;
+    s.paths.paths = 2_000;
+    s.clusters.budget = 64;
+    s
+}
+
+#[test]
+fn point_source_over_a_plane() {
+    let (h, intensity) = (2.0f32, 100.0f32);
+    let scene = floor_with(Light {
+        name: "bulb".into(),
+        position: Vec3::new(0.0, h, 0.0),
+        rotation: Quat::IDENTITY,
+        aperture: Aperture::Point,
+        profile: EmissionProfile::Isotropic,
+        intensity: Intensity::Candela(intensity),
+        color: Vec3::ONE,
+    });
+    let state = scene.current().clone();
+    let bvh = SceneBvh::build(&state, None);
+    let reference = Reference::new(&state, &bvh);
+    let engine = bake(scene, quick());
+    let points: Vec<(Vec3, Vec3)> = [0.0f32, 1.0, 2.0, 4.0, 8.0]
+        .iter()
+        .map(|&x| (Vec3::new(x, 0.0, 0.0), Vec3::Y))
+        .collect();
+    let probes = engine.probe_lights(&points);
+    for ((p, n), got) in points.iter().zip(&probes) {
+        let exact = intensity * h / (h * h + p.x * p.x).powf(1.5);
+        let r = reference.irradiance(*p, *n, Part::Direct, 16, 1).mean.y;
+        assert!(
+            rel(r, exact) < 1e-4,
+            "reference at x={}: {r} vs {exact}",
+            p.x
+        );
+        assert!(
+            rel(got.y, exact) < 0.01,
+            "pipeline at x={}: {} vs {exact}",
+            p.x,
+            got.y
+        );
+    }
+}
+
+/// Irradiance under the corner of an a×b Lambertian rectangle of luminance `l` at height c,
+/// parallel to the receiver (the configuration factor of the classic tables, times π·L).
+fn corner(a: f32, b: f32, c: f32, l: f32) -> f32 {
+    let (x, y) = ((a / c) as f64, (b / c) as f64);
+    let (sx, sy) = ((1.0 + x * x).sqrt(), (1.0 + y * y).sqrt());
+    (l as f64 * 0.5 * (x / sx * (y / sx).atan() + y / sy * (x / sy).atan())) as f32
+}
+
+#[test]
+fn rectangular_lambertian_source() {
+    let (w, d, h, lumens) = (1.2f32, 0.6f32, 1.5f32, 3000.0f32);
+    let scene = floor_with(Light {
+        name: "panel".into(),
+        position: Vec3::new(0.0, h, 0.0),
+        // Local −Z (emission) turned to −Y.
+        rotation: Quat::from_rotation_x(-std::f32::consts::FRAC_PI_2),
+        aperture: Aperture::Rectangle {
+            width: w,
+            height: d,
+        },
+        profile: EmissionProfile::Lambertian,
+        intensity: Intensity::Lumens(lumens),
+        color: Vec3::ONE,
+    });
+    // Luminance: Φ = π·L·A for a Lambertian emitter.
+    let luminance = lumens / (std::f32::consts::PI * w * d);
+    let state = scene.current().clone();
+    let bvh = SceneBvh::build(&state, None);
+    let reference = Reference::new(&state, &bvh);
+    let mut settings = quick();
+    settings.accumulate.shadow_samples = 4;
+    let engine = bake(scene, settings);
+    // Under the centre (four corner rectangles), under a corner, and outside (differences).
+    let cases = [
+        (
+            Vec3::new(0.0, 0.0, 0.0),
+            4.0 * corner(w / 2.0, d / 2.0, h, luminance),
+        ),
+        (Vec3::new(w / 2.0, 0.0, d / 2.0), corner(w, d, h, luminance)),
+        (
+            Vec3::new(w / 2.0 + 1.0, 0.0, d / 2.0),
+            corner(w + 1.0, d, h, luminance) - corner(1.0, d, h, luminance),
+        ),
+    ];
+    let points: Vec<(Vec3, Vec3)> = cases.iter().map(|(p, _)| (*p, Vec3::Y)).collect();
+    let probes = engine.probe_lights(&points);
+    for ((p, exact), got) in cases.iter().zip(&probes) {
+        let r = reference.irradiance(*p, Vec3::Y, Part::Direct, 20_000, 7);
+        assert!(
+            (r.mean.y - exact).abs() < 4.0 * r.std_error.y + 1e-3 * exact,
+            "reference at {p}: {} ± {} vs {exact}",
+            r.mean.y,
+            r.std_error.y
+        );
+        assert!(
+            rel(got.y, *exact) < 0.01,
+            "pipeline at {p}: {} vs {exact}",
+            got.y
+        );
+    }
+}
+
+/// The integrating sphere: total irradiance on the wall is the direct one over 1 − ρ.
+///
+/// The pipeline needs a fine cut here: clusters are planar Lambertian lights, and on a
+/// concave surface a large cluster does not radiate towards receivers near its own plane.
+/// Measured on this scene (20,000 paths): N = 64 gives −45%, the default N = 1024 −13%,
+/// N = 4096 −2.0%, N = 16384 −1.4% (docs/benchmarks.md). The test holds the pipeline to 2%
+/// at N = 16384.
+#[test]
+fn integrating_sphere() {
+    let (radius, albedo, candela) = (1.0f32, 0.5f32, 100.0f32);
+    let scene = demo::furnace(radius, albedo, candela);
+    let state = scene.current().clone();
+    // A point on the tessellated wall (a facet's centre) and its inward normal.
+    let object = state.objects.values().next().unwrap();
+    let mesh = &state.meshes[&object.mesh];
+    let [a, b, c] = mesh
+        .triangle_positions(0)
+        .map(|p| object.transform.transform_point3(p));
+    let p = (a + b + c) / 3.0;
+    let n = (b - a).cross(c - a).normalize();
+    let n = if n.dot(-p) > 0.0 { n } else { -n };
+    let direct = candela * n.dot(-p.normalize()) / p.length_squared();
+    // The bounced light is uniform over the enclosure: ρ/(1−ρ) of the mean direct irradiance
+    // Φ/A of the faceted wall.
+    let area: f32 = (0..mesh.triangles.len())
+        .map(|t| {
+            let [a, b, c] = mesh
+                .triangle_positions(t)
+                .map(|p| object.transform.transform_point3(p));
+            (b - a).cross(c - a).length() * 0.5
+        })
+        .sum();
+    let flux = 4.0 * std::f32::consts::PI * candela;
+    let total = direct + albedo / (1.0 - albedo) * flux / area;
+    let bvh = SceneBvh::build(&state, None);
+    let reference = Reference::new(&state, &bvh);
+    let r = reference.irradiance(p, n, Part::Total, 20_000, 3);
+    assert!(
+        (r.mean.y - total).abs() < 4.0 * r.std_error.y + 0.005 * total,
+        "reference: {} ± {} vs {total}",
+        r.mean.y,
+        r.std_error.y
+    );
+    let mut settings = quick();
+    settings.paths.paths = 20_000;
+    settings.clusters.budget = 16_384;
+    let engine = bake(scene, settings);
+    let got = engine.probe_lights(&[(p, n)])[0].y;
+    assert!(
+        rel(got, total) < 0.02,
+        "pipeline: {got} vs {total} (direct {direct})"
+    );
+}
+
+/// A box with occluders (the cornell box), where only the reference can judge: total
+/// irradiance at floor points in light and in the boxes' shadows.
+#[test]
+fn box_with_occluders_against_the_reference() {
+    let scene = demo::cornell();
+    let state = scene.current().clone();
+    let bvh = SceneBvh::build(&state, None);
+    let reference = Reference::new(&state, &bvh);
+    let mut settings = BakeSettings::default();
+    settings.atlas.texels_per_metre = 2.0;
+    let engine = bake(scene, settings);
+    let points: Vec<(Vec3, Vec3)> = [
+        Vec3::new(0.0, 0.001, 0.0),
+        Vec3::new(-0.8, 0.001, 0.6),
+        Vec3::new(0.7, 0.001, -0.7),
+        Vec3::new(0.4, 0.001, 0.8),
+    ]
+    .iter()
+    .map(|&p| (p, Vec3::Y))
+    .collect();
+    let probes = engine.probe_lights(&points);
+    for ((p, n), got) in points.iter().zip(&probes) {
+        let r = reference.irradiance(*p, *n, Part::Total, 4_000, 11);
+        eprintln!(
+            "cornell floor {p}: pipeline {:.2} lx, reference {:.2} ± {:.2} lx ({:+.2}%)",
+            got.y,
+            r.mean.y,
+            r.std_error.y,
+            100.0 * (got.y - r.mean.y) / r.mean.y
+        );
+        assert!(
+            (got.y - r.mean.y).abs() < 4.0 * r.std_error.y + 0.02 * r.mean.y,
+            "pipeline at {p}: {} vs reference {} ± {}",
+            got.y,
+            r.mean.y,
+            r.std_error.y
+        );
+    }
+}
