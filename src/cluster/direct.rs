@@ -271,6 +271,17 @@ impl DirectTree {
                         aperture_bounds(aperture).0,
                         aperture_bounds(aperture).1,
                     );
+                    if total <= 0.0 {
+                        // A vanishing Lambertian aperture is a point with a cosine profile
+                        // (Φ = π·I_peak); dividing by its zero area would make NaN light.
+                        return vec![VirtualLight::Point {
+                            position: *position,
+                            rotation: *rotation,
+                            profile,
+                            intensity: (flux_rgb / PI).as_vec3(),
+                            min_distance: 0.0,
+                        }];
+                    }
                     let radiance = (flux_rgb / (PI * total)).as_vec3();
                     if let (Region::Whole, PlanarAperture::Disk { radius }) = (&n.region, aperture)
                     {
@@ -344,6 +355,10 @@ impl DirectTree {
                     centroid += (side.corners.iter().sum::<Vec3>() / 3.0).as_dvec3() * a;
                     normal += side.normal.as_dvec3() * a;
                     area += a;
+                }
+                if area <= 0.0 {
+                    // Degenerate emissive triangles emit nothing (their flux is zero).
+                    return Vec::new();
                 }
                 let radius = (area / PI).sqrt();
                 vec![VirtualLight::Disk {

@@ -1,0 +1,507 @@
+//! Hard cases stay numerically stable: tiny and huge scales, intensities nine decades apart,
+//! grazing receivers, lights touching surfaces, coincident faces, degenerate and sliver
+//! triangles, a light inside geometry, lights of zero size or power, and a million-step
+//! add/subtract history. Every output (lightmap, probes, error estimate) is checked for
+//! NaN/Inf and negative light after convergence; converged values are checked against
+//! analytic values or the Monte Carlo reference.
+
+use glam::{Affine3A, Quat, Vec3};
+use kiln::accumulate::{accumulate, AccumulateSettings, Backend, BatchEntry, Epoch};
+use kiln::bake::BakeSettings;
+use kiln::engine::{Engine, StepBudget};
+use kiln::lightmap::Lightmap;
+use kiln::reference::{Part, Reference};
+use kiln::scene::demo::{box_mesh, quad_mesh, SceneBuilder};
+use kiln::scene::{Aperture, EmissionProfile, Intensity, Light, Material, Mesh, Scene};
+use kiln::trace::SceneBvh;
+use kiln::virtual_light::VirtualLight;
+
+fn settings(texels_per_metre: f32) -> BakeSettings {
+    let mut s = BakeSettings::default();
+    s.atlas.texels_per_metre = texels_per_metre;
+    s.paths.paths = 3_000;
+    s.clusters.budget = 128;
+    s.accumulate.shadow_samples = 2;
+    s
+}
+
+fn bake(scene: Scene, s: BakeSettings) -> Engine {
+    let mut e = Engine::new(scene, s, Backend::Cpu).unwrap();
+    e.run_to_convergence(StepBudget::default(), 100_000)
+        .unwrap();
+    assert!(e.converged());
+    e
+}
+
+/// Every output finite and non-negative: lightmap accumulators and their view, the estimate,
+/// probes at the given points.
+fn assert_sane(e: &Engine, points: &[(Vec3, Vec3)], what: &str) {
+    for (p, page) in e.lightmap().pages.iter().enumerate() {
+        assert!(
+            page.sums.iter().flatten().all(|&s| s >= 0),
+            "{what}: negative light in page {p}"
+        );
+        let view = kiln::lightmap::export::page_view(e.lightmap(), e.atlas(), p);
+        assert!(
+            view.iter().flatten().all(|x| x.is_finite() && *x >= 0.0),
+            "{what}: non-finite or negative texel in page {p}"
+        );
+    }
+    let est = e.estimate();
+    for v in [
+        est.invalid_flux,
+        est.relative,
+        est.rms_lux,
+        est.max_tile_lux,
+    ] {
+        assert!(v.is_finite() && v >= 0.0, "{what}: estimate {est:?}");
+    }
+    assert!(e
+        .tile_estimates()
+        .iter()
+        .all(|(_, x)| x.is_finite() && *x >= 0.0));
+    for (i, v) in e.probe_lights(points).iter().enumerate() {
+        assert!(
+            v.is_finite() && v.min_element() >= 0.0,
+            "{what}: probe {i} = {v}"
+        );
+    }
+}
+
+fn point(position: Vec3, candela: f32) -> Light {
+    Light {
+        name: "point".into(),
+        position,
+        rotation: Quat::IDENTITY,
+        aperture: Aperture::Point,
+        profile: EmissionProfile::Isotropic,
+        intensity: Intensity::Candela(candela),
+        color: Vec3::ONE,
+    }
+}
+
+/// A grey floor (side 8·s), a box on it (side s), a point light at height 2·s: the same room
+/// at any scale `s` (metres), the light scaled by s² so illuminance stays the same.
+fn room(s: f32) -> Scene {
+    let mut b = SceneBuilder::default();
+    let grey = b.material(Material::diffuse("grey", Vec3::splat(0.5)));
+    let floor = b.mesh(quad_mesh(
+        "floor",
+        Vec3::new(-4.0, 0.0, 4.0),
+        Vec3::new(8.0, 0.0, 0.0),
+        Vec3::new(0.0, 0.0, -8.0),
+    ));
+    b.object(
+        "floor",
+        floor,
+        Affine3A::from_scale(Vec3::splat(s)),
+        vec![grey],
+    );
+    let cube = b.mesh(box_mesh("cube", Vec3::ONE, false));
+    b.object(
+        "cube",
+        cube,
+        Affine3A::from_scale_rotation_translation(
+            Vec3::splat(s),
+            Quat::IDENTITY,
+            Vec3::new(1.0, 0.5, 0.0) * s,
+        ),
+        vec![grey],
+    );
+    b.light(point(Vec3::new(0.0, 2.0, 0.0) * s, 100.0 * s * s));
+    b.finish()
+}
+
+/// From 1 mm to 10 km the same room gives the same illuminance: direct exactly as the
+/// analytic value, total as at 1 m.
+#[test]
+fn tiny_and_huge_scales_give_the_same_light() {
+    let unit_points = [
+        (Vec3::new(0.0, 0.0, 0.0), Vec3::Y),
+        (Vec3::new(-2.0, 0.0, 1.5), Vec3::Y),
+        (Vec3::new(2.5, 0.0, 0.0), Vec3::Y),
+    ];
+    let mut at_one = Vec::new();
+    for s in [1.0f32, 1e-3, 1e4] {
+        let points: Vec<(Vec3, Vec3)> = unit_points.iter().map(|(p, n)| (*p * s, *n)).collect();
+        let e = bake(room(s), settings(2.0 / s));
+        assert_sane(&e, &points, &format!("scale {s}"));
+        let got = e.probe_lights(&points);
+        // Directly under the light: 100 cd at 2 units plus what the room bounces.
+        let direct = 100.0 / 4.0;
+        assert!(
+            got[0].y > direct * 0.999,
+            "scale {s}: {} below direct {direct}",
+            got[0].y
+        );
+        if s == 1.0 {
+            at_one = got;
+        } else {
+            // 1% of the value, or 0.1% of the direct light where the value is near zero
+            // (a point in the box's shadow, lit only by a faint second bounce).
+            for (a, b) in got.iter().zip(&at_one) {
+                assert!(
+                    (a.y - b.y).abs() <= 0.01 * b.y + 1e-3 * direct,
+                    "scale {s}: {a} vs {b} at 1 m"
+                );
+            }
+        }
+    }
+}
+
+/// A 1e-3 cd and a 1e7 cd light in one scene, behind a wall from each other: the bright side
+/// is right to 1%, the dim side right to the fixed-point resolution the bright light sets.
+#[test]
+fn intensities_ten_decades_apart_in_one_scene() {
+    let mut b = SceneBuilder::default();
+    let black = b.material(Material::diffuse("black", Vec3::ZERO));
+    let floor = b.mesh(quad_mesh(
+        "floor",
+        Vec3::new(-10.0, 0.0, 10.0),
+        Vec3::new(20.0, 0.0, 0.0),
+        Vec3::new(0.0, 0.0, -20.0),
+    ));
+    b.object("floor", floor, Affine3A::IDENTITY, vec![black]);
+    let wall = b.mesh(box_mesh("wall", Vec3::new(0.1, 20.0, 20.0), false));
+    b.object(
+        "wall",
+        wall,
+        Affine3A::from_translation(Vec3::new(0.0, 10.0, 0.0)),
+        vec![black],
+    );
+    b.light(point(Vec3::new(-3.0, 2.0, 0.0), 1e-3));
+    b.light(point(Vec3::new(3.0, 2.0, 0.0), 1e7));
+    let scene = b.finish();
+    let points = [
+        (Vec3::new(-3.0, 0.0, 0.0), Vec3::Y),
+        (Vec3::new(3.0, 0.0, 0.0), Vec3::Y),
+    ];
+    let e = bake(scene, settings(1.0));
+    assert_sane(&e, &points, "ten decades");
+    let got = e.probe_lights(&points);
+    let (dim, bright) = (1e-3 / 4.0, 1e7 / 4.0);
+    assert!(
+        (got[1].y - bright).abs() < 0.01 * bright,
+        "bright {}",
+        got[1].y
+    );
+    let resolution = 1.0 / e.lightmap().scale;
+    assert!(
+        (got[0].y - dim).abs() < 0.01 * dim + 4.0 * resolution,
+        "dim {} vs {dim} (resolution {resolution} lx)",
+        got[0].y
+    );
+    // The lightmap texel under the dim light is within its resolution too.
+    let lm = e.probe_lightmap(&points[..1])[0].unwrap().y;
+    assert!(
+        (lm - dim).abs() < 0.05 * dim + 8.0 * resolution,
+        "dim texel {lm}"
+    );
+}
+
+/// Receivers at 89.9° to a point light and beside a rectangle touching the floor.
+#[test]
+fn grazing_receivers_and_a_light_touching_a_surface() {
+    let mut b = SceneBuilder::default();
+    let black = b.material(Material::diffuse("black", Vec3::ZERO));
+    let floor = b.mesh(quad_mesh(
+        "floor",
+        Vec3::new(-10.0, 0.0, 10.0),
+        Vec3::new(20.0, 0.0, 0.0),
+        Vec3::new(0.0, 0.0, -20.0),
+    ));
+    b.object("floor", floor, Affine3A::IDENTITY, vec![black]);
+    let h = 0.01f32;
+    b.light(point(Vec3::new(0.0, h, 0.0), 100.0));
+    // A 1 m Lambertian panel standing on the floor (bottom edge touching it), facing +X.
+    b.light(Light {
+        name: "panel".into(),
+        position: Vec3::new(-5.0, 0.5, 0.0),
+        rotation: Quat::from_rotation_y(-std::f32::consts::FRAC_PI_2),
+        aperture: Aperture::Rectangle {
+            width: 1.0,
+            height: 1.0,
+        },
+        profile: EmissionProfile::Lambertian,
+        intensity: Intensity::Lumens(1000.0),
+        color: Vec3::ONE,
+    });
+    let scene = b.finish();
+    let state = scene.current().clone();
+    let bvh = SceneBvh::build(&state, None);
+    let reference = Reference::new(&state, &bvh);
+    // 89.9° from the normal: x = h·tan(89.9°).
+    let x = h * (89.9f32).to_radians().tan();
+    let mut points = vec![(Vec3::new(x, 0.0, 0.0), Vec3::Y)];
+    // Approaching the panel's touching edge: 10 cm, 1 mm, 10 µm in front of it.
+    for d in [0.1f32, 1e-3, 1e-5] {
+        points.push((Vec3::new(-5.0 + d, 0.0, 0.0), Vec3::Y));
+    }
+    let mut s = settings(1.0);
+    s.accumulate.shadow_samples = 16;
+    let e = bake(scene, s);
+    assert_sane(&e, &points, "grazing");
+    let got = e.probe_lights(&points);
+    let exact = 100.0 * h / (h * h + x * x).powf(1.5);
+    // The grazing point also sees the panel 5.7 m away: take that from the reference.
+    let panel_there = reference
+        .irradiance(points[0].0, Vec3::Y, Part::Direct, 4_000, 5)
+        .mean
+        .y
+        - exact;
+    assert!(
+        (got[0].y - exact - panel_there).abs() < 0.01 * (exact + panel_there),
+        "89.9°: {} vs {exact} + {panel_there}",
+        got[0].y
+    );
+    // Near the touching edge a Lambertian emitter gives at most π·L/2 on a perpendicular
+    // receiver (the limit of a half-space): bounded, no 1/d² spike. The polygon light's
+    // irradiance is Lambert's contour integral, finite at contact; the Monte Carlo
+    // reference (uniform area sampling) has unbounded variance there, so the analytic
+    // contour integral judges these points.
+    let luminance = 1000.0 / std::f32::consts::PI;
+    let limit = std::f32::consts::PI * luminance / 2.0;
+    let panel = [
+        Vec3::new(-5.0, 0.0, -0.5),
+        Vec3::new(-5.0, 0.0, 0.5),
+        Vec3::new(-5.0, 1.0, 0.5),
+        Vec3::new(-5.0, 1.0, -0.5),
+    ];
+    for (k, g) in got[1..].iter().enumerate() {
+        let exact = lambert_contour(points[k + 1].0, Vec3::Y, &panel, luminance);
+        assert!(g.y <= limit * 1.001, "{k}: {} above the bound {limit}", g.y);
+        assert!(
+            (g.y - exact).abs() < 0.01 * exact,
+            "{k}: {} vs {exact}",
+            g.y
+        );
+    }
+    let far = reference.irradiance(points[1].0, Vec3::Y, Part::Direct, 20_000, 9);
+    assert!((got[1].y - far.mean.y).abs() < 4.0 * far.std_error.y + 0.01 * far.mean.y);
+}
+
+/// Irradiance at (p, n) from a Lambertian polygon of luminance `l` (Lambert's formula:
+/// E = L/2 · Σ θᵢ · n·m̂ᵢ over the edges, m̂ᵢ the unit normal of the plane through p and edge i).
+fn lambert_contour(p: Vec3, n: Vec3, vertices: &[Vec3], l: f32) -> f32 {
+    let mut sum = 0.0f64;
+    for i in 0..vertices.len() {
+        let a = (vertices[i] - p).as_dvec3().normalize();
+        let b = (vertices[(i + 1) % vertices.len()] - p)
+            .as_dvec3()
+            .normalize();
+        let theta = a.dot(b).clamp(-1.0, 1.0).acos();
+        let m = a.cross(b).normalize_or_zero();
+        sum += theta * m.dot(n.as_dvec3());
+    }
+    (l as f64 * 0.5 * sum.abs()) as f32
+}
+
+/// Coincident faces, zero-area and sliver triangles, a light shut inside a box, a light of
+/// zero size and one of zero power: all bake to finite, non-negative light. (A zero-size
+/// Lambertian panel used to give NaN: its polygon light divided by zero area.)
+#[test]
+fn degenerate_geometry_and_lights() {
+    let mut b = SceneBuilder::default();
+    let white = b.material(Material::diffuse("white", Vec3::splat(0.8)));
+    let red = b.material(Material::diffuse("red", Vec3::new(0.8, 0.1, 0.1)));
+    let floor = || {
+        quad_mesh(
+            "floor",
+            Vec3::new(-3.0, 0.0, 3.0),
+            Vec3::new(6.0, 0.0, 0.0),
+            Vec3::new(0.0, 0.0, -6.0),
+        )
+    };
+    // Two coincident floors of different colours.
+    let f1 = b.mesh(floor());
+    let f2 = b.mesh(floor());
+    b.object("floor_white", f1, Affine3A::IDENTITY, vec![white]);
+    b.object("floor_red", f2, Affine3A::IDENTITY, vec![red]);
+    // A zero-area triangle (three collinear corners) and a 1e-7 m sliver.
+    let weird = Mesh::new(
+        "weird",
+        vec![
+            Vec3::new(0.0, 1.0, 0.0),
+            Vec3::new(1.0, 1.0, 0.0),
+            Vec3::new(2.0, 1.0, 0.0),
+            Vec3::new(0.0, 1.0, 1.0),
+            Vec3::new(1.0, 1.0, 1.0 + 1e-7),
+            Vec3::new(2.0, 1.0, 1.0),
+        ],
+        None,
+        None,
+        vec![[0, 1, 2], [3, 4, 5], [0, 3, 1]],
+        vec![0, 0, 0],
+    )
+    .unwrap();
+    let weird = b.mesh(weird);
+    b.object("weird", weird, Affine3A::IDENTITY, vec![white]);
+    // A closed box with a light inside, away from the rest.
+    let closed = b.mesh(box_mesh("closed", Vec3::splat(0.5), false));
+    b.object(
+        "closed",
+        closed,
+        Affine3A::from_translation(Vec3::new(-2.0, 0.55, -2.0)),
+        vec![white],
+    );
+    b.light(point(Vec3::new(-2.0, 0.55, -2.0), 1e4));
+    // Zero-size area light and a zero-power one, plus a normal light.
+    b.light(Light {
+        name: "zero_size".into(),
+        position: Vec3::new(1.0, 2.0, -1.0),
+        rotation: Quat::from_rotation_x(-std::f32::consts::FRAC_PI_2),
+        aperture: Aperture::Rectangle {
+            width: 0.0,
+            height: 0.0,
+        },
+        profile: EmissionProfile::Lambertian,
+        intensity: Intensity::Candela(50.0),
+        color: Vec3::ONE,
+    });
+    b.light(Light {
+        intensity: Intensity::Lumens(0.0),
+        name: "dark".into(),
+        ..point(Vec3::new(0.0, 2.0, 2.0), 0.0)
+    });
+    b.light(point(Vec3::new(0.5, 2.5, 0.5), 200.0));
+    let scene = b.finish();
+    let points = [
+        (Vec3::new(0.5, 0.0, 0.5), Vec3::Y),
+        (Vec3::new(1.0, 0.0, -1.0), Vec3::Y),
+        (Vec3::new(-2.0, 0.0, -1.7), Vec3::Y),
+    ];
+    let e = bake(scene, settings(2.0));
+    assert_sane(&e, &points, "degenerate");
+    // The zero-size panel acts as the point it shrank to (cosine profile, Φ = π·I): 50 cd
+    // straight down onto the floor 2 m below, plus the 200 cd light and bounces.
+    let under = e.probe_lights(&points[1..2])[0].y;
+    assert!(under >= 50.0 / 4.0 * 0.999, "zero-size panel: {under}");
+}
+
+/// A million adds and subtracts of real quantized contributions, in random order, return
+/// the accumulators to zero bit for bit (a float sum of the same history drifts); and a
+/// history of mixed batches through the accumulation ends equal to one fresh accumulation.
+#[test]
+fn a_million_step_add_subtract_history_is_exact() {
+    let scene = kiln::scene::demo::cornell();
+    let state = scene.current().clone();
+    let atlas = kiln::atlas::Atlas::build(
+        &state,
+        &kiln::atlas::AtlasSettings {
+            texels_per_metre: 3.0,
+            ..Default::default()
+        },
+        None,
+    )
+    .unwrap();
+    let epoch = Epoch::of_state(state);
+    let scale = kiln::lightmap::scale_for_flux(1e4);
+    let settings = AccumulateSettings { shadow_samples: 2 };
+    let mut seed = 0x1234_5678_9abc_def0u64;
+    let mut rand = move || {
+        seed ^= seed << 13;
+        seed ^= seed >> 7;
+        seed ^= seed << 17;
+        (seed >> 11) as f64 / (1u64 << 53) as f64
+    };
+    // 24 lights over nine decades of intensity.
+    let lights: Vec<VirtualLight> = (0..24)
+        .map(|k| {
+            let p = Vec3::new(
+                rand() as f32 * 1.6 - 0.8,
+                0.3 + rand() as f32 * 1.5,
+                rand() as f32 * 1.6 - 0.8,
+            );
+            let i = 10f32.powf(-3.0 + 9.0 * (k as f32 / 23.0));
+            VirtualLight::Point {
+                position: p,
+                rotation: Quat::IDENTITY,
+                profile: EmissionProfile::Isotropic,
+                intensity: Vec3::new(1.0, 0.6, 0.3) * i,
+                min_distance: 0.0,
+            }
+        })
+        .collect();
+    let single = |l: &VirtualLight| {
+        let mut lm = Lightmap::new(&atlas, scale);
+        accumulate(
+            &mut lm,
+            &atlas,
+            &[BatchEntry {
+                light: l.clone(),
+                sign: 1,
+                epoch: epoch.clone(),
+            }],
+            &settings,
+        );
+        lm.pages[0].sums.clone()
+    };
+    let deltas: Vec<Vec<[i64; 3]>> = lights.iter().map(single).collect();
+    let texels = deltas[0].len();
+    // The history, on 64 texels spread over the page (all texels would only be slower).
+    let picks: Vec<usize> = (0..64).map(|i| i * texels / 64).collect();
+    let mut acc = vec![[0i64; 3]; picks.len()];
+    let mut float = vec![[0f64; 3]; picks.len()];
+    let mut count = vec![0i64; lights.len()];
+    for _ in 0..1_000_000 {
+        let l = (rand() * lights.len() as f64) as usize % lights.len();
+        let sign = if count[l] > 0 && rand() < 0.5 { -1 } else { 1 };
+        count[l] += sign;
+        for (slot, &t) in picks.iter().enumerate() {
+            for c in 0..3 {
+                let d = deltas[l][t][c];
+                acc[slot][c] = acc[slot][c].wrapping_add(d * sign);
+                float[slot][c] += sign as f64 * d as f64 / scale as f64;
+            }
+        }
+    }
+    for (l, n) in count.iter().enumerate() {
+        for (slot, &t) in picks.iter().enumerate() {
+            for c in 0..3 {
+                acc[slot][c] = acc[slot][c].wrapping_sub(deltas[l][t][c] * n);
+                float[slot][c] -= *n as f64 * deltas[l][t][c] as f64 / scale as f64;
+            }
+        }
+    }
+    assert!(
+        acc.iter().all(|a| *a == [0; 3]),
+        "the fixed-point history did not cancel"
+    );
+    // The same history in floating point leaves residue (what fixed point is for).
+    assert!(float.iter().flatten().any(|x| *x != 0.0));
+
+    // Through the accumulation: 2,000 random ops in batches of random size and sign mix.
+    let mut lm = Lightmap::new(&atlas, scale);
+    let mut count = vec![0i64; lights.len()];
+    let mut batch = Vec::new();
+    for step in 0..2_000 {
+        let l = (rand() * lights.len() as f64) as usize % lights.len();
+        let sign: i8 = if count[l] > 0 && rand() < 0.5 { -1 } else { 1 };
+        count[l] += sign as i64;
+        batch.push(BatchEntry {
+            light: lights[l].clone(),
+            sign,
+            epoch: epoch.clone(),
+        });
+        if rand() < 0.05 || step == 1_999 {
+            accumulate(&mut lm, &atlas, &batch, &settings);
+            batch.clear();
+        }
+    }
+    let mut fresh = Lightmap::new(&atlas, scale);
+    let net: Vec<BatchEntry> = count
+        .iter()
+        .enumerate()
+        .flat_map(|(l, &n)| (0..n).map(move |_| l))
+        .map(|l| BatchEntry {
+            light: lights[l].clone(),
+            sign: 1,
+            epoch: epoch.clone(),
+        })
+        .collect();
+    accumulate(&mut fresh, &atlas, &net, &settings);
+    assert!(
+        lm.pages[0].sums == fresh.pages[0].sums,
+        "mixed batches differ from a fresh accumulation"
+    );
+}
