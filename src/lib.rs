@@ -9,6 +9,7 @@
 //! - [`trace`]: BVHs over meshes and object instances, CPU ray queries, the flat GPU layout.
 
 pub mod accumulate;
+pub mod accuracy;
 pub mod atlas;
 pub mod bake;
 pub mod cluster;

@@ -193,10 +193,40 @@ enum Command {
         #[arg(long, default_value_t = 16)]
         step_updates: u32,
     },
+    /// Benchmarks that need the whole pipeline: `accuracy` (error against the independent
+    /// reference as a function of each setting, with its time; CSV + SVG with the Pareto front).
+    Bench {
+        #[command(subcommand)]
+        command: BenchCommand,
+    },
     /// Scene utilities.
     Scene {
         #[command(subcommand)]
         command: SceneCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchCommand {
+    /// Error against the Monte Carlo reference for each setting that buys accuracy (paths,
+    /// bounces, N, K, S, texel density) with the bake time it costs.
+    Accuracy {
+        /// Scenes: demo names (cornell, warehouse) or .glb files; default cornell, warehouse
+        /// (size 2) and the GLBs in tests/data.
+        #[arg(long = "scene")]
+        scenes: Vec<String>,
+        /// Probe points per scene (lightmap texels spread over the atlas).
+        #[arg(long, default_value_t = 24)]
+        probes: usize,
+        /// Reference samples per probe.
+        #[arg(long, default_value_t = 4000)]
+        reference_samples: u32,
+        /// A shorter sweep.
+        #[arg(long)]
+        quick: bool,
+        /// Output folder (accuracy.csv, accuracy.svg).
+        #[arg(long, default_value = "target/bench")]
+        out: PathBuf,
     },
 }
 
@@ -333,6 +363,81 @@ fn replay(
             .with_context(|| format!("writing {}", r.display()))?;
         eprintln!("wrote {}", r.display());
     }
+    Ok(())
+}
+
+/// `kiln bench accuracy`.
+fn bench_accuracy(
+    scenes: &[String],
+    probes: usize,
+    reference_samples: u32,
+    quick: bool,
+    out: &Path,
+) -> Result<()> {
+    let mut names: Vec<String> = scenes.to_vec();
+    if names.is_empty() {
+        names = vec!["cornell".into(), "warehouse".into()];
+        if let Ok(dir) = std::fs::read_dir("tests/data") {
+            let mut glbs: Vec<String> = dir
+                .flatten()
+                .map(|e| e.path())
+                .filter(|p| p.extension().is_some_and(|x| x == "glb"))
+                .map(|p| p.display().to_string())
+                .collect();
+            glbs.sort();
+            names.extend(glbs);
+        }
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let base = kiln::bake::BakeSettings::default();
+    let mut rows = Vec::new();
+    println!(
+        "{:<22} {:<15} {:>9} {:>8} {:>10} {:>10} {:>10} {:>10}",
+        "scene", "setting", "value", "seconds", "lights rms", "lights max", "lmap rms", "lmap max"
+    );
+    for name in &names {
+        let scene = if name.ends_with(".glb") || name.ends_with(".gltf") {
+            gltf_import::load_path(Path::new(name))
+                .with_context(|| format!("loading {name}"))?
+                .scene
+        } else if name == "warehouse" {
+            demo::warehouse(2)
+        } else {
+            demo::build(name, None).map_err(anyhow::Error::msg)?
+        };
+        let label = Path::new(name)
+            .file_stem()
+            .map(|s| s.to_string_lossy().to_string())
+            .unwrap_or_else(|| name.clone());
+        let r = kiln::accuracy::run_scene(
+            &label,
+            &scene,
+            &base,
+            probes,
+            reference_samples,
+            quick,
+            |r| {
+                println!(
+                    "{:<22} {:<15} {:>9} {:>8.2} {:>9.2}% {:>9.2}% {:>9.2}% {:>9.2}%",
+                    r.scene,
+                    r.setting,
+                    r.value,
+                    r.seconds,
+                    100.0 * r.lights_rms,
+                    100.0 * r.lights_max,
+                    100.0 * r.lightmap_rms,
+                    100.0 * r.lightmap_max
+                );
+            },
+        )
+        .map_err(anyhow::Error::msg)?;
+        rows.extend(r);
+    }
+    let csv = out.join("accuracy.csv");
+    kiln::accuracy::write_csv(&rows, &csv).map_err(anyhow::Error::msg)?;
+    let svg = out.join("accuracy.svg");
+    kiln::accuracy::plot(&rows, &svg).map_err(anyhow::Error::msg)?;
+    eprintln!("wrote {} and {}", csv.display(), svg.display());
     Ok(())
 }
 
@@ -721,6 +826,16 @@ fn run(cli: Cli) -> Result<()> {
                 (step_paths, step_updates),
             )
         }
+        Command::Bench {
+            command:
+                BenchCommand::Accuracy {
+                    scenes,
+                    probes,
+                    reference_samples,
+                    quick,
+                    out,
+                },
+        } => bench_accuracy(&scenes, probes, reference_samples, quick, &out),
         Command::Scene {
             command: SceneCommand::Export { demo: d, size, out },
         } => {

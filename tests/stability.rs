@@ -68,6 +68,20 @@ fn assert_sane(e: &Engine, points: &[(Vec3, Vec3)], what: &str) {
     }
 }
 
+/// A builder holding a 20 m black floor at y = 0 facing up; returns it with the black material.
+fn black_floor() -> (SceneBuilder, kiln::scene::MaterialId) {
+    let mut b = SceneBuilder::default();
+    let black = b.material(Material::diffuse("black", Vec3::ZERO));
+    let floor = b.mesh(quad_mesh(
+        "floor",
+        Vec3::new(-10.0, 0.0, 10.0),
+        Vec3::new(20.0, 0.0, 0.0),
+        Vec3::new(0.0, 0.0, -20.0),
+    ));
+    b.object("floor", floor, Affine3A::IDENTITY, vec![black]);
+    (b, black)
+}
+
 fn point(position: Vec3, candela: f32) -> Light {
     Light {
         name: "point".into(),
@@ -153,15 +167,7 @@ fn tiny_and_huge_scales_give_the_same_light() {
 /// is right to 1%, the dim side right to the fixed-point resolution the bright light sets.
 #[test]
 fn intensities_ten_decades_apart_in_one_scene() {
-    let mut b = SceneBuilder::default();
-    let black = b.material(Material::diffuse("black", Vec3::ZERO));
-    let floor = b.mesh(quad_mesh(
-        "floor",
-        Vec3::new(-10.0, 0.0, 10.0),
-        Vec3::new(20.0, 0.0, 0.0),
-        Vec3::new(0.0, 0.0, -20.0),
-    ));
-    b.object("floor", floor, Affine3A::IDENTITY, vec![black]);
+    let (mut b, black) = black_floor();
     let wall = b.mesh(box_mesh("wall", Vec3::new(0.1, 20.0, 20.0), false));
     b.object(
         "wall",
@@ -202,15 +208,7 @@ fn intensities_ten_decades_apart_in_one_scene() {
 /// Receivers at 89.9° to a point light and beside a rectangle touching the floor.
 #[test]
 fn grazing_receivers_and_a_light_touching_a_surface() {
-    let mut b = SceneBuilder::default();
-    let black = b.material(Material::diffuse("black", Vec3::ZERO));
-    let floor = b.mesh(quad_mesh(
-        "floor",
-        Vec3::new(-10.0, 0.0, 10.0),
-        Vec3::new(20.0, 0.0, 0.0),
-        Vec3::new(0.0, 0.0, -20.0),
-    ));
-    b.object("floor", floor, Affine3A::IDENTITY, vec![black]);
+    let (mut b, _) = black_floor();
     let h = 0.01f32;
     b.light(point(Vec3::new(0.0, h, 0.0), 100.0));
     // A 1 m Lambertian panel standing on the floor (bottom edge touching it), facing +X.

@@ -114,14 +114,22 @@ async fn lightmap_page(State(app): State<Arc<App>>, Path(file): Path<String>) ->
         };
         (p.seq, pg.width, pg.height, pg.assemble())
     };
-    let bytes = tokio::task::spawn_blocking(move || {
+    file_response("image/x-exr", seq, move || {
         crate::lightmap::export::exr_bytes(width, height, &values)
     })
-    .await;
-    match bytes {
+    .await
+}
+
+/// Encodes a file off the async threads and serves it with the publication it shows.
+async fn file_response(
+    content_type: &'static str,
+    seq: u64,
+    encode: impl FnOnce() -> Result<Vec<u8>, String> + Send + 'static,
+) -> Response {
+    match tokio::task::spawn_blocking(encode).await {
         Ok(Ok(b)) => (
             [
-                (header::CONTENT_TYPE, "image/x-exr".to_string()),
+                (header::CONTENT_TYPE, content_type.to_string()),
                 (
                     header::HeaderName::from_static("x-kiln-seq"),
                     seq.to_string(),
@@ -142,25 +150,10 @@ async fn scene_glb(State(app): State<Arc<App>>) -> Response {
         let views: Vec<_> = p.pages.iter().map(|pg| pg.assemble()).collect();
         (p.seq, p.scene.clone(), p.atlas.clone(), views)
     };
-    let bytes = tokio::task::spawn_blocking(move || {
+    file_response("model/gltf-binary", seq, move || {
         crate::lightmap::glb::to_glb_with_views(&state, &atlas, &views)
     })
-    .await;
-    match bytes {
-        Ok(Ok(b)) => (
-            [
-                (header::CONTENT_TYPE, "model/gltf-binary".to_string()),
-                (
-                    header::HeaderName::from_static("x-kiln-seq"),
-                    seq.to_string(),
-                ),
-            ],
-            b,
-        )
-            .into_response(),
-        Ok(Err(e)) => error(StatusCode::INTERNAL_SERVER_ERROR, "internal", e),
-        Err(e) => error(StatusCode::INTERNAL_SERVER_ERROR, "internal", e.to_string()),
-    }
+    .await
 }
 
 #[derive(Deserialize)]

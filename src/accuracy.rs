@@ -1,0 +1,384 @@
+//! `kiln bench accuracy`: what accuracy costs in time. For a scene, the independent
+//! reference ([`crate::reference`]) gives the irradiance at a grid of probe points on
+//! lightmapped surfaces; the pipeline is baked with one setting varied at a time from the
+//! defaults (paths, bounces, cluster budget N, K, shadow samples S, texel density), and each
+//! bake's error against the reference (relative RMS and max over the probes, from the baked
+//! lights and from the lightmap texels) is recorded with the seconds the bake took. Output:
+//! a CSV, an SVG of error against seconds with one curve per setting and the Pareto front,
+//! the defaults marked.
+
+use crate::accumulate::Backend;
+use crate::bake::{Bake, BakeSettings};
+use crate::paths::Bounces;
+use crate::reference::{Part, Reference};
+use crate::scene::{Scene, LUMINANCE_WEIGHTS};
+use crate::trace::SceneBvh;
+use glam::Vec3;
+use std::path::Path;
+
+/// One bake of the sweep.
+#[derive(Clone, Debug)]
+pub struct Row {
+    pub scene: String,
+    /// The setting varied (`default` for the baseline).
+    pub setting: String,
+    pub value: String,
+    pub seconds: f64,
+    /// Relative RMS and max error over the probes, from the baked lights.
+    pub lights_rms: f64,
+    pub lights_max: f64,
+    /// The same from the lightmap texels (bilinear, resolution error included).
+    pub lightmap_rms: f64,
+    pub lightmap_max: f64,
+    pub is_default: bool,
+}
+
+/// Probe points: up to `count` valid lightmap texels spread over the atlas (world position
+/// and normal), skipping texels whose reference irradiance is negligible.
+pub fn probe_grid(scene: &Scene, settings: &BakeSettings, count: usize) -> Vec<(Vec3, Vec3)> {
+    let state = scene.current();
+    let bvh = SceneBvh::build(state, None);
+    let Ok(atlas) = crate::atlas::Atlas::build(state, &settings.atlas, Some(&bvh)) else {
+        return Vec::new();
+    };
+    let texels: Vec<_> = atlas
+        .pages
+        .iter()
+        .flat_map(|p| p.texels.iter().flatten())
+        .filter(|t| t.centre_covered && !t.invalid)
+        .collect();
+    let step = (texels.len() / count.max(1)).max(1);
+    texels
+        .iter()
+        .step_by(step)
+        .take(count)
+        .filter_map(|t| {
+            let o = state.objects.get(&t.object)?;
+            let p = o.transform.transform_point3(t.position);
+            let n = o
+                .transform
+                .matrix3
+                .inverse()
+                .transpose()
+                .mul_vec3a(t.normal.into())
+                .normalize_or_zero();
+            // Lift off the surface by a hair so the probe is in front of it.
+            Some((p + Vec3::from(n) * 1e-4, Vec3::from(n)))
+        })
+        .collect()
+}
+
+fn luminance(v: Vec3) -> f64 {
+    v.dot(LUMINANCE_WEIGHTS) as f64
+}
+
+/// Relative RMS and max of `got` against `want` (luminance), over probes the reference lights.
+fn errors(got: &[Option<Vec3>], want: &[f64]) -> (f64, f64) {
+    let mean_want = want.iter().sum::<f64>() / want.len().max(1) as f64;
+    let (mut sq, mut max, mut n) = (0.0, 0.0f64, 0);
+    for (g, w) in got.iter().zip(want) {
+        let Some(g) = g else { continue };
+        let d = luminance(*g) - w;
+        sq += d * d;
+        // Max relative to the larger of the value and a tenth of the mean (dark probes).
+        max = max.max(d.abs() / w.max(0.1 * mean_want));
+        n += 1;
+    }
+    ((sq / n.max(1) as f64).sqrt() / mean_want.max(1e-30), max)
+}
+
+/// The settings the sweep varies, one at a time from the defaults.
+pub fn sweep(base: &BakeSettings, quick: bool) -> Vec<(String, String, BakeSettings)> {
+    let mut out = vec![("default".to_string(), "default".to_string(), base.clone())];
+    let mut vary = |name: &str, value: String, f: &dyn Fn(&mut BakeSettings)| {
+        let mut s = base.clone();
+        f(&mut s);
+        out.push((name.to_string(), value, s));
+    };
+    let paths: &[u32] = if quick {
+        &[5_000, 20_000]
+    } else {
+        &[5_000, 20_000, 50_000, 400_000]
+    };
+    for &p in paths {
+        vary("paths", p.to_string(), &|s| s.paths.paths = p);
+    }
+    let budgets: &[usize] = if quick {
+        &[128, 4096]
+    } else {
+        &[128, 256, 512, 4096, 16384]
+    };
+    for &n in budgets {
+        vary("budget", n.to_string(), &|s| s.clusters.budget = n);
+    }
+    for k in [1usize, 2, 8] {
+        vary("k", k.to_string(), &|s| {
+            s.clusters.similarity.max_lights = k
+        });
+    }
+    let shadow: &[u32] = if quick { &[1, 16] } else { &[1, 2, 8, 16] };
+    for &v in shadow {
+        vary("shadow_samples", v.to_string(), &|s| {
+            s.accumulate.shadow_samples = v
+        });
+    }
+    for b in [0u32, 1, 2] {
+        vary("bounces", b.to_string(), &|s| {
+            s.paths.bounces = Bounces::Fixed(b)
+        });
+    }
+    let density = base.atlas.texels_per_metre;
+    for f in [0.5f32, 2.0] {
+        vary("texel_density", (density * f).to_string(), &|s| {
+            s.atlas.texels_per_metre = density * f
+        });
+    }
+    out
+}
+
+/// Runs the sweep on one scene; the reference takes `reference_samples` per probe.
+pub fn run_scene(
+    name: &str,
+    scene: &Scene,
+    base: &BakeSettings,
+    probes: usize,
+    reference_samples: u32,
+    quick: bool,
+    mut log: impl FnMut(&Row),
+) -> Result<Vec<Row>, String> {
+    let points = probe_grid(scene, base, probes);
+    if points.is_empty() {
+        return Err(format!("{name}: no lightmapped texels to probe"));
+    }
+    let state = scene.current().clone();
+    let bvh = SceneBvh::build(&state, None);
+    let reference = Reference::new(&state, &bvh);
+    let want: Vec<f64> = {
+        use rayon::prelude::*;
+        points
+            .par_iter()
+            .enumerate()
+            .map(|(i, (p, n))| {
+                luminance(
+                    reference
+                        .irradiance(*p, *n, Part::Total, reference_samples, 1000 + i as u64)
+                        .mean,
+                )
+            })
+            .collect()
+    };
+    let mut rows = Vec::new();
+    for (setting, value, s) in sweep(base, quick) {
+        let t = std::time::Instant::now();
+        let bake = Bake::run(scene.clone(), s.clone(), Backend::Cpu, &mut |_, _, _| {})?;
+        let seconds = t.elapsed().as_secs_f64();
+        let lights: Vec<Option<Vec3>> = bake
+            .engine
+            .probe_lights(&points)
+            .into_iter()
+            .map(Some)
+            .collect();
+        let lightmap = bake.engine.probe_lightmap(&points);
+        let (lights_rms, lights_max) = errors(&lights, &want);
+        let (lightmap_rms, lightmap_max) = errors(&lightmap, &want);
+        let row = Row {
+            scene: name.to_string(),
+            is_default: setting == "default",
+            setting,
+            value,
+            seconds,
+            lights_rms,
+            lights_max,
+            lightmap_rms,
+            lightmap_max,
+        };
+        log(&row);
+        rows.push(row);
+    }
+    Ok(rows)
+}
+
+/// The rows no other row beats in both seconds and lightmap error.
+pub fn pareto(rows: &[Row]) -> Vec<usize> {
+    let mut idx: Vec<usize> = (0..rows.len()).collect();
+    idx.sort_by(|&a, &b| rows[a].seconds.partial_cmp(&rows[b].seconds).unwrap());
+    let mut front = Vec::new();
+    let mut best = f64::INFINITY;
+    for i in idx {
+        if rows[i].lightmap_rms < best {
+            best = rows[i].lightmap_rms;
+            front.push(i);
+        }
+    }
+    front
+}
+
+pub fn write_csv(rows: &[Row], path: &Path) -> Result<(), String> {
+    let mut csv = String::from(
+        "scene,setting,value,seconds,lights_rel_rms,lights_rel_max,lightmap_rel_rms,lightmap_rel_max,default,pareto\n",
+    );
+    for scene in scenes_of(rows) {
+        let of: Vec<Row> = rows.iter().filter(|r| r.scene == scene).cloned().collect();
+        let front = pareto(&of);
+        for (i, r) in of.iter().enumerate() {
+            csv.push_str(&format!(
+                "{},{},{},{:.4},{:.5},{:.5},{:.5},{:.5},{},{}\n",
+                r.scene,
+                r.setting,
+                r.value,
+                r.seconds,
+                r.lights_rms,
+                r.lights_max,
+                r.lightmap_rms,
+                r.lightmap_max,
+                r.is_default,
+                front.contains(&i)
+            ));
+        }
+    }
+    std::fs::write(path, csv).map_err(|e| format!("{}: {e}", path.display()))
+}
+
+fn scenes_of(rows: &[Row]) -> Vec<String> {
+    let mut s: Vec<String> = rows.iter().map(|r| r.scene.clone()).collect();
+    s.dedup();
+    s
+}
+
+/// Error (lightmap, relative RMS, log) against seconds (log): one curve per setting through
+/// the default, the Pareto front dashed, the default marked.
+pub fn plot(rows: &[Row], path: &Path) -> Result<(), String> {
+    use plotters::prelude::*;
+    let scenes = scenes_of(rows);
+    let root = SVGBackend::new(path, (700 * scenes.len().max(1) as u32, 520)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| e.to_string())?;
+    let panels = root.split_evenly((1, scenes.len().max(1)));
+    let colours = [RED, BLUE, GREEN, MAGENTA, CYAN, RGBColor(230, 130, 0)];
+    for (panel, scene) in panels.iter().zip(&scenes) {
+        let of: Vec<&Row> = rows.iter().filter(|r| &r.scene == scene).collect();
+        let t_min = of.iter().map(|r| r.seconds).fold(f64::INFINITY, f64::min) * 0.8;
+        let t_max = of.iter().map(|r| r.seconds).fold(0.0, f64::max) * 1.25;
+        let e_min = of
+            .iter()
+            .map(|r| r.lightmap_rms)
+            .fold(f64::INFINITY, f64::min)
+            .max(1e-5)
+            * 0.8;
+        let e_max = of
+            .iter()
+            .map(|r| r.lightmap_rms)
+            .fold(0.0, f64::max)
+            .max(e_min * 2.0)
+            * 1.25;
+        let mut chart = ChartBuilder::on(panel)
+            .caption(
+                format!("{scene}: lightmap error vs bake time"),
+                ("sans-serif", 18),
+            )
+            .margin(10)
+            .x_label_area_size(32)
+            .y_label_area_size(64)
+            .build_cartesian_2d((t_min..t_max).log_scale(), (e_min..e_max).log_scale())
+            .map_err(|e| e.to_string())?;
+        chart
+            .configure_mesh()
+            .x_desc("seconds")
+            .y_desc("relative RMS error")
+            .x_label_formatter(&|v| format!("{v:.2}"))
+            .y_label_formatter(&|v| format!("{:.1}%", 100.0 * v))
+            .draw()
+            .map_err(|e| e.to_string())?;
+        let default = of.iter().find(|r| r.is_default).copied();
+        let mut names: Vec<&str> = of.iter().map(|r| r.setting.as_str()).collect();
+        names.dedup();
+        for (k, name) in names.iter().filter(|n| **n != "default").enumerate() {
+            let colour = colours[k % colours.len()];
+            let mut pts: Vec<(f64, f64)> = of
+                .iter()
+                .filter(|r| r.setting == *name)
+                .map(|r| (r.seconds, r.lightmap_rms))
+                .chain(default.map(|d| (d.seconds, d.lightmap_rms)))
+                .collect();
+            pts.sort_by(|a, b| a.0.partial_cmp(&b.0).unwrap());
+            chart
+                .draw_series(LineSeries::new(pts.clone(), colour.stroke_width(2)))
+                .map_err(|e| e.to_string())?
+                .label(name.to_string())
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], colour));
+            chart
+                .draw_series(pts.iter().map(|p| Circle::new(*p, 3, colour.filled())))
+                .map_err(|e| e.to_string())?;
+        }
+        let owned: Vec<Row> = of.iter().map(|r| (*r).clone()).collect();
+        let front: Vec<(f64, f64)> = pareto(&owned)
+            .iter()
+            .map(|&i| (owned[i].seconds, owned[i].lightmap_rms))
+            .collect();
+        chart
+            .draw_series(DashedLineSeries::new(front, 4, 4, BLACK.stroke_width(1)))
+            .map_err(|e| e.to_string())?
+            .label("Pareto front")
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], BLACK));
+        if let Some(d) = default {
+            chart
+                .draw_series(std::iter::once(Cross::new(
+                    (d.seconds, d.lightmap_rms),
+                    8,
+                    BLACK.stroke_width(3),
+                )))
+                .map_err(|e| e.to_string())?
+                .label("defaults")
+                .legend(|(x, y)| Cross::new((x + 8, y), 5, BLACK.stroke_width(2)));
+        }
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .position(SeriesLabelPosition::UpperRight)
+            .draw()
+            .map_err(|e| e.to_string())?;
+    }
+    root.present().map_err(|e| e.to_string())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(seconds: f64, err: f64) -> Row {
+        Row {
+            scene: "s".into(),
+            setting: "x".into(),
+            value: String::new(),
+            seconds,
+            lights_rms: err,
+            lights_max: err,
+            lightmap_rms: err,
+            lightmap_max: err,
+            is_default: false,
+        }
+    }
+
+    #[test]
+    fn the_pareto_front_keeps_only_undominated_bakes() {
+        let rows = [
+            row(1.0, 0.5),
+            row(2.0, 0.1),
+            row(3.0, 0.2),
+            row(4.0, 0.05),
+            row(0.5, 0.9),
+        ];
+        assert_eq!(pareto(&rows), vec![4, 0, 1, 3]);
+    }
+
+    #[test]
+    fn errors_are_relative_to_the_mean_and_skip_missing_probes() {
+        let (rms, max) = errors(
+            &[Some(Vec3::splat(1.1)), None, Some(Vec3::splat(0.9))],
+            &[1.0, 5.0, 1.0],
+        );
+        // Two probes off by 0.1 against a mean reference of 7/3.
+        assert!((rms - 0.1 / (7.0 / 3.0)).abs() < 1e-6, "{rms}");
+        assert!((max - 0.1).abs() < 1e-6, "{max}");
+    }
+}
