@@ -18,6 +18,7 @@ pub mod journal;
 pub mod lightmap;
 pub mod paths;
 pub mod reference;
+pub mod scaling;
 pub mod scene;
 pub mod server;
 pub mod trace;

@@ -228,6 +228,16 @@ enum BenchCommand {
         #[arg(long, default_value = "target/bench")]
         out: PathBuf,
     },
+    /// Cost of a bake and of an update (one moved object) against triangles, texels, lights
+    /// and paths, with fitted log-log slopes.
+    Scaling {
+        /// Fewer, smaller sizes.
+        #[arg(long)]
+        quick: bool,
+        /// Output folder (scaling.csv, scaling.svg).
+        #[arg(long, default_value = "target/bench")]
+        out: PathBuf,
+    },
 }
 
 #[derive(Subcommand)]
@@ -437,6 +447,32 @@ fn bench_accuracy(
     kiln::accuracy::write_csv(&rows, &csv).map_err(anyhow::Error::msg)?;
     let svg = out.join("accuracy.svg");
     kiln::accuracy::plot(&rows, &svg).map_err(anyhow::Error::msg)?;
+    eprintln!("wrote {} and {}", csv.display(), svg.display());
+    Ok(())
+}
+
+/// `kiln bench scaling`.
+fn bench_scaling(quick: bool, out: &Path) -> Result<()> {
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    println!(
+        "{:<10} {:>12} {:>10} {:>10}",
+        "axis", "size", "bake s", "update s"
+    );
+    let points = kiln::scaling::run(quick, |p| {
+        println!(
+            "{:<10} {:>12} {:>10.3} {:>10.3}",
+            p.axis, p.size, p.bake_s, p.update_s
+        );
+    })
+    .map_err(anyhow::Error::msg)?;
+    for axis in kiln::scaling::AXES {
+        let (b, u) = kiln::scaling::slopes(&points, axis);
+        println!("{axis:<10} log-log slope: bake {b:.2}, update {u:.2}");
+    }
+    let csv = out.join("scaling.csv");
+    kiln::scaling::write_csv(&points, &csv).map_err(anyhow::Error::msg)?;
+    let svg = out.join("scaling.svg");
+    kiln::scaling::plot(&points, &svg).map_err(anyhow::Error::msg)?;
     eprintln!("wrote {} and {}", csv.display(), svg.display());
     Ok(())
 }
@@ -836,6 +872,9 @@ fn run(cli: Cli) -> Result<()> {
                     out,
                 },
         } => bench_accuracy(&scenes, probes, reference_samples, quick, &out),
+        Command::Bench {
+            command: BenchCommand::Scaling { quick, out },
+        } => bench_scaling(quick, &out),
         Command::Scene {
             command: SceneCommand::Export { demo: d, size, out },
         } => {
