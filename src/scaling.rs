@@ -49,13 +49,14 @@ fn base() -> BakeSettings {
     s
 }
 
-/// Bakes, then moves `object` to `to` and steps to convergence; (bake s, update s).
-fn bake_and_update(
+/// Bakes, then moves `object` to `to` and steps to convergence: the point at `size` on `axis`.
+fn measure(
+    axis: &'static str,
+    size: f64,
     scene: Scene,
     settings: BakeSettings,
-    object: u32,
-    to: Vec3,
-) -> Result<(f64, f64), String> {
+    (object, to): (u32, Vec3),
+) -> Result<Point, String> {
     let t = Instant::now();
     let mut e = Engine::new(scene, settings, Backend::Cpu)?;
     e.run_to_convergence(StepBudget::default(), 1_000_000)?;
@@ -71,7 +72,12 @@ fn bake_and_update(
     e.apply(&edit).map_err(|x| x.to_string())?;
     let t = Instant::now();
     e.run_to_convergence(StepBudget::default(), 1_000_000)?;
-    Ok((bake, t.elapsed().as_secs_f64()))
+    Ok(Point {
+        axis,
+        size,
+        bake_s: bake,
+        update_s: t.elapsed().as_secs_f64(),
+    })
 }
 
 /// The cornell box with `n` extra point lights spread under its ceiling.
@@ -118,14 +124,8 @@ pub fn run(quick: bool, mut log: impl FnMut(&Point)) -> Result<Vec<Point>, Strin
             .get(&crate::scene::ObjectId(1))
             .map(|o| Vec3::from(o.transform.translation) + Vec3::new(0.5, 0.0, 0.0))
             .unwrap_or(Vec3::ZERO);
-        let (bake, update) = bake_and_update(scene, s, 1, to)?;
         push(
-            Point {
-                axis: "triangles",
-                size: triangles,
-                bake_s: bake,
-                update_s: update,
-            },
+            measure("triangles", triangles, scene, s, (1, to))?,
             &mut out,
         );
     }
@@ -143,27 +143,21 @@ pub fn run(quick: bool, mut log: impl FnMut(&Point)) -> Result<Vec<Point>, Strin
                 .map(|a| a.stats.used_texels as f64)
                 .unwrap_or(0.0)
         };
-        let (bake, update) = bake_and_update(demo::cornell(), s, 6, cornell_move)?;
         push(
-            Point {
-                axis: "texels",
-                size: texels,
-                bake_s: bake,
-                update_s: update,
-            },
+            measure("texels", texels, demo::cornell(), s, (6, cornell_move))?,
             &mut out,
         );
     }
     let lights: &[usize] = if quick { &[0, 3] } else { &[0, 1, 3, 7, 15] };
     for &n in lights {
-        let (bake, update) = bake_and_update(cornell_with_lights(n), base(), 6, cornell_move)?;
         push(
-            Point {
-                axis: "lights",
-                size: (n + 1) as f64,
-                bake_s: bake,
-                update_s: update,
-            },
+            measure(
+                "lights",
+                (n + 1) as f64,
+                cornell_with_lights(n),
+                base(),
+                (6, cornell_move),
+            )?,
             &mut out,
         );
     }
@@ -175,14 +169,8 @@ pub fn run(quick: bool, mut log: impl FnMut(&Point)) -> Result<Vec<Point>, Strin
     for &p in paths {
         let mut s = base();
         s.paths.paths = p;
-        let (bake, update) = bake_and_update(demo::cornell(), s, 6, cornell_move)?;
         push(
-            Point {
-                axis: "paths",
-                size: p as f64,
-                bake_s: bake,
-                update_s: update,
-            },
+            measure("paths", p as f64, demo::cornell(), s, (6, cornell_move))?,
             &mut out,
         );
     }

@@ -401,13 +401,24 @@ impl Engine {
 
     /// The engine's own estimate of the remaining error.
     pub fn estimate(&self) -> ErrorEstimate {
+        self.estimate_from(&self.tile_errors())
+    }
+
+    /// The estimate and the per-tile estimates together, the tile errors computed once (what
+    /// a publication needs).
+    pub fn estimate_with_tiles(&self) -> (ErrorEstimate, Vec<(TileRef, f32)>) {
+        let errors = self.tile_errors();
+        let estimate = self.estimate_from(&errors);
+        (estimate, self.tiles_with(errors))
+    }
+
+    fn estimate_from(&self, tiles: &[f32]) -> ErrorEstimate {
         let (invalid, pending, total) = self.flux_accounting();
-        let tiles = self.tile_errors();
         ErrorEstimate {
             invalid_flux: invalid,
             relative: if total > 0.0 { invalid / total } else { 0.0 },
             pending_updates: pending,
-            rms_lux: self.tiles.rms(&tiles),
+            rms_lux: self.tiles.rms(tiles),
             max_tile_lux: tiles.iter().fold(0.0f32, |m, &e| m.max(e)) as f64,
             paths_valid: self.store.is_valid(),
             converged: self.converged(),
@@ -478,7 +489,10 @@ impl Engine {
 
     /// The estimated error (lx, luminance) of every tile holding lightmapped texels.
     pub fn tile_estimates(&self) -> Vec<(TileRef, f32)> {
-        let errors = self.tile_errors();
+        self.tiles_with(self.tile_errors())
+    }
+
+    fn tiles_with(&self, errors: Vec<f32>) -> Vec<(TileRef, f32)> {
         self.tiles
             .tiles
             .iter()

@@ -213,8 +213,7 @@ impl Worker {
     /// Publishes the lightmap's changed tiles and the estimate; true when anything changed.
     fn publish(&mut self) -> bool {
         let dirty = self.engine.take_dirty_tiles();
-        let estimate = self.engine.estimate();
-        let tile_errors = self.engine.tile_estimates();
+        let (estimate, tile_errors) = self.engine.estimate_with_tiles();
         let state = self.engine.scene().current().clone();
         let journal_length = self.shared.journal_length.load(Relaxed);
         let mut p = self.shared.published.write().unwrap();
