@@ -152,6 +152,7 @@ fn main() {
         ],
         normal: Vec3::NEG_Y,
         radiance: Vec3::splat(1000.0),
+        shadow_points: Default::default(),
     };
     let bake = |s: u32| {
         let mut lm = Lightmap::new(&atlas, scale_for_flux(1e5));

@@ -81,6 +81,11 @@ const DISK_AREA_SCALE: f32 = 1.0032221;
 const PROFILE_ROWS: u32 = 257u;
 const PROFILE_COLUMNS: u32 = 513u;
 const STACK: u32 = 64u;
+// How far along the segment to a shadow target its ray looks: 1 − 2⁻¹⁶ (kernel::SHADOW_T_MAX).
+const SHADOW_T_MAX: f32 = 0.99998474;
+// Barycentric slack of the occlusion test, 2⁻¹⁶ (kernel::EDGE_SLACK): closes the cracks
+// between triangles sharing an edge.
+const EDGE_SLACK: f32 = 0.0000152587890625;
 
 const DISK_CORNERS = array<vec2<f32>, 32>(
     vec2<f32>(1.0, 0.0),
@@ -397,12 +402,12 @@ fn hits_triangle(o: vec3<f32>, d: vec3<f32>, tri: Triangle, t_max: f32) -> bool 
     let inv = 1.0 / det;
     let s = fv(o - tri.v0.xyz);
     let u = f(dot3(s, p) * inv);
-    if (u < 0.0 || u > 1.0) {
+    if (u < -EDGE_SLACK || u > 1.0 + EDGE_SLACK) {
         return false;
     }
     let q = cross3(s, e1);
     let v = f(dot3(d, q) * inv);
-    if (v < 0.0 || f(u + v) > 1.0) {
+    if (v < -EDGE_SLACK || f(u + v) > 1.0 + EDGE_SLACK) {
         return false;
     }
     let t = f(dot3(e2, q) * inv);
@@ -550,7 +555,7 @@ fn accumulate(@builtin(global_invocation_id) gid: vec3<u32>) {
             let tg = points[light.target_offset + t];
             var blocked: bool;
             if (tg.w == 0.0) {
-                blocked = any_hit(origin, fv(tg.xyz - origin), 0.999);
+                blocked = any_hit(origin, fv(tg.xyz - origin), SHADOW_T_MAX);
             } else {
                 blocked = any_hit(origin, tg.xyz, 3.4028235e38);
             }

@@ -14,6 +14,7 @@
 //! a receiver touching the emitter gets at most π·L (the radiance of the emitter), which is
 //! how clustered VPLs avoid the spikes of point VPLs.
 
+use crate::paths::qmc::{concentric_disk, orthonormal_basis, triangle_point};
 use crate::scene::light::EmissionProfile;
 use glam::{Quat, Vec3};
 use std::f64::consts::PI;
@@ -22,6 +23,32 @@ use std::f64::consts::PI;
 pub const MAX_POLYGON_VERTICES: usize = 10;
 /// Smallest squared distance (m²) a point light is evaluated at: 1 µm.
 pub const MIN_POINT_DISTANCE_SQ: f32 = 1e-12;
+
+/// Most shadow points an area light keeps besides its centre point (so S above this many
+/// rays per texel uses this many for clustered lights).
+pub const MAX_SHADOW_POINTS: usize = 64;
+
+/// Points on real surfaces that the shadow rays of a clustered area light aim at, instead of
+/// points on its shape. A cluster's polygon or disk is an approximation that can reach past
+/// the surface its VPLs lie on (a polygon grown by half the VPL spacing overhangs a wall's
+/// edge by millimetres); rays aimed at the overhang miss every wall, so a light shut in a
+/// closed box would shine out of it. Aiming at the VPLs themselves makes visibility the
+/// visibility of the light the cluster stands for.
+///
+/// `centre` is the member VPL nearest the shape's centre (one-point visibility, S = 1);
+/// `spread[i]` the member VPL nearest the i-th stratified point of the shape (S ≥ 2 uses
+/// the first S), each lifted off its surface by the ray-origin offset.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct ShadowPoints {
+    pub centre: Option<Vec3>,
+    pub spread: Vec<Vec3>,
+}
+
+impl ShadowPoints {
+    pub fn is_empty(&self) -> bool {
+        self.centre.is_none() && self.spread.is_empty()
+    }
+}
 
 /// A light as the accumulation sees it.
 #[derive(Clone, Debug, PartialEq)]
@@ -48,6 +75,8 @@ pub enum VirtualLight {
         vertices: Vec<Vec3>,
         normal: Vec3,
         radiance: Vec3,
+        /// Where its shadow rays aim; empty: stratified points on the polygon itself.
+        shadow_points: ShadowPoints,
     },
     /// A Lambertian disk emitter.
     Disk {
@@ -55,6 +84,8 @@ pub enum VirtualLight {
         normal: Vec3,
         radius: f32,
         radiance: Vec3,
+        /// Where its shadow rays aim; empty: stratified points on the disk itself.
+        shadow_points: ShadowPoints,
     },
 }
 
@@ -72,6 +103,68 @@ impl VirtualLight {
             VirtualLight::Disk {
                 radius, radiance, ..
             } => *radiance * (PI * PI * (*radius as f64).powi(2)) as f32,
+        }
+    }
+
+    /// `samples` stratified points on an area light's shape (Sobol with a fixed seed, the
+    /// same for every texel; 1 sample: its centre); a point light's position; nothing for a
+    /// sun.
+    pub fn shape_points(&self, samples: u32) -> Vec<Vec3> {
+        let s = samples.max(1);
+        match self {
+            VirtualLight::Point { position, .. } => vec![*position],
+            VirtualLight::Directional { .. } => Vec::new(),
+            VirtualLight::Disk {
+                center,
+                normal,
+                radius,
+                ..
+            } => {
+                if s == 1 {
+                    return vec![*center];
+                }
+                let (t, b) = orthonormal_basis(*normal);
+                (0..s)
+                    .map(|i| {
+                        let (x, y) = concentric_disk(
+                            sobol_burley::sample(i, 0, 0x5eed),
+                            sobol_burley::sample(i, 1, 0x5eed),
+                        );
+                        *center + (t * x + b * y) * *radius
+                    })
+                    .collect()
+            }
+            VirtualLight::Polygon { vertices, .. } => {
+                let centroid = vertices.iter().sum::<Vec3>() / vertices.len().max(1) as f32;
+                if s == 1 || vertices.len() < 3 {
+                    return vec![centroid];
+                }
+                // Fan triangles of the convex polygon, picked by area.
+                let tris: Vec<[Vec3; 3]> = (1..vertices.len() - 1)
+                    .map(|k| [vertices[0], vertices[k], vertices[k + 1]])
+                    .collect();
+                let areas: Vec<f32> = tris
+                    .iter()
+                    .map(|t| 0.5 * (t[1] - t[0]).cross(t[2] - t[0]).length())
+                    .collect();
+                let total: f32 = areas.iter().sum();
+                (0..s)
+                    .map(|i| {
+                        let u = sobol_burley::sample(i, 0, 0x5eed) * total;
+                        let mut acc = 0.0;
+                        let mut k = 0;
+                        while k + 1 < tris.len() && acc + areas[k] < u {
+                            acc += areas[k];
+                            k += 1;
+                        }
+                        triangle_point(
+                            tris[k],
+                            sobol_burley::sample(i, 1, 0x5eed),
+                            sobol_burley::sample(i, 2, 0x5eed),
+                        )
+                    })
+                    .collect()
+            }
         }
     }
 
@@ -111,12 +204,14 @@ impl VirtualLight {
                 vertices,
                 normal,
                 radiance,
+                ..
             } => *radiance * polygon_factor(vertices, *normal, x, n) as f32,
             VirtualLight::Disk {
                 center,
                 normal,
                 radius,
                 radiance,
+                ..
             } => *radiance * disk_factor(*center, *normal, *radius, x, n) as f32,
         }
     }
@@ -556,6 +651,7 @@ mod tests {
             ],
             normal: Vec3::NEG_Y,
             radiance: Vec3::ONE,
+            shadow_points: Default::default(),
         };
         assert!((square.flux().x - std::f32::consts::PI).abs() < 1e-5);
         let disk = VirtualLight::Disk {
@@ -563,6 +659,7 @@ mod tests {
             normal: Vec3::NEG_Y,
             radius: 1.0,
             radiance: Vec3::ONE,
+            shadow_points: Default::default(),
         };
         assert!((disk.flux().x - std::f32::consts::PI.powi(2)).abs() < 1e-4);
         // On the emitter's own surface the irradiance is at most π·L.

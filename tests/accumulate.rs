@@ -59,12 +59,14 @@ fn lights(rng: &mut Lcg) -> Vec<VirtualLight> {
                 ],
                 normal: Vec3::NEG_Y,
                 radiance: Vec3::splat(scale),
+                shadow_points: Default::default(),
             },
             2 => VirtualLight::Disk {
                 center: p,
                 normal: Vec3::new(rng.next() - 0.5, -1.0, rng.next() - 0.5).normalize(),
                 radius: 0.1,
                 radiance: Vec3::splat(scale),
+                shadow_points: Default::default(),
             },
             _ => VirtualLight::Directional {
                 direction: Vec3::new(0.3, -1.0, 0.2).normalize(),
@@ -479,6 +481,7 @@ fn direct_light_matches_analytic_values() {
             vertices: rect.to_vec(),
             normal: Vec3::NEG_Y,
             radiance: Vec3::splat(100.0),
+            shadow_points: Default::default(),
         },
         1,
         &|x| 100.0 * quad(x, &|_, _| true, (-0.4, 0.4, -0.25, 0.25)),
@@ -490,6 +493,7 @@ fn direct_light_matches_analytic_values() {
             normal: Vec3::NEG_Y,
             radius: 0.3,
             radiance: Vec3::splat(100.0),
+            shadow_points: Default::default(),
         },
         1,
         &|x| {

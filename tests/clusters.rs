@@ -224,6 +224,22 @@ fn plane_detection_finds_the_planes_of_a_cell() {
         let flux: DVec3 = lights.iter().map(|l| l.flux).sum();
         let expected: DVec3 = vpls.iter().map(|v| v.flux.as_dvec3()).sum();
         assert!((flux - expected).abs().max_element() < 1e-9);
+        // Shadow rays aim at the VPLs themselves (lifted by the ray offset), never at the
+        // parts of a grown polygon or a disk that reach past the surface.
+        for l in &lights {
+            let (VirtualLight::Polygon { shadow_points, .. }
+            | VirtualLight::Disk { shadow_points, .. }) = &l.light
+            else {
+                panic!("{what}: a cluster light is a polygon or a disk");
+            };
+            assert!(shadow_points.centre.is_some() && shadow_points.spread.len() == 64);
+            for p in shadow_points.centre.iter().chain(&shadow_points.spread) {
+                assert!(
+                    vpls.iter().any(|v| (v.position - *p).length() < 1e-4),
+                    "{what}: shadow point {p} is on no VPL"
+                );
+            }
+        }
     }
     // More clusters than K: the K − 1 largest planes become polygons, the rest disks.
     let mut mixed = make(&[floor, wall, back, upper], 200);

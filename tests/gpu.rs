@@ -45,6 +45,7 @@ fn lights() -> Vec<VirtualLight> {
             ],
             normal: Vec3::NEG_Y,
             radiance: Vec3::splat(2000.0),
+            shadow_points: Default::default(),
         },
         // A disk on the floor facing up: receivers on the walls see it straddle their horizon.
         VirtualLight::Disk {
@@ -52,6 +53,7 @@ fn lights() -> Vec<VirtualLight> {
             normal: Vec3::Y,
             radius: 0.3,
             radiance: Vec3::new(20.0, 10.0, 5.0),
+            shadow_points: Default::default(),
         },
         VirtualLight::Directional {
             direction: Vec3::new(0.1, -0.3, -1.0).normalize(),

@@ -376,6 +376,69 @@ fn degenerate_geometry_and_lights() {
     assert!(under >= 50.0 / 4.0 * 0.999, "zero-size panel: {under}");
 }
 
+/// A light shut inside a closed box lights nothing outside it: no path leaves a closed box,
+/// so every probe on the floor around and under it, and every floor texel, must be dark.
+/// (Cluster polygons grown past their VPLs used to overhang the box's edges and shine out:
+/// ~800 lx 5 cm beside a box around 10⁴ cd.)
+#[test]
+fn a_light_shut_in_a_box_lights_nothing_outside() {
+    let (mut b, _) = black_floor();
+    let white = b.material(Material::diffuse("white", Vec3::splat(0.8)));
+    let closed = b.mesh(box_mesh("closed", Vec3::splat(0.5), false));
+    let centre = Vec3::new(0.0, 0.55, 0.0);
+    b.object(
+        "closed",
+        closed,
+        Affine3A::from_translation(centre),
+        vec![white],
+    );
+    b.light(point(centre, 1e4));
+    let e = bake(b.finish(), settings(8.0));
+    let mut outside = Vec::new();
+    for i in -6..=6 {
+        for j in -6..=6 {
+            let p = Vec3::new(i as f32 * 0.1, 0.0, j as f32 * 0.1);
+            outside.push((p, Vec3::Y));
+        }
+    }
+    // Just outside the walls, facing them.
+    for (p, n) in [
+        (Vec3::new(0.27, 0.55, 0.0), Vec3::NEG_X),
+        (Vec3::new(0.0, 0.82, 0.0), Vec3::NEG_Y),
+        (Vec3::new(0.0, 0.55, -0.27), Vec3::Z),
+    ] {
+        outside.push((p, n));
+    }
+    assert_sane(&e, &outside, "shut light");
+    // Inside, the walls are lit (a sanity check that the light is there).
+    let inside = e.probe_lights(&[(Vec3::new(0.0, 0.31, 0.0), Vec3::Y)])[0].y;
+    assert!(inside > 1e4 / 0.0625 * 0.9, "inside: {inside}");
+    let lit: Vec<(Vec3, f32)> = e
+        .probe_lights(&outside)
+        .iter()
+        .zip(&outside)
+        .filter(|(v, _)| v.max_element() > 0.0)
+        .map(|(v, (p, _))| (*p, v.max_element()))
+        .collect();
+    assert!(lit.is_empty(), "light leaks out of the box: {lit:?}");
+    // The floor's lightmap: every texel dark.
+    let floor_texels: f64 = e
+        .lightmap()
+        .pages
+        .iter()
+        .enumerate()
+        .map(|(p, _)| {
+            kiln::lightmap::export::page_view(e.lightmap(), e.atlas(), p)
+                .iter()
+                .zip(&e.atlas().pages[p].texels)
+                .filter(|(_, t)| t.as_ref().is_some_and(|t| t.object.0 == 0))
+                .map(|(v, _)| v[1] as f64)
+                .sum::<f64>()
+        })
+        .sum();
+    assert_eq!(floor_texels, 0.0, "the floor outside the box is lit");
+}
+
 /// A million adds and subtracts of real quantized contributions, in random order, return
 /// the accumulators to zero bit for bit (a float sum of the same history drifts); and a
 /// history of mixed batches through the accumulation ends equal to one fresh accumulation.

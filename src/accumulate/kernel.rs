@@ -192,6 +192,7 @@ pub fn pack(lights: &[(&VirtualLight, bool, &[super::ShadowTarget])]) -> PackedB
                 vertices,
                 normal,
                 radiance,
+                ..
             } => {
                 g.kind = KIND_POLYGON;
                 g.vertex_offset = b.vertices.len() as u32;
@@ -210,6 +211,7 @@ pub fn pack(lights: &[(&VirtualLight, bool, &[super::ShadowTarget])]) -> PackedB
                 normal,
                 radius,
                 radiance,
+                ..
             } => {
                 g.kind = KIND_DISK;
                 g.a = center.extend(*radius).to_array();
@@ -550,6 +552,13 @@ fn slab(node: &GpuBvhNode, o: V, inv: V, t_max: f32) -> bool {
     near <= far
 }
 
+/// Barycentric slack of the occlusion test (the WGSL's constant of the same name): 2⁻¹⁶.
+/// A ray through the edge two triangles share can round outside both (Möller–Trumbore is
+/// not watertight): a light shut in a box shone out along the plane through its vertical
+/// edges. Occlusion only asks whether anything is hit, so each triangle counts as a hit a
+/// hair (2⁻¹⁶ of its size) past its edges.
+const EDGE_SLACK: f32 = 1.0 / 65536.0;
+
 fn hits_triangle(o: V, d: V, v0: V, v1: V, v2: V, t_max: f32) -> bool {
     let e1 = v1.sub(v0);
     let e2 = v2.sub(v0);
@@ -563,12 +572,12 @@ fn hits_triangle(o: V, d: V, v0: V, v1: V, v2: V, t_max: f32) -> bool {
     let u = s.dot(p) * inv;
     // Written as the WGSL (a NaN passes both comparisons there too).
     #[allow(clippy::manual_range_contains)]
-    if u < 0.0 || u > 1.0 {
+    if u < -EDGE_SLACK || u > 1.0 + EDGE_SLACK {
         return false;
     }
     let q = s.cross(e1);
     let v = d.dot(q) * inv;
-    if v < 0.0 || u + v > 1.0 {
+    if v < -EDGE_SLACK || u + v > 1.0 + EDGE_SLACK {
         return false;
     }
     let t = e2.dot(q) * inv;
@@ -638,6 +647,13 @@ fn any_hit(layout: &GpuSceneLayout, origin: V, dir: V, t_max: f32) -> bool {
     }
     false
 }
+
+/// How far along the segment to a shadow target its ray looks for occluders (the WGSL's
+/// constant of the same name): 1 − 2⁻¹⁶. Targets on surfaces are lifted off them by the
+/// ray-origin offset, so the segment may run almost to the target; a looser end (it was
+/// 0.999) let rays aimed at a point a fraction of a millimetre inside a closed box's corner
+/// stop short of the wall between and light the outside.
+pub const SHADOW_T_MAX: f32 = 1.0 - 1.0 / 65536.0;
 
 /// Wächter–Binder origin offset, as `trace::offset_ray_origin` and the WGSL.
 fn offset_origin(p: V, n: V) -> V {
@@ -740,7 +756,7 @@ fn lit(
     for t in 0..light.target_count {
         let tg = batch.targets[(light.target_offset + t) as usize];
         let blocked = if tg[3] == 0.0 {
-            any_hit(&epoch.layout, origin, V::of(tg).sub(origin), 0.999)
+            any_hit(&epoch.layout, origin, V::of(tg).sub(origin), SHADOW_T_MAX)
         } else {
             any_hit(&epoch.layout, origin, V::of(tg), 3.402_823_5e38)
         };
@@ -837,7 +853,7 @@ pub fn texel_differential(
         for t in 0..light.target_count {
             let tg = batch.targets[(light.target_offset + t) as usize];
             let (dir, t_max) = if tg[3] == 0.0 {
-                (V::of(tg).sub(origin), 0.999)
+                (V::of(tg).sub(origin), SHADOW_T_MAX)
             } else {
                 (V::of(tg), 3.402_823_5e38)
             };

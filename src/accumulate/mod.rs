@@ -18,7 +18,6 @@ pub mod kernel;
 
 use crate::atlas::{Atlas, Texel};
 use crate::lightmap::Lightmap;
-use crate::paths::qmc::{concentric_disk, orthonormal_basis};
 use crate::scene::{ObjectId, SceneState};
 use crate::trace::gpu_layout::GpuSceneLayout;
 use crate::trace::SceneBvh;
@@ -149,65 +148,31 @@ pub struct AccumulateStats {
     pub evaluations: u64,
 }
 
-/// Points on a light its shadow rays aim at, the same for every texel (stratified over the
-/// light, Sobol with a fixed seed): (point, or direction towards the light for a sun).
+/// Points on a light its shadow rays aim at, the same for every texel: a point light's
+/// position, a sun's direction, a clustered light's [`ShadowPoints`] (at most
+/// [`crate::virtual_light::MAX_SHADOW_POINTS`]) or stratified points on an emitter's shape.
 pub fn shadow_targets(light: &VirtualLight, samples: u32) -> Vec<ShadowTarget> {
     let s = samples.max(1);
     match light {
         VirtualLight::Point { position, .. } => vec![ShadowTarget::Point(*position)],
         VirtualLight::Directional { direction, .. } => vec![ShadowTarget::Direction(-*direction)],
-        VirtualLight::Disk {
-            center,
-            normal,
-            radius,
-            ..
-        } => {
-            if s == 1 {
-                return vec![ShadowTarget::Point(*center)];
-            }
-            let (t, b) = orthonormal_basis(*normal);
-            (0..s)
-                .map(|i| {
-                    let (x, y) = concentric_disk(
-                        sobol_burley::sample(i, 0, 0x5eed),
-                        sobol_burley::sample(i, 1, 0x5eed),
-                    );
-                    ShadowTarget::Point(*center + (t * x + b * y) * *radius)
-                })
-                .collect()
+        VirtualLight::Polygon { shadow_points, .. } | VirtualLight::Disk { shadow_points, .. }
+            if !shadow_points.is_empty() =>
+        {
+            let spread = || shadow_points.spread.iter().take(s as usize).copied();
+            let points: Vec<Vec3> = match (s, shadow_points.centre) {
+                (1, Some(c)) => vec![c],
+                _ if !shadow_points.spread.is_empty() => spread().collect(),
+                (_, c) => c.into_iter().collect(),
+            };
+            points.into_iter().map(ShadowTarget::Point).collect()
         }
-        VirtualLight::Polygon { vertices, .. } => {
-            let centroid = vertices.iter().sum::<Vec3>() / vertices.len() as f32;
-            if s == 1 {
-                return vec![ShadowTarget::Point(centroid)];
-            }
-            // Fan triangles of the convex polygon, picked by area.
-            let tris: Vec<[Vec3; 3]> = (1..vertices.len() - 1)
-                .map(|k| [vertices[0], vertices[k], vertices[k + 1]])
-                .collect();
-            let areas: Vec<f32> = tris
-                .iter()
-                .map(|t| 0.5 * (t[1] - t[0]).cross(t[2] - t[0]).length())
-                .collect();
-            let total: f32 = areas.iter().sum();
-            (0..s)
-                .map(|i| {
-                    let u = sobol_burley::sample(i, 0, 0x5eed) * total;
-                    let mut acc = 0.0;
-                    let mut k = 0;
-                    while k + 1 < tris.len() && acc + areas[k] < u {
-                        acc += areas[k];
-                        k += 1;
-                    }
-                    let p = crate::paths::qmc::triangle_point(
-                        tris[k],
-                        sobol_burley::sample(i, 1, 0x5eed),
-                        sobol_burley::sample(i, 2, 0x5eed),
-                    );
-                    ShadowTarget::Point(p)
-                })
-                .collect()
-        }
+        VirtualLight::Polygon { normal, .. } | VirtualLight::Disk { normal, .. } => light
+            .shape_points(s)
+            .into_iter()
+            // Lifted off the emitter, so the ray may run to it (kernel::SHADOW_T_MAX).
+            .map(|p| ShadowTarget::Point(crate::trace::offset_ray_origin(p, *normal)))
+            .collect(),
     }
 }
 

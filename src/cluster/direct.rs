@@ -290,6 +290,7 @@ impl DirectTree {
                             normal,
                             radius: *radius,
                             radiance,
+                            shadow_points: Default::default(),
                         }];
                     }
                     polygons
@@ -298,6 +299,7 @@ impl DirectTree {
                             vertices: poly.into_iter().map(to_world).collect(),
                             normal,
                             radiance,
+                            shadow_points: Default::default(),
                         })
                         .collect()
                 } else {
@@ -342,6 +344,7 @@ impl DirectTree {
                                 vertices: side.corners.to_vec(),
                                 normal: side.normal,
                                 radiance: side.chroma * lum as f32,
+                                shadow_points: Default::default(),
                             }
                         })
                         .collect();
@@ -366,6 +369,7 @@ impl DirectTree {
                     normal: normal.normalize_or(DVec3::Y).as_vec3(),
                     radius: radius as f32,
                     radiance: (n.flux / (PI * PI * radius * radius)).as_vec3(),
+                    shadow_points: Default::default(),
                 }]
             }
         }

@@ -21,7 +21,8 @@
 
 use crate::paths::Vpl;
 use crate::scene::LUMINANCE_WEIGHTS;
-use crate::virtual_light::{polygon_area, VirtualLight};
+use crate::trace::offset_ray_origin;
+use crate::virtual_light::{polygon_area, ShadowPoints, VirtualLight, MAX_SHADOW_POINTS};
 use glam::{DVec3, Vec2, Vec3, Vec4};
 use std::collections::HashMap;
 
@@ -212,15 +213,46 @@ fn polygon_light(
         return None;
     }
     let radiance = (flux / (std::f64::consts::PI * area)).as_vec3();
+    let mut light = VirtualLight::Polygon {
+        vertices: clipped,
+        normal: n32,
+        radiance,
+        shadow_points: ShadowPoints::default(),
+    };
+    aim_shadows_at_vpls(&mut light, vpls, members);
     Some(ClusteredLight {
-        light: VirtualLight::Polygon {
-            vertices: clipped,
-            normal: n32,
-            radiance,
-        },
+        light,
         flux,
         vpl_count: members.len(),
     })
+}
+
+/// Snaps the light's stratified shape points to the nearest member VPLs (see
+/// [`ShadowPoints`]), each lifted off its surface towards the side its light arrived from.
+fn aim_shadows_at_vpls(light: &mut VirtualLight, vpls: &[&Vpl], members: &[usize]) {
+    let nearest = |p: Vec3| {
+        let v = members
+            .iter()
+            .map(|&i| vpls[i])
+            .min_by(|a, b| {
+                (a.position - p)
+                    .length_squared()
+                    .total_cmp(&(b.position - p).length_squared())
+            })
+            .expect("a cluster has members");
+        offset_ray_origin(v.position, v.normal)
+    };
+    let centre = light.shape_points(1).first().map(|&p| nearest(p));
+    let spread = light
+        .shape_points(MAX_SHADOW_POINTS as u32)
+        .into_iter()
+        .map(nearest)
+        .collect();
+    if let VirtualLight::Polygon { shadow_points, .. } | VirtualLight::Disk { shadow_points, .. } =
+        light
+    {
+        *shadow_points = ShadowPoints { centre, spread };
+    }
 }
 
 /// Minimum-area enclosing rectangle of 2-D points (rotating calipers over the hull):
@@ -324,13 +356,16 @@ fn disk_light(vpls: &[&Vpl], members: &[usize], cell_size: f32) -> ClusteredLigh
     let radius = (std::f32::consts::SQRT_2 * rms).max(0.025 * cell_size);
     let radiance =
         (flux / (std::f64::consts::PI * std::f64::consts::PI * (radius as f64).powi(2))).as_vec3();
+    let mut light = VirtualLight::Disk {
+        center: anchor,
+        normal,
+        radius,
+        radiance,
+        shadow_points: ShadowPoints::default(),
+    };
+    aim_shadows_at_vpls(&mut light, vpls, members);
     ClusteredLight {
-        light: VirtualLight::Disk {
-            center: anchor,
-            normal,
-            radius,
-            radiance,
-        },
+        light,
         flux,
         vpl_count: members.len(),
     }

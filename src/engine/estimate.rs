@@ -252,6 +252,7 @@ mod tests {
             normal: -Vec3::Z,
             radius: 0.05,
             radiance: Vec3::splat(1000.0),
+            shadow_points: Default::default(),
         };
         let x = Vec3::ZERO;
         let exact = luminance(disk.irradiance(x, Vec3::Z));
