@@ -439,6 +439,100 @@ fn a_light_shut_in_a_box_lights_nothing_outside() {
     assert_eq!(floor_texels, 0.0, "the floor outside the box is lit");
 }
 
+/// VPLs touching receivers: a grey floor lit by a point light meets a black wall. The floor's
+/// clustered light touches the wall's receivers, yet the wall's irradiance stays finite and
+/// smooth down to 10 µm from the corner (Lambert's contour integral has no 1/d² term) and
+/// under the physical bound: direct + ρ·E_floor,max/2 (a floor of radiance at most
+/// ρ·E_floor,max/π filling the lower half of a vertical receiver's hemisphere).
+#[test]
+fn vpls_touching_receivers_stay_finite_and_bounded() {
+    let mut b = SceneBuilder::default();
+    let grey = b.material(Material::diffuse("grey", Vec3::splat(0.5)));
+    let black = b.material(Material::diffuse("black", Vec3::ZERO));
+    let floor = b.mesh(quad_mesh(
+        "floor",
+        Vec3::new(-10.0, 0.0, 10.0),
+        Vec3::new(20.0, 0.0, 0.0),
+        Vec3::new(0.0, 0.0, -20.0),
+    ));
+    b.object("floor", floor, Affine3A::IDENTITY, vec![grey]);
+    let wall = b.mesh(box_mesh("wall", Vec3::new(0.1, 2.0, 6.0), false));
+    b.object(
+        "wall",
+        wall,
+        Affine3A::from_translation(Vec3::new(3.05, 1.0, 0.0)),
+        vec![black],
+    );
+    let light = Vec3::new(2.0, 1.0, 0.0);
+    b.light(point(light, 1000.0));
+    let heights = [0.1f32, 1e-3, 1e-5];
+    let points: Vec<(Vec3, Vec3)> = heights
+        .iter()
+        .map(|&y| (Vec3::new(3.0, y, 0.0), Vec3::NEG_X))
+        .collect();
+    let e = bake(b.finish(), settings(4.0));
+    assert_sane(&e, &points, "touching");
+    let got = e.probe_lights(&points);
+    let e_floor_max = 1000.0; // 1000 cd at 1 m, straight down
+    for (k, (p, _)) in points.iter().enumerate() {
+        let d = light - p.to_owned();
+        let direct = 1000.0 * d.x.abs() / d.length().powi(3);
+        let bound = direct + 0.5 * e_floor_max / 2.0;
+        assert!(
+            got[k].y >= direct * 0.999 && got[k].y <= bound,
+            "{} m above the floor: {} outside [{direct}, {bound}]",
+            heights[k],
+            got[k].y
+        );
+    }
+    // Approaching the corner converges: 1 mm and 10 µm above the floor agree to 2%.
+    assert!(
+        (got[2].y - got[1].y).abs() < 0.02 * got[1].y,
+        "spike towards the corner: {} at 1 mm, {} at 10 µm",
+        got[1].y,
+        got[2].y
+    );
+}
+
+/// VPLs just behind receivers: a 1 mm plate lit from above over a black floor. Its top carries
+/// VPLs a millimetre from the receivers of its underside, which nothing lights: they stay 0.
+#[test]
+fn vpls_just_behind_receivers_light_nothing() {
+    let (mut b, _) = black_floor();
+    let white = b.material(Material::diffuse("white", Vec3::splat(0.8)));
+    let plate = b.mesh(box_mesh("plate", Vec3::new(2.0, 0.001, 2.0), false));
+    b.object(
+        "plate",
+        plate,
+        Affine3A::from_translation(Vec3::new(0.0, 1.0, 0.0)),
+        vec![white],
+    );
+    b.light(point(Vec3::new(0.0, 2.0, 0.0), 1000.0));
+    let under: Vec<(Vec3, Vec3)> = (-4..=4)
+        .map(|i| (Vec3::new(i as f32 * 0.2, 0.9995, 0.1), Vec3::NEG_Y))
+        .collect();
+    let e = bake(b.finish(), settings(8.0));
+    assert_sane(&e, &under, "behind");
+    let top = e.probe_lights(&[(Vec3::new(0.0, 1.0005, 0.0), Vec3::Y)])[0].y;
+    assert!(top >= 1000.0 * 0.999, "top of the plate: {top}");
+    let got = e.probe_lights(&under);
+    assert!(
+        got.iter().all(|v| *v == Vec3::ZERO),
+        "the plate's underside is lit: {got:?}"
+    );
+    // Every underside texel of the plate (object 1, normal −Y) is dark.
+    for p in 0..e.atlas().pages.len() {
+        let view = kiln::lightmap::export::page_view(e.lightmap(), e.atlas(), p);
+        for (v, t) in view.iter().zip(&e.atlas().pages[p].texels) {
+            if let Some(t) = t {
+                if t.object.0 == 1 && t.normal.y < -0.9 {
+                    assert_eq!(v[1], 0.0, "underside texel at {} is lit", t.position);
+                }
+            }
+        }
+    }
+}
+
 /// A million adds and subtracts of real quantized contributions, in random order, return
 /// the accumulators to zero bit for bit (a float sum of the same history drifts); and a
 /// history of mixed batches through the accumulation ends equal to one fresh accumulation.
