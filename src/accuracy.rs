@@ -136,16 +136,41 @@ pub fn sweep(base: &BakeSettings, quick: bool) -> Vec<(String, String, BakeSetti
     out
 }
 
-/// Runs the sweep on one scene; the reference takes `reference_samples` per probe.
+/// How one scene's sweep runs.
+#[derive(Clone, Copy, Debug)]
+pub struct SweepOptions {
+    /// Probe points per scene.
+    pub probes: usize,
+    /// Reference samples per probe.
+    pub reference_samples: u32,
+    /// The shorter sweep.
+    pub quick: bool,
+    /// Each setting's values are swept in order of growing cost; once one of its bakes
+    /// takes longer than this, its remaining values are skipped (and reported).
+    pub max_bake_seconds: Option<f64>,
+}
+
+/// One scene's sweep: its bakes, and the (setting, value) pairs skipped for time.
+#[derive(Clone, Debug, Default)]
+pub struct SceneSweep {
+    pub rows: Vec<Row>,
+    pub skipped: Vec<(String, String)>,
+}
+
+/// Runs the sweep on one scene.
 pub fn run_scene(
     name: &str,
     scene: &Scene,
     base: &BakeSettings,
-    probes: usize,
-    reference_samples: u32,
-    quick: bool,
+    options: &SweepOptions,
     mut log: impl FnMut(&Row),
-) -> Result<Vec<Row>, String> {
+) -> Result<SceneSweep, String> {
+    let SweepOptions {
+        probes,
+        reference_samples,
+        quick,
+        max_bake_seconds,
+    } = *options;
     let points = probe_grid(scene, base, probes);
     if points.is_empty() {
         return Err(format!("{name}: no lightmapped texels to probe"));
@@ -167,8 +192,13 @@ pub fn run_scene(
             })
             .collect()
     };
-    let mut rows = Vec::new();
+    let mut out = SceneSweep::default();
+    let mut too_slow: Vec<String> = Vec::new();
     for (setting, value, s) in sweep(base, quick) {
+        if too_slow.contains(&setting) {
+            out.skipped.push((setting, value));
+            continue;
+        }
         let t = std::time::Instant::now();
         let bake = Bake::run(scene.clone(), s.clone(), Backend::Cpu, &mut |_, _, _| {})?;
         let seconds = t.elapsed().as_secs_f64();
@@ -193,9 +223,12 @@ pub fn run_scene(
             lightmap_max,
         };
         log(&row);
-        rows.push(row);
+        if max_bake_seconds.is_some_and(|m| seconds > m) && !row.is_default {
+            too_slow.push(row.setting.clone());
+        }
+        out.rows.push(row);
     }
-    Ok(rows)
+    Ok(out)
 }
 
 /// The rows no other row beats in both seconds and lightmap error.

@@ -224,6 +224,9 @@ enum BenchCommand {
         /// A shorter sweep.
         #[arg(long)]
         quick: bool,
+        /// Skip a setting's costlier values once one of its bakes takes longer than this.
+        #[arg(long)]
+        max_bake_seconds: Option<f64>,
         /// Output folder (accuracy.csv, accuracy.svg).
         #[arg(long, default_value = "target/bench")]
         out: PathBuf,
@@ -379,11 +382,14 @@ fn replay(
 /// `kiln bench accuracy`.
 fn bench_accuracy(
     scenes: &[String],
-    probes: usize,
-    reference_samples: u32,
-    quick: bool,
+    options: &kiln::accuracy::SweepOptions,
     out: &Path,
 ) -> Result<()> {
+    if let Some(m) = options.max_bake_seconds {
+        if !(m.is_finite() && m > 0.0) {
+            bail!("--max-bake-seconds: {m} is not a positive number of seconds");
+        }
+    }
     let mut names: Vec<String> = scenes.to_vec();
     if names.is_empty() {
         names = vec!["cornell".into(), "warehouse".into()];
@@ -419,34 +425,35 @@ fn bench_accuracy(
             .file_stem()
             .map(|s| s.to_string_lossy().to_string())
             .unwrap_or_else(|| name.clone());
-        let r = kiln::accuracy::run_scene(
-            &label,
-            &scene,
-            &base,
-            probes,
-            reference_samples,
-            quick,
-            |r| {
-                println!(
-                    "{:<22} {:<15} {:>9} {:>8.2} {:>9.2}% {:>9.2}% {:>9.2}% {:>9.2}%",
-                    r.scene,
-                    r.setting,
-                    r.value,
-                    r.seconds,
-                    100.0 * r.lights_rms,
-                    100.0 * r.lights_max,
-                    100.0 * r.lightmap_rms,
-                    100.0 * r.lightmap_max
-                );
-            },
-        )
+        let r = kiln::accuracy::run_scene(&label, &scene, &base, options, |r| {
+            println!(
+                "{:<22} {:<15} {:>9} {:>8.2} {:>9.2}% {:>9.2}% {:>9.2}% {:>9.2}%",
+                r.scene,
+                r.setting,
+                r.value,
+                r.seconds,
+                100.0 * r.lights_rms,
+                100.0 * r.lights_max,
+                100.0 * r.lightmap_rms,
+                100.0 * r.lightmap_max
+            );
+        })
         .map_err(anyhow::Error::msg)?;
-        rows.extend(r);
+        for (setting, value) in &r.skipped {
+            println!("{label:<22} {setting:<15} {value:>9}  skipped (--max-bake-seconds)");
+        }
+        rows.extend(r.rows);
+        // Written after every scene, so a long run that is stopped keeps what it measured.
+        write_accuracy(&rows, out)?;
     }
+    Ok(())
+}
+
+fn write_accuracy(rows: &[kiln::accuracy::Row], out: &Path) -> Result<()> {
     let csv = out.join("accuracy.csv");
-    kiln::accuracy::write_csv(&rows, &csv).map_err(anyhow::Error::msg)?;
+    kiln::accuracy::write_csv(rows, &csv).map_err(anyhow::Error::msg)?;
     let svg = out.join("accuracy.svg");
-    kiln::accuracy::plot(&rows, &svg).map_err(anyhow::Error::msg)?;
+    kiln::accuracy::plot(rows, &svg).map_err(anyhow::Error::msg)?;
     eprintln!("wrote {} and {}", csv.display(), svg.display());
     Ok(())
 }
@@ -869,9 +876,19 @@ fn run(cli: Cli) -> Result<()> {
                     probes,
                     reference_samples,
                     quick,
+                    max_bake_seconds,
                     out,
                 },
-        } => bench_accuracy(&scenes, probes, reference_samples, quick, &out),
+        } => bench_accuracy(
+            &scenes,
+            &kiln::accuracy::SweepOptions {
+                probes,
+                reference_samples,
+                quick,
+                max_bake_seconds,
+            },
+            &out,
+        ),
         Command::Bench {
             command: BenchCommand::Scaling { quick, out },
         } => bench_scaling(quick, &out),
