@@ -40,11 +40,11 @@ fn rel(a: f32, b: f32) -> f32 {
 }
 
 /// Small settings for what does not depend on them (direct light is exact per virtual light).
-fn quick() -> BakeSettings {
+/// The default bake settings (the bar: the analytic cases at the defaults), with a
+/// coarse lightmap: the probes read the baked lights, which texel density does not change.
+fn defaults() -> BakeSettings {
     let mut s = BakeSettings::default();
     s.atlas.texels_per_metre = 0.5;
-    s.paths.paths = 2_000;
-    s.clusters.budget = 64;
     s
 }
 
@@ -63,7 +63,7 @@ fn point_source_over_a_plane() {
     let state = scene.current().clone();
     let bvh = SceneBvh::build(&state, None);
     let reference = Reference::new(&state, &bvh);
-    let engine = bake(scene, quick());
+    let engine = bake(scene, defaults());
     let points: Vec<(Vec3, Vec3)> = [0.0f32, 1.0, 2.0, 4.0, 8.0]
         .iter()
         .map(|&x| (Vec3::new(x, 0.0, 0.0), Vec3::Y))
@@ -115,9 +115,7 @@ fn rectangular_lambertian_source() {
     let state = scene.current().clone();
     let bvh = SceneBvh::build(&state, None);
     let reference = Reference::new(&state, &bvh);
-    let mut settings = quick();
-    settings.accumulate.shadow_samples = 4;
-    let engine = bake(scene, settings);
+    let engine = bake(scene, defaults());
     // Under the centre (four corner rectangles), under a corner, and outside (differences).
     let cases = [
         (
@@ -148,13 +146,8 @@ fn rectangular_lambertian_source() {
     }
 }
 
-/// The integrating sphere: total irradiance on the wall is the direct one over 1 − ρ.
-///
-/// The pipeline needs a fine cut here: clusters are planar Lambertian lights, and on a
-/// concave surface a large cluster does not radiate towards receivers near its own plane.
-/// Measured on this scene (20,000 paths): N = 64 gives −45%, the default N = 1024 −13%,
-/// N = 4096 −2.0%, N = 16384 −1.4% (docs/benchmarks.md). The test holds the pipeline to 2%
-/// at N = 16384.
+/// The integrating sphere: total irradiance on the wall is the direct one over 1 − ρ, held
+/// to 2% at the default settings.
 #[test]
 fn integrating_sphere() {
     let (radius, albedo, candela) = (1.0f32, 0.5f32, 100.0f32);
@@ -191,10 +184,10 @@ fn integrating_sphere() {
         r.mean.y,
         r.std_error.y
     );
-    let mut settings = quick();
-    settings.paths.paths = 20_000;
-    settings.clusters.budget = 16_384;
-    let engine = bake(scene, settings);
+    // At the defaults (N = 1024, 100,000 paths): −0.3% measured. Before shadow rays aimed
+    // at the VPLs, disks on the curved wall sent them to points outside the sphere, and
+    // the bake lost 13% here (N = 16,384 was needed to get within 2%).
+    let engine = bake(scene, defaults());
     let got = engine.probe_lights(&[(p, n)])[0].y;
     assert!(
         rel(got, total) < 0.02,
