@@ -77,6 +77,12 @@ fn point_source_over_a_plane() {
             "reference at x={}: {r} vs {exact}",
             p.x
         );
+        println!(
+            "point source x = {} m: pipeline {:.4} lx, exact {exact:.4} lx ({:+.3}%)",
+            p.x,
+            got.y,
+            100.0 * (got.y / exact - 1.0)
+        );
         assert!(
             rel(got.y, exact) < 0.01,
             "pipeline at x={}: {} vs {exact}",
@@ -138,6 +144,13 @@ fn rectangular_lambertian_source() {
             r.mean.y,
             r.std_error.y
         );
+        println!(
+            "rectangle {p}: pipeline {:.3} lx, exact {exact:.3} lx ({:+.3}%), reference {:.3} ± {:.3}",
+            got.y,
+            100.0 * (got.y / exact - 1.0),
+            r.mean.y,
+            r.std_error.y
+        );
         assert!(
             rel(got.y, *exact) < 0.01,
             "pipeline at {p}: {} vs {exact}",
@@ -189,6 +202,12 @@ fn integrating_sphere() {
     // the bake lost 13% here (N = 16,384 was needed to get within 2%).
     let engine = bake(scene, defaults());
     let got = engine.probe_lights(&[(p, n)])[0].y;
+    println!(
+        "integrating sphere: pipeline {got:.3} lx, analytic {total:.3} lx ({:+.3}%), reference {:.3} ± {:.3}",
+        100.0 * (got / total - 1.0),
+        r.mean.y,
+        r.std_error.y
+    );
     assert!(
         rel(got, total) < 0.02,
         "pipeline: {got} vs {total} (direct {direct})"

@@ -159,11 +159,15 @@ pub fn shadow_targets(light: &VirtualLight, samples: u32) -> Vec<ShadowTarget> {
         VirtualLight::Polygon { shadow_points, .. } | VirtualLight::Disk { shadow_points, .. }
             if !shadow_points.is_empty() =>
         {
-            let spread = || shadow_points.spread.iter().take(s as usize).copied();
-            let points: Vec<Vec3> = match (s, shadow_points.centre) {
-                (1, Some(c)) => vec![c],
-                _ if !shadow_points.spread.is_empty() => spread().collect(),
-                (_, c) => c.into_iter().collect(),
+            let spread = &shadow_points.spread;
+            let points: Vec<Vec3> = if s == 1 || spread.is_empty() {
+                shadow_points
+                    .centre
+                    .or(spread.first().copied())
+                    .into_iter()
+                    .collect()
+            } else {
+                spread.iter().take(s as usize).copied().collect()
             };
             points.into_iter().map(ShadowTarget::Point).collect()
         }
