@@ -414,6 +414,15 @@ fn hits_triangle(o: vec3<f32>, d: vec3<f32>, tri: Triangle, t_max: f32) -> bool 
     return t > 0.0 && t < t_max;
 }
 
+// Whether a shadow target (a point, or a direction where w ≠ 0) is above the horizon of
+// the receiver at x with normal n.
+fn target_faces(tg: vec4<f32>, x: vec3<f32>, n: vec3<f32>) -> bool {
+    if (tg.w == 0.0) {
+        return dot3(n, fv(tg.xyz - x)) > 0.0;
+    }
+    return dot3(n, tg.xyz) > 0.0;
+}
+
 fn row(r: vec4<f32>, p: vec3<f32>, w: f32) -> f32 {
     return f(f(f(f(r.x * p.x) + f(r.y * p.y)) + f(r.z * p.z)) + f(r.w * w));
 }
@@ -550,9 +559,19 @@ fn accumulate(@builtin(global_invocation_id) gid: vec3<u32>) {
         if (e.x <= 0.0 && e.y <= 0.0 && e.z <= 0.0) {
             continue;
         }
+        // Visibility over the targets above the horizon (all if none is), as kernel::lit.
+        var above = 0u;
+        for (var t = 0u; t < light.target_count; t += 1u) {
+            if (target_faces(points[light.target_offset + t], x, n)) {
+                above += 1u;
+            }
+        }
         var open = 0u;
         for (var t = 0u; t < light.target_count; t += 1u) {
             let tg = points[light.target_offset + t];
+            if (above > 0u && !target_faces(tg, x, n)) {
+                continue;
+            }
             var blocked: bool;
             if (tg.w == 0.0) {
                 blocked = any_hit(origin, fv(tg.xyz - origin), SHADOW_T_MAX);
@@ -566,7 +585,11 @@ fn accumulate(@builtin(global_invocation_id) gid: vec3<u32>) {
         if (open == 0u) {
             continue;
         }
-        let lit = fv(e * f(f32(open) / f32(light.target_count)));
+        var considered = light.target_count;
+        if (above > 0u) {
+            considered = above;
+        }
+        let lit = fv(e * f(f32(open) / f32(considered)));
         let sub = light.subtract == 1u;
         add_fixed(i * 6u, lit.x, sub);
         add_fixed(i * 6u + 2u, lit.y, sub);

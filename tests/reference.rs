@@ -253,3 +253,90 @@ fn box_with_occluders_against_the_reference() {
         );
     }
 }
+
+/// A sun over a grey ground beside a black wall whose faces it grazes: the ground gets the
+/// sun alone (E_g = E⊥·sin elevation; it sees only the black wall and the sky), and points on
+/// the wall low above the ground get the ground's bounce, ρ·E_g/2 for an unbounded ground (a
+/// uniform Lambertian half-plane filling half of a vertical receiver's view), less the
+/// little the finite ground misses, which the reference measures.
+///
+/// Two defects this case found, both fixed: shadow rays to a ground cluster's targets behind
+/// a receiver's horizon counted as blocked (the wall got 52–71% of its bounce; S = 1:
+/// 43–45%), and the sun's paths started on a disk up to 2.5× the scene's radius (89% of them
+/// missed this scene, leaving 7 VPLs per m² of ground and noisy disks for clusters: points
+/// scattered by ±15%). What is left: the cluster under the wall spans its footprint, which
+/// holds no VPLs, so its radiance is spread over 10% too much area and the mean over the wall
+/// is ~9% low (receivers 0.5 m from the wall: +3%). The test holds the mean to 12%.
+#[test]
+fn sun_over_a_ground_beside_a_wall() {
+    let elevation = 60f32.to_radians();
+    let (lux, albedo) = (2732.0f32, 0.5f32);
+    let mut b = SceneBuilder::default();
+    let grey = b.material(Material::diffuse("grey", Vec3::splat(albedo)));
+    let black = b.material(Material::diffuse("black", Vec3::ZERO));
+    let ground = b.mesh(quad_mesh(
+        "ground",
+        Vec3::new(-20.0, 0.0, 20.0),
+        Vec3::new(40.0, 0.0, 0.0),
+        Vec3::new(0.0, 0.0, -40.0),
+    ));
+    b.object("ground", ground, Affine3A::IDENTITY, vec![grey]);
+    let wall = b.mesh(demo::box_mesh("wall", Vec3::new(0.1, 4.0, 10.0), false));
+    b.object(
+        "wall",
+        wall,
+        Affine3A::from_translation(Vec3::new(0.0, 2.0, 0.0)),
+        vec![black],
+    );
+    // Travelling along (0, −sin e, −cos e): parallel to the wall's faces.
+    let direction = Vec3::new(0.0, -elevation.sin(), -elevation.cos());
+    b.light(Light {
+        name: "sun".into(),
+        position: Vec3::ZERO,
+        rotation: Quat::from_rotation_arc(Vec3::NEG_Z, direction),
+        aperture: Aperture::Directional {
+            angular_radius: 0.0,
+        },
+        profile: EmissionProfile::Isotropic,
+        intensity: Intensity::Lux(lux),
+        color: Vec3::ONE,
+    });
+    let scene = b.finish();
+    let state = scene.current().clone();
+    let bvh = SceneBvh::build(&state, None);
+    let reference = Reference::new(&state, &bvh);
+    let engine = bake(scene, defaults());
+    let e_ground = lux * elevation.sin();
+    let ground = [(Vec3::new(3.0, 0.0, 2.0), Vec3::Y)];
+    let got = engine.probe_lights(&ground)[0].y;
+    assert!(rel(got, e_ground) < 0.01, "ground: {got} vs {e_ground}");
+    let wall: Vec<(Vec3, Vec3)> = (0..16)
+        .map(|i| {
+            let side = if i % 2 == 0 { 1.0 } else { -1.0 };
+            let z = -3.0 + 6.0 * (i / 2) as f32 / 7.0;
+            (Vec3::new(0.05 * side, 0.2, z), Vec3::X * side)
+        })
+        .collect();
+    let got = engine.probe_lights(&wall);
+    let (mut pipeline, mut want, mut variance) = (0.0f32, 0.0f32, 0.0f32);
+    for (k, ((p, n), g)) in wall.iter().zip(&got).enumerate() {
+        let r = reference.irradiance(*p, *n, Part::Total, 2_000, 20 + k as u64);
+        assert!(g.is_finite() && g.y > 0.0, "wall {p}: {g}");
+        pipeline += g.y / 16.0;
+        want += r.mean.y / 16.0;
+        variance += (r.std_error.y / 16.0).powi(2);
+    }
+    let unbounded = albedo * e_ground / 2.0;
+    println!(
+        "sun beside a wall: mean over 16 wall points: pipeline {pipeline:.2} lx, reference {want:.2} ± {:.2} lx, unbounded-ground value {unbounded:.2} lx",
+        variance.sqrt()
+    );
+    assert!(
+        (want - unbounded).abs() < 4.0 * variance.sqrt() + 0.02 * unbounded,
+        "reference {want} vs {unbounded}"
+    );
+    assert!(
+        rel(pipeline, want) < 0.12 + 4.0 * variance.sqrt() / want,
+        "pipeline {pipeline} vs reference {want}"
+    );
+}

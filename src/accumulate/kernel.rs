@@ -752,13 +752,30 @@ fn lit(
     if e.0 <= 0.0 && e.1 <= 0.0 && e.2 <= 0.0 {
         return None;
     }
-    let mut open = 0u32;
-    for t in 0..light.target_count {
-        let tg = batch.targets[(light.target_offset + t) as usize];
-        let blocked = if tg[3] == 0.0 {
-            any_hit(&epoch.layout, origin, V::of(tg).sub(origin), SHADOW_T_MAX)
+    // Visibility is the open fraction of the targets above the receiver's horizon (all of
+    // them if none is): a target below it sends the receiver no light, so it says nothing
+    // of the light's visibility. A cluster of ground VPLs spanning a wall otherwise counts
+    // its targets behind the wall as blocked for the wall's receivers, though the horizon
+    // already takes that part away: the bounce on a wall came out at half its value.
+    let targets = &batch.targets
+        [light.target_offset as usize..(light.target_offset + light.target_count) as usize];
+    let facing = |tg: &[f32; 4]| {
+        if tg[3] == 0.0 {
+            n.dot(V::of(*tg).sub(x)) > 0.0
         } else {
-            any_hit(&epoch.layout, origin, V::of(tg), 3.402_823_5e38)
+            n.dot(V::of(*tg)) > 0.0
+        }
+    };
+    let above = targets.iter().filter(|tg| facing(tg)).count() as u32;
+    let mut open = 0u32;
+    for tg in targets {
+        if above > 0 && !facing(tg) {
+            continue;
+        }
+        let blocked = if tg[3] == 0.0 {
+            any_hit(&epoch.layout, origin, V::of(*tg).sub(origin), SHADOW_T_MAX)
+        } else {
+            any_hit(&epoch.layout, origin, V::of(*tg), 3.402_823_5e38)
         };
         if !blocked {
             open += 1;
@@ -767,7 +784,8 @@ fn lit(
     if open == 0 {
         return None;
     }
-    Some(e.scale(open as f32 / light.target_count as f32))
+    let considered = if above > 0 { above } else { light.target_count };
+    Some(e.scale(open as f32 / considered as f32))
 }
 
 /// The summed fixed-point contribution of a packed batch to one texel (all lights, signs

@@ -158,8 +158,12 @@ pub fn directional_disk(scene_min: Vec3, scene_max: Vec3, direction: Vec3) -> (V
     }
     let center = (scene_min + scene_max) * 0.5;
     let radius = ((scene_max - scene_min).length() * 0.5).max(1e-3);
-    let snapped_radius = (radius * 1.25).log2().ceil().exp2();
-    let grid = snapped_radius / 8.0;
+    // Snapped to steps of 2^(1/4) (a small edit keeps the disk, and with it every sun path),
+    // with 12% to spare for the snapped centre (≤ √3/2 · radius/16 off). Steps of 2 with 25%
+    // to spare made the disk up to 2.5× the scene's radius: on a 40 m courtyard 89% of the
+    // sun's paths missed the scene, and its ground held 7 VPLs per m² at 100,000 paths.
+    let snapped_radius = (((radius * 1.12).log2() * 4.0).ceil() / 4.0).exp2();
+    let grid = snapped_radius / 16.0;
     let snapped_center = (center / grid).round() * grid;
     (
         snapped_center - direction * (2.0 * snapped_radius),
