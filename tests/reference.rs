@@ -15,17 +15,23 @@ use kiln::trace::SceneBvh;
 
 /// A 40 m black floor at y = 0 facing up, and one light.
 fn floor_with(light: Light) -> Scene {
+    let mut b = ground(0.0);
+    b.light(light);
+    b.finish()
+}
+
+/// A builder holding a 40 m floor of albedo `albedo` at y = 0, facing up.
+fn ground(albedo: f32) -> SceneBuilder {
     let mut b = SceneBuilder::default();
-    let black = b.material(Material::diffuse("black", Vec3::ZERO));
+    let material = b.material(Material::diffuse("ground", Vec3::splat(albedo)));
     let floor = b.mesh(quad_mesh(
         "floor",
         Vec3::new(-20.0, 0.0, 20.0),
         Vec3::new(40.0, 0.0, 0.0),
         Vec3::new(0.0, 0.0, -40.0),
     ));
-    b.object("floor", floor, Affine3A::IDENTITY, vec![black]);
-    b.light(light);
-    b.finish()
+    b.object("floor", floor, Affine3A::IDENTITY, vec![material]);
+    b
 }
 
 fn bake(scene: Scene, settings: BakeSettings) -> Engine {
@@ -271,16 +277,8 @@ fn box_with_occluders_against_the_reference() {
 fn sun_over_a_ground_beside_a_wall() {
     let elevation = 60f32.to_radians();
     let (lux, albedo) = (2732.0f32, 0.5f32);
-    let mut b = SceneBuilder::default();
-    let grey = b.material(Material::diffuse("grey", Vec3::splat(albedo)));
+    let mut b = ground(albedo);
     let black = b.material(Material::diffuse("black", Vec3::ZERO));
-    let ground = b.mesh(quad_mesh(
-        "ground",
-        Vec3::new(-20.0, 0.0, 20.0),
-        Vec3::new(40.0, 0.0, 0.0),
-        Vec3::new(0.0, 0.0, -40.0),
-    ));
-    b.object("ground", ground, Affine3A::IDENTITY, vec![grey]);
     let wall = b.mesh(demo::box_mesh("wall", Vec3::new(0.1, 4.0, 10.0), false));
     b.object(
         "wall",

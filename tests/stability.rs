@@ -70,16 +70,24 @@ fn assert_sane(e: &Engine, points: &[(Vec3, Vec3)], what: &str) {
 
 /// A builder holding a 20 m black floor at y = 0 facing up; returns it with the black material.
 fn black_floor() -> (SceneBuilder, kiln::scene::MaterialId) {
+    floor_of(0.0)
+}
+
+/// A builder holding a 20 m floor of albedo `albedo` at y = 0 facing up, and its material.
+fn floor_of(albedo: f32) -> (SceneBuilder, kiln::scene::MaterialId) {
     let mut b = SceneBuilder::default();
-    let black = b.material(Material::diffuse("black", Vec3::ZERO));
+    let material = b.material(Material::diffuse(
+        &format!("albedo {albedo}"),
+        Vec3::splat(albedo),
+    ));
     let floor = b.mesh(quad_mesh(
         "floor",
         Vec3::new(-10.0, 0.0, 10.0),
         Vec3::new(20.0, 0.0, 0.0),
         Vec3::new(0.0, 0.0, -20.0),
     ));
-    b.object("floor", floor, Affine3A::IDENTITY, vec![black]);
-    (b, black)
+    b.object("floor", floor, Affine3A::IDENTITY, vec![material]);
+    (b, material)
 }
 
 fn point(position: Vec3, candela: f32) -> Light {
@@ -446,16 +454,8 @@ fn a_light_shut_in_a_box_lights_nothing_outside() {
 /// ρ·E_floor,max/π filling the lower half of a vertical receiver's hemisphere).
 #[test]
 fn vpls_touching_receivers_stay_finite_and_bounded() {
-    let mut b = SceneBuilder::default();
-    let grey = b.material(Material::diffuse("grey", Vec3::splat(0.5)));
+    let (mut b, _) = floor_of(0.5);
     let black = b.material(Material::diffuse("black", Vec3::ZERO));
-    let floor = b.mesh(quad_mesh(
-        "floor",
-        Vec3::new(-10.0, 0.0, 10.0),
-        Vec3::new(20.0, 0.0, 0.0),
-        Vec3::new(0.0, 0.0, -20.0),
-    ));
-    b.object("floor", floor, Affine3A::IDENTITY, vec![grey]);
     let wall = b.mesh(box_mesh("wall", Vec3::new(0.1, 2.0, 6.0), false));
     b.object(
         "wall",
