@@ -110,7 +110,7 @@ pub fn run(quick: bool, mut log: impl FnMut(&Point)) -> Result<Vec<Point>, Strin
     };
     // The short box (object 6) moves 20 cm in the cornell scenes.
     let cornell_move = Vec3::new(0.2, 0.3, 0.35);
-    let sizes: &[u32] = if quick { &[1, 2] } else { &[1, 2, 4, 8, 12] };
+    let sizes: &[u32] = if quick { &[1, 2] } else { &[1, 2, 3, 4] };
     for &size in sizes {
         let scene = demo::warehouse(size);
         let triangles =
@@ -132,7 +132,7 @@ pub fn run(quick: bool, mut log: impl FnMut(&Point)) -> Result<Vec<Point>, Strin
     let densities: &[f32] = if quick {
         &[4.0, 8.0]
     } else {
-        &[4.0, 8.0, 16.0, 32.0, 64.0]
+        &[4.0, 8.0, 16.0, 32.0]
     };
     for &d in densities {
         let mut s = base();
@@ -148,11 +148,7 @@ pub fn run(quick: bool, mut log: impl FnMut(&Point)) -> Result<Vec<Point>, Strin
             &mut out,
         );
     }
-    let lights: &[usize] = if quick {
-        &[0, 3]
-    } else {
-        &[0, 1, 3, 7, 15, 31, 63]
-    };
+    let lights: &[usize] = if quick { &[0, 3] } else { &[0, 1, 3, 7, 15] };
     for &n in lights {
         push(
             measure(
@@ -168,7 +164,7 @@ pub fn run(quick: bool, mut log: impl FnMut(&Point)) -> Result<Vec<Point>, Strin
     let paths: &[u32] = if quick {
         &[5_000, 20_000]
     } else {
-        &[5_000, 20_000, 80_000, 320_000, 1_280_000]
+        &[5_000, 20_000, 80_000, 320_000]
     };
     for &p in paths {
         let mut s = base();
