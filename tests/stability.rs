@@ -77,7 +77,7 @@ fn black_floor() -> (SceneBuilder, kiln::scene::MaterialId) {
 fn floor_of(albedo: f32) -> (SceneBuilder, kiln::scene::MaterialId) {
     let mut b = SceneBuilder::default();
     let material = b.material(Material::diffuse(
-        &format!("albedo {albedo}"),
+        format!("albedo {albedo}"),
         Vec3::splat(albedo),
     ));
     let floor = b.mesh(quad_mesh(
