@@ -303,7 +303,8 @@ fn lambert_contour(p: Vec3, n: Vec3, vertices: &[Vec3], l: f32) -> f32 {
 }
 
 /// Coincident faces, zero-area and sliver triangles, a light shut inside a box, a light of
-/// zero size and one of zero power: all bake to finite, non-negative light. (A zero-size
+/// zero size and one of zero power: all bake to finite, non-negative light that agrees with
+/// the reference. (A zero-size
 /// Lambertian panel used to give NaN: its polygon light divided by zero area.)
 #[test]
 fn degenerate_geometry_and_lights() {
@@ -376,12 +377,44 @@ fn degenerate_geometry_and_lights() {
         (Vec3::new(1.0, 0.0, -1.0), Vec3::Y),
         (Vec3::new(-2.0, 0.0, -1.7), Vec3::Y),
     ];
-    let e = bake(scene, settings(2.0));
+    let state = scene.current().clone();
+    // The default paths and budget: the light shut in the box takes 98% of the paths (they
+    // are shared by flux), and the bounce these points get (up to a quarter of their light)
+    // needs the rest to be more than a few dozen.
+    let mut s = settings(2.0);
+    s.paths.paths = BakeSettings::default().paths.paths;
+    s.clusters.budget = BakeSettings::default().clusters.budget;
+    let e = bake(scene, s);
     assert_sane(&e, &points, "degenerate");
     // The zero-size panel acts as the point it shrank to (cosine profile, Φ = π·I): 50 cd
     // straight down onto the floor 2 m below, plus the 200 cd light and bounces.
-    let under = e.probe_lights(&points[1..2])[0].y;
-    assert!(under >= 50.0 / 4.0 * 0.999, "zero-size panel: {under}");
+    let got = e.probe_lights(&points);
+    assert!(
+        got[1].y >= 50.0 / 4.0 * 0.999,
+        "zero-size panel: {}",
+        got[1].y
+    );
+    // Converged, the degenerate scene agrees with the Monte Carlo reference, which shares
+    // only the ray queries. The first point's ray to the 200 cd light grazes the edge of
+    // the triangle over it (x + z = 1 at y = 1): both count it blocked, so the point sees
+    // only the zero-size panel and bounces. The third sits under the closed box, 5 cm above
+    // the floor: lit through the gap, not by the light inside.
+    let bvh = SceneBvh::build(&state, None);
+    let reference = Reference::new(&state, &bvh);
+    for (k, ((p, n), g)) in points.iter().zip(&got).enumerate() {
+        let r = reference.irradiance(*p, *n, Part::Total, 4_000, 40 + k as u64);
+        println!(
+            "degenerate {p}: pipeline {:.3} lx, reference {:.3} ± {:.3} lx",
+            g.y, r.mean.y, r.std_error.y
+        );
+        assert!(
+            (g.y - r.mean.y).abs() < 0.05 * r.mean.y + 4.0 * r.std_error.y,
+            "{p}: {} vs reference {} ± {}",
+            g.y,
+            r.mean.y,
+            r.std_error.y
+        );
+    }
 }
 
 /// A light shut inside a closed box lights nothing outside it: no path leaves a closed box,
