@@ -67,8 +67,14 @@ pub fn exr_bytes(width: u32, height: u32, values: &[[f32; 3]]) -> Result<Vec<u8>
         let v = values[y * w + x];
         (v[0], v[1], v[2])
     });
+    // Blocks in increasing order: the parallel writer otherwise stores them in the order
+    // they finish compressing, and the same lightmap gives different files.
+    let encoding = Encoding {
+        line_order: LineOrder::Increasing,
+        ..Encoding::default()
+    };
     let mut bytes = std::io::Cursor::new(Vec::new());
-    Image::from_channels((w, height as usize), channels)
+    Image::from_encoded_channels((w, height as usize), encoding, channels)
         .write()
         .to_buffered(&mut bytes)
         .map_err(|e| e.to_string())?;
@@ -142,4 +148,39 @@ pub fn write_png(lightmap: &Lightmap, atlas: &Atlas, out: &Path) -> Result<Vec<P
         files.push(path);
     }
     Ok(files)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The same page always gives the same file (CI and caches compare lightmaps by their
+    /// bytes), and it reads back exactly.
+    #[test]
+    fn exr_bytes_are_deterministic_and_exact() {
+        let (w, h) = (300u32, 200u32);
+        let values: Vec<[f32; 3]> = (0..w * h)
+            .map(|i| {
+                let x = (i % w) as f32;
+                let y = (i / w) as f32;
+                [x * 0.37 + y, (x * y).sqrt(), 1e-3 * i as f32]
+            })
+            .collect();
+        let first = exr_bytes(w, h, &values).unwrap();
+        // Blocks stored in order, not as the parallel compressor finishes them.
+        let meta =
+            exr::meta::MetaData::read_from_buffered(std::io::Cursor::new(&first), true).unwrap();
+        assert_eq!(
+            meta.headers[0].line_order,
+            exr::meta::attribute::LineOrder::Increasing
+        );
+        for _ in 0..4 {
+            assert_eq!(exr_bytes(w, h, &values).unwrap(), first);
+        }
+        let path = std::env::temp_dir().join(format!("kiln-exr-{}.exr", std::process::id()));
+        std::fs::write(&path, &first).unwrap();
+        let back = read_exr(&path);
+        let _ = std::fs::remove_file(&path);
+        assert_eq!(back.unwrap(), (w as usize, h as usize, values));
+    }
 }
