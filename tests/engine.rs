@@ -414,3 +414,65 @@ fn random_edit_sessions_converge_to_a_fresh_accumulation() {
         })
         .unwrap();
 }
+
+/// The first bake fills the lightmap in whole updates, the most visible first: a publication
+/// after any step shows part of the final light (never more, never a half-added node), and
+/// the first quarter of the updates brings most of it. It converges to the one-batch
+/// accumulation of the cut bit for bit.
+#[test]
+fn the_first_bake_fills_in_brightest_first() {
+    let mut engine = Engine::new(demo::cornell(), settings(), Backend::Cpu).unwrap();
+    let budget = StepBudget {
+        paths: 1 << 16,
+        updates: 4,
+    };
+    let total = |lm: &Lightmap| -> f64 {
+        lm.pages
+            .iter()
+            .flat_map(|p| p.sums.iter())
+            .map(|s| (s[0] + s[1] + s[2]) as f64)
+            .sum()
+    };
+    let mut curve = Vec::new();
+    let mut updates = 0;
+    for _ in 0..1000 {
+        let r = engine.step(budget).unwrap();
+        assert!(r.updates <= 4, "a step applies at most its budget");
+        updates += r.updates;
+        curve.push((updates, total(engine.lightmap())));
+        if r.converged {
+            break;
+        }
+    }
+    assert!(engine.converged());
+    assert_equal(engine.lightmap(), &fresh(&engine), "first bake");
+    let last = curve.last().unwrap().1;
+    let (first_updates, first) = curve[0];
+    println!(
+        "first bake: {} updates in {} steps; after the first step {:.1}% of the light",
+        updates,
+        curve.len(),
+        100.0 * first / last
+    );
+    assert!(
+        curve.len() > 4,
+        "the first bake came in {} steps",
+        curve.len()
+    );
+    assert!(first > 0.0 && first < last, "first step {first} of {last}");
+    let quarter = curve
+        .iter()
+        .find(|(u, _)| *u >= updates / 4)
+        .map(|c| c.1)
+        .unwrap();
+    println!(
+        "after a quarter of the updates: {:.1}% ({first_updates} updates: {:.1}%)",
+        100.0 * quarter / last,
+        100.0 * first / last
+    );
+    assert!(
+        quarter > 0.5 * last,
+        "a quarter of the updates gave {:.1}% of the light",
+        100.0 * quarter / last
+    );
+}

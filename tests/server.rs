@@ -189,3 +189,58 @@ async fn batches_are_all_or_nothing_and_name_created_ids() {
     editor.close().await;
     server.stop().await;
 }
+
+/// The first bake streams in: a subscriber watching from the start gets the lightmap in
+/// several whole updates, the first already lit and not yet converged, before the converged
+/// state — not one publication at the end.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_first_bake_streams_in_whole_updates() {
+    let mut o = options();
+    // Paused until the subscriber is in, so it sees the bake from its first step.
+    o.pacing.paused = true;
+    o.pacing.step_updates = 2;
+    let server = start(o).await.unwrap();
+    let mut viewer = Client::connect(server.addr).await;
+    viewer.hello("viewer", None).await;
+    viewer
+        .subscribe(json!({"type": "subscribe", "id": 1, "encoding": "f32"}))
+        .await;
+    let total = |m: &Mirror| -> f64 {
+        m.pages
+            .iter()
+            .flat_map(|p| p.2.iter())
+            .map(|t| (t[0] + t[1] + t[2]) as f64)
+            .sum()
+    };
+    assert_eq!(total(&viewer.mirror), 0.0, "nothing baked while paused");
+    let mut editor = Client::connect(server.addr).await;
+    editor.hello("editor", Some(&server.token)).await;
+    let r = editor
+        .request(json!({"type": "settings", "id": 1, "paused": false}))
+        .await;
+    assert_eq!(r["type"], "settings", "{r}");
+    // Whole states the subscriber held before convergence: (updates seen, light in it).
+    let mut states: Vec<(u64, f64)> = Vec::new();
+    viewer
+        .pump_until(|m| {
+            if m.at.is_some()
+                && m.estimate["converged"] == json!(false)
+                && states.last().is_none_or(|s| s.0 != m.updates)
+            {
+                states.push((m.updates, total(m)));
+            }
+            m.converged()
+        })
+        .await;
+    let done = total(&viewer.mirror);
+    let partial: Vec<_> = states.iter().filter(|s| s.1 > 0.0 && s.1 < done).collect();
+    assert!(
+        partial.len() >= 2,
+        "whole states before convergence: {states:?} (converged total {done})"
+    );
+    let (_, served) = server_page(server.addr, 0).await;
+    assert_eq!(viewer.mirror.pages[0].2, served, "rebuilt = served");
+    viewer.close().await;
+    editor.close().await;
+    server.stop().await;
+}

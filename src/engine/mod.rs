@@ -202,6 +202,10 @@ pub struct Engine {
     balanced: bool,
     tiles: Tiles,
     footprints: Mutex<FootprintCache>,
+    /// The lights of the updates a step has applied so far: the step accumulates them as one
+    /// batch at its end (one pass over the texels, not one per update; every update in it is
+    /// whole, and readers see the lightmap between steps only).
+    step_batch: Vec<BatchEntry>,
 }
 
 impl Engine {
@@ -263,8 +267,12 @@ impl Engine {
         let store = PathStore::trace_with(state.clone(), bvh.clone(), settings.paths, allocation);
         let paths_s = t.elapsed().as_secs_f64();
         let t = std::time::Instant::now();
-        let clusters =
+        let mut clusters =
             Clusters::from_store(&store, settings.clusters).map_err(|e| e.to_string())?;
+        // Balanced before anything is baked, so the first bake can enter the cut node by node
+        // (balancing from the roots in the first step would make each root's region one
+        // update: the whole bake in one).
+        let balanced = clusters.rebalance_from_roots().balanced;
         let setup = SetupTimes {
             atlas_s,
             paths_s,
@@ -277,8 +285,15 @@ impl Engine {
             .sum();
         let lightmap = Lightmap::new(&atlas, scale_for_flux(total));
         let epoch = Epoch::new(state, bvh);
-        let initial =
-            SelectionChange::structure(vec![], clusters.selected().iter().copied().collect());
+        // The first bake enters the cut node by node: with nothing baked, each node's entry
+        // is a whole update of its own, so the lightmap fills in steps, the brightest nodes
+        // first (ordered by visible weight like any update), and a publication or an edit
+        // never waits for the whole bake.
+        let initial = clusters
+            .selected()
+            .iter()
+            .map(|&n| SelectionChange::structure(vec![], vec![n]))
+            .collect();
         Ok(Engine {
             setup,
             settings,
@@ -291,10 +306,11 @@ impl Engine {
             epoch,
             baked: BTreeMap::new(),
             invalid: BTreeMap::new(),
-            changes: [initial].into(),
-            balanced: false,
+            changes: initial,
+            balanced,
             tiles,
             footprints: Mutex::default(),
+            step_batch: Vec::new(),
         })
     }
 
@@ -778,7 +794,7 @@ impl Engine {
             };
             match next {
                 Pending::Node(n) => {
-                    self.revalidate(n, &mut report)?;
+                    self.revalidate(n, &mut report);
                     done_fixes += 1;
                 }
                 Pending::Group(i) => {
@@ -791,7 +807,7 @@ impl Engine {
                     } else {
                         done_balancing += 1;
                     }
-                    self.apply_group(g, &mut report)?;
+                    self.apply_group(g, &mut report);
                 }
             }
         }
@@ -803,6 +819,7 @@ impl Engine {
             .collect();
         left.sort_by_key(|c| c.0);
         self.changes = left.into_iter().map(|c| c.1).collect();
+        self.flush(&mut report)?;
         report.converged = self.converged();
         Ok(report)
     }
@@ -874,20 +891,21 @@ impl Engine {
 
     /// A validation update: `node` re-baked with its current lights (or only taken out, if
     /// it is not selected any more), as one batch.
-    fn revalidate(&mut self, node: NodeRef, report: &mut UpdateReport) -> Result<(), String> {
+    fn revalidate(&mut self, node: NodeRef, report: &mut UpdateReport) {
         self.invalid.remove(&node);
         let mut batch = Vec::new();
         if !self.clusters.selected().contains(&node) {
             self.take_out(node, &mut batch, report);
-            return self.submit(batch, report);
+            self.submit(batch, report);
+            return;
         }
         let lights = self.current_lights(node);
         if self.differential(node, &lights, report) {
-            return Ok(());
+            return;
         }
         self.take_out(node, &mut batch, report);
         self.put_in_lights(node, lights, &mut batch, report);
-        self.submit(batch, report)
+        self.submit(batch, report);
     }
 
     /// Handles a selected node whose current `lights` are what it baked: nothing to do under
@@ -1021,7 +1039,7 @@ impl Engine {
     /// selected once its changes have happened in order are baked with their current lights;
     /// everything else it names is taken out. A node entered by one change and left by a
     /// later one costs nothing.
-    fn apply_group(&mut self, group: ChangeGroup, report: &mut UpdateReport) -> Result<(), String> {
+    fn apply_group(&mut self, group: ChangeGroup, report: &mut UpdateReport) {
         let mut selected: BTreeSet<NodeRef> = group
             .nodes
             .iter()
@@ -1042,10 +1060,18 @@ impl Engine {
                 self.put_in(n, &mut batch, report);
             }
         }
-        self.submit(batch, report)
+        self.submit(batch, report);
     }
 
-    fn submit(&mut self, batch: Vec<BatchEntry>, report: &mut UpdateReport) -> Result<(), String> {
+    /// One whole update's lights, for the step's batch.
+    fn submit(&mut self, batch: Vec<BatchEntry>, report: &mut UpdateReport) {
+        self.step_batch.extend(batch);
+        report.updates += 1;
+    }
+
+    /// Accumulates the step's batch.
+    fn flush(&mut self, report: &mut UpdateReport) -> Result<(), String> {
+        let batch = std::mem::take(&mut self.step_batch);
         if !batch.is_empty() {
             let s = self.backend.accumulate(
                 &mut self.lightmap,
@@ -1055,7 +1081,6 @@ impl Engine {
             )?;
             report.texel_light_evaluations += s.evaluations;
         }
-        report.updates += 1;
         Ok(())
     }
 
