@@ -196,9 +196,12 @@ async fn batches_are_all_or_nothing_and_name_created_ids() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_first_bake_streams_in_whole_updates() {
     let mut o = options();
-    // Paused until the subscriber is in, so it sees the bake from its first step.
+    // Paused until the subscriber is in, so it sees the bake from its first step; one node
+    // per step and 256 nodes, so the bake spans several publication intervals (33 ms) even
+    // on a fast machine.
     o.pacing.paused = true;
-    o.pacing.step_updates = 2;
+    o.pacing.step_updates = 1;
+    o.settings.clusters.budget = 256;
     let server = start(o).await.unwrap();
     let mut viewer = Client::connect(server.addr).await;
     viewer.hello("viewer", None).await;
@@ -234,6 +237,11 @@ async fn the_first_bake_streams_in_whole_updates() {
         .await;
     let done = total(&viewer.mirror);
     let partial: Vec<_> = states.iter().filter(|s| s.1 > 0.0 && s.1 < done).collect();
+    println!(
+        "{} whole states before convergence, {} lit",
+        states.len(),
+        partial.len()
+    );
     assert!(
         partial.len() >= 2,
         "whole states before convergence: {states:?} (converged total {done})"
