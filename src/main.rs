@@ -281,7 +281,10 @@ fn replay(
     };
     let parsed = kiln::journal::read_edits_file(log).map_err(anyhow::Error::msg)?;
     if let Some(line) = parsed.torn_tail {
-        eprintln!("{}:{line}: incomplete last line skipped", log.display());
+        eprintln!(
+            "{}:{line}: incomplete last append (line or batch) skipped",
+            log.display()
+        );
     }
     let edits: Vec<(usize, kiln::scene::Edit)> =
         parsed.edits.into_iter().map(|e| (e.line, e.edit)).collect();

@@ -77,6 +77,20 @@ async fn a_killed_server_restarts_on_its_journal_and_converges_to_the_same_light
     }
     child.kill().unwrap();
     child.wait().unwrap();
+    // What a crash part way through writing a batch of three leaves: its header and one of
+    // its edits. The batch was never acknowledged, so none of it may come back.
+    let edits_file = journal.join("edits.jsonl");
+    let journaled = kiln::journal::read_edits_file(&edits_file)
+        .unwrap()
+        .edits
+        .len() as u64;
+    let mut torn = std::fs::OpenOptions::new()
+        .append(true)
+        .open(&edits_file)
+        .unwrap();
+    use std::io::Write;
+    writeln!(torn, "# batch 3\n{}", edit(99)["edit"]).unwrap();
+    drop(torn);
 
     let (mut child, addr) = spawn(&journal, &token_file);
     let h = wait_converged(addr).await;
@@ -85,6 +99,7 @@ async fn a_killed_server_restarts_on_its_journal_and_converges_to_the_same_light
         restored >= acked,
         "{restored} edits restored, {acked} were acknowledged"
     );
+    assert_eq!(restored, journaled, "the torn batch is not restored");
     assert_eq!(
         h["epoch"].as_u64().unwrap(),
         restored,

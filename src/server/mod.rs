@@ -221,7 +221,7 @@ pub async fn start(options: ServeOptions) -> Result<Running, String> {
             let (j, log) = Journal::open(dir, &origin)?;
             if let Some(line) = log.torn_tail {
                 tracing::warn!(
-                    "journal line {line} was cut short by a crash (never acknowledged); dropped"
+                    "journal: the append from line {line} on was cut short by a crash (never acknowledged); dropped"
                 );
             }
             for e in &log.edits {
