@@ -291,6 +291,12 @@ mod tests {
         }
     }
 
+    /// Appends bytes behind the journal's back: what a crash or a failing disk leaves.
+    fn append_raw(path: &Path, bytes: &[u8]) {
+        let mut f = std::fs::OpenOptions::new().append(true).open(path).unwrap();
+        f.write_all(bytes).unwrap();
+    }
+
     fn temp_dir(name: &str) -> PathBuf {
         let dir = std::env::temp_dir().join(format!("kiln-journal-{name}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
@@ -328,12 +334,7 @@ mod tests {
         let path = dir.join(EDITS_FILE);
         let acknowledged = std::fs::read_to_string(&path).unwrap();
         // A crash part way through a batch of three: its header and one edit reached the disk.
-        let mut f = std::fs::OpenOptions::new()
-            .append(true)
-            .open(&path)
-            .unwrap();
-        writeln!(f, "# batch 3\n{MOVE}").unwrap();
-        drop(f);
+        append_raw(&path, format!("# batch 3\n{MOVE}\n").as_bytes());
         let (j, log) = Journal::open(&dir, &origin()).unwrap();
         assert_eq!((log.edits.len(), j.len()), (3, 3));
         assert_eq!(std::fs::read_to_string(&path).unwrap(), acknowledged);
@@ -350,12 +351,7 @@ mod tests {
         let acknowledged = std::fs::read_to_string(&path).unwrap();
         // A write that got half way before the disk filled up: the bytes it left, then a
         // device that takes no more.
-        let mut f = std::fs::OpenOptions::new()
-            .append(true)
-            .open(&path)
-            .unwrap();
-        f.write_all(&MOVE.as_bytes()[..30]).unwrap();
-        drop(f);
+        append_raw(&path, &MOVE.as_bytes()[..30]);
         j.file = std::fs::OpenOptions::new()
             .write(true)
             .open("/dev/full")
@@ -383,12 +379,7 @@ mod tests {
         drop(j);
         // A crash in the middle of the next append (the batch took lines 1–3).
         let path = dir.join(EDITS_FILE);
-        let mut f = std::fs::OpenOptions::new()
-            .append(true)
-            .open(&path)
-            .unwrap();
-        f.write_all(&MOVE.as_bytes()[..20]).unwrap();
-        drop(f);
+        append_raw(&path, &MOVE.as_bytes()[..20]);
         let (mut j, log) = Journal::open(&dir, &origin).unwrap();
         assert_eq!(log.edits.len(), 2);
         assert_eq!(log.torn_tail, Some(4));
