@@ -460,6 +460,10 @@ fn the_first_bake_fills_in_brightest_first() {
         curve.len()
     );
     assert!(first > 0.0 && first < last, "first step {first} of {last}");
+    assert!(
+        curve.windows(2).all(|w| w[0].1 <= w[1].1) && curve.iter().all(|c| c.1 <= last),
+        "a first bake only adds light: {curve:?}"
+    );
     let quarter = curve
         .iter()
         .find(|(u, _)| *u >= updates / 4)
