@@ -796,12 +796,24 @@ pub fn texel_sum(
     epoch: &EpochLayout,
     scale: f32,
 ) -> [i64; 3] {
+    texel_sum_of(texel, batch, batch.lights.iter(), epoch, scale)
+}
+
+/// [`texel_sum`] over some of the batch's lights (the others culled): integer sums, so
+/// which lights are left out changes nothing of the rest.
+pub fn texel_sum_of<'a>(
+    texel: &GpuTexel,
+    batch: &PackedBatch,
+    lights: impl Iterator<Item = &'a GpuLight>,
+    epoch: &EpochLayout,
+    scale: f32,
+) -> [i64; 3] {
     let mut sum = [0i64; 3];
     let Some((x, n)) = place(texel, epoch) else {
         return sum;
     };
     let origin = offset_origin(x, n);
-    for light in &batch.lights {
+    for light in lights {
         let Some(e) = lit(light, batch, epoch, x, n, origin) else {
             continue;
         };

@@ -12,6 +12,7 @@
 //! The CPU backend is the kernel's twin ([`kernel`]): the same f32 arithmetic as
 //! `shaders/accumulate.wgsl`, so it is the oracle the device is tested against.
 
+pub mod cull;
 pub mod device;
 pub mod gpu;
 pub mod kernel;
@@ -37,6 +38,8 @@ pub struct Epoch {
     placements: Arc<Vec<Option<(Affine3A, Mat3)>>>,
     /// The flat hierarchy and object placement the kernel and its twin read.
     pub layout: Arc<kernel::EpochLayout>,
+    /// The epoch's occluders for culling, found on first use.
+    occluders: Arc<std::sync::OnceLock<cull::Occluders>>,
 }
 
 impl Epoch {
@@ -57,7 +60,36 @@ impl Epoch {
             bvh,
             placements: Arc::new(placements),
             layout,
+            occluders: Arc::default(),
         }
+    }
+
+    /// The epoch's largest planar faces, for occlusion culling ([`cull`]).
+    pub fn occluders(&self) -> &cull::Occluders {
+        self.occluders
+            .get_or_init(|| cull::Occluders::of(&self.state, &self.bvh))
+    }
+
+    /// A world box that holds every shadow-ray origin of a block's texels in this epoch
+    /// (None where its object is absent): the object-space box's corners placed, padded by
+    /// the ray-origin offset and rounding.
+    pub fn block_box(&self, block: &crate::atlas::TexelBlock) -> Option<(Vec3, Vec3)> {
+        let (m, _) = self.placements.get(block.object.0 as usize)?.as_ref()?;
+        let (mut lo, mut hi) = (Vec3::INFINITY, Vec3::NEG_INFINITY);
+        for c in 0..8 {
+            let p = Vec3::new(
+                if c & 1 == 0 { block.min.x } else { block.max.x },
+                if c & 2 == 0 { block.min.y } else { block.max.y },
+                if c & 4 == 0 { block.min.z } else { block.max.z },
+            );
+            let w = m.transform_point3(p);
+            lo = lo.min(w);
+            hi = hi.max(w);
+        }
+        // offset_origin moves a coordinate by ≤ 2^8 ulp (≈ 3·10⁻⁵ relative) or 2⁻¹⁶ m near
+        // zero; the placement rounds by a few ulp.
+        let pad = 1e-4 * lo.abs().max(hi.abs()).max_element() + 4e-5;
+        Some((lo - pad, hi + pad))
     }
 
     /// Builds the hierarchy too.
@@ -133,19 +165,27 @@ pub struct AccumulateSettings {
     /// Shadow rays per texel and area light (S). 1 is the paper's one-point visibility (to
     /// the light's centre).
     pub shadow_samples: u32,
+    /// Skip (texel block, light) pairs an occluder proves in shadow ([`cull`]). Exact: off
+    /// gives the same bits, at the cost of every shadow ray (kept for the tests that show it).
+    pub occlusion_culling: bool,
 }
 
 impl Default for AccumulateSettings {
     fn default() -> Self {
-        AccumulateSettings { shadow_samples: 4 }
+        AccumulateSettings {
+            shadow_samples: 4,
+            occlusion_culling: true,
+        }
     }
 }
 
 /// Work done by an accumulation.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct AccumulateStats {
-    /// Texel-light pairs evaluated (valid texels × lights in the batch).
+    /// Texel-light pairs evaluated.
     pub evaluations: u64,
+    /// Texel-light pairs proven in shadow by an occluder and skipped ([`cull`]).
+    pub occluded: u64,
 }
 
 /// Points on a light its shadow rays aim at, the same for every texel: a point light's
@@ -226,9 +266,10 @@ pub fn page_texels(atlas: &Atlas, page: usize) -> Vec<kernel::GpuTexel> {
         .collect()
 }
 
-/// Accumulates a batch into the lightmap on the CPU — the kernel's twin, rayon over texels —
-/// and marks the tiles it changed. The whole batch lands at once: callers see states between
-/// batches only.
+/// Accumulates a batch into the lightmap on the CPU — the kernel's twin, rayon over texel
+/// blocks — and marks the tiles it changed. Each block evaluates only the lights that no
+/// occluder proves hidden from it ([`cull`]: exact, the skipped pairs would give zero). The
+/// whole batch lands at once: callers see states between batches only.
 pub fn accumulate(
     lightmap: &mut Lightmap,
     atlas: &Atlas,
@@ -236,25 +277,65 @@ pub fn accumulate(
     settings: &AccumulateSettings,
 ) -> AccumulateStats {
     let groups = pack_by_epoch(batch, settings);
+    let none = cull::Occluders::default();
+    let culls: Vec<cull::BatchCull> = groups
+        .iter()
+        .map(|(epoch, packed)| {
+            let occluders = if settings.occlusion_culling {
+                epoch.occluders()
+            } else {
+                &none
+            };
+            cull::BatchCull::new(occluders, packed)
+        })
+        .collect();
     let scale = lightmap.scale;
     let mut stats = AccumulateStats::default();
     for page in 0..atlas.pages.len() {
         let texels = page_texels(atlas, page);
-        let valid = texels.iter().filter(|t| t.valid == 1).count() as u64;
-        stats.evaluations += valid * batch.len() as u64;
-        let delta: Vec<[i64; 3]> = texels
+        let blocks = &atlas.pages[page].blocks;
+        let per_block: Vec<(Vec<[i64; 3]>, AccumulateStats)> = blocks
             .par_iter()
-            .map(|t| {
-                let mut sum = [0i64; 3];
-                for (epoch, packed) in &groups {
-                    let s = kernel::texel_sum(t, packed, &epoch.layout, scale);
-                    for c in 0..3 {
-                        sum[c] = sum[c].wrapping_add(s[c]);
+            .map(|block| {
+                let mut sums = vec![[0i64; 3]; block.texels.len()];
+                let mut st = AccumulateStats::default();
+                let mut lights = Vec::new();
+                for ((epoch, packed), cull) in groups.iter().zip(&culls) {
+                    let Some((lo, hi)) = epoch.block_box(block) else {
+                        continue;
+                    };
+                    let mut occluded = 0;
+                    cull.unoccluded(lo, hi, &mut lights, &mut occluded);
+                    let n = block.texels.len() as u64;
+                    st.occluded += occluded * n;
+                    st.evaluations += lights.len() as u64 * n;
+                    if lights.is_empty() {
+                        continue;
+                    }
+                    for (sum, &i) in sums.iter_mut().zip(&block.texels) {
+                        let s = kernel::texel_sum_of(
+                            &texels[i as usize],
+                            packed,
+                            lights.iter().map(|&l| &packed.lights[l as usize]),
+                            &epoch.layout,
+                            scale,
+                        );
+                        for c in 0..3 {
+                            sum[c] = sum[c].wrapping_add(s[c]);
+                        }
                     }
                 }
-                sum
+                (sums, st)
             })
             .collect();
+        let mut delta = vec![[0i64; 3]; texels.len()];
+        for (block, (sums, st)) in blocks.iter().zip(per_block) {
+            stats.evaluations += st.evaluations;
+            stats.occluded += st.occluded;
+            for (&i, s) in block.texels.iter().zip(sums) {
+                delta[i as usize] = s;
+            }
+        }
         lightmap.add_page_delta(page, &delta);
     }
     stats

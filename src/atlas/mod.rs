@@ -121,6 +121,59 @@ pub struct AtlasPage {
     pub texels: Vec<Option<Texel>>,
     /// Chart index of each texel (u32::MAX where empty), for padding and seam checks.
     pub chart_of: Vec<u32>,
+    /// The page's valid texels in small groups that lie close together on one object
+    /// ([`TexelBlock`]): the unit the accumulation culls lights for.
+    pub blocks: Vec<TexelBlock>,
+}
+
+/// Side of the square of texels a [`TexelBlock`] is cut from.
+pub const BLOCK_SIDE: u32 = 8;
+
+/// The valid texels of one chart within one 8 × 8 square of a page, with the object-space
+/// box around their sample positions. A chart is a connected patch of one object's surface,
+/// so a block is a small piece of surface whose box, placed by the object's transform in an
+/// epoch, bounds every texel's position: what a light can be proven not to reach there it
+/// reaches at no texel of the block.
+#[derive(Clone, Debug)]
+pub struct TexelBlock {
+    pub object: ObjectId,
+    /// Indices into the page's texels, increasing.
+    pub texels: Vec<u32>,
+    /// Object-space box of the texels' sample positions.
+    pub min: Vec3,
+    pub max: Vec3,
+}
+
+impl AtlasPage {
+    /// Cuts the page's valid texels into [`TexelBlock`]s (row-major by square, then by chart).
+    fn cut_blocks(&self) -> Vec<TexelBlock> {
+        let mut blocks = Vec::new();
+        let (w, h) = (self.width, self.height);
+        for by in (0..h).step_by(BLOCK_SIDE as usize) {
+            for bx in (0..w).step_by(BLOCK_SIDE as usize) {
+                let mut by_chart: std::collections::BTreeMap<u32, TexelBlock> = Default::default();
+                for y in by..(by + BLOCK_SIDE).min(h) {
+                    for x in bx..(bx + BLOCK_SIDE).min(w) {
+                        let i = (y * w + x) as usize;
+                        let Some(t) = self.texels[i].as_ref().filter(|t| !t.invalid) else {
+                            continue;
+                        };
+                        let b = by_chart.entry(self.chart_of[i]).or_insert(TexelBlock {
+                            object: t.object,
+                            texels: Vec::new(),
+                            min: t.position,
+                            max: t.position,
+                        });
+                        b.texels.push(i as u32);
+                        b.min = b.min.min(t.position);
+                        b.max = b.max.max(t.position);
+                    }
+                }
+                blocks.extend(by_chart.into_values());
+            }
+        }
+        blocks
+    }
 }
 
 /// Where a chart sits.
@@ -219,6 +272,7 @@ impl Atlas {
                     height,
                     texels: vec![None; n],
                     chart_of: vec![u32::MAX; n],
+                    blocks: Vec::new(),
                 }
             })
             .collect();
@@ -259,6 +313,9 @@ impl Atlas {
                     mark_invalid(page, state, bvh, settings, &normals);
                 }
             }
+        }
+        for page in &mut pages {
+            page.blocks = page.cut_blocks();
         }
         let mut stats = AtlasStats {
             pages: page_count,

@@ -117,6 +117,8 @@ pub struct UpdateReport {
     pub lights_subtracted: u64,
     pub lights_added: u64,
     pub texel_light_evaluations: u64,
+    /// Texel-light pairs an occluder proved in shadow, not evaluated.
+    pub texel_light_occluded: u64,
     /// Validation updates done by differential re-evaluation, and the texel-light
     /// evaluations a full subtract-and-add would have done instead.
     pub differential_updates: u64,
@@ -1080,6 +1082,7 @@ impl Engine {
                 &self.settings.accumulate,
             )?;
             report.texel_light_evaluations += s.evaluations;
+            report.texel_light_occluded += s.occluded;
         }
         Ok(())
     }

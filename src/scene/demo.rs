@@ -1,6 +1,7 @@
 //! Demo scenes built in code: `cornell` (the classic box), `furnace` (a closed sphere with a
-//! point light at its centre: an analytic case) and `warehouse` (a generator for scaling
-//! benchmarks). All are in metres, +Y up.
+//! point light at its centre: an analytic case), `warehouse` (a generator for scaling
+//! benchmarks) and `office` (rooms with doorways off a corridor: the locality benchmark).
+//! All are in metres, +Y up.
 
 use super::light::{Aperture, EmissionProfile, Intensity, Light};
 use super::{Material, MaterialId, Mesh, MeshId, Object, ObjectId, Scene, SceneState};
@@ -8,10 +9,10 @@ use glam::{Affine3A, Quat, Vec2, Vec3};
 use std::sync::Arc;
 
 /// The names `--demo` accepts.
-pub const DEMO_NAMES: [&str; 3] = ["cornell", "furnace", "warehouse"];
+pub const DEMO_NAMES: [&str; 4] = ["cornell", "furnace", "warehouse", "office"];
 
 /// Builds a demo by name; `size` is the warehouse's scale (1 = a few thousand triangles,
-/// 60 ≈ one million) and the furnace sphere's radius in metres.
+/// 60 ≈ one million), the furnace sphere's radius in metres and the office's room count.
 pub fn build(name: &str, size: Option<f32>) -> Result<Scene, String> {
     match name {
         "cornell" => Ok(cornell()),
@@ -22,6 +23,13 @@ pub fn build(name: &str, size: Option<f32>) -> Result<Scene, String> {
                 return Err(format!("warehouse size must be 1..200, got {s}"));
             }
             Ok(warehouse(s.round() as u32))
+        }
+        "office" => {
+            let s = size.unwrap_or(8.0);
+            if !(s.is_finite() && (2.0..=64.0).contains(&s)) {
+                return Err(format!("office room count must be 2..64, got {s}"));
+            }
+            Ok(office(s.round() as u32 / 2 * 2))
         }
         other => Err(format!(
             "unknown demo scene '{other}'; choose one of {}",
@@ -406,6 +414,121 @@ pub fn warehouse(size: u32) -> Scene {
                 }
             });
         }
+    }
+    b.finish()
+}
+
+/// An office wing: `rooms` (even) 5 × 5 m rooms, half on each side of a 2 m corridor along
+/// +X, 3 m high, each with a 1 × 2.1 m doorway onto the corridor, a desk, a cabinet and an
+/// isotropic point light of 120 cd under its ceiling; the corridor has two Lambertian
+/// ceiling panels. Walls are 10 cm slabs (boxes), so rooms are closed but for their doors:
+/// the scene where a light, a shadow or an edit should stay in its room. Object ids: 0 floor,
+/// 1 ceiling, then walls, then per room desk and cabinet (named `desk_N`, `cabinet_N`).
+pub fn office(rooms: u32) -> Scene {
+    let rooms = rooms.max(2) / 2 * 2;
+    let mut b = SceneBuilder::default();
+    let floor_m = b.material(Material::diffuse("carpet", rgb(0.35, 0.33, 0.3)));
+    let wall_m = b.material(Material::diffuse("plaster", rgb(0.8, 0.78, 0.74)));
+    let ceiling_m = b.material(Material::diffuse("ceiling", rgb(0.85, 0.85, 0.85)));
+    let wood = b.material(Material::diffuse("desk_wood", rgb(0.55, 0.38, 0.22)));
+    let metal = b.material(Material::diffuse("cabinet", rgb(0.3, 0.4, 0.5)));
+    let (room, corridor, height, t) = (5.0f32, 2.0f32, 3.0f32, 0.1f32);
+    let (door, door_h) = (1.0f32, 2.1f32);
+    let length = room * (rooms / 2) as f32;
+    let depth = corridor * 0.5 + room;
+    let floor = b.mesh(quad_mesh(
+        "floor",
+        Vec3::new(0.0, 0.0, -depth),
+        Vec3::new(0.0, 0.0, 2.0 * depth),
+        Vec3::new(length, 0.0, 0.0),
+    ));
+    b.object("floor", floor, Affine3A::IDENTITY, vec![floor_m]);
+    let ceiling = b.mesh(quad_mesh(
+        "ceiling",
+        Vec3::new(0.0, height, -depth),
+        Vec3::new(length, 0.0, 0.0),
+        Vec3::new(0.0, 0.0, 2.0 * depth),
+    ));
+    b.object("ceiling", ceiling, Affine3A::IDENTITY, vec![ceiling_m]);
+    // A wall slab from (x0, y0, z0) to (x1, y1, z1).
+    let slab = |b: &mut SceneBuilder, name: String, lo: Vec3, hi: Vec3| {
+        let mesh = b.mesh(box_mesh(&name, hi - lo, false));
+        b.object(
+            name,
+            mesh,
+            Affine3A::from_translation((lo + hi) * 0.5),
+            vec![wall_m],
+        );
+    };
+    let h = height;
+    slab(&mut b, "wall_north".into(), Vec3::new(0.0, 0.0, depth), Vec3::new(length, h, depth + t));
+    slab(&mut b, "wall_south".into(), Vec3::new(0.0, 0.0, -depth - t), Vec3::new(length, h, -depth));
+    slab(&mut b, "wall_west".into(), Vec3::new(-t, 0.0, -depth - t), Vec3::new(0.0, h, depth + t));
+    slab(&mut b, "wall_east".into(), Vec3::new(length, 0.0, -depth - t), Vec3::new(length + t, h, depth + t));
+    let c = corridor * 0.5;
+    for side in [1.0f32, -1.0] {
+        let (z_near, z_far) = if side > 0.0 { (c, depth) } else { (-depth, -c) };
+        for i in 0..rooms / 2 {
+            let x0 = i as f32 * room;
+            if i > 0 {
+                let name = format!("wall_partition_{}_{i}", if side > 0.0 { "n" } else { "s" });
+                slab(&mut b, name, Vec3::new(x0 - t * 0.5, 0.0, z_near), Vec3::new(x0 + t * 0.5, h, z_far));
+            }
+            // The corridor wall with its doorway: left, right and the lintel.
+            let (zc0, zc1) = if side > 0.0 { (c, c + t) } else { (-c - t, -c) };
+            let (d0, d1) = (x0 + 1.5, x0 + 1.5 + door);
+            let tag = format!("{}_{i}", if side > 0.0 { "n" } else { "s" });
+            slab(&mut b, format!("wall_corridor_{tag}_a"), Vec3::new(x0, 0.0, zc0), Vec3::new(d0, h, zc1));
+            slab(&mut b, format!("wall_corridor_{tag}_b"), Vec3::new(d1, 0.0, zc0), Vec3::new(x0 + room, h, zc1));
+            slab(&mut b, format!("wall_corridor_{tag}_lintel"), Vec3::new(d0, door_h, zc0), Vec3::new(d1, h, zc1));
+        }
+    }
+    let desk = b.mesh(box_mesh("desk", Vec3::new(1.4, 0.75, 0.7), false));
+    let cabinet = b.mesh(box_mesh("cabinet", Vec3::new(0.5, 1.2, 0.45), false));
+    for (k, side) in [1.0f32, -1.0].into_iter().enumerate() {
+        for i in 0..rooms / 2 {
+            let n = k as u32 * (rooms / 2) + i;
+            let cx = i as f32 * room + room * 0.5;
+            let cz = side * (c + room * 0.5);
+            b.object(
+                format!("desk_{n}"),
+                desk,
+                Affine3A::from_rotation_translation(
+                    Quat::from_rotation_y(0.1 * (n % 3) as f32),
+                    Vec3::new(cx + 0.6, 0.375, cz + side * 1.2),
+                ),
+                vec![wood],
+            );
+            b.object(
+                format!("cabinet_{n}"),
+                cabinet,
+                Affine3A::from_translation(Vec3::new(cx - 2.0, 0.6, cz + side * 2.0)),
+                vec![metal],
+            );
+            b.light(Light {
+                name: format!("room_light_{n}"),
+                position: Vec3::new(cx, height - 0.3, cz),
+                rotation: Quat::IDENTITY,
+                aperture: Aperture::Point,
+                profile: EmissionProfile::Isotropic,
+                intensity: Intensity::Candela(120.0),
+                color: rgb(1.0, 0.93, 0.82),
+            });
+        }
+    }
+    for k in 0..2 {
+        b.light(Light {
+            name: format!("corridor_panel_{k}"),
+            position: Vec3::new(length * (0.25 + 0.5 * k as f32), height - 0.005, 0.0),
+            rotation: Quat::from_rotation_x(-std::f32::consts::FRAC_PI_2),
+            aperture: Aperture::Rectangle {
+                width: 1.2,
+                height: 0.3,
+            },
+            profile: EmissionProfile::Lambertian,
+            intensity: Intensity::Lumens(1500.0),
+            color: rgb(0.95, 0.97, 1.0),
+        });
     }
     b.finish()
 }
