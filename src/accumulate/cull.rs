@@ -235,7 +235,8 @@ fn planar_faces(mesh: &crate::scene::Mesh) -> Vec<Vec<Vec3>> {
 /// approaches the plane; the whole line where it runs along it).
 pub struct BatchCull<'a> {
     occluders: &'a Occluders,
-    targets: Vec<&'a [[f32; 4]]>,
+    /// Each light's shadow targets.
+    pub targets: Vec<&'a [[f32; 4]]>,
     heights: Vec<[f32; 2]>,
 }
 
@@ -301,42 +302,62 @@ impl<'a> BatchCull<'a> {
     /// `occluded` counts the others.
     pub fn unoccluded(&self, min: Vec3, max: Vec3, out: &mut Vec<u32>, occluded: &mut u64) {
         out.clear();
-        let occ = &self.occluders.list;
+        let spans = self.spans(min, max);
+        let mut last_hit = usize::MAX;
+        for l in 0..self.targets.len() {
+            if self.blocked(l, &spans, min, max, &mut last_hit) {
+                *occluded += 1;
+            } else {
+                out.push(l as u32);
+            }
+        }
+    }
+
+    /// The height range of the box over each occluder's plane.
+    pub fn spans(&self, min: Vec3, max: Vec3) -> Vec<[f32; 2]> {
         let centre = (min + max) * 0.5;
         let half = (max - min) * 0.5;
-        // The box's height range over each occluder's plane.
-        let spans: Vec<[f32; 2]> = occ
+        self.occluders
+            .list
             .iter()
             .map(|o| {
                 let c = o.normal.dot(centre) - o.offset;
                 let r = o.normal.abs().dot(half);
                 [c - r, c + r]
             })
-            .collect();
-        let mut last_hit = usize::MAX;
-        for (l, targets) in self.targets.iter().enumerate() {
-            let heights = &self.heights[l * occ.len()..(l + 1) * occ.len()];
-            let blocks = |k: usize| {
-                let (o, [bl, bh], [tl, th]) = (&occ[k], spans[k], heights[k]);
-                let m = o.plane_margin;
-                let separated = (bh < -m && tl > m) || (bl > m && th < -m);
-                separated && self.crossings_inside(o, min, max, targets)
-            };
-            // The occluder that blocked the previous light is tried first (neighbouring
-            // lights are often behind the same wall); the answer does not depend on order.
-            let blocked =
-                (last_hit < occ.len() && blocks(last_hit)) || (0..occ.len()).any(|k| {
-                    let hit = k != last_hit && blocks(k);
-                    if hit {
-                        last_hit = k;
-                    }
-                    hit
-                });
-            if blocked {
-                *occluded += 1;
-            } else {
-                out.push(l as u32);
+            .collect()
+    }
+
+    /// Whether one occluder proves light `l` hidden from every point of the box, whose
+    /// [`BatchCull::spans`] are given. `last_hit`, the occluder that blocked the previous
+    /// light, is tried first (neighbouring lights are often behind the same wall); the
+    /// answer does not depend on the order.
+    pub fn blocked(
+        &self,
+        l: usize,
+        spans: &[[f32; 2]],
+        min: Vec3,
+        max: Vec3,
+        last_hit: &mut usize,
+    ) -> bool {
+        let occ = &self.occluders.list;
+        let heights = &self.heights[l * occ.len()..(l + 1) * occ.len()];
+        let targets = self.targets[l];
+        let blocks = |k: usize| {
+            let (o, [bl, bh], [tl, th]) = (&occ[k], spans[k], heights[k]);
+            let m = o.plane_margin;
+            let separated = (bh < -m && tl > m) || (bl > m && th < -m);
+            separated && self.crossings_inside(o, min, max, targets)
+        };
+        if *last_hit < occ.len() && blocks(*last_hit) {
+            return true;
+        }
+        match (0..occ.len()).find(|&k| k != *last_hit && blocks(k)) {
+            Some(k) => {
+                *last_hit = k;
+                true
             }
+            None => false,
         }
     }
 
@@ -376,6 +397,51 @@ impl<'a> BatchCull<'a> {
     }
 }
 
+/// Whether some segment from a point of the world box [`min`, `max`] to one of `targets`
+/// (or ray along a target direction) may meet one of `boxes` (min xyz, max xyz): the shaft
+/// lies within the capsule of the box's half-diagonal around the segments from its centre,
+/// so each box grown by that radius is tested against those. Conservative: false proves no
+/// shadow ray of a texel in the box meets a box.
+pub fn shaft_meets_boxes(min: Vec3, max: Vec3, targets: &[[f32; 4]], boxes: &[[f32; 6]]) -> bool {
+    let centre = (min + max) * 0.5;
+    let radius = (max - min).length() * 0.5 * (1.0 + 1e-5) + 1e-6;
+    targets.iter().any(|tg| {
+        let v = Vec3::new(tg[0], tg[1], tg[2]);
+        let (dir, t_max) = if tg[3] == 0.0 {
+            (v - centre, 1.0)
+        } else {
+            (v, f32::INFINITY)
+        };
+        boxes.iter().any(|b| {
+            let pad = radius + 1e-5 * (1.0 + centre.abs().max_element());
+            let lo = Vec3::new(b[0], b[1], b[2]) - pad;
+            let hi = Vec3::new(b[3], b[4], b[5]) + pad;
+            segment_meets(centre, dir, t_max, lo, hi)
+        })
+    })
+}
+
+/// Whether origin + t·dir, 0 ≤ t ≤ t_max, meets the box [lo, hi] (slabs; a zero component
+/// of `dir` tests the origin's coordinate against the slab).
+fn segment_meets(origin: Vec3, dir: Vec3, t_max: f32, lo: Vec3, hi: Vec3) -> bool {
+    let (mut near, mut far) = (0.0f32, t_max);
+    for k in 0..3 {
+        if dir[k] == 0.0 {
+            if origin[k] < lo[k] || origin[k] > hi[k] {
+                return false;
+            }
+            continue;
+        }
+        let (a, b) = ((lo[k] - origin[k]) / dir[k], (hi[k] - origin[k]) / dir[k]);
+        near = near.max(a.min(b));
+        far = far.min(a.max(b));
+        if near > far {
+            return false;
+        }
+    }
+    true
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -410,6 +476,24 @@ mod tests {
         ])
         .is_none());
         assert!(Occluder::new(&[Vec3::ZERO, Vec3::X, Vec3::X * 2.0]).is_none());
+    }
+
+    #[test]
+    fn a_shaft_meets_only_the_boxes_near_it() {
+        let target = [[10.0, 0.0, 0.0, 0.0]];
+        let (min, max) = (Vec3::new(-0.1, -0.1, -0.1), Vec3::new(0.1, 0.1, 0.1));
+        let on_the_way = [[4.0, -0.5, -0.5, 5.0, 0.5, 0.5]];
+        let beside = [[4.0, 2.0, -0.5, 5.0, 3.0, 0.5]];
+        let beyond = [[11.0, -0.5, -0.5, 12.0, 0.5, 0.5]];
+        assert!(shaft_meets_boxes(min, max, &target, &on_the_way));
+        assert!(!shaft_meets_boxes(min, max, &target, &beside));
+        assert!(!shaft_meets_boxes(min, max, &target, &beyond));
+        // Towards infinity along +x, the box beyond is met too.
+        let sun = [[1.0, 0.0, 0.0, 1.0]];
+        assert!(shaft_meets_boxes(min, max, &sun, &beyond));
+        // A box grazing the shaft's edge (within the block's radius) counts.
+        let grazing = [[4.0, 0.15, -0.5, 5.0, 1.0, 0.5]];
+        assert!(shaft_meets_boxes(min, max, &target, &grazing));
     }
 
     #[test]

@@ -872,13 +872,28 @@ pub fn texel_differential(
         }
         return (sum, 2 * batch.lights.len() as u64);
     }
+    texel_differential_of(texel, batch, batch.lights.iter(), old, new, boxes, scale)
+}
+
+/// [`texel_differential`] for a texel whose object did not change, over some of the
+/// batch's lights (the others known to give the same bits in both epochs).
+pub fn texel_differential_of<'a>(
+    texel: &GpuTexel,
+    batch: &PackedBatch,
+    lights: impl Iterator<Item = &'a GpuLight>,
+    old: &EpochLayout,
+    new: &EpochLayout,
+    boxes: &[[f32; 6]],
+    scale: f32,
+) -> ([i64; 3], u64) {
+    let mut sum = [0i64; 3];
     // The object is in both epochs at the same place: one position, one origin.
     let (Some((x, n)), Some(_)) = (place(texel, new), place(texel, old)) else {
         return (sum, 0);
     };
     let origin = offset_origin(x, n);
     let mut evaluated = 0;
-    for light in &batch.lights {
+    for light in lights {
         let mut affected = false;
         for t in 0..light.target_count {
             let tg = batch.targets[(light.target_offset + t) as usize];

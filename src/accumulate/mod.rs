@@ -416,8 +416,11 @@ impl ChangedGeometry {
 
 /// Moves `lights`, baked under `old`, to `new` by evaluating only what can differ (beyond the
 /// paper; see [`kernel::texel_differential`]): the same bits as subtracting them with `old`
-/// and adding them with `new`, at the cost of the texels the changed objects affect. CPU
-/// backend.
+/// and adding them with `new`, at the cost of the texels the changed objects affect. Per
+/// texel block: a block on a changed object evaluates, in each epoch, the lights no occluder
+/// hides from it there; any other block only the lights whose shaft to the block may meet a
+/// changed object's box ([`cull::shaft_meets_boxes`]) and that an occluder does not hide in
+/// both epochs, and then per texel only where a shadow ray meets such a box. CPU backend.
 pub fn accumulate_differential(
     lightmap: &mut Lightmap,
     atlas: &Atlas,
@@ -436,30 +439,94 @@ pub fn accumulate_differential(
         .map(|(l, t)| (l, false, &t[..]))
         .collect();
     let packed = kernel::pack(&entries);
+    let none = cull::Occluders::default();
+    let (occ_old, occ_new) = if settings.occlusion_culling {
+        (old.occluders(), new.occluders())
+    } else {
+        (&none, &none)
+    };
+    let (cull_old, cull_new) = (
+        cull::BatchCull::new(occ_old, &packed),
+        cull::BatchCull::new(occ_new, &packed),
+    );
     let ChangedGeometry { changed, boxes } = ChangedGeometry::between(old, new);
     let scale = lightmap.scale;
     let mut stats = DifferentialStats::default();
     for page in 0..atlas.pages.len() {
         let texels = page_texels(atlas, page);
-        let valid = texels.iter().filter(|t| t.valid == 1).count() as u64;
-        stats.full_evaluations += 2 * valid * lights.len() as u64;
-        let results: Vec<([i64; 3], u64)> = texels
+        let blocks = &atlas.pages[page].blocks;
+        let per_block: Vec<(Vec<[i64; 3]>, u64)> = blocks
             .par_iter()
-            .map(|t| {
-                let moved = changed.get(t.object as usize).copied().unwrap_or(false);
-                kernel::texel_differential(
-                    t,
-                    &packed,
-                    &old.layout,
-                    &new.layout,
-                    &boxes,
-                    moved,
-                    scale,
-                )
+            .map(|block| {
+                let mut sums = vec![[0i64; 3]; block.texels.len()];
+                let mut evaluated = 0u64;
+                let n = block.texels.len() as u64;
+                let mut list = Vec::new();
+                if changed.get(block.object.0 as usize).copied().unwrap_or(false) {
+                    // Moved, added or removed: its texels are elsewhere (or nowhere) in each
+                    // epoch, so each is evaluated in full there.
+                    for (epoch, cull, sign) in [(new, &cull_new, 1i64), (old, &cull_old, -1)] {
+                        let Some((lo, hi)) = epoch.block_box(block) else {
+                            continue;
+                        };
+                        cull.unoccluded(lo, hi, &mut list, &mut 0);
+                        evaluated += list.len() as u64 * n;
+                        for (sum, &i) in sums.iter_mut().zip(&block.texels) {
+                            let s = kernel::texel_sum_of(
+                                &texels[i as usize],
+                                &packed,
+                                list.iter().map(|&l| &packed.lights[l as usize]),
+                                &epoch.layout,
+                                scale,
+                            );
+                            for c in 0..3 {
+                                sum[c] = sum[c].wrapping_add(s[c].wrapping_mul(sign));
+                            }
+                        }
+                    }
+                    return (sums, evaluated);
+                }
+                let (Some((lo, hi)), Some(_)) = (new.block_box(block), old.block_box(block))
+                else {
+                    return (sums, 0);
+                };
+                let (spans_old, spans_new) = (cull_old.spans(lo, hi), cull_new.spans(lo, hi));
+                let (mut hit_old, mut hit_new) = (usize::MAX, usize::MAX);
+                for l in 0..packed.lights.len() {
+                    if cull::shaft_meets_boxes(lo, hi, cull_new.targets[l], &boxes)
+                        && !(cull_old.blocked(l, &spans_old, lo, hi, &mut hit_old)
+                            && cull_new.blocked(l, &spans_new, lo, hi, &mut hit_new))
+                    {
+                        list.push(l as u32);
+                    }
+                }
+                if list.is_empty() {
+                    return (sums, 0);
+                }
+                for (sum, &i) in sums.iter_mut().zip(&block.texels) {
+                    let (s, e) = kernel::texel_differential_of(
+                        &texels[i as usize],
+                        &packed,
+                        list.iter().map(|&l| &packed.lights[l as usize]),
+                        &old.layout,
+                        &new.layout,
+                        &boxes,
+                        scale,
+                    );
+                    *sum = s;
+                    evaluated += e;
+                }
+                (sums, evaluated)
             })
             .collect();
-        stats.evaluations += results.iter().map(|r| r.1).sum::<u64>();
-        let delta: Vec<[i64; 3]> = results.into_iter().map(|r| r.0).collect();
+        let mut delta = vec![[0i64; 3]; texels.len()];
+        for (block, (sums, e)) in blocks.iter().zip(per_block) {
+            stats.full_evaluations += 2 * block.texels.len() as u64 * lights.len() as u64;
+            stats.evaluations += e;
+            for (&i, s) in block.texels.iter().zip(sums) {
+                delta[i as usize] = s;
+            }
+        }
         lightmap.add_page_delta(page, &delta);
     }
     stats

@@ -208,6 +208,9 @@ pub struct Engine {
     /// batch at its end (one pass over the texels, not one per update; every update in it is
     /// whole, and readers see the lightmap between steps only).
     step_batch: Vec<BatchEntry>,
+    /// The lights a step moves by differential re-evaluation, by the older epoch they move
+    /// from: evaluated at the step's end, one pass per older epoch.
+    step_differential: Vec<(Epoch, Vec<VirtualLight>)>,
 }
 
 impl Engine {
@@ -313,6 +316,7 @@ impl Engine {
             tiles,
             footprints: Mutex::default(),
             step_batch: Vec::new(),
+            step_differential: Vec::new(),
         })
     }
 
@@ -934,20 +938,14 @@ impl Engine {
             return false;
         }
         let old = b.epoch.clone();
-        let stats = crate::accumulate::accumulate_differential(
-            &mut self.lightmap,
-            &self.atlas,
-            lights,
-            &old,
-            &self.epoch,
-            &self.settings.accumulate,
-        );
+        match self.step_differential.iter_mut().find(|(e, _)| e.same(&old)) {
+            Some((_, l)) => l.extend_from_slice(lights),
+            None => self.step_differential.push((old, lights.to_vec())),
+        }
         self.baked.get_mut(&node).unwrap().epoch = self.epoch.clone();
         self.footprints.lock().unwrap().changed.remove(&node);
         report.updates += 1;
         report.differential_updates += 1;
-        report.texel_light_evaluations += stats.evaluations;
-        report.evaluations_avoided += stats.full_evaluations - stats.evaluations;
         true
     }
 
@@ -1071,8 +1069,20 @@ impl Engine {
         report.updates += 1;
     }
 
-    /// Accumulates the step's batch.
+    /// Accumulates the step's batch and its differential re-evaluations.
     fn flush(&mut self, report: &mut UpdateReport) -> Result<(), String> {
+        for (old, lights) in std::mem::take(&mut self.step_differential) {
+            let stats = crate::accumulate::accumulate_differential(
+                &mut self.lightmap,
+                &self.atlas,
+                &lights,
+                &old,
+                &self.epoch,
+                &self.settings.accumulate,
+            );
+            report.texel_light_evaluations += stats.evaluations;
+            report.evaluations_avoided += stats.full_evaluations - stats.evaluations;
+        }
         let batch = std::mem::take(&mut self.step_batch);
         if !batch.is_empty() {
             let s = self.backend.accumulate(
