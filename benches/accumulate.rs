@@ -78,7 +78,10 @@ fn main() {
                 .collect();
             for (device, gpu) in &devices {
                 let mut lm = Lightmap::new(&atlas, scale_for_flux(1e5));
-                let settings = AccumulateSettings { shadow_samples: 1, ..Default::default() };
+                let settings = AccumulateSettings {
+                    shadow_samples: 1,
+                    ..Default::default()
+                };
                 if let Some(g) = gpu {
                     // Upload the epoch once before timing, as a server holding it would.
                     g.accumulate(&mut lm, &atlas, &lights[..1], &settings)
@@ -165,7 +168,10 @@ fn main() {
                 sign: 1,
                 epoch: epoch.clone(),
             }],
-            &AccumulateSettings { shadow_samples: s, ..Default::default() },
+            &AccumulateSettings {
+                shadow_samples: s,
+                ..Default::default()
+            },
         );
         (lm, t.elapsed().as_secs_f64())
     };

@@ -27,7 +27,7 @@ fn rms(engine: &Engine, a: &Sums, b: &Sums) -> f64 {
     let (mut sq, mut n) = (0.0f64, 0usize);
     for ((pa, pb), page) in a.iter().zip(b).zip(&engine.atlas().pages) {
         for ((x, y), t) in pa.iter().zip(pb).zip(&page.texels) {
-            if !t.as_ref().is_some_and(|t| !t.invalid) {
+            if t.as_ref().is_none_or(|t| t.invalid) {
                 continue;
             }
             let d = |c: usize| (x[c].wrapping_sub(y[c]) as f64 / scale) as f32;
@@ -157,18 +157,17 @@ fn main() {
     let mut table = Vec::new();
     let mut curves = Vec::new();
     for (name, e) in scenarios {
-        let mut engine = Engine::with_layout(
-            scene.clone(),
-            base.layout(),
-            settings(texels),
-            Backend::Cpu,
-        )
-        .unwrap();
+        let mut engine =
+            Engine::with_layout(scene.clone(), base.layout(), settings(texels), Backend::Cpu)
+                .unwrap();
         converge(&mut engine, budget);
         engine.apply(&e).unwrap();
         let (points, work) = converge(&mut engine, budget);
         let last = &points.last().unwrap().1;
-        let curve: Vec<(f64, f64)> = points.iter().map(|(s, m)| (*s, rms(&engine, m, last))).collect();
+        let curve: Vec<(f64, f64)> = points
+            .iter()
+            .map(|(s, m)| (*s, rms(&engine, m, last)))
+            .collect();
         let initial = curve[0].1;
         let t90 = curve
             .iter()

@@ -98,7 +98,10 @@ fn adds_and_subtracts_cancel_exactly() {
     let epoch = Epoch::of_state(state);
     let mut rng = Lcg(42);
     let ls = lights(&mut rng);
-    let settings = AccumulateSettings { shadow_samples: 4, ..Default::default() };
+    let settings = AccumulateSettings {
+        shadow_samples: 4,
+        ..Default::default()
+    };
     let scale = kiln::lightmap::scale_for_flux(1e4);
     // Every light twice added, twice subtracted, shuffled into batches of random sizes.
     let mut ops: Vec<(usize, i8)> = (0..ls.len())
@@ -160,7 +163,10 @@ fn long_add_subtract_histories_stay_exact() {
     let atlas = atlas_of(&state, 4.0);
     let epoch = Epoch::of_state(state);
     let scale = kiln::lightmap::scale_for_flux(1e4);
-    let settings = AccumulateSettings { shadow_samples: 1, ..Default::default() };
+    let settings = AccumulateSettings {
+        shadow_samples: 1,
+        ..Default::default()
+    };
     let mut rng = Lcg(7);
     let ls = lights(&mut rng);
     // Each light's exact fixed-point contribution, from a real accumulation.
@@ -237,7 +243,10 @@ fn subtracting_with_the_old_epoch_equals_a_fresh_bake() {
     let old = Epoch::of_state(old_state);
     let mut rng = Lcg(3);
     let ls = lights(&mut rng);
-    let settings = AccumulateSettings { shadow_samples: 4, ..Default::default() };
+    let settings = AccumulateSettings {
+        shadow_samples: 4,
+        ..Default::default()
+    };
     let scale = kiln::lightmap::scale_for_flux(1e4);
     let mut lm = Lightmap::new(&atlas, scale);
     accumulate(&mut lm, &atlas, &entries(&ls, 1, &old), &settings);
@@ -532,7 +541,10 @@ fn tiles_track_what_changed_and_views_dilate() {
         &mut lm,
         &atlas,
         &entries(&[spot], 1, &epoch),
-        &AccumulateSettings { shadow_samples: 1, ..Default::default() },
+        &AccumulateSettings {
+            shadow_samples: 1,
+            ..Default::default()
+        },
     );
     let dirty = lm.take_dirty();
     assert!(!dirty.is_empty());
@@ -607,7 +619,10 @@ fn differential_reevaluation_equals_full_subtract_and_add() {
         let old = Epoch::of_state(old_state);
         let mut rng = Lcg(17);
         let ls = lights(&mut rng);
-        let settings = AccumulateSettings { shadow_samples: 4, ..Default::default() };
+        let settings = AccumulateSettings {
+            shadow_samples: 4,
+            ..Default::default()
+        };
         let scale = kiln::lightmap::scale_for_flux(1e4);
         let mut base = Lightmap::new(&atlas, scale);
         accumulate(&mut base, &atlas, &entries(&ls, 1, &old), &settings);

@@ -128,7 +128,10 @@ fn device_kernel_matches_its_cpu_twin() {
         .unwrap();
     let new = Epoch::of_state(moved);
     let ls = lights();
-    let settings = AccumulateSettings { shadow_samples: 4, ..Default::default() };
+    let settings = AccumulateSettings {
+        shadow_samples: 4,
+        ..Default::default()
+    };
     let scale = scale_for_flux(1e4);
     // Add everything under the old epoch, then move: subtract old, add new (two epoch
     // groups in one batch).
@@ -236,7 +239,10 @@ fn device_epochs_are_freed_with_their_last_handle() {
     let state = scene.current().clone();
     let atlas = atlas_of(&state, 4.0);
     let first = Epoch::of_state(state);
-    let settings = AccumulateSettings { shadow_samples: 1, ..Default::default() };
+    let settings = AccumulateSettings {
+        shadow_samples: 1,
+        ..Default::default()
+    };
     let mut lm = Lightmap::new(&atlas, scale_for_flux(1e4));
     let ls = lights();
     gpu.accumulate(&mut lm, &atlas, &batch(&ls[..1], 1, &first), &settings)

@@ -584,7 +584,10 @@ fn a_million_step_add_subtract_history_is_exact() {
     .unwrap();
     let epoch = Epoch::of_state(state);
     let scale = kiln::lightmap::scale_for_flux(1e4);
-    let settings = AccumulateSettings { shadow_samples: 2, ..Default::default() };
+    let settings = AccumulateSettings {
+        shadow_samples: 2,
+        ..Default::default()
+    };
     let mut seed = 0x1234_5678_9abc_def0u64;
     let mut rand = move || {
         seed ^= seed << 13;

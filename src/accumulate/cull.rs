@@ -125,7 +125,7 @@ impl Occluders {
     /// The largest faces of the epoch's instances (at most [`MAX_OCCLUDERS`]).
     pub fn of(state: &SceneState, bvh: &SceneBvh) -> Occluders {
         let b = state.bounds();
-        let diagonal = (Vec3::from(b.max) - Vec3::from(b.min)).length();
+        let diagonal = (b.max - b.min).length();
         let min_area = (MIN_SIDE_OF_DIAGONAL * diagonal).powi(2);
         let mut by_mesh: HashMap<crate::scene::MeshId, Vec<Vec<Vec3>>> = HashMap::new();
         let mut list = Vec::new();

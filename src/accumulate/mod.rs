@@ -180,12 +180,27 @@ impl Default for AccumulateSettings {
 }
 
 /// Work done by an accumulation.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
 pub struct AccumulateStats {
     /// Texel-light pairs evaluated.
     pub evaluations: u64,
     /// Texel-light pairs proven in shadow by an occluder and skipped ([`cull`]).
     pub occluded: u64,
+    /// Texel-light pairs evaluated on each object's texels (indexed by object id; CPU
+    /// backend): what proves an edit's work stays where the edit is.
+    pub by_object: Vec<u64>,
+}
+
+impl AccumulateStats {
+    /// Counts `n` pairs evaluated on `object`'s texels.
+    fn count(&mut self, object: ObjectId, n: u64) {
+        let i = object.0 as usize;
+        if self.by_object.len() <= i {
+            self.by_object.resize(i + 1, 0);
+        }
+        self.by_object[i] += n;
+        self.evaluations += n;
+    }
 }
 
 /// Points on a light its shadow rays aim at, the same for every texel: a point light's
@@ -330,7 +345,7 @@ pub fn accumulate(
             .collect();
         let mut delta = vec![[0i64; 3]; texels.len()];
         for (block, (sums, st)) in blocks.iter().zip(per_block) {
-            stats.evaluations += st.evaluations;
+            stats.count(block.object, st.evaluations);
             stats.occluded += st.occluded;
             for (&i, s) in block.texels.iter().zip(sums) {
                 delta[i as usize] = s;
@@ -342,12 +357,12 @@ pub fn accumulate(
 }
 
 /// Work done by a differential re-evaluation.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
 pub struct DifferentialStats {
     /// Texel-light evaluations a full subtract-and-add would do.
     pub full_evaluations: u64,
-    /// Those actually done.
-    pub evaluations: u64,
+    /// Those actually done, in all and per object.
+    pub done: AccumulateStats,
 }
 
 /// The objects that differ between two epochs (mesh, transform, presence) and their boxes
@@ -462,7 +477,11 @@ pub fn accumulate_differential(
                 let mut evaluated = 0u64;
                 let n = block.texels.len() as u64;
                 let mut list = Vec::new();
-                if changed.get(block.object.0 as usize).copied().unwrap_or(false) {
+                if changed
+                    .get(block.object.0 as usize)
+                    .copied()
+                    .unwrap_or(false)
+                {
                     // Moved, added or removed: its texels are elsewhere (or nowhere) in each
                     // epoch, so each is evaluated in full there.
                     for (epoch, cull, sign) in [(new, &cull_new, 1i64), (old, &cull_old, -1)] {
@@ -486,8 +505,7 @@ pub fn accumulate_differential(
                     }
                     return (sums, evaluated);
                 }
-                let (Some((lo, hi)), Some(_)) = (new.block_box(block), old.block_box(block))
-                else {
+                let (Some((lo, hi)), Some(_)) = (new.block_box(block), old.block_box(block)) else {
                     return (sums, 0);
                 };
                 let (spans_old, spans_new) = (cull_old.spans(lo, hi), cull_new.spans(lo, hi));
@@ -522,7 +540,7 @@ pub fn accumulate_differential(
         let mut delta = vec![[0i64; 3]; texels.len()];
         for (block, (sums, e)) in blocks.iter().zip(per_block) {
             stats.full_evaluations += 2 * block.texels.len() as u64 * lights.len() as u64;
-            stats.evaluations += e;
+            stats.done.count(block.object, e);
             for (&i, s) in block.texels.iter().zip(sums) {
                 delta[i as usize] = s;
             }

@@ -211,6 +211,8 @@ pub struct Engine {
     /// The lights a step moves by differential re-evaluation, by the older epoch they move
     /// from: evaluated at the step's end, one pass per older epoch.
     step_differential: Vec<(Epoch, Vec<VirtualLight>)>,
+    /// Texel-light pairs evaluated per object id since the engine was made.
+    evaluations_by_object: Vec<u64>,
 }
 
 impl Engine {
@@ -317,6 +319,7 @@ impl Engine {
             footprints: Mutex::default(),
             step_batch: Vec::new(),
             step_differential: Vec::new(),
+            evaluations_by_object: Vec::new(),
         })
     }
 
@@ -896,7 +899,10 @@ impl Engine {
     }
 
     /// A validation update: `node` re-baked with its current lights (or only taken out, if
-    /// it is not selected any more), as one batch.
+    /// it is not selected any more), as one whole update. Only the lights that changed are
+    /// subtracted and added: a light the node still has is kept as it is under the same
+    /// epoch and moved by differential re-evaluation from an older one (CPU backend; the
+    /// device subtracts and adds it).
     fn revalidate(&mut self, node: NodeRef, report: &mut UpdateReport) {
         self.invalid.remove(&node);
         let mut batch = Vec::new();
@@ -906,47 +912,67 @@ impl Engine {
             return;
         }
         let lights = self.current_lights(node);
-        if self.differential(node, &lights, report) {
+        let Some(old) = self.baked.get(&node) else {
+            self.put_in_lights(node, lights, &mut batch, report);
+            self.submit(batch, report);
+            return;
+        };
+        let same_epoch = old.epoch.same(&self.epoch);
+        let moves = !same_epoch && matches!(self.backend, Backend::Cpu);
+        // Which of the baked lights the node still has (each matched once).
+        let mut kept = vec![false; old.lights.len()];
+        let mut entering = Vec::new();
+        let mut staying = Vec::new();
+        for l in &lights {
+            match (0..old.lights.len()).find(|&i| !kept[i] && old.lights[i] == *l) {
+                Some(i) if same_epoch || moves => {
+                    kept[i] = true;
+                    staying.push(l.clone());
+                }
+                _ => entering.push(l.clone()),
+            }
+        }
+        if entering.is_empty() && kept.iter().all(|&k| k) && same_epoch {
+            report.unchanged_skips += 1;
             return;
         }
-        self.take_out(node, &mut batch, report);
-        self.put_in_lights(node, lights, &mut batch, report);
+        let old_epoch = old.epoch.clone();
+        for (l, _) in old.lights.iter().zip(&kept).filter(|(_, &k)| !k) {
+            batch.push(BatchEntry {
+                light: l.clone(),
+                sign: -1,
+                epoch: old_epoch.clone(),
+            });
+            report.lights_subtracted += 1;
+        }
+        if !staying.is_empty() && !same_epoch {
+            match self
+                .step_differential
+                .iter_mut()
+                .find(|(e, _)| e.same(&old_epoch))
+            {
+                Some((_, l)) => l.extend_from_slice(&staying),
+                None => self.step_differential.push((old_epoch, staying)),
+            }
+            report.differential_updates += 1;
+        }
+        report.lights_added += entering.len() as u64;
+        batch.extend(entering.into_iter().map(|l| BatchEntry {
+            light: l,
+            sign: 1,
+            epoch: self.epoch.clone(),
+        }));
+        self.footprints.lock().unwrap().forget(node);
+        let flux = lights.iter().map(luminous).sum();
+        self.baked.insert(
+            node,
+            Baked {
+                lights,
+                epoch: self.epoch.clone(),
+                flux,
+            },
+        );
         self.submit(batch, report);
-    }
-
-    /// Handles a selected node whose current `lights` are what it baked: nothing to do under
-    /// the same epoch; under an older one, differential re-evaluation (only texels the changed
-    /// objects can affect; CPU backend). False where it does not apply (not baked, other
-    /// lights, or the device backend with an older epoch).
-    fn differential(
-        &mut self,
-        node: NodeRef,
-        lights: &[VirtualLight],
-        report: &mut UpdateReport,
-    ) -> bool {
-        let Some(b) = self.baked.get(&node) else {
-            return false;
-        };
-        if lights != b.lights.as_slice() {
-            return false;
-        }
-        if b.epoch.same(&self.epoch) {
-            report.unchanged_skips += 1;
-            return true;
-        }
-        if !matches!(self.backend, Backend::Cpu) {
-            return false;
-        }
-        let old = b.epoch.clone();
-        match self.step_differential.iter_mut().find(|(e, _)| e.same(&old)) {
-            Some((_, l)) => l.extend_from_slice(lights),
-            None => self.step_differential.push((old, lights.to_vec())),
-        }
-        self.baked.get_mut(&node).unwrap().epoch = self.epoch.clone();
-        self.footprints.lock().unwrap().changed.remove(&node);
-        report.updates += 1;
-        report.differential_updates += 1;
-        true
     }
 
     /// The queued changes in groups that share no node, with their weights.
@@ -1080,8 +1106,9 @@ impl Engine {
                 &self.epoch,
                 &self.settings.accumulate,
             );
-            report.texel_light_evaluations += stats.evaluations;
-            report.evaluations_avoided += stats.full_evaluations - stats.evaluations;
+            report.texel_light_evaluations += stats.done.evaluations;
+            report.evaluations_avoided += stats.full_evaluations - stats.done.evaluations;
+            self.count_by_object(&stats.done.by_object);
         }
         let batch = std::mem::take(&mut self.step_batch);
         if !batch.is_empty() {
@@ -1093,8 +1120,24 @@ impl Engine {
             )?;
             report.texel_light_evaluations += s.evaluations;
             report.texel_light_occluded += s.occluded;
+            self.count_by_object(&s.by_object);
         }
         Ok(())
+    }
+
+    fn count_by_object(&mut self, counts: &[u64]) {
+        if self.evaluations_by_object.len() < counts.len() {
+            self.evaluations_by_object.resize(counts.len(), 0);
+        }
+        for (total, n) in self.evaluations_by_object.iter_mut().zip(counts) {
+            *total += n;
+        }
+    }
+
+    /// Texel-light pairs evaluated so far on each object's texels (indexed by object id;
+    /// CPU backend): the counter that shows an edit's work stays where the edit is.
+    pub fn evaluations_by_object(&self) -> &[u64] {
+        &self.evaluations_by_object
     }
 
     /// Whether the current scene's bounds give another octree root cube than the clusters'.

@@ -461,10 +461,30 @@ pub fn office(rooms: u32) -> Scene {
         );
     };
     let h = height;
-    slab(&mut b, "wall_north".into(), Vec3::new(0.0, 0.0, depth), Vec3::new(length, h, depth + t));
-    slab(&mut b, "wall_south".into(), Vec3::new(0.0, 0.0, -depth - t), Vec3::new(length, h, -depth));
-    slab(&mut b, "wall_west".into(), Vec3::new(-t, 0.0, -depth - t), Vec3::new(0.0, h, depth + t));
-    slab(&mut b, "wall_east".into(), Vec3::new(length, 0.0, -depth - t), Vec3::new(length + t, h, depth + t));
+    slab(
+        &mut b,
+        "wall_north".into(),
+        Vec3::new(0.0, 0.0, depth),
+        Vec3::new(length, h, depth + t),
+    );
+    slab(
+        &mut b,
+        "wall_south".into(),
+        Vec3::new(0.0, 0.0, -depth - t),
+        Vec3::new(length, h, -depth),
+    );
+    slab(
+        &mut b,
+        "wall_west".into(),
+        Vec3::new(-t, 0.0, -depth - t),
+        Vec3::new(0.0, h, depth + t),
+    );
+    slab(
+        &mut b,
+        "wall_east".into(),
+        Vec3::new(length, 0.0, -depth - t),
+        Vec3::new(length + t, h, depth + t),
+    );
     let c = corridor * 0.5;
     for side in [1.0f32, -1.0] {
         let (z_near, z_far) = if side > 0.0 { (c, depth) } else { (-depth, -c) };
@@ -472,15 +492,35 @@ pub fn office(rooms: u32) -> Scene {
             let x0 = i as f32 * room;
             if i > 0 {
                 let name = format!("wall_partition_{}_{i}", if side > 0.0 { "n" } else { "s" });
-                slab(&mut b, name, Vec3::new(x0 - t * 0.5, 0.0, z_near), Vec3::new(x0 + t * 0.5, h, z_far));
+                slab(
+                    &mut b,
+                    name,
+                    Vec3::new(x0 - t * 0.5, 0.0, z_near),
+                    Vec3::new(x0 + t * 0.5, h, z_far),
+                );
             }
             // The corridor wall with its doorway: left, right and the lintel.
             let (zc0, zc1) = if side > 0.0 { (c, c + t) } else { (-c - t, -c) };
             let (d0, d1) = (x0 + 1.5, x0 + 1.5 + door);
             let tag = format!("{}_{i}", if side > 0.0 { "n" } else { "s" });
-            slab(&mut b, format!("wall_corridor_{tag}_a"), Vec3::new(x0, 0.0, zc0), Vec3::new(d0, h, zc1));
-            slab(&mut b, format!("wall_corridor_{tag}_b"), Vec3::new(d1, 0.0, zc0), Vec3::new(x0 + room, h, zc1));
-            slab(&mut b, format!("wall_corridor_{tag}_lintel"), Vec3::new(d0, door_h, zc0), Vec3::new(d1, h, zc1));
+            slab(
+                &mut b,
+                format!("wall_corridor_{tag}_a"),
+                Vec3::new(x0, 0.0, zc0),
+                Vec3::new(d0, h, zc1),
+            );
+            slab(
+                &mut b,
+                format!("wall_corridor_{tag}_b"),
+                Vec3::new(d1, 0.0, zc0),
+                Vec3::new(x0 + room, h, zc1),
+            );
+            slab(
+                &mut b,
+                format!("wall_corridor_{tag}_lintel"),
+                Vec3::new(d0, door_h, zc0),
+                Vec3::new(d1, h, zc1),
+            );
         }
     }
     let desk = b.mesh(box_mesh("desk", Vec3::new(1.4, 0.75, 0.7), false));
