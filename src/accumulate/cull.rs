@@ -23,7 +23,7 @@
 
 use crate::scene::SceneState;
 use crate::trace::SceneBvh;
-use glam::Vec3;
+use glam::{DVec3, Vec3};
 use std::collections::HashMap;
 
 /// Occluders kept per epoch: the largest faces. Each costs two comparisons per (block,
@@ -41,28 +41,32 @@ pub struct Occluder {
     pub normal: Vec3,
     pub offset: f32,
     corners: [Vec3; 4],
-    /// In-plane unit normals of the edges, pointing inwards.
-    inward: [Vec3; 4],
+    /// The exact plane, corners and in-plane inward edge normals in f64, for the proof.
+    exact_normal: DVec3,
+    exact_offset: f64,
+    exact_corners: [DVec3; 4],
+    inward: [DVec3; 4],
     count: usize,
-    /// How far inside the edges a crossing must be, and how far off the plane the box and
-    /// the targets must be (m).
-    edge_margin: f32,
+    /// How far inside the edges a crossing must be (m): a few ulp of the coordinates, the
+    /// rounding of the world corners; the kernel itself counts 2⁻¹⁶ past an edge as a hit.
+    edge_margin: f64,
+    /// How far off the plane (m) the f32 pre-test wants the box and the targets.
     plane_margin: f32,
     area: f32,
 }
 
 impl Occluder {
     /// A convex polygon from corners in order (either winding); None if degenerate.
-    fn new(corners: &[Vec3]) -> Option<Occluder> {
+    fn new(corners: &[DVec3]) -> Option<Occluder> {
         let count = corners.len();
         if !(3..=4).contains(&count) {
             return None;
         }
         // Newell's normal: its direction makes the corner order counter-clockwise.
-        let mut n = Vec3::ZERO;
+        let mut n = DVec3::ZERO;
         for i in 0..count {
             let (a, b) = (corners[i], corners[(i + 1) % count]);
-            n += Vec3::new(
+            n += DVec3::new(
                 (a.y - b.y) * (a.z + b.z),
                 (a.z - b.z) * (a.x + b.x),
                 (a.x - b.x) * (a.y + b.y),
@@ -73,45 +77,48 @@ impl Occluder {
             return None;
         }
         let normal = n.normalize();
-        let mut c = [Vec3::ZERO; 4];
-        let mut inward = [Vec3::ZERO; 4];
-        let mut size = 0.0f32;
-        let mut reach = 0.0f32;
+        let mut c = [DVec3::ZERO; 4];
+        let mut inward = [DVec3::ZERO; 4];
+        let mut reach = 0.0f64;
         for i in 0..count {
             let (a, b) = (corners[i], corners[(i + 1) % count]);
-            let e = b - a;
-            size = size.max(e.length());
             reach = reach.max(a.abs().max_element());
             c[i] = a;
-            inward[i] = normal.cross(e).normalize_or_zero();
-            if inward[i] == Vec3::ZERO {
+            inward[i] = normal.cross(b - a).normalize_or_zero();
+            if inward[i] == DVec3::ZERO {
                 return None;
             }
         }
-        // Convex: every corner on the inner side of every edge.
+        // Planar and convex: every corner on the plane and on the inner side of every edge.
         for i in 0..count {
             for (k, &p) in corners.iter().enumerate() {
-                if k != i && k != (i + 1) % count && (p - c[i]).dot(inward[i]) < 0.0 {
+                if (p - c[0]).dot(normal).abs() > 1e-7 * (1.0 + reach)
+                    || (k != i && k != (i + 1) % count && (p - c[i]).dot(inward[i]) < 0.0)
+                {
                     return None;
                 }
             }
         }
-        let rounding = 4e-6 * (1.0 + reach);
+        let offset = normal.dot(c[0]);
+        let f = |v: DVec3| v.as_vec3();
         Some(Occluder {
-            normal,
-            offset: normal.dot(c[0]),
-            corners: c,
+            normal: f(normal),
+            offset: offset as f32,
+            corners: c.map(f),
+            exact_normal: normal,
+            exact_offset: offset,
+            exact_corners: c,
             inward,
             count,
-            edge_margin: 1e-4 * size + rounding,
-            plane_margin: 1e-5 * size + rounding,
-            area,
+            edge_margin: 4e-7 * (1.0 + reach),
+            plane_margin: (4e-6 * (1.0 + reach)) as f32,
+            area: area as f32,
         })
     }
 
     /// Whether `p` (on the plane) lies inside, at least the edge margin from every edge.
-    fn holds(&self, p: Vec3) -> bool {
-        (0..self.count).all(|i| (p - self.corners[i]).dot(self.inward[i]) >= self.edge_margin)
+    fn holds(&self, p: DVec3) -> bool {
+        (0..self.count).all(|i| (p - self.exact_corners[i]).dot(self.inward[i]) >= self.edge_margin)
     }
 }
 
@@ -139,11 +146,17 @@ impl Occluders {
             let faces = by_mesh
                 .entry(object.mesh)
                 .or_insert_with(|| planar_faces(mesh));
+            // The world corners exactly (f64) from the f32 transform the kernel inverts.
+            let m = object.transform;
+            let l = glam::Mat3::from(m.matrix3);
+            let l = glam::DMat3::from_cols(
+                l.x_axis.as_dvec3(),
+                l.y_axis.as_dvec3(),
+                l.z_axis.as_dvec3(),
+            );
+            let t = glam::Vec3::from(m.translation).as_dvec3();
             for face in faces.iter() {
-                let world: Vec<Vec3> = face
-                    .iter()
-                    .map(|&p| object.transform.transform_point3(p))
-                    .collect();
+                let world: Vec<DVec3> = face.iter().map(|&p| l * p.as_dvec3() + t).collect();
                 if let Some(o) = Occluder::new(&world) {
                     if o.area >= min_area {
                         list.push(o);
@@ -211,7 +224,7 @@ fn planar_faces(mesh: &crate::scene::Mesh) -> Vec<Vec<Vec3>> {
                     continue;
                 }
                 let quad = [p, other_apex, q, apex];
-                if Occluder::new(&quad).is_some() {
+                if Occluder::new(&quad.map(|v| v.as_dvec3())).is_some() {
                     paired[t] = true;
                     paired[u] = true;
                     faces.push(quad.to_vec());
@@ -230,14 +243,129 @@ fn planar_faces(mesh: &crate::scene::Mesh) -> Vec<Vec<Vec3>> {
     faces
 }
 
-/// A batch's lights seen by the occluders: for every light and occluder, the range of its
-/// shadow targets' heights over the occluder's plane (±∞ for a direction that leaves or
-/// approaches the plane; the whole line where it runs along it).
+/// Where a texel block is in an epoch ([`crate::accumulate::Epoch::block_place`]): a world
+/// box holding every texel's shadow-ray origin, one holding every texel's position, and the
+/// cone of its world normals (every texel's unit normal within `spread` of the unit
+/// `normal`; spread 2 says nothing).
+#[derive(Clone, Copy, Debug)]
+pub struct BlockPlace {
+    pub min: Vec3,
+    pub max: Vec3,
+    pub positions: (Vec3, Vec3),
+    pub normal: Vec3,
+    pub spread: f32,
+}
+
+/// Where a light's emission can come from, for the facing tests.
+#[derive(Clone, Debug)]
+enum Reach {
+    /// A point light (its profile may still give nothing; that is left to the kernel).
+    Point(Vec3),
+    /// Travelling along this direction.
+    Directional(Vec3),
+    /// A one-sided emitter: its corners (polygon) or centre and radius (disk) on the plane
+    /// n·x = c, emitting towards +n.
+    Polygon { corners: Vec<Vec3>, normal: Vec3 },
+    Disk {
+        centre: Vec3,
+        normal: Vec3,
+        radius: f32,
+    },
+}
+
+impl Reach {
+    fn of(light: &super::kernel::GpuLight, batch: &super::kernel::PackedBatch) -> Reach {
+        let v = |a: [f32; 4]| Vec3::new(a[0], a[1], a[2]);
+        match light.kind {
+            super::kernel::KIND_POINT => Reach::Point(v(light.a)),
+            super::kernel::KIND_DIRECTIONAL => Reach::Directional(v(light.a)),
+            super::kernel::KIND_POLYGON => Reach::Polygon {
+                corners: (0..light.vertex_count as usize)
+                    .map(|k| v(batch.vertices[light.vertex_offset as usize + k]))
+                    .collect(),
+                normal: v(light.a),
+            },
+            _ => Reach::Disk {
+                centre: v(light.a),
+                normal: v(light.b),
+                radius: light.a[3],
+            },
+        }
+    }
+
+    /// Whether the light gives nothing anywhere in the block: every texel is behind a
+    /// one-sided emitter, or the whole light is below every texel's horizon (the kernel's
+    /// irradiance is then zero: `ne·(x − v0) ≤ 0`, a disk's `h ≤ 0` or `s0 + r·g ≤ 0`, a
+    /// polygon clipped to nothing, a point's or sun's cos ≤ 0).
+    fn faces_away(&self, b: &BlockPlace) -> bool {
+        let (min, max) = b.positions;
+        let centre = (min + max) * 0.5;
+        let half = (max - min) * 0.5;
+        let box_radius = half.length();
+        let reach = centre.abs().max_element() + box_radius;
+        // Heights over a plane: the box's extreme along a unit vector.
+        let highest = |n: Vec3| n.dot(centre) + n.abs().dot(half);
+        let lowest = |n: Vec3| n.dot(centre) - n.abs().dot(half);
+        // The light as points p with |p − x| ≤ dist for every x in the box, and the largest
+        // n·p over it for a unit n.
+        let below_horizon = |top: f32, far: Vec3, far_radius: f32| {
+            let dist = (far - centre).length() + far_radius + box_radius;
+            let margin = 1e-5 * (1.0 + reach + far.abs().max_element() + far_radius);
+            top - lowest(b.normal) + b.spread * dist <= -margin
+        };
+        match self {
+            Reach::Point(p) => below_horizon(b.normal.dot(*p), *p, 0.0),
+            Reach::Directional(d) => {
+                // Towards the sun is −d for every texel.
+                -b.normal.dot(*d) + b.spread <= -1e-6
+            }
+            Reach::Polygon { corners, normal } => {
+                let Some(&v0) = corners.first() else {
+                    return true;
+                };
+                let margin = 1e-5 * (1.0 + reach + v0.abs().max_element());
+                if highest(*normal) - normal.dot(v0) <= -margin {
+                    return true;
+                }
+                let top = corners
+                    .iter()
+                    .map(|c| b.normal.dot(*c))
+                    .fold(f32::NEG_INFINITY, f32::max);
+                let mid = corners.iter().copied().sum::<Vec3>() / corners.len() as f32;
+                let r = corners
+                    .iter()
+                    .map(|c| (*c - mid).length())
+                    .fold(0.0, f32::max);
+                below_horizon(top, mid, r)
+            }
+            Reach::Disk {
+                centre: c,
+                normal,
+                radius,
+            } => {
+                let margin = 1e-5 * (1.0 + reach + c.abs().max_element() + radius);
+                if highest(*normal) - normal.dot(*c) <= -margin {
+                    return true;
+                }
+                let in_plane = (b.normal - *normal * b.normal.dot(*normal)).length();
+                below_horizon(b.normal.dot(*c) + radius * in_plane, *c, *radius)
+            }
+        }
+    }
+}
+
+/// A batch's lights seen by the culling: where each can emit from ([`Reach`]) and, for
+/// every light and occluder, the range of its shadow targets' heights over the occluder's
+/// plane (±∞ for a direction that leaves or approaches the plane; the whole line where it
+/// runs along it).
 pub struct BatchCull<'a> {
     occluders: &'a Occluders,
     /// Each light's shadow targets.
     pub targets: Vec<&'a [[f32; 4]]>,
+    reach: Vec<Reach>,
     heights: Vec<[f32; 2]>,
+    /// False: nothing is culled (every pair is left to the kernel).
+    enabled: bool,
 }
 
 /// Work of the culling, in (texel, light) pairs.
@@ -248,7 +376,11 @@ pub struct CullStats {
 }
 
 impl<'a> BatchCull<'a> {
-    pub fn new(occluders: &'a Occluders, batch: &'a super::kernel::PackedBatch) -> BatchCull<'a> {
+    pub fn new(
+        occluders: &'a Occluders,
+        batch: &'a super::kernel::PackedBatch,
+        enabled: bool,
+    ) -> BatchCull<'a> {
         let targets: Vec<&[[f32; 4]]> = batch
             .lights
             .iter()
@@ -293,30 +425,36 @@ impl<'a> BatchCull<'a> {
         BatchCull {
             occluders,
             targets,
+            reach: batch.lights.iter().map(|l| Reach::of(l, batch)).collect(),
             heights,
+            enabled,
         }
     }
 
-    /// The indices of the batch's lights that may reach some point of the world box
-    /// [`min`, `max`] (which must hold every ray origin of the block), in batch order;
-    /// `occluded` counts the others.
-    pub fn unoccluded(&self, min: Vec3, max: Vec3, out: &mut Vec<u32>, occluded: &mut u64) {
+    /// Whether light `l` gives nothing anywhere in the block ([`Reach::faces_away`]).
+    pub fn faces_away(&self, l: usize, place: &BlockPlace) -> bool {
+        self.enabled && self.reach[l].faces_away(place)
+    }
+
+    /// The indices of the batch's lights that may give some texel of the block light, in
+    /// batch order; `skipped` counts the others (facing away, or behind an occluder).
+    pub fn reaching(&self, place: &BlockPlace, out: &mut Vec<u32>, skipped: &mut u64) {
         out.clear();
-        let spans = self.spans(min, max);
+        let spans = self.spans(place);
         let mut last_hit = usize::MAX;
         for l in 0..self.targets.len() {
-            if self.blocked(l, &spans, min, max, &mut last_hit) {
-                *occluded += 1;
+            if self.faces_away(l, place) || self.blocked(l, &spans, place, &mut last_hit) {
+                *skipped += 1;
             } else {
                 out.push(l as u32);
             }
         }
     }
 
-    /// The height range of the box over each occluder's plane.
-    pub fn spans(&self, min: Vec3, max: Vec3) -> Vec<[f32; 2]> {
-        let centre = (min + max) * 0.5;
-        let half = (max - min) * 0.5;
+    /// The height range of the block's box over each occluder's plane.
+    pub fn spans(&self, place: &BlockPlace) -> Vec<[f32; 2]> {
+        let centre = (place.min + place.max) * 0.5;
+        let half = (place.max - place.min) * 0.5;
         self.occluders
             .list
             .iter()
@@ -336,10 +474,10 @@ impl<'a> BatchCull<'a> {
         &self,
         l: usize,
         spans: &[[f32; 2]],
-        min: Vec3,
-        max: Vec3,
+        place: &BlockPlace,
         last_hit: &mut usize,
     ) -> bool {
+        let (min, max) = (place.min, place.max);
         let occ = &self.occluders.list;
         let heights = &self.heights[l * occ.len()..(l + 1) * occ.len()];
         let targets = self.targets[l];
@@ -366,23 +504,21 @@ impl<'a> BatchCull<'a> {
     fn crossings_inside(&self, o: &Occluder, min: Vec3, max: Vec3, targets: &[[f32; 4]]) -> bool {
         // Rays run to 1 − 2⁻¹⁶ of the way (kernel::SHADOW_T_MAX); the crossing must be
         // clearly before that and clearly after the origin.
-        const T_MARGIN: f32 = 1.0 / 4096.0;
+        const T_MARGIN: f64 = 1.0 / 4096.0;
+        let (min, max) = (min.as_dvec3(), max.as_dvec3());
+        let n = o.exact_normal;
         (0..8).all(|c| {
-            let a = Vec3::new(
+            let a = DVec3::new(
                 if c & 1 == 0 { min.x } else { max.x },
                 if c & 2 == 0 { min.y } else { max.y },
                 if c & 4 == 0 { min.z } else { max.z },
             );
-            let ha = o.normal.dot(a) - o.offset;
+            let ha = n.dot(a) - o.exact_offset;
             targets.iter().all(|tg| {
-                let v = Vec3::new(tg[0], tg[1], tg[2]);
-                let (dir, denominator) = if tg[3] == 0.0 {
-                    let d = v - a;
-                    (d, o.normal.dot(d))
-                } else {
-                    (v, o.normal.dot(v))
-                };
-                if denominator == 0.0 {
+                let v = DVec3::new(tg[0] as f64, tg[1] as f64, tg[2] as f64);
+                let dir = if tg[3] == 0.0 { v - a } else { v };
+                let denominator = n.dot(dir);
+                if denominator == 0.0 || ha == 0.0 || (ha > 0.0) == (denominator > 0.0) {
                     return false;
                 }
                 let t = -ha / denominator;
@@ -448,34 +584,42 @@ mod tests {
 
     #[test]
     fn a_convex_quad_holds_its_inside_and_not_its_edge() {
+        let d = DVec3::new;
         let o = Occluder::new(&[
-            Vec3::new(0.0, 0.0, 0.0),
-            Vec3::new(2.0, 0.0, 0.0),
-            Vec3::new(2.0, 1.0, 0.0),
-            Vec3::new(0.0, 1.0, 0.0),
+            d(0.0, 0.0, 0.0),
+            d(2.0, 0.0, 0.0),
+            d(2.0, 1.0, 0.0),
+            d(0.0, 1.0, 0.0),
         ])
         .unwrap();
-        assert!(o.holds(Vec3::new(1.0, 0.5, 0.0)));
-        assert!(!o.holds(Vec3::new(2.0, 0.5, 0.0)));
-        assert!(!o.holds(Vec3::new(-0.1, 0.5, 0.0)));
+        assert!(o.holds(d(1.0, 0.5, 0.0)));
+        assert!(!o.holds(d(2.0, 0.5, 0.0)));
+        assert!(!o.holds(d(-0.1, 0.5, 0.0)));
         // Reversed winding: the same polygon.
         let r = Occluder::new(&[
-            Vec3::new(0.0, 1.0, 0.0),
-            Vec3::new(2.0, 1.0, 0.0),
-            Vec3::new(2.0, 0.0, 0.0),
-            Vec3::new(0.0, 0.0, 0.0),
+            d(0.0, 1.0, 0.0),
+            d(2.0, 1.0, 0.0),
+            d(2.0, 0.0, 0.0),
+            d(0.0, 0.0, 0.0),
         ])
         .unwrap();
-        assert!(r.holds(Vec3::new(1.0, 0.5, 0.0)));
-        // A dart (non-convex) and a line are refused.
+        assert!(r.holds(d(1.0, 0.5, 0.0)));
+        // A dart (non-convex), a bent quad and a line are refused.
         assert!(Occluder::new(&[
-            Vec3::new(0.0, 0.0, 0.0),
-            Vec3::new(2.0, 0.0, 0.0),
-            Vec3::new(0.5, 0.5, 0.0),
-            Vec3::new(0.0, 2.0, 0.0),
+            d(0.0, 0.0, 0.0),
+            d(2.0, 0.0, 0.0),
+            d(0.5, 0.5, 0.0),
+            d(0.0, 2.0, 0.0),
         ])
         .is_none());
-        assert!(Occluder::new(&[Vec3::ZERO, Vec3::X, Vec3::X * 2.0]).is_none());
+        assert!(Occluder::new(&[
+            d(0.0, 0.0, 0.0),
+            d(2.0, 0.0, 0.0),
+            d(2.0, 1.0, 0.1),
+            d(0.0, 1.0, 0.0),
+        ])
+        .is_none());
+        assert!(Occluder::new(&[DVec3::ZERO, DVec3::X, DVec3::X * 2.0]).is_none());
     }
 
     #[test]

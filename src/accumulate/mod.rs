@@ -70,11 +70,12 @@ impl Epoch {
             .get_or_init(|| cull::Occluders::of(&self.state, &self.bvh))
     }
 
-    /// A world box that holds every shadow-ray origin of a block's texels in this epoch
-    /// (None where its object is absent): the object-space box's corners placed, padded by
-    /// the ray-origin offset and rounding.
-    pub fn block_box(&self, block: &crate::atlas::TexelBlock) -> Option<(Vec3, Vec3)> {
-        let (m, _) = self.placements.get(block.object.0 as usize)?.as_ref()?;
+    /// Where a block's texels are in this epoch (None where its object is absent): a world
+    /// box that holds every texel's position and shadow-ray origin (the object-space box's
+    /// corners placed, padded by the ray-origin offset and rounding), and the cone of their
+    /// world normals (exact under a rotation and uniform scale; left open otherwise).
+    pub fn block_place(&self, block: &crate::atlas::TexelBlock) -> Option<cull::BlockPlace> {
+        let (m, normal) = self.placements.get(block.object.0 as usize)?.as_ref()?;
         let (mut lo, mut hi) = (Vec3::INFINITY, Vec3::NEG_INFINITY);
         for c in 0..8 {
             let p = Vec3::new(
@@ -86,10 +87,65 @@ impl Epoch {
             lo = lo.min(w);
             hi = hi.max(w);
         }
-        // offset_origin moves a coordinate by ≤ 2^8 ulp (≈ 3·10⁻⁵ relative) or 2⁻¹⁶ m near
-        // zero; the placement rounds by a few ulp.
-        let pad = 1e-4 * lo.abs().max(hi.abs()).max_element() + 4e-5;
-        Some((lo - pad, hi + pad))
+        // World normals keep their angles (and so the cone) under a rotation and uniform
+        // scale only.
+        let l = Mat3::from(m.matrix3);
+        let gram = l.transpose() * l;
+        let s2 = (gram.x_axis.x + gram.y_axis.y + gram.z_axis.z) / 3.0;
+        let similar = [gram.x_axis, gram.y_axis, gram.z_axis]
+            .iter()
+            .enumerate()
+            .all(|(i, c)| {
+                (0..3).all(|j| (c[j] - if i == j { s2 } else { 0.0 }).abs() <= 1e-5 * s2)
+            });
+        let axis = (*normal * block.normal).normalize_or_zero();
+        let spread = if similar && axis != Vec3::ZERO {
+            block.spread + 1e-5
+        } else {
+            2.0
+        };
+        // The placement rounds by a few ulp; then each ray origin is the position moved
+        // along its normal (kernel `offset_origin`): by 2⁻¹⁶·n below 1/32, else by
+        // trunc(256·n) ulp. The box takes the range of that shift per axis, so it is tight
+        // along the surface (a floor's box is 15 µm thick, not a millimetre).
+        let r = 1e-6 * (1.0 + lo.abs().max(hi.abs()).max_element());
+        let (mut min, mut max) = (lo, hi);
+        for k in 0..3 {
+            let (n_lo, n_hi) = if spread >= 2.0 {
+                (-1.0f32, 1.0f32)
+            } else {
+                ((axis[k] - spread).max(-1.0), (axis[k] + spread).min(1.0))
+            };
+            let (a_lo, a_hi) = if lo[k] <= 0.0 && hi[k] >= 0.0 {
+                (0.0, lo[k].abs().max(hi[k].abs()))
+            } else {
+                (lo[k].abs().min(hi[k].abs()), lo[k].abs().max(hi[k].abs()))
+            };
+            let (mut s_lo, mut s_hi) = (f32::INFINITY, f32::NEG_INFINITY);
+            if a_lo < 1.0 / 32.0 {
+                s_lo = s_lo.min(n_lo / 65536.0);
+                s_hi = s_hi.max(n_hi / 65536.0);
+            }
+            if a_hi >= 1.0 / 32.0 {
+                let ulp = |x: f32| f32::from_bits(x.to_bits() + 1) - x;
+                let (u_lo, u_hi) = (ulp(a_lo.max(1.0 / 32.0)), ulp(a_hi));
+                for of in [(n_lo * 256.0).trunc(), (n_hi * 256.0).trunc()] {
+                    for u in [u_lo, u_hi] {
+                        s_lo = s_lo.min(of * u);
+                        s_hi = s_hi.max(of * u);
+                    }
+                }
+            }
+            min[k] += s_lo - r;
+            max[k] += s_hi + r;
+        }
+        Some(cull::BlockPlace {
+            min,
+            max,
+            positions: (lo - r, hi + r),
+            normal: axis,
+            spread,
+        })
     }
 
     /// Builds the hierarchy too.
@@ -165,16 +221,17 @@ pub struct AccumulateSettings {
     /// Shadow rays per texel and area light (S). 1 is the paper's one-point visibility (to
     /// the light's centre).
     pub shadow_samples: u32,
-    /// Skip (texel block, light) pairs an occluder proves in shadow ([`cull`]). Exact: off
-    /// gives the same bits, at the cost of every shadow ray (kept for the tests that show it).
-    pub occlusion_culling: bool,
+    /// Skip (texel block, light) pairs proven to give nothing: facing away or behind an
+    /// occluder ([`cull`]). Exact: off gives the same bits, evaluating every pair (kept for
+    /// the tests that show it).
+    pub culling: bool,
 }
 
 impl Default for AccumulateSettings {
     fn default() -> Self {
         AccumulateSettings {
             shadow_samples: 4,
-            occlusion_culling: true,
+            culling: true,
         }
     }
 }
@@ -296,12 +353,12 @@ pub fn accumulate(
     let culls: Vec<cull::BatchCull> = groups
         .iter()
         .map(|(epoch, packed)| {
-            let occluders = if settings.occlusion_culling {
+            let occluders = if settings.culling {
                 epoch.occluders()
             } else {
                 &none
             };
-            cull::BatchCull::new(occluders, packed)
+            cull::BatchCull::new(occluders, packed, settings.culling)
         })
         .collect();
     let scale = lightmap.scale;
@@ -316,11 +373,11 @@ pub fn accumulate(
                 let mut st = AccumulateStats::default();
                 let mut lights = Vec::new();
                 for ((epoch, packed), cull) in groups.iter().zip(&culls) {
-                    let Some((lo, hi)) = epoch.block_box(block) else {
+                    let Some(place) = epoch.block_place(block) else {
                         continue;
                     };
                     let mut occluded = 0;
-                    cull.unoccluded(lo, hi, &mut lights, &mut occluded);
+                    cull.reaching(&place, &mut lights, &mut occluded);
                     let n = block.texels.len() as u64;
                     st.occluded += occluded * n;
                     st.evaluations += lights.len() as u64 * n;
@@ -455,14 +512,14 @@ pub fn accumulate_differential(
         .collect();
     let packed = kernel::pack(&entries);
     let none = cull::Occluders::default();
-    let (occ_old, occ_new) = if settings.occlusion_culling {
+    let (occ_old, occ_new) = if settings.culling {
         (old.occluders(), new.occluders())
     } else {
         (&none, &none)
     };
     let (cull_old, cull_new) = (
-        cull::BatchCull::new(occ_old, &packed),
-        cull::BatchCull::new(occ_new, &packed),
+        cull::BatchCull::new(occ_old, &packed, settings.culling),
+        cull::BatchCull::new(occ_new, &packed, settings.culling),
     );
     let ChangedGeometry { changed, boxes } = ChangedGeometry::between(old, new);
     let scale = lightmap.scale;
@@ -485,10 +542,10 @@ pub fn accumulate_differential(
                     // Moved, added or removed: its texels are elsewhere (or nowhere) in each
                     // epoch, so each is evaluated in full there.
                     for (epoch, cull, sign) in [(new, &cull_new, 1i64), (old, &cull_old, -1)] {
-                        let Some((lo, hi)) = epoch.block_box(block) else {
+                        let Some(place) = epoch.block_place(block) else {
                             continue;
                         };
-                        cull.unoccluded(lo, hi, &mut list, &mut 0);
+                        cull.reaching(&place, &mut list, &mut 0);
                         evaluated += list.len() as u64 * n;
                         for (sum, &i) in sums.iter_mut().zip(&block.texels) {
                             let s = kernel::texel_sum_of(
@@ -505,15 +562,21 @@ pub fn accumulate_differential(
                     }
                     return (sums, evaluated);
                 }
-                let (Some((lo, hi)), Some(_)) = (new.block_box(block), old.block_box(block)) else {
+                let (Some(place), Some(_)) = (new.block_place(block), old.block_place(block))
+                else {
                     return (sums, 0);
                 };
-                let (spans_old, spans_new) = (cull_old.spans(lo, hi), cull_new.spans(lo, hi));
+                let (spans_old, spans_new) = (cull_old.spans(&place), cull_new.spans(&place));
                 let (mut hit_old, mut hit_new) = (usize::MAX, usize::MAX);
                 for l in 0..packed.lights.len() {
-                    if cull::shaft_meets_boxes(lo, hi, cull_new.targets[l], &boxes)
-                        && !(cull_old.blocked(l, &spans_old, lo, hi, &mut hit_old)
-                            && cull_new.blocked(l, &spans_new, lo, hi, &mut hit_new))
+                    // The block is in the same place in both epochs: a light facing away
+                    // gives nothing in either.
+                    if cull_new.faces_away(l, &place) {
+                        continue;
+                    }
+                    if cull::shaft_meets_boxes(place.min, place.max, cull_new.targets[l], &boxes)
+                        && !(cull_old.blocked(l, &spans_old, &place, &mut hit_old)
+                            && cull_new.blocked(l, &spans_new, &place, &mut hit_new))
                     {
                         list.push(l as u32);
                     }

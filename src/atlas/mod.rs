@@ -142,6 +142,10 @@ pub struct TexelBlock {
     /// Object-space box of the texels' sample positions.
     pub min: Vec3,
     pub max: Vec3,
+    /// Object-space unit axis of the texels' normals, and the largest distance of a texel's
+    /// unit normal from it (0 for a flat block): every normal n has |n − normal| ≤ spread.
+    pub normal: Vec3,
+    pub spread: f32,
 }
 
 impl AtlasPage {
@@ -163,6 +167,8 @@ impl AtlasPage {
                             texels: Vec::new(),
                             min: t.position,
                             max: t.position,
+                            normal: Vec3::ZERO,
+                            spread: 0.0,
                         });
                         b.texels.push(i as u32);
                         b.min = b.min.min(t.position);
@@ -171,6 +177,19 @@ impl AtlasPage {
                 }
                 blocks.extend(by_chart.into_values());
             }
+        }
+        for b in &mut blocks {
+            let normals = b.texels.iter().filter_map(|&i| {
+                let n = self.texels[i as usize].as_ref()?.normal.normalize_or_zero();
+                (n != Vec3::ZERO).then_some(n)
+            });
+            let axis = normals.clone().sum::<Vec3>().normalize_or_zero();
+            b.normal = axis;
+            b.spread = if axis == Vec3::ZERO {
+                2.0
+            } else {
+                normals.map(|n| (n - axis).length()).fold(0.0, f32::max) * (1.0 + 1e-4) + 1e-6
+            };
         }
         blocks
     }

@@ -1,0 +1,207 @@
+//! Edits cost what they change, and culling changes no bit: occlusion culling of (texel
+//! block, light) pairs gives exactly the lightmap of evaluating every pair; incremental runs
+//! with culling, per-light re-bakes and block-wise differential re-evaluation converge bit
+//! for bit to a fresh bake; an edit inside a closed room evaluates no texel of another room.
+
+use glam::{Affine3A, Quat, Vec3};
+use kiln::accumulate::Backend;
+use kiln::bake::BakeSettings;
+use kiln::engine::{Engine, StepBudget};
+use kiln::scene::demo::{box_mesh, SceneBuilder};
+use kiln::scene::light::{Aperture, EmissionProfile, Intensity, Light};
+use kiln::scene::{demo, Edit, Material, ObjectId, Scene};
+
+fn settings() -> BakeSettings {
+    let mut s = BakeSettings::default();
+    s.atlas.texels_per_metre = 2.5;
+    s.paths.paths = 4_000;
+    s.clusters.budget = 96;
+    s.accumulate.shadow_samples = 2;
+    s
+}
+
+const BUDGET: StepBudget = StepBudget {
+    paths: 1 << 14,
+    updates: 32,
+};
+
+fn sums(e: &Engine) -> Vec<Vec<[i64; 3]>> {
+    e.lightmap().pages.iter().map(|p| p.sums.clone()).collect()
+}
+
+fn differing(a: &Engine, b: &Engine) -> usize {
+    sums(a)
+        .iter()
+        .zip(&sums(b))
+        .map(|(x, y)| x.iter().zip(y).filter(|(u, v)| u != v).count())
+        .sum()
+}
+
+fn object_named(scene: &Scene, name: &str) -> ObjectId {
+    *scene
+        .current()
+        .objects
+        .iter()
+        .find(|(_, o)| o.name == name)
+        .map(|(id, _)| id)
+        .unwrap()
+}
+
+fn move_to(object: ObjectId, at: Vec3) -> Edit {
+    serde_json::from_str(&format!(
+        r#"{{"edit":"move_object","object":{},"transform":{{"translation":[{},{},{}]}}}}"#,
+        object.0, at.x, at.y, at.z
+    ))
+    .unwrap()
+}
+
+/// Bakes `scene` to convergence, counting the pairs evaluated and proven in shadow.
+fn bake(scene: Scene, settings: BakeSettings) -> (Engine, u64, u64) {
+    let mut engine = Engine::new(scene, settings, Backend::Cpu).unwrap();
+    let (mut evaluated, mut occluded) = (0, 0);
+    for _ in 0..10_000 {
+        let r = engine.step(BUDGET).unwrap();
+        evaluated += r.texel_light_evaluations;
+        occluded += r.texel_light_occluded;
+        if r.converged {
+            return (engine, evaluated, occluded);
+        }
+    }
+    panic!("no convergence");
+}
+
+#[test]
+fn occlusion_culling_changes_no_bit_and_skips_the_other_rooms() {
+    let scene = demo::office(4);
+    let (culled, evaluated, occluded) = bake(scene.clone(), settings());
+    let mut all = settings();
+    all.accumulate.culling = false;
+    let (plain, plain_evaluated, plain_occluded) = bake(scene, all);
+    assert_eq!(differing(&culled, &plain), 0, "culling changed texels");
+    assert_eq!(plain_occluded, 0);
+    assert_eq!(evaluated + occluded, plain_evaluated);
+    let share = occluded as f64 / plain_evaluated as f64;
+    println!("office(4): {occluded} of {plain_evaluated} texel-light pairs culled ({share:.3})");
+    // Four rooms and a corridor: most lights are behind a wall or face away from most
+    // texels.
+    assert!(share > 0.4, "only {share:.3} of the pairs culled");
+}
+
+#[test]
+fn edits_in_the_office_converge_to_a_fresh_bake() {
+    let scene = demo::office(4);
+    let (mut engine, _, _) = bake(scene.clone(), settings());
+    let desk = object_named(&scene, "desk_1");
+    let at = scene.current().objects[&desk].transform.translation;
+    let lamp = r#"{"edit":"add_light","light":{"name":"lamp","position":[7.0,1.2,3.0],"rotation":[0,0,0,1],"aperture":{"shape":"point"},"profile":{"kind":"isotropic"},"intensity":{"candela":40.0},"color":[1.0,0.9,0.7]}}"#;
+    let edits = [
+        move_to(desk, Vec3::from(at) + Vec3::new(-0.6, 0.0, 0.3)),
+        serde_json::from_str(lamp).unwrap(),
+        serde_json::from_str(
+            r#"{"edit":"modify_light","light":1,"change":{"intensity":{"candela":60.0}}}"#,
+        )
+        .unwrap(),
+        // Through the doorway into the corridor.
+        move_to(desk, Vec3::new(6.5, 0.375, 0.0)),
+    ];
+    let mut differential = 0;
+    for (k, e) in edits.iter().enumerate() {
+        engine.apply(e).unwrap();
+        for _ in 0..10_000 {
+            let r = engine.step(BUDGET).unwrap();
+            differential += r.differential_updates;
+            if r.converged {
+                break;
+            }
+        }
+        assert!(engine.converged());
+        let mut fresh = Engine::with_layout(
+            engine.scene().clone(),
+            engine.layout(),
+            settings(),
+            Backend::Cpu,
+        )
+        .unwrap();
+        fresh.run_to_convergence(BUDGET, 10_000).unwrap();
+        assert_eq!(
+            differing(&engine, &fresh),
+            0,
+            "after edit {k} the lightmap differs from a fresh bake"
+        );
+    }
+    assert!(differential > 0, "no node was moved differentially");
+}
+
+/// Two closed rooms 6 m apart, each a box seen from inside with a ceiling light and a
+/// crate on 2 cm feet (a face lying exactly in the floor's plane, facing into it, is a
+/// knife's edge no culling can prove dark: the kernel gets its zero from a rounding of 5 nm).
+fn two_closed_rooms() -> Scene {
+    let mut b = SceneBuilder::default();
+    let white = b.material(Material::diffuse("white", Vec3::splat(0.7)));
+    let wood = b.material(Material::diffuse("wood", Vec3::new(0.6, 0.4, 0.2)));
+    let room = b.mesh(box_mesh("room", Vec3::new(4.0, 3.0, 4.0), true));
+    let crate_mesh = b.mesh(box_mesh("crate", Vec3::new(0.8, 0.6, 0.8), false));
+    for (k, x) in [(0, -5.0f32), (1, 5.0)] {
+        b.object(
+            format!("room_{k}"),
+            room,
+            Affine3A::from_translation(Vec3::new(x, 1.5, 0.0)),
+            vec![white],
+        );
+        b.object(
+            format!("crate_{k}"),
+            crate_mesh,
+            Affine3A::from_translation(Vec3::new(x + 0.7, 0.32, 0.4)),
+            vec![wood],
+        );
+        b.light(Light {
+            name: format!("light_{k}"),
+            position: Vec3::new(x, 2.7, 0.0),
+            rotation: Quat::IDENTITY,
+            aperture: Aperture::Point,
+            profile: EmissionProfile::Isotropic,
+            intensity: Intensity::Candela(100.0),
+            color: Vec3::ONE,
+        });
+    }
+    b.finish()
+}
+
+#[test]
+fn an_edit_in_a_closed_room_evaluates_no_texel_of_the_other() {
+    let scene = two_closed_rooms();
+    let mut s = settings();
+    s.atlas.texels_per_metre = 4.0;
+    // A budget above the octree's leaf count: the cut is every leaf, so no balancing
+    // decision couples the rooms and the edit's work can only be where its light is.
+    s.clusters.budget = 100_000;
+    let (mut engine, _, _) = bake(scene.clone(), s.clone());
+    let before = engine.evaluations_by_object().to_vec();
+    let at = |name: &str| object_named(&scene, name);
+    let crate_0 = at("crate_0");
+    let count = |e: &Engine, id: ObjectId| {
+        e.evaluations_by_object()
+            .get(id.0 as usize)
+            .copied()
+            .unwrap_or(0)
+            - before.get(id.0 as usize).copied().unwrap_or(0)
+    };
+    engine
+        .apply(&move_to(crate_0, Vec3::new(-5.9, 0.32, -0.8)))
+        .unwrap();
+    engine.run_to_convergence(BUDGET, 10_000).unwrap();
+    for name in ["room_1", "crate_1"] {
+        assert_eq!(
+            count(&engine, at(name)),
+            0,
+            "{name} (the other room) was evaluated"
+        );
+    }
+    for name in ["room_0", "crate_0"] {
+        assert!(count(&engine, at(name)) > 0, "{name} was not re-evaluated");
+    }
+    let mut fresh =
+        Engine::with_layout(engine.scene().clone(), engine.layout(), s, Backend::Cpu).unwrap();
+    fresh.run_to_convergence(BUDGET, 10_000).unwrap();
+    assert_eq!(differing(&engine, &fresh), 0);
+}
