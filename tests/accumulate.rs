@@ -644,7 +644,7 @@ fn differential_reevaluation_equals_full_subtract_and_add() {
                 "object {object}: {bad} texels differ from full subtract/add"
             );
         }
-        let fraction = stats.evaluations as f64 / stats.full_evaluations as f64;
+        let fraction = stats.done.evaluations as f64 / stats.full_evaluations as f64;
         eprintln!(
             "object {object}: evaluated {:.1}% of the texel-light pairs",
             fraction * 100.0
