@@ -501,7 +501,14 @@ impl Importer<'_> {
                 view.buffer().index()
             )));
         }
-        if acc.count() > 0 {
+        if acc.count() == 0 {
+            // glTF requires count ≥ 1; the reader would compute count − 1.
+            return Err(ImportError::Content(format!(
+                "{what}: accessor {} has count 0 (glTF requires at least 1)",
+                acc.index()
+            )));
+        }
+        {
             let elem = acc.size();
             let stride = view.stride().unwrap_or(elem);
             if stride < elem {
