@@ -6,7 +6,8 @@
 //! traced, texel-light pairs evaluated and proven in shadow, updates). Writes
 //! `target/bench/locality.csv`, `docs/plots/locality.svg` and prints a table.
 //!
-//! Run: `cargo bench --bench locality` (ROOMS=8 TEXELS=8 by default).
+//! Run: `cargo bench --bench locality` (ROOMS=8 TEXELS=8 by default); under `cargo test` a
+//! smoke run on two rooms at 2 texels/m that writes nothing outside target/.
 
 use glam::Vec3;
 use kiln::accumulate::Backend;
@@ -39,9 +40,13 @@ fn rms(engine: &Engine, a: &Sums, b: &Sums) -> f64 {
     (sq / n.max(1) as f64).sqrt()
 }
 
-fn settings(texels: f32) -> BakeSettings {
+fn settings(texels: f32, smoke: bool) -> BakeSettings {
     let mut s = BakeSettings::default();
     s.atlas.texels_per_metre = texels;
+    if smoke {
+        s.paths.paths = 4_000;
+        s.clusters.budget = 64;
+    }
     s
 }
 
@@ -102,21 +107,22 @@ fn object_named(scene: &Scene, name: &str) -> u32 {
 }
 
 fn main() {
+    let smoke = !std::env::args().any(|a| a == "--bench");
     let rooms: u32 = std::env::var("ROOMS")
         .ok()
         .and_then(|v| v.parse().ok())
-        .unwrap_or(8);
+        .unwrap_or(if smoke { 2 } else { 8 });
     let texels: f32 = std::env::var("TEXELS")
         .ok()
         .and_then(|v| v.parse().ok())
-        .unwrap_or(8.0);
+        .unwrap_or(if smoke { 2.0 } else { 8.0 });
     let budget = StepBudget {
         paths: 1 << 16,
         updates: 64,
     };
     let scene = demo::office(rooms);
     let t = Instant::now();
-    let mut base = Engine::new(scene.clone(), settings(texels), Backend::Cpu).unwrap();
+    let mut base = Engine::new(scene.clone(), settings(texels, smoke), Backend::Cpu).unwrap();
     let (_, bake_work) = converge(&mut base, budget);
     let bake_s = t.elapsed().as_secs_f64();
     println!(
@@ -157,9 +163,13 @@ fn main() {
     let mut table = Vec::new();
     let mut curves = Vec::new();
     for (name, e) in scenarios {
-        let mut engine =
-            Engine::with_layout(scene.clone(), base.layout(), settings(texels), Backend::Cpu)
-                .unwrap();
+        let mut engine = Engine::with_layout(
+            scene.clone(),
+            base.layout(),
+            settings(texels, smoke),
+            Backend::Cpu,
+        )
+        .unwrap();
         converge(&mut engine, budget);
         engine.apply(&e).unwrap();
         let (points, work) = converge(&mut engine, budget);
@@ -205,10 +215,10 @@ fn main() {
         );
     }
     println!("fresh bake: {bake_s:.2} s");
-    plot(&curves, bake_s);
+    plot(&curves, bake_s, !smoke);
 }
 
-fn plot(curves: &[(&str, Vec<(f64, f64)>)], bake_s: f64) {
+fn plot(curves: &[(&str, Vec<(f64, f64)>)], bake_s: f64, to_docs: bool) {
     use plotters::prelude::*;
     let path = "target/bench/locality.svg";
     {
@@ -256,6 +266,8 @@ fn plot(curves: &[(&str, Vec<(f64, f64)>)], bake_s: f64) {
             .unwrap();
         root.present().unwrap();
     }
-    std::fs::create_dir_all("docs/plots").unwrap();
-    std::fs::copy(path, "docs/plots/locality.svg").unwrap();
+    if to_docs {
+        std::fs::create_dir_all("docs/plots").unwrap();
+        std::fs::copy(path, "docs/plots/locality.svg").unwrap();
+    }
 }
