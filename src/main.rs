@@ -138,6 +138,13 @@ enum Command {
         /// Backend: auto, cpu or gpu.
         #[arg(long, default_value = "auto")]
         device: String,
+        /// Paths validated per engine step (as `kiln serve`).
+        #[arg(long, default_value_t = kiln::engine::StepBudget::default().paths as u32)]
+        step_paths: u32,
+        /// Node updates per engine step (as `kiln serve`): a smaller step resolves the curve
+        /// of the first second finer.
+        #[arg(long, default_value_t = kiln::engine::StepBudget::default().updates as u32)]
+        step_updates: u32,
     },
     /// Run the bake server: the scene and its incremental GI state behind a websocket (edits
     /// in, lightmap tile deltas and error estimates out), with the web viewer at `/`.
@@ -269,7 +276,11 @@ fn replay(
     report: Option<&Path>,
     (paths, budget, texel_density): (u32, usize, f32),
     device: &str,
+    (step_paths, step_updates): (u32, u32),
 ) -> Result<()> {
+    if !(1..=1 << 20).contains(&step_paths) || !(1..=4096).contains(&step_updates) {
+        bail!("--step-paths must be 1..=1048576 and --step-updates 1..=4096");
+    }
     let scene = match (scene, demo_name) {
         (Some(f), None) => {
             gltf_import::load_path(f)
@@ -296,7 +307,10 @@ fn replay(
     eprintln!("device: {why}");
     let mut engine =
         kiln::engine::Engine::new(scene, settings, backend).map_err(anyhow::Error::msg)?;
-    let step_budget = kiln::engine::StepBudget::default();
+    let step_budget = kiln::engine::StepBudget {
+        paths: step_paths as usize,
+        updates: step_updates as usize,
+    };
     let t = std::time::Instant::now();
     let steps = engine
         .run_to_convergence(step_budget, 1_000_000)
@@ -316,10 +330,8 @@ fn replay(
             }
         };
         let t = std::time::Instant::now();
-        let mut snapshots = Vec::new();
-        loop {
-            let r = engine.step(step_budget).map_err(anyhow::Error::msg)?;
-            snapshots.push((
+        let snapshot = |engine: &kiln::engine::Engine| {
+            (
                 t.elapsed().as_secs_f64(),
                 engine.estimate(),
                 engine
@@ -328,7 +340,13 @@ fn replay(
                     .iter()
                     .map(|p| p.sums.clone())
                     .collect::<Vec<_>>(),
-            ));
+            )
+        };
+        // Step 0: the error right after the edit is applied, before any update.
+        let mut snapshots = vec![snapshot(&engine)];
+        loop {
+            let r = engine.step(step_budget).map_err(anyhow::Error::msg)?;
+            snapshots.push(snapshot(&engine));
             if r.converged {
                 break;
             }
@@ -355,16 +373,16 @@ fn replay(
             .iter()
             .enumerate()
             .map(|(k, (secs, est, s))| {
-                json!({"step": k + 1, "seconds": secs, "rms_error_lux": rms(s), "estimated_relative_invalid_flux": est.relative})
+                json!({"step": k, "seconds": secs, "rms_error_lux": rms(s), "estimated_relative_invalid_flux": est.relative})
             })
             .collect();
+        let steps = snapshots.len() - 1;
         eprintln!(
-            "line {line}: epoch {}, {} steps, {:.3} s",
+            "line {line}: epoch {}, {steps} steps, {:.3} s",
             epoch.0,
-            snapshots.len(),
             snapshots.last().unwrap().0
         );
-        entries.push(json!({"line": line, "epoch": epoch.0, "steps": snapshots.len(), "seconds": snapshots.last().unwrap().0, "curve": curve}));
+        entries.push(json!({"line": line, "epoch": epoch.0, "steps": steps, "seconds": snapshots.last().unwrap().0, "curve": curve}));
     }
     if let Some(o) = out {
         for f in kiln::lightmap::export::write_exr(engine.lightmap(), engine.atlas(), o)
@@ -621,6 +639,8 @@ fn run(cli: Cli) -> Result<()> {
             budget,
             texel_density,
             device,
+            step_paths,
+            step_updates,
         } => replay(
             &log,
             scene.as_deref(),
@@ -630,6 +650,7 @@ fn run(cli: Cli) -> Result<()> {
             report.as_deref(),
             (paths, budget, texel_density),
             &device,
+            (step_paths, step_updates),
         ),
         Command::Bake {
             scene,

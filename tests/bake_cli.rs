@@ -260,6 +260,10 @@ fn replay_applies_an_edit_log_and_reports_error_curves() {
             "4",
             "--device",
             "cpu",
+            "--step-updates",
+            "4",
+            "--step-paths",
+            "1000",
         ])
         .arg("--out")
         .arg(&exr)
@@ -276,7 +280,12 @@ fn replay_applies_an_edit_log_and_reports_error_curves() {
     assert!(edits[2]["rejected"].as_str().unwrap().contains("99"));
     for e in &edits[..2] {
         let curve = e["curve"].as_array().unwrap();
-        assert!(!curve.is_empty());
+        // Step 0 is the state right after the edit, before any update: its error is the
+        // edit's whole error; small steps (4 updates) take several to remove it.
+        assert_eq!(curve[0]["step"], 0);
+        assert!(curve[0]["rms_error_lux"].as_f64().unwrap() > 0.0);
+        assert!(curve.len() > 2, "{} steps", curve.len());
+        assert_eq!(e["steps"].as_u64().unwrap() as usize, curve.len() - 1);
         assert_eq!(
             curve.last().unwrap()["rms_error_lux"].as_f64().unwrap(),
             0.0
