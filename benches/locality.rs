@@ -3,7 +3,8 @@
 //! edit scenario is applied to the converged engine and stepped to convergence. Reported per
 //! scenario: seconds to converge and to remove 90% of the RMS error (against the lightmap it
 //! converges to), both as a ratio of the fresh bake's seconds, and the work counters (paths
-//! traced, texel-light pairs evaluated and proven in shadow, updates). Writes
+//! traced, texel-light pairs evaluated and culled, lights in and out and how many of them only
+//! rebalanced the cut, updates). Writes
 //! `target/bench/locality.csv`, `docs/plots/locality.svg` and prints a table.
 //!
 //! Run: `cargo bench --bench locality` (ROOMS=8 TEXELS=8 by default); under `cargo test` a
@@ -59,6 +60,8 @@ struct Work {
     evaluations: u64,
     occluded: u64,
     differential: u64,
+    lights: u64,
+    rebalance_lights: u64,
 }
 
 impl Work {
@@ -69,6 +72,8 @@ impl Work {
         self.evaluations += r.texel_light_evaluations;
         self.occluded += r.texel_light_occluded;
         self.differential += r.differential_updates;
+        self.lights += r.lights_added + r.lights_subtracted;
+        self.rebalance_lights += r.rebalance_lights;
     }
 }
 
@@ -126,7 +131,7 @@ fn main() {
     let (_, bake_work) = converge(&mut base, budget);
     let bake_s = t.elapsed().as_secs_f64();
     println!(
-        "office, {rooms} rooms, {texels} texels/m: {} texels, fresh bake {bake_s:.2} s ({} pairs evaluated, {} in shadow)",
+        "office, {rooms} rooms, {texels} texels/m: {} texels, fresh bake {bake_s:.2} s ({} pairs evaluated, {} culled)",
         base.tile_texels(),
         bake_work.evaluations,
         bake_work.occluded
@@ -188,13 +193,15 @@ fn main() {
             csv += &format!("{name},{s:.4},{e:.6e}\n");
         }
         println!(
-            "{name}: initial RMS {initial:.4} lx, 90% gone {t90:.3} s ({:.3}x bake), converged {done:.3} s ({:.3}x bake); rays {}, paths walked {}, updates {} ({} differential), pairs evaluated {}, in shadow {}",
+            "{name}: initial RMS {initial:.4} lx, 90% gone {t90:.3} s ({:.3}x bake), converged {done:.3} s ({:.3}x bake); rays {}, paths walked {}, updates {} ({} differential), lights in/out {} ({} rebalancing), pairs evaluated {}, culled {}",
             t90 / bake_s,
             done / bake_s,
             work.rays,
             work.paths_walked,
             work.updates,
             work.differential,
+            work.lights,
+            work.rebalance_lights,
             work.evaluations,
             work.occluded
         );
@@ -202,14 +209,16 @@ fn main() {
         curves.push((name, curve));
     }
     std::fs::write("target/bench/locality.csv", csv).unwrap();
-    println!("\n| scenario | initial RMS (lx) | 90% gone (s) | ÷ bake | converged (s) | ÷ bake | rays | pairs evaluated | in shadow |");
-    println!("|---|---|---|---|---|---|---|---|---|");
+    println!("\n| scenario | initial RMS (lx) | 90% gone (s) | ÷ bake | converged (s) | ÷ bake | rays | lights in/out (rebalancing) | pairs evaluated | pairs culled |");
+    println!("|---|---|---|---|---|---|---|---|---|---|");
     for (name, initial, t90, done, w) in &table {
         println!(
-            "| {name} | {initial:.4} | {t90:.3} | {:.3} | {done:.3} | {:.3} | {} | {} | {} |",
+            "| {name} | {initial:.4} | {t90:.3} | {:.3} | {done:.3} | {:.3} | {} | {} ({}) | {} | {} |",
             t90 / bake_s,
             done / bake_s,
             w.rays,
+            w.lights,
+            w.rebalance_lights,
             w.evaluations,
             w.occluded
         );

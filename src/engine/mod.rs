@@ -128,6 +128,10 @@ pub struct UpdateReport {
     pub unchanged_skips: u64,
     /// Of the updates, those that changed emitters' direct lights (done first).
     pub emitter_updates: u64,
+    /// Of the lights added and subtracted, those of updates that only rebalance the cut
+    /// (Refine, Merge, a new cut from the roots): the budget is global, so an edit can move
+    /// the cut where it changed no light.
+    pub rebalance_lights: u64,
     pub converged: bool,
 }
 
@@ -811,12 +815,18 @@ impl Engine {
                     if g.urgent {
                         report.emitter_updates += 1;
                     }
-                    if g.weight > 0.0 || g.urgent {
-                        done_fixes += 1;
-                    } else {
+                    let rebalancing = !(g.weight > 0.0 || g.urgent);
+                    if rebalancing {
                         done_balancing += 1;
+                    } else {
+                        done_fixes += 1;
                     }
+                    let lights = report.lights_added + report.lights_subtracted;
                     self.apply_group(g, &mut report);
+                    if rebalancing {
+                        report.rebalance_lights +=
+                            report.lights_added + report.lights_subtracted - lights;
+                    }
                 }
             }
         }
