@@ -73,6 +73,8 @@ def main():
         del a
 
     image = bpy.data.images.new("lightmap", width=width, height=height, float_buffer=True)
+    # Plain numbers, no display transform: the EXR must hold the linear bake, as kiln's does.
+    image.colorspace_settings.name = "Non-Color"
     meshes = [o for o in scene.objects if o.type == "MESH"]
     for obj in meshes:
         if obj.data.uv_layers:
@@ -110,6 +112,7 @@ def main():
     seconds = time.perf_counter() - t
     image.filepath_raw = out
     image.file_format = "OPEN_EXR"
+    image.use_half_precision = False
     image.save()
     pixels = image.pixels[:]
     lit = [pixels[i] for i in range(0, len(pixels), 4) if pixels[i] > 0.0]

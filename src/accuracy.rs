@@ -34,8 +34,28 @@ pub struct Row {
 }
 
 /// Probe points: up to `count` valid lightmap texels spread over the atlas (world position
-/// and normal), skipping texels whose reference irradiance is negligible.
+/// and normal).
 pub fn probe_grid(scene: &Scene, settings: &BakeSettings, count: usize) -> Vec<(Vec3, Vec3)> {
+    probe_texels(scene, settings, count)
+        .into_iter()
+        .map(|t| (t.position, t.normal))
+        .collect()
+}
+
+/// A probe on a lightmap texel: where it is in the atlas and in the world.
+#[derive(Clone, Copy, Debug)]
+pub struct ProbeTexel {
+    pub page: usize,
+    pub x: u32,
+    pub y: u32,
+    /// Lifted off the surface by a hair so the probe is in front of it.
+    pub position: Vec3,
+    pub normal: Vec3,
+}
+
+/// Up to `count` valid lightmap texels (centres inside their triangle) spread evenly over
+/// the atlas of `scene` at `settings`.
+pub fn probe_texels(scene: &Scene, settings: &BakeSettings, count: usize) -> Vec<ProbeTexel> {
     let state = scene.current();
     let bvh = SceneBvh::build(state, None);
     let Ok(atlas) = crate::atlas::Atlas::build(state, &settings.atlas, Some(&bvh)) else {
@@ -44,26 +64,117 @@ pub fn probe_grid(scene: &Scene, settings: &BakeSettings, count: usize) -> Vec<(
     let texels: Vec<_> = atlas
         .pages
         .iter()
-        .flat_map(|p| p.texels.iter().flatten())
-        .filter(|t| t.centre_covered && !t.invalid)
+        .enumerate()
+        .flat_map(|(page, p)| {
+            p.texels.iter().enumerate().filter_map(move |(i, t)| {
+                let t = t.as_ref()?;
+                (t.centre_covered && !t.invalid).then_some((
+                    page,
+                    i as u32 % p.width,
+                    i as u32 / p.width,
+                    t,
+                ))
+            })
+        })
         .collect();
     let step = (texels.len() / count.max(1)).max(1);
     texels
         .iter()
         .step_by(step)
         .take(count)
-        .filter_map(|t| {
+        .filter_map(|&(page, x, y, t)| {
             let o = state.objects.get(&t.object)?;
             let p = o.transform.transform_point3(t.position);
-            let n = o
-                .transform
-                .matrix3
-                .inverse()
-                .transpose()
-                .mul_vec3a(t.normal.into())
-                .normalize_or_zero();
-            // Lift off the surface by a hair so the probe is in front of it.
-            Some((p + Vec3::from(n) * 1e-4, Vec3::from(n)))
+            let n = Vec3::from(
+                o.transform
+                    .matrix3
+                    .inverse()
+                    .transpose()
+                    .mul_vec3a(t.normal.into())
+                    .normalize_or_zero(),
+            );
+            Some(ProbeTexel {
+                page,
+                x,
+                y,
+                position: p + n * 1e-4,
+                normal: n,
+            })
+        })
+        .collect()
+}
+
+/// One lightmap's error at the probe texels against the reference (luminance): relative RMS
+/// and max with the lightmap's values times `scale`, and the least-squares scale that fits
+/// it best with the relative RMS left after it (what remains once a unit conversion or a
+/// global bias is taken out: noise and local errors).
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct LightmapError {
+    pub name: String,
+    pub scale: f64,
+    pub rms: f64,
+    pub max: f64,
+    pub fitted_scale: f64,
+    pub fitted_rms: f64,
+}
+
+/// Compares lightmap images (each (name, width, height, RGB values, scale), page 0 of the
+/// atlas) with the reference at the probe texels.
+pub fn compare_lightmaps(
+    probes: &[ProbeTexel],
+    want: &[f64],
+    maps: &[(String, usize, usize, Vec<[f32; 3]>, f64)],
+) -> Vec<LightmapError> {
+    maps.iter()
+        .map(|(name, w, h, values, scale)| {
+            let got: Vec<Option<Vec3>> = probes
+                .iter()
+                .map(|t| {
+                    let (x, y) = (t.x as usize, t.y as usize);
+                    (t.page == 0 && x < *w && y < *h).then(|| {
+                        let v = values[y * w + x];
+                        Vec3::new(v[0], v[1], v[2]) * *scale as f32
+                    })
+                })
+                .collect();
+            let (rms, max) = errors(&got, want);
+            let (mut gw, mut gg) = (0.0f64, 0.0f64);
+            for (g, w) in got.iter().zip(want) {
+                if let Some(g) = g {
+                    let g = luminance(*g);
+                    gw += g * w;
+                    gg += g * g;
+                }
+            }
+            let fit = if gg > 0.0 { gw / gg } else { 0.0 };
+            let fitted: Vec<Option<Vec3>> = got.iter().map(|g| g.map(|g| g * fit as f32)).collect();
+            LightmapError {
+                name: name.clone(),
+                scale: *scale,
+                rms,
+                max,
+                fitted_scale: fit * scale,
+                fitted_rms: errors(&fitted, want).0,
+            }
+        })
+        .collect()
+}
+
+/// The reference's total irradiance (luminance) at each probe.
+pub fn reference_at(scene: &Scene, probes: &[ProbeTexel], samples: u32) -> Vec<f64> {
+    use rayon::prelude::*;
+    let state = scene.current().clone();
+    let bvh = SceneBvh::build(&state, None);
+    let reference = Reference::new(&state, &bvh);
+    probes
+        .par_iter()
+        .enumerate()
+        .map(|(i, t)| {
+            luminance(
+                reference
+                    .irradiance(t.position, t.normal, Part::Total, samples, 1000 + i as u64)
+                    .mean,
+            )
         })
         .collect()
 }

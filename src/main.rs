@@ -151,7 +151,7 @@ enum Command {
     Serve {
         /// A .glb/.gltf scene; omit with --demo.
         scene: Option<PathBuf>,
-        /// Serve a built-in demo scene instead (cornell, furnace, warehouse).
+        /// Serve a built-in demo scene instead (cornell, furnace, warehouse, office).
         #[arg(long)]
         demo: Option<String>,
         #[arg(long)]
@@ -238,6 +238,32 @@ enum BenchCommand {
         #[arg(long, default_value = "target/bench")]
         out: PathBuf,
     },
+    /// Lightmap images (EXR, page 0: kiln's own, or another baker's with the same UVs, e.g.
+    /// Cycles through scripts/cycles_bench.sh) against the Monte Carlo reference at probe
+    /// texels: relative RMS and max, and the same after a least-squares scale.
+    Lightmaps {
+        /// The demo scene the lightmaps are of.
+        #[arg(long)]
+        demo: String,
+        #[arg(long)]
+        size: Option<f32>,
+        /// Texel density the lightmaps were baked at (it fixes the atlas).
+        #[arg(long, default_value_t = 8.0)]
+        texel_density: f32,
+        /// Probe texels.
+        #[arg(long, default_value_t = 200)]
+        probes: usize,
+        /// Reference samples per probe.
+        #[arg(long, default_value_t = 4000)]
+        reference_samples: u32,
+        /// NAME=PATH.exr[*SCALE][^]: a lightmap, the factor that turns its values into lux,
+        /// and `^` where its rows run bottom-up (an image saved by Blender).
+        #[arg(long = "lightmap", required = true)]
+        lightmaps: Vec<String>,
+        /// JSON report.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Cost of a bake and of an update (one moved object) against triangles, texels, lights
     /// and paths, with fitted log-log slopes.
     Scaling {
@@ -254,10 +280,10 @@ enum BenchCommand {
 enum SceneCommand {
     /// Write a demo scene as GLB.
     Export {
-        /// One of: cornell, furnace, warehouse.
+        /// One of: cornell, furnace, warehouse, office.
         #[arg(long)]
         demo: String,
-        /// Size parameter (warehouse bays per side, 1..200; furnace radius in m).
+        /// Size parameter (warehouse bays per side, 1..200; furnace radius in m; office rooms, 2..64).
         #[arg(long)]
         size: Option<f32>,
         /// Output .glb path.
@@ -916,6 +942,66 @@ fn run(cli: Cli) -> Result<()> {
         Command::Bench {
             command: BenchCommand::Scaling { quick, out },
         } => bench_scaling(quick, &out),
+        Command::Bench {
+            command:
+                BenchCommand::Lightmaps {
+                    demo: d,
+                    size,
+                    texel_density,
+                    probes,
+                    reference_samples,
+                    lightmaps,
+                    out,
+                },
+        } => {
+            let scene = demo::build(&d, size).map_err(anyhow::Error::msg)?;
+            let mut settings = kiln::bake::BakeSettings::default();
+            settings.atlas.texels_per_metre = texel_density;
+            let mut maps = Vec::new();
+            for spec in &lightmaps {
+                let (name, rest) = spec.split_once('=').with_context(|| {
+                    format!("--lightmap '{spec}': expected NAME=PATH[*SCALE][^]")
+                })?;
+                let (rest, bottom_up) = match rest.strip_suffix('^') {
+                    Some(r) => (r, true),
+                    None => (rest, false),
+                };
+                let (path, scale) = match rest.rsplit_once('*') {
+                    Some((p, k)) => (
+                        p,
+                        k.parse::<f64>()
+                            .ok()
+                            .filter(|k| k.is_finite() && *k > 0.0)
+                            .with_context(|| format!("--lightmap '{spec}': bad scale '{k}'"))?,
+                    ),
+                    None => (rest, 1.0),
+                };
+                let (w, h, mut values) = kiln::lightmap::export::read_exr(Path::new(path))
+                    .map_err(anyhow::Error::msg)?;
+                if bottom_up {
+                    values = values.chunks(w.max(1)).rev().flatten().copied().collect();
+                }
+                maps.push((name.to_string(), w, h, values, scale));
+            }
+            let probes = kiln::accuracy::probe_texels(&scene, &settings, probes);
+            let want = kiln::accuracy::reference_at(&scene, &probes, reference_samples);
+            let rows = kiln::accuracy::compare_lightmaps(&probes, &want, &maps);
+            println!(
+                "| lightmap | scale to lux | relative RMS | max | best-fit scale | RMS after fit |"
+            );
+            println!("|---|---|---|---|---|---|");
+            for r in &rows {
+                println!(
+                    "| {} | {:.4} | {:.4} | {:.3} | {:.4} | {:.4} |",
+                    r.name, r.scale, r.rms, r.max, r.fitted_scale, r.fitted_rms
+                );
+            }
+            if let Some(o) = out {
+                std::fs::write(&o, serde_json::to_string_pretty(&rows)?)
+                    .with_context(|| format!("writing {}", o.display()))?;
+            }
+            Ok(())
+        }
         Command::Scene {
             command: SceneCommand::Export { demo: d, size, out },
         } => {
