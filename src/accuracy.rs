@@ -118,15 +118,25 @@ pub struct LightmapError {
     pub fitted_rms: f64,
 }
 
-/// Compares lightmap images (each (name, width, height, RGB values, scale), page 0 of the
-/// atlas) with the reference at the probe texels.
+/// A lightmap image to compare (page 0 of the atlas): its name, width, height, RGB values
+/// row by row from the top, and the factor that turns them into lux.
+pub struct LightmapImage {
+    pub name: String,
+    pub width: usize,
+    pub height: usize,
+    pub values: Vec<[f32; 3]>,
+    pub scale: f64,
+}
+
+/// Compares lightmap images with the reference at the probe texels.
 pub fn compare_lightmaps(
     probes: &[ProbeTexel],
     want: &[f64],
-    maps: &[(String, usize, usize, Vec<[f32; 3]>, f64)],
+    maps: &[LightmapImage],
 ) -> Vec<LightmapError> {
     maps.iter()
-        .map(|(name, w, h, values, scale)| {
+        .map(|m| {
+            let (name, w, h, values, scale) = (&m.name, &m.width, &m.height, &m.values, &m.scale);
             let got: Vec<Option<Vec3>> = probes
                 .iter()
                 .map(|t| {

@@ -981,7 +981,13 @@ fn run(cli: Cli) -> Result<()> {
                 if bottom_up {
                     values = values.chunks(w.max(1)).rev().flatten().copied().collect();
                 }
-                maps.push((name.to_string(), w, h, values, scale));
+                maps.push(kiln::accuracy::LightmapImage {
+                    name: name.to_string(),
+                    width: w,
+                    height: h,
+                    values,
+                    scale,
+                });
             }
             let probes = kiln::accuracy::probe_texels(&scene, &settings, probes);
             let want = kiln::accuracy::reference_at(&scene, &probes, reference_samples);
