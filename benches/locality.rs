@@ -4,7 +4,7 @@
 //! scenario: seconds to converge and to remove 90% of the RMS error (against the lightmap it
 //! converges to), both as a ratio of the fresh bake's seconds, and the work counters (paths
 //! traced, texel-light pairs evaluated and culled, lights in and out and how many of them only
-//! rebalanced the cut, updates). Writes
+//! rebalanced the cut, lights re-powered in one evaluation, updates). Writes
 //! `target/bench/locality.csv`, `docs/plots/locality.svg` and prints a table.
 //!
 //! Run: `cargo bench --bench locality` (ROOMS=8 TEXELS=8 by default); under `cargo test` a
@@ -62,6 +62,7 @@ struct Work {
     differential: u64,
     lights: u64,
     rebalance_lights: u64,
+    relit: u64,
 }
 
 impl Work {
@@ -74,6 +75,7 @@ impl Work {
         self.differential += r.differential_updates;
         self.lights += r.lights_added + r.lights_subtracted;
         self.rebalance_lights += r.rebalance_lights;
+        self.relit += r.relit_lights;
     }
 }
 
@@ -193,7 +195,7 @@ fn main() {
             csv += &format!("{name},{s:.4},{e:.6e}\n");
         }
         println!(
-            "{name}: initial RMS {initial:.4} lx, 90% gone {t90:.3} s ({:.3}x bake), converged {done:.3} s ({:.3}x bake); rays {}, paths walked {}, updates {} ({} differential), lights in/out {} ({} rebalancing), pairs evaluated {}, culled {}",
+            "{name}: initial RMS {initial:.4} lx, 90% gone {t90:.3} s ({:.3}x bake), converged {done:.3} s ({:.3}x bake); rays {}, paths walked {}, updates {} ({} differential), lights in/out {} ({} rebalancing), re-powered {}, pairs evaluated {}, culled {}",
             t90 / bake_s,
             done / bake_s,
             work.rays,
@@ -202,6 +204,7 @@ fn main() {
             work.differential,
             work.lights,
             work.rebalance_lights,
+            work.relit,
             work.evaluations,
             work.occluded
         );
@@ -209,16 +212,17 @@ fn main() {
         curves.push((name, curve));
     }
     std::fs::write("target/bench/locality.csv", csv).unwrap();
-    println!("\n| scenario | initial RMS (lx) | 90% gone (s) | ÷ bake | converged (s) | ÷ bake | rays | lights in/out (rebalancing) | pairs evaluated | pairs culled |");
-    println!("|---|---|---|---|---|---|---|---|---|---|");
+    println!("\n| scenario | initial RMS (lx) | 90% gone (s) | ÷ bake | converged (s) | ÷ bake | rays | lights in/out (rebalancing) | re-powered | pairs evaluated | pairs culled |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|");
     for (name, initial, t90, done, w) in &table {
         println!(
-            "| {name} | {initial:.4} | {t90:.3} | {:.3} | {done:.3} | {:.3} | {} | {} ({}) | {} | {} |",
+            "| {name} | {initial:.4} | {t90:.3} | {:.3} | {done:.3} | {:.3} | {} | {} ({}) | {} | {} | {} |",
             t90 / bake_s,
             done / bake_s,
             w.rays,
             w.lights,
             w.rebalance_lights,
+            w.relit,
             w.evaluations,
             w.occluded
         );

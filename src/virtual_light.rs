@@ -90,6 +90,63 @@ pub enum VirtualLight {
 }
 
 impl VirtualLight {
+    /// Whether two lights differ at most in power (intensity, illuminance, radiance, flux):
+    /// the same place, shape, profile and shadow targets, so their irradiance at any receiver
+    /// is the same scalar times their power, with the same visibility.
+    pub fn same_shape(&self, other: &VirtualLight) -> bool {
+        use VirtualLight as L;
+        match (self, other) {
+            (
+                L::Point {
+                    position: p,
+                    rotation: r,
+                    profile: f,
+                    min_distance: m,
+                    ..
+                },
+                L::Point {
+                    position: p2,
+                    rotation: r2,
+                    profile: f2,
+                    min_distance: m2,
+                    ..
+                },
+            ) => p == p2 && r == r2 && f == f2 && m == m2,
+            (L::Directional { direction: d, .. }, L::Directional { direction: d2, .. }) => d == d2,
+            (
+                L::Polygon {
+                    vertices: v,
+                    normal: n,
+                    shadow_points: s,
+                    ..
+                },
+                L::Polygon {
+                    vertices: v2,
+                    normal: n2,
+                    shadow_points: s2,
+                    ..
+                },
+            ) => v == v2 && n == n2 && s == s2,
+            (
+                L::Disk {
+                    center: c,
+                    normal: n,
+                    radius: r,
+                    shadow_points: s,
+                    ..
+                },
+                L::Disk {
+                    center: c2,
+                    normal: n2,
+                    radius: r2,
+                    shadow_points: s2,
+                    ..
+                },
+            ) => c == c2 && n == n2 && r == r2 && s == s2,
+            _ => false,
+        }
+    }
+
     /// Luminous flux per channel (lm).
     pub fn flux(&self) -> Vec3 {
         match self {

@@ -1,7 +1,8 @@
 //! Edits cost what they change, and culling changes no bit: occlusion culling of (texel
 //! block, light) pairs gives exactly the lightmap of evaluating every pair; incremental runs
-//! with culling, per-light re-bakes and block-wise differential re-evaluation converge bit
-//! for bit to a fresh bake; an edit inside a closed room evaluates no texel of another room.
+//! with culling, per-light re-bakes, one-evaluation re-powering and block-wise differential
+//! re-evaluation converge bit for bit to a fresh bake; an edit inside a closed room
+//! evaluates no texel of another room.
 
 use glam::{Affine3A, Quat, Vec3};
 use kiln::accumulate::Backend;
@@ -104,12 +105,13 @@ fn edits_in_the_office_converge_to_a_fresh_bake() {
         // Through the doorway into the corridor.
         move_to(desk, Vec3::new(6.5, 0.375, 0.0)),
     ];
-    let mut differential = 0;
+    let (mut differential, mut relit) = (0, 0);
     for (k, e) in edits.iter().enumerate() {
         engine.apply(e).unwrap();
         for _ in 0..10_000 {
             let r = engine.step(BUDGET).unwrap();
             differential += r.differential_updates;
+            relit += r.relit_lights;
             if r.converged {
                 break;
             }
@@ -130,6 +132,8 @@ fn edits_in_the_office_converge_to_a_fresh_bake() {
         );
     }
     assert!(differential > 0, "no node was moved differentially");
+    // The intensity edit re-powers lights of unchanged shape in one evaluation each.
+    assert!(relit > 0, "no light was re-powered");
 }
 
 /// Two closed rooms 6 m apart, each a box seen from inside with a ceiling light and a

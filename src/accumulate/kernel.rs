@@ -474,52 +474,58 @@ fn profile_value(light: &GpuLight, tables: &[f32], local: V) -> f32 {
     }
 }
 
-/// Unoccluded irradiance of one packed light at (x, n).
+/// Unoccluded irradiance of one packed light at (x, n): its power (`c`) times the scalar
+/// [`geometric`] factor.
 fn irradiance(light: &GpuLight, batch: &PackedBatch, x: V, n: V) -> V {
-    let color = V::of(light.c);
+    V::of(light.c).scale(geometric(light, batch, x, n))
+}
+
+/// What multiplies a light's power to give its unoccluded irradiance at (x, n) (0 where it
+/// gives none): the same for two lights of the same shape, whatever their power.
+fn geometric(light: &GpuLight, batch: &PackedBatch, x: V, n: V) -> f32 {
     match light.kind {
         KIND_POINT => {
             let p = V::of(light.a);
             let d = p.sub(x);
             let len2 = d.dot(d);
             if len2 == 0.0 {
-                return V(0.0, 0.0, 0.0);
+                return 0.0;
             }
             let to_light = d.scale(1.0 / len2.sqrt());
             let cos = n.dot(to_light);
             if cos <= 0.0 {
-                return V(0.0, 0.0, 0.0);
+                return 0.0;
             }
             let local = rotate_inverse(light.b, to_light.neg());
             let md = light.a[3];
             let dist2 = len2.max(md * md).max(1e-12);
             let rel = profile_value(light, &batch.tables, local);
-            color.scale(rel * cos / dist2)
+            rel * cos / dist2
         }
         KIND_DIRECTIONAL => {
             let cos = n.dot(V::of(light.a).neg());
-            color.scale(cos.max(0.0))
+            cos.max(0.0)
         }
         KIND_POLYGON => {
             let ne = V::of(light.a);
             let first = light.vertex_offset as usize;
             let count = light.vertex_count as usize;
             if count < 3 {
-                return V(0.0, 0.0, 0.0);
+                return 0.0;
             }
             let v0 = V::of(batch.vertices[first]);
             if ne.dot(x.sub(v0)) <= 0.0 {
-                return V(0.0, 0.0, 0.0);
+                return 0.0;
             }
             let mut rel = [V(0.0, 0.0, 0.0); MAX_CLIPPED];
             for (k, r) in rel.iter_mut().enumerate().take(count) {
                 *r = V::of(batch.vertices[first + k]).sub(x);
             }
-            color.scale(clipped_factor(&rel[..count], n, MAX_CLIPPED))
+            clipped_factor(&rel[..count], n, MAX_CLIPPED)
         }
         _ => {
             let c = V::of(light.a);
-            color.scale(disk_factor(c, V::of(light.b), light.a[3], x, n))
+            disk_factor(c, V::of(light.b), light.a[3], x, n)
         }
     }
 }
@@ -752,6 +758,19 @@ fn lit(
     if e.0 <= 0.0 && e.1 <= 0.0 && e.2 <= 0.0 {
         return None;
     }
+    Some(e.scale(visible_fraction(light, batch, epoch, x, n, origin)?))
+}
+
+/// The open fraction of a light's shadow targets seen from (x, n) (ray origin `origin`),
+/// None where none is open.
+fn visible_fraction(
+    light: &GpuLight,
+    batch: &PackedBatch,
+    epoch: &EpochLayout,
+    x: V,
+    n: V,
+    origin: V,
+) -> Option<f32> {
     // Visibility is the open fraction of the targets above the receiver's horizon (all of
     // them if none is): a target below it sends the receiver no light, so it says nothing
     // of the light's visibility. A cluster of ground VPLs spanning a wall otherwise counts
@@ -785,7 +804,7 @@ fn lit(
         return None;
     }
     let considered = if above > 0 { above } else { light.target_count };
-    Some(e.scale(open as f32 / considered as f32))
+    Some(open as f32 / considered as f32)
 }
 
 /// The summed fixed-point contribution of a packed batch to one texel (all lights, signs
@@ -828,6 +847,54 @@ pub fn texel_sum_of<'a>(
             } else {
                 sum[c].wrapping_add(q[c])
             };
+        }
+    }
+    sum
+}
+
+/// The net fixed-point change of a texel when lights are re-powered: `lights` (indices into
+/// the batch, which holds the new lights) each replace a light of the same shape whose
+/// power was `old_power[i]` (the packed `c` of light i before). Geometry and visibility are
+/// evaluated once and both powers quantized from them — the very f32 operations two
+/// separate evaluations would do, so the bits equal subtracting the old and adding the new.
+pub fn texel_relit_of(
+    texel: &GpuTexel,
+    batch: &PackedBatch,
+    old_power: &[[f32; 4]],
+    lights: &[u32],
+    epoch: &EpochLayout,
+    scale: f32,
+) -> [i64; 3] {
+    let mut sum = [0i64; 3];
+    let Some((x, n)) = place(texel, epoch) else {
+        return sum;
+    };
+    let origin = offset_origin(x, n);
+    let q = |e: V| {
+        [
+            quantize(e.0, scale),
+            quantize(e.1, scale),
+            quantize(e.2, scale),
+        ]
+    };
+    let lit_by = |e: V| e.0 > 0.0 || e.1 > 0.0 || e.2 > 0.0;
+    for &i in lights {
+        let light = &batch.lights[i as usize];
+        let g = geometric(light, batch, x, n);
+        let (new, old) = (
+            V::of(light.c).scale(g),
+            V::of(old_power[i as usize]).scale(g),
+        );
+        if !lit_by(new) && !lit_by(old) {
+            continue;
+        }
+        let Some(f) = visible_fraction(light, batch, epoch, x, n, origin) else {
+            continue;
+        };
+        let qn = if lit_by(new) { q(new.scale(f)) } else { [0; 3] };
+        let qo = if lit_by(old) { q(old.scale(f)) } else { [0; 3] };
+        for c in 0..3 {
+            sum[c] = sum[c].wrapping_add(qn[c]).wrapping_sub(qo[c]);
         }
     }
     sum

@@ -413,6 +413,89 @@ pub fn accumulate(
     stats
 }
 
+/// Re-powers lights under one epoch: each pair is (the light as baked, a light of the same
+/// shape with another power, [`VirtualLight::same_shape`]). The same bits as subtracting the
+/// old lights and adding the new ones, at one evaluation per texel and pair instead of two
+/// ([`kernel::texel_relit_of`]); culled per block like [`accumulate`]. CPU backend.
+pub fn accumulate_relit(
+    lightmap: &mut Lightmap,
+    atlas: &Atlas,
+    pairs: &[(VirtualLight, VirtualLight)],
+    epoch: &Epoch,
+    settings: &AccumulateSettings,
+) -> AccumulateStats {
+    let mut stats = AccumulateStats::default();
+    if pairs.is_empty() {
+        return stats;
+    }
+    let targets: Vec<Vec<ShadowTarget>> = pairs
+        .iter()
+        .map(|(_, l)| shadow_targets(l, settings.shadow_samples))
+        .collect();
+    let pack_of = |old: bool| {
+        let entries: Vec<(&VirtualLight, bool, &[ShadowTarget])> = pairs
+            .iter()
+            .zip(&targets)
+            .map(|((o, n), t)| (if old { o } else { n }, false, &t[..]))
+            .collect();
+        kernel::pack(&entries)
+    };
+    let packed = pack_of(false);
+    let old_power: Vec<[f32; 4]> = pack_of(true).lights.iter().map(|l| l.c).collect();
+    let none = cull::Occluders::default();
+    let occluders = if settings.culling {
+        epoch.occluders()
+    } else {
+        &none
+    };
+    let cull = cull::BatchCull::new(occluders, &packed, settings.culling);
+    let scale = lightmap.scale;
+    for page in 0..atlas.pages.len() {
+        let texels = page_texels(atlas, page);
+        let blocks = &atlas.pages[page].blocks;
+        let per_block: Vec<(Vec<[i64; 3]>, u64, u64)> = blocks
+            .par_iter()
+            .map(|block| {
+                let Some(place) = epoch.block_place(block) else {
+                    return (Vec::new(), 0, 0);
+                };
+                let (mut lights, mut culled) = (Vec::new(), 0);
+                cull.reaching(&place, &mut lights, &mut culled);
+                let n = block.texels.len() as u64;
+                let sums = if lights.is_empty() {
+                    Vec::new()
+                } else {
+                    block
+                        .texels
+                        .iter()
+                        .map(|&i| {
+                            kernel::texel_relit_of(
+                                &texels[i as usize],
+                                &packed,
+                                &old_power,
+                                &lights,
+                                &epoch.layout,
+                                scale,
+                            )
+                        })
+                        .collect()
+                };
+                (sums, lights.len() as u64 * n, culled * n)
+            })
+            .collect();
+        let mut delta = vec![[0i64; 3]; texels.len()];
+        for (block, (sums, evaluated, culled)) in blocks.iter().zip(per_block) {
+            stats.count(block.object, evaluated);
+            stats.occluded += culled;
+            for (&i, s) in block.texels.iter().zip(sums) {
+                delta[i as usize] = s;
+            }
+        }
+        lightmap.add_page_delta(page, &delta);
+    }
+    stats
+}
+
 /// Work done by a differential re-evaluation.
 #[derive(Clone, Debug, Default, PartialEq, Eq)]
 pub struct DifferentialStats {

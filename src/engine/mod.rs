@@ -128,6 +128,9 @@ pub struct UpdateReport {
     pub unchanged_skips: u64,
     /// Of the updates, those that changed emitters' direct lights (done first).
     pub emitter_updates: u64,
+    /// Lights re-powered in one evaluation (same shape, other power; not in the lights added
+    /// and subtracted).
+    pub relit_lights: u64,
     /// Of the lights added and subtracted, those of updates that only rebalance the cut
     /// (Refine, Merge, a new cut from the roots): the budget is global, so an edit can move
     /// the cut where it changed no light.
@@ -215,6 +218,9 @@ pub struct Engine {
     /// The lights a step moves by differential re-evaluation, by the older epoch they move
     /// from: evaluated at the step's end, one pass per older epoch.
     step_differential: Vec<(Epoch, Vec<VirtualLight>)>,
+    /// The lights a step re-powers under the current epoch (as baked, as now): evaluated
+    /// once each at its end.
+    step_relit: Vec<(VirtualLight, VirtualLight)>,
     /// Texel-light pairs evaluated per object id since the engine was made.
     evaluations_by_object: Vec<u64>,
 }
@@ -323,6 +329,7 @@ impl Engine {
             footprints: Mutex::default(),
             step_batch: Vec::new(),
             step_differential: Vec::new(),
+            step_relit: Vec::new(),
             evaluations_by_object: Vec::new(),
         })
     }
@@ -868,12 +875,6 @@ impl Engine {
         }
     }
 
-    /// Adds `node`'s current lights under the current epoch into `batch` and records them.
-    fn put_in(&mut self, node: NodeRef, batch: &mut Vec<BatchEntry>, report: &mut UpdateReport) {
-        let lights = self.current_lights(node);
-        self.put_in_lights(node, lights, batch, report);
-    }
-
     /// The virtual lights the clusters give a node now.
     fn current_lights(&self, node: NodeRef) -> Vec<VirtualLight> {
         self.clusters
@@ -909,10 +910,7 @@ impl Engine {
     }
 
     /// A validation update: `node` re-baked with its current lights (or only taken out, if
-    /// it is not selected any more), as one whole update. Only the lights that changed are
-    /// subtracted and added: a light the node still has is kept as it is under the same
-    /// epoch and moved by differential re-evaluation from an older one (CPU backend; the
-    /// device subtracts and adds it).
+    /// it is not selected any more), as one whole update ([`Engine::rebake`]).
     fn revalidate(&mut self, node: NodeRef, report: &mut UpdateReport) {
         self.invalid.remove(&node);
         let mut batch = Vec::new();
@@ -922,20 +920,41 @@ impl Engine {
             return;
         }
         let lights = self.current_lights(node);
-        let Some(old) = self.baked.get(&node) else {
-            self.put_in_lights(node, lights, &mut batch, report);
+        if self.rebake(node, lights, &mut batch, report) {
             self.submit(batch, report);
-            return;
+        } else {
+            report.unchanged_skips += 1;
+        }
+    }
+
+    /// Makes what `node` has in the lightmap its current `lights` under the current epoch,
+    /// touching only the lights that changed: a light it still has stays as it is (same
+    /// epoch) or moves by differential re-evaluation (older epoch); under the same epoch a
+    /// light that changed only its power is re-powered in one evaluation
+    /// ([`crate::accumulate::accumulate_relit`]); the others are subtracted (with their
+    /// epoch) and added. The device backend subtracts and adds everything that is not
+    /// unchanged under the same epoch. False when nothing changed.
+    fn rebake(
+        &mut self,
+        node: NodeRef,
+        lights: Vec<VirtualLight>,
+        batch: &mut Vec<BatchEntry>,
+        report: &mut UpdateReport,
+    ) -> bool {
+        let Some(old) = self.baked.get(&node) else {
+            self.put_in_lights(node, lights, batch, report);
+            return true;
         };
         let same_epoch = old.epoch.same(&self.epoch);
-        let moves = !same_epoch && matches!(self.backend, Backend::Cpu);
-        // Which of the baked lights the node still has (each matched once).
+        let cpu = matches!(self.backend, Backend::Cpu);
+        // Which of the baked lights the node still has (each matched once), then which of the
+        // others only changed power.
         let mut kept = vec![false; old.lights.len()];
         let mut entering = Vec::new();
         let mut staying = Vec::new();
         for l in &lights {
             match (0..old.lights.len()).find(|&i| !kept[i] && old.lights[i] == *l) {
-                Some(i) if same_epoch || moves => {
+                Some(i) if same_epoch || cpu => {
                     kept[i] = true;
                     staying.push(l.clone());
                 }
@@ -943,8 +962,20 @@ impl Engine {
             }
         }
         if entering.is_empty() && kept.iter().all(|&k| k) && same_epoch {
-            report.unchanged_skips += 1;
-            return;
+            return false;
+        }
+        let mut relit = Vec::new();
+        if same_epoch && cpu {
+            entering.retain(|l| {
+                match (0..old.lights.len()).find(|&i| !kept[i] && old.lights[i].same_shape(l)) {
+                    Some(i) => {
+                        kept[i] = true;
+                        relit.push((old.lights[i].clone(), l.clone()));
+                        false
+                    }
+                    None => true,
+                }
+            });
         }
         let old_epoch = old.epoch.clone();
         for (l, _) in old.lights.iter().zip(&kept).filter(|(_, &k)| !k) {
@@ -954,6 +985,10 @@ impl Engine {
                 epoch: old_epoch.clone(),
             });
             report.lights_subtracted += 1;
+        }
+        if !relit.is_empty() {
+            report.relit_lights += relit.len() as u64;
+            self.step_relit.extend(relit);
         }
         if !staying.is_empty() && !same_epoch {
             match self
@@ -982,7 +1017,7 @@ impl Engine {
                 flux,
             },
         );
-        self.submit(batch, report);
+        true
     }
 
     /// The queued changes in groups that share no node, with their weights.
@@ -1090,10 +1125,12 @@ impl Engine {
         }
         let mut batch = Vec::new();
         for &n in &group.nodes {
-            self.take_out(n, &mut batch, report);
             self.invalid.remove(&n);
             if selected.contains(&n) {
-                self.put_in(n, &mut batch, report);
+                let lights = self.current_lights(n);
+                self.rebake(n, lights, &mut batch, report);
+            } else {
+                self.take_out(n, &mut batch, report);
             }
         }
         self.submit(batch, report);
@@ -1105,8 +1142,20 @@ impl Engine {
         report.updates += 1;
     }
 
-    /// Accumulates the step's batch and its differential re-evaluations.
+    /// Accumulates the step's batch, its re-powered lights and its differential
+    /// re-evaluations.
     fn flush(&mut self, report: &mut UpdateReport) -> Result<(), String> {
+        let relit = std::mem::take(&mut self.step_relit);
+        let stats = crate::accumulate::accumulate_relit(
+            &mut self.lightmap,
+            &self.atlas,
+            &relit,
+            &self.epoch,
+            &self.settings.accumulate,
+        );
+        report.texel_light_evaluations += stats.evaluations;
+        report.texel_light_occluded += stats.occluded;
+        self.count_by_object(&stats.by_object);
         for (old, lights) in std::mem::take(&mut self.step_differential) {
             let stats = crate::accumulate::accumulate_differential(
                 &mut self.lightmap,
