@@ -58,7 +58,7 @@ struct Work {
     paths_walked: u64,
     updates: u64,
     evaluations: u64,
-    occluded: u64,
+    culled: u64,
     differential: u64,
     lights: u64,
     rebalance_lights: u64,
@@ -71,7 +71,7 @@ impl Work {
         self.paths_walked += r.paths_walked;
         self.updates += r.updates;
         self.evaluations += r.texel_light_evaluations;
-        self.occluded += r.texel_light_occluded;
+        self.culled += r.texel_light_culled;
         self.differential += r.differential_updates;
         self.lights += r.lights_added + r.lights_subtracted;
         self.rebalance_lights += r.rebalance_lights;
@@ -136,7 +136,7 @@ fn main() {
         "office, {rooms} rooms, {texels} texels/m: {} texels, fresh bake {bake_s:.2} s ({} pairs evaluated, {} culled)",
         base.tile_texels(),
         bake_work.evaluations,
-        bake_work.occluded
+        bake_work.culled
     );
     let desk = object_named(&scene, "desk_1");
     let desk_at = scene.current().objects[&kiln::scene::ObjectId(desk)]
@@ -206,7 +206,7 @@ fn main() {
             work.rebalance_lights,
             work.relit,
             work.evaluations,
-            work.occluded
+            work.culled
         );
         table.push((name, initial, t90, done, work));
         curves.push((name, curve));
@@ -224,7 +224,7 @@ fn main() {
             w.rebalance_lights,
             w.relit,
             w.evaluations,
-            w.occluded
+            w.culled
         );
     }
     println!("fresh bake: {bake_s:.2} s");

@@ -74,7 +74,7 @@ impl Bake {
         loop {
             let r = engine.step(budget)?;
             report.accumulate.evaluations += r.texel_light_evaluations;
-            report.accumulate.occluded += r.texel_light_occluded;
+            report.accumulate.culled += r.texel_light_culled;
             done += r.updates;
             let pending = engine.estimate().pending_updates as u64;
             progress("updates", done, done + pending);

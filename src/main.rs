@@ -769,9 +769,9 @@ fn run(cli: Cli) -> Result<()> {
                 bake.engine.current_epoch().memory()
             );
             eprintln!(
-                "baked {} texels: {} paths, {} VPLs, {} nodes, {} virtual lights; atlas {:.2} s, paths {:.2} s, clusters {:.2} s, lights {:.2} s ({} texel-light evaluations, {} proven in shadow)",
+                "baked {} texels: {} paths, {} VPLs, {} nodes, {} virtual lights; atlas {:.2} s, paths {:.2} s, clusters {:.2} s, lights {:.2} s ({} texel-light evaluations, {} culled)",
                 r.texels, r.paths, r.vpls, r.selected_nodes, r.virtual_lights,
-                r.atlas_s, r.paths_s, r.clusters_s, r.accumulate_s, r.accumulate.evaluations, r.accumulate.occluded
+                r.atlas_s, r.paths_s, r.clusters_s, r.accumulate_s, r.accumulate.evaluations, r.accumulate.culled
             );
             let files = kiln::lightmap::export::write_exr(
                 bake.engine.lightmap(),

@@ -59,30 +59,34 @@ fn move_to(object: ObjectId, at: Vec3) -> Edit {
 /// Bakes `scene` to convergence, counting the pairs evaluated and proven in shadow.
 fn bake(scene: Scene, settings: BakeSettings) -> (Engine, u64, u64) {
     let mut engine = Engine::new(scene, settings, Backend::Cpu).unwrap();
-    let (mut evaluated, mut occluded) = (0, 0);
+    let (mut evaluated, mut culled) = (0, 0);
     for _ in 0..10_000 {
         let r = engine.step(BUDGET).unwrap();
         evaluated += r.texel_light_evaluations;
-        occluded += r.texel_light_occluded;
+        culled += r.texel_light_culled;
         if r.converged {
-            return (engine, evaluated, occluded);
+            return (engine, evaluated, culled);
         }
     }
     panic!("no convergence");
 }
 
 #[test]
-fn occlusion_culling_changes_no_bit_and_skips_the_other_rooms() {
+fn culling_changes_no_bit_and_skips_the_other_rooms() {
     let scene = demo::office(4);
-    let (culled, evaluated, occluded) = bake(scene.clone(), settings());
+    let (with_culling, evaluated, culled) = bake(scene.clone(), settings());
     let mut all = settings();
     all.accumulate.culling = false;
-    let (plain, plain_evaluated, plain_occluded) = bake(scene, all);
-    assert_eq!(differing(&culled, &plain), 0, "culling changed texels");
-    assert_eq!(plain_occluded, 0);
-    assert_eq!(evaluated + occluded, plain_evaluated);
-    let share = occluded as f64 / plain_evaluated as f64;
-    println!("office(4): {occluded} of {plain_evaluated} texel-light pairs culled ({share:.3})");
+    let (plain, plain_evaluated, plain_culled) = bake(scene, all);
+    assert_eq!(
+        differing(&with_culling, &plain),
+        0,
+        "culling changed texels"
+    );
+    assert_eq!(plain_culled, 0);
+    assert_eq!(evaluated + culled, plain_evaluated);
+    let share = culled as f64 / plain_evaluated as f64;
+    println!("office(4): {culled} of {plain_evaluated} texel-light pairs culled ({share:.3})");
     // Four rooms and a corridor: most lights are behind a wall or face away from most
     // texels.
     assert!(share > 0.4, "only {share:.3} of the pairs culled");

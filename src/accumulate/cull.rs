@@ -368,13 +368,6 @@ pub struct BatchCull<'a> {
     enabled: bool,
 }
 
-/// Work of the culling, in (texel, light) pairs.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
-pub struct CullStats {
-    /// Pairs proven in shadow and not evaluated.
-    pub occluded: u64,
-}
-
 impl<'a> BatchCull<'a> {
     pub fn new(
         occluders: &'a Occluders,

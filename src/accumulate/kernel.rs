@@ -912,38 +912,12 @@ fn segment_meets_box(origin: V, dir: V, t_max: f32, b: &[f32; 6]) -> bool {
     near <= far
 }
 
-/// The net fixed-point change of a texel when the same lights move from epoch `old` to
-/// `new`, evaluating only where it can differ (differential re-evaluation): a texel whose
-/// object changed (moved, removed, added) is evaluated in both epochs; any other texel only
-/// for lights one of whose shadow rays meets a changed object's box (`boxes`, old and new
-/// places, padded) — elsewhere both epochs give the same bits, so nothing is evaluated.
-/// Returns the change and the texel-light pairs evaluated.
-pub fn texel_differential(
-    texel: &GpuTexel,
-    batch: &PackedBatch,
-    old: &EpochLayout,
-    new: &EpochLayout,
-    boxes: &[[f32; 6]],
-    changed_object: bool,
-    scale: f32,
-) -> ([i64; 3], u64) {
-    let mut sum = [0i64; 3];
-    if texel.valid == 0 {
-        return (sum, 0);
-    }
-    if changed_object {
-        let n = texel_sum(texel, batch, new, scale);
-        let o = texel_sum(texel, batch, old, scale);
-        for c in 0..3 {
-            sum[c] = n[c].wrapping_sub(o[c]);
-        }
-        return (sum, 2 * batch.lights.len() as u64);
-    }
-    texel_differential_of(texel, batch, batch.lights.iter(), old, new, boxes, scale)
-}
-
-/// [`texel_differential`] for a texel whose object did not change, over some of the
-/// batch's lights (the others known to give the same bits in both epochs).
+/// The net fixed-point change of a texel whose object did not change when the same lights
+/// move from epoch `old` to `new`, evaluating only where it can differ (differential
+/// re-evaluation; a changed object's texels are evaluated in full in each epoch instead):
+/// each of `lights` only if one of its shadow rays meets a changed object's box (`boxes`,
+/// old and new places, padded) — elsewhere both epochs give the same bits, so nothing is
+/// evaluated. Returns the change and the texel-light pairs evaluated.
 pub fn texel_differential_of<'a>(
     texel: &GpuTexel,
     batch: &PackedBatch,

@@ -241,8 +241,8 @@ impl Default for AccumulateSettings {
 pub struct AccumulateStats {
     /// Texel-light pairs evaluated.
     pub evaluations: u64,
-    /// Texel-light pairs proven in shadow by an occluder and skipped ([`cull`]).
-    pub occluded: u64,
+    /// Texel-light pairs culled ([`cull`]: facing away or proven in shadow), not evaluated.
+    pub culled: u64,
     /// Texel-light pairs evaluated on each object's texels (indexed by object id; CPU
     /// backend): what proves an edit's work stays where the edit is.
     pub by_object: Vec<u64>,
@@ -376,10 +376,10 @@ pub fn accumulate(
                     let Some(place) = epoch.block_place(block) else {
                         continue;
                     };
-                    let mut occluded = 0;
-                    cull.reaching(&place, &mut lights, &mut occluded);
+                    let mut culled = 0;
+                    cull.reaching(&place, &mut lights, &mut culled);
                     let n = block.texels.len() as u64;
-                    st.occluded += occluded * n;
+                    st.culled += culled * n;
                     st.evaluations += lights.len() as u64 * n;
                     if lights.is_empty() {
                         continue;
@@ -403,7 +403,7 @@ pub fn accumulate(
         let mut delta = vec![[0i64; 3]; texels.len()];
         for (block, (sums, st)) in blocks.iter().zip(per_block) {
             stats.count(block.object, st.evaluations);
-            stats.occluded += st.occluded;
+            stats.culled += st.culled;
             for (&i, s) in block.texels.iter().zip(sums) {
                 delta[i as usize] = s;
             }
@@ -486,7 +486,7 @@ pub fn accumulate_relit(
         let mut delta = vec![[0i64; 3]; texels.len()];
         for (block, (sums, evaluated, culled)) in blocks.iter().zip(per_block) {
             stats.count(block.object, evaluated);
-            stats.occluded += culled;
+            stats.culled += culled;
             for (&i, s) in block.texels.iter().zip(sums) {
                 delta[i as usize] = s;
             }
@@ -570,7 +570,7 @@ impl ChangedGeometry {
 }
 
 /// Moves `lights`, baked under `old`, to `new` by evaluating only what can differ (beyond the
-/// paper; see [`kernel::texel_differential`]): the same bits as subtracting them with `old`
+/// paper; see [`kernel::texel_differential_of`]): the same bits as subtracting them with `old`
 /// and adding them with `new`, at the cost of the texels the changed objects affect. Per
 /// texel block: a block on a changed object evaluates, in each epoch, the lights no occluder
 /// hides from it there; any other block only the lights whose shaft to the block may meet a

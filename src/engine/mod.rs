@@ -117,8 +117,8 @@ pub struct UpdateReport {
     pub lights_subtracted: u64,
     pub lights_added: u64,
     pub texel_light_evaluations: u64,
-    /// Texel-light pairs an occluder proved in shadow, not evaluated.
-    pub texel_light_occluded: u64,
+    /// Texel-light pairs culled (facing away or proven in shadow), not evaluated.
+    pub texel_light_culled: u64,
     /// Validation updates done by differential re-evaluation, and the texel-light
     /// evaluations a full subtract-and-add would have done instead.
     pub differential_updates: u64,
@@ -1154,7 +1154,7 @@ impl Engine {
             &self.settings.accumulate,
         );
         report.texel_light_evaluations += stats.evaluations;
-        report.texel_light_occluded += stats.occluded;
+        report.texel_light_culled += stats.culled;
         self.count_by_object(&stats.by_object);
         for (old, lights) in std::mem::take(&mut self.step_differential) {
             let stats = crate::accumulate::accumulate_differential(
@@ -1178,7 +1178,7 @@ impl Engine {
                 &self.settings.accumulate,
             )?;
             report.texel_light_evaluations += s.evaluations;
-            report.texel_light_occluded += s.occluded;
+            report.texel_light_culled += s.culled;
             self.count_by_object(&s.by_object);
         }
         Ok(())
