@@ -717,6 +717,15 @@ pub fn quantize(e: f32, scale: f32) -> i64 {
     ((hi as i64) << 32).wrapping_add(lo as i64)
 }
 
+/// [`quantize`] per channel.
+fn quantize_rgb(e: V, scale: f32) -> [i64; 3] {
+    [
+        quantize(e.0, scale),
+        quantize(e.1, scale),
+        quantize(e.2, scale),
+    ]
+}
+
 /// World position and unit normal of a texel in an epoch (None: absent object, invalid
 /// texel or degenerate normal).
 fn place(texel: &GpuTexel, epoch: &EpochLayout) -> Option<(V, V)> {
@@ -836,11 +845,7 @@ pub fn texel_sum_of<'a>(
         let Some(e) = lit(light, batch, epoch, x, n, origin) else {
             continue;
         };
-        let q = [
-            quantize(e.0, scale),
-            quantize(e.1, scale),
-            quantize(e.2, scale),
-        ];
+        let q = quantize_rgb(e, scale);
         for c in 0..3 {
             sum[c] = if light.subtract == 1 {
                 sum[c].wrapping_sub(q[c])
@@ -870,13 +875,7 @@ pub fn texel_relit_of(
         return sum;
     };
     let origin = offset_origin(x, n);
-    let q = |e: V| {
-        [
-            quantize(e.0, scale),
-            quantize(e.1, scale),
-            quantize(e.2, scale),
-        ]
-    };
+    let q = |e: V| quantize_rgb(e, scale);
     let lit_by = |e: V| e.0 > 0.0 || e.1 > 0.0 || e.2 > 0.0;
     for &i in lights {
         let light = &batch.lights[i as usize];
@@ -955,14 +954,7 @@ pub fn texel_differential_of<'a>(
             continue;
         }
         evaluated += 2;
-        let q = |e: Option<V>| match e {
-            Some(e) => [
-                quantize(e.0, scale),
-                quantize(e.1, scale),
-                quantize(e.2, scale),
-            ],
-            None => [0; 3],
-        };
+        let q = |e: Option<V>| e.map_or([0; 3], |e| quantize_rgb(e, scale));
         let qn = q(lit(light, batch, new, x, n, origin));
         let qo = q(lit(light, batch, old, x, n, origin));
         for c in 0..3 {

@@ -891,12 +891,27 @@ impl Engine {
         batch: &mut Vec<BatchEntry>,
         report: &mut UpdateReport,
     ) {
+        self.add_lights(&lights, batch, report);
+        self.record_baked(node, lights);
+    }
+
+    /// Adds `lights` under the current epoch into `batch`.
+    fn add_lights(
+        &self,
+        lights: &[VirtualLight],
+        batch: &mut Vec<BatchEntry>,
+        report: &mut UpdateReport,
+    ) {
         report.lights_added += lights.len() as u64;
         batch.extend(lights.iter().map(|l| BatchEntry {
             light: l.clone(),
             sign: 1,
             epoch: self.epoch.clone(),
         }));
+    }
+
+    /// Records that `node` has `lights` in the lightmap under the current epoch.
+    fn record_baked(&mut self, node: NodeRef, lights: Vec<VirtualLight>) {
         self.footprints.lock().unwrap().forget(node);
         let flux = lights.iter().map(luminous).sum();
         self.baked.insert(
@@ -1001,22 +1016,8 @@ impl Engine {
             }
             report.differential_updates += 1;
         }
-        report.lights_added += entering.len() as u64;
-        batch.extend(entering.into_iter().map(|l| BatchEntry {
-            light: l,
-            sign: 1,
-            epoch: self.epoch.clone(),
-        }));
-        self.footprints.lock().unwrap().forget(node);
-        let flux = lights.iter().map(luminous).sum();
-        self.baked.insert(
-            node,
-            Baked {
-                lights,
-                epoch: self.epoch.clone(),
-                flux,
-            },
-        );
+        self.add_lights(&entering, batch, report);
+        self.record_baked(node, lights);
         true
     }
 
