@@ -16,28 +16,10 @@ use kiln::scene::light::{Aperture, EmissionProfile, Intensity, Light};
 use kiln::scene::{demo, Edit, LightChange, MaterialChange, Scene, SceneState, Transform};
 use std::time::Instant;
 
-/// Fixed-point sums of every page.
-type Sums = Vec<Vec<[i64; 3]>>;
+use kiln::lightmap::{rms_luminance_difference, Sums};
 
 fn sums(e: &Engine) -> Sums {
-    e.lightmap().pages.iter().map(|p| p.sums.clone()).collect()
-}
-
-/// RMS over lightmapped texels of the luminance difference (lx).
-fn rms(engine: &Engine, a: &[Vec<[i64; 3]>], b: &[Vec<[i64; 3]>], scale: f64) -> f64 {
-    let (mut sq, mut n) = (0.0f64, 0usize);
-    for ((pa, pb), page) in a.iter().zip(b).zip(&engine.atlas().pages) {
-        for ((x, y), t) in pa.iter().zip(pb).zip(&page.texels) {
-            if !t.is_some_and(|t| !t.invalid) {
-                continue;
-            }
-            let d = |c: usize| (x[c].wrapping_sub(y[c]) as f64 / scale) as f32;
-            let l = kiln::paths::emitter::luminance(Vec3::new(d(0), d(1), d(2))) as f64;
-            sq += l * l;
-            n += 1;
-        }
-    }
-    (sq / n.max(1) as f64).sqrt()
+    e.lightmap().sums()
 }
 
 /// One recorded step: updates so far, seconds, lightmap, the engine's RMS estimate (lx).
@@ -328,13 +310,20 @@ fn main() {
         for (scenario, edit) in scenarios(scene.current()) {
             let mut engine = Engine::new(scene.clone(), settings.clone(), Backend::Cpu).unwrap();
             engine.run_to_convergence(budget, 1_000_000).unwrap();
-            let scale = engine.lightmap().scale as f64;
+            let scale = engine.lightmap().scale;
             engine.apply(&edit).unwrap();
             let run = converge(&mut engine, budget);
             let last = &run.last().unwrap().2;
             let curve: Vec<(u64, f64, f64, f64)> = run
                 .iter()
-                .map(|(u, s, m, est)| (*u, *s, rms(&engine, m, last, scale), *est))
+                .map(|(u, s, m, est)| {
+                    (
+                        *u,
+                        *s,
+                        rms_luminance_difference(engine.atlas(), scale, m, last),
+                        *est,
+                    )
+                })
                 .collect();
             let initial = curve[0].2;
             let (u90, s90) = time_to(&curve, initial * 0.1);
@@ -351,7 +340,14 @@ fn main() {
             let fresh_last = &fresh_run.last().unwrap().2;
             let fresh_curve: Vec<(u64, f64, f64, f64)> = fresh_run
                 .iter()
-                .map(|(u, s, m, est)| (*u, setup + *s, rms(&fresh, m, fresh_last, scale), *est))
+                .map(|(u, s, m, est)| {
+                    (
+                        *u,
+                        setup + *s,
+                        rms_luminance_difference(fresh.atlas(), scale, m, fresh_last),
+                        *est,
+                    )
+                })
                 .collect();
             let (_, r90) = time_to(&fresh_curve, initial * 0.1);
             let (_, r99) = time_to(&fresh_curve, initial * 0.01);

@@ -10,35 +10,16 @@
 //! Run: `cargo bench --bench locality` (ROOMS=8 TEXELS=8 by default); under `cargo test` a
 //! smoke run on two rooms at 2 texels/m that writes nothing outside target/.
 
-use glam::Vec3;
 use kiln::accumulate::Backend;
 use kiln::bake::BakeSettings;
 use kiln::engine::{Engine, StepBudget, UpdateReport};
 use kiln::scene::{demo, Edit, Scene};
 use std::time::Instant;
 
-type Sums = Vec<Vec<[i64; 3]>>;
+use kiln::lightmap::{rms_luminance_difference, Sums};
 
 fn sums(e: &Engine) -> Sums {
-    e.lightmap().pages.iter().map(|p| p.sums.clone()).collect()
-}
-
-/// RMS over lightmapped texels of the luminance difference (lx).
-fn rms(engine: &Engine, a: &Sums, b: &Sums) -> f64 {
-    let scale = engine.lightmap().scale as f64;
-    let (mut sq, mut n) = (0.0f64, 0usize);
-    for ((pa, pb), page) in a.iter().zip(b).zip(&engine.atlas().pages) {
-        for ((x, y), t) in pa.iter().zip(pb).zip(&page.texels) {
-            if t.as_ref().is_none_or(|t| t.invalid) {
-                continue;
-            }
-            let d = |c: usize| (x[c].wrapping_sub(y[c]) as f64 / scale) as f32;
-            let l = kiln::paths::emitter::luminance(Vec3::new(d(0), d(1), d(2))) as f64;
-            sq += l * l;
-            n += 1;
-        }
-    }
-    (sq / n.max(1) as f64).sqrt()
+    e.lightmap().sums()
 }
 
 fn settings(texels: f32, smoke: bool) -> BakeSettings {
@@ -183,7 +164,12 @@ fn main() {
         let last = &points.last().unwrap().1;
         let curve: Vec<(f64, f64)> = points
             .iter()
-            .map(|(s, m)| (*s, rms(&engine, m, last)))
+            .map(|(s, m)| {
+                (
+                    *s,
+                    rms_luminance_difference(engine.atlas(), engine.lightmap().scale, m, last),
+                )
+            })
             .collect();
         let initial = curve[0].1;
         let t90 = curve

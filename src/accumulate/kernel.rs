@@ -754,6 +754,12 @@ fn place(texel: &GpuTexel, epoch: &EpochLayout) -> Option<(V, V)> {
     Some((x, nw.scale(1.0 / len)))
 }
 
+/// A texel's world position, normal and shadow-ray origin in an epoch ([`place`]).
+fn place_with_origin(texel: &GpuTexel, epoch: &EpochLayout) -> Option<(V, V, V)> {
+    let (x, n) = place(texel, epoch)?;
+    Some((x, n, offset_origin(x, n)))
+}
+
 /// Irradiance × visibility of one light at (x, n), or None where it is zero.
 fn lit(
     light: &GpuLight,
@@ -837,10 +843,9 @@ pub fn texel_sum_of<'a>(
     scale: f32,
 ) -> [i64; 3] {
     let mut sum = [0i64; 3];
-    let Some((x, n)) = place(texel, epoch) else {
+    let Some((x, n, origin)) = place_with_origin(texel, epoch) else {
         return sum;
     };
-    let origin = offset_origin(x, n);
     for light in lights {
         let Some(e) = lit(light, batch, epoch, x, n, origin) else {
             continue;
@@ -871,10 +876,9 @@ pub fn texel_relit_of(
     scale: f32,
 ) -> [i64; 3] {
     let mut sum = [0i64; 3];
-    let Some((x, n)) = place(texel, epoch) else {
+    let Some((x, n, origin)) = place_with_origin(texel, epoch) else {
         return sum;
     };
-    let origin = offset_origin(x, n);
     let q = |e: V| quantize_rgb(e, scale);
     let lit_by = |e: V| e.0 > 0.0 || e.1 > 0.0 || e.2 > 0.0;
     for &i in lights {

@@ -66,7 +66,34 @@ pub struct Lightmap {
     version: u64,
 }
 
+/// The fixed-point sums of every page (a snapshot to compare later states with).
+pub type Sums = Vec<Vec<[i64; 3]>>;
+
+/// RMS over the atlas's lightmapped (valid) texels of the luminance difference between two
+/// snapshots of one lightmap's sums (lx): the measured error of a state against another.
+pub fn rms_luminance_difference(atlas: &Atlas, scale: f32, a: &Sums, b: &Sums) -> f64 {
+    let scale = scale as f64;
+    let (mut sq, mut n) = (0.0f64, 0usize);
+    for ((pa, pb), page) in a.iter().zip(b).zip(&atlas.pages) {
+        for ((x, y), t) in pa.iter().zip(pb).zip(&page.texels) {
+            if t.as_ref().is_none_or(|t| t.invalid) {
+                continue;
+            }
+            let d = |c: usize| (x[c].wrapping_sub(y[c]) as f64 / scale) as f32;
+            let l = crate::paths::emitter::luminance(glam::Vec3::new(d(0), d(1), d(2))) as f64;
+            sq += l * l;
+            n += 1;
+        }
+    }
+    (sq / n.max(1) as f64).sqrt()
+}
+
 impl Lightmap {
+    /// A snapshot of every page's sums.
+    pub fn sums(&self) -> Sums {
+        self.pages.iter().map(|p| p.sums.clone()).collect()
+    }
+
     /// Zeroed accumulators shaped like the atlas pages.
     pub fn new(atlas: &Atlas, scale: f32) -> Lightmap {
         let pages = atlas
