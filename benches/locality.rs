@@ -44,6 +44,7 @@ struct Work {
     lights: u64,
     rebalance_lights: u64,
     relit: u64,
+    terms: u64,
 }
 
 impl Work {
@@ -57,6 +58,7 @@ impl Work {
         self.lights += r.lights_added + r.lights_subtracted;
         self.rebalance_lights += r.rebalance_lights;
         self.relit += r.relit_lights;
+        self.terms += r.terms_applied;
     }
 }
 
@@ -109,8 +111,12 @@ fn main() {
         updates: 64,
     };
     let scene = demo::office(rooms);
+    // The fresh bake a rebake would be: `kiln bake` records no contributions (it never
+    // takes a light out).
+    let mut rebake = settings(texels, smoke);
+    rebake.accumulate.contribution_cache_mib = 0;
     let t = Instant::now();
-    let mut base = Engine::new(scene.clone(), settings(texels, smoke), Backend::Cpu).unwrap();
+    let mut base = Engine::new(scene.clone(), rebake, Backend::Cpu).unwrap();
     let (_, bake_work) = converge(&mut base, budget);
     let bake_s = t.elapsed().as_secs_f64();
     println!(
@@ -158,7 +164,12 @@ fn main() {
             Backend::Cpu,
         )
         .unwrap();
+        let t = Instant::now();
         converge(&mut engine, budget);
+        println!(
+            "{name}: its bake, recording contributions: {:.2} s",
+            t.elapsed().as_secs_f64()
+        );
         engine.apply(&e).unwrap();
         let (points, work) = converge(&mut engine, budget);
         let last = &points.last().unwrap().1;
@@ -181,7 +192,7 @@ fn main() {
             csv += &format!("{name},{s:.4},{e:.6e}\n");
         }
         println!(
-            "{name}: initial RMS {initial:.4} lx, 90% gone {t90:.3} s ({:.3}x bake), converged {done:.3} s ({:.3}x bake); rays {}, paths walked {}, updates {} ({} differential), lights in/out {} ({} rebalancing), re-powered {}, pairs evaluated {}, culled {}",
+            "{name}: initial RMS {initial:.4} lx, 90% gone {t90:.3} s ({:.3}x bake), converged {done:.3} s ({:.3}x bake); rays {}, paths walked {}, updates {} ({} differential), lights in/out {} ({} rebalancing), re-powered {}, pairs evaluated {}, culled {}, terms applied {}",
             t90 / bake_s,
             done / bake_s,
             work.rays,
@@ -192,7 +203,8 @@ fn main() {
             work.rebalance_lights,
             work.relit,
             work.evaluations,
-            work.culled
+            work.culled,
+            work.terms
         );
         table.push((name, initial, t90, done, work));
         curves.push((name, curve));

@@ -145,6 +145,10 @@ enum Command {
         /// of the first second finer.
         #[arg(long, default_value_t = kiln::engine::StepBudget::default().updates as u32)]
         step_updates: u32,
+        /// Memory (MiB) for what each baked light put on the lightmap: a recorded light is
+        /// taken out or re-powered after an edit without tracing a ray (0: record nothing).
+        #[arg(long, default_value_t = kiln::accumulate::AccumulateSettings::default().contribution_cache_mib)]
+        contribution_cache_mib: u32,
     },
     /// Run the bake server: the scene and its incremental GI state behind a websocket (edits
     /// in, lightmap tile deltas and error estimates out), with the web viewer at `/`.
@@ -199,6 +203,10 @@ enum Command {
         /// Node updates per engine step.
         #[arg(long, default_value_t = 16)]
         step_updates: u32,
+        /// Memory (MiB) for what each baked light put on the lightmap: a recorded light is
+        /// taken out or re-powered after an edit without tracing a ray (0: record nothing).
+        #[arg(long, default_value_t = kiln::accumulate::AccumulateSettings::default().contribution_cache_mib)]
+        contribution_cache_mib: u32,
     },
     /// Benchmarks that need the whole pipeline: `accuracy` (error against the independent
     /// reference as a function of each setting, with its time; CSV + SVG with the Pareto front).
@@ -303,6 +311,7 @@ fn replay(
     (paths, budget, texel_density): (u32, usize, f32),
     device: &str,
     (step_paths, step_updates): (u32, u32),
+    contribution_cache_mib: u32,
 ) -> Result<()> {
     if !(1..=1 << 20).contains(&step_paths) || !(1..=4096).contains(&step_updates) {
         bail!("--step-paths must be 1..=1048576 and --step-updates 1..=4096");
@@ -329,6 +338,7 @@ fn replay(
     settings.paths.paths = paths.max(1);
     settings.clusters.budget = budget.max(1);
     settings.atlas.texels_per_metre = texel_density;
+    settings.accumulate.contribution_cache_mib = contribution_cache_mib;
     let (backend, why) = kiln::accumulate::Backend::choose(device).map_err(anyhow::Error::msg)?;
     eprintln!("device: {why}");
     let mut engine =
@@ -545,6 +555,7 @@ fn serve(
     device: &str,
     limits: kiln::server::protocol::Limits,
     (step_paths, step_updates): (u32, u32),
+    contribution_cache_mib: u32,
 ) -> Result<()> {
     use kiln::server::{worker::Pacing, ServeOptions};
     let (scene, name, hash) = match (scene, demo_name) {
@@ -592,6 +603,7 @@ fn serve(
     settings.clusters.budget = budget.max(1);
     settings.accumulate.shadow_samples = shadow_samples;
     settings.atlas.texels_per_metre = texel_density;
+    settings.accumulate.contribution_cache_mib = contribution_cache_mib;
     let (backend, why) = kiln::accumulate::Backend::choose(device).map_err(anyhow::Error::msg)?;
     eprintln!("device: {why}");
     let mut options = ServeOptions::new(scene, &name, settings);
@@ -667,6 +679,7 @@ fn run(cli: Cli) -> Result<()> {
             device,
             step_paths,
             step_updates,
+            contribution_cache_mib,
         } => replay(
             &log,
             scene.as_deref(),
@@ -677,6 +690,7 @@ fn run(cli: Cli) -> Result<()> {
             (paths, budget, texel_density),
             &device,
             (step_paths, step_updates),
+            contribution_cache_mib,
         ),
         Command::Bake {
             scene,
@@ -743,6 +757,8 @@ fn run(cli: Cli) -> Result<()> {
             settings.clusters.budget = budget.max(1);
             settings.clusters.similarity.max_lights = k;
             settings.accumulate.shadow_samples = shadow_samples;
+            // A one-shot bake never takes a light out: nothing to record.
+            settings.accumulate.contribution_cache_mib = 0;
             let bar = indicatif::ProgressBar::new(1);
             bar.set_style(
                 indicatif::ProgressStyle::with_template(
@@ -898,6 +914,7 @@ fn run(cli: Cli) -> Result<()> {
             max_mesh_triangles,
             step_paths,
             step_updates,
+            contribution_cache_mib,
         } => {
             let limits = kiln::server::protocol::Limits {
                 max_message_bytes,
@@ -917,6 +934,7 @@ fn run(cli: Cli) -> Result<()> {
                 &device,
                 limits,
                 (step_paths, step_updates),
+                contribution_cache_mib,
             )
         }
         Command::Bench {

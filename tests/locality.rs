@@ -1,7 +1,8 @@
 //! Edits cost what they change, and culling changes no bit: occlusion culling of (texel
 //! block, light) pairs gives exactly the lightmap of evaluating every pair; incremental runs
-//! with culling, per-light re-bakes, one-evaluation re-powering and block-wise differential
-//! re-evaluation converge bit for bit to a fresh bake; an edit inside a closed room
+//! with culling, per-light re-bakes, re-powering and taking out from recorded terms or in
+//! one evaluation, and block-wise differential re-evaluation converge bit for bit to a fresh
+//! bake; an edit inside a closed room
 //! evaluates no texel of another room.
 
 use glam::{Affine3A, Quat, Vec3};
@@ -95,7 +96,14 @@ fn culling_changes_no_bit_and_skips_the_other_rooms() {
 #[test]
 fn edits_in_the_office_converge_to_a_fresh_bake() {
     let scene = demo::office(4);
-    let (mut engine, _, _) = bake(scene.clone(), settings());
+    // With room to record every light's contribution, and with a record budget of 1 MiB
+    // that holds only some: lights taken out or re-powered from their terms and lights
+    // evaluated again mix in one run, and both end on the fresh bake's bits.
+    let (roomy, _, _) = bake(scene.clone(), settings());
+    let mut tight_settings = settings();
+    tight_settings.accumulate.contribution_cache_mib = 1;
+    let (tight, _, _) = bake(scene.clone(), tight_settings);
+    let mut engines = [roomy, tight];
     let desk = object_named(&scene, "desk_1");
     let at = scene.current().objects[&desk].transform.translation;
     let lamp = r#"{"edit":"add_light","light":{"name":"lamp","position":[7.0,1.2,3.0],"rotation":[0,0,0,1],"aperture":{"shape":"point"},"profile":{"kind":"isotropic"},"intensity":{"candela":40.0},"color":[1.0,0.9,0.7]}}"#;
@@ -109,35 +117,47 @@ fn edits_in_the_office_converge_to_a_fresh_bake() {
         // Through the doorway into the corridor.
         move_to(desk, Vec3::new(6.5, 0.375, 0.0)),
     ];
-    let (mut differential, mut relit) = (0, 0);
+    let mut differential = 0;
+    let mut relit = [0; 2];
+    let mut from_terms = [0; 2];
     for (k, e) in edits.iter().enumerate() {
-        engine.apply(e).unwrap();
-        for _ in 0..10_000 {
-            let r = engine.step(BUDGET).unwrap();
-            differential += r.differential_updates;
-            relit += r.relit_lights;
-            if r.converged {
-                break;
+        for (j, engine) in engines.iter_mut().enumerate() {
+            engine.apply(e).unwrap();
+            for _ in 0..10_000 {
+                let r = engine.step(BUDGET).unwrap();
+                differential += r.differential_updates;
+                relit[j] += r.relit_lights;
+                from_terms[j] += r.terms_applied;
+                if r.converged {
+                    break;
+                }
             }
+            assert!(engine.converged());
         }
-        assert!(engine.converged());
         let mut fresh = Engine::with_layout(
-            engine.scene().clone(),
-            engine.layout(),
+            engines[0].scene().clone(),
+            engines[0].layout(),
             settings(),
             Backend::Cpu,
         )
         .unwrap();
         fresh.run_to_convergence(BUDGET, 10_000).unwrap();
-        assert_eq!(
-            differing(&engine, &fresh),
-            0,
-            "after edit {k} the lightmap differs from a fresh bake"
-        );
+        for (j, engine) in engines.iter().enumerate() {
+            assert_eq!(
+                differing(engine, &fresh),
+                0,
+                "after edit {k} the lightmap of engine {j} differs from a fresh bake"
+            );
+        }
     }
     assert!(differential > 0, "no node was moved differentially");
-    // The intensity edit re-powers lights of unchanged shape in one evaluation each.
-    assert!(relit > 0, "no light was re-powered");
+    // The intensity edit re-powers lights of unchanged shape, without evaluating them
+    // where their terms are recorded.
+    assert!(relit[0] > 0 && relit[1] > 0, "no light was re-powered");
+    assert!(
+        from_terms[0] > from_terms[1] && from_terms[1] > 0,
+        "terms applied: {from_terms:?} (all recorded, some recorded)"
+    );
 }
 
 /// Two closed rooms 6 m apart, each a box seen from inside with a ceiling light and a

@@ -133,6 +133,18 @@ fn quat(q: Quat) -> [f32; 4] {
     q.to_array()
 }
 
+/// A light's power as the kernel reads it (`c`): intensity, illuminance or radiance per
+/// channel.
+pub fn packed_power(light: &VirtualLight) -> [f32; 4] {
+    match light {
+        VirtualLight::Point { intensity, .. } => intensity.extend(0.0).to_array(),
+        VirtualLight::Directional { illuminance, .. } => illuminance.extend(0.0).to_array(),
+        VirtualLight::Polygon { radiance, .. } | VirtualLight::Disk { radiance, .. } => {
+            radiance.extend(0.0).to_array()
+        }
+    }
+}
+
 /// Packs lights with their shadow targets for the kernel (and its twin).
 pub fn pack(lights: &[(&VirtualLight, bool, &[super::ShadowTarget])]) -> PackedBatch {
     let mut b = PackedBatch::default();
@@ -148,6 +160,7 @@ pub fn pack(lights: &[(&VirtualLight, bool, &[super::ShadowTarget])]) -> PackedB
             subtract: subtract as u32,
             target_offset,
             target_count: targets.len() as u32,
+            c: packed_power(light),
             ..Default::default()
         };
         match light {
@@ -155,13 +168,12 @@ pub fn pack(lights: &[(&VirtualLight, bool, &[super::ShadowTarget])]) -> PackedB
                 position,
                 rotation,
                 profile,
-                intensity,
                 min_distance,
+                ..
             } => {
                 g.kind = KIND_POINT;
                 g.a = position.extend(*min_distance).to_array();
                 g.b = quat(*rotation);
-                g.c = intensity.extend(0.0).to_array();
                 match profile {
                     EmissionProfile::Isotropic => g.profile = PROFILE_ISOTROPIC,
                     EmissionProfile::Lambertian => g.profile = PROFILE_LAMBERTIAN,
@@ -179,20 +191,12 @@ pub fn pack(lights: &[(&VirtualLight, bool, &[super::ShadowTarget])]) -> PackedB
                     }
                 }
             }
-            VirtualLight::Directional {
-                direction,
-                illuminance,
-                ..
-            } => {
+            VirtualLight::Directional { direction, .. } => {
                 g.kind = KIND_DIRECTIONAL;
                 g.a = direction.extend(0.0).to_array();
-                g.c = illuminance.extend(0.0).to_array();
             }
             VirtualLight::Polygon {
-                vertices,
-                normal,
-                radiance,
-                ..
+                vertices, normal, ..
             } => {
                 g.kind = KIND_POLYGON;
                 g.vertex_offset = b.vertices.len() as u32;
@@ -204,19 +208,16 @@ pub fn pack(lights: &[(&VirtualLight, bool, &[super::ShadowTarget])]) -> PackedB
                         .map(|v| v.extend(0.0).to_array()),
                 );
                 g.a = normal.extend(0.0).to_array();
-                g.c = radiance.extend(0.0).to_array();
             }
             VirtualLight::Disk {
                 center,
                 normal,
                 radius,
-                radiance,
                 ..
             } => {
                 g.kind = KIND_DISK;
                 g.a = center.extend(*radius).to_array();
                 g.b = normal.extend(0.0).to_array();
-                g.c = radiance.extend(0.0).to_array();
             }
         }
         b.lights.push(g);
@@ -472,12 +473,6 @@ fn profile_value(light: &GpuLight, tables: &[f32], local: V) -> f32 {
             top * (1.0 - ty) + bottom * ty
         }
     }
-}
-
-/// Unoccluded irradiance of one packed light at (x, n): its power (`c`) times the scalar
-/// [`geometric`] factor.
-fn irradiance(light: &GpuLight, batch: &PackedBatch, x: V, n: V) -> V {
-    V::of(light.c).scale(geometric(light, batch, x, n))
 }
 
 /// What multiplies a light's power to give its unoccluded irradiance at (x, n) (0 where it
@@ -769,11 +764,40 @@ fn lit(
     n: V,
     origin: V,
 ) -> Option<V> {
-    let e = irradiance(light, batch, x, n);
+    let (g, f) = lit_factors(light, batch, epoch, x, n, origin)?;
+    Some(powered(light.c, g, f))
+}
+
+/// The two factors of a light's irradiance × visibility at (x, n): the [`geometric`]
+/// factor g and the visible fraction f, None where the light gives nothing. Neither depends
+/// on the light's power: the light gives [`powered`]`(c, g, f)`.
+fn lit_factors(
+    light: &GpuLight,
+    batch: &PackedBatch,
+    epoch: &EpochLayout,
+    x: V,
+    n: V,
+    origin: V,
+) -> Option<(f32, f32)> {
+    let g = geometric(light, batch, x, n);
+    let e = V::of(light.c).scale(g);
     if e.0 <= 0.0 && e.1 <= 0.0 && e.2 <= 0.0 {
         return None;
     }
-    Some(e.scale(visible_fraction(light, batch, epoch, x, n, origin)?))
+    Some((g, visible_fraction(light, batch, epoch, x, n, origin)?))
+}
+
+/// Irradiance × visibility from power `c` and the factors of [`lit_factors`]: (c·g)·f, the
+/// order the kernel multiplies in.
+fn powered(c: [f32; 4], g: f32, f: f32) -> V {
+    V::of(c).scale(g).scale(f)
+}
+
+/// The fixed-point contribution of a light of power `c` (packed, as [`pack`] writes it)
+/// whose factors at a texel are g and f ([`texel_sum_recording`]): the bits an evaluation
+/// of that light there gives.
+pub fn quantized_term(c: [f32; 4], g: f32, f: f32, scale: f32) -> [i64; 3] {
+    quantize_rgb(powered(c, g, f), scale)
 }
 
 /// The open fraction of a light's shadow targets seen from (x, n) (ray origin `origin`),
@@ -862,6 +886,42 @@ pub fn texel_sum_of<'a>(
     sum
 }
 
+/// [`texel_sum_of`] over the batch's lights `lights` (indices), recording the factors
+/// (light index, g, f) of every pair where a light in `record` lit the texel with g > 0 —
+/// where g ≤ 0 or NaN, or no target is open, a light gives zero at any power.
+pub fn texel_sum_recording(
+    texel: &GpuTexel,
+    batch: &PackedBatch,
+    lights: &[u32],
+    epoch: &EpochLayout,
+    scale: f32,
+    record: &[bool],
+    terms: &mut Vec<(u32, f32, f32)>,
+) -> [i64; 3] {
+    let mut sum = [0i64; 3];
+    let Some((x, n, origin)) = place_with_origin(texel, epoch) else {
+        return sum;
+    };
+    for &i in lights {
+        let light = &batch.lights[i as usize];
+        let Some((g, f)) = lit_factors(light, batch, epoch, x, n, origin) else {
+            continue;
+        };
+        if g > 0.0 && record.get(i as usize).copied().unwrap_or(false) {
+            terms.push((i, g, f));
+        }
+        let q = quantize_rgb(powered(light.c, g, f), scale);
+        for c in 0..3 {
+            sum[c] = if light.subtract == 1 {
+                sum[c].wrapping_sub(q[c])
+            } else {
+                sum[c].wrapping_add(q[c])
+            };
+        }
+    }
+    sum
+}
+
 /// The net fixed-point change of a texel when lights are re-powered: `lights` (indices into
 /// the batch, which holds the new lights) each replace a light of the same shape whose
 /// power was `old_power[i]` (the packed `c` of light i before). Geometry and visibility are
@@ -874,6 +934,7 @@ pub fn texel_relit_of(
     lights: &[u32],
     epoch: &EpochLayout,
     scale: f32,
+    terms: &mut Vec<(u32, f32, f32)>,
 ) -> [i64; 3] {
     let mut sum = [0i64; 3];
     let Some((x, n, origin)) = place_with_origin(texel, epoch) else {
@@ -894,6 +955,9 @@ pub fn texel_relit_of(
         let Some(f) = visible_fraction(light, batch, epoch, x, n, origin) else {
             continue;
         };
+        if g > 0.0 {
+            terms.push((i, g, f));
+        }
         let qn = if lit_by(new) { q(new.scale(f)) } else { [0; 3] };
         let qo = if lit_by(old) { q(old.scale(f)) } else { [0; 3] };
         for c in 0..3 {

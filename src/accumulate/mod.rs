@@ -12,6 +12,7 @@
 //! The CPU backend is the kernel's twin ([`kernel`]): the same f32 arithmetic as
 //! `shaders/accumulate.wgsl`, so it is the oracle the device is tested against.
 
+pub mod contribution;
 pub mod cull;
 pub mod device;
 pub mod gpu;
@@ -225,6 +226,10 @@ pub struct AccumulateSettings {
     /// occluder ([`cull`]). Exact: off gives the same bits, evaluating every pair (kept for
     /// the tests that show it).
     pub culling: bool,
+    /// Memory (MiB) for the engine's record of what each baked light put on the lightmap
+    /// ([`contribution`]): taking a recorded light out, or re-powering it, then traces no
+    /// ray. 0 records nothing (a one-shot bake, which never takes a light out).
+    pub contribution_cache_mib: u32,
 }
 
 impl Default for AccumulateSettings {
@@ -232,6 +237,7 @@ impl Default for AccumulateSettings {
         AccumulateSettings {
             shadow_samples: 4,
             culling: true,
+            contribution_cache_mib: 1024,
         }
     }
 }
@@ -305,6 +311,17 @@ pub fn pack_by_epoch(
     batch: &[BatchEntry],
     settings: &AccumulateSettings,
 ) -> Vec<(Epoch, kernel::PackedBatch)> {
+    pack_groups(batch, settings)
+        .into_iter()
+        .map(|(epoch, _, packed)| (epoch, packed))
+        .collect()
+}
+
+/// [`pack_by_epoch`] with the batch index of each packed light: (epoch, indices, lights).
+fn pack_groups(
+    batch: &[BatchEntry],
+    settings: &AccumulateSettings,
+) -> Vec<(Epoch, Vec<usize>, kernel::PackedBatch)> {
     let mut groups: Vec<(Epoch, Vec<usize>)> = Vec::new();
     for (i, e) in batch.iter().enumerate() {
         match groups.iter_mut().find(|(ep, _)| ep.same(&e.epoch)) {
@@ -324,7 +341,8 @@ pub fn pack_by_epoch(
                 .zip(&targets)
                 .map(|(&i, t)| (&batch[i].light, batch[i].sign < 0, &t[..]))
                 .collect();
-            (epoch, kernel::pack(&lights))
+            let packed = kernel::pack(&lights);
+            (epoch, idx, packed)
         })
         .collect()
 }
@@ -348,11 +366,23 @@ pub fn accumulate(
     batch: &[BatchEntry],
     settings: &AccumulateSettings,
 ) -> AccumulateStats {
-    let groups = pack_by_epoch(batch, settings);
+    accumulate_recording(lightmap, atlas, batch, settings, &[]).0
+}
+
+/// [`accumulate`], recording the terms ([`contribution`]) of the entries `record` marks:
+/// for each batch entry its (page, terms), empty where not recorded.
+pub fn accumulate_recording(
+    lightmap: &mut Lightmap,
+    atlas: &Atlas,
+    batch: &[BatchEntry],
+    settings: &AccumulateSettings,
+    record: &[bool],
+) -> (AccumulateStats, Vec<contribution::PageTerms>) {
+    let groups = pack_groups(batch, settings);
     let none = cull::Occluders::default();
     let culls: Vec<cull::BatchCull> = groups
         .iter()
-        .map(|(epoch, packed)| {
+        .map(|(epoch, _, packed)| {
             let occluders = if settings.culling {
                 epoch.occluders()
             } else {
@@ -361,18 +391,35 @@ pub fn accumulate(
             cull::BatchCull::new(occluders, packed, settings.culling)
         })
         .collect();
+    // Per group, which of its packed lights to record.
+    let marks: Vec<Vec<bool>> = groups
+        .iter()
+        .map(|(_, idx, _)| {
+            idx.iter()
+                .map(|&i| record.get(i).copied().unwrap_or(false))
+                .collect()
+        })
+        .collect();
     let scale = lightmap.scale;
     let mut stats = AccumulateStats::default();
+    let mut recorded: Vec<contribution::PageTerms> = vec![Vec::new(); batch.len()];
     for page in 0..atlas.pages.len() {
         let texels = page_texels(atlas, page);
         let blocks = &atlas.pages[page].blocks;
-        let per_block: Vec<(Vec<[i64; 3]>, AccumulateStats)> = blocks
+        type BlockOut = (
+            Vec<[i64; 3]>,
+            AccumulateStats,
+            Vec<(usize, contribution::Term)>,
+        );
+        let per_block: Vec<BlockOut> = blocks
             .par_iter()
             .map(|block| {
                 let mut sums = vec![[0i64; 3]; block.texels.len()];
                 let mut st = AccumulateStats::default();
                 let mut lights = Vec::new();
-                for ((epoch, packed), cull) in groups.iter().zip(&culls) {
+                let mut terms = Vec::new();
+                let mut block_terms = Vec::new();
+                for (((epoch, idx, packed), cull), mark) in groups.iter().zip(&culls).zip(&marks) {
                     let Some(place) = epoch.block_place(block) else {
                         continue;
                     };
@@ -385,48 +432,59 @@ pub fn accumulate(
                         continue;
                     }
                     for (sum, &i) in sums.iter_mut().zip(&block.texels) {
-                        let s = kernel::texel_sum_of(
+                        let s = kernel::texel_sum_recording(
                             &texels[i as usize],
                             packed,
-                            lights.iter().map(|&l| &packed.lights[l as usize]),
+                            &lights,
                             &epoch.layout,
                             scale,
+                            mark,
+                            &mut terms,
                         );
                         for c in 0..3 {
                             sum[c] = sum[c].wrapping_add(s[c]);
                         }
+                        block_terms.extend(terms.drain(..).map(|(l, g, f)| {
+                            (idx[l as usize], contribution::Term { texel: i, g, f })
+                        }));
                     }
                 }
-                (sums, st)
+                (sums, st, block_terms)
             })
             .collect();
         let mut delta = vec![[0i64; 3]; texels.len()];
-        for (block, (sums, st)) in blocks.iter().zip(per_block) {
+        for (block, (sums, st, terms)) in blocks.iter().zip(per_block) {
             stats.count(block.object, st.evaluations);
             stats.culled += st.culled;
             for (&i, s) in block.texels.iter().zip(sums) {
                 delta[i as usize] = s;
             }
+            contribution::gather(&mut recorded, page as u32, terms);
         }
         lightmap.add_page_delta(page, &delta);
     }
-    stats
+    (stats, recorded)
 }
 
 /// Re-powers lights under one epoch: each pair is (the light as baked, a light of the same
 /// shape with another power, [`VirtualLight::same_shape`]). The same bits as subtracting the
 /// old lights and adding the new ones, at one evaluation per texel and pair instead of two
 /// ([`kernel::texel_relit_of`]); culled per block like [`accumulate`]. CPU backend.
+///
+/// Records the terms ([`contribution`]) of the new lights `record` marks: per pair its
+/// (page, terms), empty where not recorded.
 pub fn accumulate_relit(
     lightmap: &mut Lightmap,
     atlas: &Atlas,
     pairs: &[(VirtualLight, VirtualLight)],
     epoch: &Epoch,
     settings: &AccumulateSettings,
-) -> AccumulateStats {
+    record: &[bool],
+) -> (AccumulateStats, Vec<contribution::PageTerms>) {
     let mut stats = AccumulateStats::default();
+    let mut recorded: Vec<contribution::PageTerms> = vec![Vec::new(); pairs.len()];
     if pairs.is_empty() {
-        return stats;
+        return (stats, recorded);
     }
     let targets: Vec<Vec<ShadowTarget>> = pairs
         .iter()
@@ -453,15 +511,18 @@ pub fn accumulate_relit(
     for page in 0..atlas.pages.len() {
         let texels = page_texels(atlas, page);
         let blocks = &atlas.pages[page].blocks;
-        let per_block: Vec<(Vec<[i64; 3]>, u64, u64)> = blocks
+        type BlockOut = (Vec<[i64; 3]>, u64, u64, Vec<(usize, contribution::Term)>);
+        let per_block: Vec<BlockOut> = blocks
             .par_iter()
             .map(|block| {
                 let Some(place) = epoch.block_place(block) else {
-                    return (Vec::new(), 0, 0);
+                    return (Vec::new(), 0, 0, Vec::new());
                 };
                 let (mut lights, mut culled) = (Vec::new(), 0);
                 cull.reaching(&place, &mut lights, &mut culled);
                 let n = block.texels.len() as u64;
+                let mut terms = Vec::new();
+                let mut block_terms = Vec::new();
                 let sums = if lights.is_empty() {
                     Vec::new()
                 } else {
@@ -469,31 +530,42 @@ pub fn accumulate_relit(
                         .texels
                         .iter()
                         .map(|&i| {
-                            kernel::texel_relit_of(
+                            let s = kernel::texel_relit_of(
                                 &texels[i as usize],
                                 &packed,
                                 &old_power,
                                 &lights,
                                 &epoch.layout,
                                 scale,
-                            )
+                                &mut terms,
+                            );
+                            block_terms.extend(
+                                terms
+                                    .drain(..)
+                                    .filter(|t| record.get(t.0 as usize).copied().unwrap_or(false))
+                                    .map(|(l, g, f)| {
+                                        (l as usize, contribution::Term { texel: i, g, f })
+                                    }),
+                            );
+                            s
                         })
                         .collect()
                 };
-                (sums, lights.len() as u64 * n, culled * n)
+                (sums, lights.len() as u64 * n, culled * n, block_terms)
             })
             .collect();
         let mut delta = vec![[0i64; 3]; texels.len()];
-        for (block, (sums, evaluated, culled)) in blocks.iter().zip(per_block) {
+        for (block, (sums, evaluated, culled, terms)) in blocks.iter().zip(per_block) {
             stats.count(block.object, evaluated);
             stats.culled += culled;
             for (&i, s) in block.texels.iter().zip(sums) {
                 delta[i as usize] = s;
             }
+            contribution::gather(&mut recorded, page as u32, terms);
         }
         lightmap.add_page_delta(page, &delta);
     }
-    stats
+    (stats, recorded)
 }
 
 /// Work done by a differential re-evaluation.

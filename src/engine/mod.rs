@@ -28,7 +28,8 @@
 pub mod estimate;
 mod probe;
 
-use crate::accumulate::{AccumulateSettings, Backend, BatchEntry, ChangedGeometry, Epoch};
+use crate::accumulate::contribution::{self, Contribution, ContributionBudget};
+use crate::accumulate::{kernel, AccumulateSettings, Backend, BatchEntry, ChangedGeometry, Epoch};
 use crate::atlas::Atlas;
 use crate::bake::BakeSettings;
 use crate::cluster::balance::ChangeKind;
@@ -79,6 +80,10 @@ struct Baked {
     epoch: Epoch,
     /// Σ luminous flux of the lights (lm).
     flux: f64,
+    /// Per light, what it put on the lightmap under `epoch`, where recorded
+    /// ([`crate::accumulate::contribution`]): taking it out or re-powering it is then
+    /// arithmetic on these terms.
+    terms: Vec<Option<Arc<Contribution>>>,
 }
 
 /// A per-tile footprint ([`Tiles::footprint`]) and its error mass (lx · texels).
@@ -128,9 +133,12 @@ pub struct UpdateReport {
     pub unchanged_skips: u64,
     /// Of the updates, those that changed emitters' direct lights (done first).
     pub emitter_updates: u64,
-    /// Lights re-powered in one evaluation (same shape, other power; not in the lights added
-    /// and subtracted).
+    /// Lights re-powered (same shape, other power; not in the lights added and subtracted):
+    /// from their recorded terms, or in one evaluation.
     pub relit_lights: u64,
+    /// Terms (texel-light pairs) applied from recorded contributions: lights taken out or
+    /// re-powered without evaluating them.
+    pub terms_applied: u64,
     /// Of the lights added and subtracted, those of updates that only rebalance the cut
     /// (Refine, Merge, a new cut from the roots): the budget is global, so an edit can move
     /// the cut where it changed no light.
@@ -218,9 +226,18 @@ pub struct Engine {
     /// The lights a step moves by differential re-evaluation, by the older epoch they move
     /// from: evaluated at the step's end, one pass per older epoch.
     step_differential: Vec<(Epoch, Vec<VirtualLight>)>,
-    /// The lights a step re-powers under the current epoch (as baked, as now): evaluated
-    /// once each at its end.
+    /// The lights a step re-powers under the current epoch (as baked, as now) that have no
+    /// terms recorded: evaluated once each at its end; with the node and slot (index in its
+    /// baked lights) whose terms the evaluation records.
     step_relit: Vec<(VirtualLight, VirtualLight)>,
+    step_relit_slots: Vec<(NodeRef, usize)>,
+    /// Node and slot of each light the step batch adds, in batch order: where the terms its
+    /// evaluation records go.
+    step_entering: Vec<(NodeRef, usize)>,
+    /// Lights taken out (new power None) or re-powered from their recorded terms.
+    step_repower: Vec<contribution::Repower>,
+    /// What recorded terms may hold.
+    contributions: ContributionBudget,
     /// Texel-light pairs evaluated per object id since the engine was made.
     evaluations_by_object: Vec<u64>,
 }
@@ -311,6 +328,8 @@ impl Engine {
             .iter()
             .map(|&n| SelectionChange::structure(vec![], vec![n]))
             .collect();
+        let contributions =
+            ContributionBudget::new((settings.accumulate.contribution_cache_mib as usize) << 20);
         Ok(Engine {
             setup,
             settings,
@@ -330,6 +349,10 @@ impl Engine {
             step_batch: Vec::new(),
             step_differential: Vec::new(),
             step_relit: Vec::new(),
+            step_relit_slots: Vec::new(),
+            step_entering: Vec::new(),
+            step_repower: Vec::new(),
+            contributions,
             evaluations_by_object: Vec::new(),
         })
     }
@@ -867,11 +890,32 @@ impl Engine {
         self.footprints.lock().unwrap().forget(node);
         if let Some(old) = self.baked.remove(&node) {
             report.lights_subtracted += old.lights.len() as u64;
-            batch.extend(old.lights.iter().map(|l| BatchEntry {
-                light: l.clone(),
+            for (l, terms) in old.lights.iter().zip(old.terms) {
+                self.subtract(l, terms, &old.epoch, batch);
+            }
+        }
+    }
+
+    /// Subtracts a baked light: from its recorded terms where it has them, else by
+    /// evaluating it under its epoch in `batch`.
+    fn subtract(
+        &mut self,
+        light: &VirtualLight,
+        terms: Option<Arc<Contribution>>,
+        epoch: &Epoch,
+        batch: &mut Vec<BatchEntry>,
+    ) {
+        match terms {
+            Some(terms) => self.step_repower.push(contribution::Repower {
+                terms,
+                old: Some(kernel::packed_power(light)),
+                new: None,
+            }),
+            None => batch.push(BatchEntry {
+                light: light.clone(),
                 sign: -1,
-                epoch: old.epoch.clone(),
-            }));
+                epoch: epoch.clone(),
+            }),
         }
     }
 
@@ -891,27 +935,41 @@ impl Engine {
         batch: &mut Vec<BatchEntry>,
         report: &mut UpdateReport,
     ) {
-        self.add_lights(&lights, batch, report);
-        self.record_baked(node, lights);
+        let slots: Vec<usize> = (0..lights.len()).collect();
+        self.add_lights(node, &lights, &slots, batch, report);
+        let terms = vec![None; lights.len()];
+        self.record_baked(node, lights, terms);
     }
 
-    /// Adds `lights` under the current epoch into `batch`.
+    /// Adds the lights at `slots` of `lights` (the node's lights as it will have them)
+    /// under the current epoch into `batch`.
     fn add_lights(
-        &self,
+        &mut self,
+        node: NodeRef,
         lights: &[VirtualLight],
+        slots: &[usize],
         batch: &mut Vec<BatchEntry>,
         report: &mut UpdateReport,
     ) {
-        report.lights_added += lights.len() as u64;
-        batch.extend(lights.iter().map(|l| BatchEntry {
-            light: l.clone(),
-            sign: 1,
-            epoch: self.epoch.clone(),
-        }));
+        report.lights_added += slots.len() as u64;
+        for &slot in slots {
+            batch.push(BatchEntry {
+                light: lights[slot].clone(),
+                sign: 1,
+                epoch: self.epoch.clone(),
+            });
+            self.step_entering.push((node, slot));
+        }
     }
 
-    /// Records that `node` has `lights` in the lightmap under the current epoch.
-    fn record_baked(&mut self, node: NodeRef, lights: Vec<VirtualLight>) {
+    /// Records that `node` has `lights` in the lightmap under the current epoch, with the
+    /// terms known for them so far.
+    fn record_baked(
+        &mut self,
+        node: NodeRef,
+        lights: Vec<VirtualLight>,
+        terms: Vec<Option<Arc<Contribution>>>,
+    ) {
         self.footprints.lock().unwrap().forget(node);
         let flux = lights.iter().map(luminous).sum();
         self.baked.insert(
@@ -920,8 +978,26 @@ impl Engine {
                 lights,
                 epoch: self.epoch.clone(),
                 flux,
+                terms,
             },
         );
+    }
+
+    /// Keeps the terms an evaluation recorded for a node's light, if the node still has
+    /// that light in that slot under the current epoch and they fit the budget.
+    fn keep_terms(
+        &mut self,
+        (node, slot): (NodeRef, usize),
+        light: &VirtualLight,
+        pages: contribution::PageTerms,
+    ) {
+        let Some(b) = self.baked.get_mut(&node) else {
+            return;
+        };
+        if b.epoch.same(&self.epoch) && b.lights.get(slot) == Some(light) && b.terms[slot].is_none()
+        {
+            b.terms[slot] = self.contributions.admit(pages);
+        }
     }
 
     /// A validation update: `node` re-baked with its current lights (or only taken out, if
@@ -963,47 +1039,74 @@ impl Engine {
         let same_epoch = old.epoch.same(&self.epoch);
         let cpu = matches!(self.backend, Backend::Cpu);
         // Which of the baked lights the node still has (each matched once), then which of the
-        // others only changed power.
+        // others only changed power. A light that stays under the same epoch keeps its
+        // terms; one moved by differential loses them (its texels change).
         let mut kept = vec![false; old.lights.len()];
+        let mut terms: Vec<Option<Arc<Contribution>>> = vec![None; lights.len()];
         let mut entering = Vec::new();
         let mut staying = Vec::new();
-        for l in &lights {
+        for (slot, l) in lights.iter().enumerate() {
             match (0..old.lights.len()).find(|&i| !kept[i] && old.lights[i] == *l) {
                 Some(i) if same_epoch || cpu => {
                     kept[i] = true;
+                    if same_epoch {
+                        terms[slot] = old.terms[i].clone();
+                    }
                     staying.push(l.clone());
                 }
-                _ => entering.push(l.clone()),
+                _ => entering.push(slot),
             }
         }
         if entering.is_empty() && kept.iter().all(|&k| k) && same_epoch {
             return false;
         }
         let mut relit = Vec::new();
+        let mut repower = Vec::new();
         if same_epoch && cpu {
-            entering.retain(|l| {
-                match (0..old.lights.len()).find(|&i| !kept[i] && old.lights[i].same_shape(l)) {
-                    Some(i) => {
-                        kept[i] = true;
-                        relit.push((old.lights[i].clone(), l.clone()));
-                        false
+            entering.retain(|&slot| {
+                let l = &lights[slot];
+                let Some(i) =
+                    (0..old.lights.len()).find(|&i| !kept[i] && old.lights[i].same_shape(l))
+                else {
+                    return true;
+                };
+                kept[i] = true;
+                let (was, now) = (
+                    kernel::packed_power(&old.lights[i]),
+                    kernel::packed_power(l),
+                );
+                match &old.terms[i] {
+                    Some(t) if contribution::recordable(now) => {
+                        repower.push(contribution::Repower {
+                            terms: t.clone(),
+                            old: Some(was),
+                            new: Some(now),
+                        });
+                        terms[slot] = Some(t.clone());
                     }
-                    None => true,
+                    _ => relit.push((old.lights[i].clone(), l.clone(), slot)),
                 }
+                false
             });
         }
         let old_epoch = old.epoch.clone();
-        for (l, _) in old.lights.iter().zip(&kept).filter(|(_, &k)| !k) {
-            batch.push(BatchEntry {
-                light: l.clone(),
-                sign: -1,
-                epoch: old_epoch.clone(),
-            });
+        let leaving: Vec<(VirtualLight, Option<Arc<Contribution>>)> = old
+            .lights
+            .iter()
+            .zip(&old.terms)
+            .zip(&kept)
+            .filter(|(_, &k)| !k)
+            .map(|((l, t), _)| (l.clone(), t.clone()))
+            .collect();
+        for (l, t) in leaving {
+            self.subtract(&l, t, &old_epoch, batch);
             report.lights_subtracted += 1;
         }
-        if !relit.is_empty() {
-            report.relit_lights += relit.len() as u64;
-            self.step_relit.extend(relit);
+        report.relit_lights += (relit.len() + repower.len()) as u64;
+        self.step_repower.extend(repower);
+        for (was, now, slot) in relit {
+            self.step_relit.push((was, now));
+            self.step_relit_slots.push((node, slot));
         }
         if !staying.is_empty() && !same_epoch {
             match self
@@ -1016,8 +1119,8 @@ impl Engine {
             }
             report.differential_updates += 1;
         }
-        self.add_lights(&entering, batch, report);
-        self.record_baked(node, lights);
+        self.add_lights(node, &lights, &entering, batch, report);
+        self.record_baked(node, lights, terms);
         true
     }
 
@@ -1144,19 +1247,40 @@ impl Engine {
     }
 
     /// Accumulates the step's batch, its re-powered lights and its differential
-    /// re-evaluations.
+    /// re-evaluations, and applies what leaves or is re-powered from recorded terms; keeps
+    /// the terms the evaluations of current lights record.
     fn flush(&mut self, report: &mut UpdateReport) -> Result<(), String> {
+        // Applied, then dropped: a light taken out frees its terms here.
+        let repower = std::mem::take(&mut self.step_repower);
+        report.terms_applied += contribution::apply(&mut self.lightmap, &repower);
+        drop(repower);
+        let recording = self.contributions.enabled();
         let relit = std::mem::take(&mut self.step_relit);
-        let stats = crate::accumulate::accumulate_relit(
+        let relit_slots = std::mem::take(&mut self.step_relit_slots);
+        let record: Vec<bool> = relit
+            .iter()
+            .map(|(_, l)| recording && contribution::recordable(kernel::packed_power(l)))
+            .collect();
+        let (stats, recorded) = crate::accumulate::accumulate_relit(
             &mut self.lightmap,
             &self.atlas,
             &relit,
             &self.epoch,
             &self.settings.accumulate,
+            &record,
         );
         report.texel_light_evaluations += stats.evaluations;
         report.texel_light_culled += stats.culled;
         self.count_by_object(&stats.by_object);
+        for (((_, light), slot), (pages, r)) in relit
+            .iter()
+            .zip(relit_slots)
+            .zip(recorded.into_iter().zip(&record))
+        {
+            if *r {
+                self.keep_terms(slot, light, pages);
+            }
+        }
         for (old, lights) in std::mem::take(&mut self.step_differential) {
             let stats = crate::accumulate::accumulate_differential(
                 &mut self.lightmap,
@@ -1171,7 +1295,11 @@ impl Engine {
             self.count_by_object(&stats.done.by_object);
         }
         let batch = std::mem::take(&mut self.step_batch);
-        if !batch.is_empty() {
+        let entering = std::mem::take(&mut self.step_entering);
+        if batch.is_empty() {
+            return Ok(());
+        }
+        if !matches!(self.backend, Backend::Cpu) {
             let s = self.backend.accumulate(
                 &mut self.lightmap,
                 &self.atlas,
@@ -1181,6 +1309,39 @@ impl Engine {
             report.texel_light_evaluations += s.evaluations;
             report.texel_light_culled += s.culled;
             self.count_by_object(&s.by_object);
+            return Ok(());
+        }
+        // The batch's added lights are the step's entering slots, in order.
+        let mut slots = entering.into_iter();
+        let mut slot_of = vec![None; batch.len()];
+        let mut record = vec![false; batch.len()];
+        for (i, e) in batch.iter().enumerate() {
+            if e.sign > 0 {
+                slot_of[i] = slots.next();
+                record[i] = recording
+                    && slot_of[i].is_some()
+                    && contribution::recordable(kernel::packed_power(&e.light));
+            }
+        }
+        debug_assert!(slots.next().is_none(), "one entering slot per added light");
+        let (s, recorded) = crate::accumulate::accumulate_recording(
+            &mut self.lightmap,
+            &self.atlas,
+            &batch,
+            &self.settings.accumulate,
+            &record,
+        );
+        report.texel_light_evaluations += s.evaluations;
+        report.texel_light_culled += s.culled;
+        self.count_by_object(&s.by_object);
+        for ((e, slot), (pages, r)) in batch
+            .iter()
+            .zip(slot_of)
+            .zip(recorded.into_iter().zip(record))
+        {
+            if let (Some(slot), true) = (slot, r) {
+                self.keep_terms(slot, &e.light, pages);
+            }
         }
         Ok(())
     }

@@ -1,0 +1,219 @@
+//! What a baked light put on the lightmap, kept so that taking it out, or re-powering it,
+//! is arithmetic on memory instead of tracing rays again (issue 14, item 6).
+//!
+//! A light's fixed-point contribution to a texel is quantize((c·g)·f) per channel
+//! ([`kernel::quantized_term`]): c is its packed power, g the geometric factor of its shape
+//! at the texel, f the open fraction of its shadow targets. Neither g nor f depends on the
+//! power. A [`Contribution`] records (texel, g, f) for every texel the light lit when it was
+//! evaluated; from it, subtracting the light, or replacing it by a light of the same shape
+//! and another power, runs the very f32 operations an evaluation would run, so the bits are
+//! those of evaluating again (DESIGN invariant 2 holds exactly).
+//!
+//! A record stays true while the lightmap holds the light as it was recorded: whoever
+//! changes the light's texels otherwise (a differential re-evaluation into a newer epoch)
+//! drops it. Records are bounded by a [`ContributionBudget`]: a light that does not fit is
+//! not recorded, and is evaluated as before when it leaves.
+
+use super::kernel;
+use crate::lightmap::Lightmap;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Arc;
+
+/// One lit texel of a light: its index in its page and the light's two factors there.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Term {
+    pub texel: u32,
+    pub g: f32,
+    pub f: f32,
+}
+
+/// The terms of one light, by page; counted against the budget that admitted it until
+/// dropped.
+#[derive(Debug)]
+pub struct Contribution {
+    pages: PageTerms,
+    bytes: usize,
+    used: Arc<AtomicUsize>,
+}
+
+impl Contribution {
+    /// (page, terms) pairs, pages ascending.
+    pub fn pages(&self) -> &[(u32, Vec<Term>)] {
+        &self.pages
+    }
+
+    pub fn terms(&self) -> usize {
+        self.pages.iter().map(|(_, t)| t.len()).sum()
+    }
+}
+
+impl Drop for Contribution {
+    fn drop(&mut self) {
+        self.used.fetch_sub(self.bytes, Ordering::Relaxed);
+    }
+}
+
+/// Whether a light of packed power `c` can be kept as terms: every channel finite and not
+/// negative, one positive. Then it lights a texel exactly where g > 0 and a target is open,
+/// whatever such power it is given later, so the terms say everything it does.
+pub fn recordable(c: [f32; 4]) -> bool {
+    let rgb = &c[..3];
+    rgb.iter().all(|v| v.is_finite() && *v >= 0.0) && rgb.iter().any(|v| *v > 0.0)
+}
+
+/// The memory contributions may hold, shared by every record it admitted.
+#[derive(Clone, Debug)]
+pub struct ContributionBudget {
+    limit: usize,
+    used: Arc<AtomicUsize>,
+}
+
+impl ContributionBudget {
+    pub fn new(limit_bytes: usize) -> ContributionBudget {
+        ContributionBudget {
+            limit: limit_bytes,
+            used: Arc::default(),
+        }
+    }
+
+    /// Bytes held by live records.
+    pub fn used(&self) -> usize {
+        self.used.load(Ordering::Relaxed)
+    }
+
+    pub fn limit(&self) -> usize {
+        self.limit
+    }
+
+    /// Whether recording is on at all.
+    pub fn enabled(&self) -> bool {
+        self.limit > 0
+    }
+
+    /// A record of `pages` (page, terms), or None where it does not fit.
+    pub fn admit(&self, pages: PageTerms) -> Option<Arc<Contribution>> {
+        let bytes = std::mem::size_of::<Contribution>()
+            + pages
+                .iter()
+                .map(|(_, t)| 16 + t.len() * std::mem::size_of::<Term>())
+                .sum::<usize>();
+        let mut used = self.used.load(Ordering::Relaxed);
+        loop {
+            if used + bytes > self.limit {
+                return None;
+            }
+            match self.used.compare_exchange_weak(
+                used,
+                used + bytes,
+                Ordering::Relaxed,
+                Ordering::Relaxed,
+            ) {
+                Ok(_) => break,
+                Err(now) => used = now,
+            }
+        }
+        Some(Arc::new(Contribution {
+            pages,
+            bytes,
+            used: self.used.clone(),
+        }))
+    }
+}
+
+/// A light's terms by page: (page, terms), pages ascending.
+pub type PageTerms = Vec<(u32, Vec<Term>)>;
+
+/// A change of one light applied from its terms: the power it had (subtracted) and the
+/// power it has now (added), either absent.
+pub struct Repower {
+    pub terms: Arc<Contribution>,
+    pub old: Option<[f32; 4]>,
+    pub new: Option<[f32; 4]>,
+}
+
+/// Applies changes from terms to the lightmap, one page delta per page they touch; the
+/// number of terms applied.
+pub fn apply(lightmap: &mut Lightmap, changes: &[Repower]) -> u64 {
+    let scale = lightmap.scale;
+    let pages = lightmap.pages.len();
+    let mut applied = 0;
+    for page in 0..pages {
+        let mut delta: Option<Vec<[i64; 3]>> = None;
+        for r in changes {
+            let Some((_, terms)) = r.terms.pages.iter().find(|(p, _)| *p as usize == page) else {
+                continue;
+            };
+            let d = delta.get_or_insert_with(|| vec![[0; 3]; lightmap.pages[page].sums.len()]);
+            for t in terms {
+                let cell = &mut d[t.texel as usize];
+                if let Some(c) = r.new {
+                    let q = kernel::quantized_term(c, t.g, t.f, scale);
+                    for k in 0..3 {
+                        cell[k] = cell[k].wrapping_add(q[k]);
+                    }
+                }
+                if let Some(c) = r.old {
+                    let q = kernel::quantized_term(c, t.g, t.f, scale);
+                    for k in 0..3 {
+                        cell[k] = cell[k].wrapping_sub(q[k]);
+                    }
+                }
+            }
+            applied += terms.len() as u64;
+        }
+        if let Some(d) = delta {
+            lightmap.add_page_delta(page, &d);
+        }
+    }
+    applied
+}
+
+/// Gathers recorded (slot, texel, g, f) of one page into per-slot terms (`out[slot]`).
+pub fn gather(out: &mut [PageTerms], page: u32, recorded: impl IntoIterator<Item = (usize, Term)>) {
+    for (slot, term) in recorded {
+        let pages = &mut out[slot];
+        match pages.last_mut() {
+            Some((p, terms)) if *p == page => terms.push(term),
+            _ => pages.push((page, vec![term])),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_budget_admits_what_fits_and_frees_on_drop() {
+        let budget = ContributionBudget::new(4096);
+        let terms = |n: usize| {
+            vec![(
+                0u32,
+                vec![
+                    Term {
+                        texel: 0,
+                        g: 1.0,
+                        f: 1.0
+                    };
+                    n
+                ],
+            )]
+        };
+        let a = budget.admit(terms(100)).expect("fits");
+        assert!(budget.used() > 1200);
+        assert!(budget.admit(terms(400)).is_none(), "over the limit");
+        drop(a);
+        assert_eq!(budget.used(), 0);
+        assert!(budget.admit(terms(300)).is_some());
+        assert!(ContributionBudget::new(0).admit(terms(1)).is_none());
+    }
+
+    #[test]
+    fn only_plain_powers_are_recordable() {
+        assert!(recordable([1.0, 0.0, 0.0, 0.0]));
+        assert!(!recordable([0.0, 0.0, 0.0, 0.0]));
+        assert!(!recordable([1.0, -1.0, 0.0, 0.0]));
+        assert!(!recordable([f32::INFINITY, 1.0, 1.0, 0.0]));
+        assert!(!recordable([f32::NAN, 1.0, 1.0, 0.0]));
+    }
+}
