@@ -337,6 +337,13 @@ fn profile_value(light: Light, local: vec3<f32>) -> f32 {
     return f(f(top * f(1.0 - ty)) + f(bottom * ty));
 }
 
+// A receiver facing the way a polygon emitter faces, in its plane up to rounding: the
+// emitter is on its horizon (the twin's `on_emitter_plane` says why).
+fn on_emitter_plane(ne: vec3<f32>, n: vec3<f32>, h: f32, x: vec3<f32>) -> bool {
+    let m = max(max(abs(x.x), abs(x.y)), abs(x.z));
+    return dot3(n, ne) >= 0.9999 && h <= f(1.5258789e-5 * f(1.0 + m));
+}
+
 fn irradiance(light: Light, x: vec3<f32>, n: vec3<f32>) -> vec3<f32> {
     let color = light.c.xyz;
     let zero = vec3<f32>(0.0, 0.0, 0.0);
@@ -367,7 +374,8 @@ fn irradiance(light: Light, x: vec3<f32>, n: vec3<f32>) -> vec3<f32> {
             return zero;
         }
         let v0 = points[light.vertex_offset].xyz;
-        if (dot3(light.a.xyz, fv(x - v0)) <= 0.0) {
+        let h = dot3(light.a.xyz, fv(x - v0));
+        if (h <= 0.0 || on_emitter_plane(light.a.xyz, n, h, x)) {
             return zero;
         }
         return color * polygon_factor(light, x, n);

@@ -266,6 +266,8 @@ pub struct SweepOptions {
     pub reference_samples: u32,
     /// The shorter sweep.
     pub quick: bool,
+    /// The default settings only.
+    pub defaults_only: bool,
     /// Each setting's values are swept in order of growing cost; once one of its bakes
     /// takes longer than this, its remaining values are skipped (and reported).
     pub max_bake_seconds: Option<f64>,
@@ -290,6 +292,7 @@ pub fn run_scene(
         probes,
         reference_samples,
         quick,
+        defaults_only,
         max_bake_seconds,
     } = *options;
     let points = probe_grid(scene, base, probes);
@@ -315,7 +318,11 @@ pub fn run_scene(
     };
     let mut out = SceneSweep::default();
     let mut too_slow: Vec<String> = Vec::new();
-    for (setting, value, s) in sweep(base, quick) {
+    let mut settings = sweep(base, quick);
+    if defaults_only {
+        settings.truncate(1);
+    }
+    for (setting, value, s) in settings {
         if too_slow.contains(&setting) {
             out.skipped.push((setting, value));
             continue;

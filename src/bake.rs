@@ -46,13 +46,15 @@ pub struct Bake {
 }
 
 impl Bake {
-    /// Bakes `scene` from scratch through the engine.
+    /// Bakes `scene` from scratch through the engine. It records no contributions
+    /// ([`crate::accumulate::contribution`]): a bake from scratch takes no light out.
     pub fn run(
         scene: Scene,
-        settings: BakeSettings,
+        mut settings: BakeSettings,
         backend: Backend,
         progress: Progress,
     ) -> Result<Bake, String> {
+        settings.accumulate.contribution_cache_mib = 0;
         progress("setup", 0, 1);
         let mut engine = Engine::new(scene, settings, backend)?;
         let setup = engine.setup_times();

@@ -239,6 +239,9 @@ enum BenchCommand {
         /// A shorter sweep.
         #[arg(long)]
         quick: bool,
+        /// Bake the default settings only (no sweep): the accuracy of what ships.
+        #[arg(long)]
+        defaults_only: bool,
         /// Skip a setting's costlier values once one of its bakes takes longer than this.
         #[arg(long)]
         max_bake_seconds: Option<f64>,
@@ -757,8 +760,6 @@ fn run(cli: Cli) -> Result<()> {
             settings.clusters.budget = budget.max(1);
             settings.clusters.similarity.max_lights = k;
             settings.accumulate.shadow_samples = shadow_samples;
-            // A one-shot bake never takes a light out: nothing to record.
-            settings.accumulate.contribution_cache_mib = 0;
             let bar = indicatif::ProgressBar::new(1);
             bar.set_style(
                 indicatif::ProgressStyle::with_template(
@@ -944,6 +945,7 @@ fn run(cli: Cli) -> Result<()> {
                     probes,
                     reference_samples,
                     quick,
+                    defaults_only,
                     max_bake_seconds,
                     out,
                 },
@@ -953,6 +955,7 @@ fn run(cli: Cli) -> Result<()> {
                 probes,
                 reference_samples,
                 quick,
+                defaults_only,
                 max_bake_seconds,
             },
             &out,

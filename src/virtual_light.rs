@@ -7,7 +7,7 @@
 //! |---|---|---|
 //! | `Point` (point, sphere, and small patches of non-Lambertian area lights) | E = I(ω)·max(0, n·ω)/d² | d² ≥ max(`min_distance`², [`MIN_POINT_DISTANCE_SQ`]): a sphere light never gets closer than its radius; a true point touching a surface is finite but bright |
 //! | `Directional` | E = E⊥·max(0, −n·dir) | none |
-//! | `Polygon` (Lambertian, one-sided) | Lambert's formula E = L/2·Σ θᵢ (n·γᵢ) over the polygon clipped to the receiver's horizon | receivers behind or in the emitter's plane get 0; a vertex coinciding with the receiver is skipped |
+//! | `Polygon` (Lambertian, one-sided) | Lambert's formula E = L/2·Σ θᵢ (n·γᵢ) over the polygon clipped to the receiver's horizon | receivers behind or in the emitter's plane get 0 (in it: facing the emitter's way within 0.8° and within 2⁻¹⁶·(1 + max\|x\|) of the plane); a vertex coinciding with the receiver is skipped |
 //! | `Disk` (Lambertian, one-sided) | closed form (light vector of a disk, axial + radial configuration factors) when the disk is wholly above the horizon; else the contour integral of the part above it (chord exact, arc by 64-point Gauss–Legendre) | receivers behind or in the emitter's plane get 0 |
 //!
 //! There is no 1/d² singularity for polygons and disks: both integrate the emitter's area, so
@@ -293,7 +293,15 @@ pub fn polygon_factor(vertices: &[Vec3], normal: Vec3, x: Vec3, n: Vec3) -> f64 
     }
     let xd = x.as_dvec3();
     let nd = n.as_dvec3();
-    if normal.as_dvec3().dot(xd - vertices[0].as_dvec3()) <= 0.0 {
+    let h = normal.as_dvec3().dot(xd - vertices[0].as_dvec3());
+    if h <= 0.0 {
+        return 0.0;
+    }
+    // A receiver facing the way the emitter faces, in its plane up to rounding, has the
+    // whole emitter on its horizon (the kernel's rule, `accumulate::kernel`): without this
+    // the clip keeps the vertices' rounding noise and a receiver inside sees π·L.
+    let m = x.abs().max_element() as f64;
+    if nd.dot(normal.as_dvec3()) >= 0.9999 && h <= 1.525_878_9e-5 * (1.0 + m) {
         return 0.0;
     }
     // Clip against the horizon plane n·(q − x) ≥ 0 (Sutherland–Hodgman), in f64 relative

@@ -44,6 +44,7 @@ fn vpl(i: u32, position: Vec3, normal: Vec3, flux: f32, rng: &mut Lcg) -> Vpl {
         position,
         normal,
         flux: Vec3::new(flux, flux * 0.8, flux * 0.6),
+        reflectance: 0.4 + 0.5 * rng.next(),
         object: kiln::scene::ObjectId(i % 7),
         triangle: i,
         continuation,

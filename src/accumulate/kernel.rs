@@ -509,7 +509,8 @@ fn geometric(light: &GpuLight, batch: &PackedBatch, x: V, n: V) -> f32 {
                 return 0.0;
             }
             let v0 = V::of(batch.vertices[first]);
-            if ne.dot(x.sub(v0)) <= 0.0 {
+            let h = ne.dot(x.sub(v0));
+            if h <= 0.0 || on_emitter_plane(ne, n, h, x) {
                 return 0.0;
             }
             let mut rel = [V(0.0, 0.0, 0.0); MAX_CLIPPED];
@@ -523,6 +524,19 @@ fn geometric(light: &GpuLight, batch: &PackedBatch, x: V, n: V) -> f32 {
             disk_factor(c, V::of(light.b), light.a[3], x, n)
         }
     }
+}
+
+/// Whether a receiver at (x, n), `h` in front of a polygon emitter's plane (normal `ne`),
+/// faces the way the emitter does and lies in that plane up to rounding: then the whole
+/// emitter is on its horizon and sends it nothing. Clipping would keep the emitter's
+/// rounding noise above the horizon (a clustered polygon's vertices are coplanar only to
+/// a few ulp), and a receiver inside the polygon would see it as its whole hemisphere (π·L:
+/// a cluster of a surface's VPLs lit its own surface, found at the Cornell box's tall box).
+/// Same-facing within 0.8°, in the plane within 2⁻¹⁶ of the coordinates' magnitude (15 µm at
+/// 1 m); where either fails the exact clip decides.
+fn on_emitter_plane(ne: V, n: V, h: f32, x: V) -> bool {
+    let m = x.0.abs().max(x.1.abs()).max(x.2.abs());
+    n.dot(ne) >= 0.9999 && h <= 1.525_878_9e-5 * (1.0 + m)
 }
 
 // ---- traversal, as the WGSL ----

@@ -2,7 +2,8 @@
 //! per cell, polygons where VPLs lie on a plane, disks for the rest.
 //!
 //! 1. Greedy plane clustering on the 4-D vector (n, d̃), d̃ = n·(p − c)·sin σn / σd, with
-//!    ε = sin σn: in order of decreasing flux, each unassigned VPL seeds a cluster of every
+//!    ε = sin σn: in order of decreasing weight ([`weight`]: the VPL's share of its path's
+//!    luminous energy, a stand-in for its flux that no power edit changes), each unassigned VPL seeds a cluster of every
 //!    unassigned VPL within ε of it (a hash grid of cell ε makes this linear).
 //! 2. Clusters with at least `min_support` VPLs are planes. If all clusters fit in K, every
 //!    plane becomes a polygon and every small cluster a disk; otherwise the K − 1 largest
@@ -13,14 +14,13 @@
 //!    of the surface's edge by about that much), then clipped to the cell. Border handling:
 //!    cell faces within σn of parallel to the polygon are not clipped against (a polygon on a
 //!    surface lying along a cell face would otherwise be cut by rounding).
-//! 4. A disk sits at the VPL nearest the cluster's flux-weighted centroid, faces the
-//!    flux-weighted mean normal, and has radius √2·(RMS in-plane spread), at least 5% of
+//! 4. A disk sits at the VPL nearest the cluster's weighted centroid, faces the weighted
+//!    mean normal, and has radius √2·(RMS in-plane spread), at least 5% of
 //!    the cell's half size (a single VPL is a small disk, never a point).
 //!
 //! Radiances are chosen so that each light's flux is exactly its VPLs' flux: π·L·A = Φ.
 
 use crate::paths::Vpl;
-use crate::scene::LUMINANCE_WEIGHTS;
 use crate::trace::offset_ray_origin;
 use crate::virtual_light::{polygon_area, ShadowPoints, VirtualLight, MAX_SHADOW_POINTS};
 use glam::{DVec3, Vec2, Vec3, Vec4};
@@ -78,9 +78,8 @@ pub fn cluster_cell(
         .iter()
         .map(|v| v.normal.extend(v.normal.dot(v.position - center) * scale))
         .collect();
-    let lum = |v: &Vpl| v.flux.dot(LUMINANCE_WEIGHTS);
     let mut order: Vec<usize> = (0..vpls.len()).collect();
-    order.sort_by(|&a, &b| lum(vpls[b]).total_cmp(&lum(vpls[a])).then(a.cmp(&b)));
+    order.sort_by(|&a, &b| weight(vpls[b]).total_cmp(&weight(vpls[a])).then(a.cmp(&b)));
 
     // Greedy plane clustering with a hash grid of cell ε over the 4-D keys.
     let cell_of = |k: Vec4| (k / eps).floor().as_ivec4().to_array();
@@ -157,8 +156,12 @@ fn flux_of(vpls: &[&Vpl], members: &[usize]) -> DVec3 {
     members.iter().map(|&i| vpls[i].flux.as_dvec3()).sum()
 }
 
+/// What weighs a VPL in its cluster's shape: its share of its path's luminous energy (the
+/// surface's reflectance luminance), not its flux. Russian roulette keeps a path's luminous
+/// energy, so this follows the flux up to colour, yet no edit of an emitter's power or
+/// colour moves a shape: such an edit re-powers every light it touches.
 fn weight(v: &Vpl) -> f64 {
-    (v.flux.dot(LUMINANCE_WEIGHTS) as f64).max(1e-30)
+    (v.reflectance as f64).max(1e-30)
 }
 
 /// The polygonal light of a plane cluster, or None if its clipped polygon has no area.

@@ -176,6 +176,11 @@ pub struct Vpl {
     pub position: Vec3,
     pub normal: Vec3,
     pub flux: Vec3,
+    /// Luminance of the surface's albedo (the path's Russian-roulette probability here):
+    /// with Russian roulette keeping a path's luminous energy, the VPL's share of it —
+    /// what weighs it among its neighbours in a cluster's shape, whatever the emitter's
+    /// power.
+    pub reflectance: f32,
     pub object: ObjectId,
     pub triangle: u32,
     pub continuation: Continuation,
@@ -645,6 +650,7 @@ fn path_vpls(path: PathRef, vertices: &[Vertex], end: PathEnd, bounces: usize) -
             position: v.position,
             normal: v.normal,
             flux: v.flux,
+            reflectance: v.albedo,
             object: v.object,
             triangle: v.triangle,
             continuation,
