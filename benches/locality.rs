@@ -4,7 +4,9 @@
 //! scenario: seconds to converge and to remove 90% of the RMS error (against the lightmap it
 //! converges to), both as a ratio of the fresh bake's seconds, and the work counters (paths
 //! traced, texel-light pairs evaluated and culled, lights in and out and how many of them only
-//! rebalanced the cut, lights re-powered in one evaluation, updates). Writes
+//! rebalanced the cut, lights re-powered, terms applied from recorded contributions,
+//! updates). The fresh bake records no contributions (as `kiln bake`); each scenario's
+//! engine bakes recording them (its seconds and the memory are printed) before the edit. Writes
 //! `target/bench/locality.csv`, `docs/plots/locality.svg` and prints a table.
 //!
 //! Run: `cargo bench --bench locality` (ROOMS=8 TEXELS=8 by default); under `cargo test` a
@@ -166,9 +168,12 @@ fn main() {
         .unwrap();
         let t = Instant::now();
         converge(&mut engine, budget);
+        let (held, limit) = engine.contribution_bytes();
         println!(
-            "{name}: its bake, recording contributions: {:.2} s",
-            t.elapsed().as_secs_f64()
+            "{name}: its bake, recording contributions: {:.2} s, {:.1} MiB recorded (budget {} MiB)",
+            t.elapsed().as_secs_f64(),
+            held as f64 / (1u64 << 20) as f64,
+            limit >> 20
         );
         engine.apply(&e).unwrap();
         let (points, work) = converge(&mut engine, budget);
@@ -210,11 +215,11 @@ fn main() {
         curves.push((name, curve));
     }
     std::fs::write("target/bench/locality.csv", csv).unwrap();
-    println!("\n| scenario | initial RMS (lx) | 90% gone (s) | ÷ bake | converged (s) | ÷ bake | rays | lights in/out (rebalancing) | re-powered | pairs evaluated | pairs culled |");
-    println!("|---|---|---|---|---|---|---|---|---|---|---|");
+    println!("\n| scenario | initial RMS (lx) | 90% gone (s) | ÷ bake | converged (s) | ÷ bake | rays | lights in/out (rebalancing) | re-powered | pairs evaluated | pairs culled | terms applied |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
     for (name, initial, t90, done, w) in &table {
         println!(
-            "| {name} | {initial:.4} | {t90:.3} | {:.3} | {done:.3} | {:.3} | {} | {} ({}) | {} | {} | {} |",
+            "| {name} | {initial:.4} | {t90:.3} | {:.3} | {done:.3} | {:.3} | {} | {} ({}) | {} | {} | {} | {} |",
             t90 / bake_s,
             done / bake_s,
             w.rays,
@@ -222,7 +227,8 @@ fn main() {
             w.rebalance_lights,
             w.relit,
             w.evaluations,
-            w.culled
+            w.culled,
+            w.terms
         );
     }
     println!("fresh bake: {bake_s:.2} s");

@@ -529,3 +529,51 @@ fn direct_tree_leaves_add_up_to_the_aperture() {
         );
     }
 }
+
+/// A cluster's shape depends on where its VPLs are, not on their flux: scaling and tinting
+/// the flux of one emitter's VPLs (an intensity or colour edit) gives lights of the same
+/// shapes (polygons and disks alike) with other powers, so the edit re-powers them.
+#[test]
+fn a_power_edit_keeps_every_cluster_shape() {
+    let mut rng = Lcg(5);
+    let mut vpls = room_vpls(2_000, 3);
+    // A curved blob: VPLs with scattered normals become disks.
+    for i in 0..300u32 {
+        let n = Vec3::new(rng.next() - 0.5, rng.next(), rng.next() - 0.5).normalize();
+        let p = Vec3::new(6.0, 2.0, 6.0) + n * 0.8;
+        vpls.push(vpl(100_000 + i, p, n, 0.2 + rng.next(), &mut rng));
+    }
+    vpls.sort_by_key(|v| (v.path, v.bounce));
+    let s = SimilaritySettings::default();
+    let before = cluster_cell(&vpls, Vec3::splat(-0.1), 10.5, &s);
+    let edited: Vec<Vpl> = vpls
+        .iter()
+        .map(|v| {
+            let mut v = *v;
+            if v.path.emitter == EmitterId::Light(LightId(0)) {
+                v.flux *= Vec3::new(0.3, 0.45, 0.2);
+            }
+            v
+        })
+        .collect();
+    let after = cluster_cell(&edited, Vec3::splat(-0.1), 10.5, &s);
+    assert_eq!(before.len(), after.len());
+    assert!(before
+        .iter()
+        .any(|l| matches!(l.light, VirtualLight::Disk { .. })));
+    assert!(before
+        .iter()
+        .any(|l| matches!(l.light, VirtualLight::Polygon { .. })));
+    for (b, a) in before.iter().zip(&after) {
+        assert!(
+            b.light.same_shape(&a.light),
+            "{:?} became {:?}",
+            b.light,
+            a.light
+        );
+        assert_ne!(
+            b.flux, a.flux,
+            "every light holds VPLs of the edited emitter"
+        );
+    }
+}

@@ -47,6 +47,19 @@ fn lights() -> Vec<VirtualLight> {
             radiance: Vec3::splat(2000.0),
             shadow_points: Default::default(),
         },
+        // A clustered polygon lying on the floor, its vertices coplanar only to rounding:
+        // the floor's texels under it are on its plane (nothing), the walls' see it.
+        VirtualLight::Polygon {
+            vertices: vec![
+                Vec3::new(-0.6, -1e-7, -0.5),
+                Vec3::new(0.4, 1e-7, -0.5),
+                Vec3::new(0.4, 2e-7, 0.6),
+                Vec3::new(-0.6, 0.0, 0.6),
+            ],
+            normal: Vec3::Y,
+            radiance: Vec3::splat(50.0),
+            shadow_points: Default::default(),
+        },
         // A disk on the floor facing up: receivers on the walls see it straddle their horizon.
         VirtualLight::Disk {
             center: Vec3::new(-0.5, 0.01, 0.6),

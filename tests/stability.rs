@@ -286,6 +286,58 @@ fn grazing_receivers_and_a_light_touching_a_surface() {
     assert!((got[1].y - far.mean.y).abs() < 4.0 * far.std_error.y + 0.01 * far.mean.y);
 }
 
+/// A clustered polygon light lies on the surface its VPLs came from, its vertices coplanar
+/// only to rounding. The surface's own receivers inside it are on its horizon and get
+/// nothing — in the f64 specification and in the kernel (before the rule, a receiver inside
+/// saw the rounding noise as its whole hemisphere: π·L). A receiver facing it at 1 mm gets
+/// almost π·L, one tilted 45° towards it from just beside and above its edge gets light.
+#[test]
+fn a_polygon_light_on_its_own_surface_lights_none_of_it() {
+    let polygon = VirtualLight::Polygon {
+        vertices: vec![
+            Vec3::new(-0.5, -1e-7, -0.5),
+            Vec3::new(0.5, 1e-7, -0.5),
+            Vec3::new(0.5, 2e-7, 0.5),
+            Vec3::new(-0.5, 0.0, 0.5),
+        ],
+        normal: Vec3::Y,
+        radiance: Vec3::splat(10.0),
+        shadow_points: Default::default(),
+    };
+    let epoch = Epoch::of_state(std::sync::Arc::new(kiln::scene::SceneState::empty()));
+    let targets = kiln::accumulate::shadow_targets(&polygon, 4);
+    let batch = kiln::accumulate::kernel::pack(&[(&polygon, false, &targets[..])]);
+    let kernel = |x: Vec3, n: Vec3| {
+        kiln::accumulate::kernel::point_irradiance(x, n, &batch, &epoch.layout).y
+    };
+    for x in [
+        Vec3::ZERO,
+        Vec3::new(0.3, 0.0, -0.2),
+        Vec3::new(-0.49, 0.0, 0.49),
+    ] {
+        assert_eq!(polygon.irradiance(x, Vec3::Y).y, 0.0, "spec at {x}");
+        assert_eq!(kernel(x, Vec3::Y), 0.0, "kernel at {x}");
+    }
+    let pi_l = std::f32::consts::PI * 10.0;
+    let facing = kernel(Vec3::new(0.0, 1e-3, 0.0), Vec3::NEG_Y);
+    assert!(
+        facing > 0.99 * pi_l && facing <= pi_l * 1.0001,
+        "facing: {facing}"
+    );
+    let tilted = Vec3::new(-1.0, 1.0, 0.0).normalize();
+    let beside = Vec3::new(0.6, 0.1, 0.0);
+    let edge = kernel(beside, tilted);
+    let spec = polygon.irradiance(beside, tilted).y;
+    assert!(
+        edge > 0.05 * pi_l && edge < pi_l,
+        "tilted at the edge: {edge}"
+    );
+    assert!(
+        (spec - edge).abs() < 1e-3 * edge,
+        "spec {spec}, kernel {edge}"
+    );
+}
+
 /// Irradiance at (p, n) from a Lambertian polygon of luminance `l` (Lambert's formula:
 /// E = L/2 · Σ θᵢ · n·m̂ᵢ over the edges, m̂ᵢ the unit normal of the plane through p and edge i).
 fn lambert_contour(p: Vec3, n: Vec3, vertices: &[Vec3], l: f32) -> f32 {

@@ -1355,6 +1355,11 @@ impl Engine {
         }
     }
 
+    /// Bytes held by recorded contributions ([`contribution`]), and the budget.
+    pub fn contribution_bytes(&self) -> (usize, usize) {
+        (self.contributions.used(), self.contributions.limit())
+    }
+
     /// Texel-light pairs evaluated so far on each object's texels (indexed by object id;
     /// CPU backend): the counter that shows an edit's work stays where the edit is.
     pub fn evaluations_by_object(&self) -> &[u64] {
