@@ -61,14 +61,12 @@ pub fn resolve(dir: Option<&Path>, name: &str) -> Result<PathBuf, ProtocolError>
     Ok(real)
 }
 
-/// The edit that gives `light` the photometric profile in asset `name` (.ies or .ldt), keeping
-/// the light's luminous flux when it is given in lumens (the table's shape, not its scale).
-pub fn profile_edit(
+/// The photometric profile in asset `name` (.ies or .ldt), read and parsed (off the gate:
+/// the file read is the slow part).
+pub fn load_profile(
     dir: Option<&Path>,
     name: &str,
-    light: LightId,
-    state: &SceneState,
-) -> Result<crate::scene::Edit, ProtocolError> {
+) -> Result<Arc<PhotometricTable>, ProtocolError> {
     let path = resolve(dir, name)?;
     let text = std::fs::read(&path).map_err(|e| bad(format!("`{name}`: {e}")))?;
     let text = String::from_utf8_lossy(&text);
@@ -81,18 +79,30 @@ pub fn profile_edit(
         return Err(bad(format!("`{name}`: profiles are .ies or .ldt files")));
     }
     .map_err(|e| bad(format!("`{name}`: {e}")))?;
-    if !state.lights.contains_key(&light) {
+    Ok(Arc::new(table))
+}
+
+/// The edit that gives `light` a loaded profile, built on `state` — the scene every
+/// accepted edit leaves (the gate's), so it neither undoes an edit accepted a moment before
+/// nor misses a light created a moment before. A light given in lumens keeps its lumens
+/// (the new profile's shape spreads them); other intensities keep their value.
+pub fn profile_edit(
+    table: Arc<PhotometricTable>,
+    light: LightId,
+    state: &SceneState,
+) -> Result<crate::scene::Edit, ProtocolError> {
+    let Some(current) = state.lights.get(&light) else {
         return Err(ProtocolError::field(
             ErrorCode::UnknownId,
             "light",
             format!("no light with id {light}"),
         ));
-    }
+    };
     Ok(crate::scene::Edit::ModifyLight {
         light,
         change: LightChange {
-            profile: Some(EmissionProfile::Photometric(Arc::new(table))),
-            intensity: match state.lights[&light].intensity {
+            profile: Some(EmissionProfile::Photometric(table)),
+            intensity: match current.intensity {
                 i @ Intensity::Lumens(_) => Some(i),
                 _ => None,
             },

@@ -7,6 +7,7 @@
 //! its tiles, so it never slows the engine or anyone else.
 
 use super::frame::{self, FrameHeader, FLAG_SNAPSHOT};
+use super::gate::EditBatch;
 use super::protocol::{
     decode_client, ClientMessage, Encoding, ErrorCode, EstimateMsg, MsgId, PageInfo, ProtocolError,
     Region, Role, ServerMessage, SubscribeMsg, TileEstimate, PROTOCOL_VERSIONS,
@@ -275,25 +276,26 @@ impl Session {
         match msg {
             ClientMessage::Hello(_) => unreachable!("handled above"),
             ClientMessage::Edit(m) => {
-                self.edits(id, vec![m.edit], "edit");
+                self.edits(id, EditBatch::Edits(vec![m.edit]), "edit");
                 true
             }
             ClientMessage::Edits(m) => {
-                self.edits(id, m.edits, "edits");
+                self.edits(id, EditBatch::Edits(m.edits), "edits");
                 true
             }
             ClientMessage::SetProfile(m) => {
-                let state = self.app.shared.published.read().unwrap().scene.clone();
+                // The file is read here; the edit is built by the gate on the accepted
+                // scene, in order with every other edit.
                 let dir = self.app.assets.clone();
                 let name = m.asset.clone();
                 let light = m.light;
-                let edit = tokio::task::spawn_blocking(move || {
-                    super::assets::profile_edit(dir.as_deref(), &name, light, &state)
+                let table = tokio::task::spawn_blocking(move || {
+                    super::assets::load_profile(dir.as_deref(), &name)
                 })
                 .await;
-                match edit {
-                    Ok(Ok(edit)) => {
-                        self.edits(id, vec![edit], "edit");
+                match table {
+                    Ok(Ok(table)) => {
+                        self.edits(id, EditBatch::Profile { light, table }, "edit");
                         true
                     }
                     Ok(Err(e)) => self.reply_error(id, e).await,
@@ -454,8 +456,8 @@ impl Session {
     }
 
     /// Queues an edit batch at the engine thread; its ack or error follows in order.
-    fn edits(&mut self, id: Option<MsgId>, edits: Vec<crate::scene::Edit>, field: &'static str) {
-        let rx = self.app.edit(edits, field);
+    fn edits(&mut self, id: Option<MsgId>, batch: EditBatch, field: &'static str) {
+        let rx = self.app.edit(batch, field);
         self.pending.push_back(Box::pin(async move {
             Some(match rx.await.ok()? {
                 Ok(a) => ServerMessage::Ack {

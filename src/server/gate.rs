@@ -23,9 +23,20 @@ pub struct Accepted {
     pub created: Created,
 }
 
+/// What a connection asks the gate to accept.
+pub enum EditBatch {
+    Edits(Vec<Edit>),
+    /// `set_profile`: the edit is built here, on the accepted scene
+    /// ([`super::assets::profile_edit`]).
+    Profile {
+        light: crate::scene::LightId,
+        table: Arc<crate::scene::photometry::PhotometricTable>,
+    },
+}
+
 /// An edit batch from a connection.
 pub struct EditRequest {
-    pub edits: Vec<Edit>,
+    pub batch: EditBatch,
     /// Prefix of the field names in errors: `edit` or `edits`.
     pub field: &'static str,
     pub reply: oneshot::Sender<Result<Accepted, ProtocolError>>,
@@ -45,20 +56,33 @@ impl Gate {
     pub fn run(mut self, requests: Receiver<EditRequest>) {
         while let Ok(r) = requests.recv() {
             let t = Instant::now();
-            let result = self.admit(&r.edits, r.field);
+            let edits = match r.batch {
+                EditBatch::Edits(e) => e,
+                EditBatch::Profile { light, table } => {
+                    match super::assets::profile_edit(table, light, self.scene.current()) {
+                        Ok(e) => vec![e],
+                        Err(e) => {
+                            self.shared.metrics.edits_rejected.fetch_add(1, Relaxed);
+                            let _ = r.reply.send(Err(e));
+                            continue;
+                        }
+                    }
+                }
+            };
+            let result = self.admit(&edits, r.field);
             let m = &self.shared.metrics;
             match &result {
                 Ok(a) => {
-                    m.edits_accepted.fetch_add(r.edits.len() as u64, Relaxed);
+                    m.edits_accepted.fetch_add(edits.len() as u64, Relaxed);
                     self.shared.accepted_epoch.store(a.epoch, Relaxed);
                     self.shared.journal_length.store(a.journal_length, Relaxed);
                     m.command_queue.fetch_add(1, Relaxed);
-                    if self.engine.send(Command::Apply { edits: r.edits }).is_err() {
+                    if self.engine.send(Command::Apply { edits }).is_err() {
                         m.command_queue.fetch_sub(1, Relaxed);
                     }
                 }
                 Err(_) => {
-                    m.edits_rejected.fetch_add(r.edits.len() as u64, Relaxed);
+                    m.edits_rejected.fetch_add(edits.len() as u64, Relaxed);
                 }
             }
             m.edit_apply_seconds.observe(t.elapsed().as_secs_f64());

@@ -107,12 +107,12 @@ impl App {
     /// Sends an edit batch to the gate; the ack or error comes on the receiver.
     pub fn edit(
         &self,
-        edits: Vec<crate::scene::Edit>,
+        batch: gate::EditBatch,
         field: &'static str,
     ) -> tokio::sync::oneshot::Receiver<Result<gate::Accepted, protocol::ProtocolError>> {
         let (reply, rx) = tokio::sync::oneshot::channel();
         let _ = self.edits.send(gate::EditRequest {
-            edits,
+            batch,
             field,
             reply,
         });

@@ -1,0 +1,105 @@
+//! Attacks on the server that once got through (issue 17), each reproduced against a real
+//! server over a real websocket: acknowledged edits must never be lost.
+
+mod server_support;
+
+use kiln::scene::demo;
+use kiln::server::{start, ServeOptions};
+use serde_json::{json, Value};
+use server_support::*;
+
+/// A downlight of our own (LM-63-2002): 100 cd straight down, 80 at 45°, none sideways.
+const DOWNLIGHT: &str = "IESNA:LM-63-2002\n[TEST] kiln hardening test\nTILT=NONE\n1 1000 1 3 1 1 2 0 0 0\n1 1 10\n0 45 90\n0\n100 80 0\n";
+
+/// `set_profile` is built on the scene every acknowledged edit leaves, not on the one the
+/// busy engine last published: a profile set right after an intensity change keeps the new
+/// intensity (it used to put the old one back, in the lightmap and in the journal), and a
+/// profile set on a light created a moment before finds it (it used to say `unknown_id`).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn set_profile_builds_on_every_acknowledged_edit() {
+    let base = std::env::temp_dir().join(format!("kiln-hardening-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    let assets = base.join("assets");
+    std::fs::create_dir_all(&assets).unwrap();
+    std::fs::write(assets.join("downlight.ies"), DOWNLIGHT).unwrap();
+    let mut options = ServeOptions::new(demo::cornell(), "demo:cornell", settings());
+    options.journal = Some(base.join("journal"));
+    options.assets = Some(assets);
+    let server = start(options).await.unwrap();
+    let addr = server.addr;
+    wait_converged(addr).await;
+    let mut e = Client::connect(addr).await;
+    assert_eq!(
+        e.hello("editor", Some(&server.token)).await["type"],
+        "welcome"
+    );
+    // Long steps, so the engine is busy stepping while the edits below are acknowledged.
+    let r = e
+        .request(
+            json!({"type": "settings", "id": "s", "step_paths": 1 << 20, "step_updates": 4096}),
+        )
+        .await;
+    assert_eq!(r["type"], "settings", "{r}");
+    let moved = e
+        .request(
+            json!({"type": "edit", "id": "w", "edit": {"edit": "move_object", "object": 6,
+            "transform": {"translation": [0.1, 0.3, 0.35]}}}),
+        )
+        .await;
+    assert_eq!(moved["type"], "ack", "{moved}");
+    // Pipelined: none waits for the one before.
+    let lamp = json!({"name": "lamp", "position": [0.3, 1.0, 0.2], "rotation": [0, 0, 0, 1],
+        "aperture": {"shape": "point"}, "profile": {"kind": "isotropic"},
+        "intensity": {"lumens": 800.0}, "color": [1.0, 1.0, 1.0]});
+    for m in [
+        json!({"type": "edit", "id": "m", "edit": {"edit": "modify_light", "light": 0,
+            "change": {"intensity": {"lumens": 5000.0}}}}),
+        json!({"type": "set_profile", "id": "p", "light": 0, "asset": "downlight.ies"}),
+        json!({"type": "edit", "id": "a", "edit": {"edit": "add_light", "light": lamp}}),
+        json!({"type": "set_profile", "id": "q", "light": 1, "asset": "downlight.ies"}),
+    ] {
+        e.send(m).await;
+    }
+    let mut replies = Vec::new();
+    while replies.len() < 4 {
+        if let Incoming::Text(m) = e.next().await {
+            if ["m", "p", "a", "q"].contains(&m["id"].as_str().unwrap_or("")) {
+                replies.push(m);
+            }
+        }
+    }
+    for r in &replies {
+        assert_eq!(r["type"], "ack", "{r}");
+    }
+    wait_converged(addr).await;
+    let scene = e.request(json!({"type": "scene", "id": "sc"})).await;
+    let light = |id: u64| -> Value {
+        scene["lights"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|l| l["id"] == id)
+            .map(|l| l["light"].clone())
+            .unwrap_or_else(|| panic!("no light {id} in {scene}"))
+    };
+    assert_eq!(
+        light(0)["intensity"],
+        json!({"lumens": 5000.0}),
+        "{}",
+        light(0)
+    );
+    assert_eq!(light(0)["profile"]["kind"], "photometric");
+    assert_eq!(light(1)["intensity"], json!({"lumens": 800.0}));
+    assert_eq!(light(1)["profile"]["kind"], "photometric");
+    // The journal holds what was acknowledged: its last word on light 0 is 5000 lm.
+    let journal = std::fs::read_to_string(base.join("journal/edits.jsonl")).unwrap();
+    let last_on_light_0 = journal
+        .lines()
+        .rev()
+        .find(|l| l.contains("\"light\":0"))
+        .unwrap();
+    assert!(last_on_light_0.contains("5000"), "{last_on_light_0}");
+    e.close().await;
+    server.stop().await;
+    std::fs::remove_dir_all(&base).unwrap();
+}
