@@ -1,14 +1,28 @@
-//! The edit journal: one JSON [`Edit`] per line, appended and fsynced before the server
-//! acknowledges it. The same file is the edit log `kiln replay` reads and CI replays: one
-//! format, one parser ([`read_edits`]). A batch of several edits (accepted all or none) is
-//! written after a `# batch N` line, a comment to any other reader: a batch cut short by a
-//! crash has fewer than N edits after its header and is dropped whole, as it was never
-//! acknowledged. A failed append is cut off again, so the file always holds exactly the
-//! acknowledged edits plus, after a crash, at most one unacknowledged tail that reading drops.
+//! The edit journal: the edits a server acknowledged, appended and fsynced before each
+//! acknowledgement. The same file is the edit log `kiln replay` reads and CI replays: one
+//! format, one parser ([`read_edits`]).
 //!
-//! A journal directory holds `edits.jsonl` and `origin.json`, which names the scene the
-//! edits start from so a server restarted on the journal refuses a different scene instead of
-//! replaying edits whose ids mean something else there.
+//! Every append is one *record*: a header `# record SEQ N CRC` and the N edits of the batch,
+//! one JSON [`Edit`] per line. SEQ counts the records from 1 without gaps; CRC is the CRC-32
+//! (IEEE) of the N lines, each with its `\n`. To any other reader the header is a comment. So:
+//! - a record cut short by a crash is the last one, incomplete (fewer than N lines, or its
+//!   last line without its newline); it was never acknowledged, and recovery cuts it off,
+//!   keeping its bytes in a side file it names;
+//! - anything else — a gap or repeat in SEQ, a checksum that does not match, an edit outside
+//!   a record after the first record, a record with other lines in it — is damage, and
+//!   reading refuses with `file:line` and what to do;
+//! - a truncation at or before acknowledged records is told from a crash by `head`, a file
+//!   the journal rewrites (unsynced) after each fsynced append with the last SEQ: an
+//!   acknowledged record is missing when the journal ends before `head`'s SEQ. (It is
+//!   written after the fsync, so after a crash it can only lag behind the journal.)
+//! - CRLF line ends (an editor, a checkout) are read as LF: checksums and line numbers are
+//!   those of the text, offsets those of the bytes.
+//!
+//! Logs without records — journals of older versions (`# batch N` headers) and edit logs
+//! written by hand for `kiln replay` — still load: their edits are *unverified*, said in a
+//! note. A journal directory holds `edits.jsonl`, `head` and `origin.json`, which names the
+//! scene the edits start from: a server restarted on the journal refuses a different scene,
+//! and a journal whose `origin.json` is missing (its edits' scene unknown).
 
 use crate::scene::Edit;
 use serde::{Deserialize, Serialize};
@@ -19,6 +33,8 @@ use std::path::{Path, PathBuf};
 pub const EDITS_FILE: &str = "edits.jsonl";
 /// File naming the scene the journal starts from.
 pub const ORIGIN_FILE: &str = "origin.json";
+/// File holding the SEQ of the last acknowledged record.
+pub const HEAD_FILE: &str = "head";
 
 /// An edit read from a log, with its 1-based line number.
 #[derive(Clone, Debug, PartialEq)]
@@ -31,71 +47,223 @@ pub struct LoggedEdit {
 #[derive(Debug, Default)]
 pub struct EditLog {
     pub edits: Vec<LoggedEdit>,
-    /// The first line of an append cut short by a crash, if the log ends in one: a last line
-    /// without its newline that does not parse, or a `# batch N` header with fewer than N
-    /// edits after it. It was never acknowledged (the ack follows the fsync of the whole
-    /// append), so it and everything after it are dropped; the line number is kept for the
-    /// warning and for cutting the file there.
+    /// The first line of an append cut short by a crash, if the log ends in one: an
+    /// incomplete last record, a last line without its newline that does not parse, or a
+    /// `# batch N` header with fewer than N edits after it. It was never acknowledged (the
+    /// ack follows the fsync of the whole append), so it and everything after it are
+    /// dropped; the line number is kept for the warning.
     pub torn_tail: Option<usize>,
+    /// Byte offset where that tail starts (where the file is cut).
+    pub torn_offset: Option<u64>,
+    /// SEQ of the last whole record (0: none).
+    pub records: u64,
+    /// Edits outside any record (an older journal or a hand-written log): not verified.
+    pub unverified: usize,
 }
 
-/// The header of a batch of `n` edits: `# batch n`.
+/// The header of a batch of `n` edits (older journals): `# batch n`.
 fn batch_header(line: &str) -> Option<usize> {
     line.strip_prefix("# batch ")?.trim().parse().ok()
 }
 
-/// Parses an edit log: one JSON edit per line; blank lines and lines starting with `#` are
-/// skipped (a `# batch N` header makes the next N edits one batch). Any other line that does
-/// not parse is an error: its line number and why.
+/// The header of a record: `# record SEQ N CRC` → (SEQ, N, CRC); None for other lines, an
+/// error for a `# record` line that does not parse.
+fn record_header(line: &str) -> Option<Result<(u64, usize, u32), String>> {
+    let rest = line.strip_prefix("# record ")?;
+    let parts: Vec<&str> = rest.split_ascii_whitespace().collect();
+    let parsed = match parts[..] {
+        [seq, n, crc] => seq
+            .parse::<u64>()
+            .ok()
+            .zip(n.parse::<usize>().ok())
+            .zip(u32::from_str_radix(crc, 16).ok().filter(|_| crc.len() == 8))
+            .map(|((seq, n), crc)| (seq, n, crc)),
+        _ => None,
+    };
+    Some(parsed.ok_or_else(|| format!("a record header that does not parse: `{line}`")))
+}
+
+/// The checksum of a record's lines (each counted with a `\n`).
+fn record_crc<'a>(lines: impl IntoIterator<Item = &'a str>) -> u32 {
+    let mut h = crc32fast::Hasher::new();
+    for l in lines {
+        h.update(l.as_bytes());
+        h.update(b"\n");
+    }
+    h.finalize()
+}
+
+/// One line of a log: its byte offset, its text without the line end (`\n` or `\r\n`),
+/// and whether it had a `\n`.
+struct Line<'a> {
+    offset: usize,
+    text: &'a str,
+    complete: bool,
+}
+
+fn split_lines(text: &str) -> Vec<Line<'_>> {
+    let mut out = Vec::new();
+    let mut offset = 0;
+    for raw in text.split_inclusive('\n') {
+        let complete = raw.ends_with('\n');
+        let body = raw.strip_suffix('\n').unwrap_or(raw);
+        let body = body.strip_suffix('\r').unwrap_or(body);
+        out.push(Line {
+            offset,
+            text: body,
+            complete,
+        });
+        offset += raw.len();
+    }
+    out
+}
+
+/// Parses an edit log ([module docs](self)): records, and outside them (before the first
+/// record) bare edits and `# batch N` groups of older journals; blank lines and other `#`
+/// lines are skipped outside records. Damage is an error: its line number and why.
 pub fn read_edits(text: &str) -> Result<EditLog, (usize, String)> {
     let mut log = EditLog::default();
-    let ends_with_newline = text.ends_with('\n');
-    let count = text.lines().count();
-    // The batch being read: its header's line, edits still expected, edits before it.
-    let mut batch: Option<(usize, usize, usize)> = None;
-    for (i, raw) in text.lines().enumerate() {
-        let line = raw.trim();
-        if let Some(n) = batch_header(line) {
-            if let Some((at, missing, _)) = batch {
+    let lines = split_lines(text);
+    let count = lines.len();
+    let torn = |log: &mut EditLog, line: &Line, number: usize| {
+        log.torn_tail = Some(number);
+        log.torn_offset = Some(line.offset as u64);
+    };
+    // An older journal's batch being read: its header's line, edits still expected, edits
+    // before it, its header's offset.
+    let mut batch: Option<(usize, usize, usize, usize)> = None;
+    let mut i = 0;
+    while i < count {
+        let line = &lines[i];
+        let number = i + 1;
+        let trimmed = line.text.trim();
+        if let Some(header) = record_header(trimmed) {
+            let last = i + 1 == count;
+            let (seq, n, crc) = match header {
+                Ok(h) => h,
+                Err(_) if last && !line.complete => {
+                    torn(&mut log, line, number);
+                    return Ok(log);
+                }
+                Err(e) => return Err((number, e)),
+            };
+            if let Some((at, missing, _, _)) = batch {
                 return Err((
-                    i + 1,
+                    number,
+                    format!(
+                        "a record starts with {missing} edits of the batch at line {at} missing"
+                    ),
+                ));
+            }
+            if seq != log.records + 1 {
+                return Err((
+                    number,
+                    format!(
+                        "record {seq} follows record {}: records are missing or repeated",
+                        log.records
+                    ),
+                ));
+            }
+            let body: Vec<&Line> = lines[i + 1..count.min(i + 1 + n)].iter().collect();
+            let cut_short = body.len() < n || body.iter().any(|l| !l.complete) || !line.complete;
+            if cut_short && i + 1 + n >= count {
+                // The record reaches the end of the file incomplete: the append a crash cut.
+                torn(&mut log, line, number);
+                return Ok(log);
+            }
+            if record_crc(body.iter().map(|l| l.text)) != crc {
+                return Err((
+                    number,
+                    format!("record {seq} ({n} edits) does not match its checksum: lines were changed, lost or added"),
+                ));
+            }
+            for (k, l) in body.iter().enumerate() {
+                let edit = serde_json::from_str::<Edit>(l.text.trim())
+                    .map_err(|e| (number + 1 + k, e.to_string()))?;
+                log.edits.push(LoggedEdit {
+                    line: number + 1 + k,
+                    edit,
+                });
+            }
+            log.records = seq;
+            i += 1 + n;
+            continue;
+        }
+        if let Some(n) = batch_header(trimmed) {
+            if log.records > 0 {
+                return Err((
+                    number,
+                    "an older journal's batch header after a record".into(),
+                ));
+            }
+            if let Some((at, missing, _, _)) = batch {
+                return Err((
+                    number,
                     format!(
                         "a batch starts with {missing} edits of the batch at line {at} missing"
                     ),
                 ));
             }
-            batch = (n > 0).then_some((i + 1, n, log.edits.len()));
+            batch = (n > 0).then_some((number, n, log.edits.len(), line.offset));
+            i += 1;
             continue;
         }
-        if line.is_empty() || line.starts_with('#') {
+        if trimmed.is_empty() || trimmed.starts_with('#') {
+            i += 1;
             continue;
         }
-        match serde_json::from_str::<Edit>(line) {
+        match serde_json::from_str::<Edit>(trimmed) {
+            Ok(_) if log.records > 0 => {
+                return Err((
+                    number,
+                    "an edit outside any record, after the records began: the journal was edited or damaged".into(),
+                ));
+            }
             Ok(edit) => {
-                log.edits.push(LoggedEdit { line: i + 1, edit });
-                if let Some((at, missing, before)) = batch {
-                    batch = (missing > 1).then_some((at, missing - 1, before));
+                log.edits.push(LoggedEdit { line: number, edit });
+                log.unverified += 1;
+                if let Some((at, missing, before, offset)) = batch {
+                    batch = (missing > 1).then_some((at, missing - 1, before, offset));
                 }
             }
-            Err(_) if i + 1 == count && !ends_with_newline => {
-                log.torn_tail = Some(i + 1);
+            Err(_) if i + 1 == count && !line.complete => {
+                match batch.take() {
+                    Some((at, _, before, offset)) => {
+                        log.edits.truncate(before);
+                        log.torn_tail = Some(at);
+                        log.torn_offset = Some(offset as u64);
+                    }
+                    None => torn(&mut log, line, number),
+                }
+                log.unverified = log.edits.len();
+                return Ok(log);
             }
-            Err(e) => return Err((i + 1, e.to_string())),
+            Err(e) => return Err((number, e.to_string())),
         }
+        i += 1;
     }
-    if let Some((at, _, before)) = batch {
+    if let Some((at, _, before, offset)) = batch {
         // The log ends inside a batch: it was never acknowledged; none of it counts.
         log.edits.truncate(before);
+        log.unverified = log.edits.len();
         log.torn_tail = Some(at);
+        log.torn_offset = Some(offset as u64);
     }
     Ok(log)
 }
 
 /// Reads an edit log file.
 pub fn read_edits_file(path: &Path) -> Result<EditLog, String> {
-    let text =
-        std::fs::read_to_string(path).map_err(|e| format!("reading {}: {e}", path.display()))?;
-    read_edits(&text).map_err(|(line, e)| format!("{}:{line}: {e}", path.display()))
+    let bytes = std::fs::read(path).map_err(|e| format!("reading {}: {e}", path.display()))?;
+    let text = std::str::from_utf8(&bytes).map_err(|e| {
+        let line = bytes[..e.valid_up_to()]
+            .iter()
+            .filter(|&&b| b == b'\n')
+            .count()
+            + 1;
+        format!("{}:{line}: not UTF-8 text", path.display())
+    })?;
+    read_edits(text).map_err(|(line, e)| format!("{}:{line}: {e}", path.display()))
 }
 
 /// Where a journal's scene came from; compared on restart.
@@ -128,8 +296,11 @@ pub fn fnv1a_hex(bytes: &[u8]) -> String {
 /// An open journal, appending.
 pub struct Journal {
     path: PathBuf,
+    head: PathBuf,
     file: std::fs::File,
     appended: u64,
+    /// SEQ of the last record.
+    records: u64,
     /// The file's length after the last acknowledged append: a failed append is cut back to it.
     length: u64,
     /// Why the journal takes no more edits: a failed append that could not be cut off again
@@ -137,18 +308,36 @@ pub struct Journal {
     broken: Option<String>,
 }
 
+/// What opening a journal found and did that its operator should hear of.
+#[derive(Debug, Default)]
+pub struct Recovery {
+    /// Warnings, each a sentence.
+    pub notes: Vec<String>,
+}
+
 impl Journal {
     /// Opens (or creates) the journal in `dir` for `origin`; returns it with the edits it
-    /// already holds. A journal recorded on another scene or other settings is an error.
-    pub fn open(dir: &Path, origin: &Origin) -> Result<(Journal, EditLog), String> {
+    /// already holds and what recovery did. A journal recorded on another scene or other
+    /// settings, one whose origin is missing, and a damaged one ([module docs](self)) are
+    /// errors that change nothing on disk.
+    pub fn open(dir: &Path, origin: &Origin) -> Result<(Journal, EditLog, Recovery), String> {
         std::fs::create_dir_all(dir).map_err(|e| format!("creating {}: {e}", dir.display()))?;
         let origin_path = dir.join(ORIGIN_FILE);
         let path = dir.join(EDITS_FILE);
+        let head = dir.join(HEAD_FILE);
+        let mut recovery = Recovery::default();
+        let damaged = |what: String| {
+            format!(
+                "{what}. The journal is damaged and was left as it is: restore it from a backup, or move {} aside to start from the scene alone",
+                dir.display()
+            )
+        };
+        let has_edits = std::fs::metadata(&path).is_ok_and(|m| m.len() > 0);
         if origin_path.exists() {
             let text = std::fs::read_to_string(&origin_path)
                 .map_err(|e| format!("reading {}: {e}", origin_path.display()))?;
             let recorded: Origin = serde_json::from_str(&text)
-                .map_err(|e| format!("{}: {e}", origin_path.display()))?;
+                .map_err(|e| damaged(format!("{}: {e}", origin_path.display())))?;
             if &recorded != origin {
                 return Err(format!(
                     "journal {} was recorded on scene {} with settings {}; this server has {} with {}",
@@ -159,26 +348,74 @@ impl Journal {
                     origin.settings
                 ));
             }
-        } else {
-            let text = serde_json::to_string_pretty(origin).map_err(|e| e.to_string())?;
-            write_synced(&origin_path, text.as_bytes())?;
+        } else if has_edits {
+            return Err(damaged(format!(
+                "{} is missing: the scene the edits in {} start from is unknown",
+                origin_path.display(),
+                path.display()
+            )));
         }
         let log = if path.exists() {
-            read_edits_file(&path)?
+            read_edits_file(&path).map_err(damaged)?
         } else {
             EditLog::default()
         };
-        if let Some(line) = log.torn_tail {
-            // Cut the torn append off so the next one starts on a line of its own.
-            let text = std::fs::read_to_string(&path).map_err(|e| e.to_string())?;
-            let keep: usize = text.lines().take(line - 1).map(|l| l.len() + 1).sum();
+        // The last acknowledged record, as `head` says: the journal must reach it.
+        match std::fs::read_to_string(&head) {
+            Ok(text) => match text.trim().parse::<u64>() {
+                Ok(acknowledged) if acknowledged > log.records => {
+                    return Err(damaged(format!(
+                        "{} ends at record {} but record {acknowledged} was acknowledged ({}): acknowledged edits are missing, the file was truncated",
+                        path.display(),
+                        log.records,
+                        head.display()
+                    )));
+                }
+                Ok(_) => {}
+                Err(_) => recovery.notes.push(format!(
+                    "{} does not hold a record number; the journal's length could not be checked",
+                    head.display()
+                )),
+            },
+            Err(_) if log.records > 0 => recovery.notes.push(format!(
+                "{} is missing; the journal's length could not be checked",
+                head.display()
+            )),
+            Err(_) => {}
+        }
+        if log.unverified > 0 {
+            recovery.notes.push(format!(
+                "{}: {} edits without checksums (an older journal); they are not verified",
+                path.display(),
+                log.unverified
+            ));
+        }
+        if let (Some(line), Some(offset)) = (log.torn_tail, log.torn_offset) {
+            // Cut the torn append off so the next one starts on a line of its own, keeping
+            // its bytes beside the journal.
+            let bytes = std::fs::read(&path).map_err(|e| e.to_string())?;
+            let side = (1..)
+                .map(|k| dir.join(format!("{EDITS_FILE}.torn-{k}")))
+                .find(|p| !p.exists())
+                .expect("a free name");
+            write_synced(&side, &bytes[offset as usize..])?;
             let f = std::fs::OpenOptions::new()
                 .write(true)
                 .open(&path)
                 .map_err(|e| format!("{}: {e}", path.display()))?;
-            f.set_len(keep as u64)
+            f.set_len(offset)
                 .and_then(|_| f.sync_all())
                 .map_err(|e| format!("truncating {}: {e}", path.display()))?;
+            recovery.notes.push(format!(
+                "{}:{line}: the last append was cut short by a crash (never acknowledged); its {} bytes were cut off and kept in {}",
+                path.display(),
+                bytes.len() - offset as usize,
+                side.display()
+            ));
+        }
+        if !origin_path.exists() {
+            let text = serde_json::to_string_pretty(origin).map_err(|e| e.to_string())?;
+            write_synced(&origin_path, text.as_bytes())?;
         }
         let file = std::fs::OpenOptions::new()
             .create(true)
@@ -193,19 +430,22 @@ impl Journal {
         Ok((
             Journal {
                 path,
+                head,
                 file,
                 appended,
+                records: log.records,
                 length,
                 broken: None,
             },
             log,
+            recovery,
         ))
     }
 
-    /// Appends edits — a batch of several after its `# batch N` header — as one write and
-    /// fsyncs: when this returns Ok they survive a crash. When it fails the file is cut back
-    /// to what it held before, so the journal stays exactly the acknowledged edits; if even
-    /// that fails, the journal refuses every later append.
+    /// Appends edits as one record ([module docs](self)) in one write and fsyncs: when this
+    /// returns Ok they survive a crash. When it fails the file is cut back to what it held
+    /// before, so the journal stays exactly the acknowledged edits; if even that fails, the
+    /// journal refuses every later append.
     pub fn append(&mut self, edits: &[Edit]) -> Result<(), String> {
         if let Some(why) = &self.broken {
             return Err(format!(
@@ -213,12 +453,22 @@ impl Journal {
                 self.path.display()
             ));
         }
+        let lines: Vec<String> = edits
+            .iter()
+            .map(serde_json::to_string)
+            .collect::<Result<_, _>>()
+            .map_err(|e| e.to_string())?;
+        let seq = self.records + 1;
         let mut buf = Vec::new();
-        if edits.len() > 1 {
-            writeln!(buf, "# batch {}", edits.len()).map_err(|e| e.to_string())?;
-        }
-        for e in edits {
-            serde_json::to_writer(&mut buf, e).map_err(|e| e.to_string())?;
+        writeln!(
+            buf,
+            "# record {seq} {} {:08x}",
+            lines.len(),
+            record_crc(lines.iter().map(String::as_str))
+        )
+        .map_err(|e| e.to_string())?;
+        for l in &lines {
+            buf.extend_from_slice(l.as_bytes());
             buf.push(b'\n');
         }
         let written = self
@@ -239,6 +489,12 @@ impl Journal {
         }
         self.length += buf.len() as u64;
         self.appended += edits.len() as u64;
+        self.records = seq;
+        // Unsynced: after a crash it can only lag behind the journal (module docs). A
+        // failure here loses only the truncation check, not an edit.
+        if let Err(e) = std::fs::write(&self.head, format!("{seq}\n")) {
+            tracing::warn!("journal: writing {}: {e}", self.head.display());
+        }
         Ok(())
     }
 
@@ -322,29 +578,200 @@ mod tests {
         assert!(err.contains("line 1"), "{err}");
     }
 
+    fn move_to(x: u32) -> Edit {
+        serde_json::from_str(&format!(
+            r#"{{"edit":"move_object","object":1,"transform":{{"translation":[{x},1,0]}}}}"#
+        ))
+        .unwrap()
+    }
+
+    /// A journal of `records` appends, alternately one edit and a batch of two.
+    fn journal_of(dir: &Path, records: u32) -> Vec<Edit> {
+        let (mut j, _, _) = Journal::open(dir, &origin()).unwrap();
+        let mut all = Vec::new();
+        for r in 0..records {
+            let batch: Vec<Edit> = (0..1 + r % 2).map(|k| move_to(r * 10 + k)).collect();
+            j.append(&batch).unwrap();
+            all.extend(batch);
+        }
+        all
+    }
+
+    fn edits_of(log: &EditLog) -> Vec<Edit> {
+        log.edits.iter().map(|e| e.edit.clone()).collect()
+    }
+
     #[test]
-    fn a_batch_cut_short_by_a_crash_is_cut_off_on_reopen() {
-        let dir = temp_dir("batch");
-        let (mut j, _) = Journal::open(&dir, &origin()).unwrap();
-        let edit: Edit = serde_json::from_str(MOVE).unwrap();
-        j.append(std::slice::from_ref(&edit)).unwrap();
-        j.append(&[edit.clone(), edit.clone()]).unwrap();
-        assert_eq!(j.len(), 3);
-        drop(j);
+    fn records_read_back_verified() {
+        let dir = temp_dir("records");
+        let written = journal_of(&dir, 5);
+        let (j, log, recovery) = Journal::open(&dir, &origin()).unwrap();
+        assert_eq!(edits_of(&log), written);
+        assert_eq!((log.records, log.unverified, j.len()), (5, 0, 7));
+        assert!(recovery.notes.is_empty(), "{:?}", recovery.notes);
+        let text = std::fs::read_to_string(dir.join(EDITS_FILE)).unwrap();
+        assert!(text.starts_with("# record 1 1 "), "{text}");
+        assert_eq!(std::fs::read_to_string(dir.join(HEAD_FILE)).unwrap(), "5\n");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// A crash in the middle of an append, on a journal whose lines end in CRLF: the torn
+    /// record is cut at its byte offset (not one computed from lines without their `\r`),
+    /// its bytes kept in a side file the note names; restarted three times, every
+    /// acknowledged edit is still there.
+    #[test]
+    fn a_torn_record_in_a_crlf_journal_is_cut_exactly_and_kept_aside() {
+        let dir = temp_dir("crlf");
+        let written = journal_of(&dir, 6);
         let path = dir.join(EDITS_FILE);
-        let acknowledged = std::fs::read_to_string(&path).unwrap();
-        // A crash part way through a batch of three: its header and one edit reached the disk.
-        append_raw(&path, format!("# batch 3\n{MOVE}\n").as_bytes());
-        let (j, log) = Journal::open(&dir, &origin()).unwrap();
-        assert_eq!((log.edits.len(), j.len()), (3, 3));
-        assert_eq!(std::fs::read_to_string(&path).unwrap(), acknowledged);
+        let crlf = std::fs::read_to_string(&path)
+            .unwrap()
+            .replace('\n', "\r\n");
+        std::fs::write(&path, &crlf).unwrap();
+        let torn = "# record 7 2 00000000\r\n{\"edit\":\"move_obj";
+        append_raw(&path, torn.as_bytes());
+        for restart in 0..3 {
+            let (j, log, recovery) = Journal::open(&dir, &origin()).unwrap();
+            assert_eq!(edits_of(&log), written, "restart {restart}");
+            assert_eq!(j.len(), 9);
+            if restart == 0 {
+                assert_eq!(recovery.notes.len(), 1, "{:?}", recovery.notes);
+                assert!(
+                    recovery.notes[0].contains("edits.jsonl.torn-1"),
+                    "{:?}",
+                    recovery.notes
+                );
+                assert_eq!(
+                    std::fs::read_to_string(dir.join("edits.jsonl.torn-1")).unwrap(),
+                    torn
+                );
+                assert_eq!(std::fs::read_to_string(&path).unwrap(), crlf);
+            } else {
+                assert!(recovery.notes.is_empty(), "{:?}", recovery.notes);
+            }
+        }
+        // Appending after it continues the records.
+        let (mut j, _, _) = Journal::open(&dir, &origin()).unwrap();
+        j.append(&[move_to(99)]).unwrap();
+        let log = read_edits_file(&path).unwrap();
+        assert_eq!((log.records, log.edits.len()), (7, 10));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// Damage that is not a crash refuses to start, says where and what to do, and leaves
+    /// every file as it was: a truncation into acknowledged records, a record missing from
+    /// the middle, a changed edit, a repeated line, an edit slipped in outside a record, a
+    /// missing origin.
+    #[test]
+    fn damage_is_refused_with_the_line_and_nothing_is_cut() {
+        let dir = temp_dir("damage");
+        journal_of(&dir, 10);
+        let path = dir.join(EDITS_FILE);
+        let good = std::fs::read_to_string(&path).unwrap();
+        let lines: Vec<&str> = good.lines().collect();
+        let join = |l: &[&str]| l.iter().map(|x| format!("{x}\n")).collect::<String>();
+        let cases: Vec<(&str, String, &str)> = vec![
+            (
+                "truncated to 45%",
+                good[..good.len() * 45 / 100].to_string(),
+                "acknowledged edits are missing",
+            ),
+            (
+                "cut at a record boundary",
+                join(&lines[..6]),
+                "acknowledged edits are missing",
+            ),
+            (
+                "a record removed",
+                join(&[&lines[..2], &lines[5..]].concat()),
+                "records are missing or repeated",
+            ),
+            (
+                "an edit changed",
+                good.replacen("\"object\":1", "\"object\":2", 1),
+                "does not match its checksum",
+            ),
+            (
+                "a line repeated",
+                join(&[&lines[..4], &lines[3..]].concat()),
+                "checksum",
+            ),
+            (
+                "an edit outside a record",
+                format!("{good}{}\n", lines[1]),
+                "outside any record",
+            ),
+        ];
+        for (what, text, says) in cases {
+            std::fs::write(&path, &text).unwrap();
+            let err = Journal::open(&dir, &origin())
+                .err()
+                .unwrap_or_else(|| panic!("{what}: opened"));
+            assert!(err.contains("edits.jsonl"), "{what}: {err}");
+            assert!(err.contains(says), "{what}: {err}");
+            assert!(err.contains("restore it from a backup"), "{what}: {err}");
+            assert_eq!(
+                std::fs::read_to_string(&path).unwrap(),
+                text,
+                "{what}: the file changed"
+            );
+            assert!(!dir.join("edits.jsonl.torn-1").exists(), "{what}");
+        }
+        std::fs::write(&path, &good).unwrap();
+        std::fs::remove_file(dir.join(ORIGIN_FILE)).unwrap();
+        let err = Journal::open(&dir, &origin()).err().unwrap();
+        assert!(err.contains("origin.json is missing"), "{err}");
+        assert!(!dir.join(ORIGIN_FILE).exists(), "the origin was rewritten");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// An older journal (bare lines and `# batch N`, no head) still loads, with a note; a
+    /// batch it has cut short by a crash is cut off on reopen.
+    #[test]
+    fn an_older_journal_loads_unverified() {
+        let dir = temp_dir("older");
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join(EDITS_FILE);
+        std::fs::write(
+            &path,
+            format!("{MOVE}\n# batch 2\n{MOVE}\n{MOVE}\n# batch 3\n{MOVE}\n"),
+        )
+        .unwrap();
+        write_synced(
+            &dir.join(ORIGIN_FILE),
+            serde_json::to_string(&origin()).unwrap().as_bytes(),
+        )
+        .unwrap();
+        let (mut j, log, recovery) = Journal::open(&dir, &origin()).unwrap();
+        assert_eq!((log.edits.len(), log.unverified, log.records), (3, 3, 0));
+        assert!(
+            recovery
+                .notes
+                .iter()
+                .any(|n| n.contains("without checksums")),
+            "{:?}",
+            recovery.notes
+        );
+        assert!(
+            recovery.notes.iter().any(|n| n.contains("cut short")),
+            "{:?}",
+            recovery.notes
+        );
+        assert_eq!(
+            std::fs::read_to_string(&path).unwrap(),
+            format!("{MOVE}\n# batch 2\n{MOVE}\n{MOVE}\n")
+        );
+        // New appends are records after the older lines.
+        j.append(&[move_to(1)]).unwrap();
+        let log = read_edits_file(&path).unwrap();
+        assert_eq!((log.edits.len(), log.unverified, log.records), (4, 3, 1));
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]
     fn a_failed_append_leaves_the_journal_as_it_was() {
         let dir = temp_dir("failed");
-        let (mut j, _) = Journal::open(&dir, &origin()).unwrap();
+        let (mut j, _, _) = Journal::open(&dir, &origin()).unwrap();
         let edit: Edit = serde_json::from_str(MOVE).unwrap();
         j.append(std::slice::from_ref(&edit)).unwrap();
         let path = dir.join(EDITS_FILE);
@@ -369,28 +796,12 @@ mod tests {
     }
 
     #[test]
-    fn a_torn_last_line_is_dropped_and_cut_on_reopen() {
-        let dir = temp_dir("torn");
-        let origin = origin();
-        let (mut j, log) = Journal::open(&dir, &origin).unwrap();
-        assert!(log.edits.is_empty());
-        let edit: Edit = serde_json::from_str(MOVE).unwrap();
-        j.append(&[edit.clone(), edit.clone()]).unwrap();
-        drop(j);
-        // A crash in the middle of the next append (the batch took lines 1–3).
-        let path = dir.join(EDITS_FILE);
-        append_raw(&path, &MOVE.as_bytes()[..20]);
-        let (mut j, log) = Journal::open(&dir, &origin).unwrap();
-        assert_eq!(log.edits.len(), 2);
-        assert_eq!(log.torn_tail, Some(4));
-        j.append(std::slice::from_ref(&edit)).unwrap();
-        let log = read_edits_file(&path).unwrap();
-        assert_eq!(log.edits.len(), 3);
-        assert!(log.torn_tail.is_none());
-        // Another scene is refused.
+    fn another_scene_is_refused() {
+        let dir = temp_dir("scene");
+        journal_of(&dir, 2);
         let other = Origin {
             scene: "demo:warehouse".into(),
-            ..origin
+            ..origin()
         };
         assert!(Journal::open(&dir, &other)
             .err()

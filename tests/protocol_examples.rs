@@ -64,6 +64,8 @@ fn the_example_journal_is_an_edit_log() {
         std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("proto/examples/journal.jsonl");
     let log = kiln::journal::read_edits_file(&path).unwrap();
     assert!(log.edits.len() >= 3 && log.torn_tail.is_none());
+    // Written as the server writes it: every edit in a checksummed record.
+    assert!(log.records >= 2 && log.unverified == 0, "{log:?}");
     let edit_schema = jsonschema::options()
         .with_resource(
             "https://kiln.invalid/proto/common.json",

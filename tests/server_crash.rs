@@ -77,19 +77,23 @@ async fn a_killed_server_restarts_on_its_journal_and_converges_to_the_same_light
     }
     child.kill().unwrap();
     child.wait().unwrap();
-    // What a crash part way through writing a batch of three leaves: its header and one of
-    // its edits. The batch was never acknowledged, so none of it may come back.
+    // What a crash part way through writing a record of three edits leaves: its header
+    // and one of its edits. It was never acknowledged, so none of it may come back.
     let edits_file = journal.join("edits.jsonl");
-    let journaled = kiln::journal::read_edits_file(&edits_file)
-        .unwrap()
-        .edits
-        .len() as u64;
+    let log = kiln::journal::read_edits_file(&edits_file).unwrap();
+    let journaled = log.edits.len() as u64;
     let mut torn = std::fs::OpenOptions::new()
         .append(true)
         .open(&edits_file)
         .unwrap();
     use std::io::Write;
-    writeln!(torn, "# batch 3\n{}", edit(99)["edit"]).unwrap();
+    write!(
+        torn,
+        "# record {} 3 0badc0de\n{}\n",
+        log.records + 1,
+        edit(99)["edit"]
+    )
+    .unwrap();
     drop(torn);
 
     let (mut child, addr) = spawn(&journal, &token_file);

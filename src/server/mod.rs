@@ -218,11 +218,10 @@ pub async fn start(options: ServeOptions) -> Result<Running, String> {
         let mut journal = None;
         let mut restored = 0;
         if let Some(dir) = &journal_dir {
-            let (j, log) = Journal::open(dir, &origin)?;
-            if let Some(line) = log.torn_tail {
-                tracing::warn!(
-                    "journal: the append from line {line} on was cut short by a crash (never acknowledged); dropped"
-                );
+            let (j, log, recovery) = Journal::open(dir, &origin)?;
+            for note in &recovery.notes {
+                eprintln!("journal: {note}");
+                tracing::warn!("journal: {note}");
             }
             for e in &log.edits {
                 engine
