@@ -103,3 +103,77 @@ async fn set_profile_builds_on_every_acknowledged_edit() {
     server.stop().await;
     std::fs::remove_dir_all(&base).unwrap();
 }
+
+/// Every HTTP error is a JSON body with a code (proto/README.md): unknown routes, wrong
+/// methods, bodies over the limit, text that is not JSON (`bad_json`) apart from JSON of the
+/// wrong shape (`bad_field`). An id over 64 bytes is refused without being echoed (a reply
+/// with it would break server.json, which the test client checks every message against).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn errors_are_json_and_long_ids_are_not_echoed() {
+    let server = start(ServeOptions::new(
+        demo::cornell(),
+        "demo:cornell",
+        settings(),
+    ))
+    .await
+    .unwrap();
+    let addr = server.addr;
+    let json_error = |status: u16, body: &[u8]| -> Value {
+        let v: Value = serde_json::from_slice(body).unwrap_or_else(|e| {
+            panic!(
+                "{status}: not JSON ({e}): {}",
+                String::from_utf8_lossy(body)
+            )
+        });
+        assert!(v["code"].is_string() && v["message"].is_string(), "{v}");
+        v
+    };
+    let (status, headers, body) = http_get(addr, "/no/such/route").await;
+    assert_eq!(status, 404);
+    assert_eq!(header(&headers, "content-type"), Some("application/json"));
+    assert_eq!(json_error(status, &body)["code"], "not_found");
+    let (status, _, body) = http_request(addr, "POST", "/healthz", b"{}").await;
+    assert_eq!(status, 405);
+    assert_eq!(json_error(status, &body)["code"], "method_not_allowed");
+    let big = vec![b' '; 9 << 20];
+    let (status, _, body) = http_request(addr, "POST", "/probe", &big).await;
+    assert_eq!(status, 413);
+    assert_eq!(json_error(status, &body)["code"], "limit_exceeded");
+    let (status, _, body) = http_request(addr, "POST", "/probe", b"{not json").await;
+    assert_eq!(status, 400);
+    assert_eq!(json_error(status, &body)["code"], "bad_json");
+    let (status, _, body) = http_request(
+        addr,
+        "POST",
+        "/probe",
+        br#"{"points":[{"position":"here"}]}"#,
+    )
+    .await;
+    assert_eq!(status, 400);
+    let v = json_error(status, &body);
+    assert_eq!(v["code"], "bad_field");
+    assert!(
+        v["message"]
+            .as_str()
+            .unwrap()
+            .contains("points[0].position"),
+        "{v}"
+    );
+
+    let mut c = Client::connect(addr).await;
+    c.hello("viewer", None).await;
+    let long = "x".repeat(100);
+    c.send(json!({"type": "ping", "id": long})).await;
+    let Incoming::Text(reply) = c.next().await else {
+        panic!("no reply")
+    };
+    assert_eq!(reply["code"], "bad_field", "{reply}");
+    assert_eq!(reply["field"], "id");
+    assert!(reply.get("id").is_none_or(|i| i.is_null()), "{reply}");
+    assert_eq!(
+        c.request(json!({"type": "ping", "id": "after"})).await["type"],
+        "pong"
+    );
+    c.close().await;
+    server.stop().await;
+}

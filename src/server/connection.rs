@@ -216,7 +216,8 @@ impl Session {
             },
             Inbound::Limited(bytes) => {
                 metrics.rate_limited.fetch_add(1, Relaxed);
-                let id = decode_client(&bytes).ok().and_then(|m| m.id().cloned());
+                // Not decoded: only a small message's id is looked for, to answer it.
+                let id = super::protocol::message_id(&bytes);
                 let rate = self.app.limits.messages_per_second;
                 self.reply_error(
                     id,
@@ -558,13 +559,10 @@ impl Session {
                     }
                 }
             }
-            (
-                p.seq,
-                p.epoch,
-                EstimateMsg::from(&p.estimate),
-                tiles,
-                errors,
-            )
+            // Converged only once every accepted edit is applied too (as /healthz says).
+            let mut estimate = EstimateMsg::from(&p.estimate);
+            estimate.converged = self.app.shared.settled(&p);
+            (p.seq, p.epoch, estimate, tiles, errors)
         };
         let encoding = sub.encoding;
         let want_errors = sub.tile_estimates;

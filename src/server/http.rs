@@ -29,7 +29,29 @@ pub fn router(app: Arc<App>) -> Router {
         .route("/lightmap/{file}", get(lightmap_page))
         .route("/scene.glb", get(scene_glb))
         .route("/probe", post(probe))
+        .fallback(not_found)
+        .method_not_allowed_fallback(method_not_allowed)
+        .layer(axum::extract::DefaultBodyLimit::max(MAX_BODY_BYTES))
         .with_state(app)
+}
+
+/// Largest HTTP request body (`POST /probe`).
+const MAX_BODY_BYTES: usize = 8 << 20;
+
+async fn not_found(uri: axum::http::Uri) -> Response {
+    error(
+        StatusCode::NOT_FOUND,
+        "not_found",
+        format!("no route {}; see proto/README.md", uri.path()),
+    )
+}
+
+async fn method_not_allowed(method: axum::http::Method, uri: axum::http::Uri) -> Response {
+    error(
+        StatusCode::METHOD_NOT_ALLOWED,
+        "method_not_allowed",
+        format!("{} does not take {method}", uri.path()),
+    )
 }
 
 async fn viewer() -> impl IntoResponse {
@@ -165,18 +187,37 @@ struct ProbeBody {
 }
 
 /// `POST /probe` with `{"points": [{"position": [..], "normal": [..]}], "source": "lights"}`.
-async fn probe(State(app): State<Arc<App>>, body: Bytes) -> Response {
+async fn probe(
+    State(app): State<Arc<App>>,
+    body: Result<Bytes, axum::extract::rejection::BytesRejection>,
+) -> Response {
+    let body = match body {
+        Ok(b) => b,
+        Err(e) => {
+            return error(
+                e.status(),
+                if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
+                    "limit_exceeded"
+                } else {
+                    "bad_json"
+                },
+                format!("the request body: {}", e.body_text()),
+            )
+        }
+    };
     let parsed: Result<ProbeBody, _> =
         serde_path_to_error::deserialize(&mut serde_json::Deserializer::from_slice(&body));
     let body = match parsed {
         Ok(b) => b,
         Err(e) => {
             let path = e.path().to_string();
-            return error(
-                StatusCode::BAD_REQUEST,
-                "bad_field",
-                format!("{path}: {}", e.into_inner()),
-            );
+            let inner = e.into_inner();
+            // Text that is not JSON is bad_json; JSON of the wrong shape names its field.
+            let code = match inner.classify() {
+                serde_json::error::Category::Data => "bad_field",
+                _ => "bad_json",
+            };
+            return error(StatusCode::BAD_REQUEST, code, format!("{path}: {inner}"));
         }
     };
     if body.points.len() > app.limits.max_probe_points {

@@ -271,6 +271,26 @@ impl ProtocolError {
 
 /// Decodes one text frame. The id is returned even when the rest is bad, so the error reply
 /// can echo it.
+/// Longest string id a message may carry.
+pub const MAX_ID_BYTES: usize = 64;
+
+/// The id of a message without decoding the rest: looked for only in messages of at most
+/// 4 KiB (what a rate-limited or refused message costs stays small), None otherwise.
+pub fn message_id(bytes: &[u8]) -> Option<MsgId> {
+    #[derive(Deserialize)]
+    struct IdOnly {
+        id: Option<MsgId>,
+    }
+    if bytes.len() > 4096 {
+        return None;
+    }
+    let id = serde_json::from_slice::<IdOnly>(bytes).ok()?.id?;
+    match &id {
+        MsgId::Str(s) if s.len() > MAX_ID_BYTES => None,
+        _ => Some(id),
+    }
+}
+
 pub fn decode_client(bytes: &[u8]) -> Result<ClientMessage, (Option<MsgId>, ProtocolError)> {
     let value: serde_json::Value = serde_json::from_slice(bytes)
         .map_err(|e| (None, ProtocolError::new(ErrorCode::BadJson, e.to_string())))?;
@@ -283,16 +303,23 @@ pub fn decode_client(bytes: &[u8]) -> Result<ClientMessage, (Option<MsgId>, Prot
     let id = obj
         .get("id")
         .and_then(|v| serde_json::from_value::<MsgId>(v.clone()).ok());
-    let fail = |e: ProtocolError| (id.clone(), e);
     if let Some(MsgId::Str(s)) = &id {
-        if s.len() > 64 {
-            return Err(fail(ProtocolError::field(
-                ErrorCode::BadField,
-                "id",
-                "an id is at most 64 bytes",
-            )));
+        if s.len() > MAX_ID_BYTES {
+            // Not echoed: a reply carries ids of at most 64 bytes (server.json).
+            return Err((
+                None,
+                ProtocolError::field(
+                    ErrorCode::BadField,
+                    "id",
+                    format!(
+                        "an id is at most {MAX_ID_BYTES} bytes; this one has {}",
+                        s.len()
+                    ),
+                ),
+            ));
         }
     }
+    let fail = |e: ProtocolError| (id.clone(), e);
     let Some(kind) = obj.get("type") else {
         return Err(fail(ProtocolError::field(
             ErrorCode::UnknownType,
