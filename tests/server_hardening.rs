@@ -3,10 +3,40 @@
 
 mod server_support;
 
+use futures_util::{SinkExt, StreamExt};
 use kiln::scene::demo;
-use kiln::server::{start, ServeOptions};
+use kiln::server::{start, ConnectionLimits, ServeOptions};
 use serde_json::{json, Value};
 use server_support::*;
+use std::time::{Duration, Instant};
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+
+/// Short deadlines, so the tests see them pass.
+fn quick_limits() -> ConnectionLimits {
+    ConnectionLimits {
+        max_connections: 200,
+        max_per_address: 100,
+        header_timeout: Duration::from_millis(800),
+        hello_timeout: Duration::from_millis(800),
+        idle_timeout: Duration::from_secs(60),
+        send_timeout: Duration::from_millis(800),
+    }
+}
+
+/// Reads from a raw socket until the server closes it; the seconds that took, or None if
+/// it stayed open past `limit`.
+async fn closed_within(s: &mut tokio::net::TcpStream, limit: Duration) -> Option<f64> {
+    let start = Instant::now();
+    let mut buf = [0u8; 65536];
+    loop {
+        let left = limit.checked_sub(start.elapsed())?;
+        match tokio::time::timeout(left, s.read(&mut buf)).await {
+            Err(_) => return None,
+            Ok(Ok(0)) | Ok(Err(_)) => return Some(start.elapsed().as_secs_f64()),
+            Ok(Ok(_)) => {}
+        }
+    }
+}
 
 /// A downlight of our own (LM-63-2002): 100 cd straight down, 80 at 45°, none sideways.
 const DOWNLIGHT: &str = "IESNA:LM-63-2002\n[TEST] kiln hardening test\nTILT=NONE\n1 1000 1 3 1 1 2 0 0 0\n1 1 10\n0 45 90\n0\n100 80 0\n";
@@ -175,5 +205,170 @@ async fn errors_are_json_and_long_ids_are_not_echoed() {
         "pong"
     );
     c.close().await;
+    server.stop().await;
+}
+
+/// Fifty sockets that trickle their request headers a byte at a time are closed at the header
+/// deadline, while `/healthz` answers throughout; a websocket that never says hello is closed
+/// (1008) at the hello deadline.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn slow_headers_and_silent_websockets_are_closed_on_time() {
+    let mut options = ServeOptions::new(demo::cornell(), "demo:cornell", settings());
+    options.connections = quick_limits();
+    let server = start(options).await.unwrap();
+    let addr = server.addr;
+    let mut slow = Vec::new();
+    for _ in 0..50 {
+        let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
+        s.write_all(b"GET /healthz HTTP/1.1\r\nHo").await.unwrap();
+        slow.push(s);
+    }
+    let trickle = tokio::spawn(async move {
+        let start = Instant::now();
+        let mut open = slow;
+        let mut closed_at = Vec::new();
+        while !open.is_empty() && start.elapsed() < Duration::from_secs(10) {
+            tokio::time::sleep(Duration::from_millis(100)).await;
+            let mut still = Vec::new();
+            for mut s in open {
+                let mut probe = [0u8; 1024];
+                // A byte of header, then see whether the server has hung up.
+                let wrote = s.write_all(b"s").await.is_ok();
+                let gone = match tokio::time::timeout(Duration::from_millis(1), s.read(&mut probe))
+                    .await
+                {
+                    Ok(Ok(0)) | Ok(Err(_)) => true,
+                    Ok(Ok(_)) => true,
+                    Err(_) => !wrote,
+                };
+                if gone {
+                    closed_at.push(start.elapsed().as_secs_f64());
+                } else {
+                    still.push(s);
+                }
+            }
+            open = still;
+        }
+        (open.len(), closed_at)
+    });
+    for _ in 0..10 {
+        let (status, _, _) = http_get(addr, "/healthz").await;
+        assert_eq!(status, 200);
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let (left, closed_at) = trickle.await.unwrap();
+    assert_eq!(left, 0, "slow sockets still open after 10 s");
+    let last = closed_at.iter().cloned().fold(0.0, f64::max);
+    assert!(
+        last < 3.0,
+        "the last slow socket closed after {last:.2} s (deadline 0.8 s)"
+    );
+
+    let (mut ws, _) = tokio_tungstenite::connect_async(format!("ws://{addr}/ws"))
+        .await
+        .unwrap();
+    let start = Instant::now();
+    let code = loop {
+        match tokio::time::timeout(Duration::from_secs(5), ws.next()).await {
+            Ok(Some(Ok(tokio_tungstenite::tungstenite::Message::Close(c)))) => {
+                break c.map(|c| u16::from(c.code))
+            }
+            Ok(Some(Ok(_))) => continue,
+            other => panic!("no close frame: {other:?}"),
+        }
+    };
+    assert_eq!(code, Some(1008));
+    assert!(
+        start.elapsed() < Duration::from_secs(3),
+        "{:?}",
+        start.elapsed()
+    );
+    server.stop().await;
+}
+
+/// Connections over the per-address cap are closed unanswered (and counted); when the
+/// others go, new ones are served again.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn connections_over_the_cap_are_refused_until_others_go() {
+    let mut options = ServeOptions::new(demo::cornell(), "demo:cornell", settings());
+    options.connections = ConnectionLimits {
+        max_per_address: 4,
+        ..quick_limits()
+    };
+    options.connections.header_timeout = Duration::from_secs(30);
+    let server = start(options).await.unwrap();
+    let addr = server.addr;
+    let mut held = Vec::new();
+    for _ in 0..4 {
+        held.push(tokio::net::TcpStream::connect(addr).await.unwrap());
+    }
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let mut over = tokio::net::TcpStream::connect(addr).await.unwrap();
+    let _ = over
+        .write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
+        .await;
+    let t = closed_within(&mut over, Duration::from_secs(5)).await;
+    assert!(
+        t.is_some_and(|t| t < 1.0),
+        "the fifth connection was not refused: {t:?}"
+    );
+    drop(held);
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let (status, _, _) = http_get(addr, "/healthz").await;
+    assert_eq!(status, 200);
+    let (_, _, metrics) = http_get(addr, "/metrics").await;
+    let metrics = String::from_utf8_lossy(&metrics);
+    let refused: u64 = metrics
+        .lines()
+        .find_map(|l| l.strip_prefix("kiln_connections_refused_total "))
+        .and_then(|v| v.parse().ok())
+        .unwrap();
+    assert!(refused >= 1, "{metrics}");
+    server.stop().await;
+}
+
+/// A client that sends requests and never reads their replies is disconnected once a reply
+/// waits past the send deadline; the server goes on serving others.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_client_that_never_reads_is_disconnected() {
+    let mut options = ServeOptions::new(demo::cornell(), "demo:cornell", settings());
+    options.connections = quick_limits();
+    let server = start(options).await.unwrap();
+    let addr = server.addr;
+    let (ws, _) = tokio_tungstenite::connect_async(format!("ws://{addr}/ws"))
+        .await
+        .unwrap();
+    let (mut sink, mut stream) = ws.split();
+    use tokio_tungstenite::tungstenite::Message;
+    sink.send(Message::Text(
+        r#"{"type":"hello","id":"h","protocol":[1],"role":"viewer"}"#.into(),
+    ))
+    .await
+    .unwrap();
+    // Scene replies (a few kB each) until the socket's buffers are full, never read.
+    let start = Instant::now();
+    let mut sent = 0;
+    while start.elapsed() < Duration::from_secs(6) {
+        let m = Message::Text(format!(r#"{{"type":"scene","id":{sent}}}"#).into());
+        match tokio::time::timeout(Duration::from_millis(200), sink.send(m)).await {
+            Ok(Ok(())) => sent += 1,
+            Ok(Err(_)) => break,
+            Err(_) => {}
+        }
+        if sent % 50 == 0 {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    }
+    // The server has given up on it: what it wrote drains, then the stream ends.
+    let drained = tokio::time::timeout(Duration::from_secs(20), async {
+        while let Some(Ok(_)) = stream.next().await {}
+    })
+    .await;
+    assert!(
+        drained.is_ok(),
+        "still connected after {sent} unread requests"
+    );
+    let (status, _, _) = http_get(addr, "/healthz").await;
+    assert_eq!(status, 200);
     server.stop().await;
 }

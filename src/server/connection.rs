@@ -107,10 +107,6 @@ type PendingReply =
 /// step), and the queue is bounded.
 const MAX_IN_FLIGHT: usize = 256;
 
-/// A subscriber whose socket takes nothing for this long is gone (or stuck): the connection
-/// is closed rather than held open forever with its tiles.
-const WRITE_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(30);
-
 struct Session {
     app: Arc<App>,
     sink: Sink,
@@ -152,6 +148,9 @@ pub async fn serve(socket: WebSocket, app: Arc<App>) {
         }
     });
     let mut seq_rx = app.shared.seq.subscribe();
+    let limits = app.connections;
+    let opened = tokio::time::Instant::now();
+    let mut last_inbound = opened;
     let mut session = Session {
         app: app.clone(),
         sink,
@@ -163,7 +162,21 @@ pub async fn serve(socket: WebSocket, app: Arc<App>) {
         let subscribed = session.subscription.is_some();
         let waiting = !session.pending.is_empty();
         let room = session.pending.len() < MAX_IN_FLIGHT;
+        let greeted = session.role.is_some();
+        // Closed when it never says hello, or sits with nothing to send or receive.
+        let deadline = if greeted {
+            last_inbound + limits.idle_timeout
+        } else {
+            opened + limits.hello_timeout
+        };
+        let idle = !subscribed && !waiting;
         tokio::select! {
+            _ = tokio::time::sleep_until(deadline), if idle || !greeted => {
+                let frame = timeout_close(greeted, &limits);
+                let close = session.sink.send(Message::Close(Some(frame)));
+                let _ = tokio::time::timeout(limits.send_timeout, close).await;
+                break;
+            }
             Some(reply) = session.pending.next(), if waiting => {
                 let Some(reply) = reply else { break };
                 if session.send(reply).await.is_err() {
@@ -172,6 +185,7 @@ pub async fn serve(socket: WebSocket, app: Arc<App>) {
             }
             m = inbox.recv(), if room => {
                 let Some(m) = m else { break };
+                last_inbound = tokio::time::Instant::now();
                 if !session.inbound(m).await {
                     break;
                 }
@@ -193,12 +207,37 @@ pub async fn serve(socket: WebSocket, app: Arc<App>) {
     reader.abort();
 }
 
+/// The close frame of a connection that timed out: no hello (policy) or idle (normal).
+fn timeout_close(greeted: bool, limits: &super::ConnectionLimits) -> CloseFrame {
+    if greeted {
+        CloseFrame {
+            code: 1000,
+            reason: format!("idle for {} s", limits.idle_timeout.as_secs()).into(),
+        }
+    } else {
+        CloseFrame {
+            code: 1008,
+            reason: format!("no hello within {} s", limits.hello_timeout.as_secs()).into(),
+        }
+    }
+}
+
 impl Session {
     async fn send(&mut self, m: ServerMessage) -> Result<(), axum::Error> {
         if matches!(m, ServerMessage::Error { .. }) {
             self.app.shared.metrics.error_replies.fetch_add(1, Relaxed);
         }
-        self.sink.send(Message::Text(m.to_json().into())).await
+        // A client that does not take its replies is disconnected, as a subscriber that
+        // does not take its frames is.
+        match tokio::time::timeout(
+            self.app.connections.send_timeout,
+            self.sink.send(Message::Text(m.to_json().into())),
+        )
+        .await
+        {
+            Ok(sent) => sent,
+            Err(_) => Err(axum::Error::new("the client stopped reading")),
+        }
     }
 
     async fn reply_error(&mut self, id: Option<MsgId>, e: ProtocolError) -> bool {
@@ -587,8 +626,11 @@ impl Session {
             metrics
                 .frame_bytes_sent
                 .fetch_add(bytes.len() as u64, Relaxed);
-            match tokio::time::timeout(WRITE_TIMEOUT, self.sink.feed(Message::Binary(bytes.into())))
-                .await
+            match tokio::time::timeout(
+                self.app.connections.send_timeout,
+                self.sink.feed(Message::Binary(bytes.into())),
+            )
+            .await
             {
                 Ok(sent) => sent?,
                 Err(_) => return Err(axum::Error::new("subscriber stopped reading")),

@@ -3,6 +3,7 @@
 
 use std::fmt::Write;
 use std::sync::atomic::{AtomicU64, Ordering::Relaxed};
+use std::sync::Arc;
 
 /// A latency histogram with fixed bucket bounds (seconds).
 pub struct Histogram {
@@ -76,6 +77,8 @@ pub struct Metrics {
     pub frames_sent: AtomicU64,
     pub frame_bytes_sent: AtomicU64,
     pub connections: AtomicU64,
+    /// TCP connections closed unanswered because a cap was reached.
+    pub connections_refused: Arc<AtomicU64>,
     pub subscribers: AtomicU64,
     pub invalid_flux: Gauge,
     pub relative_invalid_flux: Gauge,
@@ -104,6 +107,7 @@ impl Default for Metrics {
             frames_sent: AtomicU64::new(0),
             frame_bytes_sent: AtomicU64::new(0),
             connections: AtomicU64::new(0),
+            connections_refused: Arc::default(),
             subscribers: AtomicU64::new(0),
             invalid_flux: Gauge::default(),
             relative_invalid_flux: Gauge::default(),
@@ -123,7 +127,7 @@ impl Metrics {
     /// Prometheus text exposition.
     pub fn render(&self) -> String {
         let mut out = String::new();
-        let counters: [(&str, &str, &AtomicU64); 11] = [
+        let counters: [(&str, &str, &AtomicU64); 12] = [
             ("kiln_steps_total", "Engine steps run.", &self.steps),
             (
                 "kiln_node_updates_total",
@@ -174,6 +178,11 @@ impl Metrics {
                 "kiln_connections_total",
                 "Websocket connections accepted.",
                 &self.connections,
+            ),
+            (
+                "kiln_connections_refused_total",
+                "TCP connections closed unanswered at the connection caps.",
+                &self.connections_refused,
             ),
         ];
         for (name, help, v) in counters {

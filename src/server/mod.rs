@@ -12,6 +12,7 @@ pub mod connection;
 pub mod frame;
 pub mod gate;
 pub mod http;
+pub mod listen;
 pub mod metrics;
 pub mod protocol;
 pub mod published;
@@ -22,6 +23,7 @@ use crate::bake::BakeSettings;
 use crate::engine::Engine;
 use crate::journal::{Journal, Origin};
 use crate::scene::Scene;
+pub use listen::ConnectionLimits;
 use protocol::{Limits, ProbePoint, ProbeSource};
 use published::Published;
 use std::net::SocketAddr;
@@ -44,6 +46,7 @@ pub struct ServeOptions {
     /// The editors' bearer token; generated when absent.
     pub token: Option<String>,
     pub limits: Limits,
+    pub connections: ConnectionLimits,
     pub pacing: Pacing,
 }
 
@@ -61,6 +64,7 @@ impl ServeOptions {
             assets: None,
             token: None,
             limits: Limits::default(),
+            connections: ConnectionLimits::default(),
             pacing: Pacing {
                 paused: false,
                 step_paths: 1 << 14,
@@ -92,6 +96,7 @@ pub struct App {
     edits: mpsc::Sender<gate::EditRequest>,
     pub token: String,
     pub limits: Limits,
+    pub connections: ConnectionLimits,
     pub assets: Option<PathBuf>,
 }
 
@@ -209,6 +214,7 @@ pub async fn start(options: ServeOptions) -> Result<Running, String> {
         journal: journal_dir,
         assets,
         limits,
+        connections,
         pacing,
         ..
     } = options;
@@ -275,6 +281,7 @@ pub async fn start(options: ServeOptions) -> Result<Running, String> {
         edits,
         token: token.clone(),
         limits,
+        connections,
         assets,
     });
     let listener = tokio::net::TcpListener::bind(listen)
@@ -283,16 +290,8 @@ pub async fn start(options: ServeOptions) -> Result<Running, String> {
     let addr = listener.local_addr().map_err(|e| e.to_string())?;
     let router = http::router(app.clone());
     let (shutdown, stop) = tokio::sync::oneshot::channel::<()>();
-    let http = tokio::spawn(async move {
-        let served = axum::serve(listener, router)
-            .with_graceful_shutdown(async {
-                let _ = stop.await;
-            })
-            .await;
-        if let Err(e) = served {
-            tracing::error!("http server: {e}");
-        }
-    });
+    let refused = app.shared.metrics.connections_refused.clone();
+    let http = tokio::spawn(listen::serve(listener, router, connections, refused, stop));
     Ok(Running {
         addr,
         token,
