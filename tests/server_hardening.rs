@@ -136,17 +136,13 @@ async fn set_profile_builds_on_every_acknowledged_edit() {
 
 /// Every HTTP error is a JSON body with a code (proto/README.md): unknown routes, wrong
 /// methods, bodies over the limit, text that is not JSON (`bad_json`) apart from JSON of the
-/// wrong shape (`bad_field`). An id over 64 bytes is refused without being echoed (a reply
+/// wrong shape (`bad_field`), probes past an address's rate (`rate_limited`). An id over 64 bytes is refused without being echoed (a reply
 /// with it would break server.json, which the test client checks every message against).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn errors_are_json_and_long_ids_are_not_echoed() {
-    let server = start(ServeOptions::new(
-        demo::cornell(),
-        "demo:cornell",
-        settings(),
-    ))
-    .await
-    .unwrap();
+    let mut options = ServeOptions::new(demo::cornell(), "demo:cornell", settings());
+    options.limits.max_probe_points = 10;
+    let server = start(options).await.unwrap();
     let addr = server.addr;
     let json_error = |status: u16, body: &[u8]| -> Value {
         let v: Value = serde_json::from_slice(body).unwrap_or_else(|e| {
@@ -189,6 +185,21 @@ async fn errors_are_json_and_long_ids_are_not_echoed() {
             .contains("points[0].position"),
         "{v}"
     );
+
+    // An address may probe max_probe_points points a second, bursts of twice that.
+    let ten: Vec<Value> = (0..10)
+        .map(|_| json!({"position": [0, 0.5, 0], "normal": [0, 1, 0]}))
+        .collect();
+    let body = json!({"points": ten}).to_string();
+    let mut statuses = Vec::new();
+    for _ in 0..3 {
+        let (status, _, reply) = http_request(addr, "POST", "/probe", body.as_bytes()).await;
+        statuses.push(status);
+        if status == 429 {
+            assert_eq!(json_error(status, &reply)["code"], "rate_limited");
+        }
+    }
+    assert_eq!(statuses, [200, 200, 429]);
 
     let mut c = Client::connect(addr).await;
     c.hello("viewer", None).await;
@@ -370,5 +381,82 @@ async fn a_client_that_never_reads_is_disconnected() {
     );
     let (status, _, _) = http_get(addr, "/healthz").await;
     assert_eq!(status, 200);
+    server.stop().await;
+}
+
+/// Eight 30,000-point HTTP probes sent and abandoned, then an edit: the engine thread only
+/// takes each probe's inputs, so the edit is applied as on an idle server, and the abandoned
+/// evaluations stop (counted in `kiln_probes_cancelled_total`). The seconds are printed, not
+/// asserted (tests assert no wall-clock times).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn abandoned_probes_do_not_hold_up_edits_and_stop() {
+    let server = start(ServeOptions::new(
+        demo::cornell(),
+        "demo:cornell",
+        settings(),
+    ))
+    .await
+    .unwrap();
+    let addr = server.addr;
+    wait_converged(addr).await;
+    let mut e = Client::connect(addr).await;
+    e.hello("editor", Some(&server.token)).await;
+    let applied = |epoch: u64| async move {
+        let t = Instant::now();
+        loop {
+            let h = health(addr).await;
+            if h["epoch"].as_u64().unwrap() >= epoch {
+                return t.elapsed().as_secs_f64();
+            }
+            assert!(t.elapsed() < DEADLINE, "edit {epoch} never applied: {h}");
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+    };
+    let edit = |x: f32, id: &str| {
+        json!({"type": "edit", "id": id, "edit": {"edit": "move_object", "object": 6,
+            "transform": {"translation": [x, 0.3, 0.35]}}})
+    };
+    let ack = e.request(edit(0.1, "idle")).await;
+    let idle = applied(ack["epoch"].as_u64().unwrap()).await;
+    wait_converged(addr).await;
+    let points: Vec<Value> = (0..30_000)
+        .map(|i| json!({"position": [(i % 100) as f32 * 0.01 - 0.5, 0.01, 0.0], "normal": [0, 1, 0]}))
+        .collect();
+    let body = json!({"points": points}).to_string();
+    for _ in 0..8 {
+        let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
+        let head = format!(
+            "POST /probe HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n",
+            body.len()
+        );
+        s.write_all(head.as_bytes()).await.unwrap();
+        s.write_all(body.as_bytes()).await.unwrap();
+        drop(s);
+    }
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    let ack = e.request(edit(0.2, "loaded")).await;
+    assert_eq!(ack["type"], "ack", "{ack}");
+    let loaded = applied(ack["epoch"].as_u64().unwrap()).await;
+    println!("edit applied {idle:.3} s after its ack on an idle server, {loaded:.3} s after 8 abandoned probes");
+    let metric = |text: &str, name: &str| -> u64 {
+        text.lines()
+            .find_map(|l| l.strip_prefix(&format!("{name} ")))
+            .and_then(|v| v.parse().ok())
+            .unwrap()
+    };
+    let t = Instant::now();
+    loop {
+        let (_, _, m) = http_get(addr, "/metrics").await;
+        let m = String::from_utf8_lossy(&m).to_string();
+        if metric(&m, "kiln_probes_cancelled_total") >= 1 {
+            break;
+        }
+        assert!(
+            t.elapsed() < DEADLINE,
+            "no abandoned probe was stopped: {m}"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    e.close().await;
     server.stop().await;
 }

@@ -27,6 +27,7 @@
 
 pub mod estimate;
 mod probe;
+pub use probe::{LightProbe, LightmapProbe};
 
 use crate::accumulate::contribution::{self, Contribution, ContributionBudget};
 use crate::accumulate::{kernel, AccumulateSettings, Backend, BatchEntry, ChangedGeometry, Epoch};

@@ -114,7 +114,13 @@ struct Session {
     subscription: Option<Subscription>,
     /// Replies still to come from the engine thread, sent in request order.
     pending: futures_util::stream::FuturesOrdered<PendingReply>,
+    /// Probes of this connection not answered yet.
+    probes_in_flight: Arc<std::sync::atomic::AtomicUsize>,
 }
+
+/// Probes one connection may have in flight (the server's whole queue is
+/// [`super::probes::MAX_QUEUED`]).
+const MAX_PROBES_IN_FLIGHT: usize = 4;
 
 /// Serves one websocket until the client goes or the transport fails.
 pub async fn serve(socket: WebSocket, app: Arc<App>) {
@@ -157,6 +163,7 @@ pub async fn serve(socket: WebSocket, app: Arc<App>) {
         role: None,
         subscription: None,
         pending: futures_util::stream::FuturesOrdered::new(),
+        probes_in_flight: Arc::default(),
     };
     loop {
         let subscribed = session.subscription.is_some();
@@ -402,14 +409,33 @@ impl Session {
                         )
                         .await;
                 }
-                let rx = self.app.probe(&p.points, p.source);
+                if self.probes_in_flight.load(Relaxed) >= MAX_PROBES_IN_FLIGHT {
+                    return self
+                        .reply_error(
+                            id,
+                            ProtocolError::new(
+                                ErrorCode::Busy,
+                                format!(
+                                    "{MAX_PROBES_IN_FLIGHT} probes of this connection are in flight; wait for one"
+                                ),
+                            ),
+                        )
+                        .await;
+                }
+                self.probes_in_flight.fetch_add(1, Relaxed);
+                let in_flight = self.probes_in_flight.clone();
+                let app = self.app.clone();
                 self.pending.push_back(Box::pin(async move {
-                    let a = rx.await.ok()?;
-                    Some(ServerMessage::ProbeResult {
-                        id,
-                        seq: a.seq,
-                        epoch: a.epoch,
-                        lux: a.lux,
+                    let answer = app.probe(&p.points, p.source).await;
+                    in_flight.fetch_sub(1, Relaxed);
+                    Some(match answer {
+                        Ok(a) => ServerMessage::ProbeResult {
+                            id,
+                            seq: a.seq,
+                            epoch: a.epoch,
+                            lux: a.lux,
+                        },
+                        Err(e) => ServerMessage::error(id, e),
                     })
                 }));
                 true

@@ -189,6 +189,7 @@ struct ProbeBody {
 /// `POST /probe` with `{"points": [{"position": [..], "normal": [..]}], "source": "lights"}`.
 async fn probe(
     State(app): State<Arc<App>>,
+    axum::extract::ConnectInfo(peer): axum::extract::ConnectInfo<std::net::SocketAddr>,
     body: Result<Bytes, axum::extract::rejection::BytesRejection>,
 ) -> Response {
     let body = match body {
@@ -231,6 +232,17 @@ async fn probe(
             ),
         );
     }
+    let rate = app.limits.max_probe_points;
+    if !app.probe_rates.take(peer.ip(), body.points.len(), rate) {
+        return error(
+            StatusCode::TOO_MANY_REQUESTS,
+            "rate_limited",
+            format!(
+                "more than {rate} probe points a second from {}; try again shortly",
+                peer.ip()
+            ),
+        );
+    }
     for (i, p) in body.points.iter().enumerate() {
         if p.position.iter().chain(&p.normal).any(|x| !x.is_finite())
             || glam::Vec3::from(p.normal).length_squared() < 1e-12
@@ -242,16 +254,21 @@ async fn probe(
             );
         }
     }
-    match app.probe(&body.points, body.source).await.ok() {
-        Some(a) => (
+    // Dropped with the request when the client goes: the evaluation stops.
+    match app.probe(&body.points, body.source).await {
+        Ok(a) => (
             [(header::CONTENT_TYPE, "application/json")],
             json!({"seq": a.seq, "epoch": a.epoch, "lux": a.lux}).to_string(),
         )
             .into_response(),
-        None => error(
+        Err(e) => error(
             StatusCode::SERVICE_UNAVAILABLE,
-            "internal",
-            "the engine has stopped".into(),
+            if e.code == super::protocol::ErrorCode::Busy {
+                "busy"
+            } else {
+                "internal"
+            },
+            e.message,
         ),
     }
 }

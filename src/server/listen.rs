@@ -168,7 +168,18 @@ pub async fn serve(
                 };
                 let _ = stream.set_nodelay(true);
                 let io = hyper_util::rt::TokioIo::new(Counted { stream, _slot: slot });
-                let service = hyper_util::service::TowerToHyperService::new(router.clone());
+                // Handlers that limit per client read its address (`ConnectInfo`).
+                let service = hyper_util::service::TowerToHyperService::new(
+                    tower::ServiceExt::map_request(
+                        router.clone(),
+                        move |mut request: axum::http::Request<hyper::body::Incoming>| {
+                            request
+                                .extensions_mut()
+                                .insert(axum::extract::ConnectInfo(peer));
+                            request
+                        },
+                    ),
+                );
                 let header_timeout = limits.header_timeout;
                 tasks.spawn(async move {
                     let connection = hyper::server::conn::http1::Builder::new()

@@ -79,6 +79,10 @@ pub struct Metrics {
     pub connections: AtomicU64,
     /// TCP connections closed unanswered because a cap was reached.
     pub connections_refused: Arc<AtomicU64>,
+    /// Probes stopped because their client went.
+    pub probes_cancelled: AtomicU64,
+    /// Probes refused `busy`.
+    pub probes_refused: AtomicU64,
     pub subscribers: AtomicU64,
     pub invalid_flux: Gauge,
     pub relative_invalid_flux: Gauge,
@@ -108,6 +112,8 @@ impl Default for Metrics {
             frame_bytes_sent: AtomicU64::new(0),
             connections: AtomicU64::new(0),
             connections_refused: Arc::default(),
+            probes_cancelled: AtomicU64::new(0),
+            probes_refused: AtomicU64::new(0),
             subscribers: AtomicU64::new(0),
             invalid_flux: Gauge::default(),
             relative_invalid_flux: Gauge::default(),
@@ -127,7 +133,7 @@ impl Metrics {
     /// Prometheus text exposition.
     pub fn render(&self) -> String {
         let mut out = String::new();
-        let counters: [(&str, &str, &AtomicU64); 12] = [
+        let counters: [(&str, &str, &AtomicU64); 14] = [
             ("kiln_steps_total", "Engine steps run.", &self.steps),
             (
                 "kiln_node_updates_total",
@@ -183,6 +189,16 @@ impl Metrics {
                 "kiln_connections_refused_total",
                 "TCP connections closed unanswered at the connection caps.",
                 &self.connections_refused,
+            ),
+            (
+                "kiln_probes_cancelled_total",
+                "Probes stopped because their client went.",
+                &self.probes_cancelled,
+            ),
+            (
+                "kiln_probes_refused_total",
+                "Probes refused busy (queue full).",
+                &self.probes_refused,
             ),
         ];
         for (name, help, v) in counters {

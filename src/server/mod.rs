@@ -14,6 +14,7 @@ pub mod gate;
 pub mod http;
 pub mod listen;
 pub mod metrics;
+pub mod probes;
 pub mod protocol;
 pub mod published;
 pub mod worker;
@@ -98,6 +99,8 @@ pub struct App {
     pub limits: Limits,
     pub connections: ConnectionLimits,
     pub assets: Option<PathBuf>,
+    pub probes: probes::Probes,
+    pub probe_rates: probes::PointRates,
 }
 
 impl App {
@@ -124,22 +127,18 @@ impl App {
         rx
     }
 
-    /// Probes illuminance at points on the engine thread; the answer comes on the receiver.
-    pub fn probe(
+    /// Probes illuminance at points ([`probes`]: taken on the engine thread, evaluated
+    /// off it).
+    pub async fn probe(
         &self,
         points: &[ProbePoint],
         source: ProbeSource,
-    ) -> tokio::sync::oneshot::Receiver<ProbeAnswer> {
-        let (reply, rx) = tokio::sync::oneshot::channel();
-        self.command(Command::Probe {
-            points: points
-                .iter()
-                .map(|p| (glam::Vec3::from(p.position), glam::Vec3::from(p.normal)))
-                .collect(),
-            source,
-            reply,
-        });
-        rx
+    ) -> Result<ProbeAnswer, protocol::ProtocolError> {
+        let points = points
+            .iter()
+            .map(|p| (glam::Vec3::from(p.position), glam::Vec3::from(p.normal)))
+            .collect();
+        probes::probe(self, points, source).await
     }
 }
 
@@ -283,6 +282,8 @@ pub async fn start(options: ServeOptions) -> Result<Running, String> {
         limits,
         connections,
         assets,
+        probes: probes::Probes::default(),
+        probe_rates: probes::PointRates::default(),
     });
     let listener = tokio::net::TcpListener::bind(listen)
         .await

@@ -238,6 +238,8 @@ pub enum ErrorCode {
     BinaryNotAccepted,
     /// Unsubscribe/resync without a subscription.
     NotSubscribed,
+    /// The server has too much of this work queued (probes); nothing was done, try again.
+    Busy,
     /// The server could not do it (e.g. the journal could not be written); state unchanged.
     Internal,
 }

@@ -8,7 +8,6 @@ use super::protocol::ProbeSource;
 use super::published::Published;
 use crate::engine::{Engine, StepBudget};
 use crate::scene::Edit;
-use glam::Vec3;
 use std::sync::atomic::Ordering::Relaxed;
 use std::sync::mpsc::{Receiver, RecvTimeoutError, TryRecvError};
 use std::sync::{Arc, RwLock};
@@ -43,10 +42,11 @@ pub enum Command {
         step_updates: Option<u32>,
         reply: oneshot::Sender<Pacing>,
     },
+    /// What a probe reads, taken between steps; it is evaluated elsewhere
+    /// ([`super::probes`]), so a probe never holds up an edit.
     Probe {
-        points: Vec<(Vec3, Vec3)>,
         source: ProbeSource,
-        reply: oneshot::Sender<ProbeAnswer>,
+        reply: oneshot::Sender<super::probes::Snapshot>,
     },
     Shutdown,
 }
@@ -134,30 +134,26 @@ impl Worker {
                         }
                         let _ = reply.send(self.pacing);
                     }
-                    Command::Probe {
-                        points,
-                        source,
-                        reply,
-                    } => {
-                        let lux = match source {
-                            ProbeSource::Lights => self
-                                .engine
-                                .probe_lights(&points)
-                                .into_iter()
-                                .map(|v| Some(v.to_array()))
-                                .collect(),
-                            ProbeSource::Lightmap => self
-                                .engine
-                                .probe_lightmap(&points)
-                                .into_iter()
-                                .map(|v| v.map(|v| v.to_array()))
-                                .collect(),
-                        };
+                    Command::Probe { source, reply } => {
                         let p = self.shared.published.read().unwrap();
-                        let _ = reply.send(ProbeAnswer {
+                        let job = match source {
+                            ProbeSource::Lights => {
+                                super::probes::Job::Lights(self.engine.light_probe())
+                            }
+                            // The published views (what subscribers see), on this epoch's
+                            // surfaces.
+                            ProbeSource::Lightmap => {
+                                super::probes::Job::Lightmap(crate::engine::LightmapProbe::new(
+                                    p.pages.iter().map(|pg| pg.assemble()).collect(),
+                                    p.atlas.clone(),
+                                    self.engine.current_epoch().clone(),
+                                ))
+                            }
+                        };
+                        let _ = reply.send(super::probes::Snapshot {
                             seq: p.seq,
                             epoch: self.engine.epoch().0,
-                            lux,
+                            job,
                         });
                     }
                 }
