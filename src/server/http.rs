@@ -178,12 +178,72 @@ async fn scene_glb(State(app): State<Arc<App>>) -> Response {
     .await
 }
 
-#[derive(Deserialize)]
+/// A `POST /probe` body.
+#[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
-struct ProbeBody {
-    points: Vec<ProbePoint>,
+pub struct ProbeBody {
+    pub points: Vec<ProbePoint>,
     #[serde(default)]
-    source: ProbeSource,
+    pub source: ProbeSource,
+}
+
+/// Why a request was refused: its status, code and message (the JSON error body).
+#[derive(Debug)]
+pub struct HttpError {
+    pub status: StatusCode,
+    pub code: &'static str,
+    pub message: String,
+}
+
+impl IntoResponse for HttpError {
+    fn into_response(self) -> Response {
+        error(self.status, self.code, self.message)
+    }
+}
+
+/// Parses and checks a `POST /probe` body: JSON of the right shape (`bad_json` apart from
+/// `bad_field`, the field named), at most `max_points` points (`limit_exceeded`), finite
+/// coordinates and non-zero normals (`bad_field`).
+pub fn parse_probe_body(body: &[u8], max_points: usize) -> Result<ProbeBody, HttpError> {
+    let bad = |status, code, message| HttpError {
+        status,
+        code,
+        message,
+    };
+    let parsed: Result<ProbeBody, _> =
+        serde_path_to_error::deserialize(&mut serde_json::Deserializer::from_slice(body));
+    let body = parsed.map_err(|e| {
+        let path = e.path().to_string();
+        let inner = e.into_inner();
+        // Text that is not JSON is bad_json; JSON of the wrong shape names its field.
+        let code = match inner.classify() {
+            serde_json::error::Category::Data => "bad_field",
+            _ => "bad_json",
+        };
+        bad(StatusCode::BAD_REQUEST, code, format!("{path}: {inner}"))
+    })?;
+    if body.points.len() > max_points {
+        return Err(bad(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            "limit_exceeded",
+            format!(
+                "{} points; at most {max_points} per probe",
+                body.points.len()
+            ),
+        ));
+    }
+    for (i, p) in body.points.iter().enumerate() {
+        if p.position.iter().chain(&p.normal).any(|x| !x.is_finite())
+            || glam::Vec3::from(p.normal).length_squared() < 1e-12
+        {
+            return Err(bad(
+                StatusCode::BAD_REQUEST,
+                "bad_field",
+                format!("points[{i}]: coordinates must be finite and the normal non-zero"),
+            ));
+        }
+    }
+    Ok(body)
 }
 
 /// `POST /probe` with `{"points": [{"position": [..], "normal": [..]}], "source": "lights"}`.
@@ -206,33 +266,11 @@ async fn probe(
             )
         }
     };
-    let parsed: Result<ProbeBody, _> =
-        serde_path_to_error::deserialize(&mut serde_json::Deserializer::from_slice(&body));
-    let body = match parsed {
-        Ok(b) => b,
-        Err(e) => {
-            let path = e.path().to_string();
-            let inner = e.into_inner();
-            // Text that is not JSON is bad_json; JSON of the wrong shape names its field.
-            let code = match inner.classify() {
-                serde_json::error::Category::Data => "bad_field",
-                _ => "bad_json",
-            };
-            return error(StatusCode::BAD_REQUEST, code, format!("{path}: {inner}"));
-        }
-    };
-    if body.points.len() > app.limits.max_probe_points {
-        return error(
-            StatusCode::PAYLOAD_TOO_LARGE,
-            "limit_exceeded",
-            format!(
-                "{} points; at most {} per probe",
-                body.points.len(),
-                app.limits.max_probe_points
-            ),
-        );
-    }
     let rate = app.limits.max_probe_points;
+    let body = match parse_probe_body(&body, rate) {
+        Ok(b) => b,
+        Err(e) => return e.into_response(),
+    };
     if !app.probe_rates.take(peer.ip(), body.points.len(), rate) {
         return error(
             StatusCode::TOO_MANY_REQUESTS,
@@ -242,17 +280,6 @@ async fn probe(
                 peer.ip()
             ),
         );
-    }
-    for (i, p) in body.points.iter().enumerate() {
-        if p.position.iter().chain(&p.normal).any(|x| !x.is_finite())
-            || glam::Vec3::from(p.normal).length_squared() < 1e-12
-        {
-            return error(
-                StatusCode::BAD_REQUEST,
-                "bad_field",
-                format!("points[{i}]: coordinates must be finite and the normal non-zero"),
-            );
-        }
     }
     // Dropped with the request when the client goes: the evaluation stops.
     match app.probe(&body.points, body.source).await {
