@@ -86,6 +86,7 @@ async fn every_bad_message_gets_its_error_and_changes_nothing() {
         max_mesh_triangles: 100,
         max_batch_edits: 50,
         max_probe_points: 10,
+        ..Limits::default()
     };
     let server = start(options).await.unwrap();
     let addr = server.addr;

@@ -460,3 +460,111 @@ async fn abandoned_probes_do_not_hold_up_edits_and_stop() {
     e.close().await;
     server.stop().await;
 }
+
+/// The resident memory of this process (kB), from /proc.
+fn rss_kb() -> Option<u64> {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()?
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))?
+        .trim()
+        .trim_end_matches(" kB")
+        .parse()
+        .ok()
+}
+
+/// Six clients without the editors' token each start a 32 MB message before any hello: the
+/// transport refuses it at its frame header (over `max_message_bytes_without_token`), so
+/// the server's memory rises by far less than 100 MB; with the token on the upgrade, the
+/// full limit applies.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn large_messages_need_the_token_on_the_upgrade() {
+    let server = start(ServeOptions::new(
+        demo::cornell(),
+        "demo:cornell",
+        settings(),
+    ))
+    .await
+    .unwrap();
+    let addr = server.addr;
+    wait_converged(addr).await;
+    let upgrade = |token: Option<&str>| {
+        let auth = token.map_or(String::new(), |t| format!("Authorization: Bearer {t}\r\n"));
+        format!(
+            "GET /ws HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n{auth}\r\n"
+        )
+    };
+    async fn open(addr: std::net::SocketAddr, request: &str) -> tokio::net::TcpStream {
+        let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
+        s.write_all(request.as_bytes()).await.unwrap();
+        let mut head = Vec::new();
+        let mut b = [0u8; 1];
+        while !head.ends_with(b"\r\n\r\n") {
+            s.read_exact(&mut b).await.unwrap();
+            head.push(b[0]);
+        }
+        assert!(
+            head.starts_with(b"HTTP/1.1 101"),
+            "{}",
+            String::from_utf8_lossy(&head)
+        );
+        s
+    }
+    // A masked text frame header for `len` bytes (mask key 0: the payload goes as is).
+    let frame_header = |len: u64| {
+        let mut h = vec![0x81u8, 0x80 | 127];
+        h.extend_from_slice(&len.to_be_bytes());
+        h.extend_from_slice(&[0, 0, 0, 0]);
+        h
+    };
+    let before = rss_kb();
+    let zeros = vec![b' '; 64 << 10];
+    let mut refused = 0;
+    for _ in 0..6 {
+        let mut s = open(addr, &upgrade(None)).await;
+        s.write_all(&frame_header(32 << 20)).await.unwrap();
+        let mut sent = 0usize;
+        while sent < 32 << 20 {
+            if s.write_all(&zeros).await.is_err() {
+                break;
+            }
+            sent += zeros.len();
+        }
+        if closed_within(&mut s, Duration::from_secs(10))
+            .await
+            .is_some()
+        {
+            refused += 1;
+        }
+    }
+    assert_eq!(
+        refused, 6,
+        "the server took a 32 MB message from a client without the token"
+    );
+    if let (Some(a), Some(b)) = (before, rss_kb()) {
+        let rise = b.saturating_sub(a) / 1024;
+        println!(
+            "resident memory {} MB before, {} MB after six refused 32 MB messages",
+            a / 1024,
+            b / 1024
+        );
+        assert!(rise < 100, "memory rose by {rise} MB");
+    }
+    // With the token on the upgrade a 2 MB message is taken (here: a ping with a long
+    // padding field, refused by the decoder, not the transport).
+    let mut s = open(addr, &upgrade(Some(&server.token))).await;
+    let body = format!(
+        r#"{{"type":"ping","id":"p","pad":"{}"}}"#,
+        " ".repeat(2 << 20)
+    );
+    s.write_all(&frame_header(body.len() as u64)).await.unwrap();
+    s.write_all(body.as_bytes()).await.unwrap();
+    let mut reply = vec![0u8; 4096];
+    let n = tokio::time::timeout(Duration::from_secs(10), s.read(&mut reply))
+        .await
+        .expect("a reply")
+        .unwrap();
+    let text = String::from_utf8_lossy(&reply[..n]);
+    assert!(text.contains("hello_required"), "{text}");
+    server.stop().await;
+}

@@ -91,7 +91,7 @@ impl RateLimit {
 }
 
 /// Compares tokens in time independent of where they differ.
-fn same_token(a: &str, b: &str) -> bool {
+pub fn same_token(a: &str, b: &str) -> bool {
     let (a, b) = (a.as_bytes(), b.as_bytes());
     a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
@@ -256,6 +256,15 @@ impl Session {
         let metrics = &self.app.shared.metrics;
         metrics.messages.fetch_add(1, Relaxed);
         match m {
+            Inbound::Text(bytes) if self.role.is_none() && !super::protocol::is_hello(&bytes) => {
+                // Before the handshake only a hello is decoded.
+                let id = super::protocol::message_id(&bytes);
+                self.reply_error(
+                    id,
+                    ProtocolError::new(ErrorCode::HelloRequired, "send `hello` first"),
+                )
+                .await
+            }
             Inbound::Text(bytes) => match decode_client(&bytes) {
                 Ok(msg) => self.handle(msg).await,
                 Err((id, e)) => self.reply_error(id, e).await,

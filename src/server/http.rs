@@ -68,8 +68,25 @@ async fn viewer_js() -> impl IntoResponse {
     )
 }
 
-async fn websocket(ws: WebSocketUpgrade, State(app): State<Arc<App>>) -> Response {
-    let max = app.limits.max_message_bytes;
+async fn websocket(
+    ws: WebSocketUpgrade,
+    headers: axum::http::HeaderMap,
+    State(app): State<Arc<App>>,
+) -> Response {
+    // The transport holds a whole message before anyone reads it: only a client that shows
+    // the editors' token on the upgrade may send large ones.
+    let with_token = headers
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.strip_prefix("Bearer "))
+        .is_some_and(|t| super::connection::same_token(t.trim(), &app.token));
+    let max = if with_token {
+        app.limits.max_message_bytes
+    } else {
+        app.limits
+            .max_message_bytes_without_token
+            .min(app.limits.max_message_bytes)
+    };
     ws.max_message_size(max)
         .max_frame_size(max)
         .on_upgrade(move |socket| super::connection::serve(socket, app))

@@ -293,6 +293,17 @@ pub fn message_id(bytes: &[u8]) -> Option<MsgId> {
     }
 }
 
+/// Whether a message is a `hello`, read without decoding the rest (before the handshake
+/// nothing else is decoded).
+pub fn is_hello(bytes: &[u8]) -> bool {
+    #[derive(Deserialize)]
+    struct Peek<'a> {
+        #[serde(rename = "type", borrow)]
+        kind: Option<&'a str>,
+    }
+    serde_json::from_slice::<Peek>(bytes).is_ok_and(|p| p.kind == Some("hello"))
+}
+
 pub fn decode_client(bytes: &[u8]) -> Result<ClientMessage, (Option<MsgId>, ProtocolError)> {
     let value: serde_json::Value = serde_json::from_slice(bytes)
         .map_err(|e| (None, ProtocolError::new(ErrorCode::BadJson, e.to_string())))?;
@@ -657,7 +668,13 @@ pub struct TileEstimate {
 /// The limits a connection works under, told in `welcome`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Limits {
+    /// Largest websocket message of a connection whose upgrade request carried the editors'
+    /// token (`Authorization: Bearer TOKEN`).
     pub max_message_bytes: usize,
+    /// Largest websocket message of any other connection (and so before any `hello`): the
+    /// transport refuses more, so a client without the token cannot make the server hold
+    /// a large message.
+    pub max_message_bytes_without_token: usize,
     pub messages_per_second: u32,
     pub max_mesh_triangles: usize,
     pub max_batch_edits: usize,
@@ -668,6 +685,7 @@ impl Default for Limits {
     fn default() -> Self {
         Limits {
             max_message_bytes: 32 << 20,
+            max_message_bytes_without_token: 1 << 20,
             messages_per_second: 400,
             max_mesh_triangles: 1_000_000,
             max_batch_edits: 10_000,
