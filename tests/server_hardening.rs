@@ -23,6 +23,18 @@ fn quick_limits() -> ConnectionLimits {
     }
 }
 
+/// Options for the Cornell box at the test settings.
+fn cornell() -> ServeOptions {
+    ServeOptions::new(demo::cornell(), "demo:cornell", settings())
+}
+
+/// A Cornell server with [`quick_limits`].
+async fn quick_server() -> kiln::server::Running {
+    let mut options = cornell();
+    options.connections = quick_limits();
+    start(options).await.unwrap()
+}
+
 /// Reads from a raw socket until the server closes it; the seconds that took, or None if
 /// it stayed open past `limit`.
 async fn closed_within(s: &mut tokio::net::TcpStream, limit: Duration) -> Option<f64> {
@@ -224,9 +236,7 @@ async fn errors_are_json_and_long_ids_are_not_echoed() {
 /// (1008) at the hello deadline.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn slow_headers_and_silent_websockets_are_closed_on_time() {
-    let mut options = ServeOptions::new(demo::cornell(), "demo:cornell", settings());
-    options.connections = quick_limits();
-    let server = start(options).await.unwrap();
+    let server = quick_server().await;
     let addr = server.addr;
     let mut slow = Vec::new();
     for _ in 0..50 {
@@ -342,9 +352,7 @@ async fn connections_over_the_cap_are_refused_until_others_go() {
 /// waits past the send deadline; the server goes on serving others.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_client_that_never_reads_is_disconnected() {
-    let mut options = ServeOptions::new(demo::cornell(), "demo:cornell", settings());
-    options.connections = quick_limits();
-    let server = start(options).await.unwrap();
+    let server = quick_server().await;
     let addr = server.addr;
     let (ws, _) = tokio_tungstenite::connect_async(format!("ws://{addr}/ws"))
         .await
@@ -390,13 +398,7 @@ async fn a_client_that_never_reads_is_disconnected() {
 /// asserted (tests assert no wall-clock times).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn abandoned_probes_do_not_hold_up_edits_and_stop() {
-    let server = start(ServeOptions::new(
-        demo::cornell(),
-        "demo:cornell",
-        settings(),
-    ))
-    .await
-    .unwrap();
+    let server = start(cornell()).await.unwrap();
     let addr = server.addr;
     wait_converged(addr).await;
     let mut e = Client::connect(addr).await;
@@ -479,13 +481,7 @@ fn rss_kb() -> Option<u64> {
 /// full limit applies.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn large_messages_need_the_token_on_the_upgrade() {
-    let server = start(ServeOptions::new(
-        demo::cornell(),
-        "demo:cornell",
-        settings(),
-    ))
-    .await
-    .unwrap();
+    let server = start(cornell()).await.unwrap();
     let addr = server.addr;
     wait_converged(addr).await;
     let upgrade = |token: Option<&str>| {

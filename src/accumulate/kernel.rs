@@ -871,6 +871,17 @@ pub fn texel_sum(
     texel_sum_of(texel, batch, batch.lights.iter(), epoch, scale)
 }
 
+/// Adds (or subtracts) a quantized contribution, wrapping as the kernel's u32 pairs do.
+fn add_signed(sum: &mut [i64; 3], q: [i64; 3], subtract: bool) {
+    for c in 0..3 {
+        sum[c] = if subtract {
+            sum[c].wrapping_sub(q[c])
+        } else {
+            sum[c].wrapping_add(q[c])
+        };
+    }
+}
+
 /// [`texel_sum`] over some of the batch's lights (the others culled): integer sums, so
 /// which lights are left out changes nothing of the rest.
 pub fn texel_sum_of<'a>(
@@ -889,13 +900,7 @@ pub fn texel_sum_of<'a>(
             continue;
         };
         let q = quantize_rgb(e, scale);
-        for c in 0..3 {
-            sum[c] = if light.subtract == 1 {
-                sum[c].wrapping_sub(q[c])
-            } else {
-                sum[c].wrapping_add(q[c])
-            };
-        }
+        add_signed(&mut sum, q, light.subtract == 1);
     }
     sum
 }
@@ -925,13 +930,7 @@ pub fn texel_sum_recording(
             terms.push((i, g, f));
         }
         let q = quantize_rgb(powered(light.c, g, f), scale);
-        for c in 0..3 {
-            sum[c] = if light.subtract == 1 {
-                sum[c].wrapping_sub(q[c])
-            } else {
-                sum[c].wrapping_add(q[c])
-            };
-        }
+        add_signed(&mut sum, q, light.subtract == 1);
     }
     sum
 }
