@@ -380,7 +380,14 @@ pub fn decode_client(bytes: &[u8]) -> Result<ClientMessage, (Option<MsgId>, Prot
 /// Deserializes a message body, naming the field that is wrong.
 fn fields<T: DeserializeOwned>(body: &serde_json::Value) -> Result<T, ProtocolError> {
     serde_path_to_error::deserialize(body).map_err(|e| {
-        let path = e.path().to_string();
+        let mut path = e.path().to_string();
+        // serde loses the path inside an internally tagged enum (an `Edit`): find the
+        // edit's field that is at fault.
+        if let Some(edit) = body.pointer(&json_pointer(&path)) {
+            if let Some(key) = faulty_edit_field(edit) {
+                path = format!("{path}.{key}");
+            }
+        }
         let field = if path == "." || path.is_empty() {
             None
         } else {
@@ -390,6 +397,45 @@ fn fields<T: DeserializeOwned>(body: &serde_json::Value) -> Result<T, ProtocolEr
             code: ErrorCode::BadField,
             field,
             message: e.into_inner().to_string(),
+        }
+    })
+}
+
+/// The JSON pointer of a serde_path_to_error path (`edits[2]` → `/edits/2`).
+fn json_pointer(path: &str) -> String {
+    let mut out = String::new();
+    for part in path.split('.').filter(|p| !p.is_empty()) {
+        let (name, rest) = part.split_once('[').unwrap_or((part, ""));
+        out.push('/');
+        out.push_str(name);
+        for index in rest.split('[') {
+            if let Some(i) = index.strip_suffix(']') {
+                out.push('/');
+                out.push_str(i);
+            }
+        }
+    }
+    out
+}
+
+/// For an edit object that does not decode: the top-level field whose removal removes the
+/// error or turns it into that field's absence — the one at fault. None where no single
+/// field is (the tag itself, or nothing to blame).
+fn faulty_edit_field(edit: &serde_json::Value) -> Option<String> {
+    let object = edit.as_object()?;
+    object.get("edit")?.as_str()?;
+    if serde_json::from_value::<crate::scene::Edit>(edit.clone()).is_ok() {
+        return None;
+    }
+    object.keys().filter(|k| *k != "edit").find_map(|key| {
+        let mut without = object.clone();
+        without.remove(key);
+        match serde_json::from_value::<crate::scene::Edit>(serde_json::Value::Object(without)) {
+            Ok(_) => Some(key.clone()),
+            Err(e) if e.to_string().contains(&format!("missing field `{key}`")) => {
+                Some(key.clone())
+            }
+            Err(_) => None,
         }
     })
 }
