@@ -138,6 +138,17 @@ pub fn read_edits(text: &str) -> Result<EditLog, (usize, String)> {
         let number = i + 1;
         let trimmed = line.text.trim();
         if let Some(header) = record_header(trimmed) {
+            // An older journal's batch must be whole before any record (found by fuzzing:
+            // a torn record header after a cut-short batch was cut at the header, leaving
+            // the batch torn behind it).
+            if let Some((at, missing, _, _)) = batch {
+                return Err((
+                    number,
+                    format!(
+                        "a record starts with {missing} edits of the batch at line {at} missing"
+                    ),
+                ));
+            }
             let last = i + 1 == count;
             let (seq, n, crc) = match header {
                 Ok(h) => h,
@@ -147,14 +158,6 @@ pub fn read_edits(text: &str) -> Result<EditLog, (usize, String)> {
                 }
                 Err(e) => return Err((number, e)),
             };
-            if let Some((at, missing, _, _)) = batch {
-                return Err((
-                    number,
-                    format!(
-                        "a record starts with {missing} edits of the batch at line {at} missing"
-                    ),
-                ));
-            }
             if seq != log.records + 1 {
                 return Err((
                     number,
@@ -599,6 +602,17 @@ mod tests {
 
     fn edits_of(log: &EditLog) -> Vec<Edit> {
         log.edits.iter().map(|e| e.edit.clone()).collect()
+    }
+
+    /// Found by fuzzing (`fuzz/fuzz_targets/read_journal.rs`): a torn record header after
+    /// an older journal's batch that is not whole is damage, not a torn tail to cut there.
+    #[test]
+    fn a_record_after_an_unfinished_batch_is_damage() {
+        let (line, err) = read_edits("# batch 1\n\n\n# record # b 8888888     \"\"~").unwrap_err();
+        assert_eq!(line, 4);
+        assert!(err.contains("line 1"), "{err}");
+        let text = format!("# batch 2\n{MOVE}\n# record 1 1 00000000\n{MOVE}\n");
+        assert_eq!(read_edits(&text).unwrap_err().0, 3);
     }
 
     #[test]
