@@ -1,8 +1,12 @@
 //! Load on the bake server over loopback: one editor sending 100 edits a second and 50
-//! subscribers, one of them deliberately slow. Measures edit→ack latency, edit→first-delta
-//! latency (the first delta carrying tiles at or after the edit's epoch, seen by a fast
-//! subscriber), delta bandwidth, how far the slow subscriber's deltas were coalesced, and the
-//! process's resident memory over time (server and clients share the process).
+//! subscribers, one of them deliberately slow, plus probes (a viewer's websocket probes and
+//! HTTP probes, half of them abandoned) and misbehaving clients arriving all the time (slow
+//! headers, garbage, 32 MB messages before hello, clients that never read). Measures
+//! edit→ack latency, edit→first-delta latency (the first delta carrying tiles at or after
+//! the edit's epoch, seen by a fast subscriber), delta bandwidth, how far the slow
+//! subscriber's deltas were coalesced, probes answered and refused, acknowledged edits
+//! missing from the journal (lost), panics, and the process's resident memory over time
+//! (server and clients share the process). A soak is a long run: `-- 600`.
 //!
 //! Prints a table, writes `target/bench/server-load.csv` (memory and traffic over time) and
 //! `target/bench/server-load.svg` (also copied to `docs/plots/` when run with `--bench`).
@@ -59,6 +63,126 @@ struct SubscriberStats {
     updates: AtomicU64,
 }
 
+/// What the probing and misbehaving clients did.
+#[derive(Default)]
+struct Mischief {
+    probes_answered: AtomicU64,
+    probes_refused: AtomicU64,
+    probes_abandoned: AtomicU64,
+    misbehaving_clients: AtomicU64,
+}
+
+/// Probes and misbehaving clients until `stop`.
+async fn make_mischief(
+    addr: std::net::SocketAddr,
+    stop: Arc<std::sync::atomic::AtomicBool>,
+    m: Arc<Mischief>,
+) {
+    use tokio::io::AsyncWriteExt;
+    let mut viewer = connect(addr, "viewer", None).await;
+    let points = |n: usize| -> Vec<Value> {
+        (0..n)
+            .map(|i| json!({"position": [(i % 50) as f32 * 0.02 - 0.5, 0.01, 0.1], "normal": [0, 1, 0]}))
+            .collect()
+    };
+    let ws_probe = json!({"type": "probe", "id": "p", "points": points(1000)}).to_string();
+    let http_probe = json!({"points": points(5000)}).to_string();
+    let mut round = 0u64;
+    let mut held = Vec::new();
+    while !stop.load(Relaxed) {
+        round += 1;
+        // A viewer's probe, waited for.
+        viewer
+            .send(Message::Text(ws_probe.clone().into()))
+            .await
+            .unwrap();
+        loop {
+            let Ok(Some(Ok(Message::Text(t)))) =
+                tokio::time::timeout(Duration::from_secs(30), viewer.next()).await
+            else {
+                break;
+            };
+            let v: Value = serde_json::from_str(t.as_str()).unwrap();
+            if v["id"] == "p" {
+                if v["type"] == "probe_result" {
+                    m.probes_answered.fetch_add(1, Relaxed);
+                } else {
+                    m.probes_refused.fetch_add(1, Relaxed);
+                }
+                break;
+            }
+        }
+        // An HTTP probe, abandoned every other time.
+        if let Ok(mut s) = tokio::net::TcpStream::connect(addr).await {
+            let head = format!(
+                "POST /probe HTTP/1.1\r\nHost: x\r\nConnection: close\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n",
+                http_probe.len()
+            );
+            let _ = s.write_all(head.as_bytes()).await;
+            let _ = s.write_all(http_probe.as_bytes()).await;
+            if round % 2 == 0 {
+                m.probes_abandoned.fetch_add(1, Relaxed);
+            } else {
+                use tokio::io::AsyncReadExt;
+                let mut reply = Vec::new();
+                let _ =
+                    tokio::time::timeout(Duration::from_secs(30), s.read_to_end(&mut reply)).await;
+                if reply.starts_with(b"HTTP/1.1 200") {
+                    m.probes_answered.fetch_add(1, Relaxed);
+                } else {
+                    m.probes_refused.fetch_add(1, Relaxed);
+                }
+            }
+        }
+        // Misbehaving clients: a slow header, garbage, a 32 MB message before hello, a
+        // client that sends and never reads. Some are held open a while.
+        if let Ok(mut s) = tokio::net::TcpStream::connect(addr).await {
+            let _ = s.write_all(b"GET /healthz HTTP/1.1\r\nHo").await;
+            held.push(s);
+        }
+        if let Ok((mut ws, _)) = tokio_tungstenite::connect_async(format!("ws://{addr}/ws")).await {
+            let _ = ws.send(Message::Text("{not json".into())).await;
+            let mut frame = vec![0x81u8, 0x80 | 127];
+            frame.extend_from_slice(&(32u64 << 20).to_be_bytes());
+            frame.extend_from_slice(&[0, 0, 0, 0]);
+            let _ = ws.send(Message::Binary(vec![0u8; 16].into())).await;
+            drop(ws);
+            if let Ok(mut raw) = tokio::net::TcpStream::connect(addr).await {
+                let upgrade = "GET /ws HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n";
+                let _ = raw.write_all(upgrade.as_bytes()).await;
+                let _ = raw.write_all(&frame).await;
+                let _ = raw.write_all(&vec![b' '; 1 << 20]).await;
+            }
+        }
+        if let Ok((mut ws, _)) = tokio_tungstenite::connect_async(format!("ws://{addr}/ws")).await {
+            let _ = ws
+                .send(Message::Text(
+                    r#"{"type":"hello","id":0,"protocol":[1],"role":"viewer"}"#.into(),
+                ))
+                .await;
+            for i in 0..200 {
+                let m = Message::Text(format!(r#"{{"type":"scene","id":{i}}}"#).into());
+                if tokio::time::timeout(Duration::from_millis(5), ws.send(m))
+                    .await
+                    .is_err()
+                {
+                    break;
+                }
+            }
+            // Never read: the server drops it at its send deadline.
+            tokio::spawn(async move {
+                tokio::time::sleep(Duration::from_secs(40)).await;
+                drop(ws);
+            });
+        }
+        m.misbehaving_clients.fetch_add(4, Relaxed);
+        if held.len() > 20 {
+            held.drain(..10);
+        }
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+}
+
 fn percentile(v: &mut [f64], p: f64) -> f64 {
     if v.is_empty() {
         return f64::NAN;
@@ -67,7 +191,15 @@ fn percentile(v: &mut [f64], p: f64) -> f64 {
     v[((v.len() - 1) as f64 * p).round() as usize]
 }
 
+/// Panics anywhere in the process (a task's panic is otherwise only printed).
+static PANICS: AtomicU64 = AtomicU64::new(0);
+
 fn main() {
+    let hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        PANICS.fetch_add(1, Relaxed);
+        hook(info);
+    }));
     let benchmarking = std::env::args().any(|a| a == "--bench");
     let seconds: f64 = std::env::args()
         .skip(1)
@@ -188,6 +320,8 @@ async fn run(seconds: f64, subscribers: usize, density: f32, benchmarking: bool)
             }
         })
     };
+    let mischief = Arc::new(Mischief::default());
+    let mischief_task = tokio::spawn(make_mischief(addr, stop.clone(), mischief.clone()));
     let mut samples = Vec::new();
     let mut tick = tokio::time::interval(Duration::from_millis(10));
     let edits = (seconds * 100.0) as u64;
@@ -213,12 +347,22 @@ async fn run(seconds: f64, subscribers: usize, density: f32, benchmarking: bool)
         let _ = t.await;
     }
     let _ = reader.await;
+    let _ = mischief_task.await;
+    let healthy = {
+        let p = server.app.shared.published.read().unwrap();
+        p.seq > 0
+    };
     let metrics = server.app.shared.metrics.render();
     server.stop().await;
+    // Every acknowledged edit must be in the journal.
+    let journaled = kiln::journal::read_edits_file(&journal.join("edits.jsonl"))
+        .map_or(0, |l| l.edits.len() as u64);
     let _ = std::fs::remove_dir_all(&journal);
 
     let sent = sent.lock().unwrap();
     let acks = acks.lock().unwrap();
+    let lost = (acks.len() as u64).saturating_sub(journaled);
+    let panics = PANICS.load(Relaxed);
     let mut ack_ms: Vec<f64> = acks
         .iter()
         .filter_map(|(id, t, _)| sent.get(id).map(|s| (t - s) * 1e3))
@@ -312,6 +456,40 @@ async fn run(seconds: f64, subscribers: usize, density: f32, benchmarking: bool)
         "resident memory MiB start / peak / end",
         format!("{rss_start:.0} / {rss_peak:.0} / {rss_end:.0}")
     );
+    println!(
+        "{:<44} {:>12}",
+        "probes answered / refused / abandoned",
+        format!(
+            "{} / {} / {}",
+            mischief.probes_answered.load(Relaxed),
+            mischief.probes_refused.load(Relaxed),
+            mischief.probes_abandoned.load(Relaxed)
+        )
+    );
+    println!(
+        "{:<44} {:>12}",
+        "probes the server stopped / refused busy",
+        format!(
+            "{} / {}",
+            metric("kiln_probes_cancelled_total"),
+            metric("kiln_probes_refused_total")
+        )
+    );
+    println!(
+        "{:<44} {:>12}",
+        "misbehaving clients / connections refused",
+        format!(
+            "{} / {}",
+            mischief.misbehaving_clients.load(Relaxed),
+            metric("kiln_connections_refused_total")
+        )
+    );
+    println!(
+        "{:<44} {:>12}",
+        "acked edits journaled / lost",
+        format!("{journaled} / {lost}")
+    );
+    println!("{:<44} {:>12}", "panics", panics);
 
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("target/bench");
     std::fs::create_dir_all(&dir).unwrap();
@@ -328,6 +506,9 @@ async fn run(seconds: f64, subscribers: usize, density: f32, benchmarking: bool)
         std::fs::copy(&svg, docs.join("server-load.svg")).unwrap();
     }
     assert_eq!(acks.len() as u64, edits, "every edit was acknowledged");
+    assert_eq!(lost, 0, "acknowledged edits missing from the journal");
+    assert_eq!(panics, 0, "panics");
+    assert!(healthy);
     assert!(
         slow.updates.load(Relaxed) as f64 <= fast_updates,
         "the slow subscriber's deltas were coalesced"
