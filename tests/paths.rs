@@ -864,3 +864,30 @@ fn every_light_kind_emits_its_analytic_flux_from_its_aperture() {
     let expected = lum(s.flux_rgb);
     assert!(((count as f64 * energy) - expected).abs() < 1e-4 * expected);
 }
+
+/// A box moved back and forth a thousand times re-routes the same paths again and again: the
+/// object→path links stay bounded (they grew by an entry per returning path and edit, for
+/// ever, before compaction), and the store still equals a fresh trace.
+#[test]
+fn links_stay_bounded_over_a_long_history_of_moves() {
+    let mut scene = kiln::scene::demo::cornell();
+    let mut store = trace(scene.current(), settings(4_000));
+    let mut links = Vec::new();
+    for i in 0..1000 {
+        let x = 0.4 - 0.3 * ((i % 20) as f32 / 20.0);
+        let edit: Edit = serde_json::from_str(&format!(
+            r#"{{"edit":"move_object","object":6,"transform":{{"translation":[{x},0.3,0.35]}}}}"#
+        ))
+        .unwrap();
+        store.update_scene(scene.apply(&edit).unwrap());
+        store.validate_all();
+        if i % 100 == 99 {
+            links.push(store.memory().link_bytes);
+        }
+    }
+    let first = links[0];
+    let most = *links.iter().max().unwrap();
+    println!("link bytes every 100 moves: {links:?}");
+    assert!(most <= 3 * first, "links grew from {first} to {most} bytes");
+    assert_eq!(store.difference(&fresh_like(&store)), None);
+}

@@ -344,6 +344,8 @@ pub struct PathStore {
     /// Object → paths with a hit on it (may hold stale or repeated entries; they are
     /// filtered whenever the list is read).
     links: HashMap<ObjectId, Vec<PathRef>>,
+    /// Per object, the length at which its links are compacted next ([`Self::compact_links`]).
+    link_compact_at: HashMap<ObjectId, usize>,
     pending: Option<validate::Pending>,
     counters: PathCounters,
 }
@@ -377,6 +379,7 @@ impl PathStore {
             bvh,
             emitters: BTreeMap::new(),
             links: HashMap::new(),
+            link_compact_at: HashMap::new(),
             pending: None,
             counters: PathCounters::default(),
         };
@@ -478,6 +481,35 @@ impl PathStore {
                     .or_default()
                     .push(PathRef { emitter, path });
             }
+        }
+    }
+
+    /// Compacts the links of every object whose list has doubled since it was last
+    /// compacted (at least 1024 entries): repeated entries and paths that no longer meet the
+    /// object go. A path whose hits on an unchanged object come and go (a box moved back and
+    /// forth re-routes it) adds an entry each time it comes back; without this a server's
+    /// links grew by about 1.4 kB per edit on the Cornell box for ever (found in a 600 s
+    /// soak). Amortized O(1) per link; call only while every path is stored.
+    pub(crate) fn compact_links(&mut self) {
+        let due: Vec<ObjectId> = self
+            .links
+            .iter()
+            .filter(|(o, refs)| refs.len() > self.link_compact_at.get(o).copied().unwrap_or(1024))
+            .map(|(&o, _)| o)
+            .collect();
+        for object in due {
+            let Some(mut refs) = self.links.remove(&object) else {
+                continue;
+            };
+            refs.sort_unstable();
+            refs.dedup();
+            refs.retain(|r| {
+                self.path(*r)
+                    .is_some_and(|(v, _)| v.iter().any(|x| x.object == object))
+            });
+            self.link_compact_at
+                .insert(object, (2 * refs.len()).max(1024));
+            self.links.insert(object, refs);
         }
     }
 

@@ -438,6 +438,7 @@ impl PathStore {
         for w in walked {
             self.apply(w, &mut report);
         }
+        self.compact_links();
         let after = self.counters;
         report.counters = counter_difference(after, before);
         pending.work.retain(|_, w| w.has_work());
