@@ -329,6 +329,13 @@ fn replay(
         _ => bail!("give either --scene FILE or --demo NAME"),
     };
     let parsed = kiln::journal::read_edits_file(log).map_err(anyhow::Error::msg)?;
+    if parsed.records > 0 && parsed.unverified > 0 {
+        eprintln!(
+            "{}: {} edits without checksums (an older journal's); not verified",
+            log.display(),
+            parsed.unverified
+        );
+    }
     if let Some(line) = parsed.torn_tail {
         eprintln!(
             "{}:{line}: incomplete last append (line or batch) skipped",
