@@ -498,19 +498,26 @@ impl PathStore {
             .map(|(&o, _)| o)
             .collect();
         for object in due {
-            let Some(mut refs) = self.links.remove(&object) else {
+            let Some(refs) = self.take_live_links(object) else {
                 continue;
             };
-            refs.sort_unstable();
-            refs.dedup();
-            refs.retain(|r| {
-                self.path(*r)
-                    .is_some_and(|(v, _)| v.iter().any(|x| x.object == object))
-            });
             self.link_compact_at
                 .insert(object, (2 * refs.len()).max(1024));
             self.links.insert(object, refs);
         }
+    }
+
+    /// Takes an object's links out, without repeats and without paths that no longer meet
+    /// it (sorted).
+    pub(crate) fn take_live_links(&mut self, object: ObjectId) -> Option<Vec<PathRef>> {
+        let mut refs = self.links.remove(&object)?;
+        refs.sort_unstable();
+        refs.dedup();
+        refs.retain(|r| {
+            self.path(*r)
+                .is_some_and(|(v, _)| v.iter().any(|x| x.object == object))
+        });
+        Some(refs)
     }
 
     /// The scene state the store is (being) validated against.

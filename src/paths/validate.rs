@@ -211,15 +211,9 @@ impl PathStore {
             .copied()
             .collect();
         for object in touched {
-            let Some(mut refs) = self.links.remove(&object) else {
+            let Some(refs) = self.take_live_links(object) else {
                 continue;
             };
-            refs.sort_unstable();
-            refs.dedup();
-            refs.retain(|r| {
-                self.path(*r)
-                    .is_some_and(|(v, _)| v.iter().any(|x| x.object == object))
-            });
             for r in &refs {
                 let energy = self.emitters[&r.emitter].energy;
                 let w = pending.work.entry(r.emitter).or_default();
