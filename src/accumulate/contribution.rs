@@ -41,10 +41,6 @@ impl Contribution {
     pub fn pages(&self) -> &[(u32, Vec<Term>)] {
         &self.pages
     }
-
-    pub fn terms(&self) -> usize {
-        self.pages.iter().map(|(_, t)| t.len()).sum()
-    }
 }
 
 impl Drop for Contribution {
