@@ -101,7 +101,10 @@ fn main() {
             let selected: Vec<_> = clusters.selected().iter().copied().collect();
             let lights: usize = {
                 use rayon::prelude::*;
-                selected.par_iter().map(|&n| clusters.lights(n).len()).sum()
+                selected
+                    .par_iter()
+                    .map(|&n| clusters.lights(n, store.state().as_ref()).len())
+                    .sum()
             };
             let lights_s = t2.elapsed().as_secs_f64();
             let mut deltas = Vec::new();

@@ -6,7 +6,9 @@ use glam::{DVec3, Vec3};
 use kiln::cluster::balance::ChangeKind;
 use kiln::cluster::octree::root_cube;
 use kiln::cluster::similarity::cluster_cell;
-use kiln::cluster::{ClusterSettings, Clusters, NodeRef, OctreeSettings, SimilaritySettings};
+use kiln::cluster::{
+    ClusterSettings, Clusters, NoSurfaces, NodeRef, OctreeSettings, SimilaritySettings,
+};
 use kiln::paths::{Continuation, EmitterId, PathRef, PathSettings, PathStore, Vpl, VplDelta};
 use kiln::scene::{demo, LightId};
 use kiln::trace::SceneBvh;
@@ -87,7 +89,7 @@ fn empty_clusters(s: ClusterSettings) -> Clusters {
 fn total_light_flux(c: &Clusters) -> DVec3 {
     c.selected()
         .iter()
-        .flat_map(|&n| c.lights(n))
+        .flat_map(|&n| c.lights(n, &NoSurfaces))
         .map(|l| l.flux)
         .sum()
 }
@@ -194,7 +196,7 @@ fn plane_detection_finds_the_planes_of_a_cell() {
     ];
     for (what, planes, polygons) in cases {
         let vpls = make(&planes, 200);
-        let lights = cluster_cell(&vpls, cell_min, size, &s);
+        let lights = cluster_cell(&vpls, cell_min, size, &s, &NoSurfaces);
         let found = lights
             .iter()
             .filter(|l| matches!(l.light, VirtualLight::Polygon { .. }))
@@ -255,7 +257,7 @@ fn plane_detection_finds_the_planes_of_a_cell() {
             &mut r4,
         ));
     }
-    let lights = cluster_cell(&mixed, cell_min, size, &s);
+    let lights = cluster_cell(&mixed, cell_min, size, &s, &NoSurfaces);
     let polygons = lights
         .iter()
         .filter(|l| matches!(l.light, VirtualLight::Polygon { .. }))
@@ -269,7 +271,7 @@ fn plane_detection_finds_the_planes_of_a_cell() {
             vpl(i, Vec3::splat(0.5) + n * 0.3, n, 1.0, &mut r3)
         })
         .collect();
-    let lights = cluster_cell(&cap, cell_min, size, &s);
+    let lights = cluster_cell(&cap, cell_min, size, &s, &NoSurfaces);
     assert!(lights
         .iter()
         .all(|l| matches!(l.light, VirtualLight::Disk { .. })));
@@ -439,7 +441,11 @@ fn clusters_from_a_path_store() {
         (got - want).abs().max_element() < 1e-6 * want.max_element(),
         "{got} vs {want}"
     );
-    let lights: usize = c.selected().iter().map(|&n| c.lights(n).len()).sum();
+    let lights: usize = c
+        .selected()
+        .iter()
+        .map(|&n| c.lights(n, store.state().as_ref()).len())
+        .sum();
     eprintln!(
         "{} selected nodes, {lights} virtual lights",
         c.selected().len()
@@ -545,7 +551,7 @@ fn a_power_edit_keeps_every_cluster_shape() {
     }
     vpls.sort_by_key(|v| (v.path, v.bounce));
     let s = SimilaritySettings::default();
-    let before = cluster_cell(&vpls, Vec3::splat(-0.1), 10.5, &s);
+    let before = cluster_cell(&vpls, Vec3::splat(-0.1), 10.5, &s, &NoSurfaces);
     let edited: Vec<Vpl> = vpls
         .iter()
         .map(|v| {
@@ -556,7 +562,7 @@ fn a_power_edit_keeps_every_cluster_shape() {
             v
         })
         .collect();
-    let after = cluster_cell(&edited, Vec3::splat(-0.1), 10.5, &s);
+    let after = cluster_cell(&edited, Vec3::splat(-0.1), 10.5, &s, &NoSurfaces);
     assert_eq!(before.len(), after.len());
     assert!(before
         .iter()

@@ -29,7 +29,7 @@ fn fresh(engine: &Engine) -> Lightmap {
         .clusters()
         .selected()
         .iter()
-        .flat_map(|&n| engine.clusters().lights(n))
+        .flat_map(|&n| engine.clusters().lights(n, engine.store().state().as_ref()))
         .map(|l| BatchEntry {
             light: l.light,
             sign: 1,

@@ -16,7 +16,7 @@ pub mod similarity;
 
 pub use balance::{BalanceReport, NodeRef, SelectionChange};
 pub use octree::{Octree, OctreeError, OctreeSettings};
-pub use similarity::{ClusteredLight, SimilaritySettings};
+pub use similarity::{ClusteredLight, NoSurfaces, SimilaritySettings, Surfaces};
 
 use crate::paths::{EmitterId, PathStore, VplDelta};
 use direct::DirectTree;
@@ -251,8 +251,9 @@ impl Clusters {
         }
     }
 
-    /// The virtual lights of a node.
-    pub fn lights(&self, node: NodeRef) -> Vec<ClusteredLight> {
+    /// The virtual lights of a node; plane clusters are cut from `surfaces` ([`similarity`],
+    /// step 3).
+    pub fn lights(&self, node: NodeRef, surfaces: &dyn Surfaces) -> Vec<ClusteredLight> {
         match node {
             NodeRef::Octree(id) => {
                 if !self.octree.is_live(id) {
@@ -264,6 +265,7 @@ impl Clusters {
                     n.min,
                     n.size,
                     &self.settings.similarity,
+                    surfaces,
                 )
             }
             NodeRef::Direct(e, n) => {

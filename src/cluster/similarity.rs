@@ -9,11 +9,20 @@
 //!    plane becomes a polygon and every small cluster a disk; otherwise the K − 1 largest
 //!    planes become polygons and the remaining VPLs are k-means clustered by normal into
 //!    K − (polygons) disks.
-//! 3. A polygon is the minimum-area rectangle of its VPLs projected onto their plane, grown
-//!    by half the VPL spacing (VPLs sample the surface; the hull of the samples falls short
-//!    of the surface's edge by about that much), then clipped to the cell. Border handling:
-//!    cell faces within σn of parallel to the polygon are not clipped against (a polygon on a
-//!    surface lying along a cell face would otherwise be cut by rounding).
+//! 3. A polygon is cut from the surfaces its VPLs lie on ([`Surfaces`]): each distinct
+//!    triangle (with the side the VPLs face) clipped to the cell, the pieces' convex hull
+//!    on their area-weighted mean plane (its minimum-area rectangle where the hull has more
+//!    than four corners), clipped to the cell again. Its shadow rays aim at the points of
+//!    those pieces nearest its stratified points. So the shape is a function of which
+//!    triangles hold its VPLs, not of where on them the VPLs fell or how many there are: a
+//!    path re-traced elsewhere on the same surfaces only changes the cluster's power, which
+//!    the engine re-powers from recorded contributions instead of evaluating the light
+//!    anew. Without the triangles (a scene-less clustering, or VPLs on an object already
+//!    deleted whose paths are not re-traced yet) the polygon is fitted to the VPLs: the
+//!    minimum-area rectangle of their projections grown by half their spacing, shadow rays
+//!    aimed at the member VPLs. Border handling: cell faces within σn of parallel to the
+//!    polygon are not clipped against (a polygon on a surface lying along a cell face would
+//!    otherwise be cut by rounding).
 //! 4. A disk sits at the VPL nearest the cluster's weighted centroid, faces the weighted
 //!    mean normal, and has radius √2·(RMS in-plane spread), at least 5% of
 //!    the cell's half size (a single VPL is a small disk, never a point).
@@ -21,8 +30,11 @@
 //! Radiances are chosen so that each light's flux is exactly its VPLs' flux: π·L·A = Φ.
 
 use crate::paths::Vpl;
+use crate::scene::{ObjectId, SceneState};
 use crate::trace::offset_ray_origin;
-use crate::virtual_light::{polygon_area, ShadowPoints, VirtualLight, MAX_SHADOW_POINTS};
+use crate::virtual_light::{
+    polygon_area, ShadowPoints, VirtualLight, MAX_POLYGON_VERTICES, MAX_SHADOW_POINTS,
+};
 use glam::{DVec3, Vec2, Vec3, Vec4};
 use std::collections::HashMap;
 
@@ -50,6 +62,28 @@ impl Default for SimilaritySettings {
     }
 }
 
+/// The surfaces VPLs lie on, as the scene has them now.
+pub trait Surfaces {
+    /// World-space corners of `triangle` of `object`; None where the scene has no such
+    /// triangle.
+    fn triangle(&self, object: ObjectId, triangle: u32) -> Option<[Vec3; 3]>;
+}
+
+impl Surfaces for SceneState {
+    fn triangle(&self, object: ObjectId, triangle: u32) -> Option<[Vec3; 3]> {
+        self.world_triangle(object, triangle)
+    }
+}
+
+/// No scene behind the VPLs: every plane cluster's polygon is fitted to its VPLs.
+pub struct NoSurfaces;
+
+impl Surfaces for NoSurfaces {
+    fn triangle(&self, _: ObjectId, _: u32) -> Option<[Vec3; 3]> {
+        None
+    }
+}
+
 /// A virtual light made from VPLs, with the exact flux of the VPLs it stands for.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ClusteredLight {
@@ -65,6 +99,7 @@ pub fn cluster_cell(
     cell_min: Vec3,
     cell_size: f32,
     s: &SimilaritySettings,
+    surfaces: &dyn Surfaces,
 ) -> Vec<ClusteredLight> {
     let vpls: Vec<&Vpl> = vpls.iter().filter(|v| v.flux.max_element() > 0.0).collect();
     if vpls.is_empty() {
@@ -124,7 +159,7 @@ pub fn cluster_cell(
     if clusters.len() <= k {
         for c in &clusters {
             let polygon = (c.len() >= s.min_support)
-                .then(|| polygon_light(&vpls, c, cell_min, cell_size, s))
+                .then(|| polygon_light(&vpls, c, cell_min, cell_size, s, surfaces))
                 .flatten();
             // A plane whose clipped polygon has no area still carries its flux, as a disk.
             out.push(polygon.unwrap_or_else(|| disk_light(&vpls, c, cell_size)));
@@ -134,7 +169,7 @@ pub fn cluster_cell(
     let mut polygons = 0;
     for c in &clusters {
         if polygons < k - 1 && c.len() >= s.min_support {
-            if let Some(p) = polygon_light(&vpls, c, cell_min, cell_size, s) {
+            if let Some(p) = polygon_light(&vpls, c, cell_min, cell_size, s, surfaces) {
                 out.push(p);
                 polygons += 1;
                 continue;
@@ -164,8 +199,207 @@ fn weight(v: &Vpl) -> f64 {
     (v.reflectance as f64).max(1e-30)
 }
 
-/// The polygonal light of a plane cluster, or None if its clipped polygon has no area.
+/// The polygonal light of a plane cluster, cut from its surfaces where the scene has them
+/// all, else fitted to its VPLs; None if its clipped polygon has no area.
 fn polygon_light(
+    vpls: &[&Vpl],
+    members: &[usize],
+    cell_min: Vec3,
+    cell_size: f32,
+    s: &SimilaritySettings,
+    surfaces: &dyn Surfaces,
+) -> Option<ClusteredLight> {
+    match surface_pieces(vpls, members, cell_min, cell_size, s, surfaces) {
+        Some(pieces) => surface_polygon(vpls, members, &pieces, cell_min, cell_size, s),
+        None => fitted_polygon(vpls, members, cell_min, cell_size, s),
+    }
+}
+
+/// A triangle a plane cluster's VPLs lie on, clipped to the cell, with the side they face.
+struct Piece {
+    corners: Vec<Vec3>,
+    normal: Vec3,
+    area: f64,
+}
+
+/// The distinct triangles the members lie on (by object, triangle and facing side, in that
+/// order), clipped to the cell, those of no area left out; None if the scene lacks any of
+/// them or none has area.
+fn surface_pieces(
+    vpls: &[&Vpl],
+    members: &[usize],
+    cell_min: Vec3,
+    cell_size: f32,
+    s: &SimilaritySettings,
+    surfaces: &dyn Surfaces,
+) -> Option<Vec<Piece>> {
+    let mut faces: Vec<(ObjectId, u32, [u32; 3])> = members
+        .iter()
+        .map(|&i| {
+            let v = vpls[i];
+            (v.object, v.triangle, v.normal.to_array().map(f32::to_bits))
+        })
+        .collect();
+    faces.sort_unstable();
+    faces.dedup();
+    let mut pieces = Vec::with_capacity(faces.len());
+    for (object, triangle, normal) in faces {
+        let corners = surfaces.triangle(object, triangle)?;
+        let normal = Vec3::from_array(normal.map(f32::from_bits));
+        let corners = clip_to_cell(
+            corners.to_vec(),
+            normal,
+            cell_min,
+            cell_size,
+            s.normal_tolerance,
+        );
+        let area = polygon_area(&corners);
+        if corners.len() >= 3 && area > 0.0 {
+            pieces.push(Piece {
+                corners,
+                normal,
+                area,
+            });
+        }
+    }
+    (!pieces.is_empty()).then_some(pieces)
+}
+
+/// The polygon of a plane cluster cut from its surface pieces (module docs, step 3).
+fn surface_polygon(
+    vpls: &[&Vpl],
+    members: &[usize],
+    pieces: &[Piece],
+    cell_min: Vec3,
+    cell_size: f32,
+    s: &SimilaritySettings,
+) -> Option<ClusteredLight> {
+    let total_area: f64 = pieces.iter().map(|p| p.area).sum();
+    let normal = pieces
+        .iter()
+        .map(|p| p.normal.as_dvec3() * p.area)
+        .sum::<DVec3>()
+        .normalize_or_zero();
+    if normal == DVec3::ZERO {
+        return None;
+    }
+    let offset = pieces
+        .iter()
+        .map(|p| {
+            let centroid: DVec3 =
+                p.corners.iter().map(|c| c.as_dvec3()).sum::<DVec3>() / p.corners.len() as f64;
+            normal.dot(centroid) * p.area
+        })
+        .sum::<f64>()
+        / total_area;
+    let n32 = normal.as_vec3();
+    let (t, b) = crate::paths::qmc::orthonormal_basis(n32);
+    let (t, b) = (t.as_dvec3(), b.as_dvec3());
+    let origin = normal * offset;
+    let pts: Vec<Vec2> = pieces
+        .iter()
+        .flat_map(|p| &p.corners)
+        .map(|c| {
+            let d = c.as_dvec3() - origin;
+            Vec2::new(d.dot(t) as f32, d.dot(b) as f32)
+        })
+        .collect();
+    let to3 = |p: Vec2| (origin + t * p.x as f64 + b * p.y as f64).as_vec3();
+    let clip = |outline: Vec<Vec2>| {
+        let lifted = outline.into_iter().map(to3).collect();
+        clip_to_cell(lifted, n32, cell_min, cell_size, s.normal_tolerance)
+    };
+    let hull = convex_hull(&pts);
+    let mut vertices = clip(hull.clone());
+    if hull.len() > 4 || vertices.len() > MAX_POLYGON_VERTICES {
+        // Clipping a rectangle to the cell gives at most 4 + 6 corners.
+        let (corner, u, v, extent) = min_area_rectangle(&hull)?;
+        vertices = clip(vec![
+            corner,
+            corner + u * extent.x,
+            corner + u * extent.x + v * extent.y,
+            corner + v * extent.y,
+        ]);
+    }
+    let area = polygon_area(&vertices);
+    if vertices.len() < 3 || area <= 0.0 {
+        return None;
+    }
+    let flux = flux_of(vpls, members);
+    let radiance = (flux / (std::f64::consts::PI * area)).as_vec3();
+    let mut light = VirtualLight::Polygon {
+        vertices,
+        normal: n32,
+        radiance,
+        shadow_points: ShadowPoints::default(),
+    };
+    aim_shadows_at_pieces(&mut light, pieces);
+    Some(ClusteredLight {
+        light,
+        flux,
+        vpl_count: members.len(),
+    })
+}
+
+/// Aims the light's shadow rays at the points of its surface pieces nearest its stratified
+/// shape points, each lifted off its surface to the side the VPLs face: points on real
+/// surfaces, as [`ShadowPoints`] asks, that no re-traced path moves.
+fn aim_shadows_at_pieces(light: &mut VirtualLight, pieces: &[Piece]) {
+    let nearest = |p: Vec3| {
+        let (q, n) = pieces
+            .iter()
+            .map(|piece| {
+                (
+                    closest_on_polygon(&piece.corners, piece.normal, p),
+                    piece.normal,
+                )
+            })
+            .min_by(|a, b| {
+                (a.0 - p)
+                    .length_squared()
+                    .total_cmp(&(b.0 - p).length_squared())
+            })
+            .expect("a surface polygon has pieces");
+        offset_ray_origin(q, n)
+    };
+    let centre = light.shape_points(1).first().map(|&p| nearest(p));
+    let spread = light
+        .shape_points(MAX_SHADOW_POINTS as u32)
+        .into_iter()
+        .map(nearest)
+        .collect();
+    if let VirtualLight::Polygon { shadow_points, .. } = light {
+        *shadow_points = ShadowPoints { centre, spread };
+    }
+}
+
+/// The point of a convex planar polygon (unit normal `n`) nearest `p`.
+fn closest_on_polygon(corners: &[Vec3], n: Vec3, p: Vec3) -> Vec3 {
+    let q = p - n * n.dot(p - corners[0]);
+    let k = corners.len();
+    let side = |i: usize| n.dot((corners[(i + 1) % k] - corners[i]).cross(q - corners[i]));
+    let sides: Vec<f32> = (0..k).map(side).collect();
+    if sides.iter().all(|&s| s >= 0.0) || sides.iter().all(|&s| s <= 0.0) {
+        return q;
+    }
+    (0..k)
+        .map(|i| {
+            let (a, b) = (corners[i], corners[(i + 1) % k]);
+            let ab = b - a;
+            let t = ((q - a).dot(ab) / ab.length_squared().max(f32::MIN_POSITIVE)).clamp(0.0, 1.0);
+            a + ab * t
+        })
+        .min_by(|a, b| {
+            (*a - q)
+                .length_squared()
+                .total_cmp(&(*b - q).length_squared())
+        })
+        .expect("a polygon has corners")
+}
+
+/// The polygon of a plane cluster fitted to its VPLs (module docs, step 3, without the
+/// scene's triangles).
+fn fitted_polygon(
     vpls: &[&Vpl],
     members: &[usize],
     cell_min: Vec3,

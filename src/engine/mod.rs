@@ -923,7 +923,7 @@ impl Engine {
     /// The virtual lights the clusters give a node now.
     fn current_lights(&self, node: NodeRef) -> Vec<VirtualLight> {
         self.clusters
-            .lights(node)
+            .lights(node, self.epoch.state.as_ref())
             .into_iter()
             .map(|l| l.light)
             .collect()
@@ -1021,10 +1021,11 @@ impl Engine {
 
     /// Makes what `node` has in the lightmap its current `lights` under the current epoch,
     /// touching only the lights that changed: a light it still has stays as it is (same
-    /// epoch) or moves by differential re-evaluation (older epoch); under the same epoch a
-    /// light that changed only its power is re-powered in one evaluation
-    /// ([`crate::accumulate::accumulate_relit`]); the others are subtracted (with their
-    /// epoch) and added. The device backend subtracts and adds everything that is not
+    /// epoch) or moves by differential re-evaluation (older epoch); a light that changed only
+    /// its power is re-powered from its recorded contribution (and, under an older epoch,
+    /// then moved by differential), or without a record under the same epoch in one
+    /// evaluation ([`crate::accumulate::accumulate_relit`]); the others are subtracted (with
+    /// their epoch) and added. The device backend subtracts and adds everything that is not
     /// unchanged under the same epoch. False when nothing changed.
     fn rebake(
         &mut self,
@@ -1063,7 +1064,12 @@ impl Engine {
         }
         let mut relit = Vec::new();
         let mut repower = Vec::new();
-        if same_epoch && cpu {
+        if cpu {
+            // A light that only changed power is re-powered from its record: under the same
+            // epoch that is all; under an older one the record gives its new power under the
+            // old geometry, and the differential below moves it to the new geometry. Without
+            // a record, under the same epoch old and new come from one evaluation; under an
+            // older one it is subtracted and added.
             entering.retain(|&slot| {
                 let l = &lights[slot];
                 let Some(i) =
@@ -1071,7 +1077,6 @@ impl Engine {
                 else {
                     return true;
                 };
-                kept[i] = true;
                 let (was, now) = (
                     kernel::packed_power(&old.lights[i]),
                     kernel::packed_power(l),
@@ -1083,10 +1088,16 @@ impl Engine {
                             old: Some(was),
                             new: Some(now),
                         });
-                        terms[slot] = Some(t.clone());
+                        if same_epoch {
+                            terms[slot] = Some(t.clone());
+                        } else {
+                            staying.push(l.clone());
+                        }
                     }
-                    _ => relit.push((old.lights[i].clone(), l.clone(), slot)),
+                    _ if same_epoch => relit.push((old.lights[i].clone(), l.clone(), slot)),
+                    _ => return true,
                 }
+                kept[i] = true;
                 false
             });
         }

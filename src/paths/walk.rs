@@ -54,11 +54,8 @@ pub fn surface_at(
     triangle: u32,
     direction: Vec3,
 ) -> Option<Surface> {
+    let [a, b, c] = state.world_triangle(object, triangle)?;
     let object = state.objects.get(&object)?;
-    let mesh = state.meshes.get(&object.mesh)?;
-    let [a, b, c] = mesh
-        .triangle_positions(triangle as usize)
-        .map(|p| object.transform.transform_point3(p));
     let geometric = (b - a).cross(c - a).normalize_or_zero();
     let back = geometric.dot(direction) > 0.0;
     let normal = if back { -geometric } else { geometric };

@@ -308,6 +308,19 @@ impl SceneState {
             .sum()
     }
 
+    /// The world-space corners of triangle `t` of object `id`, None if either is absent.
+    pub fn world_triangle(&self, id: ObjectId, t: u32) -> Option<[Vec3; 3]> {
+        let object = self.objects.get(&id)?;
+        let mesh = self.meshes.get(&object.mesh)?;
+        if t as usize >= mesh.triangles.len() {
+            return None;
+        }
+        Some(
+            mesh.triangle_positions(t as usize)
+                .map(|p| object.transform.transform_point3(p)),
+        )
+    }
+
     /// The material of triangle `t` of `object`.
     pub fn triangle_material(&self, object: &Object, t: usize) -> Option<&Arc<Material>> {
         let mesh = self.meshes.get(&object.mesh)?;
