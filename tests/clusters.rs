@@ -7,12 +7,12 @@ use kiln::cluster::balance::ChangeKind;
 use kiln::cluster::octree::root_cube;
 use kiln::cluster::similarity::cluster_cell;
 use kiln::cluster::{
-    ClusterSettings, Clusters, NoSurfaces, NodeRef, OctreeSettings, SimilaritySettings,
+    ClusterSettings, Clusters, NoSurfaces, NodeRef, OctreeSettings, SimilaritySettings, Surfaces,
 };
 use kiln::paths::{Continuation, EmitterId, PathRef, PathSettings, PathStore, Vpl, VplDelta};
-use kiln::scene::{demo, LightId};
+use kiln::scene::{demo, LightId, ObjectId};
 use kiln::trace::SceneBvh;
-use kiln::virtual_light::VirtualLight;
+use kiln::virtual_light::{polygon_area, VirtualLight};
 use std::collections::BTreeSet;
 use std::sync::Arc;
 
@@ -582,4 +582,83 @@ fn a_power_edit_keeps_every_cluster_shape() {
             "every light holds VPLs of the edited emitter"
         );
     }
+}
+
+/// A 4 × 4 m floor of two triangles (object 0), as a scene would give it.
+struct Floor;
+
+impl Surfaces for Floor {
+    fn triangle(&self, object: ObjectId, triangle: u32) -> Option<[Vec3; 3]> {
+        let (a, b, c, d) = (
+            Vec3::ZERO,
+            Vec3::new(4.0, 0.0, 0.0),
+            Vec3::new(4.0, 0.0, 4.0),
+            Vec3::new(0.0, 0.0, 4.0),
+        );
+        match (object.0, triangle) {
+            (0, 0) => Some([a, b, c]),
+            (0, 1) => Some([a, c, d]),
+            _ => None,
+        }
+    }
+}
+
+/// VPLs of paths `first..first + count` at random places on the floor, each on the
+/// triangle that holds it.
+fn floor_vpls(first: u32, count: u32, rng: &mut Lcg) -> Vec<Vpl> {
+    (first..first + count)
+        .map(|i| {
+            let p = Vec3::new(0.05 + 3.9 * rng.next(), 0.0, 0.05 + 3.9 * rng.next());
+            let mut v = vpl(i, p, Vec3::Y, 0.5 + rng.next(), rng);
+            v.object = ObjectId(0);
+            v.triangle = u32::from(p.z > p.x);
+            v
+        })
+        .collect()
+}
+
+/// A plane cluster's polygon is cut from the triangles its VPLs lie on: it covers the whole
+/// floor in the cell (both triangles: the hull keeps every corner), its shadow rays aim at
+/// the floor, and paths re-traced to other places on the same floor change its power, not
+/// its shape — while a polygon fitted to the VPLs alone changes.
+#[test]
+fn re_traced_paths_on_the_same_surfaces_keep_the_shape() {
+    let mut rng = Lcg(11);
+    let s = SimilaritySettings::default();
+    let (cell_min, cell_size) = (Vec3::new(0.0, -0.5, 0.0), 4.0);
+    let vpls = floor_vpls(0, 400, &mut rng);
+    let before = cluster_cell(&vpls, cell_min, cell_size, &s, &Floor);
+    assert_eq!(before.len(), 1);
+    let VirtualLight::Polygon {
+        vertices,
+        shadow_points,
+        ..
+    } = &before[0].light
+    else {
+        panic!("a floor is a polygon: {:?}", before[0].light);
+    };
+    assert!(
+        (polygon_area(vertices) - 16.0).abs() < 1e-3,
+        "the floor's area: {}",
+        polygon_area(vertices)
+    );
+    for p in shadow_points.spread.iter().chain(&shadow_points.centre) {
+        assert!(p.y > 0.0 && p.y < 1e-3, "{p} lies on the floor");
+        assert!(
+            (0.0..=4.0).contains(&p.x) && (0.0..=4.0).contains(&p.z),
+            "{p}"
+        );
+    }
+    // A tenth of the paths re-traced: their VPLs land elsewhere on the floor.
+    let mut retraced = vpls.clone();
+    let moved = floor_vpls(0, 40, &mut rng);
+    retraced[..40].copy_from_slice(&moved);
+    let after = cluster_cell(&retraced, cell_min, cell_size, &s, &Floor);
+    assert_eq!(after.len(), 1);
+    assert!(before[0].light.same_shape(&after[0].light));
+    assert_ne!(before[0].flux, after[0].flux);
+    let fitted = |v: &[Vpl]| cluster_cell(v, cell_min, cell_size, &s, &NoSurfaces);
+    assert!(!fitted(&vpls)[0]
+        .light
+        .same_shape(&fitted(&retraced)[0].light));
 }

@@ -120,6 +120,7 @@ fn edits_in_the_office_converge_to_a_fresh_bake() {
     let mut differential = 0;
     let mut relit = [0; 2];
     let mut from_terms = [0; 2];
+    let mut relit_by_moves = 0;
     for (k, e) in edits.iter().enumerate() {
         for (j, engine) in engines.iter_mut().enumerate() {
             engine.apply(e).unwrap();
@@ -128,6 +129,9 @@ fn edits_in_the_office_converge_to_a_fresh_bake() {
                 differential += r.differential_updates;
                 relit[j] += r.relit_lights;
                 from_terms[j] += r.terms_applied;
+                if j == 0 && (k == 0 || k == 3) {
+                    relit_by_moves += r.relit_lights;
+                }
                 if r.converged {
                     break;
                 }
@@ -154,6 +158,10 @@ fn edits_in_the_office_converge_to_a_fresh_bake() {
     // The intensity edit re-powers lights of unchanged shape, without evaluating them
     // where their terms are recorded.
     assert!(relit[0] > 0 && relit[1] > 0, "no light was re-powered");
+    // A desk move re-routes paths over surfaces it leaves as they were: lights of those
+    // surfaces keep their shape, are re-powered from their terms under the old geometry and
+    // moved to the new one by differential.
+    assert!(relit_by_moves > 0, "the desk moves re-powered nothing");
     assert!(
         from_terms[0] > from_terms[1] && from_terms[1] > 0,
         "terms applied: {from_terms:?} (all recorded, some recorded)"

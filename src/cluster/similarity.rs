@@ -11,13 +11,15 @@
 //!    K − (polygons) disks.
 //! 3. A polygon is cut from the surfaces its VPLs lie on ([`Surfaces`]): each distinct
 //!    triangle (with the side the VPLs face) clipped to the cell, the pieces' convex hull
-//!    on their area-weighted mean plane (its minimum-area rectangle where the hull has more
-//!    than four corners), clipped to the cell again. Its shadow rays aim at the points of
-//!    those pieces nearest its stratified points. So the shape is a function of which
-//!    triangles hold its VPLs, not of where on them the VPLs fell or how many there are: a
-//!    path re-traced elsewhere on the same surfaces only changes the cluster's power, which
-//!    the engine re-powers from recorded contributions instead of evaluating the light
-//!    anew. Without the triangles (a scene-less clustering, or VPLs on an object already
+//!    on their area-weighted mean plane, cut to the VPLs' bounding rectangle on that plane
+//!    widened to a grid of an eighth of the cell (at least half a step of margin), its
+//!    minimum-area rectangle where it has more than four corners, clipped to the cell
+//!    again. Its shadow rays aim at the points of those pieces nearest its stratified
+//!    points. So the shape is a function of which triangles hold its VPLs and of their
+//!    extent to an eighth of the cell, not of where exactly the VPLs fell or how many there
+//!    are: a path re-traced elsewhere on the same surfaces almost always changes only the
+//!    cluster's power, which the engine re-powers from recorded contributions instead of
+//!    evaluating the light anew. Without the triangles (a scene-less clustering, or VPLs on an object already
 //!    deleted whose paths are not re-traced yet) the polygon is fitted to the VPLs: the
 //!    minimum-area rectangle of their projections grown by half their spacing, shadow rays
 //!    aimed at the member VPLs. Border handling: cell faces within σn of parallel to the
@@ -29,6 +31,7 @@
 //!
 //! Radiances are chosen so that each light's flux is exactly its VPLs' flux: π·L·A = Φ.
 
+use super::clip;
 use crate::paths::Vpl;
 use crate::scene::{ObjectId, SceneState};
 use crate::trace::offset_ray_origin;
@@ -305,16 +308,38 @@ fn surface_polygon(
         })
         .collect();
     let to3 = |p: Vec2| (origin + t * p.x as f64 + b * p.y as f64).as_vec3();
-    let clip = |outline: Vec<Vec2>| {
+    let lift_and_clip = |outline: Vec<Vec2>| {
         let lifted = outline.into_iter().map(to3).collect();
         clip_to_cell(lifted, n32, cell_min, cell_size, s.normal_tolerance)
     };
-    let hull = convex_hull(&pts);
-    let mut vertices = clip(hull.clone());
+    // Only where on the pieces the VPLs fell, to a grid of an eighth of the cell with at
+    // least half a step of margin: the light stays where it arrived (a wall lit on one side
+    // of a shadow's edge), yet a VPL moving within a grid step changes nothing.
+    let step = cell_size as f64 / 8.0;
+    let (mut lo, mut hi) = (Vec2::splat(f32::INFINITY), Vec2::splat(f32::NEG_INFINITY));
+    for &i in members {
+        let d = vpls[i].position.as_dvec3() - origin;
+        let q = Vec2::new(d.dot(t) as f32, d.dot(b) as f32);
+        lo = lo.min(q);
+        hi = hi.max(q);
+    }
+    let below = |x: f32| ((x as f64 / step - 0.5).floor() * step) as f32;
+    let above = |x: f32| ((x as f64 / step + 0.5).ceil() * step) as f32;
+    let (min, max) = (lo.to_array().map(below), hi.to_array().map(above));
+    let hull = clip::clip_box(
+        convex_hull(&pts),
+        0..2,
+        &Vec2::from_array(min),
+        &Vec2::from_array(max),
+    );
+    if hull.len() < 3 {
+        return None;
+    }
+    let mut vertices = lift_and_clip(hull.clone());
     if hull.len() > 4 || vertices.len() > MAX_POLYGON_VERTICES {
         // Clipping a rectangle to the cell gives at most 4 + 6 corners.
         let (corner, u, v, extent) = min_area_rectangle(&hull)?;
-        vertices = clip(vec![
+        vertices = lift_and_clip(vec![
             corner,
             corner + u * extent.x,
             corner + u * extent.x + v * extent.y,
@@ -536,13 +561,25 @@ fn convex_hull(pts: &[Vec2]) -> Vec<Vec2> {
     if p.len() < 3 {
         return p;
     }
-    let cross = |o: Vec2, a: Vec2, b: Vec2| (a - o).perp_dot(b - o);
-    let mut hull: Vec<Vec2> = Vec::new();
-    for &q in p.iter().chain(p.iter().rev().skip(1)) {
-        while hull.len() >= 2 && cross(hull[hull.len() - 2], hull[hull.len() - 1], q) <= 0.0 {
+    // Appends `q`, first dropping corners that do not turn left, but never below `floor`.
+    let push = |hull: &mut Vec<Vec2>, q: Vec2, floor: usize| {
+        while hull.len() >= floor.max(2) {
+            let (o, a) = (hull[hull.len() - 2], hull[hull.len() - 1]);
+            if (a - o).perp_dot(q - o) > 0.0 {
+                break;
+            }
             hull.pop();
         }
         hull.push(q);
+    };
+    let mut hull: Vec<Vec2> = Vec::with_capacity(2 * p.len());
+    for &q in &p {
+        push(&mut hull, q, 2);
+    }
+    // The upper chain must not pop into the lower one: a corner of it would be lost.
+    let lower = hull.len() + 1;
+    for &q in p.iter().rev().skip(1) {
+        push(&mut hull, q, lower);
     }
     hull.pop();
     hull
@@ -556,7 +593,7 @@ fn clip_to_cell(poly: Vec<Vec3>, normal: Vec3, min: Vec3, size: f32, tolerance: 
         e[axis] = 1.0;
         normal.dot(e).abs() <= tolerance.cos()
     });
-    super::clip::clip_box(poly, axes, &min, &max)
+    clip::clip_box(poly, axes, &min, &max)
 }
 
 /// A disk light for a group of VPLs.

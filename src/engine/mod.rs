@@ -654,7 +654,9 @@ impl Engine {
         for c in &self.changes {
             queued.extend(c.left.iter().chain(&c.entered).copied());
             match c.kind {
-                ChangeKind::Refine | ChangeKind::Merge | ChangeKind::Rebalance => {}
+                ChangeKind::Refine | ChangeKind::Merge | ChangeKind::Rebalance => {
+                    add(&mut err, &self.approximation_change(c).0, 1.0);
+                }
                 ChangeKind::Relit => {
                     for &n in &c.left {
                         let Some(b) = self.baked.get(&n) else {
@@ -846,12 +848,19 @@ impl Engine {
                     if g.urgent {
                         report.emitter_updates += 1;
                     }
-                    let rebalancing = !(g.weight > 0.0 || g.urgent);
-                    if rebalancing {
-                        done_balancing += 1;
-                    } else {
+                    // Taken as a fix if it fixes known error (Equation 2's share counts it
+                    // so); counted as rebalancing if it only changes the approximation.
+                    if g.urgent || g.weight > 0.0 {
                         done_fixes += 1;
+                    } else {
+                        done_balancing += 1;
                     }
+                    let rebalancing = g.changes.iter().all(|(_, c)| {
+                        matches!(
+                            c.kind,
+                            ChangeKind::Refine | ChangeKind::Merge | ChangeKind::Rebalance
+                        )
+                    });
                     let lights = report.lights_added + report.lights_subtracted;
                     self.apply_group(g, &mut report);
                     if rebalancing {
@@ -1185,11 +1194,14 @@ impl Engine {
     }
 
     /// The visible weight of the light one change itself moves (lx · texels): what leaves and
-    /// enters in a structure change, the power difference of a relit one; Refine and Merge
-    /// change the approximation, not the light, and weigh nothing.
+    /// enters in a structure change, the power difference of a relit one, and for Refine,
+    /// Merge and Rebalance (the same VPLs, another approximation of their light) how far
+    /// the entering lights' footprint differs from the leaving ones'.
     fn change_weight(&self, c: &SelectionChange) -> f64 {
         match c.kind {
-            ChangeKind::Refine | ChangeKind::Merge | ChangeKind::Rebalance => 0.0,
+            ChangeKind::Refine | ChangeKind::Merge | ChangeKind::Rebalance => {
+                self.approximation_change(c).1
+            }
             ChangeKind::Relit => c
                 .left
                 .iter()
@@ -1220,6 +1232,32 @@ impl Engine {
                 left + entered
             }
         }
+    }
+
+    /// Per tile, how far the footprint of what a change of approximation enters differs from
+    /// that of what it takes out (lx), and that summed over the tiles' texels (lx · texels).
+    /// Near the cells it changes, a finer or coarser cut lights texels differently, and a
+    /// fresh bake holds the new cut: that difference is error until the change is applied.
+    fn approximation_change(&self, c: &SelectionChange) -> (Vec<f32>, f64) {
+        let mut diff = vec![0.0f32; self.tiles.tiles.len()];
+        for &n in &c.left {
+            if c.entered.contains(&n) {
+                continue;
+            }
+            if let Some(f) = self.baked_footprint(n) {
+                diff.iter_mut().zip(&f.0).for_each(|(d, v)| *d -= v);
+            }
+        }
+        for &n in &c.entered {
+            if c.left.contains(&n) || self.baked.contains_key(&n) {
+                continue;
+            }
+            let f = self.entering_footprint(n);
+            diff.iter_mut().zip(&f.0).for_each(|(d, v)| *d += v);
+        }
+        diff.iter_mut().for_each(|d| *d = d.abs());
+        let mass = self.tiles.mass(&diff);
+        (diff, mass)
     }
 
     /// A selection update: one group of changes as one batch. The group's nodes that are
