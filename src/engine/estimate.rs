@@ -12,8 +12,11 @@
 //!   the light meets a changed object's box (old or new) or the sample lies on a changed
 //!   object, zero elsewhere — the texels differential re-evaluation would touch;
 //! - queued structure changes: the footprint of what leaves plus of what enters;
-//!   power changes of an emitter: footprint · |Φ_new/Φ_old − 1|; Refine/Merge: zero (a
-//!   change of approximation, not of light).
+//!   power changes of an emitter: footprint · |Φ_new/Φ_old − 1|; Refine, Merge and a new
+//!   cut from the roots (the same VPLs, another approximation of their light): per tile,
+//!   |footprint of what enters − footprint of what leaves| (near the cells they change, a
+//!   finer or coarser cut lights texels differently, and the converged state holds the new
+//!   cut).
 //!
 //! Errors of different updates are added as magnitudes, so the estimate leans high where
 //! they cancel; the convergence benchmark reports how it compares with the measured error.

@@ -49,17 +49,23 @@ impl Default for Probes {
     }
 }
 
-/// Counts a probe in the queue until dropped; marks it cancelled when the asking future is
-/// dropped (the client went) before it finished.
+/// Counts a probe in the queue until dropped; when the asking future is dropped (the client
+/// went) before the probe was answered, marks it cancelled (an evaluation under way stops)
+/// and counts it — whether it was waiting for the engine, for a slot or evaluating.
 struct Ticket<'a> {
     queued: &'a AtomicUsize,
     cancelled: Arc<AtomicBool>,
+    metrics: &'a super::metrics::Metrics,
+    answered: bool,
 }
 
 impl Drop for Ticket<'_> {
     fn drop(&mut self) {
         self.queued.fetch_sub(1, Relaxed);
         self.cancelled.store(true, Relaxed);
+        if !self.answered {
+            self.metrics.probes_cancelled.fetch_add(1, Relaxed);
+        }
     }
 }
 
@@ -82,30 +88,29 @@ pub async fn probe(
         app.shared.metrics.probes_refused.fetch_add(1, Relaxed);
         return Err(busy());
     }
-    let ticket = Ticket {
+    let mut ticket = Ticket {
         queued: &probes.queued,
         cancelled: Arc::default(),
+        metrics: &app.shared.metrics,
+        answered: false,
     };
-    let (reply, rx) = tokio::sync::oneshot::channel();
-    app.command(Command::Probe { source, reply });
-    let stopped = || ProtocolError::new(ErrorCode::Internal, "the engine has stopped");
-    let snapshot = rx.await.map_err(|_| stopped())?;
-    let _slot = probes.slots.acquire().await.map_err(|_| stopped())?;
-    let cancelled = ticket.cancelled.clone();
-    let (seq, epoch) = (snapshot.seq, snapshot.epoch);
-    let shared = app.shared.clone();
-    let lux = tokio::task::spawn_blocking(move || {
-        let lux = evaluate(&snapshot.job, &points, &cancelled);
-        if lux.is_none() {
-            shared.metrics.probes_cancelled.fetch_add(1, Relaxed);
-        }
-        lux
-    })
-    .await
-    .map_err(|e| ProtocolError::new(ErrorCode::Internal, e.to_string()))?;
-    drop(ticket);
-    let lux = lux.ok_or_else(|| ProtocolError::new(ErrorCode::Internal, "cancelled"))?;
-    Ok(ProbeAnswer { seq, epoch, lux })
+    let answer = async {
+        let (reply, rx) = tokio::sync::oneshot::channel();
+        app.command(Command::Probe { source, reply });
+        let stopped = || ProtocolError::new(ErrorCode::Internal, "the engine has stopped");
+        let snapshot = rx.await.map_err(|_| stopped())?;
+        let _slot = probes.slots.acquire().await.map_err(|_| stopped())?;
+        let cancelled = ticket.cancelled.clone();
+        let (seq, epoch) = (snapshot.seq, snapshot.epoch);
+        let lux = tokio::task::spawn_blocking(move || evaluate(&snapshot.job, &points, &cancelled))
+            .await
+            .map_err(|e| ProtocolError::new(ErrorCode::Internal, e.to_string()))?;
+        let lux = lux.ok_or_else(|| ProtocolError::new(ErrorCode::Internal, "cancelled"))?;
+        Ok(ProbeAnswer { seq, epoch, lux })
+    }
+    .await;
+    ticket.answered = true;
+    answer
 }
 
 /// Evaluates the points in chunks, stopping (None) once `cancelled` is set.
