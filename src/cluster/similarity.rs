@@ -370,7 +370,7 @@ fn surface_polygon(
 /// shape points, each lifted off its surface to the side the VPLs face: points on real
 /// surfaces, as [`ShadowPoints`] asks, that no re-traced path moves.
 fn aim_shadows_at_pieces(light: &mut VirtualLight, pieces: &[Piece]) {
-    let nearest = |p: Vec3| {
+    aim_shadows(light, |p| {
         let (q, n) = pieces
             .iter()
             .map(|piece| {
@@ -386,14 +386,21 @@ fn aim_shadows_at_pieces(light: &mut VirtualLight, pieces: &[Piece]) {
             })
             .expect("a surface polygon has pieces");
         offset_ray_origin(q, n)
-    };
-    let centre = light.shape_points(1).first().map(|&p| nearest(p));
+    });
+}
+
+/// Sets an area light's shadow targets: `target` of its centre and of each of its
+/// [`MAX_SHADOW_POINTS`] stratified shape points.
+fn aim_shadows(light: &mut VirtualLight, target: impl Fn(Vec3) -> Vec3) {
+    let centre = light.shape_points(1).first().map(|&p| target(p));
     let spread = light
         .shape_points(MAX_SHADOW_POINTS as u32)
         .into_iter()
-        .map(nearest)
+        .map(&target)
         .collect();
-    if let VirtualLight::Polygon { shadow_points, .. } = light {
+    if let VirtualLight::Polygon { shadow_points, .. } | VirtualLight::Disk { shadow_points, .. } =
+        light
+    {
         *shadow_points = ShadowPoints { centre, spread };
     }
 }
@@ -492,7 +499,7 @@ fn fitted_polygon(
 /// Snaps the light's stratified shape points to the nearest member VPLs (see
 /// [`ShadowPoints`]), each lifted off its surface towards the side its light arrived from.
 fn aim_shadows_at_vpls(light: &mut VirtualLight, vpls: &[&Vpl], members: &[usize]) {
-    let nearest = |p: Vec3| {
+    aim_shadows(light, |p| {
         let v = members
             .iter()
             .map(|&i| vpls[i])
@@ -503,18 +510,7 @@ fn aim_shadows_at_vpls(light: &mut VirtualLight, vpls: &[&Vpl], members: &[usize
             })
             .expect("a cluster has members");
         offset_ray_origin(v.position, v.normal)
-    };
-    let centre = light.shape_points(1).first().map(|&p| nearest(p));
-    let spread = light
-        .shape_points(MAX_SHADOW_POINTS as u32)
-        .into_iter()
-        .map(nearest)
-        .collect();
-    if let VirtualLight::Polygon { shadow_points, .. } | VirtualLight::Disk { shadow_points, .. } =
-        light
-    {
-        *shadow_points = ShadowPoints { centre, spread };
-    }
+    });
 }
 
 /// Minimum-area enclosing rectangle of 2-D points (rotating calipers over the hull):
