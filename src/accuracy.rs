@@ -172,17 +172,24 @@ pub fn compare_lightmaps(
 
 /// The reference's total irradiance (luminance) at each probe.
 pub fn reference_at(scene: &Scene, probes: &[ProbeTexel], samples: u32) -> Vec<f64> {
+    let points: Vec<(Vec3, Vec3)> = probes.iter().map(|t| (t.position, t.normal)).collect();
+    reference_at_points(scene, &points, samples)
+}
+
+/// The reference's total irradiance (luminance) at each (position, normal), probe `i`
+/// seeded with 1000 + i.
+fn reference_at_points(scene: &Scene, points: &[(Vec3, Vec3)], samples: u32) -> Vec<f64> {
     use rayon::prelude::*;
     let state = scene.current().clone();
     let bvh = SceneBvh::build(&state, None);
     let reference = Reference::new(&state, &bvh);
-    probes
+    points
         .par_iter()
         .enumerate()
-        .map(|(i, t)| {
+        .map(|(i, &(p, n))| {
             luminance(
                 reference
-                    .irradiance(t.position, t.normal, Part::Total, samples, 1000 + i as u64)
+                    .irradiance(p, n, Part::Total, samples, 1000 + i as u64)
                     .mean,
             )
         })
@@ -299,23 +306,7 @@ pub fn run_scene(
     if points.is_empty() {
         return Err(format!("{name}: no lightmapped texels to probe"));
     }
-    let state = scene.current().clone();
-    let bvh = SceneBvh::build(&state, None);
-    let reference = Reference::new(&state, &bvh);
-    let want: Vec<f64> = {
-        use rayon::prelude::*;
-        points
-            .par_iter()
-            .enumerate()
-            .map(|(i, (p, n))| {
-                luminance(
-                    reference
-                        .irradiance(*p, *n, Part::Total, reference_samples, 1000 + i as u64)
-                        .mean,
-                )
-            })
-            .collect()
-    };
+    let want = reference_at_points(scene, &points, reference_samples);
     let mut out = SceneSweep::default();
     let mut too_slow: Vec<String> = Vec::new();
     let mut settings = sweep(base, quick);

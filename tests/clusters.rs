@@ -536,11 +536,13 @@ fn direct_tree_leaves_add_up_to_the_aperture() {
     }
 }
 
-/// A cluster's shape depends on where its VPLs are, not on their flux: scaling and tinting
-/// the flux of one emitter's VPLs (an intensity or colour edit) gives lights of the same
-/// shapes (polygons and disks alike) with other powers, so the edit re-powers them.
+/// A plane cluster's shape depends on where its VPLs are, not on their flux: scaling and
+/// tinting the flux of one emitter's VPLs (an intensity or colour edit) gives polygons of
+/// the same shapes with other powers, so the edit re-powers them. A disk follows the flux
+/// (which side of a curved patch the light is on), so one holding the edited emitter's VPLs
+/// moves.
 #[test]
-fn a_power_edit_keeps_every_cluster_shape() {
+fn a_power_edit_keeps_every_polygon_shape() {
     let mut rng = Lcg(5);
     let mut vpls = room_vpls(2_000, 3);
     // A curved blob: VPLs with scattered normals become disks.
@@ -564,23 +566,24 @@ fn a_power_edit_keeps_every_cluster_shape() {
         .collect();
     let after = cluster_cell(&edited, Vec3::splat(-0.1), 10.5, &s, &NoSurfaces);
     assert_eq!(before.len(), after.len());
-    assert!(before
-        .iter()
-        .any(|l| matches!(l.light, VirtualLight::Disk { .. })));
-    assert!(before
-        .iter()
-        .any(|l| matches!(l.light, VirtualLight::Polygon { .. })));
+    let is_disk = |l: &VirtualLight| matches!(l, VirtualLight::Disk { .. });
+    assert!(before.iter().any(|l| is_disk(&l.light)));
+    assert!(before.iter().any(|l| !is_disk(&l.light)));
     for (b, a) in before.iter().zip(&after) {
-        assert!(
-            b.light.same_shape(&a.light),
-            "{:?} became {:?}",
-            b.light,
-            a.light
-        );
         assert_ne!(
             b.flux, a.flux,
             "every light holds VPLs of the edited emitter"
         );
+        if is_disk(&b.light) {
+            assert!(!b.light.same_shape(&a.light), "a disk follows its flux");
+        } else {
+            assert!(
+                b.light.same_shape(&a.light),
+                "{:?} became {:?}",
+                b.light,
+                a.light
+            );
+        }
     }
 }
 

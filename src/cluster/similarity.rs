@@ -202,6 +202,17 @@ fn weight(v: &Vpl) -> f64 {
     (v.reflectance as f64).max(1e-30)
 }
 
+/// What weighs a VPL in a disk's place, normal and size: its luminous flux. A disk stands
+/// for VPLs scattered over a curved or cluttered patch, and only the flux says which side of
+/// it the light is on: weighted by reflectance, a disk on a column half in sun turned its
+/// face half away from the sunlit side, and the ground at the column's foot, 2 cm from a
+/// sunlit face, got none of its light (courtyard_sun: 1,747 lx where the reference gives
+/// 2,599). So a power edit moves the disks that hold the edited emitter's VPLs (they are
+/// evaluated again); polygons keep their shape.
+fn disk_weight(v: &Vpl) -> f64 {
+    (crate::paths::emitter::luminance(v.flux) as f64).max(1e-30)
+}
+
 /// The polygonal light of a plane cluster, cut from its surfaces where the scene has them
 /// all, else fitted to its VPLs; None if its clipped polygon has no area.
 fn polygon_light(
@@ -595,11 +606,11 @@ fn clip_to_cell(poly: Vec<Vec3>, normal: Vec3, min: Vec3, size: f32, tolerance: 
 /// A disk light for a group of VPLs.
 fn disk_light(vpls: &[&Vpl], members: &[usize], cell_size: f32) -> ClusteredLight {
     let flux = flux_of(vpls, members);
-    let total_w: f64 = members.iter().map(|&i| weight(vpls[i])).sum();
+    let total_w: f64 = members.iter().map(|&i| disk_weight(vpls[i])).sum();
     let mut centroid = DVec3::ZERO;
     let mut normal = DVec3::ZERO;
     for &i in members {
-        let w = weight(vpls[i]);
+        let w = disk_weight(vpls[i]);
         centroid += vpls[i].position.as_dvec3() * w;
         normal += vpls[i].normal.as_dvec3() * w;
     }
@@ -620,7 +631,7 @@ fn disk_light(vpls: &[&Vpl], members: &[usize], cell_size: f32) -> ClusteredLigh
     for &i in members {
         let d = vpls[i].position.as_dvec3() - centroid;
         let in_plane = d - normal.as_dvec3() * d.dot(normal.as_dvec3());
-        spread += in_plane.length_squared() * weight(vpls[i]);
+        spread += in_plane.length_squared() * disk_weight(vpls[i]);
     }
     let rms = (spread / total_w).sqrt() as f32;
     let radius = (std::f32::consts::SQRT_2 * rms).max(0.025 * cell_size);
@@ -647,7 +658,11 @@ fn kmeans_by_normal(vpls: &[&Vpl], members: &[usize], k: usize) -> Vec<Vec<usize
     let k = k.min(members.len()).max(1);
     let brightest = *members
         .iter()
-        .max_by(|&&a, &&b| weight(vpls[a]).total_cmp(&weight(vpls[b])).then(b.cmp(&a)))
+        .max_by(|&&a, &&b| {
+            disk_weight(vpls[a])
+                .total_cmp(&disk_weight(vpls[b]))
+                .then(b.cmp(&a))
+        })
         .unwrap();
     let mut centers = vec![vpls[brightest].normal];
     while centers.len() < k {
@@ -686,7 +701,7 @@ fn kmeans_by_normal(vpls: &[&Vpl], members: &[usize], k: usize) -> Vec<Vec<usize
             }
             let sum: Vec3 = g
                 .iter()
-                .map(|&i| vpls[i].normal * weight(vpls[i]) as f32)
+                .map(|&i| vpls[i].normal * disk_weight(vpls[i]) as f32)
                 .sum();
             *c = sum.normalize_or(*c);
         }
