@@ -87,6 +87,29 @@ impl Surfaces for NoSurfaces {
     }
 }
 
+/// The octree cell a clustering works in, with its settings.
+#[derive(Clone, Copy)]
+struct Cell<'a> {
+    min: Vec3,
+    size: f32,
+    settings: &'a SimilaritySettings,
+}
+
+impl Cell<'_> {
+    /// Clips a planar polygon to the cell, skipping faces within σn of parallel to its plane
+    /// (a polygon on a surface lying along a cell face would otherwise be cut by rounding).
+    fn clip(&self, poly: Vec<Vec3>, normal: Vec3) -> Vec<Vec3> {
+        let max = self.min + Vec3::splat(self.size);
+        let tolerance = self.settings.normal_tolerance;
+        let axes = (0..3).filter(|&axis| {
+            let mut e = Vec3::ZERO;
+            e[axis] = 1.0;
+            normal.dot(e).abs() <= tolerance.cos()
+        });
+        clip::clip_box(poly, axes, &self.min, &max)
+    }
+}
+
 /// A virtual light made from VPLs, with the exact flux of the VPLs it stands for.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ClusteredLight {
@@ -156,13 +179,18 @@ pub fn cluster_cell(
     // Largest first (ties by first member, which is canonical).
     clusters.sort_by(|a, b| b.len().cmp(&a.len()).then(a[0].cmp(&b[0])));
 
+    let cell = Cell {
+        min: cell_min,
+        size: cell_size,
+        settings: s,
+    };
     let k = s.max_lights.max(1);
     let mut out = Vec::new();
     let mut rest: Vec<usize> = Vec::new();
     if clusters.len() <= k {
         for c in &clusters {
             let polygon = (c.len() >= s.min_support)
-                .then(|| polygon_light(&vpls, c, cell_min, cell_size, s, surfaces))
+                .then(|| polygon_light(&vpls, c, cell, surfaces))
                 .flatten();
             // A plane whose clipped polygon has no area still carries its flux, as a disk.
             out.push(polygon.unwrap_or_else(|| disk_light(&vpls, c, cell_size)));
@@ -172,7 +200,7 @@ pub fn cluster_cell(
     let mut polygons = 0;
     for c in &clusters {
         if polygons < k - 1 && c.len() >= s.min_support {
-            if let Some(p) = polygon_light(&vpls, c, cell_min, cell_size, s, surfaces) {
+            if let Some(p) = polygon_light(&vpls, c, cell, surfaces) {
                 out.push(p);
                 polygons += 1;
                 continue;
@@ -218,14 +246,12 @@ fn disk_weight(v: &Vpl) -> f64 {
 fn polygon_light(
     vpls: &[&Vpl],
     members: &[usize],
-    cell_min: Vec3,
-    cell_size: f32,
-    s: &SimilaritySettings,
+    cell: Cell,
     surfaces: &dyn Surfaces,
 ) -> Option<ClusteredLight> {
-    match surface_pieces(vpls, members, cell_min, cell_size, s, surfaces) {
-        Some(pieces) => surface_polygon(vpls, members, &pieces, cell_min, cell_size, s),
-        None => fitted_polygon(vpls, members, cell_min, cell_size, s),
+    match surface_pieces(vpls, members, cell, surfaces) {
+        Some(pieces) => surface_polygon(vpls, members, &pieces, cell),
+        None => fitted_polygon(vpls, members, cell),
     }
 }
 
@@ -242,9 +268,7 @@ struct Piece {
 fn surface_pieces(
     vpls: &[&Vpl],
     members: &[usize],
-    cell_min: Vec3,
-    cell_size: f32,
-    s: &SimilaritySettings,
+    cell: Cell,
     surfaces: &dyn Surfaces,
 ) -> Option<Vec<Piece>> {
     let mut faces: Vec<(ObjectId, u32, [u32; 3])> = members
@@ -260,13 +284,7 @@ fn surface_pieces(
     for (object, triangle, normal) in faces {
         let corners = surfaces.triangle(object, triangle)?;
         let normal = Vec3::from_array(normal.map(f32::from_bits));
-        let corners = clip_to_cell(
-            corners.to_vec(),
-            normal,
-            cell_min,
-            cell_size,
-            s.normal_tolerance,
-        );
+        let corners = cell.clip(corners.to_vec(), normal);
         let area = polygon_area(&corners);
         if corners.len() >= 3 && area > 0.0 {
             pieces.push(Piece {
@@ -284,9 +302,7 @@ fn surface_polygon(
     vpls: &[&Vpl],
     members: &[usize],
     pieces: &[Piece],
-    cell_min: Vec3,
-    cell_size: f32,
-    s: &SimilaritySettings,
+    cell: Cell,
 ) -> Option<ClusteredLight> {
     let total_area: f64 = pieces.iter().map(|p| p.area).sum();
     let normal = pieces
@@ -321,12 +337,12 @@ fn surface_polygon(
     let to3 = |p: Vec2| (origin + t * p.x as f64 + b * p.y as f64).as_vec3();
     let lift_and_clip = |outline: Vec<Vec2>| {
         let lifted = outline.into_iter().map(to3).collect();
-        clip_to_cell(lifted, n32, cell_min, cell_size, s.normal_tolerance)
+        cell.clip(lifted, n32)
     };
     // Only where on the pieces the VPLs fell, to a grid of an eighth of the cell with at
     // least half a step of margin: the light stays where it arrived (a wall lit on one side
     // of a shadow's edge), yet a VPL moving within a grid step changes nothing.
-    let step = cell_size as f64 / 8.0;
+    let step = cell.size as f64 / 8.0;
     let (mut lo, mut hi) = (Vec2::splat(f32::INFINITY), Vec2::splat(f32::NEG_INFINITY));
     for &i in members {
         let d = vpls[i].position.as_dvec3() - origin;
@@ -442,13 +458,7 @@ fn closest_on_polygon(corners: &[Vec3], n: Vec3, p: Vec3) -> Vec3 {
 
 /// The polygon of a plane cluster fitted to its VPLs (module docs, step 3, without the
 /// scene's triangles).
-fn fitted_polygon(
-    vpls: &[&Vpl],
-    members: &[usize],
-    cell_min: Vec3,
-    cell_size: f32,
-    s: &SimilaritySettings,
-) -> Option<ClusteredLight> {
+fn fitted_polygon(vpls: &[&Vpl], members: &[usize], cell: Cell) -> Option<ClusteredLight> {
     let flux = flux_of(vpls, members);
     let mut normal = DVec3::ZERO;
     for &i in members {
@@ -487,7 +497,7 @@ fn fitted_polygon(
         to3(c2 + axis_u * w + axis_v * h),
         to3(c2 + axis_v * h),
     ];
-    let clipped = clip_to_cell(rect, n32, cell_min, cell_size, s.normal_tolerance);
+    let clipped = cell.clip(rect, n32);
     let area = polygon_area(&clipped);
     if clipped.len() < 3 || area <= 0.0 {
         return None;
@@ -590,17 +600,6 @@ fn convex_hull(pts: &[Vec2]) -> Vec<Vec2> {
     }
     hull.pop();
     hull
-}
-
-/// Clips a planar polygon to the cell box, skipping faces nearly parallel to its plane.
-fn clip_to_cell(poly: Vec<Vec3>, normal: Vec3, min: Vec3, size: f32, tolerance: f32) -> Vec<Vec3> {
-    let max = min + Vec3::splat(size);
-    let axes = (0..3).filter(|&axis| {
-        let mut e = Vec3::ZERO;
-        e[axis] = 1.0;
-        normal.dot(e).abs() <= tolerance.cos()
-    });
-    clip::clip_box(poly, axes, &min, &max)
 }
 
 /// A disk light for a group of VPLs.
