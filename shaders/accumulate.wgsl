@@ -1,5 +1,6 @@
-// Accumulation kernel: one invocation per texel of a lightmap page adds (or subtracts) the
-// fixed-point contribution of every light of a batch, evaluated against one epoch's geometry.
+// Accumulation kernel: one invocation per work item (a texel of a lightmap page) adds (or
+// subtracts) the fixed-point contribution of the lights of a batch that culling left it,
+// evaluated against one epoch's geometry.
 // Its CPU twin is `src/accumulate/kernel.rs`: the same records and the same f32 operations
 // in the same order (no built-in transcendental, no fma, dot products left to right), so
 // both produce the same integers. Read the two files side by side.
@@ -50,8 +51,9 @@ struct Light {
 
 struct Params {
     scale: f32,
-    light_count: u32,
-    texel_count: u32,
+    // Work items of this dispatch: (slot, list offset, list length) triples in `words`.
+    item_count: u32,
+    item_offset: u32,
     // Index of the first bottom-level node in `nodes` (the top level comes first).
     blas_offset: u32,
     // Number of object ids in the object → instance table at the start of `words`.
@@ -59,19 +61,30 @@ struct Params {
     has_tlas: u32,
     // Always 0: XORed into float bits by `f`, which the compiler cannot see through.
     zero: u32,
-    pad1: u32,
+    // Changed objects' boxes (two points each, min then max) at `points[box_offset]`: where
+    // box_count > 0, a pair is evaluated only if one of its shadow rays meets a box.
+    box_offset: u32,
+    box_count: u32,
+    // 1: every light re-powers one of the same shape whose power is at
+    // `points[power_offset + l]`, old and new quantized from one evaluation.
+    relit: u32,
+    power_offset: u32,
+    pad: u32,
 }
 
+// The dispatch's texels (its slots), compacted from the page.
 @group(0) @binding(0) var<storage, read> texels: array<Texel>;
 @group(0) @binding(1) var<storage, read> nodes: array<BvhNode>;
 @group(0) @binding(2) var<storage, read> instances: array<Instance>;
 @group(0) @binding(3) var<storage, read> triangles: array<Triangle>;
 @group(0) @binding(4) var<storage, read> lights: array<Light>;
-// Polygon corners, then shadow targets (xyz; w = 1 for a direction).
+// Polygon corners, then shadow targets (xyz; w = 1 for a direction), then changed boxes,
+// then old powers (relit).
 @group(0) @binding(5) var<storage, read> points: array<vec4<f32>>;
-// Object → instance table (u32), then profile maps (f32 bits).
+// Object → instance table (u32), then profile maps (f32 bits), then work items, then the
+// light-index lists they point into.
 @group(0) @binding(6) var<storage, read> words: array<u32>;
-// Per texel six words: (lo, hi) for red, green, blue.
+// Per slot eight words: (lo, hi) for red, green, blue, then the pairs evaluated, then 0.
 @group(0) @binding(7) var<storage, read_write> acc: array<u32>;
 @group(0) @binding(8) var<uniform> params: Params;
 
@@ -344,43 +357,43 @@ fn on_emitter_plane(ne: vec3<f32>, n: vec3<f32>, h: f32, x: vec3<f32>) -> bool {
     return dot3(n, ne) >= 0.9999 && h <= f(1.5258789e-5 * f(1.0 + m));
 }
 
-fn irradiance(light: Light, x: vec3<f32>, n: vec3<f32>) -> vec3<f32> {
-    let color = light.c.xyz;
-    let zero = vec3<f32>(0.0, 0.0, 0.0);
+// What multiplies a light's power to give its unoccluded irradiance at (x, n) (0 where it
+// gives none), as the twin's `geometric`.
+fn geometric(light: Light, x: vec3<f32>, n: vec3<f32>) -> f32 {
     if (light.kind == 0u) {
         let p = light.a.xyz;
         let d = fv(p - x);
         let len2 = dot3(d, d);
         if (len2 == 0.0) {
-            return zero;
+            return 0.0;
         }
         let to_light = fv(d * (1.0 / fsqrt(len2)));
         let cos = dot3(n, to_light);
         if (cos <= 0.0) {
-            return zero;
+            return 0.0;
         }
         let local = rotate_inverse(light.b, -to_light);
         let md = light.a.w;
         let dist2 = max(max(len2, f(md * md)), 1e-12);
         let rel = profile_value(light, local);
-        return color * f(f(rel * cos) / dist2);
+        return f(f(rel * cos) / dist2);
     }
     if (light.kind == 1u) {
         let cos = dot3(n, -light.a.xyz);
-        return color * max(cos, 0.0);
+        return max(cos, 0.0);
     }
     if (light.kind == 2u) {
         if (light.vertex_count < 3u) {
-            return zero;
+            return 0.0;
         }
         let v0 = points[light.vertex_offset].xyz;
         let h = dot3(light.a.xyz, fv(x - v0));
         if (h <= 0.0 || on_emitter_plane(light.a.xyz, n, h, x)) {
-            return zero;
+            return 0.0;
         }
-        return color * polygon_factor(light, x, n);
+        return polygon_factor(light, x, n);
     }
-    return color * disk_factor(light.a.xyz, light.b.xyz, light.a.w, x, n);
+    return disk_factor(light.a.xyz, light.b.xyz, light.a.w, x, n);
 }
 
 fn safe_inverse(d: vec3<f32>) -> vec3<f32> {
@@ -531,14 +544,93 @@ fn add_fixed(at: u32, e: f32, subtract: bool) {
     acc[at + 1u] = acc[at + 1u] + qhi + carry;
 }
 
+fn add_fixed_rgb(slot: u32, e: vec3<f32>, subtract: bool) {
+    add_fixed(slot * 8u, e.x, subtract);
+    add_fixed(slot * 8u + 2u, e.y, subtract);
+    add_fixed(slot * 8u + 4u, e.z, subtract);
+}
+
+// Whether the segment origin + t·dir, 0 < t < t_max, meets box k (the twin's
+// `segment_meets_box`).
+fn segment_meets_box(origin: vec3<f32>, dir: vec3<f32>, t_max: f32, k: u32) -> bool {
+    var b: BvhNode;
+    b.min = points[params.box_offset + 2u * k].xyz;
+    b.max = points[params.box_offset + 2u * k + 1u].xyz;
+    return slab(b, origin, safe_inverse(dir), t_max);
+}
+
+// Whether one of a light's shadow rays from `origin` meets a changed box.
+fn rays_meet_boxes(light: Light, origin: vec3<f32>) -> bool {
+    for (var t = 0u; t < light.target_count; t += 1u) {
+        let tg = points[light.target_offset + t];
+        var dir = tg.xyz;
+        var t_max = 3.4028235e38;
+        if (tg.w == 0.0) {
+            dir = fv(tg.xyz - origin);
+            t_max = SHADOW_T_MAX;
+        }
+        for (var k = 0u; k < params.box_count; k += 1u) {
+            if (segment_meets_box(origin, dir, t_max, k)) {
+                return true;
+            }
+        }
+    }
+    return false;
+}
+
+// The open fraction of a light's shadow targets above the receiver's horizon (all of them
+// if none is), 0 where none is open (the twin's `visible_fraction`).
+fn visible_fraction(light: Light, x: vec3<f32>, n: vec3<f32>, origin: vec3<f32>) -> f32 {
+    var above = 0u;
+    for (var t = 0u; t < light.target_count; t += 1u) {
+        if (target_faces(points[light.target_offset + t], x, n)) {
+            above += 1u;
+        }
+    }
+    var open = 0u;
+    for (var t = 0u; t < light.target_count; t += 1u) {
+        let tg = points[light.target_offset + t];
+        if (above > 0u && !target_faces(tg, x, n)) {
+            continue;
+        }
+        var blocked: bool;
+        if (tg.w == 0.0) {
+            blocked = any_hit(origin, fv(tg.xyz - origin), SHADOW_T_MAX);
+        } else {
+            blocked = any_hit(origin, tg.xyz, 3.4028235e38);
+        }
+        if (!blocked) {
+            open += 1u;
+        }
+    }
+    if (open == 0u) {
+        return 0.0;
+    }
+    var considered = light.target_count;
+    if (above > 0u) {
+        considered = above;
+    }
+    // Fenced: the product with it must not be reassociated into the division.
+    return f(f32(open) / f32(considered));
+}
+
+fn lit_by(e: vec3<f32>) -> bool {
+    return e.x > 0.0 || e.y > 0.0 || e.z > 0.0;
+}
+
+// One invocation per work item: a texel of the page (its slot) and the list of the
+// dispatch's lights that culling left it (`work.rs` on the host decides).
 @compute @workgroup_size(64)
 fn accumulate(@builtin(global_invocation_id) gid: vec3<u32>) {
-    // Pages above 65535 workgroups dispatch a second dimension of rows of 65535 × 64.
-    let i = gid.x + gid.y * 4194240u;
-    if (i >= params.texel_count) {
+    // Dispatches above 65535 workgroups add a second dimension of rows of 65535 × 64.
+    let w = gid.x + gid.y * 4194240u;
+    if (w >= params.item_count) {
         return;
     }
-    let texel = texels[i];
+    let slot = words[params.item_offset + 3u * w];
+    let list = words[params.item_offset + 3u * w + 1u];
+    let count = words[params.item_offset + 3u * w + 2u];
+    let texel = texels[slot];
     if (texel.valid == 0u || texel.object_id >= params.object_count) {
         return;
     }
@@ -561,46 +653,41 @@ fn accumulate(@builtin(global_invocation_id) gid: vec3<u32>) {
     }
     let n = fv(nw * (1.0 / len));
     let origin = offset_origin(x, n);
-    for (var l = 0u; l < params.light_count; l += 1u) {
+    var evaluated = 0u;
+    for (var j = 0u; j < count; j += 1u) {
+        let l = words[list + j];
         let light = lights[l];
-        let e = irradiance(light, x, n);
+        if (params.box_count > 0u && !rays_meet_boxes(light, origin)) {
+            continue;
+        }
+        evaluated += 1u;
+        let g = geometric(light, x, n);
+        let e = light.c.xyz * g;
+        if (params.relit == 1u) {
+            let e_old = points[params.power_offset + l].xyz * g;
+            if (!lit_by(e) && !lit_by(e_old)) {
+                continue;
+            }
+            let v = visible_fraction(light, x, n, origin);
+            if (v == 0.0) {
+                continue;
+            }
+            if (lit_by(e)) {
+                add_fixed_rgb(slot, fv(e * v), false);
+            }
+            if (lit_by(e_old)) {
+                add_fixed_rgb(slot, fv(e_old * v), true);
+            }
+            continue;
+        }
         if (e.x <= 0.0 && e.y <= 0.0 && e.z <= 0.0) {
             continue;
         }
-        // Visibility over the targets above the horizon (all if none is), as kernel::lit.
-        var above = 0u;
-        for (var t = 0u; t < light.target_count; t += 1u) {
-            if (target_faces(points[light.target_offset + t], x, n)) {
-                above += 1u;
-            }
-        }
-        var open = 0u;
-        for (var t = 0u; t < light.target_count; t += 1u) {
-            let tg = points[light.target_offset + t];
-            if (above > 0u && !target_faces(tg, x, n)) {
-                continue;
-            }
-            var blocked: bool;
-            if (tg.w == 0.0) {
-                blocked = any_hit(origin, fv(tg.xyz - origin), SHADOW_T_MAX);
-            } else {
-                blocked = any_hit(origin, tg.xyz, 3.4028235e38);
-            }
-            if (!blocked) {
-                open += 1u;
-            }
-        }
-        if (open == 0u) {
+        let v = visible_fraction(light, x, n, origin);
+        if (v == 0.0) {
             continue;
         }
-        var considered = light.target_count;
-        if (above > 0u) {
-            considered = above;
-        }
-        let lit = fv(e * f(f32(open) / f32(considered)));
-        let sub = light.subtract == 1u;
-        add_fixed(i * 6u, lit.x, sub);
-        add_fixed(i * 6u + 2u, lit.y, sub);
-        add_fixed(i * 6u + 4u, lit.z, sub);
+        add_fixed_rgb(slot, fv(e * v), light.subtract == 1u);
     }
+    acc[slot * 8u + 6u] = acc[slot * 8u + 6u] + evaluated;
 }

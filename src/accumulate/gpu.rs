@@ -1,10 +1,16 @@
 //! The accumulation kernel on a wgpu device (`shaders/accumulate.wgsl`), bit for bit the CPU
-//! twin on Vulkan/lavapipe. One submission per page carries every epoch group of a batch, so
-//! a batch lands at once.
+//! twin on Vulkan/lavapipe. The host decides which (block, light) pairs are evaluated, as
+//! for the twin ([`cull`], [`super::differential_lights`]); only the texels with work travel,
+//! with zeroed accumulators, and only their sums come back. One submission per page carries
+//! every pass of an accumulation, so it lands at once.
 
 use super::device::GpuDevice;
-use super::kernel::{GpuLight, PackedBatch};
-use super::{pack_by_epoch, page_texels, AccumulateSettings, AccumulateStats, BatchEntry};
+use super::kernel::{self, GpuLight, PackedBatch};
+use super::{
+    cull, pack_by_epoch, shadow_targets, AccumulateSettings, AccumulateStats, BatchEntry,
+    ChangedGeometry, DifferentialStats, Epoch, ShadowTarget,
+};
+use crate::virtual_light::VirtualLight;
 use crate::atlas::Atlas;
 use crate::lightmap::Lightmap;
 use bytemuck::{Pod, Zeroable};
@@ -16,14 +22,81 @@ pub const SOURCE: &str = include_str!("../../shaders/accumulate.wgsl");
 #[derive(Clone, Copy, Debug, Default, Pod, Zeroable)]
 struct Params {
     scale: f32,
-    light_count: u32,
-    texel_count: u32,
+    item_count: u32,
+    item_offset: u32,
     blas_offset: u32,
     object_count: u32,
     has_tlas: u32,
     /// Always 0 (the WGSL's reassociation fence).
     zero: u32,
+    box_offset: u32,
+    box_count: u32,
+    relit: u32,
+    power_offset: u32,
     pad: u32,
+}
+
+/// Words per slot in the accumulator buffer: (lo, hi) per channel, the pairs evaluated, 0.
+const SLOT_WORDS: usize = 8;
+
+/// Lights packed under one epoch, and per page and block which of them the block's texels
+/// evaluate (the host's culling decision, the CPU twin's): one dispatch per page.
+struct Pass<'a> {
+    epoch: &'a Epoch,
+    packed: &'a PackedBatch,
+    /// Non-empty: light i re-powers one of the same shape whose packed power was
+    /// `old_power[i]`, old and new quantized from one evaluation.
+    old_power: &'a [[f32; 4]],
+    /// Non-empty: a pair is evaluated only where one of its shadow rays meets one of these
+    /// boxes (a differential on texels whose object did not change).
+    boxes: &'a [[f32; 6]],
+    /// [page][block]: indices into `packed.lights`.
+    lists: Vec<Vec<Vec<u32>>>,
+}
+
+impl<'a> Pass<'a> {
+    /// A pass over the lights no occluder hides from each block ([`cull::BatchCull::reaching`],
+    /// as the CPU twin culls); counts the culled pairs.
+    fn reaching(
+        atlas: &Atlas,
+        epoch: &'a Epoch,
+        packed: &'a PackedBatch,
+        settings: &AccumulateSettings,
+        culled: &mut u64,
+    ) -> Pass<'a> {
+        let none = cull::Occluders::default();
+        let occluders = if settings.culling {
+            epoch.occluders()
+        } else {
+            &none
+        };
+        let cull = cull::BatchCull::new(occluders, packed, settings.culling);
+        let lists = atlas
+            .pages
+            .iter()
+            .map(|page| {
+                page.blocks
+                    .iter()
+                    .map(|block| {
+                        let mut list = Vec::new();
+                        if let Some(place) = epoch.block_place(block) {
+                            let mut skipped = 0;
+                            cull.reaching(&place, &mut list, &mut skipped);
+                            *culled += skipped * block.texels.len() as u64;
+                        }
+                        list
+                    })
+                    .collect()
+            })
+            .collect();
+        Pass {
+            epoch,
+            packed,
+            old_power: &[],
+            boxes: &[],
+            lists,
+        }
+    }
 }
 
 /// One epoch's geometry on the device: the flat BVH (top level then bottom levels),
@@ -97,7 +170,7 @@ impl GpuAccumulator {
 
     /// Uploads an epoch's geometry unless it is on the device already; drops epochs no
     /// handle refers to any more.
-    fn ensure_epoch(&self, epoch: &super::Epoch) {
+    fn ensure_epoch(&self, epoch: &Epoch) {
         let mut epochs = self.epochs.lock().unwrap();
         epochs.retain(|_, e| e.alive.strong_count() > 0);
         let key = std::sync::Arc::as_ptr(&epoch.state) as usize;
@@ -124,7 +197,9 @@ impl GpuAccumulator {
         );
     }
 
-    /// Accumulates a batch on the device and marks the tiles it changed.
+    /// Accumulates a batch on the device and marks the tiles it changed: per block only the
+    /// lights culling leaves it ([`cull`], the CPU twin's decision), so work and traffic
+    /// follow the pairs evaluated.
     pub fn accumulate(
         &self,
         lightmap: &mut Lightmap,
@@ -132,50 +207,223 @@ impl GpuAccumulator {
         batch: &[BatchEntry],
         settings: &AccumulateSettings,
     ) -> Result<AccumulateStats, String> {
-        let dev = &self.device;
         let groups = pack_by_epoch(batch, settings);
-        for (epoch, _) in &groups {
-            self.ensure_epoch(epoch);
+        let mut culled = 0;
+        let passes: Vec<Pass> = groups
+            .iter()
+            .map(|(epoch, packed)| Pass::reaching(atlas, epoch, packed, settings, &mut culled))
+            .collect();
+        let mut stats = self.run(lightmap, atlas, &passes)?;
+        stats.culled = culled;
+        Ok(stats)
+    }
+
+    /// Re-powers lights under one epoch ([`super::accumulate_relit`]'s bits): each pair is
+    /// (the light as baked, a light of the same shape with another power), geometry and
+    /// visibility evaluated once for both.
+    pub fn accumulate_relit(
+        &self,
+        lightmap: &mut Lightmap,
+        atlas: &Atlas,
+        pairs: &[(VirtualLight, VirtualLight)],
+        epoch: &Epoch,
+        settings: &AccumulateSettings,
+    ) -> Result<AccumulateStats, String> {
+        if pairs.is_empty() {
+            return Ok(AccumulateStats::default());
+        }
+        let targets: Vec<Vec<ShadowTarget>> = pairs
+            .iter()
+            .map(|(_, l)| shadow_targets(l, settings.shadow_samples))
+            .collect();
+        let entries: Vec<(&VirtualLight, bool, &[ShadowTarget])> = pairs
+            .iter()
+            .zip(&targets)
+            .map(|((_, l), t)| (l, false, &t[..]))
+            .collect();
+        let packed = kernel::pack(&entries);
+        let old_power: Vec<[f32; 4]> = pairs
+            .iter()
+            .map(|(o, _)| kernel::packed_power(o))
+            .collect();
+        let mut culled = 0;
+        let mut pass = Pass::reaching(atlas, epoch, &packed, settings, &mut culled);
+        pass.old_power = &old_power;
+        let mut stats = self.run(lightmap, atlas, &[pass])?;
+        stats.culled = culled;
+        Ok(stats)
+    }
+
+    /// Moves lights baked under `old` to `new` ([`super::accumulate_differential`]'s bits):
+    /// a block on a changed object is subtracted in the old epoch and added in the new with
+    /// the lights culling leaves it there; any other block only with the lights
+    /// [`super::differential_lights`] keeps, and per texel only where one of a light's
+    /// shadow rays meets a changed object's box.
+    pub fn accumulate_differential(
+        &self,
+        lightmap: &mut Lightmap,
+        atlas: &Atlas,
+        lights: &[VirtualLight],
+        old: &Epoch,
+        new: &Epoch,
+        settings: &AccumulateSettings,
+    ) -> Result<DifferentialStats, String> {
+        let targets: Vec<Vec<ShadowTarget>> = lights
+            .iter()
+            .map(|l| shadow_targets(l, settings.shadow_samples))
+            .collect();
+        let pack_signed = |subtract: bool| {
+            let entries: Vec<(&VirtualLight, bool, &[ShadowTarget])> = lights
+                .iter()
+                .zip(&targets)
+                .map(|(l, t)| (l, subtract, &t[..]))
+                .collect();
+            kernel::pack(&entries)
+        };
+        let (adding, subtracting) = (pack_signed(false), pack_signed(true));
+        let none = cull::Occluders::default();
+        let (occ_old, occ_new) = if settings.culling {
+            (old.occluders(), new.occluders())
+        } else {
+            (&none, &none)
+        };
+        let cull_old = cull::BatchCull::new(occ_old, &adding, settings.culling);
+        let cull_new = cull::BatchCull::new(occ_new, &adding, settings.culling);
+        let changed = ChangedGeometry::between(old, new);
+        let pages = atlas.pages.len();
+        let mut moved_new = vec![Vec::new(); pages];
+        let mut moved_old = vec![Vec::new(); pages];
+        let mut still = vec![Vec::new(); pages];
+        let mut full_evaluations = 0;
+        for (p, page) in atlas.pages.iter().enumerate() {
+            for block in &page.blocks {
+                full_evaluations += 2 * block.texels.len() as u64 * lights.len() as u64;
+                let (mut on_new, mut on_old, mut kept) = (Vec::new(), Vec::new(), Vec::new());
+                if changed.object_changed(block.object) {
+                    if let Some(place) = new.block_place(block) {
+                        cull_new.reaching(&place, &mut on_new, &mut 0);
+                    }
+                    if let Some(place) = old.block_place(block) {
+                        cull_old.reaching(&place, &mut on_old, &mut 0);
+                    }
+                } else if let (Some(place), Some(_)) =
+                    (new.block_place(block), old.block_place(block))
+                {
+                    super::differential_lights(
+                        &place,
+                        &cull_old,
+                        &cull_new,
+                        &changed.boxes,
+                        &mut kept,
+                    );
+                }
+                moved_new[p].push(on_new);
+                moved_old[p].push(on_old);
+                still[p].push(kept);
+            }
+        }
+        let pass = |epoch, packed, boxes, lists| Pass {
+            epoch,
+            packed,
+            old_power: &[],
+            boxes,
+            lists,
+        };
+        let passes = [
+            pass(new, &adding, &[][..], moved_new),
+            pass(old, &subtracting, &[][..], moved_old),
+            pass(new, &adding, &changed.boxes[..], still.clone()),
+            pass(old, &subtracting, &changed.boxes[..], still),
+        ];
+        let done = self.run(lightmap, atlas, &passes)?;
+        Ok(DifferentialStats {
+            full_evaluations,
+            done,
+        })
+    }
+
+    /// Runs passes page by page: the page's texels that any pass gives work (its slots) go
+    /// to the device with zeroed accumulators, each pass dispatches one invocation per
+    /// (slot, light list) item, and the slots' sums come back and are added to the
+    /// lightmap, all passes of a page in one submission. Evaluations are the kernel's count.
+    fn run(
+        &self,
+        lightmap: &mut Lightmap,
+        atlas: &Atlas,
+        passes: &[Pass],
+    ) -> Result<AccumulateStats, String> {
+        let dev = &self.device;
+        for pass in passes {
+            self.ensure_epoch(pass.epoch);
         }
         let mut stats = AccumulateStats::default();
         for page in 0..atlas.pages.len() {
-            let texels = page_texels(atlas, page);
-            let count = texels.len() as u32;
-            if count == 0 {
+            let page_texels = &atlas.pages[page].texels;
+            let blocks = &atlas.pages[page].blocks;
+            let mut slot_of = vec![u32::MAX; page_texels.len()];
+            let mut slots: Vec<u32> = Vec::new();
+            let work: Vec<(Vec<[u32; 3]>, Vec<u32>)> = passes
+                .iter()
+                .map(|pass| {
+                    let (mut items, mut list_words) = (Vec::new(), Vec::new());
+                    for (block, list) in blocks.iter().zip(&pass.lists[page]) {
+                        if list.is_empty() {
+                            continue;
+                        }
+                        let offset = list_words.len() as u32;
+                        list_words.extend_from_slice(list);
+                        for &t in &block.texels {
+                            let slot = &mut slot_of[t as usize];
+                            if *slot == u32::MAX {
+                                *slot = slots.len() as u32;
+                                slots.push(t);
+                            }
+                            items.push([*slot, offset, list.len() as u32]);
+                        }
+                    }
+                    (items, list_words)
+                })
+                .collect();
+            if slots.is_empty() {
                 continue;
             }
-            stats.evaluations +=
-                texels.iter().filter(|t| t.valid == 1).count() as u64 * batch.len() as u64;
-            let old: Vec<u32> = lightmap.pages[page]
-                .sums
+            let texels: Vec<kernel::GpuTexel> = slots
                 .iter()
-                .flat_map(|s| s.iter().flat_map(|&v| [v as u32, (v >> 32) as u32]))
+                .map(|&t| kernel::GpuTexel::of(page_texels[t as usize].as_ref()))
                 .collect();
             let texel_buf = dev.storage("texels", bytemuck::cast_slice(&texels), false);
-            let acc = dev.storage("accumulators", bytemuck::cast_slice(&old), true);
+            let zeros = vec![0u32; slots.len() * SLOT_WORDS];
+            let acc = dev.storage("accumulators", bytemuck::cast_slice(&zeros), true);
             let mut encoder = dev.device.create_command_encoder(&Default::default());
             let mut keep = Vec::new();
             let device_epochs = self.epochs.lock().unwrap();
-            for (epoch, packed) in &groups {
-                let layout = &epoch.layout.layout;
-                let blas_offset = layout.tlas_nodes.len() as u32;
-                let geometry = &device_epochs[&(std::sync::Arc::as_ptr(&epoch.state) as usize)];
-                let object_count = epoch.layout.object_instance.len() as u32;
-                let (lights, points, words) = relocate(packed, &epoch.layout.object_instance);
+            for (pass, (items, list_words)) in passes.iter().zip(&work) {
+                if items.is_empty() {
+                    continue;
+                }
+                let layout = &pass.epoch.layout.layout;
+                let geometry =
+                    &device_epochs[&(std::sync::Arc::as_ptr(&pass.epoch.state) as usize)];
+                let object_instance = &pass.epoch.layout.object_instance;
+                let packed = relocate(pass, object_instance, items, list_words);
                 let params = Params {
                     scale: lightmap.scale,
-                    light_count: lights.len() as u32,
-                    texel_count: count,
-                    blas_offset,
-                    object_count,
+                    item_count: items.len() as u32,
+                    item_offset: packed.item_offset,
+                    blas_offset: layout.tlas_nodes.len() as u32,
+                    object_count: object_instance.len() as u32,
                     has_tlas: (!layout.tlas_nodes.is_empty()) as u32,
                     zero: 0,
+                    box_offset: packed.box_offset,
+                    box_count: pass.boxes.len() as u32,
+                    relit: (!pass.old_power.is_empty()) as u32,
+                    power_offset: packed.power_offset,
                     pad: 0,
                 };
                 let batch_buffers = [
-                    dev.storage("lights", bytemuck::cast_slice(&lights), false),
-                    dev.storage("points", bytemuck::cast_slice(&points), false),
-                    dev.storage("words", bytemuck::cast_slice(&words), false),
+                    dev.storage("lights", bytemuck::cast_slice(&packed.lights), false),
+                    dev.storage("points", bytemuck::cast_slice(&packed.points), false),
+                    dev.storage("words", bytemuck::cast_slice(&packed.words), false),
                 ];
                 let buffers = [
                     &geometry.nodes,
@@ -212,34 +460,51 @@ impl GpuAccumulator {
                     let mut pass = encoder.begin_compute_pass(&Default::default());
                     pass.set_pipeline(&self.pipeline);
                     pass.set_bind_group(0, &bind, &[]);
-                    let workgroups = count.div_ceil(64);
+                    let workgroups = (items.len() as u32).div_ceil(64);
                     pass.dispatch_workgroups(workgroups.min(65535), workgroups.div_ceil(65535), 1);
                 }
                 keep.push((batch_buffers, uniform, bind));
             }
             drop(device_epochs);
             dev.queue.submit([encoder.finish()]);
-            let bytes = dev.read(&acc, (old.len() * 4) as u64)?;
-            let new: &[u32] = bytemuck::cast_slice(&bytes);
-            let delta: Vec<[i64; 3]> = new
-                .chunks_exact(6)
-                .zip(&lightmap.pages[page].sums)
-                .map(|(w, s)| {
-                    let v = |k: usize| (w[2 * k] as u64 | (w[2 * k + 1] as u64) << 32) as i64;
-                    [0, 1, 2].map(|k| v(k).wrapping_sub(s[k]))
-                })
-                .collect();
+            let bytes = dev.read(&acc, (zeros.len() * 4) as u64)?;
             drop(keep);
+            let words: &[u32] = bytemuck::cast_slice(&bytes);
+            let mut delta = vec![[0i64; 3]; page_texels.len()];
+            for ((w, &t), texel) in words.chunks_exact(SLOT_WORDS).zip(&slots).zip(&texels) {
+                let v = |k: usize| (w[2 * k] as u64 | (w[2 * k + 1] as u64) << 32) as i64;
+                delta[t as usize] = [v(0), v(1), v(2)];
+                if w[6] > 0 {
+                    stats.count(crate::scene::ObjectId(texel.object), w[6] as u64);
+                }
+            }
             lightmap.add_page_delta(page, &delta);
         }
         Ok(stats)
     }
 }
 
-/// The batch's arrays laid out as the kernel binds them: polygon corners then shadow targets
-/// in one point array, the object → instance table then the profile maps in one word array,
-/// with every light's offsets moved accordingly.
-fn relocate(p: &PackedBatch, object_instance: &[u32]) -> (Vec<GpuLight>, Vec<[f32; 4]>, Vec<u32>) {
+/// A pass's arrays as the kernel binds them.
+struct Relocated {
+    lights: Vec<GpuLight>,
+    /// Polygon corners, shadow targets, changed boxes (min, max), old powers.
+    points: Vec<[f32; 4]>,
+    /// The object → instance table, profile maps, work items, light lists.
+    words: Vec<u32>,
+    item_offset: u32,
+    box_offset: u32,
+    power_offset: u32,
+}
+
+/// Lays a pass out as the kernel binds it, with every light's and item's offsets moved to
+/// where their arrays land.
+fn relocate(
+    pass: &Pass,
+    object_instance: &[u32],
+    items: &[[u32; 3]],
+    list_words: &[u32],
+) -> Relocated {
+    let p = pass.packed;
     let target_base = p.vertices.len() as u32;
     let table_base = object_instance.len() as u32;
     let lights = p
@@ -253,7 +518,29 @@ fn relocate(p: &PackedBatch, object_instance: &[u32]) -> (Vec<GpuLight>, Vec<[f3
         .collect();
     let mut points = p.vertices.clone();
     points.extend_from_slice(&p.targets);
+    let box_offset = points.len() as u32;
+    for b in pass.boxes {
+        points.push([b[0], b[1], b[2], 0.0]);
+        points.push([b[3], b[4], b[5], 0.0]);
+    }
+    let power_offset = points.len() as u32;
+    points.extend_from_slice(pass.old_power);
     let mut words = object_instance.to_vec();
     words.extend(p.tables.iter().map(|f| f.to_bits()));
-    (lights, points, words)
+    let item_offset = words.len() as u32;
+    let list_base = item_offset + 3 * items.len() as u32;
+    words.extend(
+        items
+            .iter()
+            .flat_map(|&[slot, offset, count]| [slot, offset + list_base, count]),
+    );
+    words.extend_from_slice(list_words);
+    Relocated {
+        lights,
+        points,
+        words,
+        item_offset,
+        box_offset,
+        power_offset,
+    }
 }

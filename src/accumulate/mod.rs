@@ -721,21 +721,7 @@ pub fn accumulate_differential(
                 else {
                     return (sums, 0);
                 };
-                let (spans_old, spans_new) = (cull_old.spans(&place), cull_new.spans(&place));
-                let (mut hit_old, mut hit_new) = (usize::MAX, usize::MAX);
-                for l in 0..packed.lights.len() {
-                    // The block is in the same place in both epochs: a light facing away
-                    // gives nothing in either.
-                    if cull_new.faces_away(l, &place) {
-                        continue;
-                    }
-                    if cull::shaft_meets_boxes(place.min, place.max, cull_new.targets[l], &boxes)
-                        && !(cull_old.blocked(l, &spans_old, &place, &mut hit_old)
-                            && cull_new.blocked(l, &spans_new, &place, &mut hit_new))
-                    {
-                        list.push(l as u32);
-                    }
-                }
+                differential_lights(&place, &cull_old, &cull_new, &boxes, &mut list);
                 if list.is_empty() {
                     return (sums, 0);
                 }
@@ -766,6 +752,35 @@ pub fn accumulate_differential(
         lightmap.add_page_delta(page, &delta);
     }
     stats
+}
+
+/// The lights (indices into the packed batch) whose move from the old epoch to the new can
+/// change a block whose object did not change, so that it is in the same place in both:
+/// those not facing away from it, whose shaft to the block may meet a changed object's box
+/// ([`cull::shaft_meets_boxes`]) and that an occluder does not hide in both epochs. The
+/// decision the CPU twin and the device share.
+pub fn differential_lights(
+    place: &cull::BlockPlace,
+    cull_old: &cull::BatchCull,
+    cull_new: &cull::BatchCull,
+    boxes: &[[f32; 6]],
+    list: &mut Vec<u32>,
+) {
+    list.clear();
+    let (spans_old, spans_new) = (cull_old.spans(place), cull_new.spans(place));
+    let (mut hit_old, mut hit_new) = (usize::MAX, usize::MAX);
+    for l in 0..cull_new.targets.len() {
+        // In the same place in both epochs, a light facing away gives nothing in either.
+        if cull_new.faces_away(l, place) {
+            continue;
+        }
+        if cull::shaft_meets_boxes(place.min, place.max, cull_new.targets[l], boxes)
+            && !(cull_old.blocked(l, &spans_old, place, &mut hit_old)
+                && cull_new.blocked(l, &spans_new, place, &mut hit_new))
+        {
+            list.push(l as u32);
+        }
+    }
 }
 
 /// Where accumulation runs.
@@ -835,5 +850,51 @@ impl Backend {
             Backend::Cpu => Ok(accumulate(lightmap, atlas, batch, settings)),
             Backend::Gpu(g) => g.accumulate(lightmap, atlas, batch, settings),
         }
+    }
+
+    /// Re-powers lights under one epoch ([`accumulate_relit`]), recording the terms of the
+    /// new lights `record` marks on the CPU; the device records nothing.
+    pub fn accumulate_relit(
+        &self,
+        lightmap: &mut Lightmap,
+        atlas: &Atlas,
+        pairs: &[(VirtualLight, VirtualLight)],
+        epoch: &Epoch,
+        settings: &AccumulateSettings,
+        record: &[bool],
+    ) -> Result<(AccumulateStats, Vec<contribution::PageTerms>), String> {
+        match self {
+            Backend::Cpu => Ok(accumulate_relit(
+                lightmap, atlas, pairs, epoch, settings, record,
+            )),
+            Backend::Gpu(g) => Ok((
+                g.accumulate_relit(lightmap, atlas, pairs, epoch, settings)?,
+                vec![Vec::new(); pairs.len()],
+            )),
+        }
+    }
+
+    /// Moves lights from one epoch to another by differential re-evaluation
+    /// ([`accumulate_differential`]).
+    pub fn accumulate_differential(
+        &self,
+        lightmap: &mut Lightmap,
+        atlas: &Atlas,
+        lights: &[VirtualLight],
+        old: &Epoch,
+        new: &Epoch,
+        settings: &AccumulateSettings,
+    ) -> Result<DifferentialStats, String> {
+        match self {
+            Backend::Cpu => Ok(accumulate_differential(
+                lightmap, atlas, lights, old, new, settings,
+            )),
+            Backend::Gpu(g) => g.accumulate_differential(lightmap, atlas, lights, old, new, settings),
+        }
+    }
+
+    /// Whether this backend records contributions ([`contribution`]): the CPU twin does.
+    pub fn records(&self) -> bool {
+        matches!(self, Backend::Cpu)
     }
 }

@@ -1034,8 +1034,8 @@ impl Engine {
     /// its power is re-powered from its recorded contribution (and, under an older epoch,
     /// then moved by differential), or without a record under the same epoch in one
     /// evaluation ([`crate::accumulate::accumulate_relit`]); the others are subtracted (with
-    /// their epoch) and added. The device backend subtracts and adds everything that is not
-    /// unchanged under the same epoch. False when nothing changed.
+    /// their epoch) and added. The device backend records no contribution, so there a
+    /// light is only ever re-powered in one evaluation. False when nothing changed.
     fn rebake(
         &mut self,
         node: NodeRef,
@@ -1048,7 +1048,6 @@ impl Engine {
             return true;
         };
         let same_epoch = old.epoch.same(&self.epoch);
-        let cpu = matches!(self.backend, Backend::Cpu);
         // Which of the baked lights the node still has (each matched once), then which of the
         // others only changed power. A light that stays under the same epoch keeps its
         // terms; one moved by differential loses them (its texels change).
@@ -1058,7 +1057,7 @@ impl Engine {
         let mut staying = Vec::new();
         for (slot, l) in lights.iter().enumerate() {
             match (0..old.lights.len()).find(|&i| !kept[i] && old.lights[i] == *l) {
-                Some(i) if same_epoch || cpu => {
+                Some(i) => {
                     kept[i] = true;
                     if same_epoch {
                         terms[slot] = old.terms[i].clone();
@@ -1073,43 +1072,41 @@ impl Engine {
         }
         let mut relit = Vec::new();
         let mut repower = Vec::new();
-        if cpu {
-            // A light that only changed power is re-powered from its record: under the same
-            // epoch that is all; under an older one the record gives its new power under the
-            // old geometry, and the differential below moves it to the new geometry. Without
-            // a record, under the same epoch old and new come from one evaluation; under an
-            // older one it is subtracted and added.
-            entering.retain(|&slot| {
-                let l = &lights[slot];
-                let Some(i) =
-                    (0..old.lights.len()).find(|&i| !kept[i] && old.lights[i].same_shape(l))
-                else {
-                    return true;
-                };
-                let (was, now) = (
-                    kernel::packed_power(&old.lights[i]),
-                    kernel::packed_power(l),
-                );
-                match &old.terms[i] {
-                    Some(t) if contribution::recordable(now) => {
-                        repower.push(contribution::Repower {
-                            terms: t.clone(),
-                            old: Some(was),
-                            new: Some(now),
-                        });
-                        if same_epoch {
-                            terms[slot] = Some(t.clone());
-                        } else {
-                            staying.push(l.clone());
-                        }
+        // A light that only changed power is re-powered from its record: under the same
+        // epoch that is all; under an older one the record gives its new power under the
+        // old geometry, and the differential below moves it to the new geometry. Without
+        // a record, under the same epoch old and new come from one evaluation; under an
+        // older one it is subtracted and added.
+        entering.retain(|&slot| {
+            let l = &lights[slot];
+            let Some(i) =
+                (0..old.lights.len()).find(|&i| !kept[i] && old.lights[i].same_shape(l))
+            else {
+                return true;
+            };
+            let (was, now) = (
+                kernel::packed_power(&old.lights[i]),
+                kernel::packed_power(l),
+            );
+            match &old.terms[i] {
+                Some(t) if contribution::recordable(now) => {
+                    repower.push(contribution::Repower {
+                        terms: t.clone(),
+                        old: Some(was),
+                        new: Some(now),
+                    });
+                    if same_epoch {
+                        terms[slot] = Some(t.clone());
+                    } else {
+                        staying.push(l.clone());
                     }
-                    _ if same_epoch => relit.push((old.lights[i].clone(), l.clone(), slot)),
-                    _ => return true,
                 }
-                kept[i] = true;
-                false
-            });
-        }
+                _ if same_epoch => relit.push((old.lights[i].clone(), l.clone(), slot)),
+                _ => return true,
+            }
+            kept[i] = true;
+            false
+        });
         let old_epoch = old.epoch.clone();
         let leaving: Vec<(VirtualLight, Option<Arc<Contribution>>)> = old
             .lights
@@ -1304,21 +1301,21 @@ impl Engine {
         let repower = std::mem::take(&mut self.step_repower);
         report.terms_applied += contribution::apply(&mut self.lightmap, &repower);
         drop(repower);
-        let recording = self.contributions.enabled();
+        let recording = self.contributions.enabled() && self.backend.records();
         let relit = std::mem::take(&mut self.step_relit);
         let relit_slots = std::mem::take(&mut self.step_relit_slots);
         let record: Vec<bool> = relit
             .iter()
             .map(|(_, l)| recording && contribution::recordable(kernel::packed_power(l)))
             .collect();
-        let (stats, recorded) = crate::accumulate::accumulate_relit(
+        let (stats, recorded) = self.backend.accumulate_relit(
             &mut self.lightmap,
             &self.atlas,
             &relit,
             &self.epoch,
             &self.settings.accumulate,
             &record,
-        );
+        )?;
         report.texel_light_evaluations += stats.evaluations;
         report.texel_light_culled += stats.culled;
         self.count_by_object(&stats.by_object);
@@ -1332,14 +1329,14 @@ impl Engine {
             }
         }
         for (old, lights) in std::mem::take(&mut self.step_differential) {
-            let stats = crate::accumulate::accumulate_differential(
+            let stats = self.backend.accumulate_differential(
                 &mut self.lightmap,
                 &self.atlas,
                 &lights,
                 &old,
                 &self.epoch,
                 &self.settings.accumulate,
-            );
+            )?;
             report.texel_light_evaluations += stats.done.evaluations;
             report.evaluations_avoided += stats.full_evaluations - stats.done.evaluations;
             self.count_by_object(&stats.done.by_object);
