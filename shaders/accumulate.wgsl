@@ -51,7 +51,7 @@ struct Light {
 
 struct Params {
     scale: f32,
-    // Work items of this dispatch: (slot, list offset, list length) triples in `words`.
+    // Work items of this dispatch: (slot, list offset, list length, first pair) in `words`.
     item_count: u32,
     item_offset: u32,
     // Index of the first bottom-level node in `nodes` (the top level comes first).
@@ -69,7 +69,9 @@ struct Params {
     // `points[power_offset + l]`, old and new quantized from one evaluation.
     relit: u32,
     power_offset: u32,
-    pad: u32,
+    // Where this dispatch records each evaluated pair's factors (g, f bits) in `acc`, in
+    // the order of its items' pairs (NO_RECORD: nowhere).
+    term_offset: u32,
 }
 
 // The dispatch's texels (its slots), compacted from the page.
@@ -84,11 +86,13 @@ struct Params {
 // Object → instance table (u32), then profile maps (f32 bits), then work items, then the
 // light-index lists they point into.
 @group(0) @binding(6) var<storage, read> words: array<u32>;
-// Per slot eight words: (lo, hi) for red, green, blue, then the pairs evaluated, then 0.
+// Per slot eight words: (lo, hi) for red, green, blue, then the pairs evaluated, then 0;
+// after the slots, the recorded factors.
 @group(0) @binding(7) var<storage, read_write> acc: array<u32>;
 @group(0) @binding(8) var<uniform> params: Params;
 
 const MAX_CLIPPED: u32 = 16u;
+const NO_RECORD: u32 = 0xffffffffu;
 const DISK_SIDES: u32 = 32u;
 const DISK_AREA_SCALE: f32 = 1.0032221;
 const PROFILE_ROWS: u32 = 257u;
@@ -614,6 +618,14 @@ fn visible_fraction(light: Light, x: vec3<f32>, n: vec3<f32>, origin: vec3<f32>)
     return f(f32(open) / f32(considered));
 }
 
+// Keeps the factors of a pair that lit its texel, for the host's record of the light.
+fn record(pair: u32, g: f32, v: f32) {
+    if (params.term_offset != NO_RECORD) {
+        acc[params.term_offset + 2u * pair] = bitcast<u32>(g);
+        acc[params.term_offset + 2u * pair + 1u] = bitcast<u32>(v);
+    }
+}
+
 fn lit_by(e: vec3<f32>) -> bool {
     return e.x > 0.0 || e.y > 0.0 || e.z > 0.0;
 }
@@ -627,9 +639,10 @@ fn accumulate(@builtin(global_invocation_id) gid: vec3<u32>) {
     if (w >= params.item_count) {
         return;
     }
-    let slot = words[params.item_offset + 3u * w];
-    let list = words[params.item_offset + 3u * w + 1u];
-    let count = words[params.item_offset + 3u * w + 2u];
+    let slot = words[params.item_offset + 4u * w];
+    let list = words[params.item_offset + 4u * w + 1u];
+    let count = words[params.item_offset + 4u * w + 2u];
+    let first_pair = words[params.item_offset + 4u * w + 3u];
     let texel = texels[slot];
     if (texel.valid == 0u || texel.object_id >= params.object_count) {
         return;
@@ -672,6 +685,7 @@ fn accumulate(@builtin(global_invocation_id) gid: vec3<u32>) {
             if (v == 0.0) {
                 continue;
             }
+            record(first_pair + j, g, v);
             if (lit_by(e)) {
                 add_fixed_rgb(slot, fv(e * v), false);
             }
@@ -687,6 +701,7 @@ fn accumulate(@builtin(global_invocation_id) gid: vec3<u32>) {
         if (v == 0.0) {
             continue;
         }
+        record(first_pair + j, g, v);
         add_fixed_rgb(slot, fv(e * v), light.subtract == 1u);
     }
     acc[slot * 8u + 6u] = acc[slot * 8u + 6u] + evaluated;

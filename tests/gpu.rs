@@ -289,3 +289,110 @@ fn device_epochs_are_freed_with_their_last_handle() {
     assert_eq!(held[0].0, second.state.epoch);
     assert!(lm.is_zero());
 }
+
+/// Small office settings (as tests/locality.rs): a bake of a few seconds on lavapipe.
+fn office_settings() -> kiln::bake::BakeSettings {
+    let mut s = kiln::bake::BakeSettings::default();
+    s.atlas.texels_per_metre = 2.5;
+    s.paths.paths = 4_000;
+    s.clusters.budget = 96;
+    s.accumulate.shadow_samples = 2;
+    s
+}
+
+/// Steps an engine to convergence and sums its reports' counters: (pairs evaluated, pairs
+/// culled, differential updates, lights re-powered).
+fn converge(engine: &mut kiln::engine::Engine) -> [u64; 4] {
+    let budget = kiln::engine::StepBudget {
+        paths: 1 << 14,
+        updates: 32,
+    };
+    let mut counts = [0; 4];
+    for _ in 0..10_000 {
+        let r = engine.step(budget).unwrap();
+        counts[0] += r.texel_light_evaluations;
+        counts[1] += r.texel_light_culled;
+        counts[2] += r.differential_updates;
+        counts[3] += r.relit_lights;
+        if r.converged {
+            return counts;
+        }
+    }
+    panic!("no convergence");
+}
+
+/// The engine on the device (lavapipe) culls, re-powers in one evaluation and moves lights
+/// by differential re-evaluation as the CPU twin does: after a desk move and an intensity
+/// edit in one room of the office it holds the CPU engine's bits, and a fresh bake's; the
+/// edits' work is a fraction of the bake's.
+#[test]
+fn the_device_engine_edits_locally_and_ends_on_the_cpu_bits() {
+    use kiln::accumulate::Backend;
+    use kiln::engine::Engine;
+    let Some(gpu) = accumulator(wgpu::Backends::VULKAN) else {
+        return;
+    };
+    let scene = demo::office(2);
+    let mut dev = Engine::new(scene.clone(), office_settings(), Backend::Gpu(Box::new(gpu))).unwrap();
+    let mut cpu = Engine::new(scene.clone(), office_settings(), Backend::Cpu).unwrap();
+    let bake = converge(&mut dev);
+    converge(&mut cpu);
+    assert!(bake[1] > 0, "the device bake culled nothing: {bake:?}");
+    let desk = scene
+        .current()
+        .objects
+        .iter()
+        .find(|(_, o)| o.name == "desk_1")
+        .map(|(id, _)| *id)
+        .unwrap();
+    let mut at = scene.current().objects[&desk].transform.translation;
+    at[0] -= 0.6;
+    at[2] += 0.3;
+    let edits: [Edit; 2] = [
+        serde_json::from_str(&format!(
+            r#"{{"edit":"move_object","object":{},"transform":{{"translation":[{},{},{}]}}}}"#,
+            desk.0, at[0], at[1], at[2]
+        ))
+        .unwrap(),
+        serde_json::from_str(
+            r#"{"edit":"modify_light","light":1,"change":{"intensity":{"candela":60.0}}}"#,
+        )
+        .unwrap(),
+    ];
+    let mut work = [0u64; 4];
+    for e in &edits {
+        dev.apply(e).unwrap();
+        cpu.apply(e).unwrap();
+        let c = converge(&mut dev);
+        let c_cpu = converge(&mut cpu);
+        eprintln!("{e:?}: device {c:?}, cpu {c_cpu:?}");
+        for k in 0..4 {
+            work[k] += c[k];
+        }
+        let differing: usize = dev
+            .lightmap()
+            .pages
+            .iter()
+            .zip(&cpu.lightmap().pages)
+            .map(|(a, b)| a.sums.iter().zip(&b.sums).filter(|(x, y)| x != y).count())
+            .sum();
+        assert_eq!(differing, 0, "after {e:?} {differing} texels differ from the CPU engine");
+    }
+    let mut fresh =
+        Engine::with_layout(cpu.scene().clone(), cpu.layout(), office_settings(), Backend::Cpu)
+            .unwrap();
+    converge(&mut fresh);
+    assert_eq!(dev.lightmap().pages.len(), fresh.lightmap().pages.len());
+    for (a, b) in dev.lightmap().pages.iter().zip(&fresh.lightmap().pages) {
+        assert!(a.sums == b.sums, "the device engine does not end on a fresh bake");
+    }
+    eprintln!("device: bake {bake:?}, edits {work:?} (evaluated, culled, differential, relit)");
+    assert!(work[2] > 0, "no light moved by differential on the device");
+    assert!(work[3] > 0, "no light re-powered on the device");
+    assert!(
+        work[0] * 4 < bake[0],
+        "the edits evaluated {} pairs, the bake {}",
+        work[0],
+        bake[0]
+    );
+}

@@ -7,7 +7,7 @@
 use super::device::GpuDevice;
 use super::kernel::{self, GpuLight, PackedBatch};
 use super::{
-    cull, pack_by_epoch, shadow_targets, AccumulateSettings, AccumulateStats, BatchEntry,
+    contribution, cull, pack_groups, shadow_targets, AccumulateSettings, AccumulateStats, BatchEntry,
     ChangedGeometry, DifferentialStats, Epoch, ShadowTarget,
 };
 use crate::virtual_light::VirtualLight;
@@ -33,8 +33,11 @@ struct Params {
     box_count: u32,
     relit: u32,
     power_offset: u32,
-    pad: u32,
+    term_offset: u32,
 }
+
+/// `Params::term_offset` of a dispatch that records nothing.
+const NO_RECORD: u32 = u32::MAX;
 
 /// Words per slot in the accumulator buffer: (lo, hi) per channel, the pairs evaluated, 0.
 const SLOT_WORDS: usize = 8;
@@ -52,6 +55,8 @@ struct Pass<'a> {
     boxes: &'a [[f32; 6]],
     /// [page][block]: indices into `packed.lights`.
     lists: Vec<Vec<Vec<u32>>>,
+    /// Per packed light, whether to record its terms ([`contribution`]); empty: none.
+    record: Vec<bool>,
 }
 
 impl<'a> Pass<'a> {
@@ -95,7 +100,12 @@ impl<'a> Pass<'a> {
             old_power: &[],
             boxes: &[],
             lists,
+            record: Vec::new(),
         }
+    }
+
+    fn records(&self) -> bool {
+        self.record.iter().any(|&r| r)
     }
 }
 
@@ -207,20 +217,50 @@ impl GpuAccumulator {
         batch: &[BatchEntry],
         settings: &AccumulateSettings,
     ) -> Result<AccumulateStats, String> {
-        let groups = pack_by_epoch(batch, settings);
+        Ok(self
+            .accumulate_recording(lightmap, atlas, batch, settings, &[])?
+            .0)
+    }
+
+    /// [`GpuAccumulator::accumulate`], recording the terms ([`contribution`]) of the
+    /// entries `record` marks, as [`super::accumulate_recording`] does: for each batch entry
+    /// its (page, terms), empty where not recorded.
+    pub fn accumulate_recording(
+        &self,
+        lightmap: &mut Lightmap,
+        atlas: &Atlas,
+        batch: &[BatchEntry],
+        settings: &AccumulateSettings,
+        record: &[bool],
+    ) -> Result<(AccumulateStats, Vec<contribution::PageTerms>), String> {
+        let groups = pack_groups(batch, settings);
         let mut culled = 0;
         let passes: Vec<Pass> = groups
             .iter()
-            .map(|(epoch, packed)| Pass::reaching(atlas, epoch, packed, settings, &mut culled))
+            .map(|(epoch, idx, packed)| {
+                let mut pass = Pass::reaching(atlas, epoch, packed, settings, &mut culled);
+                pass.record = idx
+                    .iter()
+                    .map(|&i| record.get(i).copied().unwrap_or(false))
+                    .collect();
+                pass
+            })
             .collect();
-        let mut stats = self.run(lightmap, atlas, &passes)?;
+        let (mut stats, by_pass) = self.run(lightmap, atlas, &passes)?;
         stats.culled = culled;
-        Ok(stats)
+        let mut recorded = vec![Vec::new(); batch.len()];
+        for ((_, idx, _), terms) in groups.iter().zip(by_pass) {
+            for (&i, t) in idx.iter().zip(terms) {
+                recorded[i] = t;
+            }
+        }
+        Ok((stats, recorded))
     }
 
     /// Re-powers lights under one epoch ([`super::accumulate_relit`]'s bits): each pair is
     /// (the light as baked, a light of the same shape with another power), geometry and
-    /// visibility evaluated once for both.
+    /// visibility evaluated once for both. Records the terms of the new lights `record`
+    /// marks: per pair its (page, terms).
     pub fn accumulate_relit(
         &self,
         lightmap: &mut Lightmap,
@@ -228,9 +268,10 @@ impl GpuAccumulator {
         pairs: &[(VirtualLight, VirtualLight)],
         epoch: &Epoch,
         settings: &AccumulateSettings,
-    ) -> Result<AccumulateStats, String> {
+        record: &[bool],
+    ) -> Result<(AccumulateStats, Vec<contribution::PageTerms>), String> {
         if pairs.is_empty() {
-            return Ok(AccumulateStats::default());
+            return Ok((AccumulateStats::default(), Vec::new()));
         }
         let targets: Vec<Vec<ShadowTarget>> = pairs
             .iter()
@@ -249,9 +290,12 @@ impl GpuAccumulator {
         let mut culled = 0;
         let mut pass = Pass::reaching(atlas, epoch, &packed, settings, &mut culled);
         pass.old_power = &old_power;
-        let mut stats = self.run(lightmap, atlas, &[pass])?;
+        pass.record = (0..pairs.len())
+            .map(|i| record.get(i).copied().unwrap_or(false))
+            .collect();
+        let (mut stats, mut recorded) = self.run(lightmap, atlas, &[pass])?;
         stats.culled = culled;
-        Ok(stats)
+        Ok((stats, recorded.remove(0)))
     }
 
     /// Moves lights baked under `old` to `new` ([`super::accumulate_differential`]'s bits):
@@ -328,6 +372,7 @@ impl GpuAccumulator {
             old_power: &[],
             boxes,
             lists,
+            record: Vec::new(),
         };
         let passes = [
             pass(new, &adding, &[][..], moved_new),
@@ -335,7 +380,7 @@ impl GpuAccumulator {
             pass(new, &adding, &changed.boxes[..], still.clone()),
             pass(old, &subtracting, &changed.boxes[..], still),
         ];
-        let done = self.run(lightmap, atlas, &passes)?;
+        let (done, _) = self.run(lightmap, atlas, &passes)?;
         Ok(DifferentialStats {
             full_evaluations,
             done,
@@ -346,26 +391,55 @@ impl GpuAccumulator {
     /// to the device with zeroed accumulators, each pass dispatches one invocation per
     /// (slot, light list) item, and the slots' sums come back and are added to the
     /// lightmap, all passes of a page in one submission. Evaluations are the kernel's count.
+    /// Returns, per pass and packed light, the terms recorded ([`Pass::record`]); a pass
+    /// whose record would overflow a device buffer on some page records nothing (a record
+    /// must be whole).
     fn run(
         &self,
         lightmap: &mut Lightmap,
         atlas: &Atlas,
         passes: &[Pass],
-    ) -> Result<AccumulateStats, String> {
+    ) -> Result<(AccumulateStats, Vec<Vec<contribution::PageTerms>>), String> {
         let dev = &self.device;
         for pass in passes {
             self.ensure_epoch(pass.epoch);
         }
+        let limits = dev.device.limits();
+        let buffer_limit = limits
+            .max_storage_buffer_binding_size
+            .min(limits.max_buffer_size)
+            .min(MAX_RECORD_BUFFER);
+        let recording = {
+            let mut fits: Vec<bool> = passes.iter().map(Pass::records).collect();
+            for (page, p) in atlas.pages.iter().enumerate() {
+                let mut bytes = (p.texels.len() * SLOT_WORDS * 4) as u64;
+                for (pass, f) in passes.iter().zip(&fits) {
+                    if *f {
+                        bytes += 8 * pass_pairs(pass, &p.blocks, page);
+                    }
+                }
+                if bytes > buffer_limit {
+                    fits.iter_mut().for_each(|f| *f = false);
+                }
+            }
+            fits
+        };
+        let mut recorded: Vec<Vec<contribution::PageTerms>> = passes
+            .iter()
+            .map(|p| vec![Vec::new(); p.packed.lights.len()])
+            .collect();
         let mut stats = AccumulateStats::default();
         for page in 0..atlas.pages.len() {
             let page_texels = &atlas.pages[page].texels;
             let blocks = &atlas.pages[page].blocks;
             let mut slot_of = vec![u32::MAX; page_texels.len()];
             let mut slots: Vec<u32> = Vec::new();
-            let work: Vec<(Vec<[u32; 3]>, Vec<u32>)> = passes
+            // Per pass its items (slot, list offset, list length, first pair) and lists.
+            let work: Vec<(Vec<[u32; 4]>, Vec<u32>)> = passes
                 .iter()
                 .map(|pass| {
                     let (mut items, mut list_words) = (Vec::new(), Vec::new());
+                    let mut pairs = 0u32;
                     for (block, list) in blocks.iter().zip(&pass.lists[page]) {
                         if list.is_empty() {
                             continue;
@@ -378,7 +452,8 @@ impl GpuAccumulator {
                                 *slot = slots.len() as u32;
                                 slots.push(t);
                             }
-                            items.push([*slot, offset, list.len() as u32]);
+                            items.push([*slot, offset, list.len() as u32, pairs]);
+                            pairs += list.len() as u32;
                         }
                     }
                     (items, list_words)
@@ -387,17 +462,34 @@ impl GpuAccumulator {
             if slots.is_empty() {
                 continue;
             }
+            // Each recording pass's factors follow the slots' sums.
+            let mut acc_words = slots.len() * SLOT_WORDS;
+            let term_region: Vec<(u32, usize)> = work
+                .iter()
+                .zip(&recording)
+                .map(|((items, _), &r)| {
+                    let pairs = items.last().map_or(0, |i| (i[3] + i[2]) as usize);
+                    if r && pairs > 0 {
+                        let at = acc_words;
+                        acc_words += 2 * pairs;
+                        (at as u32, pairs)
+                    } else {
+                        (NO_RECORD, 0)
+                    }
+                })
+                .collect();
             let texels: Vec<kernel::GpuTexel> = slots
                 .iter()
                 .map(|&t| kernel::GpuTexel::of(page_texels[t as usize].as_ref()))
                 .collect();
             let texel_buf = dev.storage("texels", bytemuck::cast_slice(&texels), false);
-            let zeros = vec![0u32; slots.len() * SLOT_WORDS];
+            let zeros = vec![0u32; acc_words];
             let acc = dev.storage("accumulators", bytemuck::cast_slice(&zeros), true);
             let mut encoder = dev.device.create_command_encoder(&Default::default());
             let mut keep = Vec::new();
             let device_epochs = self.epochs.lock().unwrap();
-            for (pass, (items, list_words)) in passes.iter().zip(&work) {
+            for (pass_index, (pass, (items, list_words))) in passes.iter().zip(&work).enumerate()
+            {
                 if items.is_empty() {
                     continue;
                 }
@@ -406,6 +498,7 @@ impl GpuAccumulator {
                     &device_epochs[&(std::sync::Arc::as_ptr(&pass.epoch.state) as usize)];
                 let object_instance = &pass.epoch.layout.object_instance;
                 let packed = relocate(pass, object_instance, items, list_words);
+                let (term_offset, _) = term_region[pass_index];
                 let params = Params {
                     scale: lightmap.scale,
                     item_count: items.len() as u32,
@@ -418,7 +511,7 @@ impl GpuAccumulator {
                     box_count: pass.boxes.len() as u32,
                     relit: (!pass.old_power.is_empty()) as u32,
                     power_offset: packed.power_offset,
-                    pad: 0,
+                    term_offset,
                 };
                 let batch_buffers = [
                     dev.storage("lights", bytemuck::cast_slice(&packed.lights), false),
@@ -467,11 +560,12 @@ impl GpuAccumulator {
             }
             drop(device_epochs);
             dev.queue.submit([encoder.finish()]);
-            let bytes = dev.read(&acc, (zeros.len() * 4) as u64)?;
+            let bytes = dev.read(&acc, (acc_words * 4) as u64)?;
             drop(keep);
             let words: &[u32] = bytemuck::cast_slice(&bytes);
             let mut delta = vec![[0i64; 3]; page_texels.len()];
-            for ((w, &t), texel) in words.chunks_exact(SLOT_WORDS).zip(&slots).zip(&texels) {
+            let sums = &words[..slots.len() * SLOT_WORDS];
+            for ((w, &t), texel) in sums.chunks_exact(SLOT_WORDS).zip(&slots).zip(&texels) {
                 let v = |k: usize| (w[2 * k] as u64 | (w[2 * k + 1] as u64) << 32) as i64;
                 delta[t as usize] = [v(0), v(1), v(2)];
                 if w[6] > 0 {
@@ -479,9 +573,50 @@ impl GpuAccumulator {
                 }
             }
             lightmap.add_page_delta(page, &delta);
+            for (((pass, (items, list_words)), &(at, pairs)), out) in passes
+                .iter()
+                .zip(&work)
+                .zip(&term_region)
+                .zip(&mut recorded)
+            {
+                if at == NO_RECORD {
+                    continue;
+                }
+                let factors = &words[at as usize..at as usize + 2 * pairs];
+                let mut terms = Vec::new();
+                for &[slot, offset, count, first] in items {
+                    let texel = slots[slot as usize];
+                    for j in 0..count {
+                        let light = list_words[(offset + j) as usize] as usize;
+                        if !pass.record[light] {
+                            continue;
+                        }
+                        let k = 2 * (first + j) as usize;
+                        let (g, f) = (f32::from_bits(factors[k]), f32::from_bits(factors[k + 1]));
+                        // Written only where the pair lit the texel (f > 0), as the twin
+                        // records it: where g > 0.
+                        if g > 0.0 && f > 0.0 {
+                            terms.push((light, contribution::Term { texel, g, f }));
+                        }
+                    }
+                }
+                contribution::gather(out, page as u32, terms);
+            }
         }
-        Ok(stats)
+        Ok((stats, recorded))
     }
+}
+
+/// The most bytes a page's accumulators and recorded factors take on the device.
+const MAX_RECORD_BUFFER: u64 = 256 << 20;
+
+/// The (texel, light) pairs a pass lists on a page.
+fn pass_pairs(pass: &Pass, blocks: &[crate::atlas::TexelBlock], page: usize) -> u64 {
+    blocks
+        .iter()
+        .zip(&pass.lists[page])
+        .map(|(b, l)| (b.texels.len() * l.len()) as u64)
+        .sum()
 }
 
 /// A pass's arrays as the kernel binds them.
@@ -501,7 +636,7 @@ struct Relocated {
 fn relocate(
     pass: &Pass,
     object_instance: &[u32],
-    items: &[[u32; 3]],
+    items: &[[u32; 4]],
     list_words: &[u32],
 ) -> Relocated {
     let p = pass.packed;
@@ -528,11 +663,11 @@ fn relocate(
     let mut words = object_instance.to_vec();
     words.extend(p.tables.iter().map(|f| f.to_bits()));
     let item_offset = words.len() as u32;
-    let list_base = item_offset + 3 * items.len() as u32;
+    let list_base = item_offset + 4 * items.len() as u32;
     words.extend(
         items
             .iter()
-            .flat_map(|&[slot, offset, count]| [slot, offset + list_base, count]),
+            .flat_map(|&[slot, offset, count, first]| [slot, offset + list_base, count, first]),
     );
     words.extend_from_slice(list_words);
     Relocated {

@@ -852,8 +852,24 @@ impl Backend {
         }
     }
 
+    /// Accumulates a batch, recording the terms of the entries `record` marks
+    /// ([`accumulate_recording`]).
+    pub fn accumulate_recording(
+        &self,
+        lightmap: &mut Lightmap,
+        atlas: &Atlas,
+        batch: &[BatchEntry],
+        settings: &AccumulateSettings,
+        record: &[bool],
+    ) -> Result<(AccumulateStats, Vec<contribution::PageTerms>), String> {
+        match self {
+            Backend::Cpu => Ok(accumulate_recording(lightmap, atlas, batch, settings, record)),
+            Backend::Gpu(g) => g.accumulate_recording(lightmap, atlas, batch, settings, record),
+        }
+    }
+
     /// Re-powers lights under one epoch ([`accumulate_relit`]), recording the terms of the
-    /// new lights `record` marks on the CPU; the device records nothing.
+    /// new lights `record` marks.
     pub fn accumulate_relit(
         &self,
         lightmap: &mut Lightmap,
@@ -867,10 +883,7 @@ impl Backend {
             Backend::Cpu => Ok(accumulate_relit(
                 lightmap, atlas, pairs, epoch, settings, record,
             )),
-            Backend::Gpu(g) => Ok((
-                g.accumulate_relit(lightmap, atlas, pairs, epoch, settings)?,
-                vec![Vec::new(); pairs.len()],
-            )),
+            Backend::Gpu(g) => g.accumulate_relit(lightmap, atlas, pairs, epoch, settings, record),
         }
     }
 
@@ -891,10 +904,5 @@ impl Backend {
             )),
             Backend::Gpu(g) => g.accumulate_differential(lightmap, atlas, lights, old, new, settings),
         }
-    }
-
-    /// Whether this backend records contributions ([`contribution`]): the CPU twin does.
-    pub fn records(&self) -> bool {
-        matches!(self, Backend::Cpu)
     }
 }

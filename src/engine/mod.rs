@@ -1034,8 +1034,7 @@ impl Engine {
     /// its power is re-powered from its recorded contribution (and, under an older epoch,
     /// then moved by differential), or without a record under the same epoch in one
     /// evaluation ([`crate::accumulate::accumulate_relit`]); the others are subtracted (with
-    /// their epoch) and added. The device backend records no contribution, so there a
-    /// light is only ever re-powered in one evaluation. False when nothing changed.
+    /// their epoch) and added. False when nothing changed.
     fn rebake(
         &mut self,
         node: NodeRef,
@@ -1301,7 +1300,7 @@ impl Engine {
         let repower = std::mem::take(&mut self.step_repower);
         report.terms_applied += contribution::apply(&mut self.lightmap, &repower);
         drop(repower);
-        let recording = self.contributions.enabled() && self.backend.records();
+        let recording = self.contributions.enabled();
         let relit = std::mem::take(&mut self.step_relit);
         let relit_slots = std::mem::take(&mut self.step_relit_slots);
         let record: Vec<bool> = relit
@@ -1346,18 +1345,6 @@ impl Engine {
         if batch.is_empty() {
             return Ok(());
         }
-        if !matches!(self.backend, Backend::Cpu) {
-            let s = self.backend.accumulate(
-                &mut self.lightmap,
-                &self.atlas,
-                &batch,
-                &self.settings.accumulate,
-            )?;
-            report.texel_light_evaluations += s.evaluations;
-            report.texel_light_culled += s.culled;
-            self.count_by_object(&s.by_object);
-            return Ok(());
-        }
         // The batch's added lights are the step's entering slots, in order.
         let mut slots = entering.into_iter();
         let mut slot_of = vec![None; batch.len()];
@@ -1371,13 +1358,13 @@ impl Engine {
             }
         }
         debug_assert!(slots.next().is_none(), "one entering slot per added light");
-        let (s, recorded) = crate::accumulate::accumulate_recording(
+        let (s, recorded) = self.backend.accumulate_recording(
             &mut self.lightmap,
             &self.atlas,
             &batch,
             &self.settings.accumulate,
             &record,
-        );
+        )?;
         report.texel_light_evaluations += s.evaluations;
         report.texel_light_culled += s.culled;
         self.count_by_object(&s.by_object);
