@@ -670,8 +670,13 @@ fn accumulate(@builtin(global_invocation_id) gid: vec3<u32>) {
     for (var j = 0u; j < count; j += 1u) {
         let l = words[list + j];
         let light = lights[l];
-        if (params.box_count > 0u && !rays_meet_boxes(light, origin)) {
-            continue;
+        if (params.box_count > 0u) {
+            if (!rays_meet_boxes(light, origin)) {
+                continue;
+            }
+            // Evaluated again: the host replaces the light's old terms here, with nothing
+            // unless the pair lights the texel below.
+            record(first_pair + j, 0.0, -1.0);
         }
         evaluated += 1u;
         let g = geometric(light, x, n);

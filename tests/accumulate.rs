@@ -588,7 +588,8 @@ fn tiles_track_what_changed_and_views_dilate() {
 
 /// Differential re-evaluation of a move gives the same bits as subtracting with the old
 /// epoch and adding with the new, and evaluates only part of the texels: less for a small
-/// object than for a large one.
+/// object than for a large one. The lights' records, carried through it, are those a fresh
+/// evaluation in the new epoch records.
 #[test]
 fn differential_reevaluation_equals_full_subtract_and_add() {
     use kiln::accumulate::accumulate_differential;
@@ -625,7 +626,14 @@ fn differential_reevaluation_equals_full_subtract_and_add() {
         };
         let scale = kiln::lightmap::scale_for_flux(1e4);
         let mut base = Lightmap::new(&atlas, scale);
-        accumulate(&mut base, &atlas, &entries(&ls, 1, &old), &settings);
+        let all = vec![true; ls.len()];
+        let (_, before) = kiln::accumulate::accumulate_recording(
+            &mut base,
+            &atlas,
+            &entries(&ls, 1, &old),
+            &settings,
+            &all,
+        );
         let new = Epoch::of_state(
             scene
                 .apply(&Edit::MoveObject { object, transform })
@@ -636,7 +644,8 @@ fn differential_reevaluation_equals_full_subtract_and_add() {
         both.extend(entries(&ls, 1, &new));
         accumulate(&mut full, &atlas, &both, &settings);
         let mut diff = base.clone();
-        let stats = accumulate_differential(&mut diff, &atlas, &ls, &old, &new, &settings);
+        let (stats, revisits) =
+            accumulate_differential(&mut diff, &atlas, &ls, &old, &new, &settings, &all);
         for (a, b) in full.pages.iter().zip(&diff.pages) {
             let bad = a.sums.iter().zip(&b.sums).filter(|(x, y)| x != y).count();
             assert_eq!(
@@ -644,6 +653,39 @@ fn differential_reevaluation_equals_full_subtract_and_add() {
                 "object {object}: {bad} texels differ from full subtract/add"
             );
         }
+        // Each light's record, carried through the differential, is the record an
+        // evaluation in the new epoch makes.
+        let (_, after) = kiln::accumulate::accumulate_recording(
+            &mut Lightmap::new(&atlas, scale),
+            &atlas,
+            &entries(&ls, 1, &new),
+            &settings,
+            &all,
+        );
+        let changed = kiln::accumulate::ChangedGeometry::between(&old, &new);
+        let budget = kiln::accumulate::contribution::ContributionBudget::new(1 << 30);
+        let sorted = |pages: Vec<(u32, Vec<kiln::accumulate::contribution::Term>)>| {
+            pages
+                .into_iter()
+                .map(|(p, mut t)| {
+                    t.sort_by_key(|t| t.texel);
+                    (p, t)
+                })
+                .collect::<Vec<_>>()
+        };
+        let mut revisited = 0;
+        for (k, ((prior, revisit), fresh)) in
+            before.into_iter().zip(&revisits).zip(after).enumerate()
+        {
+            let prior = budget.admit(prior).unwrap();
+            let carried = kiln::accumulate::carry_record(&prior, &atlas, &changed, revisit);
+            assert!(
+                sorted(carried) == sorted(fresh),
+                "object {object}, light {k}: the carried record differs from a fresh one"
+            );
+            revisited += revisit.texels.iter().map(|(_, t)| t.len()).sum::<usize>();
+        }
+        assert!(revisited > 0, "object {object}: nothing revisited");
         let fraction = stats.done.evaluations as f64 / stats.full_evaluations as f64;
         eprintln!(
             "object {object}: evaluated {:.1}% of the texel-light pairs",

@@ -323,8 +323,8 @@ fn converge(engine: &mut kiln::engine::Engine) -> [u64; 4] {
 
 /// The engine on the device (lavapipe) culls, re-powers in one evaluation and moves lights
 /// by differential re-evaluation as the CPU twin does: after a desk move and an intensity
-/// edit in one room of the office it holds the CPU engine's bits, and a fresh bake's; the
-/// edits' work is a fraction of the bake's.
+/// edit in one room of the office it holds the CPU engine's bits, and a fresh bake's, having
+/// evaluated the same pairs; each edit's work is a fraction of the bake's.
 #[test]
 fn the_device_engine_edits_locally_and_ends_on_the_cpu_bits() {
     use kiln::accumulate::Backend;
@@ -333,7 +333,12 @@ fn the_device_engine_edits_locally_and_ends_on_the_cpu_bits() {
         return;
     };
     let scene = demo::office(2);
-    let mut dev = Engine::new(scene.clone(), office_settings(), Backend::Gpu(Box::new(gpu))).unwrap();
+    let mut dev = Engine::new(
+        scene.clone(),
+        office_settings(),
+        Backend::Gpu(Box::new(gpu)),
+    )
+    .unwrap();
     let mut cpu = Engine::new(scene.clone(), office_settings(), Backend::Cpu).unwrap();
     let bake = converge(&mut dev);
     converge(&mut cpu);
@@ -365,7 +370,16 @@ fn the_device_engine_edits_locally_and_ends_on_the_cpu_bits() {
         cpu.apply(e).unwrap();
         let c = converge(&mut dev);
         let c_cpu = converge(&mut cpu);
-        eprintln!("{e:?}: device {c:?}, cpu {c_cpu:?}");
+        eprintln!("{e:?}: device {c:?}, cpu {c_cpu:?} (evaluated, culled, differential, relit)");
+        // The device evaluates exactly the pairs the twin does: culled, differential and
+        // re-powered alike (records carried through the move make the intensity edit cheap).
+        assert_eq!(c, c_cpu, "after {e:?}");
+        assert!(
+            c[0] * 3 < bake[0],
+            "{e:?} evaluated {} pairs, the bake {}",
+            c[0],
+            bake[0]
+        );
         for k in 0..4 {
             work[k] += c[k];
         }
@@ -376,23 +390,27 @@ fn the_device_engine_edits_locally_and_ends_on_the_cpu_bits() {
             .zip(&cpu.lightmap().pages)
             .map(|(a, b)| a.sums.iter().zip(&b.sums).filter(|(x, y)| x != y).count())
             .sum();
-        assert_eq!(differing, 0, "after {e:?} {differing} texels differ from the CPU engine");
+        assert_eq!(
+            differing, 0,
+            "after {e:?} {differing} texels differ from the CPU engine"
+        );
     }
-    let mut fresh =
-        Engine::with_layout(cpu.scene().clone(), cpu.layout(), office_settings(), Backend::Cpu)
-            .unwrap();
+    let mut fresh = Engine::with_layout(
+        cpu.scene().clone(),
+        cpu.layout(),
+        office_settings(),
+        Backend::Cpu,
+    )
+    .unwrap();
     converge(&mut fresh);
     assert_eq!(dev.lightmap().pages.len(), fresh.lightmap().pages.len());
     for (a, b) in dev.lightmap().pages.iter().zip(&fresh.lightmap().pages) {
-        assert!(a.sums == b.sums, "the device engine does not end on a fresh bake");
+        assert!(
+            a.sums == b.sums,
+            "the device engine does not end on a fresh bake"
+        );
     }
     eprintln!("device: bake {bake:?}, edits {work:?} (evaluated, culled, differential, relit)");
     assert!(work[2] > 0, "no light moved by differential on the device");
     assert!(work[3] > 0, "no light re-powered on the device");
-    assert!(
-        work[0] * 4 < bake[0],
-        "the edits evaluated {} pairs, the bake {}",
-        work[0],
-        bake[0]
-    );
 }

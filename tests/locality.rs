@@ -121,6 +121,7 @@ fn edits_in_the_office_converge_to_a_fresh_bake() {
     let mut relit = [0; 2];
     let mut from_terms = [0; 2];
     let mut relit_by_moves = 0;
+    let mut carried = 0;
     for (k, e) in edits.iter().enumerate() {
         for (j, engine) in engines.iter_mut().enumerate() {
             engine.apply(e).unwrap();
@@ -129,6 +130,9 @@ fn edits_in_the_office_converge_to_a_fresh_bake() {
                 differential += r.differential_updates;
                 relit[j] += r.relit_lights;
                 from_terms[j] += r.terms_applied;
+                if j == 0 {
+                    carried += r.records_carried;
+                }
                 if j == 0 && (k == 0 || k == 3) {
                     relit_by_moves += r.relit_lights;
                 }
@@ -162,6 +166,9 @@ fn edits_in_the_office_converge_to_a_fresh_bake() {
     // surfaces keep their shape, are re-powered from their terms under the old geometry and
     // moved to the new one by differential.
     assert!(relit_by_moves > 0, "the desk moves re-powered nothing");
+    // Lights moved by differential keep a record, carried through it: the intensity edit
+    // after the first move re-powers them from it.
+    assert!(carried > 0, "no record was carried through a differential");
     assert!(
         from_terms[0] > from_terms[1] && from_terms[1] > 0,
         "terms applied: {from_terms:?} (all recorded, some recorded)"

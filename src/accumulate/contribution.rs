@@ -9,9 +9,9 @@
 //! and another power, runs the very f32 operations an evaluation would run, so the bits are
 //! those of evaluating again (DESIGN invariant 2 holds exactly).
 //!
-//! A record stays true while the lightmap holds the light as it was recorded: whoever
-//! changes the light's texels otherwise (a differential re-evaluation into a newer epoch)
-//! drops it. Records are bounded by a [`ContributionBudget`]: a light that does not fit is
+//! A record stays true while the lightmap holds the light as it was recorded. A
+//! differential re-evaluation that moves the light into a newer epoch carries it
+//! ([`carried`]): the terms on the texels it evaluated again are replaced by what it found. Records are bounded by a [`ContributionBudget`]: a light that does not fit is
 //! not recorded, and is evaluated as before when it leaves.
 
 use super::kernel;
@@ -173,6 +173,80 @@ pub fn gather(out: &mut [PageTerms], page: u32, recorded: impl IntoIterator<Item
             _ => pages.push((page, vec![term])),
         }
     }
+}
+
+/// What a differential re-evaluation found of one light whose record is carried through
+/// it: the texels it evaluated again whose object did not change (per page, ascending), and
+/// the light's terms in the new epoch there and on the changed objects' texels.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Revisit {
+    pub texels: Vec<(u32, Vec<u32>)>,
+    pub terms: PageTerms,
+}
+
+impl Revisit {
+    /// Notes a texel evaluated again on a page (pages in increasing order; texels sorted by
+    /// [`Revisit::finish`]).
+    pub fn evaluated(&mut self, page: u32, texel: u32) {
+        match self.texels.last_mut() {
+            Some((p, t)) if *p == page => t.push(texel),
+            _ => self.texels.push((page, vec![texel])),
+        }
+    }
+
+    /// Takes in another revisit of the same light (texel sets disjoint from this one's).
+    pub fn absorb(&mut self, other: Revisit) {
+        fn merge<T>(into: &mut Vec<(u32, Vec<T>)>, from: Vec<(u32, Vec<T>)>) {
+            for (page, items) in from {
+                match into.iter_mut().find(|(p, _)| *p == page) {
+                    Some((_, v)) => v.extend(items),
+                    None => into.push((page, items)),
+                }
+            }
+            into.sort_by_key(|(p, _)| *p);
+        }
+        merge(&mut self.texels, other.texels);
+        merge(&mut self.terms, other.terms);
+        self.finish();
+    }
+
+    pub fn finish(&mut self) {
+        for (_, t) in &mut self.texels {
+            t.sort_unstable();
+        }
+    }
+}
+
+/// The record of a light after a differential re-evaluation moved it to a newer epoch:
+/// its `prior` terms where nothing was evaluated again (there the differential proved both
+/// epochs give the same bits, so the same g and f), none on the texels of changed objects
+/// (`moved(page, texel)`) or on the revisited ones, and the revisit's terms. Exactly the
+/// terms an evaluation of the light in the new epoch records.
+pub fn carried(
+    prior: &Contribution,
+    moved: impl Fn(u32, u32) -> bool,
+    revisit: &Revisit,
+) -> PageTerms {
+    let mut pages: std::collections::BTreeMap<u32, Vec<Term>> = Default::default();
+    for (page, terms) in &prior.pages {
+        let again = revisit
+            .texels
+            .iter()
+            .find(|(p, _)| p == page)
+            .map_or(&[][..], |(_, t)| &t[..]);
+        let kept: Vec<Term> = terms
+            .iter()
+            .filter(|t| !moved(*page, t.texel) && again.binary_search(&t.texel).is_err())
+            .copied()
+            .collect();
+        if !kept.is_empty() {
+            pages.insert(*page, kept);
+        }
+    }
+    for (page, terms) in &revisit.terms {
+        pages.entry(*page).or_default().extend_from_slice(terms);
+    }
+    pages.into_iter().collect()
 }
 
 #[cfg(test)]

@@ -7,12 +7,12 @@
 use super::device::GpuDevice;
 use super::kernel::{self, GpuLight, PackedBatch};
 use super::{
-    contribution, cull, pack_groups, shadow_targets, AccumulateSettings, AccumulateStats, BatchEntry,
-    ChangedGeometry, DifferentialStats, Epoch, ShadowTarget,
+    contribution, cull, pack_groups, shadow_targets, AccumulateSettings, AccumulateStats,
+    BatchEntry, ChangedGeometry, DifferentialStats, Epoch, ShadowTarget,
 };
-use crate::virtual_light::VirtualLight;
 use crate::atlas::Atlas;
 use crate::lightmap::Lightmap;
+use crate::virtual_light::VirtualLight;
 use bytemuck::{Pod, Zeroable};
 
 /// The kernel's source.
@@ -249,9 +249,9 @@ impl GpuAccumulator {
         let (mut stats, by_pass) = self.run(lightmap, atlas, &passes)?;
         stats.culled = culled;
         let mut recorded = vec![Vec::new(); batch.len()];
-        for ((_, idx, _), terms) in groups.iter().zip(by_pass) {
-            for (&i, t) in idx.iter().zip(terms) {
-                recorded[i] = t;
+        for ((_, idx, _), found) in groups.iter().zip(by_pass) {
+            for (&i, f) in idx.iter().zip(found) {
+                recorded[i] = f.terms;
             }
         }
         Ok((stats, recorded))
@@ -283,26 +283,27 @@ impl GpuAccumulator {
             .map(|((_, l), t)| (l, false, &t[..]))
             .collect();
         let packed = kernel::pack(&entries);
-        let old_power: Vec<[f32; 4]> = pairs
-            .iter()
-            .map(|(o, _)| kernel::packed_power(o))
-            .collect();
+        let old_power: Vec<[f32; 4]> = pairs.iter().map(|(o, _)| kernel::packed_power(o)).collect();
         let mut culled = 0;
         let mut pass = Pass::reaching(atlas, epoch, &packed, settings, &mut culled);
         pass.old_power = &old_power;
         pass.record = (0..pairs.len())
             .map(|i| record.get(i).copied().unwrap_or(false))
             .collect();
-        let (mut stats, mut recorded) = self.run(lightmap, atlas, &[pass])?;
+        let (mut stats, mut found) = self.run(lightmap, atlas, &[pass])?;
         stats.culled = culled;
-        Ok((stats, recorded.remove(0)))
+        Ok((
+            stats,
+            found.remove(0).into_iter().map(|f| f.terms).collect(),
+        ))
     }
 
     /// Moves lights baked under `old` to `new` ([`super::accumulate_differential`]'s bits):
     /// a block on a changed object is subtracted in the old epoch and added in the new with
     /// the lights culling leaves it there; any other block only with the lights
     /// [`super::differential_lights`] keeps, and per texel only where one of a light's
-    /// shadow rays meets a changed object's box.
+    /// shadow rays meets a changed object's box. Returns what it found of each light
+    /// `record` marks, as the twin does.
     pub fn accumulate_differential(
         &self,
         lightmap: &mut Lightmap,
@@ -311,7 +312,8 @@ impl GpuAccumulator {
         old: &Epoch,
         new: &Epoch,
         settings: &AccumulateSettings,
-    ) -> Result<DifferentialStats, String> {
+        record: &[bool],
+    ) -> Result<(DifferentialStats, Vec<contribution::Revisit>), String> {
         let targets: Vec<Vec<ShadowTarget>> = lights
             .iter()
             .map(|l| shadow_targets(l, settings.shadow_samples))
@@ -366,25 +368,42 @@ impl GpuAccumulator {
                 still[p].push(kept);
             }
         }
-        let pass = |epoch, packed, boxes, lists| Pass {
+        let marks: Vec<bool> = (0..lights.len())
+            .map(|i| record.get(i).copied().unwrap_or(false))
+            .collect();
+        let pass = |epoch, packed, boxes, lists, record| Pass {
             epoch,
             packed,
             old_power: &[],
             boxes,
             lists,
-            record: Vec::new(),
+            record,
         };
         let passes = [
-            pass(new, &adding, &[][..], moved_new),
-            pass(old, &subtracting, &[][..], moved_old),
-            pass(new, &adding, &changed.boxes[..], still.clone()),
-            pass(old, &subtracting, &changed.boxes[..], still),
+            pass(new, &adding, &[][..], moved_new, marks.clone()),
+            pass(old, &subtracting, &[][..], moved_old, Vec::new()),
+            pass(new, &adding, &changed.boxes[..], still.clone(), marks),
+            pass(old, &subtracting, &changed.boxes[..], still, Vec::new()),
         ];
-        let (done, _) = self.run(lightmap, atlas, &passes)?;
-        Ok(DifferentialStats {
-            full_evaluations,
-            done,
-        })
+        let (done, mut found) = self.run(lightmap, atlas, &passes)?;
+        // What the new epoch's passes found of each recorded light: on the changed objects'
+        // texels, and on the others it evaluated again.
+        let on_others = std::mem::take(&mut found[2]);
+        let revisits = std::mem::take(&mut found[0])
+            .into_iter()
+            .zip(on_others)
+            .map(|(mut moved, others)| {
+                moved.absorb(others);
+                moved
+            })
+            .collect();
+        Ok((
+            DifferentialStats {
+                full_evaluations,
+                done,
+            },
+            revisits,
+        ))
     }
 
     /// Runs passes page by page: the page's texels that any pass gives work (its slots) go
@@ -399,7 +418,7 @@ impl GpuAccumulator {
         lightmap: &mut Lightmap,
         atlas: &Atlas,
         passes: &[Pass],
-    ) -> Result<(AccumulateStats, Vec<Vec<contribution::PageTerms>>), String> {
+    ) -> Result<(AccumulateStats, Vec<Vec<contribution::Revisit>>), String> {
         let dev = &self.device;
         for pass in passes {
             self.ensure_epoch(pass.epoch);
@@ -424,9 +443,9 @@ impl GpuAccumulator {
             }
             fits
         };
-        let mut recorded: Vec<Vec<contribution::PageTerms>> = passes
+        let mut recorded: Vec<Vec<contribution::Revisit>> = passes
             .iter()
-            .map(|p| vec![Vec::new(); p.packed.lights.len()])
+            .map(|p| vec![contribution::Revisit::default(); p.packed.lights.len()])
             .collect();
         let mut stats = AccumulateStats::default();
         for page in 0..atlas.pages.len() {
@@ -488,8 +507,7 @@ impl GpuAccumulator {
             let mut encoder = dev.device.create_command_encoder(&Default::default());
             let mut keep = Vec::new();
             let device_epochs = self.epochs.lock().unwrap();
-            for (pass_index, (pass, (items, list_words))) in passes.iter().zip(&work).enumerate()
-            {
+            for (pass_index, (pass, (items, list_words))) in passes.iter().zip(&work).enumerate() {
                 if items.is_empty() {
                     continue;
                 }
@@ -592,15 +610,28 @@ impl GpuAccumulator {
                             continue;
                         }
                         let k = 2 * (first + j) as usize;
+                        if factors[k + 1] == 0 {
+                            // Not evaluated (no shadow ray met a changed box) or unlit.
+                            continue;
+                        }
+                        if !pass.boxes.is_empty() {
+                            out[light].evaluated(page as u32, texel);
+                        }
                         let (g, f) = (f32::from_bits(factors[k]), f32::from_bits(factors[k + 1]));
-                        // Written only where the pair lit the texel (f > 0), as the twin
-                        // records it: where g > 0.
+                        // (g, f) where the pair lit the texel (f > 0, else the mark f = −1),
+                        // recorded where g > 0 as the twin does.
                         if g > 0.0 && f > 0.0 {
                             terms.push((light, contribution::Term { texel, g, f }));
                         }
                     }
                 }
-                contribution::gather(out, page as u32, terms);
+                for (light, term) in terms {
+                    let pages = &mut out[light].terms;
+                    match pages.last_mut() {
+                        Some((p, v)) if *p == page as u32 => v.push(term),
+                        _ => pages.push((page as u32, vec![term])),
+                    }
+                }
             }
         }
         Ok((stats, recorded))

@@ -995,17 +995,22 @@ fn segment_meets_box(origin: V, dir: V, t_max: f32, b: &[f32; 6]) -> bool {
 /// The net fixed-point change of a texel whose object did not change when the same lights
 /// move from epoch `old` to `new`, evaluating only where it can differ (differential
 /// re-evaluation; a changed object's texels are evaluated in full in each epoch instead):
-/// each of `lights` only if one of its shadow rays meets a changed object's box (`boxes`,
-/// old and new places, padded) — elsewhere both epochs give the same bits, so nothing is
-/// evaluated. Returns the change and the texel-light pairs evaluated.
-pub fn texel_differential_of<'a>(
+/// each of `lights` (indices into the batch) only if one of its shadow rays meets a changed
+/// object's box (`boxes`, old and new places, padded) — elsewhere both epochs give the same
+/// bits, so nothing is evaluated. For each evaluated light that `record` marks, pushes to
+/// `revisited` its index and its factors (g, f) in the new epoch where it lights the texel
+/// there with g > 0 (None otherwise). Returns the change and the texel-light pairs evaluated.
+#[allow(clippy::too_many_arguments)]
+pub fn texel_differential_of(
     texel: &GpuTexel,
     batch: &PackedBatch,
-    lights: impl Iterator<Item = &'a GpuLight>,
+    lights: &[u32],
     old: &EpochLayout,
     new: &EpochLayout,
     boxes: &[[f32; 6]],
     scale: f32,
+    record: &[bool],
+    revisited: &mut Vec<(u32, Option<(f32, f32)>)>,
 ) -> ([i64; 3], u64) {
     let mut sum = [0i64; 3];
     // The object is in both epochs at the same place: one position, one origin.
@@ -1014,7 +1019,8 @@ pub fn texel_differential_of<'a>(
     };
     let origin = offset_origin(x, n);
     let mut evaluated = 0;
-    for light in lights {
+    for &i in lights {
+        let light = &batch.lights[i as usize];
         let mut affected = false;
         for t in 0..light.target_count {
             let tg = batch.targets[(light.target_offset + t) as usize];
@@ -1035,9 +1041,14 @@ pub fn texel_differential_of<'a>(
             continue;
         }
         evaluated += 2;
-        let q = |e: Option<V>| e.map_or([0; 3], |e| quantize_rgb(e, scale));
-        let qn = q(lit(light, batch, new, x, n, origin));
-        let qo = q(lit(light, batch, old, x, n, origin));
+        let now = lit_factors(light, batch, new, x, n, origin);
+        if record.get(i as usize).copied().unwrap_or(false) {
+            revisited.push((i, now.filter(|(g, _)| *g > 0.0)));
+        }
+        let q =
+            |e: Option<(f32, f32)>| e.map_or([0; 3], |(g, f)| quantized_term(light.c, g, f, scale));
+        let qn = q(now);
+        let qo = q(lit_factors(light, batch, old, x, n, origin));
         for c in 0..3 {
             sum[c] = sum[c].wrapping_add(qn[c]).wrapping_sub(qo[c]);
         }

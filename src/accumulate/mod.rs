@@ -645,9 +645,11 @@ impl ChangedGeometry {
 /// paper; see [`kernel::texel_differential_of`]): the same bits as subtracting them with `old`
 /// and adding them with `new`, at the cost of the texels the changed objects affect. Per
 /// texel block: a block on a changed object evaluates, in each epoch, the lights no occluder
-/// hides from it there; any other block only the lights whose shaft to the block may meet a
-/// changed object's box ([`cull::shaft_meets_boxes`]) and that an occluder does not hide in
-/// both epochs, and then per texel only where a shadow ray meets such a box. CPU backend.
+/// hides from it there; any other block only the lights [`differential_lights`] keeps, and
+/// then per texel only where a shadow ray meets a changed object's box.
+///
+/// For each light `record` marks, returns what it found of it ([`contribution::Revisit`]),
+/// from which the light's record is carried into the new epoch ([`carry_record`]).
 pub fn accumulate_differential(
     lightmap: &mut Lightmap,
     atlas: &Atlas,
@@ -655,7 +657,8 @@ pub fn accumulate_differential(
     old: &Epoch,
     new: &Epoch,
     settings: &AccumulateSettings,
-) -> DifferentialStats {
+    record: &[bool],
+) -> (DifferentialStats, Vec<contribution::Revisit>) {
     let targets: Vec<Vec<ShadowTarget>> = lights
         .iter()
         .map(|l| shadow_targets(l, settings.shadow_samples))
@@ -679,79 +682,136 @@ pub fn accumulate_differential(
     let ChangedGeometry { changed, boxes } = ChangedGeometry::between(old, new);
     let scale = lightmap.scale;
     let mut stats = DifferentialStats::default();
+    let mut revisits = vec![contribution::Revisit::default(); lights.len()];
+    /// A block's change, pairs evaluated, new terms (light, term) and revisited texels
+    /// (light, texel) of recorded lights.
+    type BlockOut = (
+        Vec<[i64; 3]>,
+        u64,
+        Vec<(usize, contribution::Term)>,
+        Vec<(u32, u32)>,
+    );
     for page in 0..atlas.pages.len() {
         let texels = page_texels(atlas, page);
         let blocks = &atlas.pages[page].blocks;
-        let per_block: Vec<(Vec<[i64; 3]>, u64)> = blocks
+        let per_block: Vec<BlockOut> = blocks
             .par_iter()
             .map(|block| {
                 let mut sums = vec![[0i64; 3]; block.texels.len()];
                 let mut evaluated = 0u64;
                 let n = block.texels.len() as u64;
                 let mut list = Vec::new();
+                let mut terms = Vec::new();
+                let mut found = Vec::new();
+                let mut again = Vec::new();
                 if changed
                     .get(block.object.0 as usize)
                     .copied()
                     .unwrap_or(false)
                 {
                     // Moved, added or removed: its texels are elsewhere (or nowhere) in each
-                    // epoch, so each is evaluated in full there.
+                    // epoch, so each is evaluated in full there (and recorded in the new).
                     for (epoch, cull, sign) in [(new, &cull_new, 1i64), (old, &cull_old, -1)] {
                         let Some(place) = epoch.block_place(block) else {
                             continue;
                         };
                         cull.reaching(&place, &mut list, &mut 0);
                         evaluated += list.len() as u64 * n;
+                        let marks: &[bool] = if sign > 0 { record } else { &[] };
                         for (sum, &i) in sums.iter_mut().zip(&block.texels) {
-                            let s = kernel::texel_sum_of(
+                            let s = kernel::texel_sum_recording(
                                 &texels[i as usize],
                                 &packed,
-                                list.iter().map(|&l| &packed.lights[l as usize]),
+                                &list,
                                 &epoch.layout,
                                 scale,
+                                marks,
+                                &mut found,
                             );
+                            terms.extend(found.drain(..).map(|(l, g, f)| {
+                                (l as usize, contribution::Term { texel: i, g, f })
+                            }));
                             for c in 0..3 {
                                 sum[c] = sum[c].wrapping_add(s[c].wrapping_mul(sign));
                             }
                         }
                     }
-                    return (sums, evaluated);
+                    return (sums, evaluated, terms, again);
                 }
                 let (Some(place), Some(_)) = (new.block_place(block), old.block_place(block))
                 else {
-                    return (sums, 0);
+                    return (sums, 0, terms, again);
                 };
                 differential_lights(&place, &cull_old, &cull_new, &boxes, &mut list);
                 if list.is_empty() {
-                    return (sums, 0);
+                    return (sums, 0, terms, again);
                 }
+                let mut revisited = Vec::new();
                 for (sum, &i) in sums.iter_mut().zip(&block.texels) {
                     let (s, e) = kernel::texel_differential_of(
                         &texels[i as usize],
                         &packed,
-                        list.iter().map(|&l| &packed.lights[l as usize]),
+                        &list,
                         &old.layout,
                         &new.layout,
                         &boxes,
                         scale,
+                        record,
+                        &mut revisited,
                     );
+                    for (l, now) in revisited.drain(..) {
+                        again.push((l, i));
+                        if let Some((g, f)) = now {
+                            terms.push((l as usize, contribution::Term { texel: i, g, f }));
+                        }
+                    }
                     *sum = s;
                     evaluated += e;
                 }
-                (sums, evaluated)
+                (sums, evaluated, terms, again)
             })
             .collect();
         let mut delta = vec![[0i64; 3]; texels.len()];
-        for (block, (sums, e)) in blocks.iter().zip(per_block) {
+        for (block, (sums, e, terms, again)) in blocks.iter().zip(per_block) {
             stats.full_evaluations += 2 * block.texels.len() as u64 * lights.len() as u64;
             stats.done.count(block.object, e);
             for (&i, s) in block.texels.iter().zip(sums) {
                 delta[i as usize] = s;
             }
+            for (l, t) in again {
+                revisits[l as usize].evaluated(page as u32, t);
+            }
+            for (l, term) in terms {
+                let pages = &mut revisits[l].terms;
+                match pages.last_mut() {
+                    Some((p, v)) if *p == page as u32 => v.push(term),
+                    _ => pages.push((page as u32, vec![term])),
+                }
+            }
         }
         lightmap.add_page_delta(page, &delta);
     }
-    stats
+    revisits.iter_mut().for_each(contribution::Revisit::finish);
+    (stats, revisits)
+}
+
+/// The record of a light that a differential moved from `old` to `new`, from its record
+/// before and what the differential found ([`contribution::carried`]).
+pub fn carry_record(
+    prior: &contribution::Contribution,
+    atlas: &Atlas,
+    changed: &ChangedGeometry,
+    revisit: &contribution::Revisit,
+) -> contribution::PageTerms {
+    contribution::carried(
+        prior,
+        |page, texel| {
+            atlas.pages[page as usize].texels[texel as usize]
+                .as_ref()
+                .is_some_and(|t| changed.object_changed(t.object))
+        },
+        revisit,
+    )
 }
 
 /// The lights (indices into the packed batch) whose move from the old epoch to the new can
@@ -863,7 +923,9 @@ impl Backend {
         record: &[bool],
     ) -> Result<(AccumulateStats, Vec<contribution::PageTerms>), String> {
         match self {
-            Backend::Cpu => Ok(accumulate_recording(lightmap, atlas, batch, settings, record)),
+            Backend::Cpu => Ok(accumulate_recording(
+                lightmap, atlas, batch, settings, record,
+            )),
             Backend::Gpu(g) => g.accumulate_recording(lightmap, atlas, batch, settings, record),
         }
     }
@@ -888,7 +950,7 @@ impl Backend {
     }
 
     /// Moves lights from one epoch to another by differential re-evaluation
-    /// ([`accumulate_differential`]).
+    /// ([`accumulate_differential`]), with what it found of the lights `record` marks.
     pub fn accumulate_differential(
         &self,
         lightmap: &mut Lightmap,
@@ -897,12 +959,15 @@ impl Backend {
         old: &Epoch,
         new: &Epoch,
         settings: &AccumulateSettings,
-    ) -> Result<DifferentialStats, String> {
+        record: &[bool],
+    ) -> Result<(DifferentialStats, Vec<contribution::Revisit>), String> {
         match self {
             Backend::Cpu => Ok(accumulate_differential(
-                lightmap, atlas, lights, old, new, settings,
+                lightmap, atlas, lights, old, new, settings, record,
             )),
-            Backend::Gpu(g) => g.accumulate_differential(lightmap, atlas, lights, old, new, settings),
+            Backend::Gpu(g) => {
+                g.accumulate_differential(lightmap, atlas, lights, old, new, settings, record)
+            }
         }
     }
 }

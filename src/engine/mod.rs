@@ -76,6 +76,14 @@ fn luminous(l: &VirtualLight) -> f64 {
 }
 
 /// What a node has in the lightmap.
+/// A light a step moves by differential re-evaluation: the node and slot it is baked in,
+/// and its record under the old epoch, if any, to carry into the new one.
+struct MovedLight {
+    light: VirtualLight,
+    slot: (NodeRef, usize),
+    prior: Option<Arc<Contribution>>,
+}
+
 struct Baked {
     lights: Vec<VirtualLight>,
     epoch: Epoch,
@@ -140,6 +148,9 @@ pub struct UpdateReport {
     /// Terms (texel-light pairs) applied from recorded contributions: lights taken out or
     /// re-powered without evaluating them.
     pub terms_applied: u64,
+    /// Records carried through a differential re-evaluation into the new epoch
+    /// ([`contribution::carried`]), so the moved light stays re-powerable without rays.
+    pub records_carried: u64,
     /// Of the lights added and subtracted, those of updates that only rebalance the cut
     /// (Refine, Merge, a new cut from the roots): the budget is global, so an edit can move
     /// the cut where it changed no light.
@@ -226,7 +237,7 @@ pub struct Engine {
     step_batch: Vec<BatchEntry>,
     /// The lights a step moves by differential re-evaluation, by the older epoch they move
     /// from: evaluated at the step's end, one pass per older epoch.
-    step_differential: Vec<(Epoch, Vec<VirtualLight>)>,
+    step_differential: Vec<(Epoch, Vec<MovedLight>)>,
     /// The lights a step re-powers under the current epoch (as baked, as now) that have no
     /// terms recorded: evaluated once each at its end; with the node and slot (index in its
     /// baked lights) whose terms the evaluation records.
@@ -1049,7 +1060,7 @@ impl Engine {
         let same_epoch = old.epoch.same(&self.epoch);
         // Which of the baked lights the node still has (each matched once), then which of the
         // others only changed power. A light that stays under the same epoch keeps its
-        // terms; one moved by differential loses them (its texels change).
+        // terms; one moved by differential has them carried through it.
         let mut kept = vec![false; old.lights.len()];
         let mut terms: Vec<Option<Arc<Contribution>>> = vec![None; lights.len()];
         let mut entering = Vec::new();
@@ -1061,7 +1072,11 @@ impl Engine {
                     if same_epoch {
                         terms[slot] = old.terms[i].clone();
                     }
-                    staying.push(l.clone());
+                    staying.push(MovedLight {
+                        light: l.clone(),
+                        slot: (node, slot),
+                        prior: old.terms[i].clone(),
+                    });
                 }
                 _ => entering.push(slot),
             }
@@ -1078,8 +1093,7 @@ impl Engine {
         // older one it is subtracted and added.
         entering.retain(|&slot| {
             let l = &lights[slot];
-            let Some(i) =
-                (0..old.lights.len()).find(|&i| !kept[i] && old.lights[i].same_shape(l))
+            let Some(i) = (0..old.lights.len()).find(|&i| !kept[i] && old.lights[i].same_shape(l))
             else {
                 return true;
             };
@@ -1097,7 +1111,13 @@ impl Engine {
                     if same_epoch {
                         terms[slot] = Some(t.clone());
                     } else {
-                        staying.push(l.clone());
+                        // The record holds g and f under the old geometry, whatever the
+                        // power: the differential carries it too.
+                        staying.push(MovedLight {
+                            light: l.clone(),
+                            slot: (node, slot),
+                            prior: Some(t.clone()),
+                        });
                     }
                 }
                 _ if same_epoch => relit.push((old.lights[i].clone(), l.clone(), slot)),
@@ -1131,7 +1151,7 @@ impl Engine {
                 .iter_mut()
                 .find(|(e, _)| e.same(&old_epoch))
             {
-                Some((_, l)) => l.extend_from_slice(&staying),
+                Some((_, l)) => l.extend(staying),
                 None => self.step_differential.push((old_epoch, staying)),
             }
             report.differential_updates += 1;
@@ -1327,18 +1347,38 @@ impl Engine {
                 self.keep_terms(slot, light, pages);
             }
         }
-        for (old, lights) in std::mem::take(&mut self.step_differential) {
-            let stats = self.backend.accumulate_differential(
+        for (old, moving) in std::mem::take(&mut self.step_differential) {
+            let lights: Vec<VirtualLight> = moving.iter().map(|m| m.light.clone()).collect();
+            let record: Vec<bool> = moving
+                .iter()
+                .map(|m| recording && m.prior.is_some())
+                .collect();
+            let (stats, revisits) = self.backend.accumulate_differential(
                 &mut self.lightmap,
                 &self.atlas,
                 &lights,
                 &old,
                 &self.epoch,
                 &self.settings.accumulate,
+                &record,
             )?;
             report.texel_light_evaluations += stats.done.evaluations;
             report.evaluations_avoided += stats.full_evaluations - stats.done.evaluations;
             self.count_by_object(&stats.done.by_object);
+            if record.iter().any(|&r| r) {
+                let changed = crate::accumulate::ChangedGeometry::between(&old, &self.epoch);
+                for (m, revisit) in moving.into_iter().zip(&revisits) {
+                    let Some(prior) = m.prior else {
+                        continue;
+                    };
+                    let pages =
+                        crate::accumulate::carry_record(&prior, &self.atlas, &changed, revisit);
+                    // The old record goes first, so that the carried one fits its budget.
+                    drop(prior);
+                    self.keep_terms(m.slot, &m.light, pages);
+                    report.records_carried += 1;
+                }
+            }
         }
         let batch = std::mem::take(&mut self.step_batch);
         let entering = std::mem::take(&mut self.step_entering);
