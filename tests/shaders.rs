@@ -64,6 +64,9 @@ fn accumulation_structs_match_the_rust_layout() {
         struct_size(&m, "Instance"),
         std::mem::size_of::<GpuInstance>()
     );
-    assert_eq!(struct_size(&m, "Params"), 32);
+    assert_eq!(
+        struct_size(&m, "Params"),
+        std::mem::size_of::<kiln::accumulate::gpu::Params>()
+    );
     assert!(m.entry_points.iter().any(|e| e.name == "accumulate"));
 }

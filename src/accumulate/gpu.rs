@@ -18,9 +18,10 @@ use bytemuck::{Pod, Zeroable};
 /// The kernel's source.
 pub const SOURCE: &str = include_str!("../../shaders/accumulate.wgsl");
 
+/// The kernel's uniform `Params`, as the host writes it.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, Pod, Zeroable)]
-struct Params {
+pub struct Params {
     scale: f32,
     item_count: u32,
     item_offset: u32,
@@ -304,6 +305,7 @@ impl GpuAccumulator {
     /// [`super::differential_lights`] keeps, and per texel only where one of a light's
     /// shadow rays meets a changed object's box. Returns what it found of each light
     /// `record` marks, as the twin does.
+    #[allow(clippy::too_many_arguments)] // the twin's arguments and the device
     pub fn accumulate_differential(
         &self,
         lightmap: &mut Lightmap,

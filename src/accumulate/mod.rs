@@ -951,6 +951,7 @@ impl Backend {
 
     /// Moves lights from one epoch to another by differential re-evaluation
     /// ([`accumulate_differential`]), with what it found of the lights `record` marks.
+    #[allow(clippy::too_many_arguments)] // the twin's arguments and the backend
     pub fn accumulate_differential(
         &self,
         lightmap: &mut Lightmap,
