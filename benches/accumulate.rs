@@ -70,6 +70,7 @@ fn main() {
                             profile: EmissionProfile::Isotropic,
                             intensity: Vec3::splat(100.0),
                             min_distance: 0.0,
+                            range: None,
                         },
                         sign: 1,
                         epoch: epoch.clone(),

@@ -216,6 +216,7 @@ fn scenarios(state: &SceneState) -> Vec<(&'static str, Edit)> {
             "add light",
             Edit::AddLight {
                 light: Light {
+                    range: None,
                     name: "added".into(),
                     position: centre + Vec3::new(0.2, 0.3, 0.1),
                     rotation: Quat::from_rotation_x(-std::f32::consts::FRAC_PI_2),

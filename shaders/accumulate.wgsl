@@ -361,6 +361,16 @@ fn on_emitter_plane(ne: vec3<f32>, n: vec3<f32>, h: f32, x: vec3<f32>) -> bool {
     return dot3(n, ne) >= 0.9999 && h <= f(1.5258789e-5 * f(1.0 + m));
 }
 
+// The KHR_lights_punctual range window at distance² d2 for 1/range² (0: none), as the
+// twin's `range_window`.
+fn range_window(d2: f32, inverse_range2: f32) -> f32 {
+    if (inverse_range2 > 0.0) {
+        let q = f(d2 * inverse_range2);
+        return clamp(f(1.0 - f(q * q)), 0.0, 1.0);
+    }
+    return 1.0;
+}
+
 // What multiplies a light's power to give its unoccluded irradiance at (x, n) (0 where it
 // gives none), as the twin's `geometric`.
 fn geometric(light: Light, x: vec3<f32>, n: vec3<f32>) -> f32 {
@@ -380,7 +390,7 @@ fn geometric(light: Light, x: vec3<f32>, n: vec3<f32>) -> f32 {
         let md = light.a.w;
         let dist2 = max(max(len2, f(md * md)), 1e-12);
         let rel = profile_value(light, local);
-        return f(f(rel * cos) / dist2);
+        return f(f(f(rel * cos) / dist2) * range_window(len2, light.d.z));
     }
     if (light.kind == 1u) {
         let cos = dot3(n, -light.a.xyz);

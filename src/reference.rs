@@ -246,7 +246,12 @@ impl<'a> Reference<'a> {
         if intensity <= 0.0 || !self.visible(p, n, y) {
             return Vec3::ZERO;
         }
-        colour * (intensity * cos_r / d2)
+        // The KHR_lights_punctual window, by the distance from the light's position.
+        let window = crate::scene::light::range_window(
+            (p - light.position).length_squared(),
+            crate::virtual_light::inverse_range2(light.range),
+        );
+        colour * (intensity * cos_r / d2 * window)
     }
 }
 

@@ -86,6 +86,7 @@ fn cornell_with_lights(n: usize) -> Scene {
     for i in 0..n {
         let a = i as f32 / n.max(1) as f32 * std::f32::consts::TAU;
         let light = Light {
+            range: None,
             name: format!("extra{i}"),
             position: Vec3::new(0.6 * a.cos(), 1.7, 0.6 * a.sin()),
             rotation: Quat::IDENTITY,

@@ -5,7 +5,7 @@
 //!
 //! | kind | formula | clamps and biases |
 //! |---|---|---|
-//! | `Point` (point, sphere, and small patches of non-Lambertian area lights) | E = I(ω)·max(0, n·ω)/d² | d² ≥ max(`min_distance`², [`MIN_POINT_DISTANCE_SQ`]): a sphere light never gets closer than its radius; a true point touching a surface is finite but bright |
+//! | `Point` (point, sphere, and small patches of non-Lambertian area lights) | E = I(ω)·max(0, n·ω)/d² · w(d), w the KHR_lights_punctual range window clamp(1 − (d/range)⁴, 0, 1) (1 without a range) | d² ≥ max(`min_distance`², [`MIN_POINT_DISTANCE_SQ`]): a sphere light never gets closer than its radius; a true point touching a surface is finite but bright |
 //! | `Directional` | E = E⊥·max(0, −n·dir) | none |
 //! | `Polygon` (Lambertian, one-sided) | Lambert's formula E = L/2·Σ θᵢ (n·γᵢ) over the polygon clipped to the receiver's horizon | receivers behind or in the emitter's plane get 0 (in it: facing the emitter's way within 0.8° and within 2⁻¹⁶·(1 + max\|x\|) of the plane); a vertex coinciding with the receiver is skipped |
 //! | `Disk` (Lambertian, one-sided) | closed form (light vector of a disk, axial + radial configuration factors) when the disk is wholly above the horizon; else the contour integral of the part above it (chord exact, arc by 64-point Gauss–Legendre) | receivers behind or in the emitter's plane get 0 |
@@ -21,6 +21,11 @@ use std::f64::consts::PI;
 
 /// Most vertices a polygonal virtual light has (a rectangle clipped by a box: 4 + 6).
 pub const MAX_POLYGON_VERTICES: usize = 10;
+/// 1/range² of a KHR_lights_punctual range, 0 for none (the kernel's packed form).
+pub fn inverse_range2(range: Option<f32>) -> f32 {
+    range.map_or(0.0, |r| 1.0 / (r * r))
+}
+
 /// Smallest squared distance (m²) a point light is evaluated at: 1 µm.
 pub const MIN_POINT_DISTANCE_SQ: f32 = 1e-12;
 
@@ -61,6 +66,9 @@ pub enum VirtualLight {
         intensity: Vec3,
         /// Receivers closer than this are evaluated at this distance (sphere radius).
         min_distance: f32,
+        /// KHR_lights_punctual range (m): the irradiance is windowed by
+        /// [`crate::scene::light::range_window`] of the distance. None: unbounded.
+        range: Option<f32>,
     },
     /// Parallel light travelling along `direction` with illuminance `illuminance` (lx per
     /// channel) on a surface facing it; `flux` is what its disk sends (lm per channel).
@@ -102,6 +110,7 @@ impl VirtualLight {
                     rotation: r,
                     profile: f,
                     min_distance: m,
+                    range: w,
                     ..
                 },
                 L::Point {
@@ -109,9 +118,10 @@ impl VirtualLight {
                     rotation: r2,
                     profile: f2,
                     min_distance: m2,
+                    range: w2,
                     ..
                 },
-            ) => p == p2 && r == r2 && f == f2 && m == m2,
+            ) => p == p2 && r == r2 && f == f2 && m == m2 && w == w2,
             (L::Directional { direction: d, .. }, L::Directional { direction: d2, .. }) => d == d2,
             (
                 L::Polygon {
@@ -235,6 +245,7 @@ impl VirtualLight {
                 profile,
                 intensity,
                 min_distance,
+                range,
             } => {
                 let d = *position - x;
                 let len2 = d.length_squared();
@@ -250,7 +261,8 @@ impl VirtualLight {
                 let dist2 = len2
                     .max(min_distance * min_distance)
                     .max(MIN_POINT_DISTANCE_SQ);
-                *intensity * (profile.relative_intensity(local) * cos / dist2)
+                let window = crate::scene::light::range_window(len2, inverse_range2(*range));
+                *intensity * (profile.relative_intensity(local) * cos / dist2 * window)
             }
             VirtualLight::Directional {
                 direction,
@@ -690,6 +702,7 @@ mod tests {
             profile: EmissionProfile::Isotropic,
             intensity: Vec3::splat(100.0),
             min_distance: 0.0,
+            range: None,
         };
         let e = light.irradiance(Vec3::ZERO, Vec3::Y);
         assert!(e.is_finite() && e.x > 0.0);
@@ -699,6 +712,7 @@ mod tests {
             profile: EmissionProfile::Isotropic,
             intensity: Vec3::splat(100.0),
             min_distance: 0.1,
+            range: None,
         };
         assert!((sphere.irradiance(Vec3::ZERO, Vec3::Y).x - 100.0 / 0.01).abs() < 1e-2);
     }

@@ -49,6 +49,7 @@ fn lights(rng: &mut Lcg) -> Vec<VirtualLight> {
                 profile: EmissionProfile::Isotropic,
                 intensity: Vec3::new(1.0, 0.7, 0.4) * scale,
                 min_distance: 0.0,
+                range: None,
             },
             1 => VirtualLight::Polygon {
                 vertices: vec![
@@ -372,6 +373,7 @@ fn direct_light_matches_analytic_values() {
             profile: EmissionProfile::Isotropic,
             intensity: Vec3::splat(1000.0),
             min_distance: 0.0,
+            range: None,
         },
         1,
         &|x| {
@@ -398,6 +400,7 @@ fn direct_light_matches_analytic_values() {
             },
             intensity: Vec3::splat(500.0),
             min_distance: 0.0,
+            range: None,
         },
         1,
         &|x| {
@@ -422,6 +425,7 @@ fn direct_light_matches_analytic_values() {
             profile: profile.clone(),
             intensity: Vec3::splat(table.peak_candela as f32),
             min_distance: 0.0,
+            range: None,
         },
         1,
         &|x| {
@@ -446,6 +450,7 @@ fn direct_light_matches_analytic_values() {
             profile: EmissionProfile::Photometric(table.clone()),
             intensity: Vec3::splat(table.peak_candela as f32),
             min_distance: 0.0,
+            range: None,
         };
         check_floor(
             light,
@@ -535,6 +540,7 @@ fn tiles_track_what_changed_and_views_dilate() {
         profile: EmissionProfile::Isotropic,
         intensity: Vec3::splat(10.0),
         min_distance: 0.0,
+        range: None,
     };
     let before: Vec<Vec<[i64; 3]>> = lm.pages.iter().map(|p| p.sums.clone()).collect();
     accumulate(
@@ -698,4 +704,67 @@ fn differential_reevaluation_equals_full_subtract_and_add() {
         fractions[0] < fractions[1],
         "the small move evaluated more than the large one"
     );
+}
+
+/// A point light with a KHR_lights_punctual range lights nothing beyond it, and culling
+/// skips the blocks there without changing a bit: the same light without a range is culled
+/// less, and evaluating every pair gives the culled lightmap exactly.
+#[test]
+fn a_ranged_light_is_culled_beyond_its_range_without_changing_a_bit() {
+    let scene = demo::cornell();
+    let state = scene.current().clone();
+    let atlas = atlas_of(&state, 12.0);
+    let epoch = Epoch::of_state(state);
+    let position = Vec3::new(-0.7, 0.3, -0.7);
+    let light = |range| VirtualLight::Point {
+        position,
+        rotation: Quat::IDENTITY,
+        profile: EmissionProfile::Isotropic,
+        intensity: Vec3::splat(50.0),
+        min_distance: 0.0,
+        range,
+    };
+    let scale = kiln::lightmap::scale_for_flux(1e4);
+    let run = |l: VirtualLight, culling: bool| {
+        let settings = AccumulateSettings {
+            shadow_samples: 1,
+            culling,
+            ..Default::default()
+        };
+        let mut lm = Lightmap::new(&atlas, scale);
+        let stats = accumulate(&mut lm, &atlas, &entries(&[l], 1, &epoch), &settings);
+        (lm, stats)
+    };
+    let (ranged, ranged_stats) = run(light(Some(0.9)), true);
+    let (every_pair, _) = run(light(Some(0.9)), false);
+    let (_, unbounded_stats) = run(light(None), true);
+    assert!(ranged
+        .pages
+        .iter()
+        .zip(&every_pair.pages)
+        .all(|(a, b)| a.sums == b.sums));
+    assert!(
+        ranged_stats.culled > unbounded_stats.culled,
+        "the range culled nothing: {} vs {} pairs",
+        ranged_stats.culled,
+        unbounded_stats.culled
+    );
+    let (mut lit, mut beyond) = (0, 0);
+    for (page, p) in ranged.pages.iter().enumerate() {
+        for (t, sum) in p.sums.iter().enumerate() {
+            let Some(texel) = atlas.pages[page].texels[t].as_ref() else {
+                continue;
+            };
+            let Some((x, _)) = epoch.place(texel) else {
+                continue;
+            };
+            if x.distance(position) > 0.9 * 1.001 {
+                beyond += 1;
+                assert_eq!(*sum, [0; 3], "texel at {x} beyond the range is lit");
+            } else if sum[1] > 0 {
+                lit += 1;
+            }
+        }
+    }
+    assert!(lit > 0 && beyond > 0, "lit {lit}, beyond {beyond}");
 }

@@ -494,6 +494,7 @@ fn direct_tree_leaves_add_up_to_the_aperture() {
     use kiln::paths::Emitter;
     use kiln::scene::light::{Aperture, EmissionProfile, Intensity, Light};
     let light = Light {
+        range: None,
         name: "panel".into(),
         position: Vec3::new(0.0, 2.0, 0.0),
         rotation: glam::Quat::from_rotation_x(-std::f32::consts::FRAC_PI_2),

@@ -243,3 +243,65 @@ fn random_edit_sessions_keep_the_state_consistent() {
         })
         .unwrap();
 }
+
+/// A light's KHR_lights_punctual range: set with the light or later, taken away with
+/// `"none"`, refused where it is not a positive number or the light is not a point or
+/// sphere, and written back to the journal as it was given.
+#[test]
+fn light_ranges_are_set_changed_and_taken_away() {
+    let mut scene = demo::cornell();
+    let lamp = r#"{"edit":"add_light","light":{"name":"lamp","position":[0.0,1.2,0.0],"rotation":[0,0,0,1],"aperture":{"shape":"point"},"profile":{"kind":"isotropic"},"intensity":{"candela":40.0},"color":[1.0,1.0,1.0],"range":3.0}}"#;
+    let state = scene.apply(&serde_json::from_str(lamp).unwrap()).unwrap();
+    let (&id, light) = state.lights.iter().find(|(_, l)| l.name == "lamp").unwrap();
+    assert_eq!(light.range, Some(3.0));
+    let range = |scene: &kiln::scene::Scene| scene.current().lights[&id].range;
+    let modify = |change: &str| -> Edit {
+        serde_json::from_str(&format!(
+            r#"{{"edit":"modify_light","light":{},"change":{change}}}"#,
+            id.0
+        ))
+        .unwrap()
+    };
+    scene.apply(&modify(r#"{"range":5.5}"#)).unwrap();
+    assert_eq!(range(&scene), Some(5.5));
+    let clear = modify(r#"{"range":"none"}"#);
+    // The journal writes the edit as it was given.
+    let line = serde_json::to_string(&clear).unwrap();
+    assert!(line.contains(r#""range":"none""#), "{line}");
+    assert_eq!(serde_json::from_str::<Edit>(&line).unwrap(), clear);
+    scene.apply(&clear).unwrap();
+    assert_eq!(range(&scene), None);
+    // Other changes leave it as it is.
+    scene.apply(&modify(r#"{"range":2.0}"#)).unwrap();
+    scene
+        .apply(&modify(r#"{"intensity":{"candela":10.0}}"#))
+        .unwrap();
+    assert_eq!(range(&scene), Some(2.0));
+    for (change, field) in [
+        (r#"{"range":-2.0}"#, "change.range"),
+        (r#"{"range":0}"#, "change.range"),
+    ] {
+        let e = reject(
+            &mut scene,
+            &format!(
+                r#"{{"edit":"modify_light","light":{},"change":{change}}}"#,
+                id.0
+            ),
+        );
+        assert!(format!("{e}").contains(field), "{change}: {e}");
+    }
+    // The Cornell box's ceiling panel is a rectangle: a range means nothing there.
+    let e = reject(
+        &mut scene,
+        r#"{"edit":"modify_light","light":0,"change":{"range":2.0}}"#,
+    );
+    assert!(format!("{e}").contains("change.range"), "{e}");
+    assert!(
+        serde_json::from_str::<Edit>(
+            r#"{"edit":"modify_light","light":0,"change":{"range":"far"}}"#
+        )
+        .is_err(),
+        "a word other than none parses"
+    );
+    let _: LightChange = serde_json::from_str(r#"{"range":null}"#).unwrap();
+}

@@ -3,8 +3,9 @@
 
 mod common;
 
+use glam::Vec3;
 use kiln::scene::gltf_import::{load_path, load_slice, ImportError};
-use kiln::scene::{demo, gltf_export, Aperture, EmissionProfile, Intensity};
+use kiln::scene::{demo, gltf_export, Aperture, EmissionProfile, Intensity, Light};
 use serde_json::{json, Value};
 use std::path::{Path, PathBuf};
 
@@ -500,5 +501,69 @@ fn every_shared_scene_inspects() {
             "{}",
             path.display()
         );
+    }
+}
+
+/// KHR_lights_punctual `range` is read (a bad one is a warning, and the light stays
+/// unbounded), and every light kind that can have a range keeps it through export and
+/// import: point and spot in KHR_lights_punctual, a sphere in kiln_area_light, an IES light
+/// in the node's kiln_light_range.
+#[test]
+fn light_ranges_are_read_and_round_trip() {
+    let bin = triangle_bin([0, 1, 2]);
+    let mut doc = triangle_doc(4, 3, bin.len());
+    doc["extensionsUsed"] = json!(["KHR_lights_punctual"]);
+    doc["extensions"] = json!({"KHR_lights_punctual": {"lights": [
+        {"type": "point", "intensity": 50.0, "range": 3.5},
+        {"type": "spot", "intensity": 80.0, "range": 6.0, "spot": {"outerConeAngle": 0.6}},
+        {"type": "point", "intensity": 20.0, "range": -1.0},
+    ]}});
+    let nodes = doc["nodes"].as_array_mut().unwrap();
+    for (k, name) in ["bulb", "spot", "bad"].iter().enumerate() {
+        nodes.push(json!({"name": name, "translation": [k as f32, 2, 0],
+            "extensions": {"KHR_lights_punctual": {"light": k}}}));
+    }
+    nodes.push(
+        json!({"name": "globe", "translation": [0, 1, 1], "extras": {"kiln_area_light":
+        {"shape": "sphere", "radius": 0.1, "lumens": 500.0, "range": 2.5}}}),
+    );
+    doc["scenes"][0]["nodes"] = json!([0, 1, 2, 3, 4]);
+    let s = load_slice(&glb(doc, &bin), None).unwrap();
+    assert!(
+        s.warnings.iter().any(|w| w.contains("range -1")),
+        "{:?}",
+        s.warnings
+    );
+    let mut state = s.scene.current().as_ref().clone();
+    let range_of = |st: &kiln::scene::SceneState, name: &str| {
+        st.lights.values().find(|l| l.name == name).unwrap().range
+    };
+    assert_eq!(range_of(&state, "bulb"), Some(3.5));
+    assert_eq!(range_of(&state, "spot"), Some(6.0));
+    assert_eq!(range_of(&state, "bad"), None);
+    assert_eq!(range_of(&state, "globe"), Some(2.5));
+    // An IES light with a range, added as a client would.
+    let ies = "IESNA:LM-63-2002\nTILT=NONE\n1 -1 1 2 1 1 2 0 0 0\n1 1 10\n0 180\n0\n80 80\n";
+    let table = kiln::scene::photometry::PhotometricTable::parse_ies(ies).unwrap();
+    let mut lights = (*state.lights).clone();
+    lights.insert(
+        kiln::scene::LightId(99),
+        std::sync::Arc::new(Light {
+            range: Some(4.25),
+            name: "downlight".into(),
+            position: Vec3::new(1.0, 2.5, 0.0),
+            rotation: glam::Quat::IDENTITY,
+            aperture: Aperture::Point,
+            profile: EmissionProfile::Photometric(std::sync::Arc::new(table)),
+            intensity: Intensity::Candela(80.0),
+            color: Vec3::ONE,
+        }),
+    );
+    state.lights = std::sync::Arc::new(lights);
+    let back = load_slice(&gltf_export::to_glb(&state).unwrap(), None).unwrap();
+    assert!(back.warnings.is_empty(), "{:?}", back.warnings);
+    let b = back.scene.current();
+    for name in ["bulb", "spot", "bad", "globe", "downlight"] {
+        assert_eq!(range_of(b, name), range_of(&state, name), "{name}");
     }
 }

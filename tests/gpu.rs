@@ -28,6 +28,8 @@ fn lights() -> Vec<VirtualLight> {
             },
             intensity: Vec3::new(900.0, 800.0, 700.0),
             min_distance: 0.0,
+            // The floor's centre is 1.7 m away: part of it inside the window, part beyond.
+            range: Some(2.0),
         },
         VirtualLight::Point {
             position: Vec3::new(-0.3, 1.2, 0.4),
@@ -35,6 +37,7 @@ fn lights() -> Vec<VirtualLight> {
             profile: EmissionProfile::Photometric(table),
             intensity: Vec3::splat(900.0),
             min_distance: 0.05,
+            range: None,
         },
         VirtualLight::Polygon {
             vertices: vec![

@@ -198,6 +198,7 @@ fn two_closed_rooms() -> Scene {
             vec![wood],
         );
         b.light(Light {
+            range: None,
             name: format!("light_{k}"),
             position: Vec3::new(x, 2.7, 0.0),
             rotation: Quat::IDENTITY,

@@ -161,6 +161,7 @@ fn check_zonal_distribution(light: Light, paths: u32, tolerance: f64) {
 
 fn point_light(profile: EmissionProfile) -> Light {
     Light {
+        range: None,
         name: "l".into(),
         position: Vec3::ZERO,
         rotation: Quat::from_rotation_x(0.4),
@@ -579,6 +580,7 @@ fn emissive_scene() -> Scene {
     scene
         .apply(&Edit::AddLight {
             light: Light {
+                range: None,
                 name: "spot".into(),
                 position: Vec3::new(0.3, 1.8, 0.5),
                 rotation: Quat::from_rotation_x(-1.2),
@@ -684,6 +686,7 @@ fn random_edit(s: &SceneState, kind: u8, pick: u32, a: f32, b: f32, c: f32) -> O
             let centre = (scene_box.min + scene_box.max) * 0.5;
             Edit::AddLight {
                 light: Light {
+                    range: None,
                     name: "added".into(),
                     position: centre + Vec3::new(a, b, c - 0.5) * 0.3 * size,
                     rotation: Quat::from_rotation_x(a * 3.0),
@@ -737,6 +740,7 @@ fn every_light_kind_emits_its_analytic_flux_from_its_aperture() {
     let down = Quat::from_rotation_x(-std::f32::consts::FRAC_PI_2);
     let at = Vec3::new(0.0, 1.5, 0.0);
     let light = |aperture, profile, intensity| Light {
+        range: None,
         name: "l".into(),
         position: at,
         rotation: down,

@@ -58,6 +58,7 @@ fn defaults() -> BakeSettings {
 fn point_source_over_a_plane() {
     let (h, intensity) = (2.0f32, 100.0f32);
     let scene = floor_with(Light {
+        range: None,
         name: "bulb".into(),
         position: Vec3::new(0.0, h, 0.0),
         rotation: Quat::IDENTITY,
@@ -110,6 +111,7 @@ fn corner(a: f32, b: f32, c: f32, l: f32) -> f32 {
 fn rectangular_lambertian_source() {
     let (w, d, h, lumens) = (1.2f32, 0.6f32, 1.5f32, 3000.0f32);
     let scene = floor_with(Light {
+        range: None,
         name: "panel".into(),
         position: Vec3::new(0.0, h, 0.0),
         // Local −Z (emission) turned to −Y.
@@ -289,6 +291,7 @@ fn sun_over_a_ground_beside_a_wall() {
     // Travelling along (0, −sin e, −cos e): parallel to the wall's faces.
     let direction = Vec3::new(0.0, -elevation.sin(), -elevation.cos());
     b.light(Light {
+        range: None,
         name: "sun".into(),
         position: Vec3::ZERO,
         rotation: Quat::from_rotation_arc(Vec3::NEG_Z, direction),
@@ -337,4 +340,98 @@ fn sun_over_a_ground_beside_a_wall() {
         rel(pipeline, want) < 0.12 + 4.0 * variance.sqrt() / want,
         "pipeline {pipeline} vs reference {want}"
     );
+}
+
+/// A KHR_lights_punctual `range`: a point light 2 m over the floor with range 4 m gives
+/// I·cosθ/d² · clamp(1 − (d/4)⁴, 0, 1), the spec's recommended window, and nothing from 4 m
+/// on; the baked lightmap, the reference and that formula agree. Over a grey floor the
+/// bounce stays within the range too: the reference and the bake agree there as well.
+#[test]
+fn a_ranged_light_follows_the_khr_window() {
+    let (h, intensity, range) = (2.0f32, 100.0f32, 4.0f32);
+    let bulb = Light {
+        range: Some(range),
+        name: "bulb".into(),
+        position: Vec3::new(0.0, h, 0.0),
+        rotation: Quat::IDENTITY,
+        aperture: Aperture::Point,
+        profile: EmissionProfile::Isotropic,
+        intensity: Intensity::Candela(intensity),
+        color: Vec3::ONE,
+    };
+    let points: Vec<(Vec3, Vec3)> = [0.0f32, 1.0, 2.0, 3.0, 3.4, 5.0]
+        .iter()
+        .map(|&x| (Vec3::new(x, 0.0, 0.0), Vec3::Y))
+        .collect();
+    let scene = floor_with(bulb.clone());
+    let state = scene.current().clone();
+    let bvh = SceneBvh::build(&state, None);
+    let reference = Reference::new(&state, &bvh);
+    let engine = bake(scene, defaults());
+    let probes = engine.probe_lights(&points);
+    for ((p, n), got) in points.iter().zip(&probes) {
+        let d2 = h * h + p.x * p.x;
+        let window = (1.0 - (d2 / (range * range)).powi(2)).clamp(0.0, 1.0);
+        let exact = intensity * h / d2.powf(1.5) * window;
+        let r = reference.irradiance(*p, *n, Part::Direct, 16, 1).mean.y;
+        println!(
+            "ranged point x = {} m: window {window:.4}, pipeline {:.4} lx, exact {exact:.4} lx",
+            p.x, got.y
+        );
+        if exact == 0.0 {
+            assert_eq!(got.y, 0.0, "pipeline beyond the range at x={}", p.x);
+            assert_eq!(r, 0.0, "reference beyond the range at x={}", p.x);
+            continue;
+        }
+        assert!(
+            rel(r, exact) < 1e-4,
+            "reference at x={}: {r} vs {exact}",
+            p.x
+        );
+        assert!(
+            rel(got.y, exact) < 0.01,
+            "pipeline at x={}: {} vs {exact}",
+            p.x,
+            got.y
+        );
+    }
+    // Over a grey floor with a grey wall 1 m beyond the range: the wall's foot gets no
+    // direct light, only the floor's bounce from inside the range.
+    let mut b = ground(0.5);
+    let grey = b.material(Material::diffuse("wall", Vec3::splat(0.5)));
+    let wall = b.mesh(quad_mesh(
+        "wall",
+        Vec3::new(5.0, 0.0, -3.0),
+        Vec3::new(0.0, 0.0, 6.0),
+        Vec3::new(0.0, 3.0, 0.0),
+    ));
+    b.object("wall", wall, Affine3A::IDENTITY, vec![grey]);
+    b.light(bulb);
+    let scene = b.finish();
+    let state = scene.current().clone();
+    let bvh = SceneBvh::build(&state, None);
+    let reference = Reference::new(&state, &bvh);
+    let mut settings = BakeSettings::default();
+    settings.atlas.texels_per_metre = 2.0;
+    let engine = bake(scene, settings);
+    let points = [
+        (Vec3::new(1.0, 0.0, 0.0), Vec3::Y),
+        (Vec3::new(4.999, 0.3, 0.0), Vec3::NEG_X),
+    ];
+    let probes = engine.probe_lights(&points);
+    for ((p, n), got) in points.iter().zip(&probes) {
+        let r = reference.irradiance(*p, *n, Part::Total, 4_000, 5);
+        println!(
+            "ranged light over grey {p}: pipeline {:.4} lx, reference {:.4} ± {:.4} lx",
+            got.y, r.mean.y, r.std_error.y
+        );
+        assert!(r.mean.y > 0.0);
+        assert!(
+            (got.y - r.mean.y).abs() < 4.0 * r.std_error.y + 0.05 * r.mean.y,
+            "pipeline at {p}: {} vs reference {} ± {}",
+            got.y,
+            r.mean.y,
+            r.std_error.y
+        );
+    }
 }

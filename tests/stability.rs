@@ -92,6 +92,7 @@ fn floor_of(albedo: f32) -> (SceneBuilder, kiln::scene::MaterialId) {
 
 fn point(position: Vec3, candela: f32) -> Light {
     Light {
+        range: None,
         name: "point".into(),
         position,
         rotation: Quat::IDENTITY,
@@ -221,6 +222,7 @@ fn grazing_receivers_and_a_light_touching_a_surface() {
     b.light(point(Vec3::new(0.0, h, 0.0), 100.0));
     // A 1 m Lambertian panel standing on the floor (bottom edge touching it), facing +X.
     b.light(Light {
+        range: None,
         name: "panel".into(),
         position: Vec3::new(-5.0, 0.5, 0.0),
         rotation: Quat::from_rotation_y(-std::f32::consts::FRAC_PI_2),
@@ -406,6 +408,7 @@ fn degenerate_geometry_and_lights() {
     b.light(point(Vec3::new(-2.0, 0.55, -2.0), 1e4));
     // Zero-size area light and a zero-power one, plus a normal light.
     b.light(Light {
+        range: None,
         name: "zero_size".into(),
         position: Vec3::new(1.0, 2.0, -1.0),
         rotation: Quat::from_rotation_x(-std::f32::consts::FRAC_PI_2),
@@ -662,6 +665,7 @@ fn a_million_step_add_subtract_history_is_exact() {
                 profile: EmissionProfile::Isotropic,
                 intensity: Vec3::new(1.0, 0.6, 0.3) * i,
                 min_distance: 0.0,
+                range: None,
             }
         })
         .collect();

@@ -259,8 +259,9 @@ pub struct BlockPlace {
 /// Where a light's emission can come from, for the facing tests.
 #[derive(Clone, Debug)]
 enum Reach {
-    /// A point light (its profile may still give nothing; that is left to the kernel).
-    Point(Vec3),
+    /// A point light (its profile may still give nothing; that is left to the kernel), with
+    /// its KHR_lights_punctual range if it has one.
+    Point(Vec3, Option<f32>),
     /// Travelling along this direction.
     Directional(Vec3),
     /// A one-sided emitter: its corners (polygon) or centre and radius (disk) on the plane
@@ -277,7 +278,10 @@ impl Reach {
     fn of(light: &super::kernel::GpuLight, batch: &super::kernel::PackedBatch) -> Reach {
         let v = |a: [f32; 4]| Vec3::new(a[0], a[1], a[2]);
         match light.kind {
-            super::kernel::KIND_POINT => Reach::Point(v(light.a)),
+            super::kernel::KIND_POINT => Reach::Point(
+                v(light.a),
+                (light.d[2] > 0.0).then(|| 1.0 / light.d[2].sqrt()),
+            ),
             super::kernel::KIND_DIRECTIONAL => Reach::Directional(v(light.a)),
             super::kernel::KIND_POLYGON => Reach::Polygon {
                 corners: (0..light.vertex_count as usize)
@@ -296,7 +300,8 @@ impl Reach {
     /// Whether the light gives nothing anywhere in the block: every texel is behind a
     /// one-sided emitter, or the whole light is below every texel's horizon (the kernel's
     /// irradiance is then zero: `ne·(x − v0) ≤ 0`, a disk's `h ≤ 0` or `s0 + r·g ≤ 0`, a
-    /// polygon clipped to nothing, a point's or sun's cos ≤ 0).
+    /// polygon clipped to nothing, a point's or sun's cos ≤ 0), or the block is beyond a
+    /// point light's range.
     fn faces_away(&self, b: &BlockPlace) -> bool {
         let (min, max) = b.positions;
         let centre = (min + max) * 0.5;
@@ -314,7 +319,15 @@ impl Reach {
             top - lowest(b.normal) + b.spread * dist <= -margin
         };
         match self {
-            Reach::Point(p) => below_horizon(b.normal.dot(*p), *p, 0.0),
+            Reach::Point(p, range) => {
+                // Beyond its range the window is exactly 0: (d/range)⁴ ≥ 1 with room for
+                // the rounding of d² and 1/range².
+                let beyond = range.is_some_and(|r| {
+                    let nearest = p.clamp(min, max).distance(*p);
+                    nearest > r * (1.0 + 1e-4) + 1e-6 * (1.0 + p.abs().max_element())
+                });
+                beyond || below_horizon(b.normal.dot(*p), *p, 0.0)
+            }
             Reach::Directional(d) => {
                 // Towards the sun is −d for every texel.
                 -b.normal.dot(*d) + b.spread <= -1e-6

@@ -79,7 +79,7 @@ pub const PROFILE_TABLE: u32 = 3;
 ///
 /// | kind | a | b | c | d |
 /// |---|---|---|---|---|
-/// | point | position, min distance | rotation quaternion | intensity (cd) | cos inner, cos outer |
+/// | point | position, min distance | rotation quaternion | intensity (cd) | cos inner, cos outer, 1/range² (0: none) |
 /// | directional | travel direction | — | illuminance (lx) | — |
 /// | polygon | normal | — | radiance | — |
 /// | disk | centre, radius | normal | radiance | — |
@@ -169,10 +169,12 @@ pub fn pack(lights: &[(&VirtualLight, bool, &[super::ShadowTarget])]) -> PackedB
                 rotation,
                 profile,
                 min_distance,
+                range,
                 ..
             } => {
                 g.kind = KIND_POINT;
                 g.a = position.extend(*min_distance).to_array();
+                g.d[2] = crate::virtual_light::inverse_range2(*range);
                 g.b = quat(*rotation);
                 match profile {
                     EmissionProfile::Isotropic => g.profile = PROFILE_ISOTROPIC,
@@ -182,7 +184,8 @@ pub fn pack(lights: &[(&VirtualLight, bool, &[super::ShadowTarget])]) -> PackedB
                         outer_cone,
                     } => {
                         g.profile = PROFILE_SPOT;
-                        g.d = [inner_cone.cos(), outer_cone.cos(), 0.0, 0.0];
+                        g.d[0] = inner_cone.cos();
+                        g.d[1] = outer_cone.cos();
                     }
                     EmissionProfile::Photometric(_) => {
                         g.profile = PROFILE_TABLE;
@@ -495,7 +498,8 @@ fn geometric(light: &GpuLight, batch: &PackedBatch, x: V, n: V) -> f32 {
             let md = light.a[3];
             let dist2 = len2.max(md * md).max(1e-12);
             let rel = profile_value(light, &batch.tables, local);
-            rel * cos / dist2
+            let e = rel * cos / dist2;
+            e * crate::scene::light::range_window(len2, light.d[2])
         }
         KIND_DIRECTIONAL => {
             let cos = n.dot(V::of(light.a).neg());

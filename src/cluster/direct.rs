@@ -217,11 +217,15 @@ impl DirectTree {
         let flux_rgb = self.emitter.chroma.as_dvec3() * self.emitter.flux;
         match &self.emitter.shape {
             EmissionShape::Point {
-                position, rotation, ..
+                position,
+                rotation,
+                range,
+                ..
             }
             | EmissionShape::Sphere {
                 center: position,
                 rotation,
+                range,
                 ..
             } => {
                 let profile = self.profile();
@@ -236,6 +240,7 @@ impl DirectTree {
                     profile,
                     intensity: (n.flux / omega.max(f64::MIN_POSITIVE)).as_vec3(),
                     min_distance,
+                    range: *range,
                 }]
             }
             EmissionShape::Directional {
@@ -280,6 +285,7 @@ impl DirectTree {
                             profile,
                             intensity: (flux_rgb / PI).as_vec3(),
                             min_distance: 0.0,
+                            range: None,
                         }];
                     }
                     let radiance = (flux_rgb / (PI * total)).as_vec3();
@@ -322,6 +328,7 @@ impl DirectTree {
                         profile,
                         intensity: (n.flux / omega.max(f64::MIN_POSITIVE)).as_vec3(),
                         min_distance: n.radius,
+                        range: None,
                     }]
                 }
             }

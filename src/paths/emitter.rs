@@ -11,6 +11,7 @@ use super::qmc::{self, concentric_disk, triangle_point, EmissionDimension, PathS
 use crate::scene::light::{Aperture, EmissionProfile, Light};
 use crate::scene::{LightId, ObjectId, SceneState, LUMINANCE_WEIGHTS};
 use crate::trace::offset_ray_origin;
+use crate::virtual_light::inverse_range2;
 use glam::{Quat, Vec2, Vec3};
 use serde::{Deserialize, Serialize};
 use std::f32::consts::PI;
@@ -50,16 +51,20 @@ pub struct Emission {
     pub direction: Vec3,
     /// Colour of the path's energy, normalized to luminance 1.
     pub chroma: Vec3,
+    /// A ranged light's (position, 1/range²): the energy reaching the first hit is windowed
+    /// by [`crate::scene::light::range_window`] of its distance from the position.
+    pub window: Option<(Vec3, f32)>,
 }
 
 /// Everything that decides where an emitter's paths start and go.
 #[derive(Clone, Debug, PartialEq)]
 pub enum EmissionShape {
-    /// A point, with its profile in the light frame.
+    /// A point, with its profile in the light frame and its KHR_lights_punctual range.
     Point {
         position: Vec3,
         rotation: Quat,
         profile: ProfileSampler,
+        range: Option<f32>,
     },
     /// A sphere seen with the same projected disk from every direction.
     Sphere {
@@ -67,6 +72,7 @@ pub enum EmissionShape {
         radius: f32,
         rotation: Quat,
         profile: ProfileSampler,
+        range: Option<f32>,
     },
     /// A planar aperture (rectangle, disk or polygon) in the light's local XY plane.
     Planar {
@@ -182,6 +188,7 @@ impl Emitter {
                     position: light.position,
                     rotation: light.rotation,
                     profile: profile(),
+                    range: light.range,
                 },
                 light.luminous_flux()?,
             ),
@@ -191,6 +198,7 @@ impl Emitter {
                     radius: *radius,
                     rotation: light.rotation,
                     profile: profile(),
+                    range: light.range,
                 },
                 light.luminous_flux()?,
             ),
@@ -320,16 +328,19 @@ impl Emitter {
                 position,
                 rotation,
                 profile,
+                range,
             } => Emission {
                 origin: *position,
                 direction: direction_of(profile, *rotation).normalize(),
                 chroma: self.chroma,
+                window: range.map(|r| (*position, inverse_range2(Some(r)))),
             },
             EmissionShape::Sphere {
                 center,
                 radius,
                 rotation,
                 profile,
+                range,
             } => {
                 // Every direction sees the sphere as a disk of the same area: start on the
                 // half facing the direction, uniformly over that projected disk.
@@ -344,6 +355,7 @@ impl Emitter {
                     origin: *center + (t * x + b * y + d * z) * *radius,
                     direction: d,
                     chroma: self.chroma,
+                    window: range.map(|r| (*center, inverse_range2(Some(r)))),
                 }
             }
             EmissionShape::Planar {
@@ -375,6 +387,7 @@ impl Emitter {
                     origin: *position + *rotation * local.extend(0.0),
                     direction: direction_of(profile, *rotation).normalize(),
                     chroma: self.chroma,
+                    window: None,
                 }
             }
             EmissionShape::Directional {
@@ -399,6 +412,7 @@ impl Emitter {
                     origin: *disk_center + (t * x + b * y) * *disk_radius,
                     direction: (*rotation * local).normalize(),
                     chroma: self.chroma,
+                    window: None,
                 }
             }
             EmissionShape::Surface(surface) => {
@@ -417,6 +431,7 @@ impl Emitter {
                         e(EmissionDimension::DirectionV),
                     ),
                     chroma: side.chroma,
+                    window: None,
                 }
             }
         }

@@ -461,6 +461,7 @@ impl PathStore {
                         origin: e.origin,
                         direction: e.direction,
                         power: initial_power(energy, e.chroma),
+                        window: e.window,
                     },
                     &mut out,
                     &mut rays,

@@ -528,6 +528,7 @@ impl PathStore {
             origin: emission.origin,
             direction: emission.direction,
             power: initial_power(paths.energy, emission.chroma),
+            window: emission.window,
         };
         let (old, old_end) = (paths.vertices_of(r.path), paths.end_of(r.path));
         let (mut tests, mut exact) = (0, 0);
@@ -595,7 +596,9 @@ impl PathStore {
                 u: 0.0,
                 v: 0.0,
             };
-            let vertex = walk::vertex_at(&self.state, &ray, &hit, start.power);
+            let at = ray.origin + ray.direction * hit.t;
+            let power = walk::arriving(start.power, start.window, at);
+            let vertex = walk::vertex_at(&self.state, &ray, &hit, power);
             out.push(vertex);
             match walk::scatter(&sampler, k, &vertex, scene.hit_limit) {
                 Scatter::Stop(end) => return walked(out, end, false, rays, tests, exact),
@@ -605,6 +608,7 @@ impl PathStore {
                         origin: walk::leave(&vertex),
                         direction,
                         power,
+                        window: None,
                     };
                 }
             }

@@ -37,6 +37,21 @@ pub struct SegmentStart {
     pub direction: Vec3,
     /// RGB energy the path carries along this segment.
     pub power: Vec3,
+    /// For a ranged light's first segment, its [`super::emitter::Emission::window`]: the
+    /// energy arriving at the hit is windowed by its distance from the light.
+    pub window: Option<(Vec3, f32)>,
+}
+
+/// The energy `power` a segment carries as it arrives at `hit`: windowed by the distance
+/// from a ranged light for its first segment ([`SegmentStart::window`]).
+pub fn arriving(power: Vec3, window: Option<(Vec3, f32)>, hit: Vec3) -> Vec3 {
+    match window {
+        Some((light, inverse_range2)) => {
+            power
+                * crate::scene::light::range_window((hit - light).length_squared(), inverse_range2)
+        }
+        None => power,
+    }
 }
 
 /// Surface properties at a hit as the current scene defines them.
@@ -138,11 +153,13 @@ pub fn trace_from(
     out: &mut Vec<Vertex>,
     rays: &mut RayCount,
 ) -> PathEnd {
+    let mut window = start.window;
     let SegmentStart {
         mut hit,
         mut origin,
         mut direction,
         mut power,
+        ..
     } = start;
     loop {
         if hit == 0 {
@@ -154,7 +171,8 @@ pub fn trace_from(
         let Some(h) = scene.bvh.closest_hit(&ray) else {
             return PathEnd::Escaped;
         };
-        let v = vertex_at(scene.state, &ray, &h, power);
+        let at = ray.origin + ray.direction * h.t;
+        let v = vertex_at(scene.state, &ray, &h, arriving(power, window.take(), at));
         out.push(v);
         match scatter(sampler, hit, &v, scene.hit_limit) {
             Scatter::Stop(end) => return end,

@@ -285,6 +285,7 @@ pub fn cornell() -> Scene {
         vec![white],
     );
     b.light(Light {
+        range: None,
         name: "ceiling_light".into(),
         position: Vec3::new(0.0, s - 0.005, 0.0),
         // Local −Z (the emission axis) turned to point down (−Y).
@@ -314,6 +315,7 @@ pub fn furnace(radius: f32, albedo: f32, candela: f32) -> Scene {
         vec![m],
     );
     b.light(Light {
+        range: None,
         name: "centre_light".into(),
         position: Vec3::ZERO,
         rotation: Quat::IDENTITY,
@@ -388,6 +390,7 @@ pub fn warehouse(size: u32) -> Scene {
             let down = Quat::from_rotation_x(-std::f32::consts::FRAC_PI_2);
             b.light(if (i + j) % 2 == 0 {
                 Light {
+                    range: None,
                     name: format!("spot_{i}_{j}"),
                     position: light_pos,
                     rotation: down,
@@ -401,6 +404,7 @@ pub fn warehouse(size: u32) -> Scene {
                 }
             } else {
                 Light {
+                    range: None,
                     name: format!("panel_{i}_{j}"),
                     position: light_pos,
                     rotation: down,
@@ -546,6 +550,7 @@ pub fn office(rooms: u32) -> Scene {
                 vec![metal],
             );
             b.light(Light {
+                range: None,
                 name: format!("room_light_{n}"),
                 position: Vec3::new(cx, height - 0.3, cz),
                 rotation: Quat::IDENTITY,
@@ -558,6 +563,7 @@ pub fn office(rooms: u32) -> Scene {
     }
     for k in 0..2 {
         b.light(Light {
+            range: None,
             name: format!("corridor_panel_{k}"),
             position: Vec3::new(length * (0.25 + 0.5 * k as f32), height - 0.005, 0.0),
             rotation: Quat::from_rotation_x(-std::f32::consts::FRAC_PI_2),

@@ -116,6 +116,26 @@ pub struct LightChange {
     pub profile: Option<EmissionProfile>,
     pub intensity: Option<Intensity>,
     pub color: Option<Vec3>,
+    /// The light's KHR_lights_punctual range: a number (m) sets it, `"none"` takes it away.
+    #[serde(default)]
+    pub range: Option<RangeChange>,
+}
+
+/// A change of a light's range.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum RangeChange {
+    /// The light reaches this far (m).
+    Set(f32),
+    /// The light reaches everywhere.
+    Clear(NoRange),
+}
+
+/// The word `"none"`.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum NoRange {
+    None,
 }
 
 impl LightChange {
@@ -125,6 +145,7 @@ impl LightChange {
             && self.rotation.is_none()
             && self.aperture.is_none()
             && self.profile.is_none()
+            && self.range.is_none()
     }
 }
 
@@ -242,7 +263,17 @@ pub fn check_light(field: &str, l: &Light) -> Result<(), EditError> {
     check_aperture(&format!("{field}.aperture"), &l.aperture)?;
     check_profile(&format!("{field}.profile"), &l.profile)?;
     check_intensity(&format!("{field}.intensity"), &l.intensity, &l.aperture)?;
-    check_vec3(&format!("{field}.color"), l.color, 0.0, 1e3)
+    check_vec3(&format!("{field}.color"), l.color, 0.0, 1e3)?;
+    if let Some(r) = l.range {
+        if !matches!(l.aperture, Aperture::Point | Aperture::Sphere { .. }) {
+            return Err(bad(
+                format!("{field}.range"),
+                "range applies to point and spot lights (aperture point or sphere) only",
+            ));
+        }
+        check_scalar(&format!("{field}.range"), r, 1e-6, MAX_COORDINATE)?;
+    }
+    Ok(())
 }
 
 fn check_aperture(field: &str, a: &Aperture) -> Result<(), EditError> {
@@ -519,6 +550,11 @@ fn modified_light(current: &Light, change: &LightChange) -> Light {
     }
     if let Some(c) = change.color {
         l.color = c;
+    }
+    match change.range {
+        Some(RangeChange::Set(r)) => l.range = Some(r),
+        Some(RangeChange::Clear(_)) => l.range = None,
+        None => {}
     }
     l
 }

@@ -306,6 +306,9 @@ fn light_node(
                 1.0
             };
             node["extensions"] = json!({"EXT_lights_ies": {"light": ies.len() - 1, "multiplier": multiplier, "color": color}});
+            if let Some(r) = light.range {
+                node["extras"] = json!({"kiln_light_range": r});
+            }
         }
         (Aperture::Point, EmissionProfile::Isotropic | EmissionProfile::Spot { .. }) => {
             let cd = light.peak_candela().unwrap_or(0.0);
@@ -317,6 +320,9 @@ fn light_node(
             {
                 l["type"] = json!("spot");
                 l["spot"] = json!({"innerConeAngle": inner_cone, "outerConeAngle": outer_cone});
+            }
+            if let Some(r) = light.range {
+                l["range"] = json!(r);
             }
             punctual.push(l);
             node["extensions"] = json!({"KHR_lights_punctual": {"light": punctual.len() - 1}});
@@ -367,6 +373,9 @@ fn light_node(
                 }
             }
             area["color"] = json!(color);
+            if let Some(r) = light.range {
+                area["range"] = json!(r);
+            }
             node["extras"] = json!({"kiln_area_light": area});
         }
     }

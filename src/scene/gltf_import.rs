@@ -8,7 +8,12 @@
 //! - `"kiln_area_light": {"shape": "rectangle", "width": W, "height": H, "lumens": F, "color": [r,g,b]}`
 //!   with shapes `rectangle` (width, height), `disk` (radius), `polygon` (`vertices`: `[[x, y], ...]`
 //!   in the node's XY plane) and `sphere` (radius); give `lumens` or `candela` (peak). Flat
-//!   shapes emit Lambertian towards the node's −Z; a sphere emits isotropically.
+//!   shapes emit Lambertian towards the node's −Z; a sphere emits isotropically and may have
+//!   a `range` (m), windowed as KHR_lights_punctual's.
+//! - `"kiln_light_range": R` the range (m) of the node's EXT_lights_ies light.
+//!
+//! KHR_lights_punctual `range` is honoured with the spec's recommended window: intensity ×
+//! clamp(1 − (d/range)⁴, 0, 1), zero from the range on.
 //! - `"kiln_lightmap": false` excludes the node's mesh from the lightmap (it still casts
 //!   shadows and reflects light).
 //!
@@ -190,12 +195,16 @@ struct AreaLightExtras {
     lumens: Option<f32>,
     candela: Option<f32>,
     color: Option<[f32; 3]>,
+    /// A sphere's KHR_lights_punctual-style range (m).
+    range: Option<f32>,
 }
 
 #[derive(Deserialize)]
 struct NodeExtras {
     kiln_area_light: Option<AreaLightExtras>,
     kiln_lightmap: Option<bool>,
+    /// The range (m) of the node's EXT_lights_ies light, which that extension cannot say.
+    kiln_light_range: Option<f32>,
 }
 
 impl Importer<'_> {
@@ -265,7 +274,8 @@ impl Importer<'_> {
             self.add_punctual_light(node, &light, world);
         }
         if let Some(ext) = node.extension_value("EXT_lights_ies") {
-            self.add_ies_light(node, ext, world);
+            let range = extras.as_ref().and_then(|e| e.kiln_light_range);
+            self.add_ies_light(node, ext, world, range);
         }
         if let Some(area) = extras.and_then(|e| e.kiln_area_light) {
             self.add_area_light(node, area, world);
@@ -678,7 +688,12 @@ impl Importer<'_> {
                 )
             }
         };
+        let range = match light.kind() {
+            Kind::Directional => None,
+            _ => self.checked_range(&name, light.range()),
+        };
         self.add_light(Light {
+            range,
             name,
             position,
             rotation: rotation.normalize(),
@@ -689,7 +704,27 @@ impl Importer<'_> {
         });
     }
 
-    fn add_ies_light(&mut self, node: &gltf::Node, ext: &serde_json::Value, world: Mat4) {
+    /// A light's range if it is a positive finite number (the spec requires range > 0);
+    /// otherwise a warning and no range.
+    fn checked_range(&mut self, name: &str, range: Option<f32>) -> Option<f32> {
+        let r = range?;
+        if r.is_finite() && r > 0.0 {
+            Some(r)
+        } else {
+            self.warnings.push(format!(
+                "light '{name}': range {r} is not a positive number, the light reaches everywhere"
+            ));
+            None
+        }
+    }
+
+    fn add_ies_light(
+        &mut self,
+        node: &gltf::Node,
+        ext: &serde_json::Value,
+        world: Mat4,
+        range: Option<f32>,
+    ) {
         let name = Self::node_name(node);
         let Some(index) = ext.get("light").and_then(|v| v.as_u64()) else {
             self.warnings.push(format!(
@@ -719,7 +754,9 @@ impl Importer<'_> {
         }
         let (_, rotation, position) = world.to_scale_rotation_translation();
         let peak = table.peak_candela as f32 * multiplier;
+        let range = self.checked_range(&name, range);
         self.add_light(Light {
+            range,
             name,
             position,
             rotation: rotation.normalize(),
@@ -817,7 +854,18 @@ impl Importer<'_> {
         } else {
             EmissionProfile::Lambertian
         };
+        let range = match (a.range, &aperture) {
+            (Some(_), Aperture::Sphere { .. }) => self.checked_range(&name, a.range),
+            (Some(_), _) => {
+                self.warnings.push(format!(
+                    "node '{name}': range applies to point, spot and sphere lights; ignored"
+                ));
+                None
+            }
+            (None, _) => None,
+        };
         let light = Light {
+            range,
             name: name.clone(),
             position,
             rotation: rotation.normalize(),

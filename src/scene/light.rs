@@ -148,6 +148,23 @@ pub struct Light {
     pub intensity: Intensity,
     /// Linear RGB tint; multiplies the intensity per channel (glTF convention).
     pub color: Vec3,
+    /// KHR_lights_punctual `range` (m, point and spot lights): the light's intensity is
+    /// windowed by clamp(1 − (d/range)⁴, 0, 1) at distance d, the spec's recommended
+    /// attenuation, and is zero from `range` on. None: it reaches everywhere.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub range: Option<f32>,
+}
+
+/// The KHR_lights_punctual range window at distance² `d2` for 1/range² `inv_range2` (0
+/// for an unbounded light, which gives exactly 1): clamp(1 − (d²/range²)², 0, 1). The f32
+/// steps the kernel and its twin take.
+pub fn range_window(d2: f32, inv_range2: f32) -> f32 {
+    if inv_range2 > 0.0 {
+        let q = d2 * inv_range2;
+        (1.0 - q * q).clamp(0.0, 1.0)
+    } else {
+        1.0
+    }
 }
 
 impl Light {
@@ -208,6 +225,7 @@ mod tests {
     #[test]
     fn lumens_and_candela_agree_through_the_profile() {
         let mut l = Light {
+            range: None,
             name: "panel".into(),
             position: Vec3::ZERO,
             rotation: Quat::IDENTITY,
