@@ -668,7 +668,7 @@ fn differential_reevaluation_equals_full_subtract_and_add() {
             &settings,
             &all,
         );
-        let changed = kiln::accumulate::ChangedGeometry::between(&old, &new);
+        let carrier = kiln::accumulate::RecordCarrier::new(&atlas, &old, &new);
         let budget = kiln::accumulate::contribution::ContributionBudget::new(1 << 30);
         let sorted = |pages: Vec<(u32, Vec<kiln::accumulate::contribution::Term>)>| {
             pages
@@ -684,7 +684,9 @@ fn differential_reevaluation_equals_full_subtract_and_add() {
             before.into_iter().zip(&revisits).zip(after).enumerate()
         {
             let prior = budget.admit(prior).unwrap();
-            let carried = kiln::accumulate::carry_record(&prior, &atlas, &changed, revisit);
+            let carried = carrier
+                .carry(&prior, revisit)
+                .unwrap_or_else(|| prior.pages().to_vec());
             assert!(
                 sorted(carried) == sorted(fresh),
                 "object {object}, light {k}: the carried record differs from a fresh one"

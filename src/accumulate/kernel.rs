@@ -25,7 +25,7 @@
 
 use crate::atlas::Texel;
 use crate::scene::light::EmissionProfile;
-use crate::trace::gpu_layout::{GpuBvhNode, GpuSceneLayout};
+use crate::trace::gpu_layout::{GpuBvhNode, GpuInstance, GpuSceneLayout};
 use crate::virtual_light::VirtualLight;
 use bytemuck::{Pod, Zeroable};
 use glam::{Quat, Vec3};
@@ -633,38 +633,70 @@ fn any_hit(layout: &GpuSceneLayout, origin: V, dir: V, t_max: f32) -> bool {
             continue;
         }
         for k in node.index..node.index + node.count {
-            let inst = &layout.instances[k as usize];
-            let o = apply_rows(&inst.object_from_world, origin, 1.0);
-            let d = apply_rows(&inst.object_from_world, dir, 0.0);
-            let inv = safe_inverse(d);
-            let mut bottom = [0u32; STACK];
-            let mut len = 1usize;
-            bottom[0] = inst.blas_root;
-            while len > 0 {
-                len -= 1;
-                let b = &layout.blas_nodes[bottom[len] as usize];
-                if !slab(b, o, inv, t_max) {
-                    continue;
-                }
-                if b.count == 0 {
-                    if len + 2 <= STACK {
-                        bottom[len] = b.index;
-                        bottom[len + 1] = b.index + 1;
-                        len += 2;
-                    }
-                    continue;
-                }
-                for j in b.index..b.index + b.count {
-                    let t = &layout.triangles[j as usize];
-                    let (v0, v1, v2) = (V::of(t.v0), V::of(t.v1), V::of(t.v2));
-                    if hits_triangle(o, d, v0, v1, v2, t_max) {
-                        return true;
-                    }
-                }
+            if instance_hit(layout, &layout.instances[k as usize], origin, dir, t_max) {
+                return true;
             }
         }
     }
     false
+}
+
+/// Whether one instance blocks origin + t·dir for 0 < t < t_max (its bottom level, as
+/// [`any_hit`] tests it once the top level reaches it).
+fn instance_hit(
+    layout: &GpuSceneLayout,
+    inst: &GpuInstance,
+    origin: V,
+    dir: V,
+    t_max: f32,
+) -> bool {
+    let o = apply_rows(&inst.object_from_world, origin, 1.0);
+    let d = apply_rows(&inst.object_from_world, dir, 0.0);
+    let inv = safe_inverse(d);
+    let mut bottom = [0u32; STACK];
+    let mut len = 1usize;
+    bottom[0] = inst.blas_root;
+    while len > 0 {
+        len -= 1;
+        let b = &layout.blas_nodes[bottom[len] as usize];
+        if !slab(b, o, inv, t_max) {
+            continue;
+        }
+        if b.count == 0 {
+            if len + 2 <= STACK {
+                bottom[len] = b.index;
+                bottom[len + 1] = b.index + 1;
+                len += 2;
+            }
+            continue;
+        }
+        for j in b.index..b.index + b.count {
+            let t = &layout.triangles[j as usize];
+            let (v0, v1, v2) = (V::of(t.v0), V::of(t.v1), V::of(t.v2));
+            if hits_triangle(o, d, v0, v1, v2, t_max) {
+                return true;
+            }
+        }
+    }
+    false
+}
+
+/// Whether one of `instances` (instance index, the top-level leaf holding it) blocks the
+/// segment, each tested as [`any_hit`] would: its leaf's box, then its bottom level. A
+/// leaf's box lies inside its ancestors' in f32 too (min and max are exact, subtraction
+/// and the multiply by the inverse are monotone), so the leaf alone decides.
+fn instances_hit(
+    layout: &GpuSceneLayout,
+    instances: &[(u32, u32)],
+    origin: V,
+    dir: V,
+    t_max: f32,
+) -> bool {
+    let inv_w = safe_inverse(dir);
+    instances.iter().any(|&(k, leaf)| {
+        slab(&layout.tlas_nodes[leaf as usize], origin, inv_w, t_max)
+            && instance_hit(layout, &layout.instances[k as usize], origin, dir, t_max)
+    })
 }
 
 /// How far along the segment to a shadow target its ray looks for occluders (the WGSL's
@@ -695,6 +727,8 @@ fn offset_origin(p: V, n: V) -> V {
 pub struct EpochLayout {
     pub layout: GpuSceneLayout,
     pub object_instance: Vec<u32>,
+    /// Per instance, the top-level leaf node that holds it.
+    pub instance_leaf: Vec<u32>,
 }
 
 impl EpochLayout {
@@ -709,10 +743,28 @@ impl EpochLayout {
         for (k, i) in layout.instances.iter().enumerate() {
             object_instance[i.object_id as usize] = k as u32;
         }
+        let mut instance_leaf = vec![0; layout.instances.len()];
+        for (n, node) in layout.tlas_nodes.iter().enumerate() {
+            for k in node.index..node.index + node.count {
+                instance_leaf[k as usize] = n as u32;
+            }
+        }
         EpochLayout {
             layout,
             object_instance,
+            instance_leaf,
         }
+    }
+
+    /// The instances of the objects `changed` marks, with the top-level leaf of each.
+    pub fn instances_of(&self, changed: &[bool]) -> Vec<(u32, u32)> {
+        self.layout
+            .instances
+            .iter()
+            .enumerate()
+            .filter(|(_, i)| changed.get(i.object_id as usize).copied().unwrap_or(false))
+            .map(|(k, _)| (k as u32, self.instance_leaf[k]))
+            .collect()
     }
 }
 
@@ -996,14 +1048,26 @@ fn segment_meets_box(origin: V, dir: V, t_max: f32, b: &[f32; 6]) -> bool {
     near <= far
 }
 
+/// The changed objects' instances in the two epochs of a differential
+/// ([`EpochLayout::instances_of`]).
+pub struct ChangedInstances {
+    pub old: Vec<(u32, u32)>,
+    pub new: Vec<(u32, u32)>,
+}
+
 /// The net fixed-point change of a texel whose object did not change when the same lights
 /// move from epoch `old` to `new`, evaluating only where it can differ (differential
-/// re-evaluation; a changed object's texels are evaluated in full in each epoch instead):
-/// each of `lights` (indices into the batch) only if one of its shadow rays meets a changed
-/// object's box (`boxes`, old and new places, padded) — elsewhere both epochs give the same
-/// bits, so nothing is evaluated. For each evaluated light that `record` marks, pushes to
-/// `revisited` its index and its factors (g, f) in the new epoch where it lights the texel
-/// there with g > 0 (None otherwise). Returns the change and the texel-light pairs evaluated.
+/// re-evaluation; a changed object's texels are evaluated in full in each epoch instead),
+/// visibility first. A light is looked at only if one of its shadow rays meets a changed
+/// object's box (`boxes`, old and new places, padded); elsewhere both epochs give the same
+/// bits. Then each ray the kernel would trace is tested against the changed instances
+/// alone, in both epochs: where no ray meets one in one epoch and not the other, the open
+/// count is the same in both and so are the bits. Only where one does is the whole scene
+/// traced, once per ray, and the geometric factor evaluated, once for both epochs.
+///
+/// For each light `record` marks whose open count changed, pushes to `revisited` its index
+/// and its factors (g, f) in the new epoch where it lights the texel there with g > 0
+/// (None otherwise). Returns the change and the texel-light pairs looked at.
 #[allow(clippy::too_many_arguments)]
 pub fn texel_differential_of(
     texel: &GpuTexel,
@@ -1011,6 +1075,7 @@ pub fn texel_differential_of(
     lights: &[u32],
     old: &EpochLayout,
     new: &EpochLayout,
+    changed: &ChangedInstances,
     boxes: &[[f32; 6]],
     scale: f32,
     record: &[bool],
@@ -1022,42 +1087,94 @@ pub fn texel_differential_of(
         return (sum, 0);
     };
     let origin = offset_origin(x, n);
-    let mut evaluated = 0;
+    let mut looked_at = 0;
     for &i in lights {
         let light = &batch.lights[i as usize];
-        let mut affected = false;
-        for t in 0..light.target_count {
-            let tg = batch.targets[(light.target_offset + t) as usize];
-            let (dir, t_max) = if tg[3] == 0.0 {
-                (V::of(tg).sub(origin), SHADOW_T_MAX)
+        let targets = &batch.targets
+            [light.target_offset as usize..(light.target_offset + light.target_count) as usize];
+        let ray = |tg: &[f32; 4]| {
+            if tg[3] == 0.0 {
+                (V::of(*tg).sub(origin), SHADOW_T_MAX)
             } else {
-                (V::of(tg), 3.402_823_5e38)
-            };
-            if boxes
+                (V::of(*tg), 3.402_823_5e38)
+            }
+        };
+        let affected = targets.iter().any(|tg| {
+            let (dir, t_max) = ray(tg);
+            boxes
                 .iter()
                 .any(|b| segment_meets_box(origin, dir, t_max, b))
-            {
-                affected = true;
-                break;
-            }
-        }
+        });
         if !affected {
             continue;
         }
-        evaluated += 2;
-        let now = lit_factors(light, batch, new, x, n, origin);
-        if record.get(i as usize).copied().unwrap_or(false) {
-            revisited.push((i, now.filter(|(g, _)| *g > 0.0)));
+        looked_at += 1;
+        let g = geometric(light, batch, x, n);
+        let e = V::of(light.c).scale(g);
+        if e.0 <= 0.0 && e.1 <= 0.0 && e.2 <= 0.0 {
+            // Unlit in both epochs (lit_factors gives None whatever the visibility).
+            continue;
         }
-        let q =
-            |e: Option<(f32, f32)>| e.map_or([0; 3], |(g, f)| quantized_term(light.c, g, f, scale));
-        let qn = q(now);
-        let qo = q(lit_factors(light, batch, old, x, n, origin));
+        // The rays visible_fraction traces: the targets above the horizon, or all of them.
+        let facing = |tg: &[f32; 4]| {
+            if tg[3] == 0.0 {
+                n.dot(V::of(*tg).sub(x)) > 0.0
+            } else {
+                n.dot(V::of(*tg)) > 0.0
+            }
+        };
+        let above = targets.iter().filter(|tg| facing(tg)).count() as u32;
+        let considered: Vec<&[f32; 4]> = targets
+            .iter()
+            .filter(|tg| above == 0 || facing(tg))
+            .collect();
+        let on_changed: Vec<(bool, bool)> = considered
+            .iter()
+            .map(|tg| {
+                let (dir, t_max) = ray(tg);
+                (
+                    instances_hit(&old.layout, &changed.old, origin, dir, t_max),
+                    instances_hit(&new.layout, &changed.new, origin, dir, t_max),
+                )
+            })
+            .collect();
+        if on_changed.iter().all(|(o, n)| o == n) {
+            continue;
+        }
+        // Open counts as the kernel finds them in each epoch: a ray a changed instance
+        // blocks in one epoch is open in the other where nothing else blocks it there
+        // (traced in that epoch, where no changed instance is in its way); a ray no changed
+        // instance blocks in either epoch meets the same rest of the scene in both.
+        let (mut open_old, mut open_new) = (0u32, 0u32);
+        for (tg, &(co, cn)) in considered.iter().zip(&on_changed) {
+            let (dir, t_max) = ray(tg);
+            match (co, cn) {
+                (true, true) => {}
+                (true, false) => open_new += !any_hit(&new.layout, origin, dir, t_max) as u32,
+                (false, true) => open_old += !any_hit(&old.layout, origin, dir, t_max) as u32,
+                (false, false) => {
+                    let open = !any_hit(&new.layout, origin, dir, t_max) as u32;
+                    open_old += open;
+                    open_new += open;
+                }
+            }
+        }
+        if open_old == open_new {
+            continue;
+        }
+        let count = if above > 0 { above } else { light.target_count };
+        let fraction = |open: u32| (open > 0).then(|| open as f32 / count as f32);
+        let (now, before) = (fraction(open_new), fraction(open_old));
+        if record.get(i as usize).copied().unwrap_or(false) {
+            revisited.push((i, now.filter(|_| g > 0.0).map(|f| (g, f))));
+        }
+        let q = |f: Option<f32>| f.map_or([0; 3], |f| quantized_term(light.c, g, f, scale));
+        let (qn, qo) = (q(now), q(before));
         for c in 0..3 {
             sum[c] = sum[c].wrapping_add(qn[c]).wrapping_sub(qo[c]);
         }
     }
-    (sum, evaluated)
+    (sum, looked_at)
 }
 
 /// Irradiance (lx per channel) of a packed batch at an arbitrary point and unit normal, with

@@ -649,7 +649,7 @@ impl ChangedGeometry {
 /// then per texel only where a shadow ray meets a changed object's box.
 ///
 /// For each light `record` marks, returns what it found of it ([`contribution::Revisit`]),
-/// from which the light's record is carried into the new epoch ([`carry_record`]).
+/// from which the light's record is carried into the new epoch ([`RecordCarrier`]).
 pub fn accumulate_differential(
     lightmap: &mut Lightmap,
     atlas: &Atlas,
@@ -680,6 +680,10 @@ pub fn accumulate_differential(
         cull::BatchCull::new(occ_new, &packed, settings.culling),
     );
     let ChangedGeometry { changed, boxes } = ChangedGeometry::between(old, new);
+    let instances = kernel::ChangedInstances {
+        old: old.layout.instances_of(&changed),
+        new: new.layout.instances_of(&changed),
+    };
     let scale = lightmap.scale;
     let mut stats = DifferentialStats::default();
     let mut revisits = vec![contribution::Revisit::default(); lights.len()];
@@ -754,6 +758,7 @@ pub fn accumulate_differential(
                         &list,
                         &old.layout,
                         &new.layout,
+                        &instances,
                         &boxes,
                         scale,
                         record,
@@ -795,23 +800,55 @@ pub fn accumulate_differential(
     (stats, revisits)
 }
 
-/// The record of a light that a differential moved from `old` to `new`, from its record
-/// before and what the differential found ([`contribution::carried`]).
-pub fn carry_record(
-    prior: &contribution::Contribution,
-    atlas: &Atlas,
-    changed: &ChangedGeometry,
-    revisit: &contribution::Revisit,
-) -> contribution::PageTerms {
-    contribution::carried(
-        prior,
-        |page, texel| {
-            atlas.pages[page as usize].texels[texel as usize]
-                .as_ref()
-                .is_some_and(|t| changed.object_changed(t.object))
-        },
-        revisit,
-    )
+/// Carries records through one differential re-evaluation ([`contribution::carried`]):
+/// knows which texels belong to changed objects, and which pages hold any.
+pub struct RecordCarrier<'a> {
+    atlas: &'a Atlas,
+    changed: ChangedGeometry,
+    moved_pages: Vec<bool>,
+}
+
+impl<'a> RecordCarrier<'a> {
+    pub fn new(atlas: &'a Atlas, old: &Epoch, new: &Epoch) -> RecordCarrier<'a> {
+        let changed = ChangedGeometry::between(old, new);
+        let moved_pages = atlas
+            .pages
+            .iter()
+            .map(|p| p.blocks.iter().any(|b| changed.object_changed(b.object)))
+            .collect();
+        RecordCarrier {
+            atlas,
+            changed,
+            moved_pages,
+        }
+    }
+
+    /// The record of a light the differential moved, from its record before and what the
+    /// differential found of it; None where the record before stays exactly true (nothing
+    /// of it was evaluated again and no term lies on a changed object).
+    pub fn carry(
+        &self,
+        prior: &contribution::Contribution,
+        revisit: &contribution::Revisit,
+    ) -> Option<contribution::PageTerms> {
+        let touched = prior
+            .pages()
+            .iter()
+            .any(|(p, _)| self.moved_pages[*p as usize]);
+        if !touched && revisit.texels.is_empty() && revisit.terms.is_empty() {
+            return None;
+        }
+        Some(contribution::carried(
+            prior,
+            |page, texel| {
+                self.moved_pages[page as usize]
+                    && self.atlas.pages[page as usize].texels[texel as usize]
+                        .as_ref()
+                        .is_some_and(|t| self.changed.object_changed(t.object))
+            },
+            revisit,
+        ))
+    }
 }
 
 /// The lights (indices into the packed batch) whose move from the old epoch to the new can

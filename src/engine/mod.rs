@@ -1008,17 +1008,35 @@ impl Engine {
     /// that light in that slot under the current epoch and they fit the budget.
     fn keep_terms(
         &mut self,
-        (node, slot): (NodeRef, usize),
+        slot: (NodeRef, usize),
         light: &VirtualLight,
         pages: contribution::PageTerms,
     ) {
-        let Some(b) = self.baked.get_mut(&node) else {
-            return;
-        };
-        if b.epoch.same(&self.epoch) && b.lights.get(slot) == Some(light) && b.terms[slot].is_none()
-        {
-            b.terms[slot] = self.contributions.admit(pages);
+        if self.holds_unrecorded(slot, light) {
+            let record = self.contributions.admit(pages);
+            self.baked.get_mut(&slot.0).unwrap().terms[slot.1] = record;
         }
+    }
+
+    /// Keeps an admitted record for a node's light, on the same terms as [`Self::keep_terms`].
+    fn keep_record(
+        &mut self,
+        slot: (NodeRef, usize),
+        light: &VirtualLight,
+        record: Arc<Contribution>,
+    ) {
+        if self.holds_unrecorded(slot, light) {
+            self.baked.get_mut(&slot.0).unwrap().terms[slot.1] = Some(record);
+        }
+    }
+
+    /// Whether `node` holds `light` in that slot under the current epoch, without a record.
+    fn holds_unrecorded(&self, (node, slot): (NodeRef, usize), light: &VirtualLight) -> bool {
+        self.baked.get(&node).is_some_and(|b| {
+            b.epoch.same(&self.epoch)
+                && b.lights.get(slot) == Some(light)
+                && b.terms[slot].is_none()
+        })
     }
 
     /// A validation update: `node` re-baked with its current lights (or only taken out, if
@@ -1366,16 +1384,25 @@ impl Engine {
             report.evaluations_avoided += stats.full_evaluations - stats.done.evaluations;
             self.count_by_object(&stats.done.by_object);
             if record.iter().any(|&r| r) {
-                let changed = crate::accumulate::ChangedGeometry::between(&old, &self.epoch);
+                let carrier = crate::accumulate::RecordCarrier::new(&self.atlas, &old, &self.epoch);
+                let mut carried = Vec::new();
                 for (m, revisit) in moving.into_iter().zip(&revisits) {
                     let Some(prior) = m.prior else {
                         continue;
                     };
-                    let pages =
-                        crate::accumulate::carry_record(&prior, &self.atlas, &changed, revisit);
-                    // The old record goes first, so that the carried one fits its budget.
-                    drop(prior);
-                    self.keep_terms(m.slot, &m.light, pages);
+                    carried.push((m.slot, m.light, carrier.carry(&prior, revisit), prior));
+                }
+                drop(carrier);
+                for (slot, light, pages, prior) in carried {
+                    match pages {
+                        // Still exactly true: kept as it is.
+                        None => self.keep_record(slot, &light, prior),
+                        Some(pages) => {
+                            // The old record goes first, so that the new one fits its budget.
+                            drop(prior);
+                            self.keep_terms(slot, &light, pages);
+                        }
+                    }
                     report.records_carried += 1;
                 }
             }
