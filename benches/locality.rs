@@ -158,7 +158,9 @@ fn main() {
     let mut csv = String::from("scenario,seconds,rms_lux\n");
     let mut table = Vec::new();
     let mut curves = Vec::new();
-    for (name, e) in scenarios {
+    // SCENARIO=word runs only the scenarios whose name holds it (for profiling one).
+    let only = std::env::var("SCENARIO").unwrap_or_default();
+    for (name, e) in scenarios.into_iter().filter(|(n, _)| n.contains(&only)) {
         let mut engine = Engine::with_layout(
             scene.clone(),
             base.layout(),

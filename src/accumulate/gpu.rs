@@ -357,11 +357,13 @@ impl GpuAccumulator {
                 } else if let (Some(place), Some(_)) =
                     (new.block_place(block), old.block_place(block))
                 {
+                    let all: Vec<u32> = (0..lights.len() as u32).collect();
                     super::differential_lights(
                         &place,
                         &cull_old,
                         &cull_new,
                         &changed.boxes,
+                        &all,
                         &mut kept,
                     );
                 }

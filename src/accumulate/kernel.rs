@@ -612,6 +612,11 @@ const STACK: usize = 64;
 
 /// Whether anything in the layout blocks origin + t·dir for 0 < t < t_max.
 fn any_hit(layout: &GpuSceneLayout, origin: V, dir: V, t_max: f32) -> bool {
+    any_hit_skipping(layout, &[], origin, dir, t_max)
+}
+
+/// [`any_hit`] over the instances whose object `skip` does not mark (indexed by object id).
+fn any_hit_skipping(layout: &GpuSceneLayout, skip: &[bool], origin: V, dir: V, t_max: f32) -> bool {
     if layout.tlas_nodes.is_empty() {
         return false;
     }
@@ -633,7 +638,11 @@ fn any_hit(layout: &GpuSceneLayout, origin: V, dir: V, t_max: f32) -> bool {
             continue;
         }
         for k in node.index..node.index + node.count {
-            if instance_hit(layout, &layout.instances[k as usize], origin, dir, t_max) {
+            let inst = &layout.instances[k as usize];
+            if skip.get(inst.object_id as usize).copied().unwrap_or(false) {
+                continue;
+            }
+            if instance_hit(layout, inst, origin, dir, t_max) {
                 return true;
             }
         }
@@ -1048,9 +1057,10 @@ fn segment_meets_box(origin: V, dir: V, t_max: f32, b: &[f32; 6]) -> bool {
     near <= far
 }
 
-/// The changed objects' instances in the two epochs of a differential
-/// ([`EpochLayout::instances_of`]).
+/// The changed objects of a differential (per object id) and their instances in its two
+/// epochs ([`EpochLayout::instances_of`]).
 pub struct ChangedInstances {
+    pub objects: Vec<bool>,
     pub old: Vec<(u32, u32)>,
     pub new: Vec<(u32, u32)>,
 }
@@ -1141,23 +1151,21 @@ pub fn texel_differential_of(
         if on_changed.iter().all(|(o, n)| o == n) {
             continue;
         }
-        // Open counts as the kernel finds them in each epoch: a ray a changed instance
-        // blocks in one epoch is open in the other where nothing else blocks it there
-        // (traced in that epoch, where no changed instance is in its way); a ray no changed
-        // instance blocks in either epoch meets the same rest of the scene in both.
+        // Open counts as the kernel finds them in each epoch: a ray is open there where no
+        // changed instance of that epoch blocks it and nothing else does, the rest of the
+        // scene being the same in both (traced once, in the new epoch without the changed
+        // instances; rays both epochs' changed instances block need no trace).
         let (mut open_old, mut open_new) = (0u32, 0u32);
         for (tg, &(co, cn)) in considered.iter().zip(&on_changed) {
-            let (dir, t_max) = ray(tg);
-            match (co, cn) {
-                (true, true) => {}
-                (true, false) => open_new += !any_hit(&new.layout, origin, dir, t_max) as u32,
-                (false, true) => open_old += !any_hit(&old.layout, origin, dir, t_max) as u32,
-                (false, false) => {
-                    let open = !any_hit(&new.layout, origin, dir, t_max) as u32;
-                    open_old += open;
-                    open_new += open;
-                }
+            if co && cn {
+                continue;
             }
+            let (dir, t_max) = ray(tg);
+            if any_hit_skipping(&new.layout, &changed.objects, origin, dir, t_max) {
+                continue;
+            }
+            open_old += !co as u32;
+            open_new += !cn as u32;
         }
         if open_old == open_new {
             continue;

@@ -679,10 +679,12 @@ pub fn accumulate_differential(
         cull::BatchCull::new(occ_old, &packed, settings.culling),
         cull::BatchCull::new(occ_new, &packed, settings.culling),
     );
-    let ChangedGeometry { changed, boxes } = ChangedGeometry::between(old, new);
+    let geometry = ChangedGeometry::between(old, new);
+    let (changed, boxes) = (&geometry.changed, &geometry.boxes);
     let instances = kernel::ChangedInstances {
-        old: old.layout.instances_of(&changed),
-        new: new.layout.instances_of(&changed),
+        objects: changed.clone(),
+        old: old.layout.instances_of(changed),
+        new: new.layout.instances_of(changed),
     };
     let scale = lightmap.scale;
     let mut stats = DifferentialStats::default();
@@ -698,9 +700,11 @@ pub fn accumulate_differential(
     for page in 0..atlas.pages.len() {
         let texels = page_texels(atlas, page);
         let blocks = &atlas.pages[page].blocks;
+        let lists = differential_lists(blocks, old, new, &cull_old, &cull_new, &geometry);
         let per_block: Vec<BlockOut> = blocks
             .par_iter()
-            .map(|block| {
+            .zip(&lists)
+            .map(|(block, kept)| {
                 let mut sums = vec![[0i64; 3]; block.texels.len()];
                 let mut evaluated = 0u64;
                 let n = block.texels.len() as u64;
@@ -742,14 +746,10 @@ pub fn accumulate_differential(
                     }
                     return (sums, evaluated, terms, again);
                 }
-                let (Some(place), Some(_)) = (new.block_place(block), old.block_place(block))
-                else {
-                    return (sums, 0, terms, again);
-                };
-                differential_lights(&place, &cull_old, &cull_new, &boxes, &mut list);
-                if list.is_empty() {
+                if kept.is_empty() {
                     return (sums, 0, terms, again);
                 }
+                let list = kept;
                 let mut revisited = Vec::new();
                 for (sum, &i) in sums.iter_mut().zip(&block.texels) {
                     let (s, e) = kernel::texel_differential_of(
@@ -759,7 +759,7 @@ pub fn accumulate_differential(
                         &old.layout,
                         &new.layout,
                         &instances,
-                        &boxes,
+                        boxes,
                         scale,
                         record,
                         &mut revisited,
@@ -851,27 +851,100 @@ impl<'a> RecordCarrier<'a> {
     }
 }
 
-/// The lights (indices into the packed batch) whose move from the old epoch to the new can
-/// change a block whose object did not change, so that it is in the same place in both:
-/// those not facing away from it, whose shaft to the block may meet a changed object's box
-/// ([`cull::shaft_meets_boxes`]) and that an occluder does not hide in both epochs. The
-/// decision the CPU twin and the device share.
+/// Blocks tested together first by [`differential_lists`]: neighbours on the page, mostly
+/// neighbours in the scene.
+const DIFFERENTIAL_GROUP: usize = 16;
+
+/// Per block of a page, the lights (indices into the packed batch) whose move from the old
+/// epoch to the new can change the block, for blocks whose object did not change (empty for
+/// the others): [`differential_lights`] of each block, among the lights whose shaft to the
+/// box of the block's group of [`DIFFERENTIAL_GROUP`] neighbours may meet a changed box (a
+/// shaft from a larger box holds the block's). The decision the CPU twin and the device
+/// share.
+pub fn differential_lists(
+    blocks: &[crate::atlas::TexelBlock],
+    old: &Epoch,
+    new: &Epoch,
+    cull_old: &cull::BatchCull,
+    cull_new: &cull::BatchCull,
+    changed: &ChangedGeometry,
+) -> Vec<Vec<u32>> {
+    blocks
+        .par_chunks(DIFFERENTIAL_GROUP)
+        .flat_map_iter(|group| {
+            let places: Vec<Option<cull::BlockPlace>> = group
+                .iter()
+                .map(|b| {
+                    if changed.object_changed(b.object) {
+                        return None;
+                    }
+                    let place = new.block_place(b)?;
+                    old.block_place(b).map(|_| place)
+                })
+                .collect();
+            let (mut lo, mut hi) = (Vec3::INFINITY, Vec3::NEG_INFINITY);
+            for p in places.iter().flatten() {
+                lo = lo.min(p.min);
+                hi = hi.max(p.max);
+            }
+            let near: Vec<u32> = if lo.x <= hi.x {
+                (0..cull_new.targets.len() as u32)
+                    .filter(|&l| {
+                        cull::shaft_meets_boxes(
+                            lo,
+                            hi,
+                            cull_new.targets[l as usize],
+                            &changed.boxes,
+                        )
+                    })
+                    .collect()
+            } else {
+                Vec::new()
+            };
+            places
+                .into_iter()
+                .map(|place| {
+                    let mut list = Vec::new();
+                    if let Some(place) = place {
+                        if !near.is_empty() {
+                            differential_lights(
+                                &place,
+                                cull_old,
+                                cull_new,
+                                &changed.boxes,
+                                &near,
+                                &mut list,
+                            );
+                        }
+                    }
+                    list
+                })
+                .collect::<Vec<_>>()
+        })
+        .collect()
+}
+
+/// Of the `candidates` (indices into the packed batch), the lights whose move from the old
+/// epoch to the new can change a block whose object did not change, so that it is in the
+/// same place in both: those not facing away from it, whose shaft to the block may meet a
+/// changed object's box ([`cull::shaft_meets_boxes`]) and that an occluder does not hide in
+/// both epochs.
 pub fn differential_lights(
     place: &cull::BlockPlace,
     cull_old: &cull::BatchCull,
     cull_new: &cull::BatchCull,
     boxes: &[[f32; 6]],
+    candidates: &[u32],
     list: &mut Vec<u32>,
 ) {
     list.clear();
     let (spans_old, spans_new) = (cull_old.spans(place), cull_new.spans(place));
     let (mut hit_old, mut hit_new) = (usize::MAX, usize::MAX);
-    for l in 0..cull_new.targets.len() {
-        // In the same place in both epochs, a light facing away gives nothing in either.
-        if cull_new.faces_away(l, place) {
-            continue;
-        }
+    for &l in candidates {
+        let l = l as usize;
         if cull::shaft_meets_boxes(place.min, place.max, cull_new.targets[l], boxes)
+            // In the same place in both epochs, a light facing away gives nothing in either.
+            && !cull_new.faces_away(l, place)
             && !(cull_old.blocked(l, &spans_old, place, &mut hit_old)
                 && cull_new.blocked(l, &spans_new, place, &mut hit_new))
         {
