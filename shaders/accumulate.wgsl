@@ -72,6 +72,19 @@ struct Params {
     // Where this dispatch records each evaluated pair's factors (g, f bits) in `acc`, in
     // the order of its items' pairs (NO_RECORD: nowhere).
     term_offset: u32,
+    // 1: a differential, visibility first (with box_count > 0): the changed objects'
+    // flags (u32 per object id) at `words[changed_offset]`, the old epoch's changed
+    // instances at `points[old_offset]` (nine points each: its top-level leaf's min and max,
+    // world_from_object and object_from_world rows, and its bottom-level root in x), the
+    // new epoch's as (instance, leaf) pairs at `words[new_offset]`.
+    visibility_first: u32,
+    changed_offset: u32,
+    changed_count: u32,
+    old_offset: u32,
+    old_count: u32,
+    new_offset: u32,
+    new_count: u32,
+    pad: u32,
 }
 
 // The dispatch's texels (its slots), compacted from the page.
@@ -466,7 +479,48 @@ fn apply_rows(m: array<vec4<f32>, 3>, p: vec3<f32>, w: f32) -> vec3<f32> {
     return vec3<f32>(row(m[0], p, w), row(m[1], p, w), row(m[2], p, w));
 }
 
-fn any_hit(origin: vec3<f32>, dir: vec3<f32>, t_max: f32) -> bool {
+// Whether one instance blocks origin + t·dir for 0 < t < t_max: its bottom level, as
+// the twin's `instance_hit`.
+fn instance_hit(inst: Instance, origin: vec3<f32>, dir: vec3<f32>, t_max: f32) -> bool {
+    let o = apply_rows(inst.object_from_world, origin, 1.0);
+    let d = apply_rows(inst.object_from_world, dir, 0.0);
+    let inv = safe_inverse(d);
+    var bottom: array<u32, 64>;
+    var len = 1u;
+    bottom[0] = inst.blas_root;
+    loop {
+        if (len == 0u) {
+            break;
+        }
+        len -= 1u;
+        let b = nodes[params.blas_offset + bottom[len]];
+        if (!slab(b, o, inv, t_max)) {
+            continue;
+        }
+        if (b.count == 0u) {
+            if (len + 2u <= STACK) {
+                bottom[len] = b.index;
+                bottom[len + 1u] = b.index + 1u;
+                len += 2u;
+            }
+            continue;
+        }
+        for (var j = b.index; j < b.index + b.count; j += 1u) {
+            if (hits_triangle(o, d, triangles[j], t_max)) {
+                return true;
+            }
+        }
+    }
+    return false;
+}
+
+fn is_changed(object: u32) -> bool {
+    return object < params.changed_count && words[params.changed_offset + object] == 1u;
+}
+
+// Whether anything blocks origin + t·dir for 0 < t < t_max, leaving out the changed
+// objects' instances where `skip_changed` (the twin's `any_hit_skipping`).
+fn any_hit_skipping(origin: vec3<f32>, dir: vec3<f32>, t_max: f32, skip_changed: bool) -> bool {
     if (params.has_tlas == 0u) {
         return false;
     }
@@ -493,38 +547,120 @@ fn any_hit(origin: vec3<f32>, dir: vec3<f32>, t_max: f32) -> bool {
         }
         for (var k = node.index; k < node.index + node.count; k += 1u) {
             let inst = instances[k];
-            let o = apply_rows(inst.object_from_world, origin, 1.0);
-            let d = apply_rows(inst.object_from_world, dir, 0.0);
-            let inv = safe_inverse(d);
-            var bottom: array<u32, 64>;
-            var len = 1u;
-            bottom[0] = inst.blas_root;
-            loop {
-                if (len == 0u) {
-                    break;
-                }
-                len -= 1u;
-                let b = nodes[params.blas_offset + bottom[len]];
-                if (!slab(b, o, inv, t_max)) {
-                    continue;
-                }
-                if (b.count == 0u) {
-                    if (len + 2u <= STACK) {
-                        bottom[len] = b.index;
-                        bottom[len + 1u] = b.index + 1u;
-                        len += 2u;
-                    }
-                    continue;
-                }
-                for (var j = b.index; j < b.index + b.count; j += 1u) {
-                    if (hits_triangle(o, d, triangles[j], t_max)) {
-                        return true;
-                    }
-                }
+            if (skip_changed && is_changed(inst.object_id)) {
+                continue;
+            }
+            if (instance_hit(inst, origin, dir, t_max)) {
+                return true;
             }
         }
     }
     return false;
+}
+
+fn any_hit(origin: vec3<f32>, dir: vec3<f32>, t_max: f32) -> bool {
+    return any_hit_skipping(origin, dir, t_max, false);
+}
+
+// Whether one of the old epoch's changed instances blocks the segment (the twin's
+// `instances_hit` on the old layout).
+fn old_changed_hit(origin: vec3<f32>, dir: vec3<f32>, t_max: f32) -> bool {
+    let inv_w = safe_inverse(dir);
+    for (var j = 0u; j < params.old_count; j += 1u) {
+        let base = params.old_offset + 9u * j;
+        var leaf: BvhNode;
+        leaf.min = points[base].xyz;
+        leaf.max = points[base + 1u].xyz;
+        if (!slab(leaf, origin, inv_w, t_max)) {
+            continue;
+        }
+        var inst: Instance;
+        inst.world_from_object = array<vec4<f32>, 3>(points[base + 2u], points[base + 3u], points[base + 4u]);
+        inst.object_from_world = array<vec4<f32>, 3>(points[base + 5u], points[base + 6u], points[base + 7u]);
+        inst.blas_root = bitcast<u32>(points[base + 8u].x);
+        if (instance_hit(inst, origin, dir, t_max)) {
+            return true;
+        }
+    }
+    return false;
+}
+
+// Whether one of the new epoch's changed instances blocks the segment.
+fn new_changed_hit(origin: vec3<f32>, dir: vec3<f32>, t_max: f32) -> bool {
+    let inv_w = safe_inverse(dir);
+    for (var j = 0u; j < params.new_count; j += 1u) {
+        let k = words[params.new_offset + 2u * j];
+        let leaf = words[params.new_offset + 2u * j + 1u];
+        if (slab(nodes[leaf], origin, inv_w, t_max) && instance_hit(instances[k], origin, dir, t_max)) {
+            return true;
+        }
+    }
+    return false;
+}
+
+// A shadow target's ray: direction and t_max.
+fn target_ray(tg: vec4<f32>, origin: vec3<f32>) -> vec4<f32> {
+    if (tg.w == 0.0) {
+        return vec4<f32>(fv(tg.xyz - origin), SHADOW_T_MAX);
+    }
+    return vec4<f32>(tg.xyz, 3.4028235e38);
+}
+
+// A differential pair, visibility first (the twin's `texel_differential_of` once a
+// shadow ray meets a changed box): the open counts in the old and new epoch, (0, 0) where
+// they are the same (then so are the bits).
+fn flipped_visibility(light: Light, x: vec3<f32>, n: vec3<f32>, origin: vec3<f32>) -> vec2<u32> {
+    var above = 0u;
+    for (var t = 0u; t < light.target_count; t += 1u) {
+        if (target_faces(points[light.target_offset + t], x, n)) {
+            above += 1u;
+        }
+    }
+    var flips = false;
+    for (var t = 0u; t < light.target_count; t += 1u) {
+        let tg = points[light.target_offset + t];
+        if (above > 0u && !target_faces(tg, x, n)) {
+            continue;
+        }
+        let r = target_ray(tg, origin);
+        if (old_changed_hit(origin, r.xyz, r.w) != new_changed_hit(origin, r.xyz, r.w)) {
+            flips = true;
+            break;
+        }
+    }
+    if (!flips) {
+        return vec2<u32>(0u, 0u);
+    }
+    var open_old = 0u;
+    var open_new = 0u;
+    for (var t = 0u; t < light.target_count; t += 1u) {
+        let tg = points[light.target_offset + t];
+        if (above > 0u && !target_faces(tg, x, n)) {
+            continue;
+        }
+        let r = target_ray(tg, origin);
+        let co = old_changed_hit(origin, r.xyz, r.w);
+        let cn = new_changed_hit(origin, r.xyz, r.w);
+        if ((co && cn) || any_hit_skipping(origin, r.xyz, r.w, true)) {
+            continue;
+        }
+        open_old += select(1u, 0u, co);
+        open_new += select(1u, 0u, cn);
+    }
+    if (open_old == open_new) {
+        return vec2<u32>(0u, 0u);
+    }
+    return vec2<u32>(open_old, open_new);
+}
+
+fn considered_targets(light: Light, x: vec3<f32>, n: vec3<f32>) -> u32 {
+    var above = 0u;
+    for (var t = 0u; t < light.target_count; t += 1u) {
+        if (target_faces(points[light.target_offset + t], x, n)) {
+            above += 1u;
+        }
+    }
+    return select(light.target_count, above, above > 0u);
 }
 
 fn offset_component(pc: f32, nc: f32) -> f32 {
@@ -680,6 +816,34 @@ fn accumulate(@builtin(global_invocation_id) gid: vec3<u32>) {
     for (var j = 0u; j < count; j += 1u) {
         let l = words[list + j];
         let light = lights[l];
+        if (params.visibility_first == 1u) {
+            if (!rays_meet_boxes(light, origin)) {
+                continue;
+            }
+            evaluated += 1u;
+            let g = geometric(light, x, n);
+            let e = light.c.xyz * g;
+            if (e.x <= 0.0 && e.y <= 0.0 && e.z <= 0.0) {
+                continue;
+            }
+            let open = flipped_visibility(light, x, n, origin);
+            if (open.x == open.y) {
+                continue;
+            }
+            let count = f32(considered_targets(light, x, n));
+            // Evaluated again: its new factors replace the old in the host's record.
+            if (open.y > 0u) {
+                let v = f(f32(open.y) / count);
+                record(first_pair + j, g, v);
+                add_fixed_rgb(slot, fv(e * v), false);
+            } else {
+                record(first_pair + j, 0.0, -1.0);
+            }
+            if (open.x > 0u) {
+                add_fixed_rgb(slot, fv(e * f(f32(open.x) / count)), true);
+            }
+            continue;
+        }
         if (params.box_count > 0u) {
             if (!rays_meet_boxes(light, origin)) {
                 continue;

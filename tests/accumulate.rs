@@ -649,16 +649,33 @@ fn differential_reevaluation_equals_full_subtract_and_add() {
         let mut both = entries(&ls, -1, &old);
         both.extend(entries(&ls, 1, &new));
         accumulate(&mut full, &atlas, &both, &settings);
-        let mut diff = base.clone();
-        let (stats, revisits) =
-            accumulate_differential(&mut diff, &atlas, &ls, &old, &new, &settings, &all);
-        for (a, b) in full.pages.iter().zip(&diff.pages) {
-            let bad = a.sums.iter().zip(&b.sums).filter(|(x, y)| x != y).count();
-            assert_eq!(
-                bad, 0,
-                "object {object}: {bad} texels differ from full subtract/add"
-            );
+        // Without records, and with them (the moved object's texels then give up the
+        // lights' old contributions from their terms).
+        let budget = kiln::accumulate::contribution::ContributionBudget::new(1 << 30);
+        let recorded: Vec<_> = before
+            .into_iter()
+            .map(|p| budget.admit(p).unwrap())
+            .collect();
+        let priors: Vec<_> = recorded.iter().map(|r| Some(r.as_ref())).collect();
+        let mut results = Vec::new();
+        for priors in [vec![None; ls.len()], priors] {
+            let mut diff = base.clone();
+            let (stats, revisits) =
+                accumulate_differential(&mut diff, &atlas, &ls, &priors, &old, &new, &settings);
+            for (a, b) in full.pages.iter().zip(&diff.pages) {
+                let bad = a.sums.iter().zip(&b.sums).filter(|(x, y)| x != y).count();
+                assert_eq!(
+                    bad, 0,
+                    "object {object}: {bad} texels differ from full subtract/add"
+                );
+            }
+            results.push((stats, revisits));
         }
+        let (stats, revisits) = results.pop().unwrap();
+        assert!(
+            stats.done.evaluations < results[0].0.done.evaluations,
+            "the records saved no evaluation"
+        );
         // Each light's record, carried through the differential, is the record an
         // evaluation in the new epoch makes.
         let (_, after) = kiln::accumulate::accumulate_recording(
@@ -669,7 +686,6 @@ fn differential_reevaluation_equals_full_subtract_and_add() {
             &all,
         );
         let carrier = kiln::accumulate::RecordCarrier::new(&atlas, &old, &new);
-        let budget = kiln::accumulate::contribution::ContributionBudget::new(1 << 30);
         let sorted = |pages: Vec<(u32, Vec<kiln::accumulate::contribution::Term>)>| {
             pages
                 .into_iter()
@@ -680,12 +696,10 @@ fn differential_reevaluation_equals_full_subtract_and_add() {
                 .collect::<Vec<_>>()
         };
         let mut revisited = 0;
-        for (k, ((prior, revisit), fresh)) in
-            before.into_iter().zip(&revisits).zip(after).enumerate()
+        for (k, ((prior, revisit), fresh)) in recorded.iter().zip(&revisits).zip(after).enumerate()
         {
-            let prior = budget.admit(prior).unwrap();
             let carried = carrier
-                .carry(&prior, revisit)
+                .carry(prior, revisit)
                 .unwrap_or_else(|| prior.pages().to_vec());
             assert!(
                 sorted(carried) == sorted(fresh),

@@ -417,3 +417,76 @@ fn the_device_engine_edits_locally_and_ends_on_the_cpu_bits() {
     assert!(work[2] > 0, "no light moved by differential on the device");
     assert!(work[3] > 0, "no light re-powered on the device");
 }
+
+/// The differential on the device, visibility first, against its twin: after moving the
+/// tall box, with and without records of the lights, the same bits, the same pairs looked
+/// at and the same revisits (what carries the records into the new epoch).
+#[test]
+fn the_device_differential_matches_its_twin() {
+    use kiln::accumulate::{accumulate_differential, accumulate_recording};
+    let Some(gpu) = accumulator(wgpu::Backends::VULKAN) else {
+        return;
+    };
+    let mut scene = demo::cornell();
+    let state = scene.current().clone();
+    let atlas = atlas_of(&state, 12.0);
+    let old = Epoch::of_state(state);
+    let new = Epoch::of_state(
+        scene
+            .apply(&Edit::MoveObject {
+                object: ObjectId(5),
+                transform: Transform {
+                    translation: [0.2, 0.6, 0.3],
+                    rotation: [0.0, 0.38, 0.0, 0.925],
+                    scale: [1.0, 1.0, 1.0],
+                },
+            })
+            .unwrap(),
+    );
+    let ls = lights();
+    let settings = AccumulateSettings {
+        shadow_samples: 4,
+        ..Default::default()
+    };
+    let mut base = Lightmap::new(&atlas, scale_for_flux(1e4));
+    let (_, before) = accumulate_recording(
+        &mut base,
+        &atlas,
+        &batch(&ls, 1, &old),
+        &settings,
+        &vec![true; ls.len()],
+    );
+    let budget = kiln::accumulate::contribution::ContributionBudget::new(1 << 30);
+    let recorded: Vec<_> = before
+        .into_iter()
+        .map(|p| budget.admit(p).unwrap())
+        .collect();
+    let with: Vec<_> = recorded.iter().map(|r| Some(r.as_ref())).collect();
+    for priors in [vec![None; ls.len()], with] {
+        let mut cpu = base.clone();
+        let (cs, cr) =
+            accumulate_differential(&mut cpu, &atlas, &ls, &priors, &old, &new, &settings);
+        let mut dev = base.clone();
+        let (ds, dr) = gpu
+            .accumulate_differential(&mut dev, &atlas, &ls, &priors, &old, &new, &settings)
+            .unwrap();
+        let differing: usize = cpu
+            .pages
+            .iter()
+            .zip(&dev.pages)
+            .map(|(a, b)| a.sums.iter().zip(&b.sums).filter(|(x, y)| x != y).count())
+            .sum();
+        assert_eq!(differing, 0, "{differing} texels differ from the twin");
+        assert_eq!(cs.done.evaluations, ds.done.evaluations);
+        assert!(cs.done.evaluations < cs.full_evaluations / 2, "{cs:?}");
+        let sorted = |mut r: kiln::accumulate::contribution::Revisit| {
+            for (_, t) in &mut r.terms {
+                t.sort_by_key(|t| t.texel);
+            }
+            r
+        };
+        for (k, (c, d)) in cr.into_iter().zip(dr).enumerate() {
+            assert!(sorted(c) == sorted(d), "light {k}: the revisits differ");
+        }
+    }
+}

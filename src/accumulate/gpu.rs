@@ -35,6 +35,14 @@ pub struct Params {
     relit: u32,
     power_offset: u32,
     term_offset: u32,
+    visibility_first: u32,
+    changed_offset: u32,
+    changed_count: u32,
+    old_offset: u32,
+    old_count: u32,
+    new_offset: u32,
+    new_count: u32,
+    pad: u32,
 }
 
 /// `Params::term_offset` of a dispatch that records nothing.
@@ -58,6 +66,64 @@ struct Pass<'a> {
     lists: Vec<Vec<Vec<u32>>>,
     /// Per packed light, whether to record its terms ([`contribution`]); empty: none.
     record: Vec<bool>,
+    /// A differential pass, visibility first, under the new epoch (with `boxes`).
+    changed: Option<&'a ChangedOnDevice>,
+}
+
+/// What a visibility-first differential pass needs of the changed objects: their flags (by
+/// object id), the old epoch's changed instances as nine points each (top-level leaf min and
+/// max, world_from_object and object_from_world rows, bottom-level root in the new epoch's
+/// layout), and the new epoch's as (instance, leaf) pairs.
+struct ChangedOnDevice {
+    flags: Vec<u32>,
+    old: Vec<[f32; 4]>,
+    new: Vec<u32>,
+}
+
+impl ChangedOnDevice {
+    /// None where an old changed instance's mesh has no bottom level in the new epoch (a
+    /// removed object's own mesh): the device then takes the two-pass differential.
+    fn of(old: &Epoch, new: &Epoch, changed: &[bool]) -> Option<ChangedOnDevice> {
+        let roots: std::collections::HashMap<_, u32> = new
+            .layout
+            .layout
+            .instances
+            .iter()
+            .filter_map(|i| {
+                let o = new
+                    .state
+                    .objects
+                    .get(&crate::scene::ObjectId(i.object_id))?;
+                Some((o.mesh, i.blas_root))
+            })
+            .collect();
+        let mut points = Vec::new();
+        for (k, leaf) in old.layout.instances_of(changed) {
+            let inst = &old.layout.layout.instances[k as usize];
+            let mesh = old
+                .state
+                .objects
+                .get(&crate::scene::ObjectId(inst.object_id))?
+                .mesh;
+            let root = *roots.get(&mesh)?;
+            let node = &old.layout.layout.tlas_nodes[leaf as usize];
+            points.push([node.min[0], node.min[1], node.min[2], 0.0]);
+            points.push([node.max[0], node.max[1], node.max[2], 0.0]);
+            points.extend_from_slice(&inst.world_from_object);
+            points.extend_from_slice(&inst.object_from_world);
+            points.push([f32::from_bits(root), 0.0, 0.0, 0.0]);
+        }
+        Some(ChangedOnDevice {
+            flags: changed.iter().map(|&c| c as u32).collect(),
+            old: points,
+            new: new
+                .layout
+                .instances_of(changed)
+                .into_iter()
+                .flat_map(|(k, leaf)| [k, leaf])
+                .collect(),
+        })
+    }
 }
 
 impl<'a> Pass<'a> {
@@ -102,6 +168,7 @@ impl<'a> Pass<'a> {
             boxes: &[],
             lists,
             record: Vec::new(),
+            changed: None,
         }
     }
 
@@ -300,21 +367,22 @@ impl GpuAccumulator {
     }
 
     /// Moves lights baked under `old` to `new` ([`super::accumulate_differential`]'s bits):
-    /// a block on a changed object is subtracted in the old epoch and added in the new with
-    /// the lights culling leaves it there; any other block only with the lights
-    /// [`super::differential_lights`] keeps, and per texel only where one of a light's
-    /// shadow rays meets a changed object's box. Returns what it found of each light
-    /// `record` marks, as the twin does.
+    /// a block on a changed object is added in the new epoch with the lights culling leaves
+    /// it, and subtracted in the old (recorded lights from their records); any other block
+    /// only with the lights [`super::differential_lists`] keeps, visibility first, under the
+    /// new epoch. Returns what it found of each light with a prior record, as the twin does.
+    /// Where the new epoch lacks an old changed instance's mesh, those blocks are subtracted
+    /// and added where a shadow ray meets a changed box (the same bits, more work).
     #[allow(clippy::too_many_arguments)] // the twin's arguments and the device
     pub fn accumulate_differential(
         &self,
         lightmap: &mut Lightmap,
         atlas: &Atlas,
         lights: &[VirtualLight],
+        priors: &[Option<&contribution::Contribution>],
         old: &Epoch,
         new: &Epoch,
         settings: &AccumulateSettings,
-        record: &[bool],
     ) -> Result<(DifferentialStats, Vec<contribution::Revisit>), String> {
         let targets: Vec<Vec<ShadowTarget>> = lights
             .iter()
@@ -338,58 +406,86 @@ impl GpuAccumulator {
         let cull_old = cull::BatchCull::new(occ_old, &adding, settings.culling);
         let cull_new = cull::BatchCull::new(occ_new, &adding, settings.culling);
         let changed = ChangedGeometry::between(old, new);
-        let pages = atlas.pages.len();
-        let mut moved_new = vec![Vec::new(); pages];
-        let mut moved_old = vec![Vec::new(); pages];
-        let mut still = vec![Vec::new(); pages];
+        let marks: Vec<bool> = (0..lights.len())
+            .map(|l| priors.get(l).is_some_and(|p| p.is_some()))
+            .collect();
+        let mut moved_new = Vec::new();
+        let mut moved_old = Vec::new();
+        let mut still = Vec::new();
         let mut full_evaluations = 0;
-        for (p, page) in atlas.pages.iter().enumerate() {
+        for page in &atlas.pages {
+            let (mut on_new, mut on_old) = (Vec::new(), Vec::new());
             for block in &page.blocks {
                 full_evaluations += 2 * block.texels.len() as u64 * lights.len() as u64;
-                let (mut on_new, mut on_old, mut kept) = (Vec::new(), Vec::new(), Vec::new());
+                let (mut n, mut o) = (Vec::new(), Vec::new());
                 if changed.object_changed(block.object) {
                     if let Some(place) = new.block_place(block) {
-                        cull_new.reaching(&place, &mut on_new, &mut 0);
+                        cull_new.reaching(&place, &mut n, &mut 0);
                     }
                     if let Some(place) = old.block_place(block) {
-                        cull_old.reaching(&place, &mut on_old, &mut 0);
+                        cull_old.reaching(&place, &mut o, &mut 0);
+                        o.retain(|&l| !marks[l as usize]);
                     }
-                } else if let (Some(place), Some(_)) =
-                    (new.block_place(block), old.block_place(block))
-                {
-                    let all: Vec<u32> = (0..lights.len() as u32).collect();
-                    super::differential_lights(
-                        &place,
-                        &cull_old,
-                        &cull_new,
-                        &changed.boxes,
-                        &all,
-                        &mut kept,
-                    );
                 }
-                moved_new[p].push(on_new);
-                moved_old[p].push(on_old);
-                still[p].push(kept);
+                on_new.push(n);
+                on_old.push(o);
             }
+            moved_new.push(on_new);
+            moved_old.push(on_old);
+            still.push(super::differential_lists(
+                &page.blocks,
+                old,
+                new,
+                &cull_old,
+                &cull_new,
+                &changed,
+            ));
         }
-        let marks: Vec<bool> = (0..lights.len())
-            .map(|i| record.get(i).copied().unwrap_or(false))
-            .collect();
-        let pass = |epoch, packed, boxes, lists, record| Pass {
+        let on_device = ChangedOnDevice::of(old, new, &changed.changed);
+        let pass = |epoch, packed, boxes, lists, record: Vec<bool>| Pass {
             epoch,
             packed,
             old_power: &[],
             boxes,
             lists,
             record,
+            changed: None,
         };
-        let passes = [
+        let mut passes = vec![
             pass(new, &adding, &[][..], moved_new, marks.clone()),
             pass(old, &subtracting, &[][..], moved_old, Vec::new()),
-            pass(new, &adding, &changed.boxes[..], still.clone(), marks),
-            pass(old, &subtracting, &changed.boxes[..], still, Vec::new()),
         ];
+        match &on_device {
+            Some(c) => {
+                let mut p = pass(new, &adding, &changed.boxes[..], still, marks);
+                p.changed = Some(c);
+                passes.push(p);
+            }
+            None => {
+                passes.push(pass(new, &adding, &changed.boxes[..], still.clone(), marks));
+                passes.push(pass(
+                    old,
+                    &subtracting,
+                    &changed.boxes[..],
+                    still,
+                    Vec::new(),
+                ));
+            }
+        }
         let (done, mut found) = self.run(lightmap, atlas, &passes)?;
+        for page in 0..atlas.pages.len() {
+            let mut delta = vec![[0i64; 3]; atlas.pages[page].texels.len()];
+            super::subtract_recorded_on_moved(
+                &mut delta,
+                atlas,
+                page,
+                &changed,
+                &adding,
+                priors,
+                lightmap.scale,
+            );
+            lightmap.add_page_delta(page, &delta);
+        }
         // What the new epoch's passes found of each recorded light: on the changed objects'
         // texels, and on the others it evaluated again.
         let on_others = std::mem::take(&mut found[2]);
@@ -534,6 +630,14 @@ impl GpuAccumulator {
                     relit: (!pass.old_power.is_empty()) as u32,
                     power_offset: packed.power_offset,
                     term_offset,
+                    visibility_first: pass.changed.is_some() as u32,
+                    changed_offset: packed.changed_offset,
+                    changed_count: pass.changed.map_or(0, |c| c.flags.len() as u32),
+                    old_offset: packed.old_offset,
+                    old_count: pass.changed.map_or(0, |c| c.old.len() as u32 / 9),
+                    new_offset: packed.new_offset,
+                    new_count: pass.changed.map_or(0, |c| c.new.len() as u32 / 2),
+                    pad: 0,
                 };
                 let batch_buffers = [
                     dev.storage("lights", bytemuck::cast_slice(&packed.lights), false),
@@ -664,6 +768,9 @@ struct Relocated {
     item_offset: u32,
     box_offset: u32,
     power_offset: u32,
+    changed_offset: u32,
+    old_offset: u32,
+    new_offset: u32,
 }
 
 /// Lays a pass out as the kernel binds it, with every light's and item's offsets moved to
@@ -695,6 +802,10 @@ fn relocate(
     }
     let power_offset = points.len() as u32;
     points.extend_from_slice(pass.old_power);
+    let old_offset = points.len() as u32;
+    if let Some(c) = pass.changed {
+        points.extend_from_slice(&c.old);
+    }
     let mut words = object_instance.to_vec();
     words.extend(p.tables.iter().map(|f| f.to_bits()));
     let item_offset = words.len() as u32;
@@ -705,6 +816,12 @@ fn relocate(
             .flat_map(|&[slot, offset, count, first]| [slot, offset + list_base, count, first]),
     );
     words.extend_from_slice(list_words);
+    let changed_offset = words.len() as u32;
+    let new_offset = changed_offset + pass.changed.map_or(0, |c| c.flags.len() as u32);
+    if let Some(c) = pass.changed {
+        words.extend_from_slice(&c.flags);
+        words.extend_from_slice(&c.new);
+    }
     Relocated {
         lights,
         points,
@@ -712,5 +829,8 @@ fn relocate(
         item_offset,
         box_offset,
         power_offset,
+        changed_offset,
+        old_offset,
+        new_offset,
     }
 }

@@ -648,17 +648,23 @@ impl ChangedGeometry {
 /// hides from it there; any other block only the lights [`differential_lights`] keeps, and
 /// then per texel only where a shadow ray meets a changed object's box.
 ///
-/// For each light `record` marks, returns what it found of it ([`contribution::Revisit`]),
-/// from which the light's record is carried into the new epoch ([`RecordCarrier`]).
+/// A light with a record under the old epoch (`priors`) is taken off a changed object's
+/// texels from its record instead of evaluated there in the old epoch, and the differential
+/// returns what it found of it ([`contribution::Revisit`]), from which its record is carried
+/// into the new epoch ([`RecordCarrier`]).
 pub fn accumulate_differential(
     lightmap: &mut Lightmap,
     atlas: &Atlas,
     lights: &[VirtualLight],
+    priors: &[Option<&contribution::Contribution>],
     old: &Epoch,
     new: &Epoch,
     settings: &AccumulateSettings,
-    record: &[bool],
 ) -> (DifferentialStats, Vec<contribution::Revisit>) {
+    let record: Vec<bool> = (0..lights.len())
+        .map(|l| priors.get(l).is_some_and(|p| p.is_some()))
+        .collect();
+    let record = &record[..];
     let targets: Vec<Vec<ShadowTarget>> = lights
         .iter()
         .map(|l| shadow_targets(l, settings.shadow_samples))
@@ -724,6 +730,10 @@ pub fn accumulate_differential(
                             continue;
                         };
                         cull.reaching(&place, &mut list, &mut 0);
+                        if sign < 0 {
+                            // Recorded lights come off these texels from their records.
+                            list.retain(|&l| !record[l as usize]);
+                        }
                         evaluated += list.len() as u64 * n;
                         let marks: &[bool] = if sign > 0 { record } else { &[] };
                         for (sum, &i) in sums.iter_mut().zip(&block.texels) {
@@ -749,13 +759,12 @@ pub fn accumulate_differential(
                 if kept.is_empty() {
                     return (sums, 0, terms, again);
                 }
-                let list = kept;
                 let mut revisited = Vec::new();
                 for (sum, &i) in sums.iter_mut().zip(&block.texels) {
                     let (s, e) = kernel::texel_differential_of(
                         &texels[i as usize],
                         &packed,
-                        &list,
+                        kept,
                         &old.layout,
                         &new.layout,
                         &instances,
@@ -794,10 +803,51 @@ pub fn accumulate_differential(
                 }
             }
         }
+        subtract_recorded_on_moved(&mut delta, atlas, page, &geometry, &packed, priors, scale);
         lightmap.add_page_delta(page, &delta);
     }
     revisits.iter_mut().for_each(contribution::Revisit::finish);
     (stats, revisits)
+}
+
+/// Takes the recorded lights (`priors`, by packed light) off the texels of changed objects
+/// on a page: what evaluating them there in the old epoch and subtracting would do, from
+/// their terms ([`kernel::quantized_term`] of each light's packed power).
+pub(super) fn subtract_recorded_on_moved(
+    delta: &mut [[i64; 3]],
+    atlas: &Atlas,
+    page: usize,
+    geometry: &ChangedGeometry,
+    packed: &kernel::PackedBatch,
+    priors: &[Option<&contribution::Contribution>],
+    scale: f32,
+) {
+    let texels = &atlas.pages[page].texels;
+    let moved: Vec<bool> = texels
+        .iter()
+        .map(|t| {
+            t.as_ref()
+                .is_some_and(|t| geometry.object_changed(t.object))
+        })
+        .collect();
+    if !moved.iter().any(|&m| m) {
+        return;
+    }
+    for (light, prior) in packed.lights.iter().zip(priors) {
+        let Some(prior) = prior else {
+            continue;
+        };
+        let Some((_, terms)) = prior.pages().iter().find(|(p, _)| *p as usize == page) else {
+            continue;
+        };
+        for t in terms.iter().filter(|t| moved[t.texel as usize]) {
+            let q = kernel::quantized_term(light.c, t.g, t.f, scale);
+            let d = &mut delta[t.texel as usize];
+            for c in 0..3 {
+                d[c] = d[c].wrapping_sub(q[c]);
+            }
+        }
+    }
 }
 
 /// Carries records through one differential re-evaluation ([`contribution::carried`]):
@@ -1060,24 +1110,24 @@ impl Backend {
     }
 
     /// Moves lights from one epoch to another by differential re-evaluation
-    /// ([`accumulate_differential`]), with what it found of the lights `record` marks.
+    /// ([`accumulate_differential`]), with what it found of the lights with `priors`.
     #[allow(clippy::too_many_arguments)] // the twin's arguments and the backend
     pub fn accumulate_differential(
         &self,
         lightmap: &mut Lightmap,
         atlas: &Atlas,
         lights: &[VirtualLight],
+        priors: &[Option<&contribution::Contribution>],
         old: &Epoch,
         new: &Epoch,
         settings: &AccumulateSettings,
-        record: &[bool],
     ) -> Result<(DifferentialStats, Vec<contribution::Revisit>), String> {
         match self {
             Backend::Cpu => Ok(accumulate_differential(
-                lightmap, atlas, lights, old, new, settings, record,
+                lightmap, atlas, lights, priors, old, new, settings,
             )),
             Backend::Gpu(g) => {
-                g.accumulate_differential(lightmap, atlas, lights, old, new, settings, record)
+                g.accumulate_differential(lightmap, atlas, lights, priors, old, new, settings)
             }
         }
     }

@@ -1367,23 +1367,25 @@ impl Engine {
         }
         for (old, moving) in std::mem::take(&mut self.step_differential) {
             let lights: Vec<VirtualLight> = moving.iter().map(|m| m.light.clone()).collect();
-            let record: Vec<bool> = moving
+            let priors: Vec<Option<&Contribution>> = moving
                 .iter()
-                .map(|m| recording && m.prior.is_some())
+                .map(|m| m.prior.as_deref().filter(|_| recording))
                 .collect();
             let (stats, revisits) = self.backend.accumulate_differential(
                 &mut self.lightmap,
                 &self.atlas,
                 &lights,
+                &priors,
                 &old,
                 &self.epoch,
                 &self.settings.accumulate,
-                &record,
             )?;
+            let carrying = priors.iter().any(|p| p.is_some());
+            drop(priors);
             report.texel_light_evaluations += stats.done.evaluations;
             report.evaluations_avoided += stats.full_evaluations - stats.done.evaluations;
             self.count_by_object(&stats.done.by_object);
-            if record.iter().any(|&r| r) {
+            if carrying {
                 let carrier = crate::accumulate::RecordCarrier::new(&self.atlas, &old, &self.epoch);
                 let mut carried = Vec::new();
                 for (m, revisit) in moving.into_iter().zip(&revisits) {
