@@ -784,3 +784,57 @@ fn a_ranged_light_is_culled_beyond_its_range_without_changing_a_bit() {
     }
     assert!(lit > 0 && beyond > 0, "lit {lit}, beyond {beyond}");
 }
+
+/// An edit that moves an instance lays out only the top level: the new epoch shares the
+/// old one's flat bottom levels (the same allocation), and they equal a fresh layout's; an
+/// edit that adds a mesh lays them out again.
+#[test]
+fn epochs_share_the_flat_bottom_levels_of_unchanged_meshes() {
+    use kiln::trace::gpu_layout::GpuSceneLayout;
+    use kiln::trace::SceneBvh;
+    let mut scene = demo::cornell();
+    let first = scene.current().clone();
+    let old_bvh = Arc::new(SceneBvh::build(&first, None));
+    let old = Epoch::new(first, old_bvh.clone());
+    let moved = scene
+        .apply(&Edit::MoveObject {
+            object: ObjectId(6),
+            transform: Transform {
+                translation: [0.1, 0.3, 0.2],
+                rotation: [0.0, 0.0, 0.0, 1.0],
+                scale: [1.0, 1.0, 1.0],
+            },
+        })
+        .unwrap();
+    let bvh = Arc::new(SceneBvh::build(&moved, Some(&old_bvh)));
+    let new = Epoch::after(moved, bvh.clone(), Some(&old));
+    let (a, b) = (&old.layout.layout, &new.layout.layout);
+    assert!(Arc::ptr_eq(&a.blas_nodes, &b.blas_nodes));
+    assert!(Arc::ptr_eq(&a.triangles, &b.triangles));
+    let fresh = GpuSceneLayout::from_scene(&bvh);
+    assert_eq!(*fresh.blas_nodes, *b.blas_nodes);
+    assert_eq!(*fresh.triangles, *b.triangles);
+    assert_eq!(fresh.instances, b.instances);
+    assert_eq!(fresh.tlas_nodes, b.tlas_nodes);
+    let grown = scene
+        .apply(
+            &serde_json::from_str(
+                r#"{"edit":"add_mesh","name":"tri","positions":[[0,0,0],[1,0,0],[0,1,0]],"indices":[0,1,2]}"#,
+            )
+            .unwrap(),
+        )
+        .unwrap();
+    let grown_state = scene
+        .apply(
+            &serde_json::from_str(&format!(
+                r#"{{"edit":"add_object","name":"t","mesh":{},"transform":{{"translation":[0,0.5,0]}},"materials":[0]}}"#,
+                grown.meshes.keys().max().unwrap().0
+            ))
+            .unwrap(),
+        )
+        .unwrap();
+    let grown_bvh = Arc::new(SceneBvh::build(&grown_state, Some(&bvh)));
+    let third = Epoch::after(grown_state, grown_bvh, Some(&new));
+    assert!(!Arc::ptr_eq(&b.blas_nodes, &third.layout.layout.blas_nodes));
+    assert!(third.layout.layout.triangles.len() > b.triangles.len());
+}

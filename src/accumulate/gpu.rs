@@ -179,14 +179,21 @@ impl<'a> Pass<'a> {
 
 /// One epoch's geometry on the device: the flat BVH (top level then bottom levels),
 /// instances and triangles. Kept while any handle to the epoch lives, freed after the last
-/// one goes (checked at every accumulation).
+/// one goes (checked at every accumulation). Epochs whose layouts share their triangles
+/// (the same meshes) share the triangle buffer.
 struct DeviceEpoch {
     alive: std::sync::Weak<crate::scene::SceneState>,
     epoch: crate::scene::EpochId,
     nodes: wgpu::Buffer,
     instances: wgpu::Buffer,
-    triangles: wgpu::Buffer,
+    triangles: std::sync::Arc<SharedTriangles>,
     bytes: u64,
+}
+
+/// A triangle buffer on the device and the host array it holds (by address, while alive).
+struct SharedTriangles {
+    host: std::sync::Weak<Vec<crate::trace::gpu_layout::GpuTriangle>>,
+    buffer: wgpu::Buffer,
 }
 
 /// A compiled accumulation pipeline on an opened device.
@@ -262,6 +269,25 @@ impl GpuAccumulator {
         let bytes = (std::mem::size_of_val(&nodes[..])
             + std::mem::size_of_val(&layout.instances[..])
             + std::mem::size_of_val(&layout.triangles[..])) as u64;
+        let shared = epochs
+            .values()
+            .find(|e| {
+                e.triangles
+                    .host
+                    .upgrade()
+                    .is_some_and(|t| std::sync::Arc::ptr_eq(&t, &layout.triangles))
+            })
+            .map(|e| e.triangles.clone());
+        let triangles = shared.unwrap_or_else(|| {
+            std::sync::Arc::new(SharedTriangles {
+                host: std::sync::Arc::downgrade(&layout.triangles),
+                buffer: dev.storage(
+                    "triangles",
+                    bytemuck::cast_slice(&layout.triangles[..]),
+                    false,
+                ),
+            })
+        });
         epochs.insert(
             key,
             DeviceEpoch {
@@ -269,7 +295,7 @@ impl GpuAccumulator {
                 epoch: epoch.state.epoch,
                 nodes: dev.storage("nodes", bytemuck::cast_slice(&nodes), false),
                 instances: dev.storage("instances", bytemuck::cast_slice(&layout.instances), false),
-                triangles: dev.storage("triangles", bytemuck::cast_slice(&layout.triangles), false),
+                triangles,
                 bytes,
             },
         );
@@ -647,7 +673,7 @@ impl GpuAccumulator {
                 let buffers = [
                     &geometry.nodes,
                     &geometry.instances,
-                    &geometry.triangles,
+                    &geometry.triangles.buffer,
                     &batch_buffers[0],
                     &batch_buffers[1],
                     &batch_buffers[2],

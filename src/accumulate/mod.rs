@@ -45,6 +45,12 @@ pub struct Epoch {
 
 impl Epoch {
     pub fn new(state: Arc<SceneState>, bvh: Arc<SceneBvh>) -> Epoch {
+        Epoch::after(state, bvh, None)
+    }
+
+    /// An epoch that shares the flat bottom levels of `previous` where its mesh BVHs are the
+    /// same ones (an edit of instances lays out only the top level).
+    pub fn after(state: Arc<SceneState>, bvh: Arc<SceneBvh>, previous: Option<&Epoch>) -> Epoch {
         let len = state
             .objects
             .keys()
@@ -55,7 +61,8 @@ impl Epoch {
             let normal = Mat3::from(o.transform.matrix3).inverse().transpose();
             placements[id.0 as usize] = Some((o.transform, normal));
         }
-        let layout = Arc::new(kernel::EpochLayout::new(GpuSceneLayout::from_scene(&bvh)));
+        let flat = GpuSceneLayout::from_scene_after(&bvh, previous.map(|p| &p.layout.layout));
+        let layout = Arc::new(kernel::EpochLayout::new(flat));
         Epoch {
             state,
             bvh,
@@ -171,12 +178,15 @@ impl Epoch {
     }
 
     /// Approximate memory of what this epoch holds beyond the shared meshes (bytes): the
-    /// top-level hierarchy, instance records and placements.
+    /// top-level hierarchy, instance records and placements (the flat bottom levels are
+    /// shared between epochs with the same meshes, and counted by none).
     pub fn memory(&self) -> usize {
+        let flat = &self.layout.layout;
         std::mem::size_of_val(&self.bvh.tlas.nodes[..])
             + std::mem::size_of_val(&self.bvh.instances[..])
             + self.placements.len() * std::mem::size_of::<Option<(Affine3A, Mat3)>>()
-            + self.layout.layout.byte_size()
+            + std::mem::size_of_val(&flat.tlas_nodes[..])
+            + std::mem::size_of_val(&flat.instances[..])
             + self.layout.object_instance.len() * 4
     }
 

@@ -436,7 +436,7 @@ impl Engine {
     pub fn apply(&mut self, edit: &Edit) -> Result<EpochId, EditError> {
         let state = self.scene.apply(edit)?;
         self.store.update_scene(state.clone());
-        self.epoch = Epoch::new(state, self.store.bvh().clone());
+        self.epoch = Epoch::after(state, self.store.bvh().clone(), Some(&self.epoch));
         // The accumulation reads only geometry: where it did not change, what a node baked
         // is what it would bake now.
         for b in self.baked.values_mut() {

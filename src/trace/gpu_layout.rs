@@ -9,11 +9,12 @@
 //! indices are absolute into the shared arrays; an instance names its mesh's root node.
 
 use super::{intersect_triangle, Hit, Ray, SceneBvh};
-use crate::scene::ObjectId;
+use crate::scene::{MeshId, ObjectId};
 use bytemuck::{Pod, Zeroable};
 use glam::{Affine3A, Vec3A};
 use obvhs::bvh2::Bvh2;
 use std::collections::HashMap;
+use std::sync::Arc;
 
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, Pod, Zeroable, PartialEq)]
@@ -46,13 +47,18 @@ pub struct GpuInstance {
     pub _pad: [u32; 2],
 }
 
-/// The whole two-level hierarchy as flat arrays.
+/// The whole two-level hierarchy as flat arrays. The bottom levels (every mesh's nodes and
+/// triangles) are shared with the layout of an epoch that has the same mesh BVHs: an edit
+/// that moves, adds or removes instances of existing meshes lays out only the top level.
 #[derive(Clone, Debug, Default)]
 pub struct GpuSceneLayout {
     pub tlas_nodes: Vec<GpuBvhNode>,
     pub instances: Vec<GpuInstance>,
-    pub blas_nodes: Vec<GpuBvhNode>,
-    pub triangles: Vec<GpuTriangle>,
+    pub blas_nodes: Arc<Vec<GpuBvhNode>>,
+    pub triangles: Arc<Vec<GpuTriangle>>,
+    /// The mesh BVHs laid out (id, address), sorted, and each one's root in `blas_nodes`.
+    meshes: Arc<Vec<(MeshId, usize)>>,
+    roots: Arc<HashMap<MeshId, u32>>,
 }
 
 fn rows(m: &Affine3A) -> [[f32; 4]; 3] {
@@ -79,30 +85,30 @@ fn flatten(bvh: &Bvh2, node_offset: u32, prim_offset: u32, out: &mut Vec<GpuBvhN
 impl GpuSceneLayout {
     /// Lays out `scene` for upload.
     pub fn from_scene(scene: &SceneBvh) -> GpuSceneLayout {
-        let mut layout = GpuSceneLayout::default();
-        let mut roots = HashMap::new();
-        let mut mesh_ids: Vec<_> = scene.meshes.keys().copied().collect();
-        mesh_ids.sort();
-        for id in mesh_ids {
-            let blas = &scene.meshes[&id];
-            let node_offset = layout.blas_nodes.len() as u32;
-            let prim_offset = layout.triangles.len() as u32;
-            flatten(&blas.bvh, node_offset, prim_offset, &mut layout.blas_nodes);
-            layout
-                .triangles
-                .extend(
-                    blas.triangles
-                        .iter()
-                        .zip(&blas.triangle_ids)
-                        .map(|(t, &id)| GpuTriangle {
-                            v0: [t[0].x, t[0].y, t[0].z, f32::from_bits(id)],
-                            v1: [t[1].x, t[1].y, t[1].z, 0.0],
-                            v2: [t[2].x, t[2].y, t[2].z, 0.0],
-                        }),
-                );
-            roots.insert(id, node_offset);
-        }
+        GpuSceneLayout::from_scene_after(scene, None)
+    }
+
+    /// Lays out `scene`, sharing the bottom levels of `previous` where it laid out the same
+    /// mesh BVHs.
+    pub fn from_scene_after(scene: &SceneBvh, previous: Option<&GpuSceneLayout>) -> GpuSceneLayout {
+        let mut meshes: Vec<(MeshId, usize)> = scene
+            .meshes
+            .iter()
+            .map(|(id, m)| (*id, Arc::as_ptr(m) as usize))
+            .collect();
+        meshes.sort();
+        let mut layout = match previous {
+            Some(p) if *p.meshes == meshes => GpuSceneLayout {
+                blas_nodes: p.blas_nodes.clone(),
+                triangles: p.triangles.clone(),
+                meshes: p.meshes.clone(),
+                roots: p.roots.clone(),
+                ..Default::default()
+            },
+            _ => GpuSceneLayout::bottom_levels(scene, meshes),
+        };
         flatten(&scene.tlas, 0, 0, &mut layout.tlas_nodes);
+        let roots = &layout.roots;
         layout.instances = scene
             .instances
             .iter()
@@ -115,6 +121,36 @@ impl GpuSceneLayout {
             })
             .collect();
         layout
+    }
+
+    /// Every mesh BVH's nodes and triangles, concatenated in mesh id order.
+    fn bottom_levels(scene: &SceneBvh, meshes: Vec<(MeshId, usize)>) -> GpuSceneLayout {
+        let (mut nodes, mut triangles) = (Vec::new(), Vec::new());
+        let mut roots = HashMap::new();
+        for &(id, _) in &meshes {
+            let blas = &scene.meshes[&id];
+            let node_offset = nodes.len() as u32;
+            let prim_offset = triangles.len() as u32;
+            flatten(&blas.bvh, node_offset, prim_offset, &mut nodes);
+            triangles.extend(
+                blas.triangles
+                    .iter()
+                    .zip(&blas.triangle_ids)
+                    .map(|(t, &id)| GpuTriangle {
+                        v0: [t[0].x, t[0].y, t[0].z, f32::from_bits(id)],
+                        v1: [t[1].x, t[1].y, t[1].z, 0.0],
+                        v2: [t[2].x, t[2].y, t[2].z, 0.0],
+                    }),
+            );
+            roots.insert(id, node_offset);
+        }
+        GpuSceneLayout {
+            blas_nodes: Arc::new(nodes),
+            triangles: Arc::new(triangles),
+            meshes: Arc::new(meshes),
+            roots: Arc::new(roots),
+            ..Default::default()
+        }
     }
 
     /// Bytes the layout occupies on the device.
