@@ -490,3 +490,66 @@ fn the_device_differential_matches_its_twin() {
         }
     }
 }
+
+/// Re-powering in one evaluation on the device equals its twin: the same bits, pairs and
+/// recorded terms for every light kind, each given another power.
+#[test]
+fn device_relighting_matches_its_twin() {
+    use kiln::accumulate::accumulate_relit;
+    let Some(gpu) = accumulator(wgpu::Backends::VULKAN) else {
+        return;
+    };
+    let scene = demo::cornell();
+    let state = scene.current().clone();
+    let atlas = atlas_of(&state, 12.0);
+    let epoch = Epoch::of_state(state);
+    let settings = AccumulateSettings {
+        shadow_samples: 4,
+        ..Default::default()
+    };
+    let repowered = |l: &VirtualLight| {
+        let mut l = l.clone();
+        match &mut l {
+            VirtualLight::Point { intensity, .. } => *intensity *= Vec3::new(0.5, 2.0, 1.5),
+            VirtualLight::Directional { illuminance, .. } => *illuminance *= 0.25,
+            VirtualLight::Polygon { radiance, .. } | VirtualLight::Disk { radiance, .. } => {
+                *radiance *= Vec3::new(3.0, 1.0, 0.5)
+            }
+        }
+        l
+    };
+    let ls = lights();
+    let pairs: Vec<(VirtualLight, VirtualLight)> =
+        ls.iter().map(|l| (l.clone(), repowered(l))).collect();
+    let record = vec![true; pairs.len()];
+    let mut base = Lightmap::new(&atlas, scale_for_flux(1e4));
+    accumulate(&mut base, &atlas, &batch(&ls, 1, &epoch), &settings);
+    let mut cpu = base.clone();
+    let (cs, ct) = accumulate_relit(&mut cpu, &atlas, &pairs, &epoch, &settings, &record);
+    let mut dev = base.clone();
+    let (ds, dt) = gpu
+        .accumulate_relit(&mut dev, &atlas, &pairs, &epoch, &settings, &record)
+        .unwrap();
+    assert!(cpu
+        .pages
+        .iter()
+        .zip(&base.pages)
+        .any(|(a, b)| a.sums != b.sums));
+    for (a, b) in cpu.pages.iter().zip(&dev.pages) {
+        let bad = a.sums.iter().zip(&b.sums).filter(|(x, y)| x != y).count();
+        assert_eq!(bad, 0, "{bad} texels differ from the twin");
+    }
+    assert_eq!((cs.culled, cs.evaluations > 0), (ds.culled, true));
+    let sorted = |mut pages: Vec<(u32, Vec<kiln::accumulate::contribution::Term>)>| {
+        for (_, t) in &mut pages {
+            t.sort_by_key(|t| t.texel);
+        }
+        pages
+    };
+    for (k, (c, d)) in ct.into_iter().zip(dt).enumerate() {
+        assert!(
+            sorted(c) == sorted(d),
+            "light {k}: the recorded terms differ"
+        );
+    }
+}
