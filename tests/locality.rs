@@ -233,7 +233,21 @@ fn an_edit_in_a_closed_room_evaluates_no_texel_of_the_other() {
     engine
         .apply(&move_to(crate_0, Vec3::new(-5.9, 0.32, -0.8)))
         .unwrap();
-    engine.run_to_convergence(BUDGET, 10_000).unwrap();
+    let mut refreshed = 0;
+    for _ in 0..10_000 {
+        let r = engine.step(BUDGET).unwrap();
+        refreshed += r.direct_stats_refreshed;
+        if r.converged {
+            break;
+        }
+    }
+    assert!(engine.converged());
+    // Only the first room's light has paths the crate changed: its statistics alone are
+    // recomputed.
+    assert_eq!(
+        refreshed, 1,
+        "direct statistics refreshed for {refreshed} emitters"
+    );
     for name in ["room_1", "crate_1"] {
         assert_eq!(
             count(&engine, at(name)),

@@ -148,6 +148,9 @@ pub struct UpdateReport {
     /// Terms (texel-light pairs) applied from recorded contributions: lights taken out or
     /// re-powered without evaluating them.
     pub terms_applied: u64,
+    /// Emitters whose direct trees' path statistics were recomputed (those whose paths
+    /// changed).
+    pub direct_stats_refreshed: u64,
     /// Records carried through a differential re-evaluation into the new epoch
     /// ([`contribution::carried`]), so the moved light stays re-powerable without rays.
     pub records_carried: u64,
@@ -238,6 +241,9 @@ pub struct Engine {
     /// The lights a step moves by differential re-evaluation, by the older epoch they move
     /// from: evaluated at the step's end, one pass per older epoch.
     step_differential: Vec<(Epoch, Vec<MovedLight>)>,
+    /// Emitters whose paths changed since validation last completed, whose direct trees'
+    /// statistics are recomputed when it does.
+    stats_stale: BTreeSet<crate::paths::EmitterId>,
     /// The lights a step re-powers under the current epoch (as baked, as now) that have no
     /// terms recorded: evaluated once each at its end; with the node and slot (index in its
     /// baked lights) whose terms the evaluation records.
@@ -360,6 +366,7 @@ impl Engine {
             footprints: Mutex::default(),
             step_batch: Vec::new(),
             step_differential: Vec::new(),
+            stats_stale: BTreeSet::new(),
             step_relit: Vec::new(),
             step_relit_slots: Vec::new(),
             step_entering: Vec::new(),
@@ -781,10 +788,16 @@ impl Engine {
                 // A fresh bake would cluster in another root cube.
                 self.rebuild_clusters()?;
             }
+            // Emitters whose paths changed since the last complete validation: only their
+            // direct trees' path statistics can have changed.
+            self.stats_stale.extend(r.changed_emitters.iter().copied());
+            self.stats_stale
+                .extend(r.emitters.iter().map(|e| e.emitter));
             if r.complete {
                 let changes = self.clusters.sync_emitters(&self.store);
                 report.selection_changes += self.follow(changes);
-                let ids: Vec<_> = self.store.emitter_ids().collect();
+                let ids: Vec<_> = std::mem::take(&mut self.stats_stale).into_iter().collect();
+                report.direct_stats_refreshed += ids.len() as u64;
                 self.clusters.refresh_direct_stats(&self.store, &ids);
             }
         }

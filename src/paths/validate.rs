@@ -80,6 +80,8 @@ pub struct ValidationReport {
     pub counters: PathCounters,
     /// Whether every path is now valid for the current scene.
     pub complete: bool,
+    /// The emitters with a stored path this slice changed.
+    pub changed_emitters: std::collections::BTreeSet<EmitterId>,
 }
 
 /// A changed object present in the new state, with its world box.
@@ -452,6 +454,7 @@ impl PathStore {
             total.deltas.extend(r.deltas);
             total.absolute.extend(r.absolute);
             total.emitters.extend(r.emitters);
+            total.changed_emitters.extend(r.changed_emitters);
             total.counters = counter_sum(total.counters, r.counters);
             if r.complete {
                 total.complete = true;
@@ -659,6 +662,7 @@ impl PathStore {
             || old.iter().zip(&w.vertices).any(|(a, b)| !a.same_bits(b));
         if changed {
             paths.replace(r.path, &w.vertices, w.end);
+            report.changed_emitters.insert(r.emitter);
         }
         self.counters.paths_walked += 1;
         if w.retraced {
