@@ -1,6 +1,6 @@
 //! The accumulation kernel on a wgpu device (`shaders/accumulate.wgsl`), bit for bit the CPU
 //! twin on Vulkan/lavapipe. The host decides which (block, light) pairs are evaluated, as
-//! for the twin ([`cull`], [`super::differential_lights`]); only the texels with work travel,
+//! for the twin ([`cull`], [`super::differential_lists`]); only the texels with work travel,
 //! with zeroed accumulators, and only their sums come back. One submission per page carries
 //! every pass of an accumulation, so it lands at once.
 

@@ -75,7 +75,6 @@ fn luminous(l: &VirtualLight) -> f64 {
     crate::paths::emitter::luminance(l.flux()) as f64
 }
 
-/// What a node has in the lightmap.
 /// A light a step moves by differential re-evaluation: the node and slot it is baked in,
 /// and its record under the old epoch, if any, to carry into the new one.
 struct MovedLight {
@@ -84,6 +83,7 @@ struct MovedLight {
     prior: Option<Arc<Contribution>>,
 }
 
+/// What a node has in the lightmap.
 struct Baked {
     lights: Vec<VirtualLight>,
     epoch: Epoch,
