@@ -16,6 +16,7 @@ use kiln::scene::light::{Aperture, EmissionProfile, Intensity, Light};
 use kiln::scene::{demo, Edit, LightChange, MaterialChange, Scene, SceneState, Transform};
 use std::time::Instant;
 
+use kiln::lightmap::transition::Transition;
 use kiln::lightmap::{rms_luminance_difference, Sums};
 
 fn sums(e: &Engine) -> Sums {
@@ -166,6 +167,46 @@ fn plot(path: &std::path::Path, scene: &str, curves: &SceneCurves) {
     root.present().unwrap();
 }
 
+/// Worst excursion outside [old, new] against seconds, one line per scenario (log).
+fn plot_transitions(path: &std::path::Path, scene: &str, curves: &[(String, Vec<(f64, f64)>)]) {
+    use plotters::prelude::*;
+    let root = SVGBackend::new(path, (900, 500)).into_drawing_area();
+    root.fill(&WHITE).unwrap();
+    let t_max = curves
+        .iter()
+        .flat_map(|c| c.1.iter().map(|p| p.0))
+        .fold(1e-3f64, f64::max);
+    let mut chart = ChartBuilder::on(&root)
+        .caption(
+            format!("{scene}: worst texel outside [old, new] (fraction of the brighter end, log) against seconds"),
+            ("sans-serif", 16),
+        )
+        .margin(10)
+        .x_label_area_size(30)
+        .y_label_area_size(60)
+        .build_cartesian_2d(0.0..t_max, (1e-4..10.0).log_scale())
+        .unwrap();
+    chart.configure_mesh().x_desc("s").draw().unwrap();
+    for (k, (scenario, c)) in curves.iter().enumerate() {
+        let colour = Palette99::pick(k).to_rgba();
+        chart
+            .draw_series(LineSeries::new(
+                c.iter().map(|p| (p.0, p.1.max(1e-4))),
+                colour,
+            ))
+            .unwrap()
+            .label(scenario.as_str())
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], colour));
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()
+        .unwrap();
+    root.present().unwrap();
+}
+
 fn scenarios(state: &SceneState) -> Vec<(&'static str, Edit)> {
     let largest = state
         .objects
@@ -284,7 +325,7 @@ fn main() {
     let mut csv =
         String::from("scene,scenario,run,updates,seconds,rms_error_lux,estimated_rms_lux\n");
     println!(
-        "{:>12} {:>20} {:>9} {:>7} {:>8} {:>8} {:>8} {:>9} {:>9} {:>7} {:>7} {:>6} {:>6}",
+        "{:>12} {:>20} {:>9} {:>7} {:>8} {:>8} {:>8} {:>9} {:>9} {:>7} {:>7} {:>6} {:>6} {:>7} {:>6} {:>6} {:>7}",
         "scene",
         "scenario",
         "init lx",
@@ -297,7 +338,14 @@ fn main() {
         "ratio90",
         "ratio99",
         "est/m",
-        "rho"
+        "rho",
+        "worst",
+        ">2%",
+        ">10%",
+        ">10% s"
+    );
+    let mut transitions_csv = String::from(
+        "scene,scenario,seconds,worst_excursion,share_beyond_2,share_beyond_10,share_beyond_30\n",
     );
     let plots = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("target/bench");
     std::fs::create_dir_all(&plots).unwrap();
@@ -308,6 +356,7 @@ fn main() {
         settings.clusters.budget = 512;
         settings.accumulate.shadow_samples = 1;
         let mut scene_curves: SceneCurves = Vec::new();
+        let mut excursion_curves: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
         for (scenario, edit) in scenarios(scene.current()) {
             let mut engine = Engine::new(scene.clone(), settings.clone(), Backend::Cpu).unwrap();
             engine.run_to_convergence(budget, 1_000_000).unwrap();
@@ -331,6 +380,30 @@ fn main() {
             let (_, s99) = time_to(&curve, initial * 0.01);
             let done = curve.last().unwrap().1;
             let (est_ratio, rho) = estimate_quality(&curve);
+            // How seamless: each whole state against [old, new] per texel.
+            let transition = Transition::new(engine.atlas(), scale, &run[0].2, last);
+            let excursions: Vec<(f64, kiln::lightmap::transition::Excursion)> = run
+                .iter()
+                .map(|(_, s, m, _)| (*s, transition.measure(engine.atlas(), m)))
+                .collect();
+            for (s, x) in &excursions {
+                transitions_csv.push_str(&format!(
+                    "{name},{scenario},{s:.5},{:.6},{:.6},{:.6},{:.6}\n",
+                    x.worst, x.beyond_2, x.beyond_10, x.beyond_30
+                ));
+            }
+            let worst = excursions.iter().map(|e| e.1.worst).fold(0.0, f64::max);
+            let beyond_2 = excursions.iter().map(|e| e.1.beyond_2).fold(0.0, f64::max);
+            let beyond_10 = excursions.iter().map(|e| e.1.beyond_10).fold(0.0, f64::max);
+            let last_beyond_10 = excursions
+                .iter()
+                .filter(|e| e.1.beyond_10 > 0.0)
+                .map(|e| e.0)
+                .fold(0.0, f64::max);
+            excursion_curves.push((
+                scenario.to_string(),
+                excursions.iter().map(|(s, x)| (*s, x.worst)).collect(),
+            ));
             // A full rebake of the edited scene from scratch, until it is as close to its
             // final state as the incremental run was after removing 90% / 99%.
             let t = Instant::now();
@@ -360,7 +433,7 @@ fn main() {
                 }
             }
             println!(
-                "{:>12} {:>20} {:>9.3} {:>7} {:>8.3} {:>8.3} {:>8.3} {:>9.3} {:>9.3} {:>7.1} {:>7.1} {:>6.2} {:>6.2}",
+                "{:>12} {:>20} {:>9.3} {:>7} {:>8.3} {:>8.3} {:>8.3} {:>9.3} {:>9.3} {:>7.1} {:>7.1} {:>6.2} {:>6.2} {:>7.3} {:>6.3} {:>6.3} {:>7.3}",
                 name,
                 scenario,
                 initial,
@@ -373,7 +446,11 @@ fn main() {
                 r90 / s90.max(1e-9),
                 r99 / s99.max(1e-9),
                 est_ratio,
-                rho
+                rho,
+                worst,
+                beyond_2,
+                beyond_10,
+                last_beyond_10
             );
             scene_curves.push((
                 scenario.to_string(),
@@ -383,11 +460,16 @@ fn main() {
         }
         let file = format!("convergence-{}.svg", name.replace(' ', "-"));
         plot(&plots.join(&file), &name, &scene_curves);
+        let transitions = format!("transitions-{}.svg", name.replace(' ', "-"));
+        plot_transitions(&plots.join(&transitions), &name, &excursion_curves);
         if benchmarking {
             let docs = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/plots");
             std::fs::create_dir_all(&docs).unwrap();
-            std::fs::copy(plots.join(&file), docs.join(&file)).unwrap();
+            for f in [&file, &transitions] {
+                std::fs::copy(plots.join(f), docs.join(f)).unwrap();
+            }
         }
     }
     std::fs::write(plots.join("convergence.csv"), csv).unwrap();
+    std::fs::write(plots.join("transitions.csv"), transitions_csv).unwrap();
 }

@@ -14,6 +14,7 @@
 
 pub mod export;
 pub mod glb;
+pub mod transition;
 
 use crate::atlas::Atlas;
 use std::collections::BTreeSet;
