@@ -18,6 +18,12 @@ if [ ${#need[@]} -gt 0 ]; then
   fi
 fi
 
+# Where lavapipe is installed the device tests must run: a missing adapter fails them
+# instead of skipping them.
+if ls /usr/share/vulkan/icd.d/lvp_icd*.json >/dev/null 2>&1; then
+  export KILN_REQUIRE_GPU=1
+fi
+
 cargo fmt --all -- --check
 cargo clippy --all-targets --locked -- -D warnings
 log=$(mktemp)

@@ -655,10 +655,9 @@ fn serve(
         let _ = std::io::stdout().flush();
         // Interrupt or terminate (as docker stop sends) stop it; acked edits are already
         // on disk, so even a kill loses nothing acknowledged.
-        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
         tokio::select! {
             _ = tokio::signal::ctrl_c() => {}
-            _ = term.recv() => {}
+            _ = terminated()? => {}
         }
         eprintln!("stopping");
         running.stop().await;
@@ -666,7 +665,37 @@ fn serve(
     })
 }
 
+/// Waits for SIGTERM (Unix); elsewhere only the interrupt stops the server.
+#[cfg(unix)]
+fn terminated() -> std::io::Result<impl std::future::Future<Output = ()>> {
+    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
+    Ok(async move {
+        term.recv().await;
+    })
+}
+
+#[cfg(not(unix))]
+fn terminated() -> std::io::Result<impl std::future::Future<Output = ()>> {
+    Ok(std::future::pending::<()>())
+}
+
+/// Logs (`warn!`, `error!`: journal cut-offs, a paused engine) go to stderr at the level
+/// `RUST_LOG` names (error, warn, info, debug, trace; warn when unset or not a level).
+fn init_logging() {
+    let level = std::env::var("RUST_LOG")
+        .ok()
+        .and_then(|v| v.trim().parse::<tracing::Level>().ok())
+        .unwrap_or(tracing::Level::WARN);
+    use std::io::IsTerminal;
+    let _ = tracing_subscriber::fmt()
+        .with_max_level(level)
+        .with_ansi(std::io::stderr().is_terminal())
+        .with_writer(std::io::stderr)
+        .try_init();
+}
+
 fn main() {
+    init_logging();
     let cli = Cli::parse();
     if let Err(e) = run(cli) {
         eprintln!("error: {e:#}");

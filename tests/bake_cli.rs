@@ -182,7 +182,12 @@ fn bad_bake_input_is_refused_with_the_problem_named() {
 /// `--device gpu` (lavapipe where there is no GPU) bakes the same lightmap as `--device cpu`.
 #[test]
 fn gpu_and_cpu_bakes_agree() {
-    if kiln::accumulate::device::GpuDevice::open(wgpu::Backends::VULKAN).is_err() {
+    if let Err(e) = kiln::accumulate::device::GpuDevice::open(wgpu::Backends::VULKAN) {
+        // Where lavapipe is installed (scripts/test.sh sets KILN_REQUIRE_GPU=1) this fails.
+        assert!(
+            std::env::var("KILN_REQUIRE_GPU").as_deref() != Ok("1"),
+            "KILN_REQUIRE_GPU is set but there is no Vulkan adapter: {e}"
+        );
         eprintln!("no Vulkan adapter: skipped");
         return;
     }

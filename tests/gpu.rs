@@ -1,7 +1,8 @@
 //! The accumulation kernel on real wgpu backends against its CPU twin: Vulkan (lavapipe on
 //! machines without a GPU) bit for bit, GL (llvmpipe) within a stated tolerance. Where no
-//! adapter of a backend exists the check says so and is skipped for that backend (CI
-//! installs lavapipe, so Vulkan runs there).
+//! adapter of a backend exists the check says so and is skipped for that backend, unless
+//! `KILN_REQUIRE_GPU=1` (scripts/test.sh sets it where lavapipe is installed, as in CI): then
+//! a missing Vulkan adapter fails.
 
 use glam::{Quat, Vec3};
 use kiln::accumulate::gpu::GpuAccumulator;
@@ -104,12 +105,21 @@ fn atlas_of(state: &kiln::scene::SceneState, texels_per_metre: f32) -> Atlas {
 /// test.
 fn accumulator(backend: wgpu::Backends) -> Option<GpuAccumulator> {
     match kiln::accumulate::device::GpuDevice::open(backend) {
+        Err(e) if backend == wgpu::Backends::VULKAN && require_vulkan() => {
+            panic!("KILN_REQUIRE_GPU is set but there is no Vulkan adapter: {e}")
+        }
         Err(e) => {
             eprintln!("{backend:?}: no adapter ({e}); skipped");
             None
         }
         Ok(_) => Some(GpuAccumulator::new(backend).unwrap()),
     }
+}
+
+/// Whether a missing Vulkan adapter fails the device checks instead of skipping them
+/// (`KILN_REQUIRE_GPU=1`: scripts/test.sh sets it where it finds lavapipe installed).
+fn require_vulkan() -> bool {
+    std::env::var("KILN_REQUIRE_GPU").is_ok_and(|v| v == "1")
 }
 
 fn max_relative_difference(a: &Lightmap, b: &Lightmap) -> f64 {

@@ -12,7 +12,9 @@ use std::path::Path;
 use std::process::{Child, Command, Stdio};
 
 /// Starts the real binary; returns it with the address it printed.
+/// Starts `kiln serve` on a journal; its stderr goes to `stderr.log` beside the journal.
 fn spawn(journal: &Path, token_file: &Path) -> (Child, SocketAddr) {
+    let log = std::fs::File::create(journal.with_extension("stderr.log")).unwrap();
     let mut child = Command::new(env!("CARGO_BIN_EXE_kiln"))
         .args([
             "serve",
@@ -29,7 +31,7 @@ fn spawn(journal: &Path, token_file: &Path) -> (Child, SocketAddr) {
         .arg("--token-file")
         .arg(token_file)
         .stdout(Stdio::piped())
-        .stderr(Stdio::null())
+        .stderr(Stdio::from(log))
         .spawn()
         .unwrap();
     let mut line = String::new();
@@ -104,6 +106,13 @@ async fn a_killed_server_restarts_on_its_journal_and_converges_to_the_same_light
         "{restored} edits restored, {acked} were acknowledged"
     );
     assert_eq!(restored, journaled, "the torn batch is not restored");
+    // The cut-off is said on stderr, through the log (tracing's warning).
+    let said = std::fs::read_to_string(journal.with_extension("stderr.log")).unwrap();
+    assert!(
+        said.lines()
+            .any(|l| l.contains("WARN") && l.contains("journal:")),
+        "no journal warning on stderr: {said}"
+    );
     assert_eq!(
         h["epoch"].as_u64().unwrap(),
         restored,

@@ -225,7 +225,6 @@ pub async fn start(options: ServeOptions) -> Result<Running, String> {
         if let Some(dir) = &journal_dir {
             let (j, log, recovery) = Journal::open(dir, &origin)?;
             for note in &recovery.notes {
-                eprintln!("journal: {note}");
                 tracing::warn!("journal: {note}");
             }
             for e in &log.edits {
