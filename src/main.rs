@@ -906,7 +906,7 @@ fn run(cli: Cli) -> Result<()> {
                 ..AtlasSettings::default()
             };
             match (file, demo_name) {
-                (Some(f), None) if is_ies(&f) => inspect_ies(&f, json),
+                (Some(f), None) if is_photometric(&f) => inspect_photometry(&f, json),
                 (Some(f), None) => {
                     let imported = gltf_import::load_path(&f)
                         .with_context(|| format!("loading {}", f.display()))?;
@@ -1082,17 +1082,26 @@ fn run(cli: Cli) -> Result<()> {
     }
 }
 
-fn is_ies(p: &Path) -> bool {
+/// Whether a file is an IES LM-63 (.ies) or EULUMDAT (.ldt) photometric file.
+fn is_photometric(p: &Path) -> bool {
     p.extension()
         .and_then(|e| e.to_str())
-        .is_some_and(|e| e.eq_ignore_ascii_case("ies"))
+        .is_some_and(|e| e.eq_ignore_ascii_case("ies") || e.eq_ignore_ascii_case("ldt"))
 }
 
-fn inspect_ies(path: &Path, as_json: bool) -> Result<()> {
+fn inspect_photometry(path: &Path, as_json: bool) -> Result<()> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
     let text = String::from_utf8_lossy(&bytes);
-    let table = PhotometricTable::parse_ies(&text)
-        .with_context(|| format!("parsing {}", path.display()))?;
+    let eulumdat = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .is_some_and(|e| e.eq_ignore_ascii_case("ldt"));
+    let table = if eulumdat {
+        PhotometricTable::parse_eulumdat(&text)
+    } else {
+        PhotometricTable::parse_ies(&text)
+    }
+    .with_context(|| format!("parsing {}", path.display()))?;
     let lumens = table.luminous_flux();
     let zonal = table.zonal_lumens(10.0);
     if as_json {

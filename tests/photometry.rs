@@ -288,3 +288,41 @@ fn mutated_files_never_panic() {
         })
         .unwrap();
 }
+
+/// `kiln inspect` reads a EULUMDAT file as one (it went to the glTF loader): 100 cd/klm
+/// everywhere of a 2000 lm lamp set is 200 cd, 4π·200 lm.
+#[test]
+fn inspect_reads_eulumdat_files() {
+    let dir = std::env::temp_dir().join(format!("kiln-inspect-ldt-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("axial.LDT");
+    std::fs::write(&file, eulumdat(1, &[100.0, 100.0, 100.0])).unwrap();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_kiln"))
+        .args(["inspect", "--json"])
+        .arg(&file)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(
+        (v["peak_candela"].as_f64().unwrap() - 200.0).abs() < 1e-6,
+        "{v}"
+    );
+    let lumens = v["total_lumens"].as_f64().unwrap();
+    assert!(
+        rel(lumens, 4.0 * std::f64::consts::PI * 200.0) < 0.005,
+        "{lumens}"
+    );
+    let text = std::process::Command::new(env!("CARGO_BIN_EXE_kiln"))
+        .arg("inspect")
+        .arg(&file)
+        .output()
+        .unwrap();
+    assert!(text.status.success());
+    assert!(String::from_utf8_lossy(&text.stdout).contains("EULUMDAT"));
+    std::fs::remove_dir_all(&dir).ok();
+}
