@@ -607,9 +607,10 @@ fn target_ray(tg: vec4<f32>, origin: vec3<f32>) -> vec4<f32> {
 }
 
 // A differential pair, visibility first (the twin's `texel_differential_of` once a
-// shadow ray meets a changed box): the open counts in the old and new epoch, (0, 0) where
-// they are the same (then so are the bits).
-fn flipped_visibility(light: Light, x: vec3<f32>, n: vec3<f32>, origin: vec3<f32>) -> vec2<u32> {
+// shadow ray meets a changed box): the open counts in the old and new epoch and the
+// number of targets considered; (0, 0, 0) where the counts are the same (then so are the
+// bits).
+fn flipped_visibility(light: Light, x: vec3<f32>, n: vec3<f32>, origin: vec3<f32>) -> vec3<u32> {
     var above = 0u;
     for (var t = 0u; t < light.target_count; t += 1u) {
         if (target_faces(points[light.target_offset + t], x, n)) {
@@ -629,7 +630,7 @@ fn flipped_visibility(light: Light, x: vec3<f32>, n: vec3<f32>, origin: vec3<f32
         }
     }
     if (!flips) {
-        return vec2<u32>(0u, 0u);
+        return vec3<u32>(0u, 0u, 0u);
     }
     var open_old = 0u;
     var open_new = 0u;
@@ -648,19 +649,9 @@ fn flipped_visibility(light: Light, x: vec3<f32>, n: vec3<f32>, origin: vec3<f32
         open_new += select(1u, 0u, cn);
     }
     if (open_old == open_new) {
-        return vec2<u32>(0u, 0u);
+        return vec3<u32>(0u, 0u, 0u);
     }
-    return vec2<u32>(open_old, open_new);
-}
-
-fn considered_targets(light: Light, x: vec3<f32>, n: vec3<f32>) -> u32 {
-    var above = 0u;
-    for (var t = 0u; t < light.target_count; t += 1u) {
-        if (target_faces(points[light.target_offset + t], x, n)) {
-            above += 1u;
-        }
-    }
-    return select(light.target_count, above, above > 0u);
+    return vec3<u32>(open_old, open_new, select(light.target_count, above, above > 0u));
 }
 
 fn offset_component(pc: f32, nc: f32) -> f32 {
@@ -830,7 +821,7 @@ fn accumulate(@builtin(global_invocation_id) gid: vec3<u32>) {
             if (open.x == open.y) {
                 continue;
             }
-            let count = f32(considered_targets(light, x, n));
+            let count = f32(open.z);
             // Evaluated again: its new factors replace the old in the host's record.
             if (open.y > 0u) {
                 let v = f(f32(open.y) / count);

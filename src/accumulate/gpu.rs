@@ -499,13 +499,13 @@ impl GpuAccumulator {
             }
         }
         let (done, mut found) = self.run(lightmap, atlas, &passes)?;
-        for page in 0..atlas.pages.len() {
+        let moved = super::MovedTexels::of(atlas, &changed);
+        for page in (0..atlas.pages.len()).filter(|&p| moved.on_page(p as u32)) {
             let mut delta = vec![[0i64; 3]; atlas.pages[page].texels.len()];
             super::subtract_recorded_on_moved(
                 &mut delta,
-                atlas,
                 page,
-                &changed,
+                &moved,
                 &adding,
                 priors,
                 lightmap.scale,

@@ -1134,29 +1134,29 @@ pub fn texel_differential_of(
             }
         };
         let above = targets.iter().filter(|tg| facing(tg)).count() as u32;
-        let considered: Vec<&[f32; 4]> = targets
-            .iter()
-            .filter(|tg| above == 0 || facing(tg))
-            .collect();
-        let on_changed: Vec<(bool, bool)> = considered
-            .iter()
-            .map(|tg| {
-                let (dir, t_max) = ray(tg);
-                (
-                    instances_hit(&old.layout, &changed.old, origin, dir, t_max),
-                    instances_hit(&new.layout, &changed.new, origin, dir, t_max),
-                )
-            })
-            .collect();
-        if on_changed.iter().all(|(o, n)| o == n) {
+        let considered = || targets.iter().filter(|tg| above == 0 || facing(tg));
+        // Whether the changed instances block a ray in the old and in the new epoch.
+        let on_changed = |tg: &[f32; 4]| {
+            let (dir, t_max) = ray(tg);
+            (
+                instances_hit(&old.layout, &changed.old, origin, dir, t_max),
+                instances_hit(&new.layout, &changed.new, origin, dir, t_max),
+            )
+        };
+        if considered().all(|tg| {
+            let (o, n) = on_changed(tg);
+            o == n
+        }) {
             continue;
         }
         // Open counts as the kernel finds them in each epoch: a ray is open there where no
         // changed instance of that epoch blocks it and nothing else does, the rest of the
         // scene being the same in both (traced once, in the new epoch without the changed
-        // instances; rays both epochs' changed instances block need no trace).
+        // instances; rays both epochs' changed instances block need no trace). The same two
+        // passes as the WGSL's `flipped_visibility`, with no allocation per pair.
         let (mut open_old, mut open_new) = (0u32, 0u32);
-        for (tg, &(co, cn)) in considered.iter().zip(&on_changed) {
+        for tg in considered() {
+            let (co, cn) = on_changed(tg);
             if co && cn {
                 continue;
             }

@@ -696,6 +696,7 @@ pub fn accumulate_differential(
         cull::BatchCull::new(occ_new, &packed, settings.culling),
     );
     let geometry = ChangedGeometry::between(old, new);
+    let moved = MovedTexels::of(atlas, &geometry);
     let (changed, boxes) = (&geometry.changed, &geometry.boxes);
     let instances = kernel::ChangedInstances {
         objects: changed.clone(),
@@ -813,44 +814,75 @@ pub fn accumulate_differential(
                 }
             }
         }
-        subtract_recorded_on_moved(&mut delta, atlas, page, &geometry, &packed, priors, scale);
+        subtract_recorded_on_moved(&mut delta, page, &moved, &packed, priors, scale);
         lightmap.add_page_delta(page, &delta);
     }
     revisits.iter_mut().for_each(contribution::Revisit::finish);
     (stats, revisits)
 }
 
-/// Takes the recorded lights (`priors`, by packed light) off the texels of changed objects
-/// on a page: what evaluating them there in the old epoch and subtracting would do, from
-/// their terms ([`kernel::quantized_term`] of each light's packed power).
+/// The texels of the objects that changed between two epochs, page by page: where a
+/// recorded light is taken off them from its record, and where its record is replaced.
+pub struct MovedTexels {
+    /// Per page, a mask over its texels; None where the page holds none of them.
+    pages: Vec<Option<Vec<bool>>>,
+}
+
+impl MovedTexels {
+    pub fn of(atlas: &Atlas, changed: &ChangedGeometry) -> MovedTexels {
+        let pages = atlas
+            .pages
+            .iter()
+            .map(|p| {
+                if !p.blocks.iter().any(|b| changed.object_changed(b.object)) {
+                    return None;
+                }
+                Some(
+                    p.texels
+                        .iter()
+                        .map(|t| t.as_ref().is_some_and(|t| changed.object_changed(t.object)))
+                        .collect(),
+                )
+            })
+            .collect();
+        MovedTexels { pages }
+    }
+
+    /// Whether the page holds any.
+    pub fn on_page(&self, page: u32) -> bool {
+        self.pages[page as usize].is_some()
+    }
+
+    pub fn contains(&self, page: u32, texel: u32) -> bool {
+        self.pages[page as usize]
+            .as_ref()
+            .is_some_and(|m| m[texel as usize])
+    }
+}
+
+/// Takes the recorded lights (`priors`, by packed light) off the moved texels of a page:
+/// what evaluating them there in the old epoch and subtracting would do, from their terms
+/// ([`kernel::quantized_term`] of each light's packed power).
 pub(super) fn subtract_recorded_on_moved(
     delta: &mut [[i64; 3]],
-    atlas: &Atlas,
     page: usize,
-    geometry: &ChangedGeometry,
+    moved: &MovedTexels,
     packed: &kernel::PackedBatch,
     priors: &[Option<&contribution::Contribution>],
     scale: f32,
 ) {
-    let texels = &atlas.pages[page].texels;
-    let moved: Vec<bool> = texels
-        .iter()
-        .map(|t| {
-            t.as_ref()
-                .is_some_and(|t| geometry.object_changed(t.object))
-        })
-        .collect();
-    if !moved.iter().any(|&m| m) {
+    let page = page as u32;
+    if !moved.on_page(page) {
         return;
     }
     for (light, prior) in packed.lights.iter().zip(priors) {
         let Some(prior) = prior else {
             continue;
         };
-        let Some((_, terms)) = prior.pages().iter().find(|(p, _)| *p as usize == page) else {
+        let Some((_, terms)) = prior.pages().iter().find(|(p, _)| *p == page) else {
             continue;
         };
-        for t in terms.iter().filter(|t| moved[t.texel as usize]) {
+        for t in terms.iter().filter(|t| moved.contains(page, t.texel)) {
             let q = kernel::quantized_term(light.c, t.g, t.f, scale);
             let d = &mut delta[t.texel as usize];
             for c in 0..3 {
@@ -860,26 +892,15 @@ pub(super) fn subtract_recorded_on_moved(
     }
 }
 
-/// Carries records through one differential re-evaluation ([`contribution::carried`]):
-/// knows which texels belong to changed objects, and which pages hold any.
-pub struct RecordCarrier<'a> {
-    atlas: &'a Atlas,
-    changed: ChangedGeometry,
-    moved_pages: Vec<bool>,
+/// Carries records through one differential re-evaluation ([`contribution::carried`]).
+pub struct RecordCarrier {
+    moved: MovedTexels,
 }
 
-impl<'a> RecordCarrier<'a> {
-    pub fn new(atlas: &'a Atlas, old: &Epoch, new: &Epoch) -> RecordCarrier<'a> {
-        let changed = ChangedGeometry::between(old, new);
-        let moved_pages = atlas
-            .pages
-            .iter()
-            .map(|p| p.blocks.iter().any(|b| changed.object_changed(b.object)))
-            .collect();
+impl RecordCarrier {
+    pub fn new(atlas: &Atlas, old: &Epoch, new: &Epoch) -> RecordCarrier {
         RecordCarrier {
-            atlas,
-            changed,
-            moved_pages,
+            moved: MovedTexels::of(atlas, &ChangedGeometry::between(old, new)),
         }
     }
 
@@ -891,21 +912,13 @@ impl<'a> RecordCarrier<'a> {
         prior: &contribution::Contribution,
         revisit: &contribution::Revisit,
     ) -> Option<contribution::PageTerms> {
-        let touched = prior
-            .pages()
-            .iter()
-            .any(|(p, _)| self.moved_pages[*p as usize]);
+        let touched = prior.pages().iter().any(|(p, _)| self.moved.on_page(*p));
         if !touched && revisit.texels.is_empty() && revisit.terms.is_empty() {
             return None;
         }
         Some(contribution::carried(
             prior,
-            |page, texel| {
-                self.moved_pages[page as usize]
-                    && self.atlas.pages[page as usize].texels[texel as usize]
-                        .as_ref()
-                        .is_some_and(|t| self.changed.object_changed(t.object))
-            },
+            |page, texel| self.moved.contains(page, texel),
             revisit,
         ))
     }
