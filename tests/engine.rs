@@ -217,6 +217,9 @@ fn every_intermediate_state_is_whole_updates() {
             &engine.baked_lights(),
             engine.accumulate_settings(),
         );
+        // And what the preview shows ahead on moved objects' texels.
+        let previewed: Vec<_> = engine.previewed().copied().collect();
+        lm.add_texel_changes(&previewed, 1);
         assert_equal(engine.lightmap(), &lm, what);
     };
     for k in 0..40 {

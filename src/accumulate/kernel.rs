@@ -970,6 +970,33 @@ pub fn texel_sum_of<'a>(
     sum
 }
 
+/// [`texel_sum_of`] for several sets of the batch's lights at once, the texel placed once:
+/// per set, its sum (all zero where the texel is absent from the epoch).
+pub fn texel_sums_of<'a, S>(
+    texel: &GpuTexel,
+    batch: &PackedBatch,
+    sets: impl Iterator<Item = S>,
+    epoch: &EpochLayout,
+    scale: f32,
+    out: &mut Vec<[i64; 3]>,
+) where
+    S: Iterator<Item = &'a GpuLight>,
+{
+    out.clear();
+    let placed = place_with_origin(texel, epoch);
+    for set in sets {
+        let mut sum = [0i64; 3];
+        if let Some((x, n, origin)) = placed {
+            for light in set {
+                if let Some(e) = lit(light, batch, epoch, x, n, origin) {
+                    add_signed(&mut sum, quantize_rgb(e, scale), light.subtract == 1);
+                }
+            }
+        }
+        out.push(sum);
+    }
+}
+
 /// [`texel_sum_of`] over the batch's lights `lights` (indices), recording the factors
 /// (light index, g, f) of every pair where a light in `record` lit the texel with g > 0 —
 /// where g ≤ 0 or NaN, or no target is open, a light gives zero at any power.

@@ -17,6 +17,7 @@ pub mod cull;
 pub mod device;
 pub mod gpu;
 pub mod kernel;
+pub mod moved;
 
 use crate::atlas::{Atlas, Texel};
 use crate::lightmap::Lightmap;

@@ -106,12 +106,14 @@ impl Tiles {
     }
 
     /// Like [`Tiles::footprint`], counting only samples whose light can differ between two
-    /// epochs: on a changed object, or with the segment to a light meeting a changed box.
+    /// epochs: on a changed object (unless `on_moved` is false: that part is shown already),
+    /// or with the segment to a light meeting a changed box.
     pub fn changed_footprint(
         &self,
         lights: &[VirtualLight],
         epoch: &Epoch,
         changed: &ChangedGeometry,
+        on_moved: bool,
     ) -> Vec<f32> {
         self.tiles
             .iter()
@@ -122,6 +124,9 @@ impl Tiles {
                         continue;
                     };
                     let on_changed = changed.object_changed(s.object);
+                    if on_changed && !on_moved {
+                        continue;
+                    }
                     for l in lights {
                         if on_changed || shadow_meets(l, x, &changed.boxes) {
                             sum += approximate(l, x, n);

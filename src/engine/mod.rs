@@ -26,6 +26,7 @@
 //! then bit for bit a fresh bake of the current scene with the same layout.
 
 pub mod estimate;
+mod preview;
 mod probe;
 pub use probe::{LightProbe, LightmapProbe};
 
@@ -105,8 +106,13 @@ struct FootprintCache {
     baked: HashMap<NodeRef, Footprint>,
     /// Of a queued node's current lights (not baked yet).
     entering: HashMap<NodeRef, Footprint>,
-    /// Of what a node baked, where its epoch's geometry differs from the current one.
+    /// Of what a node baked, where its epoch's geometry differs from the current one; and
+    /// that less the moved objects' texels where the preview shows them already.
     changed: HashMap<NodeRef, Footprint>,
+    changed_shown: HashMap<NodeRef, Footprint>,
+    /// Per tile, how far the footprint of a node's current lights differs from that of
+    /// what it baked.
+    relight: HashMap<NodeRef, Footprint>,
     /// Changed geometry between an older epoch and the current one.
     geometry: HashMap<EpochId, Arc<ChangedGeometry>>,
 }
@@ -116,6 +122,8 @@ impl FootprintCache {
         self.baked.remove(&node);
         self.entering.remove(&node);
         self.changed.remove(&node);
+        self.changed_shown.remove(&node);
+        self.relight.remove(&node);
     }
 }
 
@@ -158,6 +166,11 @@ pub struct UpdateReport {
     /// (Refine, Merge, a new cut from the roots): the budget is global, so an edit can move
     /// the cut where it changed no light.
     pub rebalance_lights: u64,
+    /// Stale nodes whose light on moved objects' texels this step showed ahead of their
+    /// updates ([`preview`]), and the texel-light pairs that took (also in
+    /// `texel_light_evaluations`).
+    pub preview_nodes: u64,
+    pub preview_evaluations: u64,
     pub converged: bool,
 }
 
@@ -258,6 +271,8 @@ pub struct Engine {
     contributions: ContributionBudget,
     /// Texel-light pairs evaluated per object id since the engine was made.
     evaluations_by_object: Vec<u64>,
+    /// Stale nodes' light on moved objects' texels, shown ahead of their updates.
+    preview: preview::MovedPreview,
 }
 
 impl Engine {
@@ -373,6 +388,7 @@ impl Engine {
             step_repower: Vec::new(),
             contributions,
             evaluations_by_object: Vec::new(),
+            preview: Default::default(),
         })
     }
 
@@ -454,6 +470,7 @@ impl Engine {
         {
             let mut cache = self.footprints.lock().unwrap();
             cache.changed.clear();
+            cache.changed_shown.clear();
             cache.geometry.clear();
         }
         // An edited emitter's direct lights change at once (Section 4.2), ahead of the rest.
@@ -465,6 +482,12 @@ impl Engine {
 
     /// Whether the lightmap is exactly the current selection's lights in the current scene.
     pub fn converged(&self) -> bool {
+        self.baked_as_fresh() && self.preview.is_empty()
+    }
+
+    /// Whether every selected node is baked with its current lights under the current epoch
+    /// (the preview aside).
+    fn baked_as_fresh(&self) -> bool {
         self.store.is_valid()
             && self.balanced
             && self.invalid.is_empty()
@@ -618,46 +641,81 @@ impl Engine {
         )
     }
 
-    /// Footprint of what a stale node baked, where geometry changed since its epoch.
-    fn changed_footprint(&self, node: NodeRef) -> Option<Footprint> {
+    /// Footprint of what a stale node baked, where geometry changed since its epoch; with
+    /// `shown`, less the moved objects' texels where the preview shows its light already
+    /// (what its update still changes on screen).
+    fn changed_footprint(&self, node: NodeRef, shown: bool) -> Option<Footprint> {
         let b = self.baked.get(&node)?;
-        Some(self.cached_footprint(
-            node,
-            |c| &mut c.changed,
-            || {
-                let id = b.epoch.state.epoch;
-                let cached = self.footprints.lock().unwrap().geometry.get(&id).cloned();
-                let geometry = cached.unwrap_or_else(|| {
-                    let g = Arc::new(ChangedGeometry::between(&b.epoch, &self.epoch));
-                    self.footprints
-                        .lock()
-                        .unwrap()
-                        .geometry
-                        .insert(id, g.clone());
-                    g
-                });
-                self.tiles
-                    .changed_footprint(&b.lights, &self.epoch, &geometry)
-            },
-        ))
+        let on_moved = !(shown && self.preview.covers(node));
+        let map: fn(&mut FootprintCache) -> &mut HashMap<NodeRef, Footprint> = if on_moved {
+            |c| &mut c.changed
+        } else {
+            |c| &mut c.changed_shown
+        };
+        Some(self.cached_footprint(node, map, || {
+            let id = b.epoch.state.epoch;
+            let cached = self.footprints.lock().unwrap().geometry.get(&id).cloned();
+            let geometry = cached.unwrap_or_else(|| {
+                let g = Arc::new(ChangedGeometry::between(&b.epoch, &self.epoch));
+                self.footprints
+                    .lock()
+                    .unwrap()
+                    .geometry
+                    .insert(id, g.clone());
+                g
+            });
+            self.tiles
+                .changed_footprint(&b.lights, &self.epoch, &geometry, on_moved)
+        }))
     }
 
-    /// How much of a baked node's footprint its invalid flux makes wrong.
-    fn invalid_fraction(&self, node: NodeRef, invalid: f64) -> f64 {
-        match self.baked.get(&node) {
-            Some(b) if b.flux > 0.0 => (invalid / b.flux).min(1.0),
-            Some(_) => 0.0,
-            None => 0.0,
+    /// Per tile, how far the footprint of a node's current lights differs from that of what
+    /// it baked (lx), with its mass: the light its validation update moves. Weighing by what
+    /// it baked alone (times the invalid share) would rank a node that brightens by its old,
+    /// dim light, and apply it after the nodes that darken the same texels.
+    fn relight_footprint(&self, node: NodeRef) -> Option<Footprint> {
+        self.baked.get(&node)?;
+        let baked = self.baked_footprint(node)?;
+        if let Some(f) = self.footprints.lock().unwrap().relight.get(&node) {
+            return Some(f.clone());
         }
+        let now = self.entering_footprint(node);
+        let diff: Vec<f32> = now
+            .0
+            .iter()
+            .zip(&baked.0)
+            .map(|(a, b)| (a - b).abs())
+            .collect();
+        let mass = self.tiles.mass(&diff);
+        let f = Arc::new((diff, mass));
+        self.footprints
+            .lock()
+            .unwrap()
+            .relight
+            .insert(node, f.clone());
+        Some(f)
     }
 
     /// The visible weight of a node's pending validation update (lx · texels).
     fn validation_weight(&self, node: NodeRef) -> f64 {
-        if let Some(&inv) = self.invalid.get(&node) {
-            let fraction = self.invalid_fraction(node, inv);
-            return self.baked_footprint(node).map_or(0.0, |f| f.1 * fraction);
+        let relit = if self.invalid.contains_key(&node) {
+            self.relight_footprint(node).map_or(0.0, |f| f.1)
+        } else {
+            0.0
+        };
+        relit + self.stale_footprint(node).map_or(0.0, |f| f.1)
+    }
+
+    /// [`Self::changed_footprint`] of a node baked under an older epoch, moved texels
+    /// included: what orders its update. Where the preview shows them, its update changes
+    /// only the shadows it casts elsewhere, which a tile's few samples rarely meet; the
+    /// light it gives the moved objects stands for them (a light that lit the moved object
+    /// strongly is the one whose shadow of it moved most).
+    fn stale_footprint(&self, node: NodeRef) -> Option<Footprint> {
+        if self.baked.get(&node)?.epoch.same(&self.epoch) {
+            return None;
         }
-        self.changed_footprint(node).map_or(0.0, |f| f.1)
+        self.changed_footprint(node, false)
     }
 
     /// Per-tile error estimate of everything pending ([`estimate`]).
@@ -705,18 +763,17 @@ impl Engine {
                 }
             }
         }
-        for (&n, &inv) in &self.invalid {
+        for &n in self.invalid.keys() {
             if queued.contains(&n) {
                 continue;
             }
-            let k = self.invalid_fraction(n, inv) as f32;
-            if let Some(f) = self.baked_footprint(n) {
-                add(&mut err, &f.0, k);
+            if let Some(f) = self.relight_footprint(n) {
+                add(&mut err, &f.0, 1.0);
             }
         }
         for (n, b) in &self.baked {
-            if !b.epoch.same(&self.epoch) && !self.invalid.contains_key(n) && !queued.contains(n) {
-                if let Some(f) = self.changed_footprint(*n) {
+            if !b.epoch.same(&self.epoch) && !queued.contains(n) {
+                if let Some(f) = self.changed_footprint(*n, true) {
                     add(&mut err, &f.0, 1.0);
                 }
             }
@@ -732,7 +789,9 @@ impl Engine {
 
     fn mark(&mut self, node: NodeRef, flux: f64) {
         *self.invalid.entry(node).or_default() += flux.abs();
-        self.footprints.lock().unwrap().entering.remove(&node);
+        let mut cache = self.footprints.lock().unwrap();
+        cache.entering.remove(&node);
+        cache.relight.remove(&node);
     }
 
     /// One step: a slice of path validation, the clusters and selection following it, a few
@@ -808,6 +867,9 @@ impl Engine {
             report.selection_changes += self.follow(b.changes);
             self.balanced = b.balanced;
         }
+        // With the selection this step leads to (the cut a fresh bake reaches, once the paths
+        // are valid).
+        self.refresh_preview(&mut report);
         // Queued selection changes fall into groups that share no node: each group is one
         // atomic update, and groups may go in any order. Groups and single-node validation
         // updates that fix known error are ordered together by their visible weight (edited
@@ -903,8 +965,130 @@ impl Engine {
         left.sort_by_key(|c| c.0);
         self.changes = left.into_iter().map(|c| c.1).collect();
         self.flush(&mut report)?;
+        if self.baked_as_fresh() && !self.preview.is_empty() {
+            // Every share goes with its node's update; one whose node left the selection
+            // unbaked (entered, then left before it was put in) goes now.
+            self.preview.restart(&mut self.lightmap, &self.epoch);
+        }
         report.converged = self.converged();
         Ok(report)
+    }
+
+    /// After a geometry edit, shows in one step what every pending node update will put on
+    /// the moved objects' texels ([`preview`]): there, each selected node's current lights
+    /// (the paths validated so far) under the current epoch instead of what it baked, and
+    /// nothing of the nodes that are not selected any more. The brightest nodes first, while
+    /// the preview's budget lasts.
+    fn refresh_preview(&mut self, report: &mut UpdateReport) {
+        if self.preview.leads_to(&self.epoch) {
+            return;
+        }
+        self.preview.restart(&mut self.lightmap, &self.epoch);
+        self.footprints.lock().unwrap().changed_shown.clear();
+        // The objects that moved since the oldest stale node's epoch.
+        let mut moved: Vec<bool> = Vec::new();
+        let mut seen: Vec<&Epoch> = Vec::new();
+        for b in self.baked.values() {
+            if b.epoch.same(&self.epoch) || seen.iter().any(|e| e.same(&b.epoch)) {
+                continue;
+            }
+            seen.push(&b.epoch);
+            let g = ChangedGeometry::between(&b.epoch, &self.epoch);
+            if moved.len() < g.changed.len() {
+                moved.resize(g.changed.len(), false);
+            }
+            moved.iter_mut().zip(&g.changed).for_each(|(m, c)| *m |= c);
+        }
+        drop(seen);
+        let texels: usize = self
+            .atlas
+            .pages
+            .iter()
+            .flat_map(|p| &p.blocks)
+            .filter(|k| moved.get(k.object.0 as usize).copied().unwrap_or(false))
+            .map(|k| k.texels.len())
+            .sum();
+        if texels == 0 {
+            return;
+        }
+        // Every node with an update pending: baked under an older epoch, known invalid, not
+        // selected any more, or selected and not baked yet; brightest first.
+        let selected = self.clusters.selected().clone();
+        let mut pending: Vec<(NodeRef, f64)> = self
+            .baked
+            .iter()
+            .filter(|(n, b)| {
+                !b.epoch.same(&self.epoch) || self.invalid.contains_key(n) || !selected.contains(n)
+            })
+            .map(|(&n, b)| (n, b.flux))
+            .collect();
+        pending.extend(
+            selected
+                .iter()
+                .filter(|n| !self.baked.contains_key(n))
+                .map(|&n| (n, self.node_flux(n))),
+        );
+        pending.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
+        // At most one change per moved texel and node.
+        pending.truncate(preview::MAX_CHANGES / texels);
+        // By the epoch their baked lights are under (the current one for those not baked).
+        let mut by_epoch: Vec<(Epoch, Vec<NodeRef>)> = Vec::new();
+        for (n, _) in pending {
+            let epoch = self.baked.get(&n).map_or(&self.epoch, |b| &b.epoch);
+            match by_epoch.iter_mut().find(|g| g.0.same(epoch)) {
+                Some(g) => g.1.push(n),
+                None => by_epoch.push((epoch.clone(), vec![n])),
+            }
+        }
+        for (old, nodes) in by_epoch {
+            let now: Vec<Vec<VirtualLight>> = nodes
+                .iter()
+                .map(|n| {
+                    if selected.contains(n) {
+                        self.current_lights(*n)
+                    } else {
+                        Vec::new()
+                    }
+                })
+                .collect();
+            let groups: Vec<crate::accumulate::moved::MovedGroup> = nodes
+                .iter()
+                .zip(&now)
+                .map(|(n, now)| {
+                    let b = self.baked.get(n);
+                    crate::accumulate::moved::MovedGroup {
+                        baked: b.map_or(&[][..], |b| &b.lights[..]),
+                        records: b.map_or(&[][..], |b| &b.terms[..]),
+                        now: &now[..],
+                    }
+                })
+                .collect();
+            let (shares, stats) = crate::accumulate::moved::moved_texel_changes(
+                &self.atlas,
+                &moved,
+                &groups,
+                &old,
+                &self.epoch,
+                &self.settings.accumulate,
+                self.lightmap.scale,
+            );
+            drop(groups);
+            report.preview_nodes += nodes.len() as u64;
+            report.preview_evaluations += stats.evaluations;
+            report.texel_light_evaluations += stats.evaluations;
+            report.texel_light_culled += stats.culled;
+            self.count_by_object(&stats.by_object);
+            for (n, share) in nodes.into_iter().zip(shares) {
+                self.preview.show(&mut self.lightmap, n, share);
+            }
+        }
+    }
+
+    /// What the lightmap holds beyond the accumulation of [`Engine::baked_lights`], each
+    /// under its epoch: stale nodes' light on moved objects' texels shown ahead of their
+    /// updates ([`preview`]). Empty when converged.
+    pub fn previewed(&self) -> impl Iterator<Item = &crate::accumulate::moved::TexelChange> {
+        self.preview.shown()
     }
 
     /// The selected direct node a path of an emitter leaves from.
@@ -922,6 +1106,7 @@ impl Engine {
     /// Subtracts what `node` baked (with its epoch) into `batch`.
     fn take_out(&mut self, node: NodeRef, batch: &mut Vec<BatchEntry>, report: &mut UpdateReport) {
         self.footprints.lock().unwrap().forget(node);
+        self.preview.take(&mut self.lightmap, node);
         if let Some(old) = self.baked.remove(&node) {
             report.lights_subtracted += old.lights.len() as u64;
             for (l, terms) in old.lights.iter().zip(old.terms) {
@@ -1005,6 +1190,8 @@ impl Engine {
         terms: Vec<Option<Arc<Contribution>>>,
     ) {
         self.footprints.lock().unwrap().forget(node);
+        // Its update lands in this step: its share of the preview goes with it.
+        self.preview.take(&mut self.lightmap, node);
         let flux = lights.iter().map(luminous).sum();
         self.baked.insert(
             node,

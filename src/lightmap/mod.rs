@@ -144,6 +144,36 @@ impl Lightmap {
         }
     }
 
+    /// Adds (`sign` 1) or subtracts (-1) sparse per-texel fixed-point changes and marks the
+    /// tiles they touch.
+    pub fn add_texel_changes(
+        &mut self,
+        changes: &[crate::accumulate::moved::TexelChange],
+        sign: i64,
+    ) {
+        if changes.is_empty() {
+            return;
+        }
+        self.version += 1;
+        let version = self.version;
+        for c in changes {
+            let p = &mut self.pages[c.page as usize];
+            let s = &mut p.sums[c.texel as usize];
+            for k in 0..3 {
+                s[k] = s[k].wrapping_add(c.delta[k].wrapping_mul(sign));
+            }
+            let (x, y) = (c.texel % p.width, c.texel / p.width);
+            let t = TileRef {
+                page: c.page,
+                x: x / TILE_SIZE,
+                y: y / TILE_SIZE,
+            };
+            let tiles_x = p.tiles_x();
+            p.tile_versions[(t.y * tiles_x + t.x) as usize] = version;
+            self.dirty.insert(t);
+        }
+    }
+
     /// Tiles changed since the last call, and clears the set.
     pub fn take_dirty(&mut self) -> Vec<TileRef> {
         std::mem::take(&mut self.dirty).into_iter().collect()
