@@ -273,6 +273,9 @@ pub struct Engine {
     evaluations_by_object: Vec<u64>,
     /// Stale nodes' light on moved objects' texels, shown ahead of their updates.
     preview: preview::MovedPreview,
+    /// The lights the clusters give each node, as fitted since the clusters or the scene
+    /// last changed: the preview, the footprints and the update itself ask for the same.
+    lights_cache: Mutex<HashMap<NodeRef, Vec<VirtualLight>>>,
 }
 
 impl Engine {
@@ -389,6 +392,7 @@ impl Engine {
             contributions,
             evaluations_by_object: Vec::new(),
             preview: Default::default(),
+            lights_cache: Default::default(),
         })
     }
 
@@ -460,6 +464,8 @@ impl Engine {
         let state = self.scene.apply(edit)?;
         self.store.update_scene(state.clone());
         self.epoch = Epoch::after(state, self.store.bvh().clone(), Some(&self.epoch));
+        // The clusters fit their lights to the scene's surfaces.
+        self.lights_cache.get_mut().unwrap().clear();
         // The accumulation reads only geometry: where it did not change, what a node baked
         // is what it would bake now.
         for b in self.baked.values_mut() {
@@ -474,6 +480,7 @@ impl Engine {
             cache.geometry.clear();
         }
         // An edited emitter's direct lights change at once (Section 4.2), ahead of the rest.
+        self.forget_lights();
         let changes = self.clusters.sync_emitters(&self.store);
         self.follow(changes);
         self.balanced = false;
@@ -803,7 +810,7 @@ impl Engine {
             report.paths_walked = r.counters.paths_walked;
             report.rays = r.counters.rays();
             report.vpl_deltas = r.deltas.len() as u64;
-            let changes = match self.clusters.apply(&r.deltas) {
+            let changes = match self.clusters_mut().apply(&r.deltas) {
                 Ok(c) => c,
                 Err(_) => {
                     // A VPL left the root cube: rebuild the clusters over the new scene.
@@ -853,17 +860,19 @@ impl Engine {
             self.stats_stale
                 .extend(r.emitters.iter().map(|e| e.emitter));
             if r.complete {
+                self.forget_lights();
                 let changes = self.clusters.sync_emitters(&self.store);
                 report.selection_changes += self.follow(changes);
                 let ids: Vec<_> = std::mem::take(&mut self.stats_stale).into_iter().collect();
                 report.direct_stats_refreshed += ids.len() as u64;
+                self.forget_lights();
                 self.clusters.refresh_direct_stats(&self.store, &ids);
             }
         }
         if self.store.is_valid() && !self.balanced {
             // The cut a fresh bake of this scene would reach (see
             // `Clusters::rebalance_from_roots`): converged means equal to a fresh bake.
-            let b = self.clusters.rebalance_from_roots();
+            let b = self.clusters_mut().rebalance_from_roots();
             report.selection_changes += self.follow(b.changes);
             self.balanced = b.balanced;
         }
@@ -1031,6 +1040,11 @@ impl Engine {
         pending.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
         // At most one change per moved texel and node.
         pending.truncate(preview::MAX_CHANGES / texels);
+        let queued: BTreeSet<NodeRef> = self
+            .changes
+            .iter()
+            .flat_map(|c| c.left.iter().chain(&c.entered).copied())
+            .collect();
         // By the epoch their baked lights are under (the current one for those not baked).
         let mut by_epoch: Vec<(Epoch, Vec<NodeRef>)> = Vec::new();
         for (n, _) in pending {
@@ -1041,14 +1055,17 @@ impl Engine {
             }
         }
         for (old, nodes) in by_epoch {
+            // A node whose lights nothing changed (not invalid, in no queued change) keeps
+            // its baked ones: no need to fit them again. Were they to differ, its share would
+            // still go exactly with its update.
             let now: Vec<Vec<VirtualLight>> = nodes
                 .iter()
-                .map(|n| {
-                    if selected.contains(n) {
-                        self.current_lights(*n)
-                    } else {
-                        Vec::new()
+                .map(|n| match self.baked.get(n) {
+                    _ if !selected.contains(n) => Vec::new(),
+                    Some(b) if !self.invalid.contains_key(n) && !queued.contains(n) => {
+                        b.lights.clone()
                     }
+                    _ => self.current_lights(*n),
                 })
                 .collect();
             let groups: Vec<crate::accumulate::moved::MovedGroup> = nodes
@@ -1140,11 +1157,31 @@ impl Engine {
 
     /// The virtual lights the clusters give a node now.
     fn current_lights(&self, node: NodeRef) -> Vec<VirtualLight> {
-        self.clusters
+        if let Some(l) = self.lights_cache.lock().unwrap().get(&node) {
+            return l.clone();
+        }
+        let lights: Vec<VirtualLight> = self
+            .clusters
             .lights(node, self.epoch.state.as_ref())
             .into_iter()
             .map(|l| l.light)
-            .collect()
+            .collect();
+        self.lights_cache
+            .lock()
+            .unwrap()
+            .insert(node, lights.clone());
+        lights
+    }
+
+    /// The clusters, to change: what [`Self::current_lights`] remembers goes.
+    fn clusters_mut(&mut self) -> &mut Clusters {
+        self.forget_lights();
+        &mut self.clusters
+    }
+
+    /// Called before the clusters change.
+    fn forget_lights(&mut self) {
+        self.lights_cache.get_mut().unwrap().clear();
     }
 
     fn put_in_lights(
@@ -1694,7 +1731,7 @@ impl Engine {
             clusters.selected().iter().copied().collect(),
         ));
         self.invalid.clear();
-        self.clusters = clusters;
+        *self.clusters_mut() = clusters;
         self.balanced = false;
         Ok(())
     }
