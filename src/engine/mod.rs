@@ -677,9 +677,10 @@ impl Engine {
     }
 
     /// Per tile, how far the footprint of a node's current lights differs from that of what
-    /// it baked (lx), with its mass: the light its validation update moves. Weighing by what
-    /// it baked alone (times the invalid share) would rank a node that brightens by its old,
-    /// dim light, and apply it after the nodes that darken the same texels.
+    /// it baked, and at least its baked footprint times its invalid share (lx), with its
+    /// mass: the light its validation update moves. The invalid share alone would rank a
+    /// node that brightens by its old, dim light after the nodes that darken the same
+    /// texels; the difference alone misses light that moved within a tile.
     fn relight_footprint(&self, node: NodeRef) -> Option<Footprint> {
         self.baked.get(&node)?;
         let baked = self.baked_footprint(node)?;
@@ -687,11 +688,17 @@ impl Engine {
             return Some(f.clone());
         }
         let now = self.entering_footprint(node);
+        // At least the baked light's invalid share: within a tile, light that moved from one
+        // place to another cancels in the difference of the tile's means.
+        let k = match (self.baked.get(&node), self.invalid.get(&node)) {
+            (Some(b), Some(&inv)) if b.flux > 0.0 => (inv / b.flux).min(1.0) as f32,
+            _ => 0.0,
+        };
         let diff: Vec<f32> = now
             .0
             .iter()
             .zip(&baked.0)
-            .map(|(a, b)| (a - b).abs())
+            .map(|(a, b)| (a - b).abs().max(k * b))
             .collect();
         let mass = self.tiles.mass(&diff);
         let f = Arc::new((diff, mass));
@@ -989,6 +996,7 @@ impl Engine {
     /// nothing of the nodes that are not selected any more. The brightest nodes first, while
     /// the preview's budget lasts.
     fn refresh_preview(&mut self, report: &mut UpdateReport) {
+        if std::env::var_os("NOPREVIEW").is_some() { return; }
         if self.preview.leads_to(&self.epoch) {
             return;
         }
@@ -1290,6 +1298,8 @@ impl Engine {
         if self.rebake(node, lights, &mut batch, report) {
             self.submit(batch, report);
         } else {
+            // Nothing of it changes: its share, if any, goes.
+            self.preview.take(&mut self.lightmap, node);
             report.unchanged_skips += 1;
         }
     }
