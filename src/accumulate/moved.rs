@@ -135,7 +135,9 @@ pub fn moved_texel_changes(
             }
         })
         .collect();
-    let per_block: Vec<(Vec<(usize, TexelChange)>, u64, u64)> = moved
+    /// A block's changes (group, change), pairs evaluated and culled.
+    type BlockOut = (Vec<(usize, TexelChange)>, u64, u64);
+    let per_block: Vec<BlockOut> = moved
         .par_iter()
         .map(|&(p, b)| {
             let block = &atlas.pages[p].blocks[b];
@@ -235,8 +237,8 @@ pub fn moved_texel_changes(
         }
         for c in &out[g] {
             let d = from_records.entry((c.page, c.texel)).or_default();
-            for k in 0..3 {
-                d[k] = d[k].wrapping_add(c.delta[k]);
+            for (d, c) in d.iter_mut().zip(c.delta) {
+                *d = d.wrapping_add(c);
             }
         }
         out[g] = from_records

@@ -45,6 +45,41 @@ use estimate::Tiles;
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::sync::{Arc, Mutex};
 
+/// The emitter of a direct node.
+fn direct_emitter(n: NodeRef) -> Option<crate::paths::EmitterId> {
+    match n {
+        NodeRef::Direct(e, _) => Some(e),
+        _ => None,
+    }
+}
+
+/// Ordered updates with every single-node update of one emitter's direct nodes moved up to
+/// just after the first of them (each run is applied as one whole state by `step`).
+fn emitters_together(fixes: Vec<(Pending, bool, f64)>) -> Vec<(Pending, bool, f64)> {
+    let emitter = |p: &Pending| match p {
+        Pending::Node(n) => direct_emitter(*n),
+        Pending::Group(_) => None,
+    };
+    let mut out = Vec::with_capacity(fixes.len());
+    let mut placed = vec![false; fixes.len()];
+    for i in 0..fixes.len() {
+        if placed[i] {
+            continue;
+        }
+        placed[i] = true;
+        out.push(fixes[i]);
+        if let Some(e) = emitter(&fixes[i].0) {
+            for j in i + 1..fixes.len() {
+                if !placed[j] && emitter(&fixes[j].0) == Some(e) {
+                    placed[j] = true;
+                    out.push(fixes[j]);
+                }
+            }
+        }
+    }
+    out
+}
+
 /// The share of validation updates (Equation 2, t = 0.1) at relative invalid flux `r`.
 pub fn validation_share(r: f64) -> f64 {
     let t: f64 = 0.1;
@@ -924,6 +959,7 @@ impl Engine {
             }
         }
         fixes.sort_by(|a, b| b.1.cmp(&a.1).then(b.2.total_cmp(&a.2)).then(a.0.cmp(&b.0)));
+        let fixes = emitters_together(fixes);
         let share = validation_share(self.estimate_relative());
         let mut groups: Vec<Option<ChangeGroup>> = groups.into_iter().map(Some).collect();
         let (mut fixes, mut balancing) = (fixes.into_iter().peekable(), balancing.into_iter());
@@ -944,6 +980,20 @@ impl Engine {
                 Pending::Node(n) => {
                     self.revalidate(n, &mut report);
                     done_fixes += 1;
+                    // The rest of its emitter's direct nodes land in the same whole state:
+                    // where an object moved, the shadow one part of an emitter casts moves
+                    // away from a texel as another's moves onto it, and one without the
+                    // other is doubled light or a hole there.
+                    while let (Some(e), Some((Pending::Node(m), ..))) =
+                        (direct_emitter(n), fixes.peek())
+                    {
+                        if direct_emitter(*m) != Some(e) {
+                            break;
+                        }
+                        let m = *m;
+                        fixes.next();
+                        self.revalidate(m, &mut report);
+                    }
                 }
                 Pending::Group(i) => {
                     let g = groups[i].take().expect("each group is applied once");
@@ -996,7 +1046,6 @@ impl Engine {
     /// nothing of the nodes that are not selected any more. The brightest nodes first, while
     /// the preview's budget lasts.
     fn refresh_preview(&mut self, report: &mut UpdateReport) {
-        if std::env::var_os("NOPREVIEW").is_some() { return; }
         if self.preview.leads_to(&self.epoch) {
             return;
         }

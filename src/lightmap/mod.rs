@@ -159,8 +159,8 @@ impl Lightmap {
         for c in changes {
             let p = &mut self.pages[c.page as usize];
             let s = &mut p.sums[c.texel as usize];
-            for k in 0..3 {
-                s[k] = s[k].wrapping_add(c.delta[k].wrapping_mul(sign));
+            for (s, d) in s.iter_mut().zip(c.delta) {
+                *s = s.wrapping_add(d.wrapping_mul(sign));
             }
             let (x, y) = (c.texel % p.width, c.texel / p.width);
             let t = TileRef {

@@ -48,9 +48,19 @@ pub struct Transition {
 
 impl Transition {
     pub fn new(atlas: &Atlas, scale: f32, old: &Sums, new: &Sums) -> Transition {
-        let (a, b) = (luminances(atlas, scale, old), luminances(atlas, scale, new));
-        let low: Vec<f64> = a.iter().zip(&b).map(|(x, y)| x.min(*y)).collect();
-        let high: Vec<f64> = a.iter().zip(&b).map(|(x, y)| x.max(*y)).collect();
+        let mut t = Transition::of_luminances(
+            &luminances(atlas, scale, old),
+            &luminances(atlas, scale, new),
+        );
+        t.atlas_scale = scale;
+        t
+    }
+
+    /// A transition between two lists of texel luminances (lx, any texel order: what a
+    /// subscriber rebuilds from f32 frames), measured with [`Transition::measure_luminances`].
+    pub fn of_luminances(a: &[f64], b: &[f64]) -> Transition {
+        let low: Vec<f64> = a.iter().zip(b).map(|(x, y)| x.min(*y)).collect();
+        let high: Vec<f64> = a.iter().zip(b).map(|(x, y)| x.max(*y)).collect();
         let mean = high.iter().sum::<f64>() / high.len().max(1) as f64;
         let floor = (1e-4 * mean).max(f64::MIN_POSITIVE);
         let reference = high.iter().map(|h| h.max(floor)).collect();
@@ -58,13 +68,18 @@ impl Transition {
             low,
             high,
             reference,
-            atlas_scale: scale,
+            atlas_scale: 1.0,
         }
     }
 
     /// Each texel's excursion in a state (atlas order, lightmapped texels).
     pub fn excursions(&self, atlas: &Atlas, state: &Sums) -> Vec<f64> {
-        luminances(atlas, self.atlas_scale, state)
+        self.excursions_of(&luminances(atlas, self.atlas_scale, state))
+    }
+
+    /// Each texel's excursion in a state given as luminances, in the order of the ends.
+    pub fn excursions_of(&self, state: &[f64]) -> Vec<f64> {
+        state
             .iter()
             .zip(self.low.iter().zip(&self.high))
             .zip(&self.reference)
@@ -74,7 +89,15 @@ impl Transition {
 
     /// A state's excursions, summarized.
     pub fn measure(&self, atlas: &Atlas, state: &Sums) -> Excursion {
-        let e = self.excursions(atlas, state);
+        self.summarize(&self.excursions(atlas, state))
+    }
+
+    /// [`Transition::measure`] of a state given as luminances.
+    pub fn measure_luminances(&self, state: &[f64]) -> Excursion {
+        self.summarize(&self.excursions_of(state))
+    }
+
+    fn summarize(&self, e: &[f64]) -> Excursion {
         let n = e.len().max(1) as f64;
         let share = |t: f64| e.iter().filter(|x| **x > t).count() as f64 / n;
         Excursion {
