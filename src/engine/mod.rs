@@ -53,12 +53,14 @@ fn direct_emitter(n: NodeRef) -> Option<crate::paths::EmitterId> {
     }
 }
 
-/// Ordered updates with every single-node update of one emitter's direct nodes moved up to
-/// just after the first of them (each run is applied as one whole state by `step`).
+/// Ordered updates with every single-node update of one emitter's direct nodes that has
+/// visible weight moved up to just after the first of them (each run is applied as one
+/// whole state by `step`).
 fn emitters_together(fixes: Vec<(Pending, bool, f64)>) -> Vec<(Pending, bool, f64)> {
-    let emitter = |p: &Pending| match p {
-        Pending::Node(n) => direct_emitter(*n),
-        Pending::Group(_) => None,
+    // Those that change nothing visible need not wait in the same state.
+    let emitter = |f: &(Pending, bool, f64)| match f.0 {
+        Pending::Node(n) if f.2 > 0.0 => direct_emitter(n),
+        _ => None,
     };
     let mut out = Vec::with_capacity(fixes.len());
     let mut placed = vec![false; fixes.len()];
@@ -68,9 +70,9 @@ fn emitters_together(fixes: Vec<(Pending, bool, f64)>) -> Vec<(Pending, bool, f6
         }
         placed[i] = true;
         out.push(fixes[i]);
-        if let Some(e) = emitter(&fixes[i].0) {
+        if let Some(e) = emitter(&fixes[i]) {
             for j in i + 1..fixes.len() {
-                if !placed[j] && emitter(&fixes[j].0) == Some(e) {
+                if !placed[j] && emitter(&fixes[j]) == Some(e) {
                     placed[j] = true;
                     out.push(fixes[j]);
                 }
@@ -984,10 +986,10 @@ impl Engine {
                     // where an object moved, the shadow one part of an emitter casts moves
                     // away from a texel as another's moves onto it, and one without the
                     // other is doubled light or a hole there.
-                    while let (Some(e), Some((Pending::Node(m), ..))) =
+                    while let (Some(e), Some((Pending::Node(m), _, w))) =
                         (direct_emitter(n), fixes.peek())
                     {
-                        if direct_emitter(*m) != Some(e) {
+                        if direct_emitter(*m) != Some(e) || *w <= 0.0 {
                             break;
                         }
                         let m = *m;
