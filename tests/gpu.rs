@@ -478,7 +478,7 @@ fn the_device_differential_matches_its_twin() {
             accumulate_differential(&mut cpu, &atlas, &ls, &priors, &old, &new, &settings);
         let mut dev = base.clone();
         let (ds, dr) = gpu
-            .accumulate_differential(&mut dev, &atlas, &ls, &priors, &old, &new, &settings)
+            .accumulate_differential(&mut dev, &atlas, &ls, &priors, &old, &new, &settings, false)
             .unwrap();
         let differing: usize = cpu
             .pages

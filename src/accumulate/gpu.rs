@@ -399,6 +399,8 @@ impl GpuAccumulator {
     /// new epoch. Returns what it found of each light with a prior record, as the twin does.
     /// Where the new epoch lacks an old changed instance's mesh, those blocks are subtracted
     /// and added where a shadow ray meets a changed box (the same bits, more work).
+    ///
+    /// With `off_moved`, the changed objects' texels are left out (`super::differential`).
     #[allow(clippy::too_many_arguments)] // the twin's arguments and the device
     pub fn accumulate_differential(
         &self,
@@ -409,6 +411,7 @@ impl GpuAccumulator {
         old: &Epoch,
         new: &Epoch,
         settings: &AccumulateSettings,
+        off_moved: bool,
     ) -> Result<(DifferentialStats, Vec<contribution::Revisit>), String> {
         let targets: Vec<Vec<ShadowTarget>> = lights
             .iter()
@@ -444,7 +447,7 @@ impl GpuAccumulator {
             for block in &page.blocks {
                 full_evaluations += 2 * block.texels.len() as u64 * lights.len() as u64;
                 let (mut n, mut o) = (Vec::new(), Vec::new());
-                if changed.object_changed(block.object) {
+                if changed.object_changed(block.object) && !off_moved {
                     if let Some(place) = new.block_place(block) {
                         cull_new.reaching(&place, &mut n, &mut 0);
                     }
@@ -500,7 +503,7 @@ impl GpuAccumulator {
         }
         let (done, mut found) = self.run(lightmap, atlas, &passes)?;
         let moved = super::MovedTexels::of(atlas, &changed);
-        for page in (0..atlas.pages.len()).filter(|&p| moved.on_page(p as u32)) {
+        for page in (0..atlas.pages.len()).filter(|&p| !off_moved && moved.on_page(p as u32)) {
             let mut delta = vec![[0i64; 3]; atlas.pages[page].texels.len()];
             super::subtract_recorded_on_moved(
                 &mut delta,

@@ -970,27 +970,40 @@ pub fn texel_sum_of<'a>(
     sum
 }
 
-/// [`texel_sum_of`] for several sets of the batch's lights at once, the texel placed once:
-/// per set, its sum (all zero where the texel is absent from the epoch).
-pub fn texel_sums_of<'a, S>(
+/// [`texel_sum_of`] for several sets of the batch's lights (indices) at once, the texel
+/// placed once: per set, its sum (all zero where the texel is absent from the epoch). Also
+/// records, as [`texel_sum_recording`] does, the factors (light, g, f) of every pair where a
+/// light `record` marks lit the texel with g > 0.
+pub fn texel_sums_of<S>(
     texel: &GpuTexel,
     batch: &PackedBatch,
     sets: impl Iterator<Item = S>,
     epoch: &EpochLayout,
     scale: f32,
+    record: &[bool],
     out: &mut Vec<[i64; 3]>,
+    terms: &mut Vec<(usize, f32, f32)>,
 ) where
-    S: Iterator<Item = &'a GpuLight>,
+    S: Iterator<Item = usize>,
 {
     out.clear();
     let placed = place_with_origin(texel, epoch);
     for set in sets {
         let mut sum = [0i64; 3];
         if let Some((x, n, origin)) = placed {
-            for light in set {
-                if let Some(e) = lit(light, batch, epoch, x, n, origin) {
-                    add_signed(&mut sum, quantize_rgb(e, scale), light.subtract == 1);
+            for i in set {
+                let light = &batch.lights[i];
+                let Some((g, f)) = lit_factors(light, batch, epoch, x, n, origin) else {
+                    continue;
+                };
+                if g > 0.0 && record.get(i).copied().unwrap_or(false) {
+                    terms.push((i, g, f));
                 }
+                add_signed(
+                    &mut sum,
+                    quantize_rgb(powered(light.c, g, f), scale),
+                    light.subtract == 1,
+                );
             }
         }
         out.push(sum);

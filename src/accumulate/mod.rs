@@ -672,6 +672,23 @@ pub fn accumulate_differential(
     new: &Epoch,
     settings: &AccumulateSettings,
 ) -> (DifferentialStats, Vec<contribution::Revisit>) {
+    differential(lightmap, atlas, lights, priors, old, new, settings, false)
+}
+
+/// [`accumulate_differential`]; with `off_moved` on every texel but those of the changed
+/// objects (their revisits hold nothing of them): what the engine runs for lights whose
+/// change there its moved-object preview already holds ([`moved`]).
+#[allow(clippy::too_many_arguments)] // the entry point's arguments and the choice
+pub(crate) fn differential(
+    lightmap: &mut Lightmap,
+    atlas: &Atlas,
+    lights: &[VirtualLight],
+    priors: &[Option<&contribution::Contribution>],
+    old: &Epoch,
+    new: &Epoch,
+    settings: &AccumulateSettings,
+    off_moved: bool,
+) -> (DifferentialStats, Vec<contribution::Revisit>) {
     let record: Vec<bool> = (0..lights.len())
         .map(|l| priors.get(l).is_some_and(|p| p.is_some()))
         .collect();
@@ -735,6 +752,9 @@ pub fn accumulate_differential(
                     .copied()
                     .unwrap_or(false)
                 {
+                    if off_moved {
+                        return (sums, 0, terms, again);
+                    }
                     // Moved, added or removed: its texels are elsewhere (or nowhere) in each
                     // epoch, so each is evaluated in full there (and recorded in the new).
                     for (epoch, cull, sign) in [(new, &cull_new, 1i64), (old, &cull_old, -1)] {
@@ -815,7 +835,9 @@ pub fn accumulate_differential(
                 }
             }
         }
-        subtract_recorded_on_moved(&mut delta, page, &moved, &packed, priors, scale);
+        if !off_moved {
+            subtract_recorded_on_moved(&mut delta, page, &moved, &packed, priors, scale);
+        }
         lightmap.add_page_delta(page, &delta);
     }
     revisits.iter_mut().for_each(contribution::Revisit::finish);
@@ -1134,7 +1156,8 @@ impl Backend {
     }
 
     /// Moves lights from one epoch to another by differential re-evaluation
-    /// ([`accumulate_differential`]), with what it found of the lights with `priors`.
+    /// ([`accumulate_differential`]), with what it found of the lights with `priors`; with
+    /// `off_moved`, on every texel but the changed objects' ([`differential`]).
     #[allow(clippy::too_many_arguments)] // the twin's arguments and the backend
     pub fn accumulate_differential(
         &self,
@@ -1145,14 +1168,15 @@ impl Backend {
         old: &Epoch,
         new: &Epoch,
         settings: &AccumulateSettings,
+        off_moved: bool,
     ) -> Result<(DifferentialStats, Vec<contribution::Revisit>), String> {
         match self {
-            Backend::Cpu => Ok(accumulate_differential(
-                lightmap, atlas, lights, priors, old, new, settings,
+            Backend::Cpu => Ok(differential(
+                lightmap, atlas, lights, priors, old, new, settings, off_moved,
             )),
-            Backend::Gpu(g) => {
-                g.accumulate_differential(lightmap, atlas, lights, priors, old, new, settings)
-            }
+            Backend::Gpu(g) => g.accumulate_differential(
+                lightmap, atlas, lights, priors, old, new, settings, off_moved,
+            ),
         }
     }
 }

@@ -26,6 +26,18 @@ pub struct MovedGroup<'a> {
     /// Per baked light (or empty: none recorded).
     pub records: &'a [Option<std::sync::Arc<super::contribution::Contribution>>],
     pub now: &'a [VirtualLight],
+    /// Whether to record the terms of each light now on the moved texels in the newer
+    /// epoch (or empty: none), what an evaluation there records ([`super::contribution`]).
+    pub record_now: &'a [bool],
+}
+
+/// What [`moved_texel_changes`] found of one group.
+#[derive(Default)]
+pub struct MovedShare {
+    pub changes: Vec<TexelChange>,
+    /// Per light now (or empty where none was recorded), its terms on the moved texels in
+    /// the newer epoch.
+    pub terms: Vec<super::contribution::PageTerms>,
 }
 
 /// A fixed-point change of one texel.
@@ -53,8 +65,8 @@ pub fn moved_texel_changes(
     new: &Epoch,
     settings: &AccumulateSettings,
     scale: f32,
-) -> (Vec<Vec<TexelChange>>, AccumulateStats) {
-    let mut out = vec![Vec::new(); groups.len()];
+) -> (Vec<MovedShare>, AccumulateStats) {
+    let mut out: Vec<MovedShare> = groups.iter().map(|_| MovedShare::default()).collect();
     let on_moved = |o: crate::scene::ObjectId| moved.get(o.0 as usize).copied().unwrap_or(false);
     let moved: Vec<(usize, usize)> = atlas
         .pages
@@ -103,6 +115,18 @@ pub fn moved_texel_changes(
         start = b;
     }
     let recorded = &recorded[..];
+    // Lights now whose terms in `new` are recorded, by packed index, and their group.
+    let mut record = vec![false; lights.len()];
+    let mut group_of = vec![0usize; lights.len()];
+    for (g, (group, r)) in groups.iter().zip(&ranges).enumerate() {
+        for (i, l) in r[0].clone().enumerate() {
+            record[l] = group.record_now.get(i).copied().unwrap_or(false);
+        }
+        for l in r[1].start..r[0].end {
+            group_of[l] = g;
+        }
+    }
+    let (record, group_of) = (&record[..], &group_of[..]);
     let none = cull::Occluders::default();
     let (occ_old, occ_new) = if settings.culling {
         (old.occluders(), new.occluders())
@@ -135,8 +159,14 @@ pub fn moved_texel_changes(
             }
         })
         .collect();
-    /// A block's changes (group, change), pairs evaluated and culled.
-    type BlockOut = (Vec<(usize, TexelChange)>, u64, u64);
+    /// A block's changes (group, change), terms recorded (light, texel, g, f), pairs evaluated
+    /// and culled.
+    type BlockOut = (
+        Vec<(usize, TexelChange)>,
+        Vec<(usize, super::contribution::Term)>,
+        u64,
+        u64,
+    );
     let per_block: Vec<BlockOut> = moved
         .par_iter()
         .map(|&(p, b)| {
@@ -161,6 +191,8 @@ pub fn moved_texel_changes(
                 }
             }
             let mut changes = Vec::new();
+            let mut recorded_terms = Vec::new();
+            let mut found = Vec::new();
             let mut sums = [Vec::new(), Vec::new()];
             for &i in &block.texels {
                 let texel = &texels[p][i as usize];
@@ -174,9 +206,23 @@ pub fn moved_texel_changes(
                     let sets = ranges.iter().map(|r| {
                         r[k].clone()
                             .filter(move |&l| reach[l] && !(subtract && recorded[l]))
-                            .map(|l| &packed.lights[l])
                     });
-                    kernel::texel_sums_of(texel, &packed, sets, &epoch.layout, scale, &mut sums[k]);
+                    let marks = if subtract { &[][..] } else { record };
+                    kernel::texel_sums_of(
+                        texel,
+                        &packed,
+                        sets,
+                        &epoch.layout,
+                        scale,
+                        marks,
+                        &mut sums[k],
+                        &mut found,
+                    );
+                    recorded_terms.extend(
+                        found
+                            .drain(..)
+                            .map(|(l, g, f)| (l, super::contribution::Term { texel: i, g, f })),
+                    );
                 }
                 for (g, (now, before)) in sums[0].iter().zip(&sums[1]).enumerate() {
                     let delta = [0, 1, 2].map(|c| now[c].wrapping_sub(before[c]));
@@ -192,15 +238,28 @@ pub fn moved_texel_changes(
                     }
                 }
             }
-            (changes, evaluated, culled)
+            (changes, recorded_terms, evaluated, culled)
         })
         .collect();
     let mut stats = AccumulateStats::default();
-    for (&(p, b), (changes, evaluated, culled)) in moved.iter().zip(per_block) {
+    for (g, group) in groups.iter().enumerate() {
+        if group.record_now.iter().any(|r| *r) {
+            out[g].terms = vec![Vec::new(); group.now.len()];
+        }
+    }
+    for (&(p, b), (changes, terms, evaluated, culled)) in moved.iter().zip(per_block) {
         stats.count(atlas.pages[p].blocks[b].object, evaluated);
         stats.culled += culled;
         for (g, c) in changes {
-            out[g].push(c);
+            out[g].changes.push(c);
+        }
+        for (l, term) in terms {
+            let g = group_of[l];
+            let pages = &mut out[g].terms[l - ranges[g][0].start];
+            match pages.last_mut() {
+                Some((page, v)) if *page == p as u32 => v.push(term),
+                _ => pages.push((p as u32, vec![term])),
+            }
         }
     }
     // Recorded baked lights come off the moved texels from their terms.
@@ -235,13 +294,13 @@ pub fn moved_texel_changes(
         if from_records.is_empty() {
             continue;
         }
-        for c in &out[g] {
+        for c in &out[g].changes {
             let d = from_records.entry((c.page, c.texel)).or_default();
             for (d, c) in d.iter_mut().zip(c.delta) {
                 *d = d.wrapping_add(c);
             }
         }
-        out[g] = from_records
+        out[g].changes = from_records
             .into_iter()
             .filter(|(_, d)| *d != [0; 3])
             .map(|((page, texel), delta)| TexelChange { page, texel, delta })

@@ -119,6 +119,9 @@ struct MovedLight {
     light: VirtualLight,
     slot: (NodeRef, usize),
     prior: Option<Arc<Contribution>>,
+    /// Where the preview holds its change on the moved texels (the differential then skips
+    /// them): its terms there in the new epoch, for its record.
+    adopted: Option<contribution::PageTerms>,
 }
 
 /// What a node has in the lightmap.
@@ -208,6 +211,9 @@ pub struct UpdateReport {
     /// `texel_light_evaluations`).
     pub preview_nodes: u64,
     pub preview_evaluations: u64,
+    /// Updates that kept their node's share as their change on the moved texels (their
+    /// differential skipped those).
+    pub preview_adopted: u64,
     pub converged: bool,
 }
 
@@ -290,7 +296,8 @@ pub struct Engine {
     step_batch: Vec<BatchEntry>,
     /// The lights a step moves by differential re-evaluation, by the older epoch they move
     /// from: evaluated at the step's end, one pass per older epoch.
-    step_differential: Vec<(Epoch, Vec<MovedLight>)>,
+    /// (older epoch, whether the moved texels are left out (adopted preview shares), lights)
+    step_differential: Vec<(Epoch, bool, Vec<MovedLight>)>,
     /// Emitters whose paths changed since validation last completed, whose direct trees'
     /// statistics are recomputed when it does.
     stats_stale: BTreeSet<crate::paths::EmitterId>,
@@ -1068,6 +1075,7 @@ impl Engine {
             moved.iter_mut().zip(&g.changed).for_each(|(m, c)| *m |= c);
         }
         drop(seen);
+        self.preview.cover(&moved);
         let texels: usize = self
             .atlas
             .pages
@@ -1127,15 +1135,30 @@ impl Engine {
                     _ => self.current_lights(*n),
                 })
                 .collect();
+            // Where a node keeps its lights, its update may keep its share (`adopt`): the
+            // terms of its recorded lights there are recorded for their records.
+            let recording = self.contributions.enabled();
+            let record_now: Vec<Vec<bool>> = nodes
+                .iter()
+                .zip(&now)
+                .map(|(n, now)| match self.baked.get(n) {
+                    Some(b) if recording && b.lights == *now => {
+                        b.terms.iter().map(|t| t.is_some()).collect()
+                    }
+                    _ => Vec::new(),
+                })
+                .collect();
             let groups: Vec<crate::accumulate::moved::MovedGroup> = nodes
                 .iter()
                 .zip(&now)
-                .map(|(n, now)| {
+                .zip(&record_now)
+                .map(|((n, now), record_now)| {
                     let b = self.baked.get(n);
                     crate::accumulate::moved::MovedGroup {
                         baked: b.map_or(&[][..], |b| &b.lights[..]),
                         records: b.map_or(&[][..], |b| &b.terms[..]),
                         now: &now[..],
+                        record_now: &record_now[..],
                     }
                 })
                 .collect();
@@ -1154,8 +1177,8 @@ impl Engine {
             report.texel_light_evaluations += stats.evaluations;
             report.texel_light_culled += stats.culled;
             self.count_by_object(&stats.by_object);
-            for (n, share) in nodes.into_iter().zip(shares) {
-                self.preview.show(&mut self.lightmap, n, share);
+            for ((n, share), lights) in nodes.into_iter().zip(shares).zip(now) {
+                self.preview.show(&mut self.lightmap, n, lights, share);
             }
         }
     }
@@ -1392,6 +1415,7 @@ impl Engine {
                         light: l.clone(),
                         slot: (node, slot),
                         prior: old.terms[i].clone(),
+                        adopted: None,
                     });
                 }
                 _ => entering.push(slot),
@@ -1433,6 +1457,7 @@ impl Engine {
                             light: l.clone(),
                             slot: (node, slot),
                             prior: Some(t.clone()),
+                            adopted: None,
                         });
                     }
                 }
@@ -1462,13 +1487,31 @@ impl Engine {
             self.step_relit_slots.push((node, slot));
         }
         if !staying.is_empty() && !same_epoch {
+            // A node that only moves to the new epoch, with a share for the same lights:
+            // the share stays as its change on the moved texels, which its differential
+            // then skips.
+            let unchanged = staying.len() == lights.len()
+                && self.baked.get(&node).is_some_and(|b| b.lights == lights);
+            let adopted = if unchanged {
+                let changed = ChangedGeometry::between(&old_epoch, &self.epoch).changed;
+                self.preview.adopt(node, &lights, &changed)
+            } else {
+                None
+            };
+            let off_moved = adopted.is_some();
+            if let Some(terms) = adopted {
+                for (m, t) in staying.iter_mut().zip(terms) {
+                    m.adopted = Some(t);
+                }
+                report.preview_adopted += 1;
+            }
             match self
                 .step_differential
                 .iter_mut()
-                .find(|(e, _)| e.same(&old_epoch))
+                .find(|(e, off, _)| e.same(&old_epoch) && *off == off_moved)
             {
-                Some((_, l)) => l.extend(staying),
-                None => self.step_differential.push((old_epoch, staying)),
+                Some((_, _, l)) => l.extend(staying),
+                None => self.step_differential.push((old_epoch, off_moved, staying)),
             }
             report.differential_updates += 1;
         }
@@ -1663,13 +1706,13 @@ impl Engine {
                 self.keep_terms(slot, light, pages);
             }
         }
-        for (old, moving) in std::mem::take(&mut self.step_differential) {
+        for (old, off_moved, moving) in std::mem::take(&mut self.step_differential) {
             let lights: Vec<VirtualLight> = moving.iter().map(|m| m.light.clone()).collect();
             let priors: Vec<Option<&Contribution>> = moving
                 .iter()
                 .map(|m| m.prior.as_deref().filter(|_| recording))
                 .collect();
-            let (stats, revisits) = self.backend.accumulate_differential(
+            let (stats, mut revisits) = self.backend.accumulate_differential(
                 &mut self.lightmap,
                 &self.atlas,
                 &lights,
@@ -1677,7 +1720,17 @@ impl Engine {
                 &old,
                 &self.epoch,
                 &self.settings.accumulate,
+                off_moved,
             )?;
+            // What the preview found on the moved texels goes into the records too.
+            for (m, revisit) in moving.iter().zip(revisits.iter_mut()) {
+                if let Some(terms) = &m.adopted {
+                    revisit.absorb(contribution::Revisit {
+                        texels: Vec::new(),
+                        terms: terms.clone(),
+                    });
+                }
+            }
             let carrying = priors.iter().any(|p| p.is_some());
             drop(priors);
             report.texel_light_evaluations += stats.done.evaluations;

@@ -17,11 +17,22 @@
 //! that changes no geometry keeps them. The preview holds at most [`MAX_CHANGES`] texel
 //! changes; nodes beyond that (the dimmest) are left to change at their own update.
 
-use crate::accumulate::moved::TexelChange;
+use crate::accumulate::contribution::PageTerms;
+use crate::accumulate::moved::{MovedShare, TexelChange};
 use crate::accumulate::Epoch;
 use crate::cluster::NodeRef;
 use crate::lightmap::Lightmap;
+use crate::virtual_light::VirtualLight;
 use std::collections::HashMap;
+
+/// One node's share.
+struct Share {
+    changes: Vec<TexelChange>,
+    /// The lights it was computed for (the node's lights now), and their terms on the moved
+    /// texels in the current epoch where recorded.
+    lights: Vec<VirtualLight>,
+    terms: Vec<PageTerms>,
+}
 
 /// Most texel changes held (32 bytes each: 64 MiB).
 pub const MAX_CHANGES: usize = 1 << 21;
@@ -30,8 +41,16 @@ pub const MAX_CHANGES: usize = 1 << 21;
 pub(super) struct MovedPreview {
     /// The epoch whose geometry the shares lead to (None: nothing shown).
     target: Option<Epoch>,
-    shares: HashMap<NodeRef, Vec<TexelChange>>,
+    /// The objects whose texels the shares cover (by id, no trailing `false`).
+    moved: Vec<bool>,
+    shares: HashMap<NodeRef, Share>,
     held: usize,
+}
+
+/// `changed` without its trailing `false` entries.
+fn trimmed(changed: &[bool]) -> &[bool] {
+    let n = changed.iter().rposition(|c| *c).map_or(0, |i| i + 1);
+    &changed[..n]
 }
 
 impl MovedPreview {
@@ -52,19 +71,36 @@ impl MovedPreview {
     /// Takes every share off the lightmap and starts leading to `target`.
     pub fn restart(&mut self, lightmap: &mut Lightmap, target: &Epoch) {
         for (_, share) in self.shares.drain() {
-            lightmap.add_texel_changes(&share, -1);
+            lightmap.add_texel_changes(&share.changes, -1);
         }
         self.held = 0;
         self.target = Some(target.clone());
+        self.moved.clear();
     }
 
-    /// Shows a node's share.
-    pub fn show(&mut self, lightmap: &mut Lightmap, node: NodeRef, share: Vec<TexelChange>) {
-        lightmap.add_texel_changes(&share, 1);
-        self.held += share.len();
+    /// The objects whose texels the shares to come cover.
+    pub fn cover(&mut self, moved: &[bool]) {
+        self.moved = trimmed(moved).to_vec();
+    }
+
+    /// Shows a node's share, computed for its lights `lights`.
+    pub fn show(
+        &mut self,
+        lightmap: &mut Lightmap,
+        node: NodeRef,
+        lights: Vec<VirtualLight>,
+        share: MovedShare,
+    ) {
+        lightmap.add_texel_changes(&share.changes, 1);
+        self.held += share.changes.len();
+        let share = Share {
+            changes: share.changes,
+            lights,
+            terms: share.terms,
+        };
         if let Some(old) = self.shares.insert(node, share) {
-            lightmap.add_texel_changes(&old, -1);
-            self.held -= old.len();
+            lightmap.add_texel_changes(&old.changes, -1);
+            self.held -= old.changes.len();
         }
     }
 
@@ -72,16 +108,38 @@ impl MovedPreview {
     pub fn take(&mut self, lightmap: &mut Lightmap, node: NodeRef) -> bool {
         match self.shares.remove(&node) {
             Some(share) => {
-                lightmap.add_texel_changes(&share, -1);
-                self.held -= share.len();
+                lightmap.add_texel_changes(&share.changes, -1);
+                self.held -= share.changes.len();
                 true
             }
             None => false,
         }
     }
 
+    /// Where `node`'s update moves `lights` (its lights as baked and now) over exactly the
+    /// objects `changed` marks and its share was computed for those lights, the share stays
+    /// in the lightmap as that update's part on the moved texels: it is forgotten here, and
+    /// its terms there are returned (per light, empty where not recorded) for the update to
+    /// carry into the records. None where it does not fit (the share stays, to be taken).
+    pub fn adopt(
+        &mut self,
+        node: NodeRef,
+        lights: &[VirtualLight],
+        changed: &[bool],
+    ) -> Option<Vec<PageTerms>> {
+        let share = self.shares.get(&node)?;
+        if share.lights != lights || trimmed(changed) != &self.moved[..] {
+            return None;
+        }
+        let share = self.shares.remove(&node)?;
+        self.held -= share.changes.len();
+        let mut terms = share.terms;
+        terms.resize(lights.len(), Vec::new());
+        Some(terms)
+    }
+
     /// The shown shares summed per texel (what the lightmap holds beyond its baked lights).
     pub fn shown(&self) -> impl Iterator<Item = &TexelChange> {
-        self.shares.values().flatten()
+        self.shares.values().flat_map(|s| &s.changes)
     }
 }
