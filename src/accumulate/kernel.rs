@@ -974,6 +974,7 @@ pub fn texel_sum_of<'a>(
 /// placed once: per set, its sum (all zero where the texel is absent from the epoch). Also
 /// records, as [`texel_sum_recording`] does, the factors (light, g, f) of every pair where a
 /// light `record` marks lit the texel with g > 0.
+#[allow(clippy::too_many_arguments)] // the twin's inputs, the record marks and two outputs
 pub fn texel_sums_of<S>(
     texel: &GpuTexel,
     batch: &PackedBatch,

@@ -122,9 +122,7 @@ pub fn moved_texel_changes(
         for (i, l) in r[0].clone().enumerate() {
             record[l] = group.record_now.get(i).copied().unwrap_or(false);
         }
-        for l in r[1].start..r[0].end {
-            group_of[l] = g;
-        }
+        group_of[r[1].start..r[0].end].fill(g);
     }
     let (record, group_of) = (&record[..], &group_of[..]);
     let none = cull::Occluders::default();
