@@ -1,17 +1,20 @@
-//! The moved-object preview (issue 21): every stale node's light shown on moved objects'
-//! texels at their new place, ahead of the node's own update.
+//! The moved-object preview (issue 21): what every pending node update will put on moved
+//! objects' own texels, shown at once, ahead of the updates.
 //!
-//! When an object moves, each baked node's light on that object's own texels changes at the
+//! When an object moves, each node's light on that object's own texels changes at the
 //! node's update: the texel is elsewhere now. Node by node, such a texel would pass through
 //! states lit by some lights at its old place and others at its new one (dark holes, doubled
-//! light). So in the first step after a geometry edit the engine adds, for every node baked
-//! under an older geometry, what moving its baked lights to the current geometry changes on
-//! those texels ([`crate::accumulate::moved::moved_texel_changes`]), and keeps each node's
-//! share. When a node is updated (re-baked, moved by differential, taken out), its share is
-//! subtracted in the same step as its update lands, which adds exactly those bits back on
-//! the moved texels if its lights stayed. The lightmap therefore always holds
-//! Σ baked lights (each under its epoch) + Σ shares of stale nodes; when no node is stale
-//! the preview is empty and the lightmap is a fresh bake's, bit for bit.
+//! light). So in the first step after a geometry edit the engine adds, for every node with
+//! an update pending, its *share*: what replacing what it baked (under its epoch) by its
+//! current lights (under the current epoch) changes on those texels
+//! ([`crate::accumulate::moved::moved_texel_changes`]). When a node's update lands
+//! (re-baked, moved by differential, taken out), its share is subtracted in the same step,
+//! and the update adds exactly those bits there if its lights are the ones the share was
+//! computed for. Or the update *adopts* the share ([`MovedPreview::adopt`]): a node that only
+//! moves its lights to the new epoch keeps its share as its change on the moved texels, and
+//! its differential skips them. The lightmap therefore always holds Σ baked lights (each
+//! under its epoch) + Σ shares; when no update is pending the preview is empty and the
+//! lightmap is a fresh bake's, bit for bit.
 //!
 //! A new geometry edit replaces every share (they lead to the geometry before it). An edit
 //! that changes no geometry keeps them. The preview holds at most [`MAX_CHANGES`] texel
