@@ -47,7 +47,6 @@ pub(super) struct MovedPreview {
     /// The objects whose texels the shares cover (by id, no trailing `false`).
     moved: Vec<bool>,
     shares: HashMap<NodeRef, Share>,
-    held: usize,
 }
 
 /// `changed` without its trailing `false` entries.
@@ -76,7 +75,6 @@ impl MovedPreview {
         for (_, share) in self.shares.drain() {
             lightmap.add_texel_changes(&share.changes, -1);
         }
-        self.held = 0;
         self.target = Some(target.clone());
         self.moved.clear();
     }
@@ -95,7 +93,6 @@ impl MovedPreview {
         share: MovedShare,
     ) {
         lightmap.add_texel_changes(&share.changes, 1);
-        self.held += share.changes.len();
         let share = Share {
             changes: share.changes,
             lights,
@@ -103,7 +100,6 @@ impl MovedPreview {
         };
         if let Some(old) = self.shares.insert(node, share) {
             lightmap.add_texel_changes(&old.changes, -1);
-            self.held -= old.changes.len();
         }
     }
 
@@ -112,7 +108,6 @@ impl MovedPreview {
         match self.shares.remove(&node) {
             Some(share) => {
                 lightmap.add_texel_changes(&share.changes, -1);
-                self.held -= share.changes.len();
                 true
             }
             None => false,
@@ -135,7 +130,6 @@ impl MovedPreview {
             return None;
         }
         let share = self.shares.remove(&node)?;
-        self.held -= share.changes.len();
         let mut terms = share.terms;
         terms.resize(lights.len(), Vec::new());
         Some(terms)
