@@ -704,20 +704,26 @@ impl Engine {
             |c| &mut c.changed_shown
         };
         Some(self.cached_footprint(node, map, || {
-            let id = b.epoch.state.epoch;
-            let cached = self.footprints.lock().unwrap().geometry.get(&id).cloned();
-            let geometry = cached.unwrap_or_else(|| {
-                let g = Arc::new(ChangedGeometry::between(&b.epoch, &self.epoch));
-                self.footprints
-                    .lock()
-                    .unwrap()
-                    .geometry
-                    .insert(id, g.clone());
-                g
-            });
+            let geometry = self.changed_since(&b.epoch);
             self.tiles
                 .changed_footprint(&b.lights, &self.epoch, &geometry, on_moved)
         }))
+    }
+
+    /// The geometry changed between an older epoch and the current one (cached per epoch
+    /// until the next edit).
+    fn changed_since(&self, epoch: &Epoch) -> Arc<ChangedGeometry> {
+        let id = epoch.state.epoch;
+        if let Some(g) = self.footprints.lock().unwrap().geometry.get(&id) {
+            return g.clone();
+        }
+        let g = Arc::new(ChangedGeometry::between(epoch, &self.epoch));
+        self.footprints
+            .lock()
+            .unwrap()
+            .geometry
+            .insert(id, g.clone());
+        g
     }
 
     /// Per tile, how far the footprint of a node's current lights differs from that of what
@@ -1068,7 +1074,7 @@ impl Engine {
                 continue;
             }
             seen.push(&b.epoch);
-            let g = ChangedGeometry::between(&b.epoch, &self.epoch);
+            let g = self.changed_since(&b.epoch);
             if moved.len() < g.changed.len() {
                 moved.resize(g.changed.len(), false);
             }
@@ -1493,8 +1499,8 @@ impl Engine {
             let unchanged = staying.len() == lights.len()
                 && self.baked.get(&node).is_some_and(|b| b.lights == lights);
             let adopted = if unchanged {
-                let changed = ChangedGeometry::between(&old_epoch, &self.epoch).changed;
-                self.preview.adopt(node, &lights, &changed)
+                let changed = self.changed_since(&old_epoch);
+                self.preview.adopt(node, &lights, &changed.changed)
             } else {
                 None
             };
