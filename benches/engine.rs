@@ -10,10 +10,10 @@
 
 use glam::{Quat, Vec3};
 use kiln::accumulate::Backend;
-use kiln::bake::BakeSettings;
 use kiln::engine::{Engine, StepBudget};
 use kiln::scene::light::{Aperture, EmissionProfile, Intensity, Light};
 use kiln::scene::{demo, Edit, LightChange, MaterialChange, Scene, SceneState, Transform};
+use kiln::settings::BakeSettings;
 use std::time::Instant;
 
 use kiln::lightmap::transition::Transition;

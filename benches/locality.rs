@@ -13,9 +13,9 @@
 //! smoke run on two rooms at 2 texels/m that writes nothing outside target/.
 
 use kiln::accumulate::Backend;
-use kiln::bake::BakeSettings;
 use kiln::engine::{Engine, StepBudget, UpdateReport};
 use kiln::scene::{demo, Edit, Scene};
+use kiln::settings::BakeSettings;
 use std::time::Instant;
 
 use kiln::lightmap::{rms_luminance_difference, Sums};

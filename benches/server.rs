@@ -215,7 +215,7 @@ fn main() {
 }
 
 async fn run(seconds: f64, subscribers: usize, density: f32, benchmarking: bool) {
-    let mut settings = kiln::bake::BakeSettings::default();
+    let mut settings = kiln::settings::BakeSettings::default();
     settings.atlas.texels_per_metre = density;
     settings.paths.paths = 20_000;
     settings.clusters.budget = 256;

@@ -16,7 +16,7 @@ out=target/bench/cycles
   --out "$out-kiln.exr" --glb "$out-kiln.glb" 2>&1 | tee "$out-kiln.log"
 kiln_s=$(grep -o 'lights [0-9.]* s' "$out-kiln.log" | awk '{print $2}')
 setup_s=$(grep -o 'atlas [0-9.]* s, paths [0-9.]* s, clusters [0-9.]* s' "$out-kiln.log" | awk '{gsub(",","");print $2+$5+$8}')
-dims=$(./target/release/kiln inspect --demo "$demo" --size "$size" --texels-per-metre "$density" | grep -o '\[[0-9]*×[0-9]*\]' | head -1 | tr -d '[]')
+dims=$(./target/release/kiln inspect --demo "$demo" --size "$size" --texel-density "$density" | grep -o '\[[0-9]*×[0-9]*\]' | head -1 | tr -d '[]')
 w=${dims%×*}; h=${dims#*×}
 ./target/release/kiln scene export --demo "$demo" --size "$size" "$out-scene.glb"
 target/bpy-venv/bin/python scripts/cycles_bake.py "$out-kiln.glb" "$out-scene.glb" "$w" "$h" "$samples" "$PWD/$out-cycles.exr" | tee "$out-cycles.log"

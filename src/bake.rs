@@ -1,25 +1,14 @@
 //! A full bake of one scene from scratch: the update engine ([`crate::engine`]) built on the
 //! scene (atlas, particle paths, clusters) and stepped until converged, so a bake and an
-//! incrementally updated lightmap are one code path. Plus the settings and the probe-point
-//! parser the CLI uses.
+//! incrementally updated lightmap are one code path. Plus the probe-point parser the CLI
+//! uses.
 
-use crate::accumulate::{AccumulateSettings, AccumulateStats, Backend};
-use crate::atlas::AtlasSettings;
-use crate::cluster::ClusterSettings;
+use crate::accumulate::{AccumulateStats, Backend};
 use crate::engine::{Engine, StepBudget};
-use crate::paths::PathSettings;
 use crate::scene::Scene;
-use glam::{Vec2, Vec3};
+use crate::settings::BakeSettings;
+use glam::Vec3;
 use std::time::Instant;
-
-/// Everything that decides a bake's result.
-#[derive(Clone, Debug, Default)]
-pub struct BakeSettings {
-    pub atlas: AtlasSettings,
-    pub paths: PathSettings,
-    pub clusters: ClusterSettings,
-    pub accumulate: AccumulateSettings,
-}
 
 /// Progress of a bake, for a progress bar: (stage, done, total).
 pub type Progress<'a> = &'a mut dyn FnMut(&str, u64, u64);
@@ -90,20 +79,6 @@ impl Bake {
         report.virtual_lights = engine.baked_lights().len();
         Ok(Bake { engine, report })
     }
-}
-
-/// Bilinear sample of a page view at texel-space `uv` (texel centres at +0.5).
-pub(crate) fn sample_bilinear(view: &[[f32; 3]], w: u32, h: u32, uv: Vec2) -> Vec3 {
-    let x = (uv.x - 0.5).clamp(0.0, w as f32 - 1.0);
-    let y = (uv.y - 0.5).clamp(0.0, h as f32 - 1.0);
-    let (x0, y0) = (x.floor() as u32, y.floor() as u32);
-    let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
-    let (fx, fy) = (x - x0 as f32, y - y0 as f32);
-    let at = |x: u32, y: u32| Vec3::from_array(view[(y * w + x) as usize]);
-    at(x0, y0) * (1.0 - fx) * (1.0 - fy)
-        + at(x1, y0) * fx * (1.0 - fy)
-        + at(x0, y1) * (1.0 - fx) * fy
-        + at(x1, y1) * fx * fy
 }
 
 /// Parses probe points: one `x y z nx ny nz` per line (blank lines and `#` comments

@@ -35,6 +35,9 @@ pub const EDITS_FILE: &str = "edits.jsonl";
 pub const ORIGIN_FILE: &str = "origin.json";
 /// File holding the SEQ of the last acknowledged record.
 pub const HEAD_FILE: &str = "head";
+/// A copy of the scene file the journal starts from (a GLB: one file, nothing beside it),
+/// so that `kiln replay JOURNAL_DIR` needs nothing else.
+pub const SCENE_FILE: &str = "scene.glb";
 
 /// An edit read from a log, with its 1-based line number.
 #[derive(Clone, Debug, PartialEq)]
@@ -286,6 +289,26 @@ impl Origin {
     pub const FORMAT: &'static str = "kiln-journal-1";
 }
 
+impl Origin {
+    /// Reads the origin a journal directory records.
+    pub fn read(dir: &Path) -> Result<Origin, String> {
+        let path = dir.join(ORIGIN_FILE);
+        let text = std::fs::read_to_string(&path)
+            .map_err(|e| format!("reading {}: {e}", path.display()))?;
+        let origin: Origin =
+            serde_json::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
+        if origin.format != Origin::FORMAT {
+            return Err(format!(
+                "{}: format '{}' is not {}",
+                path.display(),
+                origin.format,
+                Origin::FORMAT
+            ));
+        }
+        Ok(origin)
+    }
+}
+
 /// FNV-1a 64 of some bytes, as hex: identifies a scene file without a crypto dependency.
 pub fn fnv1a_hex(bytes: &[u8]) -> String {
     let mut h: u64 = 0xcbf29ce484222325;
@@ -319,6 +342,16 @@ pub struct Recovery {
 }
 
 impl Journal {
+    /// Keeps a copy of the scene file beside the edits ([`SCENE_FILE`]) unless one is there;
+    /// the origin's hash says whether it is the right one.
+    pub fn keep_scene(dir: &Path, bytes: &[u8]) -> Result<(), String> {
+        let path = dir.join(SCENE_FILE);
+        if path.exists() {
+            return Ok(());
+        }
+        write_synced(&path, bytes)
+    }
+
     /// Opens (or creates) the journal in `dir` for `origin`; returns it with the edits it
     /// already holds and what recovery did. A journal recorded on another scene or other
     /// settings, one whose origin is missing, and a damaged one ([module docs](self)) are

@@ -9,7 +9,6 @@
 //! - [`trace`]: BVHs over meshes and object instances, CPU ray queries, the flat GPU layout.
 
 pub mod accumulate;
-pub mod accuracy;
 pub mod atlas;
 pub mod bake;
 pub mod cluster;
@@ -18,8 +17,8 @@ pub mod journal;
 pub mod lightmap;
 pub mod paths;
 pub mod reference;
-pub mod scaling;
 pub mod scene;
 pub mod server;
+pub mod settings;
 pub mod trace;
 pub mod virtual_light;

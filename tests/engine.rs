@@ -4,12 +4,12 @@
 
 use glam::Vec3;
 use kiln::accumulate::{accumulate, Backend, BatchEntry};
-use kiln::bake::BakeSettings;
 use kiln::engine::{Engine, StepBudget};
 use kiln::lightmap::Lightmap;
 use kiln::scene::{
     demo, Edit, Intensity, LightChange, LightId, MaterialChange, MaterialId, ObjectId, Transform,
 };
+use kiln::settings::BakeSettings;
 
 fn settings() -> BakeSettings {
     let mut s = BakeSettings::default();

@@ -107,7 +107,7 @@ fn blender_courtyard_sun() {
 fn inspect_json_on_real_files() {
     for f in ["cornell_point.glb", "room_spots.glb", "courtyard_sun.glb"] {
         let out = std::process::Command::new(env!("CARGO_BIN_EXE_kiln"))
-            .args(["inspect", "--json", "--texels-per-metre", "8"])
+            .args(["inspect", "--json", "--texel-density", "8"])
             .arg(data(f))
             .output()
             .unwrap();
@@ -126,7 +126,7 @@ fn inspect_json_on_real_files() {
     }
     // cornell_point's point light: Φ = 4π · 3261.08 cd.
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_kiln"))
-        .args(["inspect", "--json", "--texels-per-metre", "8"])
+        .args(["inspect", "--json", "--texel-density", "8"])
         .arg(data("cornell_point.glb"))
         .output()
         .unwrap();
@@ -484,7 +484,7 @@ fn every_shared_scene_inspects() {
             continue;
         }
         let out = std::process::Command::new(env!("CARGO_BIN_EXE_kiln"))
-            .args(["inspect", "--json", "--texels-per-metre", "4"])
+            .args(["inspect", "--json", "--texel-density", "4"])
             .arg(&path)
             .output()
             .unwrap();

@@ -304,8 +304,8 @@ fn device_epochs_are_freed_with_their_last_handle() {
 }
 
 /// Small office settings (as tests/locality.rs): a bake of a few seconds on lavapipe.
-fn office_settings() -> kiln::bake::BakeSettings {
-    let mut s = kiln::bake::BakeSettings::default();
+fn office_settings() -> kiln::settings::BakeSettings {
+    let mut s = kiln::settings::BakeSettings::default();
     s.atlas.texels_per_metre = 2.5;
     s.paths.paths = 4_000;
     s.clusters.budget = 96;

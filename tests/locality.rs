@@ -7,11 +7,11 @@
 
 use glam::{Affine3A, Quat, Vec3};
 use kiln::accumulate::Backend;
-use kiln::bake::BakeSettings;
 use kiln::engine::{Engine, StepBudget};
 use kiln::scene::demo::{box_mesh, SceneBuilder};
 use kiln::scene::light::{Aperture, EmissionProfile, Intensity, Light};
 use kiln::scene::{demo, Edit, Material, ObjectId, Scene};
+use kiln::settings::BakeSettings;
 
 fn settings() -> BakeSettings {
     let mut s = BakeSettings::default();

@@ -6,11 +6,11 @@
 
 use glam::{Affine3A, Quat, Vec3};
 use kiln::accumulate::Backend;
-use kiln::bake::BakeSettings;
 use kiln::engine::{Engine, StepBudget};
 use kiln::reference::{Part, Reference};
 use kiln::scene::demo::{self, quad_mesh, SceneBuilder};
 use kiln::scene::{Aperture, EmissionProfile, Intensity, Light, Material, Scene};
+use kiln::settings::BakeSettings;
 use kiln::trace::SceneBvh;
 
 /// A 40 m black floor at y = 0 facing up, and one light.

@@ -7,12 +7,12 @@
 
 use glam::{Affine3A, Quat, Vec3};
 use kiln::accumulate::{accumulate, AccumulateSettings, Backend, BatchEntry, Epoch};
-use kiln::bake::BakeSettings;
 use kiln::engine::{Engine, StepBudget};
 use kiln::lightmap::Lightmap;
 use kiln::reference::{Part, Reference};
 use kiln::scene::demo::{box_mesh, quad_mesh, SceneBuilder};
 use kiln::scene::{Aperture, EmissionProfile, Intensity, Light, Material, Mesh, Scene};
+use kiln::settings::BakeSettings;
 use kiln::trace::SceneBvh;
 use kiln::virtual_light::VirtualLight;
 

@@ -4,7 +4,7 @@
 
 use super::Engine;
 use crate::accumulate;
-use crate::bake::sample_bilinear;
+use crate::lightmap::sample_bilinear;
 use crate::trace::Ray;
 use glam::Vec3;
 

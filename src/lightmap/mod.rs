@@ -17,6 +17,7 @@ pub mod glb;
 pub mod transition;
 
 use crate::atlas::Atlas;
+use glam::{Vec2, Vec3};
 use std::collections::BTreeSet;
 
 /// Texels per tile side.
@@ -284,6 +285,20 @@ pub fn dilated(
         filled = next_filled;
     }
     out
+}
+
+/// Bilinear sample of a page view at texel-space `uv` (texel centres at +0.5).
+pub fn sample_bilinear(view: &[[f32; 3]], w: u32, h: u32, uv: Vec2) -> Vec3 {
+    let x = (uv.x - 0.5).clamp(0.0, w as f32 - 1.0);
+    let y = (uv.y - 0.5).clamp(0.0, h as f32 - 1.0);
+    let (x0, y0) = (x.floor() as u32, y.floor() as u32);
+    let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
+    let (fx, fy) = (x - x0 as f32, y - y0 as f32);
+    let at = |x: u32, y: u32| Vec3::from_array(view[(y * w + x) as usize]);
+    at(x0, y0) * (1.0 - fx) * (1.0 - fy)
+        + at(x1, y0) * fx * (1.0 - fy)
+        + at(x0, y1) * (1.0 - fx) * fy
+        + at(x1, y1) * fx * fy
 }
 
 #[cfg(test)]

@@ -20,10 +20,10 @@ pub mod published;
 pub mod worker;
 
 use crate::accumulate::Backend;
-use crate::bake::BakeSettings;
 use crate::engine::Engine;
 use crate::journal::{Journal, Origin};
 use crate::scene::Scene;
+use crate::settings::BakeSettings;
 pub use listen::ConnectionLimits;
 use protocol::{Limits, ProbePoint, ProbeSource};
 use published::Published;
@@ -39,6 +39,8 @@ pub struct ServeOptions {
     /// How the scene was named (`demo:cornell`, `file:x.glb`), for the journal's origin.
     pub scene_name: String,
     pub scene_hash: String,
+    /// The scene's GLB, kept beside a journal so that it replays on its own.
+    pub scene_glb: Option<Vec<u8>>,
     pub settings: BakeSettings,
     pub backend: Backend,
     pub listen: SocketAddr,
@@ -58,6 +60,7 @@ impl ServeOptions {
             scene,
             scene_name: scene_name.into(),
             scene_hash: String::new(),
+            scene_glb: None,
             settings,
             backend: Backend::Cpu,
             listen: SocketAddr::from(([127, 0, 0, 1], 0)),
@@ -66,27 +69,8 @@ impl ServeOptions {
             token: None,
             limits: Limits::default(),
             connections: ConnectionLimits::default(),
-            pacing: Pacing {
-                paused: false,
-                step_paths: 1 << 14,
-                step_updates: 16,
-            },
+            pacing: Pacing::default(),
         }
-    }
-
-    /// The settings that decide the lightmap, as the journal's origin records them.
-    fn settings_text(&self) -> String {
-        let s = &self.settings;
-        format!(
-            "paths={} bounces={:?} budget={} k={} shadow_samples={} texels_per_metre={} page_size={}",
-            s.paths.paths,
-            s.paths.bounces,
-            s.clusters.budget,
-            s.clusters.similarity.max_lights,
-            s.accumulate.shadow_samples,
-            s.atlas.texels_per_metre,
-            s.atlas.page_size
-        )
     }
 }
 
@@ -203,7 +187,7 @@ pub async fn start(options: ServeOptions) -> Result<Running, String> {
         format: Origin::FORMAT.into(),
         scene: options.scene_name.clone(),
         scene_hash: options.scene_hash.clone(),
-        settings: options.settings_text(),
+        settings: options.settings.origin_text(),
     };
     let ServeOptions {
         scene,
@@ -215,6 +199,7 @@ pub async fn start(options: ServeOptions) -> Result<Running, String> {
         limits,
         connections,
         pacing,
+        scene_glb,
         ..
     } = options;
     // Building the engine and replaying the journal is blocking work.
@@ -224,6 +209,9 @@ pub async fn start(options: ServeOptions) -> Result<Running, String> {
         let mut restored = 0;
         if let Some(dir) = &journal_dir {
             let (j, log, recovery) = Journal::open(dir, &origin)?;
+            if let Some(bytes) = &scene_glb {
+                Journal::keep_scene(dir, bytes)?;
+            }
             for note in &recovery.notes {
                 tracing::warn!("journal: {note}");
             }

@@ -22,6 +22,19 @@ pub struct Pacing {
     pub step_updates: u32,
 }
 
+impl Default for Pacing {
+    /// Smaller steps than a bake's ([`crate::engine::StepBudget::default`]): a server
+    /// publishes after every step, and a step of 16 updates resolves the first second after
+    /// an edit into several whole states.
+    fn default() -> Self {
+        Pacing {
+            paused: false,
+            step_paths: 1 << 14,
+            step_updates: 16,
+        }
+    }
+}
+
 /// Probe answer: lux per point, with the state it was taken on.
 #[derive(Clone, Debug)]
 pub struct ProbeAnswer {

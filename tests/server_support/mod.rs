@@ -4,8 +4,8 @@
 #![allow(dead_code)]
 
 use futures_util::{SinkExt, StreamExt};
-use kiln::bake::BakeSettings;
 use kiln::server::frame;
+use kiln::settings::BakeSettings;
 use serde_json::{json, Value};
 use std::net::SocketAddr;
 use std::sync::OnceLock;

@@ -3,11 +3,11 @@
 //! to the cornell box) and particle paths — with log-log slopes fitted by least squares.
 //! An update is one moved object, stepped to convergence.
 
-use crate::accumulate::Backend;
-use crate::bake::BakeSettings;
-use crate::engine::{Engine, StepBudget};
-use crate::scene::{demo, Aperture, Edit, EmissionProfile, Intensity, Light, Scene, Transform};
 use glam::{Quat, Vec3};
+use kiln::accumulate::Backend;
+use kiln::engine::{Engine, StepBudget};
+use kiln::scene::{demo, Aperture, Edit, EmissionProfile, Intensity, Light, Scene, Transform};
+use kiln::settings::BakeSettings;
 use std::path::Path;
 use std::time::Instant;
 
@@ -62,7 +62,7 @@ fn measure(
     e.run_to_convergence(StepBudget::default(), 1_000_000)?;
     let bake = t.elapsed().as_secs_f64();
     let edit = Edit::MoveObject {
-        object: crate::scene::ObjectId(object),
+        object: kiln::scene::ObjectId(object),
         transform: Transform {
             translation: to.to_array(),
             rotation: [0.0, 0.0, 0.0, 1.0],
@@ -115,14 +115,14 @@ pub fn run(quick: bool, mut log: impl FnMut(&Point)) -> Result<Vec<Point>, Strin
     for &size in sizes {
         let scene = demo::warehouse(size);
         let triangles =
-            crate::trace::SceneBvh::build(scene.current(), None).instanced_triangle_count() as f64;
+            kiln::trace::SceneBvh::build(scene.current(), None).instanced_triangle_count() as f64;
         let mut s = base();
         s.atlas.texels_per_metre = 2.0;
         // Object 1 is a rack; shifting it by half a metre is a local edit.
         let to = scene
             .current()
             .objects
-            .get(&crate::scene::ObjectId(1))
+            .get(&kiln::scene::ObjectId(1))
             .map(|o| Vec3::from(o.transform.translation) + Vec3::new(0.5, 0.0, 0.0))
             .unwrap_or(Vec3::ZERO);
         push(
@@ -140,7 +140,7 @@ pub fn run(quick: bool, mut log: impl FnMut(&Point)) -> Result<Vec<Point>, Strin
         s.atlas.texels_per_metre = d;
         let texels = {
             let state = demo::cornell().current().clone();
-            crate::atlas::Atlas::build(&state, &s.atlas, None)
+            kiln::atlas::Atlas::build(&state, &s.atlas, None)
                 .map(|a| a.stats.used_texels as f64)
                 .unwrap_or(0.0)
         };

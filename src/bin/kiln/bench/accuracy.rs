@@ -1,5 +1,5 @@
 //! `kiln bench accuracy`: what accuracy costs in time. For a scene, the independent
-//! reference ([`crate::reference`]) gives the irradiance at a grid of probe points on
+//! reference ([`kiln::reference`]) gives the irradiance at a grid of probe points on
 //! lightmapped surfaces; the pipeline is baked with one setting varied at a time from the
 //! defaults (paths, bounces, cluster budget N, K, shadow samples S, texel density), and each
 //! bake's error against the reference (relative RMS and max over the probes, from the baked
@@ -7,13 +7,14 @@
 //! a CSV, an SVG of error against seconds with one curve per setting and the Pareto front,
 //! the defaults marked.
 
-use crate::accumulate::Backend;
-use crate::bake::{Bake, BakeSettings};
-use crate::paths::Bounces;
-use crate::reference::{Part, Reference};
-use crate::scene::{Scene, LUMINANCE_WEIGHTS};
-use crate::trace::SceneBvh;
 use glam::Vec3;
+use kiln::accumulate::Backend;
+use kiln::bake::Bake;
+use kiln::paths::Bounces;
+use kiln::reference::{Part, Reference};
+use kiln::scene::{Scene, LUMINANCE_WEIGHTS};
+use kiln::settings::BakeSettings;
+use kiln::trace::SceneBvh;
 use std::path::Path;
 
 /// One bake of the sweep.
@@ -58,7 +59,7 @@ pub struct ProbeTexel {
 pub fn probe_texels(scene: &Scene, settings: &BakeSettings, count: usize) -> Vec<ProbeTexel> {
     let state = scene.current();
     let bvh = SceneBvh::build(state, None);
-    let Ok(atlas) = crate::atlas::Atlas::build(state, &settings.atlas, Some(&bvh)) else {
+    let Ok(atlas) = kiln::atlas::Atlas::build(state, &settings.atlas, Some(&bvh)) else {
         return Vec::new();
     };
     let texels: Vec<_> = atlas

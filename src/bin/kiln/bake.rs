@@ -1,0 +1,150 @@
+//! `kiln bake`: a bake from scratch, written as EXR (and PNG, GLB), with lux probes.
+
+use crate::args::{SceneArgs, SettingsArgs};
+use anyhow::{Context, Result};
+use clap::{Args, ValueEnum};
+use kiln::engine::Engine;
+use std::path::{Path, PathBuf};
+
+/// Bake a scene from scratch: atlas, paths, clusters, every virtual light accumulated;
+/// write the lightmap as EXR (lux) and optionally probe illuminance at points.
+#[derive(Args)]
+pub struct BakeArgs {
+    #[command(flatten)]
+    scene: SceneArgs,
+    #[command(flatten)]
+    settings: SettingsArgs,
+    /// Lightmap output (.exr, linear lux; pages after the first as NAME-pageN.exr).
+    #[arg(long)]
+    out: PathBuf,
+    /// Also write a tone-mapped PNG preview here.
+    #[arg(long)]
+    png: Option<PathBuf>,
+    /// Also write the scene as GLB with the lightmap embedded (MOZ_lightmap, TEXCOORD_1).
+    #[arg(long)]
+    glb: Option<PathBuf>,
+    /// Probe points, one `x y z nx ny nz` per line.
+    #[arg(long)]
+    probe: Option<PathBuf>,
+    /// CSV of probe results (x,y,z,E_r,E_g,E_b in lux), one row per point in input order.
+    #[arg(long, requires = "probe")]
+    probe_out: Option<PathBuf>,
+    /// Where probe values come from.
+    #[arg(long, value_enum, default_value_t = ProbeFrom::Lights)]
+    probe_from: ProbeFrom,
+}
+
+/// Where probe values come from.
+#[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+enum ProbeFrom {
+    /// The baked virtual lights evaluated at the points.
+    Lights,
+    /// The lightmap interpolated on the surface under them.
+    Lightmap,
+}
+
+pub fn run(a: BakeArgs) -> Result<i32> {
+    let loaded = a.scene.load()?;
+    for w in &loaded.warnings {
+        eprintln!("warning: {w}");
+    }
+    let probe_points = match &a.probe {
+        Some(p) => Some(
+            kiln::bake::parse_probe_points(
+                &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+            )
+            .map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?,
+        ),
+        None => None,
+    };
+    let bar = indicatif::ProgressBar::new(1);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{msg:>8} [{bar:40}] {pos}/{len} {elapsed}")
+            .expect("a valid template")
+            .progress_chars("=> "),
+    );
+    let mut progress = |stage: &str, done: u64, total: u64| {
+        bar.set_message(stage.to_string());
+        bar.set_length(total);
+        bar.set_position(done);
+    };
+    let backend = a.settings.device.open()?;
+    let bake = kiln::bake::Bake::run(
+        loaded.scene,
+        a.settings.bake_settings(),
+        backend,
+        &mut progress,
+    )
+    .map_err(anyhow::Error::msg)?;
+    bar.finish_and_clear();
+    let r = &bake.report;
+    let engine = &bake.engine;
+    eprintln!(
+        "epoch {}: {} bytes of geometry for shading (BVH, instances, placements)",
+        engine.epoch().0,
+        engine.current_epoch().memory()
+    );
+    eprintln!(
+        "baked {} texels: {} paths, {} VPLs, {} nodes, {} virtual lights; atlas {:.2} s, paths {:.2} s, clusters {:.2} s, lights {:.2} s ({} texel-light evaluations, {} culled)",
+        r.texels, r.paths, r.vpls, r.selected_nodes, r.virtual_lights,
+        r.atlas_s, r.paths_s, r.clusters_s, r.accumulate_s, r.accumulate.evaluations, r.accumulate.culled
+    );
+    write_lightmap(engine, &a.out)?;
+    if let Some(p) = &a.png {
+        for f in kiln::lightmap::export::write_png(engine.lightmap(), engine.atlas(), p)
+            .map_err(anyhow::Error::msg)?
+        {
+            eprintln!("wrote {}", f.display());
+        }
+    }
+    if let Some(g) = &a.glb {
+        let bytes = kiln::lightmap::glb::to_glb_with_lightmap(
+            &engine.current_epoch().state,
+            engine.atlas(),
+            engine.lightmap(),
+        )
+        .map_err(anyhow::Error::msg)?;
+        std::fs::write(g, bytes).with_context(|| format!("writing {}", g.display()))?;
+        eprintln!("wrote {}", g.display());
+    }
+    if let Some(points) = probe_points {
+        let csv = probe_csv(engine, &points, a.probe_from);
+        match &a.probe_out {
+            Some(f) => {
+                std::fs::write(f, csv).with_context(|| format!("writing {}", f.display()))?;
+                eprintln!("wrote {}", f.display());
+            }
+            None => print!("{csv}"),
+        }
+    }
+    Ok(0)
+}
+
+/// Writes every page of the engine's lightmap as EXR (lux) and says which files.
+pub fn write_lightmap(engine: &Engine, out: &Path) -> Result<()> {
+    for f in kiln::lightmap::export::write_exr(engine.lightmap(), engine.atlas(), out)
+        .map_err(anyhow::Error::msg)?
+    {
+        eprintln!("wrote {}", f.display());
+    }
+    Ok(())
+}
+
+/// `x,y,z,E_r,E_g,E_b` per point in input order; empty lux where a point reads nothing.
+fn probe_csv(engine: &Engine, points: &[(glam::Vec3, glam::Vec3)], from: ProbeFrom) -> String {
+    let values: Vec<Option<glam::Vec3>> = match from {
+        ProbeFrom::Lightmap => engine.probe_lightmap(points),
+        ProbeFrom::Lights => engine.probe_lights(points).into_iter().map(Some).collect(),
+    };
+    let mut csv = String::from("x,y,z,E_r,E_g,E_b\n");
+    for ((p, _), v) in points.iter().zip(&values) {
+        match v {
+            Some(e) => csv.push_str(&format!(
+                "{},{},{},{},{},{}\n",
+                p.x, p.y, p.z, e.x, e.y, e.z
+            )),
+            None => csv.push_str(&format!("{},{},{},,,\n", p.x, p.y, p.z)),
+        }
+    }
+    csv
+}

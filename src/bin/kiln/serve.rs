@@ -1,0 +1,122 @@
+//! `kiln serve`: the bake server.
+
+use crate::args::{SceneArgs, SettingsArgs, StepArgs};
+use anyhow::{Context, Result};
+use clap::Args;
+use kiln::server::protocol::Limits;
+use kiln::server::{worker::Pacing, ServeOptions};
+use std::path::PathBuf;
+
+/// Run the bake server: the scene and its incremental GI state behind a websocket (edits
+/// in, lightmap tile deltas and error estimates out), with the web viewer at `/`.
+#[derive(Args)]
+pub struct ServeArgs {
+    #[command(flatten)]
+    scene: SceneArgs,
+    #[command(flatten)]
+    settings: SettingsArgs,
+    #[command(flatten)]
+    steps: StepArgs,
+    /// Address to listen on (loopback by default; anything else exposes the server).
+    #[arg(long, default_value = "127.0.0.1:7878")]
+    listen: std::net::SocketAddr,
+    /// Journal directory: every accepted edit is appended and fsynced before its ack; a
+    /// server restarted on it restores the scene, and `kiln replay DIR` replays it.
+    #[arg(long)]
+    journal: Option<PathBuf>,
+    /// Directory that asset names (IES/LDT profiles) resolve in; nothing outside it is read.
+    #[arg(long)]
+    assets: Option<PathBuf>,
+    /// File holding the editors' bearer token; without it one is generated and printed.
+    #[arg(long)]
+    token_file: Option<PathBuf>,
+    /// Largest websocket message (bytes).
+    #[arg(long, default_value_t = Limits::default().max_message_bytes)]
+    max_message_bytes: usize,
+    /// Messages per second per connection (bursts of twice that).
+    #[arg(long, default_value_t = Limits::default().messages_per_second,
+          value_parser = clap::value_parser!(u32).range(1..))]
+    rate: u32,
+    /// Largest mesh an edit may add (triangles).
+    #[arg(long, default_value_t = Limits::default().max_mesh_triangles)]
+    max_mesh_triangles: usize,
+}
+
+pub fn run(a: ServeArgs) -> Result<i32> {
+    let loaded = a.scene.load()?;
+    for w in &loaded.warnings {
+        eprintln!("warning: {w}");
+    }
+    let mut settings = a.settings.bake_settings();
+    settings.accumulate.contribution_cache_mib = a.steps.contribution_cache_mib;
+    let is_glb = loaded.bytes.starts_with(b"glTF");
+    let mut options = ServeOptions::new(loaded.scene, &loaded.origin_name, settings);
+    options.scene_hash = loaded.hash;
+    // A .gltf may reference files beside it: only a GLB is whole on its own.
+    options.scene_glb = is_glb.then_some(loaded.bytes);
+    options.backend = a.settings.device.open()?;
+    options.listen = a.listen;
+    options.journal = a.journal;
+    options.assets = a.assets;
+    options.limits = Limits {
+        max_message_bytes: a.max_message_bytes,
+        messages_per_second: a.rate,
+        max_mesh_triangles: a.max_mesh_triangles,
+        ..Default::default()
+    };
+    options.pacing = Pacing {
+        paused: false,
+        step_paths: a.steps.step_paths,
+        step_updates: a.steps.step_updates,
+    };
+    if let Some(f) = &a.token_file {
+        let t = std::fs::read_to_string(f).with_context(|| format!("reading {}", f.display()))?;
+        options.token = Some(t.trim().to_string());
+    }
+    let from_file = options.token.is_some();
+    let name = loaded.origin_name;
+    let runtime = tokio::runtime::Runtime::new()?;
+    runtime.block_on(async move {
+        eprintln!("baking {name} (the server listens once the engine is built)...");
+        let running = kiln::server::start(options)
+            .await
+            .map_err(anyhow::Error::msg)?;
+        if running.restored_edits > 0 {
+            eprintln!("restored {} edits from the journal", running.restored_edits);
+        }
+        if !from_file {
+            eprintln!("editor token: {}", running.token);
+        }
+        // Tests and scripts read this line for the port.
+        println!("listening on http://{}", running.addr);
+        eprintln!(
+            "viewer: http://{}/  websocket: ws://{}/ws",
+            running.addr, running.addr
+        );
+        use std::io::Write;
+        let _ = std::io::stdout().flush();
+        // Interrupt or terminate (as docker stop sends) stop it; acked edits are already
+        // on disk, so even a kill loses nothing acknowledged.
+        tokio::select! {
+            _ = tokio::signal::ctrl_c() => {}
+            _ = terminated()? => {}
+        }
+        eprintln!("stopping");
+        running.stop().await;
+        Ok::<_, anyhow::Error>(0)
+    })
+}
+
+/// Waits for SIGTERM (Unix); elsewhere only the interrupt stops the server.
+#[cfg(unix)]
+fn terminated() -> std::io::Result<impl std::future::Future<Output = ()>> {
+    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
+    Ok(async move {
+        term.recv().await;
+    })
+}
+
+#[cfg(not(unix))]
+fn terminated() -> std::io::Result<impl std::future::Future<Output = ()>> {
+    Ok(std::future::pending::<()>())
+}
