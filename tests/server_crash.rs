@@ -6,45 +6,30 @@ mod server_support;
 
 use serde_json::json;
 use server_support::*;
-use std::io::{BufRead, BufReader};
+use std::ffi::OsStr;
 use std::net::SocketAddr;
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Stdio};
 
-/// Starts the real binary; returns it with the address it printed.
 /// Starts `kiln serve` on a journal; its stderr goes to `stderr.log` beside the journal.
 fn spawn(journal: &Path, token_file: &Path) -> (Child, SocketAddr) {
     let log = std::fs::File::create(journal.with_extension("stderr.log")).unwrap();
-    let mut child = Command::new(env!("CARGO_BIN_EXE_kiln"))
-        .args([
-            "serve",
-            "--demo",
-            "cornell",
-            "--listen",
-            "127.0.0.1:0",
-            "--device",
-            "cpu",
-        ])
-        .args(["--paths", "2000", "--budget", "48", "--texel-density", "4"])
-        .arg("--journal")
-        .arg(journal)
-        .arg("--token-file")
-        .arg(token_file)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::from(log))
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
-    let addr = line
-        .trim()
-        .strip_prefix("listening on http://")
-        .unwrap_or_else(|| panic!("unexpected first line {line:?}"))
-        .parse()
-        .unwrap();
-    (child, addr)
+    let args = [
+        "--demo",
+        "cornell",
+        "--device",
+        "cpu",
+        "--paths",
+        "2000",
+        "--budget",
+        "48",
+        "--texel-density",
+        "4",
+    ];
+    let mut args: Vec<&OsStr> = args.iter().map(OsStr::new).collect();
+    args.extend([OsStr::new("--journal"), journal.as_os_str()]);
+    args.extend([OsStr::new("--token-file"), token_file.as_os_str()]);
+    spawn_serve(&args, Stdio::from(log))
 }
 
 fn edit(i: usize) -> serde_json::Value {

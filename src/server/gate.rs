@@ -143,6 +143,7 @@ impl Gate {
             let t = Instant::now();
             j.append(edits).map_err(|e| {
                 tracing::error!("journal: {e}");
+                self.shared.health.set_journal_failure(Some(e.clone()));
                 ProtocolError::new(
                     ErrorCode::Internal,
                     format!("the edit could not be journaled, nothing changed: {e}"),
@@ -152,6 +153,7 @@ impl Gate {
                 .metrics
                 .journal_sync_seconds
                 .observe(t.elapsed().as_secs_f64());
+            self.shared.health.set_journal_failure(None);
             journal_length = j.len();
         }
         let created = created_ids(&before, trial.current());

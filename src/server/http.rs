@@ -103,8 +103,11 @@ fn error(status: StatusCode, code: &str, message: String) -> Response {
 
 async fn healthz(State(app): State<Arc<App>>) -> Response {
     let p = app.shared.published.read().unwrap();
+    let reasons = app.shared.health.reasons();
     let body = json!({
-        "status": "ok",
+        "status": if reasons.is_empty() { "ok" } else { "failing" },
+        "reasons": reasons,
+        "paused": app.shared.paused.load(Relaxed),
         "seq": p.seq,
         "epoch": p.epoch,
         "converged": app.shared.settled(&p),
@@ -113,7 +116,13 @@ async fn healthz(State(app): State<Arc<App>>) -> Response {
         "pages": p.pages.len(),
         "subscribers": app.shared.metrics.subscribers.load(Relaxed),
     });
+    let status = if reasons.is_empty() {
+        StatusCode::OK
+    } else {
+        StatusCode::SERVICE_UNAVAILABLE
+    };
     (
+        status,
         [(header::CONTENT_TYPE, "application/json")],
         body.to_string(),
     )
@@ -123,10 +132,15 @@ async fn healthz(State(app): State<Arc<App>>) -> Response {
 async fn metrics(State(app): State<Arc<App>>) -> impl IntoResponse {
     let settled = app.shared.settled(&app.shared.published.read().unwrap());
     app.shared.metrics.converged.store(settled as u64, Relaxed);
-    (
-        [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
-        app.shared.metrics.render(),
-    )
+    let mut text = app.shared.metrics.render();
+    let healthy = app.shared.health.reasons().is_empty() as u8;
+    use std::fmt::Write;
+    let _ = writeln!(
+        text,
+        "# HELP kiln_healthy 1 unless /healthz answers 503 (engine failed, journal refusing).\n# TYPE kiln_healthy gauge\nkiln_healthy {healthy}"
+    );
+    super::metrics::render_process(&mut text, app.started);
+    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], text)
 }
 
 /// `GET /lightmap/{page}.exr`: one page as float RGB EXR (lux), the published state; the

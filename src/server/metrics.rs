@@ -271,3 +271,74 @@ impl Metrics {
         out
     }
 }
+
+/// Build and process metrics in Prometheus' standard names: what the package is, and the
+/// memory, CPU time, threads and descriptors of this process (Linux's /proc; elsewhere only
+/// the build info).
+pub fn render_process(out: &mut String, started: std::time::SystemTime) {
+    let _ = writeln!(
+        out,
+        "# HELP kiln_build_info The kiln build serving.\n# TYPE kiln_build_info gauge\nkiln_build_info{{version=\"{}\"}} 1",
+        env!("CARGO_PKG_VERSION")
+    );
+    let start = started
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64());
+    let mut gauges = vec![(
+        "process_start_time_seconds",
+        "Start time of the process since the Unix epoch.",
+        start,
+    )];
+    if let Ok(status) = std::fs::read_to_string("/proc/self/status") {
+        let kib = |key: &str| {
+            status
+                .lines()
+                .find(|l| l.starts_with(key))
+                .and_then(|l| l.split_whitespace().nth(1))
+                .and_then(|v| v.parse::<f64>().ok())
+        };
+        if let Some(v) = kib("VmRSS:") {
+            gauges.push((
+                "process_resident_memory_bytes",
+                "Resident memory.",
+                v * 1024.0,
+            ));
+        }
+        if let Some(v) = kib("VmSize:") {
+            gauges.push((
+                "process_virtual_memory_bytes",
+                "Virtual memory.",
+                v * 1024.0,
+            ));
+        }
+        if let Some(v) = kib("Threads:") {
+            gauges.push(("process_threads", "Threads of the process.", v));
+        }
+    }
+    if let Ok(fds) = std::fs::read_dir("/proc/self/fd") {
+        gauges.push((
+            "process_open_fds",
+            "Open file descriptors.",
+            fds.count() as f64,
+        ));
+    }
+    for (name, help, v) in gauges {
+        let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} gauge\n{name} {v}");
+    }
+    // utime and stime, fields 14 and 15 of /proc/self/stat, in clock ticks (100 a second
+    // on every Linux kiln runs on); the name field may hold spaces, so count after its ')'.
+    if let Some(ticks) = std::fs::read_to_string("/proc/self/stat")
+        .ok()
+        .and_then(|s| {
+            let rest = s.rsplit_once(')')?.1;
+            let f: Vec<&str> = rest.split_whitespace().collect();
+            Some(f.get(11)?.parse::<f64>().ok()? + f.get(12)?.parse::<f64>().ok()?)
+        })
+    {
+        let _ = writeln!(
+            out,
+            "# HELP process_cpu_seconds_total User and system CPU time.\n# TYPE process_cpu_seconds_total counter\nprocess_cpu_seconds_total {}",
+            ticks / 100.0
+        );
+    }
+}

@@ -11,6 +11,7 @@ pub mod assets;
 pub mod connection;
 pub mod frame;
 pub mod gate;
+pub mod health;
 pub mod http;
 pub mod listen;
 pub mod metrics;
@@ -51,6 +52,9 @@ pub struct ServeOptions {
     pub limits: Limits,
     pub connections: ConnectionLimits,
     pub pacing: Pacing,
+    /// Fault injection for the health checks' tests: the engine's steps fail after this many
+    /// (`kiln serve --fail-engine-after-steps`, hidden). `None` in service.
+    pub fail_engine_after_steps: Option<u64>,
 }
 
 impl ServeOptions {
@@ -70,6 +74,7 @@ impl ServeOptions {
             limits: Limits::default(),
             connections: ConnectionLimits::default(),
             pacing: Pacing::default(),
+            fail_engine_after_steps: None,
         }
     }
 }
@@ -85,6 +90,8 @@ pub struct App {
     pub assets: Option<PathBuf>,
     pub probes: probes::Probes,
     pub probe_rates: probes::PointRates,
+    /// When the server started (`process_start_time_seconds`).
+    pub started: std::time::SystemTime,
 }
 
 impl App {
@@ -200,6 +207,7 @@ pub async fn start(options: ServeOptions) -> Result<Running, String> {
         connections,
         pacing,
         scene_glb,
+        fail_engine_after_steps,
         ..
     } = options;
     // Building the engine and replaying the journal is blocking work.
@@ -238,6 +246,8 @@ pub async fn start(options: ServeOptions) -> Result<Running, String> {
         metrics: metrics::Metrics::default(),
         accepted_epoch: AtomicU64::new(engine.epoch().0),
         journal_length: AtomicU64::new(journal_length),
+        health: health::Health::default(),
+        paused: std::sync::atomic::AtomicBool::new(pacing.paused),
     });
     let (commands, rx) = mpsc::channel();
     let gate = gate::Gate {
@@ -251,6 +261,7 @@ pub async fn start(options: ServeOptions) -> Result<Running, String> {
         engine,
         shared: shared.clone(),
         pacing,
+        fail_after_steps: fail_engine_after_steps,
     };
     let engine_thread = std::thread::Builder::new()
         .name("kiln-engine".into())
@@ -271,6 +282,7 @@ pub async fn start(options: ServeOptions) -> Result<Running, String> {
         assets,
         probes: probes::Probes::default(),
         probe_rates: probes::PointRates::default(),
+        started: std::time::SystemTime::now(),
     });
     let listener = tokio::net::TcpListener::bind(listen)
         .await

@@ -73,6 +73,9 @@ pub struct Shared {
     pub accepted_epoch: std::sync::atomic::AtomicU64,
     /// Edits in the journal.
     pub journal_length: std::sync::atomic::AtomicU64,
+    pub health: super::health::Health,
+    /// Whether the engine's updates are paused (by an operator or after a failure).
+    pub paused: std::sync::atomic::AtomicBool,
 }
 
 impl Shared {
@@ -91,9 +94,23 @@ pub struct Worker {
     pub engine: Engine,
     pub shared: Arc<Shared>,
     pub pacing: Pacing,
+    /// Steps fail after this many ([`super::ServeOptions::fail_engine_after_steps`]).
+    pub fail_after_steps: Option<u64>,
 }
 
 impl Worker {
+    /// One engine step, or the injected fault once its count of steps is reached.
+    fn step(&mut self, budget: StepBudget) -> Result<crate::engine::UpdateReport, String> {
+        if let Some(n) = self.fail_after_steps {
+            if self.shared.metrics.steps.load(Relaxed) >= n {
+                return Err(format!(
+                    "injected fault after {n} steps (--fail-engine-after-steps)"
+                ));
+            }
+        }
+        self.engine.step(budget)
+    }
+
     /// Runs until a `Shutdown` command or until every sender is gone.
     pub fn run(mut self, commands: Receiver<Command>) {
         let mut last_publish = Instant::now() - PUBLISH_INTERVAL;
@@ -124,8 +141,10 @@ impl Worker {
                     Command::Apply { edits } => {
                         for e in &edits {
                             if let Err(err) = self.engine.apply(e) {
-                                // The gate accepted it on the same scene state: a bug.
+                                // The gate accepted it on the same scene state: a bug, and
+                                // the lightmap no longer follows the journal.
                                 tracing::error!("an accepted edit failed to apply: {err}");
+                                self.shared.health.set_diverged(err.to_string());
                             }
                         }
                         unpublished = true;
@@ -138,6 +157,7 @@ impl Worker {
                     } => {
                         if let Some(p) = paused {
                             self.pacing.paused = p;
+                            self.shared.paused.store(p, Relaxed);
                         }
                         if let Some(p) = step_paths {
                             self.pacing.step_paths = p;
@@ -183,8 +203,9 @@ impl Worker {
                     paths: self.pacing.step_paths as usize,
                     updates: self.pacing.step_updates as usize,
                 };
-                match self.engine.step(budget) {
+                match self.step(budget) {
                     Ok(r) => {
+                        self.shared.health.set_engine_failure(None);
                         let m = &self.shared.metrics;
                         m.steps.fetch_add(1, Relaxed);
                         m.node_updates.fetch_add(r.updates, Relaxed);
@@ -196,7 +217,9 @@ impl Worker {
                         // A backend failure: stop stepping rather than spin; the state is
                         // whole (a failed step applies nothing) and edits still journal.
                         tracing::error!("engine step failed: {e}; updates paused");
+                        self.shared.health.set_engine_failure(Some(e));
                         self.pacing.paused = true;
+                        self.shared.paused.store(true, Relaxed);
                     }
                 }
             }

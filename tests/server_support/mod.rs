@@ -402,7 +402,35 @@ pub async fn server_page(addr: SocketAddr, page: usize) -> (u64, Vec<[f32; 3]>) 
     (seq, values)
 }
 
-/// `/healthz` as JSON.
+/// Starts `kiln serve` (the real binary) with `args` after `serve`, stdout piped and stderr
+/// to `stderr`; returns it with the address from the line it prints once listening.
+pub fn spawn_serve(
+    args: &[&std::ffi::OsStr],
+    stderr: std::process::Stdio,
+) -> (std::process::Child, SocketAddr) {
+    use std::io::BufRead;
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_kiln"))
+        .arg("serve")
+        .args(["--listen", "127.0.0.1:0"])
+        .args(args)
+        .stdout(std::process::Stdio::piped())
+        .stderr(stderr)
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    std::io::BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let addr = line
+        .trim()
+        .strip_prefix("listening on http://")
+        .unwrap_or_else(|| panic!("unexpected first line {line:?}"))
+        .parse()
+        .unwrap();
+    (child, addr)
+}
+
+/// `/healthz` as JSON (and it must answer 200: a healthy server).
 pub async fn health(addr: SocketAddr) -> Value {
     let (status, _, body) = http_get(addr, "/healthz").await;
     assert_eq!(status, 200);

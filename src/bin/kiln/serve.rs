@@ -40,6 +40,9 @@ pub struct ServeArgs {
     /// Largest mesh an edit may add (triangles).
     #[arg(long, default_value_t = Limits::default().max_mesh_triangles)]
     max_mesh_triangles: usize,
+    /// Fault injection for tests of the health checks: engine steps fail after this many.
+    #[arg(long, hide = true)]
+    fail_engine_after_steps: Option<u64>,
 }
 
 pub fn run(a: ServeArgs) -> Result<i32> {
@@ -69,6 +72,7 @@ pub fn run(a: ServeArgs) -> Result<i32> {
         step_paths: a.steps.step_paths,
         step_updates: a.steps.step_updates,
     };
+    options.fail_engine_after_steps = a.fail_engine_after_steps;
     if let Some(f) = &a.token_file {
         let t = std::fs::read_to_string(f).with_context(|| format!("reading {}", f.display()))?;
         options.token = Some(t.trim().to_string());
