@@ -7,7 +7,7 @@
 //! power. A [`Contribution`] records (texel, g, f) for every texel the light lit when it was
 //! evaluated; from it, subtracting the light, or replacing it by a light of the same shape
 //! and another power, runs the very f32 operations an evaluation would run, so the bits are
-//! those of evaluating again (DESIGN invariant 2 holds exactly).
+//! those of evaluating again (invariant 2 of docs/invariants.md holds exactly).
 //!
 //! A record stays true while the lightmap holds the light as it was recorded. A
 //! differential re-evaluation that moves the light into a newer epoch carries it

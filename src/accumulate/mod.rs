@@ -1,5 +1,5 @@
 //! Accumulation: turning virtual lights into light on the lightmap, forwards and backwards
-//! (paper Section 4.4, DESIGN.md invariants 1 and 2).
+//! (paper Section 4.4, invariants 1 and 2, docs/invariants.md).
 //!
 //! A batch is a list of (virtual light, sign, epoch). For every valid texel of the atlas the
 //! light's irradiance ([`VirtualLight::irradiance`]) at the texel's position and normal *in

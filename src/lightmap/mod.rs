@@ -1,5 +1,5 @@
 //! The lightmap: exact fixed-point accumulators per texel, their float view, tiles with
-//! versions and dirty tracking, and exports (DESIGN.md invariants 1 and 5).
+//! versions and dirty tracking, and exports (invariants 1 and 5, docs/invariants.md).
 //!
 //! Each texel holds, per RGB channel, a 64-bit two's-complement integer: the sum of every
 //! baked virtual light's quantized contribution. Adding and subtracting the same

@@ -1,4 +1,4 @@
-//! The quasi-Monte Carlo numbers of a path (paper Section 3.3, DESIGN.md invariant 3).
+//! The quasi-Monte Carlo numbers of a path (paper Section 3.3, invariant 3, docs/invariants.md).
 //!
 //! Path `i` of an emitter always draws the same numbers for the same purpose: an Owen-scrambled
 //! Sobol sequence (`sobol_burley`) at index `i`, with a fixed dimension layout per bounce. A

@@ -171,10 +171,8 @@ impl Running {
 
 /// A random 128-bit token, as hex, from the OS.
 fn generate_token() -> Result<String, String> {
-    use std::io::Read;
     let mut b = [0u8; 16];
-    std::fs::File::open("/dev/urandom")
-        .and_then(|mut f| f.read_exact(&mut b))
+    getrandom::fill(&mut b)
         .map_err(|e| format!("no randomness for a token ({e}); give --token-file"))?;
     Ok(b.iter().map(|x| format!("{x:02x}")).collect())
 }

@@ -3,7 +3,7 @@
 //!
 //! A publication is whole: the engine thread writes every tile an update changed under one
 //! write lock and bumps `seq`, so any reader sees the state between two whole updates
-//! (DESIGN.md invariant 5). Tiles hold the dilated view (what `GET /lightmap/{page}.exr`
+//! (invariant 5, docs/invariants.md). Tiles hold the dilated view (what `GET /lightmap/{page}.exr`
 //! serves), computed per tile over a window with an apron as wide as the dilation, which
 //! gives exactly the texels of the whole-page view.
 
