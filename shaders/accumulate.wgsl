@@ -104,6 +104,17 @@ struct Params {
 @group(0) @binding(7) var<storage, read_write> acc: array<u32>;
 @group(0) @binding(8) var<uniform> params: Params;
 
+// The light kinds and point-light profiles of `Light` (accumulate/abi.rs names them alike).
+const KIND_POINT: u32 = 0u;
+const KIND_DIRECTIONAL: u32 = 1u;
+const KIND_POLYGON: u32 = 2u;
+const KIND_DISK: u32 = 3u;
+const PROFILE_ISOTROPIC: u32 = 0u;
+const PROFILE_LAMBERTIAN: u32 = 1u;
+const PROFILE_SPOT: u32 = 2u;
+const PROFILE_TABLE: u32 = 3u;
+// Words per slot in `acc`: (lo, hi) per channel, the pairs evaluated, 0.
+const SLOT_WORDS: u32 = 8u;
 const MAX_CLIPPED: u32 = 16u;
 const NO_RECORD: u32 = 0xffffffffu;
 const DISK_SIDES: u32 = 32u;
@@ -333,13 +344,13 @@ fn table(light: Light, i: u32, j: u32) -> f32 {
 
 fn profile_value(light: Light, local: vec3<f32>) -> f32 {
     let cos_theta = -local.z;
-    if (light.profile == 0u) {
+    if (light.profile == PROFILE_ISOTROPIC) {
         return 1.0;
     }
-    if (light.profile == 1u) {
+    if (light.profile == PROFILE_LAMBERTIAN) {
         return max(cos_theta, 0.0);
     }
-    if (light.profile == 2u) {
+    if (light.profile == PROFILE_SPOT) {
         let ci = light.d.x;
         let co = light.d.y;
         let scale = 1.0 / max(f(ci - co), 1e-4);
@@ -387,7 +398,7 @@ fn range_window(d2: f32, inverse_range2: f32) -> f32 {
 // What multiplies a light's power to give its unoccluded irradiance at (x, n) (0 where it
 // gives none), as the twin's `geometric`.
 fn geometric(light: Light, x: vec3<f32>, n: vec3<f32>) -> f32 {
-    if (light.kind == 0u) {
+    if (light.kind == KIND_POINT) {
         let p = light.a.xyz;
         let d = fv(p - x);
         let len2 = dot3(d, d);
@@ -405,11 +416,11 @@ fn geometric(light: Light, x: vec3<f32>, n: vec3<f32>) -> f32 {
         let rel = profile_value(light, local);
         return f(f(f(rel * cos) / dist2) * range_window(len2, light.d.z));
     }
-    if (light.kind == 1u) {
+    if (light.kind == KIND_DIRECTIONAL) {
         let cos = dot3(n, -light.a.xyz);
         return max(cos, 0.0);
     }
-    if (light.kind == 2u) {
+    if (light.kind == KIND_POLYGON) {
         if (light.vertex_count < 3u) {
             return 0.0;
         }
@@ -686,9 +697,9 @@ fn add_fixed(at: u32, e: f32, subtract: bool) {
 }
 
 fn add_fixed_rgb(slot: u32, e: vec3<f32>, subtract: bool) {
-    add_fixed(slot * 8u, e.x, subtract);
-    add_fixed(slot * 8u + 2u, e.y, subtract);
-    add_fixed(slot * 8u + 4u, e.z, subtract);
+    add_fixed(slot * SLOT_WORDS, e.x, subtract);
+    add_fixed(slot * SLOT_WORDS + 2u, e.y, subtract);
+    add_fixed(slot * SLOT_WORDS + 4u, e.z, subtract);
 }
 
 // Whether the segment origin + t·dir, 0 < t < t_max, meets box k (the twin's
@@ -874,5 +885,5 @@ fn accumulate(@builtin(global_invocation_id) gid: vec3<u32>) {
         record(first_pair + j, g, v);
         add_fixed_rgb(slot, fv(e * v), light.subtract == 1u);
     }
-    acc[slot * 8u + 6u] = acc[slot * 8u + 6u] + evaluated;
+    acc[slot * SLOT_WORDS + 6u] = acc[slot * SLOT_WORDS + 6u] + evaluated;
 }

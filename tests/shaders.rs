@@ -1,8 +1,8 @@
 //! Every WGSL file in `shaders/` parses and validates with naga (the compiler wgpu uses),
-//! and the GPU structs have exactly the byte sizes of the Rust records they mirror.
+//! the GPU structs have exactly the byte sizes of the Rust records they mirror, and every
+//! constant the kernel states is the one `accumulate::abi` gives the host.
 
-use kiln::accumulate::kernel::{GpuLight, GpuTexel};
-use kiln::trace::gpu_layout::{GpuBvhNode, GpuInstance, GpuTriangle};
+use kiln::accumulate::abi::{self, GpuBvhNode, GpuInstance, GpuLight, GpuTexel, GpuTriangle};
 use std::path::Path;
 
 fn module(name: &str) -> (naga::Module, naga::valid::ModuleInfo) {
@@ -66,7 +66,87 @@ fn accumulation_structs_match_the_rust_layout() {
     );
     assert_eq!(
         struct_size(&m, "Params"),
-        std::mem::size_of::<kiln::accumulate::gpu::Params>()
+        std::mem::size_of::<abi::Params>()
     );
     assert!(m.entry_points.iter().any(|e| e.name == "accumulate"));
+}
+
+/// A constant's value as numbers (a scalar, or the scalars of a composite in order).
+fn constant_values(m: &naga::Module, e: naga::Handle<naga::Expression>) -> Vec<f64> {
+    use naga::{Expression, Literal};
+    match &m.global_expressions[e] {
+        Expression::Literal(l) => vec![match *l {
+            Literal::U32(v) => v as f64,
+            Literal::I32(v) => v as f64,
+            Literal::F32(v) => v as f64,
+            Literal::AbstractInt(v) => v as f64,
+            Literal::AbstractFloat(v) => v,
+            ref other => panic!("unexpected literal {other:?}"),
+        }],
+        Expression::Compose { components, .. } => components
+            .iter()
+            .flat_map(|c| constant_values(m, *c))
+            .collect(),
+        other => panic!("unexpected constant expression {other:?}"),
+    }
+}
+
+#[test]
+fn the_kernels_constants_are_the_hosts() {
+    let (m, _) = module("accumulate.wgsl");
+    let corners: Vec<f64> = abi::DISK_CORNERS
+        .iter()
+        .flatten()
+        .map(|&v| v as f64)
+        .collect();
+    // f32 constants compare as f32: the WGSL writes them rounded to f32, as the Rust does.
+    let f = |v: f32| vec![v as f64];
+    let u = |v: u32| vec![v as f64];
+    let expected: Vec<(&str, Vec<f64>)> = vec![
+        ("KIND_POINT", u(abi::KIND_POINT)),
+        ("KIND_DIRECTIONAL", u(abi::KIND_DIRECTIONAL)),
+        ("KIND_POLYGON", u(abi::KIND_POLYGON)),
+        ("KIND_DISK", u(abi::KIND_DISK)),
+        ("PROFILE_ISOTROPIC", u(abi::PROFILE_ISOTROPIC)),
+        ("PROFILE_LAMBERTIAN", u(abi::PROFILE_LAMBERTIAN)),
+        ("PROFILE_SPOT", u(abi::PROFILE_SPOT)),
+        ("PROFILE_TABLE", u(abi::PROFILE_TABLE)),
+        ("SLOT_WORDS", u(abi::SLOT_WORDS as u32)),
+        ("MAX_CLIPPED", u(abi::MAX_CLIPPED as u32)),
+        ("NO_RECORD", u(abi::NO_RECORD)),
+        ("DISK_SIDES", u(abi::DISK_SIDES as u32)),
+        ("DISK_AREA_SCALE", f(abi::DISK_AREA_SCALE)),
+        ("PROFILE_ROWS", u(abi::PROFILE_ROWS as u32)),
+        ("PROFILE_COLUMNS", u(abi::PROFILE_COLUMNS as u32)),
+        ("STACK", u(abi::STACK as u32)),
+        ("SHADOW_T_MAX", f(abi::SHADOW_T_MAX)),
+        ("EDGE_SLACK", f(abi::EDGE_SLACK)),
+        ("DISK_CORNERS", corners),
+    ];
+    let mut seen = Vec::new();
+    for (_, c) in m.constants.iter() {
+        let name = c.name.clone().expect("named constants");
+        let got = constant_values(&m, c.init);
+        let want = expected
+            .iter()
+            .find(|(n, _)| *n == name)
+            .unwrap_or_else(|| {
+                panic!("the WGSL's {name} is not in accumulate::abi (add it there and here)")
+            });
+        assert_eq!(got.len(), want.1.len(), "{name}");
+        for (g, w) in got.iter().zip(&want.1) {
+            assert_eq!(
+                (*g as f32).to_bits(),
+                (*w as f32).to_bits(),
+                "{name}: WGSL {g}, Rust {w}"
+            );
+        }
+        seen.push(name);
+    }
+    for (name, _) in &expected {
+        assert!(
+            seen.iter().any(|s| s == name),
+            "the WGSL does not state {name}"
+        );
+    }
 }

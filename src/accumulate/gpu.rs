@@ -4,6 +4,7 @@
 //! with zeroed accumulators, and only their sums come back. One submission per page carries
 //! every pass of an accumulation, so it lands at once.
 
+use super::abi::{Params, NO_RECORD, SLOT_WORDS};
 use super::device::GpuDevice;
 use super::kernel::{self, GpuLight, PackedBatch};
 use super::{
@@ -13,43 +14,9 @@ use super::{
 use crate::atlas::Atlas;
 use crate::lightmap::Lightmap;
 use crate::virtual_light::VirtualLight;
-use bytemuck::{Pod, Zeroable};
 
 /// The kernel's source.
 pub const SOURCE: &str = include_str!("../../shaders/accumulate.wgsl");
-
-/// The kernel's uniform `Params`, as the host writes it.
-#[repr(C)]
-#[derive(Clone, Copy, Debug, Default, Pod, Zeroable)]
-pub struct Params {
-    scale: f32,
-    item_count: u32,
-    item_offset: u32,
-    blas_offset: u32,
-    object_count: u32,
-    has_tlas: u32,
-    /// Always 0 (the WGSL's reassociation fence).
-    zero: u32,
-    box_offset: u32,
-    box_count: u32,
-    relit: u32,
-    power_offset: u32,
-    term_offset: u32,
-    visibility_first: u32,
-    changed_offset: u32,
-    changed_count: u32,
-    old_offset: u32,
-    old_count: u32,
-    new_offset: u32,
-    new_count: u32,
-    pad: u32,
-}
-
-/// `Params::term_offset` of a dispatch that records nothing.
-const NO_RECORD: u32 = u32::MAX;
-
-/// Words per slot in the accumulator buffer: (lo, hi) per channel, the pairs evaluated, 0.
-const SLOT_WORDS: usize = 8;
 
 /// Lights packed under one epoch, and per page and block which of them the block's texels
 /// evaluate (the host's culling decision, the CPU twin's): one dispatch per page.

@@ -23,32 +23,17 @@
 // Constants are written as literals, digit for digit as in the WGSL source they mirror.
 #![allow(clippy::approx_constant)]
 
+pub use super::abi::{
+    GpuLight, GpuTexel, DISK_AREA_SCALE, DISK_CORNERS, DISK_SIDES, KIND_DIRECTIONAL, KIND_DISK,
+    KIND_POINT, KIND_POLYGON, MAX_CLIPPED, PROFILE_COLUMNS, PROFILE_ISOTROPIC, PROFILE_LAMBERTIAN,
+    PROFILE_ROWS, PROFILE_SPOT, PROFILE_TABLE, SHADOW_T_MAX,
+};
+use super::abi::{EDGE_SLACK, STACK};
 use crate::atlas::Texel;
 use crate::scene::light::EmissionProfile;
 use crate::trace::gpu_layout::{GpuBvhNode, GpuInstance, GpuSceneLayout};
 use crate::virtual_light::VirtualLight;
-use bytemuck::{Pod, Zeroable};
 use glam::{Quat, Vec3};
-
-/// Rows (γ from 0 to π) and columns (C from 0 to 2π, the last repeating the first) of the
-/// profile map.
-pub const PROFILE_ROWS: usize = 257;
-pub const PROFILE_COLUMNS: usize = 513;
-/// Corners of the polygon a straddling disk is cut as.
-pub const DISK_SIDES: usize = 32;
-/// Most polygon corners after clipping to the horizon.
-pub const MAX_CLIPPED: usize = 16;
-
-/// A texel as the kernel reads it (object space).
-#[repr(C)]
-#[derive(Clone, Copy, Debug, Default, Pod, Zeroable, PartialEq)]
-pub struct GpuTexel {
-    pub position: [f32; 3],
-    pub object: u32,
-    pub normal: [f32; 3],
-    /// 1 for a valid texel, 0 for none or invalid.
-    pub valid: u32,
-}
 
 impl GpuTexel {
     pub fn of(t: Option<&Texel>) -> GpuTexel {
@@ -62,44 +47,6 @@ impl GpuTexel {
             _ => GpuTexel::default(),
         }
     }
-}
-
-/// Light kinds.
-pub const KIND_POINT: u32 = 0;
-pub const KIND_DIRECTIONAL: u32 = 1;
-pub const KIND_POLYGON: u32 = 2;
-pub const KIND_DISK: u32 = 3;
-/// Point-light profiles.
-pub const PROFILE_ISOTROPIC: u32 = 0;
-pub const PROFILE_LAMBERTIAN: u32 = 1;
-pub const PROFILE_SPOT: u32 = 2;
-pub const PROFILE_TABLE: u32 = 3;
-
-/// One light of a batch (96 bytes).
-///
-/// | kind | a | b | c | d |
-/// |---|---|---|---|---|
-/// | point | position, min distance | rotation quaternion | intensity (cd) | cos inner, cos outer, 1/range² (0: none) |
-/// | directional | travel direction | — | illuminance (lx) | — |
-/// | polygon | normal | — | radiance | — |
-/// | disk | centre, radius | normal | radiance | — |
-#[repr(C)]
-#[derive(Clone, Copy, Debug, Default, Pod, Zeroable, PartialEq)]
-pub struct GpuLight {
-    pub kind: u32,
-    /// 0 adds, 1 subtracts.
-    pub subtract: u32,
-    pub profile: u32,
-    pub vertex_count: u32,
-    pub vertex_offset: u32,
-    pub target_offset: u32,
-    pub target_count: u32,
-    /// Offset of the profile map in the table buffer (in floats).
-    pub table_offset: u32,
-    pub a: [f32; 4],
-    pub b: [f32; 4],
-    pub c: [f32; 4],
-    pub d: [f32; 4],
 }
 
 /// The per-batch arrays the lights refer to.
@@ -343,48 +290,6 @@ fn clipped_factor(rel: &[V], n: V, cap: usize) -> f32 {
     (0.5 * sum).abs()
 }
 
-/// cos and sin of 2πk/32, k = 0..31 (the straddling disk's corners; identical constants in
-/// the WGSL).
-pub const DISK_CORNERS: [[f32; 2]; DISK_SIDES] = {
-    // Filled by a const evaluation of the exact values rounded to f32 (see the test).
-    [
-        [1.0, 0.0],
-        [0.980_785_3, 0.195_090_32],
-        [0.923_879_5, 0.382_683_43],
-        [0.831_469_6, 0.555_570_24],
-        [0.707_106_8, 0.707_106_8],
-        [0.555_570_24, 0.831_469_6],
-        [0.382_683_43, 0.923_879_5],
-        [0.195_090_32, 0.980_785_3],
-        [0.0, 1.0],
-        [-0.195_090_32, 0.980_785_3],
-        [-0.382_683_43, 0.923_879_5],
-        [-0.555_570_24, 0.831_469_6],
-        [-0.707_106_8, 0.707_106_8],
-        [-0.831_469_6, 0.555_570_24],
-        [-0.923_879_5, 0.382_683_43],
-        [-0.980_785_3, 0.195_090_32],
-        [-1.0, 0.0],
-        [-0.980_785_3, -0.195_090_32],
-        [-0.923_879_5, -0.382_683_43],
-        [-0.831_469_6, -0.555_570_24],
-        [-0.707_106_8, -0.707_106_8],
-        [-0.555_570_24, -0.831_469_6],
-        [-0.382_683_43, -0.923_879_5],
-        [-0.195_090_32, -0.980_785_3],
-        [0.0, -1.0],
-        [0.195_090_32, -0.980_785_3],
-        [0.382_683_43, -0.923_879_5],
-        [0.555_570_24, -0.831_469_6],
-        [0.707_106_8, -0.707_106_8],
-        [0.831_469_6, -0.555_570_24],
-        [0.923_879_5, -0.382_683_43],
-        [0.980_785_3, -0.195_090_32],
-    ]
-};
-/// Radius factor giving the 32-gon the disk's area: √(2π / (32 sin(2π/32))).
-pub const DISK_AREA_SCALE: f32 = 1.003_222_1;
-
 /// Duff et al.'s basis, as the WGSL.
 fn basis(n: V) -> (V, V) {
     let sign = if n.2 >= 0.0 { 1.0 } else { -1.0 };
@@ -571,13 +476,6 @@ fn slab(node: &GpuBvhNode, o: V, inv: V, t_max: f32) -> bool {
     near <= far
 }
 
-/// Barycentric slack of the occlusion test (the WGSL's constant of the same name): 2⁻¹⁶.
-/// A ray through the edge two triangles share can round outside both (Möller–Trumbore is
-/// not watertight): a light shut in a box shone out along the plane through its vertical
-/// edges. Occlusion only asks whether anything is hit, so each triangle counts as a hit a
-/// hair (2⁻¹⁶ of its size) past its edges.
-const EDGE_SLACK: f32 = 1.0 / 65536.0;
-
 fn hits_triangle(o: V, d: V, v0: V, v1: V, v2: V, t_max: f32) -> bool {
     let e1 = v1.sub(v0);
     let e2 = v2.sub(v0);
@@ -607,8 +505,6 @@ fn apply_rows(m: &[[f32; 4]; 3], p: V, w: f32) -> V {
     let r = |i: usize| m[i][0] * p.0 + m[i][1] * p.1 + m[i][2] * p.2 + m[i][3] * w;
     V(r(0), r(1), r(2))
 }
-
-const STACK: usize = 64;
 
 /// Whether anything in the layout blocks origin + t·dir for 0 < t < t_max.
 fn any_hit(layout: &GpuSceneLayout, origin: V, dir: V, t_max: f32) -> bool {
@@ -707,13 +603,6 @@ fn instances_hit(
             && instance_hit(layout, &layout.instances[k as usize], origin, dir, t_max)
     })
 }
-
-/// How far along the segment to a shadow target its ray looks for occluders (the WGSL's
-/// constant of the same name): 1 − 2⁻¹⁶. Targets on surfaces are lifted off them by the
-/// ray-origin offset, so the segment may run almost to the target; a looser end (it was
-/// 0.999) let rays aimed at a point a fraction of a millimetre inside a closed box's corner
-/// stop short of the wall between and light the outside.
-pub const SHADOW_T_MAX: f32 = 1.0 - 1.0 / 65536.0;
 
 /// Wächter–Binder origin offset, as `trace::offset_ray_origin` and the WGSL.
 fn offset_origin(p: V, n: V) -> V {

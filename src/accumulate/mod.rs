@@ -12,6 +12,7 @@
 //! The CPU backend is the kernel's twin ([`kernel`]): the same f32 arithmetic as
 //! `shaders/accumulate.wgsl`, so it is the oracle the device is tested against.
 
+pub mod abi;
 pub mod contribution;
 pub mod cull;
 pub mod device;

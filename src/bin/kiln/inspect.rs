@@ -198,72 +198,82 @@ fn inspect_scene(
     if as_json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
-        println!("{name}");
-        println!(
-            "  {} objects, {} meshes, {} materials, {} triangles",
-            state.objects.len(),
-            state.meshes.len(),
-            state.materials.len(),
-            state.triangle_count()
-        );
-        println!(
-            "  bounds {:?} .. {:?}",
-            bounds.min.to_array(),
-            bounds.max.to_array()
-        );
-        for l in &lights {
-            let flux = l["luminous_flux_lm"]
-                .as_f64()
-                .map_or("n/a (directional)".to_string(), |f| format!("{f:.1} lm"));
-            println!(
-                "  light {:>3} {:<24} {:<22} {}",
-                l["id"],
-                l["name"].as_str().unwrap_or(""),
-                l["kind"].as_str().unwrap_or(""),
-                flux
-            );
-        }
-        for e in &emissive {
-            println!(
-                "  emissive surface {:<18} {:.3} m²  {:.1} lm",
-                e["name"].as_str().unwrap_or(""),
-                e["area_m2"].as_f64().unwrap_or(0.0),
-                e["luminous_flux_lm"].as_f64().unwrap_or(0.0)
-            );
-        }
-        let s = &atlas.stats;
-        let dims: Vec<String> = atlas
-            .pages
-            .iter()
-            .map(|p| format!("{}×{}", p.width, p.height))
-            .collect();
-        println!(
-            "  atlas: {} page(s) [{}] at {} texels/m, {} texels used ({:.1}% utilization), {} charts, {} seam edges, {} invalid texels, {} conservative texels",
-            s.pages, dims.join(", "), settings.texels_per_metre, s.used_texels, s.utilization * 100.0, s.charts, s.seam_edges, s.invalid_texels, s.conservative_texels
-        );
-        println!(
-            "  bvh: {} instances of {} meshes, {} instanced triangles, {} bytes in the GPU layout",
-            report["bvh"]["instances"],
-            report["bvh"]["meshes"],
-            report["bvh"]["instanced_triangles"],
-            report["bvh"]["gpu_layout_bytes"]
-        );
-        for w in warnings {
-            println!("  warning: {w}");
-        }
+        print_scene(name, &report, &atlas, settings);
     }
     if let Some(out) = atlas_png {
-        for page in 0..atlas.pages.len() {
-            let path = if page == 0 {
-                out.to_path_buf()
-            } else {
-                out.with_extension(format!("{page}.png"))
-            };
-            atlas
-                .page_image(page)
-                .save(&path)
-                .with_context(|| format!("writing {}", path.display()))?;
-        }
+        write_atlas_pngs(&atlas, out)?;
+    }
+    Ok(())
+}
+
+/// The scene report as text.
+fn print_scene(name: &str, report: &serde_json::Value, atlas: &Atlas, settings: &AtlasSettings) {
+    println!("{name}");
+    println!(
+        "  {} objects, {} meshes, {} materials, {} triangles",
+        report["objects"].as_array().map_or(0, Vec::len),
+        report["meshes"],
+        report["materials"],
+        report["triangles"]
+    );
+    println!(
+        "  bounds {} .. {}",
+        report["bounds"]["min"], report["bounds"]["max"]
+    );
+    for l in report["lights"].as_array().into_iter().flatten() {
+        let flux = l["luminous_flux_lm"]
+            .as_f64()
+            .map_or("n/a (directional)".to_string(), |f| format!("{f:.1} lm"));
+        println!(
+            "  light {:>3} {:<24} {:<22} {}",
+            l["id"],
+            l["name"].as_str().unwrap_or(""),
+            l["kind"].as_str().unwrap_or(""),
+            flux
+        );
+    }
+    for e in report["emissive_surfaces"].as_array().into_iter().flatten() {
+        println!(
+            "  emissive surface {:<18} {:.3} m²  {:.1} lm",
+            e["name"].as_str().unwrap_or(""),
+            e["area_m2"].as_f64().unwrap_or(0.0),
+            e["luminous_flux_lm"].as_f64().unwrap_or(0.0)
+        );
+    }
+    let s = &atlas.stats;
+    let dims: Vec<String> = atlas
+        .pages
+        .iter()
+        .map(|p| format!("{}×{}", p.width, p.height))
+        .collect();
+    println!(
+        "  atlas: {} page(s) [{}] at {} texels/m, {} texels used ({:.1}% utilization), {} charts, {} seam edges, {} invalid texels, {} conservative texels",
+        s.pages, dims.join(", "), settings.texels_per_metre, s.used_texels, s.utilization * 100.0, s.charts, s.seam_edges, s.invalid_texels, s.conservative_texels
+    );
+    println!(
+        "  bvh: {} instances of {} meshes, {} instanced triangles, {} bytes in the GPU layout",
+        report["bvh"]["instances"],
+        report["bvh"]["meshes"],
+        report["bvh"]["instanced_triangles"],
+        report["bvh"]["gpu_layout_bytes"]
+    );
+    for w in report["warnings"].as_array().into_iter().flatten() {
+        println!("  warning: {}", w.as_str().unwrap_or(""));
+    }
+}
+
+/// Each atlas page as a PNG: OUT for the first, OUT.N.png for page N.
+fn write_atlas_pngs(atlas: &Atlas, out: &Path) -> Result<()> {
+    for page in 0..atlas.pages.len() {
+        let path = if page == 0 {
+            out.to_path_buf()
+        } else {
+            out.with_extension(format!("{page}.png"))
+        };
+        atlas
+            .page_image(page)
+            .save(&path)
+            .with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(())
 }

@@ -98,58 +98,24 @@ struct Start {
 }
 
 pub fn run(a: ReplayArgs, matches: &ArgMatches) -> Result<i32> {
-    let origin = if a.log.is_dir() {
+    let start = if a.log.is_dir() {
         from_journal(&a, matches)?
     } else {
         from_log(&a)?
     };
-    let mut settings = origin.settings;
+    let mut settings = start.settings;
     settings.accumulate.contribution_cache_mib = a.steps.contribution_cache_mib;
     let backend = a.settings.device.open()?;
-    let mut engine = Engine::new(origin.scene, settings, backend).map_err(anyhow::Error::msg)?;
-    let budget = a.steps.budget();
+    let mut engine = Engine::new(start.scene, settings, backend).map_err(anyhow::Error::msg)?;
     let t = Instant::now();
     let steps = engine
-        .run_to_convergence(budget, 1_000_000)
+        .run_to_convergence(a.steps.budget(), 1_000_000)
         .map_err(anyhow::Error::msg)?;
     eprintln!(
         "origin baked: {steps} steps, {:.2} s",
         t.elapsed().as_secs_f64()
     );
-    let bar = match a.progress {
-        Progress::Bar => indicatif::ProgressBar::new(origin.edits.len() as u64),
-        _ => indicatif::ProgressBar::hidden(),
-    };
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("edits [{bar:40}] {pos}/{len} {elapsed} {msg}")
-            .expect("a valid template")
-            .progress_chars("=> "),
-    );
-    let mut entries = Vec::new();
-    let mut rejected = 0usize;
-    let mut all_converged = true;
-    for (index, (line, edit)) in origin.edits.iter().enumerate() {
-        bar.inc(1);
-        let epoch = match engine.apply(edit) {
-            Ok(e) => e,
-            Err(e) => {
-                rejected += 1;
-                bar.suspend(|| eprintln!("line {line}: edit rejected: {e}"));
-                if a.report.is_some() {
-                    entries.push(json!({"line": line, "rejected": e.to_string()}));
-                }
-                continue;
-            }
-        };
-        let run = step_edit(&mut engine, &a, (index, *line), a.report.is_some())?;
-        all_converged &= run.converged;
-        bar.set_message(format!("line {line}: {} steps", run.steps));
-        if a.report.is_some() {
-            entries.push(json!({"line": line, "epoch": epoch.0, "steps": run.steps,
-                "seconds": run.seconds, "converged": run.converged, "curve": run.curve}));
-        }
-    }
-    bar.finish_and_clear();
+    let replayed = replay_edits(&mut engine, &a, &start.edits)?;
     if let Some(o) = &a.out {
         crate::bake::write_lightmap(&engine, o)?;
     }
@@ -158,41 +124,107 @@ pub fn run(a: ReplayArgs, matches: &ArgMatches) -> Result<i32> {
         None => None,
     };
     if let Some(r) = &a.report {
-        let doc = json!({"edits": entries, "final_epoch": engine.epoch().0});
+        let doc = json!({"edits": replayed.entries, "final_epoch": engine.epoch().0});
         std::fs::write(r, serde_json::to_string_pretty(&doc)?)
             .with_context(|| format!("writing {}", r.display()))?;
         eprintln!("wrote {}", r.display());
     }
+    Ok(verdict(&a, &engine, &replayed, comparison.as_ref()))
+}
+
+/// What replaying the edits did.
+struct Replayed {
+    edits: usize,
+    rejected: usize,
+    /// Every accepted edit converged before the next (always, unless `--until SECONDS`).
+    converged: bool,
+    /// Per edit, for `--report`.
+    entries: Vec<serde_json::Value>,
+}
+
+/// Applies each edit and steps it ([`step_edit`]); a rejected edit is said and counted.
+fn replay_edits(engine: &mut Engine, a: &ReplayArgs, edits: &[(usize, Edit)]) -> Result<Replayed> {
+    let bar = match a.progress {
+        Progress::Bar => indicatif::ProgressBar::new(edits.len() as u64),
+        _ => indicatif::ProgressBar::hidden(),
+    };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("edits [{bar:40}] {pos}/{len} {elapsed} {msg}")
+            .expect("a valid template")
+            .progress_chars("=> "),
+    );
+    let mut out = Replayed {
+        edits: edits.len(),
+        rejected: 0,
+        converged: true,
+        entries: Vec::new(),
+    };
+    let record = a.report.is_some();
+    for (index, (line, edit)) in edits.iter().enumerate() {
+        bar.inc(1);
+        let epoch = match engine.apply(edit) {
+            Ok(e) => e,
+            Err(e) => {
+                out.rejected += 1;
+                bar.suspend(|| eprintln!("line {line}: edit rejected: {e}"));
+                if record {
+                    out.entries
+                        .push(json!({"line": line, "rejected": e.to_string()}));
+                }
+                continue;
+            }
+        };
+        let run = step_edit(engine, a, (index, *line), record)?;
+        out.converged &= run.converged;
+        bar.set_message(format!("line {line}: {} steps", run.steps));
+        if record {
+            out.entries
+                .push(json!({"line": line, "epoch": epoch.0, "steps": run.steps,
+                "seconds": run.seconds, "converged": run.converged, "curve": run.curve}));
+        }
+    }
+    bar.finish_and_clear();
+    Ok(out)
+}
+
+/// Says how the checks went (the summary line with `--progress json`) and gives the exit
+/// code.
+fn verdict(
+    a: &ReplayArgs,
+    engine: &Engine,
+    replayed: &Replayed,
+    comparison: Option<&Comparison>,
+) -> i32 {
     // No tolerance given: the lightmap must match exactly. One given: the other is free.
     let free = if a.max_rms.is_some() || a.max_abs.is_some() {
         f64::INFINITY
     } else {
         0.0
     };
-    let mismatch = comparison
-        .as_ref()
-        .and_then(|c| c.failure(a.max_rms.unwrap_or(free), a.max_abs.unwrap_or(free)));
-    let summary = json!({
-        "summary": true,
-        "edits": origin.edits.len(),
-        "rejected": rejected,
-        "final_epoch": engine.epoch().0,
-        "converged": all_converged && engine.converged(),
-        "expect": comparison.as_ref().map(|c| json!({"rms_lux": c.rms, "max_abs_lux": c.max_abs, "passed": mismatch.is_none()})),
-        "peak_rss_bytes": peak_rss_bytes(),
-    });
+    let mismatch =
+        comparison.and_then(|c| c.failure(a.max_rms.unwrap_or(free), a.max_abs.unwrap_or(free)));
+    let rejected = replayed.rejected;
     if a.progress == Progress::Json {
+        let summary = json!({
+            "summary": true,
+            "edits": replayed.edits,
+            "rejected": rejected,
+            "final_epoch": engine.epoch().0,
+            "converged": replayed.converged && engine.converged(),
+            "expect": comparison.map(|c| json!({"rms_lux": c.rms, "max_abs_lux": c.max_abs, "passed": mismatch.is_none()})),
+            "peak_rss_bytes": peak_rss_bytes(),
+        });
         println!("{summary}");
     }
     eprintln!(
         "replayed {} edits ({rejected} rejected) to epoch {}",
-        origin.edits.len(),
+        replayed.edits,
         engine.epoch().0
     );
-    if let Some(c) = &comparison {
+    if let (Some(c), Some(reference)) = (comparison, &a.expect) {
         eprintln!(
             "against {}: RMS {:.6} lx, max {:.6} lx",
-            a.expect.as_ref().expect("compared").display(),
+            reference.display(),
             c.rms,
             c.max_abs
         );
@@ -204,12 +236,12 @@ pub fn run(a: ReplayArgs, matches: &ArgMatches) -> Result<i32> {
     if let Some(why) = &mismatch {
         eprintln!("error: the lightmap differs from --expect: {why}");
     }
-    Ok(match (rejected_fails, mismatch.is_some()) {
+    match (rejected_fails, mismatch.is_some()) {
         (false, false) => 0,
         (true, false) => EXIT_REJECTED,
         (false, true) => EXIT_MISMATCH,
         (true, true) => EXIT_REJECTED_AND_MISMATCH,
-    })
+    }
 }
 
 /// A journal directory: scene and settings from its origin.
@@ -234,54 +266,7 @@ fn from_journal(a: &ReplayArgs, matches: &ArgMatches) -> Result<Start> {
     }
     let origin = Origin::read(dir).map_err(anyhow::Error::msg)?;
     let settings = BakeSettings::from_origin_text(&origin.settings).map_err(anyhow::Error::msg)?;
-    let scene = if let Some(rest) = origin.scene.strip_prefix("demo:") {
-        let (name, size) = match rest.split_once(':') {
-            Some((n, s)) => (
-                n,
-                Some(s.parse::<f32>().with_context(|| {
-                    format!("origin.json: scene '{}' has a bad size", origin.scene)
-                })?),
-            ),
-            None => (rest, None),
-        };
-        if demo_origin(name, size) != origin.scene {
-            bail!("origin.json: scene '{}' is not a demo name", origin.scene);
-        }
-        if a.scene.scene.is_some() {
-            return Err(UsageError(format!(
-                "SCENE: the journal starts from {}, a built-in scene",
-                origin.scene
-            ))
-            .into());
-        }
-        demo::build(name, size).map_err(anyhow::Error::msg)?
-    } else if origin.scene.starts_with("file:") {
-        let file = a
-            .scene
-            .scene
-            .clone()
-            .unwrap_or_else(|| dir.join(SCENE_FILE));
-        if !file.exists() {
-            bail!(
-                "the journal starts from {} but holds no {SCENE_FILE}: give the scene file as SCENE",
-                origin.scene
-            );
-        }
-        let loaded = load_file(&file)?;
-        if loaded.hash != origin.scene_hash {
-            bail!(
-                "{} is not the scene the journal starts from ({}: its bytes differ)",
-                file.display(),
-                origin.scene
-            );
-        }
-        loaded.scene
-    } else {
-        bail!(
-            "origin.json: scene '{}' is neither demo: nor file:",
-            origin.scene
-        );
-    };
+    let scene = journal_scene(&origin, a.scene.scene.as_deref(), dir)?;
     let edits = dir.join(EDITS_FILE);
     let edits = if edits.exists() {
         read_log(&edits)?
@@ -299,6 +284,55 @@ fn from_journal(a: &ReplayArgs, matches: &ArgMatches) -> Result<Start> {
         settings,
         edits,
     })
+}
+
+/// The scene a journal's origin names: a demo, or a file (SCENE, else the journal's own
+/// copy) whose bytes hash as the origin says.
+fn journal_scene(origin: &Origin, scene_file: Option<&Path>, dir: &Path) -> Result<Scene> {
+    if let Some(rest) = origin.scene.strip_prefix("demo:") {
+        let (name, size) = match rest.split_once(':') {
+            Some((n, s)) => (
+                n,
+                Some(s.parse::<f32>().with_context(|| {
+                    format!("origin.json: scene '{}' has a bad size", origin.scene)
+                })?),
+            ),
+            None => (rest, None),
+        };
+        if demo_origin(name, size) != origin.scene {
+            bail!("origin.json: scene '{}' is not a demo name", origin.scene);
+        }
+        if scene_file.is_some() {
+            return Err(UsageError(format!(
+                "SCENE: the journal starts from {}, a built-in scene",
+                origin.scene
+            ))
+            .into());
+        }
+        Ok(demo::build(name, size).map_err(anyhow::Error::msg)?)
+    } else if origin.scene.starts_with("file:") {
+        let file = scene_file.map_or_else(|| dir.join(SCENE_FILE), Path::to_path_buf);
+        if !file.exists() {
+            bail!(
+                "the journal starts from {} but holds no {SCENE_FILE}: give the scene file as SCENE",
+                origin.scene
+            );
+        }
+        let loaded = load_file(&file)?;
+        if loaded.hash != origin.scene_hash {
+            bail!(
+                "{} is not the scene the journal starts from ({}: its bytes differ)",
+                file.display(),
+                origin.scene
+            );
+        }
+        Ok(loaded.scene)
+    } else {
+        bail!(
+            "origin.json: scene '{}' is neither demo: nor file:",
+            origin.scene
+        );
+    }
 }
 
 /// A bare edit log: scene and settings from the command line.

@@ -406,92 +406,66 @@ pub fn plot(rows: &[Row], path: &Path) -> Result<(), String> {
     let root = SVGBackend::new(path, (700 * scenes.len().max(1) as u32, 520)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| e.to_string())?;
     let panels = root.split_evenly((1, scenes.len().max(1)));
-    let colours = [RED, BLUE, GREEN, MAGENTA, CYAN, RGBColor(230, 130, 0)];
     for (panel, scene) in panels.iter().zip(&scenes) {
-        let of: Vec<&Row> = rows.iter().filter(|r| &r.scene == scene).collect();
-        let t_min = of.iter().map(|r| r.seconds).fold(f64::INFINITY, f64::min) * 0.8;
-        let t_max = of.iter().map(|r| r.seconds).fold(0.0, f64::max) * 1.25;
-        let e_min = of
-            .iter()
-            .map(|r| r.lightmap_rms)
-            .fold(f64::INFINITY, f64::min)
-            .max(1e-5)
-            * 0.8;
-        let e_max = of
-            .iter()
-            .map(|r| r.lightmap_rms)
-            .fold(0.0, f64::max)
-            .max(e_min * 2.0)
-            * 1.25;
-        let mut chart = ChartBuilder::on(panel)
-            .caption(
-                format!("{scene}: lightmap error vs bake time"),
-                ("sans-serif", 18),
-            )
-            .margin(10)
-            .x_label_area_size(32)
-            .y_label_area_size(64)
-            .build_cartesian_2d((t_min..t_max).log_scale(), (e_min..e_max).log_scale())
-            .map_err(|e| e.to_string())?;
-        chart
-            .configure_mesh()
-            .x_desc("seconds")
-            .y_desc("relative RMS error")
-            .x_label_formatter(&|v| format!("{v:.2}"))
-            .y_label_formatter(&|v| format!("{:.1}%", 100.0 * v))
-            .draw()
-            .map_err(|e| e.to_string())?;
-        let default = of.iter().find(|r| r.is_default).copied();
-        let mut names: Vec<&str> = of.iter().map(|r| r.setting.as_str()).collect();
-        names.dedup();
-        for (k, name) in names.iter().filter(|n| **n != "default").enumerate() {
-            let colour = colours[k % colours.len()];
-            let mut pts: Vec<(f64, f64)> = of
-                .iter()
-                .filter(|r| r.setting == *name)
-                .map(|r| (r.seconds, r.lightmap_rms))
-                .chain(default.map(|d| (d.seconds, d.lightmap_rms)))
-                .collect();
-            pts.sort_by(|a, b| a.0.partial_cmp(&b.0).unwrap());
-            chart
-                .draw_series(LineSeries::new(pts.clone(), colour.stroke_width(2)))
-                .map_err(|e| e.to_string())?
-                .label(name.to_string())
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], colour));
-            chart
-                .draw_series(pts.iter().map(|p| Circle::new(*p, 3, colour.filled())))
-                .map_err(|e| e.to_string())?;
-        }
-        let owned: Vec<Row> = of.iter().map(|r| (*r).clone()).collect();
-        let front: Vec<(f64, f64)> = pareto(&owned)
-            .iter()
-            .map(|&i| (owned[i].seconds, owned[i].lightmap_rms))
-            .collect();
-        chart
-            .draw_series(DashedLineSeries::new(front, 4, 4, BLACK.stroke_width(1)))
-            .map_err(|e| e.to_string())?
-            .label("Pareto front")
-            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], BLACK));
-        if let Some(d) = default {
-            chart
-                .draw_series(std::iter::once(Cross::new(
-                    (d.seconds, d.lightmap_rms),
-                    8,
-                    BLACK.stroke_width(3),
-                )))
-                .map_err(|e| e.to_string())?
-                .label("defaults")
-                .legend(|(x, y)| Cross::new((x + 8, y), 5, BLACK.stroke_width(2)));
-        }
-        chart
-            .configure_series_labels()
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .position(SeriesLabelPosition::UpperRight)
-            .draw()
-            .map_err(|e| e.to_string())?;
+        let of: Vec<Row> = rows.iter().filter(|r| &r.scene == scene).cloned().collect();
+        plot_scene(panel, scene, &of)?;
     }
     root.present().map_err(|e| e.to_string())
+}
+
+/// One scene's panel: a curve per setting through the defaults, the Pareto front dashed,
+/// the defaults crossed.
+fn plot_scene(
+    panel: &plotters::prelude::DrawingArea<plotters::prelude::SVGBackend, plotters::coord::Shift>,
+    scene: &str,
+    of: &[Row],
+) -> Result<(), String> {
+    use super::plot;
+    use plotters::prelude::*;
+    let colours = [RED, BLUE, GREEN, MAGENTA, CYAN, RGBColor(230, 130, 0)];
+    let x = plot::log_span(of.iter().map(|r| r.seconds), 0.0, 0.8, 1.25);
+    let y = plot::log_span(of.iter().map(|r| r.lightmap_rms), 1e-5, 0.8, 1.25);
+    let mut chart = plot::log_chart(
+        panel,
+        &format!("{scene}: lightmap error vs bake time"),
+        (x, y),
+        ("seconds", "relative RMS error"),
+        (&|v| format!("{v:.2}"), &|v| format!("{:.1}%", 100.0 * v)),
+    )?;
+    let default = of.iter().find(|r| r.is_default);
+    let mut names: Vec<&str> = of.iter().map(|r| r.setting.as_str()).collect();
+    names.dedup();
+    for (k, name) in names.iter().filter(|n| **n != "default").enumerate() {
+        let mut pts: Vec<(f64, f64)> = of
+            .iter()
+            .filter(|r| r.setting == *name)
+            .chain(default)
+            .map(|r| (r.seconds, r.lightmap_rms))
+            .collect();
+        pts.sort_by(|a, b| a.0.total_cmp(&b.0));
+        plot::curve(&mut chart, &pts, colours[k % colours.len()], name)?;
+    }
+    let front: Vec<(f64, f64)> = pareto(of)
+        .iter()
+        .map(|&i| (of[i].seconds, of[i].lightmap_rms))
+        .collect();
+    chart
+        .draw_series(DashedLineSeries::new(front, 4, 4, BLACK.stroke_width(1)))
+        .map_err(|e| e.to_string())?
+        .label("Pareto front")
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], BLACK));
+    if let Some(d) = default {
+        chart
+            .draw_series(std::iter::once(Cross::new(
+                (d.seconds, d.lightmap_rms),
+                8,
+                BLACK.stroke_width(3),
+            )))
+            .map_err(|e| e.to_string())?
+            .label("defaults")
+            .legend(|(x, y)| Cross::new((x + 8, y), 5, BLACK.stroke_width(2)));
+    }
+    plot::legend(&mut chart, SeriesLabelPosition::UpperRight)
 }
 
 #[cfg(test)]

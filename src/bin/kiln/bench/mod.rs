@@ -1,6 +1,7 @@
 //! `kiln bench`: benchmarks that need the whole pipeline, with their tables and plots.
 
 mod accuracy;
+mod plot;
 mod scaling;
 
 use anyhow::{bail, Context, Result};

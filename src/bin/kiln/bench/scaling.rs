@@ -202,6 +202,7 @@ pub fn write_csv(points: &[Point], path: &Path) -> Result<(), String> {
 
 /// Four log-log panels, bake and update seconds against each axis, slopes in the captions.
 pub fn plot(points: &[Point], path: &Path) -> Result<(), String> {
+    use super::plot;
     use plotters::prelude::*;
     let root = SVGBackend::new(path, (1400, 420)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| e.to_string())?;
@@ -211,53 +212,28 @@ pub fn plot(points: &[Point], path: &Path) -> Result<(), String> {
             continue;
         }
         let (sb, su) = slopes(points, axis);
-        let x0 = of.iter().map(|p| p.size).fold(f64::INFINITY, f64::min) * 0.8;
-        let x1 = of.iter().map(|p| p.size).fold(0.0, f64::max) * 1.25;
-        let ys = of
-            .iter()
-            .flat_map(|p| [p.bake_s, p.update_s])
-            .filter(|y| *y > 0.0);
-        let y0 = ys.clone().fold(f64::INFINITY, f64::min).max(1e-4) * 0.7;
-        let y1 = ys.fold(0.0, f64::max).max(y0 * 2.0) * 1.4;
-        let mut chart = ChartBuilder::on(panel)
-            .caption(
-                format!("{axis}: bake slope {sb:.2}, update slope {su:.2}"),
-                ("sans-serif", 15),
-            )
-            .margin(8)
-            .x_label_area_size(28)
-            .y_label_area_size(52)
-            .build_cartesian_2d((x0..x1).log_scale(), (y0..y1).log_scale())
-            .map_err(|e| e.to_string())?;
-        chart
-            .configure_mesh()
-            .x_desc(axis)
-            .y_desc("seconds")
-            .x_label_formatter(&|v| format!("{v:.0}"))
-            .y_label_formatter(&|v| format!("{v:.2}"))
-            .draw()
-            .map_err(|e| e.to_string())?;
+        let x = plot::log_span(of.iter().map(|p| p.size), 0.0, 0.8, 1.25);
+        let y = plot::log_span(
+            of.iter().flat_map(|p| [p.bake_s, p.update_s]),
+            1e-4,
+            0.7,
+            1.4,
+        );
+        let mut chart = plot::log_chart(
+            panel,
+            &format!("{axis}: bake slope {sb:.2}, update slope {su:.2}"),
+            (x, y),
+            (axis, "seconds"),
+            (&|v| format!("{v:.0}"), &|v| format!("{v:.2}")),
+        )?;
         for (get, colour, name) in [
             ((|p: &Point| p.bake_s) as fn(&Point) -> f64, BLUE, "bake"),
             (|p: &Point| p.update_s, RED, "update"),
         ] {
-            let pts: Vec<(f64, f64)> = of.iter().map(|p| (p.size, get(p).max(y0))).collect();
-            chart
-                .draw_series(LineSeries::new(pts.clone(), colour.stroke_width(2)))
-                .map_err(|e| e.to_string())?
-                .label(name)
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], colour));
-            chart
-                .draw_series(pts.iter().map(|p| Circle::new(*p, 3, colour.filled())))
-                .map_err(|e| e.to_string())?;
+            let pts: Vec<(f64, f64)> = of.iter().map(|p| (p.size, get(p).max(y.0))).collect();
+            plot::curve(&mut chart, &pts, colour, name)?;
         }
-        chart
-            .configure_series_labels()
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .position(SeriesLabelPosition::UpperLeft)
-            .draw()
-            .map_err(|e| e.to_string())?;
+        plot::legend(&mut chart, SeriesLabelPosition::UpperLeft)?;
     }
     root.present().map_err(|e| e.to_string())
 }
