@@ -3,6 +3,9 @@
 //! for the twin ([`cull`], [`super::differential_lists`]); only the texels with work travel,
 //! with zeroed accumulators, and only their sums come back. One submission per page carries
 //! every pass of an accumulation, so it lands at once.
+//!
+//! One concept: the device side of the accumulation kernel (buffers, packing, dispatches,
+//! read-back), which mirrors the CPU path in `accumulate` step for step.
 
 use super::abi::{Params, NO_RECORD, SLOT_WORDS};
 use super::device::GpuDevice;

@@ -19,6 +19,9 @@
 //! Compared with the f64 specification in [`crate::virtual_light`], the twin differs by f32
 //! rounding, by the profile map for tables (0.7° cells), and by the 32-gon for disks cut
 //! by the horizon; the analytic tests bound the difference.
+//!
+//! One file, as the WGSL is one file: the twin must be read side by side with it, function
+//! for function, so it is not split.
 
 // Constants are written as literals, digit for digit as in the WGSL source they mirror.
 #![allow(clippy::approx_constant)]

@@ -30,6 +30,9 @@
 //!    the cell's half size (a single VPL is a small disk, never a point).
 //!
 //! Radiances are chosen so that each light's flux is exactly its VPLs' flux: π·L·A = Φ.
+//!
+//! One concept: clustering a cell's VPLs into at most K polygon and disk lights, with the
+//! fitting that makes the shapes.
 
 use super::clip;
 use crate::paths::Vpl;

@@ -6,6 +6,9 @@
 //! albedo) for the clustering. The [`PathStore`] keeps them compactly with object→path links,
 //! and after an edit brings them, in budgeted slices, to exactly what a fresh trace of the
 //! new scene gives, reporting what changed as [`VplDelta`]s ([`validate`]).
+//!
+//! One concept: the path store, its VPLs and the object → path links that validation reads;
+//! the walk, the emitters, the profiles and the QMC numbers are in their own modules.
 
 pub mod emitter;
 pub mod profile;

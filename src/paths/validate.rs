@@ -17,6 +17,9 @@
 //! most invalid energy first, and reports the VPL deltas and the changed continuations.
 //! Re-tracing a path's suffix uses the path's own QMC numbers, so the store converges to
 //! exactly what a fresh trace of the new scene gives.
+//!
+//! One concept, the validation algorithm, with its bookkeeping of which paths an edit can
+//! have changed; its steps share the per-round state, so it stays in one file.
 
 use super::emitter::{luminance, EmitterId};
 use super::qmc::PathSampler;

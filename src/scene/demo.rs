@@ -2,6 +2,8 @@
 //! point light at its centre: an analytic case), `warehouse` (a generator for scaling
 //! benchmarks) and `office` (rooms with doorways off a corridor: the locality benchmark).
 //! All are in metres, +Y up.
+//!
+//! One concept: the built-in scenes, mostly geometry written out.
 
 use super::light::{Aperture, EmissionProfile, Intensity, Light};
 use super::{Material, MaterialId, Mesh, MeshId, Object, ObjectId, Scene, SceneState};

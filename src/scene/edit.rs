@@ -1,6 +1,9 @@
 //! Scene edits: a typed enum (the JSON form is what the server takes and the journal stores),
 //! validated against the current state before anything changes. A rejected edit names the
 //! offending field and leaves the scene as it was.
+//!
+//! One concept: the edit set and its validation, one function per edit kind beside the
+//! enum.
 
 use super::light::{polygon_area, Aperture, EmissionProfile, Intensity, Light};
 use super::{LightId, Material, MaterialId, Mesh, MeshId, NextIds, Object, ObjectId, SceneState};

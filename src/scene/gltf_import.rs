@@ -19,6 +19,10 @@
 //!
 //! Broken content never panics: it is a [`ImportError`] naming the part, or, where the rest
 //! of the file is still usable (points and lines, unknown primitives), a warning.
+//!
+//! One concept, long because glTF is: nodes, meshes, materials, KHR_lights_punctual,
+//! EXT_lights_ies, emissive strength and area lights in extras, each refused or warned
+//! about with what is wrong.
 
 use super::light::{Aperture, EmissionProfile, Intensity, Light};
 use super::photometry::PhotometricTable;

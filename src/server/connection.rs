@@ -5,6 +5,9 @@
 //! read from the published state at the moment of sending: a slow subscriber skips the
 //! states in between (coalescing, latest version of each tile) and holds at most one copy of
 //! its tiles, so it never slows the engine or anyone else.
+//!
+//! One concept: one websocket's life (handshake, roles, rate limit, pipelined requests,
+//! subscription pump), whose parts share the connection's state.
 
 use super::frame::{self, FrameHeader, FLAG_SNAPSHOT};
 use super::gate::EditBatch;

@@ -2,6 +2,9 @@
 //! server answers, and the strict decoder. Decoding never panics on any input: malformed
 //! JSON, a missing or unknown `type`, unknown fields, wrong types and out-of-range values each
 //! give a [`ProtocolError`] with a stable code and, where there is one, the field.
+//!
+//! One concept: the protocol's messages and the strict decoder that names the offending
+//! field; every message type is here so the decoder is checked in one place against proto/.
 
 use crate::engine::ErrorEstimate;
 use crate::scene::{Edit, LightId};
