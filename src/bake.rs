@@ -4,7 +4,7 @@
 //! uses.
 
 use crate::accumulate::{AccumulateStats, Backend};
-use crate::engine::{Engine, StepBudget};
+use crate::engine::{Engine, EngineError, StepBudget};
 use crate::scene::Scene;
 use crate::settings::BakeSettings;
 use glam::Vec3;
@@ -42,7 +42,7 @@ impl Bake {
         mut settings: BakeSettings,
         backend: Backend,
         progress: Progress,
-    ) -> Result<Bake, String> {
+    ) -> Result<Bake, EngineError> {
         settings.accumulate.contribution_cache_mib = 0;
         progress("setup", 0, 1);
         let mut engine = Engine::new(scene, settings, backend)?;
@@ -81,11 +81,23 @@ impl Bake {
     }
 }
 
+/// A line of a probe-point file that is not a point: its 1-based number and what is wrong.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("line {line}: {message}")]
+pub struct ProbePointError {
+    pub line: usize,
+    pub message: String,
+}
+
 /// Parses probe points: one `x y z nx ny nz` per line (blank lines and `#` comments
 /// skipped). Errors name the line.
-pub fn parse_probe_points(text: &str) -> Result<Vec<(Vec3, Vec3)>, String> {
+pub fn parse_probe_points(text: &str) -> Result<Vec<(Vec3, Vec3)>, ProbePointError> {
     let mut out = Vec::new();
     for (i, line) in text.lines().enumerate() {
+        let error = |message: String| ProbePointError {
+            line: i + 1,
+            message,
+        };
         let line = line.trim();
         if line.is_empty() || line.starts_with('#') {
             continue;
@@ -95,22 +107,21 @@ pub fn parse_probe_points(text: &str) -> Result<Vec<(Vec3, Vec3)>, String> {
             .filter(|s| !s.is_empty())
             .map(|s| {
                 s.parse::<f32>()
-                    .map_err(|_| format!("line {}: '{s}' is not a number", i + 1))
+                    .map_err(|_| error(format!("'{s}' is not a number")))
             })
             .collect::<Result<_, _>>()?;
         if values.len() != 6 {
-            return Err(format!(
-                "line {}: expected 6 numbers (x y z nx ny nz), found {}",
-                i + 1,
+            return Err(error(format!(
+                "expected 6 numbers (x y z nx ny nz), found {}",
                 values.len()
-            ));
+            )));
         }
         if values.iter().any(|v| !v.is_finite()) {
-            return Err(format!("line {}: non-finite value", i + 1));
+            return Err(error("non-finite value".into()));
         }
         let n = Vec3::new(values[3], values[4], values[5]);
         if n.length_squared() == 0.0 {
-            return Err(format!("line {}: the normal is zero", i + 1));
+            return Err(error("the normal is zero".into()));
         }
         out.push((Vec3::new(values[0], values[1], values[2]), n.normalize()));
     }

@@ -16,6 +16,19 @@ pub struct BakeSettings {
     pub accumulate: AccumulateSettings,
 }
 
+/// A settings line that [`BakeSettings::from_origin_text`] cannot read.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum SettingsError {
+    #[error("settings '{text}': no {key}=")]
+    Missing { text: String, key: &'static str },
+    #[error("settings '{text}': '{value}' is not a valid value for {key}")]
+    Invalid {
+        text: String,
+        key: &'static str,
+        value: String,
+    },
+}
+
 /// The keys of [`BakeSettings::origin_text`], in the order it writes them.
 const ORIGIN_KEYS: [&str; 7] = [
     "paths",
@@ -46,9 +59,11 @@ impl BakeSettings {
     }
 
     /// The settings [`BakeSettings::origin_text`] wrote, on top of the defaults.
-    pub fn from_origin_text(text: &str) -> Result<BakeSettings, String> {
-        let bad = |key: &str, value: &str| {
-            format!("settings '{text}': '{value}' is not a valid value for {key}")
+    pub fn from_origin_text(text: &str) -> Result<BakeSettings, SettingsError> {
+        let bad = |key: &'static str, value: &str| SettingsError::Invalid {
+            text: text.to_string(),
+            key,
+            value: value.to_string(),
         };
         // Values may hold spaces (`bounces=Auto { threshold: 0.001 }`): each ends where the
         // next key starts.
@@ -59,7 +74,10 @@ impl BakeSettings {
             } else {
                 text.find(&format!(" {key}=")).map(|i| i + 1)
             };
-            let at = at.ok_or_else(|| format!("settings '{text}': no {key}="))?;
+            let at = at.ok_or_else(|| SettingsError::Missing {
+                text: text.to_string(),
+                key,
+            })?;
             starts.push((at, key));
         }
         starts.sort();
@@ -156,11 +174,13 @@ mod tests {
     #[test]
     fn damaged_settings_are_refused_with_the_key_named() {
         let e = BakeSettings::from_origin_text("paths=1 bounces=Fixed(2) budget=x k=4 shadow_samples=1 texels_per_metre=8 page_size=1024")
-            .unwrap_err();
+            .unwrap_err().to_string();
         assert!(e.contains("budget"), "{e}");
-        let e = BakeSettings::from_origin_text("paths=1").unwrap_err();
+        let e = BakeSettings::from_origin_text("paths=1")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("no bounces="), "{e}");
-        let e = BakeSettings::from_origin_text("paths=1 bounces=Auto { threshold: nan } budget=1 k=4 shadow_samples=1 texels_per_metre=8 page_size=1024").unwrap_err();
+        let e = BakeSettings::from_origin_text("paths=1 bounces=Auto { threshold: nan } budget=1 k=4 shadow_samples=1 texels_per_metre=8 page_size=1024").unwrap_err().to_string();
         assert!(e.contains("bounces"), "{e}");
     }
 }

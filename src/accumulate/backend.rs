@@ -2,6 +2,16 @@
 
 use super::*;
 
+/// Why no backend could be had.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum BackendError {
+    /// `--device gpu` and no adapter, hardware or software, opened (each one's reason).
+    #[error("--device gpu: no usable adapter ({0})")]
+    NoAdapter(String),
+    #[error("--device: '{0}' is not one of auto, cpu, gpu")]
+    UnknownDevice(String),
+}
+
 /// Where accumulation runs.
 pub enum Backend {
     /// The kernel's CPU twin on rayon threads.
@@ -15,7 +25,7 @@ impl Backend {
     /// when there is one; on a software adapter (llvmpipe) the CPU twin is faster (see
     /// docs/benchmarks.md), so it stays on the CPU. `gpu` takes any adapter, Vulkan first,
     /// then GL.
-    pub fn choose(device: &str) -> Result<(Backend, String), String> {
+    pub fn choose(device: &str) -> Result<(Backend, String), BackendError> {
         let cpu_note = || format!("CPU (rayon, {} threads)", rayon::current_num_threads());
         match device {
             "cpu" => Ok((Backend::Cpu, format!("{}: asked for", cpu_note()))),
@@ -33,7 +43,7 @@ impl Backend {
                         Err(e) => errors.push(e),
                     }
                 }
-                Err(format!("--device gpu: no usable adapter ({})", errors.join("; ")))
+                Err(BackendError::NoAdapter(errors.join("; ")))
             }
             "auto" => match gpu::GpuAccumulator::new(wgpu::Backends::VULKAN) {
                 Ok(g) if g.device.is_hardware() => {
@@ -53,7 +63,7 @@ impl Backend {
                 )),
                 Err(e) => Ok((Backend::Cpu, format!("{}: no GPU adapter ({e})", cpu_note()))),
             },
-            other => Err(format!("--device: '{other}' is not one of auto, cpu, gpu")),
+            other => Err(BackendError::UnknownDevice(other.to_string())),
         }
     }
 

@@ -23,7 +23,7 @@ pub mod gpu;
 pub mod kernel;
 pub mod moved;
 
-pub use backend::Backend;
+pub use backend::{Backend, BackendError};
 pub(crate) use differential::differential;
 use differential::subtract_recorded_on_moved;
 pub use differential::{

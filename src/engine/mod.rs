@@ -139,6 +139,23 @@ impl FootprintCache {
     }
 }
 
+/// What building or stepping an engine can fail with.
+#[derive(Debug, thiserror::Error)]
+pub enum EngineError {
+    /// The scene's lightmap atlas could not be built (settings, sizes).
+    #[error("lightmap atlas: {0}")]
+    Atlas(String),
+    /// The virtual-light octree refused the scene's VPLs.
+    #[error("clusters: {0}")]
+    Clusters(#[from] crate::cluster::octree::OctreeError),
+    /// The accumulation backend failed (a device lost, a buffer it could not map).
+    #[error("accumulation backend: {0}")]
+    Backend(String),
+    /// [`Engine::run_to_convergence`] ran out of steps.
+    #[error("not converged after {steps} steps")]
+    NotConverged { steps: usize },
+}
+
 /// Work done by one step.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct UpdateReport {
@@ -296,11 +313,16 @@ pub struct Engine {
 
 impl Engine {
     /// An engine on `scene` with nothing baked yet; `step` until `converged` bakes it.
-    pub fn new(scene: Scene, settings: BakeSettings, backend: Backend) -> Result<Engine, String> {
+    pub fn new(
+        scene: Scene,
+        settings: BakeSettings,
+        backend: Backend,
+    ) -> Result<Engine, EngineError> {
         let t = std::time::Instant::now();
         let state = scene.current().clone();
         let bvh = Arc::new(SceneBvh::build(&state, None));
-        let atlas = Atlas::build(&state, &settings.atlas, Some(&bvh))?;
+        let atlas =
+            Atlas::build(&state, &settings.atlas, Some(&bvh)).map_err(EngineError::Atlas)?;
         let atlas_s = t.elapsed().as_secs_f64();
         let mut engine = Engine::assemble(scene, atlas, bvh, settings, backend, None)?;
         engine.setup.atlas_s = atlas_s;
@@ -315,7 +337,7 @@ impl Engine {
         layout: Layout,
         settings: BakeSettings,
         backend: Backend,
-    ) -> Result<Engine, String> {
+    ) -> Result<Engine, EngineError> {
         let bvh = Arc::new(SceneBvh::build(scene.current(), None));
         let mut engine = Engine::assemble(
             scene,
@@ -345,7 +367,7 @@ impl Engine {
         settings: BakeSettings,
         backend: Backend,
         allocation: Option<&crate::paths::Allocation>,
-    ) -> Result<Engine, String> {
+    ) -> Result<Engine, EngineError> {
         let state = scene.current().clone();
         let tiles = Tiles::new(&atlas);
         let atlas_s = 0.0;
@@ -353,8 +375,7 @@ impl Engine {
         let store = PathStore::trace_with(state.clone(), bvh.clone(), settings.paths, allocation);
         let paths_s = t.elapsed().as_secs_f64();
         let t = std::time::Instant::now();
-        let mut clusters =
-            Clusters::from_store(&store, settings.clusters).map_err(|e| e.to_string())?;
+        let mut clusters = Clusters::from_store(&store, settings.clusters)?;
         // Balanced before anything is baked, so the first bake can enter the cut node by node
         // (balancing from the roots in the first step would make each root's region one
         // update: the whole bake in one).
@@ -539,12 +560,12 @@ impl Engine {
         &mut self,
         budget: StepBudget,
         max_steps: usize,
-    ) -> Result<usize, String> {
+    ) -> Result<usize, EngineError> {
         for k in 0..max_steps {
             if self.step(budget)?.converged {
                 return Ok(k + 1);
             }
         }
-        Err(format!("not converged after {max_steps} steps"))
+        Err(EngineError::NotConverged { steps: max_steps })
     }
 }

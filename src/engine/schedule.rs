@@ -57,7 +57,7 @@ impl Engine {
 
     /// One step: a slice of path validation, the clusters and selection following it, a few
     /// balancing operations, and whole node updates.
-    pub fn step(&mut self, budget: StepBudget) -> Result<UpdateReport, String> {
+    pub fn step(&mut self, budget: StepBudget) -> Result<UpdateReport, EngineError> {
         let mut report = UpdateReport::default();
         if !self.store.is_valid() {
             let r = self.store.validate(budget.paths);

@@ -357,7 +357,7 @@ impl Engine {
     /// Accumulates the step's batch, its re-powered lights and its differential
     /// re-evaluations, and applies what leaves or is re-powered from recorded terms; keeps
     /// the terms the evaluations of current lights record.
-    pub(super) fn flush(&mut self, report: &mut UpdateReport) -> Result<(), String> {
+    pub(super) fn flush(&mut self, report: &mut UpdateReport) -> Result<(), EngineError> {
         // Applied, then dropped: a light taken out frees its terms here.
         let repower = std::mem::take(&mut self.step_repower);
         report.terms_applied += contribution::apply(&mut self.lightmap, &repower);
@@ -369,14 +369,17 @@ impl Engine {
             .iter()
             .map(|(_, l)| recording && contribution::recordable(kernel::packed_power(l)))
             .collect();
-        let (stats, recorded) = self.backend.accumulate_relit(
-            &mut self.lightmap,
-            &self.atlas,
-            &relit,
-            &self.epoch,
-            &self.settings.accumulate,
-            &record,
-        )?;
+        let (stats, recorded) = self
+            .backend
+            .accumulate_relit(
+                &mut self.lightmap,
+                &self.atlas,
+                &relit,
+                &self.epoch,
+                &self.settings.accumulate,
+                &record,
+            )
+            .map_err(EngineError::Backend)?;
         report.texel_light_evaluations += stats.evaluations;
         report.texel_light_culled += stats.culled;
         self.count_by_object(&stats.by_object);
@@ -395,16 +398,19 @@ impl Engine {
                 .iter()
                 .map(|m| m.prior.as_deref().filter(|_| recording))
                 .collect();
-            let (stats, mut revisits) = self.backend.accumulate_differential(
-                &mut self.lightmap,
-                &self.atlas,
-                &lights,
-                &priors,
-                &old,
-                &self.epoch,
-                &self.settings.accumulate,
-                off_moved,
-            )?;
+            let (stats, mut revisits) = self
+                .backend
+                .accumulate_differential(
+                    &mut self.lightmap,
+                    &self.atlas,
+                    &lights,
+                    &priors,
+                    &old,
+                    &self.epoch,
+                    &self.settings.accumulate,
+                    off_moved,
+                )
+                .map_err(EngineError::Backend)?;
             // What the preview found on the moved texels goes into the records too.
             for (m, revisit) in moving.iter().zip(revisits.iter_mut()) {
                 if let Some(terms) = &m.adopted {
@@ -461,13 +467,16 @@ impl Engine {
             }
         }
         debug_assert!(slots.next().is_none(), "one entering slot per added light");
-        let (s, recorded) = self.backend.accumulate_recording(
-            &mut self.lightmap,
-            &self.atlas,
-            &batch,
-            &self.settings.accumulate,
-            &record,
-        )?;
+        let (s, recorded) = self
+            .backend
+            .accumulate_recording(
+                &mut self.lightmap,
+                &self.atlas,
+                &batch,
+                &self.settings.accumulate,
+                &record,
+            )
+            .map_err(EngineError::Backend)?;
         report.texel_light_evaluations += s.evaluations;
         report.texel_light_culled += s.culled;
         self.count_by_object(&s.by_object);
@@ -498,7 +507,7 @@ impl Engine {
         root_cube(b.min, b.max) != self.clusters.octree().root()
     }
 
-    pub(super) fn rebuild_clusters(&mut self) -> Result<(), String> {
+    pub(super) fn rebuild_clusters(&mut self) -> Result<(), EngineError> {
         let b = self.store.state().bounds();
         let (min, size) = root_cube(b.min, b.max);
         let mut clusters = Clusters::new(
@@ -508,7 +517,7 @@ impl Engine {
             self.settings.clusters,
         );
         let adds: Vec<VplDelta> = self.store.vpls().map(VplDelta::Added).collect();
-        clusters.apply(&adds).map_err(|e| e.to_string())?;
+        clusters.apply(&adds)?;
         clusters.sync_emitters(&self.store);
         let left: Vec<NodeRef> = self.baked.keys().copied().collect();
         self.changes.clear();

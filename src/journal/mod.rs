@@ -39,6 +39,47 @@ pub const HEAD_FILE: &str = "head";
 /// so that `kiln replay JOURNAL_DIR` needs nothing else.
 pub const SCENE_FILE: &str = "scene.glb";
 
+/// What reading, opening or appending to a journal can fail with.
+#[derive(Debug, thiserror::Error)]
+pub enum JournalError {
+    /// A file could not be read or written (`what` says which and how).
+    #[error("{what}: {source}")]
+    Io {
+        what: String,
+        #[source]
+        source: std::io::Error,
+    },
+    /// A log whose text is not an edit log: the file and line are named.
+    #[error("{}:{line}: {message}", file.display())]
+    Parse {
+        file: PathBuf,
+        line: usize,
+        message: String,
+    },
+    /// A journal directory that is not whole (a missing origin, acknowledged edits missing,
+    /// damage): refused with what to do, changing nothing on disk.
+    #[error("{0}")]
+    Damaged(String),
+    /// A journal recorded on another scene or with other settings than the server's.
+    #[error("journal {} was recorded on scene {} with settings {}; this server has {} with {}", dir.display(), recorded.scene, recorded.settings, ours.scene, ours.settings)]
+    OtherOrigin {
+        dir: PathBuf,
+        recorded: Box<Origin>,
+        ours: Box<Origin>,
+    },
+    /// The journal refuses appends: an earlier failed append could not be cut back.
+    #[error("{} takes no more edits: {why}", path.display())]
+    Refusing { path: PathBuf, why: String },
+}
+
+/// The error of an I/O failure, saying what was being done.
+fn io(what: impl std::fmt::Display) -> impl FnOnce(std::io::Error) -> JournalError {
+    move |source| JournalError::Io {
+        what: what.to_string(),
+        source,
+    }
+}
+
 /// An edit read from a log, with its 1-based line number.
 #[derive(Clone, Debug, PartialEq)]
 pub struct LoggedEdit {
@@ -259,17 +300,25 @@ pub fn read_edits(text: &str) -> Result<EditLog, (usize, String)> {
 }
 
 /// Reads an edit log file.
-pub fn read_edits_file(path: &Path) -> Result<EditLog, String> {
-    let bytes = std::fs::read(path).map_err(|e| format!("reading {}: {e}", path.display()))?;
+pub fn read_edits_file(path: &Path) -> Result<EditLog, JournalError> {
+    let bytes = std::fs::read(path).map_err(io(format_args!("reading {}", path.display())))?;
     let text = std::str::from_utf8(&bytes).map_err(|e| {
         let line = bytes[..e.valid_up_to()]
             .iter()
             .filter(|&&b| b == b'\n')
             .count()
             + 1;
-        format!("{}:{line}: not UTF-8 text", path.display())
+        JournalError::Parse {
+            file: path.to_path_buf(),
+            line,
+            message: "not UTF-8 text".into(),
+        }
     })?;
-    read_edits(text).map_err(|(line, e)| format!("{}:{line}: {e}", path.display()))
+    read_edits(text).map_err(|(line, message)| JournalError::Parse {
+        file: path.to_path_buf(),
+        line,
+        message,
+    })
 }
 
 /// Where a journal's scene came from; compared on restart.
@@ -287,23 +336,21 @@ pub struct Origin {
 
 impl Origin {
     pub const FORMAT: &'static str = "kiln-journal-1";
-}
 
-impl Origin {
     /// Reads the origin a journal directory records.
-    pub fn read(dir: &Path) -> Result<Origin, String> {
+    pub fn read(dir: &Path) -> Result<Origin, JournalError> {
         let path = dir.join(ORIGIN_FILE);
         let text = std::fs::read_to_string(&path)
-            .map_err(|e| format!("reading {}: {e}", path.display()))?;
-        let origin: Origin =
-            serde_json::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
+            .map_err(io(format_args!("reading {}", path.display())))?;
+        let origin: Origin = serde_json::from_str(&text)
+            .map_err(|e| JournalError::Damaged(format!("{}: {e}", path.display())))?;
         if origin.format != Origin::FORMAT {
-            return Err(format!(
+            return Err(JournalError::Damaged(format!(
                 "{}: format '{}' is not {}",
                 path.display(),
                 origin.format,
                 Origin::FORMAT
-            ));
+            )));
         }
         Ok(origin)
     }
@@ -344,7 +391,7 @@ pub struct Recovery {
 impl Journal {
     /// Keeps a copy of the scene file beside the edits ([`SCENE_FILE`]) unless one is there;
     /// the origin's hash says whether it is the right one.
-    pub fn keep_scene(dir: &Path, bytes: &[u8]) -> Result<(), String> {
+    pub fn keep_scene(dir: &Path, bytes: &[u8]) -> Result<(), JournalError> {
         let path = dir.join(SCENE_FILE);
         if path.exists() {
             return Ok(());
@@ -356,33 +403,30 @@ impl Journal {
     /// already holds and what recovery did. A journal recorded on another scene or other
     /// settings, one whose origin is missing, and a damaged one ([module docs](self)) are
     /// errors that change nothing on disk.
-    pub fn open(dir: &Path, origin: &Origin) -> Result<(Journal, EditLog, Recovery), String> {
-        std::fs::create_dir_all(dir).map_err(|e| format!("creating {}: {e}", dir.display()))?;
+    pub fn open(dir: &Path, origin: &Origin) -> Result<(Journal, EditLog, Recovery), JournalError> {
+        std::fs::create_dir_all(dir).map_err(io(format_args!("creating {}", dir.display())))?;
         let origin_path = dir.join(ORIGIN_FILE);
         let path = dir.join(EDITS_FILE);
         let head = dir.join(HEAD_FILE);
         let mut recovery = Recovery::default();
         let damaged = |what: String| {
-            format!(
+            JournalError::Damaged(format!(
                 "{what}. The journal is damaged and was left as it is: restore it from a backup, or move {} aside to start from the scene alone",
                 dir.display()
-            )
+            ))
         };
         let has_edits = std::fs::metadata(&path).is_ok_and(|m| m.len() > 0);
         if origin_path.exists() {
             let text = std::fs::read_to_string(&origin_path)
-                .map_err(|e| format!("reading {}: {e}", origin_path.display()))?;
+                .map_err(io(format_args!("reading {}", origin_path.display())))?;
             let recorded: Origin = serde_json::from_str(&text)
                 .map_err(|e| damaged(format!("{}: {e}", origin_path.display())))?;
             if &recorded != origin {
-                return Err(format!(
-                    "journal {} was recorded on scene {} with settings {}; this server has {} with {}",
-                    dir.display(),
-                    recorded.scene,
-                    recorded.settings,
-                    origin.scene,
-                    origin.settings
-                ));
+                return Err(JournalError::OtherOrigin {
+                    dir: dir.to_path_buf(),
+                    recorded: Box::new(recorded),
+                    ours: Box::new(origin.clone()),
+                });
             }
         } else if has_edits {
             return Err(damaged(format!(
@@ -392,7 +436,7 @@ impl Journal {
             )));
         }
         let log = if path.exists() {
-            read_edits_file(&path).map_err(damaged)?
+            read_edits_file(&path).map_err(|e| damaged(e.to_string()))?
         } else {
             EditLog::default()
         };
@@ -429,7 +473,8 @@ impl Journal {
         if let (Some(line), Some(offset)) = (log.torn_tail, log.torn_offset) {
             // Cut the torn append off so the next one starts on a line of its own, keeping
             // its bytes beside the journal.
-            let bytes = std::fs::read(&path).map_err(|e| e.to_string())?;
+            let bytes =
+                std::fs::read(&path).map_err(io(format_args!("reading {}", path.display())))?;
             let side = (1..)
                 .map(|k| dir.join(format!("{EDITS_FILE}.torn-{k}")))
                 .find(|p| !p.exists())
@@ -438,10 +483,10 @@ impl Journal {
             let f = std::fs::OpenOptions::new()
                 .write(true)
                 .open(&path)
-                .map_err(|e| format!("{}: {e}", path.display()))?;
+                .map_err(io(format_args!("opening {}", path.display())))?;
             f.set_len(offset)
                 .and_then(|_| f.sync_all())
-                .map_err(|e| format!("truncating {}: {e}", path.display()))?;
+                .map_err(io(format_args!("truncating {}", path.display())))?;
             recovery.notes.push(format!(
                 "{}:{line}: the last append was cut short by a crash (never acknowledged); its {} bytes were cut off and kept in {}",
                 path.display(),
@@ -450,17 +495,17 @@ impl Journal {
             ));
         }
         if !origin_path.exists() {
-            let text = serde_json::to_string_pretty(origin).map_err(|e| e.to_string())?;
+            let text = serde_json::to_string_pretty(origin).expect("an origin serializes");
             write_synced(&origin_path, text.as_bytes())?;
         }
         let file = std::fs::OpenOptions::new()
             .create(true)
             .append(true)
             .open(&path)
-            .map_err(|e| format!("opening {}: {e}", path.display()))?;
+            .map_err(io(format_args!("opening {}", path.display())))?;
         let length = file
             .metadata()
-            .map_err(|e| format!("{}: {e}", path.display()))?
+            .map_err(io(format_args!("reading the size of {}", path.display())))?
             .len();
         let appended = log.edits.len() as u64;
         Ok((
@@ -482,18 +527,17 @@ impl Journal {
     /// returns Ok they survive a crash. When it fails the file is cut back to what it held
     /// before, so the journal stays exactly the acknowledged edits; if even that fails, the
     /// journal refuses every later append.
-    pub fn append(&mut self, edits: &[Edit]) -> Result<(), String> {
+    pub fn append(&mut self, edits: &[Edit]) -> Result<(), JournalError> {
         if let Some(why) = &self.broken {
-            return Err(format!(
-                "{} takes no more edits: {why}",
-                self.path.display()
-            ));
+            return Err(JournalError::Refusing {
+                path: self.path.clone(),
+                why: why.clone(),
+            });
         }
         let lines: Vec<String> = edits
             .iter()
-            .map(serde_json::to_string)
-            .collect::<Result<_, _>>()
-            .map_err(|e| e.to_string())?;
+            .map(|e| serde_json::to_string(e).expect("an edit serializes"))
+            .collect();
         let seq = self.records + 1;
         let mut buf = Vec::new();
         writeln!(
@@ -502,7 +546,7 @@ impl Journal {
             lines.len(),
             record_crc(lines.iter().map(String::as_str))
         )
-        .map_err(|e| e.to_string())?;
+        .expect("writing to a Vec");
         for l in &lines {
             buf.extend_from_slice(l.as_bytes());
             buf.push(b'\n');
@@ -512,16 +556,16 @@ impl Journal {
             .write_all(&buf)
             .and_then(|_| self.file.sync_data());
         if let Err(e) = written {
-            let error = format!("appending to {}: {e}", self.path.display());
+            let what = format!("appending to {}", self.path.display());
             // Through a handle of its own: the appending one may be what failed.
             let cut = std::fs::OpenOptions::new()
                 .write(true)
                 .open(&self.path)
                 .and_then(|f| f.set_len(self.length).and_then(|_| f.sync_all()));
             if let Err(c) = cut {
-                self.broken = Some(format!("{error}; cutting it back failed: {c}"));
+                self.broken = Some(format!("{what}: {e}; cutting it back failed: {c}"));
             }
-            return Err(error);
+            return Err(JournalError::Io { what, source: e });
         }
         self.length += buf.len() as u64;
         self.appended += edits.len() as u64;
@@ -548,12 +592,12 @@ impl Journal {
     }
 }
 
-fn write_synced(path: &Path, bytes: &[u8]) -> Result<(), String> {
+fn write_synced(path: &Path, bytes: &[u8]) -> Result<(), JournalError> {
     let mut f =
-        std::fs::File::create(path).map_err(|e| format!("creating {}: {e}", path.display()))?;
+        std::fs::File::create(path).map_err(io(format_args!("creating {}", path.display())))?;
     f.write_all(bytes)
         .and_then(|_| f.sync_all())
-        .map_err(|e| format!("writing {}: {e}", path.display()))
+        .map_err(io(format_args!("writing {}", path.display())))
 }
 
 #[cfg(test)]

@@ -194,6 +194,8 @@ fn damage_is_refused_with_the_line_and_nothing_is_cut() {
         let err = Journal::open(&dir, &origin())
             .err()
             .unwrap_or_else(|| panic!("{what}: opened"));
+        assert!(matches!(err, JournalError::Damaged(_)), "{what}: {err:?}");
+        let err = err.to_string();
         assert!(err.contains("edits.jsonl"), "{what}: {err}");
         assert!(err.contains(says), "{what}: {err}");
         assert!(err.contains("restore it from a backup"), "{what}: {err}");
@@ -207,6 +209,8 @@ fn damage_is_refused_with_the_line_and_nothing_is_cut() {
     std::fs::write(&path, &good).unwrap();
     std::fs::remove_file(dir.join(ORIGIN_FILE)).unwrap();
     let err = Journal::open(&dir, &origin()).err().unwrap();
+    assert!(matches!(err, JournalError::Damaged(_)), "{err:?}");
+    let err = err.to_string();
     assert!(err.contains("origin.json is missing"), "{err}");
     assert!(!dir.join(ORIGIN_FILE).exists(), "the origin was rewritten");
     std::fs::remove_dir_all(&dir).unwrap();
@@ -271,14 +275,16 @@ fn a_failed_append_leaves_the_journal_as_it_was() {
         .open("/dev/full")
         .unwrap();
     let err = j.append(&[edit.clone(), edit.clone()]).unwrap_err();
-    assert!(err.contains("appending"), "{err}");
+    assert!(matches!(err, JournalError::Io { .. }), "{err:?}");
+    assert!(err.to_string().contains("appending"), "{err}");
     assert_eq!(std::fs::read_to_string(&path).unwrap(), acknowledged);
     assert_eq!(j.len(), 1);
     // Where the file cannot even be cut back, nothing more is acknowledged.
     j.path = dir.join("gone").join(EDITS_FILE);
     assert!(j.append(std::slice::from_ref(&edit)).is_err());
     let err = j.append(std::slice::from_ref(&edit)).unwrap_err();
-    assert!(err.contains("takes no more edits"), "{err}");
+    assert!(matches!(err, JournalError::Refusing { .. }), "{err:?}");
+    assert!(err.to_string().contains("takes no more edits"), "{err}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
@@ -290,9 +296,12 @@ fn another_scene_is_refused() {
         scene: "demo:warehouse".into(),
         ..origin()
     };
-    assert!(Journal::open(&dir, &other)
-        .err()
-        .unwrap()
-        .contains("demo:cornell"));
+    match Journal::open(&dir, &other).err().unwrap() {
+        JournalError::OtherOrigin { recorded, ours, .. } => {
+            assert_eq!(recorded.scene, "demo:cornell");
+            assert_eq!(ours.scene, "demo:warehouse");
+        }
+        other => panic!("{other:?}"),
+    }
     std::fs::remove_dir_all(&dir).unwrap();
 }

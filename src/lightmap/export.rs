@@ -8,6 +8,33 @@ use std::path::{Path, PathBuf};
 /// Rings of dilation applied to exported views (covers the atlas padding).
 pub const EXPORT_DILATION: u32 = 4;
 
+/// What writing or reading a lightmap file can fail with.
+#[derive(Debug, thiserror::Error)]
+pub enum ExportError {
+    #[error("{}: {source}", path.display())]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    /// The EXR codec refused the file (not an RGB EXR, damaged).
+    #[error("{}: {message}", path.display())]
+    Exr { path: PathBuf, message: String },
+    #[error("{}: {source}", path.display())]
+    Png {
+        path: PathBuf,
+        #[source]
+        source: image::ImageError,
+    },
+    /// Values that do not fill the page they are said to be.
+    #[error("{values} values for a {width}×{height} page")]
+    Size {
+        values: usize,
+        width: u32,
+        height: u32,
+    },
+}
+
 /// The dilated float view of one page and which texels are real samples.
 pub fn page_view(lightmap: &Lightmap, atlas: &Atlas, page: usize) -> Vec<[f32; 3]> {
     let p = &atlas.pages[page];
@@ -40,27 +67,35 @@ pub fn page_path(out: &Path, page: usize) -> PathBuf {
 }
 
 /// Writes every page as a float RGB EXR in lux; returns the files written.
-pub fn write_exr(lightmap: &Lightmap, atlas: &Atlas, out: &Path) -> Result<Vec<PathBuf>, String> {
+pub fn write_exr(
+    lightmap: &Lightmap,
+    atlas: &Atlas,
+    out: &Path,
+) -> Result<Vec<PathBuf>, ExportError> {
     let mut files = Vec::new();
     for page in 0..atlas.pages.len() {
         let view = page_view(lightmap, atlas, page);
         let (w, h) = (atlas.pages[page].width, atlas.pages[page].height);
         let path = page_path(out, page);
         let bytes = exr_bytes(w, h, &view)?;
-        std::fs::write(&path, bytes).map_err(|e| format!("{}: {e}", path.display()))?;
+        std::fs::write(&path, bytes).map_err(|source| ExportError::Io {
+            path: path.clone(),
+            source,
+        })?;
         files.push(path);
     }
     Ok(files)
 }
 
 /// One page's values (row-major, lux) as the bytes of a float RGB EXR.
-pub fn exr_bytes(width: u32, height: u32, values: &[[f32; 3]]) -> Result<Vec<u8>, String> {
+pub fn exr_bytes(width: u32, height: u32, values: &[[f32; 3]]) -> Result<Vec<u8>, ExportError> {
     use exr::prelude::*;
     if values.len() != (width * height) as usize {
-        return Err(format!(
-            "{} values for a {width}×{height} page",
-            values.len()
-        ));
+        return Err(ExportError::Size {
+            values: values.len(),
+            width,
+            height,
+        });
     }
     let w = width as usize;
     let channels = SpecificChannels::rgb(|Vec2(x, y): Vec2<usize>| {
@@ -77,12 +112,12 @@ pub fn exr_bytes(width: u32, height: u32, values: &[[f32; 3]]) -> Result<Vec<u8>
     Image::from_encoded_channels((w, height as usize), encoding, channels)
         .write()
         .to_buffered(&mut bytes)
-        .map_err(|e| e.to_string())?;
+        .expect("an EXR of whole pages encodes into memory");
     Ok(bytes.into_inner())
 }
 
 /// Reads an RGB EXR back (width, height, row-major values).
-pub fn read_exr(path: &Path) -> Result<(usize, usize, Vec<[f32; 3]>), String> {
+pub fn read_exr(path: &Path) -> Result<(usize, usize, Vec<[f32; 3]>), ExportError> {
     use exr::prelude::*;
     let image = read_first_rgba_layer_from_file(
         path,
@@ -96,7 +131,16 @@ pub fn read_exr(path: &Path) -> Result<(usize, usize, Vec<[f32; 3]>), String> {
             pixels[position.y() * *w + position.x()] = [r, g, b];
         },
     )
-    .map_err(|e| format!("{}: {e}", path.display()))?;
+    .map_err(|e| match e {
+        exr::error::Error::Io(source) => ExportError::Io {
+            path: path.to_path_buf(),
+            source,
+        },
+        other => ExportError::Exr {
+            path: path.to_path_buf(),
+            message: other.to_string(),
+        },
+    })?;
     let size = image.layer_data.size;
     Ok((
         size.width(),
@@ -118,7 +162,11 @@ pub fn srgb_u8(x: f32) -> u8 {
 
 /// Writes a tone-mapped sRGB preview of each page: exposure set so the mean lit texel is
 /// mid-grey, then Reinhard x/(1+x).
-pub fn write_png(lightmap: &Lightmap, atlas: &Atlas, out: &Path) -> Result<Vec<PathBuf>, String> {
+pub fn write_png(
+    lightmap: &Lightmap,
+    atlas: &Atlas,
+    out: &Path,
+) -> Result<Vec<PathBuf>, ExportError> {
     let mut files = Vec::new();
     for page in 0..atlas.pages.len() {
         let view = page_view(lightmap, atlas, page);
@@ -143,8 +191,10 @@ pub fn write_png(lightmap: &Lightmap, atlas: &Atlas, out: &Path) -> Result<Vec<P
             img.put_pixel(i as u32 % w, i as u32 / w, image::Rgb(px));
         }
         let path = page_path(out, page);
-        img.save(&path)
-            .map_err(|e| format!("{}: {e}", path.display()))?;
+        img.save(&path).map_err(|source| ExportError::Png {
+            path: path.clone(),
+            source,
+        })?;
         files.push(path);
     }
     Ok(files)

@@ -13,30 +13,51 @@ use std::sync::Arc;
 /// The names `--demo` accepts.
 pub const DEMO_NAMES: [&str; 4] = ["cornell", "furnace", "warehouse", "office"];
 
+/// A demo name or size that does not make a scene.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum DemoError {
+    #[error("unknown demo scene '{0}'; choose one of {names}", names = DEMO_NAMES.join(", "))]
+    Unknown(String),
+    #[error("{demo} {what} must be {range}, got {got}")]
+    Size {
+        demo: &'static str,
+        what: &'static str,
+        range: &'static str,
+        got: f32,
+    },
+}
+
 /// Builds a demo by name; `size` is the warehouse's scale (1 = a few thousand triangles,
 /// 60 ≈ one million), the furnace sphere's radius in metres and the office's room count.
-pub fn build(name: &str, size: Option<f32>) -> Result<Scene, String> {
+pub fn build(name: &str, size: Option<f32>) -> Result<Scene, DemoError> {
     match name {
         "cornell" => Ok(cornell()),
         "furnace" => Ok(furnace(size.unwrap_or(1.0), 0.5, 100.0)),
         "warehouse" => {
             let s = size.unwrap_or(4.0);
             if !(s.is_finite() && (1.0..=200.0).contains(&s)) {
-                return Err(format!("warehouse size must be 1..200, got {s}"));
+                return Err(DemoError::Size {
+                    demo: "warehouse",
+                    what: "size",
+                    range: "1..200",
+                    got: s,
+                });
             }
             Ok(warehouse(s.round() as u32))
         }
         "office" => {
             let s = size.unwrap_or(8.0);
             if !(s.is_finite() && (2.0..=64.0).contains(&s)) {
-                return Err(format!("office room count must be 2..64, got {s}"));
+                return Err(DemoError::Size {
+                    demo: "office",
+                    what: "room count",
+                    range: "2..64",
+                    got: s,
+                });
             }
             Ok(office(s.round() as u32 / 2 * 2))
         }
-        other => Err(format!(
-            "unknown demo scene '{other}'; choose one of {}",
-            DEMO_NAMES.join(", ")
-        )),
+        other => Err(DemoError::Unknown(other.to_string())),
     }
 }
 

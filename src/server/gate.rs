@@ -143,7 +143,7 @@ impl Gate {
             let t = Instant::now();
             j.append(edits).map_err(|e| {
                 tracing::error!("journal: {e}");
-                self.shared.health.set_journal_failure(Some(e.clone()));
+                self.shared.health.set_journal_failure(Some(e.to_string()));
                 ProtocolError::new(
                     ErrorCode::Internal,
                     format!("the edit could not be journaled, nothing changed: {e}"),

@@ -168,7 +168,7 @@ async fn lightmap_page(State(app): State<Arc<App>>, Path(file): Path<String>) ->
         (p.seq, pg.width, pg.height, pg.assemble())
     };
     file_response("image/x-exr", seq, move || {
-        crate::lightmap::export::exr_bytes(width, height, &values)
+        crate::lightmap::export::exr_bytes(width, height, &values).map_err(|e| e.to_string())
     })
     .await
 }

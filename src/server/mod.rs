@@ -169,20 +169,52 @@ impl Running {
     }
 }
 
+/// What starting the server can fail with.
+#[derive(Debug, thiserror::Error)]
+pub enum StartError {
+    /// The editors' token given is too short, or none could be generated.
+    #[error("{0}")]
+    Token(String),
+    #[error(transparent)]
+    Engine(#[from] crate::engine::EngineError),
+    #[error(transparent)]
+    Journal(#[from] crate::journal::JournalError),
+    /// A journaled edit does not apply to the scene it was journaled on.
+    #[error("journal line {line}: {error}")]
+    Restore {
+        line: usize,
+        error: crate::scene::EditError,
+    },
+    #[error("binding {addr}: {source}")]
+    Bind {
+        addr: SocketAddr,
+        #[source]
+        source: std::io::Error,
+    },
+    /// A thread could not be started (or the engine's set-up task panicked).
+    #[error("starting the {what}: {message}")]
+    Thread { what: &'static str, message: String },
+}
+
 /// A random 128-bit token, as hex, from the OS.
-fn generate_token() -> Result<String, String> {
+fn generate_token() -> Result<String, StartError> {
     let mut b = [0u8; 16];
-    getrandom::fill(&mut b)
-        .map_err(|e| format!("no randomness for a token ({e}); give --token-file"))?;
+    getrandom::fill(&mut b).map_err(|e| {
+        StartError::Token(format!(
+            "no randomness for a token ({e}); give --token-file"
+        ))
+    })?;
     Ok(b.iter().map(|x| format!("{x:02x}")).collect())
 }
 
 /// Builds the engine (restoring the journal), binds and serves. Returns once listening.
-pub async fn start(options: ServeOptions) -> Result<Running, String> {
+pub async fn start(options: ServeOptions) -> Result<Running, StartError> {
     let token = match &options.token {
         Some(t) => {
             if t.len() < 16 {
-                return Err("the token must be at least 16 characters".into());
+                return Err(StartError::Token(
+                    "the token must be at least 16 characters".into(),
+                ));
             }
             t.clone()
         }
@@ -222,17 +254,21 @@ pub async fn start(options: ServeOptions) -> Result<Running, String> {
                 tracing::warn!("journal: {note}");
             }
             for e in &log.edits {
-                engine
-                    .apply(&e.edit)
-                    .map_err(|err| format!("journal line {}: {err}", e.line))?;
+                engine.apply(&e.edit).map_err(|error| StartError::Restore {
+                    line: e.line,
+                    error,
+                })?;
             }
             restored = log.edits.len();
             journal = Some(j);
         }
-        Ok::<_, String>((engine, journal, restored))
+        Ok::<_, StartError>((engine, journal, restored))
     })
     .await
-    .map_err(|e| e.to_string())??;
+    .map_err(|e| StartError::Thread {
+        what: "engine set-up",
+        message: e.to_string(),
+    })??;
     let atlas = Arc::new(engine.atlas().clone());
     let mut published = Published::new(engine.lightmap(), atlas, engine.scene().current().clone());
     let journal_length = journal.as_ref().map_or(0, |j: &Journal| j.len());
@@ -264,12 +300,18 @@ pub async fn start(options: ServeOptions) -> Result<Running, String> {
     let engine_thread = std::thread::Builder::new()
         .name("kiln-engine".into())
         .spawn(move || worker.run(rx))
-        .map_err(|e| e.to_string())?;
+        .map_err(|e| StartError::Thread {
+            what: "engine thread",
+            message: e.to_string(),
+        })?;
     let (edits, edit_rx) = mpsc::channel();
     std::thread::Builder::new()
         .name("kiln-gate".into())
         .spawn(move || gate.run(edit_rx))
-        .map_err(|e| e.to_string())?;
+        .map_err(|e| StartError::Thread {
+            what: "gate thread",
+            message: e.to_string(),
+        })?;
     let app = Arc::new(App {
         shared,
         commands,
@@ -284,8 +326,14 @@ pub async fn start(options: ServeOptions) -> Result<Running, String> {
     });
     let listener = tokio::net::TcpListener::bind(listen)
         .await
-        .map_err(|e| format!("binding {listen}: {e}"))?;
-    let addr = listener.local_addr().map_err(|e| e.to_string())?;
+        .map_err(|source| StartError::Bind {
+            addr: listen,
+            source,
+        })?;
+    let addr = listener.local_addr().map_err(|source| StartError::Bind {
+        addr: listen,
+        source,
+    })?;
     let router = http::router(app.clone());
     let (shutdown, stop) = tokio::sync::oneshot::channel::<()>();
     let refused = app.shared.metrics.connections_refused.clone();

@@ -100,12 +100,16 @@ pub struct Worker {
 
 impl Worker {
     /// One engine step, or the injected fault once its count of steps is reached.
-    fn step(&mut self, budget: StepBudget) -> Result<crate::engine::UpdateReport, String> {
+    fn step(
+        &mut self,
+        budget: StepBudget,
+    ) -> Result<crate::engine::UpdateReport, crate::engine::EngineError> {
         if let Some(n) = self.fail_after_steps {
             if self.shared.metrics.steps.load(Relaxed) >= n {
-                return Err(format!(
+                // It stands in for a lost device.
+                return Err(crate::engine::EngineError::Backend(format!(
                     "injected fault after {n} steps (--fail-engine-after-steps)"
-                ));
+                )));
             }
         }
         self.engine.step(budget)
@@ -217,7 +221,7 @@ impl Worker {
                         // A backend failure: stop stepping rather than spin; the state is
                         // whole (a failed step applies nothing) and edits still journal.
                         tracing::error!("engine step failed: {e}; updates paused");
-                        self.shared.health.set_engine_failure(Some(e));
+                        self.shared.health.set_engine_failure(Some(e.to_string()));
                         self.pacing.paused = true;
                         self.shared.paused.store(true, Relaxed);
                     }

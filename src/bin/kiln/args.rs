@@ -58,7 +58,7 @@ impl SceneArgs {
         match (&self.scene, &self.demo) {
             (Some(f), None) => load_file(f),
             (None, Some(d)) => Ok(LoadedScene {
-                scene: demo::build(d, self.size).map_err(anyhow::Error::msg)?,
+                scene: demo::build(d, self.size)?,
                 origin_name: demo_origin(d, self.size),
                 hash: String::new(),
                 bytes: Vec::new(),
@@ -117,8 +117,7 @@ impl Device {
 
     /// Opens the backend and says on stderr which one and why.
     pub fn open(self) -> Result<kiln::accumulate::Backend> {
-        let (backend, why) =
-            kiln::accumulate::Backend::choose(self.name()).map_err(anyhow::Error::msg)?;
+        let (backend, why) = kiln::accumulate::Backend::choose(self.name())?;
         eprintln!("device: {why}");
         Ok(backend)
     }

@@ -74,8 +74,7 @@ pub fn run(a: BakeArgs) -> Result<i32> {
         a.settings.bake_settings(),
         backend,
         &mut progress,
-    )
-    .map_err(anyhow::Error::msg)?;
+    )?;
     bar.finish_and_clear();
     let r = &bake.report;
     let engine = &bake.engine;
@@ -91,9 +90,7 @@ pub fn run(a: BakeArgs) -> Result<i32> {
     );
     write_lightmap(engine, &a.out)?;
     if let Some(p) = &a.png {
-        for f in kiln::lightmap::export::write_png(engine.lightmap(), engine.atlas(), p)
-            .map_err(anyhow::Error::msg)?
-        {
+        for f in kiln::lightmap::export::write_png(engine.lightmap(), engine.atlas(), p)? {
             eprintln!("wrote {}", f.display());
         }
     }
@@ -122,9 +119,7 @@ pub fn run(a: BakeArgs) -> Result<i32> {
 
 /// Writes every page of the engine's lightmap as EXR (lux) and says which files.
 pub fn write_lightmap(engine: &Engine, out: &Path) -> Result<()> {
-    for f in kiln::lightmap::export::write_exr(engine.lightmap(), engine.atlas(), out)
-        .map_err(anyhow::Error::msg)?
-    {
+    for f in kiln::lightmap::export::write_exr(engine.lightmap(), engine.atlas(), out)? {
         eprintln!("wrote {}", f.display());
     }
     Ok(())

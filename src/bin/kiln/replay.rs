@@ -106,11 +106,9 @@ pub fn run(a: ReplayArgs, matches: &ArgMatches) -> Result<i32> {
     let mut settings = start.settings;
     settings.accumulate.contribution_cache_mib = a.steps.contribution_cache_mib;
     let backend = a.settings.device.open()?;
-    let mut engine = Engine::new(start.scene, settings, backend).map_err(anyhow::Error::msg)?;
+    let mut engine = Engine::new(start.scene, settings, backend)?;
     let t = Instant::now();
-    let steps = engine
-        .run_to_convergence(a.steps.budget(), 1_000_000)
-        .map_err(anyhow::Error::msg)?;
+    let steps = engine.run_to_convergence(a.steps.budget(), 1_000_000)?;
     eprintln!(
         "origin baked: {steps} steps, {:.2} s",
         t.elapsed().as_secs_f64()
@@ -264,8 +262,8 @@ fn from_journal(a: &ReplayArgs, matches: &ArgMatches) -> Result<Start> {
         ))
         .into());
     }
-    let origin = Origin::read(dir).map_err(anyhow::Error::msg)?;
-    let settings = BakeSettings::from_origin_text(&origin.settings).map_err(anyhow::Error::msg)?;
+    let origin = Origin::read(dir)?;
+    let settings = BakeSettings::from_origin_text(&origin.settings)?;
     let scene = journal_scene(&origin, a.scene.scene.as_deref(), dir)?;
     let edits = dir.join(EDITS_FILE);
     let edits = if edits.exists() {
@@ -309,7 +307,7 @@ fn journal_scene(origin: &Origin, scene_file: Option<&Path>, dir: &Path) -> Resu
             ))
             .into());
         }
-        Ok(demo::build(name, size).map_err(anyhow::Error::msg)?)
+        Ok(demo::build(name, size)?)
     } else if origin.scene.starts_with("file:") {
         let file = scene_file.map_or_else(|| dir.join(SCENE_FILE), Path::to_path_buf);
         if !file.exists() {
@@ -357,7 +355,7 @@ fn from_log(a: &ReplayArgs) -> Result<Start> {
 
 /// The edits of a log, with their line numbers; what verification found goes to stderr.
 fn read_log(log: &Path) -> Result<Vec<(usize, Edit)>> {
-    let parsed = kiln::journal::read_edits_file(log).map_err(anyhow::Error::msg)?;
+    let parsed = kiln::journal::read_edits_file(log)?;
     if parsed.records > 0 && parsed.unverified > 0 {
         eprintln!(
             "{}: {} edits without checksums (an older journal's); not verified",
@@ -432,7 +430,7 @@ fn step_edit(
                 break false;
             }
         }
-        engine.step(a.steps.budget()).map_err(anyhow::Error::msg)?;
+        engine.step(a.steps.budget())?;
         steps += 1;
         snapshot(engine, steps);
         if steps > 1_000_000 {
@@ -519,7 +517,7 @@ fn compare(engine: &Engine, reference: &Path) -> Result<Comparison> {
     let (mut sq, mut n, mut max_abs) = (0.0f64, 0usize, 0.0f64);
     for page in 0..pages {
         let path = page_path(reference, page);
-        let (w, h, want) = read_exr(&path).map_err(anyhow::Error::msg)?;
+        let (w, h, want) = read_exr(&path)?;
         let p = &atlas.pages[page];
         if (w, h) != (p.width as usize, p.height as usize) {
             shape.get_or_insert(format!(

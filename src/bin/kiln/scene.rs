@@ -23,7 +23,7 @@ pub enum SceneCommand {
 pub fn run(command: SceneCommand) -> Result<i32> {
     match command {
         SceneCommand::Export { demo: d, size, out } => {
-            let scene = demo::build(&d, size).map_err(anyhow::Error::msg)?;
+            let scene = demo::build(&d, size)?;
             let bytes = gltf_export::to_glb(scene.current()).map_err(anyhow::Error::msg)?;
             std::fs::write(&out, bytes).with_context(|| format!("writing {}", out.display()))?;
             eprintln!(

@@ -82,9 +82,7 @@ pub fn run(a: ServeArgs) -> Result<i32> {
     let runtime = tokio::runtime::Runtime::new()?;
     runtime.block_on(async move {
         eprintln!("baking {name} (the server listens once the engine is built)...");
-        let running = kiln::server::start(options)
-            .await
-            .map_err(anyhow::Error::msg)?;
+        let running = kiln::server::start(options).await?;
         if running.restored_edits > 0 {
             eprintln!("restored {} edits from the journal", running.restored_edits);
         }

@@ -320,7 +320,8 @@ pub fn run_scene(
             continue;
         }
         let t = std::time::Instant::now();
-        let bake = Bake::run(scene.clone(), s.clone(), Backend::Cpu, &mut |_, _, _| {})?;
+        let bake = Bake::run(scene.clone(), s.clone(), Backend::Cpu, &mut |_, _, _| {})
+            .map_err(|e| e.to_string())?;
         let seconds = t.elapsed().as_secs_f64();
         let lights: Vec<Option<Vec3>> = bake
             .engine

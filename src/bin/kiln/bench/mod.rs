@@ -154,7 +154,7 @@ fn bench_accuracy(scenes: &[String], options: &accuracy::SweepOptions, out: &Pat
         } else if name == "warehouse" {
             demo::warehouse(2)
         } else {
-            demo::build(name, None).map_err(anyhow::Error::msg)?
+            demo::build(name, None)?
         };
         let label = Path::new(name)
             .file_stem()
@@ -229,7 +229,7 @@ fn bench_lightmaps(
     lightmaps: &[String],
     out: Option<&Path>,
 ) -> Result<()> {
-    let scene = demo::build(d, size).map_err(anyhow::Error::msg)?;
+    let scene = demo::build(d, size)?;
     let mut settings = kiln::settings::BakeSettings::default();
     settings.atlas.texels_per_metre = texel_density;
     let mut maps = Vec::new();
@@ -251,8 +251,7 @@ fn bench_lightmaps(
             ),
             None => (rest, 1.0),
         };
-        let (w, h, mut values) =
-            kiln::lightmap::export::read_exr(Path::new(path)).map_err(anyhow::Error::msg)?;
+        let (w, h, mut values) = kiln::lightmap::export::read_exr(Path::new(path))?;
         if bottom_up {
             values = values.chunks(w.max(1)).rev().flatten().copied().collect();
         }

@@ -58,8 +58,9 @@ fn measure(
     (object, to): (u32, Vec3),
 ) -> Result<Point, String> {
     let t = Instant::now();
-    let mut e = Engine::new(scene, settings, Backend::Cpu)?;
-    e.run_to_convergence(StepBudget::default(), 1_000_000)?;
+    let mut e = Engine::new(scene, settings, Backend::Cpu).map_err(|e| e.to_string())?;
+    e.run_to_convergence(StepBudget::default(), 1_000_000)
+        .map_err(|e| e.to_string())?;
     let bake = t.elapsed().as_secs_f64();
     let edit = Edit::MoveObject {
         object: kiln::scene::ObjectId(object),
@@ -71,7 +72,8 @@ fn measure(
     };
     e.apply(&edit).map_err(|x| x.to_string())?;
     let t = Instant::now();
-    e.run_to_convergence(StepBudget::default(), 1_000_000)?;
+    e.run_to_convergence(StepBudget::default(), 1_000_000)
+        .map_err(|e| e.to_string())?;
     Ok(Point {
         axis,
         size,
