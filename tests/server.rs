@@ -252,3 +252,83 @@ async fn the_first_bake_streams_in_whole_updates() {
     editor.close().await;
     server.stop().await;
 }
+
+/// The `scene` message reports each object's transform exactly as the server holds it: a
+/// DCC client echoing every reported transform back as `move_object` (a sync) changes no
+/// bit of the converged lightmap. Reporting the matrix decomposed used to come back with
+/// scale 0.99999994 for a rotated box and change thousands of lightmap values.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn echoing_the_reported_transforms_changes_nothing() {
+    use kiln::scene::Transform;
+    // A placement whose matrix does not decompose back to it exactly.
+    let placement = (1..400)
+        .map(|k| {
+            let axis = glam::Vec3::new(1.0, 2.0, 3.0).normalize();
+            Transform {
+                translation: [0.1, 0.3, 0.2],
+                rotation: glam::Quat::from_axis_angle(axis, 0.0123 * k as f32).to_array(),
+                scale: [0.9, 1.1, 0.7],
+            }
+        })
+        .find(|t| Transform::from_affine(&t.to_affine()) != *t)
+        .expect("an inexact decomposition");
+    let server = start(options()).await.unwrap();
+    let addr = server.addr;
+    let mut editor = Client::connect(addr).await;
+    editor.hello("editor", Some(&server.token)).await;
+    let ack = editor
+        .request(
+            json!({"type": "edit", "id": "m", "edit": {"edit": "move_object",
+            "object": 6, "transform": placement}}),
+        )
+        .await;
+    assert_eq!(ack["type"], "ack", "{ack}");
+    wait_converged(addr).await;
+    let (_, before) = server_page(addr, 0).await;
+    let reported = editor.request(json!({"type": "scene", "id": "s"})).await;
+    let objects = reported["objects"].as_array().unwrap().clone();
+    let as_held: Transform = serde_json::from_value(objects[6]["transform"].clone()).unwrap();
+    assert_eq!(as_held, placement, "reported as given");
+    for (i, o) in objects.iter().enumerate() {
+        let ack = editor
+            .request(
+                json!({"type": "edit", "id": i, "edit": {"edit": "move_object",
+                "object": o["id"], "transform": o["transform"]}}),
+            )
+            .await;
+        assert_eq!(ack["type"], "ack", "{ack}");
+    }
+    let h = wait_converged(addr).await;
+    assert_eq!(h["epoch"], 1 + objects.len() as u64, "every echo applied");
+    let (_, after) = server_page(addr, 0).await;
+    let bits = |v: &[[f32; 3]]| v.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>();
+    let changed = bits(&before)
+        .iter()
+        .zip(bits(&after))
+        .filter(|(a, b)| **a != *b)
+        .count();
+    assert_eq!(changed, 0, "{changed} lightmap values changed");
+    server.stop().await;
+}
+
+/// Objects imported from a GLB (Blender's, whose nodes rotate the boxes) report a placement
+/// that moves them back to the same matrix, and the same placement after a GLB round trip
+/// through kiln's export.
+#[test]
+fn imported_placements_round_trip() {
+    let path =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/cornell_point.glb");
+    let scene = kiln::scene::gltf_import::load_path(&path).unwrap().scene;
+    let state = scene.current();
+    for o in state.objects.values() {
+        assert_eq!(o.placement.to_affine(), o.transform, "{}", o.name);
+    }
+    let glb = kiln::scene::gltf_export::to_glb(state).unwrap();
+    let again = kiln::scene::gltf_import::load_slice(&glb, None)
+        .unwrap()
+        .scene;
+    for (a, b) in state.objects.values().zip(again.current().objects.values()) {
+        assert_eq!(a.placement, b.placement, "{}", a.name);
+        assert_eq!(a.transform, b.transform, "{}", a.name);
+    }
+}

@@ -174,8 +174,11 @@ pub fn to_glb_with_views(
             primitives.push(prim);
         }
         meshes.push(json!({"name": object.name, "primitives": primitives}));
-        let m = glam::Mat4::from(object.transform).to_cols_array();
-        nodes.push(json!({"name": object.name, "mesh": meshes.len() - 1, "matrix": m}));
+        nodes.push(crate::scene::gltf_export::node_json(
+            &object.name,
+            meshes.len() - 1,
+            &object.placement,
+        ));
     }
     let mut doc = base_document(
         &mut bin,

@@ -97,13 +97,13 @@ impl SceneBuilder {
         let id = ObjectId(s.objects.len() as u32);
         Arc::make_mut(&mut s.objects).insert(
             id,
-            Arc::new(Object {
-                name: name.into(),
+            Arc::new(Object::placed(
+                name.into(),
                 mesh,
-                transform,
+                super::Transform::from_affine(&transform),
                 materials,
-                receives_lightmap: true,
-            }),
+                true,
+            )),
         );
         id
     }

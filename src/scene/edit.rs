@@ -41,6 +41,18 @@ fn unit_scale() -> [f32; 3] {
 }
 
 impl Transform {
+    /// The placement of a matrix: its scale, rotation and translation, decomposed. The matrix
+    /// an object is placed with is then [`Transform::to_affine`] of this, so that the TRS the
+    /// server reports moves it back to the very same bits.
+    pub fn from_affine(a: &Affine3A) -> Transform {
+        let (scale, rotation, translation) = a.to_scale_rotation_translation();
+        Transform {
+            translation: translation.to_array(),
+            rotation: rotation.to_array(),
+            scale: scale.to_array(),
+        }
+    }
+
     pub fn to_affine(&self) -> Affine3A {
         Affine3A::from_scale_rotation_translation(
             Vec3::from(self.scale),
@@ -624,13 +636,13 @@ pub(super) fn apply_validated(edit: &Edit, state: &mut SceneState, ids: &mut Nex
             ids.object += 1;
             Arc::make_mut(&mut state.objects).insert(
                 id,
-                Arc::new(Object {
-                    name: name.clone(),
-                    mesh: *mesh,
-                    transform: transform.to_affine(),
-                    materials: materials.clone(),
-                    receives_lightmap: *receives_lightmap,
-                }),
+                Arc::new(Object::placed(
+                    name.clone(),
+                    *mesh,
+                    *transform,
+                    materials.clone(),
+                    *receives_lightmap,
+                )),
             );
         }
         Edit::RemoveObject { object } => {
@@ -638,8 +650,7 @@ pub(super) fn apply_validated(edit: &Edit, state: &mut SceneState, ids: &mut Nex
         }
         Edit::MoveObject { object, transform } => {
             let objects = Arc::make_mut(&mut state.objects);
-            Arc::make_mut(objects.get_mut(object).expect("validated")).transform =
-                transform.to_affine();
+            Arc::make_mut(objects.get_mut(object).expect("validated")).place(*transform);
         }
         Edit::SetObjectMaterial {
             object,

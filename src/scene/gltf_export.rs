@@ -9,7 +9,7 @@
 
 use super::light::{Aperture, EmissionProfile, Intensity, Light};
 use super::photometry::{PhotometricTable, PhotometricType};
-use super::{MeshId, SceneState};
+use super::{MeshId, SceneState, Transform};
 use serde_json::{json, Value};
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -200,8 +200,7 @@ pub fn to_glb(state: &SceneState) -> Result<Vec<u8>, String> {
             meshes.push(json!({"name": state.meshes[&object.mesh].name, "primitives": prims}));
             meshes.len() - 1
         });
-        let m = glam::Mat4::from(object.transform).to_cols_array();
-        let mut node = json!({"name": object.name, "mesh": mi, "matrix": m});
+        let mut node = node_json(&object.name, mi, &object.placement);
         if !object.receives_lightmap {
             node["extras"] = json!({"kiln_lightmap": false});
         }
@@ -404,4 +403,18 @@ pub fn write_ies(t: &PhotometricTable) -> String {
         s += &line(&mut row.iter().copied());
     }
     s
+}
+
+/// A glTF node of a mesh at a placement, as TRS: the placement itself, so that a GLB kiln
+/// writes reads back to the same bits. glTF wants a unit quaternion; one an edit gave further
+/// from unit than its validator allows is written normalized (and reads back within rounding).
+pub(crate) fn node_json(name: &str, mesh: usize, p: &Transform) -> Value {
+    let q = glam::Quat::from_array(p.rotation);
+    let rotation = if (q.length() - 1.0).abs() <= 5e-6 {
+        p.rotation
+    } else {
+        q.normalize().to_array()
+    };
+    json!({"name": name, "mesh": mesh, "translation": p.translation, "rotation": rotation,
+        "scale": p.scale})
 }

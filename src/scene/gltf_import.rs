@@ -26,7 +26,9 @@
 
 use super::light::{Aperture, EmissionProfile, Intensity, Light};
 use super::photometry::PhotometricTable;
-use super::{LightId, Material, MaterialId, Mesh, MeshId, Object, ObjectId, Scene, SceneState};
+use super::{
+    LightId, Material, MaterialId, Mesh, MeshId, Object, ObjectId, Scene, SceneState, Transform,
+};
 use glam::{Affine3A, Mat4, Vec2, Vec3};
 use gltf::accessor::{DataType, Dimensions};
 use gltf::mesh::Mode;
@@ -272,7 +274,7 @@ impl Importer<'_> {
                 .as_ref()
                 .and_then(|e| e.kiln_lightmap)
                 .unwrap_or(true);
-            self.add_object(node, &mesh, world, receives)?;
+            self.add_object(node, &mesh, world, parent == Mat4::IDENTITY, receives)?;
         }
         if let Some(light) = node.light() {
             self.add_punctual_light(node, &light, world);
@@ -300,6 +302,7 @@ impl Importer<'_> {
         node: &gltf::Node,
         mesh: &gltf::Mesh,
         world: Mat4,
+        parent_is_identity: bool,
         receives: bool,
     ) -> Result<(), ImportError> {
         let Some(mesh_id) = self.mesh(mesh)? else {
@@ -310,16 +313,30 @@ impl Importer<'_> {
             .filter(|p| primitive_is_triangles(p) && p.get(&gltf::Semantic::Positions).is_some())
             .map(|p| self.material(p.material()))
             .collect();
+        // A node at the root given as TRS keeps it exactly (a GLB kiln exported, for one);
+        // anything else is the world matrix decomposed.
+        let placement = match node.transform() {
+            gltf::scene::Transform::Decomposed {
+                translation,
+                rotation,
+                scale,
+            } if parent_is_identity => Transform {
+                translation,
+                rotation,
+                scale,
+            },
+            _ => Transform::from_affine(&Affine3A::from_mat4(world)),
+        };
         let id = ObjectId(self.state.objects.len() as u32);
         Arc::make_mut(&mut self.state.objects).insert(
             id,
-            Arc::new(Object {
-                name: Self::node_name(node),
-                mesh: mesh_id,
-                transform: Affine3A::from_mat4(world),
+            Arc::new(Object::placed(
+                Self::node_name(node),
+                mesh_id,
+                placement,
                 materials,
-                receives_lightmap: receives,
-            }),
+                receives,
+            )),
         );
         Ok(())
     }

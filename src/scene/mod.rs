@@ -210,14 +210,43 @@ impl Material {
 pub struct Object {
     pub name: String,
     pub mesh: MeshId,
-    /// Object-to-world transform. Edits move objects rigidly; a non-uniform scale can come
-    /// from the asset (glTF node scale) and is kept as part of the transform.
+    /// Where the object is, as scale, rotation and translation: what the server reports and
+    /// an edit gives. The truth the matrix is made from.
+    pub placement: Transform,
+    /// Object-to-world transform, always `placement.to_affine()` ([`Object::place`]). Edits
+    /// move objects rigidly; a non-uniform scale can come from the asset (glTF node scale).
     pub transform: Affine3A,
     /// Material for each slot of the mesh.
     pub materials: Vec<MaterialId>,
     /// Whether the object gets lightmap texels (it still casts shadows and bounces light
     /// either way).
     pub receives_lightmap: bool,
+}
+
+impl Object {
+    /// An object at `placement`.
+    pub fn placed(
+        name: String,
+        mesh: MeshId,
+        placement: Transform,
+        materials: Vec<MaterialId>,
+        receives_lightmap: bool,
+    ) -> Object {
+        Object {
+            name,
+            mesh,
+            placement,
+            transform: placement.to_affine(),
+            materials,
+            receives_lightmap,
+        }
+    }
+
+    /// Moves the object to `placement` (its matrix follows).
+    pub fn place(&mut self, placement: Transform) {
+        self.placement = placement;
+        self.transform = placement.to_affine();
+    }
 }
 
 /// One version of the whole scene. Cheap to clone: maps are shared until an edit touches them.

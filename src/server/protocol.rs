@@ -668,19 +668,14 @@ impl ServerMessage {
                 .objects
                 .iter()
                 .map(|(k, o)| {
-                    let (scale, rotation, translation) =
-                        o.transform.to_scale_rotation_translation();
                     ObjectInfo {
                         id: k.0,
                         name: o.name.clone(),
                         mesh: o.mesh.0,
                         triangles: state.meshes.get(&o.mesh).map_or(0, |m| m.triangles.len()),
                         materials: o.materials.iter().map(|m| m.0).collect(),
-                        transform: crate::scene::Transform {
-                            translation: translation.to_array(),
-                            rotation: rotation.to_array(),
-                            scale: scale.to_array(),
-                        },
+                        // Exactly as held: sent back as `move_object` it changes nothing.
+                        transform: o.placement,
                         receives_lightmap: o.receives_lightmap,
                     }
                 })
