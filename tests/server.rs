@@ -332,3 +332,45 @@ fn imported_placements_round_trip() {
         assert_eq!(a.transform, b.transform, "{}", a.name);
     }
 }
+
+/// A web app on another origin can read every HTTP endpoint (CORS): the downloads and the
+/// health carry `Access-Control-Allow-Origin: *` with `X-Kiln-Seq` exposed, and a preflight
+/// for `POST /probe` is answered.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn other_origins_may_read_the_http_endpoints() {
+    let server = start(options()).await.unwrap();
+    let addr = server.addr;
+    wait_converged(addr).await;
+    for path in [
+        "/scene.glb",
+        "/lightmap/0.exr",
+        "/healthz",
+        "/metrics",
+        "/no/such",
+    ] {
+        let (status, headers, _) = http_get(addr, path).await;
+        assert!(status == 200 || path == "/no/such", "{path}: {status}");
+        assert_eq!(
+            header(&headers, "access-control-allow-origin"),
+            Some("*"),
+            "{path}"
+        );
+        assert_eq!(
+            header(&headers, "access-control-expose-headers"),
+            Some("x-kiln-seq"),
+            "{path}"
+        );
+    }
+    let (status, headers, _) = http_request(addr, "OPTIONS", "/probe", b"").await;
+    assert_eq!(status, 204);
+    assert!(header(&headers, "access-control-allow-methods").is_some_and(|m| m.contains("POST")));
+    assert_eq!(
+        header(&headers, "access-control-allow-headers"),
+        Some("content-type")
+    );
+    let body = br#"{"points":[{"position":[0,0,0],"normal":[0,1,0]}]}"#;
+    let (status, headers, _) = http_request(addr, "POST", "/probe", body).await;
+    assert_eq!(status, 200);
+    assert_eq!(header(&headers, "access-control-allow-origin"), Some("*"));
+    server.stop().await;
+}
