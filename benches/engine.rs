@@ -235,7 +235,7 @@ fn scenarios(state: &SceneState) -> Vec<(&'static str, Edit)> {
         (
             "move object",
             Edit::MoveObject {
-                object: *mover,
+                object: (*mover).into(),
                 transform: Transform {
                     translation: (translation + Vec3::new(0.25, 0.0, 0.15)).to_array(),
                     rotation: rotation.to_array(),
@@ -246,7 +246,7 @@ fn scenarios(state: &SceneState) -> Vec<(&'static str, Edit)> {
         (
             "rotate light",
             Edit::ModifyLight {
-                light,
+                light: light.into(),
                 change: LightChange {
                     rotation: Some(state.lights[&light].rotation * Quat::from_rotation_x(0.3)),
                     ..Default::default()
@@ -273,12 +273,14 @@ fn scenarios(state: &SceneState) -> Vec<(&'static str, Edit)> {
         ),
         (
             "delete large object",
-            Edit::RemoveObject { object: largest },
+            Edit::RemoveObject {
+                object: largest.into(),
+            },
         ),
         (
             "change albedo",
             Edit::ChangeMaterial {
-                material: *state.materials.keys().next().unwrap(),
+                material: (*state.materials.keys().next().unwrap()).into(),
                 change: MaterialChange {
                     albedo: Some(Vec3::new(0.3, 0.5, 0.7)),
                     ..Default::default()
@@ -288,7 +290,7 @@ fn scenarios(state: &SceneState) -> Vec<(&'static str, Edit)> {
         (
             "change intensity",
             Edit::ModifyLight {
-                light,
+                light: light.into(),
                 change: LightChange {
                     intensity: Some(Intensity::Lumens(1500.0)),
                     ..Default::default()

@@ -78,7 +78,7 @@ fn main() {
             let (scale, rotation, translation) = object.transform.to_scale_rotation_translation();
             let moved = scene
                 .apply(&Edit::MoveObject {
-                    object: carton,
+                    object: carton.into(),
                     transform: Transform {
                         translation: (translation + glam::Vec3::new(0.3, 0.0, 0.0)).to_array(),
                         rotation: rotation.to_array(),
@@ -96,7 +96,7 @@ fn main() {
             let light = *state.lights.keys().next().unwrap();
             let dimmed = scene
                 .apply(&Edit::ModifyLight {
-                    light: LightId(light.0),
+                    light: LightId(light.0).into(),
                     change: LightChange {
                         intensity: Some(Intensity::Lumens(1234.0)),
                         ..Default::default()

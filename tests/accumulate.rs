@@ -253,7 +253,7 @@ fn subtracting_with_the_old_epoch_equals_a_fresh_bake() {
     accumulate(&mut lm, &atlas, &entries(&ls, 1, &old), &settings);
     let moved = scene
         .apply(&Edit::MoveObject {
-            object: ObjectId(5),
+            object: ObjectId(5).into(),
             transform: Transform {
                 translation: [0.2, 0.6, 0.3],
                 rotation: [0.0, 0.38, 0.0, 0.925],
@@ -276,7 +276,7 @@ fn subtracting_with_the_old_epoch_equals_a_fresh_bake() {
     // Removing the object: its texels get nothing from the new epoch.
     let removed = scene
         .apply(&Edit::RemoveObject {
-            object: ObjectId(5),
+            object: ObjectId(5).into(),
         })
         .unwrap();
     let gone = Epoch::of_state(removed);
@@ -642,7 +642,10 @@ fn differential_reevaluation_equals_full_subtract_and_add() {
         );
         let new = Epoch::of_state(
             scene
-                .apply(&Edit::MoveObject { object, transform })
+                .apply(&Edit::MoveObject {
+                    object: object.into(),
+                    transform,
+                })
                 .unwrap(),
         );
         let mut full = base.clone();
@@ -798,7 +801,7 @@ fn epochs_share_the_flat_bottom_levels_of_unchanged_meshes() {
     let old = Epoch::new(first, old_bvh.clone());
     let moved = scene
         .apply(&Edit::MoveObject {
-            object: ObjectId(6),
+            object: ObjectId(6).into(),
             transform: Transform {
                 translation: [0.1, 0.3, 0.2],
                 rotation: [0.0, 0.0, 0.0, 1.0],

@@ -455,7 +455,7 @@ fn clusters_from_a_path_store() {
     // store's VPLs, and the balance reports the nodes that leave and enter.
     let moved = scene
         .apply(&kiln::scene::Edit::MoveObject {
-            object: kiln::scene::ObjectId(6),
+            object: kiln::scene::ObjectId(6).into(),
             transform: kiln::scene::Transform {
                 translation: [0.1, 0.3, 0.2],
                 rotation: [0.0, 0.0, 0.0, 1.0],

@@ -97,7 +97,7 @@ fn accepted_edits_make_epochs_that_share_untouched_parts() {
     let e0 = scene.current().clone();
     let e1 = scene
         .apply(&Edit::MoveObject {
-            object: ObjectId(5),
+            object: ObjectId(5).into(),
             transform: Transform {
                 translation: [0.1, 0.6, 0.0],
                 rotation: [0.0, 0.0, 0.0, 1.0],
@@ -130,7 +130,7 @@ fn accepted_edits_make_epochs_that_share_untouched_parts() {
     assert!(change.is_intensity_only());
     let e2 = scene
         .apply(&Edit::ModifyLight {
-            light: LightId(0),
+            light: LightId(0).into(),
             change,
         })
         .unwrap();
@@ -139,7 +139,7 @@ fn accepted_edits_make_epochs_that_share_untouched_parts() {
 
     let e3 = scene
         .apply(&Edit::RemoveObject {
-            object: ObjectId(6),
+            object: ObjectId(6).into(),
         })
         .unwrap();
     assert_eq!(e3.objects.len(), e2.objects.len() - 1);
@@ -304,4 +304,87 @@ fn light_ranges_are_set_changed_and_taken_away() {
         "a word other than none parses"
     );
     let _: LightChange = serde_json::from_str(r#"{"range":null}"#).unwrap();
+}
+
+/// Objects, lights and materials may be named instead of numbered: a name resolves to the
+/// one thing it names in the state the edit applies to; an unknown name is an unknown id, a
+/// name several things share is refused with their ids; a name and its id give the same
+/// epoch, bit for bit.
+#[test]
+fn edits_address_by_name() {
+    let mut by_name = demo::cornell();
+    let mut by_id = demo::cornell();
+    let pairs = [
+        (
+            r#"{"edit":"move_object","object":"short_box","transform":{"translation":[0.1,0.3,0.2]}}"#,
+            r#"{"edit":"move_object","object":6,"transform":{"translation":[0.1,0.3,0.2]}}"#,
+        ),
+        (
+            r#"{"edit":"modify_light","light":"ceiling_light","change":{"intensity":{"lumens":1500}}}"#,
+            r#"{"edit":"modify_light","light":0,"change":{"intensity":{"lumens":1500}}}"#,
+        ),
+    ];
+    for (named, numbered) in pairs {
+        let a: Edit = serde_json::from_str(named).unwrap();
+        let b: Edit = serde_json::from_str(numbered).unwrap();
+        by_name.apply(&a).unwrap();
+        by_id.apply(&b).unwrap();
+    }
+    let (a, b) = (by_name.current(), by_id.current());
+    assert_eq!(
+        a.objects[&ObjectId(6)].transform,
+        b.objects[&ObjectId(6)].transform
+    );
+    assert_eq!(
+        a.lights[&LightId(0)].intensity,
+        b.lights[&LightId(0)].intensity
+    );
+    // A material by name: the one the short box uses.
+    let material = a.objects[&ObjectId(6)].materials[0];
+    let name = a.materials[&material].name.clone();
+    let e: Edit = serde_json::from_value(json!({"edit": "change_material", "material": name,
+        "change": {"albedo": [0.2, 0.2, 0.2]}}))
+    .unwrap();
+    by_name.apply(&e).unwrap();
+    assert_eq!(
+        by_name.current().materials[&material].albedo,
+        glam::Vec3::splat(0.2)
+    );
+
+    let e = reject(
+        &mut by_name,
+        r#"{"edit":"remove_object","object":"no_such_box"}"#,
+    );
+    assert!(e.unknown_id && e.field == "object", "{e}");
+    assert!(e.message.contains("no_such_box"), "{e}");
+    // Two objects with one name: neither is guessed.
+    let twin: Edit = serde_json::from_value(json!({"edit": "add_object", "name": "short_box",
+        "mesh": 6, "transform": {"translation": [0.5, 0.0, -0.5]}, "materials": [material.0]}))
+    .unwrap();
+    by_name.apply(&twin).unwrap();
+    let e = reject(
+        &mut by_name,
+        r#"{"edit":"remove_object","object":"short_box"}"#,
+    );
+    assert!(!e.unknown_id && e.field == "object", "{e}");
+    assert!(
+        e.message.contains("2 objects are named 'short_box'") && e.message.contains("6, 7"),
+        "{e}"
+    );
+    // A mesh and materials by name in one added object.
+    let mesh_name = by_name.current().meshes[&kiln::scene::MeshId(5)]
+        .name
+        .clone();
+    let add: Edit = serde_json::from_value(json!({"edit": "add_object", "name": "third",
+        "mesh": mesh_name, "transform": {"translation": [0.0, 0.0, 0.0]}, "materials": [name]}))
+    .unwrap();
+    by_name.apply(&add).unwrap();
+    let third = by_name
+        .current()
+        .objects
+        .values()
+        .find(|o| o.name == "third")
+        .unwrap();
+    assert_eq!(third.mesh, kiln::scene::MeshId(5));
+    assert_eq!(third.materials, vec![material]);
 }

@@ -67,7 +67,7 @@ fn converged_lightmap_equals_a_fresh_accumulation_after_edits() {
     assert_equal(engine.lightmap(), &fresh(&engine), "initial bake");
     let edits = [
         Edit::MoveObject {
-            object: ObjectId(6),
+            object: ObjectId(6).into(),
             transform: Transform {
                 translation: [0.1, 0.3, 0.2],
                 rotation: [0.0, 0.2, 0.0, 0.98],
@@ -75,21 +75,21 @@ fn converged_lightmap_equals_a_fresh_accumulation_after_edits() {
             },
         },
         Edit::ChangeMaterial {
-            material: MaterialId(1),
+            material: MaterialId(1).into(),
             change: MaterialChange {
                 albedo: Some(Vec3::new(0.2, 0.6, 0.2)),
                 ..Default::default()
             },
         },
         Edit::ModifyLight {
-            light: LightId(0),
+            light: LightId(0).into(),
             change: LightChange {
                 intensity: Some(Intensity::Lumens(5000.0)),
                 ..Default::default()
             },
         },
         Edit::RemoveObject {
-            object: ObjectId(5),
+            object: ObjectId(5).into(),
         },
     ];
     for (k, e) in edits.iter().enumerate() {
@@ -118,7 +118,7 @@ fn intensity_edit_traces_nothing() {
     let rays_before = engine.store().counters().rays();
     engine
         .apply(&Edit::ModifyLight {
-            light: LightId(0),
+            light: LightId(0).into(),
             change: LightChange {
                 intensity: Some(Intensity::Lumens(1000.0)),
                 ..Default::default()
@@ -149,14 +149,14 @@ fn geometry_free_edits_reevaluate_no_visibility() {
     engine.run_to_convergence(budget, 10_000).unwrap();
     let edits = [
         Edit::ChangeMaterial {
-            material: MaterialId(0),
+            material: MaterialId(0).into(),
             change: MaterialChange {
                 albedo: Some(Vec3::new(0.2, 0.6, 0.3)),
                 ..Default::default()
             },
         },
         Edit::ModifyLight {
-            light: LightId(0),
+            light: LightId(0).into(),
             change: LightChange {
                 intensity: Some(Intensity::Lumens(2500.0)),
                 ..Default::default()
@@ -228,7 +228,7 @@ fn every_intermediate_state_is_whole_updates() {
     }
     engine
         .apply(&Edit::MoveObject {
-            object: ObjectId(5),
+            object: ObjectId(5).into(),
             transform: Transform {
                 translation: [-0.2, 0.6, 0.1],
                 rotation: [0.0, 0.3, 0.0, 0.954],
@@ -270,9 +270,9 @@ fn an_edit_behind_a_closed_wall_changes_nothing() {
     scene
         .apply(&Edit::AddObject {
             name: "behind".into(),
-            mesh,
+            mesh: mesh.into(),
             transform: hidden,
-            materials: vec![MaterialId(0)],
+            materials: vec![MaterialId(0).into()],
             receives_lightmap: false,
         })
         .unwrap();
@@ -284,7 +284,7 @@ fn an_edit_behind_a_closed_wall_changes_nothing() {
     let rays = engine.store().counters().rays();
     engine
         .apply(&Edit::MoveObject {
-            object: id,
+            object: id.into(),
             transform: Transform {
                 translation: [0.6, 1.2, -4.5],
                 ..hidden
@@ -348,7 +348,7 @@ fn random_edit_sessions_converge_to_a_fresh_accumulation() {
                     .unwrap();
                 let e = match kind {
                     0 => Edit::MoveObject {
-                        object,
+                        object: object.into(),
                         transform: Transform {
                             translation: [a * 0.5, 0.3 + c, a * 0.3],
                             rotation: [0.0, a * 0.3, 0.0, 1.0],
@@ -356,22 +356,24 @@ fn random_edit_sessions_converge_to_a_fresh_accumulation() {
                         },
                     },
                     1 => Edit::ChangeMaterial {
-                        material: MaterialId(pick % 3),
+                        material: MaterialId(pick % 3).into(),
                         change: MaterialChange {
                             albedo: Some(Vec3::new(c, 0.5, 1.0 - c)),
                             ..Default::default()
                         },
                     },
                     2 => Edit::ModifyLight {
-                        light: LightId(0),
+                        light: LightId(0).into(),
                         change: LightChange {
                             intensity: Some(Intensity::Lumens(500.0 + 4000.0 * c)),
                             ..Default::default()
                         },
                     },
-                    3 => Edit::RemoveObject { object },
+                    3 => Edit::RemoveObject {
+                        object: object.into(),
+                    },
                     _ => Edit::ModifyLight {
-                        light: LightId(0),
+                        light: LightId(0).into(),
                         change: LightChange {
                             position: Some(Vec3::new(a * 0.5, 1.99, c - 0.5)),
                             ..Default::default()

@@ -144,7 +144,7 @@ fn device_kernel_matches_its_cpu_twin() {
     let old = Epoch::of_state(state);
     let moved = scene
         .apply(&Edit::MoveObject {
-            object: ObjectId(5),
+            object: ObjectId(5).into(),
             transform: Transform {
                 translation: [0.2, 0.6, 0.3],
                 rotation: [0.0, 0.38, 0.0, 0.925],
@@ -276,7 +276,7 @@ fn device_epochs_are_freed_with_their_last_handle() {
     assert_eq!(gpu.device_epochs().len(), 1);
     let moved = scene
         .apply(&Edit::MoveObject {
-            object: ObjectId(6),
+            object: ObjectId(6).into(),
             transform: Transform {
                 translation: [0.1, 0.3, 0.2],
                 rotation: [0.0, 0.0, 0.0, 1.0],
@@ -444,7 +444,7 @@ fn the_device_differential_matches_its_twin() {
     let new = Epoch::of_state(
         scene
             .apply(&Edit::MoveObject {
-                object: ObjectId(5),
+                object: ObjectId(5).into(),
                 transform: Transform {
                     translation: [0.2, 0.6, 0.3],
                     rotation: [0.0, 0.38, 0.0, 0.925],

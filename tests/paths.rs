@@ -251,7 +251,7 @@ fn intensity_edit_rescales_without_rays() {
     let mut vpls = vpl_map(&store);
     let before = store.counters();
     let edit = Edit::ModifyLight {
-        light: LightId(0),
+        light: LightId(0).into(),
         change: LightChange {
             intensity: Some(Intensity::Lumens(4500.0)),
             color: Some(Vec3::new(0.8, 0.9, 1.0)),
@@ -291,9 +291,9 @@ fn moves_retrace_only_paths_that_meet_the_object() {
     let state = scene
         .apply(&Edit::AddObject {
             name: "far".into(),
-            mesh,
+            mesh: mesh.into(),
             transform: far,
-            materials: vec![white],
+            materials: vec![white.into()],
             receives_lightmap: true,
         })
         .unwrap();
@@ -309,7 +309,7 @@ fn moves_retrace_only_paths_that_meet_the_object() {
     store.update_scene(
         scene
             .apply(&Edit::MoveObject {
-                object: far_id,
+                object: far_id.into(),
                 transform: moved,
             })
             .unwrap(),
@@ -333,7 +333,7 @@ fn moves_retrace_only_paths_that_meet_the_object() {
     let short = ObjectId(6);
     let new_state = scene
         .apply(&Edit::MoveObject {
-            object: short,
+            object: short.into(),
             transform: Transform {
                 translation: [0.2, 0.3, 0.1],
                 rotation: [0.0, 0.2, 0.0, 0.98],
@@ -425,7 +425,7 @@ fn albedo_edit_reweights_and_retraces_only_flipped_decisions() {
     let mut albedo_edit = |store: &mut PathStore, albedo: f32| {
         let state = scene
             .apply(&Edit::ChangeMaterial {
-                material: MaterialId(0),
+                material: MaterialId(0).into(),
                 change: MaterialChange {
                     albedo: Some(Vec3::splat(albedo)),
                     ..Default::default()
@@ -564,18 +564,20 @@ fn emissive_scene() -> Scene {
     scene
         .apply(&Edit::AddObject {
             name: "glowing_box".into(),
-            mesh,
+            mesh: mesh.into(),
             transform: Transform {
                 translation: [-0.5, 1.5, 0.3],
                 rotation: [0.0, 0.0, 0.0, 1.0],
                 scale: [0.3, 0.1, 0.3],
             },
-            materials: vec![panel_material],
+            materials: vec![panel_material.into()],
             receives_lightmap: true,
         })
         .unwrap();
     scene
-        .apply(&Edit::RemoveLight { light: LightId(0) })
+        .apply(&Edit::RemoveLight {
+            light: LightId(0).into(),
+        })
         .unwrap();
     scene
         .apply(&Edit::AddLight {
@@ -626,7 +628,7 @@ fn random_edit(s: &SceneState, kind: u8, pick: u32, a: f32, b: f32, c: f32) -> O
             let (scale, rotation, translation) = o.transform.to_scale_rotation_translation();
             let rotation = Quat::from_rotation_y(b * 0.5) * rotation;
             Edit::MoveObject {
-                object: id,
+                object: id.into(),
                 transform: Transform {
                     translation: (translation + Vec3::new(a, b * 0.3, c - 0.5) * 0.1 * size)
                         .to_array(),
@@ -636,7 +638,7 @@ fn random_edit(s: &SceneState, kind: u8, pick: u32, a: f32, b: f32, c: f32) -> O
             }
         }
         2 => Edit::RemoveObject {
-            object: object(pick)?,
+            object: object(pick)?.into(),
         },
         3 => {
             let id = object(pick)?;
@@ -644,25 +646,25 @@ fn random_edit(s: &SceneState, kind: u8, pick: u32, a: f32, b: f32, c: f32) -> O
             let centre = (scene_box.min + scene_box.max) * 0.5;
             Edit::AddObject {
                 name: "added".into(),
-                mesh: o.mesh,
+                mesh: o.mesh.into(),
                 transform: Transform {
                     translation: (centre + Vec3::new(a, b, c - 0.5) * 0.3 * size).to_array(),
                     rotation: [0.0, 0.0, 0.0, 1.0],
                     scale: [0.2, 0.2, 0.2],
                 },
-                materials: o.materials.clone(),
+                materials: o.materials.iter().map(|&m| m.into()).collect(),
                 receives_lightmap: true,
             }
         }
         4 => Edit::ModifyLight {
-            light: light(pick)?,
+            light: light(pick)?.into(),
             change: LightChange {
                 intensity: Some(Intensity::Candela(50.0 + 2000.0 * c)),
                 ..Default::default()
             },
         },
         5 => Edit::ModifyLight {
-            light: light(pick)?,
+            light: light(pick)?.into(),
             change: LightChange {
                 color: Some(Vec3::new(1.0, 0.5 + c * 0.5, 0.3 + c * 0.7)),
                 ..Default::default()
@@ -672,7 +674,7 @@ fn random_edit(s: &SceneState, kind: u8, pick: u32, a: f32, b: f32, c: f32) -> O
             let id = light(pick)?;
             let l = &s.lights[&id];
             Edit::ModifyLight {
-                light: id,
+                light: id.into(),
                 change: LightChange {
                     position: Some(l.position + Vec3::new(a, b * 0.2, c - 0.5) * 0.05 * size),
                     ..Default::default()
@@ -680,7 +682,7 @@ fn random_edit(s: &SceneState, kind: u8, pick: u32, a: f32, b: f32, c: f32) -> O
             }
         }
         7 => Edit::RemoveLight {
-            light: light(pick)?,
+            light: light(pick)?.into(),
         },
         8 => {
             let centre = (scene_box.min + scene_box.max) * 0.5;
@@ -709,7 +711,7 @@ fn random_edit(s: &SceneState, kind: u8, pick: u32, a: f32, b: f32, c: f32) -> O
             }
         }
         9 => Edit::ChangeMaterial {
-            material: material(pick)?,
+            material: material(pick)?.into(),
             change: MaterialChange {
                 albedo: Some(Vec3::new(c, c * 0.9, (1.0 - c) * 0.8)),
                 ..Default::default()
@@ -718,13 +720,13 @@ fn random_edit(s: &SceneState, kind: u8, pick: u32, a: f32, b: f32, c: f32) -> O
         10 => {
             let id = object(pick)?;
             Edit::SetObjectMaterial {
-                object: id,
+                object: id.into(),
                 slot: 0,
-                material: material(pick / 7)?,
+                material: material(pick / 7)?.into(),
             }
         }
         _ => Edit::ChangeMaterial {
-            material: material(pick)?,
+            material: material(pick)?.into(),
             change: MaterialChange {
                 emission: Some(Vec3::new(c, c * 0.8, c * 0.5) * 20.0),
                 ..Default::default()
@@ -802,7 +804,9 @@ fn every_light_kind_emits_its_analytic_flux_from_its_aperture() {
     for l in lights {
         let mut scene = demo::cornell();
         scene
-            .apply(&Edit::RemoveLight { light: LightId(0) })
+            .apply(&Edit::RemoveLight {
+                light: LightId(0).into(),
+            })
             .unwrap();
         let state = scene.apply(&Edit::AddLight { light: l.clone() }).unwrap();
         let id = *state.lights.keys().next().unwrap();

@@ -374,3 +374,45 @@ async fn other_origins_may_read_the_http_endpoints() {
     assert_eq!(header(&headers, "access-control-allow-origin"), Some("*"));
     server.stop().await;
 }
+
+/// Over the websocket, as a DCC tool thinks: edits name objects and lights, and a name the
+/// scene does not have is an `unknown_id` error naming the field; the connection stays.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn editors_address_objects_and_lights_by_name() {
+    let server = start(options()).await.unwrap();
+    let addr = server.addr;
+    let mut editor = Client::connect(addr).await;
+    editor.hello("editor", Some(&server.token)).await;
+    let ack = editor
+        .request(
+            json!({"type": "edit", "id": 1, "edit": {"edit": "move_object",
+            "object": "short_box", "transform": {"translation": [0.2, 0.3, 0.1]}}}),
+        )
+        .await;
+    assert_eq!(ack["type"], "ack", "{ack}");
+    let ack = editor
+        .request(
+            json!({"type": "edit", "id": 2, "edit": {"edit": "modify_light",
+            "light": "ceiling_light", "change": {"color": [1.0, 0.9, 0.8]}}}),
+        )
+        .await;
+    assert_eq!(ack["type"], "ack", "{ack}");
+    let err = editor
+        .request(
+            json!({"type": "edit", "id": 3, "edit": {"edit": "remove_object",
+            "object": "no_such_box"}}),
+        )
+        .await;
+    assert_eq!(err["type"], "error", "{err}");
+    assert_eq!(err["code"], "unknown_id", "{err}");
+    assert_eq!(err["field"], "edit.object", "{err}");
+    // The scene as the engine holds it once both edits are applied.
+    wait_converged(addr).await;
+    let scene = editor.request(json!({"type": "scene", "id": "s"})).await;
+    assert_eq!(
+        scene["objects"][6]["transform"]["translation"],
+        json!([0.2, 0.3, 0.1])
+    );
+    assert_eq!(scene["epoch"], 2);
+    server.stop().await;
+}

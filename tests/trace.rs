@@ -155,7 +155,7 @@ fn mesh_bvhs_are_reused_across_epochs() {
     let id = *scene.current().objects.keys().next().unwrap();
     scene
         .apply(&kiln::scene::Edit::MoveObject {
-            object: id,
+            object: id.into(),
             transform: kiln::scene::Transform {
                 translation: [0.0, 3.0, 0.0],
                 rotation: [0.0, 0.0, 0.0, 1.0],

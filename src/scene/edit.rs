@@ -62,6 +62,32 @@ impl Transform {
     }
 }
 
+/// What an edit names: an id, or a name (a glTF node name, a light's or material's name),
+/// which must name exactly one. Names resolve against the scene the edit applies to, so a
+/// journal of named edits replays to the same ids.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum Ref<I> {
+    Id(I),
+    Name(String),
+}
+
+impl<I> From<I> for Ref<I> {
+    fn from(id: I) -> Ref<I> {
+        Ref::Id(id)
+    }
+}
+
+impl<I: Copy> Ref<I> {
+    /// The id of a resolved reference ([`Edit::resolved`] leaves no name).
+    fn id(&self) -> I {
+        match self {
+            Ref::Id(i) => *i,
+            Ref::Name(n) => unreachable!("'{n}' is resolved before the edit is checked"),
+        }
+    }
+}
+
 /// A change to a scene, as a DCC plugin or an edit log sends it.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "edit", rename_all = "snake_case", deny_unknown_fields)]
@@ -81,38 +107,38 @@ pub enum Edit {
         material: Material,
     },
     ChangeMaterial {
-        material: MaterialId,
+        material: Ref<MaterialId>,
         change: MaterialChange,
     },
     AddObject {
         name: String,
-        mesh: MeshId,
+        mesh: Ref<MeshId>,
         transform: Transform,
         /// One material per mesh slot.
-        materials: Vec<MaterialId>,
+        materials: Vec<Ref<MaterialId>>,
         #[serde(default = "yes")]
         receives_lightmap: bool,
     },
     RemoveObject {
-        object: ObjectId,
+        object: Ref<ObjectId>,
     },
     MoveObject {
-        object: ObjectId,
+        object: Ref<ObjectId>,
         transform: Transform,
     },
     SetObjectMaterial {
-        object: ObjectId,
+        object: Ref<ObjectId>,
         slot: u16,
-        material: MaterialId,
+        material: Ref<MaterialId>,
     },
     AddLight {
         light: Light,
     },
     RemoveLight {
-        light: LightId,
+        light: Ref<LightId>,
     },
     ModifyLight {
-        light: LightId,
+        light: Ref<LightId>,
         change: LightChange,
     },
 }
@@ -395,8 +421,130 @@ fn material_exists(state: &SceneState, field: &str, id: MaterialId) -> Result<()
     }
 }
 
+/// The one id of `kind` whose name is `name` among `named` (id, name) pairs.
+fn named<I: Copy + std::fmt::Display>(
+    field: &str,
+    kind: &str,
+    name: &str,
+    named: impl Iterator<Item = (I, String)>,
+) -> Result<I, EditError> {
+    let ids: Vec<I> = named.filter(|(_, n)| n == name).map(|(i, _)| i).collect();
+    match ids[..] {
+        [id] => Ok(id),
+        [] => Err(unknown(field, format!("no {kind} is named '{name}'"))),
+        _ => Err(bad(
+            field,
+            format!(
+                "{} {kind}s are named '{name}' (ids {}); address one by id",
+                ids.len(),
+                ids.iter()
+                    .map(|i| i.to_string())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ),
+        )),
+    }
+}
+
+fn resolve_object(
+    state: &SceneState,
+    field: &str,
+    r: &Ref<ObjectId>,
+) -> Result<Ref<ObjectId>, EditError> {
+    Ok(Ref::Id(match r {
+        Ref::Id(i) => *i,
+        Ref::Name(n) => named(
+            field,
+            "object",
+            n,
+            state.objects.iter().map(|(k, o)| (*k, o.name.clone())),
+        )?,
+    }))
+}
+
+fn resolve_light(
+    state: &SceneState,
+    field: &str,
+    r: &Ref<LightId>,
+) -> Result<Ref<LightId>, EditError> {
+    Ok(Ref::Id(match r {
+        Ref::Id(i) => *i,
+        Ref::Name(n) => named(
+            field,
+            "light",
+            n,
+            state.lights.iter().map(|(k, l)| (*k, l.name.clone())),
+        )?,
+    }))
+}
+
+fn resolve_material(
+    state: &SceneState,
+    field: &str,
+    r: &Ref<MaterialId>,
+) -> Result<Ref<MaterialId>, EditError> {
+    Ok(Ref::Id(match r {
+        Ref::Id(i) => *i,
+        Ref::Name(n) => named(
+            field,
+            "material",
+            n,
+            state.materials.iter().map(|(k, m)| (*k, m.name.clone())),
+        )?,
+    }))
+}
+
+fn resolve_mesh(
+    state: &SceneState,
+    field: &str,
+    r: &Ref<MeshId>,
+) -> Result<Ref<MeshId>, EditError> {
+    Ok(Ref::Id(match r {
+        Ref::Id(i) => *i,
+        Ref::Name(n) => named(
+            field,
+            "mesh",
+            n,
+            state.meshes.iter().map(|(k, m)| (*k, m.name.clone())),
+        )?,
+    }))
+}
+
 impl Edit {
-    /// Checks the edit against `state` without changing anything.
+    /// The edit with every name replaced by the id it names in `state`; an unknown name is
+    /// an `unknown_id` error, one that names several is refused with their ids.
+    pub fn resolved(&self, state: &SceneState) -> Result<Edit, EditError> {
+        let mut e = self.clone();
+        match &mut e {
+            Edit::ChangeMaterial { material, .. } => {
+                *material = resolve_material(state, "material", material)?
+            }
+            Edit::AddObject {
+                mesh, materials, ..
+            } => {
+                *mesh = resolve_mesh(state, "mesh", mesh)?;
+                for (i, m) in materials.iter_mut().enumerate() {
+                    *m = resolve_material(state, &format!("materials[{i}]"), m)?;
+                }
+            }
+            Edit::RemoveObject { object } | Edit::MoveObject { object, .. } => {
+                *object = resolve_object(state, "object", object)?
+            }
+            Edit::SetObjectMaterial {
+                object, material, ..
+            } => {
+                *object = resolve_object(state, "object", object)?;
+                *material = resolve_material(state, "material", material)?;
+            }
+            Edit::RemoveLight { light } | Edit::ModifyLight { light, .. } => {
+                *light = resolve_light(state, "light", light)?
+            }
+            Edit::AddMesh { .. } | Edit::AddMaterial { .. } | Edit::AddLight { .. } => {}
+        }
+        Ok(e)
+    }
+
+    /// Checks a [resolved](Edit::resolved) edit against `state` without changing anything.
     pub fn validate(&self, state: &SceneState) -> Result<(), EditError> {
         match self {
             Edit::AddMesh {
@@ -469,7 +617,7 @@ impl Edit {
             }
             Edit::AddMaterial { material } => check_material("material", material),
             Edit::ChangeMaterial { material, change } => {
-                material_exists(state, "material", *material)?;
+                material_exists(state, "material", material.id())?;
                 if let Some(a) = change.albedo {
                     check_vec3("change.albedo", a, 0.0, 1.0)?;
                 }
@@ -484,9 +632,10 @@ impl Edit {
                 materials,
                 ..
             } => {
+                let mesh = mesh.id();
                 let m = state
                     .meshes
-                    .get(mesh)
+                    .get(&mesh)
                     .ok_or_else(|| unknown("mesh", format!("no mesh with id {mesh}")))?;
                 check_transform("transform", transform)?;
                 if materials.len() != m.slot_count as usize {
@@ -500,16 +649,16 @@ impl Edit {
                     ));
                 }
                 for (i, id) in materials.iter().enumerate() {
-                    material_exists(state, &format!("materials[{i}]"), *id)?;
+                    material_exists(state, &format!("materials[{i}]"), id.id())?;
                 }
                 Ok(())
             }
-            Edit::RemoveObject { object: id } => object(state, "object", *id).map(|_| ()),
+            Edit::RemoveObject { object: id } => object(state, "object", id.id()).map(|_| ()),
             Edit::MoveObject {
                 object: id,
                 transform,
             } => {
-                object(state, "object", *id)?;
+                object(state, "object", id.id())?;
                 check_transform("transform", transform)
             }
             Edit::SetObjectMaterial {
@@ -517,27 +666,30 @@ impl Edit {
                 slot,
                 material,
             } => {
-                let o = object(state, "object", *id)?;
+                let id = id.id();
+                let o = object(state, "object", id)?;
                 if *slot as usize >= o.materials.len() {
                     return Err(bad(
                         "slot",
                         format!("object {id} has {} material slots", o.materials.len()),
                     ));
                 }
-                material_exists(state, "material", *material)
+                material_exists(state, "material", material.id())
             }
             Edit::AddLight { light } => check_light("light", light),
             Edit::RemoveLight { light } => {
-                if state.lights.contains_key(light) {
+                let light = light.id();
+                if state.lights.contains_key(&light) {
                     Ok(())
                 } else {
                     Err(unknown("light", format!("no light with id {light}")))
                 }
             }
             Edit::ModifyLight { light, change } => {
+                let light = light.id();
                 let current = state
                     .lights
-                    .get(light)
+                    .get(&light)
                     .ok_or_else(|| unknown("light", format!("no light with id {light}")))?;
                 let changed = modified_light(current, change);
                 check_light("change", &changed)
@@ -614,7 +766,7 @@ pub(super) fn apply_validated(edit: &Edit, state: &mut SceneState, ids: &mut Nex
         }
         Edit::ChangeMaterial { material, change } => {
             let materials = Arc::make_mut(&mut state.materials);
-            let m = Arc::make_mut(materials.get_mut(material).expect("validated"));
+            let m = Arc::make_mut(materials.get_mut(&material.id()).expect("validated"));
             if let Some(a) = change.albedo {
                 m.albedo = a;
             }
@@ -638,19 +790,19 @@ pub(super) fn apply_validated(edit: &Edit, state: &mut SceneState, ids: &mut Nex
                 id,
                 Arc::new(Object::placed(
                     name.clone(),
-                    *mesh,
+                    mesh.id(),
                     *transform,
-                    materials.clone(),
+                    materials.iter().map(Ref::id).collect(),
                     *receives_lightmap,
                 )),
             );
         }
         Edit::RemoveObject { object } => {
-            Arc::make_mut(&mut state.objects).remove(object);
+            Arc::make_mut(&mut state.objects).remove(&object.id());
         }
         Edit::MoveObject { object, transform } => {
             let objects = Arc::make_mut(&mut state.objects);
-            Arc::make_mut(objects.get_mut(object).expect("validated")).place(*transform);
+            Arc::make_mut(objects.get_mut(&object.id()).expect("validated")).place(*transform);
         }
         Edit::SetObjectMaterial {
             object,
@@ -658,8 +810,8 @@ pub(super) fn apply_validated(edit: &Edit, state: &mut SceneState, ids: &mut Nex
             material,
         } => {
             let objects = Arc::make_mut(&mut state.objects);
-            Arc::make_mut(objects.get_mut(object).expect("validated")).materials[*slot as usize] =
-                *material;
+            Arc::make_mut(objects.get_mut(&object.id()).expect("validated")).materials
+                [*slot as usize] = material.id();
         }
         Edit::AddLight { light } => {
             let id = LightId(ids.light);
@@ -669,11 +821,11 @@ pub(super) fn apply_validated(edit: &Edit, state: &mut SceneState, ids: &mut Nex
             Arc::make_mut(&mut state.lights).insert(id, Arc::new(l));
         }
         Edit::RemoveLight { light } => {
-            Arc::make_mut(&mut state.lights).remove(light);
+            Arc::make_mut(&mut state.lights).remove(&light.id());
         }
         Edit::ModifyLight { light, change } => {
             let lights = Arc::make_mut(&mut state.lights);
-            let slot = lights.get_mut(light).expect("validated");
+            let slot = lights.get_mut(&light.id()).expect("validated");
             let mut l = modified_light(slot, change);
             if change.rotation.is_some() {
                 // Only a new rotation is normalized: renormalizing the stored one would

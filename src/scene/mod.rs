@@ -11,7 +11,7 @@ pub mod gltf_import;
 pub mod light;
 pub mod photometry;
 
-pub use edit::{Edit, EditError, LightChange, MaterialChange, Transform};
+pub use edit::{Edit, EditError, LightChange, MaterialChange, Ref, Transform};
 pub use light::{Aperture, EmissionProfile, Intensity, Light};
 
 use glam::{Affine3A, Vec2, Vec3};
@@ -448,6 +448,7 @@ impl Scene {
     /// Validates and applies an edit. On success the scene moves to a new epoch and the
     /// previous state is returned untouched to whoever still holds it; on failure nothing changes.
     pub fn apply(&mut self, edit: &Edit) -> Result<Arc<SceneState>, EditError> {
+        let edit = &edit.resolved(&self.current)?;
         edit.validate(&self.current)?;
         let mut next = (*self.current).clone();
         next.epoch = EpochId(self.current.epoch.0 + 1);

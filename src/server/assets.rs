@@ -99,7 +99,7 @@ pub fn profile_edit(
         ));
     };
     Ok(crate::scene::Edit::ModifyLight {
-        light,
+        light: light.into(),
         change: LightChange {
             profile: Some(EmissionProfile::Photometric(table)),
             intensity: match current.intensity {

@@ -63,7 +63,7 @@ fn measure(
         .map_err(|e| e.to_string())?;
     let bake = t.elapsed().as_secs_f64();
     let edit = Edit::MoveObject {
-        object: kiln::scene::ObjectId(object),
+        object: kiln::scene::ObjectId(object).into(),
         transform: Transform {
             translation: to.to_array(),
             rotation: [0.0, 0.0, 0.0, 1.0],
