@@ -25,7 +25,11 @@ fn corpus() -> Vec<(String, &'static str, Option<&'static str>)> {
         (r#"{"type":"teleport","id":"c"}"#.into(), "unknown_type", Some("type")),
         (r#"{"type":"ping","id":"c","extra":1}"#.into(), "bad_field", None),
         (r#"{"type":"hello","id":"c","protocol":[1],"role":"viewer","tokens":"x"}"#.into(), "bad_field", None),
-        (edit(r#"{"edit":"move_object","object":"six","transform":{"translation":[0,0,0]}}"#), "bad_field", Some("edit.object")),
+        // A string is a name: one the scene does not have is an unknown id; a value that is
+        // neither a number nor a name is a bad field.
+        (edit(r#"{"edit":"move_object","object":"six","transform":{"translation":[0,0,0]}}"#), "unknown_id", Some("edit.object")),
+        (edit(r#"{"edit":"move_object","object":[6],"transform":{"translation":[0,0,0]}}"#), "bad_field", Some("edit.object")),
+        (edit(r#"{"edit":"move_object","object":-1,"transform":{"translation":[0,0,0]}}"#), "bad_field", Some("edit.object")),
         (edit(r#"{"edit":"move_object","object":6,"transform":{"translation":[NaN,0,0]}}"#), "bad_json", None),
         (edit(r#"{"edit":"move_object","object":6,"transform":{"translation":[1e400,0,0]}}"#), "bad_json", None),
         (edit(r#"{"edit":"move_object","object":6,"transform":{"translation":[1e39,0,0]}}"#), "invalid_edit", Some("edit.transform.translation.x")),
