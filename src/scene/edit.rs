@@ -79,7 +79,8 @@ impl<I> From<I> for Ref<I> {
 }
 
 impl<I: Copy> Ref<I> {
-    /// The id of a resolved reference ([`Edit::resolved`] leaves no name).
+    /// The id of a resolved reference ([`Edit::resolved`] leaves no name; only resolved edits
+    /// are checked and applied).
     fn id(&self) -> I {
         match self {
             Ref::Id(i) => *i,
@@ -544,8 +545,13 @@ impl Edit {
         Ok(e)
     }
 
-    /// Checks a [resolved](Edit::resolved) edit against `state` without changing anything.
+    /// Checks the edit against `state` without changing anything (names included).
     pub fn validate(&self, state: &SceneState) -> Result<(), EditError> {
+        self.resolved(state)?.check(state)
+    }
+
+    /// [`Edit::validate`] of an edit [resolved](Edit::resolved) against `state`.
+    pub(super) fn check(&self, state: &SceneState) -> Result<(), EditError> {
         match self {
             Edit::AddMesh {
                 positions,
@@ -726,7 +732,7 @@ fn modified_light(current: &Light, change: &LightChange) -> Light {
     l
 }
 
-/// Applies an edit that [`Edit::validate`] accepted. Touches only the maps the edit concerns,
+/// Applies a resolved edit that [`Edit::check`] accepted. Touches only the maps the edit concerns,
 /// so every other part stays shared with the previous epoch.
 pub(super) fn apply_validated(edit: &Edit, state: &mut SceneState, ids: &mut NextIds) {
     match edit {

@@ -449,7 +449,7 @@ impl Scene {
     /// previous state is returned untouched to whoever still holds it; on failure nothing changes.
     pub fn apply(&mut self, edit: &Edit) -> Result<Arc<SceneState>, EditError> {
         let edit = &edit.resolved(&self.current)?;
-        edit.validate(&self.current)?;
+        edit.check(&self.current)?;
         let mut next = (*self.current).clone();
         next.epoch = EpochId(self.current.epoch.0 + 1);
         edit::apply_validated(edit, &mut next, &mut self.next_ids);
