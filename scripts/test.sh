@@ -31,8 +31,21 @@ trap 'rm -f "$log"' EXIT
 set +e
 cargo test --all-targets --locked 2>&1 | tee "$log"
 status=${PIPESTATUS[0]}
+# The Python client (clients/python) against the kiln binary the tests just built, in a
+# virtual environment of its own under target/ (numpy, websockets, jsonschema, OpenEXR from
+# PyPI).
+venv=target/py-venv
+if [ ! -x "$venv/bin/python" ]; then
+  python3 -m venv "$venv"
+fi
+"$venv/bin/pip" install -q -e "clients/python[test]"
+(cd clients/python && KILN_BIN="$PWD/../../target/debug/kiln" "../../$venv/bin/python" -m pytest -q tests) 2>&1 | tee -a "$log"
+py_status=${PIPESTATUS[0]}
+[ "$status" = 0 ] && status=$py_status
 set -e
 # One closing line over every test binary (the last binary to run is the benchmark smoke
 # run, which prints a table rather than cargo's summary).
-awk '/^test result:/ { p += $4; f += $6 } END { printf "tests: %d passed, %d failed\n", p, f }' "$log"
+awk '/^test result:/ { p += $4; f += $6 }
+     /^[0-9]+ (passed|failed)/ { for (i = 1; i < NF; i++) { if ($(i+1) ~ /^passed/) p += $i; if ($(i+1) ~ /^failed/) f += $i } }
+     END { printf "tests: %d passed, %d failed\n", p, f }' "$log"
 exit "$status"

@@ -1,0 +1,137 @@
+"""kiln_client against a real `kiln serve`: every frame encoding decodes to the server's
+EXR, a forced gap resyncs, every message both ways meets proto/schema, errors keep the
+connection, and the command line streams a log."""
+
+from __future__ import annotations
+
+import asyncio
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import SCHEMA_DIR
+from kiln_client import Client, KilnError, decode_frame
+from kiln_client.schema import SchemaError
+
+MOVE = {"edit": "move_object", "object": "short_box",
+        "transform": {"translation": [0.2, 0.3, 0.1], "rotation": [0.0, 0.2, 0.0, 0.98]}}
+
+
+def run(coro):
+    return asyncio.run(asyncio.wait_for(coro, 120))
+
+
+@pytest.mark.parametrize("encoding", ["f32", "f16", "rgbe"])
+def test_every_encoding_decodes_to_the_servers_exr(server, encoding):
+    async def go():
+        async with await Client.connect(server.url, "editor", server.token,
+                                        schema_dir=SCHEMA_DIR) as c:
+            await c.subscribe(encoding)
+            await c.edit(MOVE)
+            await c.wait_converged()
+            return c.cache.pages[0].copy()
+
+    got = run(go())
+    want = server.page(0)
+    assert got.shape == want.shape
+    assert want.max() > 10.0
+    if encoding == "f32":
+        assert np.array_equal(got.view(np.uint32), want.view(np.uint32)), "f32 is bit for bit"
+    elif encoding == "f16":
+        # binary16: 11 bits of mantissa, after the tile's power-of-two scale.
+        assert np.allclose(got, want, rtol=2.0 ** -10, atol=1e-6)
+    else:
+        # RGBE: about 1% of the brightest channel of each texel.
+        brightest = want.max(axis=2, keepdims=True)
+        assert np.all(np.abs(got - want) <= 0.01 * brightest + 1e-9)
+
+
+def test_a_forced_gap_resyncs_to_the_servers_state(server):
+    async def go():
+        async with await Client.connect(server.url, "editor", server.token) as c:
+            await c.subscribe("f32")
+            await c.wait_converged()
+            # Lose the first frame of the next group: the group no longer counts its frames.
+            add = c.cache.add
+            lost = []
+
+            def lossy(frame):
+                if not lost:
+                    lost.append(frame)
+                    return
+                add(frame)
+            c.cache.add = lossy
+            await c.edit(MOVE)
+            await c.wait_converged()
+            return c.cache.pages[0].copy(), c.cache.gaps, c.resyncs, len(lost)
+
+    got, gaps, resyncs, lost = run(go())
+    assert lost == 1 and gaps >= 1 and resyncs == gaps
+    want = server.page(0)
+    assert np.array_equal(got.view(np.uint32), want.view(np.uint32))
+
+
+def test_every_message_meets_the_schema_and_errors_keep_the_connection(server):
+    async def go():
+        async with await Client.connect(server.url, "editor", server.token,
+                                        schema_dir=SCHEMA_DIR) as c:
+            await c.subscribe("f16", tile_estimates=True)
+            ack = await c.edit(MOVE)
+            assert ack["type"] == "ack" and ack["epoch"] == 1
+            ack = await c.edits([
+                {"edit": "modify_light", "light": "ceiling_light",
+                 "change": {"intensity": {"lumens": 1500}}},
+                {"edit": "move_object", "object": 6, "transform": {"translation": [0.1, 0.3, 0.3]}},
+            ])
+            assert ack["epoch"] == 3
+            with pytest.raises(KilnError) as e:
+                await c.edit({"edit": "remove_object", "object": "no_such_box"})
+            assert e.value.code == "unknown_id" and e.value.field == "edit.object"
+            scene = await c.scene()
+            assert [o["name"] for o in scene["objects"]][6] == "short_box"
+            settings = await c.settings()
+            assert settings["type"] == "settings"
+            s = await c.wait_converged()
+            assert s["epoch"] == 3
+            probe = await c.probe([{"position": [0, 0, 0], "normal": [0, 1, 0]}])
+            assert probe["lux"][0][1] > 1.0
+            # A message that breaks the schema is refused before it is sent.
+            with pytest.raises(SchemaError):
+                await c.send({"type": "subscribe", "encoding": "jpeg"})
+            # The connection still answers.
+            assert (await c.request({"type": "ping"}))["type"] == "pong"
+
+    run(go())
+
+
+def test_malformed_frames_are_refused_with_the_problem_named():
+    from kiln_client import FrameError
+
+    for data, says in [(b"", "shorter"), (b"NOPE" + bytes(36), "magic"),
+                       (b"KLTF\x02\x00" + bytes(34), "version")]:
+        with pytest.raises(FrameError, match=says):
+            decode_frame(data)
+
+
+def test_the_command_line_sends_a_log_and_watches(server, tmp_path):
+    log = tmp_path / "edits.jsonl"
+    log.write_text("# a session\n"
+                   '{"edit":"move_object","object":6,"transform":{"translation":[0.0,0.3,0.2]}}\n'
+                   '{"edit":"modify_light","light":0,"change":{"intensity":{"lumens":2500}}}\n')
+    py = [sys.executable, "-m", "kiln_client"]
+    cwd = Path(__file__).resolve().parents[1]
+    r = subprocess.run(py + ["send", server.url, str(log), "--token", server.token],
+                       capture_output=True, text=True, timeout=120, cwd=cwd)
+    assert r.returncode == 0, r.stderr
+    assert "converged at epoch 2" in r.stdout
+    log.write_text('{"edit":"remove_object","object":99}\n')
+    r = subprocess.run(py + ["send", server.url, str(log), "--token", server.token],
+                       capture_output=True, text=True, timeout=120, cwd=cwd)
+    assert r.returncode == 3 and "rejected: unknown_id" in r.stderr
+    r = subprocess.run(py + ["watch", server.url, "--seconds", "1"],
+                       capture_output=True, text=True, timeout=60, cwd=cwd)
+    assert r.returncode == 0, r.stderr
+    assert "converged" in r.stdout
