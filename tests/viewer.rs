@@ -178,8 +178,36 @@ async fn the_viewer_paints_the_lightmap_and_edits_through_the_server() {
         v["log"].as_str().unwrap().contains("accepted: epoch 1"),
         "{v}"
     );
+    // Opened with ?token=, the token field shows it.
+    let shown = dt
+        .eval("JSON.stringify(document.getElementById('token').value)")
+        .await;
+    assert_eq!(shown, json!(server.token));
+    // Dim, then brighten after a refreshed scene: the light comes back to its lumens (the
+    // refreshed scene already carries the dimmed value).
+    let lumens = |scene: &Value| scene["lights"][0]["light"]["intensity"]["lumens"].as_f64();
+    let before = {
+        let mut c = Client::connect(server.addr).await;
+        c.hello("viewer", None).await;
+        lumens(&c.request(json!({"type": "scene", "id": "s"})).await)
+    };
+    for (epoch, click) in [("2", "dim"), ("3", "move"), ("4", "dim")] {
+        dt.eval(&format!(
+            "(() => {{ document.getElementById('{click}').click(); return '1'; }})()"
+        ))
+        .await;
+        wait_for(&mut dt, "the edit's epoch, converged", |v| {
+            v["epoch"] == epoch && v["converged"] == "yes"
+        })
+        .await;
+    }
+    let mut c = Client::connect(server.addr).await;
+    c.hello("viewer", None).await;
+    let after = lumens(&c.request(json!({"type": "scene", "id": "s"})).await);
+    assert!(before.is_some());
+    assert_eq!(after, before, "dim then brighten restores the light");
     let h = health(server.addr).await;
-    assert_eq!(h["epoch"], 1);
+    assert_eq!(h["epoch"], 4);
     child.kill().unwrap();
     child.wait().unwrap();
     server.stop().await;

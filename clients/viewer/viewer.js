@@ -9,7 +9,8 @@ window.addEventListener("error", (e) => log(`viewer error: ${e.message}`));
 const state = {
   ws: null, pages: [], tileSize: 64, at: null, framesSince: 0, gaps: 0,
   frames: 0, bytes: 0, exposure: -4, history: [], tileErrors: [], role: "viewer",
-  scene: null, dimmed: false, nextId: 1,
+  // The light's intensity before "dim" (restored by the next click), or null.
+  scene: null, undim: null, nextId: 1,
 };
 
 function decodeRgbe(r, g, b, e) {
@@ -255,11 +256,22 @@ $("move").onclick = () => {
 $("dim").onclick = () => {
   if (!state.scene || !state.scene.lights.length) return;
   const l = state.scene.lights[0];
-  const [kind, value] = Object.entries(l.light.intensity)[0];
-  const next = state.dimmed ? value : value / 4;
-  state.dimmed = !state.dimmed;
-  send({ type: "edit", id: `dim${state.nextId++}`, edit: { edit: "modify_light", light: l.id, change: { intensity: { [kind]: next } } } });
+  let intensity;
+  if (state.undim) {
+    // Brighten back to what it was before the dim, whatever the scene says now (a refresh
+    // after another edit already carries the dimmed value).
+    intensity = state.undim;
+    state.undim = null;
+  } else {
+    const [kind, value] = Object.entries(l.light.intensity)[0];
+    state.undim = { [kind]: value };
+    intensity = { [kind]: value / 4 };
+  }
+  send({ type: "edit", id: `dim${state.nextId++}`, edit: { edit: "modify_light", light: l.id, change: { intensity } } });
+  send({ type: "scene", id: "scene" });
 };
 
 const params = new URLSearchParams(location.search);
+// Opened with ?token=, the field shows it (and a reconnect from the button keeps it).
+$("token").value = params.get("token") || "";
 connect(params.get("token"));
