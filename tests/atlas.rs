@@ -247,7 +247,13 @@ fn bad_settings_are_rejected_with_the_setting_named() {
         ),
     ] {
         let e = Atlas::build(state.current(), &s, None).unwrap_err();
-        assert!(e.contains(word), "{e}");
+        // The texel limit is its own kind of failure; the others are settings.
+        assert_eq!(
+            matches!(e, kiln::atlas::AtlasError::TooManyTexels { .. }),
+            word == "would need",
+            "{e:?}"
+        );
+        assert!(e.to_string().contains(word), "{e}");
     }
 }
 

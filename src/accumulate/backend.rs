@@ -40,7 +40,7 @@ impl Backend {
                             );
                             return Ok((Backend::Gpu(Box::new(g)), why));
                         }
-                        Err(e) => errors.push(e),
+                        Err(e) => errors.push(e.to_string()),
                     }
                 }
                 Err(BackendError::NoAdapter(errors.join("; ")))
@@ -74,7 +74,7 @@ impl Backend {
         atlas: &Atlas,
         batch: &[BatchEntry],
         settings: &AccumulateSettings,
-    ) -> Result<AccumulateStats, String> {
+    ) -> Result<AccumulateStats, DeviceError> {
         match self {
             Backend::Cpu => Ok(accumulate(lightmap, atlas, batch, settings)),
             Backend::Gpu(g) => g.accumulate(lightmap, atlas, batch, settings),
@@ -90,7 +90,7 @@ impl Backend {
         batch: &[BatchEntry],
         settings: &AccumulateSettings,
         record: &[bool],
-    ) -> Result<(AccumulateStats, Vec<contribution::PageTerms>), String> {
+    ) -> Result<(AccumulateStats, Vec<contribution::PageTerms>), DeviceError> {
         match self {
             Backend::Cpu => Ok(accumulate_recording(
                 lightmap, atlas, batch, settings, record,
@@ -109,7 +109,7 @@ impl Backend {
         epoch: &Epoch,
         settings: &AccumulateSettings,
         record: &[bool],
-    ) -> Result<(AccumulateStats, Vec<contribution::PageTerms>), String> {
+    ) -> Result<(AccumulateStats, Vec<contribution::PageTerms>), DeviceError> {
         match self {
             Backend::Cpu => Ok(accumulate_relit(
                 lightmap, atlas, pairs, epoch, settings, record,
@@ -132,7 +132,7 @@ impl Backend {
         new: &Epoch,
         settings: &AccumulateSettings,
         off_moved: bool,
-    ) -> Result<(DifferentialStats, Vec<contribution::Revisit>), String> {
+    ) -> Result<(DifferentialStats, Vec<contribution::Revisit>), DeviceError> {
         match self {
             Backend::Cpu => Ok(differential(
                 lightmap, atlas, lights, priors, old, new, settings, off_moved,

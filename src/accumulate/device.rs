@@ -1,5 +1,19 @@
 //! An offscreen wgpu device (no surface), and the choice between it and the CPU.
 
+/// What opening or using the device can fail with.
+#[derive(Debug, thiserror::Error)]
+pub enum DeviceError {
+    /// No adapter of the backends asked for (`backends` as wgpu names them).
+    #[error("no {backends} adapter: {message}")]
+    NoAdapter { backends: String, message: String },
+    /// The adapter refused a device, or the kernel did not compile on it.
+    #[error("{adapter}: {message}")]
+    Device { adapter: String, message: String },
+    /// A buffer could not be read back (the device was lost or the mapping failed).
+    #[error("reading a buffer back: {0}")]
+    Readback(String),
+}
+
 /// An opened adapter, device and queue.
 pub struct GpuDevice {
     pub device: wgpu::Device,
@@ -9,7 +23,7 @@ pub struct GpuDevice {
 
 impl GpuDevice {
     /// Opens the best adapter of the given backends (Vulkan, GL, ...), software ones included.
-    pub fn open(backends: wgpu::Backends) -> Result<GpuDevice, String> {
+    pub fn open(backends: wgpu::Backends) -> Result<GpuDevice, DeviceError> {
         let mut desc = wgpu::InstanceDescriptor::new_without_display_handle();
         desc.backends = backends;
         let instance = wgpu::Instance::new(desc);
@@ -19,14 +33,20 @@ impl GpuDevice {
             compatible_surface: None,
             ..Default::default()
         }))
-        .map_err(|e| format!("no {backends:?} adapter: {e}"))?;
+        .map_err(|e| DeviceError::NoAdapter {
+            backends: format!("{backends:?}"),
+            message: e.to_string(),
+        })?;
         let info = adapter.get_info();
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("kiln"),
             required_limits: adapter.limits(),
             ..Default::default()
         }))
-        .map_err(|e| format!("{} ({:?}): {e}", info.name, info.backend))?;
+        .map_err(|e| DeviceError::Device {
+            adapter: format!("{} ({:?})", info.name, info.backend),
+            message: e.to_string(),
+        })?;
         Ok(GpuDevice {
             device,
             queue,
@@ -66,7 +86,8 @@ impl GpuDevice {
     }
 
     /// Copies a buffer back to the host (blocking).
-    pub fn read(&self, buffer: &wgpu::Buffer, len: u64) -> Result<Vec<u8>, String> {
+    pub fn read(&self, buffer: &wgpu::Buffer, len: u64) -> Result<Vec<u8>, DeviceError> {
+        let fail = |e: &dyn std::fmt::Display| DeviceError::Readback(e.to_string());
         let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("readback"),
             size: len,
@@ -83,14 +104,9 @@ impl GpuDevice {
         });
         self.device
             .poll(wgpu::PollType::wait_indefinitely())
-            .map_err(|e| e.to_string())?;
-        rx.recv()
-            .map_err(|e| e.to_string())?
-            .map_err(|e| e.to_string())?;
-        let data = slice
-            .get_mapped_range()
-            .map_err(|e| e.to_string())?
-            .to_vec();
+            .map_err(|e| fail(&e))?;
+        rx.recv().map_err(|e| fail(&e))?.map_err(|e| fail(&e))?;
+        let data = slice.get_mapped_range().map_err(|e| fail(&e))?.to_vec();
         staging.unmap();
         Ok(data)
     }

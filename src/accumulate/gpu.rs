@@ -8,7 +8,7 @@
 //! read-back), which mirrors the CPU path in `accumulate` step for step.
 
 use super::abi::{Params, NO_RECORD, SLOT_WORDS};
-use super::device::GpuDevice;
+use super::device::{DeviceError, GpuDevice};
 use super::kernel::{self, GpuLight, PackedBatch};
 use super::{
     contribution, cull, pack_groups, shadow_targets, AccumulateSettings, AccumulateStats,
@@ -176,7 +176,7 @@ pub struct GpuAccumulator {
 impl GpuAccumulator {
     /// Opens a device of the given backends and compiles the kernel (the first dispatch of
     /// a pipeline would otherwise pay the compile).
-    pub fn new(backends: wgpu::Backends) -> Result<GpuAccumulator, String> {
+    pub fn new(backends: wgpu::Backends) -> Result<GpuAccumulator, DeviceError> {
         let device = GpuDevice::open(backends)?;
         let scope = device
             .device
@@ -198,10 +198,10 @@ impl GpuAccumulator {
                 cache: None,
             });
         if let Some(e) = pollster::block_on(scope.pop()) {
-            return Err(format!(
-                "{} ({:?}): {e}",
-                device.info.name, device.info.backend
-            ));
+            return Err(DeviceError::Device {
+                adapter: format!("{} ({:?})", device.info.name, device.info.backend),
+                message: e.to_string(),
+            });
         }
         Ok(GpuAccumulator {
             device,
@@ -280,7 +280,7 @@ impl GpuAccumulator {
         atlas: &Atlas,
         batch: &[BatchEntry],
         settings: &AccumulateSettings,
-    ) -> Result<AccumulateStats, String> {
+    ) -> Result<AccumulateStats, DeviceError> {
         Ok(self
             .accumulate_recording(lightmap, atlas, batch, settings, &[])?
             .0)
@@ -296,7 +296,7 @@ impl GpuAccumulator {
         batch: &[BatchEntry],
         settings: &AccumulateSettings,
         record: &[bool],
-    ) -> Result<(AccumulateStats, Vec<contribution::PageTerms>), String> {
+    ) -> Result<(AccumulateStats, Vec<contribution::PageTerms>), DeviceError> {
         let groups = pack_groups(batch, settings);
         let mut culled = 0;
         let passes: Vec<Pass> = groups
@@ -333,7 +333,7 @@ impl GpuAccumulator {
         epoch: &Epoch,
         settings: &AccumulateSettings,
         record: &[bool],
-    ) -> Result<(AccumulateStats, Vec<contribution::PageTerms>), String> {
+    ) -> Result<(AccumulateStats, Vec<contribution::PageTerms>), DeviceError> {
         if pairs.is_empty() {
             return Ok((AccumulateStats::default(), Vec::new()));
         }
@@ -382,7 +382,7 @@ impl GpuAccumulator {
         new: &Epoch,
         settings: &AccumulateSettings,
         off_moved: bool,
-    ) -> Result<(DifferentialStats, Vec<contribution::Revisit>), String> {
+    ) -> Result<(DifferentialStats, Vec<contribution::Revisit>), DeviceError> {
         let targets: Vec<Vec<ShadowTarget>> = lights
             .iter()
             .map(|l| shadow_targets(l, settings.shadow_samples))
@@ -517,7 +517,7 @@ impl GpuAccumulator {
         lightmap: &mut Lightmap,
         atlas: &Atlas,
         passes: &[Pass],
-    ) -> Result<(AccumulateStats, Vec<Vec<contribution::Revisit>>), String> {
+    ) -> Result<(AccumulateStats, Vec<Vec<contribution::Revisit>>), DeviceError> {
         let dev = &self.device;
         for pass in passes {
             self.ensure_epoch(pass.epoch);

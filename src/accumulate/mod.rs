@@ -24,6 +24,7 @@ pub mod kernel;
 pub mod moved;
 
 pub use backend::{Backend, BackendError};
+pub use device::DeviceError;
 pub(crate) use differential::differential;
 use differential::subtract_recorded_on_moved;
 pub use differential::{

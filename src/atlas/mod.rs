@@ -64,35 +64,55 @@ impl Default for AtlasSettings {
     }
 }
 
+/// Why an atlas cannot be built.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum AtlasError {
+    /// A setting out of its range (named in the message).
+    #[error("{0}")]
+    Settings(String),
+    /// More texels than `max_texels` allows.
+    #[error("the atlas would need {needed} texels in {pages} pages, more than the limit of {max}; lower texels_per_metre (now {texels_per_metre}) or raise max_texels")]
+    TooManyTexels {
+        needed: u64,
+        pages: usize,
+        max: u64,
+        texels_per_metre: f32,
+    },
+    /// A chart larger than a page.
+    #[error(transparent)]
+    Pack(#[from] pack::PackError),
+}
+
 impl AtlasSettings {
     /// Checks the settings, naming the bad one.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), AtlasError> {
+        let bad = |m: String| Err(AtlasError::Settings(m));
         if !(self.texels_per_metre.is_finite()
             && self.texels_per_metre > 0.0
             && self.texels_per_metre <= 1e5)
         {
-            return Err(format!(
+            return bad(format!(
                 "texels_per_metre must be in (0, 1e5], got {}",
                 self.texels_per_metre
             ));
         }
         if !(16..=16384).contains(&self.page_size) {
-            return Err(format!(
+            return bad(format!(
                 "page_size must be 16..16384, got {}",
                 self.page_size
             ));
         }
         if self.padding > self.page_size / 8 {
-            return Err(format!(
+            return bad(format!(
                 "padding {} is too large for page size {}",
                 self.padding, self.page_size
             ));
         }
         if !(1.0..=89.0).contains(&self.chart_max_angle_deg) {
-            return Err("chart_max_angle_deg must be in 1..89".into());
+            return bad("chart_max_angle_deg must be in 1..89".into());
         }
         if !(0.0..=1.0).contains(&self.backface_threshold) {
-            return Err("backface_threshold must be in 0..1".into());
+            return bad("backface_threshold must be in 0..1".into());
         }
         Ok(())
     }
@@ -245,7 +265,7 @@ impl Atlas {
         state: &SceneState,
         settings: &AtlasSettings,
         bvh: Option<&SceneBvh>,
-    ) -> Result<Atlas, String> {
+    ) -> Result<Atlas, AtlasError> {
         settings.validate()?;
         let mut charts = Vec::new();
         let mut seam_edges = 0;
@@ -277,10 +297,12 @@ impl Atlas {
         }
         let needed: u64 = extents.iter().map(|e| e[0] as u64 * e[1] as u64).sum();
         if needed > settings.max_texels {
-            return Err(format!(
-                "the atlas would need {needed} texels in {page_count} pages, more than the limit of {}; lower texels_per_metre (now {}) or raise max_texels",
-                settings.max_texels, settings.texels_per_metre
-            ));
+            return Err(AtlasError::TooManyTexels {
+                needed,
+                pages: page_count as usize,
+                max: settings.max_texels,
+                texels_per_metre: settings.texels_per_metre,
+            });
         }
         let mut pages: Vec<AtlasPage> = extents
             .iter()
@@ -390,7 +412,10 @@ impl Atlas {
 /// Packs everything into one page when it fits, trying every power-of-two width up to the
 /// page size and keeping the one whose page, cropped to its used rows, is smallest; scenes
 /// too large for one page fill as many full-width pages as needed.
-fn pack_compact(sizes: &[[u32; 2]], page_size: u32) -> Result<Vec<pack::Placement>, String> {
+fn pack_compact(
+    sizes: &[[u32; 2]],
+    page_size: u32,
+) -> Result<Vec<pack::Placement>, pack::PackError> {
     let area: u64 = sizes.iter().map(|s| s[0] as u64 * s[1] as u64).sum();
     let widest = sizes.iter().map(|s| s[0]).max().unwrap_or(1);
     let mut best: Option<(u64, Vec<pack::Placement>)> = None;

@@ -69,8 +69,18 @@ impl Skyline {
     }
 }
 
+/// A chart that fits no page.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("chart of {chart:?} texels cannot be packed into {page:?} pages")]
+pub struct PackError {
+    /// The chart's [width, height] in texels.
+    pub chart: [u32; 2],
+    /// The page's [width, height].
+    pub page: [u32; 2],
+}
+
 /// Packs rectangles (`[width, height]` in texels) into `width`×`height` pages.
-pub fn pack(sizes: &[[u32; 2]], width: u32, height: u32) -> Result<Vec<Placement>, String> {
+pub fn pack(sizes: &[[u32; 2]], width: u32, height: u32) -> Result<Vec<Placement>, PackError> {
     let mut order: Vec<usize> = (0..sizes.len()).collect();
     order.sort_by_key(|&i| {
         (
@@ -90,9 +100,10 @@ pub fn pack(sizes: &[[u32; 2]], width: u32, height: u32) -> Result<Vec<Placement
     for i in order {
         let [w, h] = sizes[i];
         if w > width || h > height || w == 0 || h == 0 {
-            return Err(format!(
-                "chart of {w}×{h} texels cannot be packed into {width}×{height} pages"
-            ));
+            return Err(PackError {
+                chart: [w, h],
+                page: [width, height],
+            });
         }
         let first_open = pages.len().saturating_sub(OPEN_PAGES);
         let found = (first_open..pages.len())

@@ -144,13 +144,13 @@ impl FootprintCache {
 pub enum EngineError {
     /// The scene's lightmap atlas could not be built (settings, sizes).
     #[error("lightmap atlas: {0}")]
-    Atlas(String),
+    Atlas(#[from] crate::atlas::AtlasError),
     /// The virtual-light octree refused the scene's VPLs.
     #[error("clusters: {0}")]
     Clusters(#[from] crate::cluster::octree::OctreeError),
     /// The accumulation backend failed (a device lost, a buffer it could not map).
     #[error("accumulation backend: {0}")]
-    Backend(String),
+    Backend(#[from] crate::accumulate::DeviceError),
     /// [`Engine::run_to_convergence`] ran out of steps.
     #[error("not converged after {steps} steps")]
     NotConverged { steps: usize },
@@ -321,8 +321,7 @@ impl Engine {
         let t = std::time::Instant::now();
         let state = scene.current().clone();
         let bvh = Arc::new(SceneBvh::build(&state, None));
-        let atlas =
-            Atlas::build(&state, &settings.atlas, Some(&bvh)).map_err(EngineError::Atlas)?;
+        let atlas = Atlas::build(&state, &settings.atlas, Some(&bvh))?;
         let atlas_s = t.elapsed().as_secs_f64();
         let mut engine = Engine::assemble(scene, atlas, bvh, settings, backend, None)?;
         engine.setup.atlas_s = atlas_s;

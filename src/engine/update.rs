@@ -369,17 +369,14 @@ impl Engine {
             .iter()
             .map(|(_, l)| recording && contribution::recordable(kernel::packed_power(l)))
             .collect();
-        let (stats, recorded) = self
-            .backend
-            .accumulate_relit(
-                &mut self.lightmap,
-                &self.atlas,
-                &relit,
-                &self.epoch,
-                &self.settings.accumulate,
-                &record,
-            )
-            .map_err(EngineError::Backend)?;
+        let (stats, recorded) = self.backend.accumulate_relit(
+            &mut self.lightmap,
+            &self.atlas,
+            &relit,
+            &self.epoch,
+            &self.settings.accumulate,
+            &record,
+        )?;
         report.texel_light_evaluations += stats.evaluations;
         report.texel_light_culled += stats.culled;
         self.count_by_object(&stats.by_object);
@@ -398,19 +395,16 @@ impl Engine {
                 .iter()
                 .map(|m| m.prior.as_deref().filter(|_| recording))
                 .collect();
-            let (stats, mut revisits) = self
-                .backend
-                .accumulate_differential(
-                    &mut self.lightmap,
-                    &self.atlas,
-                    &lights,
-                    &priors,
-                    &old,
-                    &self.epoch,
-                    &self.settings.accumulate,
-                    off_moved,
-                )
-                .map_err(EngineError::Backend)?;
+            let (stats, mut revisits) = self.backend.accumulate_differential(
+                &mut self.lightmap,
+                &self.atlas,
+                &lights,
+                &priors,
+                &old,
+                &self.epoch,
+                &self.settings.accumulate,
+                off_moved,
+            )?;
             // What the preview found on the moved texels goes into the records too.
             for (m, revisit) in moving.iter().zip(revisits.iter_mut()) {
                 if let Some(terms) = &m.adopted {
@@ -467,16 +461,13 @@ impl Engine {
             }
         }
         debug_assert!(slots.next().is_none(), "one entering slot per added light");
-        let (s, recorded) = self
-            .backend
-            .accumulate_recording(
-                &mut self.lightmap,
-                &self.atlas,
-                &batch,
-                &self.settings.accumulate,
-                &record,
-            )
-            .map_err(EngineError::Backend)?;
+        let (s, recorded) = self.backend.accumulate_recording(
+            &mut self.lightmap,
+            &self.atlas,
+            &batch,
+            &self.settings.accumulate,
+            &record,
+        )?;
         report.texel_light_evaluations += s.evaluations;
         report.texel_light_culled += s.culled;
         self.count_by_object(&s.by_object);

@@ -11,13 +11,13 @@
 use super::export::{page_view, srgb_u8};
 use super::Lightmap;
 use crate::atlas::Atlas;
-use crate::scene::gltf_export::{base_document, finish_glb, Bin};
+use crate::scene::gltf_export::{base_document, finish_glb, Bin, GlbError};
 use crate::scene::{MaterialId, ObjectId, SceneState};
 use serde_json::{json, Value};
 use std::collections::BTreeMap;
 
 /// Encodes one page's view as an sRGB PNG of E / E_max; returns the bytes and E_max (lx).
-fn page_png(view: &[[f32; 3]], atlas: &Atlas, page: usize) -> Result<(Vec<u8>, f32), String> {
+fn page_png(view: &[[f32; 3]], atlas: &Atlas, page: usize) -> Result<(Vec<u8>, f32), GlbError> {
     let (w, h) = (atlas.pages[page].width, atlas.pages[page].height);
     let max = view
         .iter()
@@ -33,8 +33,7 @@ fn page_png(view: &[[f32; 3]], atlas: &Atlas, page: usize) -> Result<(Vec<u8>, f
     img.write_to(
         &mut std::io::Cursor::new(&mut bytes),
         image::ImageFormat::Png,
-    )
-    .map_err(|e| e.to_string())?;
+    )?;
     Ok((bytes, max))
 }
 
@@ -43,7 +42,7 @@ pub fn to_glb_with_lightmap(
     state: &SceneState,
     atlas: &Atlas,
     lightmap: &Lightmap,
-) -> Result<Vec<u8>, String> {
+) -> Result<Vec<u8>, GlbError> {
     let views: Vec<_> = (0..atlas.pages.len())
         .map(|p| page_view(lightmap, atlas, p))
         .collect();
@@ -56,13 +55,12 @@ pub fn to_glb_with_views(
     state: &SceneState,
     atlas: &Atlas,
     views: &[Vec<[f32; 3]>],
-) -> Result<Vec<u8>, String> {
+) -> Result<Vec<u8>, GlbError> {
     if views.len() != atlas.pages.len() {
-        return Err(format!(
-            "{} page views for {} atlas pages",
-            views.len(),
-            atlas.pages.len()
-        ));
+        return Err(GlbError::Pages {
+            views: views.len(),
+            pages: atlas.pages.len(),
+        });
     }
     let mut bin = Bin::new();
     let mut images = Vec::new();

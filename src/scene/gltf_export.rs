@@ -99,8 +99,25 @@ impl Bin {
     }
 }
 
+/// Why a scene cannot be written as glTF.
+#[derive(Debug, thiserror::Error)]
+pub enum GlbError {
+    /// A light glTF has no form for (named, with what is missing).
+    #[error("light '{light}': {why}")]
+    Light { light: String, why: &'static str },
+    /// A lightmap image that could not be encoded.
+    #[error("encoding the lightmap image: {0}")]
+    Image(#[from] image::ImageError),
+    /// Page views that do not match the atlas.
+    #[error("{views} page views for {pages} atlas pages")]
+    Pages { views: usize, pages: usize },
+    /// The document kiln built does not fit glTF's schema (a bug).
+    #[error("glTF document does not fit the schema: {0}")]
+    Document(String),
+}
+
 /// Writes `state` as GLB bytes.
-pub fn to_glb(state: &SceneState) -> Result<Vec<u8>, String> {
+pub fn to_glb(state: &SceneState) -> Result<Vec<u8>, GlbError> {
     let mut bin = Bin {
         data: Vec::new(),
         views: Vec::new(),
@@ -260,13 +277,15 @@ pub(crate) fn base_document(
 
 /// Checks a glTF JSON document against the schema types and writes it with its binary
 /// chunk as GLB.
-pub(crate) fn finish_glb(doc: Value, mut bin: Bin) -> Result<Vec<u8>, String> {
+pub(crate) fn finish_glb(doc: Value, mut bin: Bin) -> Result<Vec<u8>, GlbError> {
     while bin.data.len() % 4 != 0 {
         bin.data.push(0);
     }
-    let root: gltf::json::Root = serde_json::from_value(doc)
-        .map_err(|e| format!("glTF document does not fit the schema: {e}"))?;
-    let json = root.to_vec().map_err(|e| e.to_string())?;
+    let root: gltf::json::Root =
+        serde_json::from_value(doc).map_err(|e| GlbError::Document(e.to_string()))?;
+    let json = root
+        .to_vec()
+        .map_err(|e| GlbError::Document(e.to_string()))?;
     let glb = gltf::binary::Glb {
         header: gltf::binary::Header {
             magic: *b"glTF",
@@ -276,7 +295,7 @@ pub(crate) fn finish_glb(doc: Value, mut bin: Bin) -> Result<Vec<u8>, String> {
         json: std::borrow::Cow::Owned(json),
         bin: Some(std::borrow::Cow::Owned(bin.data)),
     };
-    glb.to_vec().map_err(|e| e.to_string())
+    glb.to_vec().map_err(|e| GlbError::Document(e.to_string()))
 }
 
 fn light_node(
@@ -284,7 +303,7 @@ fn light_node(
     punctual: &mut Vec<Value>,
     ies: &mut Vec<Value>,
     bin: &mut Bin,
-) -> Result<Value, String> {
+) -> Result<Value, GlbError> {
     let q = light.rotation.to_array();
     let mut node =
         json!({"name": light.name, "translation": light.position.to_array(), "rotation": q});
@@ -337,10 +356,10 @@ fn light_node(
                     json!({"shape": "polygon", "vertices": vertices.iter().map(|v| v.to_array()).collect::<Vec<_>>()})
                 }
                 Aperture::Point => {
-                    return Err(format!(
-                        "light '{}': a point with a Lambertian profile has no glTF form",
-                        light.name
-                    ))
+                    return Err(GlbError::Light {
+                        light: light.name.clone(),
+                        why: "a point with a Lambertian profile has no glTF form",
+                    })
                 }
                 Aperture::Directional { .. } => {
                     unreachable!("directional lights are matched above")
@@ -356,19 +375,19 @@ fn light_node(
                         EmissionProfile::Lambertian
                     )
             ) {
-                return Err(format!(
-                    "light '{}': this aperture/profile pairing has no glTF form",
-                    light.name
-                ));
+                return Err(GlbError::Light {
+                    light: light.name.clone(),
+                    why: "this aperture/profile pairing has no glTF form",
+                });
             }
             match light.intensity {
                 Intensity::Lumens(lm) => area["lumens"] = json!(lm),
                 Intensity::Candela(cd) => area["candela"] = json!(cd),
                 Intensity::Lux(_) => {
-                    return Err(format!(
-                        "light '{}': an area light's intensity must be lumens or candela, not lux",
-                        light.name
-                    ))
+                    return Err(GlbError::Light {
+                        light: light.name.clone(),
+                        why: "an area light's intensity must be lumens or candela, not lux",
+                    })
                 }
             }
             area["color"] = json!(color);

@@ -120,28 +120,49 @@ pub fn encode(header: &FrameHeader, texels: &[[f32; 3]]) -> Vec<u8> {
     out
 }
 
+/// Why bytes are not a tile frame (proto/tile-frame.md).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum FrameError {
+    #[error("a frame is at least {HEADER_BYTES} bytes, got {0}")]
+    Short(usize),
+    #[error("bad magic (expected KLTF)")]
+    Magic,
+    #[error("unsupported frame version {0}")]
+    Version(u16),
+    #[error("unknown encoding {0}")]
+    Encoding(u8),
+    #[error(
+        "payload length {payload} (frame {bytes} bytes) does not match {width}×{height} texels"
+    )]
+    Payload {
+        payload: usize,
+        bytes: usize,
+        width: u16,
+        height: u16,
+    },
+    #[error("bad scale {0}")]
+    Scale(f32),
+}
+
 /// Decodes a frame into its header and texels (lux).
-pub fn decode(bytes: &[u8]) -> Result<(FrameHeader, Vec<[f32; 3]>), String> {
+pub fn decode(bytes: &[u8]) -> Result<(FrameHeader, Vec<[f32; 3]>), FrameError> {
     if bytes.len() < HEADER_BYTES {
-        return Err(format!(
-            "a frame is at least {HEADER_BYTES} bytes, got {}",
-            bytes.len()
-        ));
+        return Err(FrameError::Short(bytes.len()));
     }
     if bytes[0..4] != MAGIC {
-        return Err("bad magic (expected KLTF)".into());
+        return Err(FrameError::Magic);
     }
     let u16_at = |o: usize| u16::from_le_bytes([bytes[o], bytes[o + 1]]);
     let u32_at = |o: usize| u32::from_le_bytes(bytes[o..o + 4].try_into().unwrap());
     let version = u16_at(4);
     if version != VERSION {
-        return Err(format!("unsupported frame version {version}"));
+        return Err(FrameError::Version(version));
     }
     let encoding = match bytes[6] {
         0 => Encoding::F32,
         1 => Encoding::F16,
         2 => Encoding::Rgbe,
-        b => return Err(format!("unknown encoding {b}")),
+        b => return Err(FrameError::Encoding(b)),
     };
     let header = FrameHeader {
         encoding,
@@ -158,15 +179,15 @@ pub fn decode(bytes: &[u8]) -> Result<(FrameHeader, Vec<[f32; 3]>), String> {
     let n = header.width as usize * header.height as usize;
     let len = u32_at(36) as usize;
     if len != n * texel_bytes(encoding) || bytes.len() != HEADER_BYTES + len {
-        return Err(format!(
-            "payload length {len} (frame {} bytes) does not match {}×{} texels",
-            bytes.len(),
-            header.width,
-            header.height
-        ));
+        return Err(FrameError::Payload {
+            payload: len,
+            bytes: bytes.len(),
+            width: header.width,
+            height: header.height,
+        });
     }
     if !(header.scale.is_finite() && header.scale > 0.0) {
-        return Err(format!("bad scale {}", header.scale));
+        return Err(FrameError::Scale(header.scale));
     }
     let p = &bytes[HEADER_BYTES..];
     let texels = (0..n)
@@ -253,7 +274,7 @@ mod tests {
         assert!(decode(&good[..good.len() - 1]).is_err());
         let mut bad = good.clone();
         bad[6] = 9;
-        assert!(decode(&bad).unwrap_err().contains("encoding"));
+        assert_eq!(decode(&bad).unwrap_err(), FrameError::Encoding(bad[6]));
         let mut bad = good;
         bad[0] = b'X';
         assert!(decode(&bad).is_err());

@@ -244,7 +244,7 @@ async fn scene_glb(State(app): State<Arc<App>>) -> Response {
         (p.seq, p.scene.clone(), p.atlas.clone(), views)
     };
     file_response("model/gltf-binary", seq, move || {
-        crate::lightmap::glb::to_glb_with_views(&state, &atlas, &views)
+        crate::lightmap::glb::to_glb_with_views(&state, &atlas, &views).map_err(|e| e.to_string())
     })
     .await
 }

@@ -107,9 +107,10 @@ impl Worker {
         if let Some(n) = self.fail_after_steps {
             if self.shared.metrics.steps.load(Relaxed) >= n {
                 // It stands in for a lost device.
-                return Err(crate::engine::EngineError::Backend(format!(
+                return Err(crate::accumulate::DeviceError::Readback(format!(
                     "injected fault after {n} steps (--fail-engine-after-steps)"
-                )));
+                ))
+                .into());
             }
         }
         self.engine.step(budget)
