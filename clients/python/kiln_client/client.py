@@ -10,7 +10,8 @@ import json
 from pathlib import Path
 from typing import Any
 
-import websockets
+from websockets.asyncio.client import connect as ws_connect
+from websockets.exceptions import ConnectionClosed
 
 from .frames import decode_frame
 from .pages import PageCache
@@ -69,7 +70,7 @@ class Client:
             from .schema import Schemas
             schemas = Schemas(schema_dir)
         headers = {"Authorization": f"Bearer {token}"} if token else None
-        ws = await websockets.connect(ws_url(url), additional_headers=headers, max_size=max_size)
+        ws = await ws_connect(ws_url(url), additional_headers=headers, max_size=max_size)
         c = cls(ws, schemas)
         hello = {"type": "hello", "protocol": [1], "role": role, "client": client}
         if token is not None:
@@ -176,7 +177,7 @@ class Client:
                     await self._closed(message)
                 elif message.get("id") in self._pending:
                     self._pending.pop(message["id"]).set_result(message)
-        except websockets.ConnectionClosed:
+        except ConnectionClosed:
             pass
         finally:
             for f in self._pending.values():
