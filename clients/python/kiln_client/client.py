@@ -54,6 +54,9 @@ class Client:
         #: The epoch of the last acknowledged edit.
         self.acked_epoch = 0
         self.resyncs = 0
+        # A resync is asked for and its snapshot has not come: later gaps (the deltas in
+        # flight meanwhile) ask for no other.
+        self._resync_pending = False
         self._ids = itertools.count(1)
         self._pending: dict[Any, asyncio.Future] = {}
         self._state_changed = asyncio.Condition()
@@ -187,9 +190,13 @@ class Client:
     async def _closed(self, message: dict) -> None:
         if self.cache is not None and not self.cache.close(message):
             # A gap: the pages stay at their last whole state until the new snapshot.
-            self.resyncs += 1
-            await self.send({"type": "resync"})
+            if not self._resync_pending:
+                self._resync_pending = True
+                self.resyncs += 1
+                await self.send({"type": "resync"})
             return
+        if message["type"] == "snapshot":
+            self._resync_pending = False
         async with self._state_changed:
             self.last_state = message
             self._state_changed.notify_all()

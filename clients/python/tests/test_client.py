@@ -69,7 +69,8 @@ def test_a_forced_gap_resyncs_to_the_servers_state(server):
             return c.cache.pages[0].copy(), c.cache.gaps, c.resyncs, len(lost)
 
     got, gaps, resyncs, lost = run(go())
-    assert lost == 1 and gaps >= 1 and resyncs == gaps
+    # One resync, however many deltas were in flight before its snapshot.
+    assert lost == 1 and gaps >= 1 and resyncs == 1
     want = server.page(0)
     assert np.array_equal(got.view(np.uint32), want.view(np.uint32))
 
