@@ -1,8 +1,8 @@
-//! What makes the server unhealthy: an engine that stopped stepping after a failure, or a
-//! journal that refuses appends. `GET /healthz` answers 503 with these reasons while any
-//! holds, so that an orchestrator takes the server out of service and a person reads why.
-//! (An engine an operator paused through `set_pacing` is not a failure: it answers 200,
-//! with `paused` in the body.)
+//! What makes the server unhealthy: an engine that stopped stepping after a failure, an
+//! accepted edit the engine could not apply, or a journal that refuses appends. `GET
+//! /healthz` answers 503 with these reasons while any holds, so that an orchestrator takes
+//! the server out of service and a person reads why. (An engine an operator paused with the
+//! `settings` message is not a failure: it answers 200, with `paused` in the body.)
 
 use std::sync::Mutex;
 
