@@ -57,6 +57,7 @@ class Client:
         # A resync is asked for and its snapshot has not come: later gaps (the deltas in
         # flight meanwhile) ask for no other.
         self._resync_pending = False
+        self._moves = MoveCoalescer(self)
         self._ids = itertools.count(1)
         self._pending: dict[Any, asyncio.Future] = {}
         self._state_changed = asyncio.Condition()
@@ -121,6 +122,26 @@ class Client:
         ack = await self.request({"type": "edits", "edits": edits})
         self.acked_epoch = max(self.acked_epoch, ack["epoch"])
         return ack
+
+    async def move(self, obj, transform: dict) -> None:
+        """Moves an object (id or name) as a drag does: the latest transform per object is
+        sent at most every `move_interval` seconds (0.125 by default), as one batch, so sixty
+        updates in a second reach the server as at most ten edits, ending on the last
+        transform. `flush_moves` sends
+        what is waiting now."""
+        await self._moves.move(obj, transform)
+
+    @property
+    def move_interval(self) -> float:
+        return self._moves.interval
+
+    @move_interval.setter
+    def move_interval(self, seconds: float) -> None:
+        self._moves.interval = seconds
+
+    async def flush_moves(self) -> dict | None:
+        """Sends the waiting moves now; returns their `ack` (None if none waited)."""
+        return await self._moves.flush()
 
     async def subscribe(self, encoding: str = "f32", pages: list[int] | None = None,
                         region: dict | None = None, tile_estimates: bool = False) -> dict:
@@ -200,3 +221,40 @@ class Client:
         async with self._state_changed:
             self.last_state = message
             self._state_changed.notify_all()
+
+
+class MoveCoalescer:
+    """The latest transform per object, sent as one `edits` batch at most every `interval`
+    seconds (a DCC drag sends updates at its frame rate; the server needs the last one)."""
+
+    def __init__(self, client: Client, interval: float = 0.125):
+        self.client = client
+        self.interval = interval
+        self.waiting: dict = {}
+        self.last_sent = float("-inf")
+        self.timer: asyncio.Task | None = None
+        self.batches = 0
+
+    async def move(self, obj, transform: dict) -> None:
+        # Keyed by what the caller names the object with; a later move replaces it.
+        self.waiting[obj] = transform
+        now = asyncio.get_running_loop().time()
+        if now - self.last_sent >= self.interval:
+            await self.flush()
+        elif self.timer is None or self.timer.done():
+            delay = self.interval - (now - self.last_sent)
+            self.timer = asyncio.get_running_loop().create_task(self._later(delay))
+
+    async def _later(self, delay: float) -> None:
+        await asyncio.sleep(delay)
+        await self.flush()
+
+    async def flush(self) -> dict | None:
+        if not self.waiting:
+            return None
+        edits = [{"edit": "move_object", "object": o, "transform": t}
+                 for o, t in self.waiting.items()]
+        self.waiting = {}
+        self.last_sent = asyncio.get_running_loop().time()
+        self.batches += 1
+        return await self.client.edits(edits)

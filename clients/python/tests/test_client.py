@@ -5,6 +5,7 @@ connection, and the command line streams a log."""
 from __future__ import annotations
 
 import asyncio
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -136,3 +137,38 @@ def test_the_command_line_sends_a_log_and_watches(server, tmp_path):
                        capture_output=True, text=True, timeout=60, cwd=cwd)
     assert r.returncode == 0, r.stderr
     assert "converged" in r.stdout
+
+
+def test_a_drag_reaches_the_server_as_a_few_edits_ending_on_the_last_transform(server):
+    """Sixty transform updates in one second (a drag at 60 Hz) reach the server as at most
+    ten edits, and the object ends where the drag ended."""
+    async def go():
+        async with await Client.connect(server.url, "editor", server.token,
+                                        schema_dir=SCHEMA_DIR) as c:
+            last = None
+            loop = asyncio.get_running_loop()
+            t0 = loop.time()
+            for i in range(60):
+                last = {"translation": [-0.3 + 0.01 * i, 0.3, 0.2]}
+                await c.move("short_box", last)
+                # Paced by the clock: sixty updates over one second.
+                await asyncio.sleep(max(0.0, t0 + (i + 1) / 60 - loop.time()))
+            took = loop.time() - t0
+            ack = await c.flush_moves()
+            if ack is None:
+                # The last update went out on its own; wait for the timer's batch.
+                await asyncio.sleep(c.move_interval * 2)
+            await c.wait_converged()
+            scene = await c.scene()
+            return last, scene, c._moves.batches, took, c.move_interval
+
+    last, scene, batches, took, interval = run(go())
+    # At most one batch per interval (and the first at once): ten for a one-second drag. A
+    # machine too loaded to keep the drag to a second gets the same rate over a longer drag.
+    assert batches <= 1 + int(max(took, 1.0) / interval) + 1, f"{batches} edits in {took:.2f} s"
+    if took <= 1.05:
+        assert batches <= 10, f"{batches} edits for 60 updates in {took:.2f} s"
+    health = json.loads(server.get("/healthz"))
+    assert health["accepted_epoch"] == batches, "each batch is one edit's epoch"
+    box = next(o for o in scene["objects"] if o["name"] == "short_box")
+    assert box["transform"]["translation"] == last["translation"]
