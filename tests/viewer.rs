@@ -81,6 +81,7 @@ const PROBE_PAGE: &str = r#"(() => {
   return JSON.stringify({converged: document.getElementById('converged').textContent,
     epoch: document.getElementById('epoch').textContent, painted: sum,
     move: !document.getElementById('move').disabled && state.scene !== null,
+    rate: document.getElementById('rate').textContent,
     log: document.getElementById('editlog').textContent});
 })()"#;
 
@@ -178,6 +179,9 @@ async fn the_viewer_paints_the_lightmap_and_edits_through_the_server() {
         v["log"].as_str().unwrap().contains("accepted: epoch 1"),
         "{v}"
     );
+    // The states of the edit arrived a moment ago: the rate readout counts them.
+    let rate: f64 = v["rate"].as_str().unwrap().parse().unwrap();
+    assert!(rate > 0.0, "{v}");
     // Opened with ?token=, the token field shows it.
     let shown = dt
         .eval("JSON.stringify(document.getElementById('token').value)")

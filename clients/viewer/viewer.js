@@ -10,7 +10,7 @@ const state = {
   ws: null, pages: [], tileSize: 64, at: null, framesSince: 0, gaps: 0,
   frames: 0, bytes: 0, exposure: -4, history: [], tileErrors: [], role: "viewer",
   // The light's intensity before "dim" (restored by the next click), or null.
-  scene: null, undim: null, nextId: 1,
+  scene: null, undim: null, nextId: 1, arrivals: [],
 };
 
 function decodeRgbe(r, g, b, e) {
@@ -122,6 +122,11 @@ function showEstimate(m) {
   $("pending").textContent = e.pending_updates;
   $("bytes").textContent = `${state.frames} / ${(state.bytes / 1024).toFixed(0)} KiB`;
   $("gaps").textContent = state.gaps;
+  // Whole states (snapshots and deltas) received per second over the last two seconds.
+  const now = performance.now() / 1000;
+  state.arrivals.push(now);
+  while (state.arrivals.length && state.arrivals[0] < now - 2) state.arrivals.shift();
+  $("rate").textContent = (state.arrivals.length / 2).toFixed(1);
   $("state").textContent = e.converged ? "converged" : "updating";
   $("state").className = e.converged ? "ok" : "busy";
   state.history.push([performance.now() / 1000, e.rms_lux]);
