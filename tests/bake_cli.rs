@@ -82,9 +82,10 @@ fn bake_writes_exr_png_glb_and_probes() {
     let parse = |f: &PathBuf| -> Vec<Vec<f64>> {
         let text = std::fs::read_to_string(f).unwrap();
         let mut lines = text.lines();
-        assert_eq!(lines.next(), Some("x,y,z,E_r,E_g,E_b"));
+        assert_eq!(lines.next(), Some("x,y,z,E_r,E_g,E_b,status"));
         lines
             .map(|l| {
+                assert!(l.ends_with(",ok"), "every point here is readable: {l}");
                 l.split(',')
                     .map(|v| v.parse().unwrap_or(f64::NAN))
                     .collect()

@@ -453,7 +453,7 @@ fn hue(h: f32) -> [f32; 3] {
 }
 
 /// Directions spread evenly over the hemisphere around +Z (a Fibonacci spiral).
-fn hemisphere_directions(n: u32) -> Vec<Vec3> {
+pub fn hemisphere_directions(n: u32) -> Vec<Vec3> {
     let golden = std::f32::consts::PI * (3.0 - 5f32.sqrt());
     (0..n)
         .map(|i| {
@@ -492,22 +492,36 @@ fn mark_invalid(
             t.invalid = true;
             return;
         }
-        let origin = offset_ray_origin(world_p, n);
-        let basis = glam::Quat::from_rotation_arc(Vec3::Z, n);
-        let mut back = 0;
-        for d in &dirs {
-            let dir = basis * *d;
-            if let Some(hit) = bvh.closest_hit(&Ray::new(origin, dir, f32::INFINITY)) {
-                if hit_is_back_face(state, normals, &hit, dir) {
-                    back += 1;
-                    if back > threshold {
-                        break;
-                    }
+        t.invalid = sees_back_faces(state, bvh, normals, (world_p, n), &dirs, threshold);
+    });
+}
+
+/// Whether more than `threshold` of the hemisphere rays (`dirs` around +Z, turned to the
+/// normal) from a world point meet back faces: the point is inside a closed object or
+/// behind another surface. The test texels are marked invalid by, and probes refused by.
+pub fn sees_back_faces(
+    state: &SceneState,
+    bvh: &SceneBvh,
+    normals: &NormalMatrices,
+    (p, n): (Vec3, Vec3),
+    dirs: &[Vec3],
+    threshold: u32,
+) -> bool {
+    let origin = offset_ray_origin(p, n);
+    let basis = glam::Quat::from_rotation_arc(Vec3::Z, n);
+    let mut back = 0;
+    for d in dirs {
+        let dir = basis * *d;
+        if let Some(hit) = bvh.closest_hit(&Ray::new(origin, dir, f32::INFINITY)) {
+            if hit_is_back_face(state, normals, &hit, dir) {
+                back += 1;
+                if back > threshold {
+                    return true;
                 }
             }
         }
-        t.invalid = back > threshold;
-    });
+    }
+    false
 }
 
 /// Whether a ray travelling along `dir` met the back of the surface it hit. The front is the

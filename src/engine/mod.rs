@@ -37,7 +37,7 @@ mod probe;
 mod schedule;
 mod update;
 mod weights;
-pub use probe::{LightProbe, LightmapProbe};
+pub use probe::{LightProbe, LightmapProbe, Placement, ProbeRefusal};
 
 use crate::accumulate::contribution::{self, Contribution, ContributionBudget};
 use crate::accumulate::{kernel, AccumulateSettings, Backend, BatchEntry, ChangedGeometry, Epoch};

@@ -1,21 +1,113 @@
 //! Lux probes: illuminance at points, from the baked virtual lights (the kernel's own
 //! arithmetic and visibility, no lightmap resolution) or from the lightmap (the surface under
 //! the point, its lightmap UV, a bilinear sample of the dilated page).
+//!
+//! A reading ([`LightProbe::read`], [`LightmapProbe::read`]) first checks where the point
+//! is ([`Placement`]): a point inside geometry (its hemisphere rays meet back faces, the
+//! test that marks lightmap texels invalid) or on the back of a surface gets no value but
+//! the reason, not a number read through a wall or dilated from outside a box.
 
 use super::Engine;
 use crate::accumulate;
+use crate::atlas::{hemisphere_directions, hit_is_back_face, sees_back_faces, NormalMatrices};
 use crate::lightmap::sample_bilinear;
 use crate::trace::Ray;
 use glam::Vec3;
+use serde::{Deserialize, Serialize};
+
+/// Why a probe point gets no reading.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ProbeRefusal {
+    /// Its hemisphere rays meet back faces: inside a closed object or under one (a point on
+    /// the floor beneath a box).
+    InsideGeometry,
+    /// The surface it lies on faces away from its normal: its back.
+    BackOfSurface,
+    /// `lightmap`: no lightmapped surface under the point.
+    NoSurface,
+}
+
+impl ProbeRefusal {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ProbeRefusal::InsideGeometry => "inside_geometry",
+            ProbeRefusal::BackOfSurface => "back_of_surface",
+            ProbeRefusal::NoSurface => "no_surface",
+        }
+    }
+}
+
+/// Where probe points lie, in one epoch's geometry.
+pub struct Placement {
+    epoch: accumulate::Epoch,
+    normals: NormalMatrices,
+    dirs: Vec<Vec3>,
+    threshold: u32,
+}
+
+impl Placement {
+    /// With the atlas's validity test (its rays and back-face threshold).
+    pub fn new(epoch: accumulate::Epoch, atlas: &crate::atlas::AtlasSettings) -> Placement {
+        Placement {
+            normals: NormalMatrices::of(&epoch.state),
+            dirs: hemisphere_directions(atlas.validity_rays.max(1)),
+            threshold: (atlas.backface_threshold * atlas.validity_rays.max(1) as f32).floor()
+                as u32,
+            epoch,
+        }
+    }
+
+    /// How far under a point its surface is looked for: 1% of the scene's size.
+    fn reach(&self) -> f32 {
+        self.epoch.state.bounds().diagonal().length().max(1e-3) * 0.01
+    }
+
+    /// Why the point (with its unit normal) cannot be read, if it cannot.
+    pub fn check(&self, p: Vec3, n: Vec3) -> Option<ProbeRefusal> {
+        if n == Vec3::ZERO {
+            return Some(ProbeRefusal::BackOfSurface);
+        }
+        let (state, bvh) = (&self.epoch.state, &self.epoch.bvh);
+        // Enclosed first: a point on the floor under a box also sits on the box's bottom
+        // face from behind, but it is inside the box.
+        if sees_back_faces(
+            state,
+            bvh,
+            &self.normals,
+            (p, n),
+            &self.dirs,
+            self.threshold,
+        ) {
+            return Some(ProbeRefusal::InsideGeometry);
+        }
+        // The surface right under the point, met from its back.
+        let reach = self.reach();
+        let under = Ray::new(p + n * (reach * 1e-3), -n, reach);
+        let hit = bvh.closest_hit(&under)?;
+        hit_is_back_face(state, &self.normals, &hit, -n).then_some(ProbeRefusal::BackOfSurface)
+    }
+}
 
 /// What a probe of the baked lights reads, taken from the engine (packing its lights, a
 /// copy per probe) and evaluated on any thread: each light with the epoch it was baked
 /// under, so the probe sees what the lightmap holds.
 pub struct LightProbe {
     groups: Vec<(accumulate::Epoch, accumulate::kernel::PackedBatch)>,
+    /// Where points lie in the current epoch.
+    placement: Placement,
 }
 
 impl LightProbe {
+    /// The illuminance at a point, or why the point cannot be read ([`Placement`]).
+    pub fn read(&self, p: Vec3, n: Vec3) -> Result<Vec3, ProbeRefusal> {
+        let n = n.normalize_or_zero();
+        match self.placement.check(p, n) {
+            Some(why) => Err(why),
+            None => Ok(self.at(p, n)),
+        }
+    }
+
     /// Illuminance (lx per channel) at a point with a normal.
     pub fn at(&self, p: Vec3, n: Vec3) -> Vec3 {
         let n = n.normalize_or_zero();
@@ -34,6 +126,7 @@ pub struct LightmapProbe {
     views: Vec<Vec<[f32; 3]>>,
     atlas: std::sync::Arc<crate::atlas::Atlas>,
     epoch: accumulate::Epoch,
+    placement: Placement,
 }
 
 impl LightmapProbe {
@@ -42,11 +135,22 @@ impl LightmapProbe {
         atlas: std::sync::Arc<crate::atlas::Atlas>,
         epoch: accumulate::Epoch,
     ) -> LightmapProbe {
+        let placement = Placement::new(epoch.clone(), &atlas.settings);
         LightmapProbe {
             views,
             atlas,
             epoch,
+            placement,
         }
+    }
+
+    /// The illuminance the lightmap holds at a point, or why it holds none there.
+    pub fn read(&self, p: Vec3, n: Vec3) -> Result<Vec3, ProbeRefusal> {
+        let n = n.normalize_or_zero();
+        if let Some(why) = self.placement.check(p, n) {
+            return Err(why);
+        }
+        self.at(p, n).ok_or(ProbeRefusal::NoSurface)
     }
 
     /// Illuminance at a point from the lightmap: the surface under it (along −n, then +n,
@@ -92,19 +196,42 @@ impl Engine {
     pub fn light_probe(&self) -> LightProbe {
         LightProbe {
             groups: accumulate::pack_by_epoch(&self.baked_lights(), &self.settings.accumulate),
+            placement: Placement::new(self.epoch.clone(), &self.settings.atlas),
         }
+    }
+
+    /// Readings at points with normals, from the baked lights or from the lightmap, each
+    /// refused with its reason where the point is inside geometry, on the back of a
+    /// surface, or (the lightmap) on no lightmapped surface.
+    pub fn read_probes(
+        &self,
+        points: &[(Vec3, Vec3)],
+        from_lightmap: bool,
+    ) -> Vec<Result<Vec3, ProbeRefusal>> {
+        use rayon::prelude::*;
+        if from_lightmap {
+            let probe = self.lightmap_probe();
+            points.par_iter().map(|&(p, n)| probe.read(p, n)).collect()
+        } else {
+            let probe = self.light_probe();
+            points.par_iter().map(|&(p, n)| probe.read(p, n)).collect()
+        }
+    }
+
+    fn lightmap_probe(&self) -> LightmapProbe {
+        let views: Vec<Vec<[f32; 3]>> = (0..self.atlas.pages.len())
+            .map(|p| crate::lightmap::export::page_view(&self.lightmap, &self.atlas, p))
+            .collect();
+        LightmapProbe::new(
+            views,
+            std::sync::Arc::new(self.atlas.clone()),
+            self.epoch.clone(),
+        )
     }
 
     /// Illuminance at points from the lightmap ([`LightmapProbe::at`]).
     pub fn probe_lightmap(&self, points: &[(Vec3, Vec3)]) -> Vec<Option<Vec3>> {
-        let views: Vec<Vec<[f32; 3]>> = (0..self.atlas.pages.len())
-            .map(|p| crate::lightmap::export::page_view(&self.lightmap, &self.atlas, p))
-            .collect();
-        let probe = LightmapProbe::new(
-            views,
-            std::sync::Arc::new(self.atlas.clone()),
-            self.epoch.clone(),
-        );
+        let probe = self.lightmap_probe();
         points.iter().map(|&(p, n)| probe.at(p, n)).collect()
     }
 }

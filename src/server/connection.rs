@@ -446,6 +446,7 @@ impl Session {
                             seq: a.seq,
                             epoch: a.epoch,
                             lux: a.lux,
+                            reasons: a.reasons,
                         },
                         Err(e) => ServerMessage::error(id, e),
                     })

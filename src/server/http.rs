@@ -356,7 +356,7 @@ async fn probe(
     match app.probe(&body.points, body.source).await {
         Ok(a) => (
             [(header::CONTENT_TYPE, "application/json")],
-            json!({"seq": a.seq, "epoch": a.epoch, "lux": a.lux}).to_string(),
+            json!({"seq": a.seq, "epoch": a.epoch, "lux": a.lux, "reasons": a.reasons}).to_string(),
         )
             .into_response(),
         Err(e) => error(

@@ -9,7 +9,7 @@
 use super::protocol::{ErrorCode, ProtocolError};
 use super::worker::{Command, ProbeAnswer};
 use super::App;
-use crate::engine::{LightProbe, LightmapProbe};
+use crate::engine::{LightProbe, LightmapProbe, ProbeRefusal};
 use glam::Vec3;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering::Relaxed};
 use std::sync::Arc;
@@ -105,8 +105,15 @@ pub async fn probe(
         let lux = tokio::task::spawn_blocking(move || evaluate(&snapshot.job, &points, &cancelled))
             .await
             .map_err(|e| ProtocolError::new(ErrorCode::Internal, e.to_string()))?;
-        let lux = lux.ok_or_else(|| ProtocolError::new(ErrorCode::Internal, "cancelled"))?;
-        Ok(ProbeAnswer { seq, epoch, lux })
+        let readings = lux.ok_or_else(|| ProtocolError::new(ErrorCode::Internal, "cancelled"))?;
+        let lux = readings.iter().map(|r| r.ok()).collect();
+        let reasons = readings.iter().map(|r| r.err()).collect();
+        Ok(ProbeAnswer {
+            seq,
+            epoch,
+            lux,
+            reasons,
+        })
     }
     .await;
     ticket.answered = true;
@@ -118,15 +125,15 @@ fn evaluate(
     job: &Job,
     points: &[(Vec3, Vec3)],
     cancelled: &AtomicBool,
-) -> Option<Vec<Option<[f32; 3]>>> {
+) -> Option<Vec<Result<[f32; 3], ProbeRefusal>>> {
     let mut out = Vec::with_capacity(points.len());
     for chunk in points.chunks(CHUNK) {
         if cancelled.load(Relaxed) {
             return None;
         }
         out.extend(chunk.iter().map(|&(p, n)| match job {
-            Job::Lights(l) => Some(l.at(p, n).to_array()),
-            Job::Lightmap(m) => m.at(p, n).map(|v| v.to_array()),
+            Job::Lights(l) => l.read(p, n).map(|v| v.to_array()),
+            Job::Lightmap(m) => m.read(p, n).map(|v| v.to_array()),
         }));
     }
     Some(out)

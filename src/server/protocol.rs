@@ -617,8 +617,11 @@ pub enum ServerMessage {
         id: Option<MsgId>,
         seq: u64,
         epoch: u64,
-        /// Illuminance per point (lx, linear RGB); null where `lightmap` found no surface.
+        /// Illuminance per point (lx, linear RGB); null where the point has no reading.
         lux: Vec<Option<[f32; 3]>>,
+        /// Per point, why its `lux` is null (`inside_geometry`, `back_of_surface`,
+        /// `no_surface`), or null.
+        reasons: Vec<Option<crate::engine::ProbeRefusal>>,
     },
     Pong {
         id: Option<MsgId>,

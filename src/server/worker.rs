@@ -41,6 +41,8 @@ pub struct ProbeAnswer {
     pub seq: u64,
     pub epoch: u64,
     pub lux: Vec<Option<[f32; 3]>>,
+    /// Per point, why it has no value (None where it has one).
+    pub reasons: Vec<Option<crate::engine::ProbeRefusal>>,
 }
 
 /// Work for the engine thread.

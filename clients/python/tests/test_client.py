@@ -98,8 +98,11 @@ def test_every_message_meets_the_schema_and_errors_keep_the_connection(server):
             assert settings["type"] == "settings"
             s = await c.wait_converged()
             assert s["epoch"] == 3
-            probe = await c.probe([{"position": [0, 0, 0], "normal": [0, 1, 0]}])
+            # An open floor point reads lux; one under the moved box is refused, with why.
+            probe = await c.probe([{"position": [0.6, 0, -0.6], "normal": [0, 1, 0]},
+                                   {"position": [0.1, 0, 0.3], "normal": [0, 1, 0]}])
             assert probe["lux"][0][1] > 1.0
+            assert probe["lux"][1] is None and probe["reasons"] == [None, "inside_geometry"]
             # A message that breaks the schema is refused before it is sent.
             with pytest.raises(SchemaError):
                 await c.send({"type": "subscribe", "encoding": "jpeg"})

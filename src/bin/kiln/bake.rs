@@ -26,7 +26,8 @@ pub struct BakeArgs {
     /// Probe points, one `x y z nx ny nz` per line.
     #[arg(long)]
     probe: Option<PathBuf>,
-    /// CSV of probe results (x,y,z,E_r,E_g,E_b in lux), one row per point in input order.
+    /// CSV of probe results (x,y,z,E_r,E_g,E_b in lux, status), one row per point in input
+    /// order; a point inside geometry or on the back of a surface gets its reason, no lux.
     #[arg(long, requires = "probe")]
     probe_out: Option<PathBuf>,
     /// Where probe values come from.
@@ -125,20 +126,18 @@ pub fn write_lightmap(engine: &Engine, out: &Path) -> Result<()> {
     Ok(())
 }
 
-/// `x,y,z,E_r,E_g,E_b` per point in input order; empty lux where a point reads nothing.
+/// `x,y,z,E_r,E_g,E_b,status` per point in input order: `ok` with the lux, or why the point
+/// has none (`inside_geometry`, `back_of_surface`, `no_surface`) with the lux left empty.
 fn probe_csv(engine: &Engine, points: &[(glam::Vec3, glam::Vec3)], from: ProbeFrom) -> String {
-    let values: Vec<Option<glam::Vec3>> = match from {
-        ProbeFrom::Lightmap => engine.probe_lightmap(points),
-        ProbeFrom::Lights => engine.probe_lights(points).into_iter().map(Some).collect(),
-    };
-    let mut csv = String::from("x,y,z,E_r,E_g,E_b\n");
-    for ((p, _), v) in points.iter().zip(&values) {
-        match v {
-            Some(e) => csv.push_str(&format!(
-                "{},{},{},{},{},{}\n",
+    let readings = engine.read_probes(points, from == ProbeFrom::Lightmap);
+    let mut csv = String::from("x,y,z,E_r,E_g,E_b,status\n");
+    for ((p, _), r) in points.iter().zip(&readings) {
+        match r {
+            Ok(e) => csv.push_str(&format!(
+                "{},{},{},{},{},{},ok\n",
                 p.x, p.y, p.z, e.x, e.y, e.z
             )),
-            None => csv.push_str(&format!("{},{},{},,,\n", p.x, p.y, p.z)),
+            Err(why) => csv.push_str(&format!("{},{},{},,,,{}\n", p.x, p.y, p.z, why.as_str())),
         }
     }
     csv
