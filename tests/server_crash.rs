@@ -32,9 +32,16 @@ fn spawn(journal: &Path, token_file: &Path) -> (Child, SocketAddr) {
     spawn_serve(&args, Stdio::from(log))
 }
 
+/// The session's edits: an object added (it gets id 7), then moves of the short box by
+/// name.
 fn edit(i: usize) -> serde_json::Value {
+    if i == 0 {
+        return json!({"type": "edit", "id": i, "edit": {"edit": "add_object",
+            "name": "added_box", "mesh": "short_box", "materials": ["white"],
+            "transform": {"translation": [-0.5, 0.3, 0.6], "scale": [0.5, 0.5, 0.5]}}});
+    }
     let x = -0.3 + 0.05 * i as f32;
-    json!({"type": "edit", "id": i, "edit": {"edit": "move_object", "object": 6,
+    json!({"type": "edit", "id": i, "edit": {"edit": "move_object", "object": "short_box",
         "transform": {"translation": [x, 0.3, 0.35]}}})
 }
 
@@ -104,6 +111,12 @@ async fn a_killed_server_restarts_on_its_journal_and_converges_to_the_same_light
         "one epoch per restored edit"
     );
     let (_, after_crash) = server_page(addr, 0).await;
+    let scene_of = |addr| async move {
+        let mut c = Client::connect(addr).await;
+        c.hello("viewer", None).await;
+        c.request(json!({"type": "scene", "id": "s"})).await["objects"].clone()
+    };
+    let restored_scene = scene_of(addr).await;
     child.kill().unwrap();
     child.wait().unwrap();
 
@@ -116,6 +129,17 @@ async fn a_killed_server_restarts_on_its_journal_and_converges_to_the_same_light
     }
     wait_converged(addr).await;
     let (_, reference) = server_page(addr, 0).await;
+    // Ids are stable across the restart: the added object has the same id, name and
+    // placement in the restored scene as in the uninterrupted one.
+    let reference_scene = scene_of(addr).await;
+    assert_eq!(restored_scene, reference_scene);
+    let added = restored_scene
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|o| o["name"] == "added_box")
+        .expect("the added object is restored");
+    assert_eq!(added["id"], 7);
     child.kill().unwrap();
     child.wait().unwrap();
     let bits = |v: &[[f32; 3]]| v.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>();
