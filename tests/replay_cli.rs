@@ -48,10 +48,6 @@ fn said(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).to_string()
 }
 
-fn bits(v: &[[f32; 3]]) -> Vec<u32> {
-    v.iter().flatten().map(|x| x.to_bits()).collect()
-}
-
 /// A server on a GLB with a journal, edited over the websocket until converged; then
 /// `kiln replay JOURNAL` with no flags writes the same lightmap, bit for bit.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -306,5 +302,84 @@ fn memory_does_not_grow_with_the_number_of_edits() {
         many <= 1.5 * few,
         "peak memory {many} bytes for 10,000 edits, {few} for 10"
     );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `kiln replay` drives the engine through an edit log: rejected lines are reported with
+/// the reason, every accepted edit converges (its error curve ends at zero), and the final
+/// lightmap is written.
+#[test]
+fn replay_applies_an_edit_log_and_reports_error_curves() {
+    let dir = out_dir("replay");
+    let log = dir.join("edits.jsonl");
+    std::fs::write(
+        &log,
+        "# a recorded session\n\
+         {\"edit\":\"move_object\",\"object\":6,\"transform\":{\"translation\":[0.1,0.3,0.2],\"rotation\":[0,0.2,0,0.98]}}\n\
+         \n\
+         {\"edit\":\"modify_light\",\"light\":0,\"change\":{\"intensity\":{\"lumens\":2000}}}\n\
+         {\"edit\":\"remove_object\",\"object\":99}\n",
+    )
+    .unwrap();
+    let exr = dir.join("final.exr");
+    let report = dir.join("report.json");
+    let o = kiln()
+        .args(["replay"])
+        .arg(&log)
+        .args([
+            "--demo",
+            "cornell",
+            "--paths",
+            "3000",
+            "--budget",
+            "48",
+            "--texel-density",
+            "4",
+            "--device",
+            "cpu",
+            "--step-updates",
+            "4",
+            "--step-paths",
+            "1000",
+        ])
+        .arg("--out")
+        .arg(&exr)
+        .arg("--report")
+        .arg(&report)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let doc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    let edits = doc["edits"].as_array().unwrap();
+    assert_eq!(edits.len(), 3);
+    assert_eq!(edits[0]["line"], 2);
+    assert!(edits[2]["rejected"].as_str().unwrap().contains("99"));
+    for e in &edits[..2] {
+        let curve = e["curve"].as_array().unwrap();
+        // Step 0 is the state right after the edit, before any update: its error is the
+        // edit's whole error; small steps (4 updates) take several to remove it.
+        assert_eq!(curve[0]["step"], 0);
+        assert!(curve[0]["rms_error_lux"].as_f64().unwrap() > 0.0);
+        assert!(curve.len() > 2, "{} steps", curve.len());
+        assert_eq!(e["steps"].as_u64().unwrap() as usize, curve.len() - 1);
+        assert_eq!(
+            curve.last().unwrap()["rms_error_lux"].as_f64().unwrap(),
+            0.0
+        );
+    }
+    assert_eq!(doc["final_epoch"], 2);
+    let (_, _, values) = kiln::lightmap::export::read_exr(&exr).unwrap();
+    assert!(values.iter().any(|v| v[0] > 1.0));
+    // A malformed line stops the replay with the line named.
+    std::fs::write(&log, "{\"edit\":\"move_object\",\"object\":\"six\"}\n").unwrap();
+    let o = kiln()
+        .args(["replay"])
+        .arg(&log)
+        .args(["--demo", "cornell"])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains(":1:"));
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -79,7 +79,6 @@ async fn subscribers_rebuild_the_servers_lightmap_bit_for_bit_while_an_editor_ed
 
     let (page_seq, served) = server_page(addr, 0).await;
     assert_eq!(page_seq, seq);
-    let bits = |v: &[[f32; 3]]| v.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>();
     assert!(
         served.iter().flatten().any(|&x| x > 0.0),
         "the lightmap is lit"
@@ -301,7 +300,6 @@ async fn echoing_the_reported_transforms_changes_nothing() {
     let h = wait_converged(addr).await;
     assert_eq!(h["epoch"], 1 + objects.len() as u64, "every echo applied");
     let (_, after) = server_page(addr, 0).await;
-    let bits = |v: &[[f32; 3]]| v.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>();
     let changed = bits(&before)
         .iter()
         .zip(bits(&after))

@@ -142,7 +142,6 @@ async fn a_killed_server_restarts_on_its_journal_and_converges_to_the_same_light
     assert_eq!(added["id"], 7);
     child.kill().unwrap();
     child.wait().unwrap();
-    let bits = |v: &[[f32; 3]]| v.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>();
     assert!(
         bits(&after_crash) == bits(&reference),
         "restarted lightmap differs"

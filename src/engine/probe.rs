@@ -158,7 +158,7 @@ impl LightmapProbe {
     /// barycentrics, and the dilated view sampled bilinearly. None where no lightmapped
     /// surface is found.
     pub fn at(&self, p: Vec3, n: Vec3) -> Option<Vec3> {
-        let reach = self.epoch.state.bounds().diagonal().length().max(1e-3) * 0.01;
+        let reach = self.placement.reach();
         let n = n.normalize_or_zero();
         let hit = [-n, n].iter().find_map(|&d| {
             let origin = p + n * (reach * 1e-3);

@@ -430,6 +430,11 @@ pub fn spawn_serve(
     (child, addr)
 }
 
+/// The bits of a page's values, to compare lightmaps exactly.
+pub fn bits(v: &[[f32; 3]]) -> Vec<u32> {
+    v.iter().flatten().map(|x| x.to_bits()).collect()
+}
+
 /// `/healthz` as JSON (and it must answer 200: a healthy server).
 pub async fn health(addr: SocketAddr) -> Value {
     let (status, _, body) = http_get(addr, "/healthz").await;
