@@ -47,6 +47,13 @@ struct Light {
     b: vec4<f32>,
     c: vec4<f32>,
     d: vec4<f32>,
+    // 1: each target has a cell that weighs its ray (the twin's `weighted_fraction`).
+    weighted: u32,
+    // Per target a header (corner count, first corner's offset from here) at
+    // `points[cell_offset + t]`, then the corners.
+    cell_offset: u32,
+    pad0: u32,
+    pad1: u32,
 }
 
 struct Params {
@@ -93,8 +100,8 @@ struct Params {
 @group(0) @binding(2) var<storage, read> instances: array<Instance>;
 @group(0) @binding(3) var<storage, read> triangles: array<Triangle>;
 @group(0) @binding(4) var<storage, read> lights: array<Light>;
-// Polygon corners, then shadow targets (xyz; w = 1 for a direction), then changed boxes,
-// then old powers (relit).
+// Polygon corners, then shadow targets (xyz; w = 1 for a direction), then weighted lights'
+// cells (headers as u32 bits, then corners), then changed boxes, then old powers (relit).
 @group(0) @binding(5) var<storage, read> points: array<vec4<f32>>;
 // Object → instance table (u32), then profile maps (f32 bits), then work items, then the
 // light-index lists they point into.
@@ -665,6 +672,67 @@ fn flipped_visibility(light: Light, x: vec3<f32>, n: vec3<f32>, origin: vec3<f32
     return vec3<u32>(open_old, open_new, select(light.target_count, above, above > 0u));
 }
 
+// Whether shadow target t's ray is blocked by the changed instances of the old and of the
+// new epoch.
+fn changed_hits(tg: vec4<f32>, origin: vec3<f32>) -> vec2<bool> {
+    let r = target_ray(tg, origin);
+    return vec2<bool>(old_changed_hit(origin, r.xyz, r.w), new_changed_hit(origin, r.xyz, r.w));
+}
+
+// A weighted differential pair, visibility first (the twin's weighted branch of
+// `texel_differential_of`): the visible fractions in the old and new epoch (0: none open)
+// and 1 in z where they differ; z = 0 where they cannot or do not.
+fn flipped_weighted(light: Light, x: vec3<f32>, n: vec3<f32>, origin: vec3<f32>) -> vec3<f32> {
+    var flips = false;
+    for (var t = 0u; t < light.target_count; t += 1u) {
+        let c = changed_hits(points[light.target_offset + t], origin);
+        if (c.x != c.y) {
+            flips = true;
+            break;
+        }
+    }
+    if (!flips) {
+        return vec3<f32>(0.0, 0.0, 0.0);
+    }
+    var total = 0.0;
+    var seen_old = 0.0;
+    var seen_new = 0.0;
+    for (var t = 0u; t < light.target_count; t += 1u) {
+        let w = cell_weight(light, t, x, n);
+        if (!(w > 0.0)) {
+            continue;
+        }
+        total = f(total + w);
+        let tg = points[light.target_offset + t];
+        let c = changed_hits(tg, origin);
+        if (c.x && c.y) {
+            continue;
+        }
+        let r = target_ray(tg, origin);
+        if (any_hit_skipping(origin, r.xyz, r.w, true)) {
+            continue;
+        }
+        if (!c.x) {
+            seen_old = f(seen_old + w);
+        }
+        if (!c.y) {
+            seen_new = f(seen_new + w);
+        }
+    }
+    if (seen_old == seen_new) {
+        return vec3<f32>(0.0, 0.0, 0.0);
+    }
+    var fo = 0.0;
+    var fnew = 0.0;
+    if (seen_old > 0.0) {
+        fo = f(seen_old / total);
+    }
+    if (seen_new > 0.0) {
+        fnew = f(seen_new / total);
+    }
+    return vec3<f32>(fo, fnew, 1.0);
+}
+
 fn offset_component(pc: f32, nc: f32) -> f32 {
     let of_i = i32(nc * 256.0);
     let step = select(of_i, -of_i, pc < 0.0);
@@ -730,9 +798,48 @@ fn rays_meet_boxes(light: Light, origin: vec3<f32>) -> bool {
     return false;
 }
 
-// The open fraction of a light's shadow targets above the receiver's horizon (all of them
-// if none is), 0 where none is open (the twin's `visible_fraction`).
+// E/L of cell t of a weighted light at (x, n), clipped to the horizon (the twin's
+// `cell_weight`).
+fn cell_weight(light: Light, t: u32, x: vec3<f32>, n: vec3<f32>) -> f32 {
+    let header = points[light.cell_offset + t];
+    let count = min(bitcast<u32>(header.x), DISK_SIDES);
+    let first = light.cell_offset + bitcast<u32>(header.y);
+    var rel: array<vec3<f32>, 34>;
+    for (var k = 0u; k < count; k += 1u) {
+        rel[k] = fv(points[first + k].xyz - x);
+    }
+    return clipped_factor(rel, count, n, DISK_SIDES + 2u);
+}
+
+// A weighted light's visible fraction: the open cells' weights over all cells' weights,
+// summed in target order, 0 where none is open (the twin's `weighted_fraction`).
+fn weighted_fraction(light: Light, x: vec3<f32>, n: vec3<f32>, origin: vec3<f32>) -> f32 {
+    var total = 0.0;
+    var seen = 0.0;
+    for (var t = 0u; t < light.target_count; t += 1u) {
+        let w = cell_weight(light, t, x, n);
+        if (!(w > 0.0)) {
+            continue;
+        }
+        total = f(total + w);
+        let r = target_ray(points[light.target_offset + t], origin);
+        if (!any_hit(origin, r.xyz, r.w)) {
+            seen = f(seen + w);
+        }
+    }
+    if (seen > 0.0) {
+        return f(seen / total);
+    }
+    return 0.0;
+}
+
+// A light's visibility (the twin's `visible_fraction`): a weighted light's
+// `weighted_fraction`, else the open fraction of its shadow targets above the receiver's
+// horizon (all of them if none is); 0 where none is open.
 fn visible_fraction(light: Light, x: vec3<f32>, n: vec3<f32>, origin: vec3<f32>) -> f32 {
+    if (light.weighted == 1u) {
+        return weighted_fraction(light, x, n, origin);
+    }
     var above = 0u;
     for (var t = 0u; t < light.target_count; t += 1u) {
         if (target_faces(points[light.target_offset + t], x, n)) {
@@ -828,21 +935,38 @@ fn accumulate(@builtin(global_invocation_id) gid: vec3<u32>) {
             if (e.x <= 0.0 && e.y <= 0.0 && e.z <= 0.0) {
                 continue;
             }
-            let open = flipped_visibility(light, x, n, origin);
-            if (open.x == open.y) {
-                continue;
+            // The visible fractions in the old and new epoch (0: none open).
+            var v_old = 0.0;
+            var v_new = 0.0;
+            if (light.weighted == 1u) {
+                let v = flipped_weighted(light, x, n, origin);
+                if (v.z == 0.0) {
+                    continue;
+                }
+                v_old = v.x;
+                v_new = v.y;
+            } else {
+                let open = flipped_visibility(light, x, n, origin);
+                if (open.x == open.y) {
+                    continue;
+                }
+                let count = f32(open.z);
+                if (open.x > 0u) {
+                    v_old = f(f32(open.x) / count);
+                }
+                if (open.y > 0u) {
+                    v_new = f(f32(open.y) / count);
+                }
             }
-            let count = f32(open.z);
             // Evaluated again: its new factors replace the old in the host's record.
-            if (open.y > 0u) {
-                let v = f(f32(open.y) / count);
-                record(first_pair + j, g, v);
-                add_fixed_rgb(slot, fv(e * v), false);
+            if (v_new > 0.0) {
+                record(first_pair + j, g, v_new);
+                add_fixed_rgb(slot, fv(e * v_new), false);
             } else {
                 record(first_pair + j, 0.0, -1.0);
             }
-            if (open.x > 0u) {
-                add_fixed_rgb(slot, fv(e * f(f32(open.x) / count)), true);
+            if (v_old > 0.0) {
+                add_fixed_rgb(slot, fv(e * v_old), true);
             }
             continue;
         }

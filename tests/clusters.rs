@@ -235,8 +235,21 @@ fn plane_detection_finds_the_planes_of_a_cell() {
             else {
                 panic!("{what}: a cluster light is a polygon or a disk");
             };
-            assert!(shadow_points.centre.is_some() && shadow_points.spread.len() == 64);
-            for p in shadow_points.centre.iter().chain(&shadow_points.spread) {
+            // One point per cell of each kept grid, in the cells' order.
+            assert!(shadow_points.centre.is_some());
+            assert_eq!(shadow_points.levels.len(), kiln::virtual_light::CLUSTER_GRIDS.len());
+            for (k, &grid) in kiln::virtual_light::CLUSTER_GRIDS.iter().enumerate() {
+                assert_eq!(
+                    shadow_points.levels[k].len(),
+                    l.light.shadow_cells(grid).len(),
+                    "{what}: grid {grid}"
+                );
+            }
+            for p in shadow_points
+                .centre
+                .iter()
+                .chain(shadow_points.levels.iter().flatten())
+            {
                 assert!(
                     vpls.iter().any(|v| (v.position - *p).length() < 1e-4),
                     "{what}: shadow point {p} is on no VPL"
@@ -646,7 +659,12 @@ fn re_traced_paths_on_the_same_surfaces_keep_the_shape() {
         "the floor's area: {}",
         polygon_area(vertices)
     );
-    for p in shadow_points.spread.iter().chain(&shadow_points.centre) {
+    for p in shadow_points
+        .levels
+        .iter()
+        .flatten()
+        .chain(&shadow_points.centre)
+    {
         assert!(p.y > 0.0 && p.y < 1e-3, "{p} lies on the floor");
         assert!(
             (0.0..=4.0).contains(&p.x) && (0.0..=4.0).contains(&p.z),

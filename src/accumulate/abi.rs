@@ -39,7 +39,7 @@ pub const PROFILE_LAMBERTIAN: u32 = 1;
 pub const PROFILE_SPOT: u32 = 2;
 pub const PROFILE_TABLE: u32 = 3;
 
-/// One light of a batch (96 bytes).
+/// One light of a batch (112 bytes).
 ///
 /// | kind | a | b | c | d |
 /// |---|---|---|---|---|
@@ -64,6 +64,14 @@ pub struct GpuLight {
     pub b: [f32; 4],
     pub c: [f32; 4],
     pub d: [f32; 4],
+    /// 1: each shadow target has a cell ([`crate::accumulate::ShadowTarget::Weighted`]) and
+    /// counts for its share of the irradiance; 0: every target counts the same.
+    pub weighted: u32,
+    /// Where the cells start (in the cell array): one header per target, (corner count,
+    /// offset of its first corner from `cell_offset`) as u32 bits, then the corners.
+    pub cell_offset: u32,
+    pub pad0: u32,
+    pub pad1: u32,
 }
 
 /// cos and sin of 2πk/32, k = 0..31 (the straddling disk's corners; identical constants in

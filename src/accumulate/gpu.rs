@@ -760,7 +760,7 @@ fn pass_pairs(pass: &Pass, blocks: &[crate::atlas::TexelBlock], page: usize) -> 
 /// A pass's arrays as the kernel binds them.
 struct Relocated {
     lights: Vec<GpuLight>,
-    /// Polygon corners, shadow targets, changed boxes (min, max), old powers.
+    /// Polygon corners, shadow targets, cells, changed boxes (min, max), old powers.
     points: Vec<[f32; 4]>,
     /// The object → instance table, profile maps, work items, light lists.
     words: Vec<u32>,
@@ -782,18 +782,21 @@ fn relocate(
 ) -> Relocated {
     let p = pass.packed;
     let target_base = p.vertices.len() as u32;
+    let cell_base = target_base + p.targets.len() as u32;
     let table_base = object_instance.len() as u32;
     let lights = p
         .lights
         .iter()
         .map(|l| GpuLight {
             target_offset: l.target_offset + target_base,
+            cell_offset: l.cell_offset + cell_base,
             table_offset: l.table_offset + table_base,
             ..*l
         })
         .collect();
     let mut points = p.vertices.clone();
     points.extend_from_slice(&p.targets);
+    points.extend_from_slice(&p.cells);
     let box_offset = points.len() as u32;
     for b in pass.boxes {
         points.push([b[0], b[1], b[2], 0.0]);

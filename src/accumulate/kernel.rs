@@ -60,6 +60,9 @@ pub struct PackedBatch {
     pub vertices: Vec<[f32; 4]>,
     /// Shadow targets: xyz a point (w = 0) or a direction towards the light (w = 1).
     pub targets: Vec<[f32; 4]>,
+    /// Weighted lights' cells: per light a header per target (corner count, first corner's
+    /// offset from the light's `cell_offset`, as u32 bits), then the corners (xyz).
+    pub cells: Vec<[f32; 4]>,
     /// Octahedral profile maps.
     pub tables: Vec<f32>,
 }
@@ -102,7 +105,9 @@ pub fn pack(lights: &[(&VirtualLight, bool, &[super::ShadowTarget])]) -> PackedB
         let target_offset = b.targets.len() as u32;
         for t in targets {
             b.targets.push(match *t {
-                super::ShadowTarget::Point(p) => [p.x, p.y, p.z, 0.0],
+                super::ShadowTarget::Point(p) | super::ShadowTarget::Weighted { aim: p, .. } => {
+                    [p.x, p.y, p.z, 0.0]
+                }
                 super::ShadowTarget::Direction(d) => [d.x, d.y, d.z, 1.0],
             });
         }
@@ -113,6 +118,30 @@ pub fn pack(lights: &[(&VirtualLight, bool, &[super::ShadowTarget])]) -> PackedB
             c: packed_power(light),
             ..Default::default()
         };
+        let cells: Vec<&crate::virtual_light::ShadowCell> = targets
+            .iter()
+            .filter_map(|t| match t {
+                super::ShadowTarget::Weighted { cell, .. } => Some(cell),
+                _ => None,
+            })
+            .collect();
+        if !cells.is_empty() {
+            // A light's targets are all weighted or none is (`shadow_targets`).
+            debug_assert_eq!(cells.len(), targets.len());
+            g.weighted = 1;
+            g.cell_offset = b.cells.len() as u32;
+            let mut first = cells.len() as u32;
+            for c in &cells {
+                let count = c.corners().len() as u32;
+                b.cells
+                    .push([f32::from_bits(count), f32::from_bits(first), 0.0, 0.0]);
+                first += count;
+            }
+            for c in &cells {
+                b.cells
+                    .extend(c.corners().iter().map(|p| p.extend(0.0).to_array()));
+            }
+        }
         match light {
             VirtualLight::Point {
                 position,
@@ -771,8 +800,57 @@ pub fn quantized_term(c: [f32; 4], g: f32, f: f32, scale: f32) -> [i64; 3] {
     quantize_rgb(powered(c, g, f), scale)
 }
 
-/// The open fraction of a light's shadow targets seen from (x, n) (ray origin `origin`),
-/// None where none is open.
+/// Whether a shadow target's ray from `origin` is blocked in an epoch.
+fn target_blocked(layout: &GpuSceneLayout, origin: V, tg: &[f32; 4]) -> bool {
+    if tg[3] == 0.0 {
+        any_hit(layout, origin, V::of(*tg).sub(origin), SHADOW_T_MAX)
+    } else {
+        any_hit(layout, origin, V::of(*tg), 3.402_823_5e38)
+    }
+}
+
+/// E/L of cell `t` of a weighted light at (x, n): its exact irradiance clipped to the
+/// receiver's horizon, the weight of that cell's shadow ray.
+fn cell_weight(light: &GpuLight, cells: &[[f32; 4]], t: u32, x: V, n: V) -> f32 {
+    let base = light.cell_offset as usize;
+    let header = cells[base + t as usize];
+    let count = (header[0].to_bits() as usize).min(DISK_SIDES);
+    let first = base + header[1].to_bits() as usize;
+    let mut rel = [V(0.0, 0.0, 0.0); DISK_SIDES];
+    for (k, r) in rel.iter_mut().enumerate().take(count) {
+        *r = V::of(cells[first + k]).sub(x);
+    }
+    clipped_factor(&rel[..count], n, DISK_SIDES + 2)
+}
+
+/// A weighted light's visible fraction at (x, n): Σ over open cells of their weights over Σ
+/// over all cells, summed in target order; cells wholly below the horizon weigh 0 and trace
+/// no ray. None where no weighted cell is open. `open(t, target)` says whether target t's ray
+/// is open.
+fn weighted_fraction(
+    light: &GpuLight,
+    batch: &PackedBatch,
+    x: V,
+    n: V,
+    mut open: impl FnMut(u32, &[f32; 4]) -> bool,
+) -> Option<f32> {
+    let (mut total, mut seen) = (0.0f32, 0.0f32);
+    for t in 0..light.target_count {
+        let w = cell_weight(light, &batch.cells, t, x, n);
+        if !(w > 0.0) {
+            continue;
+        }
+        total += w;
+        if open(t, &batch.targets[(light.target_offset + t) as usize]) {
+            seen += w;
+        }
+    }
+    // A fraction that underflows to 0 is none open, as in the WGSL.
+    Some(seen / total).filter(|&f| f > 0.0)
+}
+
+/// A light's visibility seen from (x, n) (ray origin `origin`), None where nothing of it is
+/// open: a weighted light's [`weighted_fraction`], else the open fraction of its targets.
 fn visible_fraction(
     light: &GpuLight,
     batch: &PackedBatch,
@@ -781,6 +859,11 @@ fn visible_fraction(
     n: V,
     origin: V,
 ) -> Option<f32> {
+    if light.weighted == 1 {
+        return weighted_fraction(light, batch, x, n, |_, tg| {
+            !target_blocked(&epoch.layout, origin, tg)
+        });
+    }
     // Visibility is the open fraction of the targets above the receiver's horizon (all of
     // them if none is): a target below it sends the receiver no light, so it says nothing
     // of the light's visibility. A cluster of ground VPLs spanning a wall otherwise counts
@@ -801,12 +884,7 @@ fn visible_fraction(
         if above > 0 && !facing(tg) {
             continue;
         }
-        let blocked = if tg[3] == 0.0 {
-            any_hit(&epoch.layout, origin, V::of(*tg).sub(origin), SHADOW_T_MAX)
-        } else {
-            any_hit(&epoch.layout, origin, V::of(*tg), 3.402_823_5e38)
-        };
-        if !blocked {
+        if !target_blocked(&epoch.layout, origin, tg) {
             open += 1;
         }
     }
@@ -1058,16 +1136,6 @@ pub fn texel_differential_of(
             // Unlit in both epochs (lit_factors gives None whatever the visibility).
             continue;
         }
-        // The rays visible_fraction traces: the targets above the horizon, or all of them.
-        let facing = |tg: &[f32; 4]| {
-            if tg[3] == 0.0 {
-                n.dot(V::of(*tg).sub(x)) > 0.0
-            } else {
-                n.dot(V::of(*tg)) > 0.0
-            }
-        };
-        let above = targets.iter().filter(|tg| facing(tg)).count() as u32;
-        let considered = || targets.iter().filter(|tg| above == 0 || facing(tg));
         // Whether the changed instances block a ray in the old and in the new epoch.
         let on_changed = |tg: &[f32; 4]| {
             let (dir, t_max) = ray(tg);
@@ -1076,36 +1144,83 @@ pub fn texel_differential_of(
                 instances_hit(&new.layout, &changed.new, origin, dir, t_max),
             )
         };
-        if considered().all(|tg| {
-            let (o, n) = on_changed(tg);
-            o == n
-        }) {
-            continue;
-        }
-        // Open counts as the kernel finds them in each epoch: a ray is open there where no
-        // changed instance of that epoch blocks it and nothing else does, the rest of the
-        // scene being the same in both (traced once, in the new epoch without the changed
-        // instances; rays both epochs' changed instances block need no trace). The same two
-        // passes as the WGSL's `flipped_visibility`, with no allocation per pair.
-        let (mut open_old, mut open_new) = (0u32, 0u32);
-        for tg in considered() {
+        // A ray open in an epoch: no changed instance of that epoch blocks it and nothing
+        // else does, the rest of the scene being the same in both (traced once, in the new
+        // epoch without the changed instances; rays both epochs' changed instances block
+        // need no trace). The same passes as the WGSL's `flipped_visibility`.
+        let open_in = |tg: &[f32; 4]| {
             let (co, cn) = on_changed(tg);
             if co && cn {
-                continue;
+                return (false, false);
             }
             let (dir, t_max) = ray(tg);
             if any_hit_skipping(&new.layout, &changed.objects, origin, dir, t_max) {
+                return (false, false);
+            }
+            (!co, !cn)
+        };
+        let (now, before) = if light.weighted == 1 {
+            // Only a ray the changed instances block in one epoch and not the other can
+            // change the fraction (a superset of the weighted rays is looked at).
+            if targets.iter().all(|tg| {
+                let (o, n) = on_changed(tg);
+                o == n
+            }) {
                 continue;
             }
-            open_old += !co as u32;
-            open_new += !cn as u32;
-        }
-        if open_old == open_new {
-            continue;
-        }
-        let count = if above > 0 { above } else { light.target_count };
-        let fraction = |open: u32| (open > 0).then(|| open as f32 / count as f32);
-        let (now, before) = (fraction(open_new), fraction(open_old));
+            // Both fractions as `weighted_fraction` sums them in each epoch, with each ray
+            // traced once.
+            let (mut total, mut seen_old, mut seen_new) = (0.0f32, 0.0f32, 0.0f32);
+            for t in 0..light.target_count {
+                let w = cell_weight(light, &batch.cells, t, x, n);
+                if !(w > 0.0) {
+                    continue;
+                }
+                total += w;
+                let (o, nw) = open_in(&targets[t as usize]);
+                if o {
+                    seen_old += w;
+                }
+                if nw {
+                    seen_new += w;
+                }
+            }
+            if seen_old == seen_new {
+                continue;
+            }
+            let fraction = |seen: f32| Some(seen / total).filter(|&f| f > 0.0);
+            (fraction(seen_new), fraction(seen_old))
+        } else {
+            // The rays visible_fraction traces: the targets above the horizon, or all.
+            let facing = |tg: &[f32; 4]| {
+                if tg[3] == 0.0 {
+                    n.dot(V::of(*tg).sub(x)) > 0.0
+                } else {
+                    n.dot(V::of(*tg)) > 0.0
+                }
+            };
+            let above = targets.iter().filter(|tg| facing(tg)).count() as u32;
+            let considered = || targets.iter().filter(|tg| above == 0 || facing(tg));
+            if considered().all(|tg| {
+                let (o, n) = on_changed(tg);
+                o == n
+            }) {
+                continue;
+            }
+            // Open counts as the kernel finds them in each epoch.
+            let (mut open_old, mut open_new) = (0u32, 0u32);
+            for tg in considered() {
+                let (o, nw) = open_in(tg);
+                open_old += o as u32;
+                open_new += nw as u32;
+            }
+            if open_old == open_new {
+                continue;
+            }
+            let count = if above > 0 { above } else { light.target_count };
+            let fraction = |open: u32| (open > 0).then(|| open as f32 / count as f32);
+            (fraction(open_new), fraction(open_old))
+        };
         if record.get(i as usize).copied().unwrap_or(false) {
             revisited.push((i, now.filter(|_| g > 0.0).map(|f| (g, f))));
         }

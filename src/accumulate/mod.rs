@@ -102,35 +102,59 @@ impl AccumulateStats {
     }
 }
 
-/// Points on a light its shadow rays aim at, the same for every texel: a point light's
-/// position, a sun's direction, a clustered light's [`ShadowPoints`] (at most
-/// [`crate::virtual_light::MAX_SHADOW_POINTS`]) or stratified points on an emitter's shape.
+/// Where a light's shadow rays aim, the same for every texel: a point light's position, a
+/// sun's direction; for an area light with S ≥ 4 one ray per cell of a
+/// [`grid_for`](crate::virtual_light::grid_for)`(S)` stratification of its aperture
+/// ([`VirtualLight::shadow_cells`]), weighted by the cell: at the cell's centroid, or for a
+/// clustered light at its [`ShadowPoints`](crate::virtual_light::ShadowPoints) for that
+/// cell (grids above 8 × 8 use 8 × 8 there); with S < 4 one ray, to its centre.
 pub fn shadow_targets(light: &VirtualLight, samples: u32) -> Vec<ShadowTarget> {
-    let s = samples.max(1);
+    let grid = crate::virtual_light::grid_for(samples);
     match light {
         VirtualLight::Point { position, .. } => vec![ShadowTarget::Point(*position)],
         VirtualLight::Directional { direction, .. } => vec![ShadowTarget::Direction(-*direction)],
         VirtualLight::Polygon { shadow_points, .. } | VirtualLight::Disk { shadow_points, .. }
             if !shadow_points.is_empty() =>
         {
-            let spread = &shadow_points.spread;
-            let points: Vec<Vec3> = if s == 1 || spread.is_empty() {
-                shadow_points
-                    .centre
-                    .or(spread.first().copied())
-                    .into_iter()
-                    .collect()
-            } else {
-                spread.iter().take(s as usize).copied().collect()
-            };
-            points.into_iter().map(ShadowTarget::Point).collect()
+            if let Some((grid, aims)) = shadow_points.level(grid) {
+                let cells = light.shadow_cells(grid);
+                if cells.len() == aims.len() {
+                    return cells
+                        .into_iter()
+                        .zip(aims)
+                        .map(|(cell, &aim)| ShadowTarget::Weighted { aim, cell })
+                        .collect();
+                }
+            }
+            shadow_points
+                .centre
+                .into_iter()
+                .map(ShadowTarget::Point)
+                .collect()
         }
-        VirtualLight::Polygon { normal, .. } | VirtualLight::Disk { normal, .. } => light
-            .shape_points(s)
-            .into_iter()
+        VirtualLight::Polygon { normal, .. } | VirtualLight::Disk { normal, .. } => {
             // Lifted off the emitter, so the ray may run to it (kernel::SHADOW_T_MAX).
-            .map(|p| ShadowTarget::Point(crate::trace::offset_ray_origin(p, *normal)))
-            .collect(),
+            let lift = |p| crate::trace::offset_ray_origin(p, *normal);
+            let cells = if grid > 1 {
+                light.shadow_cells(grid)
+            } else {
+                Vec::new()
+            };
+            if cells.len() < 2 {
+                return light
+                    .centre()
+                    .map(|c| ShadowTarget::Point(lift(c)))
+                    .into_iter()
+                    .collect();
+            }
+            cells
+                .into_iter()
+                .map(|cell| ShadowTarget::Weighted {
+                    aim: lift(cell.centroid),
+                    cell,
+                })
+                .collect()
+        }
     }
 }
 
@@ -140,6 +164,12 @@ pub enum ShadowTarget {
     Point(Vec3),
     /// Towards infinity along this direction.
     Direction(Vec3),
+    /// At `aim`, the ray for one cell of a stratified aperture: it counts for the cell's
+    /// share of the light's irradiance at the receiver.
+    Weighted {
+        aim: Vec3,
+        cell: crate::virtual_light::ShadowCell,
+    },
 }
 
 /// The batch's entries grouped by epoch, packed for the kernel: (epoch, packed lights).

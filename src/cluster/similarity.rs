@@ -39,7 +39,7 @@ use crate::paths::Vpl;
 use crate::scene::{ObjectId, SceneState};
 use crate::trace::offset_ray_origin;
 use crate::virtual_light::{
-    polygon_area, ShadowPoints, VirtualLight, MAX_POLYGON_VERTICES, MAX_SHADOW_POINTS,
+    polygon_area, ShadowPoints, VirtualLight, CLUSTER_GRIDS, MAX_POLYGON_VERTICES,
 };
 use glam::{DVec3, Vec2, Vec3, Vec4};
 use std::collections::HashMap;
@@ -419,19 +419,24 @@ fn aim_shadows_at_pieces(light: &mut VirtualLight, pieces: &[Piece]) {
     });
 }
 
-/// Sets an area light's shadow targets: `target` of its centre and of each of its
-/// [`MAX_SHADOW_POINTS`] stratified shape points.
+/// Sets an area light's shadow targets: `target` of its centre and of the centroid of each
+/// of its [`VirtualLight::shadow_cells`] for every grid of [`CLUSTER_GRIDS`].
 fn aim_shadows(light: &mut VirtualLight, target: impl Fn(Vec3) -> Vec3) {
-    let centre = light.shape_points(1).first().map(|&p| target(p));
-    let spread = light
-        .shape_points(MAX_SHADOW_POINTS as u32)
-        .into_iter()
-        .map(&target)
+    let centre = light.centre().map(&target);
+    let levels = CLUSTER_GRIDS
+        .iter()
+        .map(|&grid| {
+            light
+                .shadow_cells(grid)
+                .iter()
+                .map(|c| target(c.centroid))
+                .collect()
+        })
         .collect();
     if let VirtualLight::Polygon { shadow_points, .. } | VirtualLight::Disk { shadow_points, .. } =
         light
     {
-        *shadow_points = ShadowPoints { centre, spread };
+        *shadow_points = ShadowPoints { centre, levels };
     }
 }
 

@@ -14,7 +14,12 @@
 //! a receiver touching the emitter gets at most π·L (the radiance of the emitter), which is
 //! how clustered VPLs avoid the spikes of point VPLs.
 
-use crate::paths::qmc::{concentric_disk, orthonormal_basis, triangle_point};
+mod cells;
+
+pub use cells::{
+    grid_for, ShadowCell, CLUSTER_GRIDS, MAX_CELL_CORNERS, MAX_CLUSTER_GRID, MAX_GRID,
+};
+
 use crate::scene::light::EmissionProfile;
 use glam::{Quat, Vec3};
 use std::f64::consts::PI;
@@ -29,10 +34,6 @@ pub fn inverse_range2(range: Option<f32>) -> f32 {
 /// Smallest squared distance (m²) a point light is evaluated at: 1 µm.
 pub const MIN_POINT_DISTANCE_SQ: f32 = 1e-12;
 
-/// Most shadow points an area light keeps besides its centre point (so S above this many
-/// rays per texel uses this many for clustered lights).
-pub const MAX_SHADOW_POINTS: usize = 64;
-
 /// Points on real surfaces that the shadow rays of a clustered area light aim at, instead of
 /// points on its shape. A cluster's polygon or disk is an approximation that can reach past
 /// the surface its VPLs lie on (a polygon grown by half the VPL spacing overhangs a wall's
@@ -40,18 +41,27 @@ pub const MAX_SHADOW_POINTS: usize = 64;
 /// closed box would shine out of it. Aiming at the VPLs themselves makes visibility the
 /// visibility of the light the cluster stands for.
 ///
-/// `centre` is the member VPL nearest the shape's centre (one-point visibility, S = 1);
-/// `spread[i]` the member VPL nearest the i-th stratified point of the shape (S ≥ 2 uses
-/// the first S), each lifted off its surface by the ray-origin offset.
+/// `centre` is the member VPL nearest the shape's centre (one-point visibility, S < 4);
+/// `levels[k]` holds, for the grid [`CLUSTER_GRIDS`]`[k]`, the member VPL nearest the
+/// centroid of each of the shape's [`VirtualLight::shadow_cells`], in their order, each lifted
+/// off its surface by the ray-origin offset. The cells still weigh the rays.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct ShadowPoints {
     pub centre: Option<Vec3>,
-    pub spread: Vec<Vec3>,
+    pub levels: Vec<Vec<Vec3>>,
 }
 
 impl ShadowPoints {
     pub fn is_empty(&self) -> bool {
-        self.centre.is_none() && self.spread.is_empty()
+        self.centre.is_none() && self.levels.is_empty()
+    }
+
+    /// The points for a `grid` × `grid` stratification (capped at [`MAX_CLUSTER_GRID`]),
+    /// with the grid they are for; None below 2 × 2 or where none were kept.
+    pub fn level(&self, grid: u32) -> Option<(u32, &[Vec3])> {
+        let grid = grid.min(MAX_CLUSTER_GRID);
+        let k = CLUSTER_GRIDS.iter().position(|&g| g == grid)?;
+        self.levels.get(k).map(|l| (grid, &l[..]))
     }
 }
 
@@ -173,64 +183,15 @@ impl VirtualLight {
         }
     }
 
-    /// `samples` stratified points on an area light's shape (Sobol with a fixed seed, the
-    /// same for every texel; 1 sample: its centre); a point light's position; nothing for a
-    /// sun.
-    pub fn shape_points(&self, samples: u32) -> Vec<Vec3> {
-        let s = samples.max(1);
+    /// The point one-point visibility aims at: a point light's position, an area light's
+    /// centre (a polygon's vertex average); nothing for a sun.
+    pub fn centre(&self) -> Option<Vec3> {
         match self {
-            VirtualLight::Point { position, .. } => vec![*position],
-            VirtualLight::Directional { .. } => Vec::new(),
-            VirtualLight::Disk {
-                center,
-                normal,
-                radius,
-                ..
-            } => {
-                if s == 1 {
-                    return vec![*center];
-                }
-                let (t, b) = orthonormal_basis(*normal);
-                (0..s)
-                    .map(|i| {
-                        let (x, y) = concentric_disk(
-                            sobol_burley::sample(i, 0, 0x5eed),
-                            sobol_burley::sample(i, 1, 0x5eed),
-                        );
-                        *center + (t * x + b * y) * *radius
-                    })
-                    .collect()
-            }
+            VirtualLight::Point { position, .. } => Some(*position),
+            VirtualLight::Directional { .. } => None,
+            VirtualLight::Disk { center, .. } => Some(*center),
             VirtualLight::Polygon { vertices, .. } => {
-                let centroid = vertices.iter().sum::<Vec3>() / vertices.len().max(1) as f32;
-                if s == 1 || vertices.len() < 3 {
-                    return vec![centroid];
-                }
-                // Fan triangles of the convex polygon, picked by area.
-                let tris: Vec<[Vec3; 3]> = (1..vertices.len() - 1)
-                    .map(|k| [vertices[0], vertices[k], vertices[k + 1]])
-                    .collect();
-                let areas: Vec<f32> = tris
-                    .iter()
-                    .map(|t| 0.5 * (t[1] - t[0]).cross(t[2] - t[0]).length())
-                    .collect();
-                let total: f32 = areas.iter().sum();
-                (0..s)
-                    .map(|i| {
-                        let u = sobol_burley::sample(i, 0, 0x5eed) * total;
-                        let mut acc = 0.0;
-                        let mut k = 0;
-                        while k + 1 < tris.len() && acc + areas[k] < u {
-                            acc += areas[k];
-                            k += 1;
-                        }
-                        triangle_point(
-                            tris[k],
-                            sobol_burley::sample(i, 1, 0x5eed),
-                            sobol_burley::sample(i, 2, 0x5eed),
-                        )
-                    })
-                    .collect()
+                Some(vertices.iter().sum::<Vec3>() / vertices.len().max(1) as f32)
             }
         }
     }
