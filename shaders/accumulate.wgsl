@@ -52,8 +52,10 @@ struct Light {
     // Per target a header (corner count, first corner's offset from here) at
     // `points[cell_offset + t]`, then the corners.
     cell_offset: u32,
-    pad0: u32,
-    pad1: u32,
+    // The first coarse_count targets are a coarse grid, the rest a fine one traced where the
+    // coarse rays disagree; 0: one level.
+    coarse_count: u32,
+    pad: u32,
 }
 
 struct Params {
@@ -694,43 +696,15 @@ fn flipped_weighted(light: Light, x: vec3<f32>, n: vec3<f32>, origin: vec3<f32>)
     if (!flips) {
         return vec3<f32>(0.0, 0.0, 0.0);
     }
-    var total = 0.0;
-    var seen_old = 0.0;
-    var seen_new = 0.0;
-    for (var t = 0u; t < light.target_count; t += 1u) {
-        let w = cell_weight(light, t, x, n);
-        if (!(w > 0.0)) {
-            continue;
-        }
-        total = f(total + w);
-        let tg = points[light.target_offset + t];
-        let c = changed_hits(tg, origin);
-        if (c.x && c.y) {
-            continue;
-        }
-        let r = target_ray(tg, origin);
-        if (any_hit_skipping(origin, r.xyz, r.w, true)) {
-            continue;
-        }
-        if (!c.x) {
-            seen_old = f(seen_old + w);
-        }
-        if (!c.y) {
-            seen_new = f(seen_new + w);
-        }
+    // Old then new epoch, one call of weighted_fraction (see ray_open).
+    var v = vec2<f32>(0.0, 0.0);
+    for (var e = 0u; e < 2u; e += 1u) {
+        v[e] = weighted_fraction(light, x, n, origin, RAYS_OLD + e);
     }
-    if (seen_old == seen_new) {
+    if (v.x == v.y) {
         return vec3<f32>(0.0, 0.0, 0.0);
     }
-    var fo = 0.0;
-    var fnew = 0.0;
-    if (seen_old > 0.0) {
-        fo = f(seen_old / total);
-    }
-    if (seen_new > 0.0) {
-        fnew = f(seen_new / total);
-    }
-    return vec3<f32>(fo, fnew, 1.0);
+    return vec3<f32>(v.x, v.y, 1.0);
 }
 
 fn offset_component(pc: f32, nc: f32) -> f32 {
@@ -811,24 +785,70 @@ fn cell_weight(light: Light, t: u32, x: vec3<f32>, n: vec3<f32>) -> f32 {
     return clipped_factor(rel, count, n, DISK_SIDES + 2u);
 }
 
-// A weighted light's visible fraction: the open cells' weights over all cells' weights,
-// summed in target order, 0 where none is open (the twin's `weighted_fraction`).
-fn weighted_fraction(light: Light, x: vec3<f32>, n: vec3<f32>, origin: vec3<f32>) -> f32 {
+// Which scene a ray is traced through: the epoch's whole scene, or visibility first the old
+// or the new epoch (its changed instances, then the rest without them).
+const RAYS_WHOLE: u32 = 0u;
+const RAYS_OLD: u32 = 1u;
+const RAYS_NEW: u32 = 2u;
+
+fn ray_open(tg: vec4<f32>, origin: vec3<f32>, rays: u32) -> bool {
+    let r = target_ray(tg, origin);
+    var changed = false;
+    if (rays == RAYS_OLD) {
+        changed = old_changed_hit(origin, r.xyz, r.w);
+    } else if (rays == RAYS_NEW) {
+        changed = new_changed_hit(origin, r.xyz, r.w);
+    }
+    // One traversal call: the shader compiler inlines every call, so each call site is a
+    // whole traversal to compile.
+    return !changed && !any_hit_skipping(origin, r.xyz, r.w, rays != RAYS_WHOLE);
+}
+
+// The weights of targets [first, end) at (x, n), summed in target order: (Σ weights,
+// Σ weights of open rays, 1 if some ray is open, 1 if some is blocked) (the twin's
+// `level_sums`).
+fn level_sums(light: Light, first: u32, end: u32, x: vec3<f32>, n: vec3<f32>, origin: vec3<f32>, rays: u32) -> vec4<f32> {
     var total = 0.0;
     var seen = 0.0;
-    for (var t = 0u; t < light.target_count; t += 1u) {
+    var some_open = 0.0;
+    var some_blocked = 0.0;
+    for (var t = first; t < end; t += 1u) {
         let w = cell_weight(light, t, x, n);
         if (!(w > 0.0)) {
             continue;
         }
         total = f(total + w);
-        let r = target_ray(points[light.target_offset + t], origin);
-        if (!any_hit(origin, r.xyz, r.w)) {
+        if (ray_open(points[light.target_offset + t], origin, rays)) {
             seen = f(seen + w);
+            some_open = 1.0;
+        } else {
+            some_blocked = 1.0;
         }
     }
-    if (seen > 0.0) {
-        return f(seen / total);
+    return vec4<f32>(total, seen, some_open, some_blocked);
+}
+
+// A weighted light's visible fraction, 0 where none is open (the twin's
+// `weighted_fraction`): the coarse level alone where its rays agree, else the fine level.
+fn weighted_fraction(light: Light, x: vec3<f32>, n: vec3<f32>, origin: vec3<f32>, rays: u32) -> f32 {
+    let count = light.target_count;
+    let coarse = light.coarse_count;
+    let two = coarse > 0u && coarse < count;
+    var first = 0u;
+    var end = select(count, coarse, two);
+    var sums: vec4<f32>;
+    // At most two rounds, one call of level_sums (see ray_open).
+    loop {
+        sums = level_sums(light, first, end, x, n, origin, rays);
+        if (two && first == 0u && sums.z > 0.0 && sums.w > 0.0) {
+            first = coarse;
+            end = count;
+            continue;
+        }
+        break;
+    }
+    if (sums.y > 0.0) {
+        return f(sums.y / sums.x);
     }
     return 0.0;
 }
@@ -838,7 +858,7 @@ fn weighted_fraction(light: Light, x: vec3<f32>, n: vec3<f32>, origin: vec3<f32>
 // horizon (all of them if none is); 0 where none is open.
 fn visible_fraction(light: Light, x: vec3<f32>, n: vec3<f32>, origin: vec3<f32>) -> f32 {
     if (light.weighted == 1u) {
-        return weighted_fraction(light, x, n, origin);
+        return weighted_fraction(light, x, n, origin, RAYS_WHOLE);
     }
     var above = 0u;
     for (var t = 0u; t < light.target_count; t += 1u) {
@@ -981,33 +1001,31 @@ fn accumulate(@builtin(global_invocation_id) gid: vec3<u32>) {
         evaluated += 1u;
         let g = geometric(light, x, n);
         let e = light.c.xyz * g;
+        var e_old = vec3<f32>(0.0, 0.0, 0.0);
+        var unlit = e.x <= 0.0 && e.y <= 0.0 && e.z <= 0.0;
         if (params.relit == 1u) {
-            let e_old = points[params.power_offset + l].xyz * g;
-            if (!lit_by(e) && !lit_by(e_old)) {
-                continue;
-            }
-            let v = visible_fraction(light, x, n, origin);
-            if (v == 0.0) {
-                continue;
-            }
-            record(first_pair + j, g, v);
+            e_old = points[params.power_offset + l].xyz * g;
+            unlit = !lit_by(e) && !lit_by(e_old);
+        }
+        if (unlit) {
+            continue;
+        }
+        // One call of visible_fraction for both paths (see ray_open).
+        let v = visible_fraction(light, x, n, origin);
+        if (v == 0.0) {
+            continue;
+        }
+        record(first_pair + j, g, v);
+        if (params.relit == 1u) {
             if (lit_by(e)) {
                 add_fixed_rgb(slot, fv(e * v), false);
             }
             if (lit_by(e_old)) {
                 add_fixed_rgb(slot, fv(e_old * v), true);
             }
-            continue;
+        } else {
+            add_fixed_rgb(slot, fv(e * v), light.subtract == 1u);
         }
-        if (e.x <= 0.0 && e.y <= 0.0 && e.z <= 0.0) {
-            continue;
-        }
-        let v = visible_fraction(light, x, n, origin);
-        if (v == 0.0) {
-            continue;
-        }
-        record(first_pair + j, g, v);
-        add_fixed_rgb(slot, fv(e * v), light.subtract == 1u);
     }
     acc[slot * SLOT_WORDS + 6u] = acc[slot * SLOT_WORDS + 6u] + evaluated;
 }

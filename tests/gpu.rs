@@ -309,7 +309,7 @@ fn office_settings() -> kiln::settings::BakeSettings {
     s.atlas.texels_per_metre = 2.5;
     s.paths.paths = 4_000;
     s.clusters.budget = 96;
-    s.accumulate.shadow_samples = 2;
+    s.accumulate.shadow_samples = 4;
     s
 }
 

@@ -121,6 +121,9 @@ fn the_kernels_constants_are_the_hosts() {
         ("STACK", u(abi::STACK as u32)),
         ("SHADOW_T_MAX", f(abi::SHADOW_T_MAX)),
         ("EDGE_SLACK", f(abi::EDGE_SLACK)),
+        ("RAYS_WHOLE", u(abi::RAYS_WHOLE)),
+        ("RAYS_OLD", u(abi::RAYS_OLD)),
+        ("RAYS_NEW", u(abi::RAYS_NEW)),
         ("DISK_CORNERS", corners),
     ];
     let mut seen = Vec::new();

@@ -70,8 +70,10 @@ pub struct GpuLight {
     /// Where the cells start (in the cell array): one header per target, (corner count,
     /// offset of its first corner from `cell_offset`) as u32 bits, then the corners.
     pub cell_offset: u32,
-    pub pad0: u32,
-    pub pad1: u32,
+    /// Adaptive shadow sampling: the first `coarse_count` targets are a coarse grid, the rest
+    /// a fine one traced only where the coarse rays disagree. 0: one level.
+    pub coarse_count: u32,
+    pub pad: u32,
 }
 
 /// cos and sin of 2πk/32, k = 0..31 (the straddling disk's corners; identical constants in
@@ -124,6 +126,13 @@ pub const DISK_AREA_SCALE: f32 = 1.003_222_1;
 /// edges. Occlusion only asks whether anything is hit, so each triangle counts as a hit a
 /// hair (2⁻¹⁶ of its size) past its edges.
 pub const EDGE_SLACK: f32 = 1.0 / 65536.0;
+
+/// Which scene the WGSL's `ray_open` traces a shadow ray through: the epoch's whole scene,
+/// or visibility first the old or the new epoch of a differential. The twin passes a
+/// closure instead ([`crate::accumulate::kernel`]'s `weighted_fraction`).
+pub const RAYS_WHOLE: u32 = 0;
+pub const RAYS_OLD: u32 = 1;
+pub const RAYS_NEW: u32 = 2;
 
 /// Depth of the traversal stack.
 pub const STACK: usize = 64;

@@ -105,7 +105,8 @@ pub fn pack(lights: &[(&VirtualLight, bool, &[super::ShadowTarget])]) -> PackedB
         let target_offset = b.targets.len() as u32;
         for t in targets {
             b.targets.push(match *t {
-                super::ShadowTarget::Point(p) | super::ShadowTarget::Weighted { aim: p, .. } => {
+                super::ShadowTarget::Point(p)
+                | super::ShadowTarget::Weighted { aim: p, .. } => {
                     [p.x, p.y, p.z, 0.0]
                 }
                 super::ShadowTarget::Direction(d) => [d.x, d.y, d.z, 1.0],
@@ -130,6 +131,13 @@ pub fn pack(lights: &[(&VirtualLight, bool, &[super::ShadowTarget])]) -> PackedB
             debug_assert_eq!(cells.len(), targets.len());
             g.weighted = 1;
             g.cell_offset = b.cells.len() as u32;
+            let coarse = targets
+                .iter()
+                .filter(|t| matches!(t, super::ShadowTarget::Weighted { level: 0, .. }))
+                .count();
+            if coarse < targets.len() {
+                g.coarse_count = coarse as u32;
+            }
             let mut first = cells.len() as u32;
             for c in &cells {
                 let count = c.corners().len() as u32;
@@ -823,28 +831,56 @@ fn cell_weight(light: &GpuLight, cells: &[[f32; 4]], t: u32, x: V, n: V) -> f32 
     clipped_factor(&rel[..count], n, DISK_SIDES + 2)
 }
 
-/// A weighted light's visible fraction at (x, n): Σ over open cells of their weights over Σ
-/// over all cells, summed in target order; cells wholly below the horizon weigh 0 and trace
-/// no ray. None where no weighted cell is open. `open(t, target)` says whether target t's ray
-/// is open.
-fn weighted_fraction(
+/// The weights of a weighted light's targets `range` at (x, n), summed in target order:
+/// (Σ weights, Σ weights of open rays, some ray open, some ray blocked). Cells wholly below
+/// the horizon weigh 0 and trace no ray. `open(t)` says whether target t's ray is open.
+fn level_sums(
     light: &GpuLight,
     batch: &PackedBatch,
+    range: std::ops::Range<u32>,
     x: V,
     n: V,
-    mut open: impl FnMut(u32, &[f32; 4]) -> bool,
-) -> Option<f32> {
-    let (mut total, mut seen) = (0.0f32, 0.0f32);
-    for t in 0..light.target_count {
+    open: &mut impl FnMut(u32) -> bool,
+) -> (f32, f32, bool, bool) {
+    let (mut total, mut seen, mut some_open, mut some_blocked) = (0.0f32, 0.0f32, false, false);
+    for t in range {
         let w = cell_weight(light, &batch.cells, t, x, n);
         if !(w > 0.0) {
             continue;
         }
         total += w;
-        if open(t, &batch.targets[(light.target_offset + t) as usize]) {
+        if open(t) {
             seen += w;
+            some_open = true;
+        } else {
+            some_blocked = true;
         }
     }
+    (total, seen, some_open, some_blocked)
+}
+
+/// A weighted light's visible fraction at (x, n): Σ over open cells of their weights over Σ
+/// over all cells. With two levels the coarse one decides alone where its rays agree (fully
+/// lit or fully shadowed, S_min rays); where they disagree (a penumbra) the fine level is
+/// traced and decides. None where nothing weighted is open. `open(t)` says whether target
+/// t's ray is open.
+fn weighted_fraction(
+    light: &GpuLight,
+    batch: &PackedBatch,
+    x: V,
+    n: V,
+    mut open: impl FnMut(u32) -> bool,
+) -> Option<f32> {
+    let (count, coarse) = (light.target_count, light.coarse_count);
+    let mut sums = if coarse == 0 || coarse >= count {
+        level_sums(light, batch, 0..count, x, n, &mut open)
+    } else {
+        level_sums(light, batch, 0..coarse, x, n, &mut open)
+    };
+    if coarse > 0 && coarse < count && sums.2 && sums.3 {
+        sums = level_sums(light, batch, coarse..count, x, n, &mut open);
+    }
+    let (total, seen) = (sums.0, sums.1);
     // A fraction that underflows to 0 is none open, as in the WGSL.
     Some(seen / total).filter(|&f| f > 0.0)
 }
@@ -860,8 +896,9 @@ fn visible_fraction(
     origin: V,
 ) -> Option<f32> {
     if light.weighted == 1 {
-        return weighted_fraction(light, batch, x, n, |_, tg| {
-            !target_blocked(&epoch.layout, origin, tg)
+        let targets = &batch.targets[light.target_offset as usize..];
+        return weighted_fraction(light, batch, x, n, |t| {
+            !target_blocked(&epoch.layout, origin, &targets[t as usize])
         });
     }
     // Visibility is the open fraction of the targets above the receiver's horizon (all of
@@ -1168,28 +1205,21 @@ pub fn texel_differential_of(
             }) {
                 continue;
             }
-            // Both fractions as `weighted_fraction` sums them in each epoch, with each ray
-            // traced once.
-            let (mut total, mut seen_old, mut seen_new) = (0.0f32, 0.0f32, 0.0f32);
-            for t in 0..light.target_count {
-                let w = cell_weight(light, &batch.cells, t, x, n);
-                if !(w > 0.0) {
-                    continue;
-                }
-                total += w;
-                let (o, nw) = open_in(&targets[t as usize]);
-                if o {
-                    seen_old += w;
-                }
-                if nw {
-                    seen_new += w;
-                }
-            }
-            if seen_old == seen_new {
+            // Both fractions as `weighted_fraction` finds them in each epoch (a ray may be
+            // traced for each, as in the WGSL).
+            let open_at = |t: u32, layout: &GpuSceneLayout, instances: &[(u32, u32)]| {
+                let (dir, t_max) = ray(&targets[t as usize]);
+                !instances_hit(layout, instances, origin, dir, t_max)
+                    && !any_hit_skipping(&new.layout, &changed.objects, origin, dir, t_max)
+            };
+            let open_old = |t: u32| open_at(t, &old.layout, &changed.old);
+            let open_new = |t: u32| open_at(t, &new.layout, &changed.new);
+            let before = weighted_fraction(light, batch, x, n, open_old);
+            let now = weighted_fraction(light, batch, x, n, open_new);
+            if before == now {
                 continue;
             }
-            let fraction = |seen: f32| Some(seen / total).filter(|&f| f > 0.0);
-            (fraction(seen_new), fraction(seen_old))
+            (now, before)
         } else {
             // The rays visible_fraction traces: the targets above the horizon, or all.
             let facing = |tg: &[f32; 4]| {

@@ -103,59 +103,95 @@ impl AccumulateStats {
 }
 
 /// Where a light's shadow rays aim, the same for every texel: a point light's position, a
-/// sun's direction; for an area light with S ≥ 4 one ray per cell of a
-/// [`grid_for`](crate::virtual_light::grid_for)`(S)` stratification of its aperture
-/// ([`VirtualLight::shadow_cells`]), weighted by the cell: at the cell's centroid, or for a
-/// clustered light at its [`ShadowPoints`](crate::virtual_light::ShadowPoints) for that
-/// cell (grids above 8 × 8 use 8 × 8 there); with S < 4 one ray, to its centre.
+/// sun's direction. An area light with S ≥ 4 gets one ray per cell of a stratification of
+/// its aperture ([`VirtualLight::shadow_cells`]), weighted by the cell, aimed at the cell's
+/// sample point or, for a clustered light, at its
+/// [`ShadowPoints`](crate::virtual_light::ShadowPoints) for that cell: a 2 × 2 grid, and with
+/// S ≥ 16 a finer [`grid_for`](crate::virtual_light::grid_for)`(S)` grid after it (8 × 8 at
+/// most for clustered lights), which the kernel traces only where the 2 × 2 rays disagree
+/// (a penumbra). With S < 4, one ray, to its centre.
 pub fn shadow_targets(light: &VirtualLight, samples: u32) -> Vec<ShadowTarget> {
     let grid = crate::virtual_light::grid_for(samples);
+    let centre = || -> Vec<ShadowTarget> {
+        match light {
+            VirtualLight::Polygon { shadow_points, .. } | VirtualLight::Disk { shadow_points, .. }
+                if !shadow_points.is_empty() =>
+            {
+                shadow_points
+                    .centre
+                    .into_iter()
+                    .map(ShadowTarget::Point)
+                    .collect()
+            }
+            VirtualLight::Polygon { normal, .. } | VirtualLight::Disk { normal, .. } => light
+                .centre()
+                // Lifted off the emitter, so the ray may run to it (kernel::SHADOW_T_MAX).
+                .map(|c| ShadowTarget::Point(crate::trace::offset_ray_origin(c, *normal)))
+                .into_iter()
+                .collect(),
+            _ => Vec::new(),
+        }
+    };
     match light {
         VirtualLight::Point { position, .. } => vec![ShadowTarget::Point(*position)],
         VirtualLight::Directional { direction, .. } => vec![ShadowTarget::Direction(-*direction)],
-        VirtualLight::Polygon { shadow_points, .. } | VirtualLight::Disk { shadow_points, .. }
-            if !shadow_points.is_empty() =>
-        {
-            if let Some((grid, aims)) = shadow_points.level(grid) {
-                let cells = light.shadow_cells(grid);
-                if cells.len() == aims.len() {
-                    return cells
-                        .into_iter()
-                        .zip(aims)
-                        .map(|(cell, &aim)| ShadowTarget::Weighted { aim, cell })
-                        .collect();
+        _ if grid < 2 => centre(),
+        _ => {
+            let Some(mut targets) = weighted_level(light, 2, 0) else {
+                return centre();
+            };
+            if grid > 2 {
+                if let Some(fine) = weighted_level(light, grid, 1) {
+                    targets.extend(fine);
                 }
             }
-            shadow_points
-                .centre
-                .into_iter()
-                .map(ShadowTarget::Point)
-                .collect()
-        }
-        VirtualLight::Polygon { normal, .. } | VirtualLight::Disk { normal, .. } => {
-            // Lifted off the emitter, so the ray may run to it (kernel::SHADOW_T_MAX).
-            let lift = |p| crate::trace::offset_ray_origin(p, *normal);
-            let cells = if grid > 1 {
-                light.shadow_cells(grid)
-            } else {
-                Vec::new()
-            };
-            if cells.len() < 2 {
-                return light
-                    .centre()
-                    .map(|c| ShadowTarget::Point(lift(c)))
-                    .into_iter()
-                    .collect();
-            }
-            cells
-                .into_iter()
-                .map(|cell| ShadowTarget::Weighted {
-                    aim: lift(cell.centroid),
-                    cell,
-                })
-                .collect()
+            targets
         }
     }
+}
+
+/// The weighted targets of an area light's cells for a grid (see [`shadow_targets`]), marked
+/// with `level`; None where the grid leaves fewer than two cells or a clustered light kept
+/// no points for it.
+fn weighted_level(light: &VirtualLight, grid: u32, level: u8) -> Option<Vec<ShadowTarget>> {
+    let (shadow_points, normal) = match light {
+        VirtualLight::Polygon {
+            shadow_points,
+            normal,
+            ..
+        }
+        | VirtualLight::Disk {
+            shadow_points,
+            normal,
+            ..
+        } => (shadow_points, *normal),
+        _ => return None,
+    };
+    let (grid, aims) = if shadow_points.is_empty() {
+        (grid, None)
+    } else {
+        let (grid, aims) = shadow_points.level(grid)?;
+        (grid, Some(aims))
+    };
+    let cells = light.shadow_cells(grid);
+    if cells.len() < 2 || aims.is_some_and(|a| a.len() != cells.len()) {
+        return None;
+    }
+    Some(
+        cells
+            .into_iter()
+            .enumerate()
+            .map(|(k, cell)| ShadowTarget::Weighted {
+                // Lifted off the emitter, so the ray may run to it (kernel::SHADOW_T_MAX).
+                aim: aims.map_or_else(
+                    || crate::trace::offset_ray_origin(cell.sample, normal),
+                    |a| a[k],
+                ),
+                cell,
+                level,
+            })
+            .collect(),
+    )
 }
 
 /// Where a shadow ray goes.
@@ -165,10 +201,12 @@ pub enum ShadowTarget {
     /// Towards infinity along this direction.
     Direction(Vec3),
     /// At `aim`, the ray for one cell of a stratified aperture: it counts for the cell's
-    /// share of the light's irradiance at the receiver.
+    /// share of the light's irradiance at the receiver. Level 0 is the coarse grid every
+    /// receiver traces; level 1 the fine grid traced where level 0's rays disagree.
     Weighted {
         aim: Vec3,
         cell: crate::virtual_light::ShadowCell,
+        level: u8,
     },
 }
 

@@ -419,7 +419,7 @@ fn aim_shadows_at_pieces(light: &mut VirtualLight, pieces: &[Piece]) {
     });
 }
 
-/// Sets an area light's shadow targets: `target` of its centre and of the centroid of each
+/// Sets an area light's shadow targets: `target` of its centre and of the sample point of each
 /// of its [`VirtualLight::shadow_cells`] for every grid of [`CLUSTER_GRIDS`].
 fn aim_shadows(light: &mut VirtualLight, target: impl Fn(Vec3) -> Vec3) {
     let centre = light.centre().map(&target);
@@ -429,7 +429,7 @@ fn aim_shadows(light: &mut VirtualLight, target: impl Fn(Vec3) -> Vec3) {
             light
                 .shadow_cells(grid)
                 .iter()
-                .map(|c| target(c.centroid))
+                .map(|c| target(c.sample))
                 .collect()
         })
         .collect();

@@ -11,6 +11,13 @@
 //! an nx × ny grid in the emitter's plane, aligned with its first edge, with cells as square
 //! as the aperture's aspect allows and nx·ny ≤ n². The same cells for every receiver, so the
 //! result is deterministic per texel.
+//!
+//! Each cell's ray aims at an N-rooks point of the grid: cell (i, j) at offsets
+//! ((j + ½)/ny, (i + ½)/nx) within it, so the nx·ny points project to nx·ny distinct, evenly
+//! spaced places along either axis. A shadow edge parallel to the grid (a box edge under a
+//! rectangular light, the common case in buildings) then moves the result in steps of
+//! 1/(nx·ny) of the cells it crosses, not 1/nx. A point the aperture's outline leaves outside
+//! its cell falls back to the cell's centroid.
 
 use super::VirtualLight;
 use glam::{DVec2, DVec3, Vec3};
@@ -32,8 +39,8 @@ pub const CLUSTER_GRIDS: [u32; 3] = [2, 4, 8];
 pub struct ShadowCell {
     corners: [Vec3; MAX_CELL_CORNERS],
     count: u8,
-    /// The cell's area centroid.
-    pub centroid: Vec3,
+    /// Where the cell's shadow ray aims: its N-rooks point, inside the cell.
+    pub sample: Vec3,
 }
 
 impl ShadowCell {
@@ -112,6 +119,18 @@ fn clip(poly: &[DVec2], side: impl Fn(DVec2) -> f64) -> Vec<DVec2> {
     out
 }
 
+/// Whether `p` lies in the convex polygon (either winding).
+fn inside(poly: &[DVec2], p: DVec2) -> bool {
+    let (mut pos, mut neg) = (false, false);
+    for i in 0..poly.len() {
+        let (a, b) = (poly[i], poly[(i + 1) % poly.len()]);
+        let side = (b - a).perp_dot(p - a);
+        pos |= side > 0.0;
+        neg |= side < 0.0;
+    }
+    !(pos && neg)
+}
+
 /// Signed area and area centroid of a 2-D polygon.
 fn area_centroid(poly: &[DVec2]) -> (f64, DVec2) {
     let (mut a, mut c) = (0.0, DVec2::ZERO);
@@ -158,10 +177,15 @@ impl VirtualLight {
                 poly = clip(&poly, |p| x1 - p.x);
                 poly = clip(&poly, |p| p.y - y0);
                 poly = clip(&poly, |p| y1 - p.y);
-                let (area, c) = area_centroid(&poly);
+                let (area, centroid) = area_centroid(&poly);
                 if poly.len() < 3 || area.abs() <= 1e-9 * total.abs() {
                     continue;
                 }
+                let rook = DVec2::new(
+                    x0 + sx * ((j as f64 + 0.5) / ny),
+                    y0 + sy * ((i as f64 + 0.5) / nx),
+                );
+                let sample = if inside(&poly, rook) { rook } else { centroid };
                 debug_assert!(poly.len() <= MAX_CELL_CORNERS);
                 let world = |p: DVec2| (o + u * p.x + v * p.y).as_vec3();
                 let mut corners = [Vec3::ZERO; MAX_CELL_CORNERS];
@@ -172,7 +196,7 @@ impl VirtualLight {
                 out.push(ShadowCell {
                     corners,
                     count: count as u8,
-                    centroid: world(c),
+                    sample: world(sample),
                 });
             }
         }
@@ -264,6 +288,8 @@ mod tests {
         };
         let cells = strip.shadow_cells(2);
         assert_eq!(cells.len(), 4);
-        assert!(cells.iter().all(|c| (c.centroid.z - 0.05).abs() < 1e-6));
+        let mut along: Vec<f32> = cells.iter().map(|c| c.sample.x).collect();
+        along.sort_by(f32::total_cmp);
+        assert_eq!(along, [0.25, 0.75, 1.25, 1.75]);
     }
 }
