@@ -52,8 +52,8 @@ struct Light {
     // Per target a header (corner count, first corner's offset from here) at
     // `points[cell_offset + t]`, then the corners.
     cell_offset: u32,
-    // The first coarse_count targets are a coarse grid, the rest a fine one traced where the
-    // coarse rays disagree; 0: one level.
+    // The first coarse_count targets are the penumbra detector's corner rays (no cell), the
+    // rest cells traced only where the corners disagree; 0: cells only.
     coarse_count: u32,
     pad: u32,
 }
@@ -804,51 +804,48 @@ fn ray_open(tg: vec4<f32>, origin: vec3<f32>, rays: u32) -> bool {
     return !changed && !any_hit_skipping(origin, r.xyz, r.w, rays != RAYS_WHOLE);
 }
 
-// The weights of targets [first, end) at (x, n), summed in target order: (Σ weights,
-// Σ weights of open rays, 1 if some ray is open, 1 if some is blocked) (the twin's
-// `level_sums`).
-fn level_sums(light: Light, first: u32, end: u32, x: vec3<f32>, n: vec3<f32>, origin: vec3<f32>, rays: u32) -> vec4<f32> {
+// A weighted light's visible fraction, 0 where none is open (the twin's
+// `weighted_fraction`): the penumbra detector's corner rays decide alone where they agree,
+// else the open cells' weights over all cells' weights. One loop, one call of ray_open.
+fn weighted_fraction(light: Light, x: vec3<f32>, n: vec3<f32>, origin: vec3<f32>, rays: u32) -> f32 {
+    let coarse = light.coarse_count;
+    var some_open = false;
+    var some_blocked = false;
     var total = 0.0;
     var seen = 0.0;
-    var some_open = 0.0;
-    var some_blocked = 0.0;
-    for (var t = first; t < end; t += 1u) {
-        let w = cell_weight(light, t, x, n);
-        if (!(w > 0.0)) {
+    for (var t = 0u; t < light.target_count; t += 1u) {
+        let tg = points[light.target_offset + t];
+        var w = 1.0;
+        if (t >= coarse) {
+            if (t == coarse && coarse > 0u) {
+                if (some_open && !some_blocked) {
+                    return 1.0;
+                }
+                if (some_blocked && !some_open) {
+                    return 0.0;
+                }
+            }
+            w = cell_weight(light, t, x, n);
+            if (!(w > 0.0)) {
+                continue;
+            }
+            total = f(total + w);
+        } else if (!target_faces(tg, x, n)) {
             continue;
         }
-        total = f(total + w);
-        if (ray_open(points[light.target_offset + t], origin, rays)) {
+        let open = ray_open(tg, origin, rays);
+        if (t < coarse) {
+            if (open) {
+                some_open = true;
+            } else {
+                some_blocked = true;
+            }
+        } else if (open) {
             seen = f(seen + w);
-            some_open = 1.0;
-        } else {
-            some_blocked = 1.0;
         }
     }
-    return vec4<f32>(total, seen, some_open, some_blocked);
-}
-
-// A weighted light's visible fraction, 0 where none is open (the twin's
-// `weighted_fraction`): the coarse level alone where its rays agree, else the fine level.
-fn weighted_fraction(light: Light, x: vec3<f32>, n: vec3<f32>, origin: vec3<f32>, rays: u32) -> f32 {
-    let count = light.target_count;
-    let coarse = light.coarse_count;
-    let two = coarse > 0u && coarse < count;
-    var first = 0u;
-    var end = select(count, coarse, two);
-    var sums: vec4<f32>;
-    // At most two rounds, one call of level_sums (see ray_open).
-    loop {
-        sums = level_sums(light, first, end, x, n, origin, rays);
-        if (two && first == 0u && sums.z > 0.0 && sums.w > 0.0) {
-            first = coarse;
-            end = count;
-            continue;
-        }
-        break;
-    }
-    if (sums.y > 0.0) {
-        return f(sums.y / sums.x);
+    if (seen > 0.0) {
+        return f(seen / total);
     }
     return 0.0;
 }

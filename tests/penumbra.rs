@@ -6,7 +6,7 @@
 use glam::{Affine3A, Quat, Vec3};
 use kiln::accumulate::Backend;
 use kiln::engine::{Engine, StepBudget};
-use kiln::scene::demo::{quad_mesh, SceneBuilder};
+use kiln::scene::demo::{box_mesh, quad_mesh, SceneBuilder};
 use kiln::scene::{Aperture, EmissionProfile, Intensity, Light, Material, Scene};
 use kiln::settings::BakeSettings;
 
@@ -14,7 +14,12 @@ use kiln::settings::BakeSettings;
 const HALF: f32 = 0.25;
 const LUMENS: f32 = 1000.0;
 
-/// A 4 m black floor at y = 0, a black plate at y = 1 over x ∈ [−2, 0], the source above.
+/// The plate's faces: it is a box, so the floor below sees its front faces.
+const PLATE_BOTTOM: f32 = 0.995;
+const PLATE_TOP: f32 = 1.005;
+
+/// A 4 m black floor at y = 0, a 1 cm black plate at y = 1 over x ∈ [−2, 0], the source
+/// above.
 fn scene() -> Scene {
     let mut b = SceneBuilder::default();
     let black = b.material(Material::diffuse("black", Vec3::ZERO));
@@ -25,13 +30,17 @@ fn scene() -> Scene {
         Vec3::new(0.0, 0.0, -4.0),
     ));
     b.object("floor", floor, Affine3A::IDENTITY, vec![black]);
-    let plate = b.mesh(quad_mesh(
+    let plate = b.mesh(box_mesh(
         "plate",
-        Vec3::new(-2.0, 1.0, 2.0),
-        Vec3::new(2.0, 0.0, 0.0),
-        Vec3::new(0.0, 0.0, -4.0),
+        Vec3::new(2.0, PLATE_TOP - PLATE_BOTTOM, 4.0),
+        false,
     ));
-    b.object("plate", plate, Affine3A::IDENTITY, vec![black]);
+    b.object(
+        "plate",
+        plate,
+        Affine3A::from_translation(Vec3::new(-1.0, 0.5 * (PLATE_TOP + PLATE_BOTTOM), 0.0)),
+        vec![black],
+    );
     b.light(Light {
         range: None,
         name: "source".into(),
@@ -50,8 +59,9 @@ fn scene() -> Scene {
 }
 
 /// Exact illuminance at floor point p (normal +Y) from the part of the source in view, and
-/// from the whole source. A ray from p to a source point q crosses the plate's plane half way,
-/// at x = (p.x + q.x)/2, so q is in view where q.x ≥ −p.x.
+/// from the whole source. A ray from p to a source point q (at y = 2) is at height y over
+/// x = p.x + (q.x − p.x)·y/2, so it passes the plate's edge (x = 0) at both of the plate's
+/// faces where q.x ≥ −p.x·(2/y − 1) for y at its bottom and its top.
 fn exact(p: Vec3) -> (f64, f64) {
     let radiance = LUMENS / (std::f32::consts::PI * 4.0 * HALF * HALF);
     let part = |lo: f32| {
@@ -66,7 +76,11 @@ fn exact(p: Vec3) -> (f64, f64) {
         ];
         radiance as f64 * kiln::virtual_light::polygon_factor(&corners, Vec3::NEG_Y, p, Vec3::Y)
     };
-    (part((-p.x).max(-HALF)), part(-HALF))
+    let past = |y: f32| -p.x * (2.0 / y - 1.0);
+    (
+        part(past(PLATE_BOTTOM).max(past(PLATE_TOP)).max(-HALF)),
+        part(-HALF),
+    )
 }
 
 fn bake(samples: u32) -> Engine {
@@ -136,5 +150,21 @@ fn the_penumbra_of_a_straight_edge_matches_the_exact_clip() {
         }
         let (terr, tat) = worst(&tx, &vals);
         println!("S {samples}: probes worst {err:.4} at {at}, texels ({}) worst {terr:.4} at {tat}", tx.len());
+    }
+}
+
+#[test]
+fn debug_values() {
+    let e = bake(16);
+    let atlas = e.atlas();
+    for (pi, page) in atlas.pages.iter().enumerate() {
+        let view = kiln::lightmap::export::page_view(e.lightmap(), atlas, pi);
+        println!("page {pi} {}x{}", page.width, page.height);
+        for (i, t) in page.texels.iter().enumerate() {
+            let Some(t) = t else { continue };
+            if t.object.0 == 0 && t.position.x.abs() < 0.3 && t.position.z.abs() < 0.1 {
+                println!("{:?} {} {:?} {:?}", t.position, t.invalid, view[i], exact(t.position));
+            }
+        }
     }
 }

@@ -70,8 +70,9 @@ pub struct GpuLight {
     /// Where the cells start (in the cell array): one header per target, (corner count,
     /// offset of its first corner from `cell_offset`) as u32 bits, then the corners.
     pub cell_offset: u32,
-    /// Adaptive shadow sampling: the first `coarse_count` targets are a coarse grid, the rest
-    /// a fine one traced only where the coarse rays disagree. 0: one level.
+    /// Adaptive shadow sampling: the first `coarse_count` targets are the penumbra detector's
+    /// corner rays (headers without corners), the rest cells traced only where the corner
+    /// rays disagree. 0: cells only.
     pub coarse_count: u32,
     pub pad: u32,
 }

@@ -106,6 +106,7 @@ pub fn pack(lights: &[(&VirtualLight, bool, &[super::ShadowTarget])]) -> PackedB
         for t in targets {
             b.targets.push(match *t {
                 super::ShadowTarget::Point(p)
+                | super::ShadowTarget::Corner(p)
                 | super::ShadowTarget::Weighted { aim: p, .. } => {
                     [p.x, p.y, p.z, 0.0]
                 }
@@ -119,35 +120,35 @@ pub fn pack(lights: &[(&VirtualLight, bool, &[super::ShadowTarget])]) -> PackedB
             c: packed_power(light),
             ..Default::default()
         };
-        let cells: Vec<&crate::virtual_light::ShadowCell> = targets
+        if targets
             .iter()
-            .filter_map(|t| match t {
-                super::ShadowTarget::Weighted { cell, .. } => Some(cell),
-                _ => None,
-            })
-            .collect();
-        if !cells.is_empty() {
-            // A light's targets are all weighted or none is (`shadow_targets`).
-            debug_assert_eq!(cells.len(), targets.len());
+            .any(|t| matches!(t, super::ShadowTarget::Weighted { .. }))
+        {
+            // The detector's corner rays first, then the cells (`shadow_targets`); a corner
+            // gets a header without corners.
             g.weighted = 1;
             g.cell_offset = b.cells.len() as u32;
-            let coarse = targets
+            let corners = targets
                 .iter()
-                .filter(|t| matches!(t, super::ShadowTarget::Weighted { level: 0, .. }))
+                .take_while(|t| matches!(t, super::ShadowTarget::Corner(_)))
                 .count();
-            if coarse < targets.len() {
-                g.coarse_count = coarse as u32;
+            g.coarse_count = corners as u32;
+            fn cell(t: &super::ShadowTarget) -> &[Vec3] {
+                match t {
+                    super::ShadowTarget::Weighted { cell, .. } => cell.corners(),
+                    _ => &[],
+                }
             }
-            let mut first = cells.len() as u32;
-            for c in &cells {
-                let count = c.corners().len() as u32;
+            let mut first = targets.len() as u32;
+            for t in targets {
+                let count = cell(t).len() as u32;
                 b.cells
                     .push([f32::from_bits(count), f32::from_bits(first), 0.0, 0.0]);
                 first += count;
             }
-            for c in &cells {
+            for t in targets {
                 b.cells
-                    .extend(c.corners().iter().map(|p| p.extend(0.0).to_array()));
+                    .extend(cell(t).iter().map(|p| p.extend(0.0).to_array()));
             }
         }
         match light {
@@ -831,39 +832,13 @@ fn cell_weight(light: &GpuLight, cells: &[[f32; 4]], t: u32, x: V, n: V) -> f32 
     clipped_factor(&rel[..count], n, DISK_SIDES + 2)
 }
 
-/// The weights of a weighted light's targets `range` at (x, n), summed in target order:
-/// (Σ weights, Σ weights of open rays, some ray open, some ray blocked). Cells wholly below
-/// the horizon weigh 0 and trace no ray. `open(t)` says whether target t's ray is open.
-fn level_sums(
-    light: &GpuLight,
-    batch: &PackedBatch,
-    range: std::ops::Range<u32>,
-    x: V,
-    n: V,
-    open: &mut impl FnMut(u32) -> bool,
-) -> (f32, f32, bool, bool) {
-    let (mut total, mut seen, mut some_open, mut some_blocked) = (0.0f32, 0.0f32, false, false);
-    for t in range {
-        let w = cell_weight(light, &batch.cells, t, x, n);
-        if !(w > 0.0) {
-            continue;
-        }
-        total += w;
-        if open(t) {
-            seen += w;
-            some_open = true;
-        } else {
-            some_blocked = true;
-        }
-    }
-    (total, seen, some_open, some_blocked)
-}
-
-/// A weighted light's visible fraction at (x, n): Σ over open cells of their weights over Σ
-/// over all cells. With two levels the coarse one decides alone where its rays agree (fully
-/// lit or fully shadowed, S_min rays); where they disagree (a penumbra) the fine level is
-/// traced and decides. None where nothing weighted is open. `open(t)` says whether target
-/// t's ray is open.
+/// A weighted light's visible fraction at (x, n): Σ over open cells of their weights (E/L
+/// of the cell clipped to the horizon) over Σ over all cells, in target order; cells wholly
+/// below the horizon weigh 0 and trace no ray. A light with a penumbra detector
+/// (`coarse_count` corner rays first) traces its corners above the horizon first: where
+/// they all agree the fraction is 1 (all open) or none (all blocked) and no cell is traced.
+/// None where nothing is open. `open(t)` says whether target t's ray is open. One loop, as
+/// the WGSL's.
 fn weighted_fraction(
     light: &GpuLight,
     batch: &PackedBatch,
@@ -871,16 +846,40 @@ fn weighted_fraction(
     n: V,
     mut open: impl FnMut(u32) -> bool,
 ) -> Option<f32> {
-    let (count, coarse) = (light.target_count, light.coarse_count);
-    let mut sums = if coarse == 0 || coarse >= count {
-        level_sums(light, batch, 0..count, x, n, &mut open)
-    } else {
-        level_sums(light, batch, 0..coarse, x, n, &mut open)
-    };
-    if coarse > 0 && coarse < count && sums.2 && sums.3 {
-        sums = level_sums(light, batch, coarse..count, x, n, &mut open);
+    let coarse = light.coarse_count;
+    let (mut some_open, mut some_blocked) = (false, false);
+    let (mut total, mut seen) = (0.0f32, 0.0f32);
+    for t in 0..light.target_count {
+        let tg = &batch.targets[(light.target_offset + t) as usize];
+        let mut w = 1.0f32;
+        if t >= coarse {
+            if t == coarse && coarse > 0 {
+                if some_open && !some_blocked {
+                    return Some(1.0);
+                }
+                if some_blocked && !some_open {
+                    return None;
+                }
+            }
+            w = cell_weight(light, &batch.cells, t, x, n);
+            if !(w > 0.0) {
+                continue;
+            }
+            total += w;
+        } else if !(n.dot(V::of(*tg).sub(x)) > 0.0) {
+            continue;
+        }
+        let is_open = open(t);
+        if t < coarse {
+            if is_open {
+                some_open = true;
+            } else {
+                some_blocked = true;
+            }
+        } else if is_open {
+            seen += w;
+        }
     }
-    let (total, seen) = (sums.0, sums.1);
     // A fraction that underflows to 0 is none open, as in the WGSL.
     Some(seen / total).filter(|&f| f > 0.0)
 }

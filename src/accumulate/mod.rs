@@ -103,58 +103,21 @@ impl AccumulateStats {
 }
 
 /// Where a light's shadow rays aim, the same for every texel: a point light's position, a
-/// sun's direction. An area light with S ≥ 4 gets one ray per cell of a stratification of
-/// its aperture ([`VirtualLight::shadow_cells`]), weighted by the cell, aimed at the cell's
-/// sample point or, for a clustered light, at its
-/// [`ShadowPoints`](crate::virtual_light::ShadowPoints) for that cell: a 2 × 2 grid, and with
-/// S ≥ 16 a finer [`grid_for`](crate::virtual_light::grid_for)`(S)` grid after it (8 × 8 at
-/// most for clustered lights), which the kernel traces only where the 2 × 2 rays disagree
-/// (a penumbra). With S < 4, one ray, to its centre.
+/// sun's direction. An area light with S ≥ 4 gets one ray per cell of a
+/// [`grid_for`](crate::virtual_light::grid_for)`(S)` stratification of its aperture
+/// ([`VirtualLight::shadow_cells`]), weighted by the cell, aimed at the cell's sample point
+/// or, for a clustered light, at its [`ShadowPoints`](crate::virtual_light::ShadowPoints) for
+/// that cell (8 × 8 at most). From 4 × 4 up these come after the penumbra detector's corner
+/// rays ([`VirtualLight::shadow_corners`]), and the kernel traces them only where the
+/// corner rays disagree (adaptive shadow sampling: a fully lit or fully shadowed pair pays
+/// the corners alone). With S < 4, one ray, to its centre.
 pub fn shadow_targets(light: &VirtualLight, samples: u32) -> Vec<ShadowTarget> {
     let grid = crate::virtual_light::grid_for(samples);
-    let centre = || -> Vec<ShadowTarget> {
-        match light {
-            VirtualLight::Polygon { shadow_points, .. } | VirtualLight::Disk { shadow_points, .. }
-                if !shadow_points.is_empty() =>
-            {
-                shadow_points
-                    .centre
-                    .into_iter()
-                    .map(ShadowTarget::Point)
-                    .collect()
-            }
-            VirtualLight::Polygon { normal, .. } | VirtualLight::Disk { normal, .. } => light
-                .centre()
-                // Lifted off the emitter, so the ray may run to it (kernel::SHADOW_T_MAX).
-                .map(|c| ShadowTarget::Point(crate::trace::offset_ray_origin(c, *normal)))
-                .into_iter()
-                .collect(),
-            _ => Vec::new(),
-        }
-    };
-    match light {
-        VirtualLight::Point { position, .. } => vec![ShadowTarget::Point(*position)],
-        VirtualLight::Directional { direction, .. } => vec![ShadowTarget::Direction(-*direction)],
-        _ if grid < 2 => centre(),
-        _ => {
-            let Some(mut targets) = weighted_level(light, 2, 0) else {
-                return centre();
-            };
-            if grid > 2 {
-                if let Some(fine) = weighted_level(light, grid, 1) {
-                    targets.extend(fine);
-                }
-            }
-            targets
-        }
-    }
-}
-
-/// The weighted targets of an area light's cells for a grid (see [`shadow_targets`]), marked
-/// with `level`; None where the grid leaves fewer than two cells or a clustered light kept
-/// no points for it.
-fn weighted_level(light: &VirtualLight, grid: u32, level: u8) -> Option<Vec<ShadowTarget>> {
     let (shadow_points, normal) = match light {
+        VirtualLight::Point { position, .. } => return vec![ShadowTarget::Point(*position)],
+        VirtualLight::Directional { direction, .. } => {
+            return vec![ShadowTarget::Direction(-*direction)]
+        }
         VirtualLight::Polygon {
             shadow_points,
             normal,
@@ -165,7 +128,47 @@ fn weighted_level(light: &VirtualLight, grid: u32, level: u8) -> Option<Vec<Shad
             normal,
             ..
         } => (shadow_points, *normal),
-        _ => return None,
+    };
+    // Aims on the emitter are lifted off it, so the ray may run to it (kernel::SHADOW_T_MAX).
+    let lift = |p| crate::trace::offset_ray_origin(p, normal);
+    let clustered = !shadow_points.is_empty();
+    let fine = (grid >= 2)
+        .then(|| weighted_cells(light, grid, lift))
+        .flatten();
+    let Some(fine) = fine else {
+        let centre = if clustered {
+            shadow_points.centre
+        } else {
+            light.centre().map(lift)
+        };
+        return centre.into_iter().map(ShadowTarget::Point).collect();
+    };
+    if fine.len() <= crate::virtual_light::MAX_DETECTOR_CORNERS + 1 {
+        return fine;
+    }
+    let corners: Vec<Vec3> = if clustered {
+        shadow_points.corners.clone()
+    } else {
+        light.shadow_corners().into_iter().map(lift).collect()
+    };
+    corners
+        .into_iter()
+        .map(ShadowTarget::Corner)
+        .chain(fine)
+        .collect()
+}
+
+/// The weighted targets of an area light's cells for a grid (see [`shadow_targets`]); None
+/// where the grid leaves fewer than two cells or a clustered light kept no points for it.
+fn weighted_cells(
+    light: &VirtualLight,
+    grid: u32,
+    lift: impl Fn(Vec3) -> Vec3,
+) -> Option<Vec<ShadowTarget>> {
+    let (VirtualLight::Polygon { shadow_points, .. } | VirtualLight::Disk { shadow_points, .. }) =
+        light
+    else {
+        return None;
     };
     let (grid, aims) = if shadow_points.is_empty() {
         (grid, None)
@@ -182,13 +185,8 @@ fn weighted_level(light: &VirtualLight, grid: u32, level: u8) -> Option<Vec<Shad
             .into_iter()
             .enumerate()
             .map(|(k, cell)| ShadowTarget::Weighted {
-                // Lifted off the emitter, so the ray may run to it (kernel::SHADOW_T_MAX).
-                aim: aims.map_or_else(
-                    || crate::trace::offset_ray_origin(cell.sample, normal),
-                    |a| a[k],
-                ),
+                aim: aims.map_or_else(|| lift(cell.sample), |a| a[k]),
                 cell,
-                level,
             })
             .collect(),
     )
@@ -200,13 +198,15 @@ pub enum ShadowTarget {
     Point(Vec3),
     /// Towards infinity along this direction.
     Direction(Vec3),
+    /// A penumbra detector's ray, to a corner or the centre of an area light: where all of
+    /// a light's corner rays agree, they decide its visibility alone (1 or 0); where they
+    /// disagree its weighted rays decide.
+    Corner(Vec3),
     /// At `aim`, the ray for one cell of a stratified aperture: it counts for the cell's
-    /// share of the light's irradiance at the receiver. Level 0 is the coarse grid every
-    /// receiver traces; level 1 the fine grid traced where level 0's rays disagree.
+    /// share of the light's irradiance at the receiver.
     Weighted {
         aim: Vec3,
         cell: crate::virtual_light::ShadowCell,
-        level: u8,
     },
 }
 

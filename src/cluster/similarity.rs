@@ -419,10 +419,12 @@ fn aim_shadows_at_pieces(light: &mut VirtualLight, pieces: &[Piece]) {
     });
 }
 
-/// Sets an area light's shadow targets: `target` of its centre and of the sample point of each
-/// of its [`VirtualLight::shadow_cells`] for every grid of [`CLUSTER_GRIDS`].
+/// Sets an area light's shadow targets: `target` of its centre, of its detector's corners and
+/// of the sample point of each of its [`VirtualLight::shadow_cells`] for every grid of
+/// [`CLUSTER_GRIDS`].
 fn aim_shadows(light: &mut VirtualLight, target: impl Fn(Vec3) -> Vec3) {
     let centre = light.centre().map(&target);
+    let corners = light.shadow_corners().into_iter().map(&target).collect();
     let levels = CLUSTER_GRIDS
         .iter()
         .map(|&grid| {
@@ -436,7 +438,11 @@ fn aim_shadows(light: &mut VirtualLight, target: impl Fn(Vec3) -> Vec3) {
     if let VirtualLight::Polygon { shadow_points, .. } | VirtualLight::Disk { shadow_points, .. } =
         light
     {
-        *shadow_points = ShadowPoints { centre, levels };
+        *shadow_points = ShadowPoints {
+            centre,
+            corners,
+            levels,
+        };
     }
 }
 

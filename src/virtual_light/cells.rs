@@ -34,6 +34,9 @@ pub const MAX_CLUSTER_GRID: u32 = 8;
 /// The grids a clustered light keeps its shadow points for (2 × 2, 4 × 4, 8 × 8).
 pub const CLUSTER_GRIDS: [u32; 3] = [2, 4, 8];
 
+/// Most corner rays an aperture's detector traces besides its centre.
+pub const MAX_DETECTOR_CORNERS: usize = 4;
+
 /// One part of a light's aperture: a convex polygon on the emitter's plane.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ShadowCell {
@@ -147,6 +150,52 @@ fn area_centroid(poly: &[DVec2]) -> (f64, DVec2) {
 }
 
 impl VirtualLight {
+    /// The points an area light's penumbra detector aims at: its aperture's corners (at most
+    /// [`MAX_DETECTOR_CORNERS`]: the outermost along its frame's axes where it has more),
+    /// drawn 0.1% towards its centroid, then the centroid; nothing for point lights and suns.
+    ///
+    /// A straight shadow edge that crosses a convex aperture leaves corners on both sides of
+    /// it, so where these rays all agree no such edge crosses the light: the receiver sees
+    /// all of it or none of it, and the fine cells need not be traced. The centre catches a
+    /// thin occluder whose shadow passes between the corners.
+    pub fn shadow_corners(&self) -> Vec<Vec3> {
+        let Some((o, u, v, pts)) = outline(self) else {
+            return Vec::new();
+        };
+        let (area, centroid) = area_centroid(&pts);
+        if !(area.abs() > 0.0) {
+            return Vec::new();
+        }
+        let mut chosen: Vec<DVec2> = if pts.len() <= MAX_DETECTOR_CORNERS {
+            pts.clone()
+        } else {
+            let extreme = |key: &dyn Fn(DVec2) -> f64| {
+                *pts.iter()
+                    .max_by(|a, b| key(**a).total_cmp(&key(**b)))
+                    .expect("an outline has corners")
+            };
+            let mut c = vec![
+                extreme(&|p| p.x),
+                extreme(&|p| p.y),
+                extreme(&|p| -p.x),
+                extreme(&|p| -p.y),
+            ];
+            c.dedup();
+            if c.len() > 1 && c[0] == c[c.len() - 1] {
+                c.pop();
+            }
+            c
+        };
+        for p in &mut chosen {
+            *p += (centroid - *p) * 1e-3;
+        }
+        chosen.push(centroid);
+        chosen
+            .into_iter()
+            .map(|p| (o + u * p.x + v * p.y).as_vec3())
+            .collect()
+    }
+
     /// The cells of an area light's aperture for a `grid` × `grid` stratification (row by
     /// row along its frame's v, then u), leaving out cells the aperture does not cover;
     /// nothing for point lights and suns.
@@ -225,6 +274,28 @@ mod tests {
 
     fn cell_area(c: &ShadowCell) -> f64 {
         super::super::polygon_area(c.corners())
+    }
+
+    #[test]
+    fn the_detector_aims_at_corners_then_the_centre() {
+        let c = square(0.5).shadow_corners();
+        assert_eq!(c.len(), 5);
+        assert!((c[4] - Vec3::new(0.0, 1.0, 0.0)).length() < 1e-6);
+        for p in &c[..4] {
+            assert!((p.x.abs() - 0.25 * 0.999).abs() < 1e-6 && (p.z.abs() - 0.25 * 0.999).abs() < 1e-6);
+        }
+        let disk = VirtualLight::Disk {
+            center: Vec3::ZERO,
+            normal: Vec3::Y,
+            radius: 1.0,
+            radiance: Vec3::ONE,
+            shadow_points: Default::default(),
+        };
+        let c = disk.shadow_corners();
+        assert_eq!(c.len(), 5);
+        for p in &c[..4] {
+            assert!((p.length() - 0.999 * crate::accumulate::abi::DISK_AREA_SCALE).abs() < 1e-5);
+        }
     }
 
     #[test]

@@ -17,7 +17,8 @@
 mod cells;
 
 pub use cells::{
-    grid_for, ShadowCell, CLUSTER_GRIDS, MAX_CELL_CORNERS, MAX_CLUSTER_GRID, MAX_GRID,
+    grid_for, ShadowCell, CLUSTER_GRIDS, MAX_CELL_CORNERS, MAX_CLUSTER_GRID, MAX_DETECTOR_CORNERS,
+    MAX_GRID,
 };
 
 use crate::scene::light::EmissionProfile;
@@ -42,12 +43,14 @@ pub const MIN_POINT_DISTANCE_SQ: f32 = 1e-12;
 /// visibility of the light the cluster stands for.
 ///
 /// `centre` is the member VPL nearest the shape's centre (one-point visibility, S < 4);
-/// `levels[k]` holds, for the grid [`CLUSTER_GRIDS`]`[k]`, the member VPL nearest the
+/// `corners` the member VPLs nearest its [`VirtualLight::shadow_corners`] (the penumbra
+/// detector's aims); `levels[k]` holds, for the grid [`CLUSTER_GRIDS`]`[k]`, the member VPL nearest the
 /// centroid of each of the shape's [`VirtualLight::shadow_cells`], in their order, each lifted
 /// off its surface by the ray-origin offset. The cells still weigh the rays.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct ShadowPoints {
     pub centre: Option<Vec3>,
+    pub corners: Vec<Vec3>,
     pub levels: Vec<Vec<Vec3>>,
 }
 
