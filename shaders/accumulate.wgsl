@@ -805,42 +805,62 @@ fn ray_open(tg: vec4<f32>, origin: vec3<f32>, rays: u32) -> bool {
 }
 
 // A weighted light's visible fraction, 0 where none is open (the twin's
-// `weighted_fraction`): the penumbra detector's corner rays decide alone where they agree,
-// else the open cells' weights over all cells' weights. One loop, one call of ray_open.
+// `weighted_fraction`): rounds of rays (the detector's, then the cells'), each deciding alone
+// where its rays agree, then the cells' weights over the last round's open mask. One ray
+// loop, one call of ray_open.
 fn weighted_fraction(light: Light, x: vec3<f32>, n: vec3<f32>, origin: vec3<f32>, rays: u32) -> f32 {
+    let count = light.target_count;
     let coarse = light.coarse_count;
-    var some_open = false;
-    var some_blocked = false;
-    var total = 0.0;
-    var seen = 0.0;
-    for (var t = 0u; t < light.target_count; t += 1u) {
-        let tg = points[light.target_offset + t];
-        var w = 1.0;
-        if (t >= coarse) {
-            if (t == coarse && coarse > 0u) {
-                if (some_open && !some_blocked) {
-                    return 1.0;
-                }
-                if (some_blocked && !some_open) {
-                    return 0.0;
-                }
-            }
-            w = cell_weight(light, t, x, n);
-            if (!(w > 0.0)) {
+    var first = 0u;
+    var end = select(count, coarse, coarse > 0u);
+    var mask: array<u32, 8>;
+    loop {
+        for (var k = 0u; k < 8u; k += 1u) {
+            mask[k] = 0u;
+        }
+        var some_open = false;
+        var some_blocked = false;
+        let last = min(end, first + 256u);
+        for (var t = first; t < last; t += 1u) {
+            let tg = points[light.target_offset + t];
+            if (!target_faces(tg, x, n)) {
                 continue;
             }
-            total = f(total + w);
-        } else if (!target_faces(tg, x, n)) {
-            continue;
-        }
-        let open = ray_open(tg, origin, rays);
-        if (t < coarse) {
-            if (open) {
+            if (ray_open(tg, origin, rays)) {
+                let k = t - first;
+                mask[k / 32u] = mask[k / 32u] | (1u << (k % 32u));
                 some_open = true;
             } else {
                 some_blocked = true;
             }
-        } else if (open) {
+        }
+        if (some_open && !some_blocked) {
+            return 1.0;
+        }
+        if (some_blocked && !some_open) {
+            return 0.0;
+        }
+        if (first == 0u && coarse > 0u && coarse < count) {
+            first = coarse;
+            end = count;
+            continue;
+        }
+        break;
+    }
+    if (first == 0u && coarse > 0u) {
+        return 0.0;
+    }
+    var total = 0.0;
+    var seen = 0.0;
+    let last = min(end, first + 256u);
+    for (var t = first; t < last; t += 1u) {
+        let w = cell_weight(light, t, x, n);
+        if (!(w > 0.0)) {
+            continue;
+        }
+        total = f(total + w);
+        let k = t - first;
+        if ((mask[k / 32u] & (1u << (k % 32u))) != 0u) {
             seen = f(seen + w);
         }
     }

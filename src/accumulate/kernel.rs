@@ -832,13 +832,22 @@ fn cell_weight(light: &GpuLight, cells: &[[f32; 4]], t: u32, x: V, n: V) -> f32 
     clipped_factor(&rel[..count], n, DISK_SIDES + 2)
 }
 
-/// A weighted light's visible fraction at (x, n): Σ over open cells of their weights (E/L
-/// of the cell clipped to the horizon) over Σ over all cells, in target order; cells wholly
-/// below the horizon weigh 0 and trace no ray. A light with a penumbra detector
-/// (`coarse_count` corner rays first) traces its corners above the horizon first: where
-/// they all agree the fraction is 1 (all open) or none (all blocked) and no cell is traced.
-/// None where nothing is open. `open(t)` says whether target t's ray is open. One loop, as
-/// the WGSL's.
+/// Most targets one round of [`weighted_fraction`] traces (a 16 × 16 grid): the bits of
+/// its open mask.
+const MASK_WORDS: usize = 8;
+
+/// A weighted light's visible fraction at (x, n), None where nothing is open. One loop of
+/// rounds, as the WGSL's:
+/// 1. the penumbra detector's rays (the first `coarse_count` targets, or with none the
+///    cells' own rays), each where its aim is above the receiver's horizon: where they all
+///    agree the fraction is 1 (all open) or none (all blocked);
+/// 2. with a detector that disagrees, the cells' rays, decided the same way where they agree;
+/// 3. else Σ over cells whose ray is open of their weights (E/L of the cell clipped to the
+///    horizon) over Σ over all cells, in target order; a cell whose aim is below the horizon
+///    counts as blocked, one wholly below it weighs 0.
+///
+/// `open(t)` says whether target t's ray is open. The weights are computed only in a
+/// penumbra, and every ray is traced at most once.
 fn weighted_fraction(
     light: &GpuLight,
     batch: &PackedBatch,
@@ -846,37 +855,50 @@ fn weighted_fraction(
     n: V,
     mut open: impl FnMut(u32) -> bool,
 ) -> Option<f32> {
-    let coarse = light.coarse_count;
-    let (mut some_open, mut some_blocked) = (false, false);
-    let (mut total, mut seen) = (0.0f32, 0.0f32);
-    for t in 0..light.target_count {
-        let tg = &batch.targets[(light.target_offset + t) as usize];
-        let mut w = 1.0f32;
-        if t >= coarse {
-            if t == coarse && coarse > 0 {
-                if some_open && !some_blocked {
-                    return Some(1.0);
-                }
-                if some_blocked && !some_open {
-                    return None;
-                }
-            }
-            w = cell_weight(light, &batch.cells, t, x, n);
-            if !(w > 0.0) {
+    let (count, coarse) = (light.target_count, light.coarse_count);
+    let (mut first, mut end) = (0, if coarse > 0 { coarse } else { count });
+    let mut mask;
+    loop {
+        mask = [0u32; MASK_WORDS];
+        let (mut some_open, mut some_blocked) = (false, false);
+        for t in first..end.min(first + 32 * MASK_WORDS as u32) {
+            let tg = &batch.targets[(light.target_offset + t) as usize];
+            if !(n.dot(V::of(*tg).sub(x)) > 0.0) {
                 continue;
             }
-            total += w;
-        } else if !(n.dot(V::of(*tg).sub(x)) > 0.0) {
-            continue;
-        }
-        let is_open = open(t);
-        if t < coarse {
-            if is_open {
+            if open(t) {
+                let k = t - first;
+                mask[(k / 32) as usize] |= 1 << (k % 32);
                 some_open = true;
             } else {
                 some_blocked = true;
             }
-        } else if is_open {
+        }
+        if some_open && !some_blocked {
+            return Some(1.0);
+        }
+        if some_blocked && !some_open {
+            return None;
+        }
+        if first == 0 && coarse > 0 && coarse < count {
+            (first, end) = (coarse, count);
+            continue;
+        }
+        break;
+    }
+    if first == 0 && coarse > 0 {
+        // A detector with no cells after it: nothing weighs its rays.
+        return None;
+    }
+    let (mut total, mut seen) = (0.0f32, 0.0f32);
+    for t in first..end.min(first + 32 * MASK_WORDS as u32) {
+        let w = cell_weight(light, &batch.cells, t, x, n);
+        if !(w > 0.0) {
+            continue;
+        }
+        total += w;
+        let k = t - first;
+        if mask[(k / 32) as usize] & (1 << (k % 32)) != 0 {
             seen += w;
         }
     }

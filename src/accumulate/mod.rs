@@ -107,10 +107,11 @@ impl AccumulateStats {
 /// [`grid_for`](crate::virtual_light::grid_for)`(S)` stratification of its aperture
 /// ([`VirtualLight::shadow_cells`]), weighted by the cell, aimed at the cell's sample point
 /// or, for a clustered light, at its [`ShadowPoints`](crate::virtual_light::ShadowPoints) for
-/// that cell (8 × 8 at most). From 4 × 4 up these come after the penumbra detector's corner
-/// rays ([`VirtualLight::shadow_corners`]), and the kernel traces them only where the
-/// corner rays disagree (adaptive shadow sampling: a fully lit or fully shadowed pair pays
-/// the corners alone). With S < 4, one ray, to its centre.
+/// that cell (8 × 8 at most). They come after the penumbra detector's rays, and the kernel
+/// traces them only where the detector's rays disagree (adaptive shadow sampling: a fully
+/// lit or fully shadowed pair pays the detector alone). The detector aims at the aperture's
+/// corners and centre ([`VirtualLight::shadow_corners`]), or for a 2 × 2 grid at its own
+/// cells' aims. With S < 4, one ray, to its centre.
 pub fn shadow_targets(light: &VirtualLight, samples: u32) -> Vec<ShadowTarget> {
     let grid = crate::virtual_light::grid_for(samples);
     let (shadow_points, normal) = match light {
@@ -132,6 +133,14 @@ pub fn shadow_targets(light: &VirtualLight, samples: u32) -> Vec<ShadowTarget> {
     // Aims on the emitter are lifted off it, so the ray may run to it (kernel::SHADOW_T_MAX).
     let lift = |p| crate::trace::offset_ray_origin(p, normal);
     let clustered = !shadow_points.is_empty();
+    // Clustered lights (indirect light, smooth and spread over large shapes) take a quarter
+    // of the rays, at least a 2 × 2 grid: their penumbrae are wide and weak, and there are
+    // many of them, so the full grid there cost more than it bought.
+    let grid = if clustered && grid >= 2 {
+        crate::virtual_light::grid_for((samples / 4).max(4))
+    } else {
+        grid
+    };
     let fine = (grid >= 2)
         .then(|| weighted_cells(light, grid, lift))
         .flatten();
@@ -143,6 +152,8 @@ pub fn shadow_targets(light: &VirtualLight, samples: u32) -> Vec<ShadowTarget> {
         };
         return centre.into_iter().map(ShadowTarget::Point).collect();
     };
+    // A grid with no more cells than the detector has corners is its own detector (the
+    // kernel traces its rays first and weighs them only where they disagree).
     if fine.len() <= crate::virtual_light::MAX_DETECTOR_CORNERS + 1 {
         return fine;
     }
