@@ -7,13 +7,16 @@ use crate::atlas::AtlasSettings;
 use crate::cluster::ClusterSettings;
 use crate::paths::{Bounces, PathSettings};
 
-/// Everything that decides a bake's result.
+/// Everything that decides a bake's result, and how probes read it.
 #[derive(Clone, Debug, Default)]
 pub struct BakeSettings {
     pub atlas: AtlasSettings,
     pub paths: PathSettings,
     pub clusters: ClusterSettings,
     pub accumulate: AccumulateSettings,
+    /// How finely probes of the baked lights sample shadows. Not in the origin text: probes
+    /// read a bake, they do not change it.
+    pub probes: crate::engine::ProbeSettings,
 }
 
 /// A settings line that [`BakeSettings::from_origin_text`] cannot read.

@@ -83,14 +83,18 @@ fn exact(p: Vec3) -> (f64, f64) {
     )
 }
 
-fn bake(samples: u32) -> Engine {
-    let mut s = BakeSettings::default();
-    s.paths.paths = 2_000;
-    s.accumulate.shadow_samples = samples;
-    let mut e = Engine::new(scene(), s, Backend::Cpu).unwrap();
+fn bake(settings: BakeSettings) -> Engine {
+    let mut e = Engine::new(scene(), settings, Backend::Cpu).unwrap();
     e.run_to_convergence(StepBudget::default(), 100_000).unwrap();
     assert!(e.converged());
     e
+}
+
+/// The defaults, with few paths: the scene is black, so no path carries light.
+fn defaults() -> BakeSettings {
+    let mut s = BakeSettings::default();
+    s.paths.paths = 2_000;
+    s
 }
 
 /// Floor points across the penumbra (x from −0.24 to 0.24 m), on and off the source's axis.
@@ -104,8 +108,9 @@ fn penumbra_points() -> Vec<(Vec3, Vec3)> {
     points
 }
 
-/// The worst error over readings at points: relative to the exact value where at least 10%
-/// of the source is in view, else relative to the unoccluded value.
+/// The worst error of readings at points: relative to the exact value where at least 10%
+/// of the source is in view, else relative to the unoccluded value (near the umbra the exact
+/// value goes to 0).
 fn worst(points: &[(Vec3, Vec3)], got: &[f64]) -> (f64, Vec3) {
     let mut worst = (0.0, Vec3::ZERO);
     for (&(p, _), &g) in points.iter().zip(got) {
@@ -122,49 +127,73 @@ fn worst(points: &[(Vec3, Vec3)], got: &[f64]) -> (f64, Vec3) {
     worst
 }
 
-#[test]
-fn the_penumbra_of_a_straight_edge_matches_the_exact_clip() {
-    let points = penumbra_points();
-    for samples in [4u32, 16, 64, 256] {
-        let e = bake(samples);
-        let got: Vec<f64> = e
-            .probe_lights(&points)
-            .iter()
-            .map(|v| v.y as f64)
-            .collect();
-        let (err, at) = worst(&points, &got);
-        // Texels on the floor across the penumbra, against the exact value at each.
-        let atlas = e.atlas();
-        let mut tx = Vec::new();
-        let mut vals = Vec::new();
-        for (pi, page) in atlas.pages.iter().enumerate() {
-            let view = kiln::lightmap::export::page_view(e.lightmap(), atlas, pi);
-            for (i, t) in page.texels.iter().enumerate() {
-                let Some(t) = t else { continue };
-                if t.invalid || t.position.y != 0.0 || t.position.x.abs() > 0.24 || t.position.z.abs() > 0.3 {
-                    continue;
-                }
-                tx.push((t.position, Vec3::Y));
-                vals.push(view[i][1] as f64);
-            }
-        }
-        let (terr, tat) = worst(&tx, &vals);
-        println!("S {samples}: probes worst {err:.4} at {at}, texels ({}) worst {terr:.4} at {tat}", tx.len());
-    }
+fn probe(e: &Engine, points: &[(Vec3, Vec3)]) -> Vec<f64> {
+    e.probe_lights(points).iter().map(|v| v.y as f64).collect()
 }
 
-#[test]
-fn debug_values() {
-    let e = bake(16);
+/// Valid floor texels across the penumbra (where the lightmap holds its own value, not a
+/// dilated one), with their values.
+fn penumbra_texels(e: &Engine) -> (Vec<(Vec3, Vec3)>, Vec<f64>) {
     let atlas = e.atlas();
-    for (pi, page) in atlas.pages.iter().enumerate() {
-        let view = kiln::lightmap::export::page_view(e.lightmap(), atlas, pi);
-        println!("page {pi} {}x{}", page.width, page.height);
-        for (i, t) in page.texels.iter().enumerate() {
+    let (mut at, mut values) = (Vec::new(), Vec::new());
+    for (page, texels) in atlas.pages.iter().enumerate() {
+        let view = kiln::lightmap::export::page_view(e.lightmap(), atlas, page);
+        for (i, t) in texels.texels.iter().enumerate() {
             let Some(t) = t else { continue };
-            if t.object.0 == 0 && t.position.x.abs() < 0.3 && t.position.z.abs() < 0.1 {
-                println!("{:?} {} {:?} {:?}", t.position, t.invalid, view[i], exact(t.position));
+            let p = t.position;
+            if t.invalid || p.y != 0.0 || p.x.abs() > 0.24 || p.z.abs() > 0.3 {
+                continue;
             }
+            at.push((p, Vec3::Y));
+            values.push(view[i][1] as f64);
         }
     }
+    (at, values)
+}
+
+/// The bars of issue 15 at the default settings: probes (calculation points, refined to the
+/// default probe tolerance) within 0.5% across the penumbra, lightmap texels within 2%.
+#[test]
+fn the_penumbra_of_a_straight_edge_matches_the_exact_clip() {
+    let e = bake(defaults());
+    let points = penumbra_points();
+    // In full light and full shadow the reading is exact.
+    let lit = [(Vec3::new(0.6, 0.0, 0.0), Vec3::Y)];
+    let (full, _) = exact(lit[0].0);
+    assert!((probe(&e, &lit)[0] - full).abs() <= 1e-4 * full, "full light");
+    let dark = [(Vec3::new(-0.6, 0.0, 0.0), Vec3::Y)];
+    assert_eq!(probe(&e, &dark)[0], 0.0, "full shadow");
+    let (err, at) = worst(&points, &probe(&e, &points));
+    println!("probes: worst {:.3}% at {at}", err * 100.0);
+    assert!(err <= 0.005, "probes: {:.3}% at {at}", err * 100.0);
+    let (texels, values) = penumbra_texels(&e);
+    assert!(texels.len() >= 60, "{} texels", texels.len());
+    let (err, at) = worst(&texels, &values);
+    println!("texels: worst {:.3}% at {at} of {}", err * 100.0, texels.len());
+    assert!(err <= 0.02, "texels: {:.3}% at {at}", err * 100.0);
+}
+
+/// With more shadow samples the result approaches the exact value at every point: the
+/// visibility is stratified and weighted, not biased.
+#[test]
+fn the_penumbra_converges_with_the_shadow_samples() {
+    let points = penumbra_points();
+    let mut errors = Vec::new();
+    for samples in [4u32, 16, 64, 256] {
+        let mut s = defaults();
+        s.accumulate.shadow_samples = samples;
+        // Read at the bake's own S.
+        s.probes.tolerance = 1.0;
+        let e = bake(s);
+        let (err, _) = worst(&points, &probe(&e, &points));
+        let (texels, values) = penumbra_texels(&e);
+        let (texel_err, _) = worst(&texels, &values);
+        errors.push((samples, err, texel_err));
+    }
+    println!("S, worst probe, worst texel: {errors:?}");
+    for w in errors.windows(2) {
+        assert!(w[1].1 < w[0].1, "{errors:?}");
+    }
+    let (_, last, last_texel) = errors[errors.len() - 1];
+    assert!(last < 0.0015 && last_texel < 0.0015, "{errors:?}");
 }

@@ -4,8 +4,9 @@
 //! A batch is a list of (virtual light, sign, epoch). For every valid texel of the atlas the
 //! light's irradiance ([`VirtualLight::irradiance`]) at the texel's position and normal *in
 //! that epoch* (the object's transform then; texels of objects absent from the epoch get
-//! nothing) times its visibility (S shadow rays to points spread over the light, traced
-//! through that epoch's geometry) is quantized ([`kernel`]: `floor(E·scale + 0.5)` in f32) and added or subtracted.
+//! nothing) times its visibility (the share of its irradiance whose shadow rays are open,
+//! each ray weighted by its cell of the light's aperture, traced through that epoch's
+//! geometry: [`shadow_targets`]) is quantized ([`kernel`]: `floor(E·scale + 0.5)` in f32) and added or subtracted.
 //! Subtracting a light with the epoch it was added under therefore removes exactly what it
 //! added, whatever happened to the scene since.
 //!
@@ -55,8 +56,11 @@ pub struct BatchEntry {
 /// Settings of the accumulation.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct AccumulateSettings {
-    /// Shadow rays per texel and area light (S). 1 is the paper's one-point visibility (to
-    /// the light's centre).
+    /// Shadow samples per texel and area light in a penumbra (S): the cells of its aperture
+    /// ([`shadow_targets`]: a grid_for(S) × grid_for(S) grid, 2 × 2 from S = 4, 4 × 4 from 16,
+    /// 8 × 8 from 64, 16 × 16 from 256; clustered lights a quarter of S). Where the light is
+    /// fully in view or fully hidden the penumbra detector's rays alone decide. 1–3 is the
+    /// paper's one-point visibility (to the light's centre).
     pub shadow_samples: u32,
     /// Skip (texel block, light) pairs proven to give nothing: facing away or behind an
     /// occluder ([`cull`]). Exact: off gives the same bits, evaluating every pair (kept for
@@ -71,7 +75,9 @@ pub struct AccumulateSettings {
 impl Default for AccumulateSettings {
     fn default() -> Self {
         AccumulateSettings {
-            shadow_samples: 4,
+            // From the accuracy sweep (docs/benchmarks.md): the exact penumbra's worst probe
+            // falls from 3.2% (S = 4) to 0.7%, and the cornell bake costs 1.1× S = 4's.
+            shadow_samples: 16,
             culling: true,
             contribution_cache_mib: 1024,
         }

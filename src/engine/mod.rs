@@ -37,7 +37,7 @@ mod probe;
 mod schedule;
 mod update;
 mod weights;
-pub use probe::{LightProbe, LightmapProbe, Placement, ProbeRefusal};
+pub use probe::{LightProbe, LightmapProbe, Placement, ProbeRefusal, ProbeSettings};
 
 use crate::accumulate::contribution::{self, Contribution, ContributionBudget};
 use crate::accumulate::{kernel, AccumulateSettings, Backend, BatchEntry, ChangedGeometry, Epoch};

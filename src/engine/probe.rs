@@ -89,11 +89,44 @@ impl Placement {
     }
 }
 
-/// What a probe of the baked lights reads, taken from the engine (packing its lights, a
-/// copy per probe) and evaluated on any thread: each light with the epoch it was baked
-/// under, so the probe sees what the lightmap holds.
+/// How finely a probe of the baked lights samples shadows: a calculation point is read to
+/// a stated tolerance, since probes are few and accuracy is cheap there.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ProbeSettings {
+    /// A reading is refined (S × 4 each time, from the bake's S) until two successive
+    /// readings differ by at most this share of the last (luminance); ≥ 1 reads at the
+    /// bake's own S, exactly what the lightmap holds.
+    pub tolerance: f32,
+    /// The most shadow samples a reading refines to.
+    pub max_samples: u32,
+}
+
+impl Default for ProbeSettings {
+    fn default() -> Self {
+        // From tests/penumbra.rs: at S = 256 the exact penumbra's worst probe is 0.07%, at
+        // S = 64 0.25%; a 0.2% step between them stops there.
+        ProbeSettings {
+            tolerance: 0.002,
+            max_samples: 256,
+        }
+    }
+}
+
+/// The baked lights packed for one shadow-sample count.
+type Packed = Vec<(accumulate::Epoch, accumulate::kernel::PackedBatch)>;
+
+/// What a probe of the baked lights reads, taken from the engine and evaluated on any
+/// thread: each light with the epoch it was baked under, so the probe sees what the
+/// lightmap holds, with shadows refined to the probe tolerance ([`ProbeSettings`]).
 pub struct LightProbe {
-    groups: Vec<(accumulate::Epoch, accumulate::kernel::PackedBatch)>,
+    /// The baked lights (a copy per probe), packed at each count of shadow samples when a
+    /// reading first needs it.
+    lights: Vec<accumulate::BatchEntry>,
+    accumulate: accumulate::AccumulateSettings,
+    /// S of each refinement, the bake's first.
+    samples: Vec<u32>,
+    levels: Vec<std::sync::OnceLock<Packed>>,
+    tolerance: f32,
     /// Where points lie in the current epoch.
     placement: Placement,
 }
@@ -108,16 +141,46 @@ impl LightProbe {
         }
     }
 
-    /// Illuminance (lx per channel) at a point with a normal.
+    /// Illuminance (lx per channel) at a point with a normal, refined to the tolerance.
     pub fn at(&self, p: Vec3, n: Vec3) -> Vec3 {
         let n = n.normalize_or_zero();
-        self.groups
+        let mut last = self.at_level(0, p, n);
+        for level in 1..self.levels.len() {
+            let next = self.at_level(level, p, n);
+            let (a, b) = (luminance(last), luminance(next));
+            last = next;
+            if (b - a).abs() <= self.tolerance * b.abs() {
+                break;
+            }
+        }
+        last
+    }
+
+    /// The shadow samples of each refinement a reading may take, the bake's first.
+    pub fn samples(&self) -> &[u32] {
+        &self.samples
+    }
+
+    /// Illuminance at a point at one refinement's shadow samples.
+    pub fn at_level(&self, level: usize, p: Vec3, n: Vec3) -> Vec3 {
+        let packed = self.levels[level].get_or_init(|| {
+            let settings = accumulate::AccumulateSettings {
+                shadow_samples: self.samples[level],
+                ..self.accumulate
+            };
+            accumulate::pack_by_epoch(&self.lights, &settings)
+        });
+        packed
             .iter()
             .map(|(epoch, packed)| {
                 accumulate::kernel::point_irradiance(p, n, packed, &epoch.layout)
             })
             .sum()
     }
+}
+
+fn luminance(e: Vec3) -> f32 {
+    e.dot(crate::scene::LUMINANCE_WEIGHTS)
 }
 
 /// What a probe of the lightmap reads: the dilated page views, the atlas and the epoch whose
@@ -192,10 +255,26 @@ impl Engine {
         points.par_iter().map(|&(p, n)| probe.at(p, n)).collect()
     }
 
-    /// The baked lights, packed for probing elsewhere ([`LightProbe`]).
+    /// The baked lights, for probing elsewhere ([`LightProbe`]).
     pub fn light_probe(&self) -> LightProbe {
+        let accumulate = self.settings.accumulate;
+        let probes = self.settings.probes;
+        let mut samples = vec![accumulate.shadow_samples];
+        if probes.tolerance < 1.0 {
+            while let Some(&s) = samples.last() {
+                let next = s.saturating_mul(4).min(probes.max_samples);
+                if next <= s {
+                    break;
+                }
+                samples.push(next);
+            }
+        }
         LightProbe {
-            groups: accumulate::pack_by_epoch(&self.baked_lights(), &self.settings.accumulate),
+            lights: self.baked_lights(),
+            accumulate,
+            levels: samples.iter().map(|_| std::sync::OnceLock::new()).collect(),
+            samples,
+            tolerance: probes.tolerance,
             placement: Placement::new(self.epoch.clone(), &self.settings.atlas),
         }
     }

@@ -142,7 +142,8 @@ pub struct SettingsArgs {
     #[arg(long, default_value_t = ClusterSettings::default().similarity.max_lights as u32,
           value_parser = clap::value_parser!(u32).range(1..=64))]
     pub k: u32,
-    /// Shadow rays per texel and area light (S).
+    /// Shadow samples per texel and area light in a penumbra (S: its aperture is cut into a
+    /// 2×2 grid from 4, 4×4 from 16, 8×8 from 64, 16×16 from 256).
     #[arg(long, default_value_t = AccumulateSettings::default().shadow_samples,
           value_parser = clap::value_parser!(u32).range(1..=4096))]
     pub shadow_samples: u32,
@@ -153,6 +154,21 @@ pub struct SettingsArgs {
     /// Backend.
     #[arg(long, value_enum, default_value_t = Device::Auto)]
     pub device: Device,
+    /// Probes of the baked lights (calculation points) refine their shadows (S × 4 at a
+    /// time, up to 256) until two readings differ by at most this share; 1 or more reads at
+    /// the bake's own S, as the lightmap holds it.
+    #[arg(long, default_value_t = kiln::engine::ProbeSettings::default().tolerance,
+          value_parser = probe_tolerance)]
+    pub probe_tolerance: f32,
+}
+
+fn probe_tolerance(s: &str) -> Result<f32, String> {
+    let v: f32 = s.parse().map_err(|_| format!("'{s}' is not a number"))?;
+    if v.is_finite() && v > 0.0 {
+        Ok(v)
+    } else {
+        Err(format!("{s} is not a positive tolerance (0.002 is 0.2%)"))
+    }
 }
 
 /// The flags of [`SettingsArgs`] that decide the result (a journal's origin fixes them).
@@ -174,6 +190,7 @@ impl SettingsArgs {
         s.clusters.similarity.max_lights = self.k as usize;
         s.accumulate.shadow_samples = self.shadow_samples;
         s.atlas.texels_per_metre = self.texel_density;
+        s.probes.tolerance = self.probe_tolerance;
         s
     }
 }

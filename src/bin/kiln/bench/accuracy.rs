@@ -314,7 +314,10 @@ pub fn run_scene(
     if defaults_only {
         settings.truncate(1);
     }
-    for (setting, value, s) in settings {
+    for (setting, value, mut s) in settings {
+        // The probe of the baked lights reads at the bake's own S, so that the sweep of S
+        // measures S.
+        s.probes.tolerance = 1.0;
         if too_slow.contains(&setting) {
             out.skipped.push((setting, value));
             continue;
