@@ -237,7 +237,10 @@ fn plane_detection_finds_the_planes_of_a_cell() {
             };
             // One point per cell of each kept grid, in the cells' order.
             assert!(shadow_points.centre.is_some());
-            assert_eq!(shadow_points.levels.len(), kiln::virtual_light::CLUSTER_GRIDS.len());
+            assert_eq!(
+                shadow_points.levels.len(),
+                kiln::virtual_light::CLUSTER_GRIDS.len()
+            );
             for (k, &grid) in kiln::virtual_light::CLUSTER_GRIDS.iter().enumerate() {
                 assert_eq!(
                     shadow_points.levels[k].len(),

@@ -154,56 +154,60 @@ fn device_kernel_matches_its_cpu_twin() {
         .unwrap();
     let new = Epoch::of_state(moved);
     let ls = lights();
-    let settings = AccumulateSettings {
-        shadow_samples: 4,
-        ..Default::default()
-    };
     let scale = scale_for_flux(1e4);
-    // Add everything under the old epoch, then move: subtract old, add new (two epoch
-    // groups in one batch).
-    let mut cpu = Lightmap::new(&atlas, scale);
-    accumulate(&mut cpu, &atlas, &batch(&ls, 1, &old), &settings);
-    let mut moving = batch(&ls, -1, &old);
-    moving.extend(batch(&ls, 1, &new));
-    accumulate(&mut cpu, &atlas, &moving, &settings);
-    assert!(!cpu.is_zero());
     let mut ran = 0;
-    for (backend, exact) in [(wgpu::Backends::VULKAN, true), (wgpu::Backends::GL, false)] {
-        let Some(gpu) = accumulator(backend) else {
-            continue;
+    // S = 4: a 2 × 2 grid that is its own detector; S = 16: the corner detector, then 4 × 4
+    // weighted cells where it disagrees.
+    for samples in [4, 16] {
+        let settings = AccumulateSettings {
+            shadow_samples: samples,
+            ..Default::default()
         };
-        eprintln!(
-            "{backend:?}: {} ({:?})",
-            gpu.device.info.name, gpu.device.info.device_type
-        );
-        let mut dev = Lightmap::new(&atlas, scale);
-        gpu.accumulate(&mut dev, &atlas, &batch(&ls, 1, &old), &settings)
-            .unwrap();
-        gpu.accumulate(&mut dev, &atlas, &moving, &settings)
-            .unwrap();
-        let diff = max_relative_difference(&cpu, &dev);
-        eprintln!("{backend:?}: largest difference {diff:e} of the peak");
-        let texels: usize = cpu.pages.iter().map(|p| p.sums.len()).sum();
-        let differing: usize = cpu
-            .pages
-            .iter()
-            .zip(&dev.pages)
-            .map(|(a, b)| a.sums.iter().zip(&b.sums).filter(|(x, y)| x != y).count())
-            .sum();
-        eprintln!("{backend:?}: {differing} of {texels} texels differ from the CPU twin");
-        if exact {
-            assert_eq!(
-                differing, 0,
-                "{backend:?}: {differing} of {texels} texels differ"
+        // Add everything under the old epoch, then move: subtract old, add new (two epoch
+        // groups in one batch).
+        let mut cpu = Lightmap::new(&atlas, scale);
+        accumulate(&mut cpu, &atlas, &batch(&ls, 1, &old), &settings);
+        let mut moving = batch(&ls, -1, &old);
+        moving.extend(batch(&ls, 1, &new));
+        accumulate(&mut cpu, &atlas, &moving, &settings);
+        assert!(!cpu.is_zero());
+        for (backend, exact) in [(wgpu::Backends::VULKAN, true), (wgpu::Backends::GL, false)] {
+            let Some(gpu) = accumulator(backend) else {
+                continue;
+            };
+            eprintln!(
+                "{backend:?}: {} ({:?})",
+                gpu.device.info.name, gpu.device.info.device_type
             );
-            // The device returns to zero exactly.
-            gpu.accumulate(&mut dev, &atlas, &batch(&ls, -1, &new), &settings)
+            let mut dev = Lightmap::new(&atlas, scale);
+            gpu.accumulate(&mut dev, &atlas, &batch(&ls, 1, &old), &settings)
                 .unwrap();
-            assert!(dev.is_zero());
-        } else {
-            assert!(diff < 1e-9, "{backend:?} differs by {diff:e} of the peak");
+            gpu.accumulate(&mut dev, &atlas, &moving, &settings)
+                .unwrap();
+            let diff = max_relative_difference(&cpu, &dev);
+            eprintln!("{backend:?}: largest difference {diff:e} of the peak");
+            let texels: usize = cpu.pages.iter().map(|p| p.sums.len()).sum();
+            let differing: usize = cpu
+                .pages
+                .iter()
+                .zip(&dev.pages)
+                .map(|(a, b)| a.sums.iter().zip(&b.sums).filter(|(x, y)| x != y).count())
+                .sum();
+            eprintln!("{backend:?}: {differing} of {texels} texels differ from the CPU twin");
+            if exact {
+                assert_eq!(
+                    differing, 0,
+                    "{backend:?}: {differing} of {texels} texels differ"
+                );
+                // The device returns to zero exactly.
+                gpu.accumulate(&mut dev, &atlas, &batch(&ls, -1, &new), &settings)
+                    .unwrap();
+                assert!(dev.is_zero());
+            } else {
+                assert!(diff < 1e-9, "{backend:?} differs by {diff:e} of the peak");
+            }
+            ran += 1;
         }
-        ran += 1;
     }
     if ran == 0 {
         eprintln!("no wgpu adapter on this machine: device check skipped");
@@ -309,7 +313,7 @@ fn office_settings() -> kiln::settings::BakeSettings {
     s.atlas.texels_per_metre = 2.5;
     s.paths.paths = 4_000;
     s.clusters.budget = 96;
-    s.accumulate.shadow_samples = 4;
+    s.accumulate.shadow_samples = 16;
     s
 }
 
@@ -455,7 +459,7 @@ fn the_device_differential_matches_its_twin() {
     );
     let ls = lights();
     let settings = AccumulateSettings {
-        shadow_samples: 4,
+        shadow_samples: 16,
         ..Default::default()
     };
     let mut base = Lightmap::new(&atlas, scale_for_flux(1e4));

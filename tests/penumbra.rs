@@ -18,9 +18,34 @@ const LUMENS: f32 = 1000.0;
 const PLATE_BOTTOM: f32 = 0.995;
 const PLATE_TOP: f32 = 1.005;
 
-/// A 4 m black floor at y = 0, a 1 cm black plate at y = 1 over x ∈ [−2, 0], the source
-/// above.
-fn scene() -> Scene {
+/// What stands between the source and the floor.
+#[derive(Clone, Copy, Debug)]
+enum Occluder {
+    /// A 1 cm plate at y = 1 over x ∈ [−2, 0].
+    Plate,
+    /// A rod of square section `side` along z at y = 1, x = 0: a sliver whose shadow on
+    /// the source is a strip narrower than the spacing of the detector's rays.
+    Rod { side: f32 },
+}
+
+/// The source's part x ∈ [lo, hi] (its whole depth in z): its irradiance at floor point p.
+fn source_part(p: Vec3, lo: f32, hi: f32) -> f64 {
+    let (lo, hi) = (lo.max(-HALF), hi.min(HALF));
+    if lo >= hi {
+        return 0.0;
+    }
+    let radiance = LUMENS / (std::f32::consts::PI * 4.0 * HALF * HALF);
+    let corners = [
+        Vec3::new(lo, 2.0, -HALF),
+        Vec3::new(hi, 2.0, -HALF),
+        Vec3::new(hi, 2.0, HALF),
+        Vec3::new(lo, 2.0, HALF),
+    ];
+    radiance as f64 * kiln::virtual_light::polygon_factor(&corners, Vec3::NEG_Y, p, Vec3::Y)
+}
+
+/// A 4 m black floor at y = 0, the occluder, the source above.
+fn scene_with(occluder: Occluder) -> Scene {
     let mut b = SceneBuilder::default();
     let black = b.material(Material::diffuse("black", Vec3::ZERO));
     let floor = b.mesh(quad_mesh(
@@ -30,15 +55,18 @@ fn scene() -> Scene {
         Vec3::new(0.0, 0.0, -4.0),
     ));
     b.object("floor", floor, Affine3A::IDENTITY, vec![black]);
-    let plate = b.mesh(box_mesh(
-        "plate",
-        Vec3::new(2.0, PLATE_TOP - PLATE_BOTTOM, 4.0),
-        false,
-    ));
+    let (size, centre) = match occluder {
+        Occluder::Plate => (
+            Vec3::new(2.0, PLATE_TOP - PLATE_BOTTOM, 4.0),
+            Vec3::new(-1.0, 0.5 * (PLATE_TOP + PLATE_BOTTOM), 0.0),
+        ),
+        Occluder::Rod { side } => (Vec3::new(side, side, 4.0), Vec3::new(0.0, 1.0, 0.0)),
+    };
+    let mesh = b.mesh(box_mesh("occluder", size, false));
     b.object(
-        "plate",
-        plate,
-        Affine3A::from_translation(Vec3::new(-1.0, 0.5 * (PLATE_TOP + PLATE_BOTTOM), 0.0)),
+        "occluder",
+        mesh,
+        Affine3A::from_translation(centre),
         vec![black],
     );
     b.light(Light {
@@ -58,34 +86,42 @@ fn scene() -> Scene {
     b.finish()
 }
 
-/// Exact illuminance at floor point p (normal +Y) from the part of the source in view, and
-/// from the whole source. A ray from p to a source point q (at y = 2) is at height y over
-/// x = p.x + (q.x − p.x)·y/2, so it passes the plate's edge (x = 0) at both of the plate's
-/// faces where q.x ≥ −p.x·(2/y − 1) for y at its bottom and its top.
+/// Exact illuminance at floor point p (normal +Y) from the part of the source in view past
+/// the plate, and from the whole source. A ray from p to a source point q (at y = 2) is at
+/// height y over x = p.x + (q.x − p.x)·y/2, so it passes the plate's edge (x = 0) at both of
+/// the plate's faces where q.x ≥ −p.x·(2/y − 1) for y at its bottom and its top.
 fn exact(p: Vec3) -> (f64, f64) {
-    let radiance = LUMENS / (std::f32::consts::PI * 4.0 * HALF * HALF);
-    let part = |lo: f32| {
-        if lo >= HALF {
-            return 0.0;
+    exact_with(Occluder::Plate, p)
+}
+
+fn exact_with(occluder: Occluder, p: Vec3) -> (f64, f64) {
+    // The source point q.x at which the ray at height y reaches x = edge.
+    let through = |edge: f32, y: f32| (edge - p.x * (1.0 - y / 2.0)) * 2.0 / y;
+    let seen = match occluder {
+        Occluder::Plate => source_part(
+            p,
+            through(0.0, PLATE_BOTTOM).max(through(0.0, PLATE_TOP)),
+            HALF,
+        ),
+        Occluder::Rod { side } => {
+            // Blocked where the ray's x over the rod's heights meets [−side/2, side/2].
+            let (h, y0, y1) = (side / 2.0, 1.0 - side / 2.0, 1.0 + side / 2.0);
+            let a = through(-h, y0).min(through(-h, y1));
+            let b = through(h, y0).max(through(h, y1));
+            source_part(p, -HALF, a) + source_part(p, b, HALF)
         }
-        let corners = [
-            Vec3::new(lo, 2.0, -HALF),
-            Vec3::new(HALF, 2.0, -HALF),
-            Vec3::new(HALF, 2.0, HALF),
-            Vec3::new(lo, 2.0, HALF),
-        ];
-        radiance as f64 * kiln::virtual_light::polygon_factor(&corners, Vec3::NEG_Y, p, Vec3::Y)
     };
-    let past = |y: f32| -p.x * (2.0 / y - 1.0);
-    (
-        part(past(PLATE_BOTTOM).max(past(PLATE_TOP)).max(-HALF)),
-        part(-HALF),
-    )
+    (seen, source_part(p, -HALF, HALF))
 }
 
 fn bake(settings: BakeSettings) -> Engine {
-    let mut e = Engine::new(scene(), settings, Backend::Cpu).unwrap();
-    e.run_to_convergence(StepBudget::default(), 100_000).unwrap();
+    bake_with(Occluder::Plate, settings)
+}
+
+fn bake_with(occluder: Occluder, settings: BakeSettings) -> Engine {
+    let mut e = Engine::new(scene_with(occluder), settings, Backend::Cpu).unwrap();
+    e.run_to_convergence(StepBudget::default(), 100_000)
+        .unwrap();
     assert!(e.converged());
     e
 }
@@ -112,9 +148,13 @@ fn penumbra_points() -> Vec<(Vec3, Vec3)> {
 /// of the source is in view, else relative to the unoccluded value (near the umbra the exact
 /// value goes to 0).
 fn worst(points: &[(Vec3, Vec3)], got: &[f64]) -> (f64, Vec3) {
+    worst_with(Occluder::Plate, points, got)
+}
+
+fn worst_with(occluder: Occluder, points: &[(Vec3, Vec3)], got: &[f64]) -> (f64, Vec3) {
     let mut worst = (0.0, Vec3::ZERO);
     for (&(p, _), &g) in points.iter().zip(got) {
-        let (e, full) = exact(p);
+        let (e, full) = exact_with(occluder, p);
         let err = if e >= 0.1 * full {
             (g - e).abs() / e
         } else {
@@ -160,7 +200,10 @@ fn the_penumbra_of_a_straight_edge_matches_the_exact_clip() {
     // In full light and full shadow the reading is exact.
     let lit = [(Vec3::new(0.6, 0.0, 0.0), Vec3::Y)];
     let (full, _) = exact(lit[0].0);
-    assert!((probe(&e, &lit)[0] - full).abs() <= 1e-4 * full, "full light");
+    assert!(
+        (probe(&e, &lit)[0] - full).abs() <= 1e-4 * full,
+        "full light"
+    );
     let dark = [(Vec3::new(-0.6, 0.0, 0.0), Vec3::Y)];
     assert_eq!(probe(&e, &dark)[0], 0.0, "full shadow");
     let (err, at) = worst(&points, &probe(&e, &points));
@@ -169,7 +212,11 @@ fn the_penumbra_of_a_straight_edge_matches_the_exact_clip() {
     let (texels, values) = penumbra_texels(&e);
     assert!(texels.len() >= 60, "{} texels", texels.len());
     let (err, at) = worst(&texels, &values);
-    println!("texels: worst {:.3}% at {at} of {}", err * 100.0, texels.len());
+    println!(
+        "texels: worst {:.3}% at {at} of {}",
+        err * 100.0,
+        texels.len()
+    );
     assert!(err <= 0.02, "texels: {:.3}% at {at}", err * 100.0);
 }
 
@@ -196,4 +243,24 @@ fn the_penumbra_converges_with_the_shadow_samples() {
     }
     let (_, last, last_texel) = errors[errors.len() - 1];
     assert!(last < 0.0015 && last_texel < 0.0015, "{errors:?}");
+}
+
+/// A sliver occluder: a 4 mm rod, whose shadow on the source (8 mm) falls between the
+/// penumbra detector's rays (the direct light's pieces here are 31 mm across). The lightmap
+/// misses part of it at the default S; a probe, refined to the default tolerance with every
+/// cell traced, reads it within 0.5%.
+#[test]
+fn a_sliver_occluder_is_read_by_a_probe_to_the_tolerance() {
+    let rod = Occluder::Rod { side: 0.004 };
+    let e = bake_with(rod, defaults());
+    let points: Vec<(Vec3, Vec3)> = (-20..=20)
+        .map(|k| (Vec3::new(k as f32 * 0.01, 0.0, 0.05), Vec3::Y))
+        .collect();
+    let (err, at) = worst_with(rod, &points, &probe(&e, &points));
+    println!("rod probes: worst {:.3}% at {at}", err * 100.0);
+    assert!(err <= 0.005, "rod probes: {:.3}% at {at}", err * 100.0);
+    let (texels, values) = penumbra_texels(&e);
+    let (err, at) = worst_with(rod, &texels, &values);
+    println!("rod texels: worst {:.3}% at {at}", err * 100.0);
+    assert!(err <= 0.02, "rod texels: {:.3}% at {at}", err * 100.0);
 }

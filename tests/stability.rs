@@ -307,7 +307,11 @@ fn a_polygon_light_on_its_own_surface_lights_none_of_it() {
         shadow_points: Default::default(),
     };
     let epoch = Epoch::of_state(std::sync::Arc::new(kiln::scene::SceneState::empty()));
-    let targets = kiln::accumulate::shadow_targets(&polygon, 4);
+    let settings = AccumulateSettings {
+        shadow_samples: 4,
+        ..Default::default()
+    };
+    let targets = kiln::accumulate::shadow_targets(&polygon, &settings);
     let batch = kiln::accumulate::kernel::pack(&[(&polygon, false, &targets[..])]);
     let kernel = |x: Vec3, n: Vec3| {
         kiln::accumulate::kernel::point_irradiance(x, n, &batch, &epoch.layout).y

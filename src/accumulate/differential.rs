@@ -118,10 +118,8 @@ pub(crate) fn differential(
         .map(|l| priors.get(l).is_some_and(|p| p.is_some()))
         .collect();
     let record = &record[..];
-    let targets: Vec<Vec<ShadowTarget>> = lights
-        .iter()
-        .map(|l| shadow_targets(l, settings.shadow_samples))
-        .collect();
+    let targets: Vec<Vec<ShadowTarget>> =
+        lights.iter().map(|l| shadow_targets(l, settings)).collect();
     let entries: Vec<(&VirtualLight, bool, &[ShadowTarget])> = lights
         .iter()
         .zip(&targets)

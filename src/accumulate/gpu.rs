@@ -339,7 +339,7 @@ impl GpuAccumulator {
         }
         let targets: Vec<Vec<ShadowTarget>> = pairs
             .iter()
-            .map(|(_, l)| shadow_targets(l, settings.shadow_samples))
+            .map(|(_, l)| shadow_targets(l, settings))
             .collect();
         let entries: Vec<(&VirtualLight, bool, &[ShadowTarget])> = pairs
             .iter()
@@ -383,10 +383,8 @@ impl GpuAccumulator {
         settings: &AccumulateSettings,
         off_moved: bool,
     ) -> Result<(DifferentialStats, Vec<contribution::Revisit>), DeviceError> {
-        let targets: Vec<Vec<ShadowTarget>> = lights
-            .iter()
-            .map(|l| shadow_targets(l, settings.shadow_samples))
-            .collect();
+        let targets: Vec<Vec<ShadowTarget>> =
+            lights.iter().map(|l| shadow_targets(l, settings)).collect();
         let pack_signed = |subtract: bool| {
             let entries: Vec<(&VirtualLight, bool, &[ShadowTarget])> = lights
                 .iter()

@@ -107,9 +107,7 @@ pub fn pack(lights: &[(&VirtualLight, bool, &[super::ShadowTarget])]) -> PackedB
             b.targets.push(match *t {
                 super::ShadowTarget::Point(p)
                 | super::ShadowTarget::Corner(p)
-                | super::ShadowTarget::Weighted { aim: p, .. } => {
-                    [p.x, p.y, p.z, 0.0]
-                }
+                | super::ShadowTarget::Weighted { aim: p, .. } => [p.x, p.y, p.z, 0.0],
                 super::ShadowTarget::Direction(d) => [d.x, d.y, d.z, 1.0],
             });
         }
@@ -863,7 +861,9 @@ fn weighted_fraction(
         let (mut some_open, mut some_blocked) = (false, false);
         for t in first..end.min(first + 32 * MASK_WORDS as u32) {
             let tg = &batch.targets[(light.target_offset + t) as usize];
-            if !(n.dot(V::of(*tg).sub(x)) > 0.0) {
+            // Below the horizon (or NaN): no ray, as the WGSL's `!target_faces`.
+            let facing = n.dot(V::of(*tg).sub(x));
+            if facing.is_nan() || facing <= 0.0 {
                 continue;
             }
             if open(t) {
@@ -893,7 +893,7 @@ fn weighted_fraction(
     let (mut total, mut seen) = (0.0f32, 0.0f32);
     for t in first..end.min(first + 32 * MASK_WORDS as u32) {
         let w = cell_weight(light, &batch.cells, t, x, n);
-        if !(w > 0.0) {
+        if w.is_nan() || w <= 0.0 {
             continue;
         }
         total += w;
@@ -1301,6 +1301,75 @@ pub fn point_irradiance(x: Vec3, n: Vec3, batch: &PackedBatch, epoch: &EpochLayo
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A 1 m square light at y = 2 facing down, packed with S shadow samples, and a floor
+    /// receiver under it.
+    fn square_light(samples: u32) -> (PackedBatch, V, V) {
+        let light = VirtualLight::Polygon {
+            vertices: vec![
+                Vec3::new(-0.5, 2.0, -0.5),
+                Vec3::new(0.5, 2.0, -0.5),
+                Vec3::new(0.5, 2.0, 0.5),
+                Vec3::new(-0.5, 2.0, 0.5),
+            ],
+            normal: Vec3::NEG_Y,
+            radiance: Vec3::ONE,
+            shadow_points: Default::default(),
+        };
+        let settings = super::super::AccumulateSettings {
+            shadow_samples: samples,
+            ..Default::default()
+        };
+        let targets = super::super::shadow_targets(&light, &settings);
+        let batch = pack(&[(&light, false, &targets[..])]);
+        (batch, V(0.1, 0.0, 0.0), V(0.0, 1.0, 0.0))
+    }
+
+    /// Adaptive shadow sampling: a pair in full view or in full shadow traces the detector's
+    /// rays alone (S_min) and computes no weight; a penumbra traces the cells as well; every
+    /// ray at most once.
+    #[test]
+    fn only_a_penumbra_traces_the_cells() {
+        let (batch, x, n) = square_light(16);
+        let light = &batch.lights[0];
+        assert_eq!((light.coarse_count, light.target_count), (5, 21));
+        let count = |open: &dyn Fn(u32) -> bool| {
+            let mut traced = Vec::new();
+            let f = weighted_fraction(light, &batch, x, n, |t| {
+                traced.push(t);
+                open(t)
+            });
+            let mut unique = traced.clone();
+            unique.dedup();
+            assert_eq!(unique, traced, "a ray traced twice");
+            (traced.len(), f)
+        };
+        assert_eq!(count(&|_| true), (5, Some(1.0)));
+        assert_eq!(count(&|_| false), (5, None));
+        // One corner hidden: a penumbra; the cells' rays decide, weighted.
+        let (traced, f) = count(&|t| t != 0);
+        assert_eq!(traced, 21);
+        assert_eq!(f, Some(1.0), "every cell open");
+        // Half the cells hidden (those aimed at x < 0): about half the light.
+        let aims: Vec<f32> = batch.targets.iter().map(|t| t[0]).collect();
+        let (traced, f) = count(&|t| t == 0 || aims[t as usize] > 0.0);
+        let f = f.unwrap();
+        assert_eq!(traced, 21);
+        assert!(f > 0.4 && f < 0.6, "{f}");
+        // S = 4: the 2 × 2 cells are their own detector.
+        let (batch, x, n) = square_light(4);
+        let light = &batch.lights[0];
+        assert_eq!((light.coarse_count, light.target_count), (0, 4));
+        let mut traced = 0;
+        assert_eq!(
+            weighted_fraction(light, &batch, x, n, |_| {
+                traced += 1;
+                true
+            }),
+            Some(1.0)
+        );
+        assert_eq!(traced, 4);
+    }
 
     #[test]
     fn quantization_splits_exactly_and_clamps() {

@@ -62,6 +62,10 @@ pub struct AccumulateSettings {
     /// fully in view or fully hidden the penumbra detector's rays alone decide. 1–3 is the
     /// paper's one-point visibility (to the light's centre).
     pub shadow_samples: u32,
+    /// Trace the penumbra detector's rays first and the cells' only where they disagree
+    /// ([`shadow_targets`]). Off, every cell's ray is traced and weighed: what probes refine
+    /// to, catching the shadow of an occluder thinner than the detector's spacing.
+    pub penumbra_detector: bool,
     /// Skip (texel block, light) pairs proven to give nothing: facing away or behind an
     /// occluder ([`cull`]). Exact: off gives the same bits, evaluating every pair (kept for
     /// the tests that show it).
@@ -78,6 +82,7 @@ impl Default for AccumulateSettings {
             // From the accuracy sweep (docs/benchmarks.md): the exact penumbra's worst probe
             // falls from 3.2% (S = 4) to 0.7%, and the cornell bake costs 1.1× S = 4's.
             shadow_samples: 16,
+            penumbra_detector: true,
             culling: true,
             contribution_cache_mib: 1024,
         }
@@ -118,7 +123,8 @@ impl AccumulateStats {
 /// lit or fully shadowed pair pays the detector alone). The detector aims at the aperture's
 /// corners and centre ([`VirtualLight::shadow_corners`]), or for a 2 × 2 grid at its own
 /// cells' aims. With S < 4, one ray, to its centre.
-pub fn shadow_targets(light: &VirtualLight, samples: u32) -> Vec<ShadowTarget> {
+pub fn shadow_targets(light: &VirtualLight, settings: &AccumulateSettings) -> Vec<ShadowTarget> {
+    let samples = settings.shadow_samples;
     let grid = crate::virtual_light::grid_for(samples);
     let (shadow_points, normal) = match light {
         VirtualLight::Point { position, .. } => return vec![ShadowTarget::Point(*position)],
@@ -160,7 +166,7 @@ pub fn shadow_targets(light: &VirtualLight, samples: u32) -> Vec<ShadowTarget> {
     };
     // A grid with no more cells than the detector has corners is its own detector (the
     // kernel traces its rays first and weighs them only where they disagree).
-    if fine.len() <= crate::virtual_light::MAX_DETECTOR_CORNERS + 1 {
+    if !settings.penumbra_detector || fine.len() <= crate::virtual_light::MAX_DETECTOR_CORNERS + 1 {
         return fine;
     }
     let corners: Vec<Vec3> = if clustered {
@@ -203,14 +209,14 @@ fn weighted_cells(
             .enumerate()
             .map(|(k, cell)| ShadowTarget::Weighted {
                 aim: aims.map_or_else(|| lift(cell.sample), |a| a[k]),
-                cell,
+                cell: Box::new(cell),
             })
             .collect(),
     )
 }
 
 /// Where a shadow ray goes.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq)]
 pub enum ShadowTarget {
     Point(Vec3),
     /// Towards infinity along this direction.
@@ -223,7 +229,7 @@ pub enum ShadowTarget {
     /// share of the light's irradiance at the receiver.
     Weighted {
         aim: Vec3,
-        cell: crate::virtual_light::ShadowCell,
+        cell: Box<crate::virtual_light::ShadowCell>,
     },
 }
 
@@ -255,7 +261,7 @@ fn pack_groups(
         .map(|(epoch, idx)| {
             let targets: Vec<Vec<ShadowTarget>> = idx
                 .iter()
-                .map(|&i| shadow_targets(&batch[i].light, settings.shadow_samples))
+                .map(|&i| shadow_targets(&batch[i].light, settings))
                 .collect();
             let lights: Vec<(&VirtualLight, bool, &[ShadowTarget])> = idx
                 .iter()
@@ -409,7 +415,7 @@ pub fn accumulate_relit(
     }
     let targets: Vec<Vec<ShadowTarget>> = pairs
         .iter()
-        .map(|(_, l)| shadow_targets(l, settings.shadow_samples))
+        .map(|(_, l)| shadow_targets(l, settings))
         .collect();
     let pack_of = |old: bool| {
         let entries: Vec<(&VirtualLight, bool, &[ShadowTarget])> = pairs

@@ -92,10 +92,8 @@ pub fn moved_texel_changes(
         .iter()
         .flat_map(|g| g.baked.iter().chain(g.now.iter()))
         .collect();
-    let targets: Vec<Vec<super::ShadowTarget>> = lights
-        .iter()
-        .map(|l| shadow_targets(l, settings.shadow_samples))
-        .collect();
+    let targets: Vec<Vec<super::ShadowTarget>> =
+        lights.iter().map(|l| shadow_targets(l, settings)).collect();
     let entries: Vec<(&VirtualLight, bool, &[super::ShadowTarget])> = lights
         .iter()
         .zip(&targets)

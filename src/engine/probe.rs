@@ -164,8 +164,11 @@ impl LightProbe {
     /// Illuminance at a point at one refinement's shadow samples.
     pub fn at_level(&self, level: usize, p: Vec3, n: Vec3) -> Vec3 {
         let packed = self.levels[level].get_or_init(|| {
+            // The bake's own reading first; refinements trace every cell, so an occluder
+            // thinner than the penumbra detector's spacing is caught.
             let settings = accumulate::AccumulateSettings {
                 shadow_samples: self.samples[level],
+                penumbra_detector: self.accumulate.penumbra_detector && level == 0,
                 ..self.accumulate
             };
             accumulate::pack_by_epoch(&self.lights, &settings)

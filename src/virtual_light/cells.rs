@@ -163,7 +163,7 @@ impl VirtualLight {
             return Vec::new();
         };
         let (area, centroid) = area_centroid(&pts);
-        if !(area.abs() > 0.0) {
+        if area == 0.0 || area.is_nan() {
             return Vec::new();
         }
         let mut chosen: Vec<DVec2> = if pts.len() <= MAX_DETECTOR_CORNERS {
@@ -209,7 +209,7 @@ impl VirtualLight {
         );
         let ext = hi - lo;
         let (total, _) = area_centroid(&pts);
-        if !(total.abs() > 0.0) || ext.x <= 0.0 || ext.y <= 0.0 {
+        if total == 0.0 || total.is_nan() || ext.x <= 0.0 || ext.y <= 0.0 {
             return Vec::new();
         }
         let n = grid.clamp(1, MAX_GRID) as f64;
@@ -282,7 +282,9 @@ mod tests {
         assert_eq!(c.len(), 5);
         assert!((c[4] - Vec3::new(0.0, 1.0, 0.0)).length() < 1e-6);
         for p in &c[..4] {
-            assert!((p.x.abs() - 0.25 * 0.999).abs() < 1e-6 && (p.z.abs() - 0.25 * 0.999).abs() < 1e-6);
+            assert!(
+                (p.x.abs() - 0.25 * 0.999).abs() < 1e-6 && (p.z.abs() - 0.25 * 0.999).abs() < 1e-6
+            );
         }
         let disk = VirtualLight::Disk {
             center: Vec3::ZERO,
@@ -319,7 +321,11 @@ mod tests {
                 shadow_points: Default::default(),
             },
             VirtualLight::Polygon {
-                vertices: vec![Vec3::ZERO, Vec3::new(2.0, 0.0, 0.0), Vec3::new(0.0, 0.0, 0.1)],
+                vertices: vec![
+                    Vec3::ZERO,
+                    Vec3::new(2.0, 0.0, 0.0),
+                    Vec3::new(0.0, 0.0, 0.1),
+                ],
                 normal: Vec3::NEG_Y,
                 radiance: Vec3::ONE,
                 shadow_points: Default::default(),
@@ -338,7 +344,10 @@ mod tests {
                 let cells = light.shadow_cells(grid);
                 assert!(!cells.is_empty() && cells.len() <= (grid * grid) as usize);
                 let sum: f64 = cells.iter().map(cell_area).sum();
-                assert!((sum / whole - 1.0).abs() < 1e-5, "grid {grid}: {sum} of {whole}");
+                assert!(
+                    (sum / whole - 1.0).abs() < 1e-5,
+                    "grid {grid}: {sum} of {whole}"
+                );
                 for c in &cells {
                     assert!(c.corners().len() >= 3);
                 }
