@@ -11,7 +11,7 @@ use glam::{Affine3A, Quat, Vec2, Vec3};
 use std::sync::Arc;
 
 /// The names `--demo` accepts.
-pub const DEMO_NAMES: [&str; 4] = ["cornell", "furnace", "warehouse", "office"];
+pub const DEMO_NAMES: [&str; 5] = ["cornell", "furnace", "warehouse", "office", "penumbra"];
 
 /// A demo name or size that does not make a scene.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -27,7 +27,8 @@ pub enum DemoError {
     },
 }
 
-/// Builds a demo by name; `size` is the warehouse's scale (1 = a few thousand triangles,
+/// Builds a demo by name (cornell, furnace, warehouse, office, penumbra: the exact penumbra
+/// of [`super::penumbra`]); `size` is the warehouse's scale (1 = a few thousand triangles,
 /// 60 ≈ one million), the furnace sphere's radius in metres and the office's room count.
 pub fn build(name: &str, size: Option<f32>) -> Result<Scene, DemoError> {
     match name {
@@ -57,6 +58,7 @@ pub fn build(name: &str, size: Option<f32>) -> Result<Scene, DemoError> {
             }
             Ok(office(s.round() as u32 / 2 * 2))
         }
+        "penumbra" => Ok(super::penumbra::scene(super::penumbra::Occluder::Plate)),
         other => Err(DemoError::Unknown(other.to_string())),
     }
 }

@@ -9,6 +9,7 @@ mod edit;
 pub mod gltf_export;
 pub mod gltf_import;
 pub mod light;
+pub mod penumbra;
 pub mod photometry;
 
 pub use edit::{Edit, EditError, LightChange, MaterialChange, Ref, Transform};

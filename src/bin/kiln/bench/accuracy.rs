@@ -245,7 +245,8 @@ pub fn sweep(base: &BakeSettings, quick: bool) -> Vec<(String, String, BakeSetti
             s.clusters.similarity.max_lights = k
         });
     }
-    let shadow: &[u32] = if quick { &[1, 16] } else { &[1, 2, 8, 16] };
+    // S buys square grids (1, 2 × 2 from 4, 4 × 4 from 16, 8 × 8 from 64, 16 × 16 from 256).
+    let shadow: &[u32] = if quick { &[4, 64] } else { &[1, 4, 64, 256] };
     for &v in shadow {
         vary("shadow_samples", v.to_string(), &|s| {
             s.accumulate.shadow_samples = v
@@ -288,10 +289,15 @@ pub struct SceneSweep {
     pub skipped: Vec<(String, String)>,
 }
 
+/// The probe points of a scene's sweep with their true irradiance (luminance), where the
+/// truth is known exactly (the exact penumbra); else the reference is run on a probe grid.
+pub type Truth = Option<(Vec<(Vec3, Vec3)>, Vec<f64>)>;
+
 /// Runs the sweep on one scene.
 pub fn run_scene(
     name: &str,
     scene: &Scene,
+    truth: Truth,
     base: &BakeSettings,
     options: &SweepOptions,
     mut log: impl FnMut(&Row),
@@ -303,11 +309,17 @@ pub fn run_scene(
         defaults_only,
         max_bake_seconds,
     } = *options;
-    let points = probe_grid(scene, base, probes);
-    if points.is_empty() {
-        return Err(format!("{name}: no lightmapped texels to probe"));
-    }
-    let want = reference_at_points(scene, &points, reference_samples);
+    let (points, want) = match truth {
+        Some(t) => t,
+        None => {
+            let points = probe_grid(scene, base, probes);
+            if points.is_empty() {
+                return Err(format!("{name}: no lightmapped texels to probe"));
+            }
+            let want = reference_at_points(scene, &points, reference_samples);
+            (points, want)
+        }
+    };
     let mut out = SceneSweep::default();
     let mut too_slow: Vec<String> = Vec::new();
     let mut settings = sweep(base, quick);

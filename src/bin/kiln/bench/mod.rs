@@ -14,7 +14,8 @@ pub enum BenchCommand {
     /// Error against the Monte Carlo reference for each setting that buys accuracy (paths,
     /// bounces, N, K, S, texel density) with the bake time it costs.
     Accuracy {
-        /// Scenes: demo names (cornell, warehouse) or .glb files; default cornell, warehouse
+        /// Scenes: demo names (cornell, warehouse, penumbra: its truth exact) or .glb files;
+        /// default cornell, warehouse
         /// (size 2) and the GLBs in tests/data.
         #[arg(long = "scene")]
         scenes: Vec<String>,
@@ -147,12 +148,23 @@ fn bench_accuracy(scenes: &[String], options: &accuracy::SweepOptions, out: &Pat
         "scene", "setting", "value", "seconds", "lights rms", "lights max", "lmap rms", "lmap max"
     );
     for name in &names {
+        let mut truth = None;
         let scene = if name.ends_with(".glb") || name.ends_with(".gltf") {
             gltf_import::load_path(Path::new(name))
                 .with_context(|| format!("loading {name}"))?
                 .scene
         } else if name == "warehouse" {
             demo::warehouse(2)
+        } else if name == "penumbra" {
+            // Exact truth: the source clipped past the plate's edge at each floor point.
+            use kiln::scene::penumbra;
+            let points = penumbra::penumbra_points();
+            let want = points
+                .iter()
+                .map(|&(p, n)| penumbra::exact(penumbra::Occluder::Plate, p, n).0)
+                .collect();
+            truth = Some((points, want));
+            demo::build(name, None)?
         } else {
             demo::build(name, None)?
         };
@@ -160,7 +172,7 @@ fn bench_accuracy(scenes: &[String], options: &accuracy::SweepOptions, out: &Pat
             .file_stem()
             .map(|s| s.to_string_lossy().to_string())
             .unwrap_or_else(|| name.clone());
-        let r = accuracy::run_scene(&label, &scene, &base, options, |r| {
+        let r = accuracy::run_scene(&label, &scene, truth, &base, options, |r| {
             println!(
                 "{:<22} {:<15} {:>9} {:>8.2} {:>9.2}% {:>9.2}% {:>9.2}% {:>9.2}%",
                 r.scene,
