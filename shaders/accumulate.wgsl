@@ -813,6 +813,8 @@ fn weighted_fraction(light: Light, x: vec3<f32>, n: vec3<f32>, origin: vec3<f32>
     let coarse = light.coarse_count;
     var first = 0u;
     var end = select(count, coarse, coarse > 0u);
+    // Every target of the round, horizon or not: where none of the cells' aims is above it.
+    var all = false;
     var mask: array<u32, 8>;
     loop {
         for (var k = 0u; k < 8u; k += 1u) {
@@ -823,7 +825,7 @@ fn weighted_fraction(light: Light, x: vec3<f32>, n: vec3<f32>, origin: vec3<f32>
         let last = min(end, first + 256u);
         for (var t = first; t < last; t += 1u) {
             let tg = points[light.target_offset + t];
-            if (!target_faces(tg, x, n)) {
+            if (!all && !target_faces(tg, x, n)) {
                 continue;
             }
             if (ray_open(tg, origin, rays)) {
@@ -845,6 +847,10 @@ fn weighted_fraction(light: Light, x: vec3<f32>, n: vec3<f32>, origin: vec3<f32>
             end = count;
             continue;
         }
+        if (!some_open && !all) {
+            all = true;
+            continue;
+        }
         break;
     }
     if (first == 0u && coarse > 0u) {
@@ -854,6 +860,9 @@ fn weighted_fraction(light: Light, x: vec3<f32>, n: vec3<f32>, origin: vec3<f32>
     var seen = 0.0;
     let last = min(end, first + 256u);
     for (var t = first; t < last; t += 1u) {
+        if (!all && !target_faces(points[light.target_offset + t], x, n)) {
+            continue;
+        }
         let w = cell_weight(light, t, x, n);
         if (!(w > 0.0)) {
             continue;

@@ -288,6 +288,94 @@ fn grazing_receivers_and_a_light_touching_a_surface() {
     assert!((got[1].y - far.mean.y).abs() < 4.0 * far.std_error.y + 0.01 * far.mean.y);
 }
 
+/// A grazing light and a sliver occluder: a 1 m panel standing on the floor (facing +X, so
+/// its light reaches the floor at low elevation) and a 2 mm rod standing 0.2 m in front of
+/// it, whose shadow on the panel is a strip a few millimetres wide, narrower than the
+/// spacing of the penumbra detector's rays. Every output stays finite and non-negative; the
+/// probes (refined to the default tolerance) read the panel minus the rod's strip, clipped
+/// exactly, within 1%; and the lightmap never exceeds the unoccluded panel.
+#[test]
+fn a_grazing_light_and_a_sliver_occluder() {
+    let (mut b, black) = black_floor();
+    b.light(Light {
+        range: None,
+        name: "panel".into(),
+        position: Vec3::new(-5.0, 0.5, 0.0),
+        rotation: Quat::from_rotation_y(-std::f32::consts::FRAC_PI_2),
+        aperture: Aperture::Rectangle {
+            width: 1.0,
+            height: 1.0,
+        },
+        profile: EmissionProfile::Lambertian,
+        intensity: Intensity::Lumens(1000.0),
+        color: Vec3::ONE,
+    });
+    let (rod_x, side) = (-4.8f32, 0.002f32);
+    let rod = b.mesh(box_mesh("rod", Vec3::new(side, 1.2, side), false));
+    b.object(
+        "rod",
+        rod,
+        Affine3A::from_translation(Vec3::new(rod_x, 0.6, 0.0)),
+        vec![black],
+    );
+    let scene = b.finish();
+    let mut s = settings(8.0);
+    s.accumulate.shadow_samples = 16;
+    let e = bake(scene, s);
+    let mut points = Vec::new();
+    for x in [-4.5f32, -3.0] {
+        for k in -10..=10 {
+            points.push((Vec3::new(x, 0.0, k as f32 * 0.005), Vec3::Y));
+        }
+    }
+    assert_sane(&e, &points, "grazing sliver");
+    let luminance = 1000.0 / std::f32::consts::PI;
+    let panel = |z0: f32, z1: f32| {
+        let (z0, z1) = (z0.max(-0.5), z1.min(0.5));
+        [
+            Vec3::new(-5.0, 0.0, z0),
+            Vec3::new(-5.0, 0.0, z1),
+            Vec3::new(-5.0, 1.0, z1),
+            Vec3::new(-5.0, 1.0, z0),
+        ]
+    };
+    let got = e.probe_lights(&points);
+    for (&(p, n), g) in points.iter().zip(&got) {
+        // The rod's square section seen from p, cast onto the panel's plane (x = −5): it
+        // covers the panel's whole height, as the rod is taller than the panel in view.
+        let cast = |cx: f32, cz: f32| p.z + (cz - p.z) * (-5.0 - p.x) / (cx - p.x);
+        let zs: Vec<f32> = [(-1.0f32, -1.0f32), (-1.0, 1.0), (1.0, -1.0), (1.0, 1.0)]
+            .iter()
+            .map(|(a, c)| cast(rod_x + a * side / 2.0, c * side / 2.0))
+            .collect();
+        let lo = zs.iter().copied().fold(f32::INFINITY, f32::min);
+        let hi = zs.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        let full = lambert_contour(p, n, &panel(-0.5, 0.5), luminance);
+        let mut exact = 0.0;
+        if lo > -0.5 {
+            exact += lambert_contour(p, n, &panel(-0.5, lo), luminance);
+        }
+        if hi < 0.5 {
+            exact += lambert_contour(p, n, &panel(hi, 0.5), luminance);
+        }
+        assert!(exact < full, "{p}: the rod hides part of the panel");
+        assert!(
+            (g.y - exact).abs() <= 0.01 * exact,
+            "{p}: {} vs {exact} (unoccluded {full})",
+            g.y
+        );
+    }
+    // The lightmap, sampled bilinearly between texels up to one texel (1/8 m) nearer the
+    // panel, never exceeds the unoccluded panel there.
+    let lightmap = e.probe_lightmap(&points);
+    for (&(p, n), light) in points.iter().zip(&lightmap) {
+        let light = light.expect("the floor is lightmapped");
+        let nearer = p - Vec3::X * 0.125;
+        let bound = lambert_contour(nearer, n, &panel(-0.5, 0.5), luminance);
+        assert!(light.y <= bound * 1.001, "{p}: {light} above {bound}");
+    }
+}
+
 /// A clustered polygon light lies on the surface its VPLs came from, its vertices coplanar
 /// only to rounding. The surface's own receivers inside it are on its horizon and get
 /// nothing — in the f64 specification and in the kernel (before the rule, a receiver inside

@@ -842,7 +842,8 @@ const MASK_WORDS: usize = 8;
 /// 2. with a detector that disagrees, the cells' rays, decided the same way where they agree;
 /// 3. else Σ over cells whose ray is open of their weights (E/L of the cell clipped to the
 ///    horizon) over Σ over all cells, in target order; a cell whose aim is below the horizon
-///    counts as blocked, one wholly below it weighs 0.
+///    is left out, one wholly below it weighs 0; where no aim of the cells is above the
+///    horizon, every cell's ray is traced and counts.
 ///
 /// `open(t)` says whether target t's ray is open. The weights are computed only in a
 /// penumbra, and every ray is traced at most once.
@@ -855,15 +856,20 @@ fn weighted_fraction(
 ) -> Option<f32> {
     let (count, coarse) = (light.target_count, light.coarse_count);
     let (mut first, mut end) = (0, if coarse > 0 { coarse } else { count });
+    // Whether an aim is above the receiver's horizon (false for NaN, as the WGSL's
+    // `target_faces`).
+    let faces = |t: u32| {
+        let tg = &batch.targets[(light.target_offset + t) as usize];
+        n.dot(V::of(*tg).sub(x)) > 0.0
+    };
+    // Every target of the round, horizon or not: where none of the cells' aims is above it.
+    let mut all = false;
     let mut mask;
     loop {
         mask = [0u32; MASK_WORDS];
         let (mut some_open, mut some_blocked) = (false, false);
         for t in first..end.min(first + 32 * MASK_WORDS as u32) {
-            let tg = &batch.targets[(light.target_offset + t) as usize];
-            // Below the horizon (or NaN): no ray, as the WGSL's `!target_faces`.
-            let facing = n.dot(V::of(*tg).sub(x));
-            if facing.is_nan() || facing <= 0.0 {
+            if !all && !faces(t) {
                 continue;
             }
             if open(t) {
@@ -881,7 +887,12 @@ fn weighted_fraction(
             return None;
         }
         if first == 0 && coarse > 0 && coarse < count {
+            // The detector disagrees, or saw nothing above the horizon: the cells decide.
             (first, end) = (coarse, count);
+            continue;
+        }
+        if !some_open && !all {
+            all = true;
             continue;
         }
         break;
@@ -890,8 +901,14 @@ fn weighted_fraction(
         // A detector with no cells after it: nothing weighs its rays.
         return None;
     }
+    // A cell whose aim is below the horizon says nothing of the light's visibility (its ray
+    // would only meet the receiver's own surface): it is left out, as a target below the
+    // horizon is for lights without cells.
     let (mut total, mut seen) = (0.0f32, 0.0f32);
     for t in first..end.min(first + 32 * MASK_WORDS as u32) {
+        if !all && !faces(t) {
+            continue;
+        }
         let w = cell_weight(light, &batch.cells, t, x, n);
         if w.is_nan() || w <= 0.0 {
             continue;
