@@ -969,7 +969,10 @@ fn accumulate(@builtin(global_invocation_id) gid: vec3<u32>) {
     let origin = offset_origin(x, n);
     var evaluated = 0u;
     for (var j = 0u; j < count; j += 1u) {
-        let l = words[list + j];
+        // The top bit: culling proved nothing stands between the pair (cull::UNOCCLUDED).
+        let entry = words[list + j];
+        let l = entry & 0x7fffffffu;
+        let unoccluded = (entry >> 31u) == 1u;
         let light = lights[l];
         if (params.visibility_first == 1u) {
             if (!rays_meet_boxes(light, origin)) {
@@ -1036,8 +1039,12 @@ fn accumulate(@builtin(global_invocation_id) gid: vec3<u32>) {
         if (unlit) {
             continue;
         }
-        // One call of visible_fraction for both paths (see ray_open).
-        let v = visible_fraction(light, x, n, origin);
+        // One call of visible_fraction for both paths (see ray_open); 1 without a ray where
+        // nothing can stand between.
+        var v = 1.0;
+        if (!unoccluded) {
+            v = visible_fraction(light, x, n, origin);
+        }
         if (v == 0.0) {
             continue;
         }

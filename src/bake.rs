@@ -66,6 +66,7 @@ impl Bake {
             let r = engine.step(budget)?;
             report.accumulate.evaluations += r.texel_light_evaluations;
             report.accumulate.culled += r.texel_light_culled;
+            report.accumulate.unoccluded += r.texel_light_unoccluded;
             done += r.updates;
             let pending = engine.estimate().pending_updates as u64;
             progress("updates", done, done + pending);

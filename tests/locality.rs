@@ -59,14 +59,21 @@ fn move_to(object: ObjectId, at: Vec3) -> Edit {
 
 /// Bakes `scene` to convergence, counting the pairs evaluated and proven in shadow.
 fn bake(scene: Scene, settings: BakeSettings) -> (Engine, u64, u64) {
+    let (engine, evaluated, culled, _) = bake_counting(scene, settings);
+    (engine, evaluated, culled)
+}
+
+/// As [`bake`], also counting the pairs evaluated without a shadow ray (nothing between).
+fn bake_counting(scene: Scene, settings: BakeSettings) -> (Engine, u64, u64, u64) {
     let mut engine = Engine::new(scene, settings, Backend::Cpu).unwrap();
-    let (mut evaluated, mut culled) = (0, 0);
+    let (mut evaluated, mut culled, mut unoccluded) = (0, 0, 0);
     for _ in 0..10_000 {
         let r = engine.step(BUDGET).unwrap();
         evaluated += r.texel_light_evaluations;
         culled += r.texel_light_culled;
+        unoccluded += r.texel_light_unoccluded;
         if r.converged {
-            return (engine, evaluated, culled);
+            return (engine, evaluated, culled, unoccluded);
         }
     }
     panic!("no convergence");
@@ -75,10 +82,18 @@ fn bake(scene: Scene, settings: BakeSettings) -> (Engine, u64, u64) {
 #[test]
 fn culling_changes_no_bit_and_skips_the_other_rooms() {
     let scene = demo::office(4);
-    let (with_culling, evaluated, culled) = bake(scene.clone(), settings());
+    let (with_culling, evaluated, culled, unoccluded) = bake_counting(scene.clone(), settings());
     let mut all = settings();
     all.accumulate.culling = false;
-    let (plain, plain_evaluated, plain_culled) = bake(scene, all);
+    let (plain, plain_evaluated, plain_culled, plain_unoccluded) = bake_counting(scene, all);
+    // Pairs nothing stands between trace no shadow ray, and their light is the same bits.
+    assert_eq!(plain_unoccluded, 0);
+    let free = unoccluded as f64 / evaluated as f64;
+    println!("office(4): {unoccluded} of {evaluated} evaluated pairs traced no ray ({free:.3})");
+    assert!(
+        free > 0.05,
+        "only {free:.3} of the evaluated pairs without a ray"
+    );
     assert_eq!(
         differing(&with_culling, &plain),
         0,

@@ -97,14 +97,16 @@ impl ChangedOnDevice {
 }
 
 impl<'a> Pass<'a> {
-    /// A pass over the lights no occluder hides from each block ([`cull::BatchCull::reaching`],
-    /// as the CPU twin culls); counts the culled pairs.
+    /// A pass over the lights no occluder hides from each block, those nothing can hide
+    /// marked ([`cull::BatchCull::reaching_marked`], as the CPU twin culls); counts the
+    /// culled pairs and the unoccluded ones.
     fn reaching(
         atlas: &Atlas,
         epoch: &'a Epoch,
         packed: &'a PackedBatch,
         settings: &AccumulateSettings,
         culled: &mut u64,
+        unoccluded: &mut u64,
     ) -> Pass<'a> {
         let none = cull::Occluders::default();
         let occluders = if settings.culling {
@@ -123,8 +125,9 @@ impl<'a> Pass<'a> {
                         let mut list = Vec::new();
                         if let Some(place) = epoch.block_place(block) {
                             let mut skipped = 0;
-                            cull.reaching(&place, &mut list, &mut skipped);
+                            let free = cull.reaching_marked(&place, &mut list, &mut skipped);
                             *culled += skipped * block.texels.len() as u64;
+                            *unoccluded += free * block.texels.len() as u64;
                         }
                         list
                     })
@@ -298,11 +301,12 @@ impl GpuAccumulator {
         record: &[bool],
     ) -> Result<(AccumulateStats, Vec<contribution::PageTerms>), DeviceError> {
         let groups = pack_groups(batch, settings);
-        let mut culled = 0;
+        let (mut culled, mut unoccluded) = (0, 0);
         let passes: Vec<Pass> = groups
             .iter()
             .map(|(epoch, idx, packed)| {
-                let mut pass = Pass::reaching(atlas, epoch, packed, settings, &mut culled);
+                let mut pass =
+                    Pass::reaching(atlas, epoch, packed, settings, &mut culled, &mut unoccluded);
                 pass.record = idx
                     .iter()
                     .map(|&i| record.get(i).copied().unwrap_or(false))
@@ -312,6 +316,7 @@ impl GpuAccumulator {
             .collect();
         let (mut stats, by_pass) = self.run(lightmap, atlas, &passes)?;
         stats.culled = culled;
+        stats.unoccluded = unoccluded;
         let mut recorded = vec![Vec::new(); batch.len()];
         for ((_, idx, _), found) in groups.iter().zip(by_pass) {
             for (&i, f) in idx.iter().zip(found) {
@@ -348,14 +353,22 @@ impl GpuAccumulator {
             .collect();
         let packed = kernel::pack(&entries);
         let old_power: Vec<[f32; 4]> = pairs.iter().map(|(o, _)| kernel::packed_power(o)).collect();
-        let mut culled = 0;
-        let mut pass = Pass::reaching(atlas, epoch, &packed, settings, &mut culled);
+        let (mut culled, mut unoccluded) = (0, 0);
+        let mut pass = Pass::reaching(
+            atlas,
+            epoch,
+            &packed,
+            settings,
+            &mut culled,
+            &mut unoccluded,
+        );
         pass.old_power = &old_power;
         pass.record = (0..pairs.len())
             .map(|i| record.get(i).copied().unwrap_or(false))
             .collect();
         let (mut stats, mut found) = self.run(lightmap, atlas, &[pass])?;
         stats.culled = culled;
+        stats.unoccluded = unoccluded;
         Ok((
             stats,
             found.remove(0).into_iter().map(|f| f.terms).collect(),
@@ -710,7 +723,8 @@ impl GpuAccumulator {
                 for &[slot, offset, count, first] in items {
                     let texel = slots[slot as usize];
                     for j in 0..count {
-                        let light = list_words[(offset + j) as usize] as usize;
+                        let light =
+                            (list_words[(offset + j) as usize] & !cull::UNOCCLUDED) as usize;
                         if !pass.record[light] {
                             continue;
                         }

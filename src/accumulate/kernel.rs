@@ -1072,9 +1072,15 @@ pub fn texel_sum_recording(
     let Some((x, n, origin)) = place_with_origin(texel, epoch) else {
         return sum;
     };
-    for &i in lights {
+    for &entry in lights {
+        let (i, unoccluded) = list_entry(entry);
         let light = &batch.lights[i as usize];
-        let Some((g, f)) = lit_factors(light, batch, epoch, x, n, origin) else {
+        let factors = if unoccluded {
+            unoccluded_factors(light, batch, x, n)
+        } else {
+            lit_factors(light, batch, epoch, x, n, origin)
+        };
+        let Some((g, f)) = factors else {
             continue;
         };
         if g > 0.0 && record.get(i as usize).copied().unwrap_or(false) {
@@ -1084,6 +1090,26 @@ pub fn texel_sum_recording(
         add_signed(&mut sum, q, light.subtract == 1);
     }
     sum
+}
+
+/// A block light list's entry: the light's index, and whether culling proved the pair
+/// unoccluded ([`super::cull::UNOCCLUDED`]).
+fn list_entry(entry: u32) -> (u32, bool) {
+    (
+        entry & !super::cull::UNOCCLUDED,
+        entry & super::cull::UNOCCLUDED != 0,
+    )
+}
+
+/// [`lit_factors`] of a pair nothing stands between: visibility 1 without a ray (what every
+/// open ray gives: the weighted sum over itself, or an open count over itself).
+fn unoccluded_factors(light: &GpuLight, batch: &PackedBatch, x: V, n: V) -> Option<(f32, f32)> {
+    let g = geometric(light, batch, x, n);
+    let e = V::of(light.c).scale(g);
+    if e.0 <= 0.0 && e.1 <= 0.0 && e.2 <= 0.0 {
+        return None;
+    }
+    Some((g, 1.0))
 }
 
 /// The net fixed-point change of a texel when lights are re-powered: `lights` (indices into
@@ -1106,7 +1132,8 @@ pub fn texel_relit_of(
     };
     let q = |e: V| quantize_rgb(e, scale);
     let lit_by = |e: V| e.0 > 0.0 || e.1 > 0.0 || e.2 > 0.0;
-    for &i in lights {
+    for &entry in lights {
+        let (i, unoccluded) = list_entry(entry);
         let light = &batch.lights[i as usize];
         let g = geometric(light, batch, x, n);
         let (new, old) = (
@@ -1116,7 +1143,12 @@ pub fn texel_relit_of(
         if !lit_by(new) && !lit_by(old) {
             continue;
         }
-        let Some(f) = visible_fraction(light, batch, epoch, x, n, origin) else {
+        let f = if unoccluded {
+            Some(1.0)
+        } else {
+            visible_fraction(light, batch, epoch, x, n, origin)
+        };
+        let Some(f) = f else {
             continue;
         };
         if g > 0.0 {

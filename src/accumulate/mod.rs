@@ -96,6 +96,9 @@ pub struct AccumulateStats {
     pub evaluations: u64,
     /// Texel-light pairs culled ([`cull`]: facing away or proven in shadow), not evaluated.
     pub culled: u64,
+    /// Texel-light pairs evaluated without a shadow ray: nothing can stand between them
+    /// ([`cull::BatchCull::unoccluded`]), so their visibility is 1.
+    pub unoccluded: u64,
     /// Texel-light pairs evaluated on each object's texels (indexed by object id; CPU
     /// backend): what proves an edit's work stays where the edit is.
     pub by_object: Vec<u64>,
@@ -351,9 +354,10 @@ pub fn accumulate_recording(
                         continue;
                     };
                     let mut culled = 0;
-                    cull.reaching(&place, &mut lights, &mut culled);
+                    let free = cull.reaching_marked(&place, &mut lights, &mut culled);
                     let n = block.texels.len() as u64;
                     st.culled += culled * n;
+                    st.unoccluded += free * n;
                     st.evaluations += lights.len() as u64 * n;
                     if lights.is_empty() {
                         continue;
@@ -383,6 +387,7 @@ pub fn accumulate_recording(
         for (block, (sums, st, terms)) in blocks.iter().zip(per_block) {
             stats.count(block.object, st.evaluations);
             stats.culled += st.culled;
+            stats.unoccluded += st.unoccluded;
             for (&i, s) in block.texels.iter().zip(sums) {
                 delta[i as usize] = s;
             }
@@ -438,15 +443,20 @@ pub fn accumulate_relit(
     for page in 0..atlas.pages.len() {
         let texels = page_texels(atlas, page);
         let blocks = &atlas.pages[page].blocks;
-        type BlockOut = (Vec<[i64; 3]>, u64, u64, Vec<(usize, contribution::Term)>);
+        type BlockOut = (
+            Vec<[i64; 3]>,
+            u64,
+            [u64; 2],
+            Vec<(usize, contribution::Term)>,
+        );
         let per_block: Vec<BlockOut> = blocks
             .par_iter()
             .map(|block| {
                 let Some(place) = epoch.block_place(block) else {
-                    return (Vec::new(), 0, 0, Vec::new());
+                    return (Vec::new(), 0, [0; 2], Vec::new());
                 };
                 let (mut lights, mut culled) = (Vec::new(), 0);
-                cull.reaching(&place, &mut lights, &mut culled);
+                let free = cull.reaching_marked(&place, &mut lights, &mut culled);
                 let n = block.texels.len() as u64;
                 let mut terms = Vec::new();
                 let mut block_terms = Vec::new();
@@ -478,13 +488,19 @@ pub fn accumulate_relit(
                         })
                         .collect()
                 };
-                (sums, lights.len() as u64 * n, culled * n, block_terms)
+                (
+                    sums,
+                    lights.len() as u64 * n,
+                    [culled * n, free * n],
+                    block_terms,
+                )
             })
             .collect();
         let mut delta = vec![[0i64; 3]; texels.len()];
-        for (block, (sums, evaluated, culled, terms)) in blocks.iter().zip(per_block) {
+        for (block, (sums, evaluated, [culled, free], terms)) in blocks.iter().zip(per_block) {
             stats.count(block.object, evaluated);
             stats.culled += culled;
+            stats.unoccluded += free;
             for (&i, s) in block.texels.iter().zip(sums) {
                 delta[i as usize] = s;
             }

@@ -170,6 +170,8 @@ pub struct UpdateReport {
     pub texel_light_evaluations: u64,
     /// Texel-light pairs culled (facing away or proven in shadow), not evaluated.
     pub texel_light_culled: u64,
+    /// Texel-light pairs evaluated without a shadow ray: nothing can stand between them.
+    pub texel_light_unoccluded: u64,
     /// Validation updates done by differential re-evaluation, and the texel-light
     /// evaluations a full subtract-and-add would have done instead.
     pub differential_updates: u64,

@@ -379,6 +379,7 @@ impl Engine {
         )?;
         report.texel_light_evaluations += stats.evaluations;
         report.texel_light_culled += stats.culled;
+        report.texel_light_unoccluded += stats.unoccluded;
         self.count_by_object(&stats.by_object);
         for (((_, light), slot), (pages, r)) in relit
             .iter()
@@ -470,6 +471,7 @@ impl Engine {
         )?;
         report.texel_light_evaluations += s.evaluations;
         report.texel_light_culled += s.culled;
+        report.texel_light_unoccluded += s.unoccluded;
         self.count_by_object(&s.by_object);
         for ((e, slot), (pages, r)) in batch
             .iter()

@@ -122,15 +122,34 @@ impl Occluder {
     }
 }
 
-/// The occluders of one epoch: its largest planar faces in world space.
-#[derive(Clone, Debug, Default)]
+/// The occluders of one epoch: its largest planar faces in world space; and its geometry,
+/// for the proof that nothing stands between a block and a light.
+#[derive(Clone, Default)]
 pub struct Occluders {
     pub list: Vec<Occluder>,
+    scene: Option<std::sync::Arc<SceneBvh>>,
 }
+
+impl std::fmt::Debug for Occluders {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Occluders")
+            .field("list", &self.list.len())
+            .field(
+                "instances",
+                &self.scene.as_ref().map_or(0, |s| s.instances.len()),
+            )
+            .finish()
+    }
+}
+
+/// A block's light list entry with this bit set: every shadow ray of the pair is proven
+/// open ([`BatchCull::unoccluded`]), so its visibility is 1 and no ray is traced. The
+/// index is the entry without it.
+pub const UNOCCLUDED: u32 = 1 << 31;
 
 impl Occluders {
     /// The largest faces of the epoch's instances (at most [`MAX_OCCLUDERS`]).
-    pub fn of(state: &SceneState, bvh: &SceneBvh) -> Occluders {
+    pub fn of(state: &SceneState, bvh: &std::sync::Arc<SceneBvh>) -> Occluders {
         let b = state.bounds();
         let diagonal = (b.max - b.min).length();
         let min_area = (MIN_SIDE_OF_DIAGONAL * diagonal).powi(2);
@@ -174,7 +193,46 @@ impl Occluders {
                 .then(a.corners[0].z.total_cmp(&b.corners[0].z))
         });
         list.truncate(MAX_OCCLUDERS);
-        Occluders { list }
+        Occluders {
+            list,
+            scene: Some(bvh.clone()),
+        }
+    }
+
+    /// Whether every piece of geometry (each instance's bottom-level node boxes, placed in
+    /// the world) that meets the box [lo, hi] is `behind` a plane that no segment of the
+    /// shaft reaches. Walks the instances' boxes, then the bottom levels of those that
+    /// meet it and are not behind, down to leaves (at most 4 triangles each).
+    fn shaft_clear(&self, lo: Vec3, hi: Vec3, behind: impl Fn(Vec3, Vec3) -> bool) -> bool {
+        let Some(scene) = &self.scene else {
+            return false;
+        };
+        let apart = |a: Vec3, b: Vec3| b.cmplt(lo).any() || a.cmpgt(hi).any();
+        let mut stack = Vec::new();
+        for (i, inst) in scene.instances.iter().enumerate() {
+            let b = scene.instance_bounds(i);
+            let (a, b) = (Vec3::from(b.min), Vec3::from(b.max));
+            if apart(a, b) || behind(a, b) {
+                continue;
+            }
+            let bvh = &scene.meshes[&inst.mesh].bvh;
+            stack.clear();
+            stack.push(0usize);
+            while let Some(k) = stack.pop() {
+                let node = &bvh.nodes[k];
+                let w = crate::trace::transform_aabb(&inst.world_from_object, &node.aabb);
+                let (a, b) = (Vec3::from(w.min), Vec3::from(w.max));
+                if apart(a, b) || behind(a, b) {
+                    continue;
+                }
+                if node.prim_count > 0 {
+                    return false;
+                }
+                stack.push(node.first_index as usize);
+                stack.push(node.first_index as usize + 1);
+            }
+        }
+        true
     }
 }
 
@@ -377,8 +435,20 @@ pub struct BatchCull<'a> {
     pub targets: Vec<&'a [[f32; 4]]>,
     reach: Vec<Reach>,
     heights: Vec<[f32; 2]>,
+    /// Each light's shadow targets' box and, for a one-sided emitter, its normal and the
+    /// least height of its targets along it; None where a target is a direction.
+    target_boxes: Vec<Option<TargetBox>>,
     /// False: nothing is culled (every pair is left to the kernel).
     enabled: bool,
+}
+
+/// Where a light's shadow rays end, for [`BatchCull::unoccluded`].
+#[derive(Clone, Copy, Debug)]
+struct TargetBox {
+    min: Vec3,
+    max: Vec3,
+    /// A one-sided emitter's normal and its targets' least height along it.
+    emitter: Option<(Vec3, f32)>,
 }
 
 impl<'a> BatchCull<'a> {
@@ -428,11 +498,37 @@ impl<'a> BatchCull<'a> {
                 heights.push([lo, hi]);
             }
         }
+        let target_boxes = targets
+            .iter()
+            .zip(&batch.lights)
+            .map(|(t, light)| {
+                if t.is_empty() || t.iter().any(|tg| tg[3] != 0.0) {
+                    return None;
+                }
+                let pts = t.iter().map(|tg| Vec3::new(tg[0], tg[1], tg[2]));
+                let (min, max) = pts
+                    .clone()
+                    .fold((Vec3::INFINITY, Vec3::NEG_INFINITY), |(lo, hi), p| {
+                        (lo.min(p), hi.max(p))
+                    });
+                let normal = match light.kind {
+                    super::kernel::KIND_POLYGON => {
+                        Some(Vec3::new(light.a[0], light.a[1], light.a[2]))
+                    }
+                    super::kernel::KIND_DISK => Some(Vec3::new(light.b[0], light.b[1], light.b[2])),
+                    _ => None,
+                };
+                let emitter =
+                    normal.map(|n| (n, pts.map(|p| n.dot(p)).fold(f32::INFINITY, f32::min)));
+                Some(TargetBox { min, max, emitter })
+            })
+            .collect();
         BatchCull {
             occluders,
             targets,
             reach: batch.lights.iter().map(|l| Reach::of(l, batch)).collect(),
             heights,
+            target_boxes,
             enabled,
         }
     }
@@ -455,6 +551,90 @@ impl<'a> BatchCull<'a> {
                 out.push(l as u32);
             }
         }
+    }
+
+    /// As [`BatchCull::reaching`], with [`UNOCCLUDED`] set on the entries of lights that
+    /// nothing can hide from the block ([`BatchCull::unoccluded`]); returns how many.
+    pub fn reaching_marked(
+        &self,
+        place: &BlockPlace,
+        out: &mut Vec<u32>,
+        skipped: &mut u64,
+    ) -> u64 {
+        self.reaching(place, out, skipped);
+        let mut marked = 0;
+        for l in out.iter_mut() {
+            if self.unoccluded(*l as usize, place) {
+                *l |= UNOCCLUDED;
+                marked += 1;
+            }
+        }
+        marked
+    }
+
+    /// Whether no shadow ray from the block to light `l` can meet anything: proven where
+    /// the block is flat, every target is well in front of it (at least 1.1° above its plane
+    /// from every origin, so a ray leaves the surface clearly), and every instance whose
+    /// world box meets the box of the origins and targets lies wholly behind the block's
+    /// plane (the receiver's own floor or face: every point of a segment from an origin to a
+    /// target is above that plane) or wholly behind a one-sided emitter's targets (the
+    /// ceiling a light hangs from: every point of such a segment is in front of them). The
+    /// kernel's visibility is then exactly 1, so skipping the rays changes no bit.
+    pub fn unoccluded(&self, l: usize, place: &BlockPlace) -> bool {
+        if !self.enabled || place.spread > 2e-5 {
+            return false;
+        }
+        let Some(t) = self.target_boxes[l] else {
+            return false;
+        };
+        let n = place.normal;
+        let corners = |lo: Vec3, hi: Vec3| {
+            (0..8).map(move |c| {
+                Vec3::new(
+                    if c & 1 == 0 { lo.x } else { hi.x },
+                    if c & 2 == 0 { lo.y } else { hi.y },
+                    if c & 4 == 0 { lo.z } else { hi.z },
+                )
+            })
+        };
+        let extent = |lo: Vec3, hi: Vec3, d: Vec3| {
+            corners(lo, hi).fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), c| {
+                let h = d.dot(c);
+                (a.min(h), b.max(h))
+            })
+        };
+        let scale = 1.0
+            + place
+                .max
+                .abs()
+                .max_element()
+                .max(place.min.abs().max_element())
+            + t.max.abs().max_element().max(t.min.abs().max_element());
+        // Two ulp of the coordinates: the rounding of a height; far below the ray-origin
+        // offset (256 ulp, or 2⁻¹⁶ near 0) that lifts the origins off their surface.
+        let margin = 2.4e-7 * scale;
+        let (origin_low, origin_high) = extent(place.min, place.max, n);
+        // The texels' own plane: the origins are lifted off it along their normals.
+        let surface = extent(place.positions.0, place.positions.1, n).0;
+        // Every target well above the block's plane, seen from the farthest origin.
+        let (target_low, _) = extent(t.min, t.max, n);
+        let span = (t.max.max(place.max) - t.min.min(place.min)).length();
+        if origin_low < surface || target_low - origin_high < 0.02 * span + margin {
+            return false;
+        }
+        let emitter = t.emitter.filter(|&(ne, least)| {
+            // The origins in front of the emitter's targets.
+            extent(place.min, place.max, ne).0 > least + margin
+        });
+        let (lo, hi) = (
+            place.min.min(t.min) - Vec3::splat(margin),
+            place.max.max(t.max) + Vec3::splat(margin),
+        );
+        self.occluders.shaft_clear(lo, hi, |bmin, bmax| {
+            // Behind the texels' plane: every segment point is above it by the offset.
+            extent(bmin, bmax, n).1 <= surface
+                || emitter.is_some_and(|(ne, least)| extent(bmin, bmax, ne).1 < least - margin)
+        })
     }
 
     /// The height range of the block's box over each occluder's plane.

@@ -85,9 +85,10 @@ pub fn run(a: BakeArgs) -> Result<i32> {
         engine.current_epoch().memory()
     );
     eprintln!(
-        "baked {} texels: {} paths, {} VPLs, {} nodes, {} virtual lights; atlas {:.2} s, paths {:.2} s, clusters {:.2} s, lights {:.2} s ({} texel-light evaluations, {} culled)",
+        "baked {} texels: {} paths, {} VPLs, {} nodes, {} virtual lights; atlas {:.2} s, paths {:.2} s, clusters {:.2} s, lights {:.2} s ({} texel-light evaluations, {} of them without a shadow ray, {} culled)",
         r.texels, r.paths, r.vpls, r.selected_nodes, r.virtual_lights,
-        r.atlas_s, r.paths_s, r.clusters_s, r.accumulate_s, r.accumulate.evaluations, r.accumulate.culled
+        r.atlas_s, r.paths_s, r.clusters_s, r.accumulate_s, r.accumulate.evaluations,
+        r.accumulate.unoccluded, r.accumulate.culled
     );
     write_lightmap(engine, &a.out)?;
     if let Some(p) = &a.png {
