@@ -80,7 +80,7 @@ impl Default for AccumulateSettings {
     fn default() -> Self {
         AccumulateSettings {
             // From the accuracy sweep (docs/benchmarks.md): the exact penumbra's worst probe
-            // falls from 3.2% (S = 4) to 0.7%, and the cornell bake costs 1.1× S = 4's.
+            // falls from 3.2% (S = 4) to 0.7%, and the cornell bake costs what S = 4 did.
             shadow_samples: 16,
             penumbra_detector: true,
             culling: true,
