@@ -136,6 +136,15 @@ fn max_relative_difference(a: &Lightmap, b: &Lightmap) -> f64 {
     worst / peak.max(1.0)
 }
 
+/// How many accumulators two lightmaps hold differently.
+fn differing_texels(a: &Lightmap, b: &Lightmap) -> usize {
+    a.pages
+        .iter()
+        .zip(&b.pages)
+        .map(|(a, b)| a.sums.iter().zip(&b.sums).filter(|(x, y)| x != y).count())
+        .sum()
+}
+
 #[test]
 fn device_kernel_matches_its_cpu_twin() {
     let mut scene = demo::cornell();
@@ -187,12 +196,7 @@ fn device_kernel_matches_its_cpu_twin() {
             let diff = max_relative_difference(&cpu, &dev);
             eprintln!("{backend:?}: largest difference {diff:e} of the peak");
             let texels: usize = cpu.pages.iter().map(|p| p.sums.len()).sum();
-            let differing: usize = cpu
-                .pages
-                .iter()
-                .zip(&dev.pages)
-                .map(|(a, b)| a.sums.iter().zip(&b.sums).filter(|(x, y)| x != y).count())
-                .sum();
+            let differing = differing_texels(&cpu, &dev);
             eprintln!("{backend:?}: {differing} of {texels} texels differ from the CPU twin");
             if exact {
                 assert_eq!(
@@ -484,12 +488,7 @@ fn the_device_differential_matches_its_twin() {
         let (ds, dr) = gpu
             .accumulate_differential(&mut dev, &atlas, &ls, &priors, &old, &new, &settings, false)
             .unwrap();
-        let differing: usize = cpu
-            .pages
-            .iter()
-            .zip(&dev.pages)
-            .map(|(a, b)| a.sums.iter().zip(&b.sums).filter(|(x, y)| x != y).count())
-            .sum();
+        let differing = differing_texels(&cpu, &dev);
         assert_eq!(differing, 0, "{differing} texels differ from the twin");
         assert_eq!(cs.done.evaluations, ds.done.evaluations);
         assert!(cs.done.evaluations < cs.full_evaluations / 2, "{cs:?}");

@@ -103,6 +103,24 @@ fn point(position: Vec3, candela: f32) -> Light {
     }
 }
 
+/// A 1 m Lambertian panel of 1000 lm standing on the floor at x = −5 (its bottom edge
+/// touching it), facing +X.
+fn standing_panel() -> Light {
+    Light {
+        range: None,
+        name: "panel".into(),
+        position: Vec3::new(-5.0, 0.5, 0.0),
+        rotation: Quat::from_rotation_y(-std::f32::consts::FRAC_PI_2),
+        aperture: Aperture::Rectangle {
+            width: 1.0,
+            height: 1.0,
+        },
+        profile: EmissionProfile::Lambertian,
+        intensity: Intensity::Lumens(1000.0),
+        color: Vec3::ONE,
+    }
+}
+
 /// A grey floor (side 8·s), a box on it (side s), a point light at height 2·s: the same room
 /// at any scale `s` (metres), the light scaled by s² so illuminance stays the same.
 fn room(s: f32) -> Scene {
@@ -221,19 +239,7 @@ fn grazing_receivers_and_a_light_touching_a_surface() {
     let h = 0.01f32;
     b.light(point(Vec3::new(0.0, h, 0.0), 100.0));
     // A 1 m Lambertian panel standing on the floor (bottom edge touching it), facing +X.
-    b.light(Light {
-        range: None,
-        name: "panel".into(),
-        position: Vec3::new(-5.0, 0.5, 0.0),
-        rotation: Quat::from_rotation_y(-std::f32::consts::FRAC_PI_2),
-        aperture: Aperture::Rectangle {
-            width: 1.0,
-            height: 1.0,
-        },
-        profile: EmissionProfile::Lambertian,
-        intensity: Intensity::Lumens(1000.0),
-        color: Vec3::ONE,
-    });
+    b.light(standing_panel());
     let scene = b.finish();
     let state = scene.current().clone();
     let bvh = SceneBvh::build(&state, None);
@@ -297,19 +303,7 @@ fn grazing_receivers_and_a_light_touching_a_surface() {
 #[test]
 fn a_grazing_light_and_a_sliver_occluder() {
     let (mut b, black) = black_floor();
-    b.light(Light {
-        range: None,
-        name: "panel".into(),
-        position: Vec3::new(-5.0, 0.5, 0.0),
-        rotation: Quat::from_rotation_y(-std::f32::consts::FRAC_PI_2),
-        aperture: Aperture::Rectangle {
-            width: 1.0,
-            height: 1.0,
-        },
-        profile: EmissionProfile::Lambertian,
-        intensity: Intensity::Lumens(1000.0),
-        color: Vec3::ONE,
-    });
+    b.light(standing_panel());
     let (rod_x, side) = (-4.8f32, 0.002f32);
     let rod = b.mesh(box_mesh("rod", Vec3::new(side, 1.2, side), false));
     b.object(

@@ -807,6 +807,16 @@ pub fn quantized_term(c: [f32; 4], g: f32, f: f32, scale: f32) -> [i64; 3] {
     quantize_rgb(powered(c, g, f), scale)
 }
 
+/// Whether a shadow target (a point, or a direction where w ≠ 0) is above the horizon of
+/// the receiver at x with normal n (false for NaN), as the WGSL's `target_faces`.
+fn target_faces(tg: &[f32; 4], x: V, n: V) -> bool {
+    if tg[3] == 0.0 {
+        n.dot(V::of(*tg).sub(x)) > 0.0
+    } else {
+        n.dot(V::of(*tg)) > 0.0
+    }
+}
+
 /// Whether a shadow target's ray from `origin` is blocked in an epoch.
 fn target_blocked(layout: &GpuSceneLayout, origin: V, tg: &[f32; 4]) -> bool {
     if tg[3] == 0.0 {
@@ -856,12 +866,7 @@ fn weighted_fraction(
 ) -> Option<f32> {
     let (count, coarse) = (light.target_count, light.coarse_count);
     let (mut first, mut end) = (0, if coarse > 0 { coarse } else { count });
-    // Whether an aim is above the receiver's horizon (false for NaN, as the WGSL's
-    // `target_faces`).
-    let faces = |t: u32| {
-        let tg = &batch.targets[(light.target_offset + t) as usize];
-        n.dot(V::of(*tg).sub(x)) > 0.0
-    };
+    let faces = |t: u32| target_faces(&batch.targets[(light.target_offset + t) as usize], x, n);
     // Every target of the round, horizon or not: where none of the cells' aims is above it.
     let mut all = false;
     let mut mask;
@@ -946,13 +951,7 @@ fn visible_fraction(
     // already takes that part away: the bounce on a wall came out at half its value.
     let targets = &batch.targets
         [light.target_offset as usize..(light.target_offset + light.target_count) as usize];
-    let facing = |tg: &[f32; 4]| {
-        if tg[3] == 0.0 {
-            n.dot(V::of(*tg).sub(x)) > 0.0
-        } else {
-            n.dot(V::of(*tg)) > 0.0
-        }
-    };
+    let facing = |tg: &[f32; 4]| target_faces(tg, x, n);
     let above = targets.iter().filter(|tg| facing(tg)).count() as u32;
     let mut open = 0u32;
     for tg in targets {
@@ -1292,13 +1291,7 @@ pub fn texel_differential_of(
             (now, before)
         } else {
             // The rays visible_fraction traces: the targets above the horizon, or all.
-            let facing = |tg: &[f32; 4]| {
-                if tg[3] == 0.0 {
-                    n.dot(V::of(*tg).sub(x)) > 0.0
-                } else {
-                    n.dot(V::of(*tg)) > 0.0
-                }
-            };
+            let facing = |tg: &[f32; 4]| target_faces(tg, x, n);
             let above = targets.iter().filter(|tg| facing(tg)).count() as u32;
             let considered = || targets.iter().filter(|tg| above == 0 || facing(tg));
             if considered().all(|tg| {
