@@ -1188,11 +1188,13 @@ pub struct ChangedInstances {
 /// visibility first. A light is looked at only if one of its shadow rays meets a changed
 /// object's box (`boxes`, old and new places, padded); elsewhere both epochs give the same
 /// bits. Then each ray the kernel would trace is tested against the changed instances
-/// alone, in both epochs: where no ray meets one in one epoch and not the other, the open
-/// count is the same in both and so are the bits. Only where one does is the whole scene
-/// traced, once per ray, and the geometric factor evaluated, once for both epochs.
+/// alone, in both epochs: where no ray meets one in one epoch and not the other, the
+/// visibility is the same in both and so are the bits. Only where one does is the rest of
+/// the scene traced (once per ray for the open counts of unweighted lights; for weighted
+/// lights once per ray and epoch, as `weighted_fraction` asks in each), and the geometric
+/// factor evaluated, once for both epochs.
 ///
-/// For each light `record` marks whose open count changed, pushes to `revisited` its index
+/// For each light `record` marks whose visibility changed, pushes to `revisited` its index
 /// and its factors (g, f) in the new epoch where it lights the texel there with g > 0
 /// (None otherwise). Returns the change and the texel-light pairs looked at.
 #[allow(clippy::too_many_arguments)]
