@@ -201,35 +201,53 @@ impl Occluders {
 
     /// Whether every piece of geometry (each instance's bottom-level node boxes, placed in
     /// the world) that meets the box [lo, hi] is `behind` a plane that no segment of the
-    /// shaft reaches. Walks the instances' boxes, then the bottom levels of those that
-    /// meet it and are not behind, down to leaves (at most 4 triangles each).
+    /// shaft reaches. Walks the top level's boxes, the instances' boxes, then the bottom
+    /// levels of those that meet it and are not behind, down to leaves (at most 4 triangles
+    /// each).
     fn shaft_clear(&self, lo: Vec3, hi: Vec3, behind: impl Fn(Vec3, Vec3) -> bool) -> bool {
         let Some(scene) = &self.scene else {
             return false;
         };
         let apart = |a: Vec3, b: Vec3| b.cmplt(lo).any() || a.cmpgt(hi).any();
-        let mut stack = Vec::new();
-        for (i, inst) in scene.instances.iter().enumerate() {
-            let b = scene.instance_bounds(i);
-            let (a, b) = (Vec3::from(b.min), Vec3::from(b.max));
-            if apart(a, b) || behind(a, b) {
+        let skip = |a: Vec3, b: Vec3| apart(a, b) || behind(a, b);
+        // The top level first: most of a large scene is pruned by its boxes.
+        let tlas = &scene.tlas;
+        if tlas.nodes.is_empty() {
+            return true;
+        }
+        let (mut top, mut stack) = (vec![0usize], Vec::new());
+        while let Some(k) = top.pop() {
+            let node = &tlas.nodes[k];
+            if skip(Vec3::from(node.aabb.min), Vec3::from(node.aabb.max)) {
                 continue;
             }
-            let bvh = &scene.meshes[&inst.mesh].bvh;
-            stack.clear();
-            stack.push(0usize);
-            while let Some(k) = stack.pop() {
-                let node = &bvh.nodes[k];
-                let w = crate::trace::transform_aabb(&inst.world_from_object, &node.aabb);
-                let (a, b) = (Vec3::from(w.min), Vec3::from(w.max));
-                if apart(a, b) || behind(a, b) {
+            if node.prim_count == 0 {
+                top.push(node.first_index as usize);
+                top.push(node.first_index as usize + 1);
+                continue;
+            }
+            // Leaves hold instances in leaf order (`SceneBvh::instances`).
+            for i in node.first_index..node.first_index + node.prim_count {
+                let inst = &scene.instances[i as usize];
+                let b = scene.instance_bounds(i as usize);
+                if skip(Vec3::from(b.min), Vec3::from(b.max)) {
                     continue;
                 }
-                if node.prim_count > 0 {
-                    return false;
+                let bvh = &scene.meshes[&inst.mesh].bvh;
+                stack.clear();
+                stack.push(0usize);
+                while let Some(k) = stack.pop() {
+                    let node = &bvh.nodes[k];
+                    let w = crate::trace::transform_aabb(&inst.world_from_object, &node.aabb);
+                    if skip(Vec3::from(w.min), Vec3::from(w.max)) {
+                        continue;
+                    }
+                    if node.prim_count > 0 {
+                        return false;
+                    }
+                    stack.push(node.first_index as usize);
+                    stack.push(node.first_index as usize + 1);
                 }
-                stack.push(node.first_index as usize);
-                stack.push(node.first_index as usize + 1);
             }
         }
         true
