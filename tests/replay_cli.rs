@@ -326,22 +326,9 @@ fn replay_applies_an_edit_log_and_reports_error_curves() {
     let o = kiln()
         .args(["replay"])
         .arg(&log)
-        .args([
-            "--demo",
-            "cornell",
-            "--paths",
-            "3000",
-            "--budget",
-            "48",
-            "--texel-density",
-            "4",
-            "--device",
-            "cpu",
-            "--step-updates",
-            "4",
-            "--step-paths",
-            "1000",
-        ])
+        .args(["--demo", "cornell"])
+        .args(SMALL)
+        .args(["--step-updates", "4", "--step-paths", "1000"])
         .arg("--out")
         .arg(&exr)
         .arg("--report")

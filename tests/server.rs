@@ -381,25 +381,28 @@ async fn editors_address_objects_and_lights_by_name() {
     let addr = server.addr;
     let mut editor = Client::connect(addr).await;
     editor.hello("editor", Some(&server.token)).await;
+    let edit = |id: u32, edit: serde_json::Value| json!({"type": "edit", "id": id, "edit": edit});
     let ack = editor
-        .request(
-            json!({"type": "edit", "id": 1, "edit": {"edit": "move_object",
-            "object": "short_box", "transform": {"translation": [0.2, 0.3, 0.1]}}}),
-        )
+        .request(edit(
+            1,
+            json!({"edit": "move_object", "object": "short_box",
+            "transform": {"translation": [0.2, 0.3, 0.1]}}),
+        ))
         .await;
     assert_eq!(ack["type"], "ack", "{ack}");
     let ack = editor
-        .request(
-            json!({"type": "edit", "id": 2, "edit": {"edit": "modify_light",
-            "light": "ceiling_light", "change": {"color": [1.0, 0.9, 0.8]}}}),
-        )
+        .request(edit(
+            2,
+            json!({"edit": "modify_light", "light": "ceiling_light",
+            "change": {"color": [1.0, 0.9, 0.8]}}),
+        ))
         .await;
     assert_eq!(ack["type"], "ack", "{ack}");
     let err = editor
-        .request(
-            json!({"type": "edit", "id": 3, "edit": {"edit": "remove_object",
-            "object": "no_such_box"}}),
-        )
+        .request(edit(
+            3,
+            json!({"edit": "remove_object", "object": "no_such_box"}),
+        ))
         .await;
     assert_eq!(err["type"], "error", "{err}");
     assert_eq!(err["code"], "unknown_id", "{err}");
