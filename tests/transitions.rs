@@ -1,9 +1,11 @@
 //! Seamless transitions (issue 21) through a real subscriber: every whole state the server
 //! publishes between the old and the new converged lightmap, rebuilt from f32 frames, keeps
-//! each texel within 30% of the brighter end of [old, new] on a box moved 0.45 m and turned
-//! in the cornell demo (without the moved-object preview: 0.74). A turned light does not
-//! hold this bar yet (0.41: its direct light lands before the indirect light that cancels
-//! it on some walls; docs/architecture.md, "Not built yet").
+//! each texel within 30% of the brighter end of [old, new] (invariant 7), and the streamed
+//! `rms_lux` stays within 0.5–2× of the true RMS error of that state against the new
+//! lightmap while more than 1% of the initial error is left. Two edits of the cornell demo: a
+//! box moved 0.45 m and turned, and the ceiling light turned 0.3 rad. Before the states were
+//! kept between old and new, the turned light measured 0.41 here and its estimate 0.32 of the
+//! true error at the last state.
 
 mod server_support;
 
@@ -37,9 +39,17 @@ fn luminances(m: &Mirror) -> Vec<f64> {
         .collect()
 }
 
-/// Applies `edit` to a converged server and returns the worst excursion of any whole state
-/// a subscriber saw until the new lightmap converged, and how many states that was.
-async fn worst_excursion(edit: Value) -> (f64, usize) {
+/// One whole state a subscriber saw: its worst excursion, its true RMS error against the
+/// new lightmap (lx) and the `rms_lux` streamed with it.
+struct Seen {
+    worst: f64,
+    rms: f64,
+    estimate: f64,
+}
+
+/// Applies `edit` to a converged server and measures every whole state a subscriber saw
+/// until the new lightmap converged; with the RMS error of the old lightmap.
+async fn transition(edit: Value) -> (Vec<Seen>, f64) {
     let server = start(options()).await.unwrap();
     let addr = server.addr;
     let mut editor = Client::connect(addr).await;
@@ -67,34 +77,77 @@ async fn worst_excursion(edit: Value) -> (f64, usize) {
         .pump_until(|m| {
             if m.at.is_some() && m.at != last {
                 last = m.at;
-                states.push(luminances(m));
+                states.push((luminances(m), m.estimate["rms_lux"].as_f64().unwrap()));
                 moving |= !m.converged();
             }
             moving && m.converged()
         })
         .await;
     assert_eq!(viewer.mirror.gaps, 0);
-    let new = states.last().unwrap().clone();
+    let new = states.last().unwrap().0.clone();
     let transition = Transition::of_luminances(&old, &new);
-    let worst = states
+    // The lightmapped texels: those lit in either end (the page's unused texels are 0).
+    let lit: Vec<usize> = (0..new.len())
+        .filter(|&i| old[i] > 0.0 || new[i] > 0.0)
+        .collect();
+    let rms = |s: &[f64]| {
+        (lit.iter().map(|&i| (s[i] - new[i]).powi(2)).sum::<f64>() / lit.len() as f64).sqrt()
+    };
+    let seen = states
         .iter()
-        .map(|s| transition.measure_luminances(s).worst)
-        .fold(0.0, f64::max);
+        .map(|(s, estimate)| Seen {
+            worst: transition.measure_luminances(s).worst,
+            rms: rms(s),
+            estimate: *estimate,
+        })
+        .collect();
     server.stop().await;
-    (worst, states.len())
+    (seen, rms(&old))
+}
+
+/// Asserts issue 21's bars on a transition.
+fn assert_seamless(name: &str, (seen, initial): (Vec<Seen>, f64)) {
+    assert!(
+        seen.len() >= 2,
+        "{name}: intermediate states were published"
+    );
+    for (k, s) in seen.iter().enumerate() {
+        assert!(
+            s.worst <= BAR,
+            "{name}: state {k} of {} takes a texel {:.3} of its brighter end outside [old, new]",
+            seen.len(),
+            s.worst
+        );
+        if s.rms > 0.01 * initial {
+            let ratio = s.estimate / s.rms;
+            assert!(
+                (0.5..=2.0).contains(&ratio),
+                "{name}: state {k}: estimate {:.3} lx against a true RMS error of {:.3} lx \
+                 ({ratio:.2}×)",
+                s.estimate,
+                s.rms
+            );
+        }
+    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_moved_box_stays_between_its_old_and_new_light() {
     // The short box from (0.4, 0.3, 0.35), turned −0.3 rad, to 0.45 m away, turned 0.2 rad.
     let q = Quat::from_rotation_y(0.2);
-    let (worst, states) = worst_excursion(json!({"type": "edit", "id": "move", "edit": {
+    let seen = transition(json!({"type": "edit", "id": "move", "edit": {
         "edit": "move_object", "object": 6,
         "transform": {"translation": [0.45, 0.3, -0.1], "rotation": [q.x, q.y, q.z, q.w]}}}))
     .await;
-    assert!(states >= 2, "intermediate states were published ({states})");
-    assert!(
-        worst <= BAR,
-        "worst excursion {worst:.3} over {states} states"
-    );
+    assert_seamless("box move", seen);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_turned_light_stays_between_its_old_and_new_light() {
+    // The ceiling light, pointing down, tilted 0.3 rad about X (as the engine bench does).
+    let q = Quat::from_rotation_x(-std::f32::consts::FRAC_PI_2) * Quat::from_rotation_x(0.3);
+    let seen = transition(json!({"type": "edit", "id": "turn", "edit": {
+        "edit": "modify_light", "light": 0, "change": {"rotation": [q.x, q.y, q.z, q.w]}}}))
+    .await;
+    assert_seamless("light rotation", seen);
 }

@@ -1,12 +1,12 @@
 //! The engine's picture of its own remaining error, per lightmap tile, and the visible
 //! weight that orders its updates.
 //!
-//! Every tile keeps a few sample texels (object-space, placed with the current epoch). A
-//! node's *footprint* is the illuminance (luminance, lx) its virtual lights give each tile's
-//! samples without visibility, averaged per tile — cheap closed forms (point and directional
+//! Every tile keeps sample texels, one per block of it (object-space, placed with the
+//! current epoch; each weighs the texels of its block). A node's *footprint* is the
+//! illuminance (luminance, lx) its virtual lights give each sample without visibility — cheap closed forms (point and directional
 //! lights exactly; polygons and disks as a Lambertian patch at their centroid with the
 //! distance softened by the patch's own size, so nothing diverges at contact). A pending
-//! update's error in a tile is then estimated as:
+//! update's error at a sample is then estimated as:
 //! - lights changed (invalid flux ΔΦ of a node baked with flux Φ): footprint · min(1, ΔΦ/Φ);
 //! - visibility changed (same lights, older epoch): the footprint where a sample's segment to
 //!   the light meets a changed object's box (old or new) or the sample lies on a changed
@@ -28,55 +28,110 @@ use crate::paths::emitter::luminance;
 use crate::virtual_light::VirtualLight;
 use glam::Vec3;
 
-/// Most sample texels a tile keeps.
-const SAMPLES_PER_TILE: usize = 4;
+/// Sample texels the whole atlas aims at: small scenes get up to 256 per tile (one per 4 × 4
+/// block), large ones no fewer than 4 per tile (one per 32 × 32 block), so a footprint costs
+/// about the same per node at any size.
+const SAMPLE_TARGET: usize = 1 << 14;
 
-/// A tile with lightmapped texels.
+/// A sample texel and the valid texels of its block it stands for.
+#[derive(Clone, Copy, Debug)]
+struct Sample {
+    texel: Texel,
+    weight: f32,
+    /// Where it lies in the lightmap: page and index in the page.
+    page: u32,
+    index: u32,
+}
+
+/// A tile with lightmapped texels and the range of its samples.
 #[derive(Clone, Debug)]
 pub struct TileSamples {
     pub tile: TileRef,
     /// Valid texels in the tile.
     pub texels: u32,
-    samples: Vec<Texel>,
+    samples: std::ops::Range<usize>,
 }
 
-/// The sample texels of every tile of an atlas that holds lightmapped texels.
+/// Sample texels spread over every tile of an atlas that holds lightmapped texels, one per
+/// block of the tile: a footprint is a value per sample, and a sample weighs the texels of
+/// its block, so the RMS over texels sees how light varies inside a tile (a chart of a few
+/// blocks, a shadow across one), not only the tile's mean.
 #[derive(Clone, Debug, Default)]
 pub struct Tiles {
     pub tiles: Vec<TileSamples>,
+    samples: Vec<Sample>,
     pub total_texels: u64,
 }
 
 impl Tiles {
     pub fn new(atlas: &Atlas) -> Tiles {
+        let tile_count: usize = atlas
+            .pages
+            .iter()
+            .map(|p| (p.width.div_ceil(TILE_SIZE) * p.height.div_ceil(TILE_SIZE)) as usize)
+            .sum();
+        let per_tile = (SAMPLE_TARGET / tile_count.max(1)).clamp(4, 1024);
+        // The block side: 2 (1024 a tile), 4 (256), 8 (64), 16 (16) or 32 (4).
+        let block = if per_tile >= 1024 {
+            2
+        } else if per_tile >= 256 {
+            4
+        } else if per_tile >= 64 {
+            8
+        } else if per_tile >= 16 {
+            16
+        } else {
+            32
+        };
         let mut tiles = Vec::new();
+        let mut samples = Vec::new();
         for (p, page) in atlas.pages.iter().enumerate() {
             for ty in 0..page.height.div_ceil(TILE_SIZE) {
                 for tx in 0..page.width.div_ceil(TILE_SIZE) {
-                    let mut valid = Vec::new();
-                    for y in ty * TILE_SIZE..((ty + 1) * TILE_SIZE).min(page.height) {
-                        for x in tx * TILE_SIZE..((tx + 1) * TILE_SIZE).min(page.width) {
-                            if let Some(t) = &page.texels[(y * page.width + x) as usize] {
-                                if !t.invalid {
-                                    valid.push(*t);
+                    let first = samples.len();
+                    let mut texels = 0u32;
+                    for by in (ty * TILE_SIZE..((ty + 1) * TILE_SIZE).min(page.height))
+                        .step_by(block as usize)
+                    {
+                        for bx in (tx * TILE_SIZE..((tx + 1) * TILE_SIZE).min(page.width))
+                            .step_by(block as usize)
+                        {
+                            let mut valid = Vec::new();
+                            for y in by..(by + block).min(page.height) {
+                                for x in bx..(bx + block).min(page.width) {
+                                    let index = y * page.width + x;
+                                    if let Some(t) = &page.texels[index as usize] {
+                                        if !t.invalid {
+                                            valid.push((*t, index));
+                                        }
+                                    }
                                 }
                             }
+                            if valid.is_empty() {
+                                continue;
+                            }
+                            texels += valid.len() as u32;
+                            // The middle of the block's valid texels in scan order.
+                            let (texel, index) = valid[valid.len() / 2];
+                            samples.push(Sample {
+                                texel,
+                                weight: valid.len() as f32,
+                                page: p as u32,
+                                index,
+                            });
                         }
                     }
-                    if valid.is_empty() {
+                    if texels == 0 {
                         continue;
                     }
-                    // Evenly spread over the tile's texels in scan order.
-                    let k = valid.len().min(SAMPLES_PER_TILE);
-                    let samples = (0..k).map(|i| valid[(2 * i + 1) * valid.len() / (2 * k)]);
                     tiles.push(TileSamples {
                         tile: TileRef {
                             page: p as u32,
                             x: tx,
                             y: ty,
                         },
-                        texels: valid.len() as u32,
-                        samples: samples.collect(),
+                        texels,
+                        samples: first..samples.len(),
                     });
                 }
             }
@@ -84,23 +139,45 @@ impl Tiles {
         let total_texels = tiles.iter().map(|t| t.texels as u64).sum();
         Tiles {
             tiles,
+            samples,
             total_texels,
         }
     }
 
-    /// Mean illuminance (lx, luminance, no visibility) `lights` give each tile's samples, in
-    /// the placement of `epoch`.
-    pub fn footprint(&self, lights: &[VirtualLight], epoch: &Epoch) -> Vec<f32> {
-        self.tiles
+    /// Sample texels (the length of every footprint).
+    pub fn len(&self) -> usize {
+        self.samples.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.samples.is_empty()
+    }
+
+    /// The texels each sample stands for.
+    pub fn weights(&self) -> Vec<f32> {
+        self.samples.iter().map(|s| s.weight).collect()
+    }
+
+    /// The lightmap's luminance at each sample (lx).
+    pub fn values(&self, lightmap: &crate::lightmap::Lightmap) -> Vec<f32> {
+        self.samples
             .iter()
-            .map(|t| {
-                let mut sum = 0.0;
-                for s in &t.samples {
-                    if let Some((x, n)) = epoch.place(s) {
-                        sum += lights.iter().map(|l| approximate(l, x, n)).sum::<f32>();
-                    }
-                }
-                sum / t.samples.len() as f32
+            .map(|s| {
+                luminance(Vec3::from(
+                    lightmap.texel(s.page as usize, s.index as usize),
+                ))
+            })
+            .collect()
+    }
+
+    /// Illuminance (lx, luminance, no visibility) `lights` give each sample, in the placement
+    /// of `epoch`.
+    pub fn footprint(&self, lights: &[VirtualLight], epoch: &Epoch) -> Vec<f32> {
+        self.samples
+            .iter()
+            .map(|s| match epoch.place(&s.texel) {
+                Some((x, n)) => lights.iter().map(|l| approximate(l, x, n)).sum::<f32>(),
+                None => 0.0,
             })
             .collect()
     }
@@ -115,47 +192,59 @@ impl Tiles {
         changed: &ChangedGeometry,
         on_moved: bool,
     ) -> Vec<f32> {
-        self.tiles
+        self.samples
             .iter()
-            .map(|t| {
-                let mut sum = 0.0;
-                for s in &t.samples {
-                    let Some((x, n)) = epoch.place(s) else {
-                        continue;
-                    };
-                    let on_changed = changed.object_changed(s.object);
-                    if on_changed && !on_moved {
-                        continue;
-                    }
-                    for l in lights {
-                        if on_changed || shadow_meets(l, x, &changed.boxes) {
-                            sum += approximate(l, x, n);
-                        }
-                    }
+            .map(|s| {
+                let Some((x, n)) = epoch.place(&s.texel) else {
+                    return 0.0;
+                };
+                let on_changed = changed.object_changed(s.texel.object);
+                if on_changed && !on_moved {
+                    return 0.0;
                 }
-                sum / t.samples.len() as f32
+                lights
+                    .iter()
+                    .filter(|l| on_changed || shadow_meets(l, x, &changed.boxes))
+                    .map(|l| approximate(l, x, n))
+                    .sum()
             })
             .collect()
     }
 
-    /// Σ over tiles of texels · per-tile values: the error mass of a footprint (lx · texels).
-    pub fn mass(&self, per_tile: &[f32]) -> f64 {
-        self.tiles
+    /// Σ over samples of the texels they stand for · their values: the error mass of a
+    /// footprint (lx · texels).
+    pub fn mass(&self, per_sample: &[f32]) -> f64 {
+        self.samples
             .iter()
-            .zip(per_tile)
-            .map(|(t, &e)| t.texels as f64 * e as f64)
+            .zip(per_sample)
+            .map(|(s, &e)| s.weight as f64 * e as f64)
             .sum()
     }
 
-    /// RMS over texels of per-tile values.
-    pub fn rms(&self, per_tile: &[f32]) -> f64 {
+    /// RMS over texels of per-sample values.
+    pub fn rms(&self, per_sample: &[f32]) -> f64 {
         let sq: f64 = self
-            .tiles
+            .samples
             .iter()
-            .zip(per_tile)
-            .map(|(t, &e)| t.texels as f64 * (e as f64).powi(2))
+            .zip(per_sample)
+            .map(|(s, &e)| s.weight as f64 * (e as f64).powi(2))
             .sum();
         (sq / self.total_texels.max(1) as f64).sqrt()
+    }
+
+    /// Per tile, the RMS over its texels of per-sample values (lx).
+    pub fn per_tile(&self, per_sample: &[f32]) -> Vec<f32> {
+        self.tiles
+            .iter()
+            .map(|t| {
+                let sq: f64 = self.samples[t.samples.clone()]
+                    .iter()
+                    .zip(&per_sample[t.samples.clone()])
+                    .map(|(s, &e)| s.weight as f64 * (e as f64).powi(2))
+                    .sum();
+                (sq / t.texels.max(1) as f64).sqrt() as f32
+            })
+            .collect()
     }
 }
 

@@ -31,6 +31,7 @@
 //! the weights that order updates; `preview` the moved-object preview; [`estimate`] the
 //! per-tile error arithmetic; `probe` lux at points.
 
+mod between;
 pub mod estimate;
 mod preview;
 mod probe;
@@ -61,7 +62,7 @@ pub fn validation_share(r: f64) -> f64 {
 }
 
 /// An update waiting in a step.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
 enum Pending {
     /// Re-bake one node.
     Node(NodeRef),
@@ -205,6 +206,9 @@ pub struct UpdateReport {
     /// Updates that kept their node's share as their change on the moved texels (their
     /// differential skipped those).
     pub preview_adopted: u64,
+    /// Updates a step applied beyond its budget, in the same whole state as one it chose,
+    /// because they bring back samples that one took outside [old, new] ([`between`]).
+    pub kept_between: u64,
     pub converged: bool,
 }
 
@@ -311,6 +315,8 @@ pub struct Engine {
     /// The lights the clusters give each node, as fitted since the clusters or the scene
     /// last changed: the preview, the footprints and the update itself ask for the same.
     lights_cache: Mutex<HashMap<NodeRef, Vec<VirtualLight>>>,
+    /// What share of a visibility footprint stale nodes' updates turn out to change.
+    visibility: between::VisibilityCalibration,
 }
 
 impl Engine {
@@ -431,6 +437,7 @@ impl Engine {
             evaluations_by_object: Vec::new(),
             preview: Default::default(),
             lights_cache: Default::default(),
+            visibility: Default::default(),
         })
     }
 
@@ -501,7 +508,11 @@ impl Engine {
     pub fn apply(&mut self, edit: &Edit) -> Result<EpochId, EditError> {
         let state = self.scene.apply(edit)?;
         self.store.update_scene(state.clone());
+        let geometry_before = self.epoch.clone();
         self.epoch = Epoch::after(state, self.store.bvh().clone(), Some(&self.epoch));
+        if !geometry_before.same_geometry(&self.epoch) {
+            self.visibility.age();
+        }
         // The clusters fit their lights to the scene's surfaces.
         self.lights_cache.get_mut().unwrap().clear();
         // The accumulation reads only geometry: where it did not change, what a node baked

@@ -2,6 +2,7 @@
 //! whole updates in the order of their estimated visible error (and the paper's Equation 2
 //! between fixing and balancing), keeping changes that cancel on the same texels together.
 
+use super::between::Between;
 use super::*;
 
 /// The emitter of a direct node.
@@ -174,64 +175,80 @@ impl Engine {
         let fixes = emitters_together(fixes);
         let share = validation_share(self.estimate_relative());
         let mut groups: Vec<Option<ChangeGroup>> = groups.into_iter().map(Some).collect();
-        let (mut fixes, mut balancing) = (fixes.into_iter().peekable(), balancing.into_iter());
-        let (mut done_fixes, mut done_balancing) = (0usize, 0usize);
+        let pending: Vec<Pending> = fixes
+            .iter()
+            .map(|f| f.0)
+            .chain(balancing.iter().copied())
+            .collect();
+        let mut between = self.between(&pending, &groups);
+        let mut taken: BTreeSet<Pending> = BTreeSet::new();
+        let (mut next_fix, mut next_balancing) = (0usize, 0usize);
+        // (fixes, rebalancing updates) done
+        let mut done = (0usize, 0usize);
         for _ in 0..budget.updates {
-            let total = done_fixes + done_balancing + 1;
-            let urgent = fixes.peek().is_some_and(|f| f.1);
-            let want_fix = urgent || (done_fixes as f64) < share * total as f64;
-            let next = if want_fix {
-                fixes.next().map(|f| f.0).or_else(|| balancing.next())
+            while next_fix < fixes.len() && taken.contains(&fixes[next_fix].0) {
+                next_fix += 1;
+            }
+            while next_balancing < balancing.len() && taken.contains(&balancing[next_balancing]) {
+                next_balancing += 1;
+            }
+            let total = done.0 + done.1 + 1;
+            let urgent = fixes.get(next_fix).is_some_and(|f| f.1);
+            let want_fix = urgent || (done.0 as f64) < share * total as f64;
+            let fix = fixes.get(next_fix).map(|f| f.0);
+            let balance = balancing.get(next_balancing).copied();
+            let Some(next) = (if want_fix {
+                fix.or(balance)
             } else {
-                balancing.next().or_else(|| fixes.next().map(|f| f.0))
-            };
-            let Some(next) = next else {
+                balance.or(fix)
+            }) else {
                 break;
             };
-            match next {
-                Pending::Node(n) => {
-                    self.revalidate(n, &mut report);
-                    done_fixes += 1;
-                    // The rest of its emitter's direct nodes land in the same whole state:
-                    // where an object moved, the shadow one part of an emitter casts moves
-                    // away from a texel as another's moves onto it, and one without the
-                    // other is doubled light or a hole there.
-                    while let (Some(e), Some((Pending::Node(m), _, w))) =
-                        (direct_emitter(n), fixes.peek())
-                    {
-                        if direct_emitter(*m) != Some(e) || *w <= 0.0 {
-                            break;
-                        }
-                        let m = *m;
-                        fixes.next();
-                        self.revalidate(m, &mut report);
+            self.take(
+                next,
+                &mut groups,
+                &mut report,
+                &mut taken,
+                &mut done,
+                &mut between,
+            );
+            // The rest of its emitter's direct nodes land in the same whole state: where an
+            // object moved, the shadow one part of an emitter casts moves away from a texel
+            // as another's moves onto it, and one without the other is doubled light or a
+            // hole there.
+            if let Pending::Node(n) = next {
+                let mut k = next_fix + 1;
+                while let (Some(e), Some((Pending::Node(m), _, w))) =
+                    (direct_emitter(n), fixes.get(k))
+                {
+                    if direct_emitter(*m) != Some(e) || *w <= 0.0 {
+                        break;
                     }
+                    if !taken.contains(&Pending::Node(*m)) {
+                        self.take(
+                            Pending::Node(*m),
+                            &mut groups,
+                            &mut report,
+                            &mut taken,
+                            &mut done,
+                            &mut between,
+                        );
+                    }
+                    k += 1;
                 }
-                Pending::Group(i) => {
-                    let g = groups[i].take().expect("each group is applied once");
-                    if g.urgent {
-                        report.emitter_updates += 1;
-                    }
-                    // Taken as a fix if it fixes known error (Equation 2's share counts it
-                    // so); counted as rebalancing if it only changes the approximation.
-                    if g.urgent || g.weight > 0.0 {
-                        done_fixes += 1;
-                    } else {
-                        done_balancing += 1;
-                    }
-                    let rebalancing = g.changes.iter().all(|(_, c)| {
-                        matches!(
-                            c.kind,
-                            ChangeKind::Refine | ChangeKind::Merge | ChangeKind::Rebalance
-                        )
-                    });
-                    let lights = report.lights_added + report.lights_subtracted;
-                    self.apply_group(g, &mut report);
-                    if rebalancing {
-                        report.rebalance_lights +=
-                            report.lights_added + report.lights_subtracted - lights;
-                    }
-                }
+            }
+            // Updates that bring back the samples this state took outside [current, current
+            // + what is pending] land with it ([`between`]).
+            while let Some(p) = between.as_ref().and_then(|b| b.helper()) {
+                self.take(
+                    p,
+                    &mut groups,
+                    &mut report,
+                    &mut taken,
+                    &mut done,
+                    &mut between,
+                );
+                report.kept_between += 1;
             }
         }
         // What was not applied stays queued, in order.
@@ -243,6 +260,9 @@ impl Engine {
         left.sort_by_key(|c| c.0);
         self.changes = left.into_iter().map(|c| c.1).collect();
         self.flush(&mut report)?;
+        if let Some(b) = &between {
+            self.calibrate(b);
+        }
         if self.baked_as_fresh() && !self.preview.is_empty() {
             // Every share goes with its node's update; one whose node left the selection
             // unbaked (entered, then left before it was put in) goes now.
@@ -250,6 +270,76 @@ impl Engine {
         }
         report.converged = self.converged();
         Ok(report)
+    }
+
+    /// Applies one pending update of a step and records it: taken, counted as a fix or as
+    /// rebalancing, and its predicted change applied.
+    #[allow(clippy::too_many_arguments)]
+    fn take(
+        &mut self,
+        p: Pending,
+        groups: &mut [Option<ChangeGroup>],
+        report: &mut UpdateReport,
+        taken: &mut BTreeSet<Pending>,
+        done: &mut (usize, usize),
+        between: &mut Option<Between>,
+    ) {
+        taken.insert(p);
+        // Its visibility change, taken before the update moves it to the current epoch.
+        let visibility = match (p, between.is_some()) {
+            (Pending::Node(n), true) => self.changed_footprint(n, true).filter(|_| {
+                self.baked
+                    .get(&n)
+                    .is_some_and(|b| !b.epoch.same(&self.epoch))
+            }),
+            _ => None,
+        };
+        if self.apply_pending(p, groups, report) {
+            done.0 += 1;
+        } else {
+            done.1 += 1;
+        }
+        if let Some(b) = between {
+            b.applied(p, visibility.as_ref().map(|f| f.0.as_slice()));
+        }
+    }
+
+    /// Applies one pending update; true when it counts as a fix (Equation 2's share), false
+    /// when it only rebalances.
+    fn apply_pending(
+        &mut self,
+        next: Pending,
+        groups: &mut [Option<ChangeGroup>],
+        report: &mut UpdateReport,
+    ) -> bool {
+        match next {
+            Pending::Node(n) => {
+                self.revalidate(n, report);
+                true
+            }
+            Pending::Group(i) => {
+                let g = groups[i].take().expect("each group is applied once");
+                if g.urgent {
+                    report.emitter_updates += 1;
+                }
+                // Taken as a fix if it fixes known error (Equation 2's share counts it so);
+                // counted as rebalancing if it only changes the approximation.
+                let fix = g.urgent || g.weight > 0.0;
+                let rebalancing = g.changes.iter().all(|(_, c)| {
+                    matches!(
+                        c.kind,
+                        ChangeKind::Refine | ChangeKind::Merge | ChangeKind::Rebalance
+                    )
+                });
+                let lights = report.lights_added + report.lights_subtracted;
+                self.apply_group(g, report);
+                if rebalancing {
+                    report.rebalance_lights +=
+                        report.lights_added + report.lights_subtracted - lights;
+                }
+                fix
+            }
+        }
     }
 
     /// The queued changes in groups that share no node, with their weights.

@@ -18,13 +18,14 @@ impl Engine {
         (estimate, self.tiles_with(errors))
     }
 
-    pub(super) fn estimate_from(&self, tiles: &[f32]) -> ErrorEstimate {
+    pub(super) fn estimate_from(&self, samples: &[f32]) -> ErrorEstimate {
         let (invalid, pending, total) = self.flux_accounting();
+        let tiles = self.tiles.per_tile(samples);
         ErrorEstimate {
             invalid_flux: invalid,
             relative: if total > 0.0 { invalid / total } else { 0.0 },
             pending_updates: pending,
-            rms_lux: self.tiles.rms(tiles),
+            rms_lux: self.tiles.rms(samples),
             max_tile_lux: tiles.iter().fold(0.0f32, |m, &e| m.max(e)) as f64,
             paths_valid: self.store.is_valid(),
             converged: self.converged(),
@@ -98,11 +99,12 @@ impl Engine {
         self.tiles_with(self.tile_errors())
     }
 
+    /// Per-sample errors as the RMS of each tile's.
     pub(super) fn tiles_with(&self, errors: Vec<f32>) -> Vec<(TileRef, f32)> {
         self.tiles
             .tiles
             .iter()
-            .zip(errors)
+            .zip(self.tiles.per_tile(&errors))
             .map(|(t, e)| (t.tile, e))
             .collect()
     }
@@ -236,9 +238,14 @@ impl Engine {
         self.changed_footprint(node, false)
     }
 
-    /// Per-tile error estimate of everything pending ([`estimate`]).
+    /// Per-sample error estimate of everything pending ([`estimate`]): the changes whose
+    /// sign is known (lights that enter, leave, change power or move with their VPLs; another
+    /// approximation of the same VPLs) are summed with their signs, so that a texel that one
+    /// update brightens and another darkens counts what is left of both; visibility changes
+    /// (a moved object's shadows, of unknown sign) are added as magnitudes.
     pub(super) fn tile_errors(&self) -> Vec<f32> {
-        let mut err = vec![0.0f32; self.tiles.tiles.len()];
+        let mut signed = vec![0.0f32; self.tiles.len()];
+        let mut unsigned = vec![0.0f32; self.tiles.len()];
         let add = |err: &mut Vec<f32>, fp: &[f32], k: f32| {
             for (e, f) in err.iter_mut().zip(fp) {
                 *e += f * k;
@@ -247,56 +254,90 @@ impl Engine {
         let mut queued = BTreeSet::new();
         for c in &self.changes {
             queued.extend(c.left.iter().chain(&c.entered).copied());
-            match c.kind {
-                ChangeKind::Refine | ChangeKind::Merge | ChangeKind::Rebalance => {
-                    add(&mut err, &self.approximation_change(c).0, 1.0);
-                }
-                ChangeKind::Relit => {
-                    for &n in &c.left {
-                        let Some(b) = self.baked.get(&n) else {
-                            continue;
-                        };
-                        let now: f64 = self.current_lights(n).iter().map(luminous).sum();
-                        let k = if b.flux > 0.0 {
-                            (now / b.flux - 1.0).abs()
-                        } else {
-                            1.0
-                        };
-                        if let Some(f) = self.baked_footprint(n) {
-                            add(&mut err, &f.0, k as f32);
-                        }
-                    }
-                }
-                ChangeKind::Structure => {
-                    for &n in &c.left {
-                        if let Some(f) = self.baked_footprint(n) {
-                            add(&mut err, &f.0, 1.0);
-                        }
-                    }
-                    for &n in &c.entered {
-                        if !c.left.contains(&n) {
-                            add(&mut err, &self.entering_footprint(n).0, 1.0);
-                        }
-                    }
-                }
-            }
+            add(&mut signed, &self.signed_change(c), 1.0);
         }
         for &n in self.invalid.keys() {
             if queued.contains(&n) {
                 continue;
             }
-            if let Some(f) = self.relight_footprint(n) {
-                add(&mut err, &f.0, 1.0);
+            if let Some(d) = self.signed_relight(n) {
+                add(&mut signed, &d, 1.0);
             }
         }
         for (n, b) in &self.baked {
             if !b.epoch.same(&self.epoch) && !queued.contains(n) {
                 if let Some(f) = self.changed_footprint(*n, true) {
-                    add(&mut err, &f.0, 1.0);
+                    add(&mut unsigned, &f.0, 1.0);
                 }
             }
         }
-        err
+        let k = self.visibility.ratio();
+        signed
+            .iter()
+            .zip(&unsigned)
+            .map(|(s, u)| s.abs() + k * u)
+            .collect()
+    }
+
+    /// Per sample, what a node's validation update changes where its lights changed: the
+    /// footprint of its current lights less that of what it baked (lx, signed).
+    pub(super) fn signed_relight(&self, node: NodeRef) -> Option<Vec<f32>> {
+        let baked = self.baked_footprint(node)?;
+        let now = self.entering_footprint(node);
+        Some(now.0.iter().zip(&baked.0).map(|(a, b)| a - b).collect())
+    }
+
+    /// Per sample, what applying one queued change moves (lx, signed): the footprint of what
+    /// enters less that of what leaves; for a re-powered node, its baked footprint times
+    /// the relative change of its power.
+    pub(super) fn signed_change(&self, c: &SelectionChange) -> Vec<f32> {
+        let mut d = vec![0.0f32; self.tiles.len()];
+        let mut add = |fp: &[f32], k: f32| d.iter_mut().zip(fp).for_each(|(d, v)| *d += k * v);
+        match c.kind {
+            ChangeKind::Refine | ChangeKind::Merge | ChangeKind::Rebalance => {
+                for &n in &c.left {
+                    if !c.entered.contains(&n) {
+                        if let Some(f) = self.baked_footprint(n) {
+                            add(&f.0, -1.0);
+                        }
+                    }
+                }
+                for &n in &c.entered {
+                    if !c.left.contains(&n) && !self.baked.contains_key(&n) {
+                        add(&self.entering_footprint(n).0, 1.0);
+                    }
+                }
+            }
+            ChangeKind::Relit => {
+                for &n in &c.left {
+                    let Some(b) = self.baked.get(&n) else {
+                        continue;
+                    };
+                    let now: f64 = self.current_lights(n).iter().map(luminous).sum();
+                    let k = if b.flux > 0.0 {
+                        now / b.flux - 1.0
+                    } else {
+                        0.0
+                    };
+                    if let Some(f) = self.baked_footprint(n) {
+                        add(&f.0, k as f32);
+                    }
+                }
+            }
+            ChangeKind::Structure => {
+                for &n in &c.left {
+                    if let Some(f) = self.baked_footprint(n) {
+                        add(&f.0, -1.0);
+                    }
+                }
+                for &n in &c.entered {
+                    if !c.left.contains(&n) {
+                        add(&self.entering_footprint(n).0, 1.0);
+                    }
+                }
+            }
+        }
+        d
     }
 
     /// The visible weight of the light one change itself moves (lx · texels): what leaves and
@@ -345,22 +386,7 @@ impl Engine {
     /// Near the cells it changes, a finer or coarser cut lights texels differently, and a
     /// fresh bake holds the new cut: that difference is error until the change is applied.
     pub(super) fn approximation_change(&self, c: &SelectionChange) -> (Vec<f32>, f64) {
-        let mut diff = vec![0.0f32; self.tiles.tiles.len()];
-        for &n in &c.left {
-            if c.entered.contains(&n) {
-                continue;
-            }
-            if let Some(f) = self.baked_footprint(n) {
-                diff.iter_mut().zip(&f.0).for_each(|(d, v)| *d -= v);
-            }
-        }
-        for &n in &c.entered {
-            if c.left.contains(&n) || self.baked.contains_key(&n) {
-                continue;
-            }
-            let f = self.entering_footprint(n);
-            diff.iter_mut().zip(&f.0).for_each(|(d, v)| *d += v);
-        }
+        let mut diff = self.signed_change(c);
         diff.iter_mut().for_each(|d| *d = d.abs());
         let mass = self.tiles.mass(&diff);
         (diff, mass)

@@ -1,0 +1,225 @@
+//! Whole states that stay between the old and the new lightmap (issue 21; invariant 11,
+//! docs/invariants.md).
+//!
+//! Each pending update has a predicted change per estimate sample ([`Engine::signed_change`],
+//! [`Engine::signed_relight`]: footprints without visibility, signed). Their sum is the
+//! change still to come at each sample, so [current, current + that sum] is where a state on
+//! the way should keep each sample. After a step applies an update, a sample the updates
+//! applied so far take outside that interval, by more than [`TOLERANCE`] of its brighter
+//! end, is a hole or doubled light in the making. The step then applies, in the same whole
+//! state, the pending update that brings such samples back the most, and repeats until no
+//! sample is out or no pending update helps. Updates of unknown sign (a moved object's
+//! shadows) predict no change here; the moved-object preview keeps those in step.
+
+use super::*;
+
+/// How far outside [current, current + pending change] a sample may go, as a share of the
+/// brighter end, before the step pulls in the updates that bring it back.
+pub(super) const TOLERANCE: f32 = 0.02;
+
+/// A step's picture of its samples.
+pub(super) struct Between {
+    /// The lightmap's luminance at each sample when the step began (lx).
+    current: Vec<f32>,
+    /// The predicted change of everything pending when the step began (lx, signed).
+    total: Vec<f32>,
+    /// The predicted change of the updates the step applied so far.
+    applied: Vec<f32>,
+    /// Per pending update, its predicted change.
+    deltas: HashMap<Pending, Arc<Vec<f32>>>,
+    /// The magnitude of the visibility changes (of unknown sign) the step applied so far:
+    /// the footprints of stale nodes' updates where a changed box meets their shadows.
+    applied_visibility: Vec<f32>,
+    /// The texels each sample stands for.
+    weights: Vec<f32>,
+}
+
+impl Between {
+    /// How far sample `s` would lie outside its interval with `applied` (lx, beyond the
+    /// tolerance; ≤ 0 inside).
+    fn excess(&self, s: usize, applied: f32) -> f32 {
+        let d = self.total[s];
+        let (lo, hi) = (d.min(0.0), d.max(0.0));
+        let out = (lo - applied).max(applied - hi).max(0.0);
+        let bright = (self.current[s] + hi).max(0.0);
+        out - TOLERANCE * bright
+    }
+
+    /// Samples outside their interval now.
+    fn out(&self) -> Vec<usize> {
+        (0..self.total.len())
+            .filter(|&s| self.applied[s] != 0.0 && self.excess(s, self.applied[s]) > 0.0)
+            .collect()
+    }
+
+    /// Records that the step applied `p`, and `visibility`, the footprint of its change of
+    /// unknown sign, if any.
+    pub(super) fn applied(&mut self, p: Pending, visibility: Option<&[f32]>) {
+        if let Some(d) = self.deltas.remove(&p) {
+            self.applied
+                .iter_mut()
+                .zip(d.iter())
+                .for_each(|(a, d)| *a += d);
+        }
+        if let Some(v) = visibility {
+            self.applied_visibility
+                .iter_mut()
+                .zip(v)
+                .for_each(|(a, v)| *a += v);
+        }
+    }
+
+    /// What the step's visibility changes did against what their footprints predicted, at
+    /// the samples they reach (texel-weighted lx, both): the change measured there less the
+    /// predicted change of known sign, and the footprints.
+    fn visibility_evidence(&self, after: &[f32]) -> (f64, f64) {
+        let (mut measured, mut predicted) = (0.0f64, 0.0f64);
+        for (s, after) in after.iter().enumerate() {
+            let v = self.applied_visibility[s];
+            if v > 0.0 {
+                let w = self.weights[s] as f64;
+                let change = after - self.current[s] - self.applied[s];
+                measured += w * change.abs() as f64;
+                predicted += w * v as f64;
+            }
+        }
+        (measured, predicted)
+    }
+
+    /// Of the updates not applied yet, the one that brings the out samples back the most
+    /// (texel-weighted), if any helps.
+    pub(super) fn helper(&self) -> Option<Pending> {
+        let out = self.out();
+        if out.is_empty() {
+            return None;
+        }
+        let before: Vec<f32> = out
+            .iter()
+            .map(|&s| self.excess(s, self.applied[s]).max(0.0))
+            .collect();
+        let mut best: Option<(f64, Pending)> = None;
+        for (&p, d) in &self.deltas {
+            let gain: f64 = out
+                .iter()
+                .zip(&before)
+                .map(|(&s, &b)| {
+                    let after = self.excess(s, self.applied[s] + d[s]).max(0.0);
+                    self.weights[s] as f64 * (b - after) as f64
+                })
+                .sum();
+            // Ties go to the lower update, so the choice does not depend on hash order.
+            let better = match best {
+                None => gain > 0.0,
+                Some((g, q)) => gain > g || (gain == g && p < q),
+            };
+            if better {
+                best = Some((gain, p));
+            }
+        }
+        best.map(|(_, p)| p)
+    }
+}
+
+impl Engine {
+    /// Whether anything pending can take light away from a texel: a baked node that changes,
+    /// leaves or was baked under older geometry. Only then can a state stray outside [old,
+    /// new] (a first bake only adds).
+    fn can_subtract(&self) -> bool {
+        !self.invalid.is_empty()
+            || self.baked.values().any(|b| !b.epoch.same(&self.epoch))
+            || self
+                .changes
+                .iter()
+                .any(|c| c.left.iter().any(|n| self.baked.contains_key(n)))
+    }
+
+    /// The step's [`Between`] over its pending updates, or None where nothing pending can
+    /// take light away.
+    pub(super) fn between(
+        &self,
+        pending: &[Pending],
+        groups: &[Option<ChangeGroup>],
+    ) -> Option<Between> {
+        if !self.can_subtract() || self.tiles.is_empty() {
+            return None;
+        }
+        let deltas: HashMap<Pending, Arc<Vec<f32>>> = {
+            use rayon::prelude::*;
+            pending
+                .par_iter()
+                .map(|&p| (p, Arc::new(self.pending_delta(p, groups))))
+                .collect()
+        };
+        let mut total = vec![0.0f32; self.tiles.len()];
+        for d in deltas.values() {
+            total.iter_mut().zip(d.iter()).for_each(|(t, d)| *t += d);
+        }
+        Some(Between {
+            current: self.tiles.values(&self.lightmap),
+            applied: vec![0.0; total.len()],
+            applied_visibility: vec![0.0; total.len()],
+            total,
+            deltas,
+            weights: self.tiles.weights(),
+        })
+    }
+
+    /// After a step's updates landed: adds what its visibility changes did to the
+    /// calibration of the estimate's visibility part ([`VisibilityCalibration`]).
+    pub(super) fn calibrate(&mut self, between: &Between) {
+        let (measured, predicted) = between.visibility_evidence(&self.tiles.values(&self.lightmap));
+        self.visibility.measured += measured;
+        self.visibility.predicted += predicted;
+    }
+
+    /// The predicted change of one pending update (lx per sample, signed).
+    fn pending_delta(&self, p: Pending, groups: &[Option<ChangeGroup>]) -> Vec<f32> {
+        match p {
+            Pending::Node(n) if self.invalid.contains_key(&n) => self
+                .signed_relight(n)
+                .unwrap_or_else(|| vec![0.0; self.tiles.len()]),
+            Pending::Node(_) => vec![0.0; self.tiles.len()],
+            Pending::Group(i) => {
+                let mut d = vec![0.0f32; self.tiles.len()];
+                if let Some(g) = &groups[i] {
+                    for (_, c) in &g.changes {
+                        let c = self.signed_change(c);
+                        d.iter_mut().zip(&c).for_each(|(d, c)| *d += c);
+                    }
+                }
+                d
+            }
+        }
+    }
+}
+
+/// How much of a visibility footprint a stale node's update turns out to change. A
+/// footprint counts a light's whole unshadowed illuminance wherever the segment to it meets
+/// a changed object's box, old or new; what the update changes there is only where the
+/// object itself blocks one epoch's ray and not the other's. The engine measures that at
+/// the estimate's samples after every step that applies such updates (the change the
+/// samples saw, less the predicted change of known sign), and scales the estimate's
+/// visibility part by measured / predicted. Evidence from before a geometry edit counts
+/// half at each edit, so the ratio follows the scene; with none yet it is 1.
+#[derive(Clone, Copy, Debug, Default)]
+pub(super) struct VisibilityCalibration {
+    measured: f64,
+    predicted: f64,
+}
+
+impl VisibilityCalibration {
+    /// measured / predicted, 1 without evidence.
+    pub(super) fn ratio(&self) -> f32 {
+        if self.predicted > 0.0 {
+            (self.measured / self.predicted).clamp(0.01, 1.0) as f32
+        } else {
+            1.0
+        }
+    }
+
+    /// A geometry edit: older evidence weighs half.
+    pub(super) fn age(&mut self) {
+        self.measured *= 0.5;
+        self.predicted *= 0.5;
+    }
+}
