@@ -112,6 +112,13 @@ fn assert_seamless(name: &str, (seen, initial): (Vec<Seen>, f64)) {
         "{name}: intermediate states were published"
     );
     for (k, s) in seen.iter().enumerate() {
+        println!(
+            "{name}: state {k}: worst excursion {:.3}, RMS error {:.3} lx ({:.1}% of {initial:.3}), estimate {:.3} lx",
+            s.worst,
+            s.rms,
+            100.0 * s.rms / initial,
+            s.estimate
+        );
         assert!(
             s.worst <= BAR,
             "{name}: state {k} of {} takes a texel {:.3} of its brighter end outside [old, new]",

@@ -223,3 +223,81 @@ impl VisibilityCalibration {
         self.predicted *= 0.5;
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn between(current: Vec<f32>, deltas: Vec<(Pending, Vec<f32>)>) -> Between {
+        let mut total = vec![0.0; current.len()];
+        for (_, d) in &deltas {
+            total.iter_mut().zip(d).for_each(|(t, d)| *t += d);
+        }
+        Between {
+            applied: vec![0.0; current.len()],
+            applied_visibility: vec![0.0; current.len()],
+            weights: vec![1.0; current.len()],
+            current,
+            total,
+            deltas: deltas.into_iter().map(|(p, d)| (p, Arc::new(d))).collect(),
+        }
+    }
+
+    const A: Pending = Pending::Group(0);
+    const B: Pending = Pending::Group(1);
+    const C: Pending = Pending::Group(2);
+
+    #[test]
+    fn the_update_that_cancels_lands_with_the_one_it_cancels() {
+        // A brightens sample 0 by 8 lx and B darkens it by 7: 1 lx is to come. C is elsewhere.
+        let mut b = between(
+            vec![10.0, 10.0],
+            vec![
+                (A, vec![8.0, 0.0]),
+                (B, vec![-7.0, 0.0]),
+                (C, vec![0.0, 1.0]),
+            ],
+        );
+        assert_eq!(b.helper(), None, "nothing applied, nothing out");
+        b.applied(A, None);
+        assert_eq!(b.helper(), Some(B), "A alone is 7 lx of doubled light");
+        b.applied(B, None);
+        assert_eq!(b.helper(), None, "A and B together are inside");
+        b.applied(C, None);
+        assert_eq!(b.helper(), None);
+    }
+
+    #[test]
+    fn within_the_tolerance_nothing_is_pulled_in() {
+        // Sample at 100 lx going to 99: a 1 lx overshoot is within 2% of the brighter end.
+        let mut b = between(vec![100.0], vec![(A, vec![1.0]), (B, vec![-2.0])]);
+        b.applied(A, None);
+        assert_eq!(b.helper(), None);
+        // 3 lx is not.
+        let mut b = between(vec![100.0], vec![(A, vec![3.0]), (B, vec![-4.0])]);
+        b.applied(A, None);
+        assert_eq!(b.helper(), Some(B));
+    }
+
+    #[test]
+    fn the_visibility_share_is_what_the_samples_saw() {
+        let mut b = between(vec![10.0, 10.0], vec![(A, vec![2.0, 0.0])]);
+        // A stale update predicted 4 lx of unknown sign at each sample, and a known +2 at
+        // the first.
+        b.applied(A, Some(&[4.0, 4.0]));
+        // The samples saw +3 (so 1 of visibility) and −2.
+        let (measured, predicted) = b.visibility_evidence(&[13.0, 8.0]);
+        assert_eq!((measured, predicted), (3.0, 8.0));
+        let mut c = VisibilityCalibration::default();
+        assert_eq!(c.ratio(), 1.0, "no evidence");
+        c.measured += measured;
+        c.predicted += predicted;
+        assert_eq!(c.ratio(), 0.375);
+        c.age();
+        assert_eq!(
+            c.ratio(),
+            0.375,
+            "ageing weighs old evidence less, it does not change it"
+        );
+    }
+}

@@ -31,7 +31,7 @@ use glam::Vec3;
 /// Sample texels the whole atlas aims at: small scenes get up to 256 per tile (one per 4 × 4
 /// block), large ones no fewer than 4 per tile (one per 32 × 32 block), so a footprint costs
 /// about the same per node at any size.
-const SAMPLE_TARGET: usize = 1 << 14;
+const SAMPLE_TARGET: usize = 1 << 10;
 
 /// A sample texel and the valid texels of its block it stands for.
 #[derive(Clone, Copy, Debug)]
