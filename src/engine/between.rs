@@ -11,22 +11,26 @@
 //! sample is out or no pending update helps. Updates of unknown sign (a moved object's
 //! shadows) predict no change here; the moved-object preview keeps those in step.
 
+use super::weights::Terms;
 use super::*;
 
 /// How far outside [current, current + pending change] a sample may go, as a share of the
 /// brighter end, before the step pulls in the updates that bring it back.
 pub(super) const TOLERANCE: f32 = 0.02;
 
-/// A step's picture of its samples.
+/// A step's picture of its samples. Pending changes are kept as footprints with signs and
+/// read at the samples where they are needed, so a step costs a pass over the samples per
+/// update it applies, not per update pending.
 pub(super) struct Between {
     /// The lightmap's luminance at each sample when the step began (lx).
     current: Vec<f32>,
-    /// The predicted change of everything pending when the step began (lx, signed).
+    /// The predicted change of everything pending when the step began (lx, signed), at
+    /// the samples where it was needed so far (NaN elsewhere).
     total: Vec<f32>,
     /// The predicted change of the updates the step applied so far.
     applied: Vec<f32>,
-    /// Per pending update, its predicted change.
-    deltas: HashMap<Pending, Arc<Vec<f32>>>,
+    /// The pending updates not applied yet, with their predicted changes.
+    pending: BTreeMap<Pending, Terms>,
     /// The magnitude of the visibility changes (of unknown sign) the step applied so far:
     /// the footprints of stale nodes' updates where a changed box meets their shadows.
     applied_visibility: Vec<f32>,
@@ -34,7 +38,32 @@ pub(super) struct Between {
     weights: Vec<f32>,
 }
 
+/// A change's value at one sample.
+fn at(terms: &[(Footprint, f32)], s: usize) -> f32 {
+    terms.iter().map(|(f, k)| k * f.0[s]).sum()
+}
+
 impl Between {
+    fn new(current: Vec<f32>, weights: Vec<f32>, pending: BTreeMap<Pending, Terms>) -> Between {
+        let n = current.len();
+        Between {
+            current,
+            total: vec![f32::NAN; n],
+            applied: vec![0.0; n],
+            pending,
+            applied_visibility: vec![0.0; n],
+            weights,
+        }
+    }
+
+    /// The change still to come at sample `s` when the step began.
+    fn total(&mut self, s: usize) -> f32 {
+        if self.total[s].is_nan() {
+            self.total[s] = self.applied[s] + self.pending.values().map(|t| at(t, s)).sum::<f32>();
+        }
+        self.total[s]
+    }
+
     /// How far sample `s` would lie outside its interval with `applied` (lx, beyond the
     /// tolerance; ≤ 0 inside).
     fn excess(&self, s: usize, applied: f32) -> f32 {
@@ -46,20 +75,38 @@ impl Between {
     }
 
     /// Samples outside their interval now.
-    fn out(&self) -> Vec<usize> {
-        (0..self.total.len())
-            .filter(|&s| self.applied[s] != 0.0 && self.excess(s, self.applied[s]) > 0.0)
-            .collect()
+    pub(super) fn out(&mut self) -> Vec<usize> {
+        self.out_of(0..self.applied.len())
+    }
+
+    /// Of `samples`, those outside their interval now.
+    fn out_of(&mut self, samples: impl IntoIterator<Item = usize>) -> Vec<usize> {
+        let mut out = Vec::new();
+        for s in samples {
+            let a = self.applied[s];
+            // Outside by more than the tolerance of the brighter end means beyond it of the
+            // current value too, and no further out than what was applied.
+            if a.abs() <= TOLERANCE * self.current[s].max(0.0) {
+                continue;
+            }
+            self.total(s);
+            if self.excess(s, a) > 0.0 {
+                out.push(s);
+            }
+        }
+        out
     }
 
     /// Records that the step applied `p`, and `visibility`, the footprint of its change of
     /// unknown sign, if any.
     pub(super) fn applied(&mut self, p: Pending, visibility: Option<&[f32]>) {
-        if let Some(d) = self.deltas.remove(&p) {
-            self.applied
-                .iter_mut()
-                .zip(d.iter())
-                .for_each(|(a, d)| *a += d);
+        if let Some(terms) = self.pending.remove(&p) {
+            for (f, k) in &terms {
+                self.applied
+                    .iter_mut()
+                    .zip(&f.0)
+                    .for_each(|(a, v)| *a += k * v);
+            }
         }
         if let Some(v) = visibility {
             self.applied_visibility
@@ -86,10 +133,10 @@ impl Between {
         (measured, predicted)
     }
 
-    /// Of the updates not applied yet, the one that brings the out samples back the most
-    /// (texel-weighted), if any helps.
-    pub(super) fn helper(&self) -> Option<Pending> {
-        let out = self.out();
+    /// Of the updates not applied yet, the one that brings those of `seeds` still out back
+    /// the most (texel-weighted), if any helps; ties go to the first in update order.
+    pub(super) fn helper(&mut self, seeds: &[usize]) -> Option<Pending> {
+        let out = self.out_of(seeds.iter().copied());
         if out.is_empty() {
             return None;
         }
@@ -98,21 +145,16 @@ impl Between {
             .map(|&s| self.excess(s, self.applied[s]).max(0.0))
             .collect();
         let mut best: Option<(f64, Pending)> = None;
-        for (&p, d) in &self.deltas {
+        for (&p, terms) in &self.pending {
             let gain: f64 = out
                 .iter()
                 .zip(&before)
                 .map(|(&s, &b)| {
-                    let after = self.excess(s, self.applied[s] + d[s]).max(0.0);
+                    let after = self.excess(s, self.applied[s] + at(terms, s)).max(0.0);
                     self.weights[s] as f64 * (b - after) as f64
                 })
                 .sum();
-            // Ties go to the lower update, so the choice does not depend on hash order.
-            let better = match best {
-                None => gain > 0.0,
-                Some((g, q)) => gain > g || (gain == g && p < q),
-            };
-            if better {
+            if gain > best.map_or(0.0, |b| b.0) {
                 best = Some((gain, p));
             }
         }
@@ -143,25 +185,18 @@ impl Engine {
         if !self.can_subtract() || self.tiles.is_empty() {
             return None;
         }
-        let deltas: HashMap<Pending, Arc<Vec<f32>>> = {
+        let pending: BTreeMap<Pending, Terms> = {
             use rayon::prelude::*;
             pending
                 .par_iter()
-                .map(|&p| (p, Arc::new(self.pending_delta(p, groups))))
+                .map(|&p| (p, self.pending_terms(p, groups)))
                 .collect()
         };
-        let mut total = vec![0.0f32; self.tiles.len()];
-        for d in deltas.values() {
-            total.iter_mut().zip(d.iter()).for_each(|(t, d)| *t += d);
-        }
-        Some(Between {
-            current: self.tiles.values(&self.lightmap),
-            applied: vec![0.0; total.len()],
-            applied_visibility: vec![0.0; total.len()],
-            total,
-            deltas,
-            weights: self.tiles.weights(),
-        })
+        Some(Between::new(
+            self.tiles.values(&self.lightmap),
+            self.tiles.weights(),
+            pending,
+        ))
     }
 
     /// After a step's updates landed: adds what its visibility changes did to the
@@ -172,23 +207,19 @@ impl Engine {
         self.visibility.predicted += predicted;
     }
 
-    /// The predicted change of one pending update (lx per sample, signed).
-    fn pending_delta(&self, p: Pending, groups: &[Option<ChangeGroup>]) -> Vec<f32> {
+    /// The predicted change of one pending update on the estimate's samples.
+    fn pending_terms(&self, p: Pending, groups: &[Option<ChangeGroup>]) -> Terms {
         match p {
-            Pending::Node(n) if self.invalid.contains_key(&n) => self
-                .signed_relight(n)
-                .unwrap_or_else(|| vec![0.0; self.tiles.len()]),
-            Pending::Node(_) => vec![0.0; self.tiles.len()],
-            Pending::Group(i) => {
-                let mut d = vec![0.0f32; self.tiles.len()];
-                if let Some(g) = &groups[i] {
-                    for (_, c) in &g.changes {
-                        let c = self.signed_change(c);
-                        d.iter_mut().zip(&c).for_each(|(d, c)| *d += c);
-                    }
-                }
-                d
+            Pending::Node(n) if self.invalid.contains_key(&n) => {
+                self.relight_terms(n).unwrap_or_default()
             }
+            Pending::Node(_) => Vec::new(),
+            Pending::Group(i) => groups[i].as_ref().map_or_else(Vec::new, |g| {
+                g.changes
+                    .iter()
+                    .flat_map(|(_, c)| self.change_terms(c, Sampling::Estimate))
+                    .collect()
+            }),
         }
     }
 }
@@ -229,18 +260,21 @@ mod tests {
     use super::*;
 
     fn between(current: Vec<f32>, deltas: Vec<(Pending, Vec<f32>)>) -> Between {
-        let mut total = vec![0.0; current.len()];
-        for (_, d) in &deltas {
-            total.iter_mut().zip(d).for_each(|(t, d)| *t += d);
-        }
-        Between {
-            applied: vec![0.0; current.len()],
-            applied_visibility: vec![0.0; current.len()],
-            weights: vec![1.0; current.len()],
-            current,
-            total,
-            deltas: deltas.into_iter().map(|(p, d)| (p, Arc::new(d))).collect(),
-        }
+        let weights = vec![1.0; current.len()];
+        let pending = deltas
+            .into_iter()
+            .map(|(p, d)| {
+                let mass = d.iter().map(|&v| v as f64).sum();
+                (p, vec![(Arc::new((d, mass)), 1.0)])
+            })
+            .collect();
+        Between::new(current, weights, pending)
+    }
+
+    /// The helper for the samples out now.
+    fn help(b: &mut Between) -> Option<Pending> {
+        let seeds = b.out();
+        b.helper(&seeds)
     }
 
     const A: Pending = Pending::Group(0);
@@ -258,13 +292,13 @@ mod tests {
                 (C, vec![0.0, 1.0]),
             ],
         );
-        assert_eq!(b.helper(), None, "nothing applied, nothing out");
+        assert_eq!(help(&mut b), None, "nothing applied, nothing out");
         b.applied(A, None);
-        assert_eq!(b.helper(), Some(B), "A alone is 7 lx of doubled light");
+        assert_eq!(help(&mut b), Some(B), "A alone is 7 lx of doubled light");
         b.applied(B, None);
-        assert_eq!(b.helper(), None, "A and B together are inside");
+        assert_eq!(help(&mut b), None, "A and B together are inside");
         b.applied(C, None);
-        assert_eq!(b.helper(), None);
+        assert_eq!(help(&mut b), None);
     }
 
     #[test]
@@ -272,11 +306,11 @@ mod tests {
         // Sample at 100 lx going to 99: a 1 lx overshoot is within 2% of the brighter end.
         let mut b = between(vec![100.0], vec![(A, vec![1.0]), (B, vec![-2.0])]);
         b.applied(A, None);
-        assert_eq!(b.helper(), None);
+        assert_eq!(help(&mut b), None);
         // 3 lx is not.
         let mut b = between(vec![100.0], vec![(A, vec![3.0]), (B, vec![-4.0])]);
         b.applied(A, None);
-        assert_eq!(b.helper(), Some(B));
+        assert_eq!(help(&mut b), Some(B));
     }
 
     #[test]

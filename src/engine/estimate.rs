@@ -31,7 +31,7 @@ use glam::Vec3;
 /// Sample texels the whole atlas aims at: small scenes get up to 256 per tile (one per 4 × 4
 /// block), large ones no fewer than 4 per tile (one per 32 × 32 block), so a footprint costs
 /// about the same per node at any size.
-const SAMPLE_TARGET: usize = 1 << 10;
+pub const SAMPLE_TARGET: usize = 1 << 10;
 
 /// A sample texel and the valid texels of its block it stands for.
 #[derive(Clone, Copy, Debug)]
@@ -64,13 +64,14 @@ pub struct Tiles {
 }
 
 impl Tiles {
-    pub fn new(atlas: &Atlas) -> Tiles {
+    /// Samples for an atlas aiming at `target` in all (at least 4 a tile).
+    pub fn new(atlas: &Atlas, target: usize) -> Tiles {
         let tile_count: usize = atlas
             .pages
             .iter()
             .map(|p| (p.width.div_ceil(TILE_SIZE) * p.height.div_ceil(TILE_SIZE)) as usize)
             .sum();
-        let per_tile = (SAMPLE_TARGET / tile_count.max(1)).clamp(4, 1024);
+        let per_tile = (target / tile_count.max(1)).clamp(4, 1024);
         // The block side: 2 (1024 a tile), 4 (256), 8 (64), 16 (16) or 32 (4).
         let block = if per_tile >= 1024 {
             2

@@ -112,9 +112,60 @@ struct Baked {
 /// A per-tile footprint ([`Tiles::footprint`]) and its error mass (lx · texels).
 type Footprint = Arc<(Vec<f32>, f64)>;
 
-/// Footprints kept between steps.
+/// The two samplings of the atlas that footprints are taken on.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Sampling {
+    /// 4 samples a tile: the visible weight that orders updates. Denser samples weigh
+    /// broad, costly nodes higher and made every edit's 90% point come later (an added light
+    /// in the cornell bench at 0.6× the speed), so the order keeps the sampling it was tuned
+    /// with.
+    Order,
+    /// Up to 1,024 a tile ([`estimate`]): the streamed error estimate and the states kept
+    /// between old and new ([`between`]).
+    Estimate,
+}
+
+/// Footprints kept between steps, per sampling, and the changed geometry both use.
 #[derive(Default)]
 struct FootprintCache {
+    order: SampledFootprints,
+    estimate: SampledFootprints,
+    /// Changed geometry between an older epoch and the current one.
+    geometry: HashMap<EpochId, Arc<ChangedGeometry>>,
+}
+
+impl FootprintCache {
+    fn of(&mut self, s: Sampling) -> &mut SampledFootprints {
+        match s {
+            Sampling::Order => &mut self.order,
+            Sampling::Estimate => &mut self.estimate,
+        }
+    }
+
+    fn both(&mut self) -> [&mut SampledFootprints; 2] {
+        [&mut self.order, &mut self.estimate]
+    }
+
+    fn forget(&mut self, node: NodeRef) {
+        self.both().into_iter().for_each(|c| c.forget(node));
+    }
+
+    /// `node` now has its current lights baked: what was the footprint of them entering
+    /// is the footprint of what it baked (computed once, not again after the update).
+    fn baked_as_entering(&mut self, node: NodeRef) {
+        for c in self.both() {
+            let entering = c.entering.remove(&node);
+            c.forget(node);
+            if let Some(f) = entering {
+                c.baked.insert(node, f);
+            }
+        }
+    }
+}
+
+/// The footprints of one sampling.
+#[derive(Default)]
+struct SampledFootprints {
     /// Of what a node baked.
     baked: HashMap<NodeRef, Footprint>,
     /// Of a queued node's current lights (not baked yet).
@@ -126,11 +177,9 @@ struct FootprintCache {
     /// Per tile, how far the footprint of a node's current lights differs from that of
     /// what it baked.
     relight: HashMap<NodeRef, Footprint>,
-    /// Changed geometry between an older epoch and the current one.
-    geometry: HashMap<EpochId, Arc<ChangedGeometry>>,
 }
 
-impl FootprintCache {
+impl SampledFootprints {
     fn forget(&mut self, node: NodeRef) {
         self.baked.remove(&node);
         self.entering.remove(&node);
@@ -283,7 +332,9 @@ pub struct Engine {
     /// Selection changes not yet applied to the lightmap, in order.
     changes: std::collections::VecDeque<SelectionChange>,
     balanced: bool,
+    /// The estimate's samples, and the coarser ones of the order ([`Sampling`]).
     tiles: Tiles,
+    order_tiles: Tiles,
     footprints: Mutex<FootprintCache>,
     /// The lights of the updates a step has applied so far: the step accumulates them as one
     /// batch at its end (one pass over the texels, not one per update; every update in it is
@@ -376,7 +427,8 @@ impl Engine {
         allocation: Option<&crate::paths::Allocation>,
     ) -> Result<Engine, EngineError> {
         let state = scene.current().clone();
-        let tiles = Tiles::new(&atlas);
+        let tiles = Tiles::new(&atlas, estimate::SAMPLE_TARGET);
+        let order_tiles = Tiles::new(&atlas, 0);
         let atlas_s = 0.0;
         let t = std::time::Instant::now();
         let store = PathStore::trace_with(state.clone(), bvh.clone(), settings.paths, allocation);
@@ -425,6 +477,7 @@ impl Engine {
             changes: initial,
             balanced,
             tiles,
+            order_tiles,
             footprints: Mutex::default(),
             step_batch: Vec::new(),
             step_differential: Vec::new(),
@@ -524,8 +577,10 @@ impl Engine {
         }
         {
             let mut cache = self.footprints.lock().unwrap();
-            cache.changed.clear();
-            cache.changed_shown.clear();
+            for c in cache.both() {
+                c.changed.clear();
+                c.changed_shown.clear();
+            }
             cache.geometry.clear();
         }
         // An edited emitter's direct lights change at once (Section 4.2), ahead of the rest.

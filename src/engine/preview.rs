@@ -154,7 +154,9 @@ impl super::Engine {
             return;
         }
         self.preview.restart(&mut self.lightmap, &self.epoch);
-        self.footprints.lock().unwrap().changed_shown.clear();
+        for c in self.footprints.lock().unwrap().both() {
+            c.changed_shown.clear();
+        }
         // The objects that moved since the oldest stale node's epoch.
         let mut moved: Vec<bool> = Vec::new();
         let mut seen: Vec<&Epoch> = Vec::new();

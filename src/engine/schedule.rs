@@ -52,8 +52,10 @@ impl Engine {
     pub(super) fn mark(&mut self, node: NodeRef, flux: f64) {
         *self.invalid.entry(node).or_default() += flux.abs();
         let mut cache = self.footprints.lock().unwrap();
-        cache.entering.remove(&node);
-        cache.relight.remove(&node);
+        for c in cache.both() {
+            c.entering.remove(&node);
+            c.relight.remove(&node);
+        }
     }
 
     /// One step: a slice of path validation, the clusters and selection following it, a few
@@ -237,9 +239,11 @@ impl Engine {
                     k += 1;
                 }
             }
-            // Updates that bring back the samples this state took outside [current, current
-            // + what is pending] land with it ([`between`]).
-            while let Some(p) = between.as_ref().and_then(|b| b.helper()) {
+            // Updates that bring back the samples this update took outside [current, current
+            // + what is pending] land with it ([`between`]). Only those samples: chasing the
+            // ones each helper moves in turn pulled most of a transition into its first state.
+            let seeds = between.as_mut().map_or_else(Vec::new, |b| b.out());
+            while let Some(p) = between.as_mut().and_then(|b| b.helper(&seeds)) {
                 self.take(
                     p,
                     &mut groups,
@@ -286,12 +290,15 @@ impl Engine {
     ) {
         taken.insert(p);
         // Its visibility change, taken before the update moves it to the current epoch.
+        let stale = |n| {
+            self.baked
+                .get(&n)
+                .is_some_and(|b| !b.epoch.same(&self.epoch))
+        };
         let visibility = match (p, between.is_some()) {
-            (Pending::Node(n), true) => self.changed_footprint(n, true).filter(|_| {
-                self.baked
-                    .get(&n)
-                    .is_some_and(|b| !b.epoch.same(&self.epoch))
-            }),
+            (Pending::Node(n), true) if stale(n) => {
+                self.changed_footprint(n, true, Sampling::Estimate)
+            }
             _ => None,
         };
         if self.apply_pending(p, groups, report) {

@@ -132,7 +132,7 @@ impl Engine {
         lights: Vec<VirtualLight>,
         terms: Vec<Option<Arc<Contribution>>>,
     ) {
-        self.footprints.lock().unwrap().forget(node);
+        self.footprints.lock().unwrap().baked_as_entering(node);
         // Its update lands in this step: its share of the preview goes with it.
         self.preview.take(&mut self.lightmap, node);
         let flux = lights.iter().map(luminous).sum();

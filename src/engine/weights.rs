@@ -4,6 +4,18 @@
 
 use super::*;
 
+/// A signed change as footprints and their signs (or power factors): Σ k · footprint.
+pub(super) type Terms = Vec<(Footprint, f32)>;
+
+/// The per-sample values of terms.
+pub(super) fn dense(terms: &[(Footprint, f32)], len: usize) -> Vec<f32> {
+    let mut d = vec![0.0f32; len];
+    for (f, k) in terms {
+        d.iter_mut().zip(&f.0).for_each(|(d, v)| *d += k * v);
+    }
+    d
+}
+
 impl Engine {
     /// The engine's own estimate of the remaining error.
     pub fn estimate(&self) -> ErrorEstimate {
@@ -109,60 +121,73 @@ impl Engine {
             .collect()
     }
 
+    /// The samples of a sampling.
+    pub(super) fn tiles_of(&self, s: Sampling) -> &Tiles {
+        match s {
+            Sampling::Order => &self.order_tiles,
+            Sampling::Estimate => &self.tiles,
+        }
+    }
+
     /// A cached footprint with its error mass, computed (outside the lock) on first use.
     pub(super) fn cached_footprint(
         &self,
         node: NodeRef,
-        map: fn(&mut FootprintCache) -> &mut HashMap<NodeRef, Footprint>,
-        compute: impl FnOnce() -> Vec<f32>,
+        s: Sampling,
+        map: fn(&mut SampledFootprints) -> &mut HashMap<NodeRef, Footprint>,
+        compute: impl FnOnce(&Tiles) -> Vec<f32>,
     ) -> Footprint {
-        if let Some(f) = map(&mut self.footprints.lock().unwrap()).get(&node) {
+        if let Some(f) = map(self.footprints.lock().unwrap().of(s)).get(&node) {
             return f.clone();
         }
-        let fp = compute();
-        let mass = self.tiles.mass(&fp);
+        let tiles = self.tiles_of(s);
+        let fp = compute(tiles);
+        let mass = tiles.mass(&fp);
         let f = Arc::new((fp, mass));
-        map(&mut self.footprints.lock().unwrap()).insert(node, f.clone());
+        map(self.footprints.lock().unwrap().of(s)).insert(node, f.clone());
         f
     }
 
     /// Footprint of what `node` baked (cached until it is re-baked).
-    pub(super) fn baked_footprint(&self, node: NodeRef) -> Option<Footprint> {
+    pub(super) fn baked_footprint(&self, node: NodeRef, s: Sampling) -> Option<Footprint> {
         let b = self.baked.get(&node)?;
         Some(self.cached_footprint(
             node,
+            s,
             |c| &mut c.baked,
-            || self.tiles.footprint(&b.lights, &self.epoch),
+            |t| t.footprint(&b.lights, &self.epoch),
         ))
     }
 
     /// Footprint of a queued node's current lights.
-    pub(super) fn entering_footprint(&self, node: NodeRef) -> Footprint {
+    pub(super) fn entering_footprint(&self, node: NodeRef, s: Sampling) -> Footprint {
         self.cached_footprint(
             node,
+            s,
             |c| &mut c.entering,
-            || {
-                self.tiles
-                    .footprint(&self.current_lights(node), &self.epoch)
-            },
+            |t| t.footprint(&self.current_lights(node), &self.epoch),
         )
     }
 
     /// Footprint of what a stale node baked, where geometry changed since its epoch; with
     /// `shown`, less the moved objects' texels where the preview shows its light already
     /// (what its update still changes on screen).
-    pub(super) fn changed_footprint(&self, node: NodeRef, shown: bool) -> Option<Footprint> {
+    pub(super) fn changed_footprint(
+        &self,
+        node: NodeRef,
+        shown: bool,
+        s: Sampling,
+    ) -> Option<Footprint> {
         let b = self.baked.get(&node)?;
         let on_moved = !(shown && self.preview.covers(node));
-        let map: fn(&mut FootprintCache) -> &mut HashMap<NodeRef, Footprint> = if on_moved {
+        let map: fn(&mut SampledFootprints) -> &mut HashMap<NodeRef, Footprint> = if on_moved {
             |c| &mut c.changed
         } else {
             |c| &mut c.changed_shown
         };
-        Some(self.cached_footprint(node, map, || {
+        Some(self.cached_footprint(node, s, map, |t| {
             let geometry = self.changed_since(&b.epoch);
-            self.tiles
-                .changed_footprint(&b.lights, &self.epoch, &geometry, on_moved)
+            t.changed_footprint(&b.lights, &self.epoch, &geometry, on_moved)
         }))
     }
 
@@ -188,12 +213,13 @@ impl Engine {
     /// node that brightens by its old, dim light after the nodes that darken the same
     /// texels; the difference alone misses light that moved within a tile.
     pub(super) fn relight_footprint(&self, node: NodeRef) -> Option<Footprint> {
+        let s = Sampling::Order;
         self.baked.get(&node)?;
-        let baked = self.baked_footprint(node)?;
-        if let Some(f) = self.footprints.lock().unwrap().relight.get(&node) {
+        let baked = self.baked_footprint(node, s)?;
+        if let Some(f) = self.footprints.lock().unwrap().of(s).relight.get(&node) {
             return Some(f.clone());
         }
-        let now = self.entering_footprint(node);
+        let now = self.entering_footprint(node, s);
         // At least the baked light's invalid share: within a tile, light that moved from one
         // place to another cancels in the difference of the tile's means.
         let k = match (self.baked.get(&node), self.invalid.get(&node)) {
@@ -206,11 +232,12 @@ impl Engine {
             .zip(&baked.0)
             .map(|(a, b)| (a - b).abs().max(k * b))
             .collect();
-        let mass = self.tiles.mass(&diff);
+        let mass = self.tiles_of(s).mass(&diff);
         let f = Arc::new((diff, mass));
         self.footprints
             .lock()
             .unwrap()
+            .of(s)
             .relight
             .insert(node, f.clone());
         Some(f)
@@ -235,7 +262,7 @@ impl Engine {
         if self.baked.get(&node)?.epoch.same(&self.epoch) {
             return None;
         }
-        self.changed_footprint(node, false)
+        self.changed_footprint(node, false, Sampling::Order)
     }
 
     /// Per-sample error estimate of everything pending ([`estimate`]): the changes whose
@@ -254,7 +281,7 @@ impl Engine {
         let mut queued = BTreeSet::new();
         for c in &self.changes {
             queued.extend(c.left.iter().chain(&c.entered).copied());
-            add(&mut signed, &self.signed_change(c), 1.0);
+            add(&mut signed, &self.signed_change(c, Sampling::Estimate), 1.0);
         }
         for &n in self.invalid.keys() {
             if queued.contains(&n) {
@@ -266,7 +293,7 @@ impl Engine {
         }
         for (n, b) in &self.baked {
             if !b.epoch.same(&self.epoch) && !queued.contains(n) {
-                if let Some(f) = self.changed_footprint(*n, true) {
+                if let Some(f) = self.changed_footprint(*n, true, Sampling::Estimate) {
                     add(&mut unsigned, &f.0, 1.0);
                 }
             }
@@ -279,32 +306,39 @@ impl Engine {
             .collect()
     }
 
-    /// Per sample, what a node's validation update changes where its lights changed: the
-    /// footprint of its current lights less that of what it baked (lx, signed).
+    /// Per estimate sample, what a node's validation update changes where its lights
+    /// changed: the footprint of its current lights less that of what it baked (lx, signed).
     pub(super) fn signed_relight(&self, node: NodeRef) -> Option<Vec<f32>> {
-        let baked = self.baked_footprint(node)?;
-        let now = self.entering_footprint(node);
-        Some(now.0.iter().zip(&baked.0).map(|(a, b)| a - b).collect())
+        Some(dense(&self.relight_terms(node)?, self.tiles.len()))
+    }
+
+    /// [`Self::signed_relight`] as footprints with signs.
+    pub(super) fn relight_terms(&self, node: NodeRef) -> Option<Terms> {
+        let baked = self.baked_footprint(node, Sampling::Estimate)?;
+        let now = self.entering_footprint(node, Sampling::Estimate);
+        Some(vec![(now, 1.0), (baked, -1.0)])
     }
 
     /// Per sample, what applying one queued change moves (lx, signed): the footprint of what
     /// enters less that of what leaves; for a re-powered node, its baked footprint times
     /// the relative change of its power.
-    pub(super) fn signed_change(&self, c: &SelectionChange) -> Vec<f32> {
-        let mut d = vec![0.0f32; self.tiles.len()];
-        let mut add = |fp: &[f32], k: f32| d.iter_mut().zip(fp).for_each(|(d, v)| *d += k * v);
+    pub(super) fn signed_change(&self, c: &SelectionChange, s: Sampling) -> Vec<f32> {
+        dense(&self.change_terms(c, s), self.tiles_of(s).len())
+    }
+
+    /// [`Self::signed_change`] as footprints with signs.
+    pub(super) fn change_terms(&self, c: &SelectionChange, s: Sampling) -> Terms {
+        let mut terms = Vec::new();
         match c.kind {
             ChangeKind::Refine | ChangeKind::Merge | ChangeKind::Rebalance => {
                 for &n in &c.left {
                     if !c.entered.contains(&n) {
-                        if let Some(f) = self.baked_footprint(n) {
-                            add(&f.0, -1.0);
-                        }
+                        terms.extend(self.baked_footprint(n, s).map(|f| (f, -1.0)));
                     }
                 }
                 for &n in &c.entered {
                     if !c.left.contains(&n) && !self.baked.contains_key(&n) {
-                        add(&self.entering_footprint(n).0, 1.0);
+                        terms.push((self.entering_footprint(n, s), 1.0));
                     }
                 }
             }
@@ -319,25 +353,21 @@ impl Engine {
                     } else {
                         0.0
                     };
-                    if let Some(f) = self.baked_footprint(n) {
-                        add(&f.0, k as f32);
-                    }
+                    terms.extend(self.baked_footprint(n, s).map(|f| (f, k as f32)));
                 }
             }
             ChangeKind::Structure => {
                 for &n in &c.left {
-                    if let Some(f) = self.baked_footprint(n) {
-                        add(&f.0, -1.0);
-                    }
+                    terms.extend(self.baked_footprint(n, s).map(|f| (f, -1.0)));
                 }
                 for &n in &c.entered {
                     if !c.left.contains(&n) {
-                        add(&self.entering_footprint(n).0, 1.0);
+                        terms.push((self.entering_footprint(n, s), 1.0));
                     }
                 }
             }
         }
-        d
+        terms
     }
 
     /// The visible weight of the light one change itself moves (lx · texels): what leaves and
@@ -360,21 +390,21 @@ impl Engine {
                     } else {
                         1.0
                     };
-                    Some(self.baked_footprint(n)?.1 * k)
+                    Some(self.baked_footprint(n, Sampling::Order)?.1 * k)
                 })
                 .sum(),
             ChangeKind::Structure => {
                 let left: f64 = c
                     .left
                     .iter()
-                    .filter_map(|&n| self.baked_footprint(n))
+                    .filter_map(|&n| self.baked_footprint(n, Sampling::Order))
                     .map(|f| f.1)
                     .sum();
                 let entered: f64 = c
                     .entered
                     .iter()
                     .filter(|n| !c.left.contains(n) && !self.baked.contains_key(n))
-                    .map(|&n| self.entering_footprint(n).1)
+                    .map(|&n| self.entering_footprint(n, Sampling::Order).1)
                     .sum();
                 left + entered
             }
@@ -386,9 +416,9 @@ impl Engine {
     /// Near the cells it changes, a finer or coarser cut lights texels differently, and a
     /// fresh bake holds the new cut: that difference is error until the change is applied.
     pub(super) fn approximation_change(&self, c: &SelectionChange) -> (Vec<f32>, f64) {
-        let mut diff = self.signed_change(c);
+        let mut diff = self.signed_change(c, Sampling::Order);
         diff.iter_mut().for_each(|d| *d = d.abs());
-        let mass = self.tiles.mass(&diff);
+        let mass = self.order_tiles.mass(&diff);
         (diff, mass)
     }
 }
