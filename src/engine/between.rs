@@ -133,6 +133,22 @@ impl Between {
         (measured, predicted)
     }
 
+    /// What the step's changes of known sign did against their prediction, at the samples
+    /// only they reach (texel-weighted lx, both): the change measured there and the
+    /// predicted one.
+    fn known_sign_evidence(&self, after: &[f32]) -> (f64, f64) {
+        let (mut measured, mut predicted) = (0.0f64, 0.0f64);
+        for (s, after) in after.iter().enumerate() {
+            let a = self.applied[s];
+            if a != 0.0 && self.applied_visibility[s] == 0.0 {
+                let w = self.weights[s] as f64;
+                measured += w * (after - self.current[s]).abs() as f64;
+                predicted += w * a.abs() as f64;
+            }
+        }
+        (measured, predicted)
+    }
+
     /// Of the updates not applied yet, the one that brings those of `seeds` still out back
     /// the most (texel-weighted), if any helps; ties go to the first in update order.
     pub(super) fn helper(&mut self, seeds: &[usize]) -> Option<Pending> {
@@ -199,12 +215,12 @@ impl Engine {
         ))
     }
 
-    /// After a step's updates landed: adds what its visibility changes did to the
-    /// calibration of the estimate's visibility part ([`VisibilityCalibration`]).
+    /// After a step's updates landed: adds what its changes did at the samples to the
+    /// calibration of the estimate ([`Calibration`]).
     pub(super) fn calibrate(&mut self, between: &Between) {
-        let (measured, predicted) = between.visibility_evidence(&self.tiles.values(&self.lightmap));
-        self.visibility.measured += measured;
-        self.visibility.predicted += predicted;
+        let after = self.tiles.values(&self.lightmap);
+        self.visibility.add(between.visibility_evidence(&after));
+        self.known_sign.add(between.known_sign_evidence(&after));
     }
 
     /// The predicted change of one pending update on the estimate's samples.
@@ -224,31 +240,53 @@ impl Engine {
     }
 }
 
-/// How much of a visibility footprint a stale node's update turns out to change. A
-/// footprint counts a light's whole unshadowed illuminance wherever the segment to it meets
-/// a changed object's box, old or new; what the update changes there is only where the
-/// object itself blocks one epoch's ray and not the other's. The engine measures that at
-/// the estimate's samples after every step that applies such updates (the change the
-/// samples saw, less the predicted change of known sign), and scales the estimate's
-/// visibility part by measured / predicted. Evidence from before a geometry edit counts
-/// half at each edit, so the ratio follows the scene; with none yet it is 1.
-#[derive(Clone, Copy, Debug, Default)]
-pub(super) struct VisibilityCalibration {
+/// How much of its predicted change an update turns out to make at the estimate's samples,
+/// kept apart for the two kinds of prediction:
+/// - a visibility footprint (a stale node's update) counts a light's whole unshadowed
+///   illuminance wherever the segment to it meets a changed object's box, old or new, while
+///   the update changes only where the object itself blocks one epoch's ray and not the
+///   other's: measured there as the change the samples saw less the predicted change of
+///   known sign, and at most 1 (the footprint is an upper bound at its sample);
+/// - a change of known sign is unshadowed too (in a scene of shelves much of a light's
+///   footprint falls in their shadows): measured as the change seen where only such changes
+///   landed, held between 0.1 and 10.
+///
+/// The engine measures both after every step that applies such updates and scales the
+/// estimate's parts by measured / predicted. Evidence counts half at each edit, so the ratio
+/// follows the scene; with none yet it is 1.
+#[derive(Clone, Copy, Debug)]
+pub(super) struct Calibration {
     measured: f64,
     predicted: f64,
+    /// Where measured / predicted is held.
+    range: (f64, f64),
 }
 
-impl VisibilityCalibration {
+impl Calibration {
+    pub(super) fn new(range: (f64, f64)) -> Calibration {
+        Calibration {
+            measured: 0.0,
+            predicted: 0.0,
+            range,
+        }
+    }
+
+    /// Adds a step's (measured, predicted).
+    fn add(&mut self, (measured, predicted): (f64, f64)) {
+        self.measured += measured;
+        self.predicted += predicted;
+    }
+
     /// measured / predicted, 1 without evidence.
     pub(super) fn ratio(&self) -> f32 {
         if self.predicted > 0.0 {
-            (self.measured / self.predicted).clamp(0.01, 1.0) as f32
+            (self.measured / self.predicted).clamp(self.range.0, self.range.1) as f32
         } else {
             1.0
         }
     }
 
-    /// A geometry edit: older evidence weighs half.
+    /// An edit: older evidence weighs half.
     pub(super) fn age(&mut self) {
         self.measured *= 0.5;
         self.predicted *= 0.5;
@@ -322,10 +360,9 @@ mod tests {
         // The samples saw +3 (so 1 of visibility) and −2.
         let (measured, predicted) = b.visibility_evidence(&[13.0, 8.0]);
         assert_eq!((measured, predicted), (3.0, 8.0));
-        let mut c = VisibilityCalibration::default();
+        let mut c = Calibration::new((0.01, 1.0));
         assert_eq!(c.ratio(), 1.0, "no evidence");
-        c.measured += measured;
-        c.predicted += predicted;
+        c.add((measured, predicted));
         assert_eq!(c.ratio(), 0.375);
         c.age();
         assert_eq!(
@@ -333,5 +370,9 @@ mod tests {
             0.375,
             "ageing weighs old evidence less, it does not change it"
         );
+        // Known sign: measured only where no visibility change landed.
+        let mut b = between(vec![10.0, 10.0], vec![(A, vec![2.0, 4.0])]);
+        b.applied(A, Some(&[1.0, 0.0]));
+        assert_eq!(b.known_sign_evidence(&[11.0, 12.0]), (2.0, 4.0));
     }
 }

@@ -1,25 +1,27 @@
-//! The engine's picture of its own remaining error, per lightmap tile, and the visible
-//! weight that orders its updates.
+//! The engine's picture of its own remaining error, per lightmap tile, and the samples the
+//! visible weight that orders its updates is taken on.
 //!
 //! Every tile keeps sample texels, one per block of it (object-space, placed with the
 //! current epoch; each weighs the texels of its block). A node's *footprint* is the
-//! illuminance (luminance, lx) its virtual lights give each sample without visibility — cheap closed forms (point and directional
-//! lights exactly; polygons and disks as a Lambertian patch at their centroid with the
-//! distance softened by the patch's own size, so nothing diverges at contact). A pending
-//! update's error at a sample is then estimated as:
-//! - lights changed (invalid flux ΔΦ of a node baked with flux Φ): footprint · min(1, ΔΦ/Φ);
+//! illuminance (luminance, lx) its virtual lights give each sample without visibility:
+//! cheap closed forms (point and directional lights exactly; polygons and disks as a
+//! Lambertian patch at their centroid with the distance softened by the patch's own size,
+//! so nothing diverges at contact). What a pending update changes at a sample
+//! (`engine::weights`):
+//! - lights changed (invalid flux): the footprint of the current lights less that of what
+//!   was baked;
 //! - visibility changed (same lights, older epoch): the footprint where a sample's segment to
 //!   the light meets a changed object's box (old or new) or the sample lies on a changed
-//!   object, zero elsewhere — the texels differential re-evaluation would touch;
-//! - queued structure changes: the footprint of what leaves plus of what enters;
-//!   power changes of an emitter: footprint · |Φ_new/Φ_old − 1|; Refine, Merge and a new
-//!   cut from the roots (the same VPLs, another approximation of their light): per tile,
-//!   |footprint of what enters − footprint of what leaves| (near the cells they change, a
-//!   finer or coarser cut lights texels differently, and the converged state holds the new
-//!   cut).
+//!   object, zero elsewhere (the texels differential re-evaluation would touch), of unknown
+//!   sign;
+//! - queued structure changes: the footprint of what enters less that of what leaves; power
+//!   changes of an emitter: footprint · (Φ_new/Φ_old − 1); Refine, Merge and a new cut from
+//!   the roots (the same VPLs, another approximation of their light): the footprint of what
+//!   enters less that of what leaves (near the cells they change, a finer or coarser cut
+//!   lights texels differently, and the converged state holds the new cut).
 //!
-//! Errors of different updates are added as magnitudes, so the estimate leans high where
-//! they cancel; the convergence benchmark reports how it compares with the measured error.
+//! The estimate sums the changes of known sign with their signs and adds the visibility
+//! changes as magnitudes, scaled by the share measured to change (`engine::between`).
 
 use crate::accumulate::{ChangedGeometry, Epoch};
 use crate::atlas::{Atlas, Texel};
@@ -28,9 +30,9 @@ use crate::paths::emitter::luminance;
 use crate::virtual_light::VirtualLight;
 use glam::Vec3;
 
-/// Sample texels the whole atlas aims at: small scenes get up to 256 per tile (one per 4 × 4
-/// block), large ones no fewer than 4 per tile (one per 32 × 32 block), so a footprint costs
-/// about the same per node at any size.
+/// Sample texels the estimate's sampling aims at over the whole atlas: small scenes get up
+/// to 1,024 per tile (one per 2 × 2 block), large ones no fewer than 4 per tile (one per
+/// 32 × 32 block), so a footprint costs about the same per node at any size.
 pub const SAMPLE_TARGET: usize = 1 << 10;
 
 /// A sample texel and the valid texels of its block it stands for.

@@ -366,8 +366,10 @@ pub struct Engine {
     /// The lights the clusters give each node, as fitted since the clusters or the scene
     /// last changed: the preview, the footprints and the update itself ask for the same.
     lights_cache: Mutex<HashMap<NodeRef, Vec<VirtualLight>>>,
-    /// What share of a visibility footprint stale nodes' updates turn out to change.
-    visibility: between::VisibilityCalibration,
+    /// What share of their predicted change updates turn out to make: visibility changes
+    /// of stale nodes, and changes of known sign.
+    visibility: between::Calibration,
+    known_sign: between::Calibration,
 }
 
 impl Engine {
@@ -490,7 +492,8 @@ impl Engine {
             evaluations_by_object: Vec::new(),
             preview: Default::default(),
             lights_cache: Default::default(),
-            visibility: Default::default(),
+            visibility: between::Calibration::new((0.01, 1.0)),
+            known_sign: between::Calibration::new((0.1, 10.0)),
         })
     }
 
@@ -561,11 +564,9 @@ impl Engine {
     pub fn apply(&mut self, edit: &Edit) -> Result<EpochId, EditError> {
         let state = self.scene.apply(edit)?;
         self.store.update_scene(state.clone());
-        let geometry_before = self.epoch.clone();
         self.epoch = Epoch::after(state, self.store.bvh().clone(), Some(&self.epoch));
-        if !geometry_before.same_geometry(&self.epoch) {
-            self.visibility.age();
-        }
+        self.visibility.age();
+        self.known_sign.age();
         // The clusters fit their lights to the scene's surfaces.
         self.lights_cache.get_mut().unwrap().clear();
         // The accumulation reads only geometry: where it did not change, what a node baked

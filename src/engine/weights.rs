@@ -298,11 +298,11 @@ impl Engine {
                 }
             }
         }
-        let k = self.visibility.ratio();
+        let (ks, kv) = (self.known_sign.ratio(), self.visibility.ratio());
         signed
             .iter()
             .zip(&unsigned)
-            .map(|(s, u)| s.abs() + k * u)
+            .map(|(s, u)| ks * s.abs() + kv * u)
             .collect()
     }
 
