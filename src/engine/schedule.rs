@@ -211,7 +211,7 @@ impl Engine {
                 &mut groups,
                 &mut report,
                 &mut taken,
-                &mut done,
+                Some(&mut done),
                 &mut between,
             );
             // The rest of its emitter's direct nodes land in the same whole state: where an
@@ -232,7 +232,7 @@ impl Engine {
                             &mut groups,
                             &mut report,
                             &mut taken,
-                            &mut done,
+                            None,
                             &mut between,
                         );
                     }
@@ -244,14 +244,7 @@ impl Engine {
             // ones each helper moves in turn pulled most of a transition into its first state.
             let seeds = between.as_mut().map_or_else(Vec::new, |b| b.out());
             while let Some(p) = between.as_mut().and_then(|b| b.helper(&seeds)) {
-                self.take(
-                    p,
-                    &mut groups,
-                    &mut report,
-                    &mut taken,
-                    &mut done,
-                    &mut between,
-                );
+                self.take(p, &mut groups, &mut report, &mut taken, None, &mut between);
                 report.kept_between += 1;
             }
         }
@@ -276,16 +269,16 @@ impl Engine {
         Ok(report)
     }
 
-    /// Applies one pending update of a step and records it: taken, counted as a fix or as
-    /// rebalancing, and its predicted change applied.
-    #[allow(clippy::too_many_arguments)]
+    /// Applies one pending update of a step and records it: taken, its predicted change
+    /// applied, and with `done` (an update the step chose, not one that lands with it)
+    /// counted as a fix or as rebalancing for Equation 2's share.
     fn take(
         &mut self,
         p: Pending,
         groups: &mut [Option<ChangeGroup>],
         report: &mut UpdateReport,
         taken: &mut BTreeSet<Pending>,
-        done: &mut (usize, usize),
+        done: Option<&mut (usize, usize)>,
         between: &mut Option<Between>,
     ) {
         taken.insert(p);
@@ -301,10 +294,13 @@ impl Engine {
             }
             _ => None,
         };
-        if self.apply_pending(p, groups, report) {
-            done.0 += 1;
-        } else {
-            done.1 += 1;
+        let fix = self.apply_pending(p, groups, report);
+        if let Some(done) = done {
+            if fix {
+                done.0 += 1;
+            } else {
+                done.1 += 1;
+            }
         }
         if let Some(b) = between {
             b.applied(p, visibility.as_ref().map(|f| f.0.as_slice()));
