@@ -1,5 +1,5 @@
-//! Whole states that stay between the old and the new lightmap (issue 21; invariant 11,
-//! docs/invariants.md).
+//! Whole states that stay between the old and the new lightmap (issue 21; invariant 7,
+//! docs/invariants.md), and the estimate's calibration against what the samples saw.
 //!
 //! Each pending update has a predicted change per estimate sample ([`Engine::signed_change`],
 //! [`Engine::signed_relight`]: footprints without visibility, signed). Their sum is the
@@ -7,9 +7,11 @@
 //! the way should keep each sample. After a step applies an update, a sample the updates
 //! applied so far take outside that interval, by more than [`TOLERANCE`] of its brighter
 //! end, is a hole or doubled light in the making. The step then applies, in the same whole
-//! state, the pending update that brings such samples back the most, and repeats until no
-//! sample is out or no pending update helps. Updates of unknown sign (a moved object's
-//! shadows) predict no change here; the moved-object preview keeps those in step.
+//! state, the pending update that brings such samples back the most, and repeats until none
+//! of them is out or no pending update helps; the samples those helpers move in turn are
+//! not chased (that pulled most of a transition into its first state). Updates of unknown
+//! sign (a moved object's shadows) predict no change here; the moved-object preview keeps
+//! those in step.
 
 use super::weights::Terms;
 use super::*;
