@@ -135,22 +135,6 @@ impl Between {
         (measured, predicted)
     }
 
-    /// What the step's changes of known sign did against their prediction, at the samples
-    /// only they reach (texel-weighted lx, both): the change measured there and the
-    /// predicted one.
-    fn known_sign_evidence(&self, after: &[f32]) -> (f64, f64) {
-        let (mut measured, mut predicted) = (0.0f64, 0.0f64);
-        for (s, after) in after.iter().enumerate() {
-            let a = self.applied[s];
-            if a != 0.0 && self.applied_visibility[s] == 0.0 {
-                let w = self.weights[s] as f64;
-                measured += w * (after - self.current[s]).abs() as f64;
-                predicted += w * a.abs() as f64;
-            }
-        }
-        (measured, predicted)
-    }
-
     /// Of the updates not applied yet, the one that brings those of `seeds` still out back
     /// the most (texel-weighted), if any helps; ties go to the first in update order.
     pub(super) fn helper(&mut self, seeds: &[usize]) -> Option<Pending> {
@@ -217,12 +201,11 @@ impl Engine {
         ))
     }
 
-    /// After a step's updates landed: adds what its changes did at the samples to the
-    /// calibration of the estimate ([`Calibration`]).
+    /// After a step's updates landed: adds what its visibility changes did at the samples
+    /// to the calibration of the estimate's visibility part ([`Calibration`]).
     pub(super) fn calibrate(&mut self, between: &Between) {
         let after = self.tiles.values(&self.lightmap);
         self.visibility.add(between.visibility_evidence(&after));
-        self.known_sign.add(between.known_sign_evidence(&after));
     }
 
     /// The predicted change of one pending update on the estimate's samples.
@@ -242,20 +225,19 @@ impl Engine {
     }
 }
 
-/// How much of its predicted change an update turns out to make at the estimate's samples,
-/// kept apart for the two kinds of prediction:
-/// - a visibility footprint (a stale node's update) counts a light's whole unshadowed
-///   illuminance wherever the segment to it meets a changed object's box, old or new, while
-///   the update changes only where the object itself blocks one epoch's ray and not the
-///   other's: measured there as the change the samples saw less the predicted change of
-///   known sign, and at most 1 (the footprint is an upper bound at its sample);
-/// - a change of known sign is unshadowed too (in a scene of shelves much of a light's
-///   footprint falls in their shadows): measured as the change seen where only such changes
-///   landed, held between 0.1 and 10.
+/// How much of a visibility footprint a stale node's update turns out to change at the
+/// estimate's samples. A footprint counts a light's whole unshadowed illuminance wherever
+/// the segment to it meets a changed object's box, old or new; the update changes only where
+/// the object itself blocks one epoch's ray and not the other's. The engine measures that
+/// after every step that applies such updates (the change the samples saw, less the
+/// predicted change of known sign), and scales the estimate's visibility part by measured /
+/// predicted, at most 1 (the footprint is an upper bound at its sample). Evidence counts half
+/// at each edit, so the ratio follows the scene; with none yet it is 1.
 ///
-/// The engine measures both after every step that applies such updates and scales the
-/// estimate's parts by measured / predicted. Evidence counts half at each edit, so the ratio
-/// follows the scene; with none yet it is 1.
+/// Changes of known sign are not scaled: measured the same way where only they landed, the
+/// share swung from 0.5 to 1.5 with where the moved-object preview's shares lay, and the
+/// cornell move's estimate with it (0.45–1.70× of the true error against 0.79–1.38×
+/// unscaled).
 #[derive(Clone, Copy, Debug)]
 pub(super) struct Calibration {
     measured: f64,
@@ -372,9 +354,5 @@ mod tests {
             0.375,
             "ageing weighs old evidence less, it does not change it"
         );
-        // Known sign: measured only where no visibility change landed.
-        let mut b = between(vec![10.0, 10.0], vec![(A, vec![2.0, 4.0])]);
-        b.applied(A, Some(&[1.0, 0.0]));
-        assert_eq!(b.known_sign_evidence(&[11.0, 12.0]), (2.0, 4.0));
     }
 }

@@ -366,10 +366,8 @@ pub struct Engine {
     /// The lights the clusters give each node, as fitted since the clusters or the scene
     /// last changed: the preview, the footprints and the update itself ask for the same.
     lights_cache: Mutex<HashMap<NodeRef, Vec<VirtualLight>>>,
-    /// What share of their predicted change updates turn out to make: visibility changes
-    /// of stale nodes, and changes of known sign.
+    /// What share of a visibility footprint stale nodes' updates turn out to change.
     visibility: between::Calibration,
-    known_sign: between::Calibration,
 }
 
 impl Engine {
@@ -493,7 +491,6 @@ impl Engine {
             preview: Default::default(),
             lights_cache: Default::default(),
             visibility: between::Calibration::new((0.01, 1.0)),
-            known_sign: between::Calibration::new((0.1, 10.0)),
         })
     }
 
@@ -566,7 +563,6 @@ impl Engine {
         self.store.update_scene(state.clone());
         self.epoch = Epoch::after(state, self.store.bvh().clone(), Some(&self.epoch));
         self.visibility.age();
-        self.known_sign.age();
         // The clusters fit their lights to the scene's surfaces.
         self.lights_cache.get_mut().unwrap().clear();
         // The accumulation reads only geometry: where it did not change, what a node baked

@@ -298,11 +298,11 @@ impl Engine {
                 }
             }
         }
-        let (ks, kv) = (self.known_sign.ratio(), self.visibility.ratio());
+        let k = self.visibility.ratio();
         signed
             .iter()
             .zip(&unsigned)
-            .map(|(s, u)| ks * s.abs() + kv * u)
+            .map(|(s, u)| s.abs() + k * u)
             .collect()
     }
 
