@@ -24,13 +24,7 @@ fn floor_with(light: Light) -> Scene {
 fn ground(albedo: f32) -> SceneBuilder {
     let mut b = SceneBuilder::default();
     let material = b.material(Material::diffuse("ground", Vec3::splat(albedo)));
-    let floor = b.mesh(quad_mesh(
-        "floor",
-        Vec3::new(-20.0, 0.0, 20.0),
-        Vec3::new(40.0, 0.0, 0.0),
-        Vec3::new(0.0, 0.0, -40.0),
-    ));
-    b.object("floor", floor, Affine3A::IDENTITY, vec![material]);
+    b.floor(40.0, material);
     b
 }
 

@@ -80,13 +80,7 @@ fn floor_of(albedo: f32) -> (SceneBuilder, kiln::scene::MaterialId) {
         format!("albedo {albedo}"),
         Vec3::splat(albedo),
     ));
-    let floor = b.mesh(quad_mesh(
-        "floor",
-        Vec3::new(-10.0, 0.0, 10.0),
-        Vec3::new(20.0, 0.0, 0.0),
-        Vec3::new(0.0, 0.0, -20.0),
-    ));
-    b.object("floor", floor, Affine3A::IDENTITY, vec![material]);
+    b.floor(20.0, material);
     (b, material)
 }
 

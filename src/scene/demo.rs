@@ -110,6 +110,19 @@ impl SceneBuilder {
         id
     }
 
+    /// A square floor named "floor", `side` m across, centred on the origin at y = 0 and
+    /// facing up, of `material`.
+    pub fn floor(&mut self, side: f32, material: MaterialId) -> ObjectId {
+        let h = 0.5 * side;
+        let mesh = self.mesh(quad_mesh(
+            "floor",
+            Vec3::new(-h, 0.0, h),
+            Vec3::new(side, 0.0, 0.0),
+            Vec3::new(0.0, 0.0, -side),
+        ));
+        self.object("floor", mesh, Affine3A::IDENTITY, vec![material])
+    }
+
     pub fn light(&mut self, l: Light) {
         let s = self.state();
         let id = super::LightId(s.lights.len() as u32);

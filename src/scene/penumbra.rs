@@ -4,7 +4,7 @@
 //! rectangles, clipped exactly, and its irradiance is Lambert's formula: a truth with no
 //! sampling noise for the tests of soft shadows and for `kiln bench accuracy`.
 
-use super::demo::{box_mesh, quad_mesh, SceneBuilder};
+use super::demo::{box_mesh, SceneBuilder};
 use super::{Aperture, EmissionProfile, Intensity, Light, Material, Scene};
 use glam::{Affine3A, Quat, Vec3};
 
@@ -30,13 +30,7 @@ pub enum Occluder {
 pub fn scene(occluder: Occluder) -> Scene {
     let mut b = SceneBuilder::default();
     let black = b.material(Material::diffuse("black", Vec3::ZERO));
-    let floor = b.mesh(quad_mesh(
-        "floor",
-        Vec3::new(-2.0, 0.0, 2.0),
-        Vec3::new(4.0, 0.0, 0.0),
-        Vec3::new(0.0, 0.0, -4.0),
-    ));
-    b.object("floor", floor, Affine3A::IDENTITY, vec![black]);
+    b.floor(4.0, black);
     let (size, centre) = match occluder {
         Occluder::Plate => (
             Vec3::new(2.0, PLATE_TOP - PLATE_BOTTOM, 4.0),
