@@ -1,8 +1,8 @@
 //! Whole states that stay between the old and the new lightmap (issue 21; invariant 7,
 //! docs/invariants.md), and the estimate's calibration against what the samples saw.
 //!
-//! Each pending update has a predicted change per estimate sample ([`Engine::signed_change`],
-//! [`Engine::signed_relight`]: footprints without visibility, signed). Their sum is the
+//! Each pending update has a predicted change per estimate sample ([`Engine::change_terms`],
+//! [`Engine::relight_terms`]: footprints without visibility, signed). Their sum is the
 //! change still to come at each sample, so [current, current + that sum] is where a state on
 //! the way should keep each sample. After a step applies an update, a sample the updates
 //! applied so far take outside that interval, by more than [`TOLERANCE`] of its brighter

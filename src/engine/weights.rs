@@ -19,20 +19,21 @@ pub(super) fn dense(terms: &[(Footprint, f32)], len: usize) -> Vec<f32> {
 impl Engine {
     /// The engine's own estimate of the remaining error.
     pub fn estimate(&self) -> ErrorEstimate {
-        self.estimate_from(&self.tile_errors())
+        let samples = self.tile_errors();
+        self.estimate_from(&samples, &self.tiles.per_tile(&samples))
     }
 
-    /// The estimate and the per-tile estimates together, the tile errors computed once (what
-    /// a publication needs).
+    /// The estimate and the per-tile estimates together, the sample and tile errors computed
+    /// once (what a publication needs).
     pub fn estimate_with_tiles(&self) -> (ErrorEstimate, Vec<(TileRef, f32)>) {
-        let errors = self.tile_errors();
-        let estimate = self.estimate_from(&errors);
-        (estimate, self.tiles_with(errors))
+        let samples = self.tile_errors();
+        let tiles = self.tiles.per_tile(&samples);
+        (self.estimate_from(&samples, &tiles), self.tiles_with(tiles))
     }
 
-    pub(super) fn estimate_from(&self, samples: &[f32]) -> ErrorEstimate {
+    /// The estimate from per-sample errors and their per-tile RMS.
+    pub(super) fn estimate_from(&self, samples: &[f32], tiles: &[f32]) -> ErrorEstimate {
         let (invalid, pending, total) = self.flux_accounting();
-        let tiles = self.tiles.per_tile(samples);
         ErrorEstimate {
             invalid_flux: invalid,
             relative: if total > 0.0 { invalid / total } else { 0.0 },
@@ -108,15 +109,15 @@ impl Engine {
 
     /// The estimated error (lx, luminance) of every tile holding lightmapped texels.
     pub fn tile_estimates(&self) -> Vec<(TileRef, f32)> {
-        self.tiles_with(self.tile_errors())
+        self.tiles_with(self.tiles.per_tile(&self.tile_errors()))
     }
 
-    /// Per-sample errors as the RMS of each tile's.
+    /// Per-tile errors with their tiles.
     pub(super) fn tiles_with(&self, errors: Vec<f32>) -> Vec<(TileRef, f32)> {
         self.tiles
             .tiles
             .iter()
-            .zip(self.tiles.per_tile(&errors))
+            .zip(errors)
             .map(|(t, e)| (t.tile, e))
             .collect()
     }
@@ -281,14 +282,16 @@ impl Engine {
         let mut queued = BTreeSet::new();
         for c in &self.changes {
             queued.extend(c.left.iter().chain(&c.entered).copied());
-            add(&mut signed, &self.signed_change(c, Sampling::Estimate), 1.0);
+            for (f, k) in self.change_terms(c, Sampling::Estimate) {
+                add(&mut signed, &f.0, k);
+            }
         }
         for &n in self.invalid.keys() {
             if queued.contains(&n) {
                 continue;
             }
-            if let Some(d) = self.signed_relight(n) {
-                add(&mut signed, &d, 1.0);
+            for (f, k) in self.relight_terms(n).unwrap_or_default() {
+                add(&mut signed, &f.0, k);
             }
         }
         for (n, b) in &self.baked {
@@ -307,12 +310,8 @@ impl Engine {
     }
 
     /// Per estimate sample, what a node's validation update changes where its lights
-    /// changed: the footprint of its current lights less that of what it baked (lx, signed).
-    pub(super) fn signed_relight(&self, node: NodeRef) -> Option<Vec<f32>> {
-        Some(dense(&self.relight_terms(node)?, self.tiles.len()))
-    }
-
-    /// [`Self::signed_relight`] as footprints with signs.
+    /// changed: the footprint of its current lights less that of what it baked (lx, signed),
+    /// as footprints with signs.
     pub(super) fn relight_terms(&self, node: NodeRef) -> Option<Terms> {
         let baked = self.baked_footprint(node, Sampling::Estimate)?;
         let now = self.entering_footprint(node, Sampling::Estimate);
