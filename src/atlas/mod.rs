@@ -19,6 +19,7 @@
 //!   marked invalid, as production bakers do.
 
 pub mod chart;
+pub mod dynamic;
 pub mod pack;
 pub mod raster;
 
@@ -257,6 +258,9 @@ pub struct Atlas {
     /// Texel-space UVs (page pixels) of each triangle corner, per object: for export.
     pub corner_uvs: std::collections::BTreeMap<ObjectId, Vec<[Vec2; 3]>>,
     pub stats: AtlasStats,
+    /// The number the next placed chart gets in `chart_of` (charts placed after the build
+    /// and freed ones keep theirs unique).
+    pub next_chart: u32,
 }
 
 impl Atlas {
@@ -351,42 +355,57 @@ impl Atlas {
             if settings.validity_rays > 0 {
                 let normals = NormalMatrices::of(state);
                 for page in &mut pages {
-                    mark_invalid(page, state, bvh, settings, &normals);
+                    mark_invalid(page, state, bvh, settings, &normals, |_| true);
                 }
             }
         }
         for page in &mut pages {
             page.blocks = page.cut_blocks();
         }
-        let mut stats = AtlasStats {
-            pages: page_count,
-            page_size: settings.page_size,
-            charts: placed.len() as u32,
-            seam_edges,
-            downscaled_charts: downscaled,
-            lightmapped_objects: lightmapped,
-            ..AtlasStats::default()
+        let mut atlas = Atlas {
+            settings: settings.clone(),
+            pages,
+            next_chart: placed.len() as u32,
+            charts: placed,
+            corner_uvs,
+            stats: AtlasStats {
+                seam_edges,
+                downscaled_charts: downscaled,
+                lightmapped_objects: lightmapped,
+                ..AtlasStats::default()
+            },
         };
-        for page in &pages {
+        atlas.count_stats();
+        Ok(atlas)
+    }
+
+    /// Recounts the texel statistics from the pages and charts (seams and downscaled charts
+    /// are counted where charts are made).
+    pub(crate) fn count_stats(&mut self) {
+        let s = &mut self.stats;
+        s.pages = self.pages.len() as u32;
+        s.page_size = self.settings.page_size;
+        s.charts = self.charts.len() as u32;
+        s.used_texels = 0;
+        s.invalid_texels = 0;
+        s.conservative_texels = 0;
+        for page in &self.pages {
             for t in page.texels.iter().flatten() {
-                stats.used_texels += 1;
-                stats.invalid_texels += t.invalid as u64;
-                stats.conservative_texels += !t.centre_covered as u64;
+                s.used_texels += 1;
+                s.invalid_texels += t.invalid as u64;
+                s.conservative_texels += !t.centre_covered as u64;
             }
         }
-        let total: f64 = pages.iter().map(|p| p.width as f64 * p.height as f64).sum();
-        stats.utilization = if total > 0.0 {
-            stats.used_texels as f64 / total
+        let total: f64 = self
+            .pages
+            .iter()
+            .map(|p| p.width as f64 * p.height as f64)
+            .sum();
+        s.utilization = if total > 0.0 {
+            s.used_texels as f64 / total
         } else {
             0.0
         };
-        Ok(Atlas {
-            settings: settings.clone(),
-            pages,
-            charts: placed,
-            corner_uvs,
-            stats,
-        })
     }
 
     /// Draws a page: each chart in its own colour (darker where only conservatively covered),
@@ -474,26 +493,34 @@ fn mark_invalid(
     bvh: &SceneBvh,
     s: &AtlasSettings,
     normals: &NormalMatrices,
+    chosen: impl Fn(u32) -> bool + Sync,
 ) {
     let dirs = hemisphere_directions(s.validity_rays);
     let threshold = (s.backface_threshold * s.validity_rays as f32).floor() as u32;
-    page.texels.par_iter_mut().for_each(|slot| {
-        let Some(t) = slot else { return };
-        let Some(object) = state.objects.get(&t.object) else {
-            return;
-        };
-        let world_p = object.transform.transform_point3(t.position);
-        let Some(m) = normals.get(&t.object) else {
-            return;
-        };
-        let n = (*m * glam::Vec3A::from(t.normal)).normalize_or_zero();
-        let n = Vec3::from(n);
-        if n == Vec3::ZERO {
-            t.invalid = true;
-            return;
-        }
-        t.invalid = sees_back_faces(state, bvh, normals, (world_p, n), &dirs, threshold);
-    });
+    let chart_of = &page.chart_of;
+    page.texels
+        .par_iter_mut()
+        .zip(chart_of.par_iter())
+        .for_each(|(slot, &chart)| {
+            let Some(t) = slot else { return };
+            if !chosen(chart) {
+                return;
+            }
+            let Some(object) = state.objects.get(&t.object) else {
+                return;
+            };
+            let world_p = object.transform.transform_point3(t.position);
+            let Some(m) = normals.get(&t.object) else {
+                return;
+            };
+            let n = (*m * glam::Vec3A::from(t.normal)).normalize_or_zero();
+            let n = Vec3::from(n);
+            if n == Vec3::ZERO {
+                t.invalid = true;
+                return;
+            }
+            t.invalid = sees_back_faces(state, bvh, normals, (world_p, n), &dirs, threshold);
+        });
 }
 
 /// Whether more than `threshold` of the hemisphere rays (`dirs` around +Z, turned to the
