@@ -313,7 +313,8 @@ fn an_edit_behind_a_closed_wall_changes_nothing() {
     assert_equal(engine.lightmap(), &before, "the hidden move");
 }
 
-/// Random edit sessions, with edits arriving after a random number of steps: once converged,
+/// Random edit sessions (moves, materials, lights, removed and added objects), with edits
+/// arriving after a random number of steps: once converged,
 /// the lightmap is exactly a fresh accumulation of the current selection in the final scene,
 /// and bit for bit a fresh bake of the final scene with the same layout (atlas, fixed-point
 /// scale, path allocation).
@@ -330,7 +331,7 @@ fn random_edit_sessions_converge_to_a_fresh_accumulation() {
         failure_persistence: None,
         ..Default::default()
     });
-    let edit = (0u8..5, 0u32..8, -1.0f32..1.0, 0.0f32..1.0, 0usize..6);
+    let edit = (0u8..6, 0u32..8, -1.0f32..1.0, 0.0f32..1.0, 0usize..6);
     runner
         .run(&prop::collection::vec(edit, 1..5), |edits| {
             let mut engine = Engine::new(demo::cornell(), settings(), Backend::Cpu).unwrap();
@@ -371,6 +372,18 @@ fn random_edit_sessions_converge_to_a_fresh_accumulation() {
                     },
                     3 => Edit::RemoveObject {
                         object: object.into(),
+                    },
+                    // A lightmapped object added after the bake gets texels (issue 16).
+                    5 => Edit::AddObject {
+                        name: format!("added {pick}"),
+                        mesh: s.objects[&object].mesh.into(),
+                        transform: Transform {
+                            translation: [a * 0.5, 0.2 + c, a * 0.3],
+                            rotation: [0.0, 0.0, 0.0, 1.0],
+                            scale: [0.25, 0.25, 0.25],
+                        },
+                        materials: vec![MaterialId(pick % 3).into()],
+                        receives_lightmap: true,
                     },
                     _ => Edit::ModifyLight {
                         light: LightId(0).into(),
@@ -484,4 +497,100 @@ fn the_first_bake_fills_in_brightest_first() {
         "a quarter of the updates gave {:.1}% of the light",
         100.0 * quarter / last
     );
+}
+
+/// Objects added after the bake get lightmap texels (issue 16) and are lit exactly: after
+/// adding, moving mid-update, removing (the freed space taken again by the next object) and
+/// stepping to convergence, the lightmap is every time a fresh accumulation and a fresh bake
+/// with the engine's layout, bit for bit, and the added object's texels hold light.
+#[test]
+fn added_objects_get_texels_and_converge_exactly() {
+    let mut engine = Engine::new(demo::cornell(), settings(), Backend::Cpu).unwrap();
+    let budget = StepBudget::default();
+    engine.run_to_convergence(budget, 10_000).unwrap();
+    let mesh = engine.scene().current().objects[&ObjectId(6)].mesh;
+    let add = |name: &str, x: f32| Edit::AddObject {
+        name: name.into(),
+        mesh: mesh.into(),
+        transform: Transform {
+            translation: [x, 0.15, 0.1],
+            rotation: [0.0, 0.0, 0.0, 1.0],
+            scale: [0.3, 0.3, 0.3],
+        },
+        materials: vec![MaterialId(0).into()],
+        receives_lightmap: true,
+    };
+    let texels_of = |engine: &Engine, id: ObjectId| -> (usize, i64) {
+        let mut n = 0;
+        let mut light = 0;
+        for (page, acc) in engine.atlas().pages.iter().zip(&engine.lightmap().pages) {
+            for (t, s) in page.texels.iter().zip(&acc.sums) {
+                if t.is_some_and(|t| t.object == id && !t.invalid) {
+                    n += 1;
+                    light += s[1];
+                }
+            }
+        }
+        (n, light)
+    };
+    let check = |engine: &Engine, what: &str| {
+        assert_equal(engine.lightmap(), &fresh(engine), what);
+        let mut bake = Engine::with_layout(
+            engine.scene().clone(),
+            engine.layout(),
+            settings(),
+            Backend::Cpu,
+        )
+        .unwrap();
+        bake.run_to_convergence(budget, 100_000).unwrap();
+        assert_equal(engine.lightmap(), bake.lightmap(), what);
+    };
+    let version = engine.atlas_version();
+    engine.apply(&add("first", -0.4)).unwrap();
+    let first = *engine.scene().current().objects.keys().last().unwrap();
+    assert!(engine.atlas().holds(first));
+    assert!(engine.atlas_version() > version);
+    for _ in 0..3 {
+        engine.step(budget).unwrap();
+    }
+    engine
+        .apply(&Edit::MoveObject {
+            object: first.into(),
+            transform: Transform {
+                translation: [-0.3, 0.15, 0.2],
+                rotation: [0.0, 0.0, 0.0, 1.0],
+                scale: [0.3, 0.3, 0.3],
+            },
+        })
+        .unwrap();
+    engine.run_to_convergence(budget, 100_000).unwrap();
+    let (n, light) = texels_of(&engine, first);
+    assert!(
+        n > 0 && light > 0,
+        "the added box: {n} texels, light {light}"
+    );
+    check(&engine, "after adding and moving");
+    let pages = engine.atlas().pages.len();
+    let used = engine.atlas().stats.used_texels;
+    for _ in 0..2 {
+        engine.step(budget).unwrap();
+    }
+    engine
+        .apply(&Edit::RemoveObject {
+            object: first.into(),
+        })
+        .unwrap();
+    assert!(!engine.atlas().holds(first));
+    assert!(engine.atlas().stats.used_texels < used);
+    engine.step(budget).unwrap();
+    engine.apply(&add("second", 0.2)).unwrap();
+    let second = *engine.scene().current().objects.keys().last().unwrap();
+    assert_eq!(
+        engine.atlas().pages.len(),
+        pages,
+        "the freed space is taken again"
+    );
+    engine.run_to_convergence(budget, 100_000).unwrap();
+    assert!(texels_of(&engine, second).1 > 0);
+    check(&engine, "after removing and adding again");
 }

@@ -35,6 +35,7 @@ mod between;
 pub mod estimate;
 mod preview;
 mod probe;
+mod relayout;
 mod schedule;
 mod update;
 mod weights;
@@ -368,6 +369,8 @@ pub struct Engine {
     lights_cache: Mutex<HashMap<NodeRef, Vec<VirtualLight>>>,
     /// What share of a visibility footprint stale nodes' updates turn out to change.
     visibility: between::Calibration,
+    /// Bumped at every atlas change ([`relayout`]).
+    atlas_version: u64,
 }
 
 impl Engine {
@@ -478,6 +481,7 @@ impl Engine {
             balanced,
             tiles,
             order_tiles,
+            atlas_version: 0,
             footprints: Mutex::default(),
             step_batch: Vec::new(),
             step_differential: Vec::new(),
@@ -559,9 +563,22 @@ impl Engine {
     /// Applies an edit (validated; a rejected edit changes nothing) and queues what it
     /// implies. Returns the new epoch.
     pub fn apply(&mut self, edit: &Edit) -> Result<EpochId, EditError> {
+        let before = self.scene.clone();
         let state = self.scene.apply(edit)?;
+        let plan = match self.plan_atlas(before.current(), &state) {
+            Ok(plan) => plan,
+            Err(e) => {
+                self.scene = before;
+                return Err(EditError {
+                    field: "edit".into(),
+                    message: format!("no room in the lightmap for the added object: {e}"),
+                    unknown_id: false,
+                });
+            }
+        };
         self.store.update_scene(state.clone());
         self.epoch = Epoch::after(state, self.store.bvh().clone(), Some(&self.epoch));
+        self.follow_atlas(plan);
         self.visibility.age();
         // The clusters fit their lights to the scene's surfaces.
         self.lights_cache.get_mut().unwrap().clear();

@@ -72,6 +72,15 @@ impl MovedPreview {
         self.shares.is_empty()
     }
 
+    /// Takes every share off the lightmap and shows nothing until the next restart.
+    pub fn clear(&mut self, lightmap: &mut Lightmap) {
+        for (_, share) in self.shares.drain() {
+            lightmap.add_texel_changes(&share.changes, -1);
+        }
+        self.target = None;
+        self.moved.clear();
+    }
+
     /// Takes every share off the lightmap and starts leading to `target`.
     pub fn restart(&mut self, lightmap: &mut Lightmap, target: &Epoch) {
         for (_, share) in self.shares.drain() {

@@ -119,6 +119,43 @@ impl Lightmap {
         }
     }
 
+    /// Follows an atlas change ([`crate::atlas::dynamic`]): zeroed accumulators for the pages
+    /// it added, and every tile of the pages whose texels it changed marked, so a publication
+    /// takes their new layout (a chart's texels, the dilation around them) at once.
+    pub fn follow_atlas(&mut self, atlas: &Atlas, pages: &[u32]) {
+        let fresh = Lightmap::new(atlas, self.scale);
+        self.pages
+            .extend(fresh.pages.into_iter().skip(self.pages.len()));
+        self.version += 1;
+        for &page in pages {
+            let p = &mut self.pages[page as usize];
+            p.tile_versions.iter_mut().for_each(|v| *v = self.version);
+            for y in 0..p.tiles_y() {
+                for x in 0..p.tiles_x() {
+                    self.dirty.insert(TileRef { page, x, y });
+                }
+            }
+        }
+    }
+
+    /// Sets texels of a page to zero (a freed chart's, whose light no record or update
+    /// refers to any more) and marks their tiles.
+    pub fn zero_texels(&mut self, page: u32, texels: &[u32]) {
+        self.version += 1;
+        let p = &mut self.pages[page as usize];
+        let tiles_x = p.tiles_x();
+        for &i in texels {
+            p.sums[i as usize] = [0; 3];
+            let t = TileRef {
+                page,
+                x: i % p.width / TILE_SIZE,
+                y: i / p.width / TILE_SIZE,
+            };
+            p.tile_versions[(t.y * tiles_x + t.x) as usize] = self.version;
+            self.dirty.insert(t);
+        }
+    }
+
     /// Adds per-texel fixed-point deltas to a page (wrapping two's complement: the order of
     /// additions and subtractions never matters) and marks the tiles they touch.
     pub fn add_page_delta(&mut self, page: usize, delta: &[[i64; 3]]) {

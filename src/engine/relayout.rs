@@ -1,0 +1,121 @@
+//! The atlas following the scene (issue 16): an added lightmapped object gets charts, a
+//! removed one's are freed ([`crate::atlas::dynamic`]), and everything the engine keeps per
+//! texel or per sample follows.
+//!
+//! Adding needs nothing more for exactness. The new texels start at zero, which is what every
+//! baked node put there: their epochs do not hold the object, and a texel whose object an
+//! epoch lacks gets no light under it. The edit changed geometry, so every node's update is
+//! pending, and each one's differential evaluates the changed object's blocks in the new
+//! epoch.
+//!
+//! Freeing clears the texels at once so the layout depends on the edits alone, not on when
+//! updates land (a replay lays it out again texel for texel). For that, nothing may still
+//! refer to them: the moved-object preview is taken off (the next step restarts it, as after
+//! any geometry edit), records with terms there are dropped (the update then evaluates
+//! instead of reading them, with the same bits), and the texels are zeroed. Updates only
+//! visit the atlas's blocks, so no later subtraction reaches them.
+
+use super::*;
+use crate::atlas::dynamic::Placement;
+use crate::scene::{ObjectId, SceneState};
+
+/// What an edit does to the atlas, planned before anything takes the edit.
+pub(super) struct AtlasPlan {
+    removed: Vec<ObjectId>,
+    placed: Vec<Placement>,
+}
+
+impl Engine {
+    /// Plans the atlas change from `before` to `after`: the lightmapped objects that left,
+    /// and charts for those that came (one edit adds at most one object).
+    pub(super) fn plan_atlas(
+        &self,
+        before: &SceneState,
+        after: &SceneState,
+    ) -> Result<AtlasPlan, crate::atlas::AtlasError> {
+        let removed = before
+            .objects
+            .keys()
+            .filter(|id| !after.objects.contains_key(id) && self.atlas.holds(**id))
+            .copied()
+            .collect();
+        let added: Vec<ObjectId> = after
+            .objects
+            .keys()
+            .filter(|id| !before.objects.contains_key(id))
+            .copied()
+            .collect();
+        debug_assert!(added.len() <= 1, "one edit adds one object");
+        let placed = added
+            .into_iter()
+            .map(|id| self.atlas.plan_object(id, after))
+            .collect::<Result<_, _>>()?;
+        Ok(AtlasPlan { removed, placed })
+    }
+
+    /// Carries out a plan on the atlas (under the current epoch, whose hierarchy the
+    /// validity test of new texels traces) and makes the lightmap, the samples and the
+    /// footprints follow it.
+    pub(super) fn follow_atlas(&mut self, plan: AtlasPlan) {
+        let mut pages = BTreeSet::new();
+        if !plan.removed.is_empty() {
+            self.preview.clear(&mut self.lightmap);
+        }
+        for id in plan.removed {
+            let texels: Vec<(u32, Vec<u32>)> = self
+                .atlas
+                .pages
+                .iter()
+                .enumerate()
+                .map(|(p, page)| {
+                    let on = page
+                        .texels
+                        .iter()
+                        .enumerate()
+                        .filter(|(_, t)| t.is_some_and(|t| t.object == id))
+                        .map(|(i, _)| i as u32)
+                        .collect();
+                    (p as u32, on)
+                })
+                .filter(|(_, on): &(u32, Vec<u32>)| !on.is_empty())
+                .collect();
+            for b in self.baked.values_mut() {
+                for record in &mut b.terms {
+                    let touches = record.as_ref().is_some_and(|c| {
+                        c.pages().iter().any(|(p, terms)| {
+                            texels.iter().any(|(q, on)| {
+                                q == p && terms.iter().any(|t| on.binary_search(&t.texel).is_ok())
+                            })
+                        })
+                    });
+                    if touches {
+                        *record = None;
+                    }
+                }
+            }
+            for (page, on) in &texels {
+                self.lightmap.zero_texels(*page, on);
+            }
+            pages.extend(self.atlas.free_object(id).pages);
+        }
+        let state = self.epoch.state.clone();
+        for p in plan.placed {
+            pages.extend(self.atlas.commit(p, &state, Some(&self.epoch.bvh)).pages);
+        }
+        if pages.is_empty() {
+            return;
+        }
+        let pages: Vec<u32> = pages.into_iter().collect();
+        self.lightmap.follow_atlas(&self.atlas, &pages);
+        self.tiles = Tiles::new(&self.atlas, estimate::SAMPLE_TARGET);
+        self.order_tiles = Tiles::new(&self.atlas, 0);
+        *self.footprints.get_mut().unwrap() = FootprintCache::default();
+        self.atlas_version += 1;
+    }
+
+    /// Bumped whenever the atlas changes: a publisher compares it to know when to take the
+    /// new layout.
+    pub fn atlas_version(&self) -> u64 {
+        self.atlas_version
+    }
+}
