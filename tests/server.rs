@@ -417,3 +417,66 @@ async fn editors_address_objects_and_lights_by_name() {
     assert_eq!(scene["epoch"], 2);
     server.stop().await;
 }
+
+/// Objects added through the websocket get lightmap texels (issue 16): a large one that
+/// fits on no page makes a new page, announced with `pages` before its frames; a subscriber
+/// to every page rebuilds it, and every page, the new one included, equals the server's EXR
+/// bit for bit once converged.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn added_objects_are_lit_on_new_pages_subscribers_are_told_of() {
+    let mut s = settings();
+    s.atlas.texels_per_metre = 16.0;
+    let server = start(ServeOptions::new(demo::cornell(), "demo:cornell", s))
+        .await
+        .unwrap();
+    let addr = server.addr;
+    let mut editor = Client::connect(addr).await;
+    editor.hello("editor", Some(&server.token)).await;
+    let mut viewer = Client::connect(addr).await;
+    let welcome = viewer.hello("viewer", None).await;
+    let pages = welcome["pages"].as_array().unwrap().len();
+    viewer
+        .subscribe(json!({"type": "subscribe", "id": 1, "encoding": "f32"}))
+        .await;
+    wait_converged(addr).await;
+    // The short box's mesh as a plate on the floor, wider than any gap the page has, and a
+    // small box.
+    for (name, scale, height) in [("plate", [2.8, 0.05, 2.8], 0.02), ("small", [0.2; 3], 0.8)] {
+        let ack = editor
+            .request(
+                json!({"type": "edit", "id": name, "edit": {"edit": "add_object",
+                "name": name, "mesh": "short_box", "materials": ["white"],
+                "transform": {"translation": [0.0, height, 0.0], "scale": scale}}}),
+            )
+            .await;
+        assert_eq!(ack["type"], "ack", "{ack}");
+    }
+    let seq = wait_converged(addr).await["seq"].as_u64().unwrap();
+    viewer
+        .pump_until(|m| m.at == Some(seq) && m.converged())
+        .await;
+    assert!(viewer.seen.iter().any(|m| m["type"] == "pages"));
+    for m in &viewer.seen {
+        assert_valid(server_schema(), m);
+    }
+    assert!(
+        viewer.mirror.pages.len() > pages,
+        "no page was added: {} pages",
+        viewer.mirror.pages.len()
+    );
+    let scene = editor.request(json!({"type": "scene", "id": "s"})).await;
+    assert_valid(server_schema(), &scene);
+    for (p, (_, _, texels)) in viewer.mirror.pages.iter().enumerate() {
+        let (_, exr) = server_page(addr, p).await;
+        assert_eq!(bits(texels), bits(&exr), "page {p}");
+    }
+    let new_page = &viewer.mirror.pages[pages].2;
+    assert!(
+        new_page.iter().any(|t| t[1] > 0.0),
+        "the new page holds no light"
+    );
+    for c in [editor, viewer] {
+        c.close().await;
+    }
+    server.stop().await;
+}

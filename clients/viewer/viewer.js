@@ -176,26 +176,34 @@ function onState(m) {
 
 function send(m) { if (state.ws && state.ws.readyState === 1) state.ws.send(JSON.stringify(m)); }
 
+// A canvas per page; pages the atlas gains later (`pages` message) are appended.
+function addPages(pages) {
+  const box = $("pages");
+  for (let i = state.pages.length; i < pages.length; i++) state.pages.push(makePage(box, pages[i], i));
+}
+
+function makePage(box, pg, i) {
+  const div = document.createElement("div");
+  div.className = "page";
+  div.title = `page ${i}: ${pg.width}×${pg.height}`;
+  const canvas = document.createElement("canvas");
+  canvas.width = pg.width; canvas.height = pg.height;
+  const overlay = document.createElement("canvas");
+  overlay.width = pg.width; overlay.height = pg.height; overlay.className = "overlay";
+  div.append(canvas, overlay);
+  box.append(div);
+  const resize = () => { overlay.style.width = canvas.clientWidth + "px"; overlay.style.height = canvas.clientHeight + "px"; };
+  requestAnimationFrame(resize);
+  return { width: pg.width, height: pg.height, lux: new Float32Array(pg.width * pg.height * 3),
+           ctx: canvas.getContext("2d"), overlay, dirty: [] };
+}
+
 function onWelcome(m) {
   state.tileSize = m.tile_size;
   state.role = m.role;
-  const box = $("pages");
-  box.innerHTML = "";
-  state.pages = m.pages.map((pg, i) => {
-    const div = document.createElement("div");
-    div.className = "page";
-    div.title = `page ${i}: ${pg.width}×${pg.height}`;
-    const canvas = document.createElement("canvas");
-    canvas.width = pg.width; canvas.height = pg.height;
-    const overlay = document.createElement("canvas");
-    overlay.width = pg.width; overlay.height = pg.height; overlay.className = "overlay";
-    div.append(canvas, overlay);
-    box.append(div);
-    const resize = () => { overlay.style.width = canvas.clientWidth + "px"; overlay.style.height = canvas.clientHeight + "px"; };
-    requestAnimationFrame(resize);
-    return { width: pg.width, height: pg.height, lux: new Float32Array(pg.width * pg.height * 3),
-             ctx: canvas.getContext("2d"), overlay, dirty: [] };
-  });
+  $("pages").innerHTML = "";
+  state.pages = [];
+  addPages(m.pages);
   send({ type: "subscribe", id: "sub", encoding: "rgbe", tile_estimates: true });
   send({ type: "scene", id: "scene" });
   const editor = m.role === "editor";
@@ -223,6 +231,7 @@ function connect(token) {
     switch (m.type) {
       case "welcome": onWelcome(m); break;
       case "snapshot": case "update": onState(m); break;
+      case "pages": addPages(m.pages); break;
       case "scene": state.scene = m; break;
       case "ack": log(`edit ${m.id} accepted: epoch ${m.epoch}`); break;
       case "error":

@@ -563,19 +563,9 @@ impl Engine {
     /// Applies an edit (validated; a rejected edit changes nothing) and queues what it
     /// implies. Returns the new epoch.
     pub fn apply(&mut self, edit: &Edit) -> Result<EpochId, EditError> {
-        let before = self.scene.clone();
+        let before = self.scene.current().clone();
         let state = self.scene.apply(edit)?;
-        let plan = match self.plan_atlas(before.current(), &state) {
-            Ok(plan) => plan,
-            Err(e) => {
-                self.scene = before;
-                return Err(EditError {
-                    field: "edit".into(),
-                    message: format!("no room in the lightmap for the added object: {e}"),
-                    unknown_id: false,
-                });
-            }
-        };
+        let plan = self.plan_atlas(&before, &state);
         self.store.update_scene(state.clone());
         self.epoch = Epoch::after(state, self.store.bvh().clone(), Some(&self.epoch));
         self.follow_atlas(plan);

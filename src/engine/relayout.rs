@@ -27,12 +27,11 @@ pub(super) struct AtlasPlan {
 
 impl Engine {
     /// Plans the atlas change from `before` to `after`: the lightmapped objects that left,
-    /// and charts for those that came (one edit adds at most one object).
-    pub(super) fn plan_atlas(
-        &self,
-        before: &SceneState,
-        after: &SceneState,
-    ) -> Result<AtlasPlan, crate::atlas::AtlasError> {
+    /// and charts for those that came (one edit adds at most one object). An object whose
+    /// charts would pass the atlas's texel limit gets none and stays unlit (it still casts
+    /// shadows and bounces light), with a warning: the edit was accepted on the scene alone,
+    /// and the layout stays a function of the edits.
+    pub(super) fn plan_atlas(&self, before: &SceneState, after: &SceneState) -> AtlasPlan {
         let removed = before
             .objects
             .keys()
@@ -48,9 +47,15 @@ impl Engine {
         debug_assert!(added.len() <= 1, "one edit adds one object");
         let placed = added
             .into_iter()
-            .map(|id| self.atlas.plan_object(id, after))
-            .collect::<Result<_, _>>()?;
-        Ok(AtlasPlan { removed, placed })
+            .filter_map(|id| match self.atlas.plan_object(id, after) {
+                Ok(p) => Some(p),
+                Err(e) => {
+                    tracing::warn!("object {} gets no lightmap texels: {e}", id.0);
+                    None
+                }
+            })
+            .collect();
+        AtlasPlan { removed, placed }
     }
 
     /// Carries out a plan on the atlas (under the current epoch, whose hierarchy the

@@ -31,6 +31,8 @@ struct Subscription {
     region: Option<Region>,
     encoding: Encoding,
     tile_estimates: bool,
+    /// Subscribed to every page, those added later too.
+    all_pages: bool,
     /// The publication the subscriber's tiles are at; `None` before the snapshot.
     at: Option<u64>,
 }
@@ -115,6 +117,8 @@ struct Session {
     sink: Sink,
     role: Option<Role>,
     subscription: Option<Subscription>,
+    /// Pages the client was told of (in `welcome`, then `pages`).
+    pages_told: usize,
     /// Replies still to come from the engine thread, sent in request order.
     pending: futures_util::stream::FuturesOrdered<PendingReply>,
     /// Probes of this connection not answered yet.
@@ -124,6 +128,19 @@ struct Session {
 /// Probes one connection may have in flight (the server's whole queue is
 /// [`super::probes::MAX_QUEUED`]).
 const MAX_PROBES_IN_FLIGHT: usize = 4;
+
+/// Every published page's size and tiles, as `welcome` and `pages` tell them.
+fn page_infos(p: &super::published::Published) -> Vec<PageInfo> {
+    p.pages
+        .iter()
+        .map(|pg| PageInfo {
+            width: pg.width,
+            height: pg.height,
+            tiles_x: pg.tiles_x,
+            tiles_y: pg.tiles_y,
+        })
+        .collect()
+}
 
 /// Serves one websocket until the client goes or the transport fails.
 pub async fn serve(socket: WebSocket, app: Arc<App>) {
@@ -165,6 +182,7 @@ pub async fn serve(socket: WebSocket, app: Arc<App>) {
         sink,
         role: None,
         subscription: None,
+        pages_told: 0,
         pending: futures_util::stream::FuturesOrdered::new(),
         probes_in_flight: Arc::default(),
     };
@@ -510,6 +528,7 @@ impl Session {
         self.role = Some(h.role);
         let welcome = {
             let p = self.app.shared.published.read().unwrap();
+            self.pages_told = p.pages.len();
             ServerMessage::Welcome {
                 id,
                 protocol: version,
@@ -518,16 +537,7 @@ impl Session {
                 epoch: p.epoch,
                 seq: p.seq,
                 tile_size: TILE_SIZE,
-                pages: p
-                    .pages
-                    .iter()
-                    .map(|pg| PageInfo {
-                        width: pg.width,
-                        height: pg.height,
-                        tiles_x: pg.tiles_x,
-                        tiles_y: pg.tiles_y,
-                    })
-                    .collect(),
+                pages: page_infos(&p),
                 limits: self.app.limits,
             }
         };
@@ -552,6 +562,7 @@ impl Session {
 
     async fn subscribe(&mut self, id: Option<MsgId>, s: SubscribeMsg) -> bool {
         let page_count = self.app.shared.published.read().unwrap().pages.len() as u32;
+        let all_pages = s.pages.is_none();
         let pages = match s.pages {
             None => (0..page_count).collect(),
             Some(p) => {
@@ -581,6 +592,7 @@ impl Session {
             region: s.region,
             encoding: s.encoding,
             tile_estimates: s.tile_estimates,
+            all_pages,
             at: None,
         });
         if self
@@ -607,10 +619,16 @@ impl Session {
             sub.at = None;
         }
         let since = sub.at;
-        let (seq, epoch, estimate, tiles, errors) = {
+        let (seq, epoch, estimate, tiles, errors, added_pages) = {
             let p = self.app.shared.published.read().unwrap();
             if since == Some(p.seq) {
                 return Ok(());
+            }
+            // Pages the atlas gained since the client was told: announced before the
+            // frames that fill them, and part of a subscription to every page.
+            let added_pages = (p.pages.len() > self.pages_told).then(|| page_infos(&p));
+            if sub.all_pages {
+                sub.pages = (0..p.pages.len() as u32).collect();
             }
             let mut tiles = Vec::new();
             let mut errors = Vec::new();
@@ -640,7 +658,14 @@ impl Session {
             // Converged only once every accepted edit is applied too (as /healthz says).
             let mut estimate = EstimateMsg::from(&p.estimate);
             estimate.converged = self.app.shared.settled(&p);
-            (p.seq, p.epoch, estimate, tiles, errors)
+            (p.seq, p.epoch, estimate, tiles, errors, added_pages)
+        };
+        if let Some(pages) = added_pages {
+            self.pages_told = pages.len();
+            self.send(ServerMessage::Pages { seq, pages }).await?;
+        }
+        let Some(sub) = &mut self.subscription else {
+            return Ok(());
         };
         let encoding = sub.encoding;
         let want_errors = sub.tile_estimates;

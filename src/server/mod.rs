@@ -296,6 +296,7 @@ pub async fn start(options: ServeOptions) -> Result<Running, StartError> {
         shared: shared.clone(),
         pacing,
         fail_after_steps: fail_engine_after_steps,
+        published_atlas: 0,
     };
     let engine_thread = std::thread::Builder::new()
         .name("kiln-engine".into())

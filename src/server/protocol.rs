@@ -602,6 +602,12 @@ pub enum ServerMessage {
         #[serde(skip_serializing_if = "Option::is_none", default)]
         tile_estimates: Option<Vec<TileEstimate>>,
     },
+    /// The atlas gained pages (an added object's charts found no room): every page, sent
+    /// before the frames of state `seq`, the first to fill the new ones.
+    Pages {
+        seq: u64,
+        pages: Vec<PageInfo>,
+    },
     /// Ends a delta: the `frames` binary frames before it take the subscriber's tiles from
     /// state `base` (the last snapshot or update it got) to state `seq`.
     Update {

@@ -134,6 +134,37 @@ impl Published {
         published
     }
 
+    /// Takes a changed atlas ([`crate::atlas::dynamic`]): pages keep their size, so each
+    /// keeps its tiles and takes the new validity mask; added pages come with empty tiles.
+    /// The tiles whose texels changed are among the lightmap's dirty ones, and
+    /// [`Published::refresh_tiles`] computes them with the new masks.
+    pub fn follow_atlas(&mut self, atlas: Arc<Atlas>) {
+        for (i, p) in atlas.pages.iter().enumerate() {
+            let valid = p
+                .texels
+                .iter()
+                .map(|t| t.as_ref().is_some_and(|t| !t.invalid))
+                .collect();
+            if let Some(pg) = self.pages.get_mut(i) {
+                pg.valid = valid;
+                continue;
+            }
+            let (tiles_x, tiles_y) = (p.width.div_ceil(TILE_SIZE), p.height.div_ceil(TILE_SIZE));
+            let n = (tiles_x * tiles_y) as usize;
+            self.pages.push(PublishedPage {
+                width: p.width,
+                height: p.height,
+                tiles_x,
+                tiles_y,
+                valid,
+                tiles: (0..n).map(|_| Arc::new(Vec::new())).collect(),
+                tile_seq: vec![0; n],
+                tile_error: vec![0.0; n],
+            });
+        }
+        self.atlas = atlas;
+    }
+
     /// Dilated texels of one tile, from a window around it.
     fn tile_view(&self, lightmap: &Lightmap, t: TileRef) -> Vec<[f32; 3]> {
         let pg = &self.pages[t.page as usize];

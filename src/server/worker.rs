@@ -98,6 +98,8 @@ pub struct Worker {
     pub pacing: Pacing,
     /// Steps fail after this many ([`super::ServeOptions::fail_engine_after_steps`]).
     pub fail_after_steps: Option<u64>,
+    /// The engine's atlas version the published state holds.
+    pub published_atlas: u64,
 }
 
 impl Worker {
@@ -255,7 +257,13 @@ impl Worker {
         let (estimate, tile_errors) = self.engine.estimate_with_tiles();
         let state = self.engine.scene().current().clone();
         let journal_length = self.shared.journal_length.load(Relaxed);
+        let atlas = (self.engine.atlas_version() != self.published_atlas)
+            .then(|| Arc::new(self.engine.atlas().clone()));
         let mut p = self.shared.published.write().unwrap();
+        if let Some(atlas) = atlas {
+            p.follow_atlas(atlas);
+            self.published_atlas = self.engine.atlas_version();
+        }
         let next = p.seq + 1;
         let changed = p.refresh_tiles(self.engine.lightmap(), &dirty, next);
         if changed == 0

@@ -248,6 +248,18 @@ impl Mirror {
     }
 
     fn text(&mut self, m: &Value) -> Option<Action> {
+        if m["type"] == "pages" {
+            // The atlas gained pages: the ones there are keep their texels.
+            let told = m["pages"].as_array().unwrap();
+            for p in &told[self.pages.len().min(told.len())..] {
+                let (w, h) = (
+                    p["width"].as_u64().unwrap() as u32,
+                    p["height"].as_u64().unwrap() as u32,
+                );
+                self.pages.push((w, h, vec![[0.0; 3]; (w * h) as usize]));
+            }
+            return None;
+        }
         let frames = m["frames"].as_u64();
         let seq = m["seq"].as_u64();
         let action = match m["type"].as_str() {

@@ -199,6 +199,10 @@ class Client:
                 kind = message.get("type")
                 if kind in ("snapshot", "update"):
                     await self._closed(message)
+                elif kind == "pages":
+                    self.welcome["pages"] = message["pages"]
+                    if self.cache is not None:
+                        self.cache.grow(message["pages"])
                 elif message.get("id") in self._pending:
                     self._pending.pop(message["id"]).set_result(message)
         except ConnectionClosed:

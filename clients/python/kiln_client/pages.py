@@ -23,6 +23,12 @@ class PageCache:
         self.pending: list[Frame] = []
         self.gaps = 0
 
+    def grow(self, pages: list[dict]) -> None:
+        """Takes a `pages` message: the atlas gained pages (an added object's charts found no
+        room); the pages there were keep their texels."""
+        for p in pages[len(self.pages):]:
+            self.pages.append(np.zeros((p["height"], p["width"], 3), dtype=np.float32))
+
     def add(self, frame: Frame) -> None:
         self.pending.append(frame)
 
