@@ -278,3 +278,31 @@ proptest! {
         check_padding_and_coverage(&scene, &s);
     }
 }
+
+/// The layout is a function of the scene: built twice from Blender-made files (whose meshes
+/// share edges in many ways), every texel is the same. Chart growth once followed a hash
+/// map's order, which changes from one map to the next: two bakes of one file differed.
+#[test]
+fn the_same_scene_lays_out_the_same_texels() {
+    for file in ["room_spots.glb", "courtyard_sun.glb"] {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("tests/data")
+            .join(file);
+        let scene = kiln::scene::gltf_import::load_path(&path).unwrap().scene;
+        let settings = kiln::atlas::AtlasSettings {
+            texels_per_metre: 5.0,
+            validity_rays: 0,
+            ..Default::default()
+        };
+        let a = kiln::atlas::Atlas::build(scene.current(), &settings, None).unwrap();
+        for _ in 0..3 {
+            let b = kiln::atlas::Atlas::build(scene.current(), &settings, None).unwrap();
+            for (p, q) in a.pages.iter().zip(&b.pages) {
+                assert!(
+                    p.texels == q.texels,
+                    "{file}: the texels differ between builds"
+                );
+            }
+        }
+    }
+}

@@ -120,7 +120,9 @@ fn edge_key(mesh: &Mesh, a: u32, b: u32) -> EdgeKey {
 }
 
 fn adjacency(mesh: &Mesh) -> Vec<Vec<u32>> {
-    let mut edges: HashMap<EdgeKey, Vec<u32>> = HashMap::new();
+    // Ordered: the neighbour lists' order decides how charts grow, and a hash map's order
+    // differs from run to run (two bakes of one scene laid out different texels).
+    let mut edges: std::collections::BTreeMap<EdgeKey, Vec<u32>> = Default::default();
     for (t, &[a, b, c]) in mesh.triangles.iter().enumerate() {
         for (x, y) in [(a, b), (b, c), (c, a)] {
             edges
