@@ -357,7 +357,7 @@ fn the_device_engine_edits_locally_and_ends_on_the_cpu_bits() {
     let mut dev = Engine::new(
         scene.clone(),
         office_settings(),
-        Backend::Gpu(Box::new(gpu)),
+        Backend::Gpu(std::sync::Arc::new(gpu)),
     )
     .unwrap();
     let mut cpu = Engine::new(scene.clone(), office_settings(), Backend::Cpu).unwrap();

@@ -176,9 +176,15 @@ function onState(m) {
 
 function send(m) { if (state.ws && state.ws.readyState === 1) state.ws.send(JSON.stringify(m)); }
 
-// A canvas per page; pages the atlas gains later (`pages` message) are appended.
-function addPages(pages) {
+// A canvas per page. A `pages` message (the atlas gained pages, or a scene was uploaded)
+// keeps the pages of the same size and makes the others anew.
+function setPages(pages) {
   const box = $("pages");
+  const same = (p, pg) => p && p.width === pg.width && p.height === pg.height;
+  if (pages.length < state.pages.length || pages.some((pg, i) => state.pages[i] && !same(state.pages[i], pg))) {
+    box.innerHTML = "";
+    state.pages = [];
+  }
   for (let i = state.pages.length; i < pages.length; i++) state.pages.push(makePage(box, pages[i], i));
 }
 
@@ -203,7 +209,7 @@ function onWelcome(m) {
   state.role = m.role;
   $("pages").innerHTML = "";
   state.pages = [];
-  addPages(m.pages);
+  setPages(m.pages);
   send({ type: "subscribe", id: "sub", encoding: "rgbe", tile_estimates: true });
   send({ type: "scene", id: "scene" });
   const editor = m.role === "editor";
@@ -231,7 +237,7 @@ function connect(token) {
     switch (m.type) {
       case "welcome": onWelcome(m); break;
       case "snapshot": case "update": onState(m); break;
-      case "pages": addPages(m.pages); break;
+      case "pages": setPages(m.pages); break;
       case "scene": state.scene = m; break;
       case "ack": log(`edit ${m.id} accepted: epoch ${m.epoch}`); break;
       case "error":

@@ -12,12 +12,14 @@ pub enum BackendError {
     UnknownDevice(String),
 }
 
-/// Where accumulation runs.
+/// Where accumulation runs. A clone shares the device (an engine built on an uploaded
+/// scene takes the server's).
+#[derive(Clone)]
 pub enum Backend {
     /// The kernel's CPU twin on rayon threads.
     Cpu,
     /// The kernel on a wgpu device.
-    Gpu(Box<gpu::GpuAccumulator>),
+    Gpu(std::sync::Arc<gpu::GpuAccumulator>),
 }
 
 impl Backend {
@@ -38,7 +40,7 @@ impl Backend {
                                 "GPU {} ({:?}, {:?}): asked for",
                                 g.device.info.name, g.device.info.backend, g.device.info.device_type
                             );
-                            return Ok((Backend::Gpu(Box::new(g)), why));
+                            return Ok((Backend::Gpu(std::sync::Arc::new(g)), why));
                         }
                         Err(e) => errors.push(e.to_string()),
                     }
@@ -51,7 +53,7 @@ impl Backend {
                         "GPU {} ({:?}): a hardware adapter",
                         g.device.info.name, g.device.info.backend
                     );
-                    Ok((Backend::Gpu(Box::new(g)), why))
+                    Ok((Backend::Gpu(std::sync::Arc::new(g)), why))
                 }
                 Ok(g) => Ok((
                     Backend::Cpu,

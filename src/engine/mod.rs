@@ -498,6 +498,12 @@ impl Engine {
         })
     }
 
+    /// The settings and backend the engine was built with: an engine on an uploaded scene
+    /// is built with the same.
+    pub fn settings_and_backend(&self) -> (&BakeSettings, &Backend) {
+        (&self.settings, &self.backend)
+    }
+
     pub fn setup_times(&self) -> SetupTimes {
         self.setup
     }

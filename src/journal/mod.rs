@@ -590,7 +590,64 @@ impl Journal {
     pub fn path(&self) -> &Path {
         &self.path
     }
+
+    /// Starts the journal in `dir` over from an uploaded scene (issue 16): the journal there
+    /// is moved whole into `dir/before-N/` (the first free N), the scene's GLB is kept as
+    /// [`SCENE_FILE`] and `origin` names it, so a restart and `kiln replay` start from it.
+    /// The new GLB is written and synced before anything is moved; if a move fails, what
+    /// was moved is put back. Returns the new, empty journal and where the old one went.
+    pub fn start_over(
+        dir: &Path,
+        origin: &Origin,
+        glb: &[u8],
+    ) -> Result<(Journal, Option<PathBuf>), JournalError> {
+        std::fs::create_dir_all(dir).map_err(io(format_args!("creating {}", dir.display())))?;
+        let incoming = dir.join(format!("{SCENE_FILE}.incoming"));
+        write_synced(&incoming, glb)?;
+        let present: Vec<&str> = [EDITS_FILE, HEAD_FILE, ORIGIN_FILE, SCENE_FILE]
+            .into_iter()
+            .filter(|f| dir.join(f).exists())
+            .collect();
+        let mut aside = None;
+        if !present.is_empty() {
+            let to = (1..)
+                .map(|k| dir.join(format!("before-{k}")))
+                .find(|p| !p.exists())
+                .expect("a free name");
+            std::fs::create_dir(&to).map_err(io(format_args!("creating {}", to.display())))?;
+            let mut moved = Vec::new();
+            for f in &present {
+                if let Err(e) = std::fs::rename(dir.join(f), to.join(f)) {
+                    for m in &moved {
+                        let _ = std::fs::rename(to.join(m), dir.join(m));
+                    }
+                    let _ = std::fs::remove_dir(&to);
+                    let _ = std::fs::remove_file(&incoming);
+                    return Err(io(format_args!("moving {} aside", dir.join(f).display()))(
+                        e,
+                    ));
+                }
+                moved.push(*f);
+            }
+            aside = Some(to);
+        }
+        std::fs::rename(&incoming, dir.join(SCENE_FILE))
+            .map_err(io(format_args!("renaming {}", incoming.display())))?;
+        let (journal, _, _) = Journal::open(dir, origin)?;
+        Ok((journal, aside))
+    }
 }
+
+/// The origin of a journal that starts from an uploaded scene (`upload:NAME`), if `dir`
+/// holds one: a server restarted on the journal serves that scene, from the journal's own
+/// copy, whatever scene it was started with.
+pub fn uploaded_origin(dir: &Path) -> Option<Origin> {
+    let origin = Origin::read(dir).ok()?;
+    origin.scene.starts_with(UPLOAD_PREFIX).then_some(origin)
+}
+
+/// How an uploaded scene is named in an origin: `upload:NAME`.
+pub const UPLOAD_PREFIX: &str = "upload:";
 
 fn write_synced(path: &Path, bytes: &[u8]) -> Result<(), JournalError> {
     let mut f =

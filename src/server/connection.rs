@@ -117,8 +117,8 @@ struct Session {
     sink: Sink,
     role: Option<Role>,
     subscription: Option<Subscription>,
-    /// Pages the client was told of (in `welcome`, then `pages`).
-    pages_told: usize,
+    /// The page layout the client was told of (in `welcome`, then `pages`).
+    layout_told: u64,
     /// Replies still to come from the engine thread, sent in request order.
     pending: futures_util::stream::FuturesOrdered<PendingReply>,
     /// Probes of this connection not answered yet.
@@ -182,7 +182,7 @@ pub async fn serve(socket: WebSocket, app: Arc<App>) {
         sink,
         role: None,
         subscription: None,
-        pages_told: 0,
+        layout_told: 0,
         pending: futures_util::stream::FuturesOrdered::new(),
         probes_in_flight: Arc::default(),
     };
@@ -528,7 +528,7 @@ impl Session {
         self.role = Some(h.role);
         let welcome = {
             let p = self.app.shared.published.read().unwrap();
-            self.pages_told = p.pages.len();
+            self.layout_told = p.layout;
             ServerMessage::Welcome {
                 id,
                 protocol: version,
@@ -624,12 +624,14 @@ impl Session {
             if since == Some(p.seq) {
                 return Ok(());
             }
-            // Pages the atlas gained since the client was told: announced before the
-            // frames that fill them, and part of a subscription to every page.
-            let added_pages = (p.pages.len() > self.pages_told).then(|| page_infos(&p));
+            // Pages the atlas gained, or a new scene's, since the client was told:
+            // announced before the frames that fill them. A subscription to every page takes
+            // the new ones; one to named pages loses those there are no more.
+            let added_pages = (p.layout != self.layout_told).then(|| (p.layout, page_infos(&p)));
             if sub.all_pages {
                 sub.pages = (0..p.pages.len() as u32).collect();
             }
+            sub.pages.retain(|&page| (page as usize) < p.pages.len());
             let mut tiles = Vec::new();
             let mut errors = Vec::new();
             for &page in &sub.pages {
@@ -660,8 +662,8 @@ impl Session {
             estimate.converged = self.app.shared.settled(&p);
             (p.seq, p.epoch, estimate, tiles, errors, added_pages)
         };
-        if let Some(pages) = added_pages {
-            self.pages_told = pages.len();
+        if let Some((layout, pages)) = added_pages {
+            self.layout_told = layout;
             self.send(ServerMessage::Pages { seq, pages }).await?;
         }
         let Some(sub) = &mut self.subscription else {

@@ -32,6 +32,19 @@ pub enum EditBatch {
         light: crate::scene::LightId,
         table: Arc<crate::scene::photometry::PhotometricTable>,
     },
+    /// `PUT /scene`: a new scene, its engine already built, to serve from now on.
+    Load(Box<Upload>),
+}
+
+/// An uploaded scene ready to take over.
+pub struct Upload {
+    pub engine: crate::engine::Engine,
+    /// The GLB it was read from, kept beside the journal.
+    pub glb: Vec<u8>,
+    /// `upload:NAME`.
+    pub origin_name: String,
+    /// Told once the engine thread serves the scene (published).
+    pub served: oneshot::Sender<()>,
 }
 
 /// An edit batch from a connection.
@@ -58,6 +71,11 @@ impl Gate {
             let t = Instant::now();
             let edits = match r.batch {
                 EditBatch::Edits(e) => e,
+                EditBatch::Load(upload) => {
+                    let result = self.load(*upload);
+                    let _ = r.reply.send(result);
+                    continue;
+                }
                 EditBatch::Profile { light, table } => {
                     match super::assets::profile_edit(table, light, self.scene.current()) {
                         Ok(e) => vec![e],
@@ -88,6 +106,65 @@ impl Gate {
             m.edit_apply_seconds.observe(t.elapsed().as_secs_f64());
             let _ = r.reply.send(result);
         }
+    }
+
+    /// Makes an uploaded scene the one every later edit applies to: the journal starts over
+    /// from it ([`Journal::start_over`]), then the engine thread takes its engine. Edits
+    /// accepted before it are applied before it; those after, on it.
+    fn load(&mut self, upload: Upload) -> Result<Accepted, ProtocolError> {
+        let Upload {
+            engine,
+            glb,
+            origin_name,
+            served,
+        } = upload;
+        if let Some(j) = &self.journal {
+            let dir = j
+                .path()
+                .parent()
+                .map(std::path::Path::to_path_buf)
+                .unwrap_or_default();
+            let origin = crate::journal::Origin {
+                format: crate::journal::Origin::FORMAT.into(),
+                scene: origin_name.clone(),
+                scene_hash: crate::journal::fnv1a_hex(&glb),
+                settings: engine.settings_and_backend().0.origin_text(),
+            };
+            let (journal, aside) = Journal::start_over(&dir, &origin, &glb).map_err(|e| {
+                tracing::error!("journal: {e}");
+                ProtocolError::new(
+                    ErrorCode::Internal,
+                    format!("the journal could not start over from the uploaded scene, nothing changed: {e}"),
+                )
+            })?;
+            if let Some(a) = aside {
+                tracing::warn!(
+                    "scene {origin_name} uploaded; the journal before it was moved to {}",
+                    a.display()
+                );
+            }
+            self.journal = Some(journal);
+        }
+        self.scene = engine.scene().clone();
+        let epoch = self.scene.current().epoch.0;
+        self.shared.accepted_epoch.store(epoch, Relaxed);
+        self.shared.journal_length.store(0, Relaxed);
+        self.shared.metrics.command_queue.fetch_add(1, Relaxed);
+        if self
+            .engine
+            .send(Command::Load {
+                engine: Box::new(engine),
+                served,
+            })
+            .is_err()
+        {
+            self.shared.metrics.command_queue.fetch_sub(1, Relaxed);
+        }
+        Ok(Accepted {
+            epoch,
+            journal_length: 0,
+            created: Created::default(),
+        })
     }
 
     /// Validates a batch on a copy of the scene, journals it, then makes it the gate's scene.

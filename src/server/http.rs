@@ -28,6 +28,12 @@ pub fn router(app: Arc<App>) -> Router {
         .route("/metrics", get(metrics))
         .route("/lightmap/{file}", get(lightmap_page))
         .route("/scene.glb", get(scene_glb))
+        .route(
+            "/scene",
+            axum::routing::put(put_scene).layer(axum::extract::DefaultBodyLimit::max(
+                app.limits.max_scene_bytes,
+            )),
+        )
         .route("/probe", post(probe))
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
@@ -77,6 +83,145 @@ async fn cors(request: axum::extract::Request, next: axum::middleware::Next) -> 
 
 /// Largest HTTP request body (`POST /probe`).
 const MAX_BODY_BYTES: usize = 8 << 20;
+
+/// The `name` of an uploaded scene.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct SceneQuery {
+    name: Option<String>,
+}
+
+/// `PUT /scene` (issue 16): an editor uploads a GLB (`Authorization: Bearer TOKEN`, at most
+/// `max_scene_bytes`) and the server serves it from now on: its engine is built here, off
+/// the engine thread, so a scene that does not load or lay out changes nothing; then the
+/// gate starts the journal over from it (origin `upload:NAME`, the GLB kept beside it) and
+/// the engine thread takes it. Subscribers get the new pages and every tile.
+async fn put_scene(
+    State(app): State<Arc<App>>,
+    axum::extract::Query(query): axum::extract::Query<SceneQuery>,
+    headers: axum::http::HeaderMap,
+    body: Result<Bytes, axum::extract::rejection::BytesRejection>,
+) -> Response {
+    let token = headers
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.strip_prefix("Bearer "));
+    if !token.is_some_and(|t| super::connection::same_token(t, &app.token)) {
+        return error(
+            StatusCode::UNAUTHORIZED,
+            "unauthorized",
+            "uploading a scene needs the server's bearer token (Authorization: Bearer TOKEN)"
+                .into(),
+        );
+    }
+    let body = match body {
+        Ok(b) => b,
+        Err(e) => {
+            let too_large = e.status() == StatusCode::PAYLOAD_TOO_LARGE;
+            return error(
+                e.status(),
+                if too_large {
+                    "limit_exceeded"
+                } else {
+                    "bad_scene"
+                },
+                if too_large {
+                    format!(
+                        "the scene is larger than this server's limit of {} bytes (--max-scene-bytes)",
+                        app.limits.max_scene_bytes
+                    )
+                } else {
+                    format!("the request body: {}", e.body_text())
+                },
+            );
+        }
+    };
+    let name = query.name.unwrap_or_else(|| "scene.glb".into());
+    if name.is_empty()
+        || name.len() > 128
+        || !name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || "._- ".contains(c))
+    {
+        return error(
+            StatusCode::BAD_REQUEST,
+            "bad_field",
+            "name: 1 to 128 letters, digits, spaces, '.', '_' or '-'".into(),
+        );
+    }
+    if !body.starts_with(b"glTF") {
+        return error(
+            StatusCode::BAD_REQUEST,
+            "bad_scene",
+            "the body is not a GLB (binary glTF, starting with 'glTF'); a .gltf with files beside it cannot be uploaded".into(),
+        );
+    }
+    let (settings, backend) = app.bake.clone();
+    let glb = body.to_vec();
+    let built = tokio::task::spawn_blocking(move || {
+        let imported = crate::scene::gltf_import::load_slice(&glb, None)
+            .map_err(|e| ("bad_scene", format!("the scene does not load: {e}")))?;
+        let engine = crate::engine::Engine::new(imported.scene, settings, backend)
+            .map_err(|e| ("bad_scene", format!("the scene cannot be baked: {e}")))?;
+        Ok::<_, (&str, String)>((engine, imported.warnings, glb))
+    })
+    .await;
+    let (engine, warnings, glb) = match built {
+        Ok(Ok(b)) => b,
+        Ok(Err((code, message))) => return error(StatusCode::BAD_REQUEST, code, message),
+        Err(e) => {
+            return error(
+                StatusCode::INTERNAL_SERVER_ERROR,
+                "internal",
+                format!("building the scene's engine failed: {e}"),
+            )
+        }
+    };
+    let (objects, lights) = {
+        let s = engine.scene().current();
+        (s.objects.len(), s.lights.len())
+    };
+    let pages: Vec<_> = engine
+        .atlas()
+        .pages
+        .iter()
+        .map(|p| json!({"width": p.width, "height": p.height}))
+        .collect();
+    let (served, is_served) = tokio::sync::oneshot::channel();
+    let upload = super::gate::Upload {
+        engine,
+        glb,
+        origin_name: format!("{}{name}", crate::journal::UPLOAD_PREFIX),
+        served,
+    };
+    let accepted = app
+        .edit(super::gate::EditBatch::Load(Box::new(upload)), "scene")
+        .await;
+    // Answered once the scene is the published one: a `scene` request or `/scene.glb`
+    // after the reply sees it.
+    if matches!(accepted, Ok(Ok(_))) {
+        let _ = is_served.await;
+    }
+    match accepted {
+        Ok(Ok(a)) => (
+            [(header::CONTENT_TYPE, "application/json")],
+            json!({"epoch": a.epoch, "objects": objects, "lights": lights, "pages": pages,
+                "warnings": warnings})
+            .to_string(),
+        )
+            .into_response(),
+        Ok(Err(e)) => error(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            "internal",
+            e.message.clone(),
+        ),
+        Err(_) => error(
+            StatusCode::SERVICE_UNAVAILABLE,
+            "internal",
+            "the server is stopping".into(),
+        ),
+    }
+}
 
 async fn not_found(uri: axum::http::Uri) -> Response {
     error(

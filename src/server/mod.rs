@@ -92,6 +92,8 @@ pub struct App {
     pub probe_rates: probes::PointRates,
     /// When the server started (`process_start_time_seconds`).
     pub started: std::time::SystemTime,
+    /// What an uploaded scene's engine is built with: the server's settings and device.
+    pub bake: (BakeSettings, Backend),
 }
 
 impl App {
@@ -240,6 +242,7 @@ pub async fn start(options: ServeOptions) -> Result<Running, StartError> {
         fail_engine_after_steps,
         ..
     } = options;
+    let bake = (settings.clone(), backend.clone());
     // Building the engine and replaying the journal is blocking work.
     let (engine, journal, restored) = tokio::task::spawn_blocking(move || {
         let mut engine = Engine::new(scene, settings, backend)?;
@@ -324,6 +327,7 @@ pub async fn start(options: ServeOptions) -> Result<Running, StartError> {
         probes: probes::Probes::default(),
         probe_rates: probes::PointRates::default(),
         started: std::time::SystemTime::now(),
+        bake,
     });
     let listener = tokio::net::TcpListener::bind(listen)
         .await

@@ -732,6 +732,8 @@ pub struct Limits {
     pub max_mesh_triangles: usize,
     pub max_batch_edits: usize,
     pub max_probe_points: usize,
+    /// Largest GLB `PUT /scene` takes.
+    pub max_scene_bytes: usize,
 }
 
 impl Default for Limits {
@@ -743,6 +745,7 @@ impl Default for Limits {
             max_mesh_triangles: 1_000_000,
             max_batch_edits: 10_000,
             max_probe_points: 65_536,
+            max_scene_bytes: 256 << 20,
         }
     }
 }

@@ -74,6 +74,9 @@ pub struct Published {
     pub atlas: Arc<Atlas>,
     /// Journal length when published.
     pub journal_length: u64,
+    /// Bumped when the pages change in number or size (pages added, a scene uploaded):
+    /// subscribers are told the pages again.
+    pub layout: u64,
 }
 
 impl Published {
@@ -111,6 +114,7 @@ impl Published {
             scene,
             atlas,
             journal_length: 0,
+            layout: 0,
         };
         let all: Vec<TileRef> = published
             .pages
@@ -149,6 +153,7 @@ impl Published {
                 pg.valid = valid;
                 continue;
             }
+            self.layout += 1;
             let (tiles_x, tiles_y) = (p.width.div_ceil(TILE_SIZE), p.height.div_ceil(TILE_SIZE));
             let n = (tiles_x * tiles_y) as usize;
             self.pages.push(PublishedPage {

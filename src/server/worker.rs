@@ -63,6 +63,11 @@ pub enum Command {
         source: ProbeSource,
         reply: oneshot::Sender<super::probes::Snapshot>,
     },
+    /// An uploaded scene's engine, which replaces this one (the gate journaled it).
+    Load {
+        engine: Box<Engine>,
+        served: oneshot::Sender<()>,
+    },
     Shutdown,
 }
 
@@ -147,6 +152,11 @@ impl Worker {
                 self.shared.metrics.command_queue.fetch_sub(1, Relaxed);
                 match cmd {
                     Command::Shutdown => return,
+                    Command::Load { engine, served } => {
+                        self.load(*engine);
+                        let _ = served.send(());
+                        unpublished = true;
+                    }
                     Command::Apply { edits } => {
                         for e in &edits {
                             if let Err(err) = self.engine.apply(e) {
@@ -249,6 +259,32 @@ impl Worker {
                 last_publish = Instant::now();
             }
         }
+    }
+
+    /// Serves `engine` from now on: the published state becomes its lightmap, every tile of
+    /// it new in the next publication and the page layout told anew (`pages`).
+    fn load(&mut self, engine: Engine) {
+        self.engine = engine;
+        self.published_atlas = self.engine.atlas_version();
+        let _ = self.engine.take_dirty_tiles();
+        let mut p = self.shared.published.write().unwrap();
+        let mut fresh = Published::new(
+            self.engine.lightmap(),
+            Arc::new(self.engine.atlas().clone()),
+            self.engine.scene().current().clone(),
+        );
+        fresh.seq = p.seq + 1;
+        fresh.layout = p.layout + 1;
+        for pg in &mut fresh.pages {
+            pg.tile_seq.iter_mut().for_each(|s| *s = fresh.seq);
+        }
+        fresh.estimate = self.engine.estimate_with_tiles().0;
+        fresh.journal_length = self.shared.journal_length.load(Relaxed);
+        *p = fresh;
+        let seq = p.seq;
+        drop(p);
+        self.shared.metrics.publications.fetch_add(1, Relaxed);
+        self.shared.seq.send_replace(seq);
     }
 
     /// Publishes the lightmap's changed tiles and the estimate; true when anything changed.

@@ -249,14 +249,27 @@ impl Mirror {
 
     fn text(&mut self, m: &Value) -> Option<Action> {
         if m["type"] == "pages" {
-            // The atlas gained pages: the ones there are keep their texels.
-            let told = m["pages"].as_array().unwrap();
-            for p in &told[self.pages.len().min(told.len())..] {
-                let (w, h) = (
-                    p["width"].as_u64().unwrap() as u32,
-                    p["height"].as_u64().unwrap() as u32,
-                );
-                self.pages.push((w, h, vec![[0.0; 3]; (w * h) as usize]));
+            // The pages changed (added, or a new scene): those of the same size keep their
+            // texels, the rest start empty.
+            let told: Vec<(u32, u32)> = m["pages"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|p| {
+                    (
+                        p["width"].as_u64().unwrap() as u32,
+                        p["height"].as_u64().unwrap() as u32,
+                    )
+                })
+                .collect();
+            self.pages.truncate(told.len());
+            for (i, &(w, h)) in told.iter().enumerate() {
+                let fresh = (w, h, vec![[0.0; 3]; (w * h) as usize]);
+                match self.pages.get_mut(i) {
+                    Some(p) if (p.0, p.1) == (w, h) => {}
+                    Some(p) => *p = fresh,
+                    None => self.pages.push(fresh),
+                }
             }
             return None;
         }
@@ -313,9 +326,24 @@ pub async fn http_request(
     path: &str,
     body: &[u8],
 ) -> (u16, Vec<(String, String)>, Vec<u8>) {
+    http_request_with(addr, method, path, &[], body).await
+}
+
+/// An HTTP/1.1 request with extra headers (`Authorization`, …): status, headers, body.
+pub async fn http_request_with(
+    addr: SocketAddr,
+    method: &str,
+    path: &str,
+    headers: &[(&str, &str)],
+    body: &[u8],
+) -> (u16, Vec<(String, String)>, Vec<u8>) {
     let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
+    let extra: String = headers
+        .iter()
+        .map(|(k, v)| format!("{k}: {v}\r\n"))
+        .collect();
     let head = format!(
-        "{method} {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n",
+        "{method} {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\nContent-Type: application/json\r\n{extra}Content-Length: {}\r\n\r\n",
         body.len()
     );
     s.write_all(head.as_bytes()).await.unwrap();

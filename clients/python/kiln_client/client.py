@@ -202,7 +202,7 @@ class Client:
                 elif kind == "pages":
                     self.welcome["pages"] = message["pages"]
                     if self.cache is not None:
-                        self.cache.grow(message["pages"])
+                        self.cache.reshape(message["pages"])
                 elif message.get("id") in self._pending:
                     self._pending.pop(message["id"]).set_result(message)
         except ConnectionClosed:

@@ -23,11 +23,20 @@ class PageCache:
         self.pending: list[Frame] = []
         self.gaps = 0
 
-    def grow(self, pages: list[dict]) -> None:
-        """Takes a `pages` message: the atlas gained pages (an added object's charts found no
-        room); the pages there were keep their texels."""
-        for p in pages[len(self.pages):]:
-            self.pages.append(np.zeros((p["height"], p["width"], 3), dtype=np.float32))
+    def reshape(self, pages: list[dict]) -> None:
+        """Takes a `pages` message: the pages changed (the atlas gained some, or a scene was
+        uploaded). Pages of the same size keep their texels, the rest start at zero; the
+        frames that follow fill them."""
+        del self.pages[len(pages):]
+        for i, p in enumerate(pages):
+            shape = (p["height"], p["width"], 3)
+            if i < len(self.pages) and self.pages[i].shape == shape:
+                continue
+            fresh = np.zeros(shape, dtype=np.float32)
+            if i < len(self.pages):
+                self.pages[i] = fresh
+            else:
+                self.pages.append(fresh)
 
     def add(self, frame: Frame) -> None:
         self.pending.append(frame)

@@ -308,7 +308,9 @@ fn journal_scene(origin: &Origin, scene_file: Option<&Path>, dir: &Path) -> Resu
             .into());
         }
         Ok(demo::build(name, size)?)
-    } else if origin.scene.starts_with("file:") {
+    } else if origin.scene.starts_with("file:")
+        || origin.scene.starts_with(kiln::journal::UPLOAD_PREFIX)
+    {
         let file = scene_file.map_or_else(|| dir.join(SCENE_FILE), Path::to_path_buf);
         if !file.exists() {
             bail!(
@@ -327,7 +329,7 @@ fn journal_scene(origin: &Origin, scene_file: Option<&Path>, dir: &Path) -> Resu
         Ok(loaded.scene)
     } else {
         bail!(
-            "origin.json: scene '{}' is neither demo: nor file:",
+            "origin.json: scene '{}' is neither demo:, file: nor upload:",
             origin.scene
         );
     }

@@ -37,6 +37,9 @@ pub struct ServeArgs {
     #[arg(long, default_value_t = Limits::default().messages_per_second,
           value_parser = clap::value_parser!(u32).range(1..))]
     rate: u32,
+    /// Largest GLB an editor may upload with `PUT /scene` (bytes).
+    #[arg(long, default_value_t = Limits::default().max_scene_bytes)]
+    max_scene_bytes: usize,
     /// Largest mesh an edit may add (triangles).
     #[arg(long, default_value_t = Limits::default().max_mesh_triangles)]
     max_mesh_triangles: usize,
@@ -46,7 +49,33 @@ pub struct ServeArgs {
 }
 
 pub fn run(a: ServeArgs) -> Result<i32> {
-    let loaded = a.scene.load()?;
+    // A journal that starts from an uploaded scene restores that scene, from its own copy.
+    let uploaded = a
+        .journal
+        .as_deref()
+        .and_then(|dir| kiln::journal::uploaded_origin(dir).map(|o| (dir, o)));
+    let loaded = match uploaded {
+        Some((dir, origin)) => {
+            let file = dir.join(kiln::journal::SCENE_FILE);
+            let mut loaded = crate::args::load_file(&file)?;
+            if loaded.hash != origin.scene_hash {
+                anyhow::bail!(
+                    "{} is not the scene the journal starts from ({}: its bytes differ)",
+                    file.display(),
+                    origin.scene
+                );
+            }
+            if a.scene.given() {
+                eprintln!(
+                    "note: the journal starts from the uploaded scene {}; serving it, not the scene given",
+                    origin.scene
+                );
+            }
+            loaded.origin_name = origin.scene;
+            loaded
+        }
+        None => a.scene.load()?,
+    };
     for w in &loaded.warnings {
         eprintln!("warning: {w}");
     }
@@ -65,6 +94,7 @@ pub fn run(a: ServeArgs) -> Result<i32> {
         max_message_bytes: a.max_message_bytes,
         messages_per_second: a.rate,
         max_mesh_triangles: a.max_mesh_triangles,
+        max_scene_bytes: a.max_scene_bytes,
         ..Default::default()
     };
     options.pacing = Pacing {
