@@ -45,7 +45,28 @@ impl Bake {
     ) -> Result<Bake, EngineError> {
         settings.accumulate.contribution_cache_mib = 0;
         progress("setup", 0, 1);
-        let mut engine = Engine::new(scene, settings, backend)?;
+        Bake::of(Engine::new(scene, settings, backend)?, progress)
+    }
+
+    /// Bakes `scene` from scratch with a given layout ([`Engine::with_layout`]): the scene a
+    /// server's edits led to, laid out as that server laid it out.
+    pub fn run_with_layout(
+        scene: Scene,
+        layout: crate::engine::Layout,
+        mut settings: BakeSettings,
+        backend: Backend,
+        progress: Progress,
+    ) -> Result<Bake, EngineError> {
+        settings.accumulate.contribution_cache_mib = 0;
+        progress("setup", 0, 1);
+        Bake::of(
+            Engine::with_layout(scene, layout, settings, backend)?,
+            progress,
+        )
+    }
+
+    /// Steps an engine with nothing baked to convergence.
+    fn of(mut engine: Engine, progress: Progress) -> Result<Bake, EngineError> {
         let setup = engine.setup_times();
         let mut report = BakeReport {
             atlas_s: setup.atlas_s,

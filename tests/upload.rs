@@ -226,3 +226,78 @@ async fn an_uploaded_scene_is_served_baked_exactly_and_restored_from_the_journal
     let (_, _, replayed) = kiln::lightmap::export::read_exr(&out).unwrap();
     assert!(bits(&replayed) == bits(&edited));
 }
+
+/// `kiln bake --journal` bakes the scene a server's edits led to from scratch, laid out as
+/// the server laid it out, and gets the served lightmap bit for bit, every page: after a
+/// move, a light's power, an added lightmapped box (charts in free space) and a removed one.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_journal_bakes_from_scratch_to_the_served_lightmap() {
+    let dir = out_dir("bake-journal");
+    let (child, addr) = serve(&dir, &["--demo", "cornell"]);
+    let mut editor = Client::connect(addr).await;
+    editor.hello("editor", Some(TOKEN)).await;
+    let edits = [
+        json!({"edit": "move_object", "object": "tall_box", "transform": {"translation": [-0.3, 0.6, -0.3]}}),
+        json!({"edit": "modify_light", "light": 0, "change": {"intensity": {"lumens": 6000}}}),
+        json!({"edit": "add_object", "name": "cube", "mesh": "short_box", "materials": ["white"],
+            "transform": {"translation": [0.3, 0.1, -0.4], "scale": [0.3, 0.3, 0.3]}}),
+        json!({"edit": "add_object", "name": "gone", "mesh": "short_box", "materials": ["white"],
+            "transform": {"translation": [-0.5, 0.1, 0.5], "scale": [0.2, 0.2, 0.2]}}),
+        json!({"edit": "remove_object", "object": "gone"}),
+    ];
+    for (i, e) in edits.iter().enumerate() {
+        let r = editor
+            .request(json!({"type": "edit", "id": i, "edit": e}))
+            .await;
+        assert_eq!(r["type"], "ack", "{r}");
+    }
+    wait_converged(addr).await;
+    let mut served = Vec::new();
+    let mut page = 0;
+    loop {
+        let (status, _, _) = http_get(addr, &format!("/lightmap/{page}.exr")).await;
+        if status != 200 {
+            break;
+        }
+        served.push(server_page(addr, page).await.1);
+        page += 1;
+    }
+    assert!(served.iter().flatten().any(|v| v[1] > 0.0));
+    editor.close().await;
+    drop(child);
+    let out = dir.join("baked.exr");
+    let o = Command::new(env!("CARGO_BIN_EXE_kiln"))
+        .arg("bake")
+        .arg("--journal")
+        .arg(dir.join("journal"))
+        .args(["--device", "cpu", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for (p, served) in served.iter().enumerate() {
+        let file = kiln::lightmap::export::page_path(&out, p);
+        let (_, _, baked) = kiln::lightmap::export::read_exr(&file).unwrap();
+        let differ = served.iter().zip(&baked).filter(|(a, b)| a != b).count();
+        assert!(
+            baked.len() == served.len() && differ == 0,
+            "page {p}: {differ} of {} texels differ from the served lightmap",
+            served.len()
+        );
+    }
+    // Flags that would change the settings are refused: the journal fixes them.
+    let o = Command::new(env!("CARGO_BIN_EXE_kiln"))
+        .arg("bake")
+        .arg("--journal")
+        .arg(dir.join("journal"))
+        .args(["--paths", "10", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert_eq!(
+        o.status.code(),
+        Some(2),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}

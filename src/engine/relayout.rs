@@ -17,7 +17,7 @@
 
 use super::*;
 use crate::atlas::dynamic::Placement;
-use crate::scene::{ObjectId, SceneState};
+use crate::scene::{ObjectId, Scene, SceneState};
 
 /// What an edit does to the atlas, planned before anything takes the edit.
 pub(super) struct AtlasPlan {
@@ -116,6 +116,22 @@ impl Engine {
         self.order_tiles = Tiles::new(&self.atlas, 0);
         *self.footprints.get_mut().unwrap() = FootprintCache::default();
         self.atlas_version += 1;
+    }
+
+    /// The scene and layout a server that started on this engine's scene holds after
+    /// `edits`, with each edit's paths validated before the next (a server steps between the
+    /// edits it gets): what a bake from scratch of the final scene lays out and traces with,
+    /// to be compared bit for bit with the served lightmap (`kiln bake --journal`). Nothing
+    /// is accumulated.
+    pub fn layout_after(
+        mut self,
+        edits: &[crate::scene::Edit],
+    ) -> Result<(Scene, Layout), crate::scene::EditError> {
+        for e in edits {
+            self.apply(e)?;
+            self.store.validate_all();
+        }
+        Ok((self.scene.clone(), self.layout()))
     }
 
     /// Bumped whenever the atlas changes: a publisher compares it to know when to take the

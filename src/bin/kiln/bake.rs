@@ -33,6 +33,24 @@ pub struct BakeArgs {
     /// Where probe values come from.
     #[arg(long, value_enum, default_value_t = ProbeFrom::Lights)]
     probe_from: ProbeFrom,
+    /// Bake, from scratch, the scene a server's journal ends in (`kiln serve --journal DIR`),
+    /// laid out as that server laid it out: its atlas with the charts of objects added since,
+    /// its fixed-point scale and path counts. A converged server's lightmap equals this bake
+    /// bit for bit. The journal's origin.json fixes the scene and the settings.
+    #[arg(long, conflicts_with = "demo")]
+    journal: Option<PathBuf>,
+}
+
+/// What a bake starts from.
+enum Source {
+    Scene(kiln::scene::Scene),
+    /// A journal's final scene with the layout its server held.
+    Journal {
+        scene: kiln::scene::Scene,
+        layout: Box<kiln::engine::Layout>,
+        settings: kiln::settings::BakeSettings,
+        backend: kiln::accumulate::Backend,
+    },
 }
 
 /// Where probe values come from.
@@ -44,11 +62,32 @@ enum ProbeFrom {
     Lightmap,
 }
 
-pub fn run(a: BakeArgs) -> Result<i32> {
-    let loaded = a.scene.load()?;
-    for w in &loaded.warnings {
-        eprintln!("warning: {w}");
-    }
+pub fn run(a: BakeArgs, matches: &clap::ArgMatches) -> Result<i32> {
+    let source = match &a.journal {
+        Some(dir) => {
+            let start = crate::replay::journal_start(dir, &a.scene, matches)?;
+            let edits: Vec<_> = start.edits.into_iter().map(|(_, e)| e).collect();
+            let backend = a.settings.device.open()?;
+            let engine = Engine::new(start.scene, start.settings.clone(), backend.clone())?;
+            let (scene, layout) = engine
+                .layout_after(&edits)
+                .map_err(|e| anyhow::anyhow!("{}: an edit does not apply: {e}", dir.display()))?;
+            eprintln!("{} edits laid out", edits.len());
+            Source::Journal {
+                scene,
+                layout: Box::new(layout),
+                settings: start.settings,
+                backend,
+            }
+        }
+        None => {
+            let loaded = a.scene.load()?;
+            for w in &loaded.warnings {
+                eprintln!("warning: {w}");
+            }
+            Source::Scene(loaded.scene)
+        }
+    };
     let probe_points = match &a.probe {
         Some(p) => Some(
             kiln::bake::parse_probe_points(
@@ -69,13 +108,20 @@ pub fn run(a: BakeArgs) -> Result<i32> {
         bar.set_length(total);
         bar.set_position(done);
     };
-    let backend = a.settings.device.open()?;
-    let bake = kiln::bake::Bake::run(
-        loaded.scene,
-        a.settings.bake_settings(),
-        backend,
-        &mut progress,
-    )?;
+    let bake = match source {
+        Source::Scene(scene) => kiln::bake::Bake::run(
+            scene,
+            a.settings.bake_settings(),
+            a.settings.device.open()?,
+            &mut progress,
+        )?,
+        Source::Journal {
+            scene,
+            layout,
+            settings,
+            backend,
+        } => kiln::bake::Bake::run_with_layout(scene, *layout, settings, backend, &mut progress)?,
+    };
     bar.finish_and_clear();
     let r = &bake.report;
     let engine = &bake.engine;

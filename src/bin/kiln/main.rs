@@ -84,7 +84,7 @@ fn main() {
     let sub = matches.subcommand().map(|(_, m)| m);
     let result = match cli.command {
         Command::Inspect(a) => inspect::run(a),
-        Command::Bake(a) => bake::run(a),
+        Command::Bake(a) => bake::run(a, sub.expect("a subcommand was parsed")),
         Command::Replay(a) => replay::run(a, sub.expect("a subcommand was parsed")),
         Command::Serve(a) => serve::run(a),
         Command::Bench { command } => bench::run(command),

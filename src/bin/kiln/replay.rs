@@ -91,10 +91,11 @@ enum Progress {
 }
 
 /// What the replay starts from.
-struct Start {
-    scene: Scene,
-    settings: BakeSettings,
-    edits: Vec<(usize, Edit)>,
+pub struct Start {
+    pub scene: Scene,
+    pub settings: BakeSettings,
+    /// With their line numbers.
+    pub edits: Vec<(usize, Edit)>,
 }
 
 pub fn run(a: ReplayArgs, matches: &ArgMatches) -> Result<i32> {
@@ -244,7 +245,13 @@ fn verdict(
 
 /// A journal directory: scene and settings from its origin.
 fn from_journal(a: &ReplayArgs, matches: &ArgMatches) -> Result<Start> {
-    let dir = &a.log;
+    journal_start(&a.log, &a.scene, matches)
+}
+
+/// A journal directory's origin scene, settings and edits; the command-line flags that would
+/// change the scene or the settings (fixed by origin.json) are usage errors. SCENE may name
+/// the file the journal starts from where the journal keeps no copy.
+pub fn journal_start(dir: &Path, scene: &SceneArgs, matches: &ArgMatches) -> Result<Start> {
     for flag in crate::args::RESULT_FLAGS {
         if matches.value_source(flag) == Some(ValueSource::CommandLine) {
             return Err(UsageError(format!(
@@ -255,7 +262,7 @@ fn from_journal(a: &ReplayArgs, matches: &ArgMatches) -> Result<Start> {
             .into());
         }
     }
-    if a.scene.demo.is_some() {
+    if scene.demo.is_some() {
         return Err(UsageError(format!(
             "--demo: {} is a journal, whose origin.json names the scene",
             dir.display()
@@ -264,7 +271,7 @@ fn from_journal(a: &ReplayArgs, matches: &ArgMatches) -> Result<Start> {
     }
     let origin = Origin::read(dir)?;
     let settings = BakeSettings::from_origin_text(&origin.settings)?;
-    let scene = journal_scene(&origin, a.scene.scene.as_deref(), dir)?;
+    let scene = journal_scene(&origin, scene.scene.as_deref(), dir)?;
     let edits = dir.join(EDITS_FILE);
     let edits = if edits.exists() {
         read_log(&edits)?
