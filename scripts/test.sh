@@ -9,6 +9,11 @@ cd "$(dirname "$0")/.."
 need=()
 ls /usr/share/vulkan/icd.d/lvp_icd*.json >/dev/null 2>&1 || need+=(mesa-vulkan-drivers)
 command -v chromium >/dev/null 2>&1 || need+=(chromium)
+# The X and keyboard libraries the bpy module links to (it opens no display).
+for lib in libX11.so.6:libx11-6 libXrender.so.1:libxrender1 libXfixes.so.3:libxfixes3 \
+           libXi.so.6:libxi6 libxkbcommon.so.0:libxkbcommon0 libSM.so.6:libsm6 libGL.so.1:libgl1; do
+  ldconfig -p 2>/dev/null | grep -q "${lib%%:*}" || need+=("${lib#*:}")
+done
 if [ ${#need[@]} -gt 0 ]; then
   if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
     (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${need[@]}" >/dev/null) \
@@ -42,6 +47,17 @@ fi
 (cd clients/python && KILN_BIN="$PWD/../../target/debug/kiln" "../../$venv/bin/python" -m pytest -q tests) 2>&1 | tee -a "$log"
 py_status=${PIPESTATUS[0]}
 [ "$status" = 0 ] && status=$py_status
+# The Blender add-on (clients/blender) headless in Blender as a Python module: bpy 5.0.1 from
+# PyPI, pinned (it needs CPython 3.11, which this machine's python3 is), with the Python
+# client, in a virtual environment of its own.
+bpy_venv=target/bpy-venv
+if [ ! -x "$bpy_venv/bin/python" ]; then
+  python3 -m venv "$bpy_venv"
+fi
+"$bpy_venv/bin/pip" install -q "bpy==5.0.1" pytest "OpenEXR>=3.2" -e clients/python
+(cd clients/blender && KILN_BIN="$PWD/../../target/debug/kiln" "../../$bpy_venv/bin/python" -m pytest -q -p no:cacheprovider tests) 2>&1 | tee -a "$log"
+bpy_status=${PIPESTATUS[0]}
+[ "$status" = 0 ] && status=$bpy_status
 set -e
 # One closing line over every test binary (the last binary to run is the benchmark smoke
 # run, which prints a table rather than cargo's summary).

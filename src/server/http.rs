@@ -28,6 +28,7 @@ pub fn router(app: Arc<App>) -> Router {
         .route("/metrics", get(metrics))
         .route("/lightmap/{file}", get(lightmap_page))
         .route("/scene.glb", get(scene_glb))
+        .route("/lightmap/uvs.json", get(lightmap_uvs))
         .route(
             "/scene",
             axum::routing::put(put_scene).layer(axum::extract::DefaultBodyLimit::max(
@@ -392,6 +393,64 @@ async fn scene_glb(State(app): State<Arc<App>>) -> Response {
         crate::lightmap::glb::to_glb_with_views(&state, &atlas, &views).map_err(|e| e.to_string())
     })
     .await
+}
+
+/// `GET /lightmap/uvs.json` (issue 16): where every lightmapped object's triangles lie in
+/// the atlas, for a client that shows the lightmap on its own copy of the meshes (the
+/// Blender add-on). Per object: its triangles' corner positions in object space (as the
+/// server holds the mesh, 9 numbers each), their corner UVs in page texels (x right, y down
+/// from the page's top row, 6 each) and each triangle's page. With the publication `seq` and
+/// the pages' sizes.
+async fn lightmap_uvs(State(app): State<Arc<App>>) -> Response {
+    let (seq, state, atlas) = {
+        let p = app.shared.published.read().unwrap();
+        (p.seq, p.scene.clone(), p.atlas.clone())
+    };
+    let body = tokio::task::spawn_blocking(move || {
+        let mut objects = Vec::new();
+        for (id, uvs) in &atlas.corner_uvs {
+            let Some(object) = state.objects.get(id) else {
+                continue;
+            };
+            let Some(mesh) = state.meshes.get(&object.mesh) else {
+                continue;
+            };
+            let mut pages = vec![0u32; uvs.len()];
+            for c in atlas.charts.iter().filter(|c| c.object == *id) {
+                for &t in &c.triangles {
+                    pages[t as usize] = c.page;
+                }
+            }
+            let positions: Vec<f32> = (0..mesh.triangles.len())
+                .flat_map(|t| mesh.triangle_positions(t))
+                .flat_map(|p| p.to_array())
+                .collect();
+            let flat: Vec<f32> = uvs.iter().flatten().flat_map(|q| q.to_array()).collect();
+            objects.push(
+                json!({"id": id.0, "name": object.name, "positions": positions,
+                "uvs": flat, "pages": pages}),
+            );
+        }
+        let pages: Vec<_> = atlas
+            .pages
+            .iter()
+            .map(|p| json!({"width": p.width, "height": p.height}))
+            .collect();
+        json!({"seq": seq, "pages": pages, "objects": objects}).to_string()
+    })
+    .await
+    .unwrap_or_default();
+    (
+        [
+            (header::CONTENT_TYPE, "application/json".to_string()),
+            (
+                header::HeaderName::from_static("x-kiln-seq"),
+                seq.to_string(),
+            ),
+        ],
+        body,
+    )
+        .into_response()
 }
 
 /// A `POST /probe` body.
