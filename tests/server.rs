@@ -475,6 +475,42 @@ async fn added_objects_are_lit_on_new_pages_subscribers_are_told_of() {
         new_page.iter().any(|t| t[1] > 0.0),
         "the new page holds no light"
     );
+    // Where each object's triangles lie in the atlas: the plate on the new page, every UV
+    // inside its page, three corners per triangle.
+    let (status, headers, body) = http_get(addr, "/lightmap/uvs.json").await;
+    assert_eq!(status, 200);
+    assert!(header(&headers, "x-kiln-seq").is_some());
+    let uvs: Value = serde_json::from_slice(&body).unwrap();
+    let sizes = uvs["pages"].as_array().unwrap();
+    assert_eq!(sizes.len(), viewer.mirror.pages.len());
+    let objects = uvs["objects"].as_array().unwrap();
+    assert_eq!(objects.len(), 7 + 2, "every lightmapped object");
+    for o in objects {
+        let tris = o["pages"].as_array().unwrap();
+        assert_eq!(o["positions"].as_array().unwrap().len(), 9 * tris.len());
+        let flat = o["uvs"].as_array().unwrap();
+        assert_eq!(flat.len(), 6 * tris.len());
+        for (t, page) in tris.iter().enumerate() {
+            let p = &sizes[page.as_u64().unwrap() as usize];
+            for c in 0..3 {
+                let x = flat[6 * t + 2 * c].as_f64().unwrap();
+                let y = flat[6 * t + 2 * c + 1].as_f64().unwrap();
+                assert!(
+                    (0.0..=p["width"].as_f64().unwrap()).contains(&x),
+                    "{}",
+                    o["name"]
+                );
+                assert!(
+                    (0.0..=p["height"].as_f64().unwrap()).contains(&y),
+                    "{}",
+                    o["name"]
+                );
+            }
+        }
+    }
+    let plate = objects.iter().find(|o| o["name"] == "plate").unwrap();
+    let on_new = plate["pages"].as_array().unwrap();
+    assert!(on_new.iter().any(|p| p.as_u64() == Some(pages as u64)));
     for c in [editor, viewer] {
         c.close().await;
     }
