@@ -567,3 +567,31 @@ fn light_ranges_are_read_and_round_trip() {
         assert_eq!(range_of(b, name), range_of(&state, name), "{name}");
     }
 }
+
+/// A GLB whose header or chunk lengths lie (an upload cut short, a header of another
+/// format after `glTF`) is an error naming the problem, never a panic: every cut of a
+/// valid GLB, and every header length and JSON chunk length from 0 to past the file.
+#[test]
+fn glb_headers_that_lie_are_errors() {
+    let bytes = glb(triangle_doc(4, 3, 48), &triangle_bin([0, 1, 2]));
+    assert!(load_slice(&bytes, None).is_ok());
+    for cut in 0..bytes.len() {
+        assert!(load_slice(&bytes[..cut], None).is_err(), "cut at {cut}");
+    }
+    for length in (0..bytes.len() as u32 + 8).chain([u32::MAX]) {
+        let mut b = bytes.clone();
+        b[8..12].copy_from_slice(&length.to_le_bytes());
+        let _ = load_slice(&b, None);
+        b[8..12].copy_from_slice(&(bytes.len() as u32).to_le_bytes());
+        b[12..16].copy_from_slice(&length.to_le_bytes());
+        let _ = load_slice(&b, None);
+    }
+    let mut b = bytes.clone();
+    b[4] = 1;
+    let e = load_slice(&b, None).err().unwrap();
+    assert!(e.to_string().contains("version 1"), "{e}");
+    let e = load_slice(b"glTF\x02\x00\x00\x00\x05\x00\x00\x00", None)
+        .err()
+        .unwrap();
+    assert!(e.to_string().contains("header says 5 bytes"), "{e}");
+}

@@ -120,6 +120,18 @@ async fn an_uploaded_scene_is_served_baked_exactly_and_restored_from_the_journal
         (400, Some("bad_scene")),
         "{e}"
     );
+    let (status, e) = put_scene(
+        addr,
+        "",
+        Some(TOKEN),
+        &[b"glTF".as_slice(), &[0; 20]].concat(),
+    )
+    .await;
+    assert_eq!(
+        (status, e["code"].as_str()),
+        (400, Some("bad_scene")),
+        "{e}"
+    );
     let mut broken = glb.clone();
     broken.truncate(glb.len() / 2);
     let (status, e) = put_scene(addr, "", Some(TOKEN), &broken).await;

@@ -71,11 +71,50 @@ pub fn load_path(path: &Path) -> Result<Imported, ImportError> {
     load_slice(&bytes, path.parent())
 }
 
+/// The GLB header's length against the bytes there are: the gltf crate subtracts before it
+/// compares, so a header whose length is below its own size would overflow (a debug build
+/// panics on an upload of 12 bytes of anything after `glTF`).
+fn check_glb_header(bytes: &[u8]) -> Result<(), ImportError> {
+    let word = |i: usize| {
+        bytes
+            .get(i..i + 4)
+            .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize)
+    };
+    let (Some(version), Some(length)) = (word(4), word(8)) else {
+        return Err(ImportError::Gltf(format!(
+            "a GLB of {} bytes is shorter than its 12-byte header",
+            bytes.len()
+        )));
+    };
+    if version != 2 {
+        return Err(ImportError::Gltf(format!("GLB version {version}, not 2")));
+    }
+    // Header, then at least one chunk header (length and type).
+    if length < 20 || length > bytes.len() {
+        return Err(ImportError::Gltf(format!(
+            "the GLB header says {length} bytes; the file has {} (at least 20 are needed)",
+            bytes.len()
+        )));
+    }
+    let chunk = word(12).unwrap_or(0);
+    if chunk > length - 20 {
+        return Err(ImportError::Gltf(format!(
+            "the GLB's JSON chunk says {chunk} bytes; the file has room for {}",
+            length - 20
+        )));
+    }
+    Ok(())
+}
+
 /// Loads glTF or GLB bytes. `base` is where relative URIs resolve (None: only embedded data).
 pub fn load_slice(bytes: &[u8], base: Option<&Path>) -> Result<Imported, ImportError> {
     let gerr = |e: gltf::Error| ImportError::Gltf(e.to_string());
     let (json_bytes, blob): (Vec<u8>, Option<Vec<u8>>) = if bytes.starts_with(b"glTF") {
-        let glb = gltf::binary::Glb::from_slice(bytes).map_err(gerr)?;
+        check_glb_header(bytes)?;
+        // Its chunk parsing subtracts unchecked too: a panic there is malformed content.
+        let glb = std::panic::catch_unwind(|| gltf::binary::Glb::from_slice(bytes))
+            .map_err(|_| ImportError::Gltf("malformed GLB chunks".into()))?
+            .map_err(gerr)?;
         (glb.json.into_owned(), glb.bin.map(|b| b.into_owned()))
     } else {
         (bytes.to_vec(), None)
