@@ -16,7 +16,6 @@ Scripted (headless, e.g. `blender -b` or the `bpy` module):
     kiln_blender.lightmap_image(0)      # a bpy image of page 0, lux
 """
 
-from __future__ import annotations
 
 import bpy
 

@@ -22,7 +22,6 @@ import tempfile
 import threading
 import urllib.error
 import urllib.request
-from urllib.parse import quote, urlsplit, urlunsplit
 
 import bpy
 import numpy as np
@@ -42,24 +41,17 @@ def image_name(page: int) -> str:
     return f"kiln lightmap {page}"
 
 
-def http_base(url: str) -> str:
-    """http(s)://host:port of a ws://, wss://, http:// or https:// URL."""
-    parts = urlsplit(url if "://" in url else "ws://" + url)
-    scheme = {"ws": "http", "wss": "https"}.get(parts.scheme, parts.scheme)
-    return urlunsplit((scheme, parts.netloc, "", "", ""))
-
-
 class KilnBlenderError(Exception):
     """A request the server refused, or a scene the add-on cannot bind; says why."""
 
 
 class Session:
     def __init__(self, url: str, token: str | None):
-        from kiln_client import Client  # bundled wheel inside Blender, pip elsewhere
+        from kiln_client import Client, http_url  # bundled wheel inside Blender, pip elsewhere
 
         self._client_class = Client
         self.url = url
-        self.http = http_base(url)
+        self.http = http_url(url)
         self.token = token
         self.loop = asyncio.new_event_loop()
         self.thread = threading.Thread(target=self.loop.run_forever, name="kiln", daemon=True)
@@ -149,7 +141,12 @@ class Session:
             os.unlink(path)
         name = bpy.path.basename(bpy.data.filepath) or "blender"
         name = "".join(c if c.isalnum() or c in "._- " else "_" for c in name)[:120]
-        return json.loads(self._request("PUT", f"/scene?name={quote(name)}.glb", glb))
+        from kiln_client import KilnError, upload_scene
+
+        try:
+            return upload_scene(self.url, self.token, glb, f"{name}.glb")
+        except KilnError as e:
+            raise KilnBlenderError(f"PUT /scene: {e}") from None
 
     # -- edits ------------------------------------------------------------------------
 

@@ -7,7 +7,6 @@ that equals `kiln bake --journal` (a bake from scratch of the same final scene) 
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
@@ -208,7 +207,7 @@ def test_binding_by_names_and_what_it_refuses(server):
     bpy.data.objects["TallBox"].name = "Renamed"
     with pytest.raises(kiln_blender.KilnBlenderError, match="Renamed"):
         kiln_blender.connect(server.ws, TOKEN, upload=False)
-    with pytest.raises(kiln_blender.KilnBlenderError, match="401"):
+    with pytest.raises(kiln_blender.KilnBlenderError, match="unauthorized"):
         kiln_blender.connect(server.ws, "not-the-token-of-this-server")
 
 
@@ -240,3 +239,20 @@ def test_the_built_extension_installs_and_registers(tmp_path):
     site = list((tmp_path / "home").glob("**/extensions/.local/lib/python3.*/site-packages"))
     assert site, "no extension site-packages"
     assert (site[0] / "kiln_client").is_dir() and (site[0] / "websockets").is_dir()
+
+
+def test_the_panels_operators_connect_and_disconnect(server):
+    k = bpy.context.scene.kiln
+    k.url, k.token = server.ws, "not-the-token-of-this-server"
+    # The operator reports the failure (headless, a report of an error raises it).
+    with pytest.raises(RuntimeError, match="unauthorized"):
+        bpy.ops.kiln.connect()
+    k.token = TOKEN
+    assert bpy.ops.kiln.connect() == {"FINISHED"}
+    assert kiln_blender.session().state == "connected"
+    k.show = True  # the property's update shows the lightmap on the materials
+    mat = bpy.data.objects["ShortBox"].material_slots[0].material
+    assert mat.node_tree.nodes.get("kiln emission") is not None
+    assert bpy.ops.kiln.disconnect() == {"FINISHED"}
+    with pytest.raises(kiln_blender.KilnBlenderError, match="not connected"):
+        kiln_blender.sync()

@@ -6,10 +6,11 @@
                       "transform": {"translation": [0.1, 0.3, 0.2]}})
         await c.wait_converged()
         page0 = c.cache.pages[0]          # numpy (height, width, 3) float32, lux
+        await c.upload(open("scene.glb", "rb").read())   # the server bakes this scene now
 """
 
-from .client import Client, KilnError, ws_url
+from .client import Client, KilnError, http_url, upload_scene, ws_url
 from .frames import Frame, FrameError, decode_frame
 from .pages import PageCache
 
-__all__ = ["Client", "KilnError", "ws_url", "Frame", "FrameError", "decode_frame", "PageCache"]
+__all__ = ["Client", "KilnError", "http_url", "upload_scene", "ws_url", "Frame", "FrameError", "decode_frame", "PageCache"]

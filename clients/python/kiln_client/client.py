@@ -40,6 +40,34 @@ def ws_url(url: str) -> str:
     return url if url.endswith("/ws") else url + "/ws"
 
 
+def http_url(url: str) -> str:
+    """The server's HTTP root (`http://host:port`) for any URL `ws_url` takes."""
+    u = ws_url(url)[: -len("/ws")]
+    return "http" + u[len("ws"):]
+
+
+def upload_scene(url: str, token: str, glb: bytes, name: str = "scene.glb",
+                 timeout: float = 600.0) -> dict:
+    """`PUT /scene`: the server serves this GLB from now on (its journal starts over from
+    it). Returns the reply (`epoch` 0, object and light counts, pages, warnings); raises
+    KilnError with the server's code and message when it refuses."""
+    from urllib.error import HTTPError
+    from urllib.parse import quote
+    from urllib.request import Request, urlopen
+
+    req = Request(f"{http_url(url)}/scene?name={quote(name)}", data=glb, method="PUT",
+                  headers={"Authorization": f"Bearer {token}"})
+    try:
+        with urlopen(req, timeout=timeout) as r:
+            return json.loads(r.read())
+    except HTTPError as e:
+        try:
+            body = json.loads(e.read())
+        except ValueError:
+            body = {"code": "internal", "message": f"HTTP {e.code}"}
+        raise KilnError(body) from None
+
+
 class Client:
     """One websocket connection. Use `await Client.connect(url, role, token)`."""
 
@@ -81,7 +109,15 @@ class Client:
             hello["token"] = token
         c.welcome = await c.request(hello)
         c.acked_epoch = c.welcome["epoch"]
+        c.url, c.token = url, token
         return c
+
+    async def upload(self, glb: bytes, name: str = "scene.glb") -> dict:
+        """Uploads a scene (`upload_scene`) with this editor's token; `wait_converged` then
+        waits for the new scene, whose epochs start again at 0."""
+        reply = await asyncio.to_thread(upload_scene, self.url, self.token, glb, name)
+        self.acked_epoch = reply["epoch"]
+        return reply
 
     async def close(self) -> None:
         self._reader.cancel()

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from conftest import SCHEMA_DIR
-from kiln_client import Client, KilnError, decode_frame
+from kiln_client import Client, KilnError, decode_frame, upload_scene
 from kiln_client.schema import SchemaError
 
 MOVE = {"edit": "move_object", "object": "short_box",
@@ -175,3 +175,36 @@ def test_a_drag_reaches_the_server_as_a_few_edits_ending_on_the_last_transform(s
     assert health["accepted_epoch"] == batches, "each batch is one edit's epoch"
     box = next(o for o in scene["objects"] if o["name"] == "short_box")
     assert box["transform"]["translation"] == last["translation"]
+
+
+def test_pages_follow_an_added_object_and_an_uploaded_scene(server):
+    """A subscription to every page takes the pages the atlas gains and a new scene's:
+    `pages` reshapes the cache, and the rebuilt pages equal the server's EXR bit for bit.
+    An upload without the token is refused with the server's code."""
+
+    glb = (Path(__file__).resolve().parents[3] / "tests" / "data" / "room_spots.glb").read_bytes()
+
+    async def go():
+        async with await Client.connect(server.url, "editor", server.token,
+                                        schema_dir=SCHEMA_DIR) as c:
+            await c.subscribe("f32")
+            await c.wait_converged()
+            before = [p.shape for p in c.cache.pages]
+            # A plate wider than any gap on the cornell's page: a new page.
+            await c.edit({"edit": "add_object", "name": "plate", "mesh": "short_box",
+                          "materials": ["white"], "transform": {
+                              "translation": [0.0, 0.02, 0.0], "scale": [2.8, 0.05, 2.8]}})
+            await c.wait_converged()
+            grown = [p.copy() for p in c.cache.pages]
+            reply = await c.upload(glb, "room.glb")
+            await c.wait_converged()
+            return before, grown, [p.copy() for p in c.cache.pages], reply
+
+    before, grown, room, reply = run(go())
+    with pytest.raises(KilnError, match="unauthorized"):
+        upload_scene(server.url, "wrong-token-0123456789", glb)
+    assert len(grown) > len(before)
+    assert [(p["height"], p["width"]) for p in reply["pages"]] == [p.shape[:2] for p in room]
+    for i, page in enumerate(room):
+        want = server.page(i)
+        assert np.array_equal(page.view(np.uint32), want.view(np.uint32)), f"page {i}"
