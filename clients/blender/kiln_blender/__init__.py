@@ -162,7 +162,6 @@ def _tick():
             _dirty = False
             _current.sync()
         if _current.update_images():
-            _current.refresh_uvs()
             for area in bpy.context.screen.areas if bpy.context.screen else []:
                 area.tag_redraw()
     except Exception as e:

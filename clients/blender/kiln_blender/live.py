@@ -62,7 +62,10 @@ class Session:
         self.materials: set[str] = set()
         self.estimate: dict | None = None
         self.shown_seq: int | None = None
-        self.uv_seq: int | None = None
+        #: The page layout the UVs were taken for, and objects sent whose UVs are still to
+        #: come (their charts exist once the server has applied the edit).
+        self.uv_layout: str | None = None
+        self.uvs_wanted: set[str] = set()
         self.edits_sent = 0
         self.syncs = 0
         self.state = "disconnected"
@@ -157,6 +160,7 @@ class Session:
             raise KilnBlenderError("not connected")
         now = capture(bpy.context.scene)
         edits = difference(self.sent, now, self.materials)
+        self.uvs_wanted |= {e["name"] for e in edits if e["edit"] == "add_object"}
         self.syncs += 1
         if edits:
             self.run(self.client.edits(edits))
@@ -202,6 +206,8 @@ class Session:
         self.shown_seq = seq
         if self.client.last_state is not None:
             self.estimate = self.client.last_state.get("estimate")
+        if self.uvs_wanted or self.uv_layout != json.dumps(self.client.welcome["pages"]):
+            self.refresh_uvs()
         return True
 
     def lightmap_image(self, page: int):
@@ -210,16 +216,16 @@ class Session:
     def refresh_uvs(self) -> None:
         """Gives every lightmapped mesh the server's atlas coordinates (UV map
         `kiln_lightmap`) and pages (face attribute `kiln_page`)."""
+        layout = json.dumps(self.client.welcome["pages"]) if self.client else None
         data = json.loads(self._request("GET", "/lightmap/uvs.json"))
-        if data["seq"] == self.uv_seq:
-            return
         pages = data["pages"]
         for o in data["objects"]:
             obj = bpy.data.objects.get(o["name"])
             if obj is None or obj.type != "MESH":
                 continue
             assign_uvs(obj, o, pages)
-        self.uv_seq = data["seq"]
+            self.uvs_wanted.discard(o["name"])
+        self.uv_layout = layout
 
     def show_lightmap(self, on: bool, exposure: float = 0.0) -> None:
         """Shows the lightmap on every lightmapped object's materials (emission = base
