@@ -39,13 +39,11 @@ impl Bake {
     /// ([`crate::accumulate::contribution`]): a bake from scratch takes no light out.
     pub fn run(
         scene: Scene,
-        mut settings: BakeSettings,
+        settings: BakeSettings,
         backend: Backend,
         progress: Progress,
     ) -> Result<Bake, EngineError> {
-        settings.accumulate.contribution_cache_mib = 0;
-        progress("setup", 0, 1);
-        Bake::of(Engine::new(scene, settings, backend)?, progress)
+        Bake::from_scratch(settings, progress, |s| Engine::new(scene, s, backend))
     }
 
     /// Bakes `scene` from scratch with a given layout ([`Engine::with_layout`]): the scene a
@@ -53,16 +51,24 @@ impl Bake {
     pub fn run_with_layout(
         scene: Scene,
         layout: crate::engine::Layout,
-        mut settings: BakeSettings,
+        settings: BakeSettings,
         backend: Backend,
         progress: Progress,
     ) -> Result<Bake, EngineError> {
+        Bake::from_scratch(settings, progress, |s| {
+            Engine::with_layout(scene, layout, s, backend)
+        })
+    }
+
+    /// Builds the engine without recording contributions and bakes it.
+    fn from_scratch(
+        mut settings: BakeSettings,
+        progress: Progress,
+        build: impl FnOnce(BakeSettings) -> Result<Engine, EngineError>,
+    ) -> Result<Bake, EngineError> {
         settings.accumulate.contribution_cache_mib = 0;
         progress("setup", 0, 1);
-        Bake::of(
-            Engine::with_layout(scene, layout, settings, backend)?,
-            progress,
-        )
+        Bake::of(build(settings)?, progress)
     }
 
     /// Steps an engine with nothing baked to convergence.

@@ -45,6 +45,21 @@ fn fresh(engine: &Engine) -> Lightmap {
     lm
 }
 
+/// A bake from scratch of the engine's current scene with its layout (atlas, fixed-point
+/// scale, path allocation), stepped to convergence.
+fn fresh_bake(engine: &Engine) -> Engine {
+    let mut bake = Engine::with_layout(
+        engine.scene().clone(),
+        engine.layout(),
+        settings(),
+        Backend::Cpu,
+    )
+    .unwrap();
+    bake.run_to_convergence(StepBudget::default(), 100_000)
+        .unwrap();
+    bake
+}
+
 fn assert_equal(a: &Lightmap, b: &Lightmap, what: &str) {
     for (p, (x, y)) in a.pages.iter().zip(&b.pages).enumerate() {
         let bad = x.sums.iter().zip(&y.sums).filter(|(u, v)| u != v).count();
@@ -407,14 +422,7 @@ fn random_edit_sessions_converge_to_a_fresh_accumulation() {
                 );
             }
             // A fresh bake of the final scene (same settings, same atlas) from scratch.
-            let mut bake = Engine::with_layout(
-                engine.scene().clone(),
-                engine.layout(),
-                settings(),
-                Backend::Cpu,
-            )
-            .unwrap();
-            bake.run_to_convergence(budget, 100_000).unwrap();
+            let bake = fresh_bake(&engine);
             // Balancing restarts from the roots after an edit, so the cut is the one a fresh
             // bake reaches (octree node ids differ with allocation order; the regions and
             // the lights do not): the lightmaps agree bit for bit.
@@ -535,15 +543,7 @@ fn added_objects_get_texels_and_converge_exactly() {
     };
     let check = |engine: &Engine, what: &str| {
         assert_equal(engine.lightmap(), &fresh(engine), what);
-        let mut bake = Engine::with_layout(
-            engine.scene().clone(),
-            engine.layout(),
-            settings(),
-            Backend::Cpu,
-        )
-        .unwrap();
-        bake.run_to_convergence(budget, 100_000).unwrap();
-        assert_equal(engine.lightmap(), bake.lightmap(), what);
+        assert_equal(engine.lightmap(), fresh_bake(engine).lightmap(), what);
     };
     let version = engine.atlas_version();
     engine.apply(&add("first", -0.4)).unwrap();
