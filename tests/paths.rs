@@ -899,3 +899,50 @@ fn links_stay_bounded_over_a_long_history_of_moves() {
     assert!(most <= 3 * first, "links grew from {first} to {most} bytes");
     assert_eq!(store.difference(&fresh_like(&store)), None);
 }
+
+/// Path counts are a function of the light as it is, not of the powers it passed through:
+/// a light taken to 5× its power and then to 1.2×, validated in between, holds the paths of
+/// one taken straight to 1.2×, and of a fresh trace with the store's allocation. (They once
+/// kept the count of the previous state while within a factor of two of it: the first
+/// store re-allocated twice and ended with 1.2× the paths, the second kept its count, and a
+/// server's lightmap then depended on which states it had validated.)
+#[test]
+fn path_counts_do_not_depend_on_the_powers_a_light_passed_through() {
+    let power = |lumens: f32| Edit::ModifyLight {
+        light: LightId(0).into(),
+        change: LightChange {
+            intensity: Some(Intensity::Lumens(lumens)),
+            ..Default::default()
+        },
+    };
+    let base = demo::cornell();
+    let lumens = match base.current().lights[&LightId(0)].intensity {
+        Intensity::Lumens(l) => l,
+        ref other => panic!("the cornell light is not in lumens: {other:?}"),
+    };
+    let mut stepped_scene = base.clone();
+    let mut stepped = trace(stepped_scene.current(), settings(3_000));
+    let counts = |s: &PathStore| -> Vec<(EmitterId, u32)> {
+        s.emitter_ids()
+            .map(|id| (id, s.paths_of(id).unwrap().0))
+            .collect()
+    };
+    let start = counts(&stepped);
+    for f in [5.0, 1.2] {
+        stepped.update_scene(stepped_scene.apply(&power(lumens * f)).unwrap());
+        stepped.validate_all();
+    }
+    let mut direct_scene = base.clone();
+    let mut direct = trace(direct_scene.current(), settings(3_000));
+    direct_scene.apply(&power(lumens * 5.0)).unwrap();
+    direct.update_scene(direct_scene.apply(&power(lumens * 1.2)).unwrap());
+    direct.validate_all();
+    assert_eq!(
+        counts(&stepped),
+        start,
+        "1.2× keeps the count the light started with"
+    );
+    assert_eq!(counts(&stepped), counts(&direct));
+    assert_eq!(stepped.difference(&direct), None);
+    assert_eq!(stepped.difference(&fresh_like(&stepped)), None);
+}

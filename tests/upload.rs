@@ -241,7 +241,8 @@ async fn an_uploaded_scene_is_served_baked_exactly_and_restored_from_the_journal
 
 /// `kiln bake --journal` bakes the scene a server's edits led to from scratch, laid out as
 /// the server laid it out, and gets the served lightmap bit for bit, every page: after a
-/// move, a light's power, an added lightmapped box (charts in free space) and a removed one.
+/// move, a light's power, an added lightmapped box (charts in free space), a removed one and
+/// a batch of two powers.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_journal_bakes_from_scratch_to_the_served_lightmap() {
     let dir = out_dir("bake-journal");
@@ -263,6 +264,14 @@ async fn a_journal_bakes_from_scratch_to_the_served_lightmap() {
             .await;
         assert_eq!(r["type"], "ack", "{r}");
     }
+    // Two powers in one batch, applied with no validation between: the paths end as if the
+    // light had gone straight to the second.
+    let r = editor
+        .request(json!({"type": "edits", "id": "powers", "edits": [
+            {"edit": "modify_light", "light": 0, "change": {"intensity": {"lumens": 30000}}},
+            {"edit": "modify_light", "light": 0, "change": {"intensity": {"lumens": 7000}}}]}))
+        .await;
+    assert_eq!(r["type"], "ack", "{r}");
     wait_converged(addr).await;
     let mut served = Vec::new();
     let mut page = 0;

@@ -119,18 +119,18 @@ impl Engine {
     }
 
     /// The scene and layout a server that started on this engine's scene holds after
-    /// `edits`, with each edit's paths validated before the next (a server steps between the
-    /// edits it gets): what a bake from scratch of the final scene lays out and traces with,
-    /// to be compared bit for bit with the served lightmap (`kiln bake --journal`). Nothing
-    /// is accumulated.
+    /// `edits`: what a bake from scratch of the final scene lays out and traces with, to be
+    /// compared bit for bit with the served lightmap (`kiln bake --journal`). The atlas
+    /// follows the edits alone and path counts the final emitters alone, so nothing
+    /// depends on when the server validated; nothing is accumulated.
     pub fn layout_after(
         mut self,
         edits: &[crate::scene::Edit],
     ) -> Result<(Scene, Layout), crate::scene::EditError> {
         for e in edits {
             self.apply(e)?;
-            self.store.validate_all();
         }
+        self.store.validate_all();
         Ok((self.scene.clone(), self.layout()))
     }
 

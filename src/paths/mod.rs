@@ -344,6 +344,9 @@ pub struct PathStore {
     bvh: Arc<SceneBvh>,
     bounces: usize,
     emitters: BTreeMap<EmitterId, EmitterPaths>,
+    /// Per emitter the store started with, the path count it was given then: the count it
+    /// keeps while its energy per path stays near the store's ([`PathStore::count_for`]).
+    base_counts: BTreeMap<EmitterId, u32>,
     /// Object → paths with a hit on it (may hold stale or repeated entries; they are
     /// filtered whenever the list is read).
     links: HashMap<ObjectId, Vec<PathRef>>,
@@ -381,20 +384,47 @@ impl PathStore {
             state,
             bvh,
             emitters: BTreeMap::new(),
+            base_counts: BTreeMap::new(),
             links: HashMap::new(),
             link_compact_at: HashMap::new(),
             pending: None,
             counters: PathCounters::default(),
         };
         for (id, emitter) in emitters {
-            let count = allocation
-                .and_then(|a| a.counts.get(&id).copied())
-                .unwrap_or_else(|| store.allocate(emitter.flux));
+            let base = match allocation {
+                Some(a) => a.counts.get(&id).copied(),
+                None => Some(store.allocate(emitter.flux)),
+            };
+            if let Some(b) = base {
+                store.base_counts.insert(id, b);
+            }
+            let count = store.count_for(base, emitter.flux);
             let paths = store.trace_emitter(&emitter, count);
             store.emitters.insert(id, paths);
         }
         store.counters.paths_traced = store.emitters.values().map(|e| e.count() as u64).sum();
         store
+    }
+
+    /// The path count of an emitter of `flux` lm with base count `base` (the count it was
+    /// given when the store started; None for an emitter added since): the base while the
+    /// energy per path stays within a factor of two of the store's, otherwise
+    /// [`PathStore::allocate`]. A function of the current flux alone, not of the powers the
+    /// emitter passed through, so a store validated after any edit history holds the counts
+    /// a fresh trace of the final scene with the same allocation gives.
+    fn count_for(&self, base: Option<u32>, flux: f64) -> u32 {
+        let p = self.energy_per_path;
+        match base {
+            Some(b)
+                if b > 0 && p > 0.0 && {
+                    let per_path = flux / b as f64;
+                    per_path >= p / 2.0 && per_path <= p * 2.0
+                } =>
+            {
+                b
+            }
+            _ => self.allocate(flux),
+        }
     }
 
     /// Paths for an emitter of `flux` lm at the store's energy per path.
@@ -546,14 +576,12 @@ impl PathStore {
         self.counters
     }
 
+    /// The energy per path and the base counts ([`PathStore::count_for`]): a store traced
+    /// with it gives the same paths as this one.
     pub fn allocation(&self) -> Allocation {
         Allocation {
             energy_per_path: self.energy_per_path,
-            counts: self
-                .emitters
-                .iter()
-                .map(|(&id, e)| (id, e.count()))
-                .collect(),
+            counts: self.base_counts.clone(),
         }
     }
 

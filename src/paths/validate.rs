@@ -273,8 +273,10 @@ impl PathStore {
         }
         for (id, emitter) in new {
             let flux = emitter.flux;
+            // The base count while the energy per path stays within a factor of two of the
+            // store's, else a new allocation (paths 0..n keep their QMC numbers).
+            let count = self.count_for(self.base_counts.get(&id).copied(), flux);
             let Some(paths) = self.emitters.get_mut(&id) else {
-                let count = self.allocate(flux);
                 let mut paths = EmitterPaths {
                     energy: flux / count.max(1) as f64,
                     emitter,
@@ -302,18 +304,6 @@ impl PathStore {
             }
             let old_flux = paths.emitter.flux;
             let reshaped = paths.emitter.shape != emitter.shape;
-            // Keep the path count while the energy per path stays within a factor of two of
-            // the store's; otherwise re-allocate (paths 0..n keep their QMC numbers).
-            let mut count = paths.count();
-            let p = self.energy_per_path;
-            let per_path = flux / count.max(1) as f64;
-            if count == 0 || !(per_path >= p / 2.0 && per_path <= p * 2.0) {
-                count = if p > 0.0 {
-                    (flux / p).round().clamp(1.0, u32::MAX as f64 / 2.0) as u32
-                } else {
-                    paths.count().max(1)
-                };
-            }
             let old_count = paths.count();
             let bounces = self.bounces;
             if count < old_count {
