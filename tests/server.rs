@@ -373,6 +373,44 @@ async fn other_origins_may_read_the_http_endpoints() {
     server.stop().await;
 }
 
+/// `--cors-origin` names the only origins whose web apps may read: theirs is echoed (with
+/// `Vary: Origin`), any other gets no CORS header, and malformed origins are refused.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn cors_origins_can_be_limited() {
+    use kiln::server::http::CorsOrigins;
+    let mut o = options();
+    o.cors = CorsOrigins::parse(&["https://viewer.example".into()]).unwrap();
+    let server = start(o).await.unwrap();
+    let addr = server.addr;
+    for (origin, allowed) in [
+        (Some("https://viewer.example"), true),
+        (Some("https://elsewhere.example"), false),
+        (None, false),
+    ] {
+        let headers: Vec<(&str, &str)> = origin.iter().map(|o| ("Origin", *o)).collect();
+        for method in ["GET", "OPTIONS"] {
+            let (_, h, _) = http_request_with(addr, method, "/healthz", &headers, b"").await;
+            assert_eq!(
+                header(&h, "access-control-allow-origin"),
+                origin.filter(|_| allowed),
+                "{method} from {origin:?}"
+            );
+            assert_eq!(header(&h, "vary"), Some("origin"));
+        }
+    }
+    server.stop().await;
+    assert_eq!(CorsOrigins::parse(&[]), Ok(CorsOrigins::Any));
+    assert_eq!(CorsOrigins::parse(&["*".into()]), Ok(CorsOrigins::Any));
+    assert_eq!(
+        CorsOrigins::parse(&["none".into()]),
+        Ok(CorsOrigins::Only(vec![]))
+    );
+    for bad in ["viewer.example", "https://viewer.example/app", "https://"] {
+        let e = CorsOrigins::parse(&[bad.into()]).unwrap_err();
+        assert!(e.contains(bad), "{e}");
+    }
+}
+
 /// Over the websocket, as a DCC tool thinks: edits name objects and lights, and a name the
 /// scene does not have is an `unknown_id` error naming the field; the connection stays.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -39,18 +39,68 @@ pub fn router(app: Arc<App>) -> Router {
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
         .layer(axum::extract::DefaultBodyLimit::max(MAX_BODY_BYTES))
-        .layer(axum::middleware::from_fn(cors))
+        .layer(axum::middleware::from_fn_with_state(app.clone(), cors))
         .with_state(app)
 }
 
+/// The origins whose web apps may read the HTTP endpoints (`--cors-origin`).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum CorsOrigins {
+    /// Any origin (`Access-Control-Allow-Origin: *`), the default.
+    Any,
+    /// These origins only (`scheme://host[:port]`, compared exactly); the allowed one is
+    /// echoed with `Vary: Origin`. Empty: no cross-origin reads.
+    Only(Vec<String>),
+}
+
+impl CorsOrigins {
+    /// `*` for any origin, `none` for none, else origins such as `https://viewer.example`
+    /// (each a scheme, a host and an optional port, no path).
+    pub fn parse(values: &[String]) -> Result<CorsOrigins, String> {
+        if values.is_empty() || values.iter().any(|v| v == "*") {
+            return Ok(CorsOrigins::Any);
+        }
+        let mut out = Vec::new();
+        for v in values.iter().filter(|v| v.as_str() != "none") {
+            let rest = v
+                .strip_prefix("https://")
+                .or_else(|| v.strip_prefix("http://"))
+                .ok_or_else(|| {
+                    format!("--cors-origin {v}: an origin starts with http:// or https://")
+                })?;
+            if rest.is_empty() || rest.contains('/') || rest.contains(char::is_whitespace) {
+                return Err(format!(
+                    "--cors-origin {v}: an origin is scheme://host[:port], with no path"
+                ));
+            }
+            out.push(v.trim_end_matches('/').to_string());
+        }
+        Ok(CorsOrigins::Only(out))
+    }
+}
+
 /// Cross-origin access for web apps on other origins (a viewer embedded in a page, a
-/// lighting dashboard): every HTTP endpoint is read-only or, `POST /probe`, asks nothing of
-/// an editor, so any origin may read them, and `X-Kiln-Seq` is readable. A preflight
+/// lighting dashboard): the endpoints are read-only or, `POST /probe`, ask nothing of an
+/// editor, so by default any origin may read them; `--cors-origin` names the only ones that
+/// may. `X-Kiln-Seq` is readable. `PUT /scene` is not among the preflight's methods, so no
+/// browser page of another origin can upload. A preflight
 /// (`OPTIONS`) is answered here, before routing. The websocket is not subject to CORS; its
 /// editors prove themselves with the token.
-async fn cors(request: axum::extract::Request, next: axum::middleware::Next) -> Response {
+async fn cors(
+    State(app): State<Arc<App>>,
+    request: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> Response {
     use axum::http::{HeaderValue, Method};
     let preflight = request.method() == Method::OPTIONS;
+    let allowed = match &app.cors {
+        CorsOrigins::Any => Some(HeaderValue::from_static("*")),
+        CorsOrigins::Only(list) => request
+            .headers()
+            .get(header::ORIGIN)
+            .filter(|o| list.iter().any(|l| o.as_bytes() == l.as_bytes()))
+            .cloned(),
+    };
     let mut response = if preflight {
         let mut r = StatusCode::NO_CONTENT.into_response();
         let h = r.headers_mut();
@@ -71,10 +121,13 @@ async fn cors(request: axum::extract::Request, next: axum::middleware::Next) -> 
         next.run(request).await
     };
     let h = response.headers_mut();
-    h.insert(
-        header::ACCESS_CONTROL_ALLOW_ORIGIN,
-        HeaderValue::from_static("*"),
-    );
+    if matches!(app.cors, CorsOrigins::Only(_)) {
+        h.append(header::VARY, HeaderValue::from_static("origin"));
+    }
+    let Some(origin) = allowed else {
+        return response;
+    };
+    h.insert(header::ACCESS_CONTROL_ALLOW_ORIGIN, origin);
     h.insert(
         header::ACCESS_CONTROL_EXPOSE_HEADERS,
         HeaderValue::from_static("x-kiln-seq"),

@@ -52,6 +52,8 @@ pub struct ServeOptions {
     pub limits: Limits,
     pub connections: ConnectionLimits,
     pub pacing: Pacing,
+    /// Which other origins web apps may read the HTTP endpoints from (`--cors-origin`).
+    pub cors: http::CorsOrigins,
     /// Fault injection for the health checks' tests: the engine's steps fail after this many
     /// (`kiln serve --fail-engine-after-steps`, hidden). `None` in service.
     pub fail_engine_after_steps: Option<u64>,
@@ -74,6 +76,7 @@ impl ServeOptions {
             limits: Limits::default(),
             connections: ConnectionLimits::default(),
             pacing: Pacing::default(),
+            cors: http::CorsOrigins::Any,
             fail_engine_after_steps: None,
         }
     }
@@ -94,6 +97,7 @@ pub struct App {
     pub started: std::time::SystemTime,
     /// What an uploaded scene's engine is built with: the server's settings and device.
     pub bake: (BakeSettings, Backend),
+    pub cors: http::CorsOrigins,
 }
 
 impl App {
@@ -240,6 +244,7 @@ pub async fn start(options: ServeOptions) -> Result<Running, StartError> {
         pacing,
         scene_glb,
         fail_engine_after_steps,
+        cors,
         ..
     } = options;
     let bake = (settings.clone(), backend.clone());
@@ -328,6 +333,7 @@ pub async fn start(options: ServeOptions) -> Result<Running, StartError> {
         probe_rates: probes::PointRates::default(),
         started: std::time::SystemTime::now(),
         bake,
+        cors,
     });
     let listener = tokio::net::TcpListener::bind(listen)
         .await

@@ -37,6 +37,11 @@ pub struct ServeArgs {
     #[arg(long, default_value_t = Limits::default().messages_per_second,
           value_parser = clap::value_parser!(u32).range(1..))]
     rate: u32,
+    /// Origins whose web apps may read the HTTP endpoints (CORS), e.g.
+    /// `https://viewer.example`; repeat for several. `*` (the default) allows any, `none`
+    /// none.
+    #[arg(long = "cors-origin")]
+    cors_origin: Vec<String>,
     /// Largest GLB an editor may upload with `PUT /scene` (bytes).
     #[arg(long, default_value_t = Limits::default().max_scene_bytes)]
     max_scene_bytes: usize,
@@ -103,6 +108,8 @@ pub fn run(a: ServeArgs) -> Result<i32> {
         step_updates: a.steps.step_updates,
     };
     options.fail_engine_after_steps = a.fail_engine_after_steps;
+    options.cors =
+        kiln::server::http::CorsOrigins::parse(&a.cors_origin).map_err(crate::args::UsageError)?;
     if let Some(f) = &a.token_file {
         let t = std::fs::read_to_string(f).with_context(|| format!("reading {}", f.display()))?;
         options.token = Some(t.trim().to_string());
