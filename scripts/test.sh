@@ -29,6 +29,19 @@ if ls /usr/share/vulkan/icd.d/lvp_icd*.json >/dev/null 2>&1; then
   export KILN_REQUIRE_GPU=1
 fi
 
+# The Khronos glTF-Validator (npm `gltf-validator`) for tests/glb_export.rs, in target/node.
+if ! command -v npm >/dev/null 2>&1; then
+  if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
+    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq nodejs npm >/dev/null) \
+      || echo "warning: could not install nodejs and npm" >&2
+  fi
+fi
+if [ ! -d target/node/node_modules/gltf-validator ] && command -v npm >/dev/null 2>&1; then
+  mkdir -p target/node
+  npm install --silent --no-audit --no-fund --prefix target/node gltf-validator >/dev/null \
+    || echo "warning: could not install gltf-validator" >&2
+fi
+
 cargo fmt --all -- --check
 cargo clippy --all-targets --locked -- -D warnings
 log=$(mktemp)

@@ -107,9 +107,58 @@ fn bake_writes_exr_png_glb_and_probes() {
         );
     }
 
-    let (doc, buffers, images) = gltf::import(&glb).unwrap();
+    // Buffers only: the HDR image is a Radiance file, which a reader that decodes every
+    // image it does not know refuses (gltf::import does); ours are decoded below.
+    let gltf::Gltf {
+        document: doc,
+        blob,
+    } = gltf::Gltf::open(&glb).unwrap();
+    let buffers = gltf::import_buffers(&doc, None, blob).unwrap();
     assert!(doc.extensions_used().any(|e| e == "MOZ_lightmap"));
-    assert!(!images.is_empty());
+    assert!(doc.extensions_used().any(|e| e == "MOZ_texture_rgbe"));
+    // The lightmap in linear HDR: texel × intensity is lux, the EXR's values within RGBE
+    // precision; the 8-bit linear fallback within a step of 1/255 of the intensity.
+    let material = doc
+        .materials()
+        .find_map(|m| m.extension_value("MOZ_lightmap").cloned())
+        .unwrap();
+    assert_eq!(material["index"], 0);
+    let intensity = material["intensity"].as_f64().unwrap() as f32;
+    let texture = doc.textures().next().unwrap();
+    let json = doc.as_json();
+    let rgbe = json.textures[0].extensions.as_ref().unwrap().others["MOZ_texture_rgbe"]["source"]
+        .as_u64()
+        .unwrap() as usize;
+    let bytes_of = |image: usize| -> Vec<u8> {
+        match doc.images().nth(image).unwrap().source() {
+            gltf::image::Source::View { view, mime_type } => {
+                let b = &buffers[view.buffer().index()];
+                assert!(mime_type == "image/png" || mime_type == "image/vnd.radiance");
+                b[view.offset()..view.offset() + view.length()].to_vec()
+            }
+            _ => panic!("images are embedded"),
+        }
+    };
+    let (hw, hh, hdr) = kiln::lightmap::rgbe::read_radiance_hdr(&bytes_of(rgbe)).unwrap();
+    assert_eq!((hw as usize, hh as usize), (w, h));
+    let png = image::load_from_memory(&bytes_of(texture.source().index()))
+        .unwrap()
+        .to_rgb8();
+    let view = kiln::lightmap::export::read_exr(&exr).unwrap().2;
+    for (i, (want, got)) in view.iter().zip(&hdr).enumerate() {
+        let brightest = want[0].max(want[1]).max(want[2]);
+        let fallback = png.get_pixel(i as u32 % hw, i as u32 / hw).0;
+        for c in 0..3 {
+            let lux = got[c] * intensity;
+            assert!(
+                (lux - want[c]).abs() <= brightest / 64.0 + 1e-6,
+                "texel {i}: {lux} vs {}",
+                want[c]
+            );
+            let linear = fallback[c] as f32 / 255.0 * intensity;
+            assert!((linear - want[c]).abs() <= intensity / 255.0, "texel {i}");
+        }
+    }
     let mut lightmapped = 0;
     for mesh in doc.meshes() {
         for prim in mesh.primitives() {

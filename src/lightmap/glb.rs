@@ -2,13 +2,16 @@
 //!
 //! Every lightmapped object gets its own mesh: its triangles are unwelded so each corner
 //! carries the atlas UV of its chart (normalized to its page), one primitive per (material
-//! slot, atlas page). Each page is one PNG texture holding E / E_max sRGB-encoded, and the
-//! materials that use it carry `MOZ_lightmap {index, texCoord: 1, intensity: E_max}` — a
-//! viewer that decodes the texture to linear and multiplies by the intensity gets lux.
+//! slot, atlas page). Each page is one texture of E / E_max, linear, in two encodings:
+//! a Radiance RGBE `.hdr` image (`MOZ_texture_rgbe`, about 1% of a texel's brightest channel
+//! at any level, so sunlit and shaded texels both keep their detail) and, for readers
+//! without that extension, an 8-bit linear PNG as the texture's plain `source`. The
+//! materials that use it carry `MOZ_lightmap {index, texCoord: 1, intensity: E_max}`: texel
+//! × intensity is the irradiance in lux, and a surface's lit colour is albedo · E / π.
 //! Objects without texels are written with their plain materials. Lights are not written:
 //! the lightmap holds their light.
 
-use super::export::{page_view, srgb_u8};
+use super::export::page_view;
 use super::Lightmap;
 use crate::atlas::Atlas;
 use crate::scene::gltf_export::{base_document, finish_glb, Bin, GlbError};
@@ -16,25 +19,28 @@ use crate::scene::{MaterialId, ObjectId, SceneState};
 use serde_json::{json, Value};
 use std::collections::BTreeMap;
 
-/// Encodes one page's view as an sRGB PNG of E / E_max; returns the bytes and E_max (lx).
-fn page_png(view: &[[f32; 3]], atlas: &Atlas, page: usize) -> Result<(Vec<u8>, f32), GlbError> {
+/// One page's view as E / E_max in a Radiance `.hdr` and an 8-bit linear PNG; with E_max (lx).
+fn page_images(
+    view: &[[f32; 3]],
+    atlas: &Atlas,
+    page: usize,
+) -> Result<(Vec<u8>, Vec<u8>, f32), GlbError> {
     let (w, h) = (atlas.pages[page].width, atlas.pages[page].height);
     let max = view
         .iter()
         .flat_map(|v| v.iter().copied())
         .fold(0.0f32, f32::max)
         .max(1e-30);
-    let encode = |x: f32| srgb_u8(x / max);
+    let normalized: Vec<[f32; 3]> = view.iter().map(|v| v.map(|x| x / max)).collect();
+    let hdr = super::rgbe::radiance_hdr(w, h, &normalized);
+    let linear = |x: f32| (x.clamp(0.0, 1.0) * 255.0).round() as u8;
     let mut img = image::RgbImage::new(w, h);
-    for (i, v) in view.iter().enumerate() {
-        img.put_pixel(i as u32 % w, i as u32 / w, image::Rgb(v.map(encode)));
+    for (i, v) in normalized.iter().enumerate() {
+        img.put_pixel(i as u32 % w, i as u32 / w, image::Rgb(v.map(linear)));
     }
-    let mut bytes = Vec::new();
-    img.write_to(
-        &mut std::io::Cursor::new(&mut bytes),
-        image::ImageFormat::Png,
-    )?;
-    Ok((bytes, max))
+    let mut png = Vec::new();
+    img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)?;
+    Ok((hdr, png, max))
 }
 
 /// Writes the scene with its lightmap as GLB bytes.
@@ -67,10 +73,13 @@ pub fn to_glb_with_views(
     let mut textures = Vec::new();
     let mut intensities = Vec::new();
     for (page, page_view) in views.iter().enumerate() {
-        let (png, max) = page_png(page_view, atlas, page)?;
-        let view = bin.push(&png, None);
-        images.push(json!({"bufferView": view, "mimeType": "image/png", "name": format!("lightmap_page{page}")}));
-        textures.push(json!({"source": page, "sampler": 0}));
+        let (hdr, png, max) = page_images(page_view, atlas, page)?;
+        let png_view = bin.push(&png, None);
+        images.push(json!({"bufferView": png_view, "mimeType": "image/png", "name": format!("lightmap_page{page}")}));
+        let hdr_view = bin.push(&hdr, None);
+        images.push(json!({"bufferView": hdr_view, "mimeType": "image/vnd.radiance", "name": format!("lightmap_page{page}_rgbe")}));
+        textures.push(json!({"source": images.len() - 2, "sampler": 0,
+            "extensions": {"MOZ_texture_rgbe": {"source": images.len() - 1}}}));
         intensities.push(max);
     }
     let page_of: BTreeMap<(ObjectId, u32), u32> = atlas
@@ -185,6 +194,7 @@ pub fn to_glb_with_views(
         materials,
         vec![
             "MOZ_lightmap".into(),
+            "MOZ_texture_rgbe".into(),
             "KHR_materials_emissive_strength".into(),
         ],
     );

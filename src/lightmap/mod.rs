@@ -14,6 +14,7 @@
 
 pub mod export;
 pub mod glb;
+pub mod rgbe;
 pub mod transition;
 
 use crate::atlas::Atlas;

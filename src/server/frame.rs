@@ -54,30 +54,7 @@ fn f16_scale(max: f32) -> f32 {
     2f32.powi((max / 32768.0).log2().ceil() as i32)
 }
 
-/// Radiance RGBE: a shared 8-bit exponent over three 8-bit mantissas (negative values → 0).
-pub fn rgbe_encode(v: [f32; 3]) -> [u8; 4] {
-    let m = v[0].max(v[1]).max(v[2]);
-    if m.is_nan() || m <= 1e-32 || !m.is_finite() {
-        return [0; 4];
-    }
-    let e = m.log2().floor() as i32 + 1;
-    let e = e.clamp(-127, 127);
-    let f = 256.0 / 2f32.powi(e);
-    let c = |x: f32| (x.max(0.0) * f).clamp(0.0, 255.0) as u8;
-    [c(v[0]), c(v[1]), c(v[2]), (e + 128) as u8]
-}
-
-pub fn rgbe_decode(b: [u8; 4]) -> [f32; 3] {
-    if b[3] == 0 {
-        return [0.0; 3];
-    }
-    let f = 2f32.powi(b[3] as i32 - 128 - 8);
-    [
-        (b[0] as f32 + 0.5) * f,
-        (b[1] as f32 + 0.5) * f,
-        (b[2] as f32 + 0.5) * f,
-    ]
-}
+pub use crate::lightmap::rgbe::{decode as rgbe_decode, encode as rgbe_encode};
 
 /// Encodes one tile.
 pub fn encode(header: &FrameHeader, texels: &[[f32; 3]]) -> Vec<u8> {
