@@ -11,11 +11,20 @@ use std::path::Path;
 use std::process::Command;
 
 fn lit_glb() -> Vec<u8> {
+    lit_glb_of(demo::cornell())
+}
+
+fn blender_file() -> kiln::scene::Scene {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/cornell_point.glb");
+    kiln::scene::gltf_import::load_path(&path).unwrap().scene
+}
+
+fn lit_glb_of(scene: kiln::scene::Scene) -> Vec<u8> {
     let mut s = kiln::settings::BakeSettings::default();
     s.atlas.texels_per_metre = 4.0;
     s.paths.paths = 2_000;
     s.clusters.budget = 48;
-    let bake = kiln::bake::Bake::run(demo::cornell(), s, Backend::Cpu, &mut |_, _, _| {}).unwrap();
+    let bake = kiln::bake::Bake::run(scene, s, Backend::Cpu, &mut |_, _, _| {}).unwrap();
     kiln::lightmap::glb::to_glb_with_lightmap(
         &bake.engine.current_epoch().state,
         bake.engine.atlas(),
@@ -38,12 +47,21 @@ fn the_khronos_validator_finds_no_error_in_the_lit_glb() {
         );
         return;
     }
-    let file = std::env::temp_dir().join(format!("kiln-lit-{}.glb", std::process::id()));
-    std::fs::write(&file, lit_glb()).unwrap();
+    for (name, glb) in [
+        ("cornell", lit_glb()),
+        ("blender", lit_glb_of(blender_file())),
+    ] {
+        validate(&modules, name, &glb);
+    }
+}
+
+fn validate(modules: &Path, name: &str, glb: &[u8]) {
+    let file = std::env::temp_dir().join(format!("kiln-lit-{name}-{}.glb", std::process::id()));
+    std::fs::write(&file, glb).unwrap();
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/support/validate_gltf.js");
     let o = Command::new("node")
         .arg(script)
-        .arg(&modules)
+        .arg(modules)
         .arg(&file)
         .output()
         .unwrap();
@@ -56,7 +74,7 @@ fn the_khronos_validator_finds_no_error_in_the_lit_glb() {
         .iter()
         .filter(|m| m["severity"] == 0)
         .collect();
-    assert_eq!(report["numErrors"], 0, "{errors:#?}");
+    assert_eq!(report["numErrors"], 0, "{name}: {errors:#?}");
     // What it warns about is what it cannot know: the Radiance image of MOZ_texture_rgbe
     // (its MIME type and format, /images/1, 3, …: every page's second image).
     for m in report["messages"].as_array().unwrap() {
@@ -82,4 +100,39 @@ fn the_lit_glb_reads_back_with_its_lightmap_uvs() {
         .filter(|o| state.meshes[&o.mesh].lightmap_uvs.is_some())
         .count();
     assert_eq!(lightmapped, demo::cornell().current().objects.len());
+}
+
+/// The asset's own TEXCOORD_0 survives the lit GLB: every object's triangle corners carry the
+/// texture coordinates they had in the Blender-made file (the lightmap UVs go to TEXCOORD_1).
+#[test]
+fn the_lit_glb_keeps_the_assets_texture_coordinates() {
+    let corners = |scene: &kiln::scene::Scene| {
+        let state = scene.current().clone();
+        let mut out: Vec<(String, Vec<[u32; 5]>)> = state
+            .objects
+            .values()
+            .map(|o| {
+                let mesh = &state.meshes[&o.mesh];
+                let uv0 = mesh.texcoords.as_ref().expect("TEXCOORD_0 kept");
+                let mut c: Vec<[u32; 5]> = mesh
+                    .triangles
+                    .iter()
+                    .flatten()
+                    .map(|&v| {
+                        let (p, t) = (mesh.positions[v as usize], uv0[v as usize]);
+                        [p.x, p.y, p.z, t.x, t.y].map(f32::to_bits)
+                    })
+                    .collect();
+                c.sort_unstable();
+                (o.name.clone(), c)
+            })
+            .collect();
+        out.sort();
+        out
+    };
+    let original = blender_file();
+    let lit = kiln::scene::gltf_import::load_slice(&lit_glb_of(original.clone()), None)
+        .unwrap()
+        .scene;
+    assert_eq!(corners(&lit), corners(&original));
 }

@@ -1,8 +1,8 @@
 //! The scene as GLB with the lightmap embedded (`MOZ_lightmap`, TEXCOORD_1).
 //!
 //! Every lightmapped object gets its own mesh: its triangles are unwelded so each corner
-//! carries the atlas UV of its chart (normalized to its page), one primitive per (material
-//! slot, atlas page). Each page is one texture of E / E_max, linear, in two encodings:
+//! carries the atlas UV of its chart (normalized to its page) in TEXCOORD_1 and the asset's
+//! own TEXCOORD_0 where it had one, one primitive per (material slot, atlas page). Each page is one texture of E / E_max, linear, in two encodings:
 //! a Radiance RGBE `.hdr` image (`MOZ_texture_rgbe`, about 1% of a texel's brightest channel
 //! at any level, so sunlit and shaded texels both keep their detail) and, for readers
 //! without that extension, an 8-bit linear PNG as the texture's plain `source`. The
@@ -143,11 +143,15 @@ pub fn to_glb_with_views(
             let mut positions: Vec<[f32; 3]> = Vec::with_capacity(tris.len() * 3);
             let mut normals: Vec<[f32; 3]> = Vec::with_capacity(tris.len() * 3);
             let mut lightmap_uv: Vec<[f32; 2]> = Vec::with_capacity(tris.len() * 3);
+            let mut texcoords: Vec<[f32; 2]> = Vec::new();
             for &t in &tris {
                 for k in 0..3 {
                     let v = mesh.triangles[t][k] as usize;
                     positions.push(mesh.positions[v].to_array());
                     normals.push(mesh.normals[v].to_array());
+                    if let Some(uv0) = &mesh.texcoords {
+                        texcoords.push(uv0[v].to_array());
+                    }
                     if let (Some(uvs), Some(p)) = (uvs, page) {
                         let page = &atlas.pages[p as usize];
                         let uv = uvs[t][k];
@@ -157,18 +161,25 @@ pub fn to_glb_with_views(
             }
             let (pos, nrm) = bin.vertex_accessors(&positions, &normals);
             let mut attributes = json!({"POSITION": pos, "NORMAL": nrm});
-            if !lightmap_uv.is_empty() {
-                let uv = bin.accessor(
-                    bytemuck::cast_slice(&lightmap_uv),
+            let mut uv_accessor = |uvs: &[[f32; 2]]| {
+                bin.accessor(
+                    bytemuck::cast_slice(uvs),
                     5126,
-                    lightmap_uv.len(),
+                    uvs.len(),
                     "VEC2",
                     34962,
                     None,
-                );
-                // Readers expect TEXCOORD_0 before TEXCOORD_1; the lightmap UVs serve as both.
-                attributes["TEXCOORD_0"] = json!(uv);
-                attributes["TEXCOORD_1"] = json!(uv);
+                )
+            };
+            // The asset's own TEXCOORD_0 goes back as it came; readers expect a TEXCOORD_0
+            // before a TEXCOORD_1, so without one the lightmap UVs serve as both.
+            let uv0 = (!texcoords.is_empty()).then(|| uv_accessor(&texcoords));
+            if !lightmap_uv.is_empty() {
+                let uv1 = uv_accessor(&lightmap_uv);
+                attributes["TEXCOORD_0"] = json!(uv0.unwrap_or(uv1));
+                attributes["TEXCOORD_1"] = json!(uv1);
+            } else if let Some(uv0) = uv0 {
+                attributes["TEXCOORD_0"] = json!(uv0);
             }
             let mut prim = json!({"attributes": attributes, "mode": 4});
             if let Some(m) = object

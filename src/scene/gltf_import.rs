@@ -392,6 +392,8 @@ impl Importer<'_> {
         let mut normals = Vec::new();
         let mut uv1: Vec<Vec2> = Vec::new();
         let mut all_have_uv1 = true;
+        let mut uv0: Vec<Vec2> = Vec::new();
+        let mut any_lacks_uv0 = false;
         let mut all_have_normals = true;
         let mut triangles = Vec::new();
         let mut slots = Vec::new();
@@ -424,13 +426,24 @@ impl Importer<'_> {
                     pos_acc.count()
                 )));
             }
-            for sem in [gltf::Semantic::Normals, gltf::Semantic::TexCoords(1)] {
+            for sem in [
+                gltf::Semantic::Normals,
+                gltf::Semantic::TexCoords(0),
+                gltf::Semantic::TexCoords(1),
+            ] {
                 if let Some(acc) = prim.get(&sem) {
                     self.check_accessor(&acc, &what)?;
                     match sem {
                         gltf::Semantic::Normals => {
                             check_layout(&acc, "NORMAL", &[DataType::F32], Dimensions::Vec3, &what)?
                         }
+                        gltf::Semantic::TexCoords(0) => check_layout(
+                            &acc,
+                            "TEXCOORD_0",
+                            &[DataType::F32, DataType::U8, DataType::U16],
+                            Dimensions::Vec2,
+                            &what,
+                        )?,
                         _ => check_layout(
                             &acc,
                             "TEXCOORD_1",
@@ -486,6 +499,13 @@ impl Importer<'_> {
                     uv1.extend(std::iter::repeat_n(Vec2::ZERO, n));
                 }
             }
+            match reader.read_tex_coords(0) {
+                Some(t) => uv0.extend(t.into_f32().map(Vec2::from)),
+                None => {
+                    any_lacks_uv0 = true;
+                    uv0.extend(std::iter::repeat_n(Vec2::ZERO, n));
+                }
+            }
             let indices: Vec<u32> = match reader.read_indices() {
                 Some(i) => i.into_u32().collect(),
                 None => (0..n as u32).collect(),
@@ -529,11 +549,13 @@ impl Importer<'_> {
         } else {
             None
         };
-        let mesh_out = Mesh::new(
+        // The asset's TEXCOORD_0, kept for export where every primitive has it.
+        let texcoords = (!any_lacks_uv0 && uv0.iter().all(|u| u.is_finite())).then_some(uv0);
+        let mesh_out = Mesh::with_texcoords(
             mesh_name,
             positions,
             all_have_normals.then_some(normals),
-            lightmap_uvs,
+            [lightmap_uvs, texcoords],
             triangles,
             slots,
         )

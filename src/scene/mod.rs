@@ -67,6 +67,9 @@ pub struct Mesh {
     pub normals: Vec<Vec3>,
     /// Lightmap UVs from the asset (glTF TEXCOORD_1), when it has them.
     pub lightmap_uvs: Option<Vec<Vec2>>,
+    /// The asset's own texture coordinates (glTF TEXCOORD_0), kept for export: the lit GLB
+    /// writes them back beside the lightmap UVs.
+    pub texcoords: Option<Vec<Vec2>>,
     /// Three vertex indices per triangle.
     pub triangles: Vec<[u32; 3]>,
     /// Material slot of each triangle; an object maps slots to materials.
@@ -97,6 +100,26 @@ impl Mesh {
         triangles: Vec<[u32; 3]>,
         triangle_slots: Vec<u16>,
     ) -> Result<Mesh, String> {
+        Mesh::with_texcoords(
+            name,
+            positions,
+            normals,
+            [lightmap_uvs, None],
+            triangles,
+            triangle_slots,
+        )
+    }
+
+    /// [`Mesh::new`] with the asset's texture coordinates too: `uvs` is [lightmap UVs
+    /// (TEXCOORD_1), texture coordinates (TEXCOORD_0)], each per vertex where given.
+    pub fn with_texcoords(
+        name: impl Into<String>,
+        positions: Vec<Vec3>,
+        normals: Option<Vec<Vec3>>,
+        uvs: [Option<Vec<Vec2>>; 2],
+        triangles: Vec<[u32; 3]>,
+        triangle_slots: Vec<u16>,
+    ) -> Result<Mesh, String> {
         let name = name.into();
         let n = positions.len();
         if let Some((t, tri)) = triangles
@@ -119,22 +142,22 @@ impl Mesh {
                 "mesh '{name}': vertex {i} has a non-finite position"
             ));
         }
-        if let Some(uv) = &lightmap_uvs {
-            if uv.len() != n {
+        for (uv, what) in uvs.iter().zip(["lightmap UV", "texture coordinate"]) {
+            if uv.as_ref().is_some_and(|uv| uv.len() != n) {
                 return Err(format!(
-                    "mesh '{name}': lightmap UV count differs from vertex count"
+                    "mesh '{name}': {what} count differs from vertex count"
                 ));
             }
         }
-        let (positions, normals, lightmap_uvs, triangles) = match normals {
+        let (positions, normals, [lightmap_uvs, texcoords], triangles) = match normals {
             Some(ns) if ns.len() == n && ns.iter().all(|v| v.is_finite()) => {
                 let ns = ns
                     .into_iter()
                     .map(|v| v.try_normalize().unwrap_or(Vec3::Z))
                     .collect();
-                (positions, ns, lightmap_uvs, triangles)
+                (positions, ns, uvs, triangles)
             }
-            _ => flat_shaded(&positions, lightmap_uvs.as_deref(), &triangles),
+            _ => flat_shaded(&positions, &uvs, &triangles),
         };
         let slot_count = triangle_slots.iter().copied().max().map_or(1, |m| m + 1);
         Ok(Mesh {
@@ -142,6 +165,7 @@ impl Mesh {
             positions,
             normals,
             lightmap_uvs,
+            texcoords,
             triangles,
             triangle_slots,
             slot_count,
@@ -151,12 +175,20 @@ impl Mesh {
 
 /// Splits vertices per triangle corner and gives each its face normal (zero-area faces get
 /// +Z; they are never hit and get no lightmap area).
-type FlatMesh = (Vec<Vec3>, Vec<Vec3>, Option<Vec<Vec2>>, Vec<[u32; 3]>);
+type FlatMesh = (Vec<Vec3>, Vec<Vec3>, [Option<Vec<Vec2>>; 2], Vec<[u32; 3]>);
 
-fn flat_shaded(positions: &[Vec3], uvs: Option<&[Vec2]>, triangles: &[[u32; 3]]) -> FlatMesh {
+fn flat_shaded(
+    positions: &[Vec3],
+    uvs: &[Option<Vec<Vec2>>; 2],
+    triangles: &[[u32; 3]],
+) -> FlatMesh {
     let mut p = Vec::with_capacity(triangles.len() * 3);
     let mut n = Vec::with_capacity(triangles.len() * 3);
-    let mut uv = uvs.map(|_| Vec::with_capacity(triangles.len() * 3));
+    let mut uv: [Option<Vec<Vec2>>; 2] = [0, 1].map(|k| {
+        uvs[k]
+            .as_ref()
+            .map(|_| Vec::with_capacity(triangles.len() * 3))
+    });
     let mut tris = Vec::with_capacity(triangles.len());
     for &[a, b, c] in triangles {
         let corners = [a, b, c].map(|i| positions[i as usize]);
@@ -167,8 +199,10 @@ fn flat_shaded(positions: &[Vec3], uvs: Option<&[Vec2]>, triangles: &[[u32; 3]])
         let base = p.len() as u32;
         p.extend(corners);
         n.extend([face; 3]);
-        if let (Some(out), Some(src)) = (uv.as_mut(), uvs) {
-            out.extend([a, b, c].map(|i| src[i as usize]));
+        for (out, src) in uv.iter_mut().zip(uvs) {
+            if let (Some(out), Some(src)) = (out, src) {
+                out.extend([a, b, c].map(|i| src[i as usize]));
+            }
         }
         tris.push([base, base + 1, base + 2]);
     }
