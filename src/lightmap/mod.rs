@@ -51,6 +51,17 @@ pub struct PageAccumulator {
 }
 
 impl PageAccumulator {
+    /// Zeroed accumulators shaped like an atlas page.
+    fn zeroed(p: &crate::atlas::AtlasPage) -> PageAccumulator {
+        let tiles = (p.width.div_ceil(TILE_SIZE) * p.height.div_ceil(TILE_SIZE)) as usize;
+        PageAccumulator {
+            width: p.width,
+            height: p.height,
+            sums: vec![[0; 3]; (p.width * p.height) as usize],
+            tile_versions: vec![0; tiles],
+        }
+    }
+
     pub fn tiles_x(&self) -> u32 {
         self.width.div_ceil(TILE_SIZE)
     }
@@ -99,19 +110,7 @@ impl Lightmap {
 
     /// Zeroed accumulators shaped like the atlas pages.
     pub fn new(atlas: &Atlas, scale: f32) -> Lightmap {
-        let pages = atlas
-            .pages
-            .iter()
-            .map(|p| {
-                let tiles = (p.width.div_ceil(TILE_SIZE) * p.height.div_ceil(TILE_SIZE)) as usize;
-                PageAccumulator {
-                    width: p.width,
-                    height: p.height,
-                    sums: vec![[0; 3]; (p.width * p.height) as usize],
-                    tile_versions: vec![0; tiles],
-                }
-            })
-            .collect();
+        let pages = atlas.pages.iter().map(PageAccumulator::zeroed).collect();
         Lightmap {
             scale,
             pages,
@@ -124,9 +123,9 @@ impl Lightmap {
     /// it added, and every tile of the pages whose texels it changed marked, so a publication
     /// takes their new layout (a chart's texels, the dilation around them) at once.
     pub fn follow_atlas(&mut self, atlas: &Atlas, pages: &[u32]) {
-        let fresh = Lightmap::new(atlas, self.scale);
+        let known = self.pages.len();
         self.pages
-            .extend(fresh.pages.into_iter().skip(self.pages.len()));
+            .extend(atlas.pages[known..].iter().map(PageAccumulator::zeroed));
         self.version += 1;
         for &page in pages {
             let p = &mut self.pages[page as usize];

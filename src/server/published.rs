@@ -32,7 +32,31 @@ pub struct PublishedPage {
     pub tile_error: Vec<f32>,
 }
 
+/// Which texels of a page are real samples.
+fn valid_texels(p: &crate::atlas::AtlasPage) -> Vec<bool> {
+    p.texels
+        .iter()
+        .map(|t| t.as_ref().is_some_and(|t| !t.invalid))
+        .collect()
+}
+
 impl PublishedPage {
+    /// A page of an atlas with its tiles not computed yet.
+    fn empty(p: &crate::atlas::AtlasPage) -> PublishedPage {
+        let (tiles_x, tiles_y) = (p.width.div_ceil(TILE_SIZE), p.height.div_ceil(TILE_SIZE));
+        let n = (tiles_x * tiles_y) as usize;
+        PublishedPage {
+            width: p.width,
+            height: p.height,
+            tiles_x,
+            tiles_y,
+            valid: valid_texels(p),
+            tiles: (0..n).map(|_| Arc::new(Vec::new())).collect(),
+            tile_seq: vec![0; n],
+            tile_error: vec![0.0; n],
+        }
+    }
+
     /// Texel rectangle of tile (x, y): origin and size.
     pub fn tile_rect(&self, x: u32, y: u32) -> (u32, u32, u32, u32) {
         let (x0, y0) = (x * TILE_SIZE, y * TILE_SIZE);
@@ -82,30 +106,7 @@ pub struct Published {
 impl Published {
     /// The state of a lightmap, every tile computed.
     pub fn new(lightmap: &Lightmap, atlas: Arc<Atlas>, scene: Arc<SceneState>) -> Published {
-        let pages = atlas
-            .pages
-            .iter()
-            .map(|p| {
-                let (tiles_x, tiles_y) =
-                    (p.width.div_ceil(TILE_SIZE), p.height.div_ceil(TILE_SIZE));
-                PublishedPage {
-                    width: p.width,
-                    height: p.height,
-                    tiles_x,
-                    tiles_y,
-                    valid: p
-                        .texels
-                        .iter()
-                        .map(|t| t.as_ref().is_some_and(|t| !t.invalid))
-                        .collect(),
-                    tiles: (0..tiles_x * tiles_y)
-                        .map(|_| Arc::new(Vec::new()))
-                        .collect(),
-                    tile_seq: vec![0; (tiles_x * tiles_y) as usize],
-                    tile_error: vec![0.0; (tiles_x * tiles_y) as usize],
-                }
-            })
-            .collect();
+        let pages = atlas.pages.iter().map(PublishedPage::empty).collect();
         let mut published = Published {
             seq: 0,
             epoch: scene.epoch.0,
@@ -144,28 +145,13 @@ impl Published {
     /// [`Published::refresh_tiles`] computes them with the new masks.
     pub fn follow_atlas(&mut self, atlas: Arc<Atlas>) {
         for (i, p) in atlas.pages.iter().enumerate() {
-            let valid = p
-                .texels
-                .iter()
-                .map(|t| t.as_ref().is_some_and(|t| !t.invalid))
-                .collect();
-            if let Some(pg) = self.pages.get_mut(i) {
-                pg.valid = valid;
-                continue;
+            match self.pages.get_mut(i) {
+                Some(pg) => pg.valid = valid_texels(p),
+                None => {
+                    self.pages.push(PublishedPage::empty(p));
+                    self.layout += 1;
+                }
             }
-            self.layout += 1;
-            let (tiles_x, tiles_y) = (p.width.div_ceil(TILE_SIZE), p.height.div_ceil(TILE_SIZE));
-            let n = (tiles_x * tiles_y) as usize;
-            self.pages.push(PublishedPage {
-                width: p.width,
-                height: p.height,
-                tiles_x,
-                tiles_y,
-                valid,
-                tiles: (0..n).map(|_| Arc::new(Vec::new())).collect(),
-                tile_seq: vec![0; n],
-                tile_error: vec![0.0; n],
-            });
         }
         self.atlas = atlas;
     }

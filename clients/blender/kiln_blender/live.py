@@ -231,7 +231,7 @@ class Session:
         """Shows the lightmap on every lightmapped object's materials (emission = base
         colour x lux / (683 pi) x 2^exposure, Blender's photometric scale), or shows the
         materials as they were."""
-        group = lightmap_group(len(self._pages()[1]))
+        group = lightmap_group(len(self.client.welcome["pages"]))
         for obj in bpy.context.scene.objects:
             if obj.type != "MESH" or UV_MAP not in obj.data.uv_layers:
                 continue
