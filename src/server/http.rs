@@ -460,6 +460,10 @@ async fn lightmap_uvs(State(app): State<Arc<App>>) -> Response {
         (p.seq, p.scene.clone(), p.atlas.clone())
     };
     let body = tokio::task::spawn_blocking(move || {
+        let mut charts_of: std::collections::BTreeMap<_, Vec<_>> = Default::default();
+        for c in &atlas.charts {
+            charts_of.entry(c.object).or_default().push(c);
+        }
         let mut objects = Vec::new();
         for (id, uvs) in &atlas.corner_uvs {
             let Some(object) = state.objects.get(id) else {
@@ -469,7 +473,7 @@ async fn lightmap_uvs(State(app): State<Arc<App>>) -> Response {
                 continue;
             };
             let mut pages = vec![0u32; uvs.len()];
-            for c in atlas.charts.iter().filter(|c| c.object == *id) {
+            for c in charts_of.get(id).into_iter().flatten() {
                 for &t in &c.triangles {
                     pages[t as usize] = c.page;
                 }
