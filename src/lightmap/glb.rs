@@ -8,8 +8,10 @@
 //! without that extension, an 8-bit linear PNG as the texture's plain `source`. The
 //! materials that use it carry `MOZ_lightmap {index, texCoord: 1, intensity: E_max}`: texel
 //! × intensity is the irradiance in lux, and a surface's lit colour is albedo · E / π.
-//! Objects without texels are written with their plain materials. Lights are not written:
-//! the lightmap holds their light.
+//! Objects without texels are written with their plain materials. Each node's `extras`
+//! carry its object's id (`{"kiln": {"object": ID}}`), each lightmapped material's its page
+//! (`{"kiln": {"lightmap_page": P}}`). Lights are not written: the lightmap
+//! holds their light.
 
 use super::export::page_view;
 use super::Lightmap;
@@ -113,6 +115,8 @@ pub fn to_glb_with_views(
             );
         }
         if let Some(p) = page {
+            // The page by number, however many other textures the file has.
+            mat["extras"] = json!({"kiln": {"lightmap_page": p}});
             ext.insert(
                 "MOZ_lightmap".into(),
                 json!({"index": p, "texCoord": 1, "intensity": intensities[p as usize]}),
@@ -192,11 +196,12 @@ pub fn to_glb_with_views(
             primitives.push(prim);
         }
         meshes.push(json!({"name": object.name, "primitives": primitives}));
-        nodes.push(crate::scene::gltf_export::node_json(
-            &object.name,
-            meshes.len() - 1,
-            &object.placement,
-        ));
+        let mut node =
+            crate::scene::gltf_export::node_json(&object.name, meshes.len() - 1, &object.placement);
+        // The object's id, so a viewer can address its edits to exactly this object (names
+        // need not be unique).
+        node["extras"] = json!({"kiln": {"object": id.0}});
+        nodes.push(node);
     }
     let mut doc = base_document(
         &mut bin,

@@ -16,13 +16,11 @@ use serde_json::json;
 use std::sync::atomic::Ordering::Relaxed;
 use std::sync::Arc;
 
-const VIEWER_HTML: &str = include_str!("../../clients/viewer/index.html");
-const VIEWER_JS: &str = include_str!("../../clients/viewer/viewer.js");
 
 pub fn router(app: Arc<App>) -> Router {
     Router::new()
         .route("/", get(viewer))
-        .route("/viewer.js", get(viewer_js))
+        .route("/viewer/{*file}", get(viewer_file))
         .route("/ws", get(websocket))
         .route("/healthz", get(healthz))
         .route("/metrics", get(metrics))
@@ -293,18 +291,32 @@ async fn method_not_allowed(method: axum::http::Method, uri: axum::http::Uri) ->
     )
 }
 
-async fn viewer() -> impl IntoResponse {
-    (
-        [(header::CONTENT_TYPE, "text/html; charset=utf-8")],
-        VIEWER_HTML,
-    )
+async fn viewer() -> Response {
+    serve_viewer_file("index.html")
 }
 
-async fn viewer_js() -> impl IntoResponse {
-    (
-        [(header::CONTENT_TYPE, "text/javascript; charset=utf-8")],
-        VIEWER_JS,
-    )
+async fn viewer_file(Path(file): Path<String>) -> Response {
+    serve_viewer_file(&file)
+}
+
+/// An embedded viewer file. `no-cache`: a browser revalidates, so a restarted server with a
+/// new viewer is never mixed with cached scripts of the old one.
+fn serve_viewer_file(path: &str) -> Response {
+    match super::viewer_files::find(path) {
+        Some(f) => (
+            [
+                (header::CONTENT_TYPE, f.mime),
+                (header::CACHE_CONTROL, "no-cache"),
+            ],
+            f.bytes,
+        )
+            .into_response(),
+        None => error(
+            StatusCode::NOT_FOUND,
+            "not_found",
+            format!("no viewer file {path:?}"),
+        ),
+    }
 }
 
 async fn websocket(

@@ -18,6 +18,7 @@ pub mod metrics;
 pub mod probes;
 pub mod protocol;
 pub mod published;
+pub mod viewer_files;
 pub mod worker;
 
 use crate::accumulate::Backend;

@@ -1,0 +1,142 @@
+// The websocket session with a kiln server (proto/README.md, proto/tile-frame.md): hello,
+// an RGBE subscription to every page, whole states assembled from tile frames (a gap asks
+// for a snapshot), and requests that resolve with their replies.
+
+const HEADER_BYTES = 40;
+const RGBE = 2;
+
+// The header fields the viewer uses; the payload stays a view into the frame's buffer, so
+// a tile reaches its texture without being copied or decoded in script.
+export function parseFrame(buf) {
+  const v = new DataView(buf);
+  const magic = v.getUint32(0, false);
+  if (magic !== 0x4b4c5446 || v.getUint16(4, true) !== 1) return null;
+  return {
+    encoding: v.getUint8(6),
+    snapshot: (v.getUint8(7) & 1) === 1,
+    page: v.getUint32(8, true),
+    x0: v.getUint16(12, true) * v.getUint16(16, true),
+    y0: v.getUint16(14, true) * v.getUint16(16, true),
+    width: v.getUint16(18, true),
+    height: v.getUint16(20, true),
+    seq: Number(v.getBigUint64(24, true)),
+    texels: new Uint8Array(buf, HEADER_BYTES, v.getUint32(36, true)),
+  };
+}
+
+export class Stream {
+  // `on`: welcome(m), pages(m), state(m, frames), scene(m), closed(), log(text).
+  constructor(on) {
+    this.on = on;
+    this.ws = null;
+    this.token = null;
+    this.role = "viewer";
+    this.at = null; // the state the client holds, or null before a snapshot / after a gap
+    this.frames = []; // frames of the state being received
+    this.nextId = 1;
+    this.waiting = new Map(); // request id -> {resolve, reject}
+    this.stats = { frames: 0, bytes: 0, states: 0, resyncs: 0, skipped: 0, arrivals: [] };
+  }
+
+  connect(token) {
+    if (this.ws) { this.ws.onclose = null; this.ws.close(); }
+    this.token = token || null;
+    const scheme = location.protocol === "https:" ? "wss" : "ws";
+    const ws = new WebSocket(`${scheme}://${location.host}/ws`);
+    ws.binaryType = "arraybuffer";
+    this.ws = ws;
+    this.at = null;
+    this.frames = [];
+    ws.onopen = () => {
+      const hello = { type: "hello", id: "hello", protocol: [1], role: this.token ? "editor" : "viewer",
+                      client: "kiln web viewer" };
+      if (this.token) hello.token = this.token;
+      this.send(hello);
+    };
+    ws.onclose = () => {
+      for (const w of this.waiting.values()) w.reject(new Error("connection closed"));
+      this.waiting.clear();
+      this.on.closed();
+      setTimeout(() => this.connect(this.token), 1000);
+    };
+    ws.onmessage = (ev) => {
+      if (typeof ev.data !== "string") { this.onFrame(ev.data); return; }
+      this.onMessage(JSON.parse(ev.data));
+    };
+  }
+
+  send(m) {
+    if (this.ws && this.ws.readyState === WebSocket.OPEN) this.ws.send(JSON.stringify(m));
+  }
+
+  // Sends `m` with a fresh id; resolves with the reply carrying it (an `error` rejects).
+  request(m) {
+    const id = `r${this.nextId++}`;
+    return new Promise((resolve, reject) => {
+      this.waiting.set(id, { resolve, reject });
+      this.send({ ...m, id });
+    });
+  }
+
+  onFrame(buf) {
+    const f = parseFrame(buf);
+    this.stats.frames++;
+    this.stats.bytes += buf.byteLength;
+    if (!f || f.encoding !== RGBE) { this.on.log("a binary frame that is not an RGBE kiln tile"); return; }
+    this.frames.push(f);
+  }
+
+  onMessage(m) {
+    const waiter = m.id !== undefined && this.waiting.get(m.id);
+    if (waiter) {
+      this.waiting.delete(m.id);
+      if (m.type === "error") waiter.reject(Object.assign(new Error(m.message), { code: m.code, field: m.field }));
+      else waiter.resolve(m);
+      if (m.type !== "scene") return;
+    }
+    switch (m.type) {
+      case "welcome":
+        this.role = m.role;
+        this.on.welcome(m);
+        this.send({ type: "subscribe", id: "subscribe", encoding: "rgbe", tile_estimates: true });
+        break;
+      case "pages": this.on.pages(m); break;
+      case "snapshot": case "update": this.closeState(m); break;
+      case "scene": this.on.scene(m); break;
+      case "error":
+        this.on.log(`error ${m.code}${m.field ? ` (${m.field})` : ""}: ${m.message}`);
+        // A refused token: carry on as a viewer.
+        if (m.id === "hello" && this.token) this.connect(null);
+        break;
+    }
+  }
+
+  // A state is whole when it has all its frames and, for a delta, follows the state held.
+  closeState(m) {
+    const frames = this.frames;
+    this.frames = [];
+    const whole = frames.length === m.frames &&
+      (m.type === "snapshot" || (this.at !== null && m.base === this.at));
+    if (!whole) {
+      if (this.at !== null) this.stats.resyncs++;
+      this.at = null;
+      this.send({ type: "resync", id: "resync" });
+      return;
+    }
+    // A delta over several publications: the server folded the ones this client was too
+    // slow to take (a slow subscriber skips states, it never gets a backlog).
+    if (m.type === "update") this.stats.skipped += m.seq - m.base - 1;
+    this.at = m.seq;
+    this.stats.states++;
+    const now = performance.now() / 1000;
+    this.stats.arrivals.push(now);
+    while (this.stats.arrivals.length && this.stats.arrivals[0] < now - 2) this.stats.arrivals.shift();
+    this.on.state(m, frames);
+  }
+
+  // Whole states a second, over the last two seconds.
+  rate() {
+    const now = performance.now() / 1000;
+    return this.stats.arrivals.filter((t) => t >= now - 2).length / 2;
+  }
+}
