@@ -1,219 +1,246 @@
-//! The web viewer in a real headless Chromium, driven over the DevTools protocol: it connects,
-//! rebuilds and paints the lightmap from the server's tiles, shows the converged state, and
-//! with the editor token sends an edit whose new epoch comes back to it as deltas.
-//!
-//! Needs Chromium (`scripts/test.sh` installs Debian's `chromium`); without one the test says
-//! so and passes, except under CI (`CI` set), where a missing browser is a failure.
+//! The web viewer in a real headless Chromium (WebGL on SwiftShader), driven as a user would
+//! with mouse and keys over the DevTools protocol, checked on screenshots: the 3D view of the
+//! Cornell box shows light and shadow where the server says they are, a gizmo drag moves a
+//! box and its shadow, undo puts it back, false colour shows its legend, and a click reads
+//! the illuminance the server's probe gives at that point.
 
+mod browser;
 mod server_support;
 
-use futures_util::{SinkExt, StreamExt};
+use browser::{pixel_luminance, Browser};
 use kiln::scene::demo;
 use kiln::server::{start, ServeOptions};
 use serde_json::{json, Value};
 use server_support::*;
-use std::time::{Duration, Instant};
-use tokio_tungstenite::tungstenite::Message;
+use std::time::Duration;
 
-fn chromium() -> Option<std::path::PathBuf> {
-    if let Ok(p) = std::env::var("KILN_CHROMIUM") {
-        return Some(p.into());
-    }
-    [
-        "/usr/bin/chromium",
-        "/usr/bin/chromium-browser",
-        "/usr/bin/google-chrome",
-    ]
-    .iter()
-    .map(std::path::PathBuf::from)
-    .find(|p| p.exists())
+// Null until the page's module has run.
+const STATUS: &str = "window.kiln ? kiln.status() : null";
+
+/// Lux (luminance-weighted) that `POST /probe` reads from the lights at a floor point.
+async fn floor_lux(addr: std::net::SocketAddr, p: [f64; 3]) -> f64 {
+    let body = json!({"points": [{"position": p, "normal": [0, 1, 0]}], "source": "lights"});
+    let (status, _, body) = http_request(addr, "POST", "/probe", body.to_string().as_bytes()).await;
+    assert_eq!(status, 200, "{}", String::from_utf8_lossy(&body));
+    let v: Value = serde_json::from_slice(&body).unwrap();
+    let c = &v["lux"][0];
+    0.2126 * c[0].as_f64().unwrap()
+        + 0.7152 * c[1].as_f64().unwrap()
+        + 0.0722 * c[2].as_f64().unwrap()
 }
 
-struct DevTools {
-    ws: tokio_tungstenite::WebSocketStream<
-        tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>,
-    >,
-    next: u64,
+async fn screen_point(b: &mut Browser, p: [f64; 3]) -> (f64, f64) {
+    let v = b
+        .eval(&format!("kiln.project([{}, {}, {}])", p[0], p[1], p[2]))
+        .await;
+    (v[0].as_f64().unwrap(), v[1].as_f64().unwrap())
 }
 
-impl DevTools {
-    async fn call(&mut self, method: &str, params: Value) -> Value {
-        self.next += 1;
-        let id = self.next;
-        let m = json!({"id": id, "method": method, "params": params});
-        self.ws
-            .send(Message::Text(m.to_string().into()))
-            .await
-            .unwrap();
-        loop {
-            let msg = tokio::time::timeout(DEADLINE, self.ws.next())
-                .await
-                .unwrap();
-            if let Some(Ok(Message::Text(t))) = msg {
-                let v: Value = serde_json::from_str(t.as_str()).unwrap();
-                if v["id"] == id {
-                    return v;
-                }
-            }
-        }
-    }
-
-    /// Evaluates a JS expression that returns a JSON string; parses it.
-    async fn eval(&mut self, expression: &str) -> Value {
-        let r = self
-            .call(
-                "Runtime.evaluate",
-                json!({"expression": expression, "returnByValue": true}),
-            )
-            .await;
-        match r["result"]["result"]["value"].as_str() {
-            Some(s) => serde_json::from_str(s).unwrap(),
-            None => Value::Null,
-        }
-    }
+/// Waits until the page holds a converged state of `epoch` and has drawn it.
+async fn settled(b: &mut Browser, epoch: u64) -> Value {
+    let v = b
+        .wait_for(&format!("epoch {epoch}, converged"), STATUS, |v| {
+            v["converged"] == "yes" && v["epoch"] == epoch && v["glbLoads"].as_u64() >= Some(1)
+        })
+        .await;
+    // The state's textures reach the screen with the next frame.
+    tokio::time::sleep(Duration::from_millis(400)).await;
+    v
 }
 
-const PROBE_PAGE: &str = r#"(() => {
-  const c = document.querySelector('#pages canvas');
-  let sum = 0;
-  if (c) { const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
-           for (let i = 0; i < d.length; i += 4) sum += d[i] + d[i + 1] + d[i + 2]; }
-  return JSON.stringify({converged: document.getElementById('converged').textContent,
-    epoch: document.getElementById('epoch').textContent, painted: sum,
-    move: !document.getElementById('move').disabled && state.scene !== null,
-    rate: document.getElementById('rate').textContent,
-    log: document.getElementById('editlog').textContent});
-})()"#;
-
-async fn wait_for(dt: &mut DevTools, what: &str, ok: impl Fn(&Value) -> bool) -> Value {
-    let start = Instant::now();
-    loop {
-        let v = dt.eval(PROBE_PAGE).await;
-        if ok(&v) {
-            return v;
-        }
-        assert!(
-            start.elapsed() < DEADLINE,
-            "viewer never showed {what}: {v}"
-        );
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
-}
-
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn the_viewer_paints_the_lightmap_and_edits_through_the_server() {
-    let Some(browser) = chromium() else {
-        assert!(
-            std::env::var("CI").is_err(),
-            "CI must have Chromium for the viewer test"
-        );
-        eprintln!("skipped: no Chromium (set KILN_CHROMIUM or install chromium)");
-        return;
-    };
-    let server = start(ServeOptions::new(
-        demo::cornell(),
-        "demo:cornell",
-        settings(),
-    ))
-    .await
-    .unwrap();
-    let profile = std::env::temp_dir().join(format!("kiln-viewer-test-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&profile);
-    let mut child = std::process::Command::new(browser)
-        .args([
-            "--headless",
-            "--no-sandbox",
-            "--disable-gpu",
-            "--disable-quic",
-            "--no-first-run",
-            "--disable-background-networking",
-            "--disable-component-update",
-            "--disable-sync",
-            "--remote-debugging-port=0",
-            "about:blank",
-        ])
-        .arg(format!("--user-data-dir={}", profile.display()))
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
-    // Chromium writes the port it chose into the profile.
-    let start_at = Instant::now();
-    let port: u16 = loop {
-        if let Ok(t) = std::fs::read_to_string(profile.join("DevToolsActivePort")) {
-            if let Some(p) = t.lines().next().and_then(|l| l.parse().ok()) {
-                break p;
-            }
-        }
-        assert!(start_at.elapsed() < DEADLINE, "Chromium did not start");
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    };
-    let devtools: std::net::SocketAddr = ([127, 0, 0, 1], port).into();
-    let (_, _, body) = http_get(devtools, "/json/list").await;
-    let targets: Value = serde_json::from_slice(&body).unwrap();
-    let page = targets
+async fn short_box_x(addr: std::net::SocketAddr) -> f64 {
+    let mut c = Client::connect(addr).await;
+    c.hello("viewer", None).await;
+    let scene = c.request(json!({"type": "scene", "id": "s"})).await;
+    let o = scene["objects"]
         .as_array()
         .unwrap()
         .iter()
-        .find(|t| t["type"] == "page")
-        .expect("a page target");
-    let (ws, _) = tokio_tungstenite::connect_async(page["webSocketDebuggerUrl"].as_str().unwrap())
+        .find(|o| o["name"] == "short_box")
+        .unwrap()
+        .clone();
+    o["transform"]["translation"][0].as_f64().unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_3d_view_shows_light_and_shadow_edits_through_a_gizmo_and_reads_lux() {
+    let Some(mut b) = Browser::launch("viewer-3d").await else {
+        return;
+    };
+    let mut s = settings();
+    s.atlas.texels_per_metre = 10.0;
+    let server = start(ServeOptions::new(demo::cornell(), "demo:cornell", s))
         .await
         .unwrap();
-    let mut dt = DevTools { ws, next: 0 };
-    let url = format!("http://{}/?token={}", server.addr, server.token);
-    dt.call("Page.navigate", json!({"url": url})).await;
-
-    let v = wait_for(&mut dt, "a painted, converged lightmap", |v| {
-        v["converged"] == "yes" && v["painted"].as_f64() > Some(0.0) && v["move"] == true
-    })
-    .await;
-    assert_eq!(v["epoch"], "0");
-    dt.eval("(() => { document.getElementById('move').click(); return '1'; })()")
-        .await;
-    let v = wait_for(&mut dt, "the edit's epoch, converged", |v| {
-        v["epoch"] == "1" && v["converged"] == "yes"
-    })
-    .await;
+    let addr = server.addr;
+    // Two floor points in front of the boxes: one in the open, one in the short box's shadow.
+    let (open, shadowed) = ([-0.5, 0.0, 0.7], [0.7, 0.0, 0.9]);
+    let (open_lux, shadow_lux) = (floor_lux(addr, open).await, floor_lux(addr, shadowed).await);
     assert!(
-        v["log"].as_str().unwrap().contains("accepted: epoch 1"),
-        "{v}"
+        open_lux > 3.0 * shadow_lux,
+        "the scene itself: {open_lux} lx in the open, {shadow_lux} lx in the shadow"
     );
-    // The states of the edit arrived a moment ago: the rate readout counts them.
-    let rate: f64 = v["rate"].as_str().unwrap().parse().unwrap();
-    assert!(rate > 0.0, "{v}");
-    // Opened with ?token=, the token field shows it.
-    let shown = dt
-        .eval("JSON.stringify(document.getElementById('token').value)")
+
+    b.navigate(&format!("http://{addr}/?token={}", server.token))
         .await;
-    assert_eq!(shown, json!(server.token));
-    // Dim, then brighten after a refreshed scene: the light comes back to its lumens (the
-    // refreshed scene already carries the dimmed value).
-    let lumens = |scene: &Value| scene["lights"][0]["light"]["intensity"]["lumens"].as_f64();
-    let before = {
-        let mut c = Client::connect(server.addr).await;
-        c.hello("viewer", None).await;
-        lumens(&c.request(json!({"type": "scene", "id": "s"})).await)
-    };
-    for (epoch, click) in [("2", "dim"), ("3", "move"), ("4", "dim")] {
-        dt.eval(&format!(
-            "(() => {{ document.getElementById('{click}').click(); return '1'; }})()"
-        ))
-        .await;
-        wait_for(&mut dt, "the edit's epoch, converged", |v| {
-            v["epoch"] == epoch && v["converged"] == "yes"
+    let v = settled(&mut b, 0).await;
+    assert_eq!(v["role"], "editor", "{v}");
+    assert!(v["surfaces"].as_u64() >= Some(7), "{v}");
+    let shot = b.screenshot().await;
+    let (po, ps) = (
+        screen_point(&mut b, open).await,
+        screen_point(&mut b, shadowed).await,
+    );
+    let (lo, ls) = (
+        pixel_luminance(&shot, po.0, po.1, 2),
+        pixel_luminance(&shot, ps.0, ps.1, 2),
+    );
+    assert!(
+        lo > 2.0 * ls && ls > 0.0,
+        "on screen, the open floor ({lo}) is brighter than the shadowed floor ({ls})"
+    );
+
+    // Click the short box's front face: it is selected.
+    let front = screen_point(&mut b, [0.4, 0.3, 0.66]).await;
+    b.click(front.0, front.1).await;
+    let v = b
+        .wait_for("the short box selected", STATUS, |v| {
+            v["selection"]["kind"] == "object"
         })
         .await;
-    }
-    let mut c = Client::connect(server.addr).await;
-    c.hello("viewer", None).await;
-    let after = lumens(&c.request(json!({"type": "scene", "id": "s"})).await);
-    assert!(before.is_some());
-    assert_eq!(after, before, "dim then brighten restores the light");
-    let h = health(server.addr).await;
-    assert_eq!(h["epoch"], 4);
-    child.kill().unwrap();
-    child.wait().unwrap();
+    assert_eq!(v["selection"]["id"], 6, "{v}");
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    // Drag the gizmo's X handle by what half a metre to the left is on screen.
+    let handle = b.eval("kiln.gizmoHandle('X')").await;
+    let handle = (handle[0].as_f64().unwrap(), handle[1].as_f64().unwrap());
+    let (from, to) = (
+        screen_point(&mut b, [0.4, 0.3, 0.35]).await,
+        screen_point(&mut b, [-0.1, 0.3, 0.35]).await,
+    );
+    let dragging = std::time::Instant::now();
+    b.drag(
+        handle,
+        (handle.0 + to.0 - from.0, handle.1 + to.1 - from.1),
+        12,
+    )
+    .await;
+    let drag_ms = dragging.elapsed().as_millis() as u64;
+    // The drag's edits were coalesced: at most one per 100 ms and the final one, not one
+    // per pointer move.
+    b.wait_for("the drag's edits acknowledged", STATUS, |v| {
+        v["epoch"].as_u64() >= Some(1) && v["editsInFlight"] == 0
+    })
+    .await;
+    // Once the server has applied the last of them (the scene reports applied edits):
+    let epoch = loop {
+        let h = wait_converged(addr).await;
+        if h["epoch"] == h["accepted_epoch"] {
+            break h["epoch"].as_u64().unwrap();
+        }
+    };
+    let x = short_box_x(addr).await;
+    assert!((x - -0.1).abs() < 0.1, "the box moved to x = {x}");
+    assert!(
+        epoch <= 2 + drag_ms / 100 && epoch < 12,
+        "the drag sent {epoch} edits for 12 pointer moves in {drag_ms} ms"
+    );
+    settled(&mut b, epoch).await;
+    let ps = screen_point(&mut b, shadowed).await;
+    let shot = b.screenshot().await;
+    let ls_after = pixel_luminance(&shot, ps.0, ps.1, 2);
+    let lit_now = floor_lux(addr, shadowed).await;
+    assert!(
+        lit_now > 3.0 * shadow_lux,
+        "the server lights the old shadow: {lit_now} lx"
+    );
+    assert!(
+        ls_after > 2.0 * ls,
+        "the shadow moved: the floor there went from {ls} to {ls_after} on screen"
+    );
+
+    // Undo puts the box back exactly where it was.
+    b.eval("document.getElementById('undo').click()").await;
+    b.wait_for("the undo acknowledged", STATUS, |v| {
+        v["epoch"].as_u64() > Some(epoch)
+    })
+    .await;
+    let x = short_box_x(addr).await;
+    assert!((x - 0.4).abs() < 1e-5, "undo put the box at x = {x}");
+    b.key("Escape").await;
+
+    // False colour: the legend shows, with its ramp and lux labels.
+    b.eval("(() => { const m = document.getElementById('mode'); m.value = 'lux'; m.dispatchEvent(new Event('change')); })()")
+        .await;
+    let h = wait_converged(addr).await;
+    let v = settled(&mut b, h["epoch"].as_u64().unwrap()).await;
+    assert_eq!(v["legend"], true, "{v}");
+    let ticks: Vec<&str> = v["legendTicks"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| t.as_str().unwrap())
+        .collect();
+    assert!(
+        ticks.len() >= 3 && ticks.iter().all(|t| t.ends_with("lx")),
+        "{ticks:?}"
+    );
+    let ramp = b
+        .eval("(() => { const r = document.getElementById('legend-ramp').getBoundingClientRect(); return [r.left + r.width / 2, r.top + 3, r.bottom - 3]; })()")
+        .await;
+    let (po, ps) = (
+        screen_point(&mut b, open).await,
+        screen_point(&mut b, shadowed).await,
+    );
+    let shot = b.screenshot().await;
+    let (rx, top, bottom) = (
+        ramp[0].as_f64().unwrap() as u32,
+        ramp[1].as_f64().unwrap() as u32,
+        ramp[2].as_f64().unwrap() as u32,
+    );
+    let (bright, dim) = (shot.get_pixel(rx, top), shot.get_pixel(rx, bottom));
+    assert!(
+        bright[0] as i32 - bright[2] as i32 > -60 && dim[2] as i32 > dim[0] as i32 + 40,
+        "the legend's ramp runs from blue (dim) to warm (bright): {dim:?} .. {bright:?}"
+    );
+    // In false colour the open floor and the shadow get different colours.
+    let (a, c) = (
+        shot.get_pixel(po.0 as u32, po.1 as u32),
+        shot.get_pixel(ps.0 as u32, ps.1 as u32),
+    );
+    let distance: i32 = (0..3).map(|k| (a[k] as i32 - c[k] as i32).abs()).sum();
+    assert!(distance > 80, "false colours {a:?} and {c:?} differ");
+
+    // A click on the open floor reads its lux: within 1% of POST /probe there.
+    let before = b.eval_json(STATUS).await["probes"].as_u64().unwrap();
+    b.click(po.0, po.1).await;
+    let v = b
+        .wait_for("a new lux reading", STATUS, |v| {
+            v["probes"].as_u64() > Some(before)
+        })
+        .await;
+    let at: Vec<f64> = v["probe"]["position"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c.as_f64().unwrap())
+        .collect();
+    let off = ((at[0] - open[0]).powi(2) + at[1].powi(2) + (at[2] - open[2]).powi(2)).sqrt();
+    assert!(
+        off < 0.02,
+        "the click hit {at:?}, {off} m from the point aimed at"
+    );
+    let shown = v["probe"]["illuminance"].as_f64().unwrap();
+    let probe = floor_lux(addr, open).await;
+    assert!(
+        (shown - probe).abs() <= 0.01 * probe,
+        "the page shows {shown} lx, POST /probe reads {probe} lx"
+    );
+    assert!(
+        v["readout"].as_str().unwrap().contains("lx"),
+        "{}",
+        v["readout"]
+    );
+    assert_eq!(v["resyncs"], 0, "{v}");
+    assert!(b.errors.is_empty(), "page errors: {:?}", b.errors);
     server.stop().await;
-    let _ = std::fs::remove_dir_all(&profile);
 }

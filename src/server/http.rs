@@ -16,7 +16,6 @@ use serde_json::json;
 use std::sync::atomic::Ordering::Relaxed;
 use std::sync::Arc;
 
-
 pub fn router(app: Arc<App>) -> Router {
     Router::new()
         .route("/", get(viewer))

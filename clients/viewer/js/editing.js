@@ -40,8 +40,12 @@ export class Editor {
       if (c.timer) clearTimeout(c.timer);
       this.coalescing.delete(key);
     }
+    // A press that changed nothing sends nothing (unless live values went out: then the
+    // final one puts things back exactly).
+    const unchanged = JSON.stringify(before) === JSON.stringify(after);
+    if (unchanged && !c) return;
     this.send(after);
-    if (JSON.stringify(before) === JSON.stringify(after)) return;
+    if (unchanged) return;
     this.undoStack.push({ label, before, after });
     if (this.undoStack.length > 200) this.undoStack.shift();
     this.redoStack = [];

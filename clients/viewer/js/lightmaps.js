@@ -27,6 +27,10 @@ class Page {
     this.texture.generateMipmaps = false;
     this.texture.colorSpace = THREE.NoColorSpace;
     this.texture.needsUpdate = true;
+    // The same bytes as a texture that never reaches the GPU: three.js copies a region of a
+    // source it has not uploaded straight from its data (an uploaded one it copies on the
+    // GPU, which from the page's own texture would copy the old texels).
+    this.source = new THREE.DataTexture(this.rgbe, this.width, this.height, THREE.RGBAFormat, THREE.UnsignedByteType);
     this.errors = new Float32Array(this.tilesX * this.tilesY);
     this.errorTexture = new THREE.DataTexture(this.errors, this.tilesX, this.tilesY, THREE.RedFormat, THREE.FloatType);
     this.errorTexture.minFilter = this.errorTexture.magFilter = THREE.NearestFilter;
@@ -117,8 +121,7 @@ export class Lightmaps {
     const at = new THREE.Vector2();
     for (const [x, y, w, h] of rects) {
       box.min.set(x, y); box.max.set(x + w, y + h); at.set(x, y);
-      // The source is the page's own bytes: three.js uploads that region of its data.
-      this.renderer.copyTextureToTexture(p.texture, p.texture, box, at);
+      this.renderer.copyTextureToTexture(p.source, p.texture, box, at);
     }
   }
 

@@ -22,6 +22,7 @@ const app = {
   selection: null,    // {kind: "object"|"light", id, node}
   gesture: null,      // {key, label, before} while a gizmo or a control is held
   lastProbe: null,
+  probes: 0,          // readings shown
   exposureEv: 6,
   autoDone: false,
   glb: { loads: 0, loading: null, again: false },
@@ -223,6 +224,7 @@ async function probe(point, normal) {
     readout.innerHTML = `<b>${y.toPrecision(4)} lx</b> <small>RGB ${lux.map((c) => c.toPrecision(3)).join(" / ")} · ` +
       `at ${position.map((c) => c.toFixed(3)).join(", ")} m</small>`;
     app.lastProbe = { position, normal: n, lux, illuminance: y };
+    app.probes++;
   } catch (e) {
     readout.textContent = `probe refused: ${e.message}`;
   }
@@ -424,9 +426,9 @@ window.kiln = {
     seq: stream.at, glbLoads: app.glb.loads, surfaces: view.surfaces.length, lights: view.lights.size,
     states: stream.stats.states, resyncs: stream.stats.resyncs, skipped: stream.stats.skipped,
     uploadMs: lightmaps.uploadMs, selection: app.selection ? { kind: app.selection.kind, id: app.selection.id } : null,
-    probe: app.lastProbe, readout: $("probe-readout").hidden ? null : $("probe-readout").textContent,
+    probe: app.lastProbe, probes: app.probes, readout: $("probe-readout").hidden ? null : $("probe-readout").textContent,
     legend: !$("legend").hidden, legendTicks: [...$("legend-ticks").children].map((s) => s.textContent),
-    undo: !$("undo").disabled, log: $("editlog").textContent, rate: $("rate").textContent,
+    undo: !$("undo").disabled, editsInFlight: editor.inFlight + editor.coalescing.size, log: $("editlog").textContent, rate: $("rate").textContent,
     pageVersion: lightmaps.version,
   }),
   project: (p) => view.project(p),
