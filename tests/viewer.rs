@@ -244,3 +244,143 @@ async fn the_3d_view_shows_light_and_shadow_edits_through_a_gizmo_and_reads_lux(
     assert!(b.errors.is_empty(), "page errors: {:?}", b.errors);
     server.stop().await;
 }
+
+/// Lux of texel (x, y) in publication pattern `k` (0 or 1): every texel changes between the
+/// two, across three decades.
+fn pattern(k: usize, x: u32, y: u32) -> [f32; 3] {
+    let base = 10f32.powf(1.0 + 3.0 * ((x + 2 * y) % 997) as f32 / 997.0);
+    let f = if k == 0 { 1.0 } else { 1.5 };
+    [base * f, base * f * 0.8, base * f * 0.6]
+}
+
+/// The browser's side of a busy stream: a 2048² page changing every texel 20 times a second.
+/// The engine on these CPU-only machines cannot produce that, so the test publishes the
+/// states itself, through the server's published state: the server's subscription, framing
+/// and websocket are the real ones, and so is everything the page does.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_viewer_keeps_up_with_20_publications_a_second_of_a_2048_page() {
+    use kiln::scene::{Aperture, EmissionProfile, Intensity, Light, Material};
+    use kiln::server::published::PublishedTile;
+    use std::sync::Arc;
+    const PUBLICATIONS: usize = 100;
+    let Some(mut b) = Browser::launch("viewer-rate").await else {
+        return;
+    };
+    let mut builder = demo::SceneBuilder::default();
+    let grey = builder.material(Material::diffuse("grey", glam::Vec3::splat(0.5)));
+    builder.floor(20.0, grey);
+    builder.light(Light {
+        range: None,
+        name: "lamp".into(),
+        position: glam::Vec3::new(0.0, 3.0, 0.0),
+        rotation: glam::Quat::IDENTITY,
+        aperture: Aperture::Point,
+        profile: EmissionProfile::Isotropic,
+        intensity: Intensity::Lumens(1000.0),
+        color: glam::Vec3::ONE,
+    });
+    let mut s = settings();
+    s.atlas.page_size = 2048;
+    s.atlas.texels_per_metre = 102.0;
+    s.atlas.validity_rays = 0;
+    let mut options = ServeOptions::new(builder.finish(), "test:floor", s);
+    options.pacing.paused = true;
+    let server = start(options).await.unwrap();
+    let shared = server.app.shared.clone();
+    let (w, h, tiles_x, tiles_y) = {
+        let p = shared.published.read().unwrap();
+        assert_eq!(p.pages.len(), 1);
+        let pg = &p.pages[0];
+        (pg.width, pg.height, pg.tiles_x, pg.tiles_y)
+    };
+    assert!(w >= 2000 && h >= 2000, "a page of {w}×{h}");
+    // Both patterns' tiles, made once (as the engine's unchanged tiles are kept).
+    let patterns: Vec<Vec<Arc<PublishedTile>>> = (0..2)
+        .map(|k| {
+            let p = shared.published.read().unwrap();
+            let pg = &p.pages[0];
+            (0..tiles_y)
+                .flat_map(|ty| (0..tiles_x).map(move |tx| (tx, ty)))
+                .map(|(tx, ty)| {
+                    let (x0, y0, tw, th) = pg.tile_rect(tx, ty);
+                    let texels = (0..th)
+                        .flat_map(|y| (0..tw).map(move |x| pattern(k, x0 + x, y0 + y)))
+                        .collect();
+                    Arc::new(PublishedTile::new(texels))
+                })
+                .collect()
+        })
+        .collect();
+
+    b.navigate(&format!("http://{}/", server.addr)).await;
+    let first = b
+        .wait_for("the page's first state", STATUS, |v| {
+            v["states"].as_u64() >= Some(1) && v["glbLoads"].as_u64() >= Some(1)
+        })
+        .await;
+    let first_seq = first["seq"].as_u64().unwrap();
+    let started = std::time::Instant::now();
+    let mut tick = tokio::time::interval(Duration::from_millis(50));
+    let mut last = 0;
+    for k in 0..PUBLICATIONS {
+        tick.tick().await;
+        let mut p = shared.published.write().unwrap();
+        let next = p.seq + 1;
+        let pg = &mut p.pages[0];
+        for (i, t) in patterns[k % 2].iter().enumerate() {
+            pg.tiles[i] = t.clone();
+            pg.tile_seq[i] = next;
+        }
+        p.seq = next;
+        drop(p);
+        shared.seq.send_replace(next);
+        last = next;
+    }
+    let offered = started.elapsed().as_secs_f64();
+    let v = b
+        .wait_for("the last publication", STATUS, |v| {
+            v["seq"].as_u64() == Some(last)
+        })
+        .await;
+    let took = started.elapsed().as_secs_f64();
+    let states = v["states"].as_u64().unwrap() - first["states"].as_u64().unwrap();
+    let skipped = v["skipped"].as_u64().unwrap();
+    let ms: Vec<f64> = v["uploadMs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
+    let mean = ms.iter().sum::<f64>() / ms.len() as f64;
+    let max = ms.iter().cloned().fold(0.0, f64::max);
+    println!(
+        "viewer rate: {PUBLICATIONS} publications of a {w}×{h} page (every tile) offered in \
+         {offered:.2} s ({:.1}/s); the page applied {states} states ({skipped} folded by the \
+         server into later deltas) by {took:.2} s; script time per state mean {mean:.1} ms, \
+         max {max:.1} ms",
+        PUBLICATIONS as f64 / offered
+    );
+    println!("render ms: {}", v["renderMs"]);
+    assert_eq!(v["resyncs"], 0, "{v}");
+    assert_eq!(
+        states + skipped,
+        last - first_seq,
+        "every publication was applied or folded into a delta: {v}"
+    );
+    // The page holds the last publication's texels (within RGBE precision).
+    let k = (PUBLICATIONS - 1) % 2;
+    for (x, y) in [(0, 0), (w / 2, h / 3), (w - 1, h - 1), (1234 % w, 1500 % h)] {
+        let got = b.eval(&format!("kiln.texel(0, {x}, {y})")).await;
+        let want = pattern(k, x, y);
+        for c in 0..3 {
+            let g = got[c].as_f64().unwrap() as f32;
+            assert!(
+                (g - want[c]).abs() <= 0.01 * want[0],
+                "texel ({x}, {y}) channel {c}: {g}, published {}",
+                want[c]
+            );
+        }
+    }
+    assert!(b.errors.is_empty(), "page errors: {:?}", b.errors);
+    server.stop().await;
+}

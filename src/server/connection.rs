@@ -687,7 +687,7 @@ impl Session {
                 seq,
                 scale: 1.0,
             };
-            let bytes = frame::encode(&header, &texels);
+            let bytes = frame::frame(&header, texels.payload(encoding));
             metrics.frames_sent.fetch_add(1, Relaxed);
             metrics
                 .frame_bytes_sent

@@ -56,15 +56,43 @@ fn f16_scale(max: f32) -> f32 {
 
 pub use crate::lightmap::rgbe::{decode as rgbe_decode, encode as rgbe_encode};
 
-/// Encodes one tile.
-pub fn encode(header: &FrameHeader, texels: &[[f32; 3]]) -> Vec<u8> {
-    debug_assert_eq!(texels.len(), header.width as usize * header.height as usize);
-    let e = header.encoding;
+/// A tile's texels in one encoding, with the f16 scale (1 for the others): what every
+/// frame of that tile and encoding carries after its header.
+#[derive(Debug, PartialEq)]
+pub struct Payload {
+    pub scale: f32,
+    pub bytes: Vec<u8>,
+}
+
+/// Encodes a tile's texels.
+pub fn payload(e: Encoding, texels: &[[f32; 3]]) -> Payload {
     let scale = match e {
         Encoding::F16 => f16_scale(texels.iter().flatten().copied().fold(0.0, f32::max)),
         _ => 1.0,
     };
-    let mut out = Vec::with_capacity(HEADER_BYTES + texels.len() * texel_bytes(e));
+    let mut bytes = Vec::with_capacity(texels.len() * texel_bytes(e));
+    for t in texels {
+        match e {
+            Encoding::F32 => t
+                .iter()
+                .for_each(|c| bytes.extend_from_slice(&c.to_le_bytes())),
+            Encoding::F16 => t.iter().for_each(|c| {
+                bytes.extend_from_slice(&f16::from_f32(c / scale).to_le_bytes());
+            }),
+            Encoding::Rgbe => bytes.extend_from_slice(&rgbe_encode(*t)),
+        }
+    }
+    Payload { scale, bytes }
+}
+
+/// One frame: the header (its `scale` replaced by the payload's) and the encoded texels.
+pub fn frame(header: &FrameHeader, payload: &Payload) -> Vec<u8> {
+    let e = header.encoding;
+    debug_assert_eq!(
+        payload.bytes.len(),
+        header.width as usize * header.height as usize * texel_bytes(e)
+    );
+    let mut out = Vec::with_capacity(HEADER_BYTES + payload.bytes.len());
     out.extend_from_slice(&MAGIC);
     out.extend_from_slice(&VERSION.to_le_bytes());
     out.push(encoding_byte(e));
@@ -81,20 +109,16 @@ pub fn encode(header: &FrameHeader, texels: &[[f32; 3]]) -> Vec<u8> {
         out.extend_from_slice(&v.to_le_bytes());
     }
     out.extend_from_slice(&header.seq.to_le_bytes());
-    out.extend_from_slice(&scale.to_le_bytes());
-    out.extend_from_slice(&((texels.len() * texel_bytes(e)) as u32).to_le_bytes());
-    for t in texels {
-        match e {
-            Encoding::F32 => t
-                .iter()
-                .for_each(|c| out.extend_from_slice(&c.to_le_bytes())),
-            Encoding::F16 => t.iter().for_each(|c| {
-                out.extend_from_slice(&f16::from_f32(c / scale).to_le_bytes());
-            }),
-            Encoding::Rgbe => out.extend_from_slice(&rgbe_encode(*t)),
-        }
-    }
+    out.extend_from_slice(&payload.scale.to_le_bytes());
+    out.extend_from_slice(&(payload.bytes.len() as u32).to_le_bytes());
+    out.extend_from_slice(&payload.bytes);
     out
+}
+
+/// Encodes one tile as a frame.
+pub fn encode(header: &FrameHeader, texels: &[[f32; 3]]) -> Vec<u8> {
+    debug_assert_eq!(texels.len(), header.width as usize * header.height as usize);
+    frame(header, &payload(header.encoding, texels))
 }
 
 /// Why bytes are not a tile frame (proto/tile-frame.md).

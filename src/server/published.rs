@@ -12,8 +12,44 @@ use crate::engine::ErrorEstimate;
 use crate::lightmap::export::EXPORT_DILATION;
 use crate::lightmap::{dilated, Lightmap, TileRef, TILE_SIZE};
 use crate::scene::SceneState;
+use super::frame::{self, Payload};
+use super::protocol::Encoding;
 use std::collections::BTreeSet;
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
+
+/// One published tile: its texels (the dilated view) and, once a subscriber asked for them,
+/// their encodings. A tile's encodings are made once for every subscriber and every
+/// publication it survives unchanged, not once per frame sent.
+pub struct PublishedTile {
+    pub texels: Vec<[f32; 3]>,
+    payloads: [OnceLock<Payload>; 3],
+}
+
+impl PublishedTile {
+    pub fn new(texels: Vec<[f32; 3]>) -> PublishedTile {
+        PublishedTile {
+            texels,
+            payloads: Default::default(),
+        }
+    }
+
+    /// The texels in `encoding`, encoded on first use.
+    pub fn payload(&self, encoding: Encoding) -> &Payload {
+        let slot = match encoding {
+            Encoding::F32 => 0,
+            Encoding::F16 => 1,
+            Encoding::Rgbe => 2,
+        };
+        self.payloads[slot].get_or_init(|| frame::payload(encoding, &self.texels))
+    }
+}
+
+impl std::ops::Deref for PublishedTile {
+    type Target = [[f32; 3]];
+    fn deref(&self) -> &[[f32; 3]] {
+        &self.texels
+    }
+}
 
 /// One page's published tiles.
 #[derive(Clone)]
@@ -25,7 +61,7 @@ pub struct PublishedPage {
     /// Texels that are real samples (the rest are filled by dilation).
     valid: Vec<bool>,
     /// Per tile (row-major), its texels (row-major within the tile).
-    pub tiles: Vec<Arc<Vec<[f32; 3]>>>,
+    pub tiles: Vec<Arc<PublishedTile>>,
     /// Per tile, the `seq` of the publication that last changed it.
     pub tile_seq: Vec<u64>,
     /// Per tile, the engine's error estimate (lx).
@@ -51,7 +87,9 @@ impl PublishedPage {
             tiles_x,
             tiles_y,
             valid: valid_texels(p),
-            tiles: (0..n).map(|_| Arc::new(Vec::new())).collect(),
+            tiles: (0..n)
+                .map(|_| Arc::new(PublishedTile::new(Vec::new())))
+                .collect(),
             tile_seq: vec![0; n],
             tile_error: vec![0.0; n],
         }
@@ -134,7 +172,7 @@ impl Published {
         for t in all {
             let v = published.tile_view(lightmap, t);
             let pg = &mut published.pages[t.page as usize];
-            pg.tiles[(t.y * pg.tiles_x + t.x) as usize] = Arc::new(v);
+            pg.tiles[(t.y * pg.tiles_x + t.x) as usize] = Arc::new(PublishedTile::new(v));
         }
         published
     }
@@ -223,7 +261,7 @@ impl Published {
                     .zip(&v)
                     .all(|(a, b)| a.map(f32::to_bits) == b.map(f32::to_bits));
             if !same {
-                pg.tiles[i] = Arc::new(v);
+                pg.tiles[i] = Arc::new(PublishedTile::new(v));
                 pg.tile_seq[i] = next_seq;
                 changed += 1;
             }

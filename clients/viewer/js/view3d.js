@@ -43,6 +43,7 @@ export class View3d {
     this.scene.add(this.marker);
     this.framed = false;
     this.renders = [];
+    this.renderMs = []; // script time per frame drawn, the last 100
     this.pending = false;
     this.watchPointer();
     new ResizeObserver(() => this.resize()).observe(container);
@@ -63,7 +64,10 @@ export class View3d {
     this.pending = true;
     requestAnimationFrame(() => {
       this.pending = false;
+      const t0 = performance.now();
       this.renderer.render(this.scene, this.camera);
+      this.renderMs.push(performance.now() - t0);
+      if (this.renderMs.length > 100) this.renderMs.shift();
       const now = performance.now() / 1000;
       this.renders.push(now);
       while (this.renders.length && this.renders[0] < now - 2) this.renders.shift();
