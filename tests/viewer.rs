@@ -360,7 +360,10 @@ async fn the_viewer_keeps_up_with_20_publications_a_second_of_a_2048_page() {
          max {max:.1} ms",
         PUBLICATIONS as f64 / offered
     );
-    println!("render ms: {}", v["renderMs"]);
+    println!(
+        "message handling {:.0} ms in all over the run",
+        v["scriptMs"].as_f64().unwrap() - first["scriptMs"].as_f64().unwrap()
+    );
     assert_eq!(v["resyncs"], 0, "{v}");
     assert_eq!(
         states + skipped,

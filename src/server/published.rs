@@ -7,13 +7,13 @@
 //! serves), computed per tile over a window with an apron as wide as the dilation, which
 //! gives exactly the texels of the whole-page view.
 
+use super::frame::{self, Payload};
+use super::protocol::Encoding;
 use crate::atlas::Atlas;
 use crate::engine::ErrorEstimate;
 use crate::lightmap::export::EXPORT_DILATION;
 use crate::lightmap::{dilated, Lightmap, TileRef, TILE_SIZE};
 use crate::scene::SceneState;
-use super::frame::{self, Payload};
-use super::protocol::Encoding;
 use std::collections::BTreeSet;
 use std::sync::{Arc, OnceLock};
 

@@ -425,7 +425,7 @@ window.kiln = {
     role: stream.role, converged: $("converged").textContent, epoch: app.scene ? app.scene.epoch : null,
     seq: stream.at, glbLoads: app.glb.loads, surfaces: view.surfaces.length, lights: view.lights.size,
     states: stream.stats.states, resyncs: stream.stats.resyncs, skipped: stream.stats.skipped,
-    uploadMs: lightmaps.uploadMs, renderMs: view.renderMs, selection: app.selection ? { kind: app.selection.kind, id: app.selection.id } : null,
+    uploadMs: lightmaps.uploadMs, scriptMs: stream.stats.scriptMs, renderMs: view.renderMs, selection: app.selection ? { kind: app.selection.kind, id: app.selection.id } : null,
     probe: app.lastProbe, probes: app.probes, readout: $("probe-readout").hidden ? null : $("probe-readout").textContent,
     legend: !$("legend").hidden, legendTicks: [...$("legend-ticks").children].map((s) => s.textContent),
     undo: !$("undo").disabled, editsInFlight: editor.inFlight + editor.coalescing.size, log: $("editlog").textContent, rate: $("rate").textContent,

@@ -35,7 +35,8 @@ export class Stream {
     this.frames = []; // frames of the state being received
     this.nextId = 1;
     this.waiting = new Map(); // request id -> {resolve, reject}
-    this.stats = { frames: 0, bytes: 0, states: 0, resyncs: 0, skipped: 0, arrivals: [] };
+    // scriptMs: time spent handling messages (state application included), in all.
+    this.stats = { frames: 0, bytes: 0, states: 0, resyncs: 0, skipped: 0, arrivals: [], scriptMs: 0 };
   }
 
   connect(token) {
@@ -60,8 +61,10 @@ export class Stream {
       setTimeout(() => this.connect(this.token), 1000);
     };
     ws.onmessage = (ev) => {
-      if (typeof ev.data !== "string") { this.onFrame(ev.data); return; }
-      this.onMessage(JSON.parse(ev.data));
+      const t0 = performance.now();
+      if (typeof ev.data !== "string") this.onFrame(ev.data);
+      else this.onMessage(JSON.parse(ev.data));
+      this.stats.scriptMs += performance.now() - t0;
     };
   }
 
