@@ -19,6 +19,13 @@ fn blender_file() -> kiln::scene::Scene {
     kiln::scene::gltf_import::load_path(&path).unwrap().scene
 }
 
+/// A floor with a checker image texture, a cube and a point light, made by Blender's glTF
+/// exporter (`tests/data/textured_floor.py` in `bpy`).
+fn textured_file() -> kiln::scene::Scene {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/textured_floor.glb");
+    kiln::scene::gltf_import::load_path(&path).unwrap().scene
+}
+
 fn lit_glb_of(scene: kiln::scene::Scene) -> Vec<u8> {
     let mut s = kiln::settings::BakeSettings::default();
     s.atlas.texels_per_metre = 4.0;
@@ -50,6 +57,7 @@ fn the_khronos_validator_finds_no_error_in_the_lit_glb() {
     for (name, glb) in [
         ("cornell", lit_glb()),
         ("blender", lit_glb_of(blender_file())),
+        ("textured", lit_glb_of(textured_file())),
     ] {
         validate(&modules, name, &glb);
     }
@@ -135,4 +143,84 @@ fn the_lit_glb_keeps_the_assets_texture_coordinates() {
         .unwrap()
         .scene;
     assert_eq!(corners(&lit), corners(&original));
+}
+
+/// The asset's base-colour texture survives the lit GLB: the same image bytes on TEXCOORD_0,
+/// with a factor that times the texture's mean gives the albedo kiln baked with, and reads
+/// back as the same material (albedo, texture) again.
+#[test]
+fn the_lit_glb_keeps_the_assets_base_colour_texture() {
+    let original = textured_file();
+    let state = original.current().clone();
+    let checker = state
+        .materials
+        .values()
+        .find(|m| m.name == "Checker")
+        .unwrap()
+        .clone();
+    let texture = checker.base_color_texture.clone().expect("texture kept");
+    assert_eq!(texture.mime_type, "image/png");
+    assert!(texture.image.starts_with(b"\x89PNG"));
+    // The checker's two colours in equal parts, decoded from sRGB (Blender's byte images
+    // hold display values): squares of 0.8 and of (0.05, 0.2, 0.6).
+    let linear = |c: f32| ((c + 0.055) / 1.055).powf(2.4);
+    let want = [0.05, 0.2, 0.6].map(|c| (linear(0.8) + linear(c)) / 2.0);
+    for (m, want) in texture.mean.to_array().iter().zip(want) {
+        assert!((m - want).abs() < 0.01, "mean {}", texture.mean);
+    }
+    assert_eq!(checker.albedo, texture.mean, "baked as its mean");
+    let glb = lit_glb_of(original.clone());
+    let (doc, blob) = split_glb(&glb);
+    let mat = doc["materials"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|m| m["name"] == "Checker")
+        .unwrap();
+    let pbr = &mat["pbrMetallicRoughness"];
+    assert_eq!(pbr["baseColorTexture"]["texCoord"], 0);
+    let t = &doc["textures"][pbr["baseColorTexture"]["index"].as_u64().unwrap() as usize];
+    let image = &doc["images"][t["source"].as_u64().unwrap() as usize];
+    let view = &doc["bufferViews"][image["bufferView"].as_u64().unwrap() as usize];
+    let (offset, length) = (
+        view["byteOffset"].as_u64().unwrap_or(0) as usize,
+        view["byteLength"].as_u64().unwrap() as usize,
+    );
+    assert_eq!(
+        &blob[offset..offset + length],
+        &texture.image[..],
+        "the same bytes"
+    );
+    assert_eq!(image["mimeType"], "image/png");
+    for c in 0..3 {
+        let f = pbr["baseColorFactor"][c].as_f64().unwrap() as f32;
+        assert!(
+            (f * texture.mean[c] - checker.albedo[c]).abs() < 1e-5,
+            "factor {f}"
+        );
+    }
+    // The lightmap is still the lightmap: MOZ_lightmap names a page texture, not this one.
+    assert_ne!(
+        mat["extensions"]["MOZ_lightmap"]["index"],
+        pbr["baseColorTexture"]["index"]
+    );
+    let back = kiln::scene::gltf_import::load_slice(&glb, None)
+        .unwrap()
+        .scene;
+    let again = back
+        .current()
+        .materials
+        .values()
+        .find(|m| m.name == "Checker")
+        .unwrap()
+        .clone();
+    assert_eq!(again.base_color_texture.as_deref(), Some(&*texture));
+    assert!((again.albedo - checker.albedo).abs().max_element() < 1e-5);
+}
+
+/// A GLB's JSON and binary chunk.
+fn split_glb(glb: &[u8]) -> (serde_json::Value, &[u8]) {
+    let json_len = u32::from_le_bytes(glb[12..16].try_into().unwrap()) as usize;
+    let doc = serde_json::from_slice(&glb[20..20 + json_len]).unwrap();
+    (doc, &glb[20 + json_len + 8..])
 }

@@ -387,3 +387,51 @@ async fn the_viewer_keeps_up_with_20_publications_a_second_of_a_2048_page() {
     assert!(b.errors.is_empty(), "page errors: {:?}", b.errors);
     server.stop().await;
 }
+
+/// A Blender file's base-colour texture shows on its surfaces: across a checker floor lit
+/// by one lamp, neighbouring squares alternate bright and dark on screen (the lightmap
+/// itself is smooth there), so the page draws albedo × texture × E / π, not the mean.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_3d_view_shows_the_assets_base_colour_texture() {
+    let Some(mut b) = Browser::launch("viewer-texture").await else {
+        return;
+    };
+    let path =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/textured_floor.glb");
+    let scene = kiln::scene::gltf_import::load_path(&path).unwrap().scene;
+    let mut s = settings();
+    s.atlas.texels_per_metre = 8.0;
+    let server = start(ServeOptions::new(scene, "textured_floor.glb", s))
+        .await
+        .unwrap();
+    b.navigate(&format!(
+        "http://{}/?camera=0,4,5&target=0,0,0",
+        server.addr
+    ))
+    .await;
+    settled(&mut b, 0).await;
+    // Square centres along a row in front of the cube (the checker's squares are 0.5 m).
+    let xs = [-1.25, -0.75, -0.25, 0.25, 0.75, 1.25];
+    let mut points = Vec::new();
+    for x in xs {
+        points.push(screen_point(&mut b, [x, 0.0, 0.75]).await);
+    }
+    let shot = b.screenshot().await;
+    let l: Vec<f64> = points
+        .iter()
+        .map(|p| pixel_luminance(&shot, p.0, p.1, 2))
+        .collect();
+    for i in 1..l.len() {
+        let (hi, lo) = (l[i].max(l[i - 1]), l[i].min(l[i - 1]));
+        assert!(hi > 2.0 * lo, "squares {} and {i} on screen: {l:?}", i - 1);
+        if i >= 2 {
+            assert_eq!(
+                l[i] > l[i - 1],
+                l[i - 2] > l[i - 1],
+                "bright and dark alternate: {l:?}"
+            );
+        }
+    }
+    assert!(b.errors.is_empty(), "page errors: {:?}", b.errors);
+    server.stop().await;
+}

@@ -2,7 +2,9 @@
 //!
 //! Every lightmapped object gets its own mesh: its triangles are unwelded so each corner
 //! carries the atlas UV of its chart (normalized to its page) in TEXCOORD_1 and the asset's
-//! own TEXCOORD_0 where it had one, one primitive per (material slot, atlas page). Each page is one texture of E / E_max, linear, in two encodings:
+//! own TEXCOORD_0 where it had one, one primitive per (material slot, atlas page). Materials
+//! keep the asset's base-colour texture on TEXCOORD_0, with a factor that makes them show
+//! their (possibly edited) albedo on average ([`crate::scene::Material::base_color_factor`]). Each page is one texture of E / E_max, linear, in two encodings:
 //! a Radiance RGBE `.hdr` image (`MOZ_texture_rgbe`, about 1% of a texel's brightest channel
 //! at any level, so sunlit and shaded texels both keep their detail) and, for readers
 //! without that extension, an 8-bit linear PNG as the texture's plain `source`. The
@@ -89,21 +91,49 @@ pub fn to_glb_with_views(
         .iter()
         .flat_map(|c| c.triangles.iter().map(move |&t| ((c.object, t), c.page)))
         .collect();
+    // Base-colour textures after the pages' (MOZ_lightmap indexes the page textures), one
+    // per material that has one, with the asset's wrap modes.
+    let mut base_color: BTreeMap<MaterialId, usize> = BTreeMap::new();
+    let mut samplers =
+        vec![json!({"magFilter": 9729, "minFilter": 9729, "wrapS": 33071, "wrapT": 33071})];
+    for (&id, m) in state.materials.iter() {
+        let Some(t) = &m.base_color_texture else {
+            continue;
+        };
+        let view = bin.push(&t.image, None);
+        images.push(json!({"bufferView": view, "mimeType": t.mime_type, "name": format!("{}_base_color", m.name)}));
+        samplers.push(
+            json!({"magFilter": 9729, "minFilter": 9987, "wrapS": t.wrap[0], "wrapT": t.wrap[1]}),
+        );
+        textures.push(json!({"source": images.len() - 1, "sampler": samplers.len() - 1}));
+        base_color.insert(id, textures.len() - 1);
+    }
     let mut materials: Vec<Value> = Vec::new();
-    let mut material_index: BTreeMap<(MaterialId, Option<u32>), usize> = BTreeMap::new();
+    let mut material_index: BTreeMap<(MaterialId, Option<u32>, bool), usize> = BTreeMap::new();
+    // `textured`: the primitive has the asset's TEXCOORD_0 for a base-colour texture.
     let mut material_for = |id: MaterialId,
                             page: Option<u32>,
+                            textured: bool,
                             materials: &mut Vec<Value>|
      -> Option<usize> {
-        if let Some(&i) = material_index.get(&(id, page)) {
+        if let Some(&i) = material_index.get(&(id, page, textured)) {
             return Some(i);
         }
         let m = state.materials.get(&id)?;
+        let texture = base_color.get(&id).filter(|_| textured);
+        let factor = if texture.is_some() {
+            m.base_color_factor()
+        } else {
+            m.albedo
+        };
         let mut mat = json!({
             "name": m.name,
-            "pbrMetallicRoughness": {"baseColorFactor": [m.albedo.x, m.albedo.y, m.albedo.z, 1.0], "metallicFactor": 0.0, "roughnessFactor": 1.0},
+            "pbrMetallicRoughness": {"baseColorFactor": [factor.x, factor.y, factor.z, 1.0], "metallicFactor": 0.0, "roughnessFactor": 1.0},
             "doubleSided": m.double_sided,
         });
+        if let Some(&t) = texture {
+            mat["pbrMetallicRoughness"]["baseColorTexture"] = json!({"index": t, "texCoord": 0});
+        }
         let peak = m.emission.max_element();
         let mut ext = serde_json::Map::new();
         if peak > 0.0 {
@@ -126,7 +156,7 @@ pub fn to_glb_with_views(
             mat["extensions"] = Value::Object(ext);
         }
         materials.push(mat);
-        material_index.insert((id, page), materials.len() - 1);
+        material_index.insert((id, page, textured), materials.len() - 1);
         Some(materials.len() - 1)
     };
     let mut meshes = Vec::new();
@@ -189,7 +219,7 @@ pub fn to_glb_with_views(
             if let Some(m) = object
                 .materials
                 .get(slot as usize)
-                .and_then(|&m| material_for(m, page, &mut materials))
+                .and_then(|&m| material_for(m, page, !texcoords.is_empty(), &mut materials))
             {
                 prim["material"] = json!(m);
             }
@@ -217,9 +247,8 @@ pub fn to_glb_with_views(
     if !images.is_empty() {
         doc["images"] = json!(images);
         doc["textures"] = json!(textures);
-        // Linear filtering, clamped: the dilated view covers the filter's reach.
-        doc["samplers"] =
-            json!([{"magFilter": 9729, "minFilter": 9729, "wrapS": 33071, "wrapT": 33071}]);
+        // Pages: linear filtering, clamped (the dilated view covers the filter's reach).
+        doc["samplers"] = json!(samplers);
     }
     finish_glb(doc, bin)
 }

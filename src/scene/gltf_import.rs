@@ -27,7 +27,8 @@
 use super::light::{Aperture, EmissionProfile, Intensity, Light};
 use super::photometry::PhotometricTable;
 use super::{
-    LightId, Material, MaterialId, Mesh, MeshId, Object, ObjectId, Scene, SceneState, Transform,
+    BaseColorTexture, LightId, Material, MaterialId, Mesh, MeshId, Object, ObjectId, Scene,
+    SceneState, Transform,
 };
 use glam::{Affine3A, Mat4, Vec2, Vec3};
 use gltf::accessor::{DataType, Dimensions};
@@ -134,7 +135,17 @@ pub fn load_slice(bytes: &[u8], base: Option<&Path>) -> Result<Imported, ImportE
     let document = validated.map_err(|e| ImportError::Gltf(format!("validation: {e:?}")))?;
     check_uris(&document)?;
     let buffers = gltf::import_buffers(&document, base, blob).map_err(gerr)?;
-    let images = gltf::import_images(&document, base, &buffers).unwrap_or_else(|_| Vec::new());
+    // Each image on its own: one kiln cannot decode (the lit GLB's Radiance lightmaps) does
+    // not take the others with it.
+    let mut undecoded = Vec::new();
+    let images: Vec<Option<gltf::image::Data>> = document
+        .images()
+        .map(|image| {
+            gltf::image::Data::from_source(image.source(), base, &buffers)
+                .map_err(|e| undecoded.push(format!("{} ({e})", image.index())))
+                .ok()
+        })
+        .collect();
     let mut importer = Importer {
         document: &document,
         buffers: &buffers,
@@ -148,10 +159,11 @@ pub fn load_slice(bytes: &[u8], base: Option<&Path>) -> Result<Imported, ImportE
         triangle_total: 0,
         ies_cache: BTreeMap::new(),
     };
-    if images.is_empty() && document.images().len() > 0 {
-        importer
-            .warnings
-            .push("images could not be decoded: texture averages are ignored".into());
+    if !undecoded.is_empty() {
+        importer.warnings.push(format!(
+            "images {} could not be decoded: materials using them are baked without them",
+            undecoded.join(", ")
+        ));
     }
     // Backstop: content checks run before every read, but a panic in the gltf crate on a
     // case they miss must still become an error for the caller, not a crash.
@@ -218,7 +230,7 @@ fn check_uris(doc: &gltf::Document) -> Result<(), ImportError> {
 struct Importer<'a> {
     document: &'a gltf::Document,
     buffers: &'a [gltf::buffer::Data],
-    images: &'a [gltf::image::Data],
+    images: &'a [Option<gltf::image::Data>],
     base: Option<&'a Path>,
     warnings: Vec<String>,
     state: SceneState,
@@ -641,6 +653,10 @@ impl Importer<'_> {
         let tex_mean = pbr
             .base_color_texture()
             .and_then(|t| self.image_mean(t.texture().source().index()));
+        let base_color_texture = match (pbr.base_color_texture(), tex_mean) {
+            (Some(t), Some(mean)) => self.base_color_texture(index, &t, mean),
+            _ => None,
+        };
         let mut albedo = factor * tex_mean.unwrap_or(Vec3::ONE);
         if albedo.max_element() > 1.0 || albedo.min_element() < 0.0 {
             self.warnings.push(format!(
@@ -663,6 +679,7 @@ impl Importer<'_> {
             albedo,
             emission,
             double_sided: m.double_sided(),
+            base_color_texture,
         });
         self.material_map.insert(index, id);
         id
@@ -674,10 +691,74 @@ impl Importer<'_> {
         id
     }
 
+    /// The base-colour texture of material `index` as the asset stores it, to be shown:
+    /// an embedded image keeps its bytes, one from a URI is written as PNG. None (with a
+    /// warning) where it is not on TEXCOORD_0, the only texture coordinates kept.
+    fn base_color_texture(
+        &mut self,
+        index: usize,
+        info: &gltf::texture::Info,
+        mean: Vec3,
+    ) -> Option<Arc<BaseColorTexture>> {
+        if info.tex_coord() != 0 {
+            self.warnings.push(format!(
+                "material {index}: its base-colour texture is on TEXCOORD_{}; only TEXCOORD_0 \
+                 is kept, so it is baked as its mean and not shown",
+                info.tex_coord()
+            ));
+            return None;
+        }
+        let texture = info.texture();
+        let image = texture.source();
+        let (bytes, mime_type) = match image.source() {
+            gltf::image::Source::View { view, mime_type } => {
+                let buffer = self.buffers.get(view.buffer().index())?;
+                let bytes = buffer.get(view.offset()..view.offset() + view.length())?;
+                (bytes.to_vec(), mime_type.to_string())
+            }
+            gltf::image::Source::Uri { .. } => (self.png_of(image.index())?, "image/png".into()),
+        };
+        let sampler = texture.sampler();
+        Some(Arc::new(BaseColorTexture {
+            image: bytes,
+            mime_type,
+            mean,
+            wrap: [sampler.wrap_s().as_gl_enum(), sampler.wrap_t().as_gl_enum()],
+        }))
+    }
+
+    /// A decoded 8-bit image as PNG.
+    fn png_of(&mut self, image: usize) -> Option<Vec<u8>> {
+        use gltf::image::Format::*;
+        let data = self.images.get(image)?.as_ref()?;
+        let color = match data.format {
+            R8 => image::ExtendedColorType::L8,
+            R8G8 => image::ExtendedColorType::La8,
+            R8G8B8 => image::ExtendedColorType::Rgb8,
+            R8G8B8A8 => image::ExtendedColorType::Rgba8,
+            _ => {
+                self.warnings.push(format!(
+                    "image {image}: only 8-bit images from URIs are kept for display"
+                ));
+                return None;
+            }
+        };
+        let mut png = Vec::new();
+        image::ImageEncoder::write_image(
+            image::codecs::png::PngEncoder::new(&mut png),
+            &data.pixels,
+            data.width,
+            data.height,
+            color,
+        )
+        .ok()?;
+        Some(png)
+    }
+
     /// Mean linear RGB of an 8- or 16-bit sRGB image.
     fn image_mean(&mut self, image: usize) -> Option<Vec3> {
         use gltf::image::Format::*;
-        let data = self.images.get(image)?;
+        let data = self.images.get(image)?.as_ref()?;
         let (channels, bytes_per) = match data.format {
             R8 => (1, 1),
             R8G8 => (2, 1),

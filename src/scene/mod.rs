@@ -221,6 +221,36 @@ pub struct Material {
     pub emission: Vec3,
     /// Whether back faces emit and are lit too (glTF `doubleSided`).
     pub double_sided: bool,
+    /// The asset's base-colour texture, kept to be shown (lit GLB, viewer), not baked: the
+    /// bake reflects `albedo`, which holds the texture's mean. Not part of the protocol or
+    /// the journal (a scene file brings its textures with it).
+    #[serde(skip)]
+    pub base_color_texture: Option<Arc<BaseColorTexture>>,
+}
+
+/// A material's base-colour image as the asset had it.
+#[derive(Clone, PartialEq)]
+pub struct BaseColorTexture {
+    /// The encoded image (PNG or JPEG), bytes as in the asset.
+    pub image: Vec<u8>,
+    /// `image/png` or `image/jpeg`.
+    pub mime_type: String,
+    /// Mean linear RGB of the image: a surface shows albedo × texel / mean, which averages
+    /// to the albedo it is baked with and follows albedo edits.
+    pub mean: Vec3,
+    /// The glTF sampler's wrap modes, S and T (10497 repeat, 33071 clamp, 33648 mirror).
+    pub wrap: [u32; 2],
+}
+
+impl std::fmt::Debug for BaseColorTexture {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("BaseColorTexture")
+            .field("bytes", &self.image.len())
+            .field("mime_type", &self.mime_type)
+            .field("mean", &self.mean)
+            .field("wrap", &self.wrap)
+            .finish()
+    }
 }
 
 impl Material {
@@ -231,7 +261,23 @@ impl Material {
             albedo,
             emission: Vec3::ZERO,
             double_sided: true,
+            base_color_texture: None,
         }
+    }
+
+    /// The glTF `baseColorFactor` that, times the texture, shows this material: the albedo
+    /// over the texture's mean (per channel, at most 1 as glTF requires; a channel the
+    /// texture lacks keeps the albedo).
+    pub fn base_color_factor(&self) -> Vec3 {
+        let Some(t) = &self.base_color_texture else {
+            return self.albedo;
+        };
+        let f = |a: f32, m: f32| if m > 1e-6 { (a / m).min(1.0) } else { a };
+        Vec3::new(
+            f(self.albedo.x, t.mean.x),
+            f(self.albedo.y, t.mean.y),
+            f(self.albedo.z, t.mean.z),
+        )
     }
 
     /// Whether surfaces with this material are light sources.

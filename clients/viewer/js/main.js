@@ -445,6 +445,11 @@ window.kiln = {
 };
 
 const params = new URLSearchParams(location.search);
+const vector = (name) => {
+  const v = (params.get(name) || "").split(",").map(Number);
+  return v.length === 3 && v.every(Number.isFinite) ? v : null;
+};
+if (vector("camera") && vector("target")) view.start = { position: vector("camera"), target: vector("target") };
 // Opened with ?token=, the field shows it (and a reconnect from the button keeps it).
 $("token").value = params.get("token") || "";
 setMode("lux" === params.get("mode") ? "lux" : "lit");

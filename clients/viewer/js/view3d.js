@@ -113,14 +113,20 @@ export class View3d {
     this.requestRender();
   }
 
-  // Looks at the whole scene from its +Z side (glTF's front).
+  // Looks at the whole scene from its +Z side (glTF's front), or from `this.start`
+  // ({position, target}: the page's ?camera=x,y,z&target=x,y,z) where given.
   frame() {
     const box = new THREE.Box3().setFromObject(this.model);
     if (box.isEmpty()) return;
-    const centre = box.getCenter(new THREE.Vector3());
+    let centre = box.getCenter(new THREE.Vector3());
     const radius = box.getSize(new THREE.Vector3()).length() / 2;
-    const distance = radius / Math.sin(THREE.MathUtils.degToRad(this.camera.fov / 2)) * 0.85;
+    let distance = radius / Math.sin(THREE.MathUtils.degToRad(this.camera.fov / 2)) * 0.85;
     this.camera.position.copy(centre).add(new THREE.Vector3(0, 0, distance));
+    if (this.start) {
+      this.camera.position.fromArray(this.start.position);
+      centre = new THREE.Vector3().fromArray(this.start.target);
+      distance = Math.max(this.camera.position.distanceTo(centre), radius);
+    }
     this.camera.near = distance / 200;
     this.camera.far = distance * 20;
     this.camera.updateProjectionMatrix();
