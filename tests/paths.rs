@@ -556,6 +556,7 @@ fn emissive_scene() -> Scene {
                 albedo: Vec3::splat(0.5),
                 emission: Vec3::new(40.0, 30.0, 20.0),
                 double_sided: false,
+                base_color_texture: None,
             },
         })
         .unwrap();
