@@ -253,11 +253,13 @@ async fn put_scene(
     if matches!(accepted, Ok(Ok(_))) {
         let _ = is_served.await;
     }
+    // The publication that first holds the new scene: states before it are the old one's.
+    let seq = app.shared.published.read().unwrap().seq;
     match accepted {
         Ok(Ok(a)) => (
             [(header::CONTENT_TYPE, "application/json")],
-            json!({"epoch": a.epoch, "objects": objects, "lights": lights, "pages": pages,
-                "warnings": warnings})
+            json!({"epoch": a.epoch, "seq": seq, "objects": objects, "lights": lights,
+                "pages": pages, "warnings": warnings})
             .to_string(),
         )
             .into_response(),

@@ -81,6 +81,7 @@ class Client:
         self.last_state: dict | None = None
         #: The epoch of the last acknowledged edit.
         self.acked_epoch = 0
+        self.min_seq = 0  # the first publication wait_converged accepts (an upload's)
         self.resyncs = 0
         # A resync is asked for and its snapshot has not come: later gaps (the deltas in
         # flight meanwhile) ask for no other.
@@ -117,6 +118,9 @@ class Client:
         waits for the new scene, whose epochs start again at 0."""
         reply = await asyncio.to_thread(upload_scene, self.url, self.token, glb, name)
         self.acked_epoch = reply["epoch"]
+        # Epochs start again at 0, so the old scene's states would pass for the new one's:
+        # only states from the upload's publication on count.
+        self.min_seq = reply["seq"]
         return reply
 
     async def close(self) -> None:
@@ -218,9 +222,10 @@ class Client:
         there is no subscription (the estimate travels with the tile groups)."""
         if self.cache is None:
             await self.subscribe("rgbe", pages=[0], region={"x": 0, "y": 0, "width": 1, "height": 1})
-        epoch = self.acked_epoch
+        epoch, seq = self.acked_epoch, self.min_seq
         return await self.wait_state(
-            lambda s: s["estimate"]["converged"] and s["epoch"] >= epoch, timeout)
+            lambda s: s["estimate"]["converged"] and s["epoch"] >= epoch and s["seq"] >= seq,
+            timeout)
 
     async def _read(self) -> None:
         try:
