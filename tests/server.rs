@@ -554,3 +554,51 @@ async fn added_objects_are_lit_on_new_pages_subscribers_are_told_of() {
     }
     server.stop().await;
 }
+
+/// With `batch_bytes`, frames come packed several to a binary message, none cut and none
+/// passing the size (unless alone), and rebuild the served lightmap bit for bit as single
+/// frames do; a size past the limit is refused with the field named.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn batched_frames_rebuild_the_lightmap_bit_for_bit() {
+    let mut s = settings();
+    s.atlas.texels_per_metre = 24.0;
+    let server = start(ServeOptions::new(demo::cornell(), "demo:cornell", s))
+        .await
+        .unwrap();
+    let addr = server.addr;
+    let mut viewer = Client::connect(addr).await;
+    viewer.hello("viewer", None).await;
+    let refused = viewer
+        .request(json!({"type": "subscribe", "id": "big", "encoding": "f32", "batch_bytes": (16 << 20) + 1}))
+        .await;
+    assert_eq!(refused["code"], "bad_field", "{refused}");
+    assert_eq!(refused["field"], "batch_bytes", "{refused}");
+    const BATCH: u64 = 200_000;
+    viewer
+        .subscribe(json!({"type": "subscribe", "id": 1, "encoding": "f32", "batch_bytes": BATCH}))
+        .await;
+    let seq = wait_converged(addr).await["seq"].as_u64().unwrap();
+    viewer
+        .pump_until(|m| m.at == Some(seq) && m.converged())
+        .await;
+    let m = &viewer.mirror;
+    assert_eq!(m.gaps, 0);
+    assert!(
+        m.frames >= 2 * m.messages,
+        "{} frames in {} messages",
+        m.frames,
+        m.messages
+    );
+    // A 64² f32 tile is 49,192 bytes: four to a message of 200,000.
+    assert!(
+        m.frame_bytes <= m.messages * BATCH,
+        "{} bytes in {} messages",
+        m.frame_bytes,
+        m.messages
+    );
+    for (p, (_, _, texels)) in m.pages.iter().enumerate() {
+        let (_, exr) = server_page(addr, p).await;
+        assert_eq!(bits(texels), bits(&exr), "page {p}");
+    }
+    server.stop().await;
+}

@@ -31,6 +31,8 @@ struct Subscription {
     region: Option<Region>,
     encoding: Encoding,
     tile_estimates: bool,
+    /// Frames are packed into binary messages of up to this many bytes (0: one each).
+    batch_bytes: usize,
     /// Subscribed to every page, those added later too.
     all_pages: bool,
     /// The publication the subscriber's tiles are at; `None` before the snapshot.
@@ -584,6 +586,22 @@ impl Session {
                 p
             }
         };
+        if s.batch_bytes > super::protocol::MAX_BATCH_BYTES {
+            return self
+                .reply_error(
+                    id,
+                    ProtocolError::field(
+                        ErrorCode::BadField,
+                        "batch_bytes".to_string(),
+                        format!(
+                            "at most {} bytes a message, got {}",
+                            super::protocol::MAX_BATCH_BYTES,
+                            s.batch_bytes
+                        ),
+                    ),
+                )
+                .await;
+        }
         if self.subscription.is_none() {
             self.app.shared.metrics.subscribers.fetch_add(1, Relaxed);
         }
@@ -592,6 +610,7 @@ impl Session {
             region: s.region,
             encoding: s.encoding,
             tile_estimates: s.tile_estimates,
+            batch_bytes: s.batch_bytes as usize,
             all_pages,
             at: None,
         });
@@ -607,6 +626,19 @@ impl Session {
             return false;
         }
         self.pump(true).await.is_ok()
+    }
+
+    /// Queues one binary message, or fails when the subscriber stopped reading.
+    async fn feed_binary(&mut self, bytes: Vec<u8>) -> Result<(), axum::Error> {
+        match tokio::time::timeout(
+            self.app.connections.send_timeout,
+            self.sink.feed(Message::Binary(bytes.into())),
+        )
+        .await
+        {
+            Ok(sent) => sent,
+            Err(_) => Err(axum::Error::new("subscriber stopped reading")),
+        }
     }
 
     /// Sends the subscription's tiles changed since its last state (all of them for a
@@ -670,10 +702,13 @@ impl Session {
             return Ok(());
         };
         let encoding = sub.encoding;
+        let batch_bytes = sub.batch_bytes;
         let want_errors = sub.tile_estimates;
         sub.at = Some(seq);
         let frames = tiles.len() as u64;
-        let metrics = &self.app.shared.metrics;
+        let app = self.app.clone();
+        let metrics = &app.shared.metrics;
+        let mut batch = Vec::new();
         for (page, tx, ty, (_, _, w, h), texels) in tiles {
             let header = FrameHeader {
                 encoding,
@@ -692,15 +727,18 @@ impl Session {
             metrics
                 .frame_bytes_sent
                 .fetch_add(bytes.len() as u64, Relaxed);
-            match tokio::time::timeout(
-                self.app.connections.send_timeout,
-                self.sink.feed(Message::Binary(bytes.into())),
-            )
-            .await
-            {
-                Ok(sent) => sent?,
-                Err(_) => return Err(axum::Error::new("subscriber stopped reading")),
+            // Batched: frames gather until the next would pass the message size.
+            if !batch.is_empty() && batch.len() + bytes.len() > batch_bytes {
+                self.feed_binary(std::mem::take(&mut batch)).await?;
             }
+            if batch_bytes == 0 {
+                self.feed_binary(bytes).await?;
+            } else {
+                batch.extend_from_slice(&bytes);
+            }
+        }
+        if !batch.is_empty() {
+            self.feed_binary(batch).await?;
         }
         let tile_estimates = want_errors.then_some(errors);
         let closing = match since {

@@ -134,7 +134,15 @@ pub struct SubscribeMsg {
     /// Also send the per-tile error estimate of every tile in the subscription.
     #[serde(default)]
     pub tile_estimates: bool,
+    /// Pack frames back to back into binary messages of up to this many bytes (a frame
+    /// larger goes alone); absent or 0: one frame per message. At most
+    /// [`MAX_BATCH_BYTES`].
+    #[serde(default)]
+    pub batch_bytes: u32,
 }
+
+/// The largest `batch_bytes` a subscription may ask for.
+pub const MAX_BATCH_BYTES: u32 = 16 << 20;
 
 #[derive(Clone, Debug, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]

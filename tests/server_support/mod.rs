@@ -203,6 +203,8 @@ pub struct Mirror {
     pub updates: u64,
     pub frames: u64,
     pub frame_bytes: u64,
+    /// Binary messages (several frames each with `batch_bytes`).
+    pub messages: u64,
     /// Drop this many of the next delta frames (to make a gap on purpose).
     pub drop_frames: u64,
     pub last_seq_seen: u64,
@@ -224,7 +226,19 @@ impl Mirror {
             .collect();
     }
 
-    pub fn frame(&mut self, bytes: &[u8]) {
+    /// Applies a binary message: one frame, or (`batch_bytes`) several back to back.
+    pub fn frame(&mut self, mut bytes: &[u8]) {
+        self.messages += 1;
+        while !bytes.is_empty() {
+            assert!(bytes.len() >= frame::HEADER_BYTES, "a cut frame");
+            let len = u32::from_le_bytes(bytes[36..40].try_into().unwrap()) as usize;
+            let (one, rest) = bytes.split_at(frame::HEADER_BYTES + len);
+            self.one_frame(one);
+            bytes = rest;
+        }
+    }
+
+    fn one_frame(&mut self, bytes: &[u8]) {
         let (h, texels) = frame::decode(bytes).expect("the server's frames decode");
         self.frames += 1;
         self.frame_bytes += bytes.len() as u64;

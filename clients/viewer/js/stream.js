@@ -5,23 +5,35 @@
 const HEADER_BYTES = 40;
 const RGBE = 2;
 
-// The header fields the viewer uses; the payload stays a view into the frame's buffer, so
-// a tile reaches its texture without being copied or decoded in script.
-export function parseFrame(buf) {
+// Frames packed into one binary message of at most this many bytes: a thousand 16 KiB
+// messages a state cost a browser far more than a few large ones.
+const BATCH_BYTES = 1 << 20;
+
+// The frames of one binary message (back to back), with the header fields the viewer uses;
+// each payload stays a view into the message's buffer, so a tile reaches its texture
+// without being copied or decoded in script. Null where the bytes are not whole frames.
+export function parseFrames(buf) {
   const v = new DataView(buf);
-  const magic = v.getUint32(0, false);
-  if (magic !== 0x4b4c5446 || v.getUint16(4, true) !== 1) return null;
-  return {
-    encoding: v.getUint8(6),
-    snapshot: (v.getUint8(7) & 1) === 1,
-    page: v.getUint32(8, true),
-    x0: v.getUint16(12, true) * v.getUint16(16, true),
-    y0: v.getUint16(14, true) * v.getUint16(16, true),
-    width: v.getUint16(18, true),
-    height: v.getUint16(20, true),
-    seq: Number(v.getBigUint64(24, true)),
-    texels: new Uint8Array(buf, HEADER_BYTES, v.getUint32(36, true)),
-  };
+  const frames = [];
+  for (let o = 0; o < buf.byteLength;) {
+    if (buf.byteLength - o < HEADER_BYTES) return null;
+    if (v.getUint32(o, false) !== 0x4b4c5446 || v.getUint16(o + 4, true) !== 1) return null;
+    const length = v.getUint32(o + 36, true), size = v.getUint16(o + 16, true);
+    if (o + HEADER_BYTES + length > buf.byteLength) return null;
+    frames.push({
+      encoding: v.getUint8(o + 6),
+      snapshot: (v.getUint8(o + 7) & 1) === 1,
+      page: v.getUint32(o + 8, true),
+      x0: v.getUint16(o + 12, true) * size,
+      y0: v.getUint16(o + 14, true) * size,
+      width: v.getUint16(o + 18, true),
+      height: v.getUint16(o + 20, true),
+      seq: Number(v.getBigUint64(o + 24, true)),
+      texels: new Uint8Array(buf, o + HEADER_BYTES, length),
+    });
+    o += HEADER_BYTES + length;
+  }
+  return frames;
 }
 
 export class Stream {
@@ -62,7 +74,7 @@ export class Stream {
     };
     ws.onmessage = (ev) => {
       const t0 = performance.now();
-      if (typeof ev.data !== "string") this.onFrame(ev.data);
+      if (typeof ev.data !== "string") this.onFrames(ev.data);
       else this.onMessage(JSON.parse(ev.data));
       this.stats.scriptMs += performance.now() - t0;
     };
@@ -81,12 +93,16 @@ export class Stream {
     });
   }
 
-  onFrame(buf) {
-    const f = parseFrame(buf);
-    this.stats.frames++;
+  onFrames(buf) {
+    const frames = parseFrames(buf);
     this.stats.bytes += buf.byteLength;
-    if (!f || f.encoding !== RGBE) { this.on.log("a binary frame that is not an RGBE kiln tile"); return; }
-    this.frames.push(f);
+    if (!frames || frames.some((f) => f.encoding !== RGBE || f.width * f.height * 4 !== f.texels.length)) {
+      // The state it belongs to will not count whole, and a resync follows.
+      this.on.log("a binary message that is not RGBE kiln tile frames");
+      return;
+    }
+    this.stats.frames += frames.length;
+    for (const f of frames) this.frames.push(f);
   }
 
   onMessage(m) {
@@ -101,7 +117,7 @@ export class Stream {
       case "welcome":
         this.role = m.role;
         this.on.welcome(m);
-        this.send({ type: "subscribe", id: "subscribe", encoding: "rgbe", tile_estimates: true });
+        this.send({ type: "subscribe", id: "subscribe", encoding: "rgbe", tile_estimates: true, batch_bytes: BATCH_BYTES });
         break;
       case "pages": this.on.pages(m); break;
       case "snapshot": case "update": this.closeState(m); break;
