@@ -168,6 +168,50 @@ async fn the_3d_view_shows_light_and_shadow_edits_through_a_gizmo_and_reads_lux(
     assert!((x - 0.4).abs() < 1e-5, "undo put the box at x = {x}");
     b.key("Escape").await;
 
+    // A light's intensity from the page: pick the light, type a new value; undo restores it.
+    let lumens = || async {
+        let h = loop {
+            let h = wait_converged(addr).await;
+            if h["epoch"] == h["accepted_epoch"] {
+                break h;
+            }
+        };
+        let mut c = Client::connect(addr).await;
+        c.hello("viewer", None).await;
+        let scene = c.request(json!({"type": "scene", "id": "s"})).await;
+        (
+            h["epoch"].as_u64().unwrap(),
+            scene["lights"][0]["light"]["intensity"]["lumens"]
+                .as_f64()
+                .unwrap(),
+        )
+    };
+    let (_, before) = lumens().await;
+    b.eval("(() => { const p = document.getElementById('light-pick'); p.value = '0'; p.dispatchEvent(new Event('change')); })()")
+        .await;
+    b.wait_for("the light selected", STATUS, |v| {
+        v["selection"]["kind"] == "light"
+    })
+    .await;
+    b.eval("(() => { const i = document.getElementById('light-intensity'); i.focus(); i.select(); })()")
+        .await;
+    b.call("Input.insertText", json!({"text": "1500"})).await;
+    b.eval("document.getElementById('light-intensity').blur()")
+        .await;
+    b.wait_for("the intensity edit sent", STATUS, |v| {
+        v["editsInFlight"] == 0 && v["undo"] == true
+    })
+    .await;
+    let (epoch, dimmed) = lumens().await;
+    assert_eq!((before, dimmed), (3000.0, 1500.0));
+    b.eval("document.getElementById('undo').click()").await;
+    b.wait_for("the undo acknowledged", STATUS, |v| {
+        v["epoch"].as_u64() > Some(epoch) && v["editsInFlight"] == 0
+    })
+    .await;
+    assert_eq!(lumens().await.1, 3000.0, "undo restores the lumens");
+    b.key("Escape").await;
+
     // False colour: the legend shows, with its ramp and lux labels.
     b.eval("(() => { const m = document.getElementById('mode'); m.value = 'lux'; m.dispatchEvent(new Event('change')); })()")
         .await;
