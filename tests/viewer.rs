@@ -1,8 +1,10 @@
 //! The web viewer in a real headless Chromium (WebGL on SwiftShader), driven as a user would
 //! with mouse and keys over the DevTools protocol, checked on screenshots: the 3D view of the
 //! Cornell box shows light and shadow where the server says they are, a gizmo drag moves a
-//! box and its shadow, undo puts it back, false colour shows its legend, and a click reads
-//! the illuminance the server's probe gives at that point.
+//! box and its shadow, undo puts it back, a light's intensity changes from its field, false
+//! colour shows its legend, and a click reads the illuminance the server's probe gives at
+//! that point; a Blender file's base-colour texture shows; and the page takes a 2045² page
+//! changing 20 times a second without a resync.
 
 mod browser;
 mod server_support;
@@ -34,6 +36,16 @@ async fn screen_point(b: &mut Browser, p: [f64; 3]) -> (f64, f64) {
         .eval(&format!("kiln.project([{}, {}, {}])", p[0], p[1], p[2]))
         .await;
     (v[0].as_f64().unwrap(), v[1].as_f64().unwrap())
+}
+
+/// The server's health once it has applied and converged every edit it accepted.
+async fn applied(addr: std::net::SocketAddr) -> Value {
+    loop {
+        let h = wait_converged(addr).await;
+        if h["epoch"] == h["accepted_epoch"] {
+            return h;
+        }
+    }
 }
 
 /// Waits until the page holds a converged state of `epoch` and has drawn it.
@@ -132,12 +144,7 @@ async fn the_3d_view_shows_light_and_shadow_edits_through_a_gizmo_and_reads_lux(
     })
     .await;
     // Once the server has applied the last of them (the scene reports applied edits):
-    let epoch = loop {
-        let h = wait_converged(addr).await;
-        if h["epoch"] == h["accepted_epoch"] {
-            break h["epoch"].as_u64().unwrap();
-        }
-    };
+    let epoch = applied(addr).await["epoch"].as_u64().unwrap();
     let x = short_box_x(addr).await;
     assert!((x - -0.1).abs() < 0.1, "the box moved to x = {x}");
     assert!(
@@ -170,12 +177,7 @@ async fn the_3d_view_shows_light_and_shadow_edits_through_a_gizmo_and_reads_lux(
 
     // A light's intensity from the page: pick the light, type a new value; undo restores it.
     let lumens = || async {
-        let h = loop {
-            let h = wait_converged(addr).await;
-            if h["epoch"] == h["accepted_epoch"] {
-                break h;
-            }
-        };
+        let h = applied(addr).await;
         let mut c = Client::connect(addr).await;
         c.hello("viewer", None).await;
         let scene = c.request(json!({"type": "scene", "id": "s"})).await;
@@ -284,6 +286,25 @@ async fn the_3d_view_shows_light_and_shadow_edits_through_a_gizmo_and_reads_lux(
         "{}",
         v["readout"]
     );
+    assert_eq!(v["resyncs"], 0, "{v}");
+
+    // An object another editor adds: the page reads the scene again and draws it.
+    let mut editor = Client::connect(addr).await;
+    editor.hello("editor", Some(&server.token)).await;
+    let ack = editor
+        .request(
+            json!({"type": "edit", "id": "add", "edit": {"edit": "add_object",
+            "name": "cube", "mesh": "short_box", "materials": ["white"],
+            "transform": {"translation": [-0.5, 1.5, 0.5], "scale": [0.3, 0.3, 0.3]}}}),
+        )
+        .await;
+    assert_eq!(ack["type"], "ack", "{ack}");
+    let (loads, surfaces) = (v["glbLoads"].as_u64(), v["surfaces"].as_u64());
+    let v = b
+        .wait_for("the added object drawn", STATUS, |s| {
+            s["glbLoads"].as_u64() > loads && s["surfaces"].as_u64() > surfaces
+        })
+        .await;
     assert_eq!(v["resyncs"], 0, "{v}");
     assert!(b.errors.is_empty(), "page errors: {:?}", b.errors);
     server.stop().await;

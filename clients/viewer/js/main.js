@@ -111,7 +111,13 @@ function onScene(m) {
 function reloadGlb() {
   if (app.glb.loading) { app.glb.again = true; return; }
   app.glb.loading = view.load("scene.glb", lightmaps)
-    .then(() => { app.glb.loads++; if (app.scene) onScene(app.scene); })
+    .then(() => {
+      app.glb.loads++;
+      // The selected object's node is a new one now (or gone with its object).
+      const s = app.selection;
+      if (s && s.kind === "object") select(view.nodes.has(s.id) ? { ...s, node: view.nodes.get(s.id) } : null);
+      if (app.scene) onScene(app.scene);
+    })
     .catch((e) => log(`could not load scene.glb: ${e.message}`))
     .finally(() => {
       app.glb.loading = null;
@@ -232,7 +238,8 @@ async function probe(point, normal) {
 
 function select(sel) {
   app.selection = sel && sel.node ? sel : null;
-  view.select(app.selection ? app.selection.node : null);
+  // A viewer sees what it picked; only an editor gets the gizmo.
+  view.select(app.selection && isEditor() ? app.selection.node : null);
   if (app.selection && app.selection.kind === "light") view.gizmo.setMode(view.gizmo.mode === "scale" ? "translate" : view.gizmo.mode);
   if (app.selection && app.selection.kind === "light") $("light-pick").value = String(app.selection.id);
   showSelection();
@@ -310,6 +317,10 @@ function restoreLocally(edits) {
     } else if (e.edit === "modify_light") {
       const l = sceneLight(e.light);
       if (l) Object.assign(l.light, Object.fromEntries(Object.entries(e.change).filter(([, v]) => v !== null)));
+      // The emitter under the gizmo is not moved by setLights: put it back here.
+      const mesh = view.lights.get(e.light);
+      if (mesh && e.change.position) mesh.position.fromArray(e.change.position);
+      if (mesh && e.change.rotation) mesh.quaternion.fromArray(e.change.rotation);
     }
   }
   if (app.scene) view.setLights(app.scene.lights);

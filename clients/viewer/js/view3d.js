@@ -85,9 +85,8 @@ export class View3d {
   async load(url, lightmaps) {
     const buf = await (await fetch(url, { cache: "no-store" })).arrayBuffer();
     const gltf = await new GLTFLoader().parseAsync(buf, "");
-    const selected = this.gizmo.object;
-    const selectedId = selected && selected.userData.kilnObject;
-    this.gizmo.detach();
+    // The old model's nodes go; the page selects the new node of its object again.
+    if (this.gizmo.object && this.gizmo.object.userData.kilnObject !== undefined) this.gizmo.detach();
     if (this.model) this.scene.remove(this.model);
     this.model = gltf.scene;
     this.nodes.clear();
@@ -109,7 +108,6 @@ export class View3d {
     });
     this.scene.add(this.model);
     if (!this.framed) { this.frame(); this.framed = true; }
-    if (selectedId !== undefined && this.nodes.has(selectedId)) this.gizmo.attach(this.nodes.get(selectedId));
     this.requestRender();
   }
 
