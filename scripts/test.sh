@@ -5,10 +5,12 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 # Mesa's software Vulkan (lavapipe) for the wgpu kernels and Chromium for the web viewer's
-# browser test (tests/viewer.rs, which fails under CI without it).
+# browser test (tests/viewer.rs, which fails under CI without it), and the rest below.
 need=()
 ls /usr/share/vulkan/icd.d/lvp_icd*.json >/dev/null 2>&1 || need+=(mesa-vulkan-drivers)
 command -v chromium >/dev/null 2>&1 || need+=(chromium)
+# nats-server with JetStream for the journal in NATS (tests/nats_journal.rs).
+[ -x /usr/sbin/nats-server ] || [ -x /usr/bin/nats-server ] || need+=(nats-server)
 # The X and keyboard libraries the bpy module links to (it opens no display).
 for lib in libX11.so.6:libx11-6 libXrender.so.1:libxrender1 libXfixes.so.3:libxfixes3 \
            libXi.so.6:libxi6 libxkbcommon.so.0:libxkbcommon0 libSM.so.6:libsm6 libGL.so.1:libgl1; do

@@ -24,6 +24,8 @@
 //! scene the edits start from: a server restarted on the journal refuses a different scene,
 //! and a journal whose `origin.json` is missing (its edits' scene unknown).
 
+pub mod nats;
+
 use crate::scene::Edit;
 use serde::{Deserialize, Serialize};
 use std::io::Write;
@@ -60,6 +62,9 @@ pub enum JournalError {
     /// damage): refused with what to do, changing nothing on disk.
     #[error("{0}")]
     Damaged(String),
+    /// The NATS server or its JetStream refused or failed (the journal in NATS, [`nats`]).
+    #[error("NATS: {0}")]
+    Nats(String),
     /// A journal recorded on another scene or with other settings than the server's.
     #[error("journal {} was recorded on scene {} with settings {}; this server has {} with {}", dir.display(), recorded.scene, recorded.settings, ours.scene, ours.settings)]
     OtherOrigin {
@@ -366,6 +371,28 @@ pub fn fnv1a_hex(bytes: &[u8]) -> String {
     format!("{h:016x}")
 }
 
+/// One record's bytes ([module docs](self)): the header `# record SEQ N CRC`, then the N
+/// edits, one JSON line each.
+pub fn record_bytes(seq: u64, edits: &[Edit]) -> Vec<u8> {
+    let lines: Vec<String> = edits
+        .iter()
+        .map(|e| serde_json::to_string(e).expect("an edit serializes"))
+        .collect();
+    let mut buf = Vec::new();
+    writeln!(
+        buf,
+        "# record {seq} {} {:08x}",
+        lines.len(),
+        record_crc(lines.iter().map(String::as_str))
+    )
+    .expect("writing to a Vec");
+    for l in &lines {
+        buf.extend_from_slice(l.as_bytes());
+        buf.push(b'\n');
+    }
+    buf
+}
+
 /// An open journal, appending.
 pub struct Journal {
     path: PathBuf,
@@ -534,23 +561,8 @@ impl Journal {
                 why: why.clone(),
             });
         }
-        let lines: Vec<String> = edits
-            .iter()
-            .map(|e| serde_json::to_string(e).expect("an edit serializes"))
-            .collect();
         let seq = self.records + 1;
-        let mut buf = Vec::new();
-        writeln!(
-            buf,
-            "# record {seq} {} {:08x}",
-            lines.len(),
-            record_crc(lines.iter().map(String::as_str))
-        )
-        .expect("writing to a Vec");
-        for l in &lines {
-            buf.extend_from_slice(l.as_bytes());
-            buf.push(b'\n');
-        }
+        let buf = record_bytes(seq, edits);
         let written = self
             .file
             .write_all(&buf)

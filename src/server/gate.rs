@@ -7,6 +7,7 @@
 
 use super::protocol::{Created, ErrorCode, Limits, ProtocolError};
 use super::worker::{Command, Shared};
+use crate::journal::nats::NatsJournal;
 use crate::journal::Journal;
 use crate::scene::{Edit, Scene, SceneState};
 use std::sync::atomic::Ordering::Relaxed;
@@ -55,10 +56,38 @@ pub struct EditRequest {
     pub reply: oneshot::Sender<Result<Accepted, ProtocolError>>,
 }
 
+/// Where accepted edits are made durable before they are acknowledged.
+pub enum EditJournal {
+    /// A journal directory (`--journal`): appended and fsynced.
+    File(Journal),
+    /// A stream in NATS JetStream (`--nats`): published and acknowledged by the stream.
+    Nats(NatsJournal),
+}
+
+impl EditJournal {
+    fn append(&mut self, edits: &[Edit]) -> Result<(), crate::journal::JournalError> {
+        match self {
+            EditJournal::File(j) => j.append(edits),
+            EditJournal::Nats(j) => j.append(edits),
+        }
+    }
+
+    pub fn len(&self) -> u64 {
+        match self {
+            EditJournal::File(j) => j.len(),
+            EditJournal::Nats(j) => j.len(),
+        }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
 pub struct Gate {
     /// The scene with every accepted edit applied.
     pub scene: Scene,
-    pub journal: Option<Journal>,
+    pub journal: Option<EditJournal>,
     pub limits: Limits,
     pub shared: Arc<Shared>,
     pub engine: Sender<Command>,
@@ -118,7 +147,15 @@ impl Gate {
             origin_name,
             served,
         } = upload;
-        if let Some(j) = &self.journal {
+        if let Some(EditJournal::Nats(_)) = &self.journal {
+            return Err(ProtocolError::new(
+                ErrorCode::InvalidEdit,
+                "this server's journal is in NATS, which cannot start over from an uploaded \
+                 scene yet; nothing changed (start a server on the scene file with its own log)"
+                    .to_string(),
+            ));
+        }
+        if let Some(EditJournal::File(j)) = &self.journal {
             let dir = j
                 .path()
                 .parent()
@@ -143,7 +180,7 @@ impl Gate {
                     a.display()
                 );
             }
-            self.journal = Some(journal);
+            self.journal = Some(EditJournal::File(journal));
         }
         self.scene = engine.scene().clone();
         let epoch = self.scene.current().epoch.0;

@@ -47,6 +47,8 @@ pub struct ServeOptions {
     pub backend: Backend,
     pub listen: SocketAddr,
     pub journal: Option<PathBuf>,
+    /// The journal in NATS JetStream instead of a directory ([`crate::journal::nats`]).
+    pub nats: Option<NatsLog>,
     pub assets: Option<PathBuf>,
     /// The editors' bearer token; generated when absent.
     pub token: Option<String>,
@@ -58,6 +60,14 @@ pub struct ServeOptions {
     /// Fault injection for the health checks' tests: the engine's steps fail after this many
     /// (`kiln serve --fail-engine-after-steps`, hidden). `None` in service.
     pub fail_engine_after_steps: Option<u64>,
+}
+
+/// A journal in NATS: the server's URL and the log's name (the scene's by default,
+/// [`crate::journal::nats::default_key`]).
+#[derive(Clone, Debug)]
+pub struct NatsLog {
+    pub url: String,
+    pub key: Option<String>,
 }
 
 impl ServeOptions {
@@ -72,6 +82,7 @@ impl ServeOptions {
             backend: Backend::Cpu,
             listen: SocketAddr::from(([127, 0, 0, 1], 0)),
             journal: None,
+            nats: None,
             assets: None,
             token: None,
             limits: Limits::default(),
@@ -239,6 +250,7 @@ pub async fn start(options: ServeOptions) -> Result<Running, StartError> {
         backend,
         listen,
         journal: journal_dir,
+        nats,
         assets,
         limits,
         connections,
@@ -249,11 +261,45 @@ pub async fn start(options: ServeOptions) -> Result<Running, StartError> {
         ..
     } = options;
     let bake = (settings.clone(), backend.clone());
+    if nats.is_some() && journal_dir.is_some() {
+        return Err(StartError::Journal(crate::journal::JournalError::Damaged(
+            "a server keeps its journal in a directory (--journal) or in NATS (--nats), not both"
+                .into(),
+        )));
+    }
+    // The log in NATS is opened here, on the runtime; its edits are replayed below.
+    let nats_log = match &nats {
+        Some(n) => {
+            let key = n
+                .key
+                .clone()
+                .unwrap_or_else(|| crate::journal::nats::default_key(&origin));
+            let (j, log) = crate::journal::nats::NatsJournal::open(
+                &n.url,
+                &key,
+                &origin,
+                scene_glb.as_deref(),
+            )
+            .await?;
+            Some((j, log))
+        }
+        None => None,
+    };
     // Building the engine and replaying the journal is blocking work.
     let (engine, journal, restored) = tokio::task::spawn_blocking(move || {
         let mut engine = Engine::new(scene, settings, backend)?;
         let mut journal = None;
         let mut restored = 0;
+        if let Some((j, log)) = nats_log {
+            for e in &log.edits {
+                engine.apply(&e.edit).map_err(|error| StartError::Restore {
+                    line: e.line,
+                    error,
+                })?;
+            }
+            restored = log.edits.len();
+            journal = Some(gate::EditJournal::Nats(j));
+        }
         if let Some(dir) = &journal_dir {
             let (j, log, recovery) = Journal::open(dir, &origin)?;
             if let Some(bytes) = &scene_glb {
@@ -269,7 +315,7 @@ pub async fn start(options: ServeOptions) -> Result<Running, StartError> {
                 })?;
             }
             restored = log.edits.len();
-            journal = Some(j);
+            journal = Some(gate::EditJournal::File(j));
         }
         Ok::<_, StartError>((engine, journal, restored))
     })
@@ -280,7 +326,7 @@ pub async fn start(options: ServeOptions) -> Result<Running, StartError> {
     })??;
     let atlas = Arc::new(engine.atlas().clone());
     let mut published = Published::new(engine.lightmap(), atlas, engine.scene().current().clone());
-    let journal_length = journal.as_ref().map_or(0, |j: &Journal| j.len());
+    let journal_length = journal.as_ref().map_or(0, gate::EditJournal::len);
     published.journal_length = journal_length;
     let (seq_tx, _) = tokio::sync::watch::channel(0u64);
     let shared = Arc::new(Shared {

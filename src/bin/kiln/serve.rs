@@ -22,8 +22,16 @@ pub struct ServeArgs {
     listen: std::net::SocketAddr,
     /// Journal directory: every accepted edit is appended and fsynced before its ack; a
     /// server restarted on it restores the scene, and `kiln replay DIR` replays it.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "nats")]
     journal: Option<PathBuf>,
+    /// NATS server (nats://host:port) whose JetStream keeps the journal instead of a
+    /// directory: each accepted edit is acknowledged by the stream before its ack, and a
+    /// server restarted on the same log restores it.
+    #[arg(long)]
+    nats: Option<String>,
+    /// The log's name in NATS (letters, digits, '-', '_'; default: from the scene's name).
+    #[arg(long, requires = "nats")]
+    nats_log: Option<String>,
     /// Directory that asset names (IES/LDT profiles) resolve in; nothing outside it is read.
     #[arg(long)]
     assets: Option<PathBuf>,
@@ -94,6 +102,10 @@ pub fn run(a: ServeArgs) -> Result<i32> {
     options.backend = a.settings.device.open()?;
     options.listen = a.listen;
     options.journal = a.journal;
+    options.nats = a.nats.map(|url| kiln::server::NatsLog {
+        url,
+        key: a.nats_log,
+    });
     options.assets = a.assets;
     options.limits = Limits {
         max_message_bytes: a.max_message_bytes,

@@ -1,0 +1,249 @@
+//! The journal in NATS JetStream (issue 20, first part), against a real `nats-server -js`:
+//! every acknowledged edit is in the stream, in the journal's record format; a server
+//! SIGKILLed mid-session and restarted on the same log restores every acknowledged edit and
+//! converges to the lightmap of a server that ran them uninterrupted; a log recorded on
+//! another scene is refused.
+//!
+//! Needs `nats-server` (Debian's package; `scripts/test.sh` installs it); without it the
+//! test says so and passes, except under CI (`CI` set), where it is a failure.
+
+mod server_support;
+
+use serde_json::json;
+use server_support::*;
+use std::ffi::OsStr;
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Stdio};
+use std::time::{Duration, Instant};
+
+fn nats_server() -> Option<PathBuf> {
+    ["/usr/sbin/nats-server", "/usr/bin/nats-server"]
+        .iter()
+        .map(PathBuf::from)
+        .find(|p| p.exists())
+}
+
+/// `nats-server -js` on a free loopback port, storing in `dir`; killed on drop.
+struct Nats {
+    child: Child,
+    url: String,
+}
+
+impl Drop for Nats {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+async fn start_nats(bin: &Path, dir: &Path) -> Nats {
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let child = std::process::Command::new(bin)
+        .args(["-js", "-a", "127.0.0.1", "-p", &port.to_string(), "-sd"])
+        .arg(dir)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let start = Instant::now();
+    while tokio::net::TcpStream::connect(("127.0.0.1", port))
+        .await
+        .is_err()
+    {
+        assert!(start.elapsed() < DEADLINE, "nats-server did not start");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    Nats {
+        child,
+        url: format!("nats://127.0.0.1:{port}"),
+    }
+}
+
+fn spawn(nats: &str, demo: &str, token_file: &Path, stderr: &Path) -> (Child, SocketAddr) {
+    let log = std::fs::File::create(stderr).unwrap();
+    let args = [
+        "--demo",
+        demo,
+        "--device",
+        "cpu",
+        "--paths",
+        "2000",
+        "--budget",
+        "48",
+        "--texel-density",
+        "4",
+        "--nats",
+        nats,
+        "--nats-log",
+        "crash-test",
+    ];
+    let mut args: Vec<&OsStr> = args.iter().map(OsStr::new).collect();
+    args.extend([OsStr::new("--token-file"), token_file.as_os_str()]);
+    spawn_serve(&args, Stdio::from(log))
+}
+
+fn edit(i: usize) -> serde_json::Value {
+    if i == 0 {
+        return json!({"type": "edit", "id": i, "edit": {"edit": "add_object",
+            "name": "added_box", "mesh": "short_box", "materials": ["white"],
+            "transform": {"translation": [-0.5, 0.3, 0.6], "scale": [0.5, 0.5, 0.5]}}});
+    }
+    let x = -0.3 + 0.05 * i as f32;
+    json!({"type": "edit", "id": i, "edit": {"edit": "move_object", "object": "short_box",
+        "transform": {"translation": [x, 0.3, 0.35]}}})
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_killed_server_restarts_on_its_nats_log_and_converges_to_the_same_lightmap() {
+    let Some(bin) = nats_server() else {
+        assert!(
+            std::env::var("CI").is_err(),
+            "CI must have nats-server (scripts/test.sh installs it)"
+        );
+        eprintln!("skipped: no nats-server (apt-get install nats-server)");
+        return;
+    };
+    let base = std::env::temp_dir().join(format!("kiln-nats-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    std::fs::create_dir_all(&base).unwrap();
+    let token = "nats-test-token-0123456789";
+    let token_file = base.join("token");
+    std::fs::write(&token_file, format!("{token}\n")).unwrap();
+    let nats = start_nats(&bin, &base.join("nats")).await;
+    let stderr = base.join("serve.log");
+
+    let (mut child, addr) = spawn(&nats.url, "cornell", &token_file, &stderr);
+    let mut editor = Client::connect(addr).await;
+    assert_eq!(editor.hello("editor", Some(token)).await["type"], "welcome");
+    let mut acked = 0;
+    for i in 0..4 {
+        let r = editor.request(edit(i)).await;
+        assert_eq!(r["type"], "ack", "{r}");
+        assert_eq!(r["journal_length"], i + 1);
+        acked += 1;
+    }
+    // More edits in flight, then SIGKILL before their acks are read.
+    for i in 4..8 {
+        editor.send(edit(i)).await;
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+
+    // The stream holds the journal's records: what `kiln replay` would read from a file.
+    let (origin, scene, log) = kiln::journal::nats::read(&nats.url, "crash-test")
+        .await
+        .unwrap()
+        .expect("the log exists");
+    assert_eq!(origin.scene, "demo:cornell");
+    assert!(scene.is_none(), "a demo scene has no file to keep");
+    let logged = log.edits.len() as u64;
+    assert!(
+        logged >= acked,
+        "{logged} edits in the stream, {acked} acknowledged"
+    );
+    assert_eq!(
+        log.records, logged,
+        "one record per edit sent one at a time"
+    );
+    assert_eq!(
+        log.edits[0].edit,
+        serde_json::from_value(edit(0)["edit"].clone()).unwrap()
+    );
+
+    // Restarted on the same log: every edit in it comes back.
+    let (mut child, addr) = spawn(&nats.url, "cornell", &token_file, &stderr);
+    let h = wait_converged(addr).await;
+    assert_eq!(h["journal_length"].as_u64().unwrap(), logged);
+    assert_eq!(
+        h["epoch"].as_u64().unwrap(),
+        logged,
+        "one epoch per restored edit"
+    );
+    let (_, restarted) = server_page(addr, 0).await;
+    // It appends after them.
+    let mut editor = Client::connect(addr).await;
+    editor.hello("editor", Some(token)).await;
+    let r = editor.request(edit(20)).await;
+    assert_eq!(r["type"], "ack", "{r}");
+    assert_eq!(r["journal_length"].as_u64().unwrap(), logged + 1);
+    // An upload would start the journal over, which the log in NATS cannot do yet: refused,
+    // nothing changed.
+    let glb =
+        std::fs::read(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/cornell_point.glb"))
+            .unwrap();
+    let auth = format!("Bearer {token}");
+    let (status, _, body) =
+        http_request_with(addr, "PUT", "/scene", &[("Authorization", &auth)], &glb).await;
+    let body = String::from_utf8_lossy(&body);
+    assert!(status >= 400 && body.contains("NATS"), "{status} {body}");
+    assert_eq!(
+        health(addr).await["accepted_epoch"].as_u64(),
+        Some(logged + 1)
+    );
+    child.kill().unwrap();
+    child.wait().unwrap();
+
+    // The same edits, uninterrupted, without NATS.
+    let (mut child, addr) = {
+        let log = std::fs::File::create(base.join("reference.log")).unwrap();
+        let args = [
+            "--demo",
+            "cornell",
+            "--device",
+            "cpu",
+            "--paths",
+            "2000",
+            "--budget",
+            "48",
+            "--texel-density",
+            "4",
+        ];
+        let mut args: Vec<&OsStr> = args.iter().map(OsStr::new).collect();
+        args.extend([OsStr::new("--token-file"), token_file.as_os_str()]);
+        spawn_serve(&args, Stdio::from(log))
+    };
+    let mut editor = Client::connect(addr).await;
+    editor.hello("editor", Some(token)).await;
+    for i in 0..logged as usize {
+        assert_eq!(editor.request(edit(i)).await["type"], "ack");
+    }
+    wait_converged(addr).await;
+    let (_, reference) = server_page(addr, 0).await;
+    child.kill().unwrap();
+    child.wait().unwrap();
+    assert!(
+        bits(&restarted) == bits(&reference),
+        "restarted lightmap differs"
+    );
+    assert!(restarted.iter().flatten().any(|&x| x > 0.0));
+
+    // The log belongs to the cornell: a server on another scene is refused, naming both.
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_kiln"))
+        .args([
+            "serve",
+            "--listen",
+            "127.0.0.1:0",
+            "--demo",
+            "furnace",
+            "--device",
+            "cpu",
+        ])
+        .args(["--nats", &nats.url, "--nats-log", "crash-test"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let said = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        said.contains("crash-test")
+            && said.contains("demo:cornell")
+            && said.contains("demo:furnace"),
+        "{said}"
+    );
+    drop(nats);
+    std::fs::remove_dir_all(&base).unwrap();
+}
