@@ -22,6 +22,7 @@ pub mod chart;
 pub mod dynamic;
 pub mod pack;
 pub mod raster;
+pub mod shard;
 
 use crate::scene::{ObjectId, SceneState};
 use crate::trace::{offset_ray_origin, Ray, SceneBvh};

@@ -205,6 +205,9 @@ pub enum EngineError {
     /// [`Engine::run_to_convergence`] ran out of steps.
     #[error("not converged after {steps} steps")]
     NotConverged { steps: usize },
+    /// [`Engine::restrict_to`] on an engine that has baked.
+    #[error("shard: {0}")]
+    Shard(String),
 }
 
 /// Work done by one step.
@@ -371,6 +374,9 @@ pub struct Engine {
     visibility: between::Calibration,
     /// Bumped at every atlas change ([`relayout`]).
     atlas_version: u64,
+    /// The tiles this engine accumulates, where it is one shard of a bake
+    /// ([`Engine::restrict_to`]); None: all of them.
+    shard: Option<crate::atlas::shard::Shard>,
 }
 
 impl Engine {
@@ -482,6 +488,7 @@ impl Engine {
             tiles,
             order_tiles,
             atlas_version: 0,
+            shard: None,
             footprints: Mutex::default(),
             step_batch: Vec::new(),
             step_differential: Vec::new(),
@@ -525,6 +532,26 @@ impl Engine {
 
     pub fn lightmap(&self) -> &Lightmap {
         &self.lightmap
+    }
+
+    /// Makes this engine one shard of a bake: from now on it accumulates only `shard`'s
+    /// tiles ([`crate::atlas::shard`]), which end bit for bit as one engine's, and leaves
+    /// every other texel zero; the atlas it gains later is shared by the same rule. Only
+    /// before anything is baked: an error after.
+    pub fn restrict_to(&mut self, shard: crate::atlas::shard::Shard) -> Result<(), EngineError> {
+        if !self.baked.is_empty() || !self.lightmap.is_zero() {
+            return Err(EngineError::Shard(
+                "an engine becomes a shard before it bakes anything".into(),
+            ));
+        }
+        shard.restrict(&mut self.atlas);
+        self.shard = Some(shard);
+        Ok(())
+    }
+
+    /// The tiles this engine accumulates, if it is one shard of a bake.
+    pub fn shard(&self) -> Option<crate::atlas::shard::Shard> {
+        self.shard
     }
 
     pub fn atlas(&self) -> &Atlas {

@@ -111,6 +111,10 @@ impl Engine {
             return;
         }
         let pages: Vec<u32> = pages.into_iter().collect();
+        // Pages whose blocks were cut again hold every block: a shard keeps its own.
+        if let Some(shard) = self.shard {
+            shard.restrict(&mut self.atlas);
+        }
         self.lightmap.follow_atlas(&self.atlas, &pages);
         self.tiles = Tiles::new(&self.atlas, estimate::SAMPLE_TARGET);
         self.order_tiles = Tiles::new(&self.atlas, 0);

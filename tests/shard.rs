@@ -1,0 +1,139 @@
+//! Texel shards (issue 20): engines that each accumulate only their share of the tiles end,
+//! put together, bit for bit where one engine ends — after the bake, after moves, a power
+//! change and an added object that grows the atlas — each leaving the others' texels zero,
+//! and between them they evaluate exactly the texel-light pairs one engine evaluates, each
+//! about its share.
+
+use kiln::accumulate::Backend;
+use kiln::atlas::shard::Shard;
+use kiln::engine::{Engine, StepBudget};
+use kiln::scene::{demo, Edit, Intensity, LightChange, LightId, ObjectId, Ref, Transform};
+use kiln::settings::BakeSettings;
+
+const SHARDS: u32 = 3;
+
+fn settings() -> BakeSettings {
+    let mut s = BakeSettings::default();
+    s.atlas.texels_per_metre = 24.0;
+    s.paths.paths = 2_000;
+    s.clusters.budget = 48;
+    s.accumulate.shadow_samples = 1;
+    s
+}
+
+fn converge(e: &mut Engine) {
+    e.run_to_convergence(StepBudget::default(), 10_000).unwrap();
+}
+
+/// Every texel's fixed-point sums, taken from the shard that owns its tile.
+fn assembled(shards: &[Engine]) -> Vec<Vec<[i64; 3]>> {
+    let atlas = shards[0].atlas();
+    (0..atlas.pages.len())
+        .map(|p| {
+            let width = atlas.pages[p].width;
+            (0..shards[0].lightmap().pages[p].sums.len())
+                .map(|i| {
+                    let owner = shards
+                        .iter()
+                        .find(|e| e.shard().unwrap().owns_texel(p as u32, i as u32, width))
+                        .unwrap();
+                    owner.lightmap().pages[p].sums[i]
+                })
+                .collect()
+        })
+        .collect()
+}
+
+fn sums(e: &Engine) -> Vec<Vec<[i64; 3]>> {
+    e.lightmap().pages.iter().map(|p| p.sums.clone()).collect()
+}
+
+/// Each shard's texels outside its tiles are zero.
+fn only_own(e: &Engine) {
+    let shard = e.shard().unwrap();
+    for (p, page) in e.lightmap().pages.iter().enumerate() {
+        let width = e.atlas().pages[p].width;
+        for (i, s) in page.sums.iter().enumerate() {
+            if !shard.owns_texel(p as u32, i as u32, width) {
+                assert_eq!(*s, [0; 3], "shard {shard:?} wrote page {p} texel {i}");
+            }
+        }
+    }
+}
+
+#[test]
+fn shards_put_together_are_one_engine_bit_for_bit() {
+    let mut one = Engine::new(demo::cornell(), settings(), Backend::Cpu).unwrap();
+    let tiles: u32 = one
+        .atlas()
+        .pages
+        .iter()
+        .map(|p| p.width.div_ceil(64) * p.height.div_ceil(64))
+        .sum();
+    assert!(tiles >= 2 * SHARDS, "{tiles} tiles: too few to share");
+    let mut shards: Vec<Engine> = (0..SHARDS)
+        .map(|i| {
+            let mut e = Engine::new(demo::cornell(), settings(), Backend::Cpu).unwrap();
+            e.restrict_to(Shard::new(i, SHARDS).unwrap()).unwrap();
+            e
+        })
+        .collect();
+    converge(&mut one);
+    shards.iter_mut().for_each(converge);
+    assert_eq!(assembled(&shards), sums(&one), "after the bake");
+    shards.iter().for_each(only_own);
+    // A shard that has baked cannot become another.
+    assert!(shards[0]
+        .restrict_to(Shard::new(1, SHARDS).unwrap())
+        .is_err());
+
+    let edits = [
+        Edit::MoveObject {
+            object: Ref::Id(ObjectId(6)),
+            transform: Transform {
+                translation: [0.1, 0.3, 0.5],
+                rotation: [0.0, 0.2, 0.0, 0.98],
+                scale: [1.0; 3],
+            },
+        },
+        Edit::ModifyLight {
+            light: Ref::Id(LightId(0)),
+            change: LightChange {
+                intensity: Some(Intensity::Lumens(1800.0)),
+                ..Default::default()
+            },
+        },
+        // A plate wider than any gap on the page: the atlas gains a page, shared alike.
+        serde_json::from_value(serde_json::json!({"edit": "add_object", "name": "plate",
+            "mesh": "short_box", "materials": ["white"],
+            "transform": {"translation": [0.0, 0.02, 0.0], "scale": [2.8, 0.05, 2.8]}}))
+        .unwrap(),
+    ];
+    for edit in &edits {
+        one.apply(edit).unwrap();
+        converge(&mut one);
+        for e in &mut shards {
+            e.apply(edit).unwrap();
+            converge(e);
+        }
+        assert_eq!(assembled(&shards), sums(&one), "after {edit:?}");
+        shards.iter().for_each(only_own);
+    }
+    assert!(
+        one.atlas().pages.len() > 1,
+        "the plate got a page of its own"
+    );
+
+    // The work is shared: each shard evaluated texel-light pairs for its tiles only.
+    let total = |e: &Engine| e.evaluations_by_object().iter().sum::<u64>();
+    let all = total(&one);
+    let parts: Vec<u64> = shards.iter().map(total).collect();
+    let sum: u64 = parts.iter().sum();
+    println!("texel-light pairs: one engine {all}, shards {parts:?} (sum {sum})");
+    for &p in &parts {
+        assert!(p > 0 && p < all * 6 / 10, "a shard's {p} of {all}");
+    }
+    // Paths, clusters and the order of updates do not depend on texels, so the shards
+    // split one engine's evaluations exactly: none is done twice, none left out.
+    assert_eq!(sum, all, "shards together, one engine");
+}
