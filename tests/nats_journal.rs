@@ -247,3 +247,222 @@ async fn a_killed_server_restarts_on_its_nats_log_and_converges_to_the_same_ligh
     drop(nats);
     std::fs::remove_dir_all(&base).unwrap();
 }
+
+/// A tile as a worker published it.
+struct HeldTile {
+    /// The worker's process id.
+    from: u32,
+    width: u16,
+    height: u16,
+    texels: Vec<[f32; 3]>,
+}
+
+/// Three `kiln worker`s follow a server's log in NATS, each baking a third of the tiles; one
+/// is SIGKILLed part way and started again (it bakes from the log's start). The tiles they
+/// publish, put together, equal one engine's lightmap of the same edits bit for bit.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn workers_on_the_bus_bake_their_shards_of_one_lightmap() {
+    use futures_util::StreamExt;
+    use kiln::engine::{Engine, StepBudget};
+    use std::collections::BTreeMap;
+    let Some(bin) = nats_server() else {
+        assert!(std::env::var("CI").is_err(), "CI must have nats-server");
+        eprintln!("skipped: no nats-server (apt-get install nats-server)");
+        return;
+    };
+    let base = std::env::temp_dir().join(format!("kiln-nats-workers-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    std::fs::create_dir_all(&base).unwrap();
+    let token = "nats-test-token-0123456789";
+    let token_file = base.join("token");
+    std::fs::write(&token_file, format!("{token}\n")).unwrap();
+    let nats = start_nats(&bin, &base.join("nats")).await;
+    let front_args = [
+        "--demo",
+        "cornell",
+        "--device",
+        "cpu",
+        "--paths",
+        "2000",
+        "--budget",
+        "48",
+        "--texel-density",
+        "16",
+        "--nats",
+        &nats.url,
+        "--nats-log",
+        "sharded",
+    ];
+    let mut args: Vec<&OsStr> = front_args.iter().map(OsStr::new).collect();
+    args.extend([OsStr::new("--token-file"), token_file.as_os_str()]);
+    let (mut front, addr) = spawn_serve(
+        &args,
+        Stdio::from(std::fs::File::create(base.join("front.log")).unwrap()),
+    );
+    // What the workers publish, from before the first of them starts.
+    let bus = async_nats::connect(nats.url.as_str()).await.unwrap();
+    let mut messages = bus.subscribe("kiln.sharded.>").await.unwrap();
+    let worker = |i: u32| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_kiln"))
+            .args([
+                "worker",
+                "--nats",
+                &nats.url,
+                "--nats-log",
+                "sharded",
+                "--device",
+                "cpu",
+            ])
+            .args(["--shard", &format!("{i}/3")])
+            .stdout(Stdio::null())
+            .stderr(Stdio::from(
+                std::fs::File::create(base.join(format!("worker{i}.log"))).unwrap(),
+            ))
+            .spawn()
+            .unwrap()
+    };
+    let mut workers: Vec<Child> = (0..3).map(worker).collect();
+    let edits = [
+        json!({"edit": "move_object", "object": "short_box",
+               "transform": {"translation": [0.1, 0.3, 0.5]}}),
+        json!({"edit": "modify_light", "light": "ceiling_light",
+               "change": {"intensity": {"lumens": 1800.0}}}),
+        json!({"edit": "add_object", "name": "plate", "mesh": "short_box",
+               "materials": ["white"],
+               "transform": {"translation": [0.0, 0.02, 0.0], "scale": [2.8, 0.05, 2.8]}}),
+    ];
+    let mut editor = Client::connect(addr).await;
+    editor.hello("editor", Some(token)).await;
+    for (i, e) in edits.iter().enumerate() {
+        let r = editor
+            .request(json!({"type": "edit", "id": i, "edit": e}))
+            .await;
+        assert_eq!(r["type"], "ack", "{r}");
+    }
+
+    let mut tiles: BTreeMap<(u32, u16, u16), HeldTile> = BTreeMap::new();
+    let mut dead: Option<u32> = None;
+    let mut status: BTreeMap<u64, serde_json::Value> = BTreeMap::new();
+    let (mut bus_bytes, mut bus_messages) = (0usize, 0usize);
+    let mut restarted = false;
+    let start = Instant::now();
+    loop {
+        let m = tokio::time::timeout(DEADLINE, messages.next())
+            .await
+            .expect("the workers went quiet")
+            .unwrap();
+        // The journal's records travel on the bus too (kiln.sharded.edits).
+        bus_bytes += m.payload.len();
+        bus_messages += 1;
+        if m.subject.as_str() == "kiln.sharded.status" {
+            let s: serde_json::Value = serde_json::from_slice(&m.payload).unwrap();
+            let shard = s["shard"][0].as_u64().unwrap();
+            // Shard 1 is killed once it has started baking, and started again: what the
+            // dead one published (some of it still on its way) no longer counts.
+            if shard == 1 && !restarted {
+                dead = Some(workers[1].id());
+                workers[1].kill().unwrap();
+                workers[1].wait().unwrap();
+                workers[1] = worker(1);
+                restarted = true;
+                continue;
+            }
+            if Some(s["worker"].as_u64().unwrap() as u32) == dead {
+                continue;
+            }
+            status.insert(shard, s);
+            let done = status.len() == 3
+                && status
+                    .values()
+                    .all(|s| s["converged"] == true && s["records"] == edits.len());
+            if done {
+                break;
+            }
+        } else if m.subject.starts_with("kiln.sharded.tiles.") {
+            let from: u32 = m
+                .headers
+                .as_ref()
+                .unwrap()
+                .get("Kiln-Worker")
+                .unwrap()
+                .as_str()
+                .parse()
+                .unwrap();
+            if Some(from) == dead {
+                continue;
+            }
+            let (h, texels) = kiln::server::frame::decode(&m.payload).unwrap();
+            tiles.insert(
+                (h.page, h.tile_x, h.tile_y),
+                HeldTile {
+                    from,
+                    width: h.width,
+                    height: h.height,
+                    texels,
+                },
+            );
+        }
+        assert!(start.elapsed() < DEADLINE, "not converged: {status:?}");
+    }
+    assert!(restarted);
+
+    // One engine, the same scene, settings and edits.
+    let (origin, _, _) = kiln::journal::nats::read(&nats.url, "sharded")
+        .await
+        .unwrap()
+        .unwrap();
+    let settings = kiln::settings::BakeSettings::from_origin_text(&origin.settings).unwrap();
+    let mut one = Engine::new(
+        kiln::scene::demo::cornell(),
+        settings,
+        kiln::accumulate::Backend::Cpu,
+    )
+    .unwrap();
+    for e in &edits {
+        one.apply(&serde_json::from_value(e.clone()).unwrap())
+            .unwrap();
+    }
+    one.run_to_convergence(StepBudget::default(), 10_000)
+        .unwrap();
+    let mut compared = 0;
+    for (p, page) in one.atlas().pages.iter().enumerate() {
+        let want = one.lightmap().page_values(p);
+        let mut got = vec![[0.0f32; 3]; want.len()];
+        for ((tp, tx, ty), t) in &tiles {
+            let (w, h, texels) = (&t.width, &t.height, &t.texels);
+            if *tp as usize != p || Some(t.from) == dead {
+                continue;
+            }
+            for y in 0..*h as u32 {
+                for x in 0..*w as u32 {
+                    let i = (*ty as u32 * 64 + y) * page.width + *tx as u32 * 64 + x;
+                    got[i as usize] = texels[(y * *w as u32 + x) as usize];
+                }
+            }
+        }
+        let differing = got
+            .iter()
+            .zip(&want)
+            .filter(|(g, w)| g.map(f32::to_bits) != w.map(f32::to_bits))
+            .count();
+        assert_eq!(differing, 0, "page {p}: texels differing from one engine's");
+        compared += want.len();
+    }
+    assert!(one.atlas().pages.len() > 1 && compared > 0);
+    let evaluations: Vec<u64> = status
+        .values()
+        .map(|s| s["evaluations"].as_u64().unwrap())
+        .collect();
+    println!(
+        "bus: {bus_messages} messages, {bus_bytes} bytes for {} edits; evaluations per shard {evaluations:?}",
+        edits.len()
+    );
+    for mut w in workers {
+        let _ = w.kill();
+        let _ = w.wait();
+    }
+    front.kill().unwrap();
+    front.wait().unwrap();
+    drop(nats);
+    std::fs::remove_dir_all(&base).unwrap();
+}

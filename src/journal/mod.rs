@@ -361,6 +361,43 @@ impl Origin {
     }
 }
 
+impl Origin {
+    /// The scene this origin names: a demo built here, or a scene file (`file:`, `upload:`)
+    /// from `bytes`, which must hash as the origin says.
+    pub fn scene(&self, bytes: Option<&[u8]>) -> Result<crate::scene::Scene, String> {
+        if let Some(rest) = self.scene.strip_prefix("demo:") {
+            let (name, size) = match rest.split_once(':') {
+                Some((n, s)) => (
+                    n,
+                    Some(
+                        s.parse::<f32>()
+                            .map_err(|_| format!("scene '{}' has a bad size", self.scene))?,
+                    ),
+                ),
+                None => (rest, None),
+            };
+            return crate::scene::demo::build(name, size).map_err(|e| e.to_string());
+        }
+        if !(self.scene.starts_with("file:") || self.scene.starts_with(UPLOAD_PREFIX)) {
+            return Err(format!(
+                "scene '{}' is neither demo:, file: nor upload:",
+                self.scene
+            ));
+        }
+        let bytes =
+            bytes.ok_or_else(|| format!("{} is a scene file, and none was kept", self.scene))?;
+        if fnv1a_hex(bytes) != self.scene_hash {
+            return Err(format!(
+                "the kept scene is not {} (its bytes differ)",
+                self.scene
+            ));
+        }
+        crate::scene::gltf_import::load_slice(bytes, None)
+            .map(|i| i.scene)
+            .map_err(|e| format!("{}: {e}", self.scene))
+    }
+}
+
 /// FNV-1a 64 of some bytes, as hex: identifies a scene file without a crypto dependency.
 pub fn fnv1a_hex(bytes: &[u8]) -> String {
     let mut h: u64 = 0xcbf29ce484222325;

@@ -241,6 +241,91 @@ impl NatsJournal {
     }
 }
 
+/// One record's edits, checked: its header names SEQ `seq` and as many edits as follow,
+/// with their CRC ([module docs](super)).
+fn parse_record(text: &str, seq: u64) -> Result<Vec<Edit>, String> {
+    let mut lines = text.lines();
+    let header = lines.next().unwrap_or_default();
+    let fields: Vec<&str> = header.split_whitespace().collect();
+    let [_, "record", s, n, crc] = fields[..] else {
+        return Err(format!("record {seq}: its header is {header:?}"));
+    };
+    if s.parse::<u64>().ok() != Some(seq) {
+        return Err(format!("record {seq}: its header says {s}"));
+    }
+    let edit_lines: Vec<&str> = lines.collect();
+    if n.parse::<usize>().ok() != Some(edit_lines.len()) {
+        return Err(format!(
+            "record {seq}: {} edits for a header of {n}",
+            edit_lines.len()
+        ));
+    }
+    if u32::from_str_radix(crc, 16).ok() != Some(super::record_crc(edit_lines.iter().copied())) {
+        return Err(format!("record {seq}: the checksum does not match"));
+    }
+    edit_lines
+        .iter()
+        .map(|l| serde_json::from_str(l).map_err(|e| format!("record {seq}: {e}")))
+        .collect()
+}
+
+/// A log followed as it grows: the records after the ones already read.
+pub struct Follower {
+    stream: stream::Stream,
+    /// SEQ of the last record read.
+    pub records: u64,
+}
+
+impl Follower {
+    /// The records appended since the last call (none while the log has not grown), each's
+    /// edits in order.
+    pub async fn next_records(&mut self) -> Result<Vec<Vec<Edit>>, JournalError> {
+        let last = self
+            .stream
+            .get_info()
+            .await
+            .map_err(|e| nats_error("reading the stream's state")(&e))?
+            .state
+            .last_sequence;
+        let mut out = Vec::new();
+        for seq in self.records + 1..=last {
+            let m = self
+                .stream
+                .get_raw_message(seq)
+                .await
+                .map_err(|e| JournalError::Nats(format!("reading record {seq}: {e}")))?;
+            let text = std::str::from_utf8(&m.payload)
+                .map_err(|_| JournalError::Damaged(format!("record {seq} is not UTF-8 text")))?;
+            out.push(parse_record(text, seq).map_err(JournalError::Damaged)?);
+            self.records = seq;
+        }
+        Ok(out)
+    }
+}
+
+/// Opens log `key` to follow it from its first record: with its origin and the scene file it
+/// keeps (if any). None where there is no such log yet.
+pub async fn follow(
+    url: &str,
+    key: &str,
+) -> Result<Option<(Origin, Option<Vec<u8>>, Follower)>, JournalError> {
+    check_key(key).map_err(JournalError::Damaged)?;
+    let js = connect(url).await?;
+    let Ok(store) = js.get_object_store(format!("kiln_{key}")).await else {
+        return Ok(None);
+    };
+    let Some(origin) = read_object(&store, ORIGIN_OBJECT).await? else {
+        return Ok(None);
+    };
+    let origin: Origin = serde_json::from_slice(&origin)
+        .map_err(|e| JournalError::Damaged(format!("kiln_{key}/{ORIGIN_OBJECT}: {e}")))?;
+    let scene = read_object(&store, SCENE_OBJECT).await?;
+    let Ok(stream) = js.get_stream(format!("KILN_{key}")).await else {
+        return Ok(None);
+    };
+    Ok(Some((origin, scene, Follower { stream, records: 0 })))
+}
+
 /// What a log holds, read without opening it for appending: its origin, the scene file it
 /// keeps (if any) and its edits. None where there is no such log.
 pub async fn read(

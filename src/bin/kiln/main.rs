@@ -8,6 +8,7 @@ mod inspect;
 mod replay;
 mod scene;
 mod serve;
+mod worker;
 
 use clap::{Parser, Subcommand};
 
@@ -37,6 +38,7 @@ enum Command {
     Bake(bake::BakeArgs),
     Replay(replay::ReplayArgs),
     Serve(serve::ServeArgs),
+    Worker(worker::WorkerArgs),
     /// Benchmarks that need the whole pipeline.
     Bench {
         #[command(subcommand)]
@@ -87,6 +89,7 @@ fn main() {
         Command::Bake(a) => bake::run(a, sub.expect("a subcommand was parsed")),
         Command::Replay(a) => replay::run(a, sub.expect("a subcommand was parsed")),
         Command::Serve(a) => serve::run(a),
+        Command::Worker(a) => worker::run(a),
         Command::Bench { command } => bench::run(command),
         Command::Scene { command } => scene::run(command),
     };
