@@ -15,8 +15,8 @@
 //! - [`accumulate`]: those updates on the lightmap, exactly, on the CPU or the device;
 //! - [`lightmap`]: the fixed-point lightmap, its tiles, exports and transition measures;
 //! - [`server`]: the bake server with its websocket protocol; [`journal`]: the edit log it
-//!   keeps (in a directory or in NATS) and `kiln replay` reads; [`shard_worker`]: one shard
-//!   of a bake following that log in NATS;
+//!   keeps (in a directory or in NATS) and `kiln replay` reads; [`sharding`]: a bake shared
+//!   by worker processes following that log in NATS;
 //! - around them: [`settings`] (what decides a bake's result), [`bake`] (a bake from scratch
 //!   as an engine run to convergence) and [`reference`] (the independent Monte Carlo judge
 //!   the tests and benchmarks compare against).
@@ -39,7 +39,7 @@ pub mod lightmap;
 
 pub mod journal;
 pub mod server;
-pub mod shard_worker;
+pub mod sharding;
 
 pub mod bake;
 pub mod reference;

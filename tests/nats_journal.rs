@@ -252,14 +252,13 @@ async fn a_killed_server_restarts_on_its_nats_log_and_converges_to_the_same_ligh
 struct HeldTile {
     /// The worker's process id.
     from: u32,
-    width: u16,
-    height: u16,
-    texels: Vec<[f32; 3]>,
+    sums: kiln::sharding::bus::TileSums,
 }
 
 /// Three `kiln worker`s follow a server's log in NATS, each baking a third of the tiles; one
 /// is SIGKILLed part way and started again (it bakes from the log's start). The tiles they
-/// publish, put together, equal one engine's lightmap of the same edits bit for bit.
+/// publish, put together, equal one engine's lightmap of the same edits bit for bit, and the
+/// front (`--shards 3`, accumulating nothing) serves exactly that once it says converged.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn workers_on_the_bus_bake_their_shards_of_one_lightmap() {
     use futures_util::StreamExt;
@@ -340,7 +339,7 @@ async fn workers_on_the_bus_bake_their_shards_of_one_lightmap() {
         assert_eq!(r["type"], "ack", "{r}");
     }
 
-    let mut tiles: BTreeMap<(u32, u16, u16), HeldTile> = BTreeMap::new();
+    let mut tiles: BTreeMap<(u32, u32, u32), HeldTile> = BTreeMap::new();
     let mut dead: Option<u32> = None;
     let mut status: BTreeMap<u64, serde_json::Value> = BTreeMap::new();
     let (mut bus_bytes, mut bus_messages) = (0usize, 0usize);
@@ -391,20 +390,18 @@ async fn workers_on_the_bus_bake_their_shards_of_one_lightmap() {
             if Some(from) == dead {
                 continue;
             }
-            let (h, texels) = kiln::server::frame::decode(&m.payload).unwrap();
+            let t = kiln::sharding::bus::TileSums::decode(&m.payload).unwrap();
             tiles.insert(
-                (h.page, h.tile_x, h.tile_y),
-                HeldTile {
-                    from,
-                    width: h.width,
-                    height: h.height,
-                    texels,
-                },
+                (t.tile.page, t.tile.x, t.tile.y),
+                HeldTile { from, sums: t },
             );
         }
         assert!(start.elapsed() < DEADLINE, "not converged: {status:?}");
     }
     assert!(restarted);
+    // The front converges with its shards: every one said so on every record.
+    let h = wait_converged(addr).await;
+    assert_eq!(h["epoch"].as_u64(), Some(edits.len() as u64), "{h}");
 
     // One engine, the same scene, settings and edits.
     let (origin, _, _) = kiln::journal::nats::read(&nats.url, "sharded")
@@ -426,26 +423,32 @@ async fn workers_on_the_bus_bake_their_shards_of_one_lightmap() {
         .unwrap();
     let mut compared = 0;
     for (p, page) in one.atlas().pages.iter().enumerate() {
-        let want = one.lightmap().page_values(p);
-        let mut got = vec![[0.0f32; 3]; want.len()];
+        let want = &one.lightmap().pages[p].sums;
+        let mut got = vec![[0i64; 3]; want.len()];
         for ((tp, tx, ty), t) in &tiles {
-            let (w, h, texels) = (&t.width, &t.height, &t.texels);
+            let s = &t.sums;
             if *tp as usize != p || Some(t.from) == dead {
                 continue;
             }
-            for y in 0..*h as u32 {
-                for x in 0..*w as u32 {
-                    let i = (*ty as u32 * 64 + y) * page.width + *tx as u32 * 64 + x;
-                    got[i as usize] = texels[(y * *w as u32 + x) as usize];
+            for y in 0..s.height {
+                for x in 0..s.width {
+                    let i = (ty * 64 + y) * page.width + tx * 64 + x;
+                    got[i as usize] = s.sums[(y * s.width + x) as usize];
                 }
             }
         }
-        let differing = got
-            .iter()
-            .zip(&want)
-            .filter(|(g, w)| g.map(f32::to_bits) != w.map(f32::to_bits))
-            .count();
-        assert_eq!(differing, 0, "page {p}: texels differing from one engine's");
+        let differing = got.iter().zip(want).filter(|(g, w)| g != w).count();
+        assert_eq!(
+            differing, 0,
+            "page {p}: texels on the bus differing from one engine's"
+        );
+        // The front serves the same: its EXR is one engine's, dilated alike.
+        let (_, served) = server_page(addr, p).await;
+        let view = kiln::lightmap::export::page_view(one.lightmap(), one.atlas(), p);
+        assert!(
+            bits(&served) == bits(&view),
+            "page {p} as the front serves it"
+        );
         compared += want.len();
     }
     assert!(one.atlas().pages.len() > 1 && compared > 0);

@@ -24,6 +24,11 @@ pub struct Shard {
 const _: () = assert!(TILE_SIZE % BLOCK_SIDE == 0);
 
 impl Shard {
+    /// The shard that owns no tile: an engine that tracks the bake (scene, paths, clusters,
+    /// what is baked, estimates) and accumulates nothing — the front server of a sharded
+    /// bake, whose tiles come from its workers.
+    pub const NOTHING: Shard = Shard { index: 0, count: 0 };
+
     /// Shard `index` of `count`, or why not (`count` at least 1, `index` below it).
     pub fn new(index: u32, count: u32) -> Result<Shard, String> {
         if count == 0 || index >= count {
@@ -36,8 +41,9 @@ impl Shard {
 
     /// Whether tile (x, y) of page `page` (`tiles_x` tiles a row) is this shard's.
     pub fn owns(&self, page: u32, x: u32, y: u32, tiles_x: u32) -> bool {
-        (y as u64 * tiles_x as u64 + x as u64 + page as u64) % self.count as u64
-            == self.index as u64
+        self.count > 0
+            && (y as u64 * tiles_x as u64 + x as u64 + page as u64) % self.count as u64
+                == self.index as u64
     }
 
     /// Whether texel `index` of page `page` (of `width` texels a row) is this shard's.

@@ -549,6 +549,13 @@ impl Engine {
         Ok(())
     }
 
+    /// Puts a tile another engine accumulated into this one's lightmap (the front of a
+    /// sharded bake, whose own shard is [`crate::atlas::shard::Shard::NOTHING`]); false
+    /// where this engine's atlas has no such tile yet (the edit that makes it not applied).
+    pub fn write_tile(&mut self, t: &crate::sharding::bus::TileSums) -> bool {
+        self.lightmap.set_tile(t.tile, t.width, t.height, &t.sums)
+    }
+
     /// The tiles this engine accumulates, if it is one shard of a bake.
     pub fn shard(&self) -> Option<crate::atlas::shard::Shard> {
         self.shard

@@ -212,6 +212,34 @@ impl Lightmap {
         }
     }
 
+    /// Sets one tile's accumulators to `sums` (row-major over its texels, as
+    /// [`crate::sharding::bus::TileSums`] carries them) and marks it; false, changing
+    /// nothing, where the page has no such tile of that size.
+    pub fn set_tile(&mut self, t: TileRef, width: u32, height: u32, sums: &[[i64; 3]]) -> bool {
+        let Some(p) = self.pages.get_mut(t.page as usize) else {
+            return false;
+        };
+        let (x0, y0) = (t.x * TILE_SIZE, t.y * TILE_SIZE);
+        if x0 >= p.width
+            || y0 >= p.height
+            || width != TILE_SIZE.min(p.width - x0)
+            || height != TILE_SIZE.min(p.height - y0)
+            || sums.len() != (width * height) as usize
+        {
+            return false;
+        }
+        for y in 0..height {
+            let row = ((y0 + y) * p.width + x0) as usize;
+            p.sums[row..row + width as usize]
+                .copy_from_slice(&sums[(y * width) as usize..((y + 1) * width) as usize]);
+        }
+        self.version += 1;
+        let tiles_x = p.tiles_x();
+        p.tile_versions[(t.y * tiles_x + t.x) as usize] = self.version;
+        self.dirty.insert(t);
+        true
+    }
+
     /// Tiles changed since the last call, and clears the set.
     pub fn take_dirty(&mut self) -> Vec<TileRef> {
         std::mem::take(&mut self.dirty).into_iter().collect()

@@ -49,6 +49,9 @@ pub struct ServeOptions {
     pub journal: Option<PathBuf>,
     /// The journal in NATS JetStream instead of a directory ([`crate::journal::nats`]).
     pub nats: Option<NatsLog>,
+    /// A sharded bake of this many shards (with `nats`): this server accumulates nothing and
+    /// serves the tiles `kiln worker`s publish ([`crate::sharding`]).
+    pub shards: Option<u32>,
     pub assets: Option<PathBuf>,
     /// The editors' bearer token; generated when absent.
     pub token: Option<String>,
@@ -83,6 +86,7 @@ impl ServeOptions {
             listen: SocketAddr::from(([127, 0, 0, 1], 0)),
             journal: None,
             nats: None,
+            shards: None,
             assets: None,
             token: None,
             limits: Limits::default(),
@@ -251,6 +255,7 @@ pub async fn start(options: ServeOptions) -> Result<Running, StartError> {
         listen,
         journal: journal_dir,
         nats,
+        shards,
         assets,
         limits,
         connections,
@@ -267,13 +272,26 @@ pub async fn start(options: ServeOptions) -> Result<Running, StartError> {
                 .into(),
         )));
     }
+    if shards.is_some() && nats.is_none() {
+        return Err(StartError::Journal(crate::journal::JournalError::Damaged(
+            "a sharded bake (--shards) needs its journal in NATS (--nats), where the workers read it"
+                .into(),
+        )));
+    }
+    if shards == Some(0) {
+        return Err(StartError::Journal(crate::journal::JournalError::Damaged(
+            "--shards: at least 1".into(),
+        )));
+    }
+    let nats_key = nats.as_ref().map_or_else(String::new, |n| {
+        n.key
+            .clone()
+            .unwrap_or_else(|| crate::journal::nats::default_key(&origin))
+    });
     // The log in NATS is opened here, on the runtime; its edits are replayed below.
     let nats_log = match &nats {
         Some(n) => {
-            let key = n
-                .key
-                .clone()
-                .unwrap_or_else(|| crate::journal::nats::default_key(&origin));
+            let key = nats_key.clone();
             let (j, log) = crate::journal::nats::NatsJournal::open(
                 &n.url,
                 &key,
@@ -288,6 +306,9 @@ pub async fn start(options: ServeOptions) -> Result<Running, StartError> {
     // Building the engine and replaying the journal is blocking work.
     let (engine, journal, restored) = tokio::task::spawn_blocking(move || {
         let mut engine = Engine::new(scene, settings, backend)?;
+        if shards.is_some() {
+            engine.restrict_to(crate::atlas::shard::Shard::NOTHING)?;
+        }
         let mut journal = None;
         let mut restored = 0;
         if let Some((j, log)) = nats_log {
@@ -337,6 +358,7 @@ pub async fn start(options: ServeOptions) -> Result<Running, StartError> {
         journal_length: AtomicU64::new(journal_length),
         health: health::Health::default(),
         paused: std::sync::atomic::AtomicBool::new(pacing.paused),
+        shards: shards.map(|n| Arc::new(crate::sharding::front::Shards::new(n))),
     });
     let (commands, rx) = mpsc::channel();
     let gate = gate::Gate {
@@ -352,7 +374,19 @@ pub async fn start(options: ServeOptions) -> Result<Running, StartError> {
         pacing,
         fail_after_steps: fail_engine_after_steps,
         published_atlas: 0,
+        early_tiles: Vec::new(),
+        shards_settled: false,
     };
+    // A sharded bake's front takes its tiles from the workers on the bus.
+    if let (Some(s), Some(n)) = (&shared.shards, &nats) {
+        let (s, engine, url) = (s.clone(), commands.clone(), n.url.clone());
+        let key = nats_key.clone();
+        tokio::spawn(async move {
+            if let Err(e) = crate::sharding::front::follow_workers(&url, &key, s, engine).await {
+                tracing::error!("sharded bake: following the workers failed: {e}");
+            }
+        });
+    }
     let engine_thread = std::thread::Builder::new()
         .name("kiln-engine".into())
         .spawn(move || worker.run(rx))

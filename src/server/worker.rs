@@ -63,6 +63,11 @@ pub enum Command {
         source: ProbeSource,
         reply: oneshot::Sender<super::probes::Snapshot>,
     },
+    /// Tiles the workers of a sharded bake published ([`crate::sharding::front`]); none:
+    /// a worker's status changed, which may settle the state.
+    ShardTiles {
+        tiles: Vec<crate::sharding::bus::TileSums>,
+    },
     /// An uploaded scene's engine, which replaces this one (the gate journaled it).
     Load {
         engine: Box<Engine>,
@@ -83,13 +88,20 @@ pub struct Shared {
     pub health: super::health::Health,
     /// Whether the engine's updates are paused (by an operator or after a failure).
     pub paused: std::sync::atomic::AtomicBool,
+    /// The shards of a sharded bake, whose workers accumulate the tiles (`--shards`).
+    pub shards: Option<Arc<crate::sharding::front::Shards>>,
 }
 
 impl Shared {
     /// Converged, and with every accepted edit applied: the lightmap equals a fresh bake of
-    /// the scene as the editors last left it.
+    /// the scene as the editors last left it. In a sharded bake, every shard too.
     pub fn settled(&self, p: &Published) -> bool {
-        p.estimate.converged && p.epoch == self.accepted_epoch.load(Relaxed)
+        p.estimate.converged
+            && p.epoch == self.accepted_epoch.load(Relaxed)
+            && self
+                .shards
+                .as_ref()
+                .is_none_or(|s| s.converged(p.journal_length))
     }
 }
 
@@ -105,6 +117,10 @@ pub struct Worker {
     pub fail_after_steps: Option<u64>,
     /// The engine's atlas version the published state holds.
     pub published_atlas: u64,
+    /// Workers' tiles for pages the engine does not have yet (its edit not applied).
+    pub early_tiles: Vec<crate::sharding::bus::TileSums>,
+    /// Whether the shards were all converged at the last publication.
+    pub shards_settled: bool,
 }
 
 impl Worker {
@@ -166,6 +182,13 @@ impl Worker {
                                 self.shared.health.set_diverged(err.to_string());
                             }
                         }
+                        // Workers' tiles for pages this edit made.
+                        let early = std::mem::take(&mut self.early_tiles);
+                        self.write_tiles(early);
+                        unpublished = true;
+                    }
+                    Command::ShardTiles { tiles } => {
+                        self.write_tiles(tiles);
                         unpublished = true;
                     }
                     Command::Pacing {
@@ -261,6 +284,20 @@ impl Worker {
         }
     }
 
+    /// Writes workers' tiles into the lightmap; those for pages it lacks wait for the edit
+    /// that makes them (at most a few thousand: a worker cannot run far ahead of the
+    /// journal the gate writes before this thread applies it).
+    fn write_tiles(&mut self, tiles: Vec<crate::sharding::bus::TileSums>) {
+        for t in tiles {
+            if !self.engine.write_tile(&t) {
+                if self.early_tiles.len() >= 4096 {
+                    self.early_tiles.remove(0);
+                }
+                self.early_tiles.push(t);
+            }
+        }
+    }
+
     /// Serves `engine` from now on: the published state becomes its lightmap, every tile of
     /// it new in the next publication and the page layout told anew (`pages`).
     fn load(&mut self, engine: Engine) {
@@ -302,13 +339,21 @@ impl Worker {
         }
         let next = p.seq + 1;
         let changed = p.refresh_tiles(self.engine.lightmap(), &dirty, next);
+        // A sharded bake settles when its last shard says so, which may change no tile.
+        let shards_settled = self
+            .shared
+            .shards
+            .as_ref()
+            .is_some_and(|s| s.converged(journal_length));
         if changed == 0
             && p.estimate == estimate
             && p.epoch == state.epoch.0
             && p.journal_length == journal_length
+            && shards_settled == self.shards_settled
         {
             return false;
         }
+        self.shards_settled = shards_settled;
         p.seq = next;
         let next_epoch = state.epoch.0;
         p.epoch = next_epoch;
@@ -324,7 +369,9 @@ impl Worker {
         m.rms_lux.set(estimate.rms_lux);
         m.pending_updates
             .store(estimate.pending_updates as u64, Relaxed);
-        let settled = estimate.converged && next_epoch == self.shared.accepted_epoch.load(Relaxed);
+        let settled = estimate.converged
+            && next_epoch == self.shared.accepted_epoch.load(Relaxed)
+            && (self.shared.shards.is_none() || shards_settled);
         m.converged.store(settled as u64, Relaxed);
         self.shared.seq.send_replace(next);
         true

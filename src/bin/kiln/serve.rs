@@ -32,6 +32,10 @@ pub struct ServeArgs {
     /// The log's name in NATS (letters, digits, '-', '_'; default: from the scene's name).
     #[arg(long, requires = "nats")]
     nats_log: Option<String>,
+    /// A sharded bake: this server accumulates no tile and serves those the N `kiln worker
+    /// --shard I/N` processes following its journal publish (needs --nats).
+    #[arg(long, requires = "nats", value_parser = clap::value_parser!(u32).range(1..))]
+    shards: Option<u32>,
     /// Directory that asset names (IES/LDT profiles) resolve in; nothing outside it is read.
     #[arg(long)]
     assets: Option<PathBuf>,
@@ -102,6 +106,7 @@ pub fn run(a: ServeArgs) -> Result<i32> {
     options.backend = a.settings.device.open()?;
     options.listen = a.listen;
     options.journal = a.journal;
+    options.shards = a.shards;
     options.nats = a.nats.map(|url| kiln::server::NatsLog {
         url,
         key: a.nats_log,

@@ -40,7 +40,7 @@ fn parse_shard(s: &str) -> Result<Shard, String> {
 
 pub fn run(a: WorkerArgs) -> Result<i32> {
     let backend = a.device.open()?;
-    let options = kiln::shard_worker::WorkerOptions {
+    let options = kiln::sharding::worker::WorkerOptions {
         url: a.nats,
         key: a.nats_log,
         shard: a.shard,
@@ -55,7 +55,7 @@ pub fn run(a: WorkerArgs) -> Result<i32> {
         let stop = async {
             let _ = tokio::signal::ctrl_c().await;
         };
-        kiln::shard_worker::run(options, stop).await
+        kiln::sharding::worker::run(options, stop).await
     })?;
     Ok(0)
 }

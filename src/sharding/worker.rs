@@ -1,27 +1,17 @@
 //! `kiln worker` (issue 20): one shard of a bake on another process or machine. It follows a
 //! server's journal in NATS ([`crate::journal::nats`]) from its first record, bakes the scene
 //! the log starts from through the same engine with the origin's settings, but accumulates
-//! only its shard's tiles ([`crate::atlas::shard`]), and publishes them as they change:
+//! only its shard's tiles ([`crate::atlas::shard`]), and publishes them as they change, and
+//! its [`Status`] after them ([`super::bus`]).
 //!
-//! - `kiln.KEY.tiles.PAGE`: one binary tile frame per changed tile (`proto/tile-frame.md`,
-//!   f32, so the values are the engine's exactly, undilated), headers `Kiln-Shard` (`I/N`),
-//!   `Kiln-Worker` (its process id: a restarted worker's tiles replace all of the dead
-//!   one's) and `Kiln-Epoch`;
-//! - `kiln.KEY.status`: after every step and whenever it catches up, JSON
-//!   `{"shard":[I,N],"worker","epoch","records","converged","evaluations"}`, published after the
-//!   tiles of that state, so a subscriber holding every tile before a converged status of
-//!   every shard holds the converged lightmap.
-//!
-//! Not built yet: the front server does not assemble these (it still bakes everything
-//! itself), shards are assigned on the command line (no leases), and a restarted worker
-//! bakes from the log's start (no snapshots).
+//! Not built yet: shards are assigned on the command line (no leases), and a restarted
+//! worker bakes from the log's start (no snapshots).
 
+use super::bus::{self, Status, TileSums};
 use crate::accumulate::Backend;
 use crate::atlas::shard::Shard;
 use crate::engine::{Engine, StepBudget};
 use crate::journal::nats;
-use crate::server::frame::{self, FrameHeader};
-use crate::server::protocol::Encoding;
 use std::time::Duration;
 
 /// What a worker runs with.
@@ -76,7 +66,6 @@ pub async fn run(
     engine.restrict_to(o.shard)?;
     let shard_name = format!("{}/{}", o.shard.index, o.shard.count);
     let worker = std::process::id().to_string();
-    let mut published = 0u64;
     let mut told: Option<(u64, bool)> = None;
     tokio::pin!(stop);
     loop {
@@ -101,33 +90,35 @@ pub async fn run(
             .collect();
         let epoch = engine.current_epoch().state.epoch.0;
         for t in dirty {
-            published += 1;
-            let bytes = tile_frame(&engine, t, published);
             let mut headers = async_nats::HeaderMap::new();
             headers.insert("Kiln-Shard", shard_name.as_str());
             headers.insert("Kiln-Worker", worker.as_str());
-            headers.insert("Kiln-Epoch", epoch.to_string().as_str());
             client
                 .publish_with_headers(
-                    format!("kiln.{}.tiles.{}", o.key, t.page),
+                    bus::tiles_subject(&o.key, t.page),
                     headers,
-                    bytes.into(),
+                    TileSums::of(engine.lightmap(), t).encode().into(),
                 )
                 .await
                 .map_err(|e| WorkerError::Nats(e.to_string()))?;
         }
         let now = (follower.records, engine.converged());
         if told != Some(now) || !now.1 {
-            let status = serde_json::json!({
-                "shard": [o.shard.index, o.shard.count],
-                "worker": std::process::id(),
-                "epoch": epoch,
-                "records": follower.records,
-                "converged": now.1,
-                "evaluations": engine.evaluations_by_object().iter().sum::<u64>(),
-            });
+            let status = Status {
+                shard: [o.shard.index, o.shard.count],
+                worker: std::process::id(),
+                epoch,
+                records: follower.records,
+                converged: now.1,
+                evaluations: engine.evaluations_by_object().iter().sum(),
+            };
             client
-                .publish(format!("kiln.{}.status", o.key), status.to_string().into())
+                .publish(
+                    bus::status_subject(&o.key),
+                    serde_json::to_vec(&status)
+                        .expect("a status serializes")
+                        .into(),
+                )
                 .await
                 .map_err(|e| WorkerError::Nats(e.to_string()))?;
             client
@@ -145,34 +136,4 @@ pub async fn run(
             return Ok(());
         }
     }
-}
-
-/// Tile `t` of the engine's lightmap as an f32 frame (undilated: its own texels only).
-fn tile_frame(engine: &Engine, t: crate::lightmap::TileRef, seq: u64) -> Vec<u8> {
-    let lm = engine.lightmap();
-    let page = &lm.pages[t.page as usize];
-    let size = crate::lightmap::TILE_SIZE;
-    let (x0, y0) = (t.x * size, t.y * size);
-    let (w, h) = (size.min(page.width - x0), size.min(page.height - y0));
-    let mut texels = Vec::with_capacity((w * h) as usize);
-    for y in y0..y0 + h {
-        for x in x0..x0 + w {
-            texels.push(lm.texel(t.page as usize, (y * page.width + x) as usize));
-        }
-    }
-    frame::encode(
-        &FrameHeader {
-            encoding: Encoding::F32,
-            flags: 0,
-            page: t.page,
-            tile_x: t.x as u16,
-            tile_y: t.y as u16,
-            tile_size: size as u16,
-            width: w as u16,
-            height: h as u16,
-            seq,
-            scale: 1.0,
-        },
-        &texels,
-    )
 }
