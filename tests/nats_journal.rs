@@ -248,6 +248,103 @@ async fn a_killed_server_restarts_on_its_nats_log_and_converges_to_the_same_ligh
     std::fs::remove_dir_all(&base).unwrap();
 }
 
+/// A front server of a sharded bake of the cornell at 16 texels/m on log `key`.
+fn spawn_front(
+    nats: &str,
+    key: &str,
+    shards: u32,
+    token_file: &Path,
+    log: &Path,
+) -> (Child, SocketAddr) {
+    let shards = shards.to_string();
+    let front_args = [
+        "--demo",
+        "cornell",
+        "--device",
+        "cpu",
+        "--paths",
+        "2000",
+        "--budget",
+        "48",
+        "--texel-density",
+        "16",
+        "--nats",
+        nats,
+        "--nats-log",
+        key,
+        "--shards",
+        &shards,
+    ];
+    let mut args: Vec<&OsStr> = front_args.iter().map(OsStr::new).collect();
+    args.extend([OsStr::new("--token-file"), token_file.as_os_str()]);
+    spawn_serve(&args, Stdio::from(std::fs::File::create(log).unwrap()))
+}
+
+/// `kiln worker` on log `key` with `args` (its shard or shards).
+fn spawn_worker(nats: &str, key: &str, args: &[&str], log: &Path) -> Child {
+    std::process::Command::new(env!("CARGO_BIN_EXE_kiln"))
+        .args([
+            "worker",
+            "--nats",
+            nats,
+            "--nats-log",
+            key,
+            "--device",
+            "cpu",
+        ])
+        .args(args)
+        .stdout(Stdio::null())
+        .stderr(Stdio::from(std::fs::File::create(log).unwrap()))
+        .spawn()
+        .unwrap()
+}
+
+/// The edits the sharded tests send: a move, a power change, an added object that gets a
+/// page of its own.
+fn sharded_edits() -> Vec<serde_json::Value> {
+    vec![
+        json!({"edit": "move_object", "object": "short_box",
+               "transform": {"translation": [0.1, 0.3, 0.5]}}),
+        json!({"edit": "modify_light", "light": "ceiling_light",
+               "change": {"intensity": {"lumens": 1800.0}}}),
+        json!({"edit": "add_object", "name": "plate", "mesh": "short_box",
+               "materials": ["white"],
+               "transform": {"translation": [0.0, 0.02, 0.0], "scale": [2.8, 0.05, 2.8]}}),
+    ]
+}
+
+/// One engine on log `key`'s scene and settings with `edits`, converged.
+async fn one_engine(nats: &str, key: &str, edits: &[serde_json::Value]) -> kiln::engine::Engine {
+    let (origin, _, _) = kiln::journal::nats::read(nats, key).await.unwrap().unwrap();
+    let settings = kiln::settings::BakeSettings::from_origin_text(&origin.settings).unwrap();
+    let mut one = kiln::engine::Engine::new(
+        kiln::scene::demo::cornell(),
+        settings,
+        kiln::accumulate::Backend::Cpu,
+    )
+    .unwrap();
+    for e in edits {
+        one.apply(&serde_json::from_value(e.clone()).unwrap())
+            .unwrap();
+    }
+    one.run_to_convergence(kiln::engine::StepBudget::default(), 10_000)
+        .unwrap();
+    one
+}
+
+/// The front serves one engine's lightmap: every page's EXR, the dilated view alike.
+async fn assert_front_serves(addr: SocketAddr, one: &kiln::engine::Engine) {
+    assert!(one.atlas().pages.len() > 1);
+    for p in 0..one.atlas().pages.len() {
+        let (_, served) = server_page(addr, p).await;
+        let view = kiln::lightmap::export::page_view(one.lightmap(), one.atlas(), p);
+        assert!(
+            bits(&served) == bits(&view),
+            "page {p} as the front serves it"
+        );
+    }
+}
+
 /// A tile as a worker published it.
 struct HeldTile {
     /// The worker's process id.
@@ -460,6 +557,95 @@ async fn workers_on_the_bus_bake_their_shards_of_one_lightmap() {
         "bus: {bus_messages} messages, {bus_bytes} bytes for {} edits; evaluations per shard {evaluations:?}",
         edits.len()
     );
+    for mut w in workers {
+        let _ = w.kill();
+        let _ = w.wait();
+    }
+    front.kill().unwrap();
+    front.wait().unwrap();
+    drop(nats);
+    std::fs::remove_dir_all(&base).unwrap();
+}
+
+/// Four workers take the three shards through leases; the fourth waits. When the worker of
+/// shard 1 is SIGKILLed its lease expires, the waiting one takes the shard over, and the
+/// front converges to one engine's lightmap bit for bit.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_waiting_worker_takes_over_a_dead_ones_lease() {
+    use futures_util::StreamExt;
+    use std::collections::BTreeMap;
+    let Some(bin) = nats_server() else {
+        assert!(std::env::var("CI").is_err(), "CI must have nats-server");
+        eprintln!("skipped: no nats-server (apt-get install nats-server)");
+        return;
+    };
+    let base = std::env::temp_dir().join(format!("kiln-nats-leases-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    std::fs::create_dir_all(&base).unwrap();
+    let token = "nats-test-token-0123456789";
+    let token_file = base.join("token");
+    std::fs::write(&token_file, format!("{token}\n")).unwrap();
+    let nats = start_nats(&bin, &base.join("nats")).await;
+    let (mut front, addr) =
+        spawn_front(&nats.url, "leased", 3, &token_file, &base.join("front.log"));
+    let bus = async_nats::connect(nats.url.as_str()).await.unwrap();
+    let mut status = bus.subscribe("kiln.leased.status").await.unwrap();
+    let mut workers: Vec<Child> = (0..4)
+        .map(|i| {
+            let log = base.join(format!("worker{i}.log"));
+            spawn_worker(
+                &nats.url,
+                "leased",
+                &["--shards", "3", "--lease-seconds", "2"],
+                &log,
+            )
+        })
+        .collect();
+    let edits = sharded_edits();
+    let mut editor = Client::connect(addr).await;
+    editor.hello("editor", Some(token)).await;
+    for (i, e) in edits.iter().enumerate() {
+        let r = editor
+            .request(json!({"type": "edit", "id": i, "edit": e}))
+            .await;
+        assert_eq!(r["type"], "ack", "{r}");
+    }
+    // Who holds which shard, from their statuses.
+    let mut holder: BTreeMap<u64, u32> = BTreeMap::new();
+    let start = Instant::now();
+    while holder.len() < 3 {
+        let m = tokio::time::timeout(DEADLINE, status.next())
+            .await
+            .unwrap()
+            .unwrap();
+        let s: kiln::sharding::bus::Status = serde_json::from_slice(&m.payload).unwrap();
+        holder.insert(s.shard[0] as u64, s.worker);
+        assert!(start.elapsed() < DEADLINE);
+    }
+    let dead = holder[&1];
+    let i = workers.iter().position(|w| w.id() == dead).unwrap();
+    workers[i].kill().unwrap();
+    workers[i].wait().unwrap();
+    // Another worker (the one that waited) bakes shard 1 now.
+    let taken_by = loop {
+        let m = tokio::time::timeout(DEADLINE, status.next())
+            .await
+            .unwrap()
+            .unwrap();
+        let s: kiln::sharding::bus::Status = serde_json::from_slice(&m.payload).unwrap();
+        if s.shard[0] == 1 && s.worker != dead {
+            break s.worker;
+        }
+        assert!(start.elapsed() < DEADLINE, "no worker took shard 1 over");
+    };
+    assert!(
+        !holder.values().any(|&w| w == taken_by),
+        "the waiting worker took it"
+    );
+    let h = wait_converged(addr).await;
+    assert_eq!(h["epoch"].as_u64(), Some(edits.len() as u64), "{h}");
+    let one = one_engine(&nats.url, "leased", &edits).await;
+    assert_front_serves(addr, &one).await;
     for mut w in workers {
         let _ = w.kill();
         let _ = w.wait();

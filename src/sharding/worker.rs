@@ -2,10 +2,13 @@
 //! server's journal in NATS ([`crate::journal::nats`]) from its first record, bakes the scene
 //! the log starts from through the same engine with the origin's settings, but accumulates
 //! only its shard's tiles ([`crate::atlas::shard`]), and publishes them as they change, and
-//! its [`Status`] after them ([`super::bus`]).
+//! its [`Status`] after them ([`super::bus`]). The first time it converges it publishes every
+//! tile of its shard, zero ones too, so what a worker that held the shard before left on a
+//! front is replaced whole.
 //!
-//! Not built yet: shards are assigned on the command line (no leases), and a restarted
-//! worker bakes from the log's start (no snapshots).
+//! Its shard is given (`--shard I/N`) or taken through a lease (`--shards N`,
+//! [`super::lease`]): a worker waiting for a free shard takes over a dead one's. Not built
+//! yet: a worker that takes a shard over bakes from the log's start (no snapshots).
 
 use super::bus::{self, Status, TileSums};
 use crate::accumulate::Backend;
@@ -19,9 +22,18 @@ pub struct WorkerOptions {
     pub url: String,
     /// The log's name (`--nats-log` of the server).
     pub key: String,
-    pub shard: Shard,
+    pub shard: Assignment,
     pub backend: Backend,
     pub budget: StepBudget,
+}
+
+/// How a worker gets its shard.
+#[derive(Clone, Copy, Debug)]
+pub enum Assignment {
+    /// This one (`--shard I/N`).
+    Fixed(Shard),
+    /// The first free one of `count`, held through a lease of `ttl` (`--shards N`).
+    Leased { count: u32, ttl: Duration },
 }
 
 /// Why a worker stopped.
@@ -39,6 +51,8 @@ pub enum WorkerError {
     Edit(#[from] crate::scene::EditError),
     #[error("NATS: {0}")]
     Nats(String),
+    #[error("{0}")]
+    Lease(String),
 }
 
 /// How long a caught-up, converged worker waits before looking for new records.
@@ -62,13 +76,40 @@ pub async fn run(
     let scene = origin
         .scene(scene_bytes.as_deref())
         .map_err(WorkerError::Scene)?;
+    // Built before a lease is taken: building takes long, and a lease must be kept.
     let mut engine = Engine::new(scene, settings, o.backend.clone())?;
-    engine.restrict_to(o.shard)?;
-    let shard_name = format!("{}/{}", o.shard.index, o.shard.count);
     let worker = std::process::id().to_string();
+    let mut lease = match o.shard {
+        Assignment::Fixed(_) => None,
+        Assignment::Leased { count, ttl } => Some(
+            super::lease::Lease::acquire(
+                &async_nats::jetstream::new(client.clone()),
+                &o.key,
+                count,
+                ttl,
+                &worker,
+            )
+            .await
+            .map_err(WorkerError::Lease)?,
+        ),
+    };
+    let shard = match (&lease, o.shard) {
+        (Some(l), _) => l.shard,
+        (None, Assignment::Fixed(s)) => s,
+        (None, Assignment::Leased { .. }) => unreachable!("a leased worker holds a lease"),
+    };
+    engine.restrict_to(shard)?;
+    let shard_name = format!("{}/{}", shard.index, shard.count);
+    // Every tile of the shard goes out once, at the first convergence.
+    let mut sent_whole = false;
     let mut told: Option<(u64, bool)> = None;
     tokio::pin!(stop);
-    loop {
+    let result = loop {
+        if let Some(l) = &mut lease {
+            if let Err(e) = l.keep().await {
+                break Err(WorkerError::Lease(e));
+            }
+        }
         for edits in follower.next_records().await? {
             for e in &edits {
                 engine.apply(e)?;
@@ -78,14 +119,18 @@ pub async fn run(
         if !converged {
             engine.step(o.budget)?;
         }
+        let mut dirty = engine.take_dirty_tiles();
+        if !sent_whole && engine.converged() {
+            dirty = all_tiles(&engine);
+            sent_whole = true;
+        }
         // Only its own tiles: a relayout marks others too, which it holds at zero.
-        let dirty: Vec<_> = engine
-            .take_dirty_tiles()
+        let dirty: Vec<_> = dirty
             .into_iter()
             .filter(|t| {
                 let width = engine.atlas().pages[t.page as usize].width;
                 let tiles_x = width.div_ceil(crate::lightmap::TILE_SIZE);
-                o.shard.owns(t.page, t.x, t.y, tiles_x)
+                shard.owns(t.page, t.x, t.y, tiles_x)
             })
             .collect();
         let epoch = engine.current_epoch().state.epoch.0;
@@ -105,7 +150,7 @@ pub async fn run(
         let now = (follower.records, engine.converged());
         if told != Some(now) || !now.1 {
             let status = Status {
-                shard: [o.shard.index, o.shard.count],
+                shard: [shard.index, shard.count],
                 worker: std::process::id(),
                 epoch,
                 records: follower.records,
@@ -129,11 +174,33 @@ pub async fn run(
         }
         if now.1 {
             tokio::select! {
-                _ = &mut stop => return Ok(()),
+                _ = &mut stop => break Ok(()),
                 _ = tokio::time::sleep(IDLE_POLL) => {}
             }
         } else if futures_util::FutureExt::now_or_never(&mut stop).is_some() {
-            return Ok(());
+            break Ok(());
+        }
+    };
+    if let (Some(l), Ok(())) = (lease, &result) {
+        l.release().await;
+    }
+    result
+}
+
+/// Every tile of every page.
+fn all_tiles(engine: &Engine) -> Vec<crate::lightmap::TileRef> {
+    let size = crate::lightmap::TILE_SIZE;
+    let mut out = Vec::new();
+    for (p, page) in engine.atlas().pages.iter().enumerate() {
+        for y in 0..page.height.div_ceil(size) {
+            for x in 0..page.width.div_ceil(size) {
+                out.push(crate::lightmap::TileRef {
+                    page: p as u32,
+                    x,
+                    y,
+                });
+            }
         }
     }
+    out
 }

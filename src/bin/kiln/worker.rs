@@ -17,8 +17,16 @@ pub struct WorkerArgs {
     #[arg(long)]
     nats_log: String,
     /// This worker's shard: I/N, the I-th (from 0) of N.
-    #[arg(long, value_parser = parse_shard)]
-    shard: Shard,
+    #[arg(long, value_parser = parse_shard, required_unless_present = "shards", conflicts_with = "shards")]
+    shard: Option<Shard>,
+    /// Take the first free shard of N through a lease that expires when this worker dies
+    /// (a waiting worker then takes it over).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
+    shards: Option<u32>,
+    /// A lease's time (seconds): a dead worker's shard is taken over after at most this
+    /// long; a step must take less than a third of it.
+    #[arg(long, default_value_t = 10.0, requires = "shards")]
+    lease_seconds: f64,
     /// Which device accumulates.
     #[arg(long, value_enum, default_value_t = Device::Auto)]
     device: Device,
@@ -43,7 +51,19 @@ pub fn run(a: WorkerArgs) -> Result<i32> {
     let options = kiln::sharding::worker::WorkerOptions {
         url: a.nats,
         key: a.nats_log,
-        shard: a.shard,
+        shard: match (a.shard, a.shards) {
+            (Some(s), _) => kiln::sharding::worker::Assignment::Fixed(s),
+            (None, Some(count)) => {
+                if !(a.lease_seconds.is_finite() && a.lease_seconds >= 0.5) {
+                    anyhow::bail!("--lease-seconds: at least 0.5");
+                }
+                kiln::sharding::worker::Assignment::Leased {
+                    count,
+                    ttl: std::time::Duration::from_secs_f64(a.lease_seconds),
+                }
+            }
+            (None, None) => unreachable!("clap requires --shard or --shards"),
+        },
         backend,
         budget: StepBudget {
             updates: a.step_updates,
