@@ -299,6 +299,39 @@ fn spawn_worker(nats: &str, key: &str, args: &[&str], log: &Path) -> Child {
         .unwrap()
 }
 
+/// `kiln worker` on log `key` with `args`, serving `/healthz` and `/metrics`: with the
+/// address it printed.
+fn spawn_listening_worker(nats: &str, key: &str, args: &[&str], log: &Path) -> (Child, SocketAddr) {
+    use std::io::BufRead;
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_kiln"))
+        .args([
+            "worker",
+            "--nats",
+            nats,
+            "--nats-log",
+            key,
+            "--device",
+            "cpu",
+        ])
+        .args(["--listen", "127.0.0.1:0"])
+        .args(args)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::from(std::fs::File::create(log).unwrap()))
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    std::io::BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let addr = line
+        .trim()
+        .strip_prefix("listening on http://")
+        .unwrap_or_else(|| panic!("worker said {line:?}"))
+        .parse()
+        .unwrap();
+    (child, addr)
+}
+
 /// The edits the sharded tests send: a move, a power change, an added object that gets a
 /// page of its own.
 fn sharded_edits() -> Vec<serde_json::Value> {
@@ -359,7 +392,6 @@ struct HeldTile {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn workers_on_the_bus_bake_their_shards_of_one_lightmap() {
     use futures_util::StreamExt;
-    use kiln::engine::{Engine, StepBudget};
     use std::collections::BTreeMap;
     let Some(bin) = nats_server() else {
         assert!(std::env::var("CI").is_err(), "CI must have nats-server");
@@ -373,60 +405,23 @@ async fn workers_on_the_bus_bake_their_shards_of_one_lightmap() {
     let token_file = base.join("token");
     std::fs::write(&token_file, format!("{token}\n")).unwrap();
     let nats = start_nats(&bin, &base.join("nats")).await;
-    let front_args = [
-        "--demo",
-        "cornell",
-        "--device",
-        "cpu",
-        "--paths",
-        "2000",
-        "--budget",
-        "48",
-        "--texel-density",
-        "16",
-        "--nats",
+    let (mut front, addr) = spawn_front(
         &nats.url,
-        "--nats-log",
         "sharded",
-    ];
-    let mut args: Vec<&OsStr> = front_args.iter().map(OsStr::new).collect();
-    args.extend([OsStr::new("--token-file"), token_file.as_os_str()]);
-    let (mut front, addr) = spawn_serve(
-        &args,
-        Stdio::from(std::fs::File::create(base.join("front.log")).unwrap()),
+        3,
+        &token_file,
+        &base.join("front.log"),
     );
     // What the workers publish, from before the first of them starts.
     let bus = async_nats::connect(nats.url.as_str()).await.unwrap();
     let mut messages = bus.subscribe("kiln.sharded.>").await.unwrap();
     let worker = |i: u32| {
-        std::process::Command::new(env!("CARGO_BIN_EXE_kiln"))
-            .args([
-                "worker",
-                "--nats",
-                &nats.url,
-                "--nats-log",
-                "sharded",
-                "--device",
-                "cpu",
-            ])
-            .args(["--shard", &format!("{i}/3")])
-            .stdout(Stdio::null())
-            .stderr(Stdio::from(
-                std::fs::File::create(base.join(format!("worker{i}.log"))).unwrap(),
-            ))
-            .spawn()
-            .unwrap()
+        let shard = format!("{i}/3");
+        let log = base.join(format!("worker{i}.log"));
+        spawn_worker(&nats.url, "sharded", &["--shard", &shard], &log)
     };
     let mut workers: Vec<Child> = (0..3).map(worker).collect();
-    let edits = [
-        json!({"edit": "move_object", "object": "short_box",
-               "transform": {"translation": [0.1, 0.3, 0.5]}}),
-        json!({"edit": "modify_light", "light": "ceiling_light",
-               "change": {"intensity": {"lumens": 1800.0}}}),
-        json!({"edit": "add_object", "name": "plate", "mesh": "short_box",
-               "materials": ["white"],
-               "transform": {"translation": [0.0, 0.02, 0.0], "scale": [2.8, 0.05, 2.8]}}),
-    ];
+    let edits = sharded_edits();
     let mut editor = Client::connect(addr).await;
     editor.hello("editor", Some(token)).await;
     for (i, e) in edits.iter().enumerate() {
@@ -501,23 +496,7 @@ async fn workers_on_the_bus_bake_their_shards_of_one_lightmap() {
     assert_eq!(h["epoch"].as_u64(), Some(edits.len() as u64), "{h}");
 
     // One engine, the same scene, settings and edits.
-    let (origin, _, _) = kiln::journal::nats::read(&nats.url, "sharded")
-        .await
-        .unwrap()
-        .unwrap();
-    let settings = kiln::settings::BakeSettings::from_origin_text(&origin.settings).unwrap();
-    let mut one = Engine::new(
-        kiln::scene::demo::cornell(),
-        settings,
-        kiln::accumulate::Backend::Cpu,
-    )
-    .unwrap();
-    for e in &edits {
-        one.apply(&serde_json::from_value(e.clone()).unwrap())
-            .unwrap();
-    }
-    one.run_to_convergence(StepBudget::default(), 10_000)
-        .unwrap();
+    let one = one_engine(&nats.url, "sharded", &edits).await;
     let mut compared = 0;
     for (p, page) in one.atlas().pages.iter().enumerate() {
         let want = &one.lightmap().pages[p].sums;
@@ -539,16 +518,10 @@ async fn workers_on_the_bus_bake_their_shards_of_one_lightmap() {
             differing, 0,
             "page {p}: texels on the bus differing from one engine's"
         );
-        // The front serves the same: its EXR is one engine's, dilated alike.
-        let (_, served) = server_page(addr, p).await;
-        let view = kiln::lightmap::export::page_view(one.lightmap(), one.atlas(), p);
-        assert!(
-            bits(&served) == bits(&view),
-            "page {p} as the front serves it"
-        );
         compared += want.len();
     }
     assert!(one.atlas().pages.len() > 1 && compared > 0);
+    assert_front_serves(addr, &one).await;
     let evaluations: Vec<u64> = status
         .values()
         .map(|s| s["evaluations"].as_u64().unwrap())
@@ -590,17 +563,17 @@ async fn a_waiting_worker_takes_over_a_dead_ones_lease() {
         spawn_front(&nats.url, "leased", 3, &token_file, &base.join("front.log"));
     let bus = async_nats::connect(nats.url.as_str()).await.unwrap();
     let mut status = bus.subscribe("kiln.leased.status").await.unwrap();
-    let mut workers: Vec<Child> = (0..4)
+    let (mut workers, ports): (Vec<Child>, Vec<SocketAddr>) = (0..4)
         .map(|i| {
             let log = base.join(format!("worker{i}.log"));
-            spawn_worker(
+            spawn_listening_worker(
                 &nats.url,
                 "leased",
                 &["--shards", "3", "--lease-seconds", "2"],
                 &log,
             )
         })
-        .collect();
+        .unzip();
     let edits = sharded_edits();
     let mut editor = Client::connect(addr).await;
     editor.hello("editor", Some(token)).await;
@@ -623,6 +596,21 @@ async fn a_waiting_worker_takes_over_a_dead_ones_lease() {
         assert!(start.elapsed() < DEADLINE);
     }
     let dead = holder[&1];
+    // The one that holds no shard stands by, healthy; the others say what they hold.
+    let mut standing_by = 0;
+    for (w, port) in workers.iter().zip(&ports) {
+        let (status, _, body) = http_get(*port, "/healthz").await;
+        assert_eq!(status, 200);
+        let h: serde_json::Value = serde_json::from_slice(&body).unwrap();
+        match holder.iter().find(|(_, &pid)| pid == w.id()) {
+            Some((&shard, _)) => assert_eq!(h["shard"], json!([shard, 3]), "{h}"),
+            None => {
+                assert!(h["shard"].is_null(), "{h}");
+                standing_by += 1;
+            }
+        }
+    }
+    assert_eq!(standing_by, 1);
     let i = workers.iter().position(|w| w.id() == dead).unwrap();
     workers[i].kill().unwrap();
     workers[i].wait().unwrap();
@@ -646,6 +634,26 @@ async fn a_waiting_worker_takes_over_a_dead_ones_lease() {
     assert_eq!(h["epoch"].as_u64(), Some(edits.len() as u64), "{h}");
     let one = one_engine(&nats.url, "leased", &edits).await;
     assert_front_serves(addr, &one).await;
+    // The one that took over reports it; its counters are Prometheus text.
+    let port = ports[workers.iter().position(|w| w.id() == taken_by).unwrap()];
+    let (_, _, body) = http_get(port, "/healthz").await;
+    let h: serde_json::Value = serde_json::from_slice(&body).unwrap();
+    assert_eq!(
+        (&h["shard"], &h["converged"], &h["records"]),
+        (&json!([1, 3]), &json!(true), &json!(edits.len())),
+        "{h}"
+    );
+    let (_, _, body) = http_get(port, "/metrics").await;
+    let text = String::from_utf8(body).unwrap();
+    let value = |name: &str| {
+        text.lines()
+            .find_map(|l| l.strip_prefix(&format!("{name} ")))
+            .and_then(|v| v.parse::<u64>().ok())
+            .unwrap_or_else(|| panic!("no {name} in {text}"))
+    };
+    assert_eq!(value("kiln_worker_shard_index"), 1);
+    assert!(value("kiln_worker_evaluations_total") > 0);
+    assert!(value("kiln_worker_tiles_published_total") > 0);
     for mut w in workers {
         let _ = w.kill();
         let _ = w.wait();

@@ -88,11 +88,8 @@ impl Lease {
         }
     }
 
-    /// Renews the lease if a third of its time has passed; an error where it was lost.
-    pub async fn keep(&mut self) -> Result<(), String> {
-        if self.renewed.elapsed() < self.every {
-            return Ok(());
-        }
+    /// Renews the lease; an error where it was lost.
+    async fn renew(&mut self) -> Result<(), String> {
         match put(&self.js, &self.subject, &self.worker, self.sequence).await? {
             Some(sequence) => {
                 self.sequence = sequence;
@@ -106,10 +103,62 @@ impl Lease {
         }
     }
 
+    /// Keeps the lease on a task of its own, renewing it every third of its time whatever
+    /// the engine is doing (a step blocks its thread for as long as it takes).
+    pub fn hold(mut self) -> Holder {
+        let lost = std::sync::Arc::new(std::sync::Mutex::new(None));
+        let (stop, mut stopped) = tokio::sync::oneshot::channel::<()>();
+        let flag = lost.clone();
+        let task = tokio::spawn(async move {
+            loop {
+                let due = self.every.saturating_sub(self.renewed.elapsed());
+                tokio::select! {
+                    _ = &mut stopped => {
+                        self.release().await;
+                        return;
+                    }
+                    _ = tokio::time::sleep(due) => {
+                        if let Err(e) = self.renew().await {
+                            *flag.lock().unwrap() = Some(e);
+                            return;
+                        }
+                    }
+                }
+            }
+        });
+        Holder {
+            lost,
+            stop: Some(stop),
+            task,
+        }
+    }
+
     /// Gives the shard up at once (a worker that stops cleanly).
-    pub async fn release(self) {
+    async fn release(self) {
         if let Ok(s) = self.js.get_stream(&self.stream).await {
             let _ = s.delete_message(self.sequence).await;
         }
+    }
+}
+
+/// A lease kept by its own task.
+pub struct Holder {
+    lost: std::sync::Arc<std::sync::Mutex<Option<String>>>,
+    stop: Option<tokio::sync::oneshot::Sender<()>>,
+    task: tokio::task::JoinHandle<()>,
+}
+
+impl Holder {
+    /// Why the lease was lost, if it was.
+    pub fn lost(&self) -> Option<String> {
+        self.lost.lock().unwrap().clone()
+    }
+
+    /// Gives the shard up and waits until that is done.
+    pub async fn release(mut self) {
+        if let Some(stop) = self.stop.take() {
+            let _ = stop.send(());
+        }
+        let _ = (&mut self.task).await;
     }
 }

@@ -8,5 +8,6 @@
 
 pub mod bus;
 pub mod front;
+pub mod health;
 pub mod lease;
 pub mod worker;

@@ -25,6 +25,8 @@ pub struct WorkerOptions {
     pub shard: Assignment,
     pub backend: Backend,
     pub budget: StepBudget,
+    /// What it reports on `/healthz` and `/metrics`.
+    pub state: std::sync::Arc<super::health::WorkerState>,
 }
 
 /// How a worker gets its shard.
@@ -58,11 +60,25 @@ pub enum WorkerError {
 /// How long a caught-up, converged worker waits before looking for new records.
 const IDLE_POLL: Duration = Duration::from_millis(50);
 
-/// Runs the worker until `stop` resolves (or an error). Waits for the log to exist.
+/// Runs the worker until `stop` resolves (or an error, which its state then reports).
+/// Waits for the log to exist.
 pub async fn run(
     o: WorkerOptions,
     stop: impl std::future::Future<Output = ()>,
 ) -> Result<(), WorkerError> {
+    let state = o.state.clone();
+    let result = work(o, stop).await;
+    if let Err(e) = &result {
+        *state.failure.lock().unwrap() = Some(e.to_string());
+    }
+    result
+}
+
+async fn work(
+    o: WorkerOptions,
+    stop: impl std::future::Future<Output = ()>,
+) -> Result<(), WorkerError> {
+    use std::sync::atomic::Ordering::Relaxed;
     let (origin, scene_bytes, mut follower) = loop {
         if let Some(f) = nats::follow(&o.url, &o.key).await? {
             break f;
@@ -79,7 +95,7 @@ pub async fn run(
     // Built before a lease is taken: building takes long, and a lease must be kept.
     let mut engine = Engine::new(scene, settings, o.backend.clone())?;
     let worker = std::process::id().to_string();
-    let mut lease = match o.shard {
+    let lease = match o.shard {
         Assignment::Fixed(_) => None,
         Assignment::Leased { count, ttl } => Some(
             super::lease::Lease::acquire(
@@ -98,17 +114,17 @@ pub async fn run(
         (None, Assignment::Fixed(s)) => s,
         (None, Assignment::Leased { .. }) => unreachable!("a leased worker holds a lease"),
     };
+    let lease = lease.map(super::lease::Lease::hold);
     engine.restrict_to(shard)?;
+    *o.state.shard.lock().unwrap() = Some((shard.index, shard.count));
     let shard_name = format!("{}/{}", shard.index, shard.count);
     // Every tile of the shard goes out once, at the first convergence.
     let mut sent_whole = false;
     let mut told: Option<(u64, bool)> = None;
     tokio::pin!(stop);
     let result = loop {
-        if let Some(l) = &mut lease {
-            if let Err(e) = l.keep().await {
-                break Err(WorkerError::Lease(e));
-            }
+        if let Some(why) = lease.as_ref().and_then(|l| l.lost()) {
+            break Err(WorkerError::Lease(why));
         }
         for edits in follower.next_records().await? {
             for e in &edits {
@@ -118,6 +134,7 @@ pub async fn run(
         let converged = engine.converged();
         if !converged {
             engine.step(o.budget)?;
+            o.state.steps.fetch_add(1, Relaxed);
         }
         let mut dirty = engine.take_dirty_tiles();
         if !sent_whole && engine.converged() {
@@ -138,15 +155,22 @@ pub async fn run(
             let mut headers = async_nats::HeaderMap::new();
             headers.insert("Kiln-Shard", shard_name.as_str());
             headers.insert("Kiln-Worker", worker.as_str());
+            let bytes = TileSums::of(engine.lightmap(), t).encode();
+            o.state.tiles_published.fetch_add(1, Relaxed);
+            o.state
+                .bytes_published
+                .fetch_add(bytes.len() as u64, Relaxed);
             client
-                .publish_with_headers(
-                    bus::tiles_subject(&o.key, t.page),
-                    headers,
-                    TileSums::of(engine.lightmap(), t).encode().into(),
-                )
+                .publish_with_headers(bus::tiles_subject(&o.key, t.page), headers, bytes.into())
                 .await
                 .map_err(|e| WorkerError::Nats(e.to_string()))?;
         }
+        o.state.epoch.store(epoch, Relaxed);
+        o.state.records.store(follower.records, Relaxed);
+        o.state.converged.store(engine.converged(), Relaxed);
+        o.state
+            .evaluations
+            .store(engine.evaluations_by_object().iter().sum(), Relaxed);
         let now = (follower.records, engine.converged());
         if told != Some(now) || !now.1 {
             let status = Status {

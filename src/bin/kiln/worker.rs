@@ -30,6 +30,9 @@ pub struct WorkerArgs {
     /// Which device accumulates.
     #[arg(long, value_enum, default_value_t = Device::Auto)]
     device: Device,
+    /// Serve `/healthz` and `/metrics` here (prints `listening on http://ADDR`).
+    #[arg(long)]
+    listen: Option<std::net::SocketAddr>,
     /// Texel-light updates per step.
     #[arg(long, default_value_t = StepBudget::default().updates)]
     step_updates: usize,
@@ -69,13 +72,23 @@ pub fn run(a: WorkerArgs) -> Result<i32> {
             updates: a.step_updates,
             ..StepBudget::default()
         },
+        state: Default::default(),
     };
     let runtime = tokio::runtime::Runtime::new()?;
+    let state = options.state.clone();
     runtime.block_on(async move {
+        if let Some(addr) = a.listen {
+            let listener = tokio::net::TcpListener::bind(addr).await?;
+            println!("listening on http://{}", listener.local_addr()?);
+            use std::io::Write;
+            std::io::stdout().flush()?;
+            tokio::spawn(kiln::sharding::health::serve(listener, state));
+        }
         let stop = async {
             let _ = tokio::signal::ctrl_c().await;
         };
-        kiln::sharding::worker::run(options, stop).await
+        kiln::sharding::worker::run(options, stop).await?;
+        Ok::<_, anyhow::Error>(())
     })?;
     Ok(0)
 }
