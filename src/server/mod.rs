@@ -378,11 +378,11 @@ pub async fn start(options: ServeOptions) -> Result<Running, StartError> {
         shards_settled: false,
     };
     // A sharded bake's front takes its tiles from the workers on the bus.
-    if let (Some(s), Some(n)) = (&shared.shards, &nats) {
-        let (s, engine, url) = (s.clone(), commands.clone(), n.url.clone());
+    if let (Some(_), Some(n)) = (&shared.shards, &nats) {
+        let (engine, url) = (commands.clone(), n.url.clone());
         let key = nats_key.clone();
         tokio::spawn(async move {
-            if let Err(e) = crate::sharding::front::follow_workers(&url, &key, s, engine).await {
+            if let Err(e) = crate::sharding::front::follow_workers(&url, &key, engine).await {
                 tracing::error!("sharded bake: following the workers failed: {e}");
             }
         });

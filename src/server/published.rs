@@ -139,6 +139,9 @@ pub struct Published {
     /// Bumped when the pages change in number or size (pages added, a scene uploaded):
     /// subscribers are told the pages again.
     pub layout: u64,
+    /// In a sharded bake, whether every shard had said it converged on `journal_length`
+    /// records once the tiles it sent before were in this state.
+    pub shards_settled: bool,
 }
 
 impl Published {
@@ -154,6 +157,7 @@ impl Published {
             atlas,
             journal_length: 0,
             layout: 0,
+            shards_settled: false,
         };
         let all: Vec<TileRef> = published
             .pages

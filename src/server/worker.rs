@@ -63,10 +63,13 @@ pub enum Command {
         source: ProbeSource,
         reply: oneshot::Sender<super::probes::Snapshot>,
     },
-    /// Tiles the workers of a sharded bake published ([`crate::sharding::front`]); none:
-    /// a worker's status changed, which may settle the state.
+    /// Tiles the workers of a sharded bake published ([`crate::sharding::front`]).
     ShardTiles {
         tiles: Vec<crate::sharding::bus::TileSums>,
+    },
+    /// A worker's status, after the tiles it sent before it (which may settle the state).
+    ShardStatus {
+        status: crate::sharding::bus::Status,
     },
     /// An uploaded scene's engine, which replaces this one (the gate journaled it).
     Load {
@@ -98,10 +101,7 @@ impl Shared {
     pub fn settled(&self, p: &Published) -> bool {
         p.estimate.converged
             && p.epoch == self.accepted_epoch.load(Relaxed)
-            && self
-                .shards
-                .as_ref()
-                .is_none_or(|s| s.converged(p.journal_length))
+            && (self.shards.is_none() || p.shards_settled)
     }
 }
 
@@ -189,6 +189,12 @@ impl Worker {
                     }
                     Command::ShardTiles { tiles } => {
                         self.write_tiles(tiles);
+                        unpublished = true;
+                    }
+                    Command::ShardStatus { status } => {
+                        if let Some(s) = &self.shared.shards {
+                            s.status.lock().unwrap().insert(status.shard[0], status);
+                        }
                         unpublished = true;
                     }
                     Command::Pacing {
@@ -354,6 +360,7 @@ impl Worker {
             return false;
         }
         self.shards_settled = shards_settled;
+        p.shards_settled = shards_settled;
         p.seq = next;
         let next_epoch = state.epoch.0;
         p.epoch = next_epoch;

@@ -20,11 +20,6 @@ pub fn tiles_subject(key: &str, page: u32) -> String {
     format!("kiln.{key}.tiles.{page}")
 }
 
-/// Every page's tiles.
-pub fn all_tiles_subject(key: &str) -> String {
-    format!("kiln.{key}.tiles.*")
-}
-
 pub fn status_subject(key: &str) -> String {
     format!("kiln.{key}.status")
 }

@@ -9,7 +9,7 @@ use crate::server::worker::Command;
 use std::collections::BTreeMap;
 use std::sync::Mutex;
 
-/// What the front knows of its shards.
+/// What the front knows of its shards (written by the engine thread, in bus order).
 #[derive(Debug, Default)]
 pub struct Shards {
     /// How many shards the bake is cut into.
@@ -36,51 +36,47 @@ impl Shards {
     }
 }
 
-/// Subscribes to the workers of log `key` and hands their tiles to the engine thread
-/// (`Command::ShardTiles`) and their statuses to `shards`, until the bus closes.
+/// Subscribes to the workers of log `key` and hands their tiles and statuses to the engine
+/// thread, in the order they were published (one subscription: a status comes after the
+/// tiles its worker sent before it), until the bus closes.
 pub async fn follow_workers(
     url: &str,
     key: &str,
-    shards: std::sync::Arc<Shards>,
     engine: std::sync::mpsc::Sender<Command>,
 ) -> Result<(), String> {
     use futures_util::StreamExt;
     let client = async_nats::connect(url)
         .await
         .map_err(|e| format!("connecting to {url}: {e}"))?;
-    let mut tiles = client
-        .subscribe(bus::all_tiles_subject(key))
+    let mut messages = client
+        .subscribe(format!("kiln.{key}.>"))
         .await
         .map_err(|e| e.to_string())?;
-    let mut status = client
-        .subscribe(bus::status_subject(key))
-        .await
-        .map_err(|e| e.to_string())?;
-    // A worker's process: its tiles stand until another process of its shard publishes.
-    loop {
-        tokio::select! {
-            m = tiles.next() => {
-                let Some(m) = m else { return Ok(()) };
-                match TileSums::decode(&m.payload) {
-                    Ok(t) => {
-                        if engine.send(Command::ShardTiles { tiles: vec![t] }).is_err() {
-                            return Ok(());
-                        }
-                    }
-                    Err(e) => tracing::warn!("bus: {}: {e}", m.subject),
+    let (tiles, status) = (format!("kiln.{key}.tiles."), bus::status_subject(key));
+    while let Some(m) = messages.next().await {
+        let command = if m.subject.starts_with(tiles.as_str()) {
+            match TileSums::decode(&m.payload) {
+                Ok(t) => Command::ShardTiles { tiles: vec![t] },
+                Err(e) => {
+                    tracing::warn!("bus: {}: {e}", m.subject);
+                    continue;
                 }
             }
-            m = status.next() => {
-                let Some(m) = m else { return Ok(()) };
-                match serde_json::from_slice::<Status>(&m.payload) {
-                    Ok(s) => {
-                        shards.status.lock().unwrap().insert(s.shard[0], s);
-                        // Wakes the engine thread to publish the settled state.
-                        let _ = engine.send(Command::ShardTiles { tiles: Vec::new() });
-                    }
-                    Err(e) => tracing::warn!("bus: {}: {e}", m.subject),
+        } else if m.subject.as_str() == status {
+            match serde_json::from_slice::<Status>(&m.payload) {
+                Ok(status) => Command::ShardStatus { status },
+                Err(e) => {
+                    tracing::warn!("bus: {}: {e}", m.subject);
+                    continue;
                 }
             }
+        } else {
+            // The journal's own records, the leases.
+            continue;
+        };
+        if engine.send(command).is_err() {
+            return Ok(());
         }
     }
+    Ok(())
 }
