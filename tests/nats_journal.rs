@@ -64,6 +64,29 @@ async fn start_nats(bin: &Path, dir: &Path) -> Nats {
     }
 }
 
+const TOKEN: &str = "nats-test-token-0123456789";
+
+/// What a test runs in: its directory (the editors' token in `token` there) and a
+/// `nats-server -js` storing in it. None, after saying why, where there is no nats-server
+/// (a failure under CI).
+async fn setup(name: &str) -> Option<(PathBuf, PathBuf, Nats)> {
+    let Some(bin) = nats_server() else {
+        assert!(
+            std::env::var("CI").is_err(),
+            "CI must have nats-server (scripts/test.sh installs it)"
+        );
+        eprintln!("skipped: no nats-server (apt-get install nats-server)");
+        return None;
+    };
+    let base = std::env::temp_dir().join(format!("kiln-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    std::fs::create_dir_all(&base).unwrap();
+    let token_file = base.join("token");
+    std::fs::write(&token_file, format!("{TOKEN}\n")).unwrap();
+    let nats = start_nats(&bin, &base.join("nats")).await;
+    Some((base, token_file, nats))
+}
+
 fn spawn(nats: &str, demo: &str, token_file: &Path, stderr: &Path) -> (Child, SocketAddr) {
     let log = std::fs::File::create(stderr).unwrap();
     let args = [
@@ -87,34 +110,12 @@ fn spawn(nats: &str, demo: &str, token_file: &Path, stderr: &Path) -> (Child, So
     spawn_serve(&args, Stdio::from(log))
 }
 
-fn edit(i: usize) -> serde_json::Value {
-    if i == 0 {
-        return json!({"type": "edit", "id": i, "edit": {"edit": "add_object",
-            "name": "added_box", "mesh": "short_box", "materials": ["white"],
-            "transform": {"translation": [-0.5, 0.3, 0.6], "scale": [0.5, 0.5, 0.5]}}});
-    }
-    let x = -0.3 + 0.05 * i as f32;
-    json!({"type": "edit", "id": i, "edit": {"edit": "move_object", "object": "short_box",
-        "transform": {"translation": [x, 0.3, 0.35]}}})
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_killed_server_restarts_on_its_nats_log_and_converges_to_the_same_lightmap() {
-    let Some(bin) = nats_server() else {
-        assert!(
-            std::env::var("CI").is_err(),
-            "CI must have nats-server (scripts/test.sh installs it)"
-        );
-        eprintln!("skipped: no nats-server (apt-get install nats-server)");
+    let Some((base, token_file, nats)) = setup("nats").await else {
         return;
     };
-    let base = std::env::temp_dir().join(format!("kiln-nats-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&base);
-    std::fs::create_dir_all(&base).unwrap();
-    let token = "nats-test-token-0123456789";
-    let token_file = base.join("token");
-    std::fs::write(&token_file, format!("{token}\n")).unwrap();
-    let nats = start_nats(&bin, &base.join("nats")).await;
+    let token = TOKEN;
     let stderr = base.join("serve.log");
 
     let (mut child, addr) = spawn(&nats.url, "cornell", &token_file, &stderr);
@@ -122,14 +123,14 @@ async fn a_killed_server_restarts_on_its_nats_log_and_converges_to_the_same_ligh
     assert_eq!(editor.hello("editor", Some(token)).await["type"], "welcome");
     let mut acked = 0;
     for i in 0..4 {
-        let r = editor.request(edit(i)).await;
+        let r = editor.request(session_edit(i)).await;
         assert_eq!(r["type"], "ack", "{r}");
         assert_eq!(r["journal_length"], i + 1);
         acked += 1;
     }
     // More edits in flight, then SIGKILL before their acks are read.
     for i in 4..8 {
-        editor.send(edit(i)).await;
+        editor.send(session_edit(i)).await;
     }
     child.kill().unwrap();
     child.wait().unwrap();
@@ -152,7 +153,7 @@ async fn a_killed_server_restarts_on_its_nats_log_and_converges_to_the_same_ligh
     );
     assert_eq!(
         log.edits[0].edit,
-        serde_json::from_value(edit(0)["edit"].clone()).unwrap()
+        serde_json::from_value(session_edit(0)["edit"].clone()).unwrap()
     );
 
     // Restarted on the same log: every edit in it comes back.
@@ -168,7 +169,7 @@ async fn a_killed_server_restarts_on_its_nats_log_and_converges_to_the_same_ligh
     // It appends after them.
     let mut editor = Client::connect(addr).await;
     editor.hello("editor", Some(token)).await;
-    let r = editor.request(edit(20)).await;
+    let r = editor.request(session_edit(20)).await;
     assert_eq!(r["type"], "ack", "{r}");
     assert_eq!(r["journal_length"].as_u64().unwrap(), logged + 1);
     // An upload would start the journal over, which the log in NATS cannot do yet: refused,
@@ -210,7 +211,7 @@ async fn a_killed_server_restarts_on_its_nats_log_and_converges_to_the_same_ligh
     let mut editor = Client::connect(addr).await;
     editor.hello("editor", Some(token)).await;
     for i in 0..logged as usize {
-        assert_eq!(editor.request(edit(i)).await["type"], "ack");
+        assert_eq!(editor.request(session_edit(i)).await["type"], "ack");
     }
     wait_converged(addr).await;
     let (_, reference) = server_page(addr, 0).await;
@@ -302,7 +303,6 @@ fn spawn_worker(nats: &str, key: &str, args: &[&str], log: &Path) -> Child {
 /// `kiln worker` on log `key` with `args`, serving `/healthz` and `/metrics`: with the
 /// address it printed.
 fn spawn_listening_worker(nats: &str, key: &str, args: &[&str], log: &Path) -> (Child, SocketAddr) {
-    use std::io::BufRead;
     let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_kiln"))
         .args([
             "worker",
@@ -319,16 +319,7 @@ fn spawn_listening_worker(nats: &str, key: &str, args: &[&str], log: &Path) -> (
         .stderr(Stdio::from(std::fs::File::create(log).unwrap()))
         .spawn()
         .unwrap();
-    let mut line = String::new();
-    std::io::BufReader::new(child.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
-    let addr = line
-        .trim()
-        .strip_prefix("listening on http://")
-        .unwrap_or_else(|| panic!("worker said {line:?}"))
-        .parse()
-        .unwrap();
+    let addr = listening_address(&mut child);
     (child, addr)
 }
 
@@ -393,18 +384,10 @@ struct HeldTile {
 async fn workers_on_the_bus_bake_their_shards_of_one_lightmap() {
     use futures_util::StreamExt;
     use std::collections::BTreeMap;
-    let Some(bin) = nats_server() else {
-        assert!(std::env::var("CI").is_err(), "CI must have nats-server");
-        eprintln!("skipped: no nats-server (apt-get install nats-server)");
+    let Some((base, token_file, nats)) = setup("nats-workers").await else {
         return;
     };
-    let base = std::env::temp_dir().join(format!("kiln-nats-workers-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&base);
-    std::fs::create_dir_all(&base).unwrap();
-    let token = "nats-test-token-0123456789";
-    let token_file = base.join("token");
-    std::fs::write(&token_file, format!("{token}\n")).unwrap();
-    let nats = start_nats(&bin, &base.join("nats")).await;
+    let token = TOKEN;
     let (mut front, addr) = spawn_front(
         &nats.url,
         "sharded",
@@ -547,18 +530,10 @@ async fn workers_on_the_bus_bake_their_shards_of_one_lightmap() {
 async fn a_waiting_worker_takes_over_a_dead_ones_lease() {
     use futures_util::StreamExt;
     use std::collections::BTreeMap;
-    let Some(bin) = nats_server() else {
-        assert!(std::env::var("CI").is_err(), "CI must have nats-server");
-        eprintln!("skipped: no nats-server (apt-get install nats-server)");
+    let Some((base, token_file, nats)) = setup("nats-leases").await else {
         return;
     };
-    let base = std::env::temp_dir().join(format!("kiln-nats-leases-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&base);
-    std::fs::create_dir_all(&base).unwrap();
-    let token = "nats-test-token-0123456789";
-    let token_file = base.join("token");
-    std::fs::write(&token_file, format!("{token}\n")).unwrap();
-    let nats = start_nats(&bin, &base.join("nats")).await;
+    let token = TOKEN;
     let (mut front, addr) =
         spawn_front(&nats.url, "leased", 3, &token_file, &base.join("front.log"));
     let bus = async_nats::connect(nats.url.as_str()).await.unwrap();

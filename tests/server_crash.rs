@@ -32,19 +32,6 @@ fn spawn(journal: &Path, token_file: &Path) -> (Child, SocketAddr) {
     spawn_serve(&args, Stdio::from(log))
 }
 
-/// The session's edits: an object added (it gets id 7), then moves of the short box by
-/// name.
-fn edit(i: usize) -> serde_json::Value {
-    if i == 0 {
-        return json!({"type": "edit", "id": i, "edit": {"edit": "add_object",
-            "name": "added_box", "mesh": "short_box", "materials": ["white"],
-            "transform": {"translation": [-0.5, 0.3, 0.6], "scale": [0.5, 0.5, 0.5]}}});
-    }
-    let x = -0.3 + 0.05 * i as f32;
-    json!({"type": "edit", "id": i, "edit": {"edit": "move_object", "object": "short_box",
-        "transform": {"translation": [x, 0.3, 0.35]}}})
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_killed_server_restarts_on_its_journal_and_converges_to_the_same_lightmap() {
     let base = std::env::temp_dir().join(format!("kiln-crash-{}", std::process::id()));
@@ -60,14 +47,14 @@ async fn a_killed_server_restarts_on_its_journal_and_converges_to_the_same_light
     assert_eq!(editor.hello("editor", Some(token)).await["type"], "welcome");
     let mut acked = 0;
     for i in 0..4 {
-        let r = editor.request(edit(i)).await;
+        let r = editor.request(session_edit(i)).await;
         assert_eq!(r["type"], "ack", "{r}");
         assert_eq!(r["journal_length"], i + 1);
         acked += 1;
     }
     // More edits in flight, then SIGKILL before their acks are read.
     for i in 4..8 {
-        editor.send(edit(i)).await;
+        editor.send(session_edit(i)).await;
     }
     child.kill().unwrap();
     child.wait().unwrap();
@@ -85,7 +72,7 @@ async fn a_killed_server_restarts_on_its_journal_and_converges_to_the_same_light
         torn,
         "# record {} 3 0badc0de\n{}\n",
         log.records + 1,
-        edit(99)["edit"]
+        session_edit(99)["edit"]
     )
     .unwrap();
     drop(torn);
@@ -125,7 +112,7 @@ async fn a_killed_server_restarts_on_its_journal_and_converges_to_the_same_light
     let mut editor = Client::connect(addr).await;
     editor.hello("editor", Some(token)).await;
     for i in 0..restored as usize {
-        assert_eq!(editor.request(edit(i)).await["type"], "ack");
+        assert_eq!(editor.request(session_edit(i)).await["type"], "ack");
     }
     wait_converged(addr).await;
     let (_, reference) = server_page(addr, 0).await;

@@ -303,12 +303,12 @@ impl Follower {
     }
 }
 
-/// Opens log `key` to follow it from its first record: with its origin and the scene file it
-/// keeps (if any). None where there is no such log yet.
-pub async fn follow(
+/// Log `key`'s origin and the scene file it keeps (if any), with a connection to its
+/// JetStream; None where there is no such log.
+async fn open_log(
     url: &str,
     key: &str,
-) -> Result<Option<(Origin, Option<Vec<u8>>, Follower)>, JournalError> {
+) -> Result<Option<(jetstream::Context, Origin, Option<Vec<u8>>)>, JournalError> {
     check_key(key).map_err(JournalError::Damaged)?;
     let js = connect(url).await?;
     let Ok(store) = js.get_object_store(format!("kiln_{key}")).await else {
@@ -320,6 +320,18 @@ pub async fn follow(
     let origin: Origin = serde_json::from_slice(&origin)
         .map_err(|e| JournalError::Damaged(format!("kiln_{key}/{ORIGIN_OBJECT}: {e}")))?;
     let scene = read_object(&store, SCENE_OBJECT).await?;
+    Ok(Some((js, origin, scene)))
+}
+
+/// Opens log `key` to follow it from its first record: with its origin and the scene file it
+/// keeps (if any). None where there is no such log yet.
+pub async fn follow(
+    url: &str,
+    key: &str,
+) -> Result<Option<(Origin, Option<Vec<u8>>, Follower)>, JournalError> {
+    let Some((js, origin, scene)) = open_log(url, key).await? else {
+        return Ok(None);
+    };
     let Ok(stream) = js.get_stream(format!("KILN_{key}")).await else {
         return Ok(None);
     };
@@ -332,17 +344,9 @@ pub async fn read(
     url: &str,
     key: &str,
 ) -> Result<Option<(Origin, Option<Vec<u8>>, EditLog)>, JournalError> {
-    check_key(key).map_err(JournalError::Damaged)?;
-    let js = connect(url).await?;
-    let Ok(store) = js.get_object_store(format!("kiln_{key}")).await else {
+    let Some((js, origin, scene)) = open_log(url, key).await? else {
         return Ok(None);
     };
-    let Some(origin) = read_object(&store, ORIGIN_OBJECT).await? else {
-        return Ok(None);
-    };
-    let origin: Origin = serde_json::from_slice(&origin)
-        .map_err(|e| JournalError::Damaged(format!("kiln_{key}/{ORIGIN_OBJECT}: {e}")))?;
-    let scene = read_object(&store, SCENE_OBJECT).await?;
     let log = read_stream(&js, key)
         .await?
         .map(|(log, _)| log)

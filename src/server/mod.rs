@@ -311,14 +311,18 @@ pub async fn start(options: ServeOptions) -> Result<Running, StartError> {
         }
         let mut journal = None;
         let mut restored = 0;
-        if let Some((j, log)) = nats_log {
+        // Every edit of the journal, in order, on the scene it was journaled on.
+        let replay = |engine: &mut Engine, log: &crate::journal::EditLog| {
             for e in &log.edits {
                 engine.apply(&e.edit).map_err(|error| StartError::Restore {
                     line: e.line,
                     error,
                 })?;
             }
-            restored = log.edits.len();
+            Ok::<_, StartError>(log.edits.len())
+        };
+        if let Some((j, log)) = nats_log {
+            restored = replay(&mut engine, &log)?;
             journal = Some(gate::EditJournal::Nats(j));
         }
         if let Some(dir) = &journal_dir {
@@ -329,13 +333,7 @@ pub async fn start(options: ServeOptions) -> Result<Running, StartError> {
             for note in &recovery.notes {
                 tracing::warn!("journal: {note}");
             }
-            for e in &log.edits {
-                engine.apply(&e.edit).map_err(|error| StartError::Restore {
-                    line: e.line,
-                    error,
-                })?;
-            }
-            restored = log.edits.len();
+            restored = replay(&mut engine, &log)?;
             journal = Some(gate::EditJournal::File(j));
         }
         Ok::<_, StartError>((engine, journal, restored))

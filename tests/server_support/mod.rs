@@ -462,7 +462,6 @@ pub fn spawn_serve(
     args: &[&std::ffi::OsStr],
     stderr: std::process::Stdio,
 ) -> (std::process::Child, SocketAddr) {
-    use std::io::BufRead;
     let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_kiln"))
         .arg("serve")
         .args(["--listen", "127.0.0.1:0"])
@@ -471,17 +470,36 @@ pub fn spawn_serve(
         .stderr(stderr)
         .spawn()
         .unwrap();
+    let addr = listening_address(&mut child);
+    (child, addr)
+}
+
+/// The address in the `listening on http://ADDR` line a kiln process prints first on its
+/// (piped) stdout.
+pub fn listening_address(child: &mut std::process::Child) -> SocketAddr {
+    use std::io::BufRead;
     let mut line = String::new();
     std::io::BufReader::new(child.stdout.take().unwrap())
         .read_line(&mut line)
         .unwrap();
-    let addr = line
-        .trim()
+    line.trim()
         .strip_prefix("listening on http://")
         .unwrap_or_else(|| panic!("unexpected first line {line:?}"))
         .parse()
-        .unwrap();
-    (child, addr)
+        .unwrap()
+}
+
+/// Edit `i` of a crash test's session: an object added (it gets id 7), then moves of the
+/// short box by name.
+pub fn session_edit(i: usize) -> Value {
+    if i == 0 {
+        return json!({"type": "edit", "id": i, "edit": {"edit": "add_object",
+            "name": "added_box", "mesh": "short_box", "materials": ["white"],
+            "transform": {"translation": [-0.5, 0.3, 0.6], "scale": [0.5, 0.5, 0.5]}}});
+    }
+    let x = -0.3 + 0.05 * i as f32;
+    json!({"type": "edit", "id": i, "edit": {"edit": "move_object", "object": "short_box",
+        "transform": {"translation": [x, 0.3, 0.35]}}})
 }
 
 /// The bits of a page's values, to compare lightmaps exactly.
