@@ -64,6 +64,22 @@ async fn start_nats(bin: &Path, dir: &Path) -> Nats {
     }
 }
 
+/// `kiln serve` flags for a small, quick bake of demo `demo` at `density` texels/m.
+fn small_bake<'a>(demo: &'a str, density: &'a str) -> Vec<&'a str> {
+    vec![
+        "--demo",
+        demo,
+        "--device",
+        "cpu",
+        "--paths",
+        "2000",
+        "--budget",
+        "48",
+        "--texel-density",
+        density,
+    ]
+}
+
 const TOKEN: &str = "nats-test-token-0123456789";
 
 /// What a test runs in: its directory (the editors' token in `token` there) and a
@@ -89,22 +105,8 @@ async fn setup(name: &str) -> Option<(PathBuf, PathBuf, Nats)> {
 
 fn spawn(nats: &str, demo: &str, token_file: &Path, stderr: &Path) -> (Child, SocketAddr) {
     let log = std::fs::File::create(stderr).unwrap();
-    let args = [
-        "--demo",
-        demo,
-        "--device",
-        "cpu",
-        "--paths",
-        "2000",
-        "--budget",
-        "48",
-        "--texel-density",
-        "4",
-        "--nats",
-        nats,
-        "--nats-log",
-        "crash-test",
-    ];
+    let mut args = small_bake(demo, "4");
+    args.extend(["--nats", nats, "--nats-log", "crash-test"]);
     let mut args: Vec<&OsStr> = args.iter().map(OsStr::new).collect();
     args.extend([OsStr::new("--token-file"), token_file.as_os_str()]);
     spawn_serve(&args, Stdio::from(log))
@@ -192,18 +194,7 @@ async fn a_killed_server_restarts_on_its_nats_log_and_converges_to_the_same_ligh
     // The same edits, uninterrupted, without NATS.
     let (mut child, addr) = {
         let log = std::fs::File::create(base.join("reference.log")).unwrap();
-        let args = [
-            "--demo",
-            "cornell",
-            "--device",
-            "cpu",
-            "--paths",
-            "2000",
-            "--budget",
-            "48",
-            "--texel-density",
-            "4",
-        ];
+        let args = small_bake("cornell", "4");
         let mut args: Vec<&OsStr> = args.iter().map(OsStr::new).collect();
         args.extend([OsStr::new("--token-file"), token_file.as_os_str()]);
         spawn_serve(&args, Stdio::from(log))
@@ -258,65 +249,43 @@ fn spawn_front(
     log: &Path,
 ) -> (Child, SocketAddr) {
     let shards = shards.to_string();
-    let front_args = [
-        "--demo",
-        "cornell",
-        "--device",
-        "cpu",
-        "--paths",
-        "2000",
-        "--budget",
-        "48",
-        "--texel-density",
-        "16",
-        "--nats",
-        nats,
-        "--nats-log",
-        key,
-        "--shards",
-        &shards,
-    ];
+    let mut front_args = small_bake("cornell", "16");
+    front_args.extend(["--nats", nats, "--nats-log", key, "--shards", &shards]);
     let mut args: Vec<&OsStr> = front_args.iter().map(OsStr::new).collect();
     args.extend([OsStr::new("--token-file"), token_file.as_os_str()]);
     spawn_serve(&args, Stdio::from(std::fs::File::create(log).unwrap()))
 }
 
-/// `kiln worker` on log `key` with `args` (its shard or shards).
+/// The `kiln worker` command on log `key` with `args` (its shard or shards), its stderr to
+/// `log`.
+fn worker_command(nats: &str, key: &str, args: &[&str], log: &Path) -> std::process::Command {
+    let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_kiln"));
+    c.args([
+        "worker",
+        "--nats",
+        nats,
+        "--nats-log",
+        key,
+        "--device",
+        "cpu",
+    ])
+    .args(args)
+    .stderr(Stdio::from(std::fs::File::create(log).unwrap()));
+    c
+}
+
 fn spawn_worker(nats: &str, key: &str, args: &[&str], log: &Path) -> Child {
-    std::process::Command::new(env!("CARGO_BIN_EXE_kiln"))
-        .args([
-            "worker",
-            "--nats",
-            nats,
-            "--nats-log",
-            key,
-            "--device",
-            "cpu",
-        ])
-        .args(args)
+    worker_command(nats, key, args, log)
         .stdout(Stdio::null())
-        .stderr(Stdio::from(std::fs::File::create(log).unwrap()))
         .spawn()
         .unwrap()
 }
 
-/// `kiln worker` on log `key` with `args`, serving `/healthz` and `/metrics`: with the
-/// address it printed.
+/// A worker serving `/healthz` and `/metrics`, with the address it printed.
 fn spawn_listening_worker(nats: &str, key: &str, args: &[&str], log: &Path) -> (Child, SocketAddr) {
-    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_kiln"))
-        .args([
-            "worker",
-            "--nats",
-            nats,
-            "--nats-log",
-            key,
-            "--device",
-            "cpu",
-        ])
+    let mut child = worker_command(nats, key, args, log)
         .args(["--listen", "127.0.0.1:0"])
-        .args(args)
         .stdout(Stdio::piped())
-        .stderr(Stdio::from(std::fs::File::create(log).unwrap()))
         .spawn()
         .unwrap();
     let addr = listening_address(&mut child);
