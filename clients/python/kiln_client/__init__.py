@@ -10,7 +10,7 @@
 """
 
 from .client import Client, KilnError, http_url, upload_scene, ws_url
-from .frames import Frame, FrameError, decode_frame
+from .frames import Frame, FrameError, decode_frame, decode_frames
 from .pages import PageCache
 
-__all__ = ["Client", "KilnError", "http_url", "upload_scene", "ws_url", "Frame", "FrameError", "decode_frame", "PageCache"]
+__all__ = ["Client", "KilnError", "http_url", "upload_scene", "ws_url", "Frame", "FrameError", "decode_frame", "decode_frames", "PageCache"]

@@ -13,7 +13,7 @@ from typing import Any
 from websockets.asyncio.client import connect as ws_connect
 from websockets.exceptions import ConnectionClosed
 
-from .frames import decode_frame
+from .frames import decode_frames
 from .pages import PageCache
 
 
@@ -184,11 +184,16 @@ class Client:
         return await self._moves.flush()
 
     async def subscribe(self, encoding: str = "f32", pages: list[int] | None = None,
-                        region: dict | None = None, tile_estimates: bool = False) -> dict:
-        """Subscribes; the pages in `self.cache` follow the server from the snapshot on."""
+                        region: dict | None = None, tile_estimates: bool = False,
+                        batch_bytes: int = 0) -> dict:
+        """Subscribes; the pages in `self.cache` follow the server from the snapshot on.
+        `batch_bytes` asks for frames packed into messages of up to that many bytes (fewer,
+        larger websocket messages for large pages; proto/tile-frame.md)."""
         self.cache = PageCache(self.welcome["pages"])
         message: dict = {"type": "subscribe", "encoding": encoding,
                          "tile_estimates": tile_estimates}
+        if batch_bytes:
+            message["batch_bytes"] = batch_bytes
         if pages is not None:
             message["pages"] = pages
         if region is not None:
@@ -232,7 +237,8 @@ class Client:
             async for raw in self.ws:
                 if isinstance(raw, bytes):
                     if self.cache is not None:
-                        self.cache.add(decode_frame(raw))
+                        for frame in decode_frames(raw):
+                            self.cache.add(frame)
                     continue
                 message = json.loads(raw)
                 if self.schemas:

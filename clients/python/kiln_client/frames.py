@@ -82,3 +82,22 @@ def decode_frame(data: bytes) -> Frame:
         texels = decode_rgbe(np.frombuffer(payload, dtype=np.uint8).reshape(height, width, 4))
     return Frame(ENCODINGS[encoding], bool(flags & 1), page, tile_x, tile_y, tile_size, width,
                  height, seq, scale, texels)
+
+
+def decode_frames(data: bytes) -> list[Frame]:
+    """Decodes one binary websocket message: one frame, or (a subscription with
+    `batch_bytes`) several back to back, each read by its header's payload length; raises
+    FrameError naming what is wrong."""
+    frames = []
+    offset = 0
+    view = memoryview(data)
+    while offset < len(data):
+        if len(data) - offset < HEADER.size:
+            raise FrameError(f"{len(data) - offset} bytes at {offset}: shorter than a header")
+        payload_len = HEADER.unpack_from(data, offset)[-1]
+        end = offset + HEADER.size + payload_len
+        if end > len(data):
+            raise FrameError(f"a frame at {offset} runs {end - len(data)} bytes past the message")
+        frames.append(decode_frame(bytes(view[offset:end])))
+        offset = end
+    return frames

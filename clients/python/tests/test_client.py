@@ -25,12 +25,13 @@ def run(coro):
     return asyncio.run(asyncio.wait_for(coro, 120))
 
 
-@pytest.mark.parametrize("encoding", ["f32", "f16", "rgbe"])
-def test_every_encoding_decodes_to_the_servers_exr(server, encoding):
+@pytest.mark.parametrize("encoding,batch_bytes", [("f32", 0), ("f16", 0), ("rgbe", 0),
+                                                  ("f32", 1 << 20)])
+def test_every_encoding_decodes_to_the_servers_exr(server, encoding, batch_bytes):
     async def go():
         async with await Client.connect(server.url, "editor", server.token,
                                         schema_dir=SCHEMA_DIR) as c:
-            await c.subscribe(encoding)
+            await c.subscribe(encoding, batch_bytes=batch_bytes)
             await c.edit(MOVE)
             await c.wait_converged()
             return c.cache.pages[0].copy()
@@ -119,6 +120,23 @@ def test_malformed_frames_are_refused_with_the_problem_named():
                        (b"KLTF\x02\x00" + bytes(34), "version")]:
         with pytest.raises(FrameError, match=says):
             decode_frame(data)
+
+
+def test_a_message_of_several_frames_decodes_to_each_and_a_cut_one_is_refused():
+    from kiln_client import FrameError, decode_frames
+    from kiln_client.frames import HEADER
+
+    def frame(tile_x, value):
+        texels = np.full((2, 3, 3), value, dtype="<f4")
+        header = HEADER.pack(b"KLTF", 1, 0, 0, 0, tile_x, 0, 64, 3, 2, 0, 7, 1.0,
+                             texels.nbytes)
+        return header + texels.tobytes()
+
+    message = frame(0, 1.5) + frame(1, 2.5)
+    frames = decode_frames(message)
+    assert [(f.tile_x, float(f.texels[1, 2, 0])) for f in frames] == [(0, 1.5), (1, 2.5)]
+    with pytest.raises(FrameError, match="past the message"):
+        decode_frames(message[:-1])
 
 
 def test_the_command_line_sends_a_log_and_watches(server, tmp_path):
