@@ -377,10 +377,11 @@ pub async fn start(options: ServeOptions) -> Result<Running, StartError> {
     };
     // A sharded bake's front takes its tiles from the workers on the bus.
     if let (Some(_), Some(n)) = (&shared.shards, &nats) {
-        let (engine, url) = (commands.clone(), n.url.clone());
+        let (engine, url, shared) = (commands.clone(), n.url.clone(), shared.clone());
         let key = nats_key.clone();
         tokio::spawn(async move {
-            if let Err(e) = crate::sharding::front::follow_workers(&url, &key, engine).await {
+            if let Err(e) = crate::sharding::front::follow_workers(&url, &key, shared, engine).await
+            {
                 tracing::error!("sharded bake: following the workers failed: {e}");
             }
         });

@@ -150,9 +150,11 @@ impl Worker {
         loop {
             let busy = !self.pacing.paused && !self.engine.converged();
             // Take every waiting command before the next step: edits are never queued behind
-            // more than one step.
+            // more than one step. Idle, wait for the first, then take what else is waiting
+            // (a sharded bake's tiles come in bursts: one publication for all of them).
+            let mut waited = false;
             loop {
-                let cmd = if busy {
+                let cmd = if busy || waited {
                     match commands.try_recv() {
                         Ok(c) => c,
                         Err(TryRecvError::Empty) => break,
@@ -238,11 +240,7 @@ impl Worker {
                         });
                     }
                 }
-                if busy {
-                    continue;
-                }
-                // Idle: one command at a time, then look at the engine again.
-                break;
+                waited = true;
             }
             let mut stepped = false;
             if !self.pacing.paused && !self.engine.converged() {

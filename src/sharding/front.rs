@@ -42,6 +42,7 @@ impl Shards {
 pub async fn follow_workers(
     url: &str,
     key: &str,
+    shared: std::sync::Arc<crate::server::worker::Shared>,
     engine: std::sync::mpsc::Sender<Command>,
 ) -> Result<(), String> {
     use futures_util::StreamExt;
@@ -74,6 +75,11 @@ pub async fn follow_workers(
             // The journal's own records, the leases.
             continue;
         };
+        // Counted as queued, as the gate counts its commands (the engine thread counts down).
+        shared
+            .metrics
+            .command_queue
+            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         if engine.send(command).is_err() {
             return Ok(());
         }
