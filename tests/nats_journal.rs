@@ -121,21 +121,7 @@ async fn a_killed_server_restarts_on_its_nats_log_and_converges_to_the_same_ligh
     let stderr = base.join("serve.log");
 
     let (mut child, addr) = spawn(&nats.url, "cornell", &token_file, &stderr);
-    let mut editor = Client::connect(addr).await;
-    assert_eq!(editor.hello("editor", Some(token)).await["type"], "welcome");
-    let mut acked = 0;
-    for i in 0..4 {
-        let r = editor.request(session_edit(i)).await;
-        assert_eq!(r["type"], "ack", "{r}");
-        assert_eq!(r["journal_length"], i + 1);
-        acked += 1;
-    }
-    // More edits in flight, then SIGKILL before their acks are read.
-    for i in 4..8 {
-        editor.send(session_edit(i)).await;
-    }
-    child.kill().unwrap();
-    child.wait().unwrap();
+    let acked = acknowledged_then_killed(addr, token, &mut child).await;
 
     // The stream holds the journal's records: what `kiln replay` would read from a file.
     let (origin, scene, log) = kiln::journal::nats::read(&nats.url, "crash-test")
@@ -306,6 +292,18 @@ fn sharded_edits() -> Vec<serde_json::Value> {
     ]
 }
 
+/// Sends `edits` to the server at `addr` as an editor, each acknowledged.
+async fn send_edits(addr: SocketAddr, edits: &[serde_json::Value]) {
+    let mut editor = Client::connect(addr).await;
+    editor.hello("editor", Some(TOKEN)).await;
+    for (i, e) in edits.iter().enumerate() {
+        let r = editor
+            .request(json!({"type": "edit", "id": i, "edit": e}))
+            .await;
+        assert_eq!(r["type"], "ack", "{r}");
+    }
+}
+
 /// One engine on log `key`'s scene and settings with `edits`, converged.
 async fn one_engine(nats: &str, key: &str, edits: &[serde_json::Value]) -> kiln::engine::Engine {
     let (origin, _, _) = kiln::journal::nats::read(nats, key).await.unwrap().unwrap();
@@ -356,7 +354,6 @@ async fn workers_on_the_bus_bake_their_shards_of_one_lightmap() {
     let Some((base, token_file, nats)) = setup("nats-workers").await else {
         return;
     };
-    let token = TOKEN;
     let (mut front, addr) = spawn_front(
         &nats.url,
         "sharded",
@@ -374,14 +371,7 @@ async fn workers_on_the_bus_bake_their_shards_of_one_lightmap() {
     };
     let mut workers: Vec<Child> = (0..3).map(worker).collect();
     let edits = sharded_edits();
-    let mut editor = Client::connect(addr).await;
-    editor.hello("editor", Some(token)).await;
-    for (i, e) in edits.iter().enumerate() {
-        let r = editor
-            .request(json!({"type": "edit", "id": i, "edit": e}))
-            .await;
-        assert_eq!(r["type"], "ack", "{r}");
-    }
+    send_edits(addr, &edits).await;
 
     let mut tiles: BTreeMap<(u32, u32, u32), HeldTile> = BTreeMap::new();
     let mut dead: Option<u32> = None;
@@ -502,7 +492,6 @@ async fn a_waiting_worker_takes_over_a_dead_ones_lease() {
     let Some((base, token_file, nats)) = setup("nats-leases").await else {
         return;
     };
-    let token = TOKEN;
     let (mut front, addr) =
         spawn_front(&nats.url, "leased", 3, &token_file, &base.join("front.log"));
     let bus = async_nats::connect(nats.url.as_str()).await.unwrap();
@@ -519,14 +508,7 @@ async fn a_waiting_worker_takes_over_a_dead_ones_lease() {
         })
         .unzip();
     let edits = sharded_edits();
-    let mut editor = Client::connect(addr).await;
-    editor.hello("editor", Some(token)).await;
-    for (i, e) in edits.iter().enumerate() {
-        let r = editor
-            .request(json!({"type": "edit", "id": i, "edit": e}))
-            .await;
-        assert_eq!(r["type"], "ack", "{r}");
-    }
+    send_edits(addr, &edits).await;
     // Who holds which shard, from their statuses.
     let mut holder: BTreeMap<u64, u32> = BTreeMap::new();
     let start = Instant::now();

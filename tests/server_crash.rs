@@ -43,21 +43,7 @@ async fn a_killed_server_restarts_on_its_journal_and_converges_to_the_same_light
     let journal = base.join("journal");
 
     let (mut child, addr) = spawn(&journal, &token_file);
-    let mut editor = Client::connect(addr).await;
-    assert_eq!(editor.hello("editor", Some(token)).await["type"], "welcome");
-    let mut acked = 0;
-    for i in 0..4 {
-        let r = editor.request(session_edit(i)).await;
-        assert_eq!(r["type"], "ack", "{r}");
-        assert_eq!(r["journal_length"], i + 1);
-        acked += 1;
-    }
-    // More edits in flight, then SIGKILL before their acks are read.
-    for i in 4..8 {
-        editor.send(session_edit(i)).await;
-    }
-    child.kill().unwrap();
-    child.wait().unwrap();
+    let acked = acknowledged_then_killed(addr, token, &mut child).await;
     // What a crash part way through writing a record of three edits leaves: its header
     // and one of its edits. It was never acknowledged, so none of it may come back.
     let edits_file = journal.join("edits.jsonl");

@@ -80,6 +80,26 @@ async fn connect(url: &str) -> Result<jetstream::Context, JournalError> {
     Ok(jetstream::new(client))
 }
 
+/// The stream's last sequence: the SEQ of the last record.
+async fn last_sequence(stream: &stream::Stream) -> Result<u64, JournalError> {
+    Ok(stream
+        .get_info()
+        .await
+        .map_err(|e| nats_error("reading the stream's state")(&e))?
+        .state
+        .last_sequence)
+}
+
+/// Record `seq`'s text, as it was appended.
+async fn record_text(stream: &stream::Stream, seq: u64) -> Result<String, JournalError> {
+    let m = stream
+        .get_raw_message(seq)
+        .await
+        .map_err(|e| JournalError::Nats(format!("reading record {seq}: {e}")))?;
+    String::from_utf8(m.payload.to_vec())
+        .map_err(|_| JournalError::Damaged(format!("record {seq} is not UTF-8 text")))
+}
+
 /// Every record the stream holds, read in order and checked like a journal file.
 async fn read_stream(
     js: &jetstream::Context,
@@ -89,21 +109,10 @@ async fn read_stream(
     let Ok(stream) = js.get_stream(&name).await else {
         return Ok(None);
     };
-    let last = stream
-        .get_info()
-        .await
-        .map_err(|e| nats_error("reading the stream's state")(&e))?
-        .state
-        .last_sequence;
+    let last = last_sequence(&stream).await?;
     let mut text = String::new();
     for seq in 1..=last {
-        let m = stream
-            .get_raw_message(seq)
-            .await
-            .map_err(|e| JournalError::Nats(format!("reading record {seq} of {name}: {e}")))?;
-        text.push_str(std::str::from_utf8(&m.payload).map_err(|_| {
-            JournalError::Damaged(format!("{name} message {seq} is not UTF-8 text"))
-        })?);
+        text.push_str(&record_text(&stream, seq).await?);
     }
     let log = read_edits(&text).map_err(|(line, message)| JournalError::Parse {
         file: format!("nats:{name}").into(),
@@ -242,25 +251,20 @@ impl NatsJournal {
 }
 
 /// One record's edits, checked: its header names SEQ `seq` and as many edits as follow,
-/// with their CRC ([module docs](super)).
+/// with their CRC ([module docs](super); the file journal's header parser and checksum).
 fn parse_record(text: &str, seq: u64) -> Result<Vec<Edit>, String> {
     let mut lines = text.lines();
     let header = lines.next().unwrap_or_default();
-    let fields: Vec<&str> = header.split_whitespace().collect();
-    let [_, "record", s, n, crc] = fields[..] else {
-        return Err(format!("record {seq}: its header is {header:?}"));
-    };
-    if s.parse::<u64>().ok() != Some(seq) {
-        return Err(format!("record {seq}: its header says {s}"));
-    }
+    let (s, n, crc) = super::record_header(header)
+        .unwrap_or_else(|| Err(format!("record {seq}: its header is {header:?}")))?;
     let edit_lines: Vec<&str> = lines.collect();
-    if n.parse::<usize>().ok() != Some(edit_lines.len()) {
+    if s != seq || n != edit_lines.len() {
         return Err(format!(
-            "record {seq}: {} edits for a header of {n}",
+            "record {seq}: its header says record {s} of {n} edits, with {} after it",
             edit_lines.len()
         ));
     }
-    if u32::from_str_radix(crc, 16).ok() != Some(super::record_crc(edit_lines.iter().copied())) {
+    if super::record_crc(edit_lines.iter().copied()) != crc {
         return Err(format!("record {seq}: the checksum does not match"));
     }
     edit_lines
@@ -280,23 +284,11 @@ impl Follower {
     /// The records appended since the last call (none while the log has not grown), each's
     /// edits in order.
     pub async fn next_records(&mut self) -> Result<Vec<Vec<Edit>>, JournalError> {
-        let last = self
-            .stream
-            .get_info()
-            .await
-            .map_err(|e| nats_error("reading the stream's state")(&e))?
-            .state
-            .last_sequence;
+        let last = last_sequence(&self.stream).await?;
         let mut out = Vec::new();
         for seq in self.records + 1..=last {
-            let m = self
-                .stream
-                .get_raw_message(seq)
-                .await
-                .map_err(|e| JournalError::Nats(format!("reading record {seq}: {e}")))?;
-            let text = std::str::from_utf8(&m.payload)
-                .map_err(|_| JournalError::Damaged(format!("record {seq} is not UTF-8 text")))?;
-            out.push(parse_record(text, seq).map_err(JournalError::Damaged)?);
+            let text = record_text(&self.stream, seq).await?;
+            out.push(parse_record(&text, seq).map_err(JournalError::Damaged)?);
             self.records = seq;
         }
         Ok(out)

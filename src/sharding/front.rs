@@ -10,7 +10,7 @@ use std::collections::BTreeMap;
 use std::sync::Mutex;
 
 /// What the front knows of its shards (written by the engine thread, in bus order).
-#[derive(Debug, Default)]
+#[derive(Debug)]
 pub struct Shards {
     /// How many shards the bake is cut into.
     pub count: u32,

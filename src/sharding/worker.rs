@@ -131,13 +131,14 @@ async fn work(
                 engine.apply(e)?;
             }
         }
-        let converged = engine.converged();
-        if !converged {
+        if !engine.converged() {
             engine.step(o.budget)?;
             o.state.steps.fetch_add(1, Relaxed);
         }
+        let converged = engine.converged();
+        let evaluations: u64 = engine.evaluations_by_object().iter().sum();
         let mut dirty = engine.take_dirty_tiles();
-        if !sent_whole && engine.converged() {
+        if !sent_whole && converged {
             dirty = all_tiles(&engine);
             sent_whole = true;
         }
@@ -167,11 +168,9 @@ async fn work(
         }
         o.state.epoch.store(epoch, Relaxed);
         o.state.records.store(follower.records, Relaxed);
-        o.state.converged.store(engine.converged(), Relaxed);
-        o.state
-            .evaluations
-            .store(engine.evaluations_by_object().iter().sum(), Relaxed);
-        let now = (follower.records, engine.converged());
+        o.state.converged.store(converged, Relaxed);
+        o.state.evaluations.store(evaluations, Relaxed);
+        let now = (follower.records, converged);
         if told != Some(now) || !now.1 {
             let status = Status {
                 shard: [shard.index, shard.count],
@@ -179,7 +178,7 @@ async fn work(
                 epoch,
                 records: follower.records,
                 converged: now.1,
-                evaluations: engine.evaluations_by_object().iter().sum(),
+                evaluations,
             };
             client
                 .publish(

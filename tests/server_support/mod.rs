@@ -489,6 +489,29 @@ pub fn listening_address(child: &mut std::process::Child) -> SocketAddr {
         .unwrap()
 }
 
+/// A crash test's session on the server at `addr`: edits 0..4 acknowledged one by one (each
+/// journaled, `journal_length` counting them), 4..8 sent without waiting, then the server
+/// SIGKILLed before their acks are read. Returns the acknowledged count.
+pub async fn acknowledged_then_killed(
+    addr: SocketAddr,
+    token: &str,
+    server: &mut std::process::Child,
+) -> u64 {
+    let mut editor = Client::connect(addr).await;
+    assert_eq!(editor.hello("editor", Some(token)).await["type"], "welcome");
+    for i in 0..4 {
+        let r = editor.request(session_edit(i)).await;
+        assert_eq!(r["type"], "ack", "{r}");
+        assert_eq!(r["journal_length"], i + 1);
+    }
+    for i in 4..8 {
+        editor.send(session_edit(i)).await;
+    }
+    server.kill().unwrap();
+    server.wait().unwrap();
+    4
+}
+
 /// Edit `i` of a crash test's session: an object added (it gets id 7), then moves of the
 /// short box by name.
 pub fn session_edit(i: usize) -> Value {
