@@ -64,22 +64,6 @@ async fn start_nats(bin: &Path, dir: &Path) -> Nats {
     }
 }
 
-/// `kiln serve` flags for a small, quick bake of demo `demo` at `density` texels/m.
-fn small_bake<'a>(demo: &'a str, density: &'a str) -> Vec<&'a str> {
-    vec![
-        "--demo",
-        demo,
-        "--device",
-        "cpu",
-        "--paths",
-        "2000",
-        "--budget",
-        "48",
-        "--texel-density",
-        density,
-    ]
-}
-
 const TOKEN: &str = "nats-test-token-0123456789";
 
 /// What a test runs in: its directory (the editors' token in `token` there) and a
@@ -292,6 +276,18 @@ fn sharded_edits() -> Vec<serde_json::Value> {
     ]
 }
 
+/// Kills the workers, the front and NATS, and removes the test's directory.
+fn stop(workers: Vec<Child>, mut front: Child, nats: Nats, base: &Path) {
+    for mut w in workers {
+        let _ = w.kill();
+        let _ = w.wait();
+    }
+    front.kill().unwrap();
+    front.wait().unwrap();
+    drop(nats);
+    std::fs::remove_dir_all(base).unwrap();
+}
+
 /// Sends `edits` to the server at `addr` as an editor, each acknowledged.
 async fn send_edits(addr: SocketAddr, edits: &[serde_json::Value]) {
     let mut editor = Client::connect(addr).await;
@@ -354,7 +350,7 @@ async fn workers_on_the_bus_bake_their_shards_of_one_lightmap() {
     let Some((base, token_file, nats)) = setup("nats-workers").await else {
         return;
     };
-    let (mut front, addr) = spawn_front(
+    let (front, addr) = spawn_front(
         &nats.url,
         "sharded",
         3,
@@ -472,14 +468,7 @@ async fn workers_on_the_bus_bake_their_shards_of_one_lightmap() {
         "bus: {bus_messages} messages, {bus_bytes} bytes for {} edits; evaluations per shard {evaluations:?}",
         edits.len()
     );
-    for mut w in workers {
-        let _ = w.kill();
-        let _ = w.wait();
-    }
-    front.kill().unwrap();
-    front.wait().unwrap();
-    drop(nats);
-    std::fs::remove_dir_all(&base).unwrap();
+    stop(workers, front, nats, &base);
 }
 
 /// Four workers take the three shards through leases; the fourth waits. When the worker of
@@ -492,8 +481,7 @@ async fn a_waiting_worker_takes_over_a_dead_ones_lease() {
     let Some((base, token_file, nats)) = setup("nats-leases").await else {
         return;
     };
-    let (mut front, addr) =
-        spawn_front(&nats.url, "leased", 3, &token_file, &base.join("front.log"));
+    let (front, addr) = spawn_front(&nats.url, "leased", 3, &token_file, &base.join("front.log"));
     let bus = async_nats::connect(nats.url.as_str()).await.unwrap();
     let mut status = bus.subscribe("kiln.leased.status").await.unwrap();
     let (mut workers, ports): (Vec<Child>, Vec<SocketAddr>) = (0..4)
@@ -580,12 +568,5 @@ async fn a_waiting_worker_takes_over_a_dead_ones_lease() {
     assert_eq!(value("kiln_worker_shard_index"), 1);
     assert!(value("kiln_worker_evaluations_total") > 0);
     assert!(value("kiln_worker_tiles_published_total") > 0);
-    for mut w in workers {
-        let _ = w.kill();
-        let _ = w.wait();
-    }
-    front.kill().unwrap();
-    front.wait().unwrap();
-    drop(nats);
-    std::fs::remove_dir_all(&base).unwrap();
+    stop(workers, front, nats, &base);
 }

@@ -14,19 +14,10 @@ use std::process::{Child, Stdio};
 /// Starts `kiln serve` on a journal; its stderr goes to `stderr.log` beside the journal.
 fn spawn(journal: &Path, token_file: &Path) -> (Child, SocketAddr) {
     let log = std::fs::File::create(journal.with_extension("stderr.log")).unwrap();
-    let args = [
-        "--demo",
-        "cornell",
-        "--device",
-        "cpu",
-        "--paths",
-        "2000",
-        "--budget",
-        "48",
-        "--texel-density",
-        "4",
-    ];
-    let mut args: Vec<&OsStr> = args.iter().map(OsStr::new).collect();
+    let mut args: Vec<&OsStr> = small_bake("cornell", "4")
+        .into_iter()
+        .map(OsStr::new)
+        .collect();
     args.extend([OsStr::new("--journal"), journal.as_os_str()]);
     args.extend([OsStr::new("--token-file"), token_file.as_os_str()]);
     spawn_serve(&args, Stdio::from(log))

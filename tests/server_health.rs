@@ -16,21 +16,9 @@ async fn a_failed_engine_answers_503_and_says_why_on_stderr() {
     std::fs::create_dir_all(&dir).unwrap();
     let log_path = dir.join("stderr.log");
     let log = std::fs::File::create(&log_path).unwrap();
-    let args = [
-        "--demo",
-        "cornell",
-        "--device",
-        "cpu",
-        "--paths",
-        "2000",
-        "--budget",
-        "48",
-        "--texel-density",
-        "4",
-        "--step-updates",
-        "2",
-    ];
-    let args: Vec<&OsStr> = args.iter().map(OsStr::new).collect();
+    let mut args = small_bake("cornell", "4");
+    args.extend(["--step-updates", "2"]);
+    let args: Vec<&OsStr> = args.into_iter().map(OsStr::new).collect();
 
     // A healthy server first: 200, status ok, no reasons, and the process metrics.
     let (mut child, addr) = spawn_serve(&args, Stdio::null());

@@ -489,6 +489,22 @@ pub fn listening_address(child: &mut std::process::Child) -> SocketAddr {
         .unwrap()
 }
 
+/// `kiln serve` flags for a small, quick bake of demo `demo` at `density` texels/m.
+pub fn small_bake<'a>(demo: &'a str, density: &'a str) -> Vec<&'a str> {
+    vec![
+        "--demo",
+        demo,
+        "--device",
+        "cpu",
+        "--paths",
+        "2000",
+        "--budget",
+        "48",
+        "--texel-density",
+        density,
+    ]
+}
+
 /// A crash test's session on the server at `addr`: edits 0..4 acknowledged one by one (each
 /// journaled, `journal_length` counting them), 4..8 sent without waiting, then the server
 /// SIGKILLed before their acks are read. Returns the acknowledged count.
