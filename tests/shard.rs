@@ -137,3 +137,79 @@ fn shards_put_together_are_one_engine_bit_for_bit() {
     // split one engine's evaluations exactly: none is done twice, none left out.
     assert_eq!(sum, all, "shards together, one engine");
 }
+
+/// Issue 20, snapshots: a shard taken over from its snapshot (an engine that tracked the
+/// bake without a texel up to the snapshot's record, then took the sums over) goes on bit
+/// for bit as the engine that baked it — through a power change (which the baking engine
+/// does from recorded terms, the resumed one by evaluating), another move and an object
+/// that grows the atlas — having evaluated nothing to get there.
+#[test]
+fn a_shard_resumed_from_its_snapshot_goes_on_as_the_one_that_baked_it() {
+    use kiln::sharding::snapshot::Snapshot;
+    let shard = Shard::new(1, SHARDS).unwrap();
+    let total = |e: &Engine| e.evaluations_by_object().iter().sum::<u64>();
+    let moved = |x: f32| Edit::MoveObject {
+        object: Ref::Id(ObjectId(6)),
+        transform: Transform {
+            translation: [x, 0.3, 0.5],
+            rotation: [0.0, 0.2, 0.0, 0.98],
+            scale: [1.0; 3],
+        },
+    };
+    let mut baked = Engine::new(demo::cornell(), settings(), Backend::Cpu).unwrap();
+    baked.restrict_to(shard).unwrap();
+    converge(&mut baked);
+    baked.apply(&moved(0.1)).unwrap();
+    converge(&mut baked);
+    let taken = Snapshot::decode(&Snapshot::of(&baked, 1, 0x1234).encode()).unwrap();
+    assert_eq!(taken.header.records, 1);
+    assert_eq!(taken.header.record_crc, 0x1234);
+
+    let mut resumed = Engine::new(demo::cornell(), settings(), Backend::Cpu).unwrap();
+    resumed.restrict_to(Shard::NOTHING).unwrap();
+    resumed.apply(&moved(0.1)).unwrap();
+    // Not converged yet: refused, and nothing changes.
+    assert!(resumed.resume_shard(shard, &taken.tiles).is_err());
+    converge(&mut resumed);
+    assert_eq!(total(&resumed), 0, "tracking evaluates no texel");
+    taken.fits(&resumed).unwrap();
+    // Tiles that are not the shard's whole set are refused.
+    let short = &taken.tiles[..taken.tiles.len() - 1];
+    assert!(resumed.resume_shard(shard, short).is_err());
+    assert!(resumed
+        .resume_shard(Shard::new(2, SHARDS).unwrap(), &taken.tiles)
+        .is_err());
+    resumed.resume_shard(shard, &taken.tiles).unwrap();
+    assert_eq!(resumed.shard(), Some(shard));
+    assert_eq!(sums(&resumed), sums(&baked), "at the snapshot");
+
+    let later = [
+        Edit::ModifyLight {
+            light: Ref::Id(LightId(0)),
+            change: LightChange {
+                intensity: Some(Intensity::Lumens(1800.0)),
+                ..Default::default()
+            },
+        },
+        moved(-0.2),
+        serde_json::from_value(serde_json::json!({"edit": "add_object", "name": "plate",
+            "mesh": "short_box", "materials": ["white"],
+            "transform": {"translation": [0.0, 0.02, 0.0], "scale": [2.8, 0.05, 2.8]}}))
+        .unwrap(),
+    ];
+    let before = total(&baked);
+    for edit in &later {
+        for e in [&mut baked, &mut resumed] {
+            e.apply(edit).unwrap();
+            converge(e);
+        }
+        assert_eq!(sums(&resumed), sums(&baked), "after {edit:?}");
+        only_own(&resumed);
+    }
+    println!(
+        "shard {shard:?}: {before} pairs to the snapshot; after it, baked {} and resumed {}",
+        total(&baked) - before,
+        total(&resumed)
+    );
+    assert!(total(&resumed) > 0, "the later edits were evaluated");
+}

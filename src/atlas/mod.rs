@@ -172,7 +172,7 @@ pub struct TexelBlock {
 
 impl AtlasPage {
     /// Cuts the page's valid texels into [`TexelBlock`]s (row-major by square, then by chart).
-    fn cut_blocks(&self) -> Vec<TexelBlock> {
+    pub(crate) fn cut_blocks(&self) -> Vec<TexelBlock> {
         let mut blocks = Vec::new();
         let (w, h) = (self.width, self.height);
         for by in (0..h).step_by(BLOCK_SIDE as usize) {

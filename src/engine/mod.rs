@@ -549,6 +549,91 @@ impl Engine {
         Ok(())
     }
 
+    /// Takes over shard `shard` from a snapshot of its sums ([`crate::sharding::snapshot`])
+    /// instead of baking it again. This engine must have tracked the bake as
+    /// [`Shard::NOTHING`](crate::atlas::shard::Shard::NOTHING) up to the very journal record
+    /// the snapshot was taken at, and converged there: a converged engine holds every
+    /// selected node's current lights under the current epoch whatever edits led there, so
+    /// what it believes baked is what the snapshot's worker had baked, and the snapshot's
+    /// sums are those lights' exact sum. `tiles` must be every tile the shard owns on this
+    /// atlas, once each; anything else is refused and leaves the engine as it was.
+    ///
+    /// No record of terms survives: the tracking engine recorded none on these texels, so
+    /// every light is evaluated again when it leaves, as one that did not fit the budget.
+    pub fn resume_shard(
+        &mut self,
+        shard: crate::atlas::shard::Shard,
+        tiles: &[crate::sharding::bus::TileSums],
+    ) -> Result<(), EngineError> {
+        use crate::atlas::shard::Shard;
+        let refuse = |why: String| Err(EngineError::Shard(why));
+        if self.shard != Some(Shard::NOTHING) || !self.converged() {
+            return refuse("a shard resumes on an engine that tracked the bake, converged".into());
+        }
+        if shard == Shard::NOTHING {
+            return refuse("resuming the shard that owns nothing".into());
+        }
+        let mut owned = std::collections::BTreeSet::new();
+        for (p, page) in self.atlas.pages.iter().enumerate() {
+            let tiles_x = page.width.div_ceil(crate::lightmap::TILE_SIZE);
+            let tiles_y = page.height.div_ceil(crate::lightmap::TILE_SIZE);
+            for y in 0..tiles_y {
+                for x in 0..tiles_x {
+                    if shard.owns(p as u32, x, y, tiles_x) {
+                        owned.insert((p as u32, x, y));
+                    }
+                }
+            }
+        }
+        let mut given = std::collections::BTreeSet::new();
+        for t in tiles {
+            let key = (t.tile.page, t.tile.x, t.tile.y);
+            if !owned.contains(&key) || !given.insert(key) {
+                return refuse(format!(
+                    "tile ({}, {}) of page {} is not the shard's or comes twice",
+                    t.tile.x, t.tile.y, t.tile.page
+                ));
+            }
+            let page = &self.atlas.pages[t.tile.page as usize];
+            let (x0, y0) = (
+                t.tile.x * crate::lightmap::TILE_SIZE,
+                t.tile.y * crate::lightmap::TILE_SIZE,
+            );
+            let size = crate::lightmap::TILE_SIZE;
+            if t.width != size.min(page.width - x0)
+                || t.height != size.min(page.height - y0)
+                || t.sums.len() != (t.width * t.height) as usize
+            {
+                return refuse(format!(
+                    "tile ({}, {}) of page {} is {}×{} on another layout",
+                    t.tile.x, t.tile.y, t.tile.page, t.width, t.height
+                ));
+            }
+        }
+        if given.len() != owned.len() {
+            return refuse(format!(
+                "{} of the shard's {} tiles given",
+                given.len(),
+                owned.len()
+            ));
+        }
+        for page in &mut self.atlas.pages {
+            page.blocks = page.cut_blocks();
+        }
+        shard.restrict(&mut self.atlas);
+        self.shard = Some(shard);
+        for t in tiles {
+            let written = self.lightmap.set_tile(t.tile, t.width, t.height, &t.sums);
+            debug_assert!(written, "a checked tile fits");
+        }
+        for b in self.baked.values_mut() {
+            b.terms.iter_mut().for_each(|t| *t = None);
+        }
+        // Footprints were sampled while no texel was this engine's.
+        *self.footprints.lock().unwrap() = FootprintCache::default();
+        Ok(())
+    }
+
     /// Puts a tile another engine accumulated into this one's lightmap (the front of a
     /// sharded bake, whose own shard is [`crate::atlas::shard::Shard::NOTHING`]); false
     /// where this engine's atlas has no such tile yet (the edit that makes it not applied).

@@ -122,7 +122,7 @@ async fn read_stream(
     Ok(Some((log, last)))
 }
 
-async fn read_object(
+pub(crate) async fn read_object(
     store: &object_store::ObjectStore,
     name: &str,
 ) -> Result<Option<Vec<u8>>, JournalError> {
@@ -252,7 +252,7 @@ impl NatsJournal {
 
 /// One record's edits, checked: its header names SEQ `seq` and as many edits as follow,
 /// with their CRC ([module docs](super); the file journal's header parser and checksum).
-fn parse_record(text: &str, seq: u64) -> Result<Vec<Edit>, String> {
+fn parse_record(text: &str, seq: u64) -> Result<(Vec<Edit>, u32), String> {
     let mut lines = text.lines();
     let header = lines.next().unwrap_or_default();
     let (s, n, crc) = super::record_header(header)
@@ -267,10 +267,11 @@ fn parse_record(text: &str, seq: u64) -> Result<Vec<Edit>, String> {
     if super::record_crc(edit_lines.iter().copied()) != crc {
         return Err(format!("record {seq}: the checksum does not match"));
     }
-    edit_lines
+    let edits = edit_lines
         .iter()
         .map(|l| serde_json::from_str(l).map_err(|e| format!("record {seq}: {e}")))
-        .collect()
+        .collect::<Result<_, _>>()?;
+    Ok((edits, crc))
 }
 
 /// A log followed as it grows: the records after the ones already read.
@@ -278,18 +279,28 @@ pub struct Follower {
     stream: stream::Stream,
     /// SEQ of the last record read.
     pub records: u64,
+    /// The checksum of that record's edits (0 before the first): what ties a shard snapshot
+    /// to this log ([`crate::sharding::snapshot`]).
+    pub last_crc: u32,
 }
 
 impl Follower {
     /// The records appended since the last call (none while the log has not grown), each's
     /// edits in order.
     pub async fn next_records(&mut self) -> Result<Vec<Vec<Edit>>, JournalError> {
-        let last = last_sequence(&self.stream).await?;
+        self.records_through(u64::MAX).await
+    }
+
+    /// As [`Follower::next_records`], but none after record `last`.
+    pub async fn records_through(&mut self, last: u64) -> Result<Vec<Vec<Edit>>, JournalError> {
+        let last = last_sequence(&self.stream).await?.min(last);
         let mut out = Vec::new();
         for seq in self.records + 1..=last {
             let text = record_text(&self.stream, seq).await?;
-            out.push(parse_record(&text, seq).map_err(JournalError::Damaged)?);
+            let (edits, crc) = parse_record(&text, seq).map_err(JournalError::Damaged)?;
+            out.push(edits);
             self.records = seq;
+            self.last_crc = crc;
         }
         Ok(out)
     }
@@ -327,7 +338,11 @@ pub async fn follow(
     let Ok(stream) = js.get_stream(format!("KILN_{key}")).await else {
         return Ok(None);
     };
-    Ok(Some((origin, scene, Follower { stream, records: 0 })))
+    Ok(Some((origin, scene, Follower {
+            stream,
+            records: 0,
+            last_crc: 0,
+        })))
 }
 
 /// What a log holds, read without opening it for appending: its origin, the scene file it

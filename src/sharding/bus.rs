@@ -126,6 +126,9 @@ pub struct Status {
     pub converged: bool,
     /// Texel-light pairs it has evaluated.
     pub evaluations: u64,
+    /// The journal record of the snapshot it took its shard over from, if it did.
+    #[serde(default)]
+    pub resumed_from: Option<u64>,
 }
 
 #[cfg(test)]

@@ -21,6 +21,12 @@ pub struct WorkerState {
     pub evaluations: AtomicU64,
     pub tiles_published: AtomicU64,
     pub bytes_published: AtomicU64,
+    /// The journal record of the snapshot its shard was taken over from, if it was.
+    pub resumed_from: Mutex<Option<u64>>,
+    pub snapshots_written: AtomicU64,
+    /// The last snapshot written: its journal record and size in bytes.
+    pub snapshot_record: AtomicU64,
+    pub snapshot_bytes: AtomicU64,
     /// Why it stopped working (a lost lease, a failed step), if it did.
     pub failure: Mutex<Option<String>>,
 }
@@ -36,6 +42,9 @@ async fn healthz(State(s): State<Arc<WorkerState>>) -> Response {
         "epoch": s.epoch.load(Relaxed),
         "records": s.records.load(Relaxed),
         "converged": s.converged.load(Relaxed),
+        "resumed_from_record": *s.resumed_from.lock().unwrap(),
+        "snapshot_record": (s.snapshots_written.load(Relaxed) > 0)
+            .then(|| s.snapshot_record.load(Relaxed)),
         "reasons": failure.into_iter().collect::<Vec<_>>(),
     });
     let code = if body["status"] == "ok" {
@@ -113,6 +122,30 @@ async fn metrics(State(s): State<Arc<WorkerState>>) -> Response {
         "counter",
         "Bytes of tile-sums messages published.",
         s.bytes_published.load(Relaxed),
+    );
+    metric(
+        "kiln_worker_resumed_record",
+        "gauge",
+        "The journal record of the snapshot its shard was resumed from (0: baked from the start).",
+        s.resumed_from.lock().unwrap().unwrap_or(0),
+    );
+    metric(
+        "kiln_worker_snapshots_total",
+        "counter",
+        "Snapshots of its shard written.",
+        s.snapshots_written.load(Relaxed),
+    );
+    metric(
+        "kiln_worker_snapshot_record",
+        "gauge",
+        "The journal record of the last snapshot written.",
+        s.snapshot_record.load(Relaxed),
+    );
+    metric(
+        "kiln_worker_snapshot_bytes",
+        "gauge",
+        "The size of the last snapshot written.",
+        s.snapshot_bytes.load(Relaxed),
     );
     ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], out).into_response()
 }

@@ -10,4 +10,5 @@ pub mod bus;
 pub mod front;
 pub mod health;
 pub mod lease;
+pub mod snapshot;
 pub mod worker;

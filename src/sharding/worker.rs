@@ -7,10 +7,14 @@
 //! front is replaced whole.
 //!
 //! Its shard is given (`--shard I/N`) or taken through a lease (`--shards N`,
-//! [`super::lease`]): a worker waiting for a free shard takes over a dead one's. Not built
-//! yet: a worker that takes a shard over bakes from the log's start (no snapshots).
+//! [`super::lease`]): a worker waiting for a free shard takes over a dead one's. Every so
+//! often, converged, it writes its shard's sums as a [`super::snapshot`]; a worker that takes
+//! the shard over starts from the last one and bakes only what the later records change. A
+//! snapshot that does not fit the log (damaged, of another log, of another layout) is
+//! logged and passed over: the shard is then baked from the log's start.
 
 use super::bus::{self, Status, TileSums};
+use super::snapshot::{self, Snapshot};
 use crate::accumulate::Backend;
 use crate::atlas::shard::Shard;
 use crate::engine::{Engine, StepBudget};
@@ -25,6 +29,8 @@ pub struct WorkerOptions {
     pub shard: Assignment,
     pub backend: Backend,
     pub budget: StepBudget,
+    /// How often at most a converged worker writes a snapshot of its shard; None: never.
+    pub snapshot_every: Option<Duration>,
     /// What it reports on `/healthz` and `/metrics`.
     pub state: std::sync::Arc<super::health::WorkerState>,
 }
@@ -55,6 +61,8 @@ pub enum WorkerError {
     Nats(String),
     #[error("{0}")]
     Lease(String),
+    #[error("{0}")]
+    Snapshot(String),
 }
 
 /// How long a caught-up, converged worker waits before looking for new records.
@@ -93,20 +101,15 @@ async fn work(
         .scene(scene_bytes.as_deref())
         .map_err(WorkerError::Scene)?;
     // Built before a lease is taken: building takes long, and a lease must be kept.
-    let mut engine = Engine::new(scene, settings, o.backend.clone())?;
+    let mut engine = Engine::new(scene.clone(), settings.clone(), o.backend.clone())?;
     let worker = std::process::id().to_string();
+    let js = async_nats::jetstream::new(client.clone());
     let lease = match o.shard {
         Assignment::Fixed(_) => None,
         Assignment::Leased { count, ttl } => Some(
-            super::lease::Lease::acquire(
-                &async_nats::jetstream::new(client.clone()),
-                &o.key,
-                count,
-                ttl,
-                &worker,
-            )
-            .await
-            .map_err(WorkerError::Lease)?,
+            super::lease::Lease::acquire(&js, &o.key, count, ttl, &worker)
+                .await
+                .map_err(WorkerError::Lease)?,
         ),
     };
     let shard = match (&lease, o.shard) {
@@ -115,8 +118,40 @@ async fn work(
         (None, Assignment::Leased { .. }) => unreachable!("a leased worker holds a lease"),
     };
     let lease = lease.map(super::lease::Lease::hold);
-    engine.restrict_to(shard)?;
     *o.state.shard.lock().unwrap() = Some((shard.index, shard.count));
+    let store = snapshot::store(&js, &o.key)
+        .await
+        .map_err(WorkerError::Snapshot)?;
+    let last = match snapshot::get(&store, shard).await {
+        Ok(last) => last,
+        Err(why) => {
+            tracing::warn!("{why}: the shard is baked from the log's start");
+            None
+        }
+    };
+    let mut resumed_from = None;
+    if let Some(last) = last {
+        match resume(&mut engine, &mut follower, shard, &last, o.budget).await {
+            Ok(()) => resumed_from = Some(last.header.records),
+            Err(why) => {
+                tracing::warn!(
+                    "{} does not resume: {why}; the shard is baked from the log's start",
+                    snapshot::object_name(shard)
+                );
+                engine = Engine::new(scene, settings, o.backend.clone())?;
+                follower = nats::follow(&o.url, &o.key)
+                    .await?
+                    .ok_or_else(|| WorkerError::Nats(format!("log {} is gone", o.key)))?
+                    .2;
+            }
+        }
+    }
+    if resumed_from.is_none() {
+        engine.restrict_to(shard)?;
+    }
+    *o.state.resumed_from.lock().unwrap() = resumed_from;
+    // (journal record, when) of the last snapshot written or resumed from.
+    let mut snapshotted = resumed_from.map(|r| (r, std::time::Instant::now()));
     let shard_name = format!("{}/{}", shard.index, shard.count);
     // Every tile of the shard goes out once, at the first convergence.
     let mut sent_whole = false;
@@ -179,6 +214,7 @@ async fn work(
                 records: follower.records,
                 converged: now.1,
                 evaluations,
+                resumed_from,
             };
             client
                 .publish(
@@ -195,6 +231,9 @@ async fn work(
                 .map_err(|e| WorkerError::Nats(e.to_string()))?;
             told = Some(now);
         }
+        if converged {
+            write_snapshot(&o, &engine, &follower, &store, &mut snapshotted).await;
+        }
         if now.1 {
             tokio::select! {
                 _ = &mut stop => break Ok(()),
@@ -208,6 +247,77 @@ async fn work(
         l.release().await;
     }
     result
+}
+
+/// Tracks the bake as [`crate::atlas::shard::Shard::NOTHING`] up to `last`'s journal record,
+/// converges there (paths, clusters, no texel) and takes `last`'s sums over as `shard`. On
+/// an error the engine and follower are spent: the caller starts again without it.
+async fn resume(
+    engine: &mut Engine,
+    follower: &mut nats::Follower,
+    shard: Shard,
+    last: &Snapshot,
+    budget: StepBudget,
+) -> Result<(), String> {
+    let record = last.header.records;
+    engine.restrict_to(Shard::NOTHING).map_err(|e| e.to_string())?;
+    for edits in follower
+        .records_through(record)
+        .await
+        .map_err(|e| e.to_string())?
+    {
+        for e in &edits {
+            engine.apply(e).map_err(|e| e.to_string())?;
+        }
+    }
+    if follower.records != record {
+        return Err(format!(
+            "it holds record {record}, and the log has {}",
+            follower.records
+        ));
+    }
+    if follower.last_crc != last.header.record_crc {
+        return Err(format!(
+            "record {record} of the log is not the one it was taken after (another log of \
+             the same name)"
+        ));
+    }
+    while !engine.converged() {
+        engine.step(budget).map_err(|e| e.to_string())?;
+    }
+    last.fits(engine)?;
+    engine
+        .resume_shard(shard, &last.tiles)
+        .map_err(|e| e.to_string())
+}
+
+/// Writes the shard's snapshot when it is due: `engine` converged on a record past the last
+/// snapshot's, at least `snapshot_every` after it. A failure is logged, not fatal: the
+/// shard is then only slower to take over.
+async fn write_snapshot(
+    o: &WorkerOptions,
+    engine: &Engine,
+    follower: &nats::Follower,
+    store: &async_nats::jetstream::object_store::ObjectStore,
+    snapshotted: &mut Option<(u64, std::time::Instant)>,
+) {
+    use std::sync::atomic::Ordering::Relaxed;
+    let Some(every) = o.snapshot_every else {
+        return;
+    };
+    if snapshotted.is_some_and(|(r, at)| r == follower.records || at.elapsed() < every) {
+        return;
+    }
+    let last = Snapshot::of(engine, follower.records, follower.last_crc);
+    match snapshot::put(store, &last).await {
+        Ok(bytes) => {
+            o.state.snapshots_written.fetch_add(1, Relaxed);
+            o.state.snapshot_record.store(follower.records, Relaxed);
+            o.state.snapshot_bytes.store(bytes as u64, Relaxed);
+        }
+        Err(why) => tracing::warn!("snapshot not written: {why}"),
+    }
+    *snapshotted = Some((follower.records, std::time::Instant::now()));
 }
 
 /// Every tile of every page.

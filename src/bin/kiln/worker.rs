@@ -33,6 +33,10 @@ pub struct WorkerArgs {
     /// Serve `/healthz` and `/metrics` here (prints `listening on http://ADDR`).
     #[arg(long)]
     listen: Option<std::net::SocketAddr>,
+    /// Write the shard's converged sums to the object store at most this often (seconds;
+    /// 0: never), for a worker that takes the shard over to start from.
+    #[arg(long, default_value_t = 30.0)]
+    snapshot_seconds: f64,
     /// Texel-light updates per step.
     #[arg(long, default_value_t = StepBudget::default().updates)]
     step_updates: usize,
@@ -50,6 +54,9 @@ fn parse_shard(s: &str) -> Result<Shard, String> {
 }
 
 pub fn run(a: WorkerArgs) -> Result<i32> {
+    if !(a.snapshot_seconds.is_finite() && a.snapshot_seconds >= 0.0) {
+        anyhow::bail!("--snapshot-seconds: a number of seconds, 0 or more");
+    }
     let backend = a.device.open()?;
     let options = kiln::sharding::worker::WorkerOptions {
         url: a.nats,
@@ -72,6 +79,8 @@ pub fn run(a: WorkerArgs) -> Result<i32> {
             updates: a.step_updates,
             ..StepBudget::default()
         },
+        snapshot_every: (a.snapshot_seconds > 0.0)
+            .then(|| std::time::Duration::from_secs_f64(a.snapshot_seconds)),
         state: Default::default(),
     };
     let runtime = tokio::runtime::Runtime::new()?;
