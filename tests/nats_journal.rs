@@ -471,9 +471,11 @@ async fn workers_on_the_bus_bake_their_shards_of_one_lightmap() {
     stop(workers, front, nats, &base);
 }
 
-/// Four workers take the three shards through leases; the fourth waits. When the worker of
-/// shard 1 is SIGKILLed its lease expires, the waiting one takes the shard over, and the
-/// front converges to one engine's lightmap bit for bit.
+/// Four workers take the three shards through leases; the fourth waits. Once the worker of
+/// shard 1 has converged on the first two edits and written its snapshot, it is SIGKILLed
+/// and the third edit sent: its lease expires, the waiting one takes the shard over from the
+/// snapshot (it evaluates no texel for the first two edits), and the front converges to one
+/// engine's lightmap of all three bit for bit.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_waiting_worker_takes_over_a_dead_ones_lease() {
     use futures_util::StreamExt;
@@ -490,13 +492,20 @@ async fn a_waiting_worker_takes_over_a_dead_ones_lease() {
             spawn_listening_worker(
                 &nats.url,
                 "leased",
-                &["--shards", "3", "--lease-seconds", "2"],
+                &[
+                    "--shards",
+                    "3",
+                    "--lease-seconds",
+                    "2",
+                    "--snapshot-seconds",
+                    "0.2",
+                ],
                 &log,
             )
         })
         .unzip();
     let edits = sharded_edits();
-    send_edits(addr, &edits).await;
+    send_edits(addr, &edits[..2]).await;
     // Who holds which shard, from their statuses.
     let mut holder: BTreeMap<u64, u32> = BTreeMap::new();
     let start = Instant::now();
@@ -526,8 +535,19 @@ async fn a_waiting_worker_takes_over_a_dead_ones_lease() {
     }
     assert_eq!(standing_by, 1);
     let i = workers.iter().position(|w| w.id() == dead).unwrap();
+    // Its snapshot of the first two edits is written.
+    loop {
+        let (_, _, body) = http_get(ports[i], "/healthz").await;
+        let h: serde_json::Value = serde_json::from_slice(&body).unwrap();
+        if h["snapshot_record"] == 2 {
+            break;
+        }
+        assert!(start.elapsed() < DEADLINE, "no snapshot: {h}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
     workers[i].kill().unwrap();
     workers[i].wait().unwrap();
+    send_edits(addr, &edits[2..]).await;
     // Another worker (the one that waited) bakes shard 1 now.
     let taken_by = loop {
         let m = tokio::time::timeout(DEADLINE, status.next())
@@ -536,6 +556,7 @@ async fn a_waiting_worker_takes_over_a_dead_ones_lease() {
             .unwrap();
         let s: kiln::sharding::bus::Status = serde_json::from_slice(&m.payload).unwrap();
         if s.shard[0] == 1 && s.worker != dead {
+            assert_eq!(s.resumed_from, Some(2), "it starts from the snapshot");
             break s.worker;
         }
         assert!(start.elapsed() < DEADLINE, "no worker took shard 1 over");
@@ -565,7 +586,9 @@ async fn a_waiting_worker_takes_over_a_dead_ones_lease() {
             .and_then(|v| v.parse::<u64>().ok())
             .unwrap_or_else(|| panic!("no {name} in {text}"))
     };
+    assert_eq!(h["resumed_from_record"], 2, "{h}");
     assert_eq!(value("kiln_worker_shard_index"), 1);
+    assert_eq!(value("kiln_worker_resumed_record"), 2);
     assert!(value("kiln_worker_evaluations_total") > 0);
     assert!(value("kiln_worker_tiles_published_total") > 0);
     stop(workers, front, nats, &base);

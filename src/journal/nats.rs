@@ -338,11 +338,15 @@ pub async fn follow(
     let Ok(stream) = js.get_stream(format!("KILN_{key}")).await else {
         return Ok(None);
     };
-    Ok(Some((origin, scene, Follower {
+    Ok(Some((
+        origin,
+        scene,
+        Follower {
             stream,
             records: 0,
             last_crc: 0,
-        })))
+        },
+    )))
 }
 
 /// What a log holds, read without opening it for appending: its origin, the scene file it

@@ -260,7 +260,9 @@ async fn resume(
     budget: StepBudget,
 ) -> Result<(), String> {
     let record = last.header.records;
-    engine.restrict_to(Shard::NOTHING).map_err(|e| e.to_string())?;
+    engine
+        .restrict_to(Shard::NOTHING)
+        .map_err(|e| e.to_string())?;
     for edits in follower
         .records_through(record)
         .await
