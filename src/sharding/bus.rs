@@ -3,7 +3,8 @@
 //! - `kiln.KEY.tiles.PAGE`: one message per changed tile, a *tile-sums* message: the tile's
 //!   fixed-point accumulators exactly as its worker's lightmap holds them (so the front's
 //!   lightmap is bit for bit one engine's), with headers `Kiln-Shard` (`I/N`) and
-//!   `Kiln-Worker` (its process id: a restarted worker's tiles replace the dead one's);
+//!   `Kiln-Worker` (its process id: a restarted worker's tiles replace the dead one's) and
+//!   `Kiln-Epoch` (the scene epoch of the state the tile belongs to);
 //! - `kiln.KEY.status`: a [`Status`] (JSON) after the tiles of every state it reached.
 //!
 //! A tile-sums message, all little-endian: `KLTS`, u16 version 1, u16 0, u32 page, u16 tile

@@ -187,10 +187,12 @@ async fn work(
             })
             .collect();
         let epoch = engine.current_epoch().state.epoch.0;
+        let epoch_text = epoch.to_string();
         for t in dirty {
             let mut headers = async_nats::HeaderMap::new();
             headers.insert("Kiln-Shard", shard_name.as_str());
             headers.insert("Kiln-Worker", worker.as_str());
+            headers.insert("Kiln-Epoch", epoch_text.as_str());
             let bytes = TileSums::of(engine.lightmap(), t).encode();
             o.state.tiles_published.fetch_add(1, Relaxed);
             o.state

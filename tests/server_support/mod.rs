@@ -13,6 +13,8 @@ use std::time::{Duration, Instant};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio_tungstenite::tungstenite::Message;
 
+pub mod nats;
+
 /// Small bake settings: a debug-build cornell box converges in seconds.
 pub fn settings() -> BakeSettings {
     let mut s = BakeSettings::default();
