@@ -24,7 +24,8 @@
 //! checked against the slowest worker's CPU time in each run.
 //!
 //! Prints tables, writes `target/bench/sharding.csv` and `target/bench/sharding.svg` (copied
-//! to `docs/plots/` under `--bench`). Run: `cargo bench --bench sharding`; under
+//! to `docs/plots/` under `--bench`). Run: `cargo bench --bench sharding [-- TEXELS/M]` (24
+//! by default); under
 //! `cargo test` a small smoke run of N = 1 and 2 (skipped, saying so, without nats-server).
 
 #[path = "../tests/server_support/mod.rs"]
@@ -48,13 +49,13 @@ const TOKEN: &str = "sharding-bench-token-0123456789";
 
 /// What the bench bakes: `kiln serve` flags.
 struct Setup {
-    density: &'static str,
+    density: String,
     paths: &'static str,
     budget: &'static str,
     counts: Vec<u32>,
 }
 
-fn serve_flags(s: &Setup) -> Vec<&'static str> {
+fn serve_flags(s: &Setup) -> Vec<&str> {
     vec![
         "--demo",
         "cornell",
@@ -65,7 +66,7 @@ fn serve_flags(s: &Setup) -> Vec<&'static str> {
         "--budget",
         s.budget,
         "--texel-density",
-        s.density,
+        &s.density,
     ]
 }
 
@@ -110,6 +111,8 @@ struct BusMessage {
     bytes: usize,
     epoch: Option<u64>,
     status: Option<kiln::sharding::bus::Status>,
+    /// A tile-sums message's tile (page, x, y).
+    tile: Option<(u32, u32, u32)>,
 }
 
 type Bus = Arc<Mutex<Vec<BusMessage>>>;
@@ -134,7 +137,14 @@ async fn record_bus(url: &str, key: &str) -> Bus {
                 .ends_with(".status")
                 .then(|| serde_json::from_slice(&m.payload).ok())
                 .flatten();
+            let tile = m
+                .subject
+                .contains(".tiles.")
+                .then(|| kiln::sharding::bus::TileSums::decode(&m.payload).ok())
+                .flatten()
+                .map(|t| (t.tile.page, t.tile.x, t.tile.y));
             out.lock().unwrap().push(BusMessage {
+                tile,
                 at: Instant::now(),
                 subject: m.subject.to_string(),
                 bytes: m.payload.len(),
@@ -276,6 +286,8 @@ struct Phase {
     bytes: usize,
     tile_messages: usize,
     tile_bytes: usize,
+    /// Distinct tiles among them.
+    tiles: usize,
     /// Edit → first tile of its epoch on the bus, → the front's first delta (ms).
     bus_first_ms: Option<f64>,
     front_first_ms: Option<f64>,
@@ -288,9 +300,38 @@ struct Run {
     workers: u32,
     phases: Vec<Phase>,
     snapshot_bytes: Vec<u64>,
+    /// The sums they hold, before deflate (bytes).
+    snapshot_raw: u64,
     /// (N = 3) a fresh worker taking shard 1 over: from its snapshot, and from the log's
     /// start (seconds to converged, CPU seconds).
     resume: Option<[(f64, f64); 2]>,
+}
+
+/// Waits until this bench has seen every worker's converged status on `records` records:
+/// the front may converge on them before this bench's own subscription has read the tiles
+/// sent before them, which would count in the next phase.
+async fn settled(bus: &Bus, pids: &[u32], records: u64) {
+    let start = Instant::now();
+    loop {
+        let all = {
+            let b = bus.lock().unwrap();
+            pids.iter().all(|pid| {
+                b.iter().any(|m| {
+                    m.status
+                        .as_ref()
+                        .is_some_and(|s| s.worker == *pid && s.converged && s.records == records)
+                })
+            })
+        };
+        if all {
+            return;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(60),
+            "statuses missing"
+        );
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
 }
 
 /// Latest evaluations each worker process reported.
@@ -365,6 +406,10 @@ async fn sharded_run(nats: &Nats, n: u32, setup: &Setup, dir: &Path) -> Run {
             bytes: seen.iter().map(|m| m.bytes).sum(),
             tile_messages: tiles().count(),
             tile_bytes: tiles().map(|m| m.bytes).sum(),
+            tiles: tiles()
+                .filter_map(|m| m.tile)
+                .collect::<std::collections::BTreeSet<_>>()
+                .len(),
             bus_first_ms: bus_first.map(ms),
             front_first_ms: front_first.map(ms),
             converged_ms: ms(Instant::now()),
@@ -375,11 +420,13 @@ async fn sharded_run(nats: &Nats, n: u32, setup: &Setup, dir: &Path) -> Run {
         phase
     };
     converged_at(addr, 0).await;
+    settled(&bus, &pids, 0).await;
     phases.push(done(start, 0, &mut bus_before));
     let mut editor = Editor::connect(addr).await;
-    for edit in edits() {
-        let (at, epoch) = editor.edit(&edit).await;
+    for (r, edit) in edits().iter().enumerate() {
+        let (at, epoch) = editor.edit(edit).await;
         converged_at(addr, epoch).await;
+        settled(&bus, &pids, r as u64 + 1).await;
         phases.push(done(at, epoch, &mut bus_before));
     }
     let records = edits().len() as u64;
@@ -404,6 +451,21 @@ async fn sharded_run(nats: &Nats, n: u32, setup: &Setup, dir: &Path) -> Run {
             tokio::time::sleep(Duration::from_millis(50)).await;
         }
     }
+    // What the snapshots hold before deflate: 24 bytes a texel.
+    let js = async_nats::jetstream::new(async_nats::connect(&nats.url).await.unwrap());
+    let store = kiln::sharding::snapshot::store(&js, &key).await.unwrap();
+    let mut snapshot_raw = 0u64;
+    for i in 0..n {
+        let shot = kiln::sharding::snapshot::get(&store, Shard::new(i, n).unwrap())
+            .await
+            .unwrap()
+            .unwrap();
+        snapshot_raw += shot
+            .tiles
+            .iter()
+            .map(|t| 24 * t.sums.len() as u64)
+            .sum::<u64>();
+    }
     let resume = if n == 3 {
         Some(take_over(nats, &key, &bus, &mut workers, dir).await)
     } else {
@@ -419,6 +481,7 @@ async fn sharded_run(nats: &Nats, n: u32, setup: &Setup, dir: &Path) -> Run {
         workers: n,
         phases,
         snapshot_bytes,
+        snapshot_raw,
         resume,
     }
 }
@@ -525,11 +588,32 @@ fn in_process(settings: &kiln::settings::BakeSettings, shard: Option<Shard>) -> 
         marks.push(cpu_seconds(me));
     }
     let evaluations = engine.evaluations_by_object().iter().sum();
+    if shard.is_none() {
+        let size = kiln::lightmap::TILE_SIZE;
+        let pages: Vec<String> = engine
+            .atlas()
+            .pages
+            .iter()
+            .map(|p| {
+                format!(
+                    "{}×{} ({} tiles)",
+                    p.width,
+                    p.height,
+                    p.width.div_ceil(size) * p.height.div_ceil(size)
+                )
+            })
+            .collect();
+        println!("atlas after the edits: {}", pages.join(", "));
+    }
     (marks.windows(2).map(|w| w[1] - w[0]).collect(), evaluations)
 }
 
 fn main() {
     let benchmarking = std::env::args().any(|a| a == "--bench");
+    // `-- DENSITY`: texels per metre (24 by default; 8 in the smoke run).
+    let density = std::env::args()
+        .skip(1)
+        .find(|a| a.parse::<f32>().is_ok_and(|d| d > 0.0));
     let Some(bin) = nats_server() else {
         assert!(
             std::env::var("CI").is_err(),
@@ -543,14 +627,14 @@ fn main() {
     std::env::set_var("RAYON_NUM_THREADS", "1");
     let setup = if benchmarking {
         Setup {
-            density: "24",
+            density: density.unwrap_or_else(|| "24".into()),
             paths: "20000",
             budget: "256",
             counts: vec![1, 2, 3],
         }
     } else {
         Setup {
-            density: "8",
+            density: density.unwrap_or_else(|| "8".into()),
             paths: "2000",
             budget: "48",
             counts: vec![1, 2],
@@ -631,11 +715,11 @@ fn report(
     println!("  one engine's evaluations: {all_evaluations}");
     let mut csv = String::from(
         "workers,phase,worker_cpu_s,max_worker_cpu_s,model_s,ideal_model_s,evaluations,\
-         evenness,bus_messages,bus_bytes,tile_messages,tile_bytes,bus_first_ms,\
+         evenness,bus_messages,bus_bytes,tile_messages,distinct_tiles,tile_bytes,bus_first_ms,\
          front_first_ms,single_first_ms,converged_ms\n",
     );
     println!(
-        "\n{:>2} {:<14} {:>22} {:>7} {:>7} {:>7} {:>28} {:>6} {:>6} {:>10} {:>8} {:>8} {:>8}",
+        "\n{:>2} {:<14} {:>22} {:>7} {:>7} {:>7} {:>28} {:>6} {:>6} {:>11} {:>10} {:>8} {:>8} {:>8}",
         "N",
         "phase",
         "worker CPU s",
@@ -645,6 +729,7 @@ fn report(
         "evaluations",
         "even",
         "msgs",
+        "tiles/dist.",
         "bytes",
         "bus ms",
         "front ms",
@@ -666,7 +751,7 @@ fn report(
             let evals: Vec<String> = ph.evaluations.iter().map(|e| e.to_string()).collect();
             let ms = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.0}"));
             println!(
-                "{:>2} {:<14} {:>22} {:>7.2} {:>7.2} {:>7.2} {:>28} {:>6.2} {:>6} {:>10} {:>8} {:>8} {:>8}",
+                "{:>2} {:<14} {:>22} {:>7.2} {:>7.2} {:>7.2} {:>28} {:>6.2} {:>6} {:>11} {:>10} {:>8} {:>8} {:>8}",
                 run.workers,
                 names[p],
                 cpus.join(" "),
@@ -676,13 +761,14 @@ fn report(
                 evals.join(" "),
                 evenness,
                 ph.messages,
+                format!("{}/{}", ph.tile_messages, ph.tiles),
                 ph.bytes,
                 ms(ph.bus_first_ms),
                 ms(ph.front_first_ms),
                 if p == 0 { "-".into() } else { format!("{single_ms:.0}") },
             );
             csv.push_str(&format!(
-                "{},{},{},{max_cpu:.3},{predicted:.3},{ideal:.3},{},{evenness:.3},{},{},{},{},{},{},{single_ms:.1},{:.1}\n",
+                "{},{},{},{max_cpu:.3},{predicted:.3},{ideal:.3},{},{evenness:.3},{},{},{},{},{},{},{},{single_ms:.1},{:.1}\n",
                 run.workers,
                 names[p],
                 cpus.join(" "),
@@ -690,16 +776,19 @@ fn report(
                 ph.messages,
                 ph.bytes,
                 ph.tile_messages,
+                ph.tiles,
                 ph.tile_bytes,
                 ph.bus_first_ms.map_or(String::new(), |v| format!("{v:.1}")),
                 ph.front_first_ms.map_or(String::new(), |v| format!("{v:.1}")),
                 ph.converged_ms,
             ));
         }
-        let texels: u64 = run.snapshot_bytes.iter().sum();
+        let kept: u64 = run.snapshot_bytes.iter().sum();
         println!(
-            "   snapshots (bytes per worker): {:?}, {texels} in all",
-            run.snapshot_bytes
+            "   snapshots (bytes per worker): {:?}, {kept} in all, of {} bytes of sums ({:.1}%)",
+            run.snapshot_bytes,
+            run.snapshot_raw,
+            100.0 * kept as f64 / run.snapshot_raw as f64
         );
         if let Some([from_snapshot, from_start]) = run.resume {
             println!(

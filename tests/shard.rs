@@ -133,8 +133,9 @@ fn shards_put_together_are_one_engine_bit_for_bit() {
     for &p in &parts {
         assert!(p > 0 && p < all * 6 / 10, "a shard's {p} of {all}");
     }
-    // Paths, clusters and the order of updates do not depend on texels, so the shards
-    // split one engine's evaluations exactly: none is done twice, none left out.
+    // Paths, clusters and the updates a bake needs do not depend on texels (only which
+    // step an update lands in may), so the shards split one engine's evaluations exactly:
+    // none is done twice, none left out.
     assert_eq!(sum, all, "shards together, one engine");
 }
 
