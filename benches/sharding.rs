@@ -36,7 +36,7 @@ use kiln::accumulate::Backend;
 use kiln::atlas::shard::Shard;
 use kiln::engine::{Engine, StepBudget};
 use serde_json::{json, Value};
-use server_support::nats::{nats_server, spawn_listening_worker, start_nats, Nats};
+use server_support::nats::{nats_server, sharded_edits, spawn_listening_worker, start_nats, Nats};
 use server_support::{http_get, spawn_serve};
 use std::ffi::OsStr;
 use std::path::{Path, PathBuf};
@@ -72,15 +72,7 @@ fn serve_flags(s: &Setup) -> Vec<&str> {
 
 /// The edits, each a phase: a move, a power change, an added object with a page of its own.
 fn edits() -> Vec<Value> {
-    vec![
-        json!({"edit": "move_object", "object": "short_box",
-               "transform": {"translation": [0.1, 0.3, 0.5]}}),
-        json!({"edit": "modify_light", "light": "ceiling_light",
-               "change": {"intensity": {"lumens": 1800.0}}}),
-        json!({"edit": "add_object", "name": "plate", "mesh": "short_box",
-               "materials": ["white"],
-               "transform": {"translation": [0.0, 0.02, 0.0], "scale": [2.8, 0.05, 2.8]}}),
-    ]
+    sharded_edits()
 }
 
 fn phase_names() -> Vec<String> {
@@ -799,7 +791,7 @@ fn report(
         }
     }
     // Totals over the phases: measured slowest worker against the model, per N.
-    println!("\ntotal (bake and edits), CPU s: N, slowest worker, model, ideal model");
+    println!("\ntotal (bake and edits), CPU s: N, slowest worker, model");
     let mut totals = Vec::new();
     for run in runs {
         let measured: f64 = run

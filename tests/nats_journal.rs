@@ -10,7 +10,9 @@
 mod server_support;
 
 use serde_json::json;
-use server_support::nats::{nats_server, spawn_listening_worker, spawn_worker, start_nats, Nats};
+use server_support::nats::{
+    nats_server, sharded_edits, spawn_listening_worker, spawn_worker, start_nats, Nats,
+};
 use server_support::*;
 use std::ffi::OsStr;
 use std::net::SocketAddr;
@@ -178,20 +180,6 @@ fn spawn_front(
     let mut args: Vec<&OsStr> = front_args.iter().map(OsStr::new).collect();
     args.extend([OsStr::new("--token-file"), token_file.as_os_str()]);
     spawn_serve(&args, Stdio::from(std::fs::File::create(log).unwrap()))
-}
-
-/// The edits the sharded tests send: a move, a power change, an added object that gets a
-/// page of its own.
-fn sharded_edits() -> Vec<serde_json::Value> {
-    vec![
-        json!({"edit": "move_object", "object": "short_box",
-               "transform": {"translation": [0.1, 0.3, 0.5]}}),
-        json!({"edit": "modify_light", "light": "ceiling_light",
-               "change": {"intensity": {"lumens": 1800.0}}}),
-        json!({"edit": "add_object", "name": "plate", "mesh": "short_box",
-               "materials": ["white"],
-               "transform": {"translation": [0.0, 0.02, 0.0], "scale": [2.8, 0.05, 2.8]}}),
-    ]
 }
 
 /// Kills the workers, the front and NATS, and removes the test's directory.

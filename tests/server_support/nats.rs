@@ -2,6 +2,7 @@
 //! sharded bake (Debian's package; `scripts/test.sh` installs it).
 
 use super::{listening_address, DEADLINE};
+use serde_json::json;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Stdio};
@@ -94,4 +95,18 @@ pub fn spawn_listening_worker(
         .unwrap();
     let addr = listening_address(&mut child);
     (child, addr)
+}
+
+/// The edits the sharded tests and the sharding bench send: a move, a power change, an added object that gets a
+/// page of its own.
+pub fn sharded_edits() -> Vec<serde_json::Value> {
+    vec![
+        json!({"edit": "move_object", "object": "short_box",
+               "transform": {"translation": [0.1, 0.3, 0.5]}}),
+        json!({"edit": "modify_light", "light": "ceiling_light",
+               "change": {"intensity": {"lumens": 1800.0}}}),
+        json!({"edit": "add_object", "name": "plate", "mesh": "short_box",
+               "materials": ["white"],
+               "transform": {"translation": [0.0, 0.02, 0.0], "scale": [2.8, 0.05, 2.8]}}),
+    ]
 }
