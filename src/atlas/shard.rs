@@ -57,6 +57,24 @@ impl Shard {
         )
     }
 
+    /// This shard's tiles on `atlas`, page by page, row-major.
+    pub fn tiles(&self, atlas: &Atlas) -> Vec<crate::lightmap::TileRef> {
+        let mut out = Vec::new();
+        for (p, page) in atlas.pages.iter().enumerate() {
+            let tiles_x = page.width.div_ceil(TILE_SIZE);
+            for y in 0..page.height.div_ceil(TILE_SIZE) {
+                for x in (0..tiles_x).filter(|&x| self.owns(p as u32, x, y, tiles_x)) {
+                    out.push(crate::lightmap::TileRef {
+                        page: p as u32,
+                        x,
+                        y,
+                    });
+                }
+            }
+        }
+        out
+    }
+
     /// Keeps only this shard's blocks on every page.
     pub fn restrict(&self, atlas: &mut Atlas) {
         for (p, page) in atlas.pages.iter_mut().enumerate() {

@@ -573,18 +573,11 @@ impl Engine {
         if shard == Shard::NOTHING {
             return refuse("resuming the shard that owns nothing".into());
         }
-        let mut owned = std::collections::BTreeSet::new();
-        for (p, page) in self.atlas.pages.iter().enumerate() {
-            let tiles_x = page.width.div_ceil(crate::lightmap::TILE_SIZE);
-            let tiles_y = page.height.div_ceil(crate::lightmap::TILE_SIZE);
-            for y in 0..tiles_y {
-                for x in 0..tiles_x {
-                    if shard.owns(p as u32, x, y, tiles_x) {
-                        owned.insert((p as u32, x, y));
-                    }
-                }
-            }
-        }
+        let owned: std::collections::BTreeSet<_> = shard
+            .tiles(&self.atlas)
+            .into_iter()
+            .map(|t| (t.page, t.x, t.y))
+            .collect();
         let mut given = std::collections::BTreeSet::new();
         for t in tiles {
             let key = (t.tile.page, t.tile.x, t.tile.y);

@@ -8,8 +8,9 @@
 //!
 //! The object, all little-endian: `KLSN`, u16 version 1, u16 0, u32 CRC-32 of the rest,
 //! then the rest deflated: u32 length and a JSON [`Header`], then per tile a u32 length and
-//! a tile-sums message ([`TileSums`]). Sums are mostly small numbers in 64 bits and zero
-//! tiles are common, so deflate keeps a tenth or less of them.
+//! a tile-sums message ([`TileSums`]). Sums are small numbers in 64 bits (and texels
+//! outside every chart are zero): deflate kept 45–47% of them on the cornell
+//! (docs/benchmarks.md, "Sharded bake on NATS").
 
 use super::bus::TileSums;
 use crate::atlas::shard::Shard;
@@ -47,25 +48,17 @@ impl Snapshot {
     /// is `record_crc`) owns.
     pub fn of(engine: &Engine, records: u64, record_crc: u32) -> Snapshot {
         let shard = engine.shard().expect("a snapshot is of a shard");
-        let size = crate::lightmap::TILE_SIZE;
-        let mut tiles = Vec::new();
-        let mut pages = Vec::new();
-        for (p, page) in engine.atlas().pages.iter().enumerate() {
-            pages.push([page.width, page.height]);
-            let tiles_x = page.width.div_ceil(size);
-            for y in 0..page.height.div_ceil(size) {
-                for x in 0..tiles_x {
-                    if shard.owns(p as u32, x, y, tiles_x) {
-                        let t = crate::lightmap::TileRef {
-                            page: p as u32,
-                            x,
-                            y,
-                        };
-                        tiles.push(TileSums::of(engine.lightmap(), t));
-                    }
-                }
-            }
-        }
+        let tiles = shard
+            .tiles(engine.atlas())
+            .into_iter()
+            .map(|t| TileSums::of(engine.lightmap(), t))
+            .collect();
+        let pages = engine
+            .atlas()
+            .pages
+            .iter()
+            .map(|p| [p.width, p.height])
+            .collect();
         Snapshot {
             header: Header {
                 shard: [shard.index, shard.count],

@@ -174,7 +174,7 @@ async fn work(
         let evaluations: u64 = engine.evaluations_by_object().iter().sum();
         let mut dirty = engine.take_dirty_tiles();
         if !sent_whole && converged {
-            dirty = all_tiles(&engine);
+            dirty = shard.tiles(engine.atlas());
             sent_whole = true;
         }
         // Only its own tiles: a relayout marks others too, which it holds at zero.
@@ -322,22 +322,4 @@ async fn write_snapshot(
         Err(why) => tracing::warn!("snapshot not written: {why}"),
     }
     *snapshotted = Some((follower.records, std::time::Instant::now()));
-}
-
-/// Every tile of every page.
-fn all_tiles(engine: &Engine) -> Vec<crate::lightmap::TileRef> {
-    let size = crate::lightmap::TILE_SIZE;
-    let mut out = Vec::new();
-    for (p, page) in engine.atlas().pages.iter().enumerate() {
-        for y in 0..page.height.div_ceil(size) {
-            for x in 0..page.width.div_ceil(size) {
-                out.push(crate::lightmap::TileRef {
-                    page: p as u32,
-                    x,
-                    y,
-                });
-            }
-        }
-    }
-    out
 }
