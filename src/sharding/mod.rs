@@ -4,7 +4,8 @@
 //! ([`crate::atlas::shard`]; fixed, or held through a [`lease`]), and publishes those
 //! tiles' exact fixed-point sums on the bus ([`bus`]); a front server started with `--shards N` accumulates nothing itself and serves
 //! the tiles the workers publish ([`front`]), so its subscribers see what one process would
-//! give them.
+//! give them. Converged workers keep [`snapshot`]s of their shards, from which a worker that
+//! takes a shard over starts; [`health`] serves a worker's `/healthz` and `/metrics`.
 
 pub mod bus;
 pub mod front;
