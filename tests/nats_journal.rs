@@ -248,7 +248,8 @@ struct HeldTile {
 /// Three `kiln worker`s follow a server's log in NATS, each baking a third of the tiles; one
 /// is SIGKILLed part way and started again (it bakes from the log's start). The tiles they
 /// publish, put together, equal one engine's lightmap of the same edits bit for bit, and the
-/// front (`--shards 3`, accumulating nothing) serves exactly that once it says converged.
+/// front (`--shards 3`, accumulating nothing) serves exactly that once it says converged:
+/// what `kiln bake --nats` writes for the log's final scene.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn workers_on_the_bus_bake_their_shards_of_one_lightmap() {
     use futures_util::StreamExt;
@@ -366,6 +367,54 @@ async fn workers_on_the_bus_bake_their_shards_of_one_lightmap() {
     }
     assert!(one.atlas().pages.len() > 1 && compared > 0);
     assert_front_serves(addr, &one).await;
+    // And what a single-process `kiln bake` of the log's final scene writes.
+    let out = base.join("bake.exr");
+    let baked = std::process::Command::new(env!("CARGO_BIN_EXE_kiln"))
+        .args([
+            "bake",
+            "--nats",
+            &nats.url,
+            "--nats-log",
+            "sharded",
+            "--device",
+            "cpu",
+        ])
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        baked.status.success(),
+        "{}",
+        String::from_utf8_lossy(&baked.stderr)
+    );
+    for p in 0..one.atlas().pages.len() {
+        let (_, served) = server_page(addr, p).await;
+        let file = kiln::lightmap::export::page_path(&out, p);
+        let (_, _, written) = kiln::lightmap::export::read_exr(&file).unwrap();
+        assert!(
+            bits(&written) == bits(&served),
+            "page {p}: kiln bake --nats against the front"
+        );
+    }
+    // A log that is not there, or a flag its origin fixes, is refused by name.
+    for (flags, says) in [
+        (vec!["--nats-log", "nosuch"], "no such log"),
+        (vec!["--nats-log", "sharded", "--paths", "100"], "--paths"),
+    ] {
+        let refused = std::process::Command::new(env!("CARGO_BIN_EXE_kiln"))
+            .args(["bake", "--nats", &nats.url, "--device", "cpu"])
+            .args(flags)
+            .arg("--out")
+            .arg(base.join("refused.exr"))
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&refused.stderr);
+        assert!(
+            !refused.status.success() && stderr.contains(says),
+            "{stderr}"
+        );
+    }
     let evaluations: Vec<u64> = status
         .values()
         .map(|s| s["evaluations"].as_u64().unwrap())

@@ -39,6 +39,13 @@ pub struct BakeArgs {
     /// bit for bit. The journal's origin.json fixes the scene and the settings.
     #[arg(long, conflicts_with = "demo")]
     journal: Option<PathBuf>,
+    /// As --journal, for a journal in NATS (`kiln serve --nats URL --nats-log NAME`): the
+    /// NATS server holding it.
+    #[arg(long, requires = "nats_log", conflicts_with_all = ["demo", "journal"])]
+    nats: Option<String>,
+    /// The journal's name in NATS (the server's --nats-log).
+    #[arg(long, requires = "nats")]
+    nats_log: Option<String>,
 }
 
 /// What a bake starts from.
@@ -63,15 +70,25 @@ enum ProbeFrom {
 }
 
 pub fn run(a: BakeArgs, matches: &clap::ArgMatches) -> Result<i32> {
-    let source = match &a.journal {
-        Some(dir) => {
-            let start = crate::replay::journal_start(dir, &a.scene, matches)?;
+    let journal = match (&a.journal, &a.nats, &a.nats_log) {
+        (Some(dir), _, _) => Some((
+            dir.display().to_string(),
+            crate::replay::journal_start(dir, &a.scene, matches)?,
+        )),
+        (None, Some(url), Some(key)) => Some((
+            format!("nats log {key}"),
+            crate::replay::nats_start(url, key, &a.scene, matches)?,
+        )),
+        _ => None,
+    };
+    let source = match journal {
+        Some((name, start)) => {
             let edits: Vec<_> = start.edits.into_iter().map(|(_, e)| e).collect();
             let backend = a.settings.device.open()?;
             let engine = Engine::new(start.scene, start.settings.clone(), backend.clone())?;
             let (scene, layout) = engine
                 .layout_after(&edits)
-                .map_err(|e| anyhow::anyhow!("{}: an edit does not apply: {e}", dir.display()))?;
+                .map_err(|e| anyhow::anyhow!("{name}: an edit does not apply: {e}"))?;
             eprintln!("{} edits laid out", edits.len());
             Source::Journal {
                 scene,

@@ -252,23 +252,7 @@ fn from_journal(a: &ReplayArgs, matches: &ArgMatches) -> Result<Start> {
 /// change the scene or the settings (fixed by origin.json) are usage errors. SCENE may name
 /// the file the journal starts from where the journal keeps no copy.
 pub fn journal_start(dir: &Path, scene: &SceneArgs, matches: &ArgMatches) -> Result<Start> {
-    for flag in crate::args::RESULT_FLAGS {
-        if matches.value_source(flag) == Some(ValueSource::CommandLine) {
-            return Err(UsageError(format!(
-                "--{}: {} is a journal, whose origin.json fixes the settings",
-                flag.replace('_', "-"),
-                dir.display()
-            ))
-            .into());
-        }
-    }
-    if scene.demo.is_some() {
-        return Err(UsageError(format!(
-            "--demo: {} is a journal, whose origin.json names the scene",
-            dir.display()
-        ))
-        .into());
-    }
+    fixed_by_origin(&dir.display().to_string(), scene, matches)?;
     let origin = Origin::read(dir)?;
     let settings = BakeSettings::from_origin_text(&origin.settings)?;
     let scene = journal_scene(&origin, scene.scene.as_deref(), dir)?;
@@ -288,6 +272,53 @@ pub fn journal_start(dir: &Path, scene: &SceneArgs, matches: &ArgMatches) -> Res
         scene,
         settings,
         edits,
+    })
+}
+
+/// Usage errors for the command-line flags that would change what a journal's origin
+/// fixes: the settings and the scene (`journal` names the journal).
+fn fixed_by_origin(journal: &str, scene: &SceneArgs, matches: &ArgMatches) -> Result<()> {
+    for flag in crate::args::RESULT_FLAGS {
+        if matches.value_source(flag) == Some(ValueSource::CommandLine) {
+            return Err(UsageError(format!(
+                "--{}: {journal} is a journal, whose origin fixes the settings",
+                flag.replace('_', "-"),
+            ))
+            .into());
+        }
+    }
+    if scene.demo.is_some() {
+        return Err(UsageError(format!(
+            "--demo: {journal} is a journal, whose origin names the scene"
+        ))
+        .into());
+    }
+    Ok(())
+}
+
+/// A journal in NATS (`kiln serve --nats URL --nats-log NAME`): its origin's scene (a demo, or
+/// the scene file the log keeps), settings and edits; flags as [`journal_start`].
+pub fn nats_start(url: &str, key: &str, scene: &SceneArgs, matches: &ArgMatches) -> Result<Start> {
+    let name = format!("nats log {key} at {url}");
+    fixed_by_origin(&name, scene, matches)?;
+    if scene.scene.is_some() {
+        return Err(UsageError(format!("SCENE: {name} keeps the scene it starts from")).into());
+    }
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
+    let (origin, bytes, log) = runtime
+        .block_on(kiln::journal::nats::read(url, key))?
+        .ok_or_else(|| anyhow::anyhow!("{name}: there is no such log"))?;
+    let settings = BakeSettings::from_origin_text(&origin.settings)?;
+    let scene = origin
+        .scene(bytes.as_deref())
+        .map_err(|e| anyhow::anyhow!("{name}: {e}"))?;
+    eprintln!("{name}: {} with {}", origin.scene, origin.settings);
+    Ok(Start {
+        scene,
+        settings,
+        edits: log.edits.into_iter().map(|e| (e.line, e.edit)).collect(),
     })
 }
 
