@@ -70,15 +70,12 @@ fn serve_flags(s: &Setup) -> Vec<&str> {
     ]
 }
 
-/// The edits, each a phase: a move, a power change, an added object with a page of its own.
-fn edits() -> Vec<Value> {
-    sharded_edits()
-}
-
+/// The bake, then each of [`sharded_edits`] (a move, a power change, an added object with a
+/// page of its own): the phases measured.
 fn phase_names() -> Vec<String> {
     let mut names = vec!["bake".to_string()];
     names.extend(
-        edits()
+        sharded_edits()
             .iter()
             .map(|e| e["edit"].as_str().unwrap().to_string()),
     );
@@ -415,13 +412,13 @@ async fn sharded_run(nats: &Nats, n: u32, setup: &Setup, dir: &Path) -> Run {
     settled(&bus, &pids, 0).await;
     phases.push(done(start, 0, &mut bus_before));
     let mut editor = Editor::connect(addr).await;
-    for (r, edit) in edits().iter().enumerate() {
+    for (r, edit) in sharded_edits().iter().enumerate() {
         let (at, epoch) = editor.edit(edit).await;
         converged_at(addr, epoch).await;
         settled(&bus, &pids, r as u64 + 1).await;
         phases.push(done(at, epoch, &mut bus_before));
     }
-    let records = edits().len() as u64;
+    let records = sharded_edits().len() as u64;
     // Each worker's last snapshot holds every record.
     let mut snapshot_bytes = Vec::new();
     for (_, port) in &workers {
@@ -488,7 +485,7 @@ async fn take_over(
     workers: &mut [(Child, std::net::SocketAddr)],
     dir: &Path,
 ) -> [(f64, f64); 2] {
-    let records = edits().len() as u64;
+    let records = sharded_edits().len() as u64;
     let mut out = [(0.0, 0.0); 2];
     for (k, from_snapshot) in [true, false].into_iter().enumerate() {
         let (w, _) = &mut workers[1];
@@ -540,7 +537,7 @@ async fn single_process(setup: &Setup, dir: &Path) -> Vec<f64> {
     converged_at(addr, 0).await;
     let mut editor = Editor::connect(addr).await;
     let mut out = Vec::new();
-    for edit in edits() {
+    for edit in sharded_edits() {
         let (at, epoch) = editor.edit(&edit).await;
         converged_at(addr, epoch).await;
         let first = deltas
@@ -572,7 +569,7 @@ fn in_process(settings: &kiln::settings::BakeSettings, shard: Option<Shard>) -> 
     };
     converge(&mut engine);
     marks.push(cpu_seconds(me));
-    for edit in edits() {
+    for edit in sharded_edits() {
         engine
             .apply(&serde_json::from_value(edit).unwrap())
             .unwrap();

@@ -97,11 +97,13 @@ async fn work(
         .await
         .map_err(|e| WorkerError::Nats(format!("connecting to {}: {e}", o.url)))?;
     let settings = crate::settings::BakeSettings::from_origin_text(&origin.settings)?;
-    let scene = origin
-        .scene(scene_bytes.as_deref())
-        .map_err(WorkerError::Scene)?;
+    let scene = || {
+        origin
+            .scene(scene_bytes.as_deref())
+            .map_err(WorkerError::Scene)
+    };
     // Built before a lease is taken: building takes long, and a lease must be kept.
-    let mut engine = Engine::new(scene.clone(), settings.clone(), o.backend.clone())?;
+    let mut engine = Engine::new(scene()?, settings.clone(), o.backend.clone())?;
     let worker = std::process::id().to_string();
     let js = async_nats::jetstream::new(client.clone());
     let lease = match o.shard {
@@ -138,7 +140,8 @@ async fn work(
                     "{} does not resume: {why}; the shard is baked from the log's start",
                     snapshot::object_name(shard)
                 );
-                engine = Engine::new(scene, settings, o.backend.clone())?;
+                // The scene is read again from the origin only on this rare path.
+                engine = Engine::new(scene()?, settings, o.backend.clone())?;
                 follower = nats::follow(&o.url, &o.key)
                     .await?
                     .ok_or_else(|| WorkerError::Nats(format!("log {} is gone", o.key)))?
