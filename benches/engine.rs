@@ -207,6 +207,55 @@ fn plot_transitions(path: &std::path::Path, scene: &str, curves: &[(String, Vec<
     root.present().unwrap();
 }
 
+/// One incremental run: the converged engine, its curve (updates, seconds, RMS error
+/// against the converged state, estimate) and each whole state's excursion outside [old,
+/// new] with its time.
+struct Incremental {
+    engine: Engine,
+    curve: Vec<(u64, f64, f64, f64)>,
+    excursions: Vec<(f64, kiln::lightmap::transition::Excursion)>,
+}
+
+/// Converges on `scene`, applies `edit` and steps to convergence again, with states kept
+/// between old and new or not ([`Engine::set_seamless`]).
+fn incremental(
+    scene: &Scene,
+    settings: &BakeSettings,
+    edit: &Edit,
+    budget: StepBudget,
+    seamless: bool,
+) -> Incremental {
+    let mut engine = Engine::new(scene.clone(), settings.clone(), Backend::Cpu).unwrap();
+    engine.set_seamless(seamless);
+    engine.run_to_convergence(budget, 1_000_000).unwrap();
+    let scale = engine.lightmap().scale;
+    engine.apply(edit).unwrap();
+    let run = converge(&mut engine, budget);
+    let last = &run.last().unwrap().2;
+    let curve = run
+        .iter()
+        .map(|(u, s, m, est)| {
+            (
+                *u,
+                *s,
+                rms_luminance_difference(engine.atlas(), scale, m, last),
+                *est,
+            )
+        })
+        .collect();
+    // How seamless: each whole state against [old, new] per texel.
+    let transition = Transition::new(engine.atlas(), scale, &run[0].2, last);
+    let excursions = run
+        .iter()
+        .map(|(_, s, m, _)| (*s, transition.measure(engine.atlas(), m)))
+        .collect();
+    Incremental {
+        engine,
+        curve,
+        excursions,
+    }
+}
+
 fn scenarios(state: &SceneState) -> Vec<(&'static str, Edit)> {
     let largest = state
         .objects
@@ -327,7 +376,7 @@ fn main() {
     let mut csv =
         String::from("scene,scenario,run,updates,seconds,rms_error_lux,estimated_rms_lux\n");
     println!(
-        "{:>12} {:>20} {:>9} {:>7} {:>8} {:>8} {:>8} {:>9} {:>9} {:>7} {:>7} {:>6} {:>6} {:>7} {:>6} {:>6} {:>7}",
+        "{:>12} {:>20} {:>9} {:>7} {:>8} {:>8} {:>8} {:>9} {:>9} {:>7} {:>7} {:>6} {:>6} {:>7} {:>6} {:>6} {:>7} {:>8} {:>7} {:>7}",
         "scene",
         "scenario",
         "init lx",
@@ -344,10 +393,13 @@ fn main() {
         "worst",
         ">2%",
         ">10%",
-        ">10% s"
+        ">10% s",
+        "direct90",
+        "90%/dir",
+        "dworst"
     );
     let mut transitions_csv = String::from(
-        "scene,scenario,seconds,worst_excursion,share_beyond_2,share_beyond_10,share_beyond_30\n",
+        "scene,scenario,run,seconds,worst_excursion,share_beyond_2,share_beyond_10,share_beyond_30\n",
     );
     let plots = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("target/bench");
     std::fs::create_dir_all(&plots).unwrap();
@@ -360,37 +412,27 @@ fn main() {
         let mut scene_curves: SceneCurves = Vec::new();
         let mut excursion_curves: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
         for (scenario, edit) in scenarios(scene.current()) {
-            let mut engine = Engine::new(scene.clone(), settings.clone(), Backend::Cpu).unwrap();
-            engine.run_to_convergence(budget, 1_000_000).unwrap();
-            let scale = engine.lightmap().scale;
-            engine.apply(&edit).unwrap();
-            let run = converge(&mut engine, budget);
-            let last = &run.last().unwrap().2;
-            let curve: Vec<(u64, f64, f64, f64)> = run
-                .iter()
-                .map(|(u, s, m, est)| {
-                    (
-                        *u,
-                        *s,
-                        rms_luminance_difference(engine.atlas(), scale, m, last),
-                        *est,
-                    )
-                })
-                .collect();
+            let on = incremental(&scene, &settings, &edit, budget, true);
+            // The same edit with steps that do not keep states between old and new: what
+            // seamlessness costs, in the same run.
+            let off = incremental(&scene, &settings, &edit, budget, false);
+            let (curve, excursions, engine) = (&on.curve, &on.excursions, &on.engine);
             let initial = curve[0].2;
-            let (u90, s90) = time_to(&curve, initial * 0.1);
-            let (_, s99) = time_to(&curve, initial * 0.01);
+            let (u90, s90) = time_to(curve, initial * 0.1);
+            let (_, s99) = time_to(curve, initial * 0.01);
             let done = curve.last().unwrap().1;
-            let (est_ratio, rho) = estimate_quality(&curve);
-            // How seamless: each whole state against [old, new] per texel.
-            let transition = Transition::new(engine.atlas(), scale, &run[0].2, last);
-            let excursions: Vec<(f64, kiln::lightmap::transition::Excursion)> = run
-                .iter()
-                .map(|(_, s, m, _)| (*s, transition.measure(engine.atlas(), m)))
-                .collect();
-            for (s, x) in &excursions {
+            let (est_ratio, rho) = estimate_quality(curve);
+            let (_, direct90) = time_to(&off.curve, off.curve[0].2 * 0.1);
+            let direct_worst = off.excursions.iter().map(|e| e.1.worst).fold(0.0, f64::max);
+            for (s, x) in excursions {
                 transitions_csv.push_str(&format!(
-                    "{name},{scenario},{s:.5},{:.6},{:.6},{:.6},{:.6}\n",
+                    "{name},{scenario},seamless,{s:.5},{:.6},{:.6},{:.6},{:.6}\n",
+                    x.worst, x.beyond_2, x.beyond_10, x.beyond_30
+                ));
+            }
+            for (s, x) in &off.excursions {
+                transitions_csv.push_str(&format!(
+                    "{name},{scenario},direct,{s:.5},{:.6},{:.6},{:.6},{:.6}\n",
                     x.worst, x.beyond_2, x.beyond_10, x.beyond_30
                 ));
             }
@@ -411,6 +453,7 @@ fn main() {
             let t = Instant::now();
             let mut fresh =
                 Engine::new(engine.scene().clone(), settings.clone(), Backend::Cpu).unwrap();
+            let scale = engine.lightmap().scale;
             let setup = t.elapsed().as_secs_f64();
             let fresh_run = converge(&mut fresh, budget);
             let fresh_last = &fresh_run.last().unwrap().2;
@@ -427,7 +470,11 @@ fn main() {
                 .collect();
             let (_, r90) = time_to(&fresh_curve, initial * 0.1);
             let (_, r99) = time_to(&fresh_curve, initial * 0.01);
-            for (run, c) in [("incremental", &curve), ("rebake", &fresh_curve)] {
+            for (run, c) in [
+                ("incremental", curve),
+                ("direct", &off.curve),
+                ("rebake", &fresh_curve),
+            ] {
                 for (u, s, e, est) in c.iter() {
                     csv.push_str(&format!(
                         "{name},{scenario},{run},{u},{s:.5},{e:.6},{est:.6}\n"
@@ -435,7 +482,7 @@ fn main() {
                 }
             }
             println!(
-                "{:>12} {:>20} {:>9.3} {:>7} {:>8.3} {:>8.3} {:>8.3} {:>9.3} {:>9.3} {:>7.1} {:>7.1} {:>6.2} {:>6.2} {:>7.3} {:>6.3} {:>6.3} {:>7.3}",
+                "{:>12} {:>20} {:>9.3} {:>7} {:>8.3} {:>8.3} {:>8.3} {:>9.3} {:>9.3} {:>7.1} {:>7.1} {:>6.2} {:>6.2} {:>7.3} {:>6.3} {:>6.3} {:>7.3} {:>8.3} {:>7.2} {:>7.3}",
                 name,
                 scenario,
                 initial,
@@ -452,7 +499,10 @@ fn main() {
                 worst,
                 beyond_2,
                 beyond_10,
-                last_beyond_10
+                last_beyond_10,
+                direct90,
+                s90 / direct90.max(1e-9),
+                direct_worst
             );
             scene_curves.push((
                 scenario.to_string(),

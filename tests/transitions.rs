@@ -47,9 +47,18 @@ struct Seen {
     estimate: f64,
 }
 
-/// Applies `edit` to a converged server and measures every whole state a subscriber saw
-/// until the new lightmap converged; with the RMS error of the old lightmap.
-async fn transition(edit: Value) -> (Vec<Seen>, f64) {
+/// What a subscriber saw of one transition: every whole state, the RMS error of the old
+/// lightmap, and the converged new one (luminance per texel).
+struct Seeing {
+    seen: Vec<Seen>,
+    initial: f64,
+    new: Vec<f64>,
+}
+
+/// Applies `edit` to a converged server, its steps keeping states between old and new or
+/// not (`settings.seamless`), and measures every whole state a subscriber saw until the
+/// new lightmap converged.
+async fn transition(edit: Value, seamless: bool) -> Seeing {
     let server = start(options()).await.unwrap();
     let addr = server.addr;
     let mut editor = Client::connect(addr).await;
@@ -66,6 +75,10 @@ async fn transition(edit: Value) -> (Vec<Seen>, f64) {
         .pump_until(|m| m.at == Some(seq) && m.converged())
         .await;
     let old = luminances(&viewer.mirror);
+    let r = editor
+        .request(json!({"type": "settings", "id": "s", "seamless": seamless}))
+        .await;
+    assert_eq!(r["seamless"], json!(seamless), "{r}");
 
     let ack = editor.request(edit).await;
     assert_eq!(ack["type"], "ack", "{ack}");
@@ -102,11 +115,16 @@ async fn transition(edit: Value) -> (Vec<Seen>, f64) {
         })
         .collect();
     server.stop().await;
-    (seen, rms(&old))
+    Seeing {
+        seen,
+        initial: rms(&old),
+        new,
+    }
 }
 
 /// Asserts issue 21's bars on a transition.
-fn assert_seamless(name: &str, (seen, initial): (Vec<Seen>, f64)) {
+fn assert_seamless(name: &str, seeing: &Seeing) {
+    let (seen, initial) = (&seeing.seen, seeing.initial);
     assert!(
         seen.len() >= 2,
         "{name}: intermediate states were published"
@@ -142,19 +160,41 @@ fn assert_seamless(name: &str, (seen, initial): (Vec<Seen>, f64)) {
 async fn a_moved_box_stays_between_its_old_and_new_light() {
     // The short box from (0.4, 0.3, 0.35), turned −0.3 rad, to 0.45 m away, turned 0.2 rad.
     let q = Quat::from_rotation_y(0.2);
-    let seen = transition(json!({"type": "edit", "id": "move", "edit": {
+    let edit = json!({"type": "edit", "id": "move", "edit": {
         "edit": "move_object", "object": 6,
-        "transform": {"translation": [0.45, 0.3, -0.1], "rotation": [q.x, q.y, q.z, q.w]}}}))
-    .await;
-    assert_seamless("box move", seen);
+        "transform": {"translation": [0.45, 0.3, -0.1], "rotation": [q.x, q.y, q.z, q.w]}}});
+    assert_seamless("box move", &transition(edit, true).await);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_turned_light_stays_between_its_old_and_new_light() {
     // The ceiling light, pointing down, tilted 0.3 rad about X (as the engine bench does).
     let q = Quat::from_rotation_x(-std::f32::consts::FRAC_PI_2) * Quat::from_rotation_x(0.3);
-    let seen = transition(json!({"type": "edit", "id": "turn", "edit": {
-        "edit": "modify_light", "light": 0, "change": {"rotation": [q.x, q.y, q.z, q.w]}}}))
-    .await;
-    assert_seamless("light rotation", seen);
+    let edit = json!({"type": "edit", "id": "turn", "edit": {
+        "edit": "modify_light", "light": 0, "change": {"rotation": [q.x, q.y, q.z, q.w]}}});
+    let seamless = transition(edit.clone(), true).await;
+    assert_seamless("light rotation", &seamless);
+    // Without the between-keeping (`"seamless": false`, `--direct-transitions`) the states
+    // on the way may stray, but the lightmap it converges to is the same, bit for bit.
+    let direct = transition(edit, false).await;
+    let worst = |s: &Seeing| s.seen.iter().map(|s| s.worst).fold(0.0, f64::max);
+    println!(
+        "light rotation: worst excursion {:.3} seamless, {:.3} direct, over {} and {} states",
+        worst(&seamless),
+        worst(&direct),
+        seamless.seen.len(),
+        direct.seen.len()
+    );
+    assert!(
+        direct.seen.len() >= 2,
+        "direct: intermediate states were published"
+    );
+    assert!(
+        direct
+            .new
+            .iter()
+            .zip(&seamless.new)
+            .all(|(a, b)| a.to_bits() == b.to_bits()),
+        "the direct and seamless transitions converged to different lightmaps"
+    );
 }

@@ -372,6 +372,9 @@ pub struct Engine {
     lights_cache: Mutex<HashMap<NodeRef, Vec<VirtualLight>>>,
     /// What share of a visibility footprint stale nodes' updates turn out to change.
     visibility: between::Calibration,
+    /// Whether steps keep their whole states between the old and the new lightmap
+    /// ([`between`]; [`Engine::set_seamless`]).
+    seamless: bool,
     /// Bumped at every atlas change ([`relayout`]).
     atlas_version: u64,
     /// The tiles this engine accumulates, where it is one shard of a bake
@@ -502,7 +505,24 @@ impl Engine {
             preview: Default::default(),
             lights_cache: Default::default(),
             visibility: between::Calibration::new((0.01, 1.0)),
+            seamless: true,
         })
+    }
+
+    /// Whether steps keep every whole state between the old and the new lightmap (on by
+    /// default): a step then lands with each update it chooses the pending updates that
+    /// bring back the estimate's samples that update took outside [old, new]
+    /// ([`between`]). Off, a step applies its updates in order of visible error alone:
+    /// states on the way can show holes or doubled light, and the first whole states come
+    /// sooner. The converged lightmap is the same bit for bit either way; what a viewer sees
+    /// on the way, and when, is not. Off, the estimate's visibility part is not calibrated
+    /// either (the calibration measures what the between-keeping's steps did).
+    pub fn set_seamless(&mut self, on: bool) {
+        self.seamless = on;
+    }
+
+    pub fn seamless(&self) -> bool {
+        self.seamless
     }
 
     /// The settings and backend the engine was built with: an engine on an uploaded scene

@@ -182,7 +182,11 @@ impl Engine {
             .map(|f| f.0)
             .chain(balancing.iter().copied())
             .collect();
-        let mut between = self.between(&pending, &groups);
+        let mut between = if self.seamless {
+            self.between(&pending, &groups)
+        } else {
+            None
+        };
         let mut taken: BTreeSet<Pending> = BTreeSet::new();
         let (mut next_fix, mut next_balancing) = (0usize, 0usize);
         // (fixes, rebalancing updates) done

@@ -390,6 +390,7 @@ impl Session {
                     paused: s.paused,
                     step_paths: s.step_paths,
                     step_updates: s.step_updates,
+                    seamless: s.seamless,
                     reply,
                 });
                 self.pending.push_back(Box::pin(async move {
@@ -399,6 +400,7 @@ impl Session {
                         paused: p.paused,
                         step_paths: p.step_paths,
                         step_updates: p.step_updates,
+                        seamless: p.seamless,
                     })
                 }));
                 true

@@ -118,6 +118,11 @@ pub struct SettingsMsg {
     /// Node updates per step (1..=4096).
     #[serde(default)]
     pub step_updates: Option<u32>,
+    /// Keep every whole state between the old and the new lightmap (true, the default), or
+    /// apply updates in order of visible error alone (false: sooner, with holes and
+    /// doubled light on the way). The converged lightmap is the same.
+    #[serde(default)]
+    pub seamless: Option<bool>,
 }
 
 #[derive(Clone, Debug, PartialEq, Deserialize)]
@@ -213,7 +218,7 @@ impl ClientMessage {
         matches!(
             self,
             ClientMessage::Edit(_) | ClientMessage::Edits(_) | ClientMessage::SetProfile(_)
-        ) || matches!(self, ClientMessage::Settings(s) if s.paused.is_some() || s.step_paths.is_some() || s.step_updates.is_some())
+        ) || matches!(self, ClientMessage::Settings(s) if s.paused.is_some() || s.step_paths.is_some() || s.step_updates.is_some() || s.seamless.is_some())
     }
 }
 
@@ -591,6 +596,7 @@ pub enum ServerMessage {
         paused: bool,
         step_paths: u32,
         step_updates: u32,
+        seamless: bool,
     },
     Subscribed {
         id: Option<MsgId>,

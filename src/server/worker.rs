@@ -20,6 +20,8 @@ pub struct Pacing {
     pub paused: bool,
     pub step_paths: u32,
     pub step_updates: u32,
+    /// Whether steps keep whole states between old and new ([`Engine::set_seamless`]).
+    pub seamless: bool,
 }
 
 impl Default for Pacing {
@@ -31,6 +33,7 @@ impl Default for Pacing {
             paused: false,
             step_paths: 1 << 14,
             step_updates: 16,
+            seamless: true,
         }
     }
 }
@@ -55,6 +58,7 @@ pub enum Command {
         paused: Option<bool>,
         step_paths: Option<u32>,
         step_updates: Option<u32>,
+        seamless: Option<bool>,
         reply: oneshot::Sender<Pacing>,
     },
     /// What a probe reads, taken between steps; it is evaluated elsewhere
@@ -138,6 +142,8 @@ impl Worker {
                 .into());
             }
         }
+        // Set at every step: an uploaded scene's engine takes it too.
+        self.engine.set_seamless(self.pacing.seamless);
         self.engine.step(budget)
     }
 
@@ -203,6 +209,7 @@ impl Worker {
                         paused,
                         step_paths,
                         step_updates,
+                        seamless,
                         reply,
                     } => {
                         if let Some(p) = paused {
@@ -214,6 +221,9 @@ impl Worker {
                         }
                         if let Some(u) = step_updates {
                             self.pacing.step_updates = u;
+                        }
+                        if let Some(s) = seamless {
+                            self.pacing.seamless = s;
                         }
                         let _ = reply.send(self.pacing);
                     }

@@ -211,6 +211,12 @@ pub struct StepArgs {
     /// taken out or re-powered after an edit without tracing a ray (0: record nothing).
     #[arg(long, default_value_t = AccumulateSettings::default().contribution_cache_mib)]
     pub contribution_cache_mib: u32,
+    /// Apply updates in order of visible error alone, without keeping each whole state
+    /// between the old and the new lightmap: 90% of an edit's error goes sooner in most of
+    /// `cargo bench --bench engine`'s scenarios (docs/benchmarks.md), with holes and
+    /// doubled light on the way. The converged lightmap is the same bit for bit.
+    #[arg(long)]
+    pub direct_transitions: bool,
 }
 
 impl StepArgs {

@@ -108,6 +108,7 @@ pub fn run(a: ReplayArgs, matches: &ArgMatches) -> Result<i32> {
     settings.accumulate.contribution_cache_mib = a.steps.contribution_cache_mib;
     let backend = a.settings.device.open()?;
     let mut engine = Engine::new(start.scene, settings, backend)?;
+    engine.set_seamless(!a.steps.direct_transitions);
     let t = Instant::now();
     let steps = engine.run_to_convergence(a.steps.budget(), 1_000_000)?;
     eprintln!(

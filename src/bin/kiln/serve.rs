@@ -123,6 +123,7 @@ pub fn run(a: ServeArgs) -> Result<i32> {
         paused: false,
         step_paths: a.steps.step_paths,
         step_updates: a.steps.step_updates,
+        seamless: !a.steps.direct_transitions,
     };
     options.fail_engine_after_steps = a.fail_engine_after_steps;
     options.cors =
