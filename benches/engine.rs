@@ -167,14 +167,18 @@ fn plot(path: &std::path::Path, scene: &str, curves: &SceneCurves) {
     root.present().unwrap();
 }
 
-/// Worst excursion outside [old, new] against seconds, one line per scenario (log).
-fn plot_transitions(path: &std::path::Path, scene: &str, curves: &[(String, Vec<(f64, f64)>)]) {
+/// Worst excursion against seconds of one scenario: (name, seamless, direct).
+type ExcursionCurves = (String, Vec<(f64, f64)>, Vec<(f64, f64)>);
+
+/// Worst excursion outside [old, new] against seconds, per scenario seamless (solid) and
+/// direct (faint), log.
+fn plot_transitions(path: &std::path::Path, scene: &str, curves: &[ExcursionCurves]) {
     use plotters::prelude::*;
-    let root = SVGBackend::new(path, (900, 500)).into_drawing_area();
+    let root = SVGBackend::new(path, (1000, 600)).into_drawing_area();
     root.fill(&WHITE).unwrap();
     let t_max = curves
         .iter()
-        .flat_map(|c| c.1.iter().map(|p| p.0))
+        .flat_map(|c| c.1.iter().chain(&c.2).map(|p| p.0))
         .fold(1e-3f64, f64::max);
     let mut chart = ChartBuilder::on(&root)
         .caption(
@@ -187,16 +191,25 @@ fn plot_transitions(path: &std::path::Path, scene: &str, curves: &[(String, Vec<
         .build_cartesian_2d(0.0..t_max, (1e-4..10.0).log_scale())
         .unwrap();
     chart.configure_mesh().x_desc("s").draw().unwrap();
-    for (k, (scenario, c)) in curves.iter().enumerate() {
+    for (k, (scenario, seamless, direct)) in curves.iter().enumerate() {
         let colour = Palette99::pick(k).to_rgba();
         chart
             .draw_series(LineSeries::new(
-                c.iter().map(|p| (p.0, p.1.max(1e-4))),
-                colour,
+                seamless.iter().map(|p| (p.0, p.1.max(1e-4))),
+                colour.stroke_width(2),
             ))
             .unwrap()
             .label(scenario.as_str())
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], colour));
+        let faint = colour.mix(0.35);
+        chart
+            .draw_series(LineSeries::new(
+                direct.iter().map(|p| (p.0, p.1.max(1e-4))),
+                faint,
+            ))
+            .unwrap()
+            .label(format!("{scenario} (direct)"))
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], faint));
     }
     chart
         .configure_series_labels()
@@ -410,7 +423,7 @@ fn main() {
         settings.clusters.budget = 512;
         settings.accumulate.shadow_samples = 1;
         let mut scene_curves: SceneCurves = Vec::new();
-        let mut excursion_curves: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
+        let mut excursion_curves: Vec<ExcursionCurves> = Vec::new();
         for (scenario, edit) in scenarios(scene.current()) {
             let on = incremental(&scene, &settings, &edit, budget, true);
             // The same edit with steps that do not keep states between old and new: what
@@ -447,6 +460,7 @@ fn main() {
             excursion_curves.push((
                 scenario.to_string(),
                 excursions.iter().map(|(s, x)| (*s, x.worst)).collect(),
+                off.excursions.iter().map(|(s, x)| (*s, x.worst)).collect(),
             ));
             // A full rebake of the edited scene from scratch, until it is as close to its
             // final state as the incremental run was after removing 90% / 99%.
