@@ -3,7 +3,10 @@
 //! against the state it converges to is recorded, by update count and by seconds. The time
 //! to remove 90% and 99% of the initial error is compared with a full rebake from scratch of
 //! the time a full rebake from scratch of the edited scene needs to reach the same error.
-//! The engine's own RMS estimate is recorded beside the measured error. Writes
+//! The engine's own RMS estimate is recorded beside the measured error. Every scenario runs
+//! twice, with whole states kept between old and new (the default) and without
+//! (`Engine::set_seamless(false)`, "direct"): the time and the texel-light evaluations to
+//! 90% of both, and their worst excursions, say what seamlessness costs. Writes
 //! `target/bench/convergence.csv` (curves), one SVG plot per scene (also copied to
 //! `docs/plots/`) and prints a summary table.
 //! Run: `cargo bench --bench engine`.
@@ -23,18 +26,20 @@ fn sums(e: &Engine) -> Sums {
     e.lightmap().sums()
 }
 
-/// One recorded step: updates so far, seconds, lightmap, the engine's RMS estimate (lx).
-type Point = (u64, f64, Sums, f64);
+/// One recorded step: updates so far, seconds, lightmap, the engine's RMS estimate (lx),
+/// texel-light pairs evaluated so far.
+type Point = (u64, f64, Sums, f64, u64);
 
 /// Steps to convergence recording after every step.
 fn converge(engine: &mut Engine, budget: StepBudget) -> Vec<Point> {
     let t = Instant::now();
-    let mut updates = 0;
-    let mut out = vec![(0, 0.0, sums(engine), engine.estimate().rms_lux)];
+    let (mut updates, mut evaluations) = (0, 0);
+    let mut out = vec![(0, 0.0, sums(engine), engine.estimate().rms_lux, 0)];
     let mut measuring = std::time::Duration::ZERO;
     loop {
         let r = engine.step(budget).unwrap();
         updates += r.updates;
+        evaluations += r.texel_light_evaluations;
         // The snapshot and the estimate are the benchmark's own work: not counted.
         let m = Instant::now();
         let point = (
@@ -42,6 +47,7 @@ fn converge(engine: &mut Engine, budget: StepBudget) -> Vec<Point> {
             (t.elapsed() - measuring).as_secs_f64(),
             sums(engine),
             engine.estimate().rms_lux,
+            evaluations,
         );
         measuring += m.elapsed();
         out.push(point);
@@ -227,6 +233,9 @@ struct Incremental {
     engine: Engine,
     curve: Vec<(u64, f64, f64, f64)>,
     excursions: Vec<(f64, kiln::lightmap::transition::Excursion)>,
+    /// Texel-light pairs evaluated until 90% of the initial error was gone: the work to
+    /// 90%, free of the machine's noise.
+    evaluations_to_90: u64,
 }
 
 /// Converges on `scene`, applies `edit` and steps to convergence again, with states kept
@@ -245,9 +254,9 @@ fn incremental(
     engine.apply(edit).unwrap();
     let run = converge(&mut engine, budget);
     let last = &run.last().unwrap().2;
-    let curve = run
+    let curve: Vec<(u64, f64, f64, f64)> = run
         .iter()
-        .map(|(u, s, m, est)| {
+        .map(|(u, s, m, est, _)| {
             (
                 *u,
                 *s,
@@ -260,12 +269,18 @@ fn incremental(
     let transition = Transition::new(engine.atlas(), scale, &run[0].2, last);
     let excursions = run
         .iter()
-        .map(|(_, s, m, _)| (*s, transition.measure(engine.atlas(), m)))
+        .map(|(_, s, m, ..)| (*s, transition.measure(engine.atlas(), m)))
         .collect();
+    let evaluations_to_90 = curve
+        .iter()
+        .zip(&run)
+        .find(|(c, _)| c.2 <= curve[0].2 * 0.1)
+        .map_or(u64::MAX, |(_, p)| p.4);
     Incremental {
         engine,
         curve,
         excursions,
+        evaluations_to_90,
     }
 }
 
@@ -389,7 +404,7 @@ fn main() {
     let mut csv =
         String::from("scene,scenario,run,updates,seconds,rms_error_lux,estimated_rms_lux\n");
     println!(
-        "{:>12} {:>20} {:>9} {:>7} {:>8} {:>8} {:>8} {:>9} {:>9} {:>7} {:>7} {:>6} {:>6} {:>7} {:>6} {:>6} {:>7} {:>8} {:>7} {:>7}",
+        "{:>12} {:>20} {:>9} {:>7} {:>8} {:>8} {:>8} {:>9} {:>9} {:>7} {:>7} {:>6} {:>6} {:>7} {:>6} {:>6} {:>7} {:>8} {:>7} {:>7} {:>7}",
         "scene",
         "scenario",
         "init lx",
@@ -409,7 +424,8 @@ fn main() {
         ">10% s",
         "direct90",
         "90%/dir",
-        "dworst"
+        "dworst",
+        "evals90"
     );
     let mut transitions_csv = String::from(
         "scene,scenario,run,seconds,worst_excursion,share_beyond_2,share_beyond_10,share_beyond_30\n",
@@ -473,7 +489,7 @@ fn main() {
             let fresh_last = &fresh_run.last().unwrap().2;
             let fresh_curve: Vec<(u64, f64, f64, f64)> = fresh_run
                 .iter()
-                .map(|(u, s, m, est)| {
+                .map(|(u, s, m, est, _)| {
                     (
                         *u,
                         setup + *s,
@@ -496,7 +512,7 @@ fn main() {
                 }
             }
             println!(
-                "{:>12} {:>20} {:>9.3} {:>7} {:>8.3} {:>8.3} {:>8.3} {:>9.3} {:>9.3} {:>7.1} {:>7.1} {:>6.2} {:>6.2} {:>7.3} {:>6.3} {:>6.3} {:>7.3} {:>8.3} {:>7.2} {:>7.3}",
+                "{:>12} {:>20} {:>9.3} {:>7} {:>8.3} {:>8.3} {:>8.3} {:>9.3} {:>9.3} {:>7.1} {:>7.1} {:>6.2} {:>6.2} {:>7.3} {:>6.3} {:>6.3} {:>7.3} {:>8.3} {:>7.2} {:>7.3} {:>7.2}",
                 name,
                 scenario,
                 initial,
@@ -516,7 +532,13 @@ fn main() {
                 last_beyond_10,
                 direct90,
                 s90 / direct90.max(1e-9),
-                direct_worst
+                direct_worst,
+                // No texel evaluated on either way (a power change re-powers from memory).
+                if off.evaluations_to_90 == 0 {
+                    f64::NAN
+                } else {
+                    on.evaluations_to_90 as f64 / off.evaluations_to_90 as f64
+                }
             );
             scene_curves.push((
                 scenario.to_string(),

@@ -20,6 +20,14 @@ use super::*;
 /// brighter end, before the step pulls in the updates that bring it back.
 pub(super) const TOLERANCE: f32 = 0.02;
 
+/// A step stops pulling in helpers for one update where the next would bring back less than
+/// this share of what the first did (texel-weighted lx). Measured on the engine bench
+/// (texel-light evaluations to 90% of the error gone, against the same steps without
+/// helpers; benchmarks.md, seventh session): all of the tail, 0.99–1.55×; a fifth,
+/// 0.98–1.55× with the worst excursions within 0.05 of the whole tail's; a half, cheaper
+/// still, but warehouse 4's light rotation then reaches 0.53 instead of 0.09.
+pub(super) const TAIL: f64 = 0.2;
+
 /// A step's picture of its samples. Pending changes are kept as footprints with signs and
 /// read at the samples where they are needed, so a step costs a pass over the samples per
 /// update it applies, not per update pending.
@@ -136,8 +144,9 @@ impl Between {
     }
 
     /// Of the updates not applied yet, the one that brings those of `seeds` still out back
-    /// the most (texel-weighted), if any helps; ties go to the first in update order.
-    pub(super) fn helper(&mut self, seeds: &[usize]) -> Option<Pending> {
+    /// the most (texel-weighted), if any helps, with how much it brings back (texel-weighted
+    /// lx); ties go to the first in update order.
+    pub(super) fn helper(&mut self, seeds: &[usize]) -> Option<(f64, Pending)> {
         let out = self.out_of(seeds.iter().copied());
         if out.is_empty() {
             return None;
@@ -160,7 +169,7 @@ impl Between {
                 best = Some((gain, p));
             }
         }
-        best.map(|(_, p)| p)
+        best
     }
 }
 
@@ -296,7 +305,7 @@ mod tests {
     /// The helper for the samples out now.
     fn help(b: &mut Between) -> Option<Pending> {
         let seeds = b.out();
-        b.helper(&seeds)
+        b.helper(&seeds).map(|(_, p)| p)
     }
 
     const A: Pending = Pending::Group(0);

@@ -2,7 +2,7 @@
 //! whole updates in the order of their estimated visible error (and the paper's Equation 2
 //! between fixing and balancing), keeping changes that cancel on the same texels together.
 
-use super::between::Between;
+use super::between::{self, Between};
 use super::*;
 
 /// The emitter of a direct node.
@@ -247,7 +247,14 @@ impl Engine {
             // + what is pending] land with it ([`between`]). Only those samples: chasing the
             // ones each helper moves in turn pulled most of a transition into its first state.
             let seeds = between.as_mut().map_or_else(Vec::new, |b| b.out());
-            while let Some(p) = between.as_mut().and_then(|b| b.helper(&seeds)) {
+            // The pull stops where a helper would bring back less than a share of what the
+            // first brought ([`between::TAIL`]): past that, updates that each fix a sliver of
+            // the excess cost as much as those that fix most of it.
+            let mut first = None;
+            while let Some((gain, p)) = between.as_mut().and_then(|b| b.helper(&seeds)) {
+                if gain < between::TAIL * *first.get_or_insert(gain) {
+                    break;
+                }
                 self.take(p, &mut groups, &mut report, &mut taken, None, &mut between);
                 report.kept_between += 1;
             }
