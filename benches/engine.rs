@@ -452,20 +452,17 @@ fn main() {
             let done = curve.last().unwrap().1;
             let (est_ratio, rho) = estimate_quality(curve);
             let (_, direct90) = time_to(&off.curve, off.curve[0].2 * 0.1);
-            let direct_worst = off.excursions.iter().map(|e| e.1.worst).fold(0.0, f64::max);
-            for (s, x) in excursions {
-                transitions_csv.push_str(&format!(
-                    "{name},{scenario},seamless,{s:.5},{:.6},{:.6},{:.6},{:.6}\n",
-                    x.worst, x.beyond_2, x.beyond_10, x.beyond_30
-                ));
+            let worst_of =
+                |run: &Incremental| run.excursions.iter().map(|e| e.1.worst).fold(0.0, f64::max);
+            for (run, xs) in [("seamless", excursions), ("direct", &off.excursions)] {
+                for (s, x) in xs {
+                    transitions_csv.push_str(&format!(
+                        "{name},{scenario},{run},{s:.5},{:.6},{:.6},{:.6},{:.6}\n",
+                        x.worst, x.beyond_2, x.beyond_10, x.beyond_30
+                    ));
+                }
             }
-            for (s, x) in &off.excursions {
-                transitions_csv.push_str(&format!(
-                    "{name},{scenario},direct,{s:.5},{:.6},{:.6},{:.6},{:.6}\n",
-                    x.worst, x.beyond_2, x.beyond_10, x.beyond_30
-                ));
-            }
-            let worst = excursions.iter().map(|e| e.1.worst).fold(0.0, f64::max);
+            let (worst, direct_worst) = (worst_of(&on), worst_of(&off));
             let beyond_2 = excursions.iter().map(|e| e.1.beyond_2).fold(0.0, f64::max);
             let beyond_10 = excursions.iter().map(|e| e.1.beyond_10).fold(0.0, f64::max);
             let last_beyond_10 = excursions
@@ -480,10 +477,10 @@ fn main() {
             ));
             // A full rebake of the edited scene from scratch, until it is as close to its
             // final state as the incremental run was after removing 90% / 99%.
+            let scale = engine.lightmap().scale;
             let t = Instant::now();
             let mut fresh =
                 Engine::new(engine.scene().clone(), settings.clone(), Backend::Cpu).unwrap();
-            let scale = engine.lightmap().scale;
             let setup = t.elapsed().as_secs_f64();
             let fresh_run = converge(&mut fresh, budget);
             let fresh_last = &fresh_run.last().unwrap().2;

@@ -521,10 +521,6 @@ impl Engine {
         self.seamless = on;
     }
 
-    pub fn seamless(&self) -> bool {
-        self.seamless
-    }
-
     /// The settings and backend the engine was built with: an engine on an uploaded scene
     /// is built with the same.
     pub fn settings_and_backend(&self) -> (&BakeSettings, &Backend) {
