@@ -28,14 +28,15 @@ pub(super) const TOLERANCE: f32 = 0.02;
 /// still, but warehouse 4's light rotation then reaches 0.53 instead of 0.09.
 pub(super) const TAIL: f64 = 0.2;
 
-/// A step's picture of its samples. Pending changes are kept as footprints with signs and
-/// read at the samples where they are needed, so a step costs a pass over the samples per
-/// update it applies, not per update pending.
+/// A step's picture of its samples. Pending changes are kept as footprints with signs: their
+/// sum is one pass over the samples per footprint when the step begins, and each update the
+/// step applies adds its own. (Summed lazily per sample instead, reading every pending
+/// footprint at each sample a step needed, it was 13% of a power change's step time on
+/// the cornell box.)
 pub(super) struct Between {
     /// The lightmap's luminance at each sample when the step began (lx).
     current: Vec<f32>,
-    /// The predicted change of everything pending when the step began (lx, signed), at
-    /// the samples where it was needed so far (NaN elsewhere).
+    /// The predicted change of everything pending when the step began (lx, signed).
     total: Vec<f32>,
     /// The predicted change of the updates the step applied so far.
     applied: Vec<f32>,
@@ -56,22 +57,19 @@ fn at(terms: &[(Footprint, f32)], s: usize) -> f32 {
 impl Between {
     fn new(current: Vec<f32>, weights: Vec<f32>, pending: BTreeMap<Pending, Terms>) -> Between {
         let n = current.len();
+        // Summed footprint by footprint: a pass over the samples per term, in memory order.
+        let mut total = vec![0.0f32; n];
+        for (f, k) in pending.values().flatten() {
+            total.iter_mut().zip(&f.0).for_each(|(t, v)| *t += k * v);
+        }
         Between {
             current,
-            total: vec![f32::NAN; n],
+            total,
             applied: vec![0.0; n],
             pending,
             applied_visibility: vec![0.0; n],
             weights,
         }
-    }
-
-    /// The change still to come at sample `s` when the step began.
-    fn total(&mut self, s: usize) -> f32 {
-        if self.total[s].is_nan() {
-            self.total[s] = self.applied[s] + self.pending.values().map(|t| at(t, s)).sum::<f32>();
-        }
-        self.total[s]
     }
 
     /// How far sample `s` would lie outside its interval with `applied` (lx, beyond the
@@ -85,12 +83,12 @@ impl Between {
     }
 
     /// Samples outside their interval now.
-    pub(super) fn out(&mut self) -> Vec<usize> {
+    pub(super) fn out(&self) -> Vec<usize> {
         self.out_of(0..self.applied.len())
     }
 
     /// Of `samples`, those outside their interval now.
-    fn out_of(&mut self, samples: impl IntoIterator<Item = usize>) -> Vec<usize> {
+    fn out_of(&self, samples: impl IntoIterator<Item = usize>) -> Vec<usize> {
         let mut out = Vec::new();
         for s in samples {
             let a = self.applied[s];
@@ -99,7 +97,6 @@ impl Between {
             if a.abs() <= TOLERANCE * self.current[s].max(0.0) {
                 continue;
             }
-            self.total(s);
             if self.excess(s, a) > 0.0 {
                 out.push(s);
             }
@@ -146,7 +143,7 @@ impl Between {
     /// Of the updates not applied yet, the one that brings those of `seeds` still out back
     /// the most (texel-weighted), if any helps, with how much it brings back (texel-weighted
     /// lx); ties go to the first in update order.
-    pub(super) fn helper(&mut self, seeds: &[usize]) -> Option<(f64, Pending)> {
+    pub(super) fn helper(&self, seeds: &[usize]) -> Option<(f64, Pending)> {
         let out = self.out_of(seeds.iter().copied());
         if out.is_empty() {
             return None;
