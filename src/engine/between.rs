@@ -72,14 +72,22 @@ impl Between {
         }
     }
 
+    /// Sample `s`'s interval for the changes the step applies.
+    fn bounds(&self, s: usize) -> Bounds {
+        let d = self.total[s];
+        let (lo, hi) = (d.min(0.0), d.max(0.0));
+        Bounds {
+            lo,
+            hi,
+            tolerance: TOLERANCE * (self.current[s] + hi).max(0.0),
+            weight: self.weights[s] as f64,
+        }
+    }
+
     /// How far sample `s` would lie outside its interval with `applied` (lx, beyond the
     /// tolerance; ≤ 0 inside).
     fn excess(&self, s: usize, applied: f32) -> f32 {
-        let d = self.total[s];
-        let (lo, hi) = (d.min(0.0), d.max(0.0));
-        let out = (lo - applied).max(applied - hi).max(0.0);
-        let bright = (self.current[s] + hi).max(0.0);
-        out - TOLERANCE * bright
+        self.bounds(s).excess(applied)
     }
 
     /// Samples outside their interval now.
@@ -140,33 +148,93 @@ impl Between {
         (measured, predicted)
     }
 
-    /// Of the updates not applied yet, the one that brings those of `seeds` still out back
+    /// The pending updates that change any of `seeds` (the samples one update took out), with
+    /// their changes there, for [`Between::helper`] to choose from: read once, since a step
+    /// may pull in hundreds of helpers for the same seeds.
+    pub(super) fn pull(&self, seeds: Vec<usize>) -> Pull {
+        let candidates = self
+            .pending
+            .iter()
+            .map(|(&p, terms)| (p, seeds.iter().map(|&s| at(terms, s)).collect::<Vec<_>>()))
+            .filter(|(_, at_seeds)| at_seeds.iter().any(|&v| v != 0.0))
+            .collect();
+        let bounds = seeds.iter().map(|&s| self.bounds(s)).collect();
+        Pull {
+            seeds,
+            bounds,
+            candidates,
+        }
+    }
+
+    /// Of the updates not applied yet, the one that brings the pull's seeds still out back
     /// the most (texel-weighted), if any helps, with how much it brings back (texel-weighted
-    /// lx); ties go to the first in update order.
-    pub(super) fn helper(&self, seeds: &[usize]) -> Option<(f64, Pending)> {
-        let out = self.out_of(seeds.iter().copied());
+    /// lx); ties go to the first in update order. The caller applies it.
+    pub(super) fn helper(&self, pull: &mut Pull) -> Option<(f64, Pending)> {
+        // (seed, its applied change, its excess) of the seeds still out.
+        let out: Vec<(usize, f32, f32)> = pull
+            .seeds
+            .iter()
+            .zip(&pull.bounds)
+            .enumerate()
+            .map(|(k, (&s, b))| (k, self.applied[s], b.excess(self.applied[s])))
+            .filter(|o| o.2 > 0.0)
+            .collect();
         if out.is_empty() {
             return None;
         }
-        let before: Vec<f32> = out
-            .iter()
-            .map(|&s| self.excess(s, self.applied[s]).max(0.0))
-            .collect();
-        let mut best: Option<(f64, Pending)> = None;
-        for (&p, terms) in &self.pending {
-            let gain: f64 = out
-                .iter()
-                .zip(&before)
-                .map(|(&s, &b)| {
-                    let after = self.excess(s, self.applied[s] + at(terms, s)).max(0.0);
-                    self.weights[s] as f64 * (b - after) as f64
+        let gain = |at_seeds: &[f32]| -> f64 {
+            out.iter()
+                .map(|&(k, applied, before)| {
+                    let b = &pull.bounds[k];
+                    let after = b.excess(applied + at_seeds[k]).max(0.0);
+                    b.weight * (before - after) as f64
                 })
-                .sum();
-            if gain > best.map_or(0.0, |b| b.0) {
-                best = Some((gain, p));
-            }
-        }
-        best
+                .sum()
+        };
+        // In parallel over the candidates; the largest gain, the first on ties.
+        let best = {
+            use rayon::prelude::*;
+            pull.candidates
+                .par_iter()
+                .enumerate()
+                .map(|(i, (_, at_seeds))| (gain(at_seeds), i))
+                .filter(|g| g.0 > 0.0)
+                .reduce_with(|a, b| {
+                    if b.0 > a.0 || (b.0 == a.0 && b.1 < a.1) {
+                        b
+                    } else {
+                        a
+                    }
+                })
+        };
+        best.map(|(gain, i)| (gain, pull.candidates.remove(i).0))
+    }
+}
+
+/// A step's search for the helpers of one update ([`Between::pull`]).
+pub(super) struct Pull {
+    seeds: Vec<usize>,
+    /// Each seed's interval and weight, read once.
+    bounds: Vec<Bounds>,
+    /// Updates not applied yet and their changes at the seeds, in update order.
+    candidates: Vec<(Pending, Vec<f32>)>,
+}
+
+/// One sample's interval for the changes a step applies, relative to its value when the
+/// step began (lx), with the tolerance beyond it (lx) and the texels it stands for.
+struct Bounds {
+    lo: f32,
+    hi: f32,
+    tolerance: f32,
+    weight: f64,
+}
+
+impl Bounds {
+    /// How far the sample would lie outside its interval with the change `applied` (lx,
+    /// beyond the tolerance; ≤ 0 inside).
+    fn excess(&self, applied: f32) -> f32 {
+        let out = (self.lo - applied).max(applied - self.hi).max(0.0);
+        out - self.tolerance
     }
 }
 
@@ -301,8 +369,8 @@ mod tests {
 
     /// The helper for the samples out now.
     fn help(b: &mut Between) -> Option<Pending> {
-        let seeds = b.out();
-        b.helper(&seeds).map(|(_, p)| p)
+        let mut pull = b.pull(b.out());
+        b.helper(&mut pull).map(|(_, p)| p)
     }
 
     const A: Pending = Pending::Group(0);

@@ -246,12 +246,16 @@ impl Engine {
             // Updates that bring back the samples this update took outside [current, current
             // + what is pending] land with it ([`between`]). Only those samples: chasing the
             // ones each helper moves in turn pulled most of a transition into its first state.
-            let seeds = between.as_ref().map_or_else(Vec::new, |b| b.out());
+            let mut pull = between.as_ref().map(|b| b.pull(b.out()));
             // The pull stops where a helper would bring back less than a share of what the
             // first brought ([`between::TAIL`]): past that, updates that each fix a sliver of
             // the excess cost as much as those that fix most of it.
             let mut first = None;
-            while let Some((gain, p)) = between.as_ref().and_then(|b| b.helper(&seeds)) {
+            while let Some((gain, p)) = between
+                .as_ref()
+                .zip(pull.as_mut())
+                .and_then(|(b, pull)| b.helper(pull))
+            {
                 if gain < between::TAIL * *first.get_or_insert(gain) {
                     break;
                 }
