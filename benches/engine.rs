@@ -1,12 +1,15 @@
 //! Convergence after an edit (after the paper's Figure 11): for each scenario the engine
 //! starts converged, the edit is applied, and after every step the RMS error of the lightmap
 //! against the state it converges to is recorded, by update count and by seconds. The time
-//! to remove 90% and 99% of the initial error is compared with a full rebake from scratch of
-//! the time a full rebake from scratch of the edited scene needs to reach the same error.
+//! to remove 90% and 99% of the initial error is compared with the time a full rebake from
+//! scratch of the edited scene needs to reach the same error.
 //! The engine's own RMS estimate is recorded beside the measured error. Every scenario runs
 //! twice, with whole states kept between old and new (the default) and without
 //! (`Engine::set_seamless(false)`, "direct"): the time and the texel-light evaluations to
-//! 90% of both, and their worst excursions, say what seamlessness costs. Writes
+//! 90% of both, and their worst excursions, say what seamlessness costs; `evals90~` reads
+//! the evaluations to 90% off the curve between the two states around the crossing, so
+//! that a large atomic step that crosses late is told apart from a slower way there. Each
+//! step's time includes the estimate a server publishes with it. Writes
 //! `target/bench/convergence.csv` (curves), one SVG plot per scene (also copied to
 //! `docs/plots/`) and prints a summary table.
 //! Run: `cargo bench --bench engine`.
@@ -40,15 +43,13 @@ fn converge(engine: &mut Engine, budget: StepBudget) -> Vec<Point> {
         let r = engine.step(budget).unwrap();
         updates += r.updates;
         evaluations += r.texel_light_evaluations;
-        // The snapshot and the estimate are the benchmark's own work: not counted.
+        // A server publishes the estimate with every step's tiles, and the footprints it
+        // reads are those a step may read too: whichever comes first pays for them, so the
+        // estimate is counted. The snapshot is the benchmark's own work: not counted.
+        let estimate = engine.estimate_with_tiles().0.rms_lux;
+        let seconds = (t.elapsed() - measuring).as_secs_f64();
         let m = Instant::now();
-        let point = (
-            updates,
-            (t.elapsed() - measuring).as_secs_f64(),
-            sums(engine),
-            engine.estimate().rms_lux,
-            evaluations,
-        );
+        let point = (updates, seconds, sums(engine), estimate, evaluations);
         measuring += m.elapsed();
         out.push(point);
         if r.converged || out.len() > 100_000 {
@@ -236,6 +237,10 @@ struct Incremental {
     /// Texel-light pairs evaluated until 90% of the initial error was gone: the work to
     /// 90%, free of the machine's noise.
     evaluations_to_90: u64,
+    /// The same read off the curve between the two whole states around 10% of the error
+    /// (log error against evaluations): the work on the way, without the size of the step
+    /// that crosses.
+    evaluations_to_90_between_states: f64,
 }
 
 /// Converges on `scene`, applies `edit` and steps to convergence again, with states kept
@@ -271,16 +276,24 @@ fn incremental(
         .iter()
         .map(|(_, s, m, ..)| (*s, transition.measure(engine.atlas(), m)))
         .collect();
-    let evaluations_to_90 = curve
-        .iter()
-        .zip(&run)
-        .find(|(c, _)| c.2 <= curve[0].2 * 0.1)
-        .map_or(u64::MAX, |(_, p)| p.4);
+    let target = curve[0].2 * 0.1;
+    let crossing = curve.iter().position(|c| c.2 <= target);
+    let evaluations_to_90 = crossing.map_or(u64::MAX, |k| run[k].4);
+    let evaluations_to_90_between_states = crossing.map_or(f64::NAN, |k| {
+        if k == 0 {
+            return 0.0;
+        }
+        let (e0, e1) = (run[k - 1].4 as f64, run[k].4 as f64);
+        let log = |e: f64| e.max(1e-12).ln();
+        let (l0, l1) = (log(curve[k - 1].2), log(curve[k].2));
+        e0 + ((l0 - log(target)) / (l0 - l1)).clamp(0.0, 1.0) * (e1 - e0)
+    });
     Incremental {
         engine,
         curve,
         excursions,
         evaluations_to_90,
+        evaluations_to_90_between_states,
     }
 }
 
@@ -404,7 +417,7 @@ fn main() {
     let mut csv =
         String::from("scene,scenario,run,updates,seconds,rms_error_lux,estimated_rms_lux\n");
     println!(
-        "{:>12} {:>20} {:>9} {:>7} {:>8} {:>8} {:>8} {:>9} {:>9} {:>7} {:>7} {:>6} {:>6} {:>7} {:>6} {:>6} {:>7} {:>8} {:>7} {:>7} {:>7}",
+        "{:>12} {:>20} {:>9} {:>7} {:>8} {:>8} {:>8} {:>9} {:>9} {:>7} {:>7} {:>6} {:>6} {:>7} {:>6} {:>6} {:>7} {:>8} {:>7} {:>7} {:>7} {:>8}",
         "scene",
         "scenario",
         "init lx",
@@ -425,7 +438,8 @@ fn main() {
         "direct90",
         "90%/dir",
         "dworst",
-        "evals90"
+        "evals90",
+        "evals90~"
     );
     let mut transitions_csv = String::from(
         "scene,scenario,run,seconds,worst_excursion,share_beyond_2,share_beyond_10,share_beyond_30\n",
@@ -509,7 +523,7 @@ fn main() {
                 }
             }
             println!(
-                "{:>12} {:>20} {:>9.3} {:>7} {:>8.3} {:>8.3} {:>8.3} {:>9.3} {:>9.3} {:>7.1} {:>7.1} {:>6.2} {:>6.2} {:>7.3} {:>6.3} {:>6.3} {:>7.3} {:>8.3} {:>7.2} {:>7.3} {:>7.2}",
+                "{:>12} {:>20} {:>9.3} {:>7} {:>8.3} {:>8.3} {:>8.3} {:>9.3} {:>9.3} {:>7.1} {:>7.1} {:>6.2} {:>6.2} {:>7.3} {:>6.3} {:>6.3} {:>7.3} {:>8.3} {:>7.2} {:>7.3} {:>7.2} {:>8.2}",
                 name,
                 scenario,
                 initial,
@@ -535,7 +549,8 @@ fn main() {
                     f64::NAN
                 } else {
                     on.evaluations_to_90 as f64 / off.evaluations_to_90 as f64
-                }
+                },
+                on.evaluations_to_90_between_states / off.evaluations_to_90_between_states
             );
             scene_curves.push((
                 scenario.to_string(),
