@@ -398,6 +398,34 @@ mod tests {
     }
 
     #[test]
+    fn one_pull_brings_in_helpers_until_the_seeds_are_back() {
+        // A brightens sample 0 by 8 lx; B and C darken it by 4 and 3: 1 lx is to come. D
+        // touches only sample 1, which A leaves alone.
+        let mut b = between(
+            vec![10.0, 10.0],
+            vec![
+                (A, vec![8.0, 0.0]),
+                (B, vec![-4.0, 0.0]),
+                (C, vec![-3.0, 0.0]),
+                (Pending::Group(3), vec![0.0, 5.0]),
+            ],
+        );
+        b.applied(A, None);
+        let mut pull = b.pull(b.out());
+        assert_eq!(pull.seeds, vec![0]);
+        assert_eq!(pull.candidates.len(), 2, "D changes no seed");
+        // B brings back the most (4 of the 7 lx out), then C the rest.
+        let (gain, first) = b.helper(&mut pull).unwrap();
+        assert_eq!((first, gain), (B, 4.0));
+        b.applied(B, None);
+        let (_, second) = b.helper(&mut pull).unwrap();
+        assert_eq!(second, C);
+        b.applied(C, None);
+        assert_eq!(b.helper(&mut pull), None, "the seed is back inside");
+        assert!(b.out().is_empty());
+    }
+
+    #[test]
     fn within_the_tolerance_nothing_is_pulled_in() {
         // Sample at 100 lx going to 99: a 1 lx overshoot is within 2% of the brighter end.
         let mut b = between(vec![100.0], vec![(A, vec![1.0]), (B, vec![-2.0])]);
