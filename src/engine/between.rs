@@ -84,32 +84,16 @@ impl Between {
         }
     }
 
-    /// How far sample `s` would lie outside its interval with `applied` (lx, beyond the
-    /// tolerance; ≤ 0 inside).
-    fn excess(&self, s: usize, applied: f32) -> f32 {
-        self.bounds(s).excess(applied)
-    }
-
     /// Samples outside their interval now.
     pub(super) fn out(&self) -> Vec<usize> {
-        self.out_of(0..self.applied.len())
-    }
-
-    /// Of `samples`, those outside their interval now.
-    fn out_of(&self, samples: impl IntoIterator<Item = usize>) -> Vec<usize> {
-        let mut out = Vec::new();
-        for s in samples {
-            let a = self.applied[s];
-            // Outside by more than the tolerance of the brighter end means beyond it of the
-            // current value too, and no further out than what was applied.
-            if a.abs() <= TOLERANCE * self.current[s].max(0.0) {
-                continue;
-            }
-            if self.excess(s, a) > 0.0 {
-                out.push(s);
-            }
-        }
-        out
+        (0..self.applied.len())
+            .filter(|&s| {
+                let a = self.applied[s];
+                // Outside by more than the tolerance of the brighter end means beyond it of
+                // the current value too, and no further out than what was applied.
+                a.abs() > TOLERANCE * self.current[s].max(0.0) && self.bounds(s).excess(a) > 0.0
+            })
+            .collect()
     }
 
     /// Records that the step applied `p`, and `visibility`, the footprint of its change of
