@@ -278,3 +278,54 @@ fn an_edit_in_a_closed_room_evaluates_no_texel_of_the_other() {
     fresh.run_to_convergence(BUDGET, 10_000).unwrap();
     assert_eq!(differing(&engine, &fresh), 0);
 }
+
+#[test]
+fn a_removed_object_leaves_the_records_of_the_lights_that_lit_it() {
+    // The tall box of the cornell demo removed: its charts are freed at the edit, and every
+    // light that lit it keeps its record on the texels that stay. The updates that move the
+    // lights to the new geometry read them, as after any other geometry edit, instead of
+    // evaluating the lights again.
+    let scene = demo::cornell();
+    let tall = object_named(&scene, "tall_box");
+    let remove = Edit::RemoveObject {
+        object: tall.into(),
+    };
+    let mut evaluated = [0u64; 2];
+    let mut engines = Vec::new();
+    for (k, cache_mib) in [(0, settings().accumulate.contribution_cache_mib), (1, 0)] {
+        let mut s = settings();
+        s.accumulate.contribution_cache_mib = cache_mib;
+        let (mut engine, _, _) = bake(scene.clone(), s);
+        engine.apply(&remove).unwrap();
+        for _ in 0..10_000 {
+            let r = engine.step(BUDGET).unwrap();
+            evaluated[k] += r.texel_light_evaluations;
+            if r.converged {
+                break;
+            }
+        }
+        assert!(engine.converged());
+        engines.push(engine);
+    }
+    let [recorded, unrecorded] = evaluated;
+    println!("tall box removed: {recorded} pairs evaluated with records, {unrecorded} without");
+    assert!(
+        recorded * 2 < unrecorded,
+        "with records {recorded} pairs evaluated, without {unrecorded}"
+    );
+    let mut fresh = Engine::with_layout(
+        engines[0].scene().clone(),
+        engines[0].layout(),
+        settings(),
+        Backend::Cpu,
+    )
+    .unwrap();
+    fresh.run_to_convergence(BUDGET, 10_000).unwrap();
+    for (k, engine) in engines.iter().enumerate() {
+        assert_eq!(
+            differing(engine, &fresh),
+            0,
+            "engine {k} differs from a fresh bake"
+        );
+    }
+}

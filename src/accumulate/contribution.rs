@@ -41,6 +41,26 @@ impl Contribution {
     pub fn pages(&self) -> &[(u32, Vec<Term>)] {
         &self.pages
     }
+
+    /// The terms less those on texels `gone(page, texel)`, or None where none is gone. What
+    /// is left is the record of the light on the texels that stay: each term is that
+    /// texel's alone.
+    pub fn without(&self, gone: impl Fn(u32, u32) -> bool) -> Option<PageTerms> {
+        let touches = self
+            .pages
+            .iter()
+            .any(|(p, terms)| terms.iter().any(|t| gone(*p, t.texel)));
+        touches.then(|| {
+            self.pages
+                .iter()
+                .map(|(p, terms)| {
+                    let kept = terms.iter().filter(|t| !gone(*p, t.texel)).copied();
+                    (*p, kept.collect::<Vec<_>>())
+                })
+                .filter(|(_, terms)| !terms.is_empty())
+                .collect()
+        })
+    }
 }
 
 impl Drop for Contribution {
@@ -276,6 +296,29 @@ mod tests {
         assert_eq!(budget.used(), 0);
         assert!(budget.admit(terms(300)).is_some());
         assert!(ContributionBudget::new(0).admit(terms(1)).is_none());
+    }
+
+    #[test]
+    fn a_record_without_some_texels_keeps_the_others_terms() {
+        let term = |texel, g| Term { texel, g, f: 0.5 };
+        let budget = ContributionBudget::new(1 << 20);
+        let record = budget
+            .admit(vec![
+                (0, vec![term(1, 1.0), term(4, 2.0)]),
+                (2, vec![term(4, 3.0)]),
+            ])
+            .unwrap();
+        assert_eq!(record.without(|p, _| p == 1), None, "no term on page 1");
+        // Texel 4 of page 0 goes: page 2's texel 4 stays, and so does page 0's texel 1.
+        assert_eq!(
+            record.without(|p, t| p == 0 && t == 4),
+            Some(vec![(0, vec![term(1, 1.0)]), (2, vec![term(4, 3.0)])])
+        );
+        // A page left without terms is left out.
+        assert_eq!(
+            record.without(|p, _| p == 2),
+            Some(vec![(0, vec![term(1, 1.0), term(4, 2.0)])])
+        );
     }
 
     #[test]

@@ -11,8 +11,9 @@
 //! Freeing clears the texels at once so the layout depends on the edits alone, not on when
 //! updates land (a replay lays it out again texel for texel). For that, nothing may still
 //! refer to them: the moved-object preview is taken off (the next step restarts it, as after
-//! any geometry edit), records with terms there are dropped (the update then evaluates
-//! instead of reading them, with the same bits), and the texels are zeroed. Updates only
+//! any geometry edit), records lose their terms there (a term is one texel's alone, so the
+//! rest still subtracts and re-powers the light exactly on the texels that stay), and the
+//! texels are zeroed. Updates only
 //! visit the atlas's blocks, so no later subtraction reaches them.
 
 use super::*;
@@ -84,18 +85,27 @@ impl Engine {
                 })
                 .filter(|(_, on): &(u32, Vec<u32>)| !on.is_empty())
                 .collect();
+            // Records lose their terms on the freed texels, which no update visits again:
+            // what is left is what an evaluation of the light in its epoch records on the
+            // atlas that stays. (Dropping every record that touched the object made a
+            // deletion's updates evaluate again what they could read: the cornell box's
+            // largest object removed, 3.1 M texel-light evaluations to convergence instead
+            // of 0.67 M.)
+            let mut freed: Vec<Vec<bool>> = vec![Vec::new(); self.lightmap.pages.len()];
+            for (p, on) in &texels {
+                let mask = &mut freed[*p as usize];
+                mask.resize(self.lightmap.pages[*p as usize].sums.len(), false);
+                on.iter().for_each(|&t| mask[t as usize] = true);
+            }
+            let gone = |p: u32, t: u32| freed[p as usize].get(t as usize) == Some(&true);
             for b in self.baked.values_mut() {
                 for record in &mut b.terms {
-                    let touches = record.as_ref().is_some_and(|c| {
-                        c.pages().iter().any(|(p, terms)| {
-                            texels.iter().any(|(q, on)| {
-                                q == p && terms.iter().any(|t| on.binary_search(&t.texel).is_ok())
-                            })
-                        })
-                    });
-                    if touches {
-                        *record = None;
-                    }
+                    let Some(kept) = record.as_ref().and_then(|c| c.without(gone)) else {
+                        continue;
+                    };
+                    // The old record goes first, so that the smaller one fits its budget.
+                    *record = None;
+                    *record = self.contributions.admit(kept);
                 }
             }
             for (page, on) in &texels {
