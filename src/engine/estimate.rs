@@ -176,10 +176,11 @@ impl Tiles {
     /// Illuminance (lx, luminance, no visibility) `lights` give each sample, in the placement
     /// of `epoch`.
     pub fn footprint(&self, lights: &[VirtualLight], epoch: &Epoch) -> Vec<f32> {
+        let lights: Vec<Approximated> = lights.iter().map(Approximated::new).collect();
         self.samples
             .iter()
             .map(|s| match epoch.place(&s.texel) {
-                Some((x, n)) => lights.iter().map(|l| approximate(l, x, n)).sum::<f32>(),
+                Some((x, n)) => lights.iter().map(|l| l.at(x, n)).sum::<f32>(),
                 None => 0.0,
             })
             .collect()
@@ -195,6 +196,10 @@ impl Tiles {
         changed: &ChangedGeometry,
         on_moved: bool,
     ) -> Vec<f32> {
+        let lights: Vec<(Approximated, ShadowTarget)> = lights
+            .iter()
+            .map(|l| (Approximated::new(l), ShadowTarget::of(l)))
+            .collect();
         self.samples
             .iter()
             .map(|s| {
@@ -207,8 +212,8 @@ impl Tiles {
                 }
                 lights
                     .iter()
-                    .filter(|l| on_changed || shadow_meets(l, x, &changed.boxes))
-                    .map(|l| approximate(l, x, n))
+                    .filter(|(_, t)| on_changed || t.meets(x, &changed.boxes))
+                    .map(|(l, _)| l.at(x, n))
                     .sum()
             })
             .collect()
@@ -252,28 +257,74 @@ impl Tiles {
 }
 
 /// Approximate illuminance (luminance) of a light at `x` with normal `n`.
+#[cfg(test)]
 fn approximate(light: &VirtualLight, x: Vec3, n: Vec3) -> f32 {
-    match light {
-        VirtualLight::Point { .. } | VirtualLight::Directional { .. } => {
-            luminance(light.irradiance(x, n))
+    Approximated::new(light).at(x, n)
+}
+
+/// A light as the footprints approximate it, with what does not depend on the sample
+/// (an area light's centroid, area and luminance) worked out once per footprint instead of
+/// at every sample: the same operations in the same order per sample, so the same bits.
+enum Approximated<'a> {
+    /// Point and directional lights: their own irradiance.
+    Exact(&'a VirtualLight),
+    /// An area light as a patch at its centroid.
+    Patch {
+        centre: Vec3,
+        normal: Vec3,
+        /// Area / π.
+        spread: f32,
+        /// Luminous flux / π: L·A, since Φ = π·L·A.
+        radiance_area: f32,
+        /// Touching the patch: the radiance's full hemisphere, π·L = Φ/A.
+        contact: f32,
+    },
+}
+
+impl Approximated<'_> {
+    fn new(light: &VirtualLight) -> Approximated<'_> {
+        match light {
+            VirtualLight::Point { .. } | VirtualLight::Directional { .. } => {
+                Approximated::Exact(light)
+            }
+            VirtualLight::Polygon { .. } | VirtualLight::Disk { .. } => {
+                let (centre, normal, area) = patch(light);
+                let flux = luminance(light.flux());
+                Approximated::Patch {
+                    centre,
+                    normal,
+                    spread: area / std::f32::consts::PI,
+                    radiance_area: flux / std::f32::consts::PI,
+                    contact: flux / area.max(f32::MIN_POSITIVE),
+                }
+            }
         }
-        VirtualLight::Polygon { .. } | VirtualLight::Disk { .. } => {
-            let (centre, normal, area) = patch(light);
-            let d = centre - x;
-            let len2 = d.length_squared();
-            let len = len2.sqrt();
-            if len == 0.0 {
-                // Touching the patch: the radiance's full hemisphere, π·L = Φ/A.
-                return luminance(light.flux()) / area.max(f32::MIN_POSITIVE);
+    }
+
+    /// Illuminance (luminance, lx) at `x` with normal `n`.
+    fn at(&self, x: Vec3, n: Vec3) -> f32 {
+        match *self {
+            Approximated::Exact(light) => luminance(light.irradiance(x, n)),
+            Approximated::Patch {
+                centre,
+                normal,
+                spread,
+                radiance_area,
+                contact,
+            } => {
+                let d = centre - x;
+                let len2 = d.length_squared();
+                let len = len2.sqrt();
+                if len == 0.0 {
+                    return contact;
+                }
+                let cos_r = n.dot(d) / len;
+                let cos_e = -normal.dot(d) / len;
+                if cos_r <= 0.0 || cos_e <= 0.0 {
+                    return 0.0;
+                }
+                radiance_area * cos_r * cos_e / (len2 + spread)
             }
-            let cos_r = n.dot(d) / len;
-            let cos_e = -normal.dot(d) / len;
-            if cos_r <= 0.0 || cos_e <= 0.0 {
-                return 0.0;
-            }
-            // Φ = π·L·A, so L·A = Φ/π.
-            luminance(light.flux()) / std::f32::consts::PI * cos_r * cos_e
-                / (len2 + area / std::f32::consts::PI)
         }
     }
 }
@@ -298,15 +349,30 @@ fn patch(light: &VirtualLight) -> (Vec3, Vec3, f32) {
     }
 }
 
-/// Whether the shadow segment from `x` to the light (its centre; for a directional light a
-/// long ray against its direction) meets one of the boxes.
-fn shadow_meets(light: &VirtualLight, x: Vec3, boxes: &[[f32; 6]]) -> bool {
-    let (dir, t_max) = match light {
-        VirtualLight::Point { position, .. } => (*position - x, 1.0),
-        VirtualLight::Directional { direction, .. } => (-*direction, f32::INFINITY),
-        _ => (patch(light).0 - x, 1.0),
-    };
-    boxes.iter().any(|b| segment_meets(x, dir, t_max, b))
+/// Where a sample's shadow segment to a light ends: its centre (for an area light, the
+/// centroid), or for a directional light a long ray against its direction.
+enum ShadowTarget {
+    Point(Vec3),
+    Direction(Vec3),
+}
+
+impl ShadowTarget {
+    fn of(light: &VirtualLight) -> ShadowTarget {
+        match light {
+            VirtualLight::Point { position, .. } => ShadowTarget::Point(*position),
+            VirtualLight::Directional { direction, .. } => ShadowTarget::Direction(-*direction),
+            _ => ShadowTarget::Point(patch(light).0),
+        }
+    }
+
+    /// Whether the segment from `x` meets one of the boxes.
+    fn meets(&self, x: Vec3, boxes: &[[f32; 6]]) -> bool {
+        let (dir, t_max) = match *self {
+            ShadowTarget::Point(p) => (p - x, 1.0),
+            ShadowTarget::Direction(d) => (d, f32::INFINITY),
+        };
+        boxes.iter().any(|b| segment_meets(x, dir, t_max, b))
+    }
 }
 
 fn segment_meets(o: Vec3, d: Vec3, t_max: f32, b: &[f32; 6]) -> bool {

@@ -272,6 +272,7 @@ impl Engine {
     /// update brightens and another darkens counts what is left of both; visibility changes
     /// (a moved object's shadows, of unknown sign) are added as magnitudes.
     pub(super) fn tile_errors(&self) -> Vec<f32> {
+        use rayon::prelude::*;
         let mut signed = vec![0.0f32; self.tiles.len()];
         let mut unsigned = vec![0.0f32; self.tiles.len()];
         let add = |err: &mut Vec<f32>, fp: &[f32], k: f32| {
@@ -279,27 +280,43 @@ impl Engine {
                 *e += f * k;
             }
         };
-        let mut queued = BTreeSet::new();
-        for c in &self.changes {
-            queued.extend(c.left.iter().chain(&c.entered).copied());
-            for (f, k) in self.change_terms(c, Sampling::Estimate) {
-                add(&mut signed, &f.0, k);
-            }
+        let queued: BTreeSet<NodeRef> = self
+            .changes
+            .iter()
+            .flat_map(|c| c.left.iter().chain(&c.entered).copied())
+            .collect();
+        let invalid: Vec<NodeRef> = self
+            .invalid
+            .keys()
+            .filter(|n| !queued.contains(n))
+            .copied()
+            .collect();
+        let stale: Vec<NodeRef> = self
+            .baked
+            .iter()
+            .filter(|(n, b)| !b.epoch.same(&self.epoch) && !queued.contains(n))
+            .map(|(&n, _)| n)
+            .collect();
+        // The footprints in parallel (after an edit, most are not cached yet); the sums in
+        // one order, so the estimate does not depend on the threads.
+        let changes: Vec<Terms> = self
+            .changes
+            .par_iter()
+            .map(|c| self.change_terms(c, Sampling::Estimate))
+            .collect();
+        let relit: Vec<Terms> = invalid
+            .par_iter()
+            .map(|&n| self.relight_terms(n).unwrap_or_default())
+            .collect();
+        let changed: Vec<Option<Footprint>> = stale
+            .par_iter()
+            .map(|&n| self.changed_footprint(n, true, Sampling::Estimate))
+            .collect();
+        for (f, k) in changes.iter().chain(&relit).flatten() {
+            add(&mut signed, &f.0, *k);
         }
-        for &n in self.invalid.keys() {
-            if queued.contains(&n) {
-                continue;
-            }
-            for (f, k) in self.relight_terms(n).unwrap_or_default() {
-                add(&mut signed, &f.0, k);
-            }
-        }
-        for (n, b) in &self.baked {
-            if !b.epoch.same(&self.epoch) && !queued.contains(n) {
-                if let Some(f) = self.changed_footprint(*n, true, Sampling::Estimate) {
-                    add(&mut unsigned, &f.0, 1.0);
-                }
-            }
+        for f in changed.iter().flatten() {
+            add(&mut unsigned, &f.0, 1.0);
         }
         let k = self.visibility.ratio();
         signed
