@@ -150,38 +150,77 @@ pub struct Repower {
 /// Applies changes from terms to the lightmap, one page delta per page they touch; the
 /// number of terms applied.
 pub fn apply(lightmap: &mut Lightmap, changes: &[Repower]) -> u64 {
+    use rayon::prelude::*;
     let scale = lightmap.scale;
-    let pages = lightmap.pages.len();
     let mut applied = 0;
-    for page in 0..pages {
-        let mut delta: Option<Vec<[i64; 3]>> = None;
-        for r in changes {
-            let Some((_, terms)) = r.terms.pages.iter().find(|(p, _)| *p as usize == page) else {
-                continue;
-            };
-            let d = delta.get_or_insert_with(|| vec![[0; 3]; lightmap.pages[page].sums.len()]);
-            for t in terms {
-                let cell = &mut d[t.texel as usize];
-                if let Some(c) = r.new {
-                    let q = kernel::quantized_term(c, t.g, t.f, scale);
-                    for k in 0..3 {
-                        cell[k] = cell[k].wrapping_add(q[k]);
-                    }
-                }
-                if let Some(c) = r.old {
-                    let q = kernel::quantized_term(c, t.g, t.f, scale);
-                    for k in 0..3 {
-                        cell[k] = cell[k].wrapping_sub(q[k]);
-                    }
-                }
+    for page in 0..lightmap.pages.len() {
+        let on_page: Vec<(&Repower, &[Term])> = changes
+            .iter()
+            .filter_map(|r| {
+                let (_, terms) = r.terms.pages.iter().find(|(p, _)| *p as usize == page)?;
+                Some((r, &terms[..]))
+            })
+            .collect();
+        if on_page.is_empty() {
+            continue;
+        }
+        let len = lightmap.pages[page].sums.len();
+        let terms: usize = on_page.iter().map(|(_, t)| t.len()).sum();
+        applied += terms as u64;
+        let sum_into = |d: &mut Vec<[i64; 3]>, part: &[(&Repower, &[Term])]| {
+            for (r, terms) in part {
+                add_terms(d, r, terms, scale);
             }
-            applied += terms.len() as u64;
-        }
-        if let Some(d) = delta {
-            lightmap.add_page_delta(page, &d);
-        }
+        };
+        // Integer sums are the same bits in any order, so the changes can be split between
+        // threads, each summing into a delta of its own. Only where the terms outnumber
+        // the page's texels: adding the deltas up is a pass over the page.
+        let threads = rayon::current_num_threads();
+        let delta = if threads > 1 && terms > len.max(1 << 14) && on_page.len() > 1 {
+            on_page
+                .par_chunks(on_page.len().div_ceil(threads))
+                .map(|part| {
+                    let mut d = vec![[0; 3]; len];
+                    sum_into(&mut d, part);
+                    d
+                })
+                .reduce_with(|mut a, b| {
+                    for (x, y) in a.iter_mut().zip(&b) {
+                        for k in 0..3 {
+                            x[k] = x[k].wrapping_add(y[k]);
+                        }
+                    }
+                    a
+                })
+                .expect("at least one part")
+        } else {
+            let mut d = vec![[0; 3]; len];
+            sum_into(&mut d, &on_page);
+            d
+        };
+        lightmap.add_page_delta(page, &delta);
     }
     applied
+}
+
+/// Adds one change's terms on a page to that page's delta: its new power's bits added, its
+/// old power's taken away.
+fn add_terms(delta: &mut [[i64; 3]], r: &Repower, terms: &[Term], scale: f32) {
+    for t in terms {
+        let cell = &mut delta[t.texel as usize];
+        if let Some(c) = r.new {
+            let q = kernel::quantized_term(c, t.g, t.f, scale);
+            for k in 0..3 {
+                cell[k] = cell[k].wrapping_add(q[k]);
+            }
+        }
+        if let Some(c) = r.old {
+            let q = kernel::quantized_term(c, t.g, t.f, scale);
+            for k in 0..3 {
+                cell[k] = cell[k].wrapping_sub(q[k]);
+            }
+        }
+    }
 }
 
 /// Gathers recorded (slot, texel, g, f) of one page into per-slot terms (`out[slot]`).

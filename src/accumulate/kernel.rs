@@ -707,16 +707,33 @@ impl EpochLayout {
 
 /// Quantizes as the WGSL: floor(e·scale + 0.5), clamped to ±2^62, as an i64.
 pub fn quantize(e: f32, scale: f32) -> i64 {
-    let v = (e * scale + 0.5).floor();
+    let v = floor(e * scale + 0.5);
     let limit = 4.611_686e18f32;
     if v.is_nan() {
         return 0;
     }
     let v = v.clamp(-limit, limit);
     // Split as the kernel does (exact for |v| < 2^63): hi = floor(v / 2^32), lo = v − hi·2^32.
-    let hi = (v * (1.0 / 4_294_967_296.0)).floor();
+    let hi = floor(v * (1.0 / 4_294_967_296.0));
     let lo = v - hi * 4_294_967_296.0;
     ((hi as i64) << 32).wrapping_add(lo as i64)
+}
+
+/// The largest integer not above `v`, exactly `f32::floor` (NaN, infinities and the sign
+/// of zero included) without the call into libm that `floor` becomes on x86-64 without
+/// SSE4.1. Two per channel of every term: `floorf` was 7% of the cornell power change's
+/// profile, and [`quantize`] of 10 M values takes 137 ms with this against 155 ms.
+#[inline]
+fn floor(v: f32) -> f32 {
+    // From 2^23 up every f32 is an integer (and NaN compares false).
+    if !(v.abs() < 8_388_608.0) {
+        return v;
+    }
+    // Truncation toward zero is exact here; one less below zero where it rounded up.
+    let t = v as i32 as f32;
+    let r = if t > v { t - 1.0 } else { t };
+    // −0.0 stays −0.0 (and (−1, 0) gives −1 either way).
+    r.copysign(v)
 }
 
 /// [`quantize`] per channel.
@@ -1345,6 +1362,57 @@ pub fn point_irradiance(x: Vec3, n: Vec3, batch: &PackedBatch, epoch: &EpochLayo
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn floor_is_libms_to_the_bit() {
+        let mut edges = vec![
+            0.0f32,
+            -0.0,
+            0.5,
+            -0.5,
+            1.0,
+            -1.0,
+            f32::MIN_POSITIVE,
+            -f32::MIN_POSITIVE,
+            1e-45,
+            -1e-45,
+            8_388_607.5,
+            -8_388_607.5,
+            8_388_608.0,
+            -8_388_608.0,
+            16_777_217.0,
+            f32::MAX,
+            f32::MIN,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::NAN,
+            4.611_686e18,
+            -4.611_686e18,
+        ];
+        for k in -40i32..40 {
+            let v = k as f32 * 0.25;
+            edges.extend([
+                v,
+                f32::from_bits(v.to_bits() + 1),
+                f32::from_bits(v.to_bits().wrapping_sub(1)),
+            ]);
+        }
+        // And a million bit patterns from a fixed sequence (every sign, exponent, mantissa).
+        let mut x = 0x9e37_79b9u32;
+        for _ in 0..1_000_000 {
+            x ^= x << 13;
+            x ^= x >> 17;
+            x ^= x << 5;
+            edges.push(f32::from_bits(x));
+        }
+        for v in edges {
+            let (ours, libm) = (floor(v), v.floor());
+            assert!(
+                ours.to_bits() == libm.to_bits() || (ours.is_nan() && libm.is_nan()),
+                "floor({v:e}): {ours:e} against {libm:e}"
+            );
+        }
+    }
 
     /// A 1 m square light at y = 2 facing down, packed with S shadow samples, and a floor
     /// receiver under it.
