@@ -725,8 +725,8 @@ pub fn quantize(e: f32, scale: f32) -> i64 {
 /// profile, and [`quantize`] of 10 M values takes 137 ms with this against 155 ms.
 #[inline]
 fn floor(v: f32) -> f32 {
-    // From 2^23 up every f32 is an integer (and NaN compares false).
-    if !(v.abs() < 8_388_608.0) {
+    // From 2^23 up every f32 is an integer; NaN stays NaN.
+    if v.is_nan() || v.abs() >= 8_388_608.0 {
         return v;
     }
     // Truncation toward zero is exact here; one less below zero where it rounded up.
