@@ -57,6 +57,20 @@ fn move_to(object: ObjectId, at: Vec3) -> Edit {
     .unwrap()
 }
 
+/// A bake from scratch of `engine`'s scene with its layout, run to convergence: what every
+/// incremental run must end on, bit for bit.
+fn fresh_bake(engine: &Engine, settings: BakeSettings) -> Engine {
+    let mut fresh = Engine::with_layout(
+        engine.scene().clone(),
+        engine.layout(),
+        settings,
+        Backend::Cpu,
+    )
+    .unwrap();
+    fresh.run_to_convergence(BUDGET, 10_000).unwrap();
+    fresh
+}
+
 /// Bakes `scene` to convergence, counting the pairs evaluated and proven in shadow.
 fn bake(scene: Scene, settings: BakeSettings) -> (Engine, u64, u64) {
     let (engine, evaluated, culled, _) = bake_counting(scene, settings);
@@ -157,14 +171,7 @@ fn edits_in_the_office_converge_to_a_fresh_bake() {
             }
             assert!(engine.converged());
         }
-        let mut fresh = Engine::with_layout(
-            engines[0].scene().clone(),
-            engines[0].layout(),
-            settings(),
-            Backend::Cpu,
-        )
-        .unwrap();
-        fresh.run_to_convergence(BUDGET, 10_000).unwrap();
+        let fresh = fresh_bake(&engines[0], settings());
         for (j, engine) in engines.iter().enumerate() {
             assert_eq!(
                 differing(engine, &fresh),
@@ -273,9 +280,7 @@ fn an_edit_in_a_closed_room_evaluates_no_texel_of_the_other() {
     for name in ["room_0", "crate_0"] {
         assert!(count(&engine, at(name)) > 0, "{name} was not re-evaluated");
     }
-    let mut fresh =
-        Engine::with_layout(engine.scene().clone(), engine.layout(), s, Backend::Cpu).unwrap();
-    fresh.run_to_convergence(BUDGET, 10_000).unwrap();
+    let fresh = fresh_bake(&engine, s);
     assert_eq!(differing(&engine, &fresh), 0);
 }
 
@@ -313,14 +318,7 @@ fn a_removed_object_leaves_the_records_of_the_lights_that_lit_it() {
         recorded * 2 < unrecorded,
         "with records {recorded} pairs evaluated, without {unrecorded}"
     );
-    let mut fresh = Engine::with_layout(
-        engines[0].scene().clone(),
-        engines[0].layout(),
-        settings(),
-        Backend::Cpu,
-    )
-    .unwrap();
-    fresh.run_to_convergence(BUDGET, 10_000).unwrap();
+    let fresh = fresh_bake(&engines[0], settings());
     for (k, engine) in engines.iter().enumerate() {
         assert_eq!(
             differing(engine, &fresh),
