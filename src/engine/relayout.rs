@@ -13,8 +13,8 @@
 //! refer to them: the moved-object preview is taken off (the next step restarts it, as after
 //! any geometry edit), records lose their terms there (a term is one texel's alone, so the
 //! rest still subtracts and re-powers the light exactly on the texels that stay), and the
-//! texels are zeroed. Updates only
-//! visit the atlas's blocks, so no later subtraction reaches them.
+//! texels are zeroed. Updates only visit the atlas's blocks, so no later subtraction
+//! reaches them.
 
 use super::*;
 use crate::atlas::dynamic::Placement;
