@@ -363,7 +363,18 @@ pub async fn http_request_with(
         body.len()
     );
     s.write_all(head.as_bytes()).await.unwrap();
-    s.write_all(body).await.unwrap();
+    // A server may answer a body it refuses (413 on its declared length) before reading it,
+    // and close: the rest of the body then meets a closed socket, and the answer is still
+    // there to read.
+    if let Err(e) = s.write_all(body).await {
+        assert!(
+            matches!(
+                e.kind(),
+                std::io::ErrorKind::BrokenPipe | std::io::ErrorKind::ConnectionReset
+            ),
+            "sending the body: {e}"
+        );
+    }
     // Read the head, then Content-Length bytes (some servers keep the connection open), or
     // to the end of the stream.
     let mut raw = Vec::new();
