@@ -198,7 +198,11 @@ impl Tiles {
     ) -> Vec<f32> {
         let lights: Vec<(Approximated, ShadowTarget)> = lights
             .iter()
-            .map(|l| (Approximated::new(l), ShadowTarget::of(l)))
+            .map(|l| {
+                let a = Approximated::new(l);
+                let target = a.shadow_target();
+                (a, target)
+            })
             .collect();
         self.samples
             .iter()
@@ -256,12 +260,6 @@ impl Tiles {
     }
 }
 
-/// Approximate illuminance (luminance) of a light at `x` with normal `n`.
-#[cfg(test)]
-fn approximate(light: &VirtualLight, x: Vec3, n: Vec3) -> f32 {
-    Approximated::new(light).at(x, n)
-}
-
 /// A light as the footprints approximate it, with what does not depend on the sample
 /// (an area light's centroid, area and luminance) worked out once per footprint instead of
 /// at every sample: the same operations in the same order per sample, so the same bits.
@@ -298,6 +296,21 @@ impl Approximated<'_> {
                     contact: flux / area.max(f32::MIN_POSITIVE),
                 }
             }
+        }
+    }
+
+    /// Where a sample's shadow segment to the light ends (an area light's is its centroid,
+    /// worked out already).
+    fn shadow_target(&self) -> ShadowTarget {
+        match *self {
+            Approximated::Exact(VirtualLight::Directional { direction, .. }) => {
+                ShadowTarget::Direction(-*direction)
+            }
+            Approximated::Exact(VirtualLight::Point { position, .. }) => {
+                ShadowTarget::Point(*position)
+            }
+            Approximated::Exact(light) => ShadowTarget::Point(patch(light).0),
+            Approximated::Patch { centre, .. } => ShadowTarget::Point(centre),
         }
     }
 
@@ -357,14 +370,6 @@ enum ShadowTarget {
 }
 
 impl ShadowTarget {
-    fn of(light: &VirtualLight) -> ShadowTarget {
-        match light {
-            VirtualLight::Point { position, .. } => ShadowTarget::Point(*position),
-            VirtualLight::Directional { direction, .. } => ShadowTarget::Direction(-*direction),
-            _ => ShadowTarget::Point(patch(light).0),
-        }
-    }
-
     /// Whether the segment from `x` meets one of the boxes.
     fn meets(&self, x: Vec3, boxes: &[[f32; 6]]) -> bool {
         let (dir, t_max) = match *self {
@@ -422,11 +427,11 @@ mod tests {
         };
         let x = Vec3::ZERO;
         let exact = luminance(disk.irradiance(x, Vec3::Z));
-        let approx = approximate(&disk, x, Vec3::Z);
+        let approx = Approximated::new(&disk).at(x, Vec3::Z);
         assert!((approx / exact - 1.0).abs() < 0.01, "{approx} vs {exact}");
-        let touching = approximate(&disk, Vec3::new(0.0, 0.0, 2.0), Vec3::Z);
+        let touching = Approximated::new(&disk).at(Vec3::new(0.0, 0.0, 2.0), Vec3::Z);
         assert!(touching.is_finite() && touching > 0.0);
-        let below = approximate(&disk, Vec3::new(0.0, 0.0, 3.0), Vec3::Z);
+        let below = Approximated::new(&disk).at(Vec3::new(0.0, 0.0, 3.0), Vec3::Z);
         assert_eq!(below, 0.0);
     }
 }
