@@ -129,16 +129,30 @@ pub fn moved_texel_changes(
     } else {
         (&none, &none)
     };
+    // Each epoch sees only its own side of every group: the lights now in the new epoch,
+    // the baked ones not taken off from records in the old. Culled and evaluated there alone.
+    let (mut in_new, mut in_old) = (vec![false; lights.len()], vec![false; lights.len()]);
+    for r in &ranges {
+        r[0].clone().for_each(|l| in_new[l] = true);
+        r[1].clone().for_each(|l| in_old[l] = !recorded[l]);
+    }
+    let candidates = |wanted: &[bool]| -> Vec<u32> {
+        (0..lights.len() as u32)
+            .filter(|&l| wanted[l as usize])
+            .collect()
+    };
     let culls = [
         (
             new,
-            cull::BatchCull::new(occ_new, &packed, settings.culling),
+            cull::BatchCull::among(occ_new, &packed, settings.culling, Some(&in_new)),
             false,
+            candidates(&in_new),
         ),
         (
             old,
-            cull::BatchCull::new(occ_old, &packed, settings.culling),
+            cull::BatchCull::among(occ_old, &packed, settings.culling, Some(&in_old)),
             true,
+            candidates(&in_old),
         ),
     ];
     let pages: Vec<usize> = {
@@ -173,13 +187,13 @@ pub fn moved_texel_changes(
             let mut present = [false; 2];
             let mut list = Vec::new();
             let (mut evaluated, mut culled) = (0u64, 0u64);
-            for (k, (epoch, cull, _)) in culls.iter().enumerate() {
+            for (k, (epoch, cull, _, candidates)) in culls.iter().enumerate() {
                 let Some(place) = epoch.block_place(block) else {
                     continue;
                 };
                 present[k] = true;
                 let mut skipped = 0;
-                cull.reaching(&place, &mut list, &mut skipped);
+                cull.reaching_among(&place, candidates.iter().copied(), &mut list, &mut skipped);
                 culled += skipped * n as u64;
                 evaluated += (list.len() * n) as u64;
                 for &l in &list {
@@ -192,17 +206,16 @@ pub fn moved_texel_changes(
             let mut sums = [Vec::new(), Vec::new()];
             for &i in &block.texels {
                 let texel = &texels[p][i as usize];
-                for (k, (epoch, _, subtract)) in culls.iter().enumerate() {
+                for (k, (epoch, _, subtract, _)) in culls.iter().enumerate() {
                     if !present[k] {
                         sums[k].clear();
                         sums[k].resize(ranges.len(), [0; 3]);
                         continue;
                     }
                     let (reach, subtract) = (&reach[k], *subtract);
-                    let sets = ranges.iter().map(|r| {
-                        r[k].clone()
-                            .filter(move |&l| reach[l] && !(subtract && recorded[l]))
-                    });
+                    let sets = ranges
+                        .iter()
+                        .map(|r| r[k].clone().filter(move |&l| reach[l]));
                     let marks = if subtract { &[][..] } else { record };
                     kernel::texel_sums_of(
                         texel,
@@ -258,8 +271,30 @@ pub fn moved_texel_changes(
             }
         }
     }
-    // Recorded baked lights come off the moved texels from their terms.
-    for (g, group) in groups.iter().enumerate() {
+    // Recorded baked lights come off the moved texels from their terms. Which texels of
+    // the pages read are on moved objects, looked up once (a record holds every texel the
+    // light reached on a page, most of them elsewhere).
+    let moved_texels: Vec<(usize, Vec<bool>)> = pages
+        .iter()
+        .map(|&p| {
+            let texels = &atlas.pages[p].texels;
+            (
+                p,
+                texels
+                    .iter()
+                    .map(|t| t.as_ref().is_some_and(|x| on_moved(x.object)))
+                    .collect(),
+            )
+        })
+        .collect();
+    let moved_on = |page: u32| {
+        moved_texels
+            .iter()
+            .find(|m| m.0 == page as usize)
+            .map(|m| &m.1[..])
+    };
+    out.par_iter_mut().enumerate().for_each(|(g, out)| {
+        let group = &groups[g];
         let first = ranges[g][1].start;
         let mut from_records: BTreeMap<(u32, u32), [i64; 3]> = BTreeMap::new();
         for (i, record) in group.records.iter().enumerate().take(group.baked.len()) {
@@ -268,15 +303,11 @@ pub fn moved_texel_changes(
             };
             let c = packed.lights[first + i].c;
             for (page, terms) in record.pages() {
-                if !pages.contains(&(*page as usize)) {
+                let Some(on_moved) = moved_on(*page) else {
                     continue;
-                }
-                let texels = &atlas.pages[*page as usize].texels;
+                };
                 for t in terms {
-                    if !texels[t.texel as usize]
-                        .as_ref()
-                        .is_some_and(|x| on_moved(x.object))
-                    {
+                    if !on_moved[t.texel as usize] {
                         continue;
                     }
                     let q = kernel::quantized_term(c, t.g, t.f, scale);
@@ -288,19 +319,19 @@ pub fn moved_texel_changes(
             }
         }
         if from_records.is_empty() {
-            continue;
+            return;
         }
-        for c in &out[g].changes {
+        for c in &out.changes {
             let d = from_records.entry((c.page, c.texel)).or_default();
             for (d, c) in d.iter_mut().zip(c.delta) {
                 *d = d.wrapping_add(c);
             }
         }
-        out[g].changes = from_records
+        out.changes = from_records
             .into_iter()
             .filter(|(_, d)| *d != [0; 3])
             .map(|((page, texel), delta)| TexelChange { page, texel, delta })
             .collect();
-    }
+    });
     (out, stats)
 }

@@ -475,6 +475,17 @@ impl<'a> BatchCull<'a> {
         batch: &'a super::kernel::PackedBatch,
         enabled: bool,
     ) -> BatchCull<'a> {
+        BatchCull::among(occluders, batch, enabled, None)
+    }
+
+    /// A batch's culling for the lights `wanted` marks (all with None): another light's
+    /// heights are not worked out, and [`BatchCull::reaching_among`] must not be asked about it.
+    pub fn among(
+        occluders: &'a Occluders,
+        batch: &'a super::kernel::PackedBatch,
+        enabled: bool,
+        wanted: Option<&[bool]>,
+    ) -> BatchCull<'a> {
         let targets: Vec<&[[f32; 4]]> = batch
             .lights
             .iter()
@@ -484,7 +495,17 @@ impl<'a> BatchCull<'a> {
             })
             .collect();
         let mut heights = Vec::with_capacity(targets.len() * occluders.list.len());
-        for t in &targets {
+        for (l, t) in targets.iter().enumerate() {
+            if wanted.is_some_and(|w| !w[l]) {
+                // Never separated from anything: blocked by no occluder.
+                heights.extend(
+                    occluders
+                        .list
+                        .iter()
+                        .map(|_| [f32::NEG_INFINITY, f32::INFINITY]),
+                );
+                continue;
+            }
             for o in &occluders.list {
                 let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
                 for tg in t.iter() {
@@ -559,14 +580,26 @@ impl<'a> BatchCull<'a> {
     /// The indices of the batch's lights that may give some texel of the block light, in
     /// batch order; `skipped` counts the others (facing away, or behind an occluder).
     pub fn reaching(&self, place: &BlockPlace, out: &mut Vec<u32>, skipped: &mut u64) {
+        self.reaching_among(place, 0..self.targets.len() as u32, out, skipped);
+    }
+
+    /// [`BatchCull::reaching`] over the lights `candidates` (batch indices, in order) alone.
+    pub fn reaching_among(
+        &self,
+        place: &BlockPlace,
+        candidates: impl IntoIterator<Item = u32>,
+        out: &mut Vec<u32>,
+        skipped: &mut u64,
+    ) {
         out.clear();
         let spans = self.spans(place);
         let mut last_hit = usize::MAX;
-        for l in 0..self.targets.len() {
-            if self.faces_away(l, place) || self.blocked(l, &spans, place, &mut last_hit) {
+        for l in candidates {
+            let k = l as usize;
+            if self.faces_away(k, place) || self.blocked(k, &spans, place, &mut last_hit) {
                 *skipped += 1;
             } else {
-                out.push(l as u32);
+                out.push(l);
             }
         }
     }

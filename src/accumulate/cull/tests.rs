@@ -65,3 +65,64 @@ fn a_box_face_pairs_into_one_quad() {
     assert_eq!(faces.len(), 6);
     assert!(faces.iter().all(|f| f.len() == 4));
 }
+
+/// Culling a subset of a batch's lights (`BatchCull::among`, `reaching_among`) decides each
+/// of them as culling the whole batch does: the moved-object preview culls, per epoch, only
+/// the lights it evaluates there.
+#[test]
+fn culling_some_lights_decides_them_as_culling_all() {
+    use crate::virtual_light::VirtualLight;
+    let state = crate::scene::demo::warehouse(2).current().clone();
+    let epoch = crate::accumulate::Epoch::of_state(state.clone());
+    let atlas = crate::atlas::Atlas::build(&state, &Default::default(), None).unwrap();
+    let b = state.bounds();
+    // Point lights on a grid through the halls: some behind walls from any block.
+    let lights: Vec<VirtualLight> = (0..24)
+        .map(|k| {
+            let f = |i: u32, n: u32| (i as f32 + 0.5) / n as f32;
+            let t = Vec3::new(f(k % 4, 4), f((k / 4) % 2, 2) * 0.8, f(k / 8, 3));
+            VirtualLight::Point {
+                position: b.min + (b.max - b.min) * t,
+                rotation: glam::Quat::IDENTITY,
+                profile: crate::scene::light::EmissionProfile::Isotropic,
+                intensity: Vec3::ONE,
+                min_distance: 0.0,
+                range: None,
+            }
+        })
+        .collect();
+    let settings = crate::accumulate::AccumulateSettings::default();
+    let targets: Vec<_> = lights
+        .iter()
+        .map(|l| crate::accumulate::shadow_targets(l, &settings))
+        .collect();
+    let entries: Vec<_> = lights
+        .iter()
+        .zip(&targets)
+        .map(|(l, t)| (l, false, &t[..]))
+        .collect();
+    let packed = crate::accumulate::kernel::pack(&entries);
+    let wanted: Vec<bool> = (0..lights.len()).map(|l| l % 3 != 1).collect();
+    let some: Vec<u32> = (0..lights.len() as u32)
+        .filter(|&l| wanted[l as usize])
+        .collect();
+    let all = BatchCull::new(epoch.occluders(), &packed, true);
+    let part = BatchCull::among(epoch.occluders(), &packed, true, Some(&wanted));
+    let (mut whole, mut subset) = (Vec::new(), Vec::new());
+    let (mut culled, mut compared) = (0u64, 0usize);
+    for block in atlas.pages.iter().flat_map(|p| &p.blocks) {
+        let Some(place) = epoch.block_place(block) else {
+            continue;
+        };
+        all.reaching(&place, &mut whole, &mut culled);
+        let (mut skipped, mut expected) = (0, 0);
+        part.reaching_among(&place, some.iter().copied(), &mut subset, &mut skipped);
+        whole.retain(|l| wanted[*l as usize]);
+        assert_eq!(subset, whole);
+        expected += some.len() as u64 - whole.len() as u64;
+        assert_eq!(skipped, expected);
+        compared += 1;
+    }
+    assert!(compared > 10, "{compared} blocks");
+    assert!(culled > 0, "nothing was culled: the test proves nothing");
+}
