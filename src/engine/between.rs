@@ -136,76 +136,118 @@ impl Between {
     /// their changes there, for [`Between::helper`] to choose from: read once, since a step
     /// may pull in hundreds of helpers for the same seeds.
     pub(super) fn pull(&self, seeds: Vec<usize>) -> Pull {
-        let candidates = self
+        let candidates: Vec<(Pending, Vec<f32>)> = self
             .pending
             .iter()
             .map(|(&p, terms)| (p, seeds.iter().map(|&s| at(terms, s)).collect::<Vec<_>>()))
             .filter(|(_, at_seeds)| at_seeds.iter().any(|&v| v != 0.0))
             .collect();
-        let bounds = seeds.iter().map(|&s| self.bounds(s)).collect();
+        let bounds: Vec<Bounds> = seeds.iter().map(|&s| self.bounds(s)).collect();
+        // What each candidate could bring back at most: its whole change at every seed.
+        let most: Vec<f64> = candidates
+            .iter()
+            .map(|(_, at_seeds)| {
+                at_seeds
+                    .iter()
+                    .zip(&bounds)
+                    .map(|(v, b)| b.weight * v.abs() as f64)
+                    .sum()
+            })
+            .collect();
+        let mut by_most: Vec<usize> = (0..candidates.len()).collect();
+        by_most.sort_by(|&a, &b| most[b].total_cmp(&most[a]).then(a.cmp(&b)));
         Pull {
             seeds,
             bounds,
+            gone: vec![false; candidates.len()],
             candidates,
+            most,
+            by_most,
         }
     }
 
     /// Of the updates not applied yet, the one that brings the pull's seeds still out back
-    /// the most (texel-weighted), if any helps, with how much it brings back (texel-weighted
-    /// lx); ties go to the first in update order. The caller applies it.
-    pub(super) fn helper(&self, pull: &mut Pull) -> Option<(f64, Pending)> {
-        // (seed, its applied change, its excess) of the seeds still out.
-        let out: Vec<(usize, f32, f32)> = pull
-            .seeds
+    /// the most (texel-weighted), if it brings back something and at least `floor`
+    /// (texel-weighted lx); with how much it brings back. Ties go to the first in
+    /// update order. The caller applies it.
+    pub(super) fn helper(&self, pull: &mut Pull, floor: f64) -> Option<(f64, Pending)> {
+        let out = self.still_out(pull);
+        if out.is_empty() {
+            return None;
+        }
+        // Candidates by what they could bring back at most: past the floor, or the best
+        // found so far, none can be the one.
+        let mut best: Option<(f64, usize)> = None;
+        for &i in &pull.by_most {
+            let most = pull.most[i];
+            if most < floor || best.is_some_and(|(g, _)| most < g) {
+                break;
+            }
+            if pull.gone[i] {
+                continue;
+            }
+            let g = pull.gain(&out, i);
+            let better = match best {
+                None => g > 0.0,
+                Some((bg, bi)) => g > bg || (g == bg && i < bi),
+            };
+            if better {
+                best = Some((g, i));
+            }
+        }
+        let (gain, i) = best.filter(|b| b.0 >= floor)?;
+        pull.gone[i] = true;
+        Some((gain, pull.candidates[i].0))
+    }
+
+    /// (seed, its applied change, its excess) of the pull's seeds still out.
+    fn still_out(&self, pull: &Pull) -> Vec<(usize, f32, f32)> {
+        pull.seeds
             .iter()
             .zip(&pull.bounds)
             .enumerate()
             .map(|(k, (&s, b))| (k, self.applied[s], b.excess(self.applied[s])))
             .filter(|o| o.2 > 0.0)
-            .collect();
-        if out.is_empty() {
-            return None;
-        }
-        let gain = |at_seeds: &[f32]| -> f64 {
-            out.iter()
-                .map(|&(k, applied, before)| {
-                    let b = &pull.bounds[k];
-                    let after = b.excess(applied + at_seeds[k]).max(0.0);
-                    b.weight * (before - after) as f64
-                })
-                .sum()
-        };
-        // In parallel over the candidates; the largest gain, the first on ties.
-        let best = {
-            use rayon::prelude::*;
-            pull.candidates
-                .par_iter()
-                .enumerate()
-                .map(|(i, (_, at_seeds))| (gain(at_seeds), i))
-                .filter(|g| g.0 > 0.0)
-                .reduce_with(|a, b| {
-                    if b.0 > a.0 || (b.0 == a.0 && b.1 < a.1) {
-                        b
-                    } else {
-                        a
-                    }
-                })
-        };
-        best.map(|(gain, i)| (gain, pull.candidates.remove(i).0))
+            .collect()
+    }
+}
+
+impl Pull {
+    /// What candidate `i` brings back at the seeds `out` ([`Between::still_out`]),
+    /// texel-weighted. At a seed that is at most its change there, so the sum is at most
+    /// its `most`, summed in the same order (floating-point sums of smaller terms are no
+    /// larger); the `min` keeps rounding from exceeding it.
+    fn gain(&self, out: &[(usize, f32, f32)], i: usize) -> f64 {
+        let at_seeds = &self.candidates[i].1;
+        out.iter()
+            .map(|&(k, applied, before)| {
+                let b = &self.bounds[k];
+                let after = b.excess(applied + at_seeds[k]).max(0.0);
+                b.weight * (before - after).min(at_seeds[k].abs()) as f64
+            })
+            .sum()
     }
 }
 
 /// A step's search for the helpers of one update ([`Between::pull`]).
+#[derive(Clone)]
 pub(super) struct Pull {
     seeds: Vec<usize>,
     /// Each seed's interval and weight, read once.
     bounds: Vec<Bounds>,
     /// Updates not applied yet and their changes at the seeds, in update order.
     candidates: Vec<(Pending, Vec<f32>)>,
+    /// Candidates applied since.
+    gone: Vec<bool>,
+    /// The most each candidate can bring back (texel-weighted lx), and the candidates by
+    /// that, largest first (the first in update order on ties).
+    most: Vec<f64>,
+    by_most: Vec<usize>,
 }
 
 /// One sample's interval for the changes a step applies, relative to its value when the
 /// step began (lx), with the tolerance beyond it (lx) and the texels it stands for.
+#[derive(Clone)]
 struct Bounds {
     lo: f32,
     hi: f32,
@@ -354,7 +396,7 @@ mod tests {
     /// The helper for the samples out now.
     fn help(b: &mut Between) -> Option<Pending> {
         let mut pull = b.pull(b.out());
-        b.helper(&mut pull).map(|(_, p)| p)
+        b.helper(&mut pull, 0.0).map(|(_, p)| p)
     }
 
     const A: Pending = Pending::Group(0);
@@ -399,14 +441,75 @@ mod tests {
         assert_eq!(pull.seeds, vec![0]);
         assert_eq!(pull.candidates.len(), 2, "D changes no seed");
         // B brings back the most (4 of the 7 lx out), then C the rest.
-        let (gain, first) = b.helper(&mut pull).unwrap();
+        let (gain, first) = b.helper(&mut pull, 0.0).unwrap();
         assert_eq!((first, gain), (B, 4.0));
         b.applied(B, None);
-        let (_, second) = b.helper(&mut pull).unwrap();
+        let (_, second) = b.helper(&mut pull, 0.0).unwrap();
         assert_eq!(second, C);
         b.applied(C, None);
-        assert_eq!(b.helper(&mut pull), None, "the seed is back inside");
+        assert_eq!(b.helper(&mut pull, 0.0), None, "the seed is back inside");
         assert!(b.out().is_empty());
+    }
+
+    /// The search in order of what candidates could bring back at most, stopping early,
+    /// picks what weighing every candidate picks (the largest gain, the first on ties), and
+    /// a floor only stops it where nothing reaches the floor.
+    #[test]
+    fn the_pruned_search_picks_what_weighing_every_candidate_picks() {
+        let mut seed = 7u64;
+        let mut next = || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((seed >> 33) as f32) / (1u64 << 31) as f32
+        };
+        let mut helpers = 0;
+        for _ in 0..200 {
+            let samples = 6;
+            let current: Vec<f32> = (0..samples).map(|_| 20.0 * next()).collect();
+            let deltas: Vec<(Pending, Vec<f32>)> = (0..12)
+                .map(|g| {
+                    let d = (0..samples)
+                        .map(|_| {
+                            if next() < 0.3 {
+                                0.0
+                            } else {
+                                (next() - 0.5) * 20.0
+                            }
+                        })
+                        .collect();
+                    (Pending::Group(g), d)
+                })
+                .collect();
+            let mut b = between(current, deltas);
+            b.applied(Pending::Group(0), None);
+            let mut pull = b.pull(b.out());
+            loop {
+                let out = b.still_out(&pull);
+                let everything = (!out.is_empty())
+                    .then(|| {
+                        (0..pull.candidates.len())
+                            .filter(|&i| !pull.gone[i])
+                            .map(|i| (pull.gain(&out, i), i))
+                            .filter(|g| g.0 > 0.0)
+                            .reduce(|a, c| if c.0 > a.0 { c } else { a })
+                    })
+                    .flatten();
+                let floor = everything.map_or(0.0, |(g, _)| g);
+                // Just above the best gain, nothing may come back; at it, the best.
+                let mut probe = pull.clone();
+                assert_eq!(b.helper(&mut probe, floor * 1.001 + 1e-9), None);
+                let found = b.helper(&mut pull, 0.0);
+                assert_eq!(
+                    found.map(|f| f.1),
+                    everything.map(|(_, i)| pull.candidates[i].0)
+                );
+                let Some((_, p)) = found else { break };
+                b.applied(p, None);
+                helpers += 1;
+            }
+        }
+        assert!(helpers > 50, "{helpers} helpers: the cases pull in too few");
     }
 
     #[test]

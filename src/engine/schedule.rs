@@ -251,11 +251,10 @@ impl Engine {
             // first brought ([`between::TAIL`]): past that, updates that each fix a sliver of
             // the excess cost as much as those that fix most of it.
             let mut first = None;
-            while let Some((gain, p)) = between
-                .as_ref()
-                .zip(pull.as_mut())
-                .and_then(|(b, pull)| b.helper(pull))
-            {
+            while let Some((gain, p)) = between.as_ref().zip(pull.as_mut()).and_then(|(b, pull)| {
+                // Nothing that brings back less than the tail's share can land.
+                b.helper(pull, first.map_or(0.0, |f| between::TAIL * f))
+            }) {
                 if gain < between::TAIL * *first.get_or_insert(gain) {
                     break;
                 }
