@@ -24,8 +24,12 @@ for tree in base head; do
   sed -e "s#kiln::settings::BakeSettings; // BAKE_SETTINGS#$settings;#" \
       -e "$([ $seamless = 1 ] && echo 's#; // SET_SEAMLESS#;#' || echo '/SET_SEAMLESS/d')" \
       scripts/before_after/time_to_90.rs > "$dir/examples/time_to_90.rs"
-  (cd "$dir" && CARGO_TARGET_DIR=$root/target cargo build --release --quiet --example time_to_90)
-  cp target/release/examples/time_to_90 "$work/bin/$tree"
+  # A target directory of the worktrees' own: cargo fingerprints a path package without its
+  # path, so the head worktree and this checkout share one fingerprint, and a build in either
+  # then takes the other's sources for up to date (a stale library, found in the tenth
+  # session). One target per worktree keeps each build its own.
+  (cd "$dir" && CARGO_TARGET_DIR=$work/target-$tree cargo build --release --quiet --example time_to_90)
+  cp "$work/target-$tree/release/examples/time_to_90" "$work/bin/$tree"
   rm "$dir/examples/time_to_90.rs"
 done
 csv=target/bench/before_after.csv

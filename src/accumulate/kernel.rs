@@ -278,15 +278,22 @@ pub fn atan2_pos(y: f32, x: f32) -> f32 {
     a
 }
 
-/// θ·(n·γ) for the edge a → b (relative to the receiver).
-fn edge_term(a: V, b: V, n: V) -> f32 {
+/// A corner relative to the receiver as [`edge_term`] takes it: its direction, or None at
+/// the receiver itself.
+fn unit(a: V) -> Option<V> {
     let la = a.dot(a).sqrt();
-    let lb = b.dot(b).sqrt();
-    if la == 0.0 || lb == 0.0 {
-        return 0.0;
+    if la == 0.0 {
+        return None;
     }
-    let ua = a.scale(1.0 / la);
-    let ub = b.scale(1.0 / lb);
+    Some(a.scale(1.0 / la))
+}
+
+/// θ·(n·γ) for the edge a → b (relative to the receiver), from the corners' [`unit`]s (the
+/// WGSL normalizes both corners of every edge, each corner twice, to the same bits).
+fn edge_term(ua: Option<V>, ub: Option<V>, n: V) -> f32 {
+    let (Some(ua), Some(ub)) = (ua, ub) else {
+        return 0.0;
+    };
     let c = ua.cross(ub);
     let s = c.dot(c).sqrt();
     if s == 0.0 {
@@ -321,10 +328,14 @@ fn clipped_factor(rel: &[V], n: V, cap: usize) -> f32 {
     if count < 3 {
         return 0.0;
     }
+    let mut units = [None; DISK_SIDES + 2];
+    for (u, c) in units.iter_mut().zip(&clipped[..count]) {
+        *u = unit(*c);
+    }
     let mut sum = 0.0f32;
     for i in 0..count {
         let j = if i + 1 == count { 0 } else { i + 1 };
-        sum += edge_term(clipped[i], clipped[j], n);
+        sum += edge_term(units[i], units[j], n);
     }
     (0.5 * sum).abs()
 }
