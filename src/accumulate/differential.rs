@@ -2,6 +2,7 @@
 //! by evaluating again only the texel-light pairs the changed geometry can affect (shaft
 //! tests per block), on either backend, carrying recorded contributions along.
 
+use super::shadow_hints::ShadowHints;
 use super::*;
 
 /// Work done by a differential re-evaluation.
@@ -162,83 +163,91 @@ pub(crate) fn differential(
         let per_block: Vec<BlockOut> = blocks
             .par_iter()
             .zip(&lists)
-            .map(|(block, kept)| {
-                let mut sums = vec![[0i64; 3]; block.texels.len()];
-                let mut evaluated = 0u64;
-                let n = block.texels.len() as u64;
-                let mut list = Vec::new();
-                let mut terms = Vec::new();
-                let mut found = Vec::new();
-                let mut again = Vec::new();
-                if changed
-                    .get(block.object.0 as usize)
-                    .copied()
-                    .unwrap_or(false)
-                {
-                    if off_moved {
-                        return (sums, 0, terms, again);
-                    }
-                    // Moved, added or removed: its texels are elsewhere (or nowhere) in each
-                    // epoch, so each is evaluated in full there (and recorded in the new).
-                    for (epoch, cull, sign) in [(new, &cull_new, 1i64), (old, &cull_old, -1)] {
-                        let Some(place) = epoch.block_place(block) else {
-                            continue;
-                        };
-                        cull.reaching(&place, &mut list, &mut 0);
-                        if sign < 0 {
-                            // Recorded lights come off these texels from their records.
-                            list.retain(|&l| !record[l as usize]);
+            .map_init(
+                Default::default,
+                |hints: &mut [ShadowHints; 2], (block, kept)| {
+                    let mut sums = vec![[0i64; 3]; block.texels.len()];
+                    let mut evaluated = 0u64;
+                    let n = block.texels.len() as u64;
+                    let mut list = Vec::new();
+                    let mut terms = Vec::new();
+                    let mut found = Vec::new();
+                    let mut again = Vec::new();
+                    if changed
+                        .get(block.object.0 as usize)
+                        .copied()
+                        .unwrap_or(false)
+                    {
+                        if off_moved {
+                            return (sums, 0, terms, again);
                         }
-                        evaluated += list.len() as u64 * n;
-                        let marks: &[bool] = if sign > 0 { record } else { &[] };
-                        for (sum, &i) in sums.iter_mut().zip(&block.texels) {
-                            let s = kernel::texel_sum_recording(
-                                &texels[i as usize],
-                                &packed,
-                                &list,
-                                &epoch.layout,
-                                scale,
-                                marks,
-                                &mut found,
-                            );
-                            terms.extend(found.drain(..).map(|(l, g, f)| {
-                                (l as usize, contribution::Term { texel: i, g, f })
-                            }));
-                            for c in 0..3 {
-                                sum[c] = sum[c].wrapping_add(s[c].wrapping_mul(sign));
+                        // Moved, added or removed: its texels are elsewhere (or nowhere) in each
+                        // epoch, so each is evaluated in full there (and recorded in the new).
+                        for (k, (epoch, cull, sign)) in
+                            [(new, &cull_new, 1i64), (old, &cull_old, -1)]
+                                .into_iter()
+                                .enumerate()
+                        {
+                            let Some(place) = epoch.block_place(block) else {
+                                continue;
+                            };
+                            cull.reaching(&place, &mut list, &mut 0);
+                            if sign < 0 {
+                                // Recorded lights come off these texels from their records.
+                                list.retain(|&l| !record[l as usize]);
+                            }
+                            evaluated += list.len() as u64 * n;
+                            let marks: &[bool] = if sign > 0 { record } else { &[] };
+                            for (sum, &i) in sums.iter_mut().zip(&block.texels) {
+                                let s = kernel::texel_sum_recording(
+                                    &texels[i as usize],
+                                    &packed,
+                                    &list,
+                                    &epoch.layout,
+                                    scale,
+                                    marks,
+                                    &mut found,
+                                    &mut hints[k],
+                                );
+                                terms.extend(found.drain(..).map(|(l, g, f)| {
+                                    (l as usize, contribution::Term { texel: i, g, f })
+                                }));
+                                for c in 0..3 {
+                                    sum[c] = sum[c].wrapping_add(s[c].wrapping_mul(sign));
+                                }
                             }
                         }
+                        return (sums, evaluated, terms, again);
                     }
-                    return (sums, evaluated, terms, again);
-                }
-                if kept.is_empty() {
-                    return (sums, 0, terms, again);
-                }
-                let mut revisited = Vec::new();
-                for (sum, &i) in sums.iter_mut().zip(&block.texels) {
-                    let (s, e) = kernel::texel_differential_of(
-                        &texels[i as usize],
-                        &packed,
-                        kept,
-                        &old.layout,
-                        &new.layout,
-                        &instances,
-                        boxes,
-                        scale,
-                        record,
-                        &mut revisited,
-                    );
-                    for (l, now) in revisited.drain(..) {
-                        again.push((l, i));
-                        if let Some((g, f)) = now {
-                            terms.push((l as usize, contribution::Term { texel: i, g, f }));
+                    if kept.is_empty() {
+                        return (sums, 0, terms, again);
+                    }
+                    let mut revisited = Vec::new();
+                    for (sum, &i) in sums.iter_mut().zip(&block.texels) {
+                        let (s, e) = kernel::texel_differential_of(
+                            &texels[i as usize],
+                            &packed,
+                            kept,
+                            &old.layout,
+                            &new.layout,
+                            &instances,
+                            boxes,
+                            scale,
+                            record,
+                            &mut revisited,
+                        );
+                        for (l, now) in revisited.drain(..) {
+                            again.push((l, i));
+                            if let Some((g, f)) = now {
+                                terms.push((l as usize, contribution::Term { texel: i, g, f }));
+                            }
                         }
+                        *sum = s;
+                        evaluated += e;
                     }
-                    *sum = s;
-                    evaluated += e;
-                }
-                (sums, evaluated, terms, again)
-            })
+                    (sums, evaluated, terms, again)
+                },
+            )
             .collect();
         let mut delta = vec![[0i64; 3]; texels.len()];
         for (block, (sums, e, terms, again)) in blocks.iter().zip(per_block) {

@@ -32,6 +32,7 @@ pub use super::abi::{
     PROFILE_ROWS, PROFILE_SPOT, PROFILE_TABLE, SHADOW_T_MAX,
 };
 use super::abi::{EDGE_SLACK, STACK};
+use super::shadow_hints::{self, ShadowHints};
 use crate::atlas::Texel;
 use crate::scene::light::EmissionProfile;
 use crate::trace::gpu_layout::{GpuBvhNode, GpuInstance, GpuSceneLayout};
@@ -515,15 +516,42 @@ fn safe_inverse(d: V) -> V {
     V(f(d.0), f(d.1), f(d.2))
 }
 
-fn slab(node: &GpuBvhNode, o: V, inv: V, t_max: f32) -> bool {
+/// Whether the ray o + t·dir (`inv`: [`safe_inverse`] of its direction) meets the node's box
+/// for some 0 ≤ t ≤ t_max. `numbers` says that no t below is NaN (a finite ray, whose
+/// inverse direction is then finite and nonzero, against boxes without NaN bounds: a
+/// difference with an infinite bound is infinite, its product infinite, never NaN). Then
+/// plain comparisons stand in for the WGSL's min and max: the answer is a comparison, in
+/// which the zeros' signs do not count, and `f32::min`'s NaN handling was a tenth of a power
+/// change's time on warehouse 2.
+#[inline(always)]
+fn slab(node: &GpuBvhNode, o: V, inv: V, t_max: f32, numbers: bool) -> bool {
     let t0 = V(node.min[0], node.min[1], node.min[2]).sub(o).mul(inv);
     let t1 = V(node.max[0], node.max[1], node.max[2]).sub(o).mul(inv);
+    if numbers {
+        let min = |a: f32, b: f32| if a < b { a } else { b };
+        let max = |a: f32, b: f32| if a > b { a } else { b };
+        let near = max(
+            max(max(min(t0.0, t1.0), min(t0.1, t1.1)), min(t0.2, t1.2)),
+            0.0,
+        );
+        let far = min(
+            min(min(max(t0.0, t1.0), max(t0.1, t1.1)), max(t0.2, t1.2)),
+            t_max,
+        );
+        return near <= far;
+    }
     // WGSL min/max of NaN-free values.
     let lo = V(t0.0.min(t1.0), t0.1.min(t1.1), t0.2.min(t1.2));
     let hi = V(t0.0.max(t1.0), t0.1.max(t1.1), t0.2.max(t1.2));
     let near = lo.0.max(lo.1).max(lo.2).max(0.0);
     let far = hi.0.min(hi.1).min(hi.2).min(t_max);
     near <= far
+}
+
+/// Whether a ray's origin and direction are finite: with NaN-free boxes, its slab tests
+/// then see no NaN ([`slab`]'s `numbers`).
+fn finite_ray(o: V, d: V) -> bool {
+    [o.0, o.1, o.2, d.0, d.1, d.2].iter().all(|v| v.is_finite())
 }
 
 fn hits_triangle(o: V, d: V, v0: V, v1: V, v2: V, t_max: f32) -> bool {
@@ -556,23 +584,58 @@ fn apply_rows(m: &[[f32; 4]; 3], p: V, w: f32) -> V {
     V(r(0), r(1), r(2))
 }
 
-/// Whether anything in the layout blocks origin + t·dir for 0 < t < t_max.
-fn any_hit(layout: &GpuSceneLayout, origin: V, dir: V, t_max: f32) -> bool {
-    any_hit_skipping(layout, &[], origin, dir, t_max)
+/// Where a walk found a segment blocked: the instance, the top-level leaf it was reached
+/// through, the bottom-level leaf and the triangle (indices into the layout).
+#[derive(Clone, Copy)]
+pub struct Blocker {
+    instance: u32,
+    top_leaf: u32,
+    bottom_leaf: u32,
+    triangle: u32,
 }
 
-/// [`any_hit`] over the instances whose object `skip` does not mark (indexed by object id).
-fn any_hit_skipping(layout: &GpuSceneLayout, skip: &[bool], origin: V, dir: V, t_max: f32) -> bool {
-    if layout.tlas_nodes.is_empty() {
-        return false;
+#[cfg(test)]
+impl Blocker {
+    pub(super) fn for_tests(instance: u32, top_leaf: u32, bottom_leaf: u32, triangle: u32) -> Self {
+        Blocker {
+            instance,
+            top_leaf,
+            bottom_leaf,
+            triangle,
+        }
     }
+}
+
+/// Whether anything in the layout but the instances whose object `skip` marks (indexed by
+/// object id) blocks origin + t·dir for 0 < t < t_max (the WGSL's `any_hit`, which skips
+/// nothing, where `skip` is empty).
+fn any_hit_skipping(epoch: &EpochLayout, skip: &[bool], origin: V, dir: V, t_max: f32) -> bool {
+    first_blocker(epoch, skip, origin, dir, t_max).is_some()
+}
+
+/// The walk of [`any_hit_skipping`] (the WGSL's `any_hit`), giving where it stopped: the
+/// first blocker in the WGSL's order (which blocker it is changes no answer: any blocks
+/// the segment).
+fn first_blocker(
+    epoch: &EpochLayout,
+    skip: &[bool],
+    origin: V,
+    dir: V,
+    t_max: f32,
+) -> Option<Blocker> {
+    let layout = &epoch.layout;
+    if layout.tlas_nodes.is_empty() {
+        return None;
+    }
+    let numbers = epoch.boxes_are_numbers && finite_ray(origin, dir);
     let inv_w = safe_inverse(dir);
     let mut top = [0u32; STACK];
     let mut top_len = 1usize;
     while top_len > 0 {
         top_len -= 1;
-        let node = &layout.tlas_nodes[top[top_len] as usize];
-        if !slab(node, origin, inv_w, t_max) {
+        let at = top[top_len];
+        let node = &layout.tlas_nodes[at as usize];
+        if !slab(node, origin, inv_w, t_max, numbers) {
             continue;
         }
         if node.count == 0 {
@@ -588,33 +651,78 @@ fn any_hit_skipping(layout: &GpuSceneLayout, skip: &[bool], origin: V, dir: V, t
             if skip.get(inst.object_id as usize).copied().unwrap_or(false) {
                 continue;
             }
-            if instance_hit(layout, inst, origin, dir, t_max) {
-                return true;
+            if let Some((bottom_leaf, triangle)) = instance_blocker(epoch, inst, origin, dir, t_max)
+            {
+                return Some(Blocker {
+                    instance: k,
+                    top_leaf: at,
+                    bottom_leaf,
+                    triangle,
+                });
             }
         }
     }
-    false
+    None
+}
+
+/// Whether `b`, a blocker found in this layout, blocks origin + t·dir for 0 < t < t_max as
+/// the walk would find it: its top-level leaf's box, then in the instance's space its
+/// bottom-level leaf's box and its triangle, with the walk's arithmetic. True implies the
+/// walk finds the segment blocked where the layout's boxes nest and its stack drops
+/// nothing ([`super::shadow_hints`]); false says nothing.
+fn blocks(epoch: &EpochLayout, b: Blocker, origin: V, dir: V, t_max: f32) -> bool {
+    let layout = &epoch.layout;
+    let numbers = epoch.boxes_are_numbers;
+    let top = &layout.tlas_nodes[b.top_leaf as usize];
+    let world = numbers && finite_ray(origin, dir);
+    if !slab(top, origin, safe_inverse(dir), t_max, world) {
+        return false;
+    }
+    let inst = &layout.instances[b.instance as usize];
+    let o = apply_rows(&inst.object_from_world, origin, 1.0);
+    let d = apply_rows(&inst.object_from_world, dir, 0.0);
+    let bottom = &layout.blas_nodes[b.bottom_leaf as usize];
+    if !slab(
+        bottom,
+        o,
+        safe_inverse(d),
+        t_max,
+        numbers && finite_ray(o, d),
+    ) {
+        return false;
+    }
+    let t = &layout.triangles[b.triangle as usize];
+    hits_triangle(o, d, V::of(t.v0), V::of(t.v1), V::of(t.v2), t_max)
 }
 
 /// Whether one instance blocks origin + t·dir for 0 < t < t_max (its bottom level, as
-/// [`any_hit`] tests it once the top level reaches it).
-fn instance_hit(
-    layout: &GpuSceneLayout,
+/// [`first_blocker`] tests it once the top level reaches it).
+fn instance_hit(epoch: &EpochLayout, inst: &GpuInstance, origin: V, dir: V, t_max: f32) -> bool {
+    instance_blocker(epoch, inst, origin, dir, t_max).is_some()
+}
+
+/// The walk of [`instance_hit`], giving the bottom-level leaf and the triangle it stopped
+/// at.
+fn instance_blocker(
+    epoch: &EpochLayout,
     inst: &GpuInstance,
     origin: V,
     dir: V,
     t_max: f32,
-) -> bool {
+) -> Option<(u32, u32)> {
+    let layout = &epoch.layout;
     let o = apply_rows(&inst.object_from_world, origin, 1.0);
     let d = apply_rows(&inst.object_from_world, dir, 0.0);
+    let numbers = epoch.boxes_are_numbers && finite_ray(o, d);
     let inv = safe_inverse(d);
     let mut bottom = [0u32; STACK];
     let mut len = 1usize;
     bottom[0] = inst.blas_root;
     while len > 0 {
         len -= 1;
-        let b = &layout.blas_nodes[bottom[len] as usize];
-        if !slab(b, o, inv, t_max) {
+        let at = bottom[len];
+        let b = &layout.blas_nodes[at as usize];
+        if !slab(b, o, inv, t_max, numbers) {
             continue;
         }
         if b.count == 0 {
@@ -629,28 +737,35 @@ fn instance_hit(
             let t = &layout.triangles[j as usize];
             let (v0, v1, v2) = (V::of(t.v0), V::of(t.v1), V::of(t.v2));
             if hits_triangle(o, d, v0, v1, v2, t_max) {
-                return true;
+                return Some((at, j));
             }
         }
     }
-    false
+    None
 }
 
 /// Whether one of `instances` (instance index, the top-level leaf holding it) blocks the
-/// segment, each tested as [`any_hit`] would: its leaf's box, then its bottom level. A
+/// segment, each tested as [`first_blocker`] would: its leaf's box, then its bottom level. A
 /// leaf's box lies inside its ancestors' in f32 too (min and max are exact, subtraction
 /// and the multiply by the inverse are monotone), so the leaf alone decides.
 fn instances_hit(
-    layout: &GpuSceneLayout,
+    epoch: &EpochLayout,
     instances: &[(u32, u32)],
     origin: V,
     dir: V,
     t_max: f32,
 ) -> bool {
+    let layout = &epoch.layout;
+    let numbers = epoch.boxes_are_numbers && finite_ray(origin, dir);
     let inv_w = safe_inverse(dir);
     instances.iter().any(|&(k, leaf)| {
-        slab(&layout.tlas_nodes[leaf as usize], origin, inv_w, t_max)
-            && instance_hit(layout, &layout.instances[k as usize], origin, dir, t_max)
+        slab(
+            &layout.tlas_nodes[leaf as usize],
+            origin,
+            inv_w,
+            t_max,
+            numbers,
+        ) && instance_hit(epoch, &layout.instances[k as usize], origin, dir, t_max)
     })
 }
 
@@ -677,6 +792,10 @@ pub struct EpochLayout {
     pub object_instance: Vec<u32>,
     /// Per instance, the top-level leaf node that holds it.
     pub instance_leaf: Vec<u32>,
+    /// Whether [`ShadowHints`] may be used in this epoch ([`shadow_hints::hints_are_exact`]).
+    pub hints_exact: bool,
+    /// Whether no node box has a NaN bound ([`slab`]'s `numbers`).
+    pub boxes_are_numbers: bool,
 }
 
 impl EpochLayout {
@@ -697,7 +816,14 @@ impl EpochLayout {
                 instance_leaf[k as usize] = n as u32;
             }
         }
+        let no_nan = |nodes: &[GpuBvhNode]| {
+            nodes
+                .iter()
+                .all(|b| b.min.iter().chain(&b.max).all(|v| !v.is_nan()))
+        };
         EpochLayout {
+            hints_exact: shadow_hints::hints_are_exact(&layout),
+            boxes_are_numbers: no_nan(&layout.tlas_nodes) && no_nan(&layout.blas_nodes),
             layout,
             object_instance,
             instance_leaf,
@@ -719,6 +845,12 @@ impl EpochLayout {
 /// Quantizes as the WGSL: floor(e·scale + 0.5), clamped to ±2^62, as an i64.
 pub fn quantize(e: f32, scale: f32) -> i64 {
     let v = floor(e * scale + 0.5);
+    if (0.0..4_294_967_296.0).contains(&v) {
+        // The split below gives hi = 0 and lo = v for these (v · 2⁻³² is exact and below
+        // 1), most terms: skipping it took a warehouse 2 power change's steps from 3.31 s
+        // to 2.99 s (three edits, the CPU backend).
+        return v as i64;
+    }
     let limit = 4.611_686e18f32;
     if v.is_nan() {
         return 0;
@@ -798,8 +930,9 @@ fn lit(
     x: V,
     n: V,
     origin: V,
+    hints: &mut ShadowHints,
 ) -> Option<V> {
-    let (g, f) = lit_factors(light, batch, epoch, x, n, origin)?;
+    let (g, f) = lit_factors(light, batch, epoch, x, n, origin, hints)?;
     Some(powered(light.c, g, f))
 }
 
@@ -813,13 +946,17 @@ fn lit_factors(
     x: V,
     n: V,
     origin: V,
+    hints: &mut ShadowHints,
 ) -> Option<(f32, f32)> {
     let g = geometric(light, batch, x, n);
     let e = V::of(light.c).scale(g);
     if e.0 <= 0.0 && e.1 <= 0.0 && e.2 <= 0.0 {
         return None;
     }
-    Some((g, visible_fraction(light, batch, epoch, x, n, origin)?))
+    Some((
+        g,
+        visible_fraction(light, batch, epoch, x, n, origin, hints)?,
+    ))
 }
 
 /// Irradiance × visibility from power `c` and the factors of [`lit_factors`]: (c·g)·f, the
@@ -845,12 +982,34 @@ fn target_faces(tg: &[f32; 4], x: V, n: V) -> bool {
     }
 }
 
-/// Whether a shadow target's ray from `origin` is blocked in an epoch.
-fn target_blocked(layout: &GpuSceneLayout, origin: V, tg: &[f32; 4]) -> bool {
-    if tg[3] == 0.0 {
-        any_hit(layout, origin, V::of(*tg).sub(origin), SHADOW_T_MAX)
+/// Whether a shadow target's ray from `origin` is blocked in an epoch: the WGSL's
+/// `any_hit`'s answer, found first by the target's hint where that proves it (`target`: its index in
+/// the batch's targets).
+fn target_blocked(
+    epoch: &EpochLayout,
+    origin: V,
+    tg: &[f32; 4],
+    target: u32,
+    hints: &mut ShadowHints,
+) -> bool {
+    let (dir, t_max) = if tg[3] == 0.0 {
+        (V::of(*tg).sub(origin), SHADOW_T_MAX)
     } else {
-        any_hit(layout, origin, V::of(*tg), 3.402_823_5e38)
+        (V::of(*tg), 3.402_823_5e38)
+    };
+    hints.on(epoch);
+    if let Some(b) = hints.get(target) {
+        if blocks(epoch, b, origin, dir, t_max) {
+            hints.taken += 1;
+            return true;
+        }
+    }
+    match first_blocker(epoch, &[], origin, dir, t_max) {
+        Some(b) => {
+            hints.put(target, b);
+            true
+        }
+        None => false,
     }
 }
 
@@ -965,11 +1124,13 @@ fn visible_fraction(
     x: V,
     n: V,
     origin: V,
+    hints: &mut ShadowHints,
 ) -> Option<f32> {
+    let first = light.target_offset;
     if light.weighted == 1 {
-        let targets = &batch.targets[light.target_offset as usize..];
+        let targets = &batch.targets[first as usize..];
         return weighted_fraction(light, batch, x, n, |t| {
-            !target_blocked(&epoch.layout, origin, &targets[t as usize])
+            !target_blocked(epoch, origin, &targets[t as usize], first + t, hints)
         });
     }
     // Visibility is the open fraction of the targets above the receiver's horizon (all of
@@ -977,16 +1138,15 @@ fn visible_fraction(
     // of the light's visibility. A cluster of ground VPLs spanning a wall otherwise counts
     // its targets behind the wall as blocked for the wall's receivers, though the horizon
     // already takes that part away: the bounce on a wall came out at half its value.
-    let targets = &batch.targets
-        [light.target_offset as usize..(light.target_offset + light.target_count) as usize];
+    let targets = &batch.targets[first as usize..(first + light.target_count) as usize];
     let facing = |tg: &[f32; 4]| target_faces(tg, x, n);
     let above = targets.iter().filter(|tg| facing(tg)).count() as u32;
     let mut open = 0u32;
-    for tg in targets {
+    for (t, tg) in (first..).zip(targets) {
         if above > 0 && !facing(tg) {
             continue;
         }
-        if !target_blocked(&epoch.layout, origin, tg) {
+        if !target_blocked(epoch, origin, tg, t, hints) {
             open += 1;
         }
     }
@@ -1032,8 +1192,9 @@ pub fn texel_sum_of<'a>(
     let Some((x, n, origin)) = place_with_origin(texel, epoch) else {
         return sum;
     };
+    let mut hints = ShadowHints::new();
     for light in lights {
-        let Some(e) = lit(light, batch, epoch, x, n, origin) else {
+        let Some(e) = lit(light, batch, epoch, x, n, origin, &mut hints) else {
             continue;
         };
         let q = quantize_rgb(e, scale);
@@ -1045,8 +1206,9 @@ pub fn texel_sum_of<'a>(
 /// [`texel_sum_of`] for several sets of the batch's lights (indices) at once, the texel
 /// placed once: per set, its sum (all zero where the texel is absent from the epoch). Also
 /// records, as [`texel_sum_recording`] does, the factors (light, g, f) of every pair where a
-/// light `record` marks lit the texel with g > 0.
-#[allow(clippy::too_many_arguments)] // the twin's inputs, the record marks and two outputs
+/// light `record` marks lit the texel with g > 0. `hints` are the thread's
+/// ([`ShadowHints`]: they change no bit).
+#[allow(clippy::too_many_arguments)] // the twin's inputs, the record marks, two outputs, hints
 pub fn texel_sums_of<S>(
     texel: &GpuTexel,
     batch: &PackedBatch,
@@ -1056,6 +1218,7 @@ pub fn texel_sums_of<S>(
     record: &[bool],
     out: &mut Vec<[i64; 3]>,
     terms: &mut Vec<(usize, f32, f32)>,
+    hints: &mut ShadowHints,
 ) where
     S: Iterator<Item = usize>,
 {
@@ -1066,7 +1229,7 @@ pub fn texel_sums_of<S>(
         if let Some((x, n, origin)) = placed {
             for i in set {
                 let light = &batch.lights[i];
-                let Some((g, f)) = lit_factors(light, batch, epoch, x, n, origin) else {
+                let Some((g, f)) = lit_factors(light, batch, epoch, x, n, origin, hints) else {
                     continue;
                 };
                 if g > 0.0 && record.get(i).copied().unwrap_or(false) {
@@ -1085,7 +1248,9 @@ pub fn texel_sums_of<S>(
 
 /// [`texel_sum_of`] over the batch's lights `lights` (indices), recording the factors
 /// (light index, g, f) of every pair where a light in `record` lit the texel with g > 0 —
-/// where g ≤ 0 or NaN, or no target is open, a light gives zero at any power.
+/// where g ≤ 0 or NaN, or no target is open, a light gives zero at any power. `hints` are
+/// the thread's ([`ShadowHints`]: they change no bit).
+#[allow(clippy::too_many_arguments)] // the twin's inputs, the record marks, the output, hints
 pub fn texel_sum_recording(
     texel: &GpuTexel,
     batch: &PackedBatch,
@@ -1094,6 +1259,7 @@ pub fn texel_sum_recording(
     scale: f32,
     record: &[bool],
     terms: &mut Vec<(u32, f32, f32)>,
+    hints: &mut ShadowHints,
 ) -> [i64; 3] {
     let mut sum = [0i64; 3];
     let Some((x, n, origin)) = place_with_origin(texel, epoch) else {
@@ -1105,7 +1271,7 @@ pub fn texel_sum_recording(
         let factors = if unoccluded {
             unoccluded_factors(light, batch, x, n)
         } else {
-            lit_factors(light, batch, epoch, x, n, origin)
+            lit_factors(light, batch, epoch, x, n, origin, hints)
         };
         let Some((g, f)) = factors else {
             continue;
@@ -1144,6 +1310,8 @@ fn unoccluded_factors(light: &GpuLight, batch: &PackedBatch, x: V, n: V) -> Opti
 /// power was `old_power[i]` (the packed `c` of light i before). Geometry and visibility are
 /// evaluated once and both powers quantized from them — the very f32 operations two
 /// separate evaluations would do, so the bits equal subtracting the old and adding the new.
+/// `hints` are the thread's ([`ShadowHints`]: they change no bit).
+#[allow(clippy::too_many_arguments)] // the twin's inputs, the old powers, the output, hints
 pub fn texel_relit_of(
     texel: &GpuTexel,
     batch: &PackedBatch,
@@ -1152,6 +1320,7 @@ pub fn texel_relit_of(
     epoch: &EpochLayout,
     scale: f32,
     terms: &mut Vec<(u32, f32, f32)>,
+    hints: &mut ShadowHints,
 ) -> [i64; 3] {
     let mut sum = [0i64; 3];
     let Some((x, n, origin)) = place_with_origin(texel, epoch) else {
@@ -1173,7 +1342,7 @@ pub fn texel_relit_of(
         let f = if unoccluded {
             Some(1.0)
         } else {
-            visible_fraction(light, batch, epoch, x, n, origin)
+            visible_fraction(light, batch, epoch, x, n, origin, hints)
         };
         let Some(f) = f else {
             continue;
@@ -1276,8 +1445,8 @@ pub fn texel_differential_of(
         let on_changed = |tg: &[f32; 4]| {
             let (dir, t_max) = ray(tg);
             (
-                instances_hit(&old.layout, &changed.old, origin, dir, t_max),
-                instances_hit(&new.layout, &changed.new, origin, dir, t_max),
+                instances_hit(old, &changed.old, origin, dir, t_max),
+                instances_hit(new, &changed.new, origin, dir, t_max),
             )
         };
         // A ray open in an epoch: no changed instance of that epoch blocks it and nothing
@@ -1290,7 +1459,7 @@ pub fn texel_differential_of(
                 return (false, false);
             }
             let (dir, t_max) = ray(tg);
-            if any_hit_skipping(&new.layout, &changed.objects, origin, dir, t_max) {
+            if any_hit_skipping(new, &changed.objects, origin, dir, t_max) {
                 return (false, false);
             }
             (!co, !cn)
@@ -1306,13 +1475,13 @@ pub fn texel_differential_of(
             }
             // Both fractions as `weighted_fraction` finds them in each epoch (a ray may be
             // traced for each, as in the WGSL).
-            let open_at = |t: u32, layout: &GpuSceneLayout, instances: &[(u32, u32)]| {
+            let open_at = |t: u32, epoch: &EpochLayout, instances: &[(u32, u32)]| {
                 let (dir, t_max) = ray(&targets[t as usize]);
-                !instances_hit(layout, instances, origin, dir, t_max)
-                    && !any_hit_skipping(&new.layout, &changed.objects, origin, dir, t_max)
+                !instances_hit(epoch, instances, origin, dir, t_max)
+                    && !any_hit_skipping(new, &changed.objects, origin, dir, t_max)
             };
-            let open_old = |t: u32| open_at(t, &old.layout, &changed.old);
-            let open_new = |t: u32| open_at(t, &new.layout, &changed.new);
+            let open_old = |t: u32| open_at(t, old, &changed.old);
+            let open_new = |t: u32| open_at(t, new, &changed.new);
             let before = weighted_fraction(light, batch, x, n, open_old);
             let now = weighted_fraction(light, batch, x, n, open_new);
             if before == now {
@@ -1362,8 +1531,9 @@ pub fn point_irradiance(x: Vec3, n: Vec3, batch: &PackedBatch, epoch: &EpochLayo
     let (x, n) = (V(x.x, x.y, x.z), V(n.x, n.y, n.z));
     let origin = offset_origin(x, n);
     let mut sum = V(0.0, 0.0, 0.0);
+    let mut hints = ShadowHints::new();
     for light in &batch.lights {
-        if let Some(e) = lit(light, batch, epoch, x, n, origin) {
+        if let Some(e) = lit(light, batch, epoch, x, n, origin, &mut hints) {
             sum = sum.add(e);
         }
     }
@@ -1503,6 +1673,171 @@ mod tests {
         assert_eq!(quantize(-4_398_047_559_680.0, 1.0), -4_398_047_559_680);
         assert_eq!(quantize(f32::INFINITY, s), 4_611_686_018_427_387_904);
         assert_eq!(quantize(f32::NAN, s), 0);
+    }
+
+    /// The split of [`quantize`] as the WGSL does it, for every value (the fast path's
+    /// reference).
+    fn quantize_by_split(e: f32, scale: f32) -> i64 {
+        let v = floor(e * scale + 0.5);
+        if v.is_nan() {
+            return 0;
+        }
+        let v = v.clamp(-4.611_686e18, 4.611_686e18);
+        let hi = floor(v * (1.0 / 4_294_967_296.0));
+        let lo = v - hi * 4_294_967_296.0;
+        ((hi as i64) << 32).wrapping_add(lo as i64)
+    }
+
+    #[test]
+    fn quantization_skips_the_split_only_where_it_gives_the_same() {
+        let mut values = vec![0.0f32, -0.0, 0.4, 0.5, 0.6, 1.0, -0.5, -0.6, -1.0];
+        for k in [16, 23, 24, 31, 32, 33, 40] {
+            let p = 2f32.powi(k);
+            values.extend([p, -p, p * 0.999_999_9, p * 1.000_000_1, -p * 0.999_999_9]);
+        }
+        let mut x = 0x2545_f491u32;
+        for _ in 0..100_000 {
+            // xorshift: magnitudes over the whole range, both signs.
+            x ^= x << 13;
+            x ^= x >> 17;
+            x ^= x << 5;
+            values.push(f32::from_bits(x & 0xdfff_ffff) * if x & 1 == 0 { 1.0 } else { -1.0 });
+        }
+        for &v in &values {
+            for scale in [1.0, 65536.0, 2f32.powi(-20)] {
+                assert_eq!(
+                    quantize(v, scale),
+                    quantize_by_split(v, scale),
+                    "{v:e} at {scale}"
+                );
+            }
+        }
+    }
+
+    /// A few random values of every kind a slab test meets: ordinary coordinates, zeros of
+    /// both signs, tiny and huge magnitudes, infinities (an empty box's bounds).
+    fn awkward(x: &mut u32) -> f32 {
+        *x ^= *x << 13;
+        *x ^= *x >> 17;
+        *x ^= *x << 5;
+        let pick = [
+            0.0,
+            -0.0,
+            1e-40,
+            -3e-39,
+            1e30,
+            -1e38,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+        ];
+        match *x % 4 {
+            0 => pick[(*x >> 8) as usize % pick.len()],
+            1 => ((*x >> 8) % 9) as f32 * 0.25 - 1.0,
+            _ => ((*x >> 8) as f32 / 16_777_216.0) * 4.0 - 2.0,
+        }
+    }
+
+    #[test]
+    fn slab_comparisons_answer_as_the_twins_min_and_max() {
+        let mut x = 0x9e37_79b9u32;
+        let mut met = [0usize; 2];
+        for _ in 0..200_000 {
+            let mut lo = [0.0f32; 3];
+            let mut hi = [0.0f32; 3];
+            for a in 0..3 {
+                let (p, q) = (awkward(&mut x), awkward(&mut x));
+                lo[a] = p.min(q);
+                hi[a] = p.max(q);
+            }
+            let node = GpuBvhNode {
+                min: lo,
+                count: 0,
+                max: hi,
+                index: 0,
+            };
+            let finite = |x: &mut u32| loop {
+                let v = awkward(x);
+                if v.is_finite() {
+                    return v;
+                }
+            };
+            let o = V(finite(&mut x), finite(&mut x), finite(&mut x));
+            let d = V(finite(&mut x), finite(&mut x), finite(&mut x));
+            let t_max = [1.0, SHADOW_T_MAX, 3.402_823_5e38][(x % 3) as usize];
+            let inv = safe_inverse(d);
+            let twin = slab(&node, o, inv, t_max, false);
+            assert_eq!(
+                slab(&node, o, inv, t_max, true),
+                twin,
+                "box {lo:?}–{hi:?}, ray {o:?} + t·{d:?} up to {t_max}"
+            );
+            met[twin as usize] += 1;
+        }
+        assert!(met[0] > 10_000 && met[1] > 10_000, "{met:?}");
+    }
+
+    /// A demo scene's first epoch as the kernel sees it, twice: as laid out, and with the
+    /// shadow hints and the slab's comparisons turned off (the walk as the WGSL's).
+    fn epochs_of(scene: &crate::scene::Scene) -> (EpochLayout, EpochLayout) {
+        let bvh = crate::trace::SceneBvh::build(scene.current(), None);
+        let layout = GpuSceneLayout::from_scene(&bvh);
+        let fast = EpochLayout::new(layout.clone());
+        let mut twin = EpochLayout::new(layout);
+        twin.hints_exact = false;
+        twin.boxes_are_numbers = false;
+        (fast, twin)
+    }
+
+    #[test]
+    fn shadow_hints_answer_as_the_walk() {
+        for scene in [
+            crate::scene::demo::cornell(),
+            crate::scene::demo::warehouse(2),
+        ] {
+            let (fast, twin) = epochs_of(&scene);
+            // Real scenes' BVHs meet both preconditions: else the speed-ups are off.
+            assert!(fast.hints_exact && fast.boxes_are_numbers);
+            let b = scene.current().bounds();
+            let at = |u: Vec3| b.min + (b.max - b.min) * u;
+            let mut x = 0x1234_5678u32;
+            let mut unit = || {
+                x ^= x << 13;
+                x ^= x >> 17;
+                x ^= x << 5;
+                (x >> 8) as f32 / 16_777_216.0
+            };
+            let mut hints = ShadowHints::new();
+            let mut fresh_hints = ShadowHints::new();
+            let (mut blocked, mut rays) = (0, 0);
+            for target in 0..64u32 {
+                let tg = at(Vec3::new(unit(), unit(), unit()));
+                let tg = [tg.x, tg.y, tg.z, 0.0];
+                // Receivers along a short line, as a block's texels see one light; every
+                // other line runs through the target and on past it, so that a hinted
+                // occluder is also met behind the receiver or past the target.
+                let start = at(Vec3::new(unit(), unit(), unit()));
+                let end = if target % 2 == 0 {
+                    start + (b.max - b.min) * 0.05
+                } else {
+                    start + (Vec3::new(tg[0], tg[1], tg[2]) - start) * 2.0
+                };
+                for k in 0..64 {
+                    let p = start + (end - start) * (k as f32 / 63.0);
+                    let origin = V(p.x, p.y, p.z);
+                    let got = target_blocked(&fast, origin, &tg, target, &mut hints);
+                    let walk = target_blocked(&twin, origin, &tg, target, &mut fresh_hints);
+                    assert_eq!(got, walk, "ray from {p} to {tg:?}");
+                    blocked += walk as u32;
+                    rays += 1;
+                }
+            }
+            assert_eq!(fresh_hints.taken, 0, "no hint where they are off");
+            assert!(
+                hints.taken > blocked as u64 / 4 && blocked < rays,
+                "{} of {blocked} blocked rays (of {rays}) answered by a hint",
+                hints.taken
+            );
+        }
     }
 
     #[test]

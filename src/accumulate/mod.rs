@@ -23,6 +23,7 @@ mod epoch;
 pub mod gpu;
 pub mod kernel;
 pub mod moved;
+pub mod shadow_hints;
 
 pub use backend::{Backend, BackendError};
 pub use device::DeviceError;
@@ -343,7 +344,7 @@ pub fn accumulate_recording(
         );
         let per_block: Vec<BlockOut> = blocks
             .par_iter()
-            .map(|block| {
+            .map_init(shadow_hints::ShadowHints::new, |hints, block| {
                 let mut sums = vec![[0i64; 3]; block.texels.len()];
                 let mut st = AccumulateStats::default();
                 let mut lights = Vec::new();
@@ -371,6 +372,7 @@ pub fn accumulate_recording(
                             scale,
                             mark,
                             &mut terms,
+                            hints,
                         );
                         for c in 0..3 {
                             sum[c] = sum[c].wrapping_add(s[c]);
@@ -451,7 +453,7 @@ pub fn accumulate_relit(
         );
         let per_block: Vec<BlockOut> = blocks
             .par_iter()
-            .map(|block| {
+            .map_init(shadow_hints::ShadowHints::new, |hints, block| {
                 let Some(place) = epoch.block_place(block) else {
                     return (Vec::new(), 0, [0; 2], Vec::new());
                 };
@@ -475,6 +477,7 @@ pub fn accumulate_relit(
                                 &epoch.layout,
                                 scale,
                                 &mut terms,
+                                hints,
                             );
                             block_terms.extend(
                                 terms

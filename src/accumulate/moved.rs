@@ -11,6 +11,7 @@
 //! ([`crate::engine`], the moved-object preview) and takes each node's share back at its own
 //! update, which then adds exactly the same bits.
 
+use super::shadow_hints::ShadowHints;
 use super::{
     cull, kernel, page_texels, shadow_targets, AccumulateSettings, AccumulateStats, Epoch,
 };
@@ -179,7 +180,8 @@ pub fn moved_texel_changes(
     );
     let per_block: Vec<BlockOut> = moved
         .par_iter()
-        .map(|&(p, b)| {
+        // Shadow hints per epoch: texels go back and forth between the two.
+        .map_init(Default::default, |hints: &mut [ShadowHints; 2], &(p, b)| {
             let block = &atlas.pages[p].blocks[b];
             let n = block.texels.len();
             // Per epoch, which lights reach the block there.
@@ -226,6 +228,7 @@ pub fn moved_texel_changes(
                         marks,
                         &mut sums[k],
                         &mut found,
+                        &mut hints[k],
                     );
                     recorded_terms.extend(
                         found
