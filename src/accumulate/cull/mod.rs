@@ -30,6 +30,13 @@ use std::collections::HashMap;
 /// light) pair, so a few hundred are cheap against the rays they save.
 pub const MAX_OCCLUDERS: usize = 256;
 
+/// A set of an epoch's occluders (bit k: occluder k).
+type OccluderMask = [u64; MAX_OCCLUDERS / 64];
+
+fn set_bit(mask: &mut OccluderMask, k: usize) {
+    mask[k / 64] |= 1 << (k % 64);
+}
+
 /// Faces smaller than this fraction of the scene's diagonal (squared) are not occluders:
 /// a small face rarely covers a whole shaft, and would only cost comparisons.
 const MIN_SIDE_OF_DIAGONAL: f32 = 0.02;
@@ -52,6 +59,9 @@ pub struct Occluder {
     edge_margin: f64,
     /// How far off the plane (m) the f32 pre-test wants the box and the targets.
     plane_margin: f32,
+    /// A world box holding the polygon (padded well past the rounding of its corners to
+    /// f32): a crossing [`Occluder::holds`] lies in it.
+    bounds: (Vec3, Vec3),
     area: f32,
 }
 
@@ -101,7 +111,14 @@ impl Occluder {
         }
         let offset = normal.dot(c[0]);
         let f = |v: DVec3| v.as_vec3();
+        let pad = Vec3::splat((1e-5 * (1.0 + reach)) as f32);
+        let (lo, hi) = c[..count]
+            .iter()
+            .fold((DVec3::INFINITY, DVec3::NEG_INFINITY), |(lo, hi), &p| {
+                (lo.min(p), hi.max(p))
+            });
         Some(Occluder {
+            bounds: (f(lo) - pad, f(hi) + pad),
             normal: f(normal),
             offset: offset as f32,
             corners: c.map(f),
@@ -444,20 +461,27 @@ impl Reach {
 }
 
 /// A batch's lights seen by the culling: where each can emit from ([`Reach`]) and, for
-/// every light and occluder, the range of its shadow targets' heights over the occluder's
-/// plane (±∞ for a direction that leaves or approaches the plane; the whole line where it
-/// runs along it).
+/// every light, the occluders whose plane has all its shadow targets on one side.
 pub struct BatchCull<'a> {
     occluders: &'a Occluders,
     /// Each light's shadow targets.
     pub targets: Vec<&'a [[f32; 4]]>,
     reach: Vec<Reach>,
-    heights: Vec<[f32; 2]>,
+    /// Per light, the occluders all of whose targets lie above their plane, and those they
+    /// all lie below (each by the occluder's plane margin).
+    sides: Vec<[OccluderMask; 2]>,
     /// Each light's shadow targets' box and, for a one-sided emitter, its normal and the
     /// least height of its targets along it; None where a target is a direction.
     target_boxes: Vec<Option<TargetBox>>,
     /// False: nothing is culled (every pair is left to the kernel).
     enabled: bool,
+}
+
+/// A block's place against the occluders' planes ([`BatchCull::spans`]).
+pub struct BlockSpans {
+    /// The occluders whose plane the box is wholly above, and those it is wholly below
+    /// (each by the occluder's plane margin).
+    sides: [OccluderMask; 2],
 }
 
 /// Where a light's shadow rays end, for [`BatchCull::unoccluded`].
@@ -479,7 +503,7 @@ impl<'a> BatchCull<'a> {
     }
 
     /// A batch's culling for the lights `wanted` marks (all with None): another light's
-    /// heights are not worked out, and [`BatchCull::reaching_among`] must not be asked about it.
+    /// sides are not worked out, and [`BatchCull::reaching_among`] must not be asked about it.
     pub fn among(
         occluders: &'a Occluders,
         batch: &'a super::kernel::PackedBatch,
@@ -494,49 +518,51 @@ impl<'a> BatchCull<'a> {
                     [l.target_offset as usize..(l.target_offset + l.target_count) as usize]
             })
             .collect();
-        let mut heights = Vec::with_capacity(targets.len() * occluders.list.len());
-        for (l, t) in targets.iter().enumerate() {
-            if wanted.is_some_and(|w| !w[l]) {
-                // Never separated from anything: blocked by no occluder.
-                heights.extend(
-                    occluders
-                        .list
-                        .iter()
-                        .map(|_| [f32::NEG_INFINITY, f32::INFINITY]),
-                );
-                continue;
-            }
-            for o in &occluders.list {
-                let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
-                for tg in t.iter() {
-                    let v = Vec3::new(tg[0], tg[1], tg[2]);
-                    let h = if tg[3] == 0.0 {
-                        o.normal.dot(v) - o.offset
-                    } else {
-                        // A direction reaches infinity on the side it points to.
-                        let s = o.normal.dot(v);
-                        if s > 1e-6 {
-                            f32::INFINITY
-                        } else if s < -1e-6 {
-                            f32::NEG_INFINITY
+        // Per light and occluder, the range of the targets' heights over its plane (±∞ for
+        // a direction that leaves or approaches it; the whole line where one runs along it),
+        // kept as the side of the plane they are all on.
+        let sides = (targets.iter().enumerate())
+            .map(|(l, t)| {
+                let mut sides = [[0; MAX_OCCLUDERS / 64]; 2];
+                if wanted.is_some_and(|w| !w[l]) || t.is_empty() {
+                    // Never separated from anything: blocked by no occluder. (With no target
+                    // there is nothing to prove blocked; the kernel sees no open target
+                    // either, but the pair is left to it.)
+                    return sides;
+                }
+                for (k, o) in occluders.list.iter().enumerate() {
+                    let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
+                    for tg in t.iter() {
+                        let v = Vec3::new(tg[0], tg[1], tg[2]);
+                        let h = if tg[3] == 0.0 {
+                            o.normal.dot(v) - o.offset
                         } else {
-                            lo = f32::NEG_INFINITY;
-                            hi = f32::INFINITY;
-                            continue;
-                        }
-                    };
-                    lo = lo.min(h);
-                    hi = hi.max(h);
+                            // A direction reaches infinity on the side it points to.
+                            let s = o.normal.dot(v);
+                            if s > 1e-6 {
+                                f32::INFINITY
+                            } else if s < -1e-6 {
+                                f32::NEG_INFINITY
+                            } else {
+                                lo = f32::NEG_INFINITY;
+                                hi = f32::INFINITY;
+                                continue;
+                            }
+                        };
+                        lo = lo.min(h);
+                        hi = hi.max(h);
+                    }
+                    let m = o.plane_margin;
+                    if lo > m {
+                        set_bit(&mut sides[0], k);
+                    }
+                    if hi < -m {
+                        set_bit(&mut sides[1], k);
+                    }
                 }
-                if t.is_empty() {
-                    // No target: nothing to prove blocked (the kernel sees no open target
-                    // either, but the pair is left to it).
-                    lo = f32::NEG_INFINITY;
-                    hi = f32::INFINITY;
-                }
-                heights.push([lo, hi]);
-            }
-        }
+                sides
+            })
+            .collect();
         let target_boxes = targets
             .iter()
             .zip(&batch.lights)
@@ -566,7 +592,7 @@ impl<'a> BatchCull<'a> {
             occluders,
             targets,
             reach: batch.lights.iter().map(|l| Reach::of(l, batch)).collect(),
-            heights,
+            sides,
             target_boxes,
             enabled,
         }
@@ -688,19 +714,25 @@ impl<'a> BatchCull<'a> {
         })
     }
 
-    /// The height range of the block's box over each occluder's plane.
-    pub fn spans(&self, place: &BlockPlace) -> Vec<[f32; 2]> {
+    /// The occluders whose plane the block's box is wholly above, and those it is wholly
+    /// below.
+    pub fn spans(&self, place: &BlockPlace) -> BlockSpans {
         let centre = (place.min + place.max) * 0.5;
         let half = (place.max - place.min) * 0.5;
-        self.occluders
-            .list
-            .iter()
-            .map(|o| {
-                let c = o.normal.dot(centre) - o.offset;
-                let r = o.normal.abs().dot(half);
-                [c - r, c + r]
-            })
-            .collect()
+        let mut sides = [[0; MAX_OCCLUDERS / 64]; 2];
+        for (k, o) in self.occluders.list.iter().enumerate() {
+            // The box's height range over the plane.
+            let c = o.normal.dot(centre) - o.offset;
+            let r = o.normal.abs().dot(half);
+            let m = o.plane_margin;
+            if c - r > m {
+                set_bit(&mut sides[0], k);
+            }
+            if c + r < -m {
+                set_bit(&mut sides[1], k);
+            }
+        }
+        BlockSpans { sides }
     }
 
     /// Whether one occluder proves light `l` hidden from every point of the box, whose
@@ -710,30 +742,46 @@ impl<'a> BatchCull<'a> {
     pub fn blocked(
         &self,
         l: usize,
-        spans: &[[f32; 2]],
+        spans: &BlockSpans,
         place: &BlockPlace,
         last_hit: &mut usize,
     ) -> bool {
         let (min, max) = (place.min, place.max);
         let occ = &self.occluders.list;
-        let heights = &self.heights[l * occ.len()..(l + 1) * occ.len()];
         let targets = self.targets[l];
-        let blocks = |k: usize| {
-            let (o, [bl, bh], [tl, th]) = (&occ[k], spans[k], heights[k]);
-            let m = o.plane_margin;
-            let separated = (bh < -m && tl > m) || (bl > m && th < -m);
-            separated && self.crossings_inside(o, min, max, targets)
+        // The occluders whose plane has the box on one side and every target on the other:
+        // below and above, or above and below (a word of bits at a time).
+        let [targets_above, targets_below] = &self.sides[l];
+        let [box_above, box_below] = &spans.sides;
+        let separated: OccluderMask = std::array::from_fn(|w| {
+            (box_below[w] & targets_above[w]) | (box_above[w] & targets_below[w])
+        });
+        let is_separated = |k: usize| separated[k / 64] & (1 << (k % 64)) != 0;
+        // Every crossing lies in the box of the block's box and the targets (where they
+        // are points): an occluder whose box misses it holds none of them.
+        let shaft = self.target_boxes[l].map(|t| (min.min(t.min), max.max(t.max)));
+        let proves = |k: usize| {
+            let o = &occ[k];
+            shaft.is_none_or(|(lo, hi)| {
+                let (olo, ohi) = o.bounds;
+                olo.cmple(hi).all() && ohi.cmpge(lo).all()
+            }) && self.crossings_inside(o, min, max, targets)
         };
-        if *last_hit < occ.len() && blocks(*last_hit) {
+        if *last_hit < occ.len() && is_separated(*last_hit) && proves(*last_hit) {
             return true;
         }
-        match (0..occ.len()).find(|&k| k != *last_hit && blocks(k)) {
-            Some(k) => {
-                *last_hit = k;
-                true
+        for (w, &word) in separated.iter().enumerate() {
+            let mut bits = word;
+            while bits != 0 {
+                let k = w * 64 + bits.trailing_zeros() as usize;
+                bits &= bits - 1;
+                if k != *last_hit && proves(k) {
+                    *last_hit = k;
+                    return true;
+                }
             }
-            None => false,
         }
+        false
     }
 
     /// Whether every segment from a corner of the box to a target (or ray along a target

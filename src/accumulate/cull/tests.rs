@@ -66,17 +66,18 @@ fn a_box_face_pairs_into_one_quad() {
     assert!(faces.iter().all(|f| f.len() == 4));
 }
 
-/// Culling a subset of a batch's lights (`BatchCull::among`, `reaching_among`) decides each
-/// of them as culling the whole batch does: the moved-object preview culls, per epoch, only
-/// the lights it evaluates there.
-#[test]
-fn culling_some_lights_decides_them_as_culling_all() {
+/// Warehouse 2, its atlas and epoch, and 24 point lights on a grid through the halls (some
+/// behind walls from any block), packed.
+fn warehouse_lights() -> (
+    crate::accumulate::Epoch,
+    crate::atlas::Atlas,
+    crate::accumulate::kernel::PackedBatch,
+) {
     use crate::virtual_light::VirtualLight;
     let state = crate::scene::demo::warehouse(2).current().clone();
     let epoch = crate::accumulate::Epoch::of_state(state.clone());
     let atlas = crate::atlas::Atlas::build(&state, &Default::default(), None).unwrap();
     let b = state.bounds();
-    // Point lights on a grid through the halls: some behind walls from any block.
     let lights: Vec<VirtualLight> = (0..24)
         .map(|k| {
             let f = |i: u32, n: u32| (i as f32 + 0.5) / n as f32;
@@ -102,10 +103,62 @@ fn culling_some_lights_decides_them_as_culling_all() {
         .map(|(l, t)| (l, false, &t[..]))
         .collect();
     let packed = crate::accumulate::kernel::pack(&entries);
-    let wanted: Vec<bool> = (0..lights.len()).map(|l| l % 3 != 1).collect();
-    let some: Vec<u32> = (0..lights.len() as u32)
-        .filter(|&l| wanted[l as usize])
-        .collect();
+    (epoch, atlas, packed)
+}
+
+/// The separation masks and the occluders' boxes decide each pair as trying every occluder
+/// does: blocked where some occluder's plane has the block's box on one side and every
+/// target on the other and every crossing lies inside it.
+#[test]
+fn the_masks_and_boxes_decide_as_every_occluder_tried() {
+    let (epoch, atlas, packed) = warehouse_lights();
+    let cull = BatchCull::new(epoch.occluders(), &packed, true);
+    let occ = &epoch.occluders().list;
+    let (mut blocked, mut separated_only, mut pairs) = (0, 0, 0);
+    for block in atlas.pages.iter().flat_map(|p| &p.blocks) {
+        let Some(place) = epoch.block_place(block) else {
+            continue;
+        };
+        let spans = cull.spans(&place);
+        let mut last_hit = usize::MAX;
+        let (centre, half) = ((place.min + place.max) * 0.5, (place.max - place.min) * 0.5);
+        for l in 0..packed.lights.len() {
+            let targets = cull.targets[l];
+            let reference = occ.iter().any(|o| {
+                let (c, r) = (o.normal.dot(centre) - o.offset, o.normal.abs().dot(half));
+                let heights = targets
+                    .iter()
+                    .map(|t| o.normal.dot(Vec3::new(t[0], t[1], t[2])) - o.offset);
+                let (lo, hi) = heights.fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), h| {
+                    (a.min(h), b.max(h))
+                });
+                let m = o.plane_margin;
+                let separated = (c + r < -m && lo > m) || (c - r > m && hi < -m);
+                let proved = separated && cull.crossings_inside(o, place.min, place.max, targets);
+                separated_only += (separated && !proved) as u32;
+                proved
+            });
+            assert_eq!(cull.blocked(l, &spans, &place, &mut last_hit), reference);
+            blocked += reference as u32;
+            pairs += 1;
+        }
+    }
+    assert!(
+        blocked > 0 && blocked < pairs,
+        "{blocked} of {pairs} pairs blocked"
+    );
+    assert!(separated_only > 0, "no separated occluder failed the proof");
+}
+
+/// Culling a subset of a batch's lights (`BatchCull::among`, `reaching_among`) decides each
+/// of them as culling the whole batch does: the moved-object preview culls, per epoch, only
+/// the lights it evaluates there.
+#[test]
+fn culling_some_lights_decides_them_as_culling_all() {
+    let (epoch, atlas, packed) = warehouse_lights();
+    let count = packed.lights.len();
+    let wanted: Vec<bool> = (0..count).map(|l| l % 3 != 1).collect();
+    let some: Vec<u32> = (0..count as u32).filter(|&l| wanted[l as usize]).collect();
     let all = BatchCull::new(epoch.occluders(), &packed, true);
     let part = BatchCull::among(epoch.occluders(), &packed, true, Some(&wanted));
     let (mut whole, mut subset) = (Vec::new(), Vec::new());
