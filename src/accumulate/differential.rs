@@ -466,15 +466,15 @@ pub fn differential_lights(
     list: &mut Vec<u32>,
 ) {
     list.clear();
-    let (spans_old, spans_new) = (cull_old.spans(place), cull_new.spans(place));
+    let (sides_old, sides_new) = (cull_old.block_sides(place), cull_new.block_sides(place));
     let (mut hit_old, mut hit_new) = (usize::MAX, usize::MAX);
     for &l in candidates {
         let l = l as usize;
         if cull::shaft_meets_boxes(place.min, place.max, cull_new.targets[l], boxes)
             // In the same place in both epochs, a light facing away gives nothing in either.
             && !cull_new.faces_away(l, place)
-            && !(cull_old.blocked(l, &spans_old, place, &mut hit_old)
-                && cull_new.blocked(l, &spans_new, place, &mut hit_new))
+            && !(cull_old.blocked(l, &sides_old, place, &mut hit_old)
+                && cull_new.blocked(l, &sides_new, place, &mut hit_new))
         {
             list.push(l as u32);
         }

@@ -477,8 +477,8 @@ pub struct BatchCull<'a> {
     enabled: bool,
 }
 
-/// A block's place against the occluders' planes ([`BatchCull::spans`]).
-pub struct BlockSpans {
+/// A block's place against the occluders' planes ([`BatchCull::block_sides`]).
+pub struct BlockSides {
     /// The occluders whose plane the box is wholly above, and those it is wholly below
     /// (each by the occluder's plane margin).
     sides: [OccluderMask; 2],
@@ -618,11 +618,11 @@ impl<'a> BatchCull<'a> {
         skipped: &mut u64,
     ) {
         out.clear();
-        let spans = self.spans(place);
+        let sides = self.block_sides(place);
         let mut last_hit = usize::MAX;
         for l in candidates {
             let k = l as usize;
-            if self.faces_away(k, place) || self.blocked(k, &spans, place, &mut last_hit) {
+            if self.faces_away(k, place) || self.blocked(k, &sides, place, &mut last_hit) {
                 *skipped += 1;
             } else {
                 out.push(l);
@@ -716,7 +716,7 @@ impl<'a> BatchCull<'a> {
 
     /// The occluders whose plane the block's box is wholly above, and those it is wholly
     /// below.
-    pub fn spans(&self, place: &BlockPlace) -> BlockSpans {
+    pub fn block_sides(&self, place: &BlockPlace) -> BlockSides {
         let centre = (place.min + place.max) * 0.5;
         let half = (place.max - place.min) * 0.5;
         let mut sides = [[0; MAX_OCCLUDERS / 64]; 2];
@@ -732,17 +732,17 @@ impl<'a> BatchCull<'a> {
                 set_bit(&mut sides[1], k);
             }
         }
-        BlockSpans { sides }
+        BlockSides { sides }
     }
 
     /// Whether one occluder proves light `l` hidden from every point of the box, whose
-    /// [`BatchCull::spans`] are given. `last_hit`, the occluder that blocked the previous
+    /// [`BatchCull::block_sides`] are given. `last_hit`, the occluder that blocked the previous
     /// light, is tried first (neighbouring lights are often behind the same wall); the
     /// answer does not depend on the order.
     pub fn blocked(
         &self,
         l: usize,
-        spans: &BlockSpans,
+        block: &BlockSides,
         place: &BlockPlace,
         last_hit: &mut usize,
     ) -> bool {
@@ -752,7 +752,7 @@ impl<'a> BatchCull<'a> {
         // The occluders whose plane has the box on one side and every target on the other:
         // below and above, or above and below (a word of bits at a time).
         let [targets_above, targets_below] = &self.sides[l];
-        let [box_above, box_below] = &spans.sides;
+        let [box_above, box_below] = &block.sides;
         let separated: OccluderMask = std::array::from_fn(|w| {
             (box_below[w] & targets_above[w]) | (box_above[w] & targets_below[w])
         });

@@ -119,7 +119,7 @@ fn the_masks_and_boxes_decide_as_every_occluder_tried() {
         let Some(place) = epoch.block_place(block) else {
             continue;
         };
-        let spans = cull.spans(&place);
+        let sides = cull.block_sides(&place);
         let mut last_hit = usize::MAX;
         let (centre, half) = ((place.min + place.max) * 0.5, (place.max - place.min) * 0.5);
         for l in 0..packed.lights.len() {
@@ -138,7 +138,7 @@ fn the_masks_and_boxes_decide_as_every_occluder_tried() {
                 separated_only += (separated && !proved) as u32;
                 proved
             });
-            assert_eq!(cull.blocked(l, &spans, &place, &mut last_hit), reference);
+            assert_eq!(cull.blocked(l, &sides, &place, &mut last_hit), reference);
             blocked += reference as u32;
             pairs += 1;
         }
