@@ -2,10 +2,10 @@
 //! ray to it. Neighbouring texels of a block see a light past the same occluder, so the
 //! next ray to that target tries that triangle before walking the BVH.
 //!
-//! A hint changes no bit. It is taken only where its test proves that the walk
-//! (the kernel's `first_blocker`, the WGSL's `any_hit`) would find the ray blocked: the ray passes the
-//! hinted top-level leaf's box, the hinted bottom-level leaf's box and hits the triangle,
-//! each tested with the walk's own arithmetic. That implies the walk reaches the triangle
+//! A hint changes no bit. It is taken only where its test proves that the walk (the
+//! kernel's `first_blocker`, the WGSL's `any_hit`) would find the ray blocked: the ray
+//! passes the hinted top-level leaf's box, the hinted bottom-level leaf's box and hits the
+//! triangle, each tested with the walk's own arithmetic. That implies the walk reaches the triangle
 //! where every box in the layout contains its children's boxes (in f32: the slab test's
 //! subtraction and product are monotone in the box bounds, so a ray through a child's box
 //! passes its parent's) and where the walk's stack never drops a node (no inner node deeper
