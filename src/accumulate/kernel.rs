@@ -983,8 +983,8 @@ fn target_faces(tg: &[f32; 4], x: V, n: V) -> bool {
 }
 
 /// Whether a shadow target's ray from `origin` is blocked in an epoch: the WGSL's
-/// `any_hit`'s answer, found first by the target's hint where that proves it (`target`: its index in
-/// the batch's targets).
+/// `any_hit`'s answer, found first by the target's hint where that proves it (`target`:
+/// its index in the batch's targets).
 fn target_blocked(
     epoch: &EpochLayout,
     origin: V,
