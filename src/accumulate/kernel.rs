@@ -1157,17 +1157,6 @@ fn visible_fraction(
     Some(open as f32 / considered as f32)
 }
 
-/// The summed fixed-point contribution of a packed batch to one texel (all lights, signs
-/// applied), as the kernel computes it; and how many lights were evaluated.
-pub fn texel_sum(
-    texel: &GpuTexel,
-    batch: &PackedBatch,
-    epoch: &EpochLayout,
-    scale: f32,
-) -> [i64; 3] {
-    texel_sum_of(texel, batch, batch.lights.iter(), epoch, scale)
-}
-
 /// Adds (or subtracts) a quantized contribution, wrapping as the kernel's u32 pairs do.
 fn add_signed(sum: &mut [i64; 3], q: [i64; 3], subtract: bool) {
     for c in 0..3 {
@@ -1179,32 +1168,10 @@ fn add_signed(sum: &mut [i64; 3], q: [i64; 3], subtract: bool) {
     }
 }
 
-/// [`texel_sum`] over some of the batch's lights (the others culled): integer sums, so
-/// which lights are left out changes nothing of the rest.
-pub fn texel_sum_of<'a>(
-    texel: &GpuTexel,
-    batch: &PackedBatch,
-    lights: impl Iterator<Item = &'a GpuLight>,
-    epoch: &EpochLayout,
-    scale: f32,
-) -> [i64; 3] {
-    let mut sum = [0i64; 3];
-    let Some((x, n, origin)) = place_with_origin(texel, epoch) else {
-        return sum;
-    };
-    let mut hints = ShadowHints::new();
-    for light in lights {
-        let Some(e) = lit(light, batch, epoch, x, n, origin, &mut hints) else {
-            continue;
-        };
-        let q = quantize_rgb(e, scale);
-        add_signed(&mut sum, q, light.subtract == 1);
-    }
-    sum
-}
-
-/// [`texel_sum_of`] for several sets of the batch's lights (indices) at once, the texel
-/// placed once: per set, its sum (all zero where the texel is absent from the epoch). Also
+/// The summed fixed-point contribution to one texel of several sets of the batch's lights
+/// (indices; signs applied, integer sums, so which lights are left out changes nothing of
+/// the rest), the texel placed once: per set, its sum (all zero where the texel is absent
+/// from the epoch). Also
 /// records, as [`texel_sum_recording`] does, the factors (light, g, f) of every pair where a
 /// light `record` marks lit the texel with g > 0. `hints` are the thread's
 /// ([`ShadowHints`]: they change no bit).
@@ -1246,7 +1213,8 @@ pub fn texel_sums_of<S>(
     }
 }
 
-/// [`texel_sum_of`] over the batch's lights `lights` (indices), recording the factors
+/// The summed fixed-point contribution of the batch's lights `lights` (indices; a culling
+/// list's entries) to one texel, signs applied, recording the factors
 /// (light index, g, f) of every pair where a light in `record` lit the texel with g > 0 —
 /// where g ≤ 0 or NaN, or no target is open, a light gives zero at any power. `hints` are
 /// the thread's ([`ShadowHints`]: they change no bit).

@@ -249,15 +249,15 @@ impl Engine {
             let mut pull = between.as_ref().map(|b| b.pull(b.out()));
             // The pull stops where a helper would bring back less than a share of what the
             // first brought ([`between::TAIL`]): past that, updates that each fix a sliver of
-            // the excess cost as much as those that fix most of it.
+            // the excess cost as much as those that fix most of it. The search itself stops
+            // there: it returns no helper under that floor.
             let mut first = None;
-            while let Some((gain, p)) = between.as_ref().zip(pull.as_mut()).and_then(|(b, pull)| {
-                // Nothing that brings back less than the tail's share can land.
-                b.helper(pull, first.map_or(0.0, |f| between::TAIL * f))
-            }) {
-                if gain < between::TAIL * *first.get_or_insert(gain) {
-                    break;
-                }
+            while let Some((gain, p)) = between
+                .as_ref()
+                .zip(pull.as_mut())
+                .and_then(|(b, pull)| b.helper(pull, first.map_or(0.0, |f| between::TAIL * f)))
+            {
+                first.get_or_insert(gain);
                 self.take(p, &mut groups, &mut report, &mut taken, None, &mut between);
                 report.kept_between += 1;
             }
